@@ -1,0 +1,370 @@
+"""Exports of a :class:`~pipeline.reconstruction.MetricReconstruction` that other tools open.
+
+- :func:`write_sparse_ply` — the points with colours, binary little-endian PLY (open3d, trimesh,
+  MeshLab, CloudCompare, Blender read it).
+- :func:`write_cameras_ply` — one frustum per registered camera (apex at the centre, the image
+  rectangle at a small depth), vertices coloured per camera, triangles and edges, so the poses can
+  be seen beside the points.
+- :func:`write_colmap_text` — ``cameras.txt``, ``images.txt``, ``points3D.txt`` in COLMAP's text
+  format (https://colmap.github.io/format.html), loadable by ``pycolmap.Reconstruction(folder)``
+  and so by COLMAP's dense stereo, NeRF and Gaussian-splatting tools.
+- :func:`read_colmap_model` — K, names and poses of a COLMAP model (text or binary), back in this
+  project's conventions.
+
+Pixel convention. This project puts the pixel origin at the centre of the top-left pixel; COLMAP
+puts it at the upper-left corner of that pixel (the centre of the top-left pixel is (0.5, 0.5)).
+So every pixel coordinate written for COLMAP is ours + 0.5 (cx, cy and the 2D points), and
+:func:`read_colmap_model` subtracts 0.5. Verified against pycolmap's own SIFT, which reports a
+blob centred on pixel (i, j) at (i + 0.5, j + 0.5) (``tests/test_export.py``).
+
+Every file is written atomically: to a temporary name in the same folder, then ``os.replace``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from sfmcal.errors import SfmcalError, EXIT_INPUT, EXIT_OUTPUT
+
+from pipeline.reconstruction import MetricReconstruction
+
+log = logging.getLogger("sfmcal")
+
+#: COLMAP's pixel origin is the corner of the top-left pixel, ours its centre: x_colmap = x + 0.5.
+COLMAP_PIXEL_OFFSET = 0.5
+
+
+# --------------------------------------------------------------------------- atomic writes
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator:
+    """Open a temporary file beside ``path``; on success rename it onto ``path``.
+
+    If the body raises (including KeyboardInterrupt), the temporary file is removed and ``path``
+    is left as it was (absent, or its previous content).
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as err:
+        raise SfmcalError(f"cannot write {path}: {err.strerror}; choose a writable output folder",
+                          EXIT_OUTPUT) from err
+    try:
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def _atomic_write_many(files: dict[Path, bytes]) -> None:
+    """Write several files so that none is half-written: all temporaries first, then renames."""
+    tmps: list[tuple[str, Path]] = []
+    try:
+        for path, data in files.items():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+            tmps.append((tmp, path))
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.chmod(tmp, 0o644)
+        for tmp, path in tmps:
+            os.replace(tmp, path)
+    except OSError as err:
+        raise SfmcalError(f"cannot write {err.filename or 'output files'}: {err.strerror}; "
+                          "choose a writable output folder", EXIT_OUTPUT) from err
+    finally:
+        for tmp, _ in tmps:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+# --------------------------------------------------------------------------- PLY
+_PLY_TYPES = {"f4": "float", "f8": "double", "u1": "uchar", "i4": "int", "u4": "uint"}
+
+
+def _ply_header(elements: list[tuple[str, int, np.dtype | None]], comment: str) -> bytes:
+    """Header of a binary little-endian PLY; ``elements`` are (name, count, dtype) where a dtype
+    of None means a face-like list ``uchar count, int indices``."""
+    lines = ["ply", "format binary_little_endian 1.0", f"comment {comment}"]
+    for name, count, dtype in elements:
+        lines.append(f"element {name} {count}")
+        if dtype is None:
+            lines.append("property list uchar int vertex_indices")
+        else:
+            for field in dtype.names:
+                lines.append(f"property {_PLY_TYPES[dtype[field].str[1:]]} {field}")
+    lines.append("end_header")
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+_VERTEX_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"),
+                          ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+_TRI_DTYPE = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
+_EDGE_DTYPE = np.dtype([("vertex1", "<i4"), ("vertex2", "<i4")])
+
+
+def _vertex_records(xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """Structured PLY vertex records from (m, 3) float coordinates and (m, 3) uint8 colours."""
+    rec = np.empty(len(xyz), dtype=_VERTEX_DTYPE)
+    rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    rec["red"], rec["green"], rec["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    return rec
+
+
+def write_sparse_ply(path: str | os.PathLike, rec: MetricReconstruction) -> Path:
+    """Write the points of ``rec`` with their colours as a binary little-endian PLY.
+
+    Vertex properties: ``double x, y, z`` and ``uchar red, green, blue``; ``(m,)`` vertices, no
+    faces. Returns the path written.
+    """
+    path = Path(path)
+    header = _ply_header([("vertex", rec.n_points, _VERTEX_DTYPE)],
+                         "sfmcal sparse metric reconstruction")
+    with atomic_open(path, "wb") as fh:
+        fh.write(header)
+        fh.write(_vertex_records(rec.points, rec.colors).tobytes())
+    return path
+
+
+def _camera_colors(n: int) -> np.ndarray:
+    """(n, 3) uint8 distinct colours along a hue wheel (first camera red)."""
+    h = np.arange(n) / max(n, 1)
+    # HSV (h, 1, 1) -> RGB, vectorised.
+    k = (np.array([5.0, 3.0, 1.0])[None, :] + 6.0 * h[:, None]) % 6.0
+    rgb = 1.0 - np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+    return np.round(255 * rgb).astype(np.uint8)
+
+
+def camera_frusta(rec: MetricReconstruction, scale: float | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Frustum geometry of the registered cameras.
+
+    Each camera gives 5 vertices: the centre (apex), then the image corners top-left, top-right,
+    bottom-right, bottom-left (pixel corners ``(-0.5, -0.5)`` … ``(w - 0.5, h - 0.5)``)
+    back-projected through ``K`` to depth ``scale`` (default 5 % of :meth:`scene_extent`).
+    Distortion is ignored (it only bends the rectangle slightly).
+
+    Returns
+    -------
+    vertices (5c, 3), colors (5c, 3) uint8, triangles (6c, 3) int (4 sides + the image plane),
+    edges (8c, 2) int (4 from the apex + the rectangle), for c registered cameras.
+    """
+    if scale is None:
+        scale = 0.05 * rec.scene_extent()
+    w, h = rec.image_size
+    corners = np.array([[-0.5, -0.5, 1.0], [w - 0.5, -0.5, 1.0],
+                        [w - 0.5, h - 0.5, 1.0], [-0.5, h - 0.5, 1.0]])
+    rays = np.linalg.solve(rec.K, corners.T).T               # (4, 3), z = 1 in the camera
+    cam_pts = np.concatenate([np.zeros((1, 3)), scale * rays], axis=0)  # (5, 3)
+    idx = np.flatnonzero(rec.registered)
+    R, t = rec.R[idx], rec.t[idx]
+    # world = R^T (X_cam - t)
+    verts = np.einsum("cji,ckj->cki", R, cam_pts[None, :, :] - t[:, None, :])
+    c = len(idx)
+    base = 5 * np.arange(c)[:, None, None]
+    tri = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [1, 3, 2], [1, 4, 3]])
+    edges = np.array([[0, 1], [0, 2], [0, 3], [0, 4], [1, 2], [2, 3], [3, 4], [4, 1]])
+    colors = np.repeat(_camera_colors(c), 5, axis=0)
+    return (verts.reshape(-1, 3), colors, (base + tri).reshape(-1, 3),
+            (base + edges).reshape(-1, 2))
+
+
+def write_cameras_ply(path: str | os.PathLike, rec: MetricReconstruction,
+                      scale: float | None = None) -> Path:
+    """Write the frusta of the registered cameras (see :func:`camera_frusta`) as a binary PLY.
+
+    Elements: ``vertex`` (5 per camera, double xyz + uchar rgb), ``face`` (6 triangles per camera),
+    ``edge`` (8 per camera, for line-set readers such as ``open3d.io.read_line_set``).
+    ``scale`` is the depth of the image rectangle in world units (default 5 % of the scene extent).
+    """
+    path = Path(path)
+    verts, colors, tris, edges = camera_frusta(rec, scale)
+    faces = np.empty(len(tris), dtype=_TRI_DTYPE)
+    faces["n"] = 3
+    faces["v"] = tris
+    edge_rec = np.empty(len(edges), dtype=_EDGE_DTYPE)
+    edge_rec["vertex1"], edge_rec["vertex2"] = edges[:, 0], edges[:, 1]
+    header = _ply_header([("vertex", len(verts), _VERTEX_DTYPE), ("face", len(faces), None),
+                          ("edge", len(edge_rec), _EDGE_DTYPE)], "sfmcal camera frusta")
+    with atomic_open(path, "wb") as fh:
+        fh.write(header)
+        fh.write(_vertex_records(verts, colors).tobytes())
+        fh.write(faces.tobytes())
+        fh.write(edge_rec.tobytes())
+    return path
+
+
+# --------------------------------------------------------------------------- COLMAP text
+def colmap_camera(rec: MetricReconstruction) -> tuple[str, np.ndarray]:
+    """The COLMAP camera model name and its parameters for ``rec.K`` and ``rec.radial_k1``.
+
+    PINHOLE (fx, fy, cx, cy) when k1 == 0; SIMPLE_RADIAL (f, cx, cy, k) when k1 != 0 and fx == fy;
+    OPENCV (fx, fy, cx, cy, k1, 0, 0, 0) when k1 != 0 and fx != fy. cx, cy get +0.5 (COLMAP's
+    pixel origin). COLMAP has no skew: a non-zero ``K[0, 1]`` is dropped with a warning.
+    """
+    K = rec.K / rec.K[2, 2]
+    fx, fy = K[0, 0], K[1, 1]
+    cx, cy = K[0, 2] + COLMAP_PIXEL_OFFSET, K[1, 2] + COLMAP_PIXEL_OFFSET
+    if abs(K[0, 1]) > 1e-9 * abs(fx):
+        log.warning("COLMAP has no skew parameter: K[0, 1] = %.4g is dropped in colmap/cameras.txt",
+                    K[0, 1])
+    k1 = rec.radial_k1
+    if k1 == 0.0:
+        return "PINHOLE", np.array([fx, fy, cx, cy])
+    if abs(fx - fy) <= 1e-12 * abs(fx):
+        return "SIMPLE_RADIAL", np.array([fx, cx, cy, k1])
+    return "OPENCV", np.array([fx, fy, cx, cy, k1, 0.0, 0.0, 0.0])
+
+
+def _quaternions_wxyz(R: np.ndarray) -> np.ndarray:
+    """(n, 4) unit quaternions (qw, qx, qy, qz), qw >= 0, of (n, 3, 3) rotations (Hamilton, as
+    COLMAP)."""
+    q = Rotation.from_matrix(R).as_quat()          # scipy: (x, y, z, w)
+    q = q[:, [3, 0, 1, 2]]
+    q[q[:, 0] < 0] *= -1.0
+    return q
+
+
+def _check_name(name: str) -> None:
+    if not name or any(ch.isspace() for ch in name):
+        raise SfmcalError(f"image name {name!r} contains white space, which COLMAP's text format "
+                          "cannot hold; rename the image file", EXIT_INPUT)
+
+
+def colmap_text(rec: MetricReconstruction) -> dict[str, str]:
+    """The three files of COLMAP's text format as strings: ``{"cameras.txt": …, "images.txt": …,
+    "points3D.txt": …}``. IMAGE_ID = index + 1 (registered images only), POINT3D_ID = index + 1,
+    CAMERA_ID = 1. Observations in unregistered images are left out."""
+    w, h = rec.image_size
+    model, params = colmap_camera(rec)
+    cameras = ("# Camera list with one line of data per camera:\n"
+               "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
+               "# Number of cameras: 1\n"
+               f"1 {model} {w} {h} " + " ".join(f"{p:.17g}" for p in params) + "\n")
+
+    reg = rec.registered
+    keep = reg[rec.obs_image]
+    o_img, o_pt, o_xy = rec.obs_image[keep], rec.obs_point[keep], rec.obs_xy[keep]
+    # Order observations by image (stable, so each image keeps the given order): POINT2D_IDX.
+    order = np.argsort(o_img, kind="stable")
+    o_img, o_pt, o_xy = o_img[order], o_pt[order], o_xy[order] + COLMAP_PIXEL_OFFSET
+    n = rec.n_images
+    counts = np.bincount(o_img, minlength=n)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    p2d_idx = np.arange(len(o_img)) - starts[o_img]
+
+    q = _quaternions_wxyz(rec.R) if n else np.zeros((0, 4))
+    n_reg = int(reg.sum())
+    mean_obs = len(o_img) / max(n_reg, 1)
+    lines = ["# Image list with two lines of data per image:",
+             "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+             "#   POINTS2D[] as (X, Y, POINT3D_ID)",
+             f"# Number of images: {n_reg}, mean observations per image: {mean_obs:.6g}"]
+    for i in np.flatnonzero(reg):
+        _check_name(rec.image_names[i])
+        pose = " ".join(f"{v:.17g}" for v in (*q[i], *rec.t[i]))
+        lines.append(f"{i + 1} {pose} 1 {rec.image_names[i]}")
+        s = slice(starts[i], starts[i] + counts[i])
+        lines.append(" ".join(f"{x:.10f} {y:.10f} {p + 1}"
+                              for (x, y), p in zip(o_xy[s].tolist(), o_pt[s].tolist())))
+    images = "\n".join(lines) + "\n"
+
+    # points3D: track = (IMAGE_ID, POINT2D_IDX) pairs, grouped per point.
+    err = _point_errors(rec, keep)
+    by_pt = np.argsort(o_pt, kind="stable")
+    pt_counts = np.bincount(o_pt, minlength=rec.n_points)
+    pt_starts = np.concatenate([[0], np.cumsum(pt_counts)[:-1]]) if rec.n_points else np.zeros(0, int)
+    tr_img = (o_img[by_pt] + 1).tolist()
+    tr_idx = p2d_idx[by_pt].tolist()
+    mean_track = len(o_img) / max(rec.n_points, 1)
+    lines = ["# 3D point list with one line of data per point:",
+             "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+             f"# Number of points: {rec.n_points}, mean track length: {mean_track:.6g}"]
+    xyz, rgb = rec.points.tolist(), rec.colors.tolist()
+    for j in range(rec.n_points):
+        s0, s1 = int(pt_starts[j]), int(pt_starts[j] + pt_counts[j])
+        track = " ".join(f"{a} {b}" for a, b in zip(tr_img[s0:s1], tr_idx[s0:s1]))
+        x, y, z = xyz[j]
+        r, g, b = rgb[j]
+        lines.append(f"{j + 1} {x:.17g} {y:.17g} {z:.17g} {r} {g} {b} {err[j]:.10g} {track}")
+    points3d = "\n".join(lines) + "\n"
+    return {"cameras.txt": cameras, "images.txt": images, "points3D.txt": points3d}
+
+
+def _point_errors(rec: MetricReconstruction, keep: np.ndarray) -> np.ndarray:
+    """(m,) mean reprojection error (px) per point over the kept observations; 0 where none."""
+    if len(rec.obs_point) == 0:
+        return np.zeros(rec.n_points)
+    e = rec.reprojection_errors()[keep]
+    p = rec.obs_point[keep]
+    tot = np.bincount(p, weights=e, minlength=rec.n_points)
+    cnt = np.bincount(p, minlength=rec.n_points)
+    out = np.where(cnt > 0, tot / np.maximum(cnt, 1), 0.0)
+    return np.nan_to_num(out, nan=0.0)
+
+
+def write_colmap_text(folder: str | os.PathLike, rec: MetricReconstruction) -> Path:
+    """Write ``cameras.txt``, ``images.txt``, ``points3D.txt`` (COLMAP's text format) into
+    ``folder`` (created if missing), all three atomically. Returns the folder."""
+    folder = Path(folder)
+    files = colmap_text(rec)
+    _atomic_write_many({folder / name: text.encode("utf-8") for name, text in files.items()})
+    return folder
+
+
+def read_colmap_model(folder: str | os.PathLike
+                      ) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """Read a COLMAP model (text or binary) with pycolmap, in this project's conventions.
+
+    Returns
+    -------
+    K (3, 3): the calibration matrix of the camera used by the most posed images, principal point
+    moved to our pixel origin (−0.5); distortion parameters are not returned.
+    names (n,): image names of the posed images, sorted.
+    R (n, 3, 3), t (n, 3): world-to-camera poses in the order of ``names``.
+    points (p, 3): the 3D points, by increasing POINT3D_ID.
+    """
+    import pycolmap
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise SfmcalError(f"COLMAP model folder {folder} does not exist; give the folder that holds "
+                          "cameras.txt/images.txt/points3D.txt (or the .bin files)", EXIT_INPUT)
+    try:
+        model = pycolmap.Reconstruction(str(folder))
+    except Exception as err:  # pycolmap raises plain RuntimeError/ValueError
+        raise SfmcalError(f"cannot read the COLMAP model in {folder}: {err}; check that it holds "
+                          "cameras, images and points3D in text or binary form", EXIT_INPUT) from err
+    images = [im for im in model.images.values() if im.has_pose]
+    if not images:
+        raise SfmcalError(f"the COLMAP model in {folder} has no posed images; give a model with "
+                          "registered images", EXIT_INPUT)
+    images.sort(key=lambda im: im.name)
+    cam_ids = np.array([im.camera_id for im in images])
+    ids, counts = np.unique(cam_ids, return_counts=True)
+    K = np.array(model.cameras[int(ids[np.argmax(counts)])].calibration_matrix(), dtype=float)
+    K[0, 2] -= COLMAP_PIXEL_OFFSET
+    K[1, 2] -= COLMAP_PIXEL_OFFSET
+    names = [im.name for im in images]
+    R = np.array([np.asarray(im.cam_from_world().rotation.matrix()) for im in images])
+    t = np.array([np.asarray(im.cam_from_world().translation) for im in images])
+    pids = sorted(model.points3D.keys())
+    points = (np.array([model.points3D[p].xyz for p in pids], dtype=float).reshape(-1, 3))
+    return K, names, R, t, points
