@@ -1,0 +1,367 @@
+"""Two-view geometry: the fundamental matrix and the homography, linear and robust.
+
+Convention (seed Eq. 1): ``x_b^T F x_a = 0`` for matching pixels x_a in view A and x_b in
+view B; ``x_b ~ H x_a`` for a homography. The seed computes its F by "the standard,
+normalized-linear method" (§7.1, its ref. [23]): Hartley's normalised 8-point algorithm,
+Hartley & Zisserman (2nd ed.) Algorithm 11.1, implemented here, batched for RANSAC.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.linalg import frobenius_normalize, homogeneous, null_vector, rotation_about_axis
+
+
+def normalizing_transform(x: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Hartley's isotropic normalisation T (HZ §4.4.4): centroid to the origin, mean distance sqrt 2.
+
+    x: (..., N, 2) -> T (..., 3, 3) with ``T @ homogeneous(x)`` normalised. Points with zero
+    weight (if weights (..., N) is given) do not count.
+    """
+    x = np.asarray(x, dtype=float)
+    w = np.ones(x.shape[:-1]) if weights is None else np.broadcast_to(weights, x.shape[:-1])
+    w = (w > 0).astype(float)
+    sw = np.maximum(w.sum(axis=-1), 1.0)
+    c = np.einsum("...n,...ni->...i", w, x) / sw[..., None]
+    d = np.linalg.norm(x - c[..., None, :], axis=-1)
+    mean_d = np.einsum("...n,...n->...", w, d) / sw
+    s = np.sqrt(2.0) / np.where(mean_d > 0, mean_d, 1.0)
+    T = np.zeros(x.shape[:-2] + (3, 3))
+    T[..., 0, 0] = s
+    T[..., 1, 1] = s
+    T[..., 0, 2] = -s * c[..., 0]
+    T[..., 1, 2] = -s * c[..., 1]
+    T[..., 2, 2] = 1.0
+    return T
+
+
+def _apply(T: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Apply 3x3 affine normalisations T (..., 3, 3) to points x (..., N, 2) -> (..., N, 2)."""
+    return np.einsum("...ij,...nj->...ni", T[..., :2, :2], x) + T[..., None, :2, 2]
+
+
+def _epipolar_rows(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """Rows of the 8-point design matrix A f = 0 with f = F.ravel() (row-major), HZ Eq. 11.3.
+
+    xa, xb: (..., N, 2) -> (..., N, 9)
+    """
+    ua = homogeneous(xa)
+    ub = homogeneous(xb)
+    return (ub[..., :, None] * ua[..., None, :]).reshape(ua.shape[:-1] + (9,))
+
+
+def _batch_null_vector(A: np.ndarray) -> np.ndarray:
+    """Unit null vector of each (..., k, 9) design matrix.
+
+    For a minimal sample (k = 8) the last column of the complete QR of A^T is orthogonal to
+    every row: several times faster than a batched SVD. Otherwise the smallest right
+    singular vector (least squares). (..., k, 9) -> (..., 9)
+    """
+    if A.shape[-2] == 8:
+        Q, _ = np.linalg.qr(np.swapaxes(A, -1, -2), mode="complete")
+        return Q[..., :, -1]
+    if A.shape[-2] < A.shape[-1]:
+        return null_vector(A)
+    return np.linalg.svd(A, full_matrices=False)[2][..., -1, :]  # thin SVD: tall A stays cheap
+
+
+def _enforce_rank2(F: np.ndarray) -> np.ndarray:
+    """Closest rank-2 matrix in Frobenius norm (HZ §11.1.1). (..., 3, 3) -> (..., 3, 3)"""
+    U, s, Vt = np.linalg.svd(F)
+    s[..., 2] = 0.0
+    return np.einsum("...ij,...j,...jk->...ik", U, s, Vt)
+
+
+def _sign_normalize(F: np.ndarray) -> np.ndarray:
+    """||F||_F = 1 and the largest-magnitude entry positive (a fixed representative of F up to scale)."""
+    F = frobenius_normalize(F)
+    flat = F.reshape(F.shape[:-2] + (9,))
+    idx = np.argmax(np.abs(flat), axis=-1)
+    sgn = np.sign(np.take_along_axis(flat, idx[..., None], axis=-1))[..., None]
+    return F * np.where(sgn == 0, 1.0, sgn)
+
+
+def _check_pairs(x_a, x_b, minimum: int, what: str):
+    x_a = np.asarray(x_a, dtype=float)
+    x_b = np.asarray(x_b, dtype=float)
+    if x_a.ndim != 2 or x_a.shape[-1] != 2 or x_a.shape != x_b.shape:
+        raise SfmcalError(
+            f"{what}: x_a and x_b must both be (N, 2) arrays, got {x_a.shape} and {x_b.shape}",
+            EXIT_TOO_LITTLE_DATA,
+        )
+    ok = np.all(np.isfinite(x_a), axis=1) & np.all(np.isfinite(x_b), axis=1)
+    if ok.sum() < minimum:
+        raise SfmcalError(
+            f"{what} needs at least {minimum} point matches, got {int(ok.sum())}: "
+            "use images with more overlap or more texture",
+            EXIT_TOO_LITTLE_DATA,
+        )
+    return x_a, x_b, ok
+
+
+def normalized_eight_point(
+    x_a: np.ndarray, x_b: np.ndarray, weights: np.ndarray | None = None
+) -> np.ndarray:
+    """Normalised 8-point algorithm, HZ Algorithm 11.1 (the seed's "normalized-linear method").
+
+    x_a, x_b: (N, 2) pixels, N >= 8 (NaN rows are ignored); weights: optional (N,) >= 0,
+    minimising ``sum w_i (x_b^T F x_a)^2`` in normalised coordinates.
+    Returns F (3, 3) of rank 2 with ``x_b^T F x_a = 0``, ||F||_F = 1, sign fixed so that the
+    largest-magnitude entry is positive.
+    """
+    x_a, x_b, ok = _check_pairs(x_a, x_b, 8, "the 8-point algorithm")
+    w = np.ones(len(x_a)) if weights is None else np.asarray(weights, dtype=float).copy()
+    w = np.where(ok, w, 0.0)
+    if (w > 0).sum() < 8:
+        raise SfmcalError(
+            "the 8-point algorithm needs at least 8 matches with positive weight",
+            EXIT_TOO_LITTLE_DATA,
+        )
+    xa, xb = np.where(ok[:, None], x_a, 0.0), np.where(ok[:, None], x_b, 0.0)
+    Ta = normalizing_transform(xa, w)
+    Tb = normalizing_transform(xb, w)
+    A = _epipolar_rows(_apply(Ta, xa), _apply(Tb, xb)) * np.sqrt(w)[:, None]
+    Fn = _enforce_rank2(_batch_null_vector(A).reshape(3, 3))
+    return _sign_normalize(Tb.T @ Fn @ Ta)
+
+
+def eight_point_batch(x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """Normalised 8-point on many minimal samples at once (for RANSAC).
+
+    x_a, x_b: (B, 8, 2) (more than 8 points per sample also works: (B, N, 2)).
+    Returns F (B, 3, 3), rank 2, ||F||_F = 1.
+    """
+    x_a = np.asarray(x_a, dtype=float)
+    x_b = np.asarray(x_b, dtype=float)
+    Ta = normalizing_transform(x_a)
+    Tb = normalizing_transform(x_b)
+    A = _epipolar_rows(_apply(Ta, x_a), _apply(Tb, x_b))
+    Fn = _enforce_rank2(_batch_null_vector(A).reshape(A.shape[:-2] + (3, 3)))
+    return _sign_normalize(np.swapaxes(Tb, -1, -2) @ Fn @ Ta)
+
+
+def sampson_residual(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """Signed Sampson residual ``x_b^T F x_a / sqrt((F x_a)_1^2 + (F x_a)_2^2 + (F^T x_b)_1^2 + (F^T x_b)_2^2)``.
+
+    HZ Eq. 11.9 (its square is the Sampson error). F: (..., 3, 3); x_a, x_b: (N, 2) -> (..., N) px.
+    """
+    ua = homogeneous(x_a)
+    ub = homogeneous(x_b)
+    Fa = np.einsum("...ij,nj->...ni", F, ua)  # (..., N, 3) epipolar lines in B
+    Fb = np.einsum("...ji,nj->...ni", F, ub)  # lines in A
+    num = np.einsum("...ni,ni->...n", Fa, ub)
+    den = Fa[..., 0] ** 2 + Fa[..., 1] ** 2 + Fb[..., 0] ** 2 + Fb[..., 1] ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return num / np.sqrt(den)
+
+
+def sampson_distance(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """First-order geometric (Sampson) distance in px, square-rooted, HZ Eq. 11.9.
+
+    F: (..., 3, 3); x_a, x_b: (N, 2) -> (..., N).
+    """
+    return np.abs(sampson_residual(F, x_a, x_b))
+
+
+def _n_iterations(inlier_ratio: float, sample_size: int, confidence: float, max_iters: int) -> int:
+    """RANSAC stopping number (HZ Eq. 4.18)."""
+    p_good = inlier_ratio**sample_size
+    if p_good <= 0:
+        return max_iters
+    if p_good >= 1:
+        return 1
+    return int(min(max_iters, np.ceil(np.log(1 - confidence) / np.log(1 - p_good))))
+
+
+def _ransac(
+    x_a, x_b, rng, threshold, confidence, max_iters, sample_size, fit_batch, fit_all, error
+):
+    """Shared RANSAC loop: vectorised minimal fits and scoring, then local optimisation.
+
+    fit_batch: (B, s, 2), (B, s, 2) -> (B, 3, 3); fit_all: (k, 2), (k, 2) -> (3, 3);
+    error: (..., 3, 3), (N, 2), (N, 2) -> (..., N) px.
+    """
+    n = len(x_a)
+    best_model, best_inl, best_score = None, np.zeros(n, bool), -np.inf
+    needed, done, chunk = max_iters, 0, 128
+    while done < min(needed, max_iters):
+        b = min(chunk, max_iters - done)
+        idx = np.argpartition(rng.random((b, n)), sample_size, axis=1)[:, :sample_size]
+        models = fit_batch(x_a[idx], x_b[idx])
+        err = error(models, x_a, x_b)
+        err = np.where(np.isfinite(err), err, np.inf)
+        # MSAC score (truncated quadratic), higher is better
+        score = np.sum(np.maximum(threshold**2 - err**2, 0.0), axis=1)
+        k = int(np.argmax(score))
+        if score[k] > best_score:
+            best_score, best_model, best_inl = score[k], models[k], err[k] <= threshold
+            needed = _n_iterations(best_inl.mean(), sample_size, confidence, max_iters)
+        done += b
+    if best_model is None or best_inl.sum() < sample_size:
+        return best_model, best_inl
+    # Local optimisation: refit on the inliers until the consensus stops growing.
+    for _ in range(10):
+        model = fit_all(x_a[best_inl], x_b[best_inl])
+        err = error(model, x_a, x_b)
+        inl = np.isfinite(err) & (err <= threshold)
+        score = np.sum(np.maximum(threshold**2 - np.where(inl, err, threshold) ** 2, 0.0))
+        if score <= best_score or inl.sum() < sample_size:
+            break
+        best_score, best_model, best_inl = score, model, inl
+    return best_model, best_inl
+
+
+def ransac_fundamental(
+    x_a: np.ndarray,
+    x_b: np.ndarray,
+    rng: np.random.Generator,
+    threshold: float = 1.0,
+    confidence: float = 0.999,
+    max_iters: int = 2000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Robust F by RANSAC over 8-point minimal samples (scored all at once, MSAC score),
+    local optimisation (refit on the inliers, repeated), then a final 8-point refit on the inliers.
+
+    x_a, x_b: (N, 2) pixels, N >= 8; threshold: Sampson distance (px) of an inlier.
+    Returns F (3, 3) with ``x_b^T F x_a = 0``, inliers (N,) bool.
+    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) with fewer than 8 matches or inliers.
+    """
+    x_a, x_b, ok = _check_pairs(x_a, x_b, 8, "estimating a fundamental matrix")
+    idx_ok = np.flatnonzero(ok)
+    F, inl = _ransac(
+        x_a[ok], x_b[ok], rng, threshold, confidence, max_iters, 8,
+        eight_point_batch, normalized_eight_point, sampson_distance,
+    )
+    if F is None or inl.sum() < 8:
+        raise SfmcalError(
+            f"RANSAC found fewer than 8 inlier matches for a fundamental matrix among {len(idx_ok)}: "
+            "the views overlap too little or the matches are wrong",
+            EXIT_TOO_LITTLE_DATA,
+        )
+    F = normalized_eight_point(x_a[ok][inl], x_b[ok][inl])
+    inliers = np.zeros(len(x_a), bool)
+    inliers[idx_ok] = inl
+    return F, inliers
+
+
+def _rank2_from_params(U0, V0, p):
+    """F = U diag(1, s, 0) V^T with U = U0 exp([a]x), V = V0 exp([b]x); p = (a, b, s) (7,)."""
+    U = U0 @ rotation_about_axis(p[0:3], np.linalg.norm(p[0:3]))
+    V = V0 @ rotation_about_axis(p[3:6], np.linalg.norm(p[3:6]))
+    return U @ np.diag([1.0, p[6], 0.0]) @ V.T
+
+
+def refine_fundamental(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """Nonlinear least squares on the Sampson residuals (HZ §11.4.3) over rank-2 matrices.
+
+    Rank 2 is kept by the parametrisation ``F = U diag(1, s, 0) V^T`` (7 parameters: two
+    incremental rotations and s), minimised with scipy ``least_squares``.
+    F: (3, 3) initial estimate; x_a, x_b: (N, 2) inlier pixels, N >= 8.
+    Returns F (3, 3), ||F||_F = 1.
+    """
+    x_a, x_b, ok = _check_pairs(x_a, x_b, 8, "refining a fundamental matrix")
+    x_a, x_b = x_a[ok], x_b[ok]
+    # Work in normalised coordinates for conditioning; Sampson residuals scale by the
+    # (isotropic) normalisation of each image, so weight them back to pixels.
+    Ta = normalizing_transform(x_a)
+    Tb = normalizing_transform(x_b)
+    xa, xb = _apply(Ta, x_a), _apply(Tb, x_b)
+    Fn = np.linalg.inv(Tb).T @ np.asarray(F, dtype=float) @ np.linalg.inv(Ta)
+    U, s, Vt = np.linalg.svd(Fn)
+    V = Vt.T
+    U[:, 2] *= np.sign(np.linalg.det(U))  # the third columns multiply the zero singular value
+    V[:, 2] *= np.sign(np.linalg.det(V))
+    p0 = np.array([0, 0, 0, 0, 0, 0, s[1] / s[0]])
+
+    def residuals(p):
+        Fp = Tb.T @ _rank2_from_params(U, V, p) @ Ta
+        return sampson_residual(Fp, x_a, x_b)
+
+    res = least_squares(residuals, p0, method="lm" if len(x_a) >= 7 else "trf", x_scale=1.0)
+    return _sign_normalize(Tb.T @ _rank2_from_params(U, V, res.x) @ Ta)
+
+
+def _homography_rows(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """DLT rows (HZ Eq. 4.3, two per point) for x_b ~ H x_a. (..., N, 2) -> (..., 2N, 9)"""
+    ua = homogeneous(xa)
+    z = np.zeros_like(ua)
+    r1 = np.concatenate([z, -ua, xb[..., 1:2] * ua], axis=-1)
+    r2 = np.concatenate([ua, z, -xb[..., 0:1] * ua], axis=-1)
+    return np.stack([r1, r2], axis=-2).reshape(ua.shape[:-2] + (-1, 9))
+
+
+def _homography_fit(x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """Normalised DLT, batched: (..., N, 2) x2 -> (..., 3, 3), ||H||_F = 1."""
+    Ta = normalizing_transform(x_a)
+    Tb = normalizing_transform(x_b)
+    A = _homography_rows(_apply(Ta, x_a), _apply(Tb, x_b))
+    Hn = _batch_null_vector(A).reshape(A.shape[:-2] + (3, 3))
+    return _sign_normalize(np.linalg.solve(Tb, Hn @ Ta))
+
+
+def homography_dlt(x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """Normalised DLT for a homography ``x_b ~ H x_a``, HZ Algorithm 4.2.
+
+    x_a, x_b: (N, 2), N >= 4 -> H (3, 3), ||H||_F = 1.
+    """
+    x_a, x_b, ok = _check_pairs(x_a, x_b, 4, "estimating a homography")
+    return _homography_fit(x_a[ok], x_b[ok])
+
+
+def transfer_distance(H: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """Symmetric transfer distance (HZ Eq. 4.7, RMS of the two directions), px.
+
+    H: (..., 3, 3); x_a, x_b: (N, 2) -> (..., N).
+    """
+    ua = homogeneous(x_a)
+    ub = homogeneous(x_b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fa = np.einsum("...ij,nj->...ni", H, ua)
+        fa = fa[..., :2] / fa[..., 2:]
+        Hinv = np.linalg.inv(H)
+        fb = np.einsum("...ij,nj->...ni", Hinv, ub)
+        fb = fb[..., :2] / fb[..., 2:]
+        d2 = np.sum((fa - x_b) ** 2, axis=-1) + np.sum((fb - x_a) ** 2, axis=-1)
+    return np.sqrt(0.5 * d2)
+
+
+def ransac_homography(
+    x_a: np.ndarray,
+    x_b: np.ndarray,
+    rng: np.random.Generator,
+    threshold: float = 1.0,
+    confidence: float = 0.999,
+    max_iters: int = 2000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Robust homography ``x_b ~ H x_a``: RANSAC over 4-point DLT samples (MSAC score on the
+    symmetric transfer distance), local optimisation, final DLT refit on the inliers.
+
+    x_a, x_b: (N, 2), N >= 4. Returns H (3, 3), inliers (N,) bool.
+    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) with fewer than 4 matches or inliers.
+    """
+    x_a, x_b, ok = _check_pairs(x_a, x_b, 4, "estimating a homography")
+    idx_ok = np.flatnonzero(ok)
+
+    def error(H, a, b):
+        with np.errstate(all="ignore"):
+            singular = np.abs(np.linalg.det(H)) < 1e-15
+        Hs = np.where(singular[..., None, None], np.eye(3), H)
+        d = transfer_distance(Hs, a, b)
+        return np.where(singular[..., None], np.inf, d)
+
+    H, inl = _ransac(
+        x_a[ok], x_b[ok], rng, threshold, confidence, max_iters, 4,
+        _homography_fit, _homography_fit, error,
+    )
+    if H is None or inl.sum() < 4:
+        raise SfmcalError(
+            f"RANSAC found fewer than 4 inlier matches for a homography among {len(idx_ok)}",
+            EXIT_TOO_LITTLE_DATA,
+        )
+    H = _homography_fit(x_a[ok][inl], x_b[ok][inl])
+    inliers = np.zeros(len(x_a), bool)
+    inliers[idx_ok] = inl
+    return H, inliers

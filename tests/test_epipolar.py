@@ -1,0 +1,157 @@
+"""Tests of the normalised 8-point algorithm, Sampson distance, RANSAC and homographies."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sfmcal.epipolar import (
+    eight_point_batch,
+    homography_dlt,
+    normalized_eight_point,
+    ransac_fundamental,
+    ransac_homography,
+    refine_fundamental,
+    sampson_distance,
+    transfer_distance,
+)
+from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.linalg import fundamental_from_cameras, homogeneous
+from sfmcal.synthetic import random_scene
+
+
+def _same_up_to_sign(A, B):
+    A = A / np.linalg.norm(A)
+    B = B / np.linalg.norm(B)
+    return min(np.abs(A - B).max(), np.abs(A + B).max())
+
+
+def _epipolar(F, xa, xb):
+    return np.einsum("ni,ij,nj->n", homogeneous(xb), F, homogeneous(xa))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_eight_point_noiseless_is_exact(seed):
+    s = random_scene(np.random.default_rng(seed), 2, n_points=60)
+    F = normalized_eight_point(s.tracks[0], s.tracks[1])
+    assert np.abs(_epipolar(F, s.tracks[0], s.tracks[1])).max() < 1e-9
+    assert _same_up_to_sign(F, fundamental_from_cameras(s.cameras[0], s.cameras[1])) < 1e-9
+    assert abs(np.linalg.norm(F) - 1) < 1e-12
+    assert np.linalg.svd(F, compute_uv=False)[2] < 1e-12  # rank 2
+    assert sampson_distance(F, s.tracks[0], s.tracks[1]).max() < 1e-7
+
+
+def test_eight_point_exactly_eight_and_batch_agree():
+    s = random_scene(np.random.default_rng(11), 2, n_points=80)
+    xa = s.tracks[0].reshape(10, 8, 2)
+    xb = s.tracks[1].reshape(10, 8, 2)
+    Fb = eight_point_batch(xa, xb)
+    Ft = fundamental_from_cameras(s.cameras[0], s.cameras[1])
+    assert Fb.shape == (10, 3, 3)
+    for k in range(10):
+        assert _same_up_to_sign(Fb[k], Ft) < 1e-7
+        assert _same_up_to_sign(Fb[k], normalized_eight_point(xa[k], xb[k])) < 1e-7
+
+
+def test_weights_zero_ignore_outliers():
+    rng = np.random.default_rng(3)
+    s = random_scene(rng, 2, n_points=50)
+    xb = s.tracks[1].copy()
+    xb[:10] += rng.normal(scale=50, size=(10, 2))
+    w = np.ones(50)
+    w[:10] = 0
+    F = normalized_eight_point(s.tracks[0], xb, weights=w)
+    assert _same_up_to_sign(F, fundamental_from_cameras(s.cameras[0], s.cameras[1])) < 1e-8
+
+
+def test_sampson_distance_of_known_offset():
+    # F of a pure x-translation: epipolar lines are horizontal rows y_b = y_a, and the
+    # Sampson distance of a vertical offset d shared between the two images is d / sqrt(2).
+    F = np.array([[0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    xa = np.array([[10.0, 20.0], [5.0, -3.0]])
+    xb = xa + np.array([[7.0, 3.0], [1.0, -2.0]])
+    d = sampson_distance(F, xa, xb)
+    np.testing.assert_allclose(d, [3 / np.sqrt(2), 2 / np.sqrt(2)], rtol=1e-12)
+    assert sampson_distance(np.stack([F, 2 * F]), xa, xb).shape == (2, 2)
+
+
+def test_ransac_with_30_percent_outliers():
+    rng = np.random.default_rng(4)
+    s = random_scene(rng, 2, n_points=300, noise=0.5)
+    xa, xb = s.tracks[0], s.tracks[1].copy()
+    out = rng.random(300) < 0.3
+    xb[out] = rng.uniform(0, 1000, (out.sum(), 2))
+    F, inl = ransac_fundamental(xa, xb, rng, threshold=1.5)
+    good = ~out
+    assert (inl & good).sum() >= 0.97 * good.sum()
+    # an outlier can lie on its epipolar line by chance: allow a few
+    assert (inl & out).sum() <= 0.05 * out.sum()
+    Ft = fundamental_from_cameras(s.cameras[0], s.cameras[1])
+    clean = sampson_distance(F, s.tracks_clean[0][good], s.tracks_clean[1][good])
+    assert np.sqrt(np.mean(clean**2)) < 0.5  # close to the true geometry
+    assert np.sqrt(np.mean(sampson_distance(Ft, xa[good], xb[good]) ** 2)) < 0.5
+
+
+def test_refine_lowers_sampson_error_and_keeps_rank2():
+    rng = np.random.default_rng(5)
+    s = random_scene(rng, 2, n_points=100, noise=1.0)
+    xa, xb = s.tracks[0], s.tracks[1]
+    F0 = normalized_eight_point(xa, xb)
+    F1 = refine_fundamental(F0, xa, xb)
+    e0 = np.sum(sampson_distance(F0, xa, xb) ** 2)
+    e1 = np.sum(sampson_distance(F1, xa, xb) ** 2)
+    assert e1 < e0
+    # the optimum is at least as good as the true F on these noisy points
+    assert e1 <= np.sum(sampson_distance(fundamental_from_cameras(*s.cameras), xa, xb) ** 2)
+    sv = np.linalg.svd(F1, compute_uv=False)
+    assert sv[2] < 1e-12 * sv[0]
+
+
+def test_refine_on_noiseless_stays_exact():
+    s = random_scene(np.random.default_rng(6), 2, n_points=40)
+    F0 = normalized_eight_point(s.tracks[0], s.tracks[1])
+    F1 = refine_fundamental(F0, s.tracks[0], s.tracks[1])
+    assert _same_up_to_sign(F1, F0) < 1e-8
+
+
+def test_homography_dlt_and_ransac():
+    rng = np.random.default_rng(7)
+    H = np.array([[1.1, 0.05, 20.0], [-0.03, 0.95, -10.0], [1e-4, -5e-5, 1.0]])
+    xa = rng.uniform(0, 1000, (200, 2))
+    hb = homogeneous(xa) @ H.T
+    xb = hb[:, :2] / hb[:, 2:]
+    He = homography_dlt(xa, xb)
+    assert _same_up_to_sign(He, H) < 1e-9
+    assert transfer_distance(He, xa, xb).max() < 1e-6
+    xb_noisy = xb + rng.uniform(-0.5, 0.5, xb.shape)
+    out = rng.random(200) < 0.3
+    xb_noisy[out] = rng.uniform(0, 1000, (out.sum(), 2))
+    Hr, inl = ransac_homography(xa, xb_noisy, rng, threshold=1.5)
+    assert (inl & ~out).sum() >= 0.97 * (~out).sum() and (inl & out).sum() <= 2
+    assert transfer_distance(Hr, xa[~out], xb[~out]).max() < 1.0
+
+
+def test_error_paths():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 100, (7, 2))
+    for call in (
+        lambda: normalized_eight_point(x, x),
+        lambda: ransac_fundamental(x, x, rng),
+        lambda: refine_fundamental(np.eye(3), x, x),
+        lambda: homography_dlt(x[:3], x[:3]),
+        lambda: ransac_homography(x[:3], x[:3], rng),
+        lambda: normalized_eight_point(x, x[:5]),
+    ):
+        with pytest.raises(SfmcalError) as err:
+            call()
+        assert err.value.exit_code == EXIT_TOO_LITTLE_DATA
+    # NaN rows do not count as matches
+    y = rng.uniform(0, 100, (10, 2))
+    y[:3] = np.nan
+    with pytest.raises(SfmcalError, match="at least 8"):
+        normalized_eight_point(y, y)
+    # pure noise: no consensus
+    a = rng.uniform(0, 1000, (40, 2))
+    b = rng.uniform(0, 1000, (40, 2))
+    with pytest.raises(SfmcalError):
+        ransac_fundamental(a, b, rng, threshold=1e-6, max_iters=50)
