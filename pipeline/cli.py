@@ -1,0 +1,88 @@
+"""The command line: ``sfmcal run IMAGE_DIR -o OUT`` (console script ``sfmcal`` = :func:`main`).
+
+Failures a user can act on (:class:`sfmcal.errors.SfmcalError`) print one line,
+``sfmcal: error: <what is wrong and what to do>``, on stderr and exit with the error's code
+(documented in :mod:`sfmcal.errors`: 3 input, 4 output folder, 5 too little data, 6 degenerate
+geometry, 7 calibration failed; 2 is click's usage error). Ctrl-C prints one line and exits 130;
+every file is written atomically, so nothing half-written is left. Any other exception is a bug:
+one line and exit 1, the traceback only with ``--verbose``.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from pathlib import Path
+
+import click
+
+from pipeline import log as log_mod
+from pipeline.images import DEFAULT_MAX_SIZE
+from pipeline.run import MESHES, METHODS, PipelineConfig, run_pipeline
+from sfmcal.errors import EXIT_INTERNAL, SfmcalError
+
+EXIT_INTERRUPTED = 130
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="sfmcal", prog_name="sfmcal")
+def cli() -> None:
+    """sfmcal: structure from motion that calibrates the camera (full K) from the photographs alone."""
+
+
+@cli.command("run")
+@click.argument("image_dir", type=click.Path(path_type=Path, file_okay=True, dir_okay=True))
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Output folder (created; refused if not empty unless --overwrite).")
+@click.option("--max-size", default=DEFAULT_MAX_SIZE, show_default=True, type=click.IntRange(min=16),
+              help="Downscale so the long side is at most this many pixels (K is reported for the originals).")
+@click.option("--method", type=click.Choice(METHODS), default="surfit", show_default=True,
+              help="How the screw-transform manifolds are intersected.")
+@click.option("--mesh", type=click.Choice(MESHES), default="poisson", show_default=True,
+              help="Surface reconstruction for mesh.ply / mesh.obj.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of every random choice.")
+@click.option("--overwrite", is_flag=True,
+              help="Reuse an existing output folder: replace sfmcal's own files, keep everything else.")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
+@click.option("-v", "--verbose", is_flag=True, help="Details per stage; tracebacks of internal errors.")
+def run_command(image_dir, out_dir, max_size, method, mesh, seed, overwrite, quiet, verbose) -> None:
+    """Calibrate the camera of the photographs in IMAGE_DIR and write the results to -o OUT."""
+    logger = log_mod.configure(quiet=quiet, verbose=verbose)
+    config = PipelineConfig(max_size=max_size, method=method, mesh=mesh, seed=seed)
+    summary = run_pipeline(image_dir, out_dir, config, overwrite=overwrite)
+    total = sum(summary.get("timings", {}).values())
+    logger.info(f"done in {total:.1f} s; results in {out_dir}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console-script entry point; exits the process with the run's code."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    verbose = any(a in ("-v", "--verbose") for a in args)
+    try:
+        rv = cli.main(args=args, prog_name="sfmcal", standalone_mode=False)
+    except SfmcalError as e:
+        click.echo(f"sfmcal: error: {_one_line(e)}", err=True)
+        sys.exit(e.exit_code)
+    except (KeyboardInterrupt, click.exceptions.Abort):
+        click.echo("sfmcal: interrupted; files already written are complete, nothing is half-written", err=True)
+        sys.exit(EXIT_INTERRUPTED)
+    except click.exceptions.ClickException as e:  # usage errors: click's own message, exit 2
+        e.show()
+        sys.exit(e.exit_code)
+    except click.exceptions.Exit as e:
+        sys.exit(e.exit_code)
+    except Exception as e:  # a bug
+        if verbose or log_mod.is_verbose():
+            traceback.print_exc()
+        msg = _one_line(f"{type(e).__name__}: {e}")
+        click.echo(f"sfmcal: error: internal error ({msg}); run with --verbose for the traceback", err=True)
+        sys.exit(EXIT_INTERNAL)
+    sys.exit(rv if isinstance(rv, int) else 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,107 @@
+"""Features stage: SIFT keypoints with RootSIFT descriptors (OpenCV).
+
+SIFT (Lowe, IJCV 2004) from ``cv2.SIFT_create`` with OpenCV's default detector thresholds; the
+descriptors are turned into RootSIFT (Arandjelović & Zisserman, CVPR 2012): L1-normalise each
+128-vector, then take the element-wise square root, so that the Euclidean distance between
+RootSIFT vectors equals the Hellinger distance between the SIFT histograms. RootSIFT vectors
+have unit L2 norm.
+
+The number of features per image is capped at ``DEFAULT_MAX_FEATURES = 8000`` (the strongest by
+detector response, OpenCV's ``nfeatures``): about what COLMAP extracts by default (8192), enough
+for the ~1000 inliers per pair a good F needs on 1–2 MP images, and it bounds the brute-force
+matching cost (quadratic in this number).
+
+Keypoints are in working-image pixels with the origin at the centre of the top-left pixel
+(OpenCV's convention already).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+DEFAULT_MAX_FEATURES = 8000
+
+
+@dataclass
+class Features:
+    """The features of one image.
+
+    keypoints: (N, 2) float64, (x, y) working-image pixels.
+    descriptors: (N, 128) float32 RootSIFT, unit L2 norm.
+    colours: (N, 3) uint8 RGB of the pixel under each keypoint.
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    colours: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+def rootsift(descriptors: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """SIFT descriptors (N, 128) -> RootSIFT (N, 128) float32: L1-normalise, then sqrt."""
+    d = np.asarray(descriptors, dtype=np.float32)
+    d = np.maximum(d, 0.0)
+    d = d / np.maximum(d.sum(axis=1, keepdims=True), eps)
+    return np.sqrt(d).astype(np.float32)
+
+
+def sample_colours(colour: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """RGB (N, 3) uint8 of ``colour`` (h, w, 3) at the nearest pixel of each keypoint (N, 2)."""
+    h, w = colour.shape[:2]
+    xi = np.clip(np.rint(keypoints[:, 0]).astype(int), 0, w - 1)
+    yi = np.clip(np.rint(keypoints[:, 1]).astype(int), 0, h - 1)
+    return colour[yi, xi].astype(np.uint8)
+
+
+def extract_features(
+    grey: np.ndarray, colour: np.ndarray | None = None, max_features: int = DEFAULT_MAX_FEATURES
+) -> Features:
+    """SIFT + RootSIFT of one image.
+
+    grey: (h, w) uint8; colour: (h, w, 3) uint8 RGB or None (grey is used for the colours).
+    Returns at most ``max_features`` features, strongest first.
+    """
+    if grey.ndim != 2 or grey.dtype != np.uint8:
+        raise ValueError(f"grey image must be (h, w) uint8, got {grey.shape} {grey.dtype}")
+    sift = cv2.SIFT_create(nfeatures=int(max_features))
+    kps, desc = sift.detectAndCompute(grey, None)
+    if desc is None or len(kps) == 0:
+        return Features(
+            np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros((0, 3), np.uint8)
+        )
+    xy = cv2.KeyPoint_convert(kps).astype(np.float64).reshape(-1, 2)
+    response = np.fromiter((k.response for k in kps), dtype=np.float64, count=len(kps))
+    order = np.argsort(-response, kind="stable")[: int(max_features)]
+    xy = xy[order]
+    desc = rootsift(desc[order])
+    if colour is None:
+        colour = np.repeat(grey[:, :, None], 3, axis=2)
+    return Features(xy, desc, sample_colours(colour, xy))
+
+
+def pack_features(features: list[Features]) -> dict[str, np.ndarray]:
+    """Features of many images -> flat arrays for the stage cache (counts, keypoints, ...)."""
+    return {
+        "counts": np.array([len(f) for f in features], dtype=np.int64),
+        "keypoints": np.concatenate([f.keypoints for f in features]).reshape(-1, 2),
+        "descriptors": np.concatenate([f.descriptors for f in features]).reshape(-1, 128),
+        "colours": np.concatenate([f.colours for f in features]).reshape(-1, 3),
+    }
+
+
+def unpack_features(arrays: dict[str, np.ndarray]) -> list[Features]:
+    """Inverse of :func:`pack_features`."""
+    cuts = np.cumsum(arrays["counts"])[:-1]
+    return [
+        Features(k, d, c)
+        for k, d, c in zip(
+            np.split(arrays["keypoints"], cuts),
+            np.split(arrays["descriptors"], cuts),
+            np.split(arrays["colours"], cuts),
+        )
+    ]

@@ -1,0 +1,193 @@
+"""Matching stage: which image pairs to match, and putative matches between descriptors.
+
+Pairs (:func:`make_pairs`): every pair while there are at most ``EXHAUSTIVE_MAX_IMAGES = 30``
+images (435 pairs; exhaustive is what COLMAP recommends for small sets and finds every overlap);
+beyond that, a sequential window: each image with the next ``SEQUENTIAL_WINDOW = 10`` in name
+order (photographs of a walk around an object are usually taken in order), which keeps the cost
+linear in the number of images.
+
+Matches (:func:`match_descriptors`): exact nearest neighbours by brute force in numpy (blocks of
+rows against all columns, one BLAS product per block), then
+
+- Lowe's ratio test (IJCV 2004, §7.1): keep a → b only if ``d1 < RATIO * d2`` with d1, d2 the
+  distances to the nearest and second-nearest b; ``RATIO = 0.8`` is Lowe's value, rejecting
+  ~90 % of false matches and ~5 % of true ones;
+- the mutual check: a's nearest b must have a as its nearest a.
+
+A pair with fewer than ``MIN_PAIR_MATCHES = 20`` surviving matches is dropped (the 8-point
+RANSAC of the next stage needs many more than 8 to find an F it can trust). If the pairs that
+remain do not connect at least 3 images, :func:`check_connected` raises
+SfmcalError(EXIT_TOO_LITTLE_DATA).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from pipeline.log import get_logger, progress
+from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+
+log = get_logger("matching")
+
+EXHAUSTIVE_MAX_IMAGES = 30
+SEQUENTIAL_WINDOW = 10
+RATIO = 0.8
+MIN_PAIR_MATCHES = 20
+MIN_CONNECTED_IMAGES = 3
+_BLOCK_ROWS = 1024
+
+
+def make_pairs(
+    n_images: int, exhaustive_max: int = EXHAUSTIVE_MAX_IMAGES, window: int = SEQUENTIAL_WINDOW
+) -> np.ndarray:
+    """Image pairs to match, (P, 2) int64 with i < j, sorted.
+
+    All pairs if ``n_images <= exhaustive_max``, else (i, i + k) for k = 1..window.
+    """
+    n = int(n_images)
+    if n <= exhaustive_max:
+        i, j = np.triu_indices(n, k=1)
+    else:
+        i = np.repeat(np.arange(n), window)
+        j = i + np.tile(np.arange(1, window + 1), n)
+        keep = j < n
+        i, j = i[keep], j[keep]
+    return np.stack([i, j], axis=1).astype(np.int64).reshape(-1, 2)
+
+
+def match_descriptors(
+    desc_a: np.ndarray,
+    desc_b: np.ndarray,
+    ratio: float = RATIO,
+    mutual: bool = True,
+    block_rows: int = _BLOCK_ROWS,
+) -> np.ndarray:
+    """Putative matches between two descriptor sets.
+
+    desc_a: (Na, D), desc_b: (Nb, D) float. Returns (K, 2) int64 rows ``(index in a, index in
+    b)``, sorted by the index in a. Exact nearest neighbours (Euclidean), Lowe's ratio test
+    ``d1 < ratio * d2`` (a needs a second neighbour, so Nb >= 2), and if ``mutual`` the check
+    that a is also b's nearest neighbour.
+    """
+    a = np.asarray(desc_a, dtype=np.float32)
+    b = np.asarray(desc_b, dtype=np.float32)
+    na, nb = a.shape[0], b.shape[0]
+    if na == 0 or nb < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    a2 = np.einsum("ij,ij->i", a, a)
+    b2 = np.einsum("ij,ij->i", b, b)
+    nn = np.empty(na, dtype=np.int64)
+    d1 = np.empty(na, dtype=np.float32)
+    d2 = np.empty(na, dtype=np.float32)
+    col_min = np.full(nb, np.inf, dtype=np.float32)  # each b's distance to its nearest a
+    for s in range(0, na, block_rows):  # a loop over blocks of rows, each one BLAS product
+        e = min(na, s + block_rows)
+        D = a[s:e] @ b.T  # (m, nb), turned in place into squared distances
+        D *= -2.0
+        D += a2[s:e, None]
+        D += b2[None, :]
+        rows = np.arange(e - s)
+        j = np.argmin(D, axis=1)
+        nn[s:e] = j
+        d1[s:e] = D[rows, j]
+        np.minimum(col_min, D.min(axis=0), out=col_min)
+        D[rows, j] = np.inf
+        d2[s:e] = D.min(axis=1)
+    # mutual: a is the nearest a of its nearest b (ties: the first such a, kept below)
+    keep = d1 <= col_min[nn]
+    keep &= np.sqrt(np.maximum(d1, 0.0)) < ratio * np.sqrt(np.maximum(d2, 0.0))
+    if not mutual:
+        keep = np.sqrt(np.maximum(d1, 0.0)) < ratio * np.sqrt(np.maximum(d2, 0.0))
+    idx = np.flatnonzero(keep)
+    if mutual and len(idx):
+        _, first = np.unique(nn[idx], return_index=True)  # one a per b
+        idx = np.sort(idx[first])
+    return np.stack([idx, nn[idx]], axis=1).astype(np.int64)
+
+
+def match_pairs(
+    descriptors: list[np.ndarray],
+    pairs: np.ndarray,
+    ratio: float = RATIO,
+    min_matches: int = MIN_PAIR_MATCHES,
+    names: list[str] | None = None,
+) -> dict[tuple[int, int], np.ndarray]:
+    """Match every pair of ``pairs`` (P, 2); keep those with at least ``min_matches``.
+
+    descriptors: one (N_i, 128) array per image. Returns ``{(i, j): (K, 2) int64}`` with rows
+    (feature index in image i, feature index in image j), K >= min_matches.
+    """
+    out: dict[tuple[int, int], np.ndarray] = {}
+    dropped = []
+    for i, j in progress([tuple(map(int, p)) for p in pairs], "matching", total=len(pairs)):
+        m = match_descriptors(descriptors[i], descriptors[j], ratio=ratio)
+        label = f"{names[i]}-{names[j]}" if names else f"{i}-{j}"
+        log.debug(f"pair {label}: {len(m)} matches")
+        if len(m) >= min_matches:
+            out[(i, j)] = m
+        else:
+            dropped.append(label)
+    if dropped:
+        log.debug(f"dropped {len(dropped)} pairs with fewer than {min_matches} matches")
+    return out
+
+
+def check_connected(
+    n_images: int,
+    matches: dict[tuple[int, int], np.ndarray],
+    names: list[str] | None = None,
+    min_images: int = MIN_CONNECTED_IMAGES,
+) -> np.ndarray:
+    """Indices (M,) of the images in the largest group linked by matched pairs.
+
+    Raises SfmcalError(EXIT_TOO_LITTLE_DATA) if that group has fewer than ``min_images``; warns
+    naming the images left out of it.
+    """
+    n = int(n_images)
+    if matches:
+        ij = np.array(list(matches.keys()), dtype=np.int64).reshape(-1, 2)
+        g = coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(n, n))
+        _, label = connected_components(g, directed=False)
+        sizes = np.bincount(label)
+        biggest = np.flatnonzero(label == np.argmax(sizes))
+    else:
+        biggest = np.zeros(0, dtype=np.int64)
+    if len(biggest) < min_images:
+        raise SfmcalError(
+            f"too few matches: only {len(matches)} image pairs share at least {MIN_PAIR_MATCHES} "
+            f"features, linking {len(biggest)} images (need {min_images}); take more overlapping "
+            "photographs of a textured scene",
+            EXIT_TOO_LITTLE_DATA,
+        )
+    left = np.setdiff1d(np.arange(n), biggest)
+    if len(left):
+        who = [names[k] for k in left] if names else [str(k) for k in left]
+        log.warning(
+            f"{len(left)} images share too few matches with the others and will not be used: "
+            + ", ".join(who[:5])
+            + (f" and {len(who) - 5} more" if len(who) > 5 else "")
+        )
+    return biggest
+
+
+def pack_matches(matches: dict[tuple[int, int], np.ndarray]) -> dict[str, np.ndarray]:
+    """``{(i, j): (K, 2)}`` -> flat arrays ``pairs`` (P, 2), ``counts`` (P,), ``matches`` (sum K, 2)."""
+    keys = sorted(matches)
+    return {
+        "pairs": np.array(keys, dtype=np.int64).reshape(-1, 2),
+        "counts": np.array([len(matches[k]) for k in keys], dtype=np.int64),
+        "matches": (
+            np.concatenate([matches[k] for k in keys]).astype(np.int64).reshape(-1, 2)
+            if keys
+            else np.zeros((0, 2), np.int64)
+        ),
+    }
+
+
+def unpack_matches(arrays: dict[str, np.ndarray]) -> dict[tuple[int, int], np.ndarray]:
+    """Inverse of :func:`pack_matches`."""
+    pairs = arrays["pairs"].reshape(-1, 2)
+    parts = np.split(arrays["matches"].reshape(-1, 2), np.cumsum(arrays["counts"])[:-1]) if len(pairs) else []
+    return {(int(i), int(j)): m for (i, j), m in zip(pairs, parts)}

@@ -1,0 +1,294 @@
+"""Orchestration: the stage registry and :func:`run_pipeline`.
+
+A stage is a function ``stage(ctx: Context) -> None`` that reads what earlier stages put in
+``ctx`` and writes its own fields. The order is :data:`STAGE_ORDER`::
+
+    images -> features -> matching -> two_view -> tracks -> projective -> calibrate -> metric -> export
+
+The first three live here. Each later stage plugs in either
+
+- by a module ``pipeline/<name>.py`` defining ``stage(ctx) -> None`` (found automatically; the
+  module names are :data:`PLANNED_MODULES`), or
+- by :func:`register_stage` (``register_stage("two_view", my_func)``), which wins over the module.
+
+A stage that can reuse earlier work asks ``ctx.out.load_stage(name, fp)`` with a fingerprint of
+its inputs + configuration (``ctx.stage_fingerprint(name, config_part)``) and saves with
+``ctx.out.save_stage``; the chain of fingerprints (each includes the previous one) makes a
+changed image or setting recompute everything downstream of it.
+
+Until a calibration stage is available the run stops after matching with
+SfmcalError(EXIT_INTERNAL) saying so — it never writes a calibration it did not compute.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline import features as features_mod
+from pipeline import images as images_mod
+from pipeline import matching as matching_mod
+from pipeline.layout import OutputDir, fingerprint
+from pipeline.log import get_logger, progress
+from sfmcal.errors import EXIT_INTERNAL, SfmcalError
+
+log = get_logger("run")
+
+METHODS = ("surfit", "voting", "mcmc", "kruppa-voting", "kruppa-mcmc", "modulus-lm")
+MESHES = ("poisson", "bpa", "none")
+
+
+@dataclass
+class PipelineConfig:
+    """Every setting of a run, with its default (the CLI's options map onto these).
+
+    max_size: long side of the working images, px (``--max-size``).
+    max_features: SIFT features per image (:data:`pipeline.features.DEFAULT_MAX_FEATURES`).
+    ratio: Lowe's ratio (:data:`pipeline.matching.RATIO`).
+    exhaustive_max: match all pairs up to this many images (:data:`pipeline.matching.EXHAUSTIVE_MAX_IMAGES`).
+    window: sequential window beyond that (:data:`pipeline.matching.SEQUENTIAL_WINDOW`).
+    min_pair_matches: a pair with fewer putative matches is dropped (:data:`pipeline.matching.MIN_PAIR_MATCHES`).
+    method: intersection algorithm of the self-calibration (``--method``).
+    mesh: surface reconstruction (``--mesh``).
+    seed: seed of the run's ``numpy.random.Generator`` (``--seed``).
+    """
+
+    max_size: int = images_mod.DEFAULT_MAX_SIZE
+    max_features: int = features_mod.DEFAULT_MAX_FEATURES
+    ratio: float = matching_mod.RATIO
+    exhaustive_max: int = matching_mod.EXHAUSTIVE_MAX_IMAGES
+    window: int = matching_mod.SEQUENTIAL_WINDOW
+    min_pair_matches: int = matching_mod.MIN_PAIR_MATCHES
+    method: str = "surfit"
+    mesh: str = "poisson"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise SfmcalError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}", 2)
+        if self.mesh not in MESHES:
+            raise SfmcalError(f"unknown --mesh {self.mesh!r}; choose one of {', '.join(MESHES)}", 2)
+
+
+@dataclass
+class Context:
+    """What the stages share. Each stage reads earlier fields and fills its own.
+
+    Filled here:
+      image_dir, out (OutputDir), config (PipelineConfig), rng (numpy Generator from config.seed);
+      images: ImageSet (stage "images");
+      features: list[Features], one per image (stage "features");
+      pairs: (P, 2) int64 pairs that were matched; matches: {(i, j): (K, 2) int64} kept pairs;
+      connected: (M,) int64 images in the largest matched group (stage "matching").
+    For the later stages (their owners fill them; any type they document):
+      two_view, tracks, projective, calibration, metric, exports; and ``extra`` for anything else.
+    Book-keeping: timings {stage: seconds}, fingerprints {stage: hex}, cached (stages loaded
+    from the cache), summary (what run_pipeline returns, stages may add keys).
+    """
+
+    image_dir: Path
+    out: OutputDir
+    config: PipelineConfig
+    rng: np.random.Generator
+    images: Any = None
+    features: Any = None
+    pairs: Any = None
+    matches: Any = None
+    connected: Any = None
+    two_view: Any = None
+    tracks: Any = None
+    projective: Any = None
+    calibration: Any = None
+    metric: Any = None
+    exports: Any = None
+    extra: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+    fingerprints: dict = field(default_factory=dict)
+    cached: list = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+
+    def stage_fingerprint(self, name: str, config_part: Any) -> str:
+        """Fingerprint of stage ``name``: the previous stage's fingerprint + ``config_part``.
+
+        Stored in ``self.fingerprints[name]`` and returned.
+        """
+        prev = None
+        idx = STAGE_ORDER.index(name) if name in STAGE_ORDER else len(STAGE_ORDER)
+        for earlier in reversed(STAGE_ORDER[:idx]):
+            if earlier in self.fingerprints:
+                prev = self.fingerprints[earlier]
+                break
+        fp = fingerprint(name, prev, config_part)
+        self.fingerprints[name] = fp
+        return fp
+
+
+StageFn = Callable[[Context], None]
+
+# ---------------------------------------------------------------------------- the first stages
+
+
+def images_stage(ctx: Context) -> None:
+    """Load and downscale the images (never cached: decoding is cheap and colours are needed)."""
+    ims = images_mod.load_images(ctx.image_dir, max_size=ctx.config.max_size)
+    ctx.images = ims
+    ctx.stage_fingerprint("images", ims.fingerprint_parts())
+    ctx.summary.update(
+        images=list(ims.names),
+        image_size=list(ims.original_size),
+        working_size=list(ims.size),
+        scale=list(ims.scale),
+        skipped=[{"name": n, "reason": r} for n, r in ims.skipped],
+    )
+
+
+def features_stage(ctx: Context) -> None:
+    """SIFT + RootSIFT per image; cached as ``cache/features.*``."""
+    fp = ctx.stage_fingerprint("features", {"max_features": ctx.config.max_features, "v": 1})
+    hit = ctx.out.load_stage("features", fp)
+    if hit is not None and len(hit[0]["counts"]) == len(ctx.images):
+        ctx.features = features_mod.unpack_features(hit[0])
+        ctx.cached.append("features")
+    else:
+        ims = ctx.images
+        ctx.features = [
+            features_mod.extract_features(ims.grey[k], ims.colour[k], max_features=ctx.config.max_features)
+            for k in progress(range(len(ims)), "features", total=len(ims))
+        ]
+        ctx.out.save_stage(
+            "features", features_mod.pack_features(ctx.features), {"names": ims.names}, fingerprint=fp
+        )
+    counts = [len(f) for f in ctx.features]
+    ctx.summary["features_per_image"] = counts
+    log.info(f"features: {int(np.median(counts))} per image (median)")
+
+
+def matching_stage(ctx: Context) -> None:
+    """Pair list, ratio + mutual matching, connectivity check; cached as ``cache/matching.*``."""
+    c = ctx.config
+    ctx.pairs = matching_mod.make_pairs(len(ctx.images), c.exhaustive_max, c.window)
+    fp = ctx.stage_fingerprint(
+        "matching",
+        {"ratio": c.ratio, "exhaustive_max": c.exhaustive_max, "window": c.window,
+         "min_pair_matches": c.min_pair_matches, "v": 1},
+    )
+    hit = ctx.out.load_stage("matching", fp)
+    if hit is not None:
+        ctx.matches = matching_mod.unpack_matches(hit[0])
+        ctx.cached.append("matching")
+    else:
+        ctx.matches = matching_mod.match_pairs(
+            [f.descriptors for f in ctx.features], ctx.pairs, ratio=c.ratio,
+            min_matches=c.min_pair_matches, names=ctx.images.names,
+        )
+        ctx.out.save_stage(
+            "matching", matching_mod.pack_matches(ctx.matches), {"n_pairs_tried": len(ctx.pairs)},
+            fingerprint=fp,
+        )
+    ctx.connected = matching_mod.check_connected(len(ctx.images), ctx.matches, ctx.images.names)
+    n = [len(m) for m in ctx.matches.values()]
+    ctx.summary.update(pairs_tried=int(len(ctx.pairs)), pairs_matched=len(ctx.matches),
+                       matches_total=int(sum(n)))
+    log.info(f"matching: {len(ctx.matches)} of {len(ctx.pairs)} pairs kept, median {int(np.median(n))} matches")
+
+
+# ---------------------------------------------------------------------------- the registry
+
+STAGE_ORDER: list[str] = [
+    "images", "features", "matching", "two_view", "tracks", "projective", "calibrate", "metric", "export",
+]
+#: The module each later stage is looked up in (it must define ``stage(ctx) -> None``).
+PLANNED_MODULES: dict[str, str] = {
+    "two_view": "pipeline.two_view",
+    "tracks": "pipeline.tracks",
+    "projective": "pipeline.projective",
+    "calibrate": "pipeline.calibrate",
+    "metric": "pipeline.metric",
+    "export": "pipeline.export",
+}
+_REGISTERED: dict[str, StageFn] = {
+    "images": images_stage,
+    "features": features_stage,
+    "matching": matching_stage,
+}
+
+
+def register_stage(name: str, func: StageFn) -> None:
+    """Plug ``func(ctx) -> None`` in as stage ``name`` (one of :data:`STAGE_ORDER`)."""
+    if name not in STAGE_ORDER:
+        raise ValueError(f"unknown stage {name!r}; stages are {STAGE_ORDER}")
+    _REGISTERED[name] = func
+
+
+def unregister_stage(name: str) -> None:
+    """Remove a stage added by :func:`register_stage` (the first three cannot be removed)."""
+    if name in ("images", "features", "matching"):
+        raise ValueError(f"stage {name!r} is built in")
+    _REGISTERED.pop(name, None)
+
+
+def resolve_stage(name: str) -> StageFn | None:
+    """The function of stage ``name``, or None if it is not available in this build."""
+    if name in _REGISTERED:
+        return _REGISTERED[name]
+    module = PLANNED_MODULES.get(name)
+    if module is None:
+        return None
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name == module:  # the module itself is missing (not one of its imports)
+            return None
+        raise
+    fn = getattr(mod, "stage", None)
+    return fn if callable(fn) else None
+
+
+def run_pipeline(
+    image_dir: str | Path,
+    out_dir: str | Path | OutputDir,
+    config: PipelineConfig | None = None,
+    overwrite: bool = False,
+) -> dict:
+    """Run every available stage in order; return the run's summary dict.
+
+    ``out_dir`` may be an :class:`OutputDir` already (then ``overwrite`` is ignored). Summary keys
+    include images, image_size, working_size, scale, features_per_image, pairs_tried,
+    pairs_matched, matches_total, timings ({stage: seconds}), cached (stages reused).
+
+    Raises SfmcalError for every problem a user can act on; also (EXIT_INTERNAL) when the
+    calibration stages are not available in this build.
+    """
+    config = config or PipelineConfig()
+    out = out_dir if isinstance(out_dir, OutputDir) else OutputDir(out_dir, overwrite=overwrite)
+    ctx = Context(
+        image_dir=Path(image_dir), out=out, config=config, rng=np.random.default_rng(config.seed)
+    )
+    ctx.summary["config"] = asdict(config)
+    for name in STAGE_ORDER:
+        fn = resolve_stage(name)
+        if fn is None:
+            missing = [s for s in STAGE_ORDER[STAGE_ORDER.index(name):] if resolve_stage(s) is None]
+            ctx.summary["timings"] = dict(ctx.timings)
+            ctx.summary["cached"] = list(ctx.cached)
+            err = SfmcalError(
+                f"the calibration stages ({', '.join(missing)}) are not available in this version of "
+                f"sfmcal yet; images, features and matches were checked and cached in '{out.path}', "
+                "no calibration was written",
+                EXIT_INTERNAL,
+            )
+            err.summary = ctx.summary  # what was done, for callers and tests
+            raise err
+        t0 = time.perf_counter()
+        fn(ctx)
+        ctx.timings[name] = time.perf_counter() - t0
+        log.debug(f"stage {name}: {ctx.timings[name]:.2f} s" + (" (cached)" if name in ctx.cached else ""))
+    ctx.summary["timings"] = dict(ctx.timings)
+    ctx.summary["cached"] = list(ctx.cached)
+    return ctx.summary
