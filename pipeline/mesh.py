@@ -1,0 +1,191 @@
+"""A surface mesh from the metric reconstruction (open3d for the surface, trimesh for the files).
+
+:func:`build_mesh` turns the sparse points of a :class:`~pipeline.reconstruction.MetricReconstruction`
+into a coloured triangle mesh:
+
+1. statistical outlier removal (isolated SfM points would otherwise grow blobs);
+2. normals from the k nearest neighbours (PCA), each flipped to face the cameras that observed
+   its point (the mean unit direction from the point to those camera centres) — the observations
+   are what makes the orientation right, not a guess about the scene's shape;
+3. either screened Poisson reconstruction (Kazhdan & Hoppe 2013, open3d), octree depth chosen from
+   the point count, trimmed to where the data supports it: vertices whose Poisson density is in the
+   lowest ``density_quantile`` go, and so do faces farther than ``trim_factor`` × the median
+   nearest-neighbour spacing from every input point; or ball pivoting (Bernardini et al. 1999)
+   with radii of 1, 2 and 4 × that spacing;
+4. vertex colours from the nearest input points (inverse-distance weights over 4 neighbours).
+
+:func:`write_mesh` writes ``mesh.ply`` (binary) and ``mesh.obj`` atomically.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from sfmcal.errors import SfmcalError, EXIT_TOO_LITTLE_DATA, EXIT_USAGE
+
+from pipeline.export import atomic_open
+from pipeline.reconstruction import MetricReconstruction
+
+log = logging.getLogger("sfmcal")
+
+MESH_METHODS = ("poisson", "bpa", "none")
+#: Fewer points than this carry no surface worth meshing (normals from ~15 neighbours need a few
+#: dozen points before they mean anything).
+MIN_MESH_POINTS = 50
+
+
+def poisson_depth(n_points: int) -> int:
+    """Octree depth for Poisson from the point count: points on a surface are ~√m per side, so
+    depth ≈ log2(√m) + 1 gives cells about half the point spacing; clipped to [5, 10]."""
+    return int(np.clip(np.ceil(0.5 * np.log2(max(n_points, 2))) + 1, 5, 10))
+
+
+def orientation_targets(rec: MetricReconstruction, keep: np.ndarray) -> np.ndarray:
+    """For each kept point, the sum of unit vectors from the point to the registered cameras that
+    observe it, shape ``(k, 3)``. Points with no observation in a registered image get the
+    direction to the mean registered camera centre (or a zero vector if there is no camera).
+
+    ``keep``: (k,) int indices into ``rec.points``.
+    """
+    pts = rec.points
+    C = rec.centers()
+    out = np.zeros((rec.n_points, 3))
+    ok = rec.registered[rec.obs_image]
+    p, i = rec.obs_point[ok], rec.obs_image[ok]
+    if len(p):
+        d = C[i] - pts[p]
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+        np.add.at(out, p, d)
+    out = out[keep]
+    empty = np.linalg.norm(out, axis=1) == 0
+    if empty.any() and rec.registered.any():
+        out[empty] = C[rec.registered].mean(axis=0) - pts[keep][empty]
+    return out
+
+
+def _transfer_colors(vertices: np.ndarray, pts: np.ndarray, colors: np.ndarray,
+                     tree: cKDTree) -> np.ndarray:
+    """(V, 4) uint8 RGBA vertex colours from the 4 nearest points, inverse-distance weighted."""
+    k = min(4, len(pts))
+    d, j = tree.query(vertices, k=k)
+    d, j = d.reshape(len(vertices), k), j.reshape(len(vertices), k)
+    w = 1.0 / np.maximum(d, 1e-12 * (d.max() + 1e-300))
+    w /= w.sum(axis=1, keepdims=True)
+    rgb = np.einsum("vk,vkc->vc", w, colors[j].astype(float))
+    rgba = np.concatenate([np.round(rgb), np.full((len(vertices), 1), 255.0)], axis=1)
+    return np.clip(rgba, 0, 255).astype(np.uint8)
+
+
+def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int | None = None,
+               density_quantile: float = 0.05, trim_factor: float = 3.0, knn: int = 15,
+               remove_outliers: bool = True) -> trimesh.Trimesh | None:
+    """Mesh the points of ``rec``.
+
+    Parameters
+    ----------
+    rec: the reconstruction; its ``points`` (m, 3), ``colors`` (m, 3) and observations are used.
+    method: ``"poisson"``, ``"bpa"`` or ``"none"`` (returns None).
+    depth: Poisson octree depth; default :func:`poisson_depth` of the point count.
+    density_quantile: Poisson vertices with density below this quantile are dropped.
+    trim_factor: Poisson faces farther than this × the median nearest-neighbour spacing from
+        every input point are dropped.
+    knn: neighbours for the normal estimate.
+    remove_outliers: statistical outlier removal (20 neighbours, 2.5 σ) before meshing.
+
+    Returns
+    -------
+    ``trimesh.Trimesh`` with (V, 3) vertices, (F, 3) faces and RGBA vertex colours, or None for
+    ``method="none"``.
+
+    Raises
+    ------
+    SfmcalError (exit 5) if there are fewer than :data:`MIN_MESH_POINTS` points or the mesh comes
+    out empty.
+    """
+    if method not in MESH_METHODS:
+        raise SfmcalError(f"unknown mesh method {method!r}; use one of {', '.join(MESH_METHODS)}",
+                          EXIT_USAGE)
+    if method == "none":
+        return None
+    import open3d as o3d
+
+    keep = np.flatnonzero(np.all(np.isfinite(rec.points), axis=1))
+    if len(keep) < MIN_MESH_POINTS:
+        raise SfmcalError(f"only {len(keep)} 3D points, too few to mesh (need {MIN_MESH_POINTS}); "
+                          "use --mesh none or give more, better-overlapping images",
+                          EXIT_TOO_LITTLE_DATA)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rec.points[keep]))
+    if remove_outliers and len(keep) > 2 * MIN_MESH_POINTS:
+        _, inl = pcd.remove_statistical_outlier(nb_neighbors=20, std_ratio=2.5)
+        inl = np.asarray(inl, dtype=np.int64)
+        if len(inl) >= MIN_MESH_POINTS:
+            keep = keep[inl]
+            pcd = pcd.select_by_index(inl.tolist())
+    pts = rec.points[keep]
+    colors = rec.colors[keep]
+    tree = cKDTree(pts)
+    nn = tree.query(pts, k=2)[0][:, 1]
+    spacing = float(np.median(nn))
+    if not spacing > 0:
+        raise SfmcalError("the 3D points coincide, nothing to mesh; use --mesh none",
+                          EXIT_TOO_LITTLE_DATA)
+
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=min(knn, len(pts) - 1)))
+    normals = np.asarray(pcd.normals)
+    target = orientation_targets(rec, keep)
+    flip = np.einsum("ij,ij->i", normals, target) < 0
+    normals[flip] *= -1.0
+    pcd.normals = o3d.utility.Vector3dVector(normals)
+
+    if method == "poisson":
+        d = poisson_depth(len(pts)) if depth is None else int(depth)
+        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pcd, depth=d, scale=1.1, linear_fit=False)
+        dens = np.asarray(dens)
+        if len(dens):
+            mesh.remove_vertices_by_mask(dens < np.quantile(dens, density_quantile))
+        V = np.asarray(mesh.vertices)
+        F = np.asarray(mesh.triangles)
+        if len(F):
+            far = tree.query(V)[0] > trim_factor * spacing
+            cen = V[F].mean(axis=1)
+            bad = far[F].any(axis=1) | (tree.query(cen)[0] > trim_factor * spacing)
+            mesh.remove_triangles_by_mask(bad)
+            mesh.remove_unreferenced_vertices()
+    else:
+        radii = o3d.utility.DoubleVector([spacing, 2.0 * spacing, 4.0 * spacing])
+        mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(pcd, radii)
+    mesh.remove_degenerate_triangles()
+    mesh.remove_duplicated_triangles()
+    mesh.remove_unreferenced_vertices()
+    V = np.asarray(mesh.vertices).copy()
+    F = np.asarray(mesh.triangles).copy()
+    if len(F) == 0:
+        raise SfmcalError(f"the {method} mesh came out empty from {len(pts)} points; "
+                          "use --mesh none or try --mesh "
+                          f"{'bpa' if method == 'poisson' else 'poisson'}", EXIT_TOO_LITTLE_DATA)
+    out = trimesh.Trimesh(vertices=V, faces=F,
+                          vertex_colors=_transfer_colors(V, pts, colors, tree), process=False)
+    log.info("mesh (%s): %d vertices, %d faces from %d points", method, len(V), len(F), len(pts))
+    return out
+
+
+def write_mesh(path_ply: str | os.PathLike | None, path_obj: str | os.PathLike | None,
+               mesh: trimesh.Trimesh) -> None:
+    """Write ``mesh`` as binary PLY (vertex colours) and/or Wavefront OBJ (``v x y z r g b``),
+    each atomically; a path of None skips that file."""
+    if path_ply is not None:
+        data = mesh.export(file_type="ply", encoding="binary")
+        with atomic_open(Path(path_ply), "wb") as fh:
+            fh.write(data)
+    if path_obj is not None:
+        text = trimesh.exchange.obj.export_obj(mesh, include_normals=False, include_color=True,
+                                               include_texture=False, write_texture=False)
+        with atomic_open(Path(path_obj), "wb") as fh:
+            fh.write(text.encode("utf-8") if isinstance(text, str) else text)

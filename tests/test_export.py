@@ -1,0 +1,384 @@
+"""Exports loaded back with the tools a user would open them with (open3d, trimesh, pycolmap).
+
+The scene is synthetic and exact: points on a unit sphere and on two textured planes behind it,
+six cameras (one unregistered) looking at the sphere, a K with fx != fy and an off-centre
+principal point, observations made by projecting the points (front-facing, inside the image).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pycolmap
+import pytest
+import trimesh
+
+import pipeline.export as export
+from pipeline.export import (COLMAP_PIXEL_OFFSET, camera_frusta, colmap_camera, read_colmap_model,
+                             write_cameras_ply, write_colmap_text, write_sparse_ply)
+from pipeline.mesh import MIN_MESH_POINTS, build_mesh, poisson_depth, write_mesh
+from pipeline.reconstruction import MetricReconstruction
+from sfmcal.errors import EXIT_OUTPUT, EXIT_TOO_LITTLE_DATA, SfmcalError
+
+W, H = 640, 480
+K_TRUE = np.array([[812.0, 0.0, 331.7], [0.0, 797.5, 226.2], [0.0, 0.0, 1.0]])
+RADIUS = 1.0
+
+
+def look_at(C: np.ndarray, target: np.ndarray, up=(0.0, -1.0, 0.0)) -> np.ndarray:
+    """World-to-camera rotation of a camera at C looking at target (y of the image down)."""
+    z = target - C
+    z = z / np.linalg.norm(z)
+    x = np.cross(up, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z])
+
+
+def sphere_points(rng: np.random.Generator, m: int) -> np.ndarray:
+    """(m, 3) points uniform on the sphere of radius RADIUS about the origin."""
+    v = rng.normal(size=(m, 3))
+    return RADIUS * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def make_rec(seed: int = 0, m_sphere: int = 3000, planes: bool = True, k1: float = 0.0,
+             K: np.ndarray = K_TRUE, n_cams: int = 6, unregistered=(4,),
+             around: bool = False) -> MetricReconstruction:
+    """The synthetic scene; ``around``: cameras all around the sphere (else over ~100°) and the
+    points no camera sees dropped, as a real reconstruction has none."""
+    rng = np.random.default_rng(seed)
+    pts = [sphere_points(rng, m_sphere)]
+    normals = [pts[0] / RADIUS]
+    if planes:
+        # Two textured planes behind the sphere (the floor y = 1.2 and a wall z = 2.5).
+        a, b = rng.uniform(-2.5, 2.5, size=(2, 400))
+        pts.append(np.stack([a, np.full(400, 1.2), b], axis=1))
+        normals.append(np.tile([0.0, -1.0, 0.0], (400, 1)))
+        pts.append(np.stack([a, b * 0.6, np.full(400, 2.5)], axis=1))
+        normals.append(np.tile([0.0, 0.0, -1.0], (400, 1)))
+    X = np.concatenate(pts)
+    N = np.concatenate(normals)
+    # Colours: a smooth texture of position.
+    colors = (127.5 * (1.0 + np.sin(np.array([3.0, 5.0, 7.0]) * X + [0.0, 1.0, 2.0]))).astype(np.uint8)
+    R, t, C = [], [], []
+    for i in range(n_cams):
+        az = 2 * np.pi * i / n_cams if around else -0.9 + 1.8 * i / max(n_cams - 1, 1)
+        el = (0.6 if around else 0.35) * np.sin(2.1 * i)
+        Ci = 4.5 * np.array([np.sin(az) * np.cos(el), np.sin(el), -np.cos(az) * np.cos(el)])
+        Ri = look_at(Ci, np.array([0.05 * i, -0.03 * i, 0.0]))
+        R.append(Ri)
+        t.append(-Ri @ Ci)
+        C.append(Ci)
+    R, t, C = np.array(R), np.array(t), np.array(C)
+    registered = np.ones(n_cams, bool)
+    registered[list(unregistered)] = False
+    names = [f"img_{i:03d}.png" for i in range(n_cams)]
+    rec0 = MetricReconstruction(names, (W, H), K, None, R, t, registered, X, colors,
+                                radial_k1=k1)
+    ii, jj = np.meshgrid(np.arange(n_cams), np.arange(len(X)), indexing="ij")
+    ii, jj = ii.ravel(), jj.ravel()
+    xy = rec0.project(X[jj], ii)
+    front = np.einsum("ij,ij->i", N[jj], C[ii] - X[jj]) > 0
+    inside = np.all(np.isfinite(xy), axis=1) & (xy[:, 0] > -0.5) & (xy[:, 0] < W - 0.5) \
+        & (xy[:, 1] > -0.5) & (xy[:, 1] < H - 0.5)
+    ok = front & inside
+    if around:
+        seen = np.zeros(len(X), bool)
+        seen[jj[ok]] = True
+        new = np.cumsum(seen) - 1
+        X, colors = X[seen], colors[seen]
+        ok &= seen[jj]
+        jj = new[jj]
+    return MetricReconstruction(names, (W, H), K, K * 1.01, R, t, registered, X, colors,
+                                obs_point=jj[ok], obs_image=ii[ok], obs_xy=xy[ok], radial_k1=k1)
+
+
+@pytest.fixture(scope="module")
+def rec() -> MetricReconstruction:
+    return make_rec()
+
+
+# ----------------------------------------------------------------------- reconstruction object
+def test_reconstruction_helpers(rec):
+    assert rec.registered.sum() == 5 and len(rec.obs_point) > 5000
+    C = rec.centers()
+    np.testing.assert_allclose(np.linalg.norm(C, axis=1), 4.5, atol=1e-12)
+    P = rec.camera_matrices()
+    assert P.shape == (6, 3, 4)
+    Xh = np.concatenate([rec.points[rec.obs_point], np.ones((len(rec.obs_point), 1))], axis=1)
+    x = np.einsum("lij,lj->li", P[rec.obs_image], Xh)
+    np.testing.assert_allclose(x[:, :2] / x[:, 2:], rec.obs_xy, atol=1e-9)
+    # Centre of each camera is the right null vector of its P.
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", P[:, :, :3], C) + P[:, :, 3], 0, atol=1e-9)
+    assert rec.reprojection_errors().max() < 1e-9
+    # A known perturbation (3, 4) px on image 1's observations: errors of exactly 5 px there.
+    xy = rec.obs_xy.copy()
+    xy[rec.obs_image == 1] += [3.0, 4.0]
+    bad = MetricReconstruction(rec.image_names, rec.image_size, rec.K, None, rec.R, rec.t,
+                               rec.registered, rec.points, rec.colors, rec.obs_point,
+                               rec.obs_image, xy)
+    per = bad.per_image_reprojection_error()
+    np.testing.assert_allclose(per[1], 5.0, atol=1e-9)
+    np.testing.assert_allclose(np.delete(per, 1), 0.0, atol=1e-9)
+
+
+def test_radial_projection_matches_model():
+    r = make_rec(m_sphere=200, planes=False, k1=-0.08)
+    j, i = r.obs_point[:50], r.obs_image[:50]
+    Xc = np.einsum("lij,lj->li", r.R[i], r.points[j]) + r.t[i]
+    u = Xc[:, :2] / Xc[:, 2:]
+    ud = u * (1 - 0.08 * (u ** 2).sum(1))[:, None]
+    np.testing.assert_allclose(r.project(r.points[j], i), ud @ r.K[:2, :2].T + r.K[:2, 2], atol=1e-9)
+
+
+# ----------------------------------------------------------------------- sparse.ply
+def test_sparse_ply_loads_in_open3d_and_trimesh(rec, tmp_path):
+    path = write_sparse_ply(tmp_path / "sparse.ply", rec)
+    head = path.read_bytes()[:200]
+    assert b"format binary_little_endian 1.0" in head and b"property uchar red" in head
+    pc = o3d.io.read_point_cloud(str(path))
+    assert len(pc.points) == rec.n_points
+    np.testing.assert_allclose(np.asarray(pc.points), rec.points, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(np.round(np.asarray(pc.colors) * 255).astype(np.uint8), rec.colors)
+    tm = trimesh.load(str(path))
+    assert isinstance(tm, trimesh.PointCloud) and len(tm.vertices) == rec.n_points
+    np.testing.assert_allclose(tm.vertices, rec.points, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(tm.colors)[:, :3], rec.colors)
+
+
+# ----------------------------------------------------------------------- cameras.ply
+def test_cameras_ply_frusta(rec, tmp_path):
+    scale = 0.3
+    path = write_cameras_ply(tmp_path / "cameras.ply", rec, scale=scale)
+    reg = np.flatnonzero(rec.registered)
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    V = np.asarray(mesh.vertices)
+    assert V.shape == (5 * len(reg), 3) and len(mesh.triangles) == 6 * len(reg)
+    assert mesh.has_vertex_colors()
+    np.testing.assert_allclose(V[0::5], rec.centers()[reg], atol=1e-12)
+    lines = o3d.io.read_line_set(str(path))
+    assert len(lines.lines) == 8 * len(reg)
+    tm = trimesh.load(str(path), process=False)
+    assert len(tm.vertices) == 5 * len(reg)
+    np.testing.assert_allclose(tm.vertices, V, atol=1e-12)
+    # The four corners of every frustum lie at depth `scale` and project onto the image corners.
+    corners = V.reshape(len(reg), 5, 3)[:, 1:]
+    Xc = np.einsum("cij,ckj->cki", rec.R[reg], corners) + rec.t[reg][:, None]
+    np.testing.assert_allclose(Xc[..., 2], scale, atol=1e-12)
+    x = (Xc / Xc[..., 2:]) @ rec.K.T
+    np.testing.assert_allclose(x[..., :2], np.broadcast_to(
+        [[-0.5, -0.5], [W - 0.5, -0.5], [W - 0.5, H - 0.5], [-0.5, H - 0.5]], x[..., :2].shape),
+        atol=1e-9)
+
+
+def test_cameras_ply_default_scale_is_five_percent_of_extent(rec):
+    V = camera_frusta(rec)[0].reshape(-1, 5, 3)
+    reg = np.flatnonzero(rec.registered)
+    Xc = np.einsum("cij,ckj->cki", rec.R[reg], V[:, 1:]) + rec.t[reg][:, None]
+    np.testing.assert_allclose(Xc[..., 2], 0.05 * rec.scene_extent(), rtol=1e-12)
+
+
+# ----------------------------------------------------------------------- COLMAP text
+@pytest.mark.parametrize("k1,K,model", [
+    (0.0, K_TRUE, "PINHOLE"),
+    (-0.06, np.array([[805.0, 0, 318.2], [0, 805.0, 241.9], [0, 0, 1]]), "SIMPLE_RADIAL"),
+    (0.04, K_TRUE, "OPENCV"),
+])
+def test_colmap_model_loads_in_pycolmap(tmp_path, k1, K, model):
+    rec = make_rec(m_sphere=800, k1=k1, K=K)
+    assert colmap_camera(rec)[0] == model
+    folder = write_colmap_text(tmp_path / "colmap", rec)
+    r = pycolmap.Reconstruction(str(folder))
+    reg = np.flatnonzero(rec.registered)
+    assert r.num_reg_images() == len(reg) and r.num_cameras() == 1
+    assert sorted(im.name for im in r.images.values()) == [rec.image_names[i] for i in reg]
+    cam = r.cameras[1]
+    assert cam.model_name == model and (cam.width, cam.height) == (W, H)
+    Kc = np.asarray(cam.calibration_matrix())
+    np.testing.assert_allclose(Kc[:2, :2], K[:2, :2], rtol=1e-14)
+    np.testing.assert_allclose(Kc[:2, 2], K[:2, 2] + 0.5, rtol=1e-14)
+    assert r.num_points3D() == rec.n_points
+    by_name = {im.name: im for im in r.images.values()}
+    worst = 0.0
+    n_obs = 0
+    for i in reg:
+        im = by_name[rec.image_names[i]]
+        pose = im.cam_from_world()
+        np.testing.assert_allclose(pose.rotation.matrix(), rec.R[i], atol=1e-13)
+        np.testing.assert_allclose(pose.translation, rec.t[i], atol=1e-13)
+        np.testing.assert_allclose(im.projection_center(), rec.centers()[i], atol=1e-12)
+        sel = rec.obs_image == i
+        assert im.num_points2D() == sel.sum() == im.num_points3D
+        xy = np.array([p.xy for p in im.points2D])
+        pid = np.array([p.point3D_id for p in im.points2D])
+        np.testing.assert_array_equal(pid - 1, rec.obs_point[sel])
+        np.testing.assert_allclose(xy, rec.obs_xy[sel] + COLMAP_PIXEL_OFFSET, atol=1e-9)
+        # pycolmap's own projection of the 3D points, in COLMAP's convention, against ours.
+        X = np.array([r.points3D[p].xyz for p in pid])
+        proj = cam.img_from_cam(pose * X)
+        worst = max(worst, float(np.abs(proj - COLMAP_PIXEL_OFFSET - rec.obs_xy[sel]).max()))
+        n_obs += sel.sum()
+    assert n_obs > 1000 and worst < 1e-6
+    # Points: coordinates, colours and tracks.
+    for j in (0, 17, rec.n_points - 1):
+        p = r.points3D[j + 1]
+        np.testing.assert_allclose(p.xyz, rec.points[j], atol=1e-13)
+        np.testing.assert_array_equal(p.color, rec.colors[j])
+        track_imgs = sorted(e.image_id - 1 for e in p.track.elements)
+        expect = sorted(rec.obs_image[(rec.obs_point == j) & rec.registered[rec.obs_image]])
+        assert track_imgs == expect
+    assert r.compute_mean_reprojection_error() < 1e-6
+
+
+def test_read_colmap_model_roundtrip(rec, tmp_path):
+    write_colmap_text(tmp_path / "m", rec)
+    K, names, R, t, pts = read_colmap_model(tmp_path / "m")
+    reg = np.flatnonzero(rec.registered)
+    np.testing.assert_allclose(K, rec.K, atol=1e-12)
+    assert names == [rec.image_names[i] for i in reg]
+    np.testing.assert_allclose(R, rec.R[reg], atol=1e-13)
+    np.testing.assert_allclose(t, rec.t[reg], atol=1e-13)
+    np.testing.assert_allclose(pts, rec.points, atol=1e-13)
+    with pytest.raises(SfmcalError):
+        read_colmap_model(tmp_path / "does_not_exist")
+
+
+def test_colmap_pixel_convention_is_corner_origin():
+    """pycolmap's SIFT puts a blob centred on pixel (i, j) at (i + 0.5, j + 0.5): COLMAP's origin
+    is the corner of the top-left pixel, ours its centre — the +0.5 of the export."""
+    h, w = 200, 260
+    yy, xx = np.mgrid[0:h, 0:w].astype(float)
+    centres = np.array([[70.0, 60.0], [180.0, 130.0], [50.0, 150.0]])
+    img = sum(np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 4.0 ** 2)) for x, y in centres)
+    img = (img / img.max()).astype(np.float32)
+    extractor = pycolmap.FeatureExtractor.create(device=pycolmap.Device.cpu)
+    keypoints, _ = extractor.extract_from_float32_array(img)
+    kp = np.array([[k.x, k.y] for k in keypoints])
+    d = np.linalg.norm(kp[:, None, :] - (centres + COLMAP_PIXEL_OFFSET)[None], axis=2)
+    assert np.all(d.min(axis=0) < 0.05), d.min(axis=0)
+
+
+# ----------------------------------------------------------------------- atomic writes
+def _leftovers(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.endswith(".tmp"))
+
+
+def test_interrupted_writes_leave_no_partial_file(rec, tmp_path, monkeypatch):
+    good = write_sparse_ply(tmp_path / "sparse.ply", rec).read_bytes()
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    # The header is already written to the temporary file when the body fails.
+    monkeypatch.setattr(export, "_vertex_records", boom)
+    with pytest.raises(KeyboardInterrupt):
+        write_sparse_ply(tmp_path / "sparse.ply", rec)
+    with pytest.raises(KeyboardInterrupt):
+        write_sparse_ply(tmp_path / "new.ply", rec)
+    with pytest.raises(KeyboardInterrupt):
+        write_cameras_ply(tmp_path / "cameras.ply", rec)
+    assert (tmp_path / "sparse.ply").read_bytes() == good
+    assert not (tmp_path / "new.ply").exists() and not (tmp_path / "cameras.ply").exists()
+    assert _leftovers(tmp_path) == []
+    monkeypatch.undo()
+
+    # COLMAP: a crash while the second of three files is being written leaves none of them.
+    calls = {"n": 0}
+    real_fsync = os.fsync
+
+    def fsync_then_die(fd):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        real_fsync(fd)
+
+    monkeypatch.setattr(export.os, "fsync", fsync_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        write_colmap_text(tmp_path / "colmap", rec)
+    monkeypatch.undo()
+    assert list((tmp_path / "colmap").iterdir()) == []
+
+
+def test_unwritable_destination_is_a_user_error(rec, tmp_path):
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(SfmcalError) as e:
+        write_sparse_ply(tmp_path / "afile" / "sparse.ply", rec)
+    assert e.value.exit_code == EXIT_OUTPUT
+
+
+# ----------------------------------------------------------------------- mesh
+@pytest.fixture(scope="module")
+def sphere_rec() -> MetricReconstruction:
+    return make_rec(seed=1, m_sphere=4000, planes=False, n_cams=8, unregistered=(),
+                    around=True)
+
+
+def _check_sphere_mesh(mesh: trimesh.Trimesh, rec: MetricReconstruction, min_cover: float):
+    assert len(mesh.faces) > 500
+    rad = np.linalg.norm(mesh.vertices, axis=1)
+    dev = np.abs(rad - RADIUS) / RADIUS
+    # Measured (seed 1, 4000 points): Poisson median 3e-4, max 5e-3; BPA vertices are the points.
+    assert np.median(dev) < 0.003 and dev.max() < 0.02, (np.median(dev), dev.max())
+    # Faces face outward (normals were oriented towards the observing cameras).
+    out = np.einsum("ij,ij->i", mesh.face_normals, mesh.triangles_center) > 0
+    assert out.mean() > 0.98, out.mean()
+    # The mesh covers the observed points: most lie within 2 point spacings of a vertex.
+    seen = np.unique(rec.obs_point)
+    d = mesh.kdtree.query(rec.points[seen])[0]
+    spacing = np.sqrt(4 * np.pi * RADIUS ** 2 / rec.n_points)
+    assert np.mean(d < 2 * spacing) > min_cover, np.mean(d < 2 * spacing)
+    assert mesh.visual.vertex_colors.shape == (len(mesh.vertices), 4)
+
+
+@pytest.fixture(scope="module")
+def sphere_mesh(sphere_rec) -> trimesh.Trimesh:
+    return build_mesh(sphere_rec, "poisson")
+
+
+def test_poisson_mesh_of_sphere(sphere_rec, sphere_mesh):
+    _check_sphere_mesh(sphere_mesh, sphere_rec, 0.97)
+
+
+def test_bpa_mesh_of_sphere(sphere_rec):
+    mesh = build_mesh(sphere_rec, "bpa")
+    _check_sphere_mesh(mesh, sphere_rec, 0.97)
+
+
+def test_mesh_colours_follow_points(sphere_rec, sphere_mesh):
+    mesh = sphere_mesh
+    j = trimesh.Trimesh(sphere_rec.points, process=False).kdtree.query(mesh.vertices)[1]
+    diff = np.abs(mesh.visual.vertex_colors[:, :3].astype(int) - sphere_rec.colors[j].astype(int))
+    assert np.median(diff) <= 10
+
+
+def test_write_mesh_ply_and_obj_load(sphere_mesh, tmp_path):
+    mesh = sphere_mesh
+    write_mesh(tmp_path / "mesh.ply", tmp_path / "mesh.obj", mesh)
+    assert b"binary_little_endian" in (tmp_path / "mesh.ply").read_bytes()[:300]
+    for name in ("mesh.ply", "mesh.obj"):
+        back = trimesh.load(str(tmp_path / name), process=False)
+        assert len(back.vertices) == len(mesh.vertices) and len(back.faces) == len(mesh.faces)
+        np.testing.assert_allclose(back.vertices, mesh.vertices, atol=1e-6)
+        np.testing.assert_array_equal(back.faces, mesh.faces)
+        np.testing.assert_allclose(back.visual.vertex_colors[:, :3],
+                                   mesh.visual.vertex_colors[:, :3], atol=1)
+    o3 = o3d.io.read_triangle_mesh(str(tmp_path / "mesh.ply"))
+    assert len(o3.triangles) == len(mesh.faces) and o3.has_vertex_colors()
+    assert _leftovers(tmp_path) == []
+
+
+def test_mesh_too_few_points_and_none():
+    small = make_rec(m_sphere=MIN_MESH_POINTS - 1, planes=False)
+    with pytest.raises(SfmcalError) as e:
+        build_mesh(small, "poisson")
+    assert e.value.exit_code == EXIT_TOO_LITTLE_DATA and "--mesh none" in str(e.value)
+    assert build_mesh(small, "none") is None
+    with pytest.raises(SfmcalError):
+        build_mesh(small, "marching")
+
+
+def test_poisson_depth_grows_with_points():
+    assert poisson_depth(50) == 5 and poisson_depth(4000) == 7 and poisson_depth(10 ** 7) == 10
