@@ -108,7 +108,7 @@ def test_fountain_ground_truth_epipolar_geometry_fits_sift_matches():
     P = gt.projection_matrices()
     F = fundamental_from_cameras(P[i], P[j])
     med = np.median(_sampson_px(F, xa, xb))
-    assert med < 0.25, med  # README: 0.05 px
+    assert med < 0.1, med  # README: 0.05 px; measured 0.056 px (1250 matches)
     # the other convention (R of the file used as world-to-camera) is far off: the test can fail
     R_wrong = np.transpose(gt.R, (0, 2, 1))
     t_wrong = -np.einsum("nij,nj->ni", R_wrong, gt.centers)
@@ -126,7 +126,7 @@ def test_templering_ground_truth_epipolar_geometry_fits_sift_matches():
     assert len(xa) > 50
     P = gt.projection_matrices()
     med = np.median(_sampson_px(fundamental_from_cameras(P[i], P[j]), xa, xb))
-    assert med < 0.5, med
+    assert med < 0.2, med  # measured 0.073 px (455 matches)
 
 
 # --------------------------------------------------------------------------------------------
