@@ -23,76 +23,58 @@ Every file is written atomically: to a temporary name in the same folder, then `
 from __future__ import annotations
 
 import contextlib
-import logging
 import os
-import tempfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Iterator
+from typing import IO, ContextManager
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from sfmcal.errors import SfmcalError, EXIT_INPUT, EXIT_OUTPUT
 
+from pipeline.layout import atomic_write
+from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
 
-log = logging.getLogger("sfmcal")
+log = get_logger("export")
 
 #: COLMAP's pixel origin is the corner of the top-left pixel, ours its centre: x_colmap = x + 0.5.
 COLMAP_PIXEL_OFFSET = 0.5
 
 
 # --------------------------------------------------------------------------- atomic writes
+#: An opener: ``opener(path, "wb")`` is a context manager yielding a binary file that appears at
+#: ``path`` only if the body completes (``pipeline.layout.atomic_write``, or
+#: ``OutputDir.atomic_write`` so the file is recorded in the output folder's manifest).
+Opener = Callable[[Path, str], ContextManager[IO[bytes]]]
+
+
 @contextlib.contextmanager
-def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator:
-    """Open a temporary file beside ``path``; on success rename it onto ``path``.
-
-    If the body raises (including KeyboardInterrupt), the temporary file is removed and ``path``
-    is left as it was (absent, or its previous content).
-    """
+def atomic_open(path: str | os.PathLike, mode: str = "wb", opener: Opener | None = None
+                ) -> Iterator[IO[bytes]]:
+    """Open ``path`` for an all-or-nothing write through ``opener`` (default
+    :func:`pipeline.layout.atomic_write`: a temporary name in the same folder, fsync, then
+    ``os.replace``). If the body raises (KeyboardInterrupt included) the temporary file is removed
+    and ``path`` is left as it was. OS errors become SfmcalError (exit 4)."""
+    opener = atomic_write if opener is None else opener
     path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
-    except OSError as err:
-        raise SfmcalError(f"cannot write {path}: {err.strerror}; choose a writable output folder",
-                          EXIT_OUTPUT) from err
-    try:
-        with os.fdopen(fd, mode) as fh:
+        with opener(path, mode) as fh:
             yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
-def _atomic_write_many(files: dict[Path, bytes]) -> None:
-    """Write several files so that none is half-written: all temporaries first, then renames."""
-    tmps: list[tuple[str, Path]] = []
-    try:
-        for path, data in files.items():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-            tmps.append((tmp, path))
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.chmod(tmp, 0o644)
-        for tmp, path in tmps:
-            os.replace(tmp, path)
     except OSError as err:
-        raise SfmcalError(f"cannot write {err.filename or 'output files'}: {err.strerror}; "
-                          "choose a writable output folder", EXIT_OUTPUT) from err
-    finally:
-        for tmp, _ in tmps:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
+        raise SfmcalError(f"cannot write {path}: {err.strerror or err}; choose a writable output "
+                          "folder with -o", EXIT_OUTPUT) from err
+
+
+def _atomic_write_many(files: dict[Path, bytes], opener: Opener | None = None) -> None:
+    """Write several files all or none: every body is written inside nested atomic writes, so a
+    failure while writing any of them removes all the temporaries; the renames come last."""
+    with contextlib.ExitStack() as stack:
+        handles = [(stack.enter_context(atomic_open(path, "wb", opener)), data)
+                   for path, data in files.items()]
+        for fh, data in handles:
+            fh.write(data)
 
 
 # --------------------------------------------------------------------------- PLY
@@ -128,16 +110,17 @@ def _vertex_records(xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     return rec
 
 
-def write_sparse_ply(path: str | os.PathLike, rec: MetricReconstruction) -> Path:
+def write_sparse_ply(path: str | os.PathLike, rec: MetricReconstruction,
+                     opener: Opener | None = None) -> Path:
     """Write the points of ``rec`` with their colours as a binary little-endian PLY.
 
     Vertex properties: ``double x, y, z`` and ``uchar red, green, blue``; ``(m,)`` vertices, no
-    faces. Returns the path written.
+    faces. ``opener``: see :data:`Opener`. Returns the path written.
     """
     path = Path(path)
     header = _ply_header([("vertex", rec.n_points, _VERTEX_DTYPE)],
                          "sfmcal sparse metric reconstruction")
-    with atomic_open(path, "wb") as fh:
+    with atomic_open(path, "wb", opener) as fh:
         fh.write(header)
         fh.write(_vertex_records(rec.points, rec.colors).tobytes())
     return path
@@ -187,7 +170,7 @@ def camera_frusta(rec: MetricReconstruction, scale: float | None = None
 
 
 def write_cameras_ply(path: str | os.PathLike, rec: MetricReconstruction,
-                      scale: float | None = None) -> Path:
+                      scale: float | None = None, opener: Opener | None = None) -> Path:
     """Write the frusta of the registered cameras (see :func:`camera_frusta`) as a binary PLY.
 
     Elements: ``vertex`` (5 per camera, double xyz + uchar rgb), ``face`` (6 triangles per camera),
@@ -203,7 +186,7 @@ def write_cameras_ply(path: str | os.PathLike, rec: MetricReconstruction,
     edge_rec["vertex1"], edge_rec["vertex2"] = edges[:, 0], edges[:, 1]
     header = _ply_header([("vertex", len(verts), _VERTEX_DTYPE), ("face", len(faces), None),
                           ("edge", len(edge_rec), _EDGE_DTYPE)], "sfmcal camera frusta")
-    with atomic_open(path, "wb") as fh:
+    with atomic_open(path, "wb", opener) as fh:
         fh.write(header)
         fh.write(_vertex_records(verts, colors).tobytes())
         fh.write(faces.tobytes())
@@ -320,12 +303,15 @@ def _point_errors(rec: MetricReconstruction, keep: np.ndarray) -> np.ndarray:
     return np.nan_to_num(out, nan=0.0)
 
 
-def write_colmap_text(folder: str | os.PathLike, rec: MetricReconstruction) -> Path:
+def write_colmap_text(folder: str | os.PathLike, rec: MetricReconstruction,
+                      opener: Opener | None = None) -> Path:
     """Write ``cameras.txt``, ``images.txt``, ``points3D.txt`` (COLMAP's text format) into
-    ``folder`` (created if missing), all three atomically. Returns the folder."""
+    ``folder`` (created if missing), all three or none (see :func:`_atomic_write_many`).
+    ``opener``: see :data:`Opener`. Returns the folder."""
     folder = Path(folder)
     files = colmap_text(rec)
-    _atomic_write_many({folder / name: text.encode("utf-8") for name, text in files.items()})
+    _atomic_write_many({folder / name: text.encode("utf-8") for name, text in files.items()},
+                       opener)
     return folder
 
 

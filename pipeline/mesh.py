@@ -19,7 +19,6 @@ into a coloured triangle mesh:
 
 from __future__ import annotations
 
-import logging
 import os
 from pathlib import Path
 
@@ -29,10 +28,11 @@ from scipy.spatial import cKDTree
 
 from sfmcal.errors import SfmcalError, EXIT_TOO_LITTLE_DATA, EXIT_USAGE
 
-from pipeline.export import atomic_open
+from pipeline.export import Opener, atomic_open
+from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
 
-log = logging.getLogger("sfmcal")
+log = get_logger("mesh")
 
 MESH_METHODS = ("poisson", "bpa", "none")
 #: Fewer points than this carry no surface worth meshing (normals from ~15 neighbours need a few
@@ -177,15 +177,16 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
 
 
 def write_mesh(path_ply: str | os.PathLike | None, path_obj: str | os.PathLike | None,
-               mesh: trimesh.Trimesh) -> None:
+               mesh: trimesh.Trimesh, opener: Opener | None = None) -> None:
     """Write ``mesh`` as binary PLY (vertex colours) and/or Wavefront OBJ (``v x y z r g b``),
-    each atomically; a path of None skips that file."""
+    each atomically (``opener``: see :data:`pipeline.export.Opener`); a path of None skips that
+    file."""
     if path_ply is not None:
         data = mesh.export(file_type="ply", encoding="binary")
-        with atomic_open(Path(path_ply), "wb") as fh:
+        with atomic_open(Path(path_ply), "wb", opener) as fh:
             fh.write(data)
     if path_obj is not None:
         text = trimesh.exchange.obj.export_obj(mesh, include_normals=False, include_color=True,
                                                include_texture=False, write_texture=False)
-        with atomic_open(Path(path_obj), "wb") as fh:
+        with atomic_open(Path(path_obj), "wb", opener) as fh:
             fh.write(text.encode("utf-8") if isinstance(text, str) else text)

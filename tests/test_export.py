@@ -7,7 +7,7 @@ principal point, observations made by projecting the points (front-facing, insid
 
 from __future__ import annotations
 
-import os
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +19,7 @@ import trimesh
 import pipeline.export as export
 from pipeline.export import (COLMAP_PIXEL_OFFSET, camera_frusta, colmap_camera, read_colmap_model,
                              write_cameras_ply, write_colmap_text, write_sparse_ply)
+from pipeline.layout import OutputDir, atomic_write
 from pipeline.mesh import MIN_MESH_POINTS, build_mesh, poisson_depth, write_mesh
 from pipeline.reconstruction import MetricReconstruction
 from sfmcal.errors import EXIT_OUTPUT, EXIT_TOO_LITTLE_DATA, SfmcalError
@@ -263,7 +264,7 @@ def test_colmap_pixel_convention_is_corner_origin():
 
 # ----------------------------------------------------------------------- atomic writes
 def _leftovers(folder: Path) -> list[str]:
-    return sorted(p.name for p in folder.iterdir() if p.name.endswith(".tmp"))
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
 
 
 def test_interrupted_writes_leave_no_partial_file(rec, tmp_path, monkeypatch):
@@ -286,20 +287,30 @@ def test_interrupted_writes_leave_no_partial_file(rec, tmp_path, monkeypatch):
     monkeypatch.undo()
 
     # COLMAP: a crash while the second of three files is being written leaves none of them.
-    calls = {"n": 0}
-    real_fsync = os.fsync
+    opened = []
 
-    def fsync_then_die(fd):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        real_fsync(fd)
+    @contextlib.contextmanager
+    def dying_opener(path, mode):
+        with atomic_write(path, mode) as fh:
+            opened.append(path.name)
+            if len(opened) == 2:
+                fh.write(b"partial")
+                raise KeyboardInterrupt
+            yield fh
 
-    monkeypatch.setattr(export.os, "fsync", fsync_then_die)
     with pytest.raises(KeyboardInterrupt):
-        write_colmap_text(tmp_path / "colmap", rec)
-    monkeypatch.undo()
-    assert list((tmp_path / "colmap").iterdir()) == []
+        write_colmap_text(tmp_path / "colmap", rec, opener=dying_opener)
+    assert len(opened) == 2 and list((tmp_path / "colmap").iterdir()) == []
+
+
+def test_exports_through_output_dir_are_in_its_manifest(rec, tmp_path):
+    out = OutputDir(tmp_path / "out")
+    write_sparse_ply(out.sparse_ply, rec, opener=out.atomic_write)
+    write_cameras_ply(out.cameras_ply, rec, opener=out.atomic_write)
+    write_colmap_text(out.colmap_dir, rec, opener=out.atomic_write)
+    assert set(out.owned_files) >= {"sparse.ply", "cameras.ply", "colmap/cameras.txt",
+                                    "colmap/images.txt", "colmap/points3D.txt"}
+    assert pycolmap.Reconstruction(str(out.colmap_dir)).num_reg_images() == 5
 
 
 def test_unwritable_destination_is_a_user_error(rec, tmp_path):
