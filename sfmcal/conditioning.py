@@ -62,7 +62,7 @@ class KappaConditioning:
         self._c = (M @ M - trM * M + c2 * np.eye(3)) @ e / self.scale**2
         self._K0inv = np.eye(3) if K0 is None else np.linalg.inv(np.asarray(K0, float))
         # dense table: phi on a uniform grid over (0, pi), arc length of K0^-1 h3_ directions
-        phi = np.linspace(0.0, np.pi, 8 * n_table + 1)
+        phi = np.linspace(0.0, np.pi, 4 * n_table + 1)
         u = normalize(self.h3(phi) @ self._K0inv.T)
         s = np.concatenate([[0.0], np.cumsum(_projective_step(u))])
         s /= s[-1]

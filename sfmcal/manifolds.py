@@ -23,7 +23,7 @@ from functools import lru_cache
 import numpy as np
 
 from sfmcal.conditioning import KappaConditioning
-from sfmcal.linalg import fundamental_from_cameras, rq3
+from sfmcal.linalg import fundamental_from_cameras, upper_cholesky
 from sfmcal.parameterize import (
     FundamentalSplit,
     a1_kappa_part,
@@ -83,11 +83,11 @@ class ModulusManifold(_ScrewManifold):
         super().__init__(fundamental_from_cameras(self.P_i, self.P_j), motion, K0)
         self.param_names = _MODULUS_PARAMS[motion]
 
-    def hinf(self, *params) -> np.ndarray:
-        """``H^inf_ij`` (det 1) at the parameters: B-1, B-2 or B-3. (..., 3, 3)"""
+    def hinf(self, *params, normalise_det: bool = True) -> np.ndarray:
+        """``H^inf_ij`` (det 1, or unscaled) at the parameters: B-1, B-2 or B-3. (..., 3, 3)"""
         if self.motion == "general":
             kappa01, theta = params
-            return algorithm_b1(self.split, self._a1_part(kappa01), theta)
+            return algorithm_b1(self.split, self._a1_part(kappa01), theta, normalise_det)
         if self.motion == "turntable":
             kappa, theta = params
             return algorithm_b2(self.split, self._turntable, kappa, theta)
@@ -96,7 +96,8 @@ class ModulusManifold(_ScrewManifold):
 
     def __call__(self, *params) -> np.ndarray:
         """Points ``a = Psi_F(params)`` in a-space. (..., 3), NaN where undefined."""
-        return algorithm_d(self.hinf(*params), self.P_i, self.P_j)
+        # Algorithm D is blind to the scale of H^inf (sigma, phi absorb it)
+        return algorithm_d(self.hinf(*params, normalise_det=False), self.P_i, self.P_j)
 
     def grid(self, n_kappa: int = 50, n_theta: int = 50) -> np.ndarray:
         """The seed's §5.1 grid over cell-centred kappa in [0,1], theta in [0, pi]. (n_kappa, n_theta, 3)
@@ -133,12 +134,10 @@ class KruppaManifold(_ScrewManifold):
     def calibration(self, *params) -> np.ndarray:
         """K (``K[2,2] = 1``) at the parameters. (..., 3, 3); NaN where undefined."""
         H = self.kr(*params)
-        bad = ~np.all(np.isfinite(H), axis=(-2, -1))
-        H = np.where(bad[..., None, None], np.eye(3), H)
-        K, _ = rq3(H)
-        K = K / K[..., 2:3, 2:3]
-        K[bad] = np.nan
-        return K
+        # RQ (step 8) needs only K here: K K^T = H H^T (upper Cholesky); NaN propagates
+        K = upper_cholesky(np.einsum("...ik,...jk->...ij", H, H))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return K / K[..., 2:3, 2:3]
 
     def __call__(self, *params) -> np.ndarray:
         """Points of the manifold in R^5. (..., 5)"""

@@ -151,27 +151,73 @@ def algorithm_a1(split: FundamentalSplit, part: A1KappaPart, theta, gamma) -> np
 
 
 # ------------------------------------------------------------------------------- Algorithm C
-def algorithm_c(split: FundamentalSplit, h3u: np.ndarray, l12: np.ndarray, theta) -> np.ndarray:
-    """Algorithm C (Fig. 4, App. B.4): ``H^inf`` from ``h3_``, ``l12_`` and theta; det = 1.
+def algorithm_c(split: FundamentalSplit, h3u: np.ndarray, l12: np.ndarray, theta,
+                normalise_det: bool = True) -> np.ndarray:
+    """Algorithm C (Fig. 4, App. B.4): ``H^inf`` from ``h3_``, ``l12_`` and theta.
 
-    Solves for ``(lambda, lambda a, 1)`` with ``H^inf = lambda (M + e a^T)``: row 1 the trace
-    condition ``Tr H^inf = 1 + 2 cos theta``; rows 2-4 ``H^inf h3_ = h3_``; rows 5-7 the
-    fixed vanishing line ``(H^inf)^T l12 ~ l12`` written as the cross product
-    ``l12 x (q + xi a) = 0`` (its three components; the seed prints two of them, which fail
-    when ``(l12)_x = 0``). Rows are scaled to unit norm and the last unknown fixed to 1, so
-    the solve is a batched 4x4 least-squares problem.
+    The printed 6x5 system for ``(lambda, lambda a, 1)`` with ``H^inf = lambda (M + e a^T)`` has
+    three blocks: row 1 the trace condition ``Tr H^inf = 1 + 2 cos theta``; rows 2-4
+    ``H^inf h3_ = h3_``; rows 5-6 the fixed vanishing line ``(H^inf)^T l12 ~ l12``. It is
+    consistent at every (kappa, theta) (measured: median residual 1e-15), so it is solved here by
+    elimination, block by block, which is exact and needs no per-point SVD:
 
-    h3u, l12: (..., 3); theta: (...) broadcast. Returns (..., 3, 3), NaN where undefined.
+    * rows 2-4 (kappa only): least squares ``[M h3_, e] (lambda, lambda t) = h3_`` with ``t = a.h3_``;
+    * rows 5-6 as ``l12 x (q + xi a) = 0``: ``a = (mu l12 - q) / xi``, ``q = M^T l12``, ``xi = e.l12``;
+    * the scalar ``mu`` by least squares from row 1 and from ``a.h3_ = t``.
+
+    :func:`algorithm_c_printed` solves the printed system by SVD; the tests check both agree.
+    h3u, l12: (..., 3); theta: (...) broadcast. Returns (..., 3, 3) with det 1 (or, with
+    ``normalise_det=False``, ``M + e a^T`` as it comes), NaN where undefined.
     """
     M, e = split.M, split.e
-    h3u, l12 = np.broadcast_arrays(np.asarray(h3u, float), np.asarray(l12, float))
     theta = np.asarray(theta, float)
-    shape = np.broadcast_shapes(h3u.shape[:-1], theta.shape)
-    h3u = np.broadcast_to(h3u, shape + (3,))
-    l12 = normalize(np.broadcast_to(l12, shape + (3,)))
-    theta = np.broadcast_to(theta, shape)
+    h3u = np.asarray(h3u, float)
+    l12 = normalize(np.asarray(l12, float))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # rows 2-4: [M h3, e] (lam, lam t) = h3  (2x2 normal equations, per kappa)
+        Mh = _mv(M, h3u)
+        g11, g12, g22 = _dot(Mh, Mh), Mh @ e, 1.0
+        b1, b2 = _dot(Mh, h3u), h3u @ e
+        det = g11 * g22 - g12 * g12
+        lam = (g22 * b1 - g12 * b2) / det
+        lam_t = (g11 * b2 - g12 * b1) / det
+        t = lam_t / lam
+        # rows 5-6: a = (mu l12 - q) / xi
+        q = _mv(M.T, l12)
+        xi = l12 @ e
+        # mu from row 1 (trace) and from a.h3 = t, least squares with unit-normalised equations
+        d1 = (1.0 + 2.0 * np.cos(theta)) / lam - np.trace(M) + (q @ e) / xi
+        c2 = _dot(l12, h3u) / xi
+        d2 = t + _dot(q, h3u) / xi
+        n1 = np.sqrt(1.0 + d1 * d1)
+        n2 = np.sqrt(c2 * c2 + d2 * d2)
+        mu = (d1 / n1**2 + c2 * d2 / n2**2) / (1.0 / n1**2 + c2 * c2 / n2**2)
+        a = (mu[..., None] * l12 - q) / xi[..., None]
+        Hinf = M + e[:, None] * a[..., None, :]  # step 4: H^inf ~ M + e a^T
+        if normalise_det:
+            Hinf = Hinf / np.cbrt(np.linalg.det(Hinf))[..., None, None]
+    return Hinf
 
-    A = np.zeros(shape + (7, 5))
+
+def algorithm_c_printed(split: FundamentalSplit, h3u: np.ndarray, l12: np.ndarray, theta,
+                        fixed_points: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Algorithm C as printed (Fig. 4): the 6x5 system solved by SVD; det(H^inf) = 1.
+
+    Used where the elimination of :func:`algorithm_c` degenerates: transfocal motion (``e ~ h3``,
+    so rows 2-4 carry one equation, not two) and turntable motion. ``fixed_points = (x, y)``
+    adds the rows ``H^inf x = y`` (x, y: (..., 3), exact relative scale) — B-2 needs them: for
+    turntable motion the epipole lies on ``l12`` (``xi = e.l12 = 0``), rows 5-6 vanish and the
+    printed system leaves ``a`` free along one direction (see :func:`algorithm_b2`).
+    h3u, l12: (..., 3); theta: (...). Returns (..., 3, 3).
+    """
+    M, e = split.M, split.e
+    theta = np.asarray(theta, float)
+    shape = np.broadcast_shapes(np.shape(h3u)[:-1], np.shape(l12)[:-1], theta.shape)
+    h3u = np.broadcast_to(h3u, shape + (3,))
+    l12 = np.broadcast_to(normalize(l12), shape + (3,))
+    theta = np.broadcast_to(theta, shape)
+    n_rows = 6 if fixed_points is None else 9
+    A = np.zeros(shape + (n_rows, 5))
     A[..., 0, 0] = np.trace(M)
     A[..., 0, 1:4] = e
     A[..., 0, 4] = -(1.0 + 2.0 * np.cos(theta))
@@ -180,32 +226,41 @@ def algorithm_c(split: FundamentalSplit, h3u: np.ndarray, l12: np.ndarray, theta
     A[..., 1:4, 4] = -h3u
     q = _mv(M.T, l12)
     xi = l12 @ e
-    A[..., 4:7, 0] = np.cross(l12, q)
-    A[..., 4:7, 1:4] = xi[..., None, None] * skew(l12)
-    A /= np.linalg.norm(A, axis=-1, keepdims=True) + 1e-300
-    G = np.einsum("...ki,...kj->...ij", A[..., :4], A[..., :4])
-    rhs = -np.einsum("...ki,...k->...i", A[..., :4], A[..., 4])
+    lx, ly, lz = l12[..., 0], l12[..., 1], l12[..., 2]
+    A[..., 4, 0] = lx * q[..., 1] - ly * q[..., 0]
+    A[..., 4, 1], A[..., 4, 2] = -ly * xi, lx * xi
+    A[..., 5, 0] = lx * q[..., 2] - lz * q[..., 0]
+    A[..., 5, 1], A[..., 5, 3] = -lz * xi, lx * xi
+    if fixed_points is not None:
+        x = np.broadcast_to(fixed_points[0], shape + (3,))
+        y = np.broadcast_to(fixed_points[1], shape + (3,))
+        A[..., 6:9, 0] = _mv(M, x)
+        A[..., 6:9, 1:4] = e[:, None] * x[..., None, :]
+        A[..., 6:9, 4] = -y
+    # unit rows; rows that vanish up to rounding (rows 5-6 when xi = 0) are dropped, not blown up
+    norms = np.linalg.norm(A, axis=-1, keepdims=True)
+    keep = norms > 1e-10 * np.max(norms, axis=-2, keepdims=True)
+    A = np.where(keep, A / np.where(keep, norms, 1.0), 0.0)
+    bad = ~np.all(np.isfinite(A), axis=(-2, -1))
+    A[bad] = 0.0
+    v = np.linalg.svd(A)[2][..., -1, :]
     with np.errstate(invalid="ignore", divide="ignore"):
-        ok = np.abs(np.linalg.det(G)) > 1e-300
-        G = np.where(ok[..., None, None], G, np.eye(4))
-        x = np.linalg.solve(G, rhs[..., None])[..., 0]
-        lam = x[..., 0]
-        a = x[..., 1:4] / lam[..., None]
-        Hinf = split.M + e[:, None] * a[..., None, :]  # step 4: M + e a^T
-        d = np.linalg.det(Hinf)
-        Hinf = Hinf / np.cbrt(d)[..., None, None]
-    Hinf[~ok] = np.nan
+        v = v / v[..., 4:5]
+        a = v[..., 1:4] / v[..., 0:1]
+        Hinf = M + e[:, None] * a[..., None, :]
+        Hinf = Hinf / np.cbrt(np.linalg.det(Hinf))[..., None, None]
+    Hinf[bad] = np.nan
     return Hinf
 
 
-def algorithm_b1(split: FundamentalSplit, part: A1KappaPart, theta) -> np.ndarray:
+def algorithm_b1(split: FundamentalSplit, part: A1KappaPart, theta, normalise_det: bool = True) -> np.ndarray:
     """Algorithm B-1 (Fig. 3): ``H^inf`` at (kappa, theta): A-1 steps 1-6, then Algorithm C.
 
     ``l12_ = h1_ x h2`` (its scale is irrelevant to C). Returns (..., 3, 3).
     """
     _, h2 = a1_h2(split, part, theta)
     l12 = np.cross(part.h1u, h2)
-    return algorithm_c(split, part.h3u, l12, theta)
+    return algorithm_c(split, part.h3u, l12, theta, normalise_det)
 
 
 # ---------------------------------------------------------------------- turntable: A-2 and B-2
@@ -266,11 +321,22 @@ def algorithm_a2(split: FundamentalSplit, basis: TurntableBasis, kappa, theta, g
 
 
 def algorithm_b2(split: FundamentalSplit, basis: TurntableBasis, kappa, theta) -> np.ndarray:
-    """Algorithm B-2 (Fig. 11): turntable ``H^inf`` at (kappa, theta) via Algorithm C. (..., 3, 3)"""
-    kappa = np.asarray(kappa, float)
+    """Algorithm B-2 (Fig. 11): turntable ``H^inf`` at (kappa, theta), det 1. (..., 3, 3)
+
+    A-2 steps 1-7 give ``h3_`` and ``l12_``; then Algorithm C. For turntable motion the epipole
+    ``e = -(1 - cos theta) h1 - sin theta h2`` (Eq. 39) lies on ``l12``, so C's rows 5-6 vanish
+    and ``a`` is left free along one direction. The seed is silent on this; the missing
+    constraint used here is Eq. 28: ``H^inf h1 = cos(theta) h1 - sin(theta) h2``, with
+    ``h1 = h1n / (1 - cos theta)`` and ``h2 = m / sin theta`` from A-2 (both at F's scale).
+    """
+    kappa, theta = np.broadcast_arrays(np.asarray(kappa, float), np.asarray(theta, float))
     h3u = _rotate(np.broadcast_to(basis.h1n, kappa.shape + (3,)), basis.l13, 2.0 * np.pi * kappa)
     l12 = np.cross(basis.h1n, split.m)  # ~ h1 x h2 (scale irrelevant)
-    return algorithm_c(split, h3u, l12, theta)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        h1 = basis.h1n / (1.0 - np.cos(theta))[..., None]
+        h2 = split.m / np.sin(theta)[..., None]
+    g1 = np.cos(theta)[..., None] * h1 - np.sin(theta)[..., None] * h2
+    return algorithm_c_printed(split, h3u, l12, theta, fixed_points=(h1, g1))
 
 
 # --------------------------------------------------------------------- transfocal: A-3 and B-3
@@ -315,7 +381,9 @@ def algorithm_a3(split: FundamentalSplit, kappa1, kappa2, theta, gamma_p) -> np.
 def algorithm_b3(split: FundamentalSplit, kappa1, kappa2, theta) -> np.ndarray:
     """Algorithm B-3 (Fig. 13): transfocal ``H^inf`` at (kappa1, kappa2, theta) via Algorithm C."""
     h3u, h1u, h2u = transfocal_directions(split, kappa1, kappa2)
-    return algorithm_c(split, h3u, np.cross(h1u, h2u), theta)
+    # e ~ h3 for transfocal motion: rows 2-4 of C carry one equation, so the elimination of
+    # algorithm_c degenerates; the printed system (SVD) is well posed.
+    return algorithm_c_printed(split, h3u, np.cross(h1u, h2u), theta)
 
 
 # ------------------------------------------------------------------------------- Algorithm D
@@ -362,12 +430,9 @@ def algorithm_d(Hinf: np.ndarray, P_i: np.ndarray, P_j: np.ndarray) -> np.ndarra
         C2 = _dot(v3, v1)
         disc = np.sqrt(np.maximum(B2**2 - 4.0 * A2 * C2, 0.0))
         roots = np.stack([(-B2 + disc) / (2 * A2), (-B2 - disc) / (2 * A2)], axis=-1)
-        # Eq. 47 residual over all three column pairs for each root
-        res = np.zeros(roots.shape)
-        for a_, b_ in ((0, 1), (0, 2), (1, 2)):
-            qa, qb = Q[..., :, a_][..., None, :], Q[..., :, b_][..., None, :]
-            r = roots[..., None]
-            res += np.linalg.norm(np.cross(qa + r * Hj[:, a_], qb + r * Hj[:, b_]), axis=-1) ** 2
+        # the root that satisfies the vector Eq. 47 (the projected quadratic has a spurious one)
+        r = roots[..., None]
+        res = np.linalg.norm(r * r * v1 + r * v2[..., None, :] + v3[..., None, :], axis=-1)
         phi = np.take_along_axis(roots, np.argmin(res, axis=-1)[..., None], axis=-1)[..., 0]
         U = Q + phi[..., None, None] * Hj
         w = _mv(Hinf, ei) + phi[..., None] * ej
