@@ -1,0 +1,155 @@
+"""Features (SIFT + RootSIFT) and matching (pairs, ratio test, mutual check, connectivity)."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.features import extract_features, pack_features, rootsift, unpack_features
+from pipeline.images import load_images
+from pipeline.matching import (
+    check_connected,
+    make_pairs,
+    match_descriptors,
+    match_pairs,
+    pack_matches,
+    unpack_matches,
+)
+from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from test_images import DATASETS, write_views
+
+
+def _apply_h(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    p = np.c_[xy, np.ones(len(xy))] @ H.T
+    return p[:, :2] / p[:, 2:]
+
+
+@pytest.fixture(scope="module")
+def views(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("views")
+    hs = write_views(folder, n=3, seed=7)
+    ims = load_images(folder)
+    feats = [extract_features(ims.grey[k], ims.colour[k], max_features=3000) for k in range(3)]
+    return ims, feats, hs
+
+
+def test_rootsift_is_sqrt_of_l1_normalised():
+    rng = np.random.default_rng(0)
+    d = rng.integers(0, 200, size=(50, 128)).astype(np.float32)
+    r = rootsift(d)
+    assert r.dtype == np.float32 and r.shape == (50, 128)
+    assert np.allclose(np.linalg.norm(r, axis=1), 1.0, atol=1e-6)
+    assert np.allclose(r**2 * d.sum(axis=1, keepdims=True), d, rtol=1e-4, atol=1e-3)
+
+
+def test_features_shapes_cap_and_colours(views):
+    ims, feats, _ = views
+    f = feats[0]
+    assert f.keypoints.shape[1] == 2 and f.keypoints.dtype == np.float64
+    assert f.descriptors.shape == (len(f), 128) and f.descriptors.dtype == np.float32
+    assert 500 < len(f) <= 3000
+    capped = extract_features(ims.grey[0], ims.colour[0], max_features=200)
+    assert len(capped) == 200
+    xi, yi = np.rint(f.keypoints).astype(int).T
+    assert np.array_equal(f.colours, ims.colour[0][yi, xi])
+    back = unpack_features(pack_features(feats))
+    assert [len(b) for b in back] == [len(x) for x in feats]
+    assert np.array_equal(back[2].descriptors, feats[2].descriptors)
+
+
+def test_matches_follow_the_known_warp(views):
+    _, feats, hs = views
+    for k in (1, 2):
+        m = match_descriptors(feats[0].descriptors, feats[k].descriptors)
+        assert m.shape[1] == 2 and m.dtype == np.int64 and len(m) > 300
+        err = np.linalg.norm(_apply_h(hs[k], feats[0].keypoints[m[:, 0]]) - feats[k].keypoints[m[:, 1]], axis=1)
+        assert np.median(err) < 1.0
+        assert np.mean(err < 3.0) > 0.9
+        # matches are one-to-one
+        assert len(np.unique(m[:, 0])) == len(m) and len(np.unique(m[:, 1])) == len(m)
+
+
+def test_ratio_and_mutual_checks_reject_exactly_the_ambiguous():
+    rng = np.random.default_rng(1)
+    b = rootsift(rng.random((20, 128)))
+    a = rootsift(b + 0.01 * rng.random((20, 128)))  # a[k] ~ b[k]
+    assert len(match_descriptors(a, b)) == 20
+    # an almost identical copy of b[0] makes a[0] ambiguous: the ratio test drops it
+    b_amb = np.vstack([b, b[:1] + 1e-4 * rng.normal(size=(1, 128))])
+    m = match_descriptors(a, b_amb)
+    assert len(m) == 19 and 0 not in m[:, 0]
+    assert len(match_descriptors(a, b_amb, ratio=1.01)) >= 20
+    # a second a, a bit farther from b[5] than a[5]: clear forward match, but not mutual
+    a_extra = np.vstack([a, b[5:6] + 0.02 * rng.normal(size=(1, 128))])
+    assert np.linalg.norm(a_extra[20] - b[5]) > np.linalg.norm(a[5] - b[5])
+    m = match_descriptors(a_extra, b)
+    assert len(m) == 20 and 20 not in m[:, 0]
+    m_nomutual = match_descriptors(a_extra, b, mutual=False)
+    assert len(m_nomutual) == 21 and 20 in m_nomutual[:, 0]
+    # exact duplicates in a: only one of them keeps b[3]
+    a_dup = np.vstack([a, a[3:4]])
+    m = match_descriptors(a_dup, b)
+    assert len(m) == 20 and np.sum(m[:, 1] == 3) == 1
+
+
+def test_blocks_do_not_change_the_result():
+    rng = np.random.default_rng(2)
+    b = rootsift(rng.random((300, 128)))
+    a = rootsift(np.vstack([b[:150] + 0.02 * rng.random((150, 128)), rng.random((100, 128))]))
+    m1 = match_descriptors(a, b, block_rows=7)
+    m2 = match_descriptors(a, b, block_rows=10_000)
+    assert np.array_equal(m1, m2) and len(m1) == 150
+    assert np.array_equal(m1[:, 0], m1[:, 1])
+
+
+def test_pairs_exhaustive_then_sequential():
+    p = make_pairs(5)
+    assert p.shape == (10, 2) and np.all(p[:, 0] < p[:, 1])
+    assert len(make_pairs(30)) == 435
+    p = make_pairs(40, exhaustive_max=30, window=10)
+    assert len(p) == 10 * 30 + sum(range(10))
+    assert np.all((p[:, 1] - p[:, 0] >= 1) & (p[:, 1] - p[:, 0] <= 10)) and p.max() == 39
+    assert len({tuple(x) for x in p}) == len(p)
+
+
+def test_too_few_matches_dropped_and_connectivity(views, caplog):
+    _, feats, _ = views
+    rng = np.random.default_rng(3)
+    unrelated = rootsift(rng.random((500, 128)))
+    descs = [f.descriptors for f in feats] + [unrelated]
+    matches = match_pairs(descs, make_pairs(4), min_matches=20)
+    assert set(matches) == {(0, 1), (0, 2), (1, 2)}
+    with caplog.at_level(logging.WARNING, logger="sfmcal"):
+        kept = check_connected(4, matches, names=["a", "b", "c", "junk"])
+    assert list(kept) == [0, 1, 2] and "junk" in caplog.text
+    with pytest.raises(SfmcalError) as e:
+        check_connected(4, {(0, 1): matches[(0, 1)]})
+    assert e.value.exit_code == EXIT_TOO_LITTLE_DATA and "too few matches" in str(e.value)
+    back = unpack_matches(pack_matches(matches))
+    assert set(back) == set(matches) and all(np.array_equal(back[k], matches[k]) for k in matches)
+    assert unpack_matches(pack_matches({})) == {}
+
+
+@pytest.mark.slow
+def test_fountain_three_views_match(tmp_path):
+    src = DATASETS / "fountain-P11" / "images"
+    if not src.is_dir():
+        pytest.skip("../shared/datasets not present")
+    for name in ("0004.jpg", "0005.jpg", "0006.jpg"):
+        shutil.copy(src / name, tmp_path / name)
+    ims = load_images(tmp_path)
+    feats = [extract_features(ims.grey[k], ims.colour[k]) for k in range(3)]
+    assert all(len(f) > 1000 for f in feats)
+    matches = match_pairs([f.descriptors for f in feats], make_pairs(3))
+    assert set(matches) == {(0, 1), (0, 2), (1, 2)}
+    assert len(matches[(0, 1)]) > 500
+    # the matches of a real pair obey one epipolar geometry: most are RANSAC-F inliers
+    m = matches[(0, 1)]
+    xa, xb = feats[0].keypoints[m[:, 0]], feats[1].keypoints[m[:, 1]]
+    F, mask = cv2.findFundamentalMat(xa, xb, cv2.FM_RANSAC, 1.0, 0.999)
+    assert F is not None and mask.mean() > 0.8
