@@ -1,0 +1,430 @@
+"""All cameras in one projective basis from point tracks (the input of the seed's §4).
+
+Pipeline of :func:`projective_reconstruction`:
+
+1. the initial pair: the most common points and the best-conditioned F (normalised 8-point,
+   :mod:`sfmcal.epipolar`); canonical cameras ``P1 = [I | 0]``, ``P2 = [[e']x F | e']``
+   (Hartley & Zisserman 2nd ed., Result 9.14);
+2. linear triangulation (DLT, HZ §12.2), resection of the other views (DLT, HZ §7.1),
+   retriangulation;
+3. projective bundle adjustment of the reprojection error in pixels (HZ §18.1), cameras and
+   points updated in charts orthogonal to their current value, analytic sparse Jacobian;
+4. a quasi-affine frame (HZ §21: oriented projective geometry, Theorem 21.7 and Alg. 21.1 —
+   sign flips so that ``P_i X_j = w_ij x_ij`` with w_ij > 0, then a plane mapped to infinity
+   that separates neither points nor camera centres, found by a linear program);
+5. the "rounded" frame of the seed §4.4 / §5.2: "the standard deviation of the position of
+   each scene point from the centroid of the scene in the direction of each principal
+   component is about 1" — the point centroid moves to the origin and the cloud is whitened.
+
+Cameras stay in the PIXEL coordinates of the tracks. Unseen entries of the tracks are NaN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import least_squares, linprog
+
+from sfmcal.epipolar import (
+    _epipolar_rows,
+    normalized_eight_point,
+    normalizing_transform,
+    ransac_fundamental,
+)
+from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.linalg import frobenius_normalize, left_null_vector, normalize, skew
+
+#: fewest points for a DLT resection (11 dof, 2 equations per point: 6 points)
+MIN_RESECTION_POINTS = 6
+
+
+def _view_normalizations(tracks: np.ndarray, vis: np.ndarray) -> np.ndarray:
+    """Hartley normalisation T_i (n, 3, 3) of each view from its observed points."""
+    return normalizing_transform(np.where(vis[..., None], tracks, 0.0), vis.astype(float))
+
+
+def _apply_T(T: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) affine T on (..., m, 2) points -> (..., m, 2)."""
+    return np.einsum("...ij,...mj->...mi", T[..., :2, :2], x) + T[..., None, :2, 2]
+
+
+def triangulate(cameras: np.ndarray, tracks: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation of every point from all views that see it, HZ §12.2.
+
+    cameras: (n, 3, 4) in the coordinates of the tracks; tracks: (n, m, 2) with NaN where a
+    view does not see a point (a view whose camera contains NaN counts as not seeing).
+    Returns X (4, m), columns of unit norm; NaN for points seen in fewer than 2 views.
+    Each view is conditioned by its own Hartley normalisation, batched over all points.
+    """
+    cameras = np.asarray(cameras, dtype=float)
+    tracks = np.asarray(tracks, dtype=float)
+    vis = np.all(np.isfinite(tracks), axis=-1) & np.all(np.isfinite(cameras), axis=(1, 2))[:, None]
+    T = _view_normalizations(tracks, vis)
+    good_cam = np.all(np.isfinite(cameras), axis=(1, 2))
+    Pn = np.where(good_cam[:, None, None], T @ np.nan_to_num(cameras), 0.0)
+    Pn = Pn / np.maximum(np.linalg.norm(Pn, axis=(1, 2), keepdims=True), 1e-300)
+    xn = _apply_T(T, np.where(vis[..., None], tracks, 0.0))  # (n, m, 2)
+    # rows x P3 - P1 and y P3 - P2 for every (view, point): (m, 2n, 4)
+    r1 = xn[..., 0:1] * Pn[:, None, 2, :] - Pn[:, None, 0, :]
+    r2 = xn[..., 1:2] * Pn[:, None, 2, :] - Pn[:, None, 1, :]
+    A = np.stack([r1, r2], axis=1) * vis[:, None, :, None]  # (n, 2, m, 4)
+    A = np.transpose(A, (2, 0, 1, 3)).reshape(tracks.shape[1], -1, 4)
+    if A.shape[1] < 4:
+        A = np.concatenate([A, np.zeros((A.shape[0], 4 - A.shape[1], 4))], axis=1)
+    X = np.linalg.svd(A, full_matrices=False)[2][:, -1, :].T  # (4, m)
+    X[:, vis.sum(axis=0) < 2] = np.nan
+    return X
+
+
+def _point_normalization(X: np.ndarray) -> np.ndarray:
+    """4x4 conditioning U for homogeneous points (4, m): centroid to 0, mean distance sqrt 3
+    when all points are finite; identity when some lie (near) the plane at infinity."""
+    w = X[3]
+    if np.all(np.abs(w) > 1e-6 * np.linalg.norm(X, axis=0)):
+        Y = X[:3] / w
+        c = Y.mean(axis=1)
+        d = np.linalg.norm(Y - c[:, None], axis=0).mean()
+        s = np.sqrt(3.0) / d if d > 0 else 1.0
+        U = np.diag([s, s, s, 1.0])
+        U[:3, 3] = -s * c
+        return U
+    return np.eye(4)
+
+
+def resection(X: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Camera P (3, 4) with ``x ~ P X`` by the normalised DLT, HZ §7.1 (Algorithm 7.1 linear part).
+
+    X: (4, m) homogeneous points; x: (m, 2) pixels; NaN entries in either are ignored; needs
+    at least 6 usable points. Returns P (3, 4), ||P||_F = 1, in the coordinates of x.
+    """
+    X = np.asarray(X, dtype=float)
+    x = np.asarray(x, dtype=float)
+    ok = np.all(np.isfinite(X), axis=0) & np.all(np.isfinite(x), axis=1)
+    if ok.sum() < MIN_RESECTION_POINTS:
+        raise SfmcalError(
+            f"resection needs at least {MIN_RESECTION_POINTS} points seen in the view, got "
+            f"{int(ok.sum())}: the view shares too few tracks with the others",
+            EXIT_TOO_LITTLE_DATA,
+        )
+    Xo = normalize(X[:, ok].T).T
+    T = normalizing_transform(x[ok])
+    U = _point_normalization(Xo)
+    Xn = (U @ Xo).T  # (k, 4)
+    xn = _apply_T(T, x[ok])
+    z = np.zeros_like(Xn)
+    r1 = np.concatenate([Xn, z, -xn[:, 0:1] * Xn], axis=1)
+    r2 = np.concatenate([z, Xn, -xn[:, 1:2] * Xn], axis=1)
+    A = np.concatenate([r1, r2], axis=0)
+    p = np.linalg.svd(A, full_matrices=False)[2][-1].reshape(3, 4)
+    return frobenius_normalize(np.linalg.solve(T, p @ U))
+
+
+@dataclass
+class ProjectiveReconstruction:
+    """Cameras and points in one projective, quasi-affine, "rounded" basis.
+
+    cameras: (n, 3, 4) pixel cameras, ||P_i||_F = 1, NaN rows for unregistered views;
+    points: (4, m) with points[3] = 1 (finite: the frame is quasi-affine), NaN for
+    untriangulated points; reprojection_rms: RMS over all observed coordinates (px);
+    registered: (n,) bool; triangulated: (m,) bool; in_front: (m,) bool, True where the
+    point has w > 0 and positive depth in every view that sees it (HZ §21), False for a
+    point that could not be made consistent; quasi_affine: did the plane at infinity end up
+    separating neither points nor camera centres; initial_pair: the two views that
+    started the reconstruction; reprojection_rms_linear: RMS before bundle adjustment (px).
+    """
+
+    cameras: np.ndarray
+    points: np.ndarray
+    reprojection_rms: float
+    registered: np.ndarray
+    triangulated: np.ndarray = field(default=None)
+    in_front: np.ndarray = field(default=None)
+    quasi_affine: bool = True
+    initial_pair: tuple[int, int] = (0, 1)
+    reprojection_rms_linear: float = float("nan")
+
+
+def reprojection_residuals(cameras: np.ndarray, points: np.ndarray, tracks: np.ndarray) -> np.ndarray:
+    """Reprojection residuals ``proj(P_i X_j) - x_ij`` (n, m, 2); NaN where unseen/unknown.
+
+    cameras: (n, 3, 4); points: (4, m); tracks: (n, m, 2).
+    """
+    u = np.einsum("nij,jm->nmi", cameras, points)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return u[..., :2] / u[..., 2:] - tracks
+
+
+def _rms(cameras, points, tracks) -> float:
+    r = reprojection_residuals(cameras, points, tracks)
+    r = r[np.all(np.isfinite(r), axis=-1)]
+    return float(np.sqrt(np.mean(r**2))) if r.size else float("nan")
+
+
+def _choose_initial_pair(xn: np.ndarray, vis: np.ndarray) -> tuple[int, int]:
+    """The pair with (nearly) the most common points whose 8-point system is best conditioned.
+
+    Conditioning: sigma_8 / sigma_1 of the normalised design matrix (HZ §11.2): a large gap
+    above the smallest singular value means F is well determined (small for too little
+    baseline / parallax, zero for pure rotation or a plane in the noiseless limit).
+    """
+    n = vis.shape[0]
+    common = vis.astype(float) @ vis.T.astype(float)
+    iu = np.triu_indices(n, 1)
+    counts = common[iu]
+    if counts.max(initial=0) < 8:
+        raise SfmcalError(
+            "no two views share 8 tracked points: add images with more overlap",
+            EXIT_TOO_LITTLE_DATA,
+        )
+    order = np.argsort(-counts, kind="stable")
+    cand = [k for k in order[:10] if counts[k] >= max(8, 0.7 * counts[order[0]])]
+    best, best_cond = None, -1.0
+    for k in cand:
+        i, j = iu[0][k], iu[1][k]
+        both = vis[i] & vis[j]
+        xa, xb = xn[i, both], xn[j, both]
+        A = _epipolar_rows(
+            _apply_T(normalizing_transform(xa), xa), _apply_T(normalizing_transform(xb), xb)
+        )
+        s = np.linalg.svd(A, compute_uv=False)
+        cond = s[7] / s[0]
+        if cond > best_cond:
+            best, best_cond = (int(i), int(j)), cond
+    return best
+
+
+def _complement_bases(V: np.ndarray) -> np.ndarray:
+    """Orthonormal bases (k, d, d-1) of the orthogonal complements of unit vectors V (k, d)."""
+    Q, _ = np.linalg.qr(V[:, :, None], mode="complete")
+    return Q[:, :, 1:]
+
+
+def _bundle_adjust(P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs) -> tuple[np.ndarray, np.ndarray]:
+    """Projective bundle adjustment (HZ §18.1) of cameras P (c, 3, 4) and points X (4, p).
+
+    Observations: camera index cam_idx (K,), point index pt_idx (K,), coordinates obs (K, 2).
+    Every camera moves in the affine chart ``P0 + sum_k d_k B_k`` orthogonal to P0 (11 dof),
+    every point in ``X0 + N e`` orthogonal to X0 (3 dof): scale drops out, the remaining
+    15-dof projective gauge is left to the damping of the trust-region solver. The Jacobian is
+    analytic and sparse (2K x (11c + 3p)). Returns the refined P, X (unit norms).
+    """
+    c, p = P.shape[0], X.shape[1]
+    P0 = frobenius_normalize(P).reshape(c, 12)
+    X0 = normalize(X.T)  # (p, 4)
+    BP = _complement_bases(P0)  # (c, 12, 11)
+    BX = _complement_bases(X0)  # (p, 4, 3)
+    K = len(obs)
+
+    def unpack(theta):
+        dp = theta[: 11 * c].reshape(c, 11)
+        dx = theta[11 * c :].reshape(p, 3)
+        Pc = (P0 + np.einsum("cij,cj->ci", BP, dp)).reshape(c, 3, 4)
+        Xc = X0 + np.einsum("pij,pj->pi", BX, dx)
+        return Pc, Xc
+
+    def fun(theta):
+        Pc, Xc = unpack(theta)
+        u = np.einsum("kij,kj->ki", Pc[cam_idx], Xc[pt_idx])
+        return (u[:, :2] / u[:, 2:] - obs).ravel()
+
+    rows = np.repeat(np.arange(2 * K), 11 + 3)
+    cols = np.concatenate(
+        [
+            (11 * cam_idx)[:, None] + np.arange(11)[None, :],
+            (11 * c + 3 * pt_idx)[:, None] + np.arange(3)[None, :],
+        ],
+        axis=1,
+    )  # (K, 14)
+    cols = np.repeat(cols[:, None, :], 2, axis=1).ravel()
+
+    def jac(theta):
+        Pc, Xc = unpack(theta)
+        Pk, Xk = Pc[cam_idx], Xc[pt_idx]
+        u = np.einsum("kij,kj->ki", Pk, Xk)
+        iw = 1.0 / u[:, 2]
+        D = np.zeros((K, 2, 3))
+        D[:, 0, 0] = iw
+        D[:, 1, 1] = iw
+        D[:, 0, 2] = -u[:, 0] * iw**2
+        D[:, 1, 2] = -u[:, 1] * iw**2
+        # d proj / d vec(P) = D kron(I3, X^T): entry (r, 4a + b) = D[r, a] X[b]
+        dP = (D[:, :, :, None] * Xk[:, None, None, :]).reshape(K, 2, 12)
+        Jc = np.einsum("kri,kij->krj", dP, BP[cam_idx])  # (K, 2, 11)
+        Jx = np.einsum("kri,kij,kjl->krl", D, Pk, BX[pt_idx])  # (K, 2, 3)
+        vals = np.concatenate([Jc, Jx], axis=2).ravel()
+        return sp.csr_matrix((vals, (rows, cols)), shape=(2 * K, 11 * c + 3 * p))
+
+    theta0 = np.zeros(11 * c + 3 * p)
+    res = least_squares(
+        fun, theta0, jac=jac, method="trf", tr_solver="lsmr", x_scale="jac",
+        ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=50,
+    )
+    Pc, Xc = unpack(res.x)
+    return frobenius_normalize(Pc), normalize(Xc).T
+
+
+def _oriented_centers(P: np.ndarray) -> np.ndarray:
+    """Oriented camera centres (c, 4): C_k = (-1)^(k+1) det(P without column k) (HZ §21)."""
+    cols = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+    dets = np.linalg.det(P[:, :, cols].transpose(0, 2, 1, 3))  # (c, 4)
+    return dets * np.array([1.0, -1.0, 1.0, -1.0])
+
+
+def _orient_signs(w: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signs s (c,), sigma (p,) making s_i sigma_j w_ij > 0 for the seen (i, j) (majority votes).
+
+    w: (c, p) third coordinates of P_i X_j; seen: (c, p) bool.
+    """
+    sw = np.where(seen, np.sign(w), 0.0)
+    s = np.ones(w.shape[0])
+    sigma = np.ones(w.shape[1])
+    for _ in range(6):
+        sigma = np.where(s @ sw >= 0, 1.0, -1.0)
+        s_new = np.where(sw @ sigma >= 0, 1.0, -1.0)
+        if np.array_equal(s_new, s):
+            break
+        s = s_new
+    return s, sigma
+
+
+def _separating_plane(Xu: np.ndarray, Cu: np.ndarray) -> tuple[np.ndarray, float]:
+    """Plane v (4,) with v.X_j > 0 for all points and delta v.C_i > 0 (one delta) for all
+    centres, maximising the margin (HZ Alg. 21.1, as a linear program).
+
+    Xu: (p, 4), Cu: (c, 4) unit rows. Returns (v, margin); margin <= 0 means none exists.
+    """
+    best_v, best_t = None, -np.inf
+    for delta in (1.0, -1.0):
+        A = np.concatenate([-Xu, -delta * Cu], axis=0)
+        A_ub = np.concatenate([A, np.ones((len(A), 1))], axis=1)
+        res = linprog(
+            c=np.r_[0, 0, 0, 0, -1.0], A_ub=A_ub, b_ub=np.zeros(len(A)),
+            bounds=[(-1, 1)] * 4 + [(None, 1)], method="highs",
+        )
+        if res.status == 0 and -res.fun > best_t:
+            best_v, best_t = res.x[:4], -res.fun
+    return best_v, best_t
+
+
+def _quasi_affine_rounded(P: np.ndarray, X: np.ndarray, seen: np.ndarray):
+    """Make the frame quasi-affine (HZ §21) and rounded (seed §4.4, §5.2).
+
+    P: (c, 3, 4), X: (4, p) with seen (c, p). Returns P' (c, 3, 4) unit Frobenius norm,
+    X' (4, p) with X'[3] = 1, in_front (p,) bool, quasi_affine bool.
+    """
+    w = np.einsum("cj,jp->cp", P[:, 2, :], X)
+    s, sigma = _orient_signs(w, seen)
+    P = P * s[:, None, None]
+    X = X * sigma[None, :]
+    w = w * s[:, None] * sigma[None, :]
+    consistent = ~np.any(seen & (w <= 0), axis=0)
+    Xu = normalize(X.T)
+    Cu = normalize(_oriented_centers(P))
+    v, margin = _separating_plane(Xu[consistent], Cu)
+    quasi_affine = v is not None and margin > 1e-9
+    if quasi_affine:
+        v = v / np.linalg.norm(v)
+        B = _complement_bases(v[None])[0]  # (4, 3)
+        H = np.concatenate([B.T, v[None]], axis=0)  # new 4th coordinate = v.X > 0
+        X = H @ X
+        P = P @ np.linalg.inv(H)
+    # All depths share one sign now (HZ Thm. 21.7): sign(det M_i) since w_ij > 0 and X_4 > 0.
+    detM = np.linalg.det(P[:, :, :3])
+    if np.sum(detM < 0) > np.sum(detM > 0):  # a mirror image: reflect
+        Refl = np.diag([1.0, 1.0, -1.0, 1.0])
+        X = Refl @ X
+        P = P @ Refl
+        detM = -detM
+    in_front = consistent & (X[3] > 0) & ~np.any(seen & (detM[:, None] <= 0), axis=0)
+    # Rounded frame: the centroid to the origin and unit std along every principal axis.
+    good = in_front if in_front.sum() >= 4 else np.ones(X.shape[1], bool)
+    Y = X[:3, good] / X[3, good]
+    c = Y.mean(axis=1)
+    U, sv, _ = np.linalg.svd(Y - c[:, None], full_matrices=False)
+    U[:, 2] *= np.sign(np.linalg.det(U))  # a rotation: no reflection
+    std = np.maximum(sv / np.sqrt(Y.shape[1]), 1e-12 * sv[0])
+    G = np.eye(4)
+    G[:3, :3] = (U / std).T
+    G[:3, 3] = -G[:3, :3] @ c
+    X = G @ X
+    P = frobenius_normalize(P @ np.linalg.inv(G))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = X / X[3]
+    return P, X, in_front, bool(quasi_affine)
+
+
+def projective_reconstruction(
+    tracks: np.ndarray, rng: np.random.Generator | None = None, bundle_adjust: bool = True
+) -> ProjectiveReconstruction:
+    """Projective cameras and points for all views from point tracks, quasi-affine and rounded.
+
+    tracks: (n, m, 2) pixels, NaN where a view does not see a point; n >= 2.
+    rng: Generator for the RANSAC of the initial pair's F (stray bad tracks do not spoil the
+    start); default ``numpy.random.default_rng(0)``. bundle_adjust: run the projective BA.
+    Returns a :class:`ProjectiveReconstruction` (cameras (n, 3, 4) in pixel coordinates,
+    points (4, m)). Views that share fewer than 6 triangulated points stay unregistered (NaN).
+    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) when no two views share 8 points.
+    """
+    tracks = np.asarray(tracks, dtype=float)
+    if tracks.ndim != 3 or tracks.shape[-1] != 2 or tracks.shape[0] < 2:
+        raise SfmcalError(
+            f"tracks must be an (n_views >= 2, n_points, 2) array, got shape {tracks.shape}: "
+            "use at least two images",
+            EXIT_TOO_LITTLE_DATA,
+        )
+    rng = np.random.default_rng(0) if rng is None else rng
+    n, m, _ = tracks.shape
+    vis = np.all(np.isfinite(tracks), axis=-1)
+    # One similarity for all views: the BA cost in these units is the pixel cost times a constant.
+    T = normalizing_transform(np.where(vis[..., None], tracks, 0.0).reshape(-1, 2), vis.ravel())
+    xn = _apply_T(T, np.where(vis[..., None], tracks, np.nan))
+
+    i0, j0 = _choose_initial_pair(xn, vis)
+    both = vis[i0] & vis[j0]
+    _, inl = ransac_fundamental(xn[i0, both], xn[j0, both], rng, threshold=3.0 * T[0, 0])
+    F = normalized_eight_point(xn[i0, both][inl], xn[j0, both][inl])
+    e = left_null_vector(F)  # F^T e' = 0
+    cams = np.full((n, 3, 4), np.nan)
+    cams[i0] = np.eye(3, 4)
+    cams[j0] = frobenius_normalize(np.concatenate([skew(e) @ F, e[:, None]], axis=1))
+    registered = np.zeros(n, bool)
+    registered[[i0, j0]] = True
+    X = triangulate(cams, np.where(registered[:, None, None], xn, np.nan))
+    tri = np.all(np.isfinite(X), axis=0)
+
+    while True:  # resect the view seeing most triangulated points, then retriangulate
+        counts = np.where(registered, -1, (vis & tri[None]).sum(axis=1))
+        k = int(np.argmax(counts))
+        if counts[k] < MIN_RESECTION_POINTS:
+            break
+        cams[k] = resection(np.where(tri[None], X, np.nan), xn[k])
+        registered[k] = True
+        X = triangulate(cams, np.where(registered[:, None, None], xn, np.nan))
+        tri = np.all(np.isfinite(X), axis=0)
+
+    seen = vis & registered[:, None] & tri[None]
+    scale = 1.0 / T[0, 0]  # normalised units -> px
+    rms_linear = _rms(cams[registered], X[:, tri], xn[registered][:, tri]) * scale
+    Pr, Xr = cams[registered], X[:, tri]
+    if bundle_adjust:
+        ci, pj = np.nonzero(seen[registered][:, tri])
+        Pr, Xr = _bundle_adjust(Pr, Xr, ci, pj, xn[registered][:, tri][ci, pj])
+    Pr, Xr, front_t, quasi_affine = _quasi_affine_rounded(Pr, Xr, seen[registered][:, tri])
+    cams[registered] = frobenius_normalize(np.linalg.inv(T) @ Pr)  # back to pixels
+    points = np.full((4, m), np.nan)
+    points[:, tri] = Xr
+    in_front = np.zeros(m, bool)
+    in_front[tri] = front_t
+    return ProjectiveReconstruction(
+        cameras=cams,
+        points=points,
+        reprojection_rms=_rms(cams[registered], points[:, tri], tracks[registered][:, tri]),
+        registered=registered,
+        triangulated=tri,
+        in_front=in_front,
+        quasi_affine=quasi_affine,
+        initial_pair=(i0, j0),
+        reprojection_rms_linear=rms_linear,
+    )

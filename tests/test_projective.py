@@ -1,0 +1,148 @@
+"""Tests of triangulation, resection and the projective reconstruction on §7.1 scenes."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.projective import (
+    projective_reconstruction,
+    reprojection_residuals,
+    resection,
+    triangulate,
+)
+from sfmcal.synthetic import random_scene
+
+
+def _same_up_to_scale(A, B):
+    """max |A/||A|| -+ B/||B|||, the better sign."""
+    A = A / np.linalg.norm(A)
+    B = B / np.linalg.norm(B)
+    return min(np.abs(A - B).max(), np.abs(A + B).max())
+
+
+def _solve_point_homography(X_from: np.ndarray, Y_to: np.ndarray) -> np.ndarray:
+    """4x4 H with H X_j ~ Y_j for homogeneous X (4, m), Y (4, m): linear, 3 equations per point."""
+    rows = []
+    for X, Y in zip(X_from.T, Y_to.T):
+        Q, _ = np.linalg.qr(Y[:, None] / np.linalg.norm(Y), mode="complete")
+        B = Q[:, 1:]  # (4, 3), orthogonal to Y
+        rows.append(B.T @ np.kron(np.eye(4), X[None, :]))
+    A = np.concatenate(rows)
+    return np.linalg.svd(A)[2][-1].reshape(4, 4)
+
+
+def _true_homogeneous(scene):
+    return np.c_[scene.points, np.ones(len(scene.points))].T
+
+
+def test_triangulate_and_resect_exact():
+    s = random_scene(np.random.default_rng(0), 4, n_points=50)
+    Y = _true_homogeneous(s)
+    X = triangulate(s.cameras, s.tracks)
+    assert X.shape == (4, 50)
+    np.testing.assert_allclose(np.linalg.norm(X, axis=0), 1.0, atol=1e-12)
+    for j in range(50):
+        assert _same_up_to_scale(X[:, j], Y[:, j]) < 1e-9
+    P = resection(Y, s.tracks[2])
+    assert _same_up_to_scale(P, s.cameras[2]) < 1e-9
+    # NaN entries: points seen by < 2 views are NaN, the rest are still exact
+    tr = s.tracks.copy()
+    tr[1:, 0] = np.nan
+    tr[2:, 1] = np.nan
+    X2 = triangulate(s.cameras, tr)
+    assert np.all(np.isnan(X2[:, 0])) and _same_up_to_scale(X2[:, 1], Y[:, 1]) < 1e-9
+    with pytest.raises(SfmcalError) as err:
+        resection(Y[:, :5], s.tracks[0, :5])
+    assert err.value.exit_code == EXIT_TOO_LITTLE_DATA
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_noiseless_equals_metric_up_to_one_transform(seed):
+    s = random_scene(np.random.default_rng(seed), 5, n_points=60)
+    r = projective_reconstruction(s.tracks)
+    assert r.registered.all() and r.triangulated.all() and r.in_front.all() and r.quasi_affine
+    assert r.reprojection_rms < 1e-6
+    assert np.nanmax(np.abs(reprojection_residuals(r.cameras, r.points, s.tracks))) < 1e-6
+    Y = _true_homogeneous(s)
+    H = _solve_point_homography(r.points, Y)  # Y ~ H X
+    for j in range(60):
+        assert _same_up_to_scale(H @ r.points[:, j], Y[:, j]) < 1e-8
+    for i in range(5):  # x = P_true Y = P_true H X  =>  P_proj ~ P_true H
+        assert _same_up_to_scale(r.cameras[i], s.cameras[i] @ H) < 1e-8
+
+
+def test_rounded_quasi_affine_frame():
+    s = random_scene(np.random.default_rng(10), 5, noise=1.0, n_points=100)
+    r = projective_reconstruction(s.tracks)
+    X = r.points
+    np.testing.assert_allclose(X[3], 1.0)
+    np.testing.assert_allclose(X[:3].mean(axis=1), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.cov(X[:3], bias=True), np.eye(3), atol=1e-10)
+    # HZ §21: every point has w > 0 and positive depth in every camera
+    w = np.einsum("nj,jm->nm", r.cameras[:, 2, :], X)
+    assert np.all(w > 0)
+    assert np.all(np.linalg.det(r.cameras[:, :, :3]) > 0)
+    np.testing.assert_allclose(np.linalg.norm(r.cameras, axis=(1, 2)), 1.0)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_noisy_bundle_adjustment_reaches_noise_level(seed):
+    s = random_scene(np.random.default_rng(100 + seed), 5, noise=1.0, n_points=100)
+    r = projective_reconstruction(s.tracks)
+    r0 = projective_reconstruction(s.tracks, bundle_adjust=False)
+    # uniform +-1 px has RMS 1/sqrt(3) = 0.577 per coordinate; a fit with 11*5 + 3*100 - 15
+    # parameters on 1000 coordinates leaves sqrt(1 - 340/1000) of it: about 0.47.
+    expected = np.sqrt(1 / 3) * np.sqrt(1 - 340 / 1000)
+    assert abs(r.reprojection_rms - expected) < 0.05
+    assert r.reprojection_rms < r0.reprojection_rms
+    assert r0.reprojection_rms == pytest.approx(r.reprojection_rms_linear, rel=1e-6)
+    # the BA optimum is at least as good as the true cameras and points
+    true_rms = np.sqrt(np.mean((s.tracks - s.tracks_clean) ** 2))
+    assert r.reprojection_rms <= true_rms + 1e-9
+
+
+def test_missing_observations_and_unregistered_view():
+    rng = np.random.default_rng(20)
+    s = random_scene(rng, 6, noise=0.5, n_points=120)
+    tr = s.tracks.copy()
+    tr[rng.random(tr.shape[:2]) < 0.2] = np.nan
+    tr[5, 4:] = np.nan  # view 5 sees only 4 points: cannot be resected
+    r = projective_reconstruction(tr, rng=np.random.default_rng(1))
+    assert r.registered.tolist() == [True] * 5 + [False]
+    assert np.all(np.isnan(r.cameras[5]))
+    n_seen = np.sum(np.all(np.isfinite(tr[:5]), axis=-1), axis=0)
+    np.testing.assert_array_equal(r.triangulated, n_seen >= 2)
+    assert r.reprojection_rms < 0.5 / np.sqrt(3)
+    # reconstruction agrees with the clean geometry: reprojection of the clean tracks
+    res = reprojection_residuals(r.cameras[:5], r.points, s.tracks_clean[:5])
+    ok = np.isfinite(res).all(axis=-1) & np.isfinite(tr[:5]).all(axis=-1)
+    assert np.sqrt(np.mean(res[ok] ** 2)) < 0.3
+
+
+def test_speed_5_views_100_points():
+    s = random_scene(np.random.default_rng(30), 5, noise=1.0, n_points=100)
+    projective_reconstruction(s.tracks)
+    t0 = time.perf_counter()
+    for _ in range(5):
+        projective_reconstruction(s.tracks)
+    assert (time.perf_counter() - t0) / 5 < 0.4  # target < 0.2 s; slack for a loaded CI
+
+
+def test_error_paths():
+    s = random_scene(np.random.default_rng(40), 3, n_points=30)
+    with pytest.raises(SfmcalError) as err:
+        projective_reconstruction(s.tracks[:1])
+    assert err.value.exit_code == EXIT_TOO_LITTLE_DATA
+    with pytest.raises(SfmcalError):
+        projective_reconstruction(s.tracks[..., 0])
+    tr = s.tracks.copy()
+    tr[0, 7:] = np.nan  # views share at most 7 points
+    tr[1, :7] = np.nan
+    tr[2, :] = np.nan
+    with pytest.raises(SfmcalError, match="8 tracked points") as err:
+        projective_reconstruction(tr)
+    assert err.value.exit_code == EXIT_TOO_LITTLE_DATA
