@@ -9,9 +9,10 @@ into a coloured triangle mesh:
    are what makes the orientation right, not a guess about the scene's shape;
 3. either screened Poisson reconstruction (Kazhdan & Hoppe 2013, open3d), octree depth chosen from
    the point count, trimmed to where the data supports it: vertices whose Poisson density is in the
-   lowest ``density_quantile`` go, and so do faces farther than ``trim_factor`` × the median
-   nearest-neighbour spacing from every input point; or ball pivoting (Bernardini et al. 1999)
-   with radii of 1, 2 and 4 × that spacing;
+   lowest ``density_quantile`` go, and so do faces farther from their nearest input point than
+   ``trim_factor`` × that point's local spacing (median distance to its 6 nearest neighbours, so a
+   sparse wall beside a dense object keeps its surface); or ball pivoting (Bernardini et al.
+   1999) with radii of 1, 2, 4 × the median local spacing and 1, 2 × its 90th percentile;
 4. vertex colours from the nearest input points (inverse-distance weights over 4 neighbours).
 
 :func:`write_mesh` writes ``mesh.ply`` (binary) and ``mesh.obj`` atomically.
@@ -35,6 +36,8 @@ from pipeline.reconstruction import MetricReconstruction
 log = get_logger("mesh")
 
 MESH_METHODS = ("poisson", "bpa", "none")
+#: Neighbours over which the local point spacing is measured (trimming, ball radii).
+LOCAL_NEIGHBOURS = 6
 #: Fewer points than this carry no surface worth meshing (normals from ~15 neighbours need a few
 #: dozen points before they mean anything).
 MIN_MESH_POINTS = 50
@@ -83,7 +86,7 @@ def _transfer_colors(vertices: np.ndarray, pts: np.ndarray, colors: np.ndarray,
 
 
 def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int | None = None,
-               density_quantile: float = 0.05, trim_factor: float = 3.0, knn: int = 15,
+               density_quantile: float = 0.05, trim_factor: float = 2.0, knn: int = 15,
                remove_outliers: bool = True) -> trimesh.Trimesh | None:
     """Mesh the points of ``rec``.
 
@@ -93,8 +96,8 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
     method: ``"poisson"``, ``"bpa"`` or ``"none"`` (returns None).
     depth: Poisson octree depth; default :func:`poisson_depth` of the point count.
     density_quantile: Poisson vertices with density below this quantile are dropped.
-    trim_factor: Poisson faces farther than this × the median nearest-neighbour spacing from
-        every input point are dropped.
+    trim_factor: Poisson faces farther from their nearest input point than this × that point's
+        local spacing are dropped.
     knn: neighbours for the normal estimate.
     remove_outliers: statistical outlier removal (20 neighbours, 2.5 σ) before meshing.
 
@@ -130,8 +133,13 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
     pts = rec.points[keep]
     colors = rec.colors[keep]
     tree = cKDTree(pts)
-    nn = tree.query(pts, k=2)[0][:, 1]
-    spacing = float(np.median(nn))
+    k_loc = min(LOCAL_NEIGHBOURS, len(pts) - 1)
+    nn = tree.query(pts, k=k_loc + 1)[0][:, 1:]
+    spacing = float(np.median(nn[:, 0]))
+    # Local spacing: the median distance to the nearest LOCAL_NEIGHBOURS points, so that sparse
+    # parts of the scene (a wall with few points beside a dense object) are judged by their own
+    # density; capped at 10 x the global spacing so isolated points do not hold big faces.
+    local = np.minimum(np.median(nn, axis=1), 10.0 * np.median(nn[:, 0]))
     if not spacing > 0:
         raise SfmcalError("the 3D points coincide, nothing to mesh; use --mesh none",
                           EXIT_TOO_LITTLE_DATA)
@@ -153,13 +161,16 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
         V = np.asarray(mesh.vertices)
         F = np.asarray(mesh.triangles)
         if len(F):
-            far = tree.query(V)[0] > trim_factor * spacing
-            cen = V[F].mean(axis=1)
-            bad = far[F].any(axis=1) | (tree.query(cen)[0] > trim_factor * spacing)
+            dv, jv = tree.query(V)
+            far = dv > trim_factor * local[jv]
+            dc, jc = tree.query(V[F].mean(axis=1))
+            bad = far[F].any(axis=1) | (dc > trim_factor * local[jc])
             mesh.remove_triangles_by_mask(bad)
             mesh.remove_unreferenced_vertices()
     else:
-        radii = o3d.utility.DoubleVector([spacing, 2.0 * spacing, 4.0 * spacing])
+        s50, s90 = np.quantile(local, [0.5, 0.9])
+        radii = np.unique(np.round([s50, 2.0 * s50, 4.0 * s50, s90, 2.0 * s90], 12))
+        radii = o3d.utility.DoubleVector(radii.tolist())
         mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(pcd, radii)
     mesh.remove_degenerate_triangles()
     mesh.remove_duplicated_triangles()

@@ -358,6 +358,29 @@ def test_bpa_mesh_of_sphere(sphere_rec):
     _check_sphere_mesh(mesh, sphere_rec, 0.97)
 
 
+def _surface_distance(mesh: trimesh.Trimesh, q: np.ndarray) -> np.ndarray:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    return scene.compute_distance(o3d.core.Tensor(q.astype(np.float32))).numpy()
+
+
+@pytest.mark.parametrize("method,on_surface", [("poisson", 0.85), ("bpa", 0.95)])
+def test_mesh_keeps_sparse_planes_beside_dense_sphere(rec, method, on_surface):
+    """Trimming by local spacing: the planes (spacing ~0.25) survive beside the sphere (~0.03)."""
+    mesh = build_mesh(rec, method)
+    c, a = mesh.triangles_center, mesh.area_faces
+    d = np.minimum.reduce([np.abs(c[:, 1] - 1.2), np.abs(c[:, 2] - 2.5),
+                           np.abs(np.linalg.norm(c, axis=1) - RADIUS)])
+    # Measured (seed 0): 92 % (Poisson), 99.8 % (BPA) of the area within 0.1 of a true surface.
+    assert a[d < 0.1].sum() / a.sum() > on_surface
+    seen = np.zeros(rec.n_points, bool)
+    seen[rec.obs_point] = True
+    on_planes = seen & (np.abs(np.linalg.norm(rec.points, axis=1) - RADIUS) > 1e-9)
+    # Measured: 83 % / 86 % of the seen plane points within 0.1 of the mesh (edges are trimmed).
+    assert np.mean(_surface_distance(mesh, rec.points[on_planes]) < 0.1) > 0.75
+
+
 def test_mesh_colours_follow_points(sphere_rec, sphere_mesh):
     mesh = sphere_mesh
     j = trimesh.Trimesh(sphere_rec.points, process=False).kdtree.query(mesh.vertices)[1]
