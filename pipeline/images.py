@@ -234,9 +234,9 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE) -> 
         seen[d[2]] = d[0]
         kept.append(d)
     if len(kept) < MIN_IMAGES:
-        dups = [n for n, r in skipped if "duplicate" in r]
+        dups = [f"{n} = {seen[h]}" for n, _, h, _, _ in decoded if seen[h] != n]
         raise SfmcalError(
-            f"only {len(kept)} distinct images in '{folder}' ({_list_names(dups)} are exact duplicates); "
+            f"only {len(kept)} distinct images in '{folder}' (exact duplicates: {_list_names(dups)}); "
             f"self-calibration needs at least {MIN_IMAGES} different photographs of one scene",
             EXIT_TOO_LITTLE_DATA,
         )

@@ -1,0 +1,267 @@
+"""The CLI and the orchestration: one-line errors with exit codes, no fake success, the cache."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import pipeline.features as features_mod
+import pipeline.run as run_mod
+from pipeline.cli import main
+from pipeline.run import STAGE_ORDER, PipelineConfig, run_pipeline
+from sfmcal.errors import (
+    EXIT_INPUT,
+    EXIT_INTERNAL,
+    EXIT_OUTPUT,
+    EXIT_TOO_LITTLE_DATA,
+    SfmcalError,
+)
+from test_images import DATASETS, make_texture, write_views
+
+ROOT = Path(__file__).resolve().parents[1]
+LATER = STAGE_ORDER[3:]
+
+
+@pytest.fixture(scope="module")
+def views_dir(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("views")
+    write_views(folder, n=3, seed=11)
+    return folder
+
+
+@pytest.fixture
+def registry(monkeypatch):
+    """An isolated stage registry in which the later stages are *not* available."""
+    monkeypatch.setattr(run_mod, "_REGISTERED", dict(run_mod._REGISTERED))
+    monkeypatch.setattr(run_mod, "PLANNED_MODULES", {s: f"pipeline._absent_{s}" for s in LATER})
+    return run_mod._REGISTERED
+
+
+@pytest.fixture
+def stub_stages(registry):
+    """Every later stage present as a stub that counts its calls."""
+    calls = {s: 0 for s in LATER}
+
+    def make(name):
+        def stage(ctx):
+            calls[name] += 1
+            if name == "export":
+                ctx.out.write_json(ctx.out.calibration_json, {"stub": True})
+
+        return stage
+
+    for s in LATER:
+        registry[s] = make(s)
+    return calls
+
+
+def cli(capsys, *args):
+    with pytest.raises(SystemExit) as e:
+        main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return e.value.code, out, err
+
+
+def assert_one_error_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("sfmcal: error: ") and "Traceback" not in err
+    return lines[0]
+
+
+# ----------------------------------------------------------------------------- bad input via the CLI
+
+
+def _two_good_and_corrupt(folder: Path) -> None:
+    write_views(folder, n=2)
+    (folder / "broken.jpg").write_bytes(b"not a jpeg")
+
+
+def _mixed_sizes(folder: Path) -> None:
+    write_views(folder, n=3)
+    cv2.imwrite(str(folder / "small.png"), make_texture(np.random.default_rng(1), 320, 240))
+
+
+def _duplicates(folder: Path) -> None:
+    write_views(folder, n=2)
+    shutil.copy(folder / "view0.png", folder / "copy.png")
+
+
+def _unrelated(folder: Path) -> None:
+    folder.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(folder / f"u{k}.png"), make_texture(np.random.default_rng(100 + k)))
+
+
+@pytest.mark.parametrize(
+    "make, code, words",
+    [
+        (None, EXIT_INPUT, "does not exist"),
+        (lambda f: f.mkdir(), EXIT_INPUT, "no images"),
+        (lambda f: write_views(f, n=2), EXIT_TOO_LITTLE_DATA, "at least 3"),
+        (_two_good_and_corrupt, EXIT_TOO_LITTLE_DATA, "broken.jpg"),
+        (_mixed_sizes, EXIT_INPUT, "small.png"),
+        (_duplicates, EXIT_TOO_LITTLE_DATA, "copy.png"),
+        (_unrelated, EXIT_TOO_LITTLE_DATA, "too few matches"),
+    ],
+    ids=["missing", "empty", "two-images", "corrupt", "sizes", "duplicates", "no-matches"],
+)
+def test_bad_input_one_line_and_exit_code(tmp_path, capsys, registry, make, code, words):
+    folder = tmp_path / "imgs"
+    if make is not None:
+        make(folder)
+    rc, out, err = cli(capsys, "run", folder, "-o", tmp_path / "out")
+    line = assert_one_error_line(err)
+    assert rc == code and words in line
+
+
+def test_existing_output_folder_refused_and_kept(tmp_path, capsys, views_dir, registry):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "thesis.tex").write_text("do not lose me")
+    rc, _, err = cli(capsys, "run", views_dir, "-o", out)
+    assert rc == EXIT_OUTPUT and "--overwrite" in assert_one_error_line(err)
+    assert [p.name for p in out.iterdir()] == ["thesis.tex"]
+
+
+def test_usage_errors_exit_2(tmp_path, capsys):
+    rc, _, err = cli(capsys, "run", tmp_path, "-o", tmp_path / "o", "--method", "magic")
+    assert rc == 2 and "magic" in err and "Traceback" not in err
+    rc, _, err = cli(capsys, "run", tmp_path)
+    assert rc == 2 and "-o" in err
+
+
+# ----------------------------------------------------------------------------- no pretended success
+
+
+def test_run_stops_after_matching_without_calibration(tmp_path, capsys, views_dir, registry):
+    out = tmp_path / "out"
+    rc, stdout, err = cli(capsys, "run", views_dir, "-o", out)
+    line = assert_one_error_line(err)
+    assert rc == EXIT_INTERNAL and "not available" in line and "calibrate" in line
+    assert not (out / "calibration.json").exists()
+    assert (out / "cache" / "features.npz").is_file() and (out / "cache" / "matching.json").is_file()
+    assert "matching: 3 of 3 pairs kept" in stdout
+    rc, stdout, err = cli(capsys, "run", views_dir, "-o", out, "--overwrite", "--quiet")
+    assert rc == EXIT_INTERNAL and stdout == "" and len(err.strip().splitlines()) == 1
+
+
+def test_all_stages_present_exit_0(tmp_path, capsys, views_dir, stub_stages):
+    rc, stdout, err = cli(capsys, "run", views_dir, "-o", tmp_path / "out", "--seed", "3")
+    assert rc == 0 and err == "" and "done in" in stdout
+    assert all(v == 1 for v in stub_stages.values())
+    assert json.loads((tmp_path / "out" / "calibration.json").read_text()) == {"stub": True}
+
+
+def test_internal_error_one_line_traceback_only_verbose(tmp_path, capsys, views_dir, stub_stages, registry):
+    def boom(ctx):
+        raise ValueError("bug in a stage")
+
+    registry["two_view"] = boom
+    rc, _, err = cli(capsys, "run", views_dir, "-o", tmp_path / "a")
+    line = assert_one_error_line(err)
+    assert rc == 1 and "bug in a stage" in line and "--verbose" in line
+    rc, _, err = cli(capsys, "run", views_dir, "-o", tmp_path / "b", "--verbose")
+    assert rc == 1 and "Traceback" in err and err.strip().splitlines()[-1].startswith("sfmcal: error:")
+
+
+def test_interrupt_exit_130_nothing_half_written(tmp_path, capsys, views_dir, stub_stages, registry):
+    out = tmp_path / "out"
+    rc, _, _ = cli(capsys, "run", views_dir, "-o", out)
+    assert rc == 0
+    before = (out / "calibration.json").read_text()
+
+    def interrupted_export(ctx):
+        ctx.out.open()
+        with ctx.out.atomic_write(ctx.out.sparse_ply, "wb") as f:
+            f.write(b"ply\nformat binary_little_endian 1.0\n")
+            raise KeyboardInterrupt
+
+    registry["export"] = interrupted_export
+    rc, _, err = cli(capsys, "run", views_dir, "-o", out, "--overwrite")
+    assert rc == 130 and len(err.strip().splitlines()) == 1 and "interrupted" in err
+    assert not (out / "sparse.ply").exists()
+    assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
+    assert before == '{\n  "stub": true\n}\n'
+
+
+def test_overwrite_keeps_user_file(tmp_path, capsys, views_dir, stub_stages):
+    out = tmp_path / "out"
+    assert cli(capsys, "run", views_dir, "-o", out)[0] == 0
+    (out / "my_notes.txt").write_text("mine")
+    assert cli(capsys, "run", views_dir, "-o", out, "--overwrite")[0] == 0
+    assert (out / "my_notes.txt").read_text() == "mine"
+    assert (out / "calibration.json").is_file()
+
+
+# ----------------------------------------------------------------------------- the stage cache
+
+
+def test_cache_skips_finished_stages_and_recomputes_on_change(tmp_path, monkeypatch, stub_stages):
+    calls = {"n": 0}
+    real = features_mod.extract_features
+
+    def counting(*a, **k):
+        calls["n"] += 1
+        return real(*a, **k)
+
+    monkeypatch.setattr(features_mod, "extract_features", counting)
+    imgs = tmp_path / "imgs"
+    write_views(imgs, n=3, seed=5)
+    out = tmp_path / "out"
+
+    s1 = run_pipeline(imgs, out, PipelineConfig())
+    assert calls["n"] == 3 and s1["cached"] == []
+    s2 = run_pipeline(imgs, out, PipelineConfig(), overwrite=True)
+    assert calls["n"] == 3 and s2["cached"] == ["features", "matching"]
+    assert s2["matches_total"] == s1["matches_total"] and s2["features_per_image"] == s1["features_per_image"]
+    # a changed setting of matching recomputes matching only
+    s3 = run_pipeline(imgs, out, PipelineConfig(ratio=0.7), overwrite=True)
+    assert calls["n"] == 3 and s3["cached"] == ["features"] and s3["matches_total"] < s1["matches_total"]
+    # a changed image recomputes everything from the features on
+    img = cv2.imread(str(imgs / "view1.png"))
+    cv2.imwrite(str(imgs / "view1.png"), cv2.flip(img, 1))
+    s4 = run_pipeline(imgs, out, PipelineConfig(), overwrite=True)
+    assert calls["n"] == 6 and s4["cached"] == []
+    assert set(s4["timings"]) == set(STAGE_ORDER)
+
+
+def test_summary_attached_to_not_available_error(tmp_path, views_dir, registry):
+    with pytest.raises(SfmcalError) as e:
+        run_pipeline(views_dir, tmp_path / "o")
+    s = e.value.summary
+    assert s["images"] == ["view0.png", "view1.png", "view2.png"] and s["image_size"] == [640, 480]
+    assert s["pairs_matched"] == 3 and set(s["timings"]) == {"images", "features", "matching"}
+
+
+def test_console_script_subprocess(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "run", str(tmp_path / "missing"), "-o", str(tmp_path / "o")],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )
+    assert r.returncode == EXIT_INPUT
+    assert r.stderr.strip().startswith("sfmcal: error: ") and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_fountain_three_images_through_matching(tmp_path, registry):
+    src = DATASETS / "fountain-P11" / "images"
+    if not src.is_dir():
+        pytest.skip("../shared/datasets not present")
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    for name in ("0000.jpg", "0001.jpg", "0002.jpg"):
+        shutil.copy(src / name, imgs / name)
+    with pytest.raises(SfmcalError) as e:
+        run_pipeline(imgs, tmp_path / "out", PipelineConfig(max_size=1024))
+    s = e.value.summary
+    assert e.value.exit_code == EXIT_INTERNAL
+    assert s["image_size"] == [1024, 683] and s["pairs_matched"] == 3 and s["matches_total"] > 1000
