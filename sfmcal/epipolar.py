@@ -38,12 +38,12 @@ def normalizing_transform(x: np.ndarray, weights: np.ndarray | None = None) -> n
     return T
 
 
-def _apply(T: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Apply 3x3 affine normalisations T (..., 3, 3) to points x (..., N, 2) -> (..., N, 2)."""
+def apply_normalization(T: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Apply affine 3x3 normalisations T (..., 3, 3) to points x (..., N, 2) -> (..., N, 2)."""
     return np.einsum("...ij,...nj->...ni", T[..., :2, :2], x) + T[..., None, :2, 2]
 
 
-def _epipolar_rows(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+def eight_point_design_matrix(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
     """Rows of the 8-point design matrix A f = 0 with f = F.ravel() (row-major), HZ Eq. 11.3.
 
     xa, xb: (..., N, 2) -> (..., N, 9)
@@ -123,7 +123,7 @@ def normalized_eight_point(
     xa, xb = np.where(ok[:, None], x_a, 0.0), np.where(ok[:, None], x_b, 0.0)
     Ta = normalizing_transform(xa, w)
     Tb = normalizing_transform(xb, w)
-    A = _epipolar_rows(_apply(Ta, xa), _apply(Tb, xb)) * np.sqrt(w)[:, None]
+    A = eight_point_design_matrix(apply_normalization(Ta, xa), apply_normalization(Tb, xb)) * np.sqrt(w)[:, None]
     Fn = _enforce_rank2(_batch_null_vector(A).reshape(3, 3))
     return _sign_normalize(Tb.T @ Fn @ Ta)
 
@@ -138,7 +138,7 @@ def eight_point_batch(x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
     x_b = np.asarray(x_b, dtype=float)
     Ta = normalizing_transform(x_a)
     Tb = normalizing_transform(x_b)
-    A = _epipolar_rows(_apply(Ta, x_a), _apply(Tb, x_b))
+    A = eight_point_design_matrix(apply_normalization(Ta, x_a), apply_normalization(Tb, x_b))
     Fn = _enforce_rank2(_batch_null_vector(A).reshape(A.shape[:-2] + (3, 3)))
     return _sign_normalize(np.swapaxes(Tb, -1, -2) @ Fn @ Ta)
 
@@ -268,7 +268,7 @@ def refine_fundamental(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.nd
     # (isotropic) normalisation of each image, so weight them back to pixels.
     Ta = normalizing_transform(x_a)
     Tb = normalizing_transform(x_b)
-    xa, xb = _apply(Ta, x_a), _apply(Tb, x_b)
+    xa, xb = apply_normalization(Ta, x_a), apply_normalization(Tb, x_b)
     Fn = np.linalg.inv(Tb).T @ np.asarray(F, dtype=float) @ np.linalg.inv(Ta)
     U, s, Vt = np.linalg.svd(Fn)
     V = Vt.T
@@ -297,7 +297,7 @@ def _homography_fit(x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
     """Normalised DLT, batched: (..., N, 2) x2 -> (..., 3, 3), ||H||_F = 1."""
     Ta = normalizing_transform(x_a)
     Tb = normalizing_transform(x_b)
-    A = _homography_rows(_apply(Ta, x_a), _apply(Tb, x_b))
+    A = _homography_rows(apply_normalization(Ta, x_a), apply_normalization(Tb, x_b))
     Hn = _batch_null_vector(A).reshape(A.shape[:-2] + (3, 3))
     return _sign_normalize(np.linalg.solve(Tb, Hn @ Ta))
 

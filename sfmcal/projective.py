@@ -28,7 +28,8 @@ import scipy.sparse as sp
 from scipy.optimize import least_squares, linprog
 
 from sfmcal.epipolar import (
-    _epipolar_rows,
+    apply_normalization,
+    eight_point_design_matrix,
     normalized_eight_point,
     normalizing_transform,
     ransac_fundamental,
@@ -43,11 +44,6 @@ MIN_RESECTION_POINTS = 6
 def _view_normalizations(tracks: np.ndarray, vis: np.ndarray) -> np.ndarray:
     """Hartley normalisation T_i (n, 3, 3) of each view from its observed points."""
     return normalizing_transform(np.where(vis[..., None], tracks, 0.0), vis.astype(float))
-
-
-def _apply_T(T: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) affine T on (..., m, 2) points -> (..., m, 2)."""
-    return np.einsum("...ij,...mj->...mi", T[..., :2, :2], x) + T[..., None, :2, 2]
 
 
 def triangulate(cameras: np.ndarray, tracks: np.ndarray) -> np.ndarray:
@@ -65,7 +61,7 @@ def triangulate(cameras: np.ndarray, tracks: np.ndarray) -> np.ndarray:
     good_cam = np.all(np.isfinite(cameras), axis=(1, 2))
     Pn = np.where(good_cam[:, None, None], T @ np.nan_to_num(cameras), 0.0)
     Pn = Pn / np.maximum(np.linalg.norm(Pn, axis=(1, 2), keepdims=True), 1e-300)
-    xn = _apply_T(T, np.where(vis[..., None], tracks, 0.0))  # (n, m, 2)
+    xn = apply_normalization(T, np.where(vis[..., None], tracks, 0.0))  # (n, m, 2)
     # rows x P3 - P1 and y P3 - P2 for every (view, point): (m, 2n, 4)
     r1 = xn[..., 0:1] * Pn[:, None, 2, :] - Pn[:, None, 0, :]
     r2 = xn[..., 1:2] * Pn[:, None, 2, :] - Pn[:, None, 1, :]
@@ -112,7 +108,7 @@ def resection(X: np.ndarray, x: np.ndarray) -> np.ndarray:
     T = normalizing_transform(x[ok])
     U = _point_normalization(Xo)
     Xn = (U @ Xo).T  # (k, 4)
-    xn = _apply_T(T, x[ok])
+    xn = apply_normalization(T, x[ok])
     z = np.zeros_like(Xn)
     r1 = np.concatenate([Xn, z, -xn[:, 0:1] * Xn], axis=1)
     r2 = np.concatenate([z, Xn, -xn[:, 1:2] * Xn], axis=1)
@@ -185,8 +181,8 @@ def _choose_initial_pair(xn: np.ndarray, vis: np.ndarray) -> tuple[int, int]:
         i, j = iu[0][k], iu[1][k]
         both = vis[i] & vis[j]
         xa, xb = xn[i, both], xn[j, both]
-        A = _epipolar_rows(
-            _apply_T(normalizing_transform(xa), xa), _apply_T(normalizing_transform(xb), xb)
+        A = eight_point_design_matrix(
+            apply_normalization(normalizing_transform(xa), xa), apply_normalization(normalizing_transform(xb), xb)
         )
         s = np.linalg.svd(A, compute_uv=False)
         cond = s[7] / s[0]
@@ -278,14 +274,21 @@ def _orient_signs(w: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.ndarr
     w: (c, p) third coordinates of P_i X_j; seen: (c, p) bool.
     """
     sw = np.where(seen, np.sign(w), 0.0)
-    s = np.ones(w.shape[0])
-    sigma = np.ones(w.shape[1])
-    for _ in range(6):
-        sigma = np.where(s @ sw >= 0, 1.0, -1.0)
-        s_new = np.where(sw @ sigma >= 0, 1.0, -1.0)
+    # Propagate from the camera seeing most points (fixed to +1): points it sees take their
+    # sign from it, cameras then vote with the points already signed, and so on. Starting
+    # with all signs +1 instead could tie (e.g. half of the cameras flipped) and stall.
+    ref = int(np.argmax(seen.sum(axis=1)))
+    s = np.zeros(w.shape[0])
+    s[ref] = 1.0
+    for _ in range(w.shape[0] + 2):
+        sigma = np.sign(s @ sw)
+        s_new = np.sign(sw @ sigma)
+        s_new[ref] = 1.0
         if np.array_equal(s_new, s):
             break
         s = s_new
+    s = np.where(s == 0, 1.0, s)
+    sigma = np.where(s @ sw >= 0, 1.0, -1.0)
     return s, sigma
 
 
@@ -379,7 +382,7 @@ def projective_reconstruction(
     vis = np.all(np.isfinite(tracks), axis=-1)
     # One similarity for all views: the BA cost in these units is the pixel cost times a constant.
     T = normalizing_transform(np.where(vis[..., None], tracks, 0.0).reshape(-1, 2), vis.ravel())
-    xn = _apply_T(T, np.where(vis[..., None], tracks, np.nan))
+    xn = apply_normalization(T, np.where(vis[..., None], tracks, np.nan))
 
     i0, j0 = _choose_initial_pair(xn, vis)
     both = vis[i0] & vis[j0]

@@ -146,3 +146,26 @@ def test_error_paths():
     with pytest.raises(SfmcalError, match="8 tracked points") as err:
         projective_reconstruction(tr)
     assert err.value.exit_code == EXIT_TOO_LITTLE_DATA
+
+
+def test_orientation_signs_when_half_the_cameras_are_flipped():
+    from sfmcal.projective import _orient_signs
+
+    rng = np.random.default_rng(50)
+    w_true = rng.uniform(0.5, 2.0, (4, 100))
+    s_true = np.array([1.0, -1.0, 1.0, -1.0])  # a tie for a vote started from all +1
+    sigma_true = np.where(rng.random(100) < 0.5, 1.0, -1.0)
+    w = w_true * s_true[:, None] * sigma_true[None, :]
+    s, sigma = _orient_signs(w, np.ones_like(w, bool))
+    assert np.all(w * s[:, None] * sigma[None, :] > 0)
+
+
+def test_many_scenes_are_quasi_affine_and_in_front():
+    rng = np.random.default_rng(60)
+    for k in range(30):
+        lens = "wide" if k % 2 else "medium"
+        s = random_scene(rng, 3 + k % 4, lens=lens, object_width=170.0, noise=float(k % 3))
+        r = projective_reconstruction(s.tracks)
+        assert r.registered.all() and r.quasi_affine and r.in_front.all(), k
+        w = np.einsum("nj,jm->nm", r.cameras[:, 2, :], r.points)
+        assert np.all(w > 0) and np.all(np.linalg.det(r.cameras[:, :, :3]) > 0), k
