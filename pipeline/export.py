@@ -231,6 +231,33 @@ def _check_name(name: str) -> None:
                           "cannot hold; rename the image file", EXIT_INPUT)
 
 
+def _format_records(head_fmt: str, heads: list, item_fmt: str, sep: str, items: list,
+                    counts: np.ndarray) -> str:
+    """Format r records of one text file in a single ``%`` operation (C speed, no per-value
+    Python formatting): record j is ``head_fmt % heads[:, j]`` followed by ``counts[j]`` items
+    ``item_fmt % items[:, l]`` joined by ``sep``; records end with a newline.
+
+    heads: list of h columns, each (r,); items: list of k columns, each (L,), sorted by record;
+    counts: (r,) items per record, summing to L.
+    """
+    counts = np.asarray(counts, dtype=np.int64)
+    r, h, k = len(counts), len(heads), len(items)
+    if r == 0:
+        return ""
+    L = int(counts.sum())
+    before = np.cumsum(counts) - counts                       # items before record j
+    start = h * np.arange(r) + k * before                     # first value of record j
+    vals = np.empty(h * r + k * L, dtype=object)
+    for c, col in enumerate(heads):
+        vals[start + c] = list(col.tolist() if isinstance(col, np.ndarray) else col)
+    rec_of = np.repeat(np.arange(r), counts)
+    pos = start[rec_of] + h + k * (np.arange(L) - before[rec_of])
+    for c, col in enumerate(items):
+        vals[pos + c] = np.asarray(col).tolist()
+    fmts = [head_fmt + sep.join([item_fmt] * c) for c in counts.tolist()]
+    return ("\n".join(fmts) + "\n") % tuple(vals)
+
+
 def colmap_text(rec: MetricReconstruction) -> dict[str, str]:
     """The three files of COLMAP's text format as strings: ``{"cameras.txt": …, "images.txt": …,
     "points3D.txt": …}``. IMAGE_ID = index + 1 (registered images only), POINT3D_ID = index + 1,
@@ -254,40 +281,31 @@ def colmap_text(rec: MetricReconstruction) -> dict[str, str]:
     p2d_idx = np.arange(len(o_img)) - starts[o_img]
 
     q = _quaternions_wxyz(rec.R) if n else np.zeros((0, 4))
-    n_reg = int(reg.sum())
-    mean_obs = len(o_img) / max(n_reg, 1)
-    lines = ["# Image list with two lines of data per image:",
-             "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
-             "#   POINTS2D[] as (X, Y, POINT3D_ID)",
-             f"# Number of images: {n_reg}, mean observations per image: {mean_obs:.6g}"]
-    for i in np.flatnonzero(reg):
+    ids = np.flatnonzero(reg)
+    for i in ids:
         _check_name(rec.image_names[i])
-        pose = " ".join(f"{v:.17g}" for v in (*q[i], *rec.t[i]))
-        lines.append(f"{i + 1} {pose} 1 {rec.image_names[i]}")
-        s = slice(starts[i], starts[i] + counts[i])
-        lines.append(" ".join(f"{x:.10f} {y:.10f} {p + 1}"
-                              for (x, y), p in zip(o_xy[s].tolist(), o_pt[s].tolist())))
-    images = "\n".join(lines) + "\n"
+    mean_obs = len(o_img) / max(len(ids), 1)
+    header = ("# Image list with two lines of data per image:\n"
+              "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
+              "#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
+              f"# Number of images: {len(ids)}, mean observations per image: {mean_obs:.6g}\n")
+    images = header + _format_records(
+        "%d" + " %.17g" * 7 + " 1 %s\n",
+        [ids + 1, *q[ids].T, *rec.t[ids].T, [rec.image_names[i] for i in ids]],
+        "%.10f %.10f %d", " ", [o_xy[:, 0], o_xy[:, 1], o_pt + 1], counts[ids])
 
     # points3D: track = (IMAGE_ID, POINT2D_IDX) pairs, grouped per point.
     err = _point_errors(rec, keep)
     by_pt = np.argsort(o_pt, kind="stable")
     pt_counts = np.bincount(o_pt, minlength=rec.n_points)
-    pt_starts = np.concatenate([[0], np.cumsum(pt_counts)[:-1]]) if rec.n_points else np.zeros(0, int)
-    tr_img = (o_img[by_pt] + 1).tolist()
-    tr_idx = p2d_idx[by_pt].tolist()
     mean_track = len(o_img) / max(rec.n_points, 1)
-    lines = ["# 3D point list with one line of data per point:",
-             "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
-             f"# Number of points: {rec.n_points}, mean track length: {mean_track:.6g}"]
-    xyz, rgb = rec.points.tolist(), rec.colors.tolist()
-    for j in range(rec.n_points):
-        s0, s1 = int(pt_starts[j]), int(pt_starts[j] + pt_counts[j])
-        track = " ".join(f"{a} {b}" for a, b in zip(tr_img[s0:s1], tr_idx[s0:s1]))
-        x, y, z = xyz[j]
-        r, g, b = rgb[j]
-        lines.append(f"{j + 1} {x:.17g} {y:.17g} {z:.17g} {r} {g} {b} {err[j]:.10g} {track}")
-    points3d = "\n".join(lines) + "\n"
+    header = ("# 3D point list with one line of data per point:\n"
+              "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
+              f"# Number of points: {rec.n_points}, mean track length: {mean_track:.6g}\n")
+    points3d = header + _format_records(
+        "%d %.17g %.17g %.17g %d %d %d %.10g",
+        [np.arange(1, rec.n_points + 1), *rec.points.T, *rec.colors.T.astype(np.int64), err],
+        " %d %d", "", [o_img[by_pt] + 1, p2d_idx[by_pt]], pt_counts)
     return {"cameras.txt": cameras, "images.txt": images, "points3D.txt": points3d}
 
 
