@@ -10,6 +10,7 @@ one line and exit 1, the traceback only with ``--verbose``.
 
 from __future__ import annotations
 
+import importlib
 import sys
 import traceback
 from pathlib import Path
@@ -23,12 +24,45 @@ from sfmcal.errors import EXIT_INTERNAL, SfmcalError
 
 EXIT_INTERRUPTED = 130
 
+#: Subcommands that live in other modules: ``name -> "module:attribute"`` (a click.Command).
+#: A command appears once its module exists; nothing here has to change when it lands.
+PLUGIN_COMMANDS: dict[str, str] = {
+    "bench": "pipeline.bench:command",
+    "experiment": "pipeline.experiments:command",
+}
+
 
 def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def _load_plugin(name: str) -> click.Command | None:
+    target = PLUGIN_COMMANDS.get(name)
+    if target is None:
+        return None
+    module, _, attr = target.partition(":")
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name == module:  # the module itself is not there (yet)
+            return None
+        raise
+    cmd = getattr(mod, attr, None)
+    return cmd if isinstance(cmd, click.Command) else None
+
+
+class _PluginGroup(click.Group):
+    """A click group that also offers the :data:`PLUGIN_COMMANDS` whose modules exist."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        extra = [n for n in PLUGIN_COMMANDS if n not in self.commands and _load_plugin(n) is not None]
+        return sorted(set(super().list_commands(ctx)) | set(extra))
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        return super().get_command(ctx, name) or _load_plugin(name)
+
+
+@click.group(cls=_PluginGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="sfmcal", prog_name="sfmcal")
 def cli() -> None:
     """sfmcal: structure from motion that calibrates the camera (full K) from the photographs alone."""

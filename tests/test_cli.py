@@ -265,3 +265,21 @@ def test_fountain_three_images_through_matching(tmp_path, registry):
     s = e.value.summary
     assert e.value.exit_code == EXIT_INTERNAL
     assert s["image_size"] == [1024, 683] and s["pairs_matched"] == 3 and s["matches_total"] > 1000
+
+
+def test_plugin_subcommand_appears_when_its_module_exists(capsys, monkeypatch):
+    import types
+
+    import click
+
+    import pipeline.cli as cli_mod
+
+    mod = types.ModuleType("sfmcal_test_plugin")
+    mod.command = click.Command("hello", callback=lambda: click.echo("hello from a plugin"))
+    monkeypatch.setitem(sys.modules, "sfmcal_test_plugin", mod)
+    monkeypatch.setitem(cli_mod.PLUGIN_COMMANDS, "hello", "sfmcal_test_plugin:command")
+    monkeypatch.setitem(cli_mod.PLUGIN_COMMANDS, "absent", "pipeline._no_such_module:command")
+    rc, out, _ = cli(capsys, "hello")
+    assert rc == 0 and out == "hello from a plugin\n"
+    rc, out, _ = cli(capsys, "--help")
+    assert rc == 0 and "hello" in out and "absent" not in out and "run" in out
