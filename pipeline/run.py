@@ -288,6 +288,10 @@ def run_pipeline(
         t0 = time.perf_counter()
         fn(ctx)
         ctx.timings[name] = time.perf_counter() - t0
+        if name == "images":
+            # the inputs are valid: only now create the folder (under --overwrite this removes
+            # our previous products, so no stale result survives beside this run's)
+            out.open()
         log.debug(f"stage {name}: {ctx.timings[name]:.2f} s" + (" (cached)" if name in ctx.cached else ""))
     ctx.summary["timings"] = dict(ctx.timings)
     ctx.summary["cached"] = list(ctx.cached)

@@ -120,6 +120,8 @@ def test_bad_input_one_line_and_exit_code(tmp_path, capsys, registry, make, code
     rc, out, err = cli(capsys, "run", folder, "-o", tmp_path / "out")
     line = assert_one_error_line(err)
     assert rc == code and words in line
+    if words != "too few matches":  # bad images: nothing is created in the output folder
+        assert not (tmp_path / "out").exists()
 
 
 def test_existing_output_folder_refused_and_kept(tmp_path, capsys, views_dir, registry):
@@ -199,6 +201,14 @@ def test_overwrite_keeps_user_file(tmp_path, capsys, views_dir, stub_stages):
     assert cli(capsys, "run", views_dir, "-o", out, "--overwrite")[0] == 0
     assert (out / "my_notes.txt").read_text() == "mine"
     assert (out / "calibration.json").is_file()
+    # a rerun that stops early leaves no stale result of ours, and still keeps the user's file
+    stub_stages_missing = {s: f"pipeline._absent_{s}" for s in LATER}
+    for s in LATER:
+        run_mod._REGISTERED.pop(s)
+    assert run_mod.PLANNED_MODULES == stub_stages_missing
+    rc, _, err = cli(capsys, "run", views_dir, "-o", out, "--overwrite")
+    assert rc == EXIT_INTERNAL and "not available" in err
+    assert not (out / "calibration.json").exists() and (out / "my_notes.txt").read_text() == "mine"
 
 
 # ----------------------------------------------------------------------------- the stage cache
