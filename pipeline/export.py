@@ -31,7 +31,7 @@ from typing import IO, ContextManager
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from sfmcal.errors import SfmcalError, EXIT_INPUT, EXIT_OUTPUT
+from sfmcal.errors import EXIT_INPUT, EXIT_INTERNAL, EXIT_OUTPUT, SfmcalError
 
 from pipeline.layout import atomic_write
 from pipeline.log import get_logger
@@ -372,3 +372,48 @@ def read_colmap_model(folder: str | os.PathLike
     pids = sorted(model.points3D.keys())
     points = (np.array([model.points3D[p].xyz for p in pids], dtype=float).reshape(-1, 3))
     return K, names, R, t, points
+
+
+# --------------------------------------------------------------------------- the export stage
+def write_exports(out, rec: MetricReconstruction, mesh: str = "poisson") -> dict[str, str]:
+    """Write every 3D product of a run into the output folder ``out`` (a
+    :class:`pipeline.layout.OutputDir`; each file recorded in its manifest):
+    ``sparse.ply``, ``cameras.ply``, ``colmap/{cameras,images,points3D}.txt`` and, unless
+    ``mesh == "none"``, ``mesh.ply`` + ``mesh.obj``. A mesh that cannot be built (too few points)
+    is skipped with a warning — the other products are still worth having.
+
+    Returns ``{product: path relative to out}`` of what was written. ``calibration.json`` and
+    ``report.html`` are not written here.
+    """
+    from pipeline.mesh import build_mesh, write_mesh
+
+    opener = out.atomic_write
+    written = {
+        "sparse_ply": write_sparse_ply(out.sparse_ply, rec, opener=opener),
+        "cameras_ply": write_cameras_ply(out.cameras_ply, rec, opener=opener),
+        "colmap": write_colmap_text(out.colmap_dir, rec, opener=opener),
+    }
+    if mesh != "none":
+        try:
+            m = build_mesh(rec, mesh)
+        except SfmcalError as err:
+            log.warning(f"no mesh written: {err}")
+        else:
+            write_mesh(out.mesh_ply, out.mesh_obj, m, opener=opener)
+            written["mesh_ply"], written["mesh_obj"] = out.mesh_ply, out.mesh_obj
+    log.info(f"export: {rec.n_points} points, {int(rec.registered.sum())} cameras"
+             + (", mesh" if "mesh_ply" in written else "") + f" in {out.path}")
+    return {k: Path(v).relative_to(out.path).as_posix() for k, v in written.items()}
+
+
+def stage(ctx) -> None:
+    """The ``export`` stage of :mod:`pipeline.run`: reads ``ctx.metric`` (a
+    :class:`MetricReconstruction`, or an object with a ``.reconstruction`` one) and
+    ``ctx.config.mesh``; fills ``ctx.exports`` and ``ctx.summary["exports"]``."""
+    rec = ctx.metric if isinstance(ctx.metric, MetricReconstruction) else \
+        getattr(ctx.metric, "reconstruction", None)
+    if not isinstance(rec, MetricReconstruction):
+        raise SfmcalError("the export stage found no metric reconstruction (ctx.metric); this is a "
+                          "bug, please report it", EXIT_INTERNAL)
+    ctx.exports = write_exports(ctx.out, rec, getattr(ctx.config, "mesh", "poisson"))
+    ctx.summary["exports"] = dict(ctx.exports)

@@ -416,3 +416,36 @@ def test_mesh_too_few_points_and_none():
 
 def test_poisson_depth_grows_with_points():
     assert poisson_depth(50) == 5 and poisson_depth(4000) == 7 and poisson_depth(10 ** 7) == 10
+
+
+# ----------------------------------------------------------------------- the export stage
+def test_export_stage_writes_every_product(tmp_path):
+    from types import SimpleNamespace
+
+    rec = make_rec(seed=1, m_sphere=1500, planes=False, n_cams=8, unregistered=(), around=True)
+    out = OutputDir(tmp_path / "out")
+    ctx = SimpleNamespace(metric=rec, out=out, config=SimpleNamespace(mesh="bpa"), summary={},
+                          exports=None)
+    export.stage(ctx)
+    assert ctx.exports == {"sparse_ply": "sparse.ply", "cameras_ply": "cameras.ply",
+                           "colmap": "colmap", "mesh_ply": "mesh.ply", "mesh_obj": "mesh.obj"}
+    assert set(out.owned_files) >= {"sparse.ply", "cameras.ply", "mesh.ply", "mesh.obj",
+                                    "colmap/images.txt"}
+    assert len(o3d.io.read_point_cloud(str(out.sparse_ply)).points) == rec.n_points
+    assert len(trimesh.load(str(out.mesh_obj), process=False).faces) > 500
+    assert pycolmap.Reconstruction(str(out.colmap_dir)).num_points3D() == rec.n_points
+
+
+def test_export_stage_skips_an_impossible_mesh(tmp_path, caplog):
+    from types import SimpleNamespace
+
+    rec = make_rec(m_sphere=20, planes=False)
+    ctx = SimpleNamespace(metric=SimpleNamespace(reconstruction=rec), out=OutputDir(tmp_path / "o"),
+                          config=SimpleNamespace(mesh="poisson"), summary={}, exports=None)
+    with caplog.at_level("WARNING", logger="sfmcal"):
+        export.stage(ctx)
+    assert "mesh_ply" not in ctx.exports and not (tmp_path / "o" / "mesh.ply").exists()
+    assert "no mesh written" in caplog.text
+    assert (tmp_path / "o" / "sparse.ply").exists()
+    with pytest.raises(SfmcalError):
+        export.stage(SimpleNamespace(metric=None, out=ctx.out, config=ctx.config, summary={}))
