@@ -50,7 +50,8 @@ class PeerResult:
 
     ``K (3, 3)`` ours convention; ``names`` (m registered image names); ``R (m, 3, 3)``
     world-to-camera; ``t (m, 3)``; ``registered``/``total`` images; ``seconds`` wall time of
-    extraction + matching + mapping (``timings`` per stage); ``camera_model`` and
+    extraction + matching + mapping (``timings`` per stage); ``cpu_seconds`` the process's CPU
+    time over the same span (all threads; less sensitive to other load); ``camera_model`` and
     ``camera_params`` as COLMAP reports them; ``num_points`` of the largest model;
     ``num_models`` found.
     """
@@ -63,6 +64,7 @@ class PeerResult:
     registered: int
     total: int
     seconds: float
+    cpu_seconds: float = float("nan")
     timings: dict = field(default_factory=dict)
     camera_model: str = ""
     camera_params: list = field(default_factory=list)
@@ -125,7 +127,7 @@ def run_peer(images_dir: str | Path, work_dir: str | Path, config: str = "defaul
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
 
-    timings = {}
+    c0 = time.process_time()
     t0 = time.perf_counter()
     pycolmap.extract_features(db, images_dir, image_names=names_all,
                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
@@ -138,6 +140,7 @@ def run_peer(images_dir: str | Path, work_dir: str | Path, config: str = "defaul
     else:
         models = pycolmap.incremental_mapping(db, images_dir, out / "sparse", options=mapping)
     t3 = time.perf_counter()
+    cpu = time.process_time() - c0
     timings = {"extract": t1 - t0, "match": t2 - t1, "map": t3 - t2}
     if not models:
         raise SfmcalError(f"pycolmap ({config}) registered no images of {images_dir}",
@@ -150,7 +153,7 @@ def run_peer(images_dir: str | Path, work_dir: str | Path, config: str = "defaul
     return PeerResult(
         config=config, K=colmap_K_to_ours(cam.calibration_matrix()),
         names=[im.name for im in images], R=R, t=t, registered=len(images),
-        total=len(names_all), seconds=t3 - t0, timings=timings,
+        total=len(names_all), seconds=t3 - t0, cpu_seconds=cpu, timings=timings,
         camera_model=cam.model_name, camera_params=[float(p) for p in cam.params],
         num_points=rec.num_points3D(), num_models=len(models))
 
@@ -159,7 +162,7 @@ def run_peer(images_dir: str | Path, work_dir: str | Path, config: str = "defaul
 # the benchmark table
 
 def machine_description() -> str:
-    """``nproc``, the CPU model line of ``lscpu``, and the 1-minute load average."""
+    """``nproc`` and the CPU model line of ``lscpu``, as one line."""
     model = platform.processor() or "unknown CPU"
     try:
         for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
@@ -175,14 +178,17 @@ def _fmt(v, spec: str) -> str:
 
 
 def markdown_table(rows: list[dict]) -> str:
-    """Rows of ``{"dataset", "config", **compare(...), "seconds", "load"}`` as markdown."""
+    """Rows of ``{"dataset", "config", **compare(...), "seconds", "cpu_seconds", "load",
+    "load_after"}`` as a markdown table (load: the 1-minute load average before → after the run;
+    a row with ``"error"`` shows the failure)."""
     head = ("| dataset | pycolmap config | focal err % (fx / fy) | pp err px | Frobenius | "
-            "centre err (median, rel. to extent) | rot err ° (median / max) | registered | s | load |")
-    lines = [head, "|" + "---|" * 10]
+            "centre err (median, rel. to extent) | rot err ° (median / max) | registered | wall s | "
+            "CPU s | load |")
+    lines = [head, "|" + "---|" * 11]
     for r in rows:
         if "error" in r:
             lines.append(f"| {r['dataset']} | {r['config']} | failed: {r['error']} "
-                         "| | | | | | | |")
+                         "| | | | | | | | |")
             continue
         lines.append(
             f"| {r['dataset']} | {r['config']} | {r['focal_error_percent']:.3f} "
@@ -192,7 +198,9 @@ def markdown_table(rows: list[dict]) -> str:
             f"{_fmt(r['center_error_relative_median'], '.2e')} | "
             f"{_fmt(r['rotation_error_median_deg'], '.3f')} / "
             f"{_fmt(r['rotation_error_max_deg'], '.3f')} | "
-            f"{r['registered']}/{r['total']} | {r['seconds']:.1f} | {r['load']:.2f} |")
+            f"{r['registered']}/{r['total']} | {r['seconds']:.1f} | "
+            f"{_fmt(r.get('cpu_seconds'), '.1f')} | {r['load']:.1f}"
+            + (f" → {r['load_after']:.1f}" if "load_after" in r else "") + " |")
     return "\n".join(lines)
 
 
@@ -217,10 +225,12 @@ def bench(datasets: list[str], configs: list[str], num_threads: int = 2,
                     row["error"] = str(err)
                 else:
                     row.update(compare(res, gt))
-                    row.update(seconds=res.seconds, timings=res.timings,
+                    row.update(seconds=res.seconds, cpu_seconds=res.cpu_seconds,
+                               timings=res.timings,
                                camera_model=res.camera_model, camera_params=res.camera_params,
                                K=res.K.tolist(), num_points=res.num_points,
                                num_models=res.num_models)
+                row["load_after"] = os.getloadavg()[0]
                 rows.append(row)
                 if progress:
                     progress(row)

@@ -44,12 +44,13 @@ def test_markdown_table_has_one_row_per_run():
            "frobenius_error": 0.005, "center_error_median": None,
            "center_error_relative_median": None, "rotation_error_median_deg": None,
            "rotation_error_max_deg": None, "registered": 3, "total": 4, "seconds": 1.25,
-           "load": 0.5}
+           "cpu_seconds": 2.0, "load": 0.5, "load_after": 1.25}
     table = markdown_table([row, {"dataset": "d", "config": "global", "error": "boom"}])
     lines = table.splitlines()
     assert len(lines) == 4
     assert "| d | default | 0.100 (0.050 / 0.150) | 7.50 | 0.00500 |" in lines[2]
-    assert "3/4" in lines[2] and "failed: boom" in lines[3]
+    assert "| 3/4 | 1.2 | 2.0 | 0.5 → 1.2 |" in lines[2] and "failed: boom" in lines[3]
+    assert all(ln.count("|") == 12 for ln in lines)
 
 
 @pytest.mark.slow
@@ -71,6 +72,7 @@ def test_run_peer_on_six_temple_views(tmp_path):
     np.testing.assert_allclose(res.K[:2, 2], [319.5, 239.5], atol=1e-9)
     assert res.K[0, 0] == res.K[1, 1]
     assert res.seconds == pytest.approx(sum(res.timings.values()), rel=1e-6)
+    assert 0 < res.cpu_seconds < 4 * res.seconds
     r = compare(res, gt)
     assert r["registered"] == res.registered
     assert r["focal_error_percent"] < 15.0
