@@ -1,10 +1,24 @@
 """sfmcal — camera self-calibration by screw-transform manifolds (Manning & Dyer, UW-Madison TR 1482, 2003).
 
 The library layer: pure geometry, arrays in and arrays out; no files and no images.
-The public functions are re-exported here.
+
+Public functions
+----------------
+fundamental_from_screw(K, R, theta, gamma) -> (3, 3)      Eq. 1 of the seed
+modulus_manifold(P_i, P_j, kappa, theta) -> (..., 3)      Psi of §4.4
+kruppa_manifold(F, kappa, theta, gamma) -> (..., 5)       Omega of §4.1
+classify_motion(F=None, H=None) -> str                    Theorem 1 / Table 2
 """
 
 from sfmcal.errors import CalibrationError, DegenerateError, SfmcalError
+from sfmcal.manifolds import KruppaManifold, ModulusManifold, kruppa_manifold, modulus_manifold
+from sfmcal.motion import classify_motion
+from sfmcal.screw import fundamental_from_screw, screw_decomposition
 
-__all__ = ["SfmcalError", "CalibrationError", "DegenerateError"]
+__all__ = [
+    "SfmcalError", "CalibrationError", "DegenerateError",
+    "fundamental_from_screw", "screw_decomposition",
+    "modulus_manifold", "kruppa_manifold", "ModulusManifold", "KruppaManifold",
+    "classify_motion",
+]
 __version__ = "0.1.0"

@@ -49,11 +49,20 @@ def projective_frame(K, Rs, ts, a_hat):
 
 
 def random_metric_views(rng, n_views, K=None):
-    """n metric views with general motion: R_1 = I, t_1 = 0. Returns K, Rs, ts."""
+    """n metric views, R_1 = I, t_1 = 0, every pair in well-conditioned general motion: screw
+    rotation in [0.25, pi - 0.25] (Theorem 1 excludes multiples of pi) and |gamma| in [0.1, 10]
+    (away from turntable and transfocal motion). Returns K, Rs, ts."""
     K = random_K(rng) if K is None else K
-    Rs = [np.eye(3)] + [rotation_about(rng.normal(size=3), rng.uniform(0.3, 2.6)) for _ in range(n_views - 1)]
-    ts = [np.zeros(3)] + [rng.normal(size=3) for _ in range(n_views - 1)]
-    return K, Rs, ts
+    while True:
+        Rs = [np.eye(3)] + [rotation_about(rng.normal(size=3), rng.uniform(0.3, 2.6)) for _ in range(n_views - 1)]
+        ts = [np.zeros(3)] + [rng.normal(size=3) for _ in range(n_views - 1)]
+        ok = True
+        for i in range(n_views):
+            for j in range(i + 1, n_views):
+                d = screw.screw_decomposition(K, Rs[i], ts[i], Rs[j], ts[j])
+                ok &= 0.25 < d.theta < np.pi - 0.25 and 0.1 < abs(d.gamma) < 10
+        if ok:
+            return K, Rs, ts
 
 
 def kappa_of(split, conditioning, Hinf_true):

@@ -1,0 +1,1 @@
+"""Experiments that regenerate the project's measured figures (``sfmcal experiment ...``)."""
