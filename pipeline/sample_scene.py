@@ -482,12 +482,11 @@ def _shade_face(face: Face, C, M, K, u, v, z, s: int) -> np.ndarray:
     rgb = np.zeros((u.size, 3))
     for L in np.unique(l0):
         sel = l0 == L
+        # cv2.pyrDown centres texel i of level L + 1 on texel 2i of level L: x_L = x_0 / 2^L
         scale = 2.0**-L
-        a = _sample_level(face.pyramid[L], (tx[sel] + 0.5) * scale - 0.5, (ty[sel] + 0.5) * scale - 0.5)
+        a = _sample_level(face.pyramid[L], tx[sel] * scale, ty[sel] * scale)
         if L + 1 < len(face.pyramid):
-            b = _sample_level(
-                face.pyramid[L + 1], (tx[sel] + 0.5) * scale / 2 - 0.5, (ty[sel] + 0.5) * scale / 2 - 0.5
-            )
+            b = _sample_level(face.pyramid[L + 1], tx[sel] * scale / 2, ty[sel] * scale / 2)
         else:
             b = a
         rgb[sel] = a * (1 - frac[sel]) + b * frac[sel]
