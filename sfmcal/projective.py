@@ -222,7 +222,7 @@ def _bundle_adjust(P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs) -> tuple[
 
     def fun(theta):
         Pc, Xc = unpack(theta)
-        u = np.einsum("kij,kj->ki", Pc[cam_idx], Xc[pt_idx])
+        u = (Pc[cam_idx] @ Xc[pt_idx][:, :, None])[:, :, 0]
         return (u[:, :2] / u[:, 2:] - obs).ravel()
 
     rows = np.repeat(np.arange(2 * K), 11 + 3)
@@ -238,7 +238,7 @@ def _bundle_adjust(P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs) -> tuple[
     def jac(theta):
         Pc, Xc = unpack(theta)
         Pk, Xk = Pc[cam_idx], Xc[pt_idx]
-        u = np.einsum("kij,kj->ki", Pk, Xk)
+        u = (Pk @ Xk[:, :, None])[:, :, 0]
         iw = 1.0 / u[:, 2]
         D = np.zeros((K, 2, 3))
         D[:, 0, 0] = iw
@@ -247,8 +247,8 @@ def _bundle_adjust(P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs) -> tuple[
         D[:, 1, 2] = -u[:, 1] * iw**2
         # d proj / d vec(P) = D kron(I3, X^T): entry (r, 4a + b) = D[r, a] X[b]
         dP = (D[:, :, :, None] * Xk[:, None, None, :]).reshape(K, 2, 12)
-        Jc = np.einsum("kri,kij->krj", dP, BP[cam_idx])  # (K, 2, 11)
-        Jx = np.einsum("kri,kij,kjl->krl", D, Pk, BX[pt_idx])  # (K, 2, 3)
+        Jc = dP @ BP[cam_idx]  # (K, 2, 11)
+        Jx = (D @ Pk) @ BX[pt_idx]  # (K, 2, 3)
         vals = np.concatenate([Jc, Jx], axis=2).ravel()
         return sp.csr_matrix((vals, (rows, cols)), shape=(2 * K, 11 * c + 3 * p))
 
@@ -397,13 +397,18 @@ def projective_reconstruction(
     X = triangulate(cams, np.where(registered[:, None, None], xn, np.nan))
     tri = np.all(np.isfinite(X), axis=0)
 
-    while True:  # resect the view seeing most triangulated points, then retriangulate
+    while True:  # resect the view seeing most triangulated points, triangulate new points
         counts = np.where(registered, -1, (vis & tri[None]).sum(axis=1))
         k = int(np.argmax(counts))
         if counts[k] < MIN_RESECTION_POINTS:
             break
         cams[k] = resection(np.where(tri[None], X, np.nan), xn[k])
         registered[k] = True
+        new = ~tri & ((vis & registered[:, None]).sum(axis=0) >= 2)
+        if new.any():
+            X[:, new] = triangulate(cams, np.where(registered[:, None, None], xn[:, new], np.nan))
+            tri |= new
+    if registered.sum() > 2:  # once more with every registered view
         X = triangulate(cams, np.where(registered[:, None, None], xn, np.nan))
         tri = np.all(np.isfinite(X), axis=0)
 
