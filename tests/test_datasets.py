@@ -241,3 +241,20 @@ def test_folder_without_ground_truth_is_refused(tmp_path):
         load_ground_truth(tmp_path / "images")
     with pytest.raises(SfmcalError, match="does not exist"):
         load_ground_truth(tmp_path / "nope")
+
+
+def test_hand_written_colmap_text_model_without_rigs_or_frames(tmp_path):
+    """The three-file text format that `sfmcal run` exports to ``colmap/`` (no rigs/frames)."""
+    _write_images(tmp_path, ["a.png", "b.png"], size=(64, 48))
+    m = tmp_path / "colmap"
+    m.mkdir()
+    (m / "cameras.txt").write_text("# id model w h params\n1 PINHOLE 64 48 70 72 32 24\n")
+    q = np.sqrt(0.5)  # (w, x, y, z): 90 degrees about y
+    (m / "images.txt").write_text(f"1 1 0 0 0 0 0 1 1 a.png\n\n2 {q} 0 {q} 0 1 0 0 1 b.png\n\n")
+    (m / "points3D.txt").write_text("")
+    gt = load_ground_truth(tmp_path)
+    assert gt.source == "colmap" and gt.image_names == ["a.png", "b.png"]
+    np.testing.assert_allclose(gt.K, [[70, 0, 31.5], [0, 72, 23.5], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_allclose(gt.R[1], [[0, 0, 1], [0, 1, 0], [-1, 0, 0]], atol=1e-12)
+    np.testing.assert_allclose(gt.t, [[0, 0, 1], [1, 0, 0]], atol=1e-12)
+    np.testing.assert_allclose(gt.centers, [[0, 0, -1], [0, 0, -1]], atol=1e-12)
