@@ -23,7 +23,7 @@ from sfmcal.errors import (
     EXIT_TOO_LITTLE_DATA,
     SfmcalError,
 )
-from test_images import DATASETS, make_texture, write_views
+from test_images import copy_dataset_images, make_texture, write_views
 
 ROOT = Path(__file__).resolve().parents[1]
 LATER = STAGE_ORDER[3:]
@@ -263,13 +263,7 @@ def test_console_script_subprocess(tmp_path):
 
 @pytest.mark.slow
 def test_fountain_three_images_through_matching(tmp_path, registry):
-    src = DATASETS / "fountain-P11" / "images"
-    if not src.is_dir():
-        pytest.skip("../shared/datasets not present")
-    imgs = tmp_path / "imgs"
-    imgs.mkdir()
-    for name in ("0000.jpg", "0001.jpg", "0002.jpg"):
-        shutil.copy(src / name, imgs / name)
+    imgs = copy_dataset_images("fountain-P11", ("0000.jpg", "0001.jpg", "0002.jpg"), tmp_path / "imgs")
     with pytest.raises(SfmcalError) as e:
         run_pipeline(imgs, tmp_path / "out", PipelineConfig(max_size=1024))
     s = e.value.summary

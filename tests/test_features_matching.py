@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import logging
-import shutil
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -21,7 +19,7 @@ from pipeline.matching import (
     unpack_matches,
 )
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
-from test_images import DATASETS, write_views
+from test_images import copy_dataset_images, write_views
 
 
 def _apply_h(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -137,12 +135,7 @@ def test_too_few_matches_dropped_and_connectivity(views, caplog):
 
 @pytest.mark.slow
 def test_fountain_three_views_match(tmp_path):
-    src = DATASETS / "fountain-P11" / "images"
-    if not src.is_dir():
-        pytest.skip("../shared/datasets not present")
-    for name in ("0004.jpg", "0005.jpg", "0006.jpg"):
-        shutil.copy(src / name, tmp_path / name)
-    ims = load_images(tmp_path)
+    ims = load_images(copy_dataset_images("fountain-P11", ("0004.jpg", "0005.jpg", "0006.jpg"), tmp_path))
     feats = [extract_features(ims.grey[k], ims.colour[k]) for k in range(3)]
     assert all(len(f) > 1000 for f in feats)
     matches = match_pairs([f.descriptors for f in feats], make_pairs(3))

@@ -58,6 +58,17 @@ def write_views(
     return hs
 
 
+def copy_dataset_images(dataset: str, names: tuple[str, ...], dest: Path) -> Path:
+    """Copy a few images of ``../shared/datasets/<dataset>/images`` to ``dest``; skip if absent."""
+    src = DATASETS / dataset / "images"
+    if not src.is_dir():
+        pytest.skip("../shared/datasets not present")
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        shutil.copy(src / name, dest / name)
+    return dest
+
+
 # ----------------------------------------------------------------------------- loading
 
 
@@ -208,11 +219,7 @@ def test_duplicates_leaving_too_few(tmp_path):
 
 @pytest.mark.slow
 def test_fountain_images_load_at_working_size(tmp_path):
-    src = DATASETS / "fountain-P11" / "images"
-    if not src.is_dir():
-        pytest.skip("../shared/datasets not present")
-    for name in ("0000.jpg", "0001.jpg", "0002.jpg"):
-        shutil.copy(src / name, tmp_path / name)
-    ims = load_images(tmp_path, max_size=512)
+    folder = copy_dataset_images("fountain-P11", ("0000.jpg", "0001.jpg", "0002.jpg"), tmp_path)
+    ims = load_images(folder, max_size=512)
     assert ims.original_size == (1024, 683) and ims.size == (512, 342)
     assert np.allclose(ims.scale, (0.5, 342 / 683))
