@@ -245,6 +245,17 @@ def test_read_colmap_model_roundtrip(rec, tmp_path):
     np.testing.assert_allclose(pts, rec.points, atol=1e-13)
     with pytest.raises(SfmcalError):
         read_colmap_model(tmp_path / "does_not_exist")
+    # The binary form, as COLMAP itself writes it, reads back the same.
+    (tmp_path / "bin").mkdir()
+    pycolmap.Reconstruction(str(tmp_path / "m")).write_binary(str(tmp_path / "bin"))
+    assert {p.name for p in (tmp_path / "bin").iterdir()} >= {"cameras.bin", "images.bin",
+                                                             "points3D.bin"}
+    K2, names2, R2, t2, pts2 = read_colmap_model(tmp_path / "bin")
+    np.testing.assert_allclose(K2, rec.K, atol=1e-12)
+    assert names2 == names
+    np.testing.assert_allclose(R2, R, atol=1e-13)
+    np.testing.assert_allclose(t2, t, atol=1e-13)
+    np.testing.assert_allclose(pts2, pts, atol=1e-13)
 
 
 def test_colmap_pixel_convention_is_corner_origin():
