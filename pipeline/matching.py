@@ -95,11 +95,9 @@ def match_descriptors(
         np.minimum(col_min, D.min(axis=0), out=col_min)
         D[rows, j] = np.inf
         d2[s:e] = D.min(axis=1)
-    # mutual: a is the nearest a of its nearest b (ties: the first such a, kept below)
-    keep = d1 <= col_min[nn]
-    keep &= np.sqrt(np.maximum(d1, 0.0)) < ratio * np.sqrt(np.maximum(d2, 0.0))
-    if not mutual:
-        keep = np.sqrt(np.maximum(d1, 0.0)) < ratio * np.sqrt(np.maximum(d2, 0.0))
+    keep = np.sqrt(np.maximum(d1, 0.0)) < ratio * np.sqrt(np.maximum(d2, 0.0))  # Lowe's ratio
+    if mutual:  # a is the nearest a of its nearest b (ties: the first such a, kept below)
+        keep &= d1 <= col_min[nn]
     idx = np.flatnonzero(keep)
     if mutual and len(idx):
         _, first = np.unique(nn[idx], return_index=True)  # one a per b

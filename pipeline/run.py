@@ -36,7 +36,7 @@ from pipeline import images as images_mod
 from pipeline import matching as matching_mod
 from pipeline.layout import OutputDir, fingerprint
 from pipeline.log import get_logger, progress
-from sfmcal.errors import EXIT_INTERNAL, SfmcalError
+from sfmcal.errors import EXIT_INTERNAL, EXIT_USAGE, SfmcalError
 
 log = get_logger("run")
 
@@ -71,9 +71,9 @@ class PipelineConfig:
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
-            raise SfmcalError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}", 2)
+            raise SfmcalError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}", EXIT_USAGE)
         if self.mesh not in MESHES:
-            raise SfmcalError(f"unknown --mesh {self.mesh!r}; choose one of {', '.join(MESHES)}", 2)
+            raise SfmcalError(f"unknown --mesh {self.mesh!r}; choose one of {', '.join(MESHES)}", EXIT_USAGE)
 
 
 @dataclass

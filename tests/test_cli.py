@@ -287,3 +287,12 @@ def test_plugin_subcommand_appears_when_its_module_exists(capsys, monkeypatch):
     assert rc == 0 and out == "hello from a plugin\n"
     rc, out, _ = cli(capsys, "--help")
     assert rc == 0 and "hello" in out and "absent" not in out and "run" in out
+
+
+def test_config_rejects_unknown_method_and_mesh():
+    from sfmcal.errors import EXIT_USAGE
+
+    for kw in ({"method": "magic"}, {"mesh": "lego"}):
+        with pytest.raises(SfmcalError) as e:
+            PipelineConfig(**kw)
+        assert e.value.exit_code == EXIT_USAGE and list(kw.values())[0] in str(e.value)
