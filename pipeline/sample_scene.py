@@ -275,7 +275,9 @@ def make_texture(rng: np.random.Generator, h: int, w: int, hue: float) -> np.nda
     kinds = rng.choice(4, size=n_shapes, p=[0.36, 0.24, 0.28, 0.12])
     colours = _palette_colour(rng, hue, n_shapes)
     sizes = np.exp(rng.uniform(np.log(3.0), np.log(max(6.0, min(h, w, 1200) / 10)), n_shapes))
-    sizes = np.where(rng.random(n_shapes) < 0.9, np.minimum(sizes, 22.0 + 0 * sizes), sizes)
+    # 90 % of the shapes at most 22 texels across (fine detail: SIFT's features), the rest up to
+    # a tenth of the face (large-scale structure that keeps the texture non-uniform)
+    sizes = np.where(rng.random(n_shapes) < 0.9, np.minimum(sizes, 22.0), sizes)
     cx = rng.uniform(-10, w + 10, n_shapes)
     cy = rng.uniform(-10, h + 10, n_shapes)
     for k in range(n_shapes):
