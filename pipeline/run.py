@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import importlib
 import time
+import zlib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -81,7 +82,8 @@ class Context:
     """What the stages share. Each stage reads earlier fields and fills its own.
 
     Filled here:
-      image_dir, out (OutputDir), config (PipelineConfig), rng (numpy Generator from config.seed);
+      image_dir, out (OutputDir), config (PipelineConfig), rng (numpy Generator from
+      config.seed; prefer ``stage_rng(name)``);
       images: ImageSet (stage "images");
       features: list[Features], one per image (stage "features");
       pairs: (P, 2) int64 pairs that were matched; matches: {(i, j): (K, 2) int64} kept pairs;
@@ -113,10 +115,20 @@ class Context:
     cached: list = field(default_factory=list)
     summary: dict = field(default_factory=dict)
 
+    def stage_rng(self, name: str) -> np.random.Generator:
+        """A Generator of its own for stage ``name``, seeded by ``(config.seed, name)``.
+
+        Use it rather than ``rng``: a stage's random draws then do not depend on whether an
+        earlier stage ran or came from the cache, so a rerun reproduces a fresh run.
+        """
+        return np.random.default_rng([int(self.config.seed), zlib.crc32(name.encode())])
+
     def stage_fingerprint(self, name: str, config_part: Any) -> str:
         """Fingerprint of stage ``name``: the previous stage's fingerprint + ``config_part``.
 
-        Stored in ``self.fingerprints[name]`` and returned.
+        Stored in ``self.fingerprints[name]`` and returned. Every stage whose result depends on
+        a setting (the seed included) should call it with those settings, cached or not, so
+        that the caches of the stages after it see the change.
         """
         prev = None
         idx = STAGE_ORDER.index(name) if name in STAGE_ORDER else len(STAGE_ORDER)
@@ -278,9 +290,8 @@ def run_pipeline(
             ctx.summary["timings"] = dict(ctx.timings)
             ctx.summary["cached"] = list(ctx.cached)
             err = SfmcalError(
-                f"the calibration stages ({', '.join(missing)}) are not available in this version of "
-                f"sfmcal yet; images, features and matches were checked and cached in '{out.path}', "
-                "no calibration was written",
+                f"the stages {', '.join(missing)} are not available in this version of sfmcal yet, "
+                f"so no calibration was written; the stages before them ran and are cached in '{out.path}'",
                 EXIT_INTERNAL,
             )
             err.summary = ctx.summary  # what was done, for callers and tests

@@ -296,3 +296,14 @@ def test_config_rejects_unknown_method_and_mesh():
         with pytest.raises(SfmcalError) as e:
             PipelineConfig(**kw)
         assert e.value.exit_code == EXIT_USAGE and list(kw.values())[0] in str(e.value)
+
+
+def test_stage_rng_is_per_stage_and_reproducible(tmp_path):
+    from pipeline.layout import OutputDir
+
+    ctx = run_mod.Context(tmp_path, OutputDir(tmp_path / "o"), PipelineConfig(seed=4), np.random.default_rng(4))
+    a = ctx.stage_rng("calibrate").random(3)
+    assert np.array_equal(a, ctx.stage_rng("calibrate").random(3))
+    assert not np.array_equal(a, ctx.stage_rng("metric").random(3))
+    ctx5 = run_mod.Context(tmp_path, OutputDir(tmp_path / "o"), PipelineConfig(seed=5), np.random.default_rng(5))
+    assert not np.array_equal(a, ctx5.stage_rng("calibrate").random(3))
