@@ -189,7 +189,7 @@ def _ransac(
     needed, done, chunk = max_iters, 0, 128
     while done < min(needed, max_iters):
         b = min(chunk, max_iters - done)
-        idx = np.argpartition(rng.random((b, n)), sample_size, axis=1)[:, :sample_size]
+        idx = np.argpartition(rng.random((b, n)), sample_size - 1, axis=1)[:, :sample_size]
         models = fit_batch(x_a[idx], x_b[idx])
         err = error(models, x_a, x_b)
         err = np.where(np.isfinite(err), err, np.inf)

@@ -155,3 +155,13 @@ def test_error_paths():
     b = rng.uniform(0, 1000, (40, 2))
     with pytest.raises(SfmcalError):
         ransac_fundamental(a, b, rng, threshold=1e-6, max_iters=50)
+
+
+def test_ransac_minimal_point_counts():
+    rng = np.random.default_rng(8)
+    s = random_scene(rng, 2, n_points=8)
+    F, inl = ransac_fundamental(s.tracks[0], s.tracks[1], rng)
+    assert inl.all()  # (8 points on two planes may not fix F uniquely: check the constraint)
+    assert sampson_distance(F, s.tracks[0], s.tracks[1]).max() < 1e-6
+    H, inl = ransac_homography(s.tracks[0, :4], s.tracks[1, :4], rng)
+    assert inl.all() and transfer_distance(H, s.tracks[0, :4], s.tracks[1, :4]).max() < 1e-6

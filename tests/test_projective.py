@@ -169,3 +169,12 @@ def test_many_scenes_are_quasi_affine_and_in_front():
         assert r.registered.all() and r.quasi_affine and r.in_front.all(), k
         w = np.einsum("nj,jm->nm", r.cameras[:, 2, :], r.points)
         assert np.all(w > 0) and np.all(np.linalg.det(r.cameras[:, :, :3]) > 0), k
+
+
+def test_two_views_and_eight_points():
+    s = random_scene(np.random.default_rng(70), 2, noise=0.5, n_points=50)
+    r = projective_reconstruction(s.tracks)
+    assert r.registered.all() and r.in_front.all() and 0 < r.reprojection_rms < 0.5 / np.sqrt(3)
+    s = random_scene(np.random.default_rng(71), 3, n_points=8)
+    r = projective_reconstruction(s.tracks)
+    assert r.registered.all() and r.reprojection_rms < 1e-6
