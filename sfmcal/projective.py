@@ -436,3 +436,31 @@ def projective_reconstruction(
         initial_pair=(i0, j0),
         reprojection_rms_linear=rms_linear,
     )
+
+
+def canonical_first_camera(
+    cameras: np.ndarray, points: np.ndarray, index: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Re-express a reconstruction in the affine basis where camera ``index`` is ``[I | 0]``.
+
+    cameras: (n, 3, 4) with camera ``index`` finite (M = P[:, :3] invertible, true in the
+    quasi-affine frame of :func:`projective_reconstruction`); points: (4, m).
+    With ``P_index = s [M | p]`` the transform is the affine ``A = [[M, p], [0, 1]]``:
+    cameras ``P_i A^-1`` (unit Frobenius norm; P_index = [I | 0] / sqrt 3), points ``A X``
+    (last coordinate kept, so a quasi-affine frame stays quasi-affine). The other cameras
+    become ``[H_j | e_j]`` as in the seed's ``F_1j = [e_j]x H_j`` (NOTES, §4.3).
+    Returns (cameras' (n, 3, 4), points' (4, m), A (4, 4)).
+    """
+    P0 = np.asarray(cameras[index], dtype=float)
+    M = P0[:, :3]
+    if not np.all(np.isfinite(P0)) or abs(np.linalg.det(M)) < 1e-12 * np.linalg.norm(M) ** 3:
+        raise SfmcalError(
+            f"camera {index} has its centre at infinity or is not registered: choose another view",
+            EXIT_TOO_LITTLE_DATA,
+        )
+    sgn = np.sign(np.linalg.det(M))  # keep orientation: A has positive determinant
+    A = np.eye(4)
+    A[:3, :] = sgn * P0
+    cams = frobenius_normalize(np.asarray(cameras, dtype=float) @ np.linalg.inv(A))
+    cams = cams * sgn
+    return cams, A @ np.asarray(points, dtype=float), A

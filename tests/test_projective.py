@@ -9,6 +9,7 @@ import pytest
 
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
 from sfmcal.projective import (
+    canonical_first_camera,
     projective_reconstruction,
     reprojection_residuals,
     resection,
@@ -178,3 +179,22 @@ def test_two_views_and_eight_points():
     s = random_scene(np.random.default_rng(71), 3, n_points=8)
     r = projective_reconstruction(s.tracks)
     assert r.registered.all() and r.reprojection_rms < 1e-6
+
+
+def test_canonical_first_camera_keeps_images_and_orientation():
+    s = random_scene(np.random.default_rng(80), 4, noise=1.0, n_points=60)
+    r = projective_reconstruction(s.tracks)
+    cams, X, A = canonical_first_camera(r.cameras, r.points, index=2)
+    np.testing.assert_allclose(cams[2] * np.sqrt(3), np.eye(3, 4), atol=1e-12)
+    np.testing.assert_allclose(A[3], [0, 0, 0, 1])
+    np.testing.assert_allclose(X[3], 1.0)
+    assert np.linalg.det(A) > 0
+    res0 = reprojection_residuals(r.cameras, r.points, s.tracks)
+    res1 = reprojection_residuals(cams, X, s.tracks)
+    np.testing.assert_allclose(res1, res0, atol=1e-8)
+    w = np.einsum("nj,jm->nm", cams[:, 2, :], X)
+    assert np.all(w > 0) and np.all(np.linalg.det(cams[:, :, :3]) > 0)
+    bad = r.cameras.copy()
+    bad[1] = np.nan
+    with pytest.raises(SfmcalError):
+        canonical_first_camera(bad, r.points, index=1)
