@@ -1,6 +1,10 @@
 """Features stage: SIFT keypoints with RootSIFT descriptors (OpenCV).
 
-SIFT (Lowe, IJCV 2004) from ``cv2.SIFT_create`` with OpenCV's default detector thresholds; the
+SIFT (Lowe, IJCV 2004) from ``cv2.SIFT_create`` with OpenCV's default detector thresholds and
+``enable_precise_upscale=True``: OpenCV's default doubling of the image for the first octave maps
+pixel x to 2x + 0.5, which biases every keypoint of that octave by +0.25 px in x and y (measured
+by ``tests/test_features_matching.py::test_keypoints_are_unbiased``); the precise upscale maps x
+to 2x and removes the bias — it would otherwise shift the principal point. The
 descriptors are turned into RootSIFT (Arandjelović & Zisserman, CVPR 2012): L1-normalise each
 128-vector, then take the element-wise square root, so that the Euclidean distance between
 RootSIFT vectors equals the Hellinger distance between the SIFT histograms. RootSIFT vectors
@@ -68,7 +72,7 @@ def extract_features(
     """
     if grey.ndim != 2 or grey.dtype != np.uint8:
         raise ValueError(f"grey image must be (h, w) uint8, got {grey.shape} {grey.dtype}")
-    sift = cv2.SIFT_create(nfeatures=int(max_features))
+    sift = cv2.SIFT_create(nfeatures=int(max_features), enable_precise_upscale=True)
     kps, desc = sift.detectAndCompute(grey, None)
     if desc is None or len(kps) == 0:
         return Features(

@@ -237,7 +237,7 @@ def test_cache_skips_finished_stages_and_recomputes_on_change(tmp_path, monkeypa
     assert calls["n"] == 3 and s3["cached"] == ["features"] and s3["matches_total"] < s1["matches_total"]
     # a changed image recomputes everything from the features on
     img = cv2.imread(str(imgs / "view1.png"))
-    cv2.imwrite(str(imgs / "view1.png"), cv2.flip(img, 1))
+    cv2.imwrite(str(imgs / "view1.png"), np.clip(img.astype(int) + 8, 0, 255).astype(np.uint8))
     s4 = run_pipeline(imgs, out, PipelineConfig(), overwrite=True)
     assert calls["n"] == 6 and s4["cached"] == []
     assert set(s4["timings"]) == set(STAGE_ORDER)

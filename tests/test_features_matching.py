@@ -45,6 +45,21 @@ def test_rootsift_is_sqrt_of_l1_normalised():
     assert np.allclose(r**2 * d.sum(axis=1, keepdims=True), d, rtol=1e-4, atol=1e-3)
 
 
+def test_keypoints_are_unbiased():
+    """Gaussian blobs at known sub-pixel centres are found there (pixel-centre convention)."""
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(40, 360, (60, 2))
+    yy, xx = np.mgrid[0:400, 0:400]
+    img = np.exp(-((xx[..., None] - pts[:, 0]) ** 2 + (yy[..., None] - pts[:, 1]) ** 2) / 8.0).sum(-1)
+    img = (255 * img / img.max()).astype(np.uint8)
+    f = extract_features(img)
+    d = np.linalg.norm(f.keypoints[:, None] - pts[None], axis=2)
+    near = d.min(axis=1) < 1.5
+    assert near.sum() > 100
+    bias = np.median(f.keypoints[near] - pts[d.argmin(axis=1)[near]], axis=0)
+    assert np.abs(bias).max() < 0.03  # OpenCV's default upscale gives +0.25 px here
+
+
 def test_features_shapes_cap_and_colours(views):
     ims, feats, _ = views
     f = feats[0]
