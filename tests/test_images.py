@@ -103,7 +103,8 @@ def test_working_size_and_scale():
     assert working_size((2048, 3072), 1600) == (1067, 1600)
 
 
-def test_downscale_keeps_pixel_centre_convention(tmp_path):
+@pytest.mark.parametrize("max_size", [400, 300, 533])
+def test_downscale_keeps_pixel_centre_convention(tmp_path, max_size):
     """A Gaussian blob at a known original position lands where to_working says (INTER_AREA)."""
     w, h = 800, 600
     x0, y0 = 401.3, 203.7
@@ -113,14 +114,16 @@ def test_downscale_keeps_pixel_centre_convention(tmp_path):
     for k in range(3):
         img = (200 * blob + rng.integers(0, 2, (h, w))).astype(np.uint8)  # distinct files
         cv2.imwrite(str(tmp_path / f"b{k}.png"), np.dstack([img] * 3))
-    ims = load_images(tmp_path, max_size=400)
-    assert ims.size == (400, 300) and ims.scale == (0.5, 0.5) and ims.original_size == (w, h)
+    ims = load_images(tmp_path, max_size=max_size)
+    sx = max_size / 800
+    assert ims.size == (max_size, round(600 * sx)) and ims.original_size == (w, h)
+    assert np.allclose(ims.scale, (sx, round(600 * sx) / 600))
     g = ims.grey[0].astype(float)
     g = np.where(g > 20, g, 0.0)
     Y, X = np.mgrid[0 : g.shape[0], 0 : g.shape[1]]
     centroid = np.array([(g * X).sum() / g.sum(), (g * Y).sum() / g.sum()])
     expected = ims.to_working(np.array([x0, y0]))
-    assert np.allclose(expected, [(x0 + 0.5) * 0.5 - 0.5, (y0 + 0.5) * 0.5 - 0.5])
+    assert np.allclose(expected, (np.array([x0, y0]) + 0.5) * ims.scale - 0.5)
     assert np.abs(centroid - expected).max() < 0.05
     assert np.allclose(ims.to_original(expected), [x0, y0])
 
