@@ -225,7 +225,9 @@ def _bundle_adjust(P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs) -> tuple[
         u = (Pc[cam_idx] @ Xc[pt_idx][:, :, None])[:, :, 0]
         return (u[:, :2] / u[:, 2:] - obs).ravel()
 
-    rows = np.repeat(np.arange(2 * K), 11 + 3)
+    # CSR structure is fixed: every residual row has 11 camera and 3 point entries, in
+    # increasing column order (cameras come first), so only the values change per call.
+    indptr = np.arange(0, 14 * 2 * K + 1, 14)
     cols = np.concatenate(
         [
             (11 * cam_idx)[:, None] + np.arange(11)[None, :],
@@ -250,7 +252,7 @@ def _bundle_adjust(P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs) -> tuple[
         Jc = dP @ BP[cam_idx]  # (K, 2, 11)
         Jx = (D @ Pk) @ BX[pt_idx]  # (K, 2, 3)
         vals = np.concatenate([Jc, Jx], axis=2).ravel()
-        return sp.csr_matrix((vals, (rows, cols)), shape=(2 * K, 11 * c + 3 * p))
+        return sp.csr_matrix((vals, cols, indptr), shape=(2 * K, 11 * c + 3 * p))
 
     theta0 = np.zeros(11 * c + 3 * p)
     res = least_squares(
