@@ -285,3 +285,27 @@ def test_sift_finds_thousands_of_features_that_match_on_the_true_epipolar_geomet
         )
         assert np.median(sampson) < 0.5, (a, b)
         assert np.mean(sampson < 1.0) > 0.6, (a, b)
+
+
+@pytest.mark.slow
+def test_pycolmap_recovers_the_ground_truth_K_from_the_sample_images(tmp_path):
+    """An independent check of images and ground truth together: COLMAP's incremental mapper with
+    a PINHOLE camera and the principal point refined registers every view and lands on K
+    (measured: fx 900.03, fy 879.86, cx 530.72, cy 371.45; COLMAP's pixel origin is the corner
+    of the top-left pixel, half a pixel from ours, hence the 1 px tolerance)."""
+    pycolmap = pytest.importorskip("pycolmap")
+    gt, K, cams = _committed()
+    db = tmp_path / "database.db"
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    pycolmap.extract_features(db, SAMPLES, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader)
+    pycolmap.match_exhaustive(db)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.ba_refine_principal_point = True
+    maps = pycolmap.incremental_mapping(db, SAMPLES, tmp_path, options=options)
+    rec = max(maps.values(), key=lambda r: r.num_reg_images())
+    assert rec.num_reg_images() == len(cams)
+    (camera,) = rec.cameras.values()
+    fx, fy, cx, cy = camera.params
+    assert fx == pytest.approx(K[0, 0], rel=1e-3) and fy == pytest.approx(K[1, 1], rel=1e-3)
+    assert abs(cx - K[0, 2]) < 1.0 and abs(cy - K[1, 2]) < 1.0
