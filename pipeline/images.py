@@ -219,9 +219,11 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE) -> 
         candidates = {tuple(int(v) for v in s) for s, c in zip(size_values, counts) if c == best}
         ref = next(s for s in sizes if s in candidates)
         odd = [f"{n} ({s[0]}x{s[1]})" for n, _, _, s, _ in decoded if s != ref]
+        rotated = any(s == (ref[1], ref[0]) for s in sizes)
+        hint = " (turned by 90 degrees? use the files as the camera wrote them)" if rotated else ""
         raise SfmcalError(
             f"images must all have one size (one camera): {len(odd)} of {len(decoded)} differ from "
-            f"{ref[0]}x{ref[1]}: {_list_names(odd)}; move them out of '{folder}'",
+            f"{ref[0]}x{ref[1]}: {_list_names(odd)}{hint}; move them out of '{folder}'",
             EXIT_INPUT,
         )
 

@@ -199,6 +199,11 @@ def test_images_of_different_sizes_name_the_odd_ones(tmp_path):
     e = _err(load_images, tmp_path)
     assert e.exit_code == EXIT_INPUT
     assert "odd.png (320x240)" in str(e) and "640x480" in str(e) and "view1" not in str(e)
+    assert "90 degrees" not in str(e)
+    (tmp_path / "odd.png").unlink()
+    cv2.imwrite(str(tmp_path / "turned.png"), cv2.rotate(cv2.imread(str(tmp_path / "view1.png")), cv2.ROTATE_90_CLOCKWISE))
+    e = _err(load_images, tmp_path)
+    assert e.exit_code == EXIT_INPUT and "turned.png (480x640)" in str(e) and "90 degrees" in str(e)
 
 
 def test_exact_duplicates_dropped_with_warning(tmp_path, caplog):
