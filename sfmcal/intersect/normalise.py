@@ -71,7 +71,7 @@ def invert(points: np.ndarray, A: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def fit_affine_subspace(points: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Least-squares affine subspace of dimension ``dim`` through a point cloud (SVD).
+    """Least-squares affine subspace of dimension ``dim`` through a point cloud (principal axes).
 
     points: (N, k) finite, N >= dim + 1
     returns centroid (k,), tangent basis (dim, k), normal basis (k - dim, k) (orthonormal rows),
@@ -83,9 +83,11 @@ def fit_affine_subspace(points: np.ndarray, dim: int) -> tuple[np.ndarray, np.nd
     if pts.shape[0] < dim + 1:
         raise CalibrationError(f"need at least {dim + 1} points to fit a {dim}-flat; sample more points")
     c = pts.mean(axis=0)
-    _, s, vt = np.linalg.svd(pts - c, full_matrices=True)
-    resid = float(np.sqrt(np.sum(s[dim:] ** 2) / pts.shape[0])) if len(s) > dim else 0.0
-    return c, vt[:dim], vt[dim:k], resid
+    X = pts - c
+    evals, evecs = np.linalg.eigh(X.T @ X)  # ascending; = squared singular values of X
+    evals, evecs = evals[::-1], evecs[:, ::-1]
+    resid = float(np.sqrt(max(np.sum(evals[dim:]), 0.0) / pts.shape[0]))
+    return c, evecs[:, :dim].T, evecs[:, dim:].T, resid
 
 
 def fit_plane(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:

@@ -1,0 +1,382 @@
+"""MCMC (Metropolis) search for the mutual intersection of three gridded manifolds (seed §5.3, Fig. 9).
+
+A state holds one position per manifold: a lattice position (p, q) and a sub-lattice position
+(x, y) with x, y in [0, m-1] (Fig. 9; (p, q, r, x, y, z) for 3-manifolds, the Kruppa case).
+The sub-lattice position ``s = (x + 1/2) / m`` selects a point of one of the simplices of the
+lattice square/cube:
+
+- 2-manifolds in R^3: the seed's two triangles, ``{g[p,q], g[p+1,q], g[p,q+1]}`` when
+  ``s_x + s_y <= 1`` and ``{g[p+1,q+1], g[p+1,q], g[p,q+1]}`` otherwise (Fig. 9);
+- 3-manifolds in R^5: the cube split into 6 tetrahedra by the order of (s_x, s_y, s_z)
+  (Freudenthal/Kuhn split: the tetrahedron ``g[c], g[c+e_a], g[c+e_a+e_b], g[c+1]`` for
+  s_a >= s_b >= s_c), so the position is exact piecewise-linear interpolation.
+
+Likelihood ``like(s) = 1 / (d12 + d13 + d23 + eps)^mu``. Metropolis moves (seed pseudocode):
+a random manifold i, with probability ``p_coarse`` (seed: 0.5) a coarse move (lattice
+coordinate ±1 along one random axis, modulo the lattice size), else a fine move (sub-lattice
+coordinate ±1 modulo m); with probability ``p_jump`` the position of manifold i is instead
+redrawn uniformly (the seed's occasional random state, applied to one manifold so that it
+can be accepted; it keeps the chain's state space connected).
+
+Vectorisation: a Python loop cannot do 100 000 Metropolis iterations in 50 ms, so
+``n_chains`` independent chains run side by side as numpy arrays, each for ``n_steps``
+steps. **One iteration = one proposal in one chain**; the total is ``n_chains * n_steps``
+(default 200 × 500 = 100 000, the seed's count). The best state of every chain is kept; at the
+end the best states (lowest mutual distance first) are finished by the exact mutual point of
+their three simplices (:func:`simplex_mutual_point`); if none of the best ``n_check`` has one,
+the search restarts with new random chains (seed: "restart with a new random state").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from sfmcal.errors import CalibrationError
+
+__all__ = ["MCMCResult", "simplex_mutual_point", "mcmc_intersect"]
+
+
+@dataclass
+class MCMCResult:
+    """Outcome of :func:`mcmc_intersect`.
+
+    point: (k,) the mutual intersection point; grid_coords: (3, d) its fractional lattice
+    coordinates on each grid; residual: rms of the pairwise distances between the three
+    simplex points (0 for an exact triangle intersection); best_distance: d12+d13+d23 of the
+    best MCMC state used; n_iterations: total Metropolis proposals (chains × steps × runs);
+    n_restarts: how many times the chains were restarted.
+    """
+
+    point: np.ndarray
+    grid_coords: np.ndarray
+    residual: float
+    best_distance: float
+    n_iterations: int
+    n_restarts: int
+
+
+def simplex_mutual_point(simplices: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """The point minimising the mutual distances of three simplices' affine hulls.
+
+    simplices: (3, d+1, k) vertices (triangles in R^3: d=2, k=3; tetrahedra in R^5: d=3, k=5).
+    Solves min sum_{i<j} ||X_i - X_j||^2 with X_i = V_i0 + E_i w_i over affine coordinates w_i
+    (linear least squares). For three triangles in R^3 whose planes meet in one point this is
+    that point exactly.
+    returns point (k,) = mean of the X_i, barycentric coordinates (3, d+1), rms pairwise
+    distance (float). The caller checks the barycentrics to see whether the point lies inside
+    all three simplices.
+    """
+    S = np.asarray(simplices, dtype=float)
+    n, v, k = S.shape
+    d = v - 1
+    V0 = S[:, 0]
+    E = np.transpose(S[:, 1:] - V0[:, None], (0, 2, 1))  # (3, k, d)
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    A = np.zeros((len(pairs) * k, n * d))
+    b = np.zeros(len(pairs) * k)
+    for r, (i, j) in enumerate(pairs):
+        A[r * k : (r + 1) * k, i * d : (i + 1) * d] = E[i]
+        A[r * k : (r + 1) * k, j * d : (j + 1) * d] = -E[j]
+        b[r * k : (r + 1) * k] = V0[j] - V0[i]
+    w, *_ = np.linalg.lstsq(A, b, rcond=None)
+    w = w.reshape(n, d)
+    X = V0 + np.einsum("nkd,nd->nk", E, w)
+    bary = np.concatenate([1 - w.sum(axis=1, keepdims=True), w], axis=1)
+    rms = float(np.sqrt(np.mean([np.sum((X[i] - X[j]) ** 2) for i, j in pairs])))
+    return X.mean(axis=0), bary, rms
+
+
+class _Lattice:
+    """The stacked, NaN-padded grids of the manifolds with simplex lookup (internal)."""
+
+    def __init__(self, grids: Sequence[np.ndarray], wrap: Sequence[bool] | None):
+        gs = [np.asarray(g, dtype=float) for g in grids]
+        d = gs[0].ndim - 1
+        if any(g.ndim != d + 1 for g in gs):
+            raise ValueError("all grids must have the same number of lattice axes")
+        if d not in (2, 3):
+            raise ValueError(f"MCMC supports 2- and 3-manifolds (grids (n1,n2,k) or (n1,n2,n3,k)), got d={d}")
+        wrap = np.zeros(d, bool) if wrap is None else np.asarray(wrap, bool)
+        padded, squares = [], []
+        for g in gs:
+            for ax in range(d):
+                if wrap[ax]:
+                    g = np.concatenate([g, np.take(g, [0], axis=ax)], axis=ax)
+            padded.append(g)
+            squares.append([g.shape[ax] - 1 for ax in range(d)])
+        self.d, self.k = d, gs[0].shape[-1]
+        shape = np.max([g.shape[:-1] for g in padded], axis=0)
+        G = np.full((len(gs),) + tuple(shape) + (self.k,), np.nan)
+        for i, g in enumerate(padded):
+            G[(i,) + tuple(slice(0, s) for s in g.shape[:-1])] = g
+        self.shape = shape
+        self.G = G.reshape(-1, self.k)
+        self.squares = np.asarray(squares, dtype=np.int64)  # (M, d)
+        if np.any(self.squares < 1):
+            raise ValueError("every grid needs at least 2 lattice points along each axis")
+        self.strides = np.array([int(np.prod(shape[a + 1 :])) for a in range(d)], dtype=np.int64)
+        self.block = int(np.prod(shape))
+
+    def simplex(self, sub: np.ndarray):
+        """Vertex lattice offsets (C, d+1, d) and weights (C, d+1) for sub-lattice s in [0,1)^d."""
+        C, d = sub.shape
+        if d == 2:
+            s, t = sub[:, 0], sub[:, 1]
+            up = s + t > 1
+            off = np.empty((C, 3, 2), np.int64)
+            off[:, 1] = (1, 0)
+            off[:, 2] = (0, 1)
+            off[:, 0] = 0
+            off[up, 0] = (1, 1)
+            w = np.where(up[:, None], np.stack([s + t - 1, 1 - t, 1 - s], 1), np.stack([1 - s - t, s, t], 1))
+            return off, w
+        order = np.argsort(-sub, axis=1, kind="stable")
+        c = np.take_along_axis(sub, order, axis=1)
+        off = np.zeros((C, d + 1, d), np.int64)
+        r = np.arange(C)
+        for v in range(1, d + 1):
+            off[:, v] = off[:, v - 1]
+            off[r, v, order[:, v - 1]] = 1
+        w = np.empty((C, d + 1))
+        w[:, 0] = 1 - c[:, 0]
+        for v in range(1, d):
+            w[:, v] = c[:, v - 1] - c[:, v]
+        w[:, d] = c[:, d - 1]
+        return off, w
+
+    def vertices(self, man: np.ndarray, lat: np.ndarray, off: np.ndarray) -> np.ndarray:
+        """Vertex positions (C, d+1, k) of the simplices. man (C,), lat (C, d), off (C, d+1, d)."""
+        idx = (lat[:, None, :] + off) @ self.strides + (man * self.block)[:, None]
+        return self.G[idx]
+
+    def position(self, man, lat, sub_int, m):
+        """Point (C, k) of the state (NaN if its simplex touches a hole)."""
+        off, w = self.simplex((sub_int + 0.5) / m)
+        V = self.vertices(man, lat, off)
+        return np.einsum("cv,cvk->ck", w, V)
+
+    def position_function(self, m: int):
+        """A fast ``position(man (C,), lat (C, d), sub (C, d)) -> (C, k)`` for this lattice.
+
+        For 2-manifolds the simplex weights of all m x m sub-lattice positions and the vertices
+        of every triangle are tabulated once, so a position is two gathers and one product.
+        """
+        if self.d != 2:
+            return lambda man, lat, sub: self.position(man, lat, sub, m)
+        s = (np.arange(m) + 0.5) / m
+        S, T = np.meshgrid(s, s, indexing="ij")
+        flat = np.stack([S.ravel(), T.ravel()], axis=1)
+        off, w = self.simplex(flat)
+        up = (S + T > 1).ravel().astype(np.int64)
+        W = w.reshape(m, m, 3)
+        UP = up.reshape(m, m)
+        M = len(self.squares)
+        s1, s2 = int(self.shape[0]) - 1, int(self.shape[1]) - 1
+        pp, qq = np.meshgrid(np.arange(s1), np.arange(s2), indexing="ij")
+        lat = np.stack([pp.ravel(), qq.ravel()], axis=1)
+        tables = []
+        for i in range(M):
+            per_half = []
+            for h in (0, 1):
+                o = off[np.flatnonzero(up == h)[0]]
+                per_half.append(self.vertices(np.full(len(lat), i), lat, np.broadcast_to(o, (len(lat),) + o.shape)))
+            tables.append(np.stack(per_half, axis=1))  # (s1*s2, 2, 3, k)
+        VT = np.stack(tables).reshape(-1, 3, self.k)
+
+        Wf, UPf = W.reshape(m * m, 3), UP.reshape(-1)
+
+        def position(man, lat, sub):
+            xy = sub[:, 0] * m + sub[:, 1]
+            idx = ((man * s1 + lat[:, 0]) * s2 + lat[:, 1]) * 2 + UPf.take(xy)
+            w = Wf.take(xy, axis=0)
+            V = VT.take(idx, axis=0)
+            return w[:, 0:1] * V[:, 0] + w[:, 1:2] * V[:, 1] + w[:, 2:3] * V[:, 2]
+
+        return position
+
+    def random_state(self, rng, man, m):
+        lat = np.floor(rng.random((len(man), self.d)) * self.squares[man]).astype(np.int64)
+        sub = rng.integers(0, m, size=(len(man), self.d))
+        return lat, sub
+
+
+def _finish(L: "_Lattice", lat: np.ndarray, sub: np.ndarray, m: int, n_walk: int, bary_tol: float, dist_tol: float):
+    """Mutual point of the three simplices of a state, walking towards it if it lies outside.
+
+    lat, sub: (3, d). The least-squares point of the simplices' affine hulls has (extrapolated)
+    lattice coordinates on each grid; if it lies outside a simplex, the state moves to the
+    simplex containing those coordinates and tries again, at most n_walk times (n_walk=0: the
+    seed's single test). -> (point (k,), coords (3, d), rms) or None.
+    """
+    lat, sub = lat.copy(), sub.copy()
+    man = np.arange(3)
+    for _ in range(n_walk + 1):
+        off, _ = L.simplex((sub + 0.5) / m)
+        V = L.vertices(man, lat, off)
+        if not np.all(np.isfinite(V)):
+            return None
+        point, bary, rms = simplex_mutual_point(V)
+        coords = lat + np.einsum("nv,nvd->nd", bary, off.astype(float))
+        if np.all(bary >= -bary_tol) and rms <= dist_tol:
+            return point, coords, rms
+        if not np.all(np.isfinite(coords)):
+            return None
+        sq = L.squares[man]
+        coords = np.clip(coords, 0.0, sq - 1e-9)
+        new_lat = np.minimum(np.floor(coords).astype(np.int64), sq - 1)
+        new_sub = np.clip(np.floor((coords - new_lat) * m).astype(np.int64), 0, m - 1)
+        if np.array_equal(new_lat, lat) and np.array_equal(new_sub, sub):
+            return None
+        lat, sub = new_lat, new_sub
+    return None
+
+
+def mcmc_intersect(
+    grids: Sequence[np.ndarray],
+    rng: np.random.Generator,
+    n_chains: int = 200,
+    n_steps: int = 500,
+    m: int = 100,
+    mu: float = 1.0,
+    eps: float = 1e-6,
+    p_coarse: float = 0.5,
+    p_jump: float = 0.01,
+    wrap: Sequence[bool] | None = None,
+    n_check: int = 20,
+    bary_tol: float | None = None,
+    dist_tol: float | None = None,
+    max_restarts: int = 3,
+    n_walk: int = 8,
+) -> MCMCResult:
+    """Mutual intersection point of three gridded manifolds by Metropolis search (seed §5.3).
+
+    grids: three (n1, n2, 3) grids (modulus case) or three (n1, n2, n3, 5) grids (Kruppa case);
+    NaN marks holes (states touching them have likelihood 0). rng: the Generator.
+    n_chains × n_steps: Metropolis iterations per run (see module doc); m: sub-lattice
+    resolution (seed 100); mu, eps: likelihood 1/(d12+d13+d23+eps)^mu (seed mu=1, eps=1e-6);
+    p_coarse: share of coarse moves (seed 0.5); p_jump: chance of a random position jump;
+    wrap: per lattice axis, whether it is periodic; n_check: best states finished per run;
+    bary_tol / dist_tol: success test of the final simplex point (inside each simplex within
+    bary_tol in barycentric terms and rms pairwise distance <= dist_tol). Defaults: 2-manifolds
+    1e-9 and 1e-9 × data extent (exact triangle intersection); 3-manifolds 0.1 and 0.1 × the
+    median lattice edge (tetrahedra of curved manifolds only nearly meet). n_walk: steps of the
+    finishing walk from a best state's simplices towards their least-squares mutual point
+    (0 = the seed's plain test of the best simplices).
+    returns :class:`MCMCResult`. Raises CalibrationError if no run succeeds.
+    """
+    if len(grids) != 3:
+        raise ValueError(f"mcmc_intersect intersects exactly 3 manifolds, got {len(grids)}")
+    L = _Lattice(grids, wrap)
+    d, k = L.d, L.k
+    finite = L.G[np.all(np.isfinite(L.G), axis=1)]
+    if len(finite) == 0:
+        raise CalibrationError("manifold grids contain no finite points; check the manifold sampling")
+    if bary_tol is None:
+        bary_tol = 1e-9 if d == 2 else 0.1
+    if dist_tol is None:
+        if d == 2:
+            dist_tol = 1e-9 * float(np.ptp(finite, axis=0).max())
+        else:
+            g0 = np.asarray(grids[0], dtype=float)
+            edge = np.linalg.norm(np.diff(g0, axis=0), axis=-1)
+            dist_tol = 0.1 * float(np.nanmedian(edge))
+    position = L.position_function(m)
+    C = int(n_chains)
+    ar = np.arange(C)
+    man_all = np.tile(np.arange(3), C)
+    total = 0
+    for attempt in range(max_restarts + 1):
+        # random valid starting states
+        lat = np.zeros((C, 3, d), np.int64)
+        sub = np.zeros((C, 3, d), np.int64)
+        X = np.full((C, 3, k), np.nan)
+        todo = np.arange(C * 3)
+        for _ in range(200):
+            if todo.size == 0:
+                break
+            man = man_all[todo]
+            la, su = L.random_state(rng, man, m)
+            pos = L.position(man, la, su, m)
+            ok = np.all(np.isfinite(pos), axis=1)
+            c, i = todo[ok] // 3, todo[ok] % 3
+            lat[c, i], sub[c, i], X[c, i] = la[ok], su[ok], pos[ok]
+            todo = todo[~ok]
+        if todo.size:
+            raise CalibrationError("could not place MCMC chains on the manifold grids (almost all NaN)")
+
+        DM = np.linalg.norm(X[:, :, None] - X[:, None, :], axis=-1)  # (C, 3, 3) pairwise distances
+        D = DM.sum(axis=(1, 2)) / 2
+        # flat views: row c*3+i is manifold i of chain c (fancy indexing on flat rows is fastest)
+        latf, subf, Xf = lat.reshape(C * 3, d), sub.reshape(C * 3, d), X.reshape(C * 3, k)
+        DMf, DMr = DM.reshape(C * 3, 3), DM.reshape(-1)
+        RS = DMf.sum(axis=1)  # (C*3,) sum of distances from manifold i's point to the other two
+        best_D, best_lat, best_sub = D.copy(), lat.copy(), sub.copy()
+        # all random numbers of the run at once: manifold, lattice/sub-lattice step, acceptance
+        I = rng.integers(0, 3, size=(n_steps, C))
+        coarse = rng.random((n_steps, C)) < p_coarse
+        axis = rng.integers(0, d, size=(n_steps, C))
+        sign = np.where(rng.random((n_steps, C)) < 0.5, -1, 1)
+        step = np.zeros((n_steps, C, d), np.int64)
+        np.put_along_axis(step, axis[..., None], sign[..., None], axis=2)
+        dlat = np.where(coarse[..., None], step, 0)
+        dsub = np.where(coarse[..., None], 0, step)
+        sqi = L.squares[I]  # (n_steps, C, d)
+        jump = rng.random((n_steps, C)) < p_jump
+        if jump.any():  # a random jump redraws the whole position of manifold i
+            jt, jc = np.nonzero(jump)
+            dlat[jt, jc] = np.floor(rng.random((jt.size, d)) * sqi[jt, jc]).astype(np.int64)
+            dsub[jt, jc] = rng.integers(0, m, size=(jt.size, d))
+        # accept T when u * like(S) < like(T)  <=>  D_T + eps < (D_S + eps) * u^(-1/mu)
+        uinv = (rng.random((n_steps, C)) + 1e-300) ** (-1.0 / mu)
+        rows3 = ar * 3
+        for t in range(n_steps):
+            i = I[t]
+            r = rows3 + i
+            jp = jump[t][:, None]
+            la = np.where(jp, dlat[t], np.mod(latf.take(r, axis=0) + dlat[t], sqi[t]))
+            su = np.where(jp, dsub[t], np.mod(subf.take(r, axis=0) + dsub[t], m))
+            pos = position(i, la, su)
+            diff = X - pos[:, None, :]
+            diff *= diff
+            sq2 = diff[..., 0]
+            for kk in range(1, k):
+                sq2 = sq2 + diff[..., kk]
+            nd = np.sqrt(sq2)  # (C, 3)
+            nd.reshape(-1)[r] = 0.0
+            Dn = D - RS.take(r) + (nd[:, 0] + nd[:, 1] + nd[:, 2])
+            acc = (Dn + eps) < (D + eps) * uinv[t]  # NaN (a hole) is never accepted
+            if acc.any():
+                ra, ca, ia = r[acc], ar[acc], i[acc]
+                latf[ra], subf[ra], Xf[ra] = la[acc], su[acc], pos[acc]
+                nda = nd[acc]
+                DMf[ra] = nda
+                for j in range(3):
+                    DMr[(ca * 3 + j) * 3 + ia] = nda[:, j]
+                RS[ca * 3 + 0] = DM[ca, 0].sum(axis=1)
+                RS[ca * 3 + 1] = DM[ca, 1].sum(axis=1)
+                RS[ca * 3 + 2] = DM[ca, 2].sum(axis=1)
+                D[acc] = Dn[acc]
+                better = acc & (D < best_D)
+                if better.any():
+                    best_D[better] = D[better]
+                    best_lat[better] = lat[better]
+                    best_sub[better] = sub[better]
+        total += C * n_steps
+        # finish the best states: exact mutual point of their three simplices (with a short walk)
+        tried = set()
+        for c in np.argsort(best_D)[: max(1, n_check)]:
+            key = (tuple(best_lat[c].ravel()), tuple(best_sub[c].ravel()))
+            if key in tried:
+                continue
+            tried.add(key)
+            found = _finish(L, best_lat[c], best_sub[c], m, n_walk, bary_tol, dist_tol)
+            if found is not None:
+                point, coords, rms = found
+                return MCMCResult(point, coords, rms, float(best_D[c]), total, attempt)
+    raise CalibrationError(
+        f"MCMC found no mutual intersection of the three manifolds in {max_restarts + 1} runs of "
+        f"{n_chains}x{n_steps} iterations; the manifolds may not intersect (check the inputs or use more iterations)"
+    )

@@ -1,0 +1,363 @@
+"""Voting (a Hough transform) for a mutual intersection point of manifolds (seed §5.2, Fig. 8, App. C).
+
+Each manifold is a vectorised callable ``f(params (N, d)) -> (N, k)`` with params in [0, 1]^d
+(NaN where undefined): 2-manifolds in R^3 (d=2, k=3, modulus case) or 3-manifolds in R^5
+(d=3, k=5, Kruppa case). The search region is a hypercube (centre, half-width).
+
+Algorithm F with the forced-spread sampling of App. C.1 and the range dithering of App. C.2:
+
+- seed the manifolds with random samples in the region (C.1 step 3; batched: all of a batch
+  that land inside are kept);
+- the ``n_allowed_to_reproduce`` most recent *fecund* samples of each manifold produce
+  offspring by range dithering (C.2: 20 % within ±0.1Δ, 50 % within ±Δ, 25 % within ±10Δ,
+  5 % a fresh uniform draw; Δ = parameter range of the manifold's samples in the region / 10);
+  an offspring in a fecund voxel (``fecund_factor`` × finer than the voting voxels) that has
+  no fecund sample of that manifold yet becomes fecund (C.1 steps 5.1–5.3);
+- a manifold votes once for every voting voxel holding one of its samples; votes are counted
+  with ``np.unique`` on integer voxel codes (no dense arrays in R^5);
+- manifolds are balanced by ``minimum_fecund_count`` (C.1 steps 5–8: start 50, +50 until
+  ``sufficient_fecund_count``, then +50 while the best voxel lacks ``vote_fraction`` of the
+  active manifolds' votes; failure past ``max_fecund_count``);
+- zoom in (C.1 step 10): the new region is half as wide, centred on the centre of mass of the
+  votes within 2 voxels of the winner (counting only voxels that themselves reach the zoom
+  threshold: with every vote counted, the centre drifts towards where the sheets fan out and,
+  measured, leaves the intersection behind after a few zooms); samples outside are discarded, fecund lists rebuilt;
+  a manifold with no sample left in the region is dropped (Fig. 8 step 5);
+- when at least ``min_manifolds`` of the manifolds that voted near the winner are linear in
+  the region (rms distance of their samples from a fitted d-flat below ``linear_tol`` × the
+  region width), their flats are intersected by Eq. 11 (least squares) and the point returned.
+
+Deviations, on purpose: a manifold that cannot make new fecund samples for
+``max_barren_rounds`` rounds stops sampling in the current region but keeps its votes (the
+seed marks it inactive; here a manifold saturating a small region is not an outlier); it is
+dropped only when it leaves the region. Δ is recomputed every round, not only after a zoom.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from sfmcal.errors import CalibrationError
+from sfmcal.intersect.normalise import fit_affine_subspace
+
+__all__ = ["VoteResult", "dither", "vote"]
+
+
+@dataclass
+class VoteResult:
+    """Outcome of :func:`vote`.
+
+    point: (k,); centre, half_width: the final search region (hypercube); n_zooms: zoom-in
+    steps made; active: (n,) bool, manifolds still considered at the end; used: indices of the
+    manifolds whose flats gave the Eq. 11 solution (empty if the region centre was returned);
+    linear_solution: whether Eq. 11 gave the point (else the point is the final region's
+    centre of votes); n_evaluations: manifold points evaluated in total.
+    """
+
+    point: np.ndarray
+    centre: np.ndarray
+    half_width: float
+    n_zooms: int
+    active: np.ndarray
+    used: list = field(default_factory=list)
+    linear_solution: bool = False
+    n_evaluations: int = 0
+
+
+def dither(params: np.ndarray, delta: np.ndarray, rng: np.random.Generator, wrap: np.ndarray | None = None) -> np.ndarray:
+    """Range dithering of App. C.2: offspring coordinates near their parents'.
+
+    params: (N, d) parents in [0, 1]^d; delta: (d,) the Δ of each coordinate.
+    With r uniform in [0, 1]: r > 0.80 -> ±0.1Δ; 0.30 < r <= 0.80 -> ±Δ; 0.05 < r <= 0.30 ->
+    ±10Δ; otherwise a fresh uniform draw of every coordinate (the seed's ``newTh = randNP()·π``
+    covers θ's whole range; in [0, 1] coordinates that is a uniform draw). Offsets are
+    ``randNP()`` ∈ [-1, 1] times the scale, independently per coordinate. Coordinates leaving
+    [0, 1] are reflected back (wrapped for the axes where ``wrap`` is True).
+    returns (N, d)
+    """
+    N, d = params.shape
+    r = rng.random(N)
+    scale = np.where(r > 0.80, 0.1, np.where(r > 0.30, 1.0, 10.0))
+    out = params + rng.uniform(-1.0, 1.0, size=(N, d)) * (scale[:, None] * delta[None, :])
+    fresh = r <= 0.05
+    out[fresh] = rng.random((int(fresh.sum()), d))
+    wrap = np.zeros(d, bool) if wrap is None else np.asarray(wrap, bool)
+    wrapped = np.mod(out, 1.0)
+    reflected = np.abs(np.mod(out + 1.0, 2.0) - 1.0)
+    return np.where(wrap[None, :], wrapped, reflected)
+
+
+class _Manifold:
+    """Samples of one manifold in the current region (internal)."""
+
+    def __init__(self, f: Callable, d: int):
+        self.f = f
+        self.d = d
+        self.params = np.zeros((0, d))
+        self.points = None
+        self.fecund_params = np.zeros((0, d))
+        self.fecund_codes = np.zeros(0, np.int64)
+        self.active = True
+        self.exhausted = False
+        self.barren = 0
+
+
+def _evaluate(f: Callable, params: np.ndarray, k: int | None) -> np.ndarray:
+    pts = np.asarray(f(params), dtype=float)
+    if pts.ndim != 2 or pts.shape[0] != params.shape[0] or (k is not None and pts.shape[1] != k):
+        raise ValueError(f"manifold callable returned shape {pts.shape}, expected ({params.shape[0]}, k)")
+    return pts
+
+
+def vote(
+    manifolds: Sequence[Callable[[np.ndarray], np.ndarray]],
+    param_dim: int,
+    region: tuple[np.ndarray, np.ndarray],
+    rng: np.random.Generator,
+    n_vote_voxels: int | None = None,
+    fecund_factor: int = 2,
+    n_allowed_to_reproduce: int = 20,
+    n_offspring: int = 10,
+    minimum_fecund_count: int = 50,
+    minimum_fecund_increment: int = 50,
+    sufficient_fecund_count: int | None = None,
+    max_fecund_count: int | None = None,
+    vote_fraction: float = 0.75,
+    min_manifolds: int = 3,
+    linear_tol: float = 1e-5,
+    max_zooms: int = 60,
+    n_seed: int = 4000,
+    max_barren_rounds: int = 20,
+    wrap: Sequence[bool] | None = None,
+    max_backtracks: int = 5,
+    com_radius: int | None = None,
+) -> VoteResult:
+    """A mutual intersection point of n >= 3 manifolds by voting (seed Fig. 8 with App. C.1–C.2).
+
+    manifolds: callables f(params (N, d)) -> (N, k), params in [0, 1]^d, NaN where undefined;
+    param_dim: d; region: (lo (k,), hi (k,)) the initial search box (its centre and the larger
+    half-side define the hypercube V_0); rng: the Generator for all sampling.
+    Sampling: n_vote_voxels voting voxels per side (default 10 in R^3, 6 in R^5), fecund
+    voxels fecund_factor times finer,
+    n_allowed_to_reproduce most recent fecund samples each make n_offspring offspring per
+    round; minimum/sufficient/max_fecund_count and minimum_fecund_increment as in App. C.1
+    (defaults: sufficient = max(300, 0.4 × fecund voxels per side ^ d), so that no vote is
+    decided before each manifold has spread over a good part of the region; max = 4 ×
+    sufficient).
+    Decision: a zoom needs a voxel with ceil(vote_fraction × active manifolds) votes (and at
+    least min_manifolds). Finish: Eq. 11 once min_manifolds of the manifolds near the winner are
+    linear to linear_tol (rms residual / region width). wrap: (d,) periodic parameters.
+    com_radius: the zoom centre is the centre of mass of the votes within this many voxels of
+    the winner (default 2 as in C.1 step 10.1.1 when there are >= 10 voxels per side, else 1:
+    Fig. 8's "immediate neighbours"). max_backtracks: when voting fails in a zoomed region, return to the previous region with
+    the voxels around the failed winner barred (C.1 step 8's alternative), at most this often.
+    returns :class:`VoteResult`. Raises CalibrationError when fewer than min_manifolds
+    manifolds reach the region or voting finds no voxel with enough votes.
+    """
+    d = int(param_dim)
+    lo, hi = (np.asarray(x, dtype=float) for x in region)
+    k = lo.size
+    if d >= k:
+        raise ValueError(f"param_dim must be smaller than the space dimension {k}")
+    n = len(manifolds)
+    if n < min_manifolds:
+        raise CalibrationError(f"voting needs at least {min_manifolds} manifolds, got {n}; use more image pairs")
+    wrap_a = np.zeros(d, bool) if wrap is None else np.asarray(wrap, bool)
+    if n_vote_voxels is None:
+        n_vote_voxels = 10 if k <= 3 else 6
+    nf_side = int(n_vote_voxels) * int(fecund_factor)
+    if com_radius is None:  # C.1 step 10.1.1 uses 2 voxels; with 6 voxels per side that is the whole region
+        com_radius = 2 if n_vote_voxels >= 10 else 1
+    if sufficient_fecund_count is None:  # about 40 % of the fecund voxels a d-manifold crosses
+        sufficient_fecund_count = max(300, int(0.4 * nf_side**d))
+    if max_fecund_count is None:
+        max_fecund_count = 4 * int(sufficient_fecund_count)
+    centre = (lo + hi) / 2
+    half = float(np.max(hi - lo) / 2)
+    nv, nf = int(n_vote_voxels), int(n_vote_voxels) * int(fecund_factor)
+    mans = [_Manifold(f, d) for f in manifolds]
+    n_eval = 0
+
+    def inside(pts):
+        return np.all(np.isfinite(pts), axis=1) & np.all(np.abs(pts - centre) <= half, axis=1)
+
+    def codes(pts, per_side):
+        idx = np.floor((pts - (centre - half)) / (2 * half) * per_side).astype(np.int64)
+        idx = np.clip(idx, 0, per_side - 1)
+        return idx @ (per_side ** np.arange(k, dtype=np.int64))
+
+    def add_samples(man, params, pts):
+        """C.1 steps 5.2-5.3: keep samples in the region, make new fecund samples."""
+        ok = inside(pts)
+        params, pts = params[ok], pts[ok]
+        if man.points is None:
+            man.points = np.zeros((0, k))
+        man.params = np.concatenate([man.params, params])
+        man.points = np.concatenate([man.points, pts])
+        if len(pts) == 0:
+            return 0
+        fc = codes(pts, nf)
+        uc, first = np.unique(fc, return_index=True)
+        fresh = ~np.isin(uc, man.fecund_codes, assume_unique=True)
+        new = np.sort(first[fresh])
+        if new.size:
+            man.fecund_codes = np.union1d(man.fecund_codes, uc[fresh])
+            man.fecund_params = np.concatenate([man.fecund_params, params[new]])
+        return int(new.size)
+
+    def reset_region():
+        """C.1 steps 10.3-10.5: keep samples inside, rebuild fecund lists; drop absent manifolds."""
+        for man in mans:
+            if not man.active:
+                continue
+            params, pts = man.params, man.points
+            man.params = np.zeros((0, d))
+            man.points = np.zeros((0, k))
+            man.fecund_params = np.zeros((0, d))
+            man.fecund_codes = np.zeros(0, np.int64)
+            man.exhausted, man.barren = False, 0
+            if pts is not None and len(pts):
+                add_samples(man, params, pts)
+            if len(man.points) == 0:
+                man.active = False
+
+    # C.1 step 3: seed every manifold with samples inside V_0
+    for man in mans:
+        for _ in range(10):
+            p = rng.random((n_seed, d))
+            pts = _evaluate(man.f, p, k)
+            n_eval += n_seed
+            add_samples(man, p, pts)
+            if len(man.points):
+                break
+        if len(man.points) == 0:
+            man.active = False
+
+    def n_active():
+        return sum(m.active for m in mans)
+
+    def snapshot():
+        return [(m.params.copy(), None if m.points is None else m.points.copy(), m.active) for m in mans]
+
+    def restore(snap):
+        for m, (p, x, act) in zip(mans, snap):
+            m.params, m.points, m.active = p.copy(), None if x is None else x.copy(), act
+        reset_region()
+
+    def unravel(c):
+        return (c[:, None] // (nv ** np.arange(k, dtype=np.int64))[None]) % nv
+
+    # history of regions for backtracking (C.1 step 8's alternative): (centre, half, samples, barred)
+    history: list = []
+    prev_com: list = []
+    barred: list = []  # points whose voxels (and neighbours) may not win in this region
+    n_backtracks = 0
+    n_zooms = 0
+    while True:
+        try:
+            if n_active() < min_manifolds:
+                raise CalibrationError(
+                    f"voting kept only {n_active()} of {n} manifolds in the search region; "
+                    "the manifolds do not meet there (enlarge the region or check the inputs)"
+                )
+            min_fecund = int(minimum_fecund_count)
+            threshold = max(int(min_manifolds), int(np.ceil(vote_fraction * n_active())))
+            while True:
+                # C.1 steps 5-6: sample until every active manifold has min_fecund fecund samples
+                while True:
+                    hungry = [m for m in mans if m.active and not m.exhausted and len(m.fecund_params) < min_fecund]
+                    if not hungry:
+                        break
+                    for man in hungry:
+                        par = man.fecund_params[-n_allowed_to_reproduce:]
+                        span = man.params.max(axis=0) - man.params.min(axis=0)
+                        delta = np.maximum(span / 10.0, 1e-12)
+                        child = dither(np.repeat(par, n_offspring, axis=0), delta, rng, wrap_a)
+                        pts = _evaluate(man.f, child, k)
+                        n_eval += len(child)
+                        if add_samples(man, child, pts) == 0:
+                            man.barren += 1
+                            if man.barren >= max_barren_rounds:
+                                man.exhausted = True  # C.1 step 5.4 (kept for voting, see module doc)
+                        else:
+                            man.barren = 0
+                # C.1 step 7
+                if min_fecund < sufficient_fecund_count:
+                    min_fecund += minimum_fecund_increment
+                    continue
+                # C.1 step 8: count votes (one per manifold per voxel)
+                per = [np.unique(codes(m.points, nv)) for m in mans if m.active]
+                owners = np.concatenate([np.full(len(c), j) for j, c in enumerate(per)])
+                allc = np.concatenate(per)
+                vox, cnt = np.unique(allc, return_counts=True)
+                vidx = unravel(vox)
+                score = cnt.copy()
+                for bp in barred:  # voxels barred after a failed zoom from this region
+                    bidx = np.floor((bp - (centre - half)) / (2 * half) * nv)
+                    score[np.max(np.abs(vidx - bidx), axis=1) <= 1] = 0
+                best = int(np.argmax(score))
+                if score[best] >= threshold:
+                    break
+                min_fecund += minimum_fecund_increment
+                all_done = all(m.exhausted for m in mans if m.active)
+                if min_fecund > max_fecund_count or all_done:
+                    raise CalibrationError(
+                        f"voting found no voxel shared by {threshold} manifolds (best: {score[best]}) after "
+                        f"{n_zooms} zoom-ins; the manifolds may not intersect in the search region"
+                    )
+        except CalibrationError:
+            if not history or n_backtracks >= max_backtracks:
+                raise
+            # backtrack to the previous, larger region and bar the voxel that led here
+            centre, half, snap, barred = history.pop()
+            barred = barred + [prev_com.pop()]
+            restore(snap)
+            n_zooms -= 1
+            n_backtracks += 1
+            continue
+        cnt = score
+        # voxel geometry of the winner and its neighbourhood (within 2 voxels, C.1 step 10.1.1)
+        # the winner: most votes; ties broken by the votes of the 3^k neighbourhood
+        tied = np.flatnonzero(cnt == cnt[best])
+        if tied.size > 1:
+            cheb = np.max(np.abs(vidx[tied][:, None, :] - vidx[None, :, :]), axis=2)  # (T, V)
+            best = int(tied[np.argmax((cheb <= 1) @ cnt)])
+        widx = vidx[best]
+        near = np.max(np.abs(vidx - widx), axis=1) <= com_radius
+        heavy = near & (cnt >= threshold)
+        vsize = 2 * half / nv
+        vcent = centre - half + (vidx[heavy] + 0.5) * vsize
+        com = (cnt[heavy, None] * vcent).sum(axis=0) / cnt[heavy].sum()
+        # C.1 step 9: linear solution by Eq. 11 from manifolds that voted near the winner
+        act = [j for j, m in enumerate(mans) if m.active]
+        near_codes = vox[near]
+        voters = sorted({act[o] for o in np.unique(owners[np.isin(allc, near_codes)])})
+        flats = []
+        for j in voters:
+            man = mans[j]
+            if len(man.points) < 4 * (d + 1):
+                continue
+            c0, _, normals, resid = fit_affine_subspace(man.points, d)
+            if resid <= linear_tol * 2 * half:
+                flats.append((j, c0, normals))
+        if len(flats) >= min_manifolds and len(flats) * (k - d) >= k:
+            A = np.concatenate([nm for _, _, nm in flats])
+            b = np.concatenate([nm @ c0 for _, c0, nm in flats])
+            q, *_ = np.linalg.lstsq(A, b, rcond=None)
+            if np.all(np.abs(q - centre) <= 2 * half):
+                return VoteResult(
+                    q, centre, half, n_zooms, np.array([m.active for m in mans]), [j for j, _, _ in flats], True, n_eval
+                )
+        if n_zooms >= max_zooms:
+            return VoteResult(com, centre, half, n_zooms, np.array([m.active for m in mans]), [], False, n_eval)
+        # C.1 step 10: zoom in
+        history.append((centre.copy(), half, snapshot(), barred))
+        prev_com.append(com.copy())
+        barred = []
+        centre = com
+        half = half / 2
+        n_zooms += 1
+        reset_region()
