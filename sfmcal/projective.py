@@ -128,7 +128,11 @@ class ProjectiveReconstruction:
     point has w > 0 and positive depth in every view that sees it (HZ §21), False for a
     point that could not be made consistent; quasi_affine: did the plane at infinity end up
     separating neither points nor camera centres; initial_pair: the two views that
-    started the reconstruction; reprojection_rms_linear: RMS before bundle adjustment (px).
+    started the reconstruction; reprojection_rms_linear: RMS before bundle adjustment (px);
+    centres_ambiguous: the camera centres can be separated from the points by a plane, so two
+    frames are quasi-affine for the points (HZ §21, Hartley 1998); the one with the larger
+    margin was kept, and in the other the true plane at infinity passes between the cameras
+    and the scene (never through the scene).
     """
 
     cameras: np.ndarray
@@ -140,6 +144,7 @@ class ProjectiveReconstruction:
     quasi_affine: bool = True
     initial_pair: tuple[int, int] = (0, 1)
     reprojection_rms_linear: float = float("nan")
+    centres_ambiguous: bool = False
 
 
 def reprojection_residuals(cameras: np.ndarray, points: np.ndarray, tracks: np.ndarray) -> np.ndarray:
@@ -298,9 +303,14 @@ def _separating_plane(Xu: np.ndarray, Cu: np.ndarray) -> tuple[np.ndarray, float
     """Plane v (4,) with v.X_j > 0 for all points and delta v.C_i > 0 (one delta) for all
     centres, maximising the margin (HZ Alg. 21.1, as a linear program).
 
-    Xu: (p, 4), Cu: (c, 4) unit rows. Returns (v, margin); margin <= 0 means none exists.
+    Xu: (p, 4), Cu: (c, 4) unit rows. Returns (v, margin, n_feasible); margin <= 0 means
+    none exists. Both signs delta are tried: when the centres can be separated from the
+    points by a plane, both are feasible (Hartley, "Cheirality", IJCV 1998: the orientation is
+    then not fixed by the images) and only one puts the true plane at infinity outside
+    both; the larger margin is kept (in our synthetic trials it was the right one), and
+    ``n_feasible == 2`` tells the caller.
     """
-    best_v, best_t = None, -np.inf
+    best_v, best_t, n_feasible = None, -np.inf, 0
     for delta in (1.0, -1.0):
         A = np.concatenate([-Xu, -delta * Cu], axis=0)
         A_ub = np.concatenate([A, np.ones((len(A), 1))], axis=1)
@@ -308,9 +318,11 @@ def _separating_plane(Xu: np.ndarray, Cu: np.ndarray) -> tuple[np.ndarray, float
             c=np.r_[0, 0, 0, 0, -1.0], A_ub=A_ub, b_ub=np.zeros(len(A)),
             bounds=[(-1, 1)] * 4 + [(None, 1)], method="highs",
         )
+        if res.status == 0 and -res.fun > 1e-9:
+            n_feasible += 1
         if res.status == 0 and -res.fun > best_t:
             best_v, best_t = res.x[:4], -res.fun
-    return best_v, best_t
+    return best_v, best_t, n_feasible
 
 
 def _quasi_affine_rounded(P: np.ndarray, X: np.ndarray, seen: np.ndarray):
@@ -327,7 +339,7 @@ def _quasi_affine_rounded(P: np.ndarray, X: np.ndarray, seen: np.ndarray):
     consistent = ~np.any(seen & (w <= 0), axis=0)
     Xu = normalize(X.T)
     Cu = normalize(_oriented_centers(P))
-    v, margin = _separating_plane(Xu[consistent], Cu)
+    v, margin, n_feasible = _separating_plane(Xu[consistent], Cu)
     quasi_affine = v is not None and margin > 1e-9
     if quasi_affine:
         v = v / np.linalg.norm(v)
@@ -357,7 +369,7 @@ def _quasi_affine_rounded(P: np.ndarray, X: np.ndarray, seen: np.ndarray):
     P = frobenius_normalize(P @ np.linalg.inv(G))
     with np.errstate(divide="ignore", invalid="ignore"):
         X = X / X[3]
-    return P, X, in_front, bool(quasi_affine)
+    return P, X, in_front, bool(quasi_affine), n_feasible == 2
 
 
 def projective_reconstruction(
@@ -421,7 +433,7 @@ def projective_reconstruction(
     if bundle_adjust:
         ci, pj = np.nonzero(seen[registered][:, tri])
         Pr, Xr = _bundle_adjust(Pr, Xr, ci, pj, xn[registered][:, tri][ci, pj])
-    Pr, Xr, front_t, quasi_affine = _quasi_affine_rounded(Pr, Xr, seen[registered][:, tri])
+    Pr, Xr, front_t, quasi_affine, ambiguous = _quasi_affine_rounded(Pr, Xr, seen[registered][:, tri])
     cams[registered] = frobenius_normalize(np.linalg.inv(T) @ Pr)  # back to pixels
     points = np.full((4, m), np.nan)
     points[:, tri] = Xr
@@ -437,6 +449,7 @@ def projective_reconstruction(
         quasi_affine=quasi_affine,
         initial_pair=(i0, j0),
         reprojection_rms_linear=rms_linear,
+        centres_ambiguous=ambiguous,
     )
 
 

@@ -161,15 +161,30 @@ def test_orientation_signs_when_half_the_cameras_are_flipped():
     assert np.all(w * s[:, None] * sigma[None, :] > 0)
 
 
+def _truly_quasi_affine(r, s) -> bool:
+    """Does the true plane at infinity, seen in the reconstruction's frame, leave all points and
+    all camera centres on one side (noiseless scenes only)?"""
+    H = _solve_point_homography(r.points, _true_homogeneous(s))  # Y ~ H X
+    C = np.linalg.svd(r.cameras)[2][:, -1, :]
+    C = C / C[:, 3:]  # the centres are finite in a quasi-affine frame; points have X[3] = 1
+    sides = np.sign(np.r_[H[3] @ r.points, C @ H[3]])
+    return bool(np.all(sides == sides[0]))
+
+
 def test_many_scenes_are_quasi_affine_and_in_front():
     rng = np.random.default_rng(60)
+    n_ambiguous = 0
     for k in range(30):
         lens = "wide" if k % 2 else "medium"
-        s = random_scene(rng, 3 + k % 4, lens=lens, object_width=170.0, noise=float(k % 3))
+        s = random_scene(rng, 2 + k % 4, lens=lens, object_width=170.0, noise=float(k % 3))
         r = projective_reconstruction(s.tracks)
         assert r.registered.all() and r.quasi_affine and r.in_front.all(), k
         w = np.einsum("nj,jm->nm", r.cameras[:, 2, :], r.points)
         assert np.all(w > 0) and np.all(np.linalg.det(r.cameras[:, :, :3]) > 0), k
+        if k % 3 == 0:  # noiseless: check against the truth, also when two frames were possible
+            assert _truly_quasi_affine(r, s), k
+            n_ambiguous += r.centres_ambiguous
+    assert n_ambiguous >= 1  # the ambiguous case (centres separable from the points) is covered
 
 
 def test_two_views_and_eight_points():
