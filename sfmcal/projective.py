@@ -132,7 +132,8 @@ class ProjectiveReconstruction:
     centres_ambiguous: the camera centres can be separated from the points by a plane, so two
     frames are quasi-affine for the points (HZ §21, Hartley 1998); the one with the larger
     margin was kept, and in the other the true plane at infinity passes between the cameras
-    and the scene (never through the scene).
+    and the scene (never through the scene); inliers: (n, m) bool, the observations used
+    in the final bundle adjustment.
     """
 
     cameras: np.ndarray
@@ -145,6 +146,7 @@ class ProjectiveReconstruction:
     initial_pair: tuple[int, int] = (0, 1)
     reprojection_rms_linear: float = float("nan")
     centres_ambiguous: bool = False
+    inliers: np.ndarray = field(default=None)
 
 
 def reprojection_residuals(cameras: np.ndarray, points: np.ndarray, tracks: np.ndarray) -> np.ndarray:
@@ -202,14 +204,17 @@ def _complement_bases(V: np.ndarray) -> np.ndarray:
     return Q[:, :, 1:]
 
 
-def _bundle_adjust(P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs) -> tuple[np.ndarray, np.ndarray]:
+def _bundle_adjust(
+    P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs, loss: str = "linear", f_scale: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Projective bundle adjustment (HZ §18.1) of cameras P (c, 3, 4) and points X (4, p).
 
     Observations: camera index cam_idx (K,), point index pt_idx (K,), coordinates obs (K, 2).
     Every camera moves in the affine chart ``P0 + sum_k d_k B_k`` orthogonal to P0 (11 dof),
     every point in ``X0 + N e`` orthogonal to X0 (3 dof): scale drops out, the remaining
     15-dof projective gauge is left to the damping of the trust-region solver. The Jacobian is
-    analytic and sparse (2K x (11c + 3p)). Returns the refined P, X (unit norms).
+    analytic and sparse (2K x (11c + 3p)). loss, f_scale: as in scipy ``least_squares``
+    (f_scale in the units of obs). Returns the refined P, X (unit norms).
     """
     c, p = P.shape[0], X.shape[1]
     P0 = frobenius_normalize(P).reshape(c, 12)
@@ -262,7 +267,7 @@ def _bundle_adjust(P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs) -> tuple[
     theta0 = np.zeros(11 * c + 3 * p)
     res = least_squares(
         fun, theta0, jac=jac, method="trf", tr_solver="lsmr", x_scale="jac",
-        ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=50,
+        ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=50, loss=loss, f_scale=f_scale,
     )
     Pc, Xc = unpack(res.x)
     return frobenius_normalize(Pc), normalize(Xc).T
@@ -373,13 +378,24 @@ def _quasi_affine_rounded(P: np.ndarray, X: np.ndarray, seen: np.ndarray):
 
 
 def projective_reconstruction(
-    tracks: np.ndarray, rng: np.random.Generator | None = None, bundle_adjust: bool = True
+    tracks: np.ndarray,
+    rng: np.random.Generator | None = None,
+    bundle_adjust: bool = True,
+    loss: str = "linear",
+    loss_scale: float = 2.0,
+    outlier_threshold: float | None = None,
 ) -> ProjectiveReconstruction:
     """Projective cameras and points for all views from point tracks, quasi-affine and rounded.
 
     tracks: (n, m, 2) pixels, NaN where a view does not see a point; n >= 2.
     rng: Generator for the RANSAC of the initial pair's F (stray bad tracks do not spoil the
     start); default ``numpy.random.default_rng(0)``. bundle_adjust: run the projective BA.
+    loss: the BA's loss, "linear" (least squares, the default) or a robust one of scipy
+    ``least_squares`` ("huber", "soft_l1", "cauchy") for tracks with stray bad observations;
+    loss_scale: its inlier scale in px. outlier_threshold: if given (px), observations whose
+    reprojection error after the BA exceeds it are dropped and the BA rerun (up to 3 times);
+    a robust loss makes the first round far better at exposing them. The observations kept
+    are ``inliers``; ``reprojection_rms`` is over those.
     Returns a :class:`ProjectiveReconstruction` (cameras (n, 3, 4) in pixel coordinates,
     points (4, m)). Views that share fewer than 6 triangulated points stay unregistered (NaN).
     Raises SfmcalError (EXIT_TOO_LITTLE_DATA) when no two views share 8 points.
@@ -430,19 +446,42 @@ def projective_reconstruction(
     scale = 1.0 / T[0, 0]  # normalised units -> px
     rms_linear = _rms(cams[registered], X[:, tri], xn[registered][:, tri]) * scale
     Pr, Xr = cams[registered], X[:, tri]
+    obs_mask = seen[registered][:, tri]  # (c, p) observations used
+    xs = xn[registered][:, tri]
     if bundle_adjust:
-        ci, pj = np.nonzero(seen[registered][:, tri])
-        Pr, Xr = _bundle_adjust(Pr, Xr, ci, pj, xn[registered][:, tri][ci, pj])
-    Pr, Xr, front_t, quasi_affine, ambiguous = _quasi_affine_rounded(Pr, Xr, seen[registered][:, tri])
+        for _round in range(4):
+            ci, pj = np.nonzero(obs_mask)
+            Pr, Xr = _bundle_adjust(
+                Pr, Xr, ci, pj, xs[ci, pj], loss=loss, f_scale=loss_scale * T[0, 0]
+            )
+            if outlier_threshold is None:
+                break
+            # drop observations whose reprojection error exceeds the threshold, then refit
+            d = np.linalg.norm(reprojection_residuals(Pr, Xr, xs), axis=-1) * scale
+            drop = obs_mask & (d > outlier_threshold)
+            if not drop.any():
+                break
+            obs_mask &= ~drop
+            keep = obs_mask.sum(axis=0) >= 2
+            obs_mask &= keep[None]
+            if not keep.all():
+                Xr = Xr.copy()
+                Xr[:, ~keep] = np.nan
+                sub = np.flatnonzero(tri)
+                tri[sub[~keep]] = False
+                Xr, xs, obs_mask = Xr[:, keep], xs[:, keep], obs_mask[:, keep]
+    Pr, Xr, front_t, quasi_affine, ambiguous = _quasi_affine_rounded(Pr, Xr, obs_mask)
     cams[registered] = frobenius_normalize(np.linalg.inv(T) @ Pr)  # back to pixels
     points = np.full((4, m), np.nan)
     points[:, tri] = Xr
     in_front = np.zeros(m, bool)
     in_front[tri] = front_t
+    inliers = np.zeros((n, m), bool)
+    inliers[np.ix_(registered, tri)] = obs_mask
     return ProjectiveReconstruction(
         cameras=cams,
         points=points,
-        reprojection_rms=_rms(cams[registered], points[:, tri], tracks[registered][:, tri]),
+        reprojection_rms=_rms(cams, points, np.where(inliers[..., None], tracks, np.nan)),
         registered=registered,
         triangulated=tri,
         in_front=in_front,
@@ -450,6 +489,7 @@ def projective_reconstruction(
         initial_pair=(i0, j0),
         reprojection_rms_linear=rms_linear,
         centres_ambiguous=ambiguous,
+        inliers=inliers,
     )
 
 

@@ -213,3 +213,20 @@ def test_canonical_first_camera_keeps_images_and_orientation():
     bad[1] = np.nan
     with pytest.raises(SfmcalError):
         canonical_first_camera(bad, r.points, index=1)
+
+
+def test_robust_loss_and_outlier_rejection():
+    rng = np.random.default_rng(90)
+    s = random_scene(rng, 5, noise=1.0, n_points=150)
+    tr = s.tracks.copy()
+    bad = rng.random(tr.shape[:2]) < 0.03
+    tr[bad] += rng.choice([-1, 1], size=(bad.sum(), 2)) * rng.uniform(10, 40, (bad.sum(), 2))
+    plain = projective_reconstruction(tr)
+    r = projective_reconstruction(tr, loss="soft_l1", outlier_threshold=4.0)
+    assert np.all(~r.inliers[bad])  # every gross error is dropped ...
+    assert (~r.inliers & ~bad).sum() <= 0.02 * (~bad).sum()  # ... and few good ones
+    assert 0.4 < r.reprojection_rms < 0.577
+    res = reprojection_residuals(r.cameras, r.points, s.tracks_clean)
+    res_plain = reprojection_residuals(plain.cameras, plain.points, s.tracks_clean)
+    assert np.sqrt(np.nanmean(res**2)) < 0.6 < np.sqrt(np.nanmean(res_plain**2))
+    assert plain.inliers.sum() == np.isfinite(tr[..., 0]).sum()  # nothing dropped by default
