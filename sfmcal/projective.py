@@ -9,7 +9,7 @@ Pipeline of :func:`projective_reconstruction`:
    retriangulation;
 3. projective bundle adjustment of the reprojection error in pixels (HZ §18.1), cameras and
    points updated in charts orthogonal to their current value, analytic sparse Jacobian;
-4. a quasi-affine frame (HZ §21: oriented projective geometry, Theorem 21.7 and Alg. 21.1 —
+4. a quasi-affine frame (HZ ch. 21 "Cheirality", quasi-affine reconstruction by linear programming —
    sign flips so that ``P_i X_j = w_ij x_ij`` with w_ij > 0, then a plane mapped to infinity
    that separates neither points nor camera centres, found by a linear program);
 5. the "rounded" frame of the seed §4.4 / §5.2: "the standard deviation of the position of
@@ -306,7 +306,7 @@ def _orient_signs(w: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def _separating_plane(Xu: np.ndarray, Cu: np.ndarray) -> tuple[np.ndarray, float]:
     """Plane v (4,) with v.X_j > 0 for all points and delta v.C_i > 0 (one delta) for all
-    centres, maximising the margin (HZ Alg. 21.1, as a linear program).
+    centres, maximising the margin (HZ ch. 21, as a linear program).
 
     Xu: (p, 4), Cu: (c, 4) unit rows. Returns (v, margin, n_feasible); margin <= 0 means
     none exists. Both signs delta are tried: when the centres can be separated from the
@@ -352,7 +352,7 @@ def _quasi_affine_rounded(P: np.ndarray, X: np.ndarray, seen: np.ndarray):
         H = np.concatenate([B.T, v[None]], axis=0)  # new 4th coordinate = v.X > 0
         X = H @ X
         P = P @ np.linalg.inv(H)
-    # All depths share one sign now (HZ Thm. 21.7): sign(det M_i) since w_ij > 0 and X_4 > 0.
+    # All depths share one sign now (HZ ch. 21): sign(det M_i) since w_ij > 0 and X_4 > 0.
     detM = np.linalg.det(P[:, :, :3])
     if np.sum(detM < 0) > np.sum(detM > 0):  # a mirror image: reflect
         Refl = np.diag([1.0, 1.0, -1.0, 1.0])
