@@ -53,7 +53,8 @@ class PeerResult:
     extraction + matching + mapping (``timings`` per stage); ``cpu_seconds`` the process's CPU
     time over the same span (all threads; less sensitive to other load); ``camera_model`` and
     ``camera_params`` as COLMAP reports them; ``num_points`` of the largest model;
-    ``num_models`` found.
+    ``num_models`` found; ``model_dir`` the largest model's folder under ``work_dir`` (COLMAP
+    binary format, readable by ``pycolmap.Reconstruction``), ``None`` if it was not written.
     """
 
     config: str
@@ -70,6 +71,7 @@ class PeerResult:
     camera_params: list = field(default_factory=list)
     num_points: int = 0
     num_models: int = 0
+    model_dir: Path | None = None
 
 
 def _options(config: str, num_threads: int):
@@ -145,7 +147,9 @@ def run_peer(images_dir: str | Path, work_dir: str | Path, config: str = "defaul
     if not models:
         raise SfmcalError(f"pycolmap ({config}) registered no images of {images_dir}",
                           EXIT_TOO_LITTLE_DATA)
-    rec = max(models.values(), key=lambda r: r.num_reg_images())
+    best = max(models, key=lambda k: models[k].num_reg_images())
+    rec = models[best]
+    model_dir = out / "sparse" / str(best)
     images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
     cam = rec.cameras[images[0].camera_id]
     R = np.stack([im.cam_from_world().rotation.matrix() for im in images])
@@ -155,7 +159,8 @@ def run_peer(images_dir: str | Path, work_dir: str | Path, config: str = "defaul
         names=[im.name for im in images], R=R, t=t, registered=len(images),
         total=len(names_all), seconds=t3 - t0, cpu_seconds=cpu, timings=timings,
         camera_model=cam.model_name, camera_params=[float(p) for p in cam.params],
-        num_points=rec.num_points3D(), num_models=len(models))
+        num_points=rec.num_points3D(), num_models=len(models),
+        model_dir=model_dir if model_dir.is_dir() else None)
 
 
 # --------------------------------------------------------------------------------------------

@@ -73,6 +73,8 @@ def test_run_peer_on_six_temple_views(tmp_path):
     assert res.K[0, 0] == res.K[1, 1]
     assert res.seconds == pytest.approx(sum(res.timings.values()), rel=1e-6)
     assert 0 < res.cpu_seconds < 4 * res.seconds
+    import pycolmap
+    assert pycolmap.Reconstruction(str(res.model_dir)).num_reg_images() == res.registered
     r = compare(res, gt)
     assert r["registered"] == res.registered
     assert r["focal_error_percent"] < 15.0
