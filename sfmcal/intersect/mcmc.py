@@ -261,8 +261,9 @@ def mcmc_intersect(
     wrap: per lattice axis, whether it is periodic; n_check: best states finished per run;
     bary_tol / dist_tol: success test of the final simplex point (inside each simplex within
     bary_tol in barycentric terms and rms pairwise distance <= dist_tol). Defaults: 2-manifolds
-    1e-9 and 1e-9 × data extent (exact triangle intersection); 3-manifolds 0.1 and 0.1 × the
-    median lattice edge (tetrahedra of curved manifolds only nearly meet). n_walk: steps of the
+    1e-9 and 1e-9 × data extent (exact triangle intersection; the first success is returned);
+    3-manifolds 0.1 and 0.05 × the median lattice edge (tetrahedra of curved manifolds only
+    nearly meet; of all best states that pass, the one with the smallest residual is returned). n_walk: steps of the
     finishing walk from a best state's simplices towards their least-squares mutual point
     (0 = the seed's plain test of the best simplices).
     returns :class:`MCMCResult`. Raises CalibrationError if no run succeeds.
@@ -282,7 +283,7 @@ def mcmc_intersect(
         else:
             g0 = np.asarray(grids[0], dtype=float)
             edge = np.linalg.norm(np.diff(g0, axis=0), axis=-1)
-            dist_tol = 0.1 * float(np.nanmedian(edge))
+            dist_tol = 0.05 * float(np.nanmedian(edge))
     position = L.position_function(m)
     C = int(n_chains)
     ar = np.arange(C)
@@ -367,6 +368,7 @@ def mcmc_intersect(
         total += C * n_steps
         # finish the best states: exact mutual point of their three simplices (with a short walk)
         tried = set()
+        found_all = []
         for c in np.argsort(best_D)[: max(1, n_check)]:
             key = (tuple(best_lat[c].ravel()), tuple(best_sub[c].ravel()))
             if key in tried:
@@ -374,8 +376,12 @@ def mcmc_intersect(
             tried.add(key)
             found = _finish(L, best_lat[c], best_sub[c], m, n_walk, bary_tol, dist_tol)
             if found is not None:
-                point, coords, rms = found
-                return MCMCResult(point, coords, rms, float(best_D[c]), total, attempt)
+                found_all.append((found[2], int(c), found))
+                if found[2] <= 1e-12 * max(dist_tol, 1e-300) or d == 2:
+                    break  # an exact triangle intersection cannot be improved on
+        if found_all:
+            _, c, (point, coords, rms) = min(found_all, key=lambda t: t[0])
+            return MCMCResult(point, coords, rms, float(best_D[c]), total, attempt)
     raise CalibrationError(
         f"MCMC found no mutual intersection of the three manifolds in {max_restarts + 1} runs of "
         f"{n_chains}x{n_steps} iterations; the manifolds may not intersect (check the inputs or use more iterations)"

@@ -25,7 +25,9 @@ Algorithm F with the forced-spread sampling of App. C.1 and the range dithering 
   a manifold with no sample left in the region is dropped (Fig. 8 step 5);
 - when at least ``min_manifolds`` of the manifolds that voted near the winner are linear in
   the region (rms distance of their samples from a fitted d-flat below ``linear_tol`` × the
-  region width), their flats are intersected by Eq. 11 (least squares) and the point returned.
+  region width), their flats are intersected by Eq. 11 (least squares) and the point returned
+  if the system is well posed (smallest/largest singular value > 1e-6) and the point lies
+  within 10 × linear_tol × width of every flat; otherwise zooming goes on.
 
 Deviations, on purpose: a manifold that cannot make new fecund samples for
 ``max_barren_rounds`` rounds stops sampling in the current region but keeps its votes (the
@@ -347,7 +349,10 @@ def vote(
             A = np.concatenate([nm for _, _, nm in flats])
             b = np.concatenate([nm @ c0 for _, c0, nm in flats])
             q, *_ = np.linalg.lstsq(A, b, rcond=None)
-            if np.all(np.abs(q - centre) <= 2 * half):
+            sv = np.linalg.svd(A, compute_uv=False)
+            miss = max(float(np.max(np.abs(nm @ q - nm @ c0))) for _, c0, nm in flats)
+            well_posed = sv[-1] > 1e-6 * sv[0] and miss <= 10 * linear_tol * 2 * half + 1e-12 * (1 + np.abs(q).max())
+            if well_posed and np.all(np.abs(q - centre) <= 2 * half):
                 return VoteResult(
                     q, centre, half, n_zooms, np.array([m.active for m in mans]), [j for j, _, _ in flats], True, n_eval
                 )

@@ -1,0 +1,99 @@
+"""Voting manifold intersection (seed §5.2, Fig. 8, App. C.1-C.2) on synthetic manifolds with a
+known common point, in R^3 (2-manifolds) and R^5 (3-manifolds)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sfmcal.errors import CalibrationError
+from sfmcal.intersect.voting import dither, vote
+
+
+def bent_manifold(q, k, d, rng, curv=1.0, scale=3.0):
+    """f: [0,1]^d -> R^k through q at a random u0: affine plus a quadratic bend vanishing at u0."""
+    B, u0, w = rng.normal(size=(k, d)) * scale, rng.uniform(0.3, 0.7, d), rng.normal(size=k)
+
+    def f(p):
+        du = p - u0
+        return q + du @ B.T + curv * (du**2).sum(axis=1)[:, None] * w
+
+    return f
+
+
+def box(k, h=2.0):
+    return -h * np.ones(k), h * np.ones(k)
+
+
+def test_dither_branches_are_the_seeds_80_30_5_percent():
+    rng = np.random.default_rng(0)
+    N = 200_000
+    parents = np.full((N, 2), 0.5)
+    delta = np.array([1e-4, 2e-4])
+    child = dither(parents, delta, rng)
+    off = np.abs(child - parents) / delta
+    small = np.all(off <= 0.1, axis=1)  # r > 0.8 (20 %), plus the part of wider branches that lands there
+    mid = np.all(off <= 1.0, axis=1) & ~small
+    wide = np.all(off <= 10.0, axis=1) & ~small & ~mid
+    fresh = ~np.all(off <= 10.0, axis=1)
+    assert abs(fresh.mean() - 0.05) < 0.003  # fresh uniform draws: 5 %
+    # ±0.1Δ branch: 20 %, plus ±Δ draws landing within 0.1 in both coords (50 % × 1 %), ...
+    assert abs(small.mean() - (0.20 + 0.50 * 0.01 + 0.25 * 0.0001)) < 0.004
+    assert abs(mid.mean() - (0.50 * 0.99 + 0.25 * (0.01 - 0.0001))) < 0.005
+    assert abs(wide.mean() - 0.25 * 0.99) < 0.005
+    assert np.all((child >= 0) & (child <= 1))
+    # reflection at the border, wrapping on periodic axes
+    c2 = dither(np.full((1000, 2), 0.999), np.array([0.01, 0.01]), rng, wrap=np.array([False, True]))
+    assert np.all((c2 >= 0) & (c2 <= 1))
+
+
+@pytest.mark.parametrize("k,d", [(3, 2), (5, 3)])
+def test_flat_manifolds_solved_by_eq11_at_once(k, d):
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=k) * 0.3
+    fs = [bent_manifold(q, k, d, rng, curv=0.0) for _ in range(3)]
+    res = vote(fs, d, box(k), np.random.default_rng(0))
+    assert res.linear_solution and res.n_zooms == 0
+    assert np.abs(res.point - q).max() < 1e-12
+
+
+def test_curved_r3_converges_and_drops_an_outlier():
+    for seed in range(3):
+        rng = np.random.default_rng(100 + seed)
+        q = rng.normal(size=3) * 0.3
+        fs = [bent_manifold(q, 3, 2, rng) for _ in range(4)]
+        fs.append(bent_manifold(q + np.array([0.9, -0.8, 0.7]), 3, 2, rng))  # misses q
+        res = vote(fs, 2, box(3), np.random.default_rng(seed))
+        assert np.abs(res.point - q).max() < 1e-6
+        assert res.linear_solution and res.n_zooms >= 5
+        assert not res.active[4] and 4 not in res.used
+
+
+def test_curved_r5_converges_on_most_seeds():
+    ok = 0
+    for seed in range(5):
+        rng = np.random.default_rng(100 + seed)
+        q = rng.normal(size=5) * 0.3
+        fs = [bent_manifold(q, 5, 3, rng) for _ in range(3)]
+        try:
+            res = vote(fs, 3, box(5), np.random.default_rng(seed))
+        except CalibrationError:
+            continue
+        ok += bool(np.abs(res.point - q).max() < 1e-6)
+    assert ok >= 4  # measured 5/6 on seeds 0-5; a lost region is a clean CalibrationError
+
+
+def test_manifolds_that_do_not_meet_raise():
+    rng = np.random.default_rng(3)
+    q = np.zeros(3)
+    base = bent_manifold(q, 3, 2, rng, curv=0.0)
+    fs = [lambda p, o=o: base(p) + o for o in (np.zeros(3), np.array([0, 0, 0.5]), np.array([0, 0, 1.0]))]
+    with pytest.raises(CalibrationError):
+        vote(fs, 2, box(3), np.random.default_rng(0), max_backtracks=1)
+
+
+def test_region_missed_by_manifolds_raises():
+    rng = np.random.default_rng(4)
+    fs = [bent_manifold(np.zeros(3), 3, 2, rng, curv=0.0, scale=0.1) for _ in range(3)]
+    with pytest.raises(CalibrationError, match="search region"):
+        vote(fs, 2, (np.full(3, 5.0), np.full(3, 6.0)), np.random.default_rng(0))
