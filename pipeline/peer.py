@@ -105,6 +105,33 @@ def _options(config: str, num_threads: int):
     return camera_model, extraction, matching, mapping
 
 
+def drop_focal_prior(database_path: str | Path) -> int:
+    """Forget any EXIF focal length the feature extractor put in a COLMAP database.
+
+    Every camera with ``has_prior_focal_length`` gets COLMAP's no-EXIF default instead (focal
+    ``1.2 · max(w, h)``, ``ImageReaderOptions.default_focal_length_factor``) and the flag cleared,
+    so the peer, like sfmcal, knows nothing of the lens. Returns how many cameras were changed.
+    """
+    import pycolmap
+
+    db = pycolmap.Database.open(str(database_path))
+    changed = 0
+    try:
+        for cam in db.read_all_cameras():
+            if cam.has_prior_focal_length:
+                f = pycolmap.ImageReaderOptions().default_focal_length_factor * max(cam.width,
+                                                                                   cam.height)
+                params = np.array(cam.params, dtype=float)
+                params[list(cam.focal_length_idxs())] = f
+                cam.params = params
+                cam.has_prior_focal_length = False
+                db.update_camera(cam)
+                changed += 1
+    finally:
+        db.close()
+    return changed
+
+
 def run_peer(images_dir: str | Path, work_dir: str | Path, config: str = "default",
              num_threads: int = 2) -> PeerResult:
     """Run pycolmap ``config`` (``"default"``, ``"pinhole"``, ``"global"``) on ``images_dir``.
@@ -134,6 +161,7 @@ def run_peer(images_dir: str | Path, work_dir: str | Path, config: str = "defaul
     pycolmap.extract_features(db, images_dir, image_names=names_all,
                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
+    drop_focal_prior(db)  # no EXIF prior, even for images that carry one
     t1 = time.perf_counter()
     pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
     t2 = time.perf_counter()

@@ -79,3 +79,24 @@ def test_run_peer_on_six_temple_views(tmp_path):
     assert r["registered"] == res.registered
     assert r["focal_error_percent"] < 15.0
     assert r["rotation_error_median_deg"] < 3.0
+
+
+def test_drop_focal_prior_resets_an_exif_focal(tmp_path):
+    import pycolmap
+
+    from pipeline.peer import drop_focal_prior
+
+    path = tmp_path / "database.db"
+    db = pycolmap.Database.open(str(path))
+    cam = pycolmap.Camera(camera_id=1, model="SIMPLE_RADIAL", width=1000, height=600,
+                          params=[700.0, 500.0, 300.0, 0.0])
+    cam.has_prior_focal_length = True  # as if read from EXIF
+    db.write_camera(cam, use_camera_id=True)
+    db.close()
+    assert drop_focal_prior(path) == 1
+    db = pycolmap.Database.open(str(path))
+    (back,) = db.read_all_cameras()
+    db.close()
+    assert back.has_prior_focal_length is False
+    np.testing.assert_allclose(back.params, [1200.0, 500.0, 300.0, 0.0])
+    assert drop_focal_prior(path) == 0
