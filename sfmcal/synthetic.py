@@ -136,8 +136,13 @@ def _project(K, R, C, points):
     return pix, depth
 
 
-def _candidate_cameras(rng, K, points, image_size, object_width, noise, n_cand):
-    """n_cand random cameras looking at the object; returns R, t, C, pixels, valid mask."""
+def _candidate_cameras(rng, K, points, image_size, object_width, noise, n_cand, probe=None):
+    """n_cand random cameras looking at the object; returns R, t, C, pixels, valid mask.
+
+    probe: (k, 3) points used to choose distance and heading (default: all points); the
+    final checks always use every point.
+    """
+    probe = points if probe is None else probe
     w, h = image_size
     direction = normalize(rng.normal(size=(n_cand, 3)))
     target = rng.normal(scale=0.05, size=(n_cand, 3))  # look near the object's centre
@@ -147,12 +152,12 @@ def _candidate_cameras(rng, K, points, image_size, object_width, noise, n_cand):
     # The camera sits at target - d * direction; the depth of p_j is d + (p_j - target).direction,
     # so every point is in front (with a margin) for d above d_lo. The retinal width falls
     # monotonically with d there: bisect log d for width = goal.
-    rel = np.einsum("bj,mj->bm", direction, points) - np.sum(direction * target, axis=1)[:, None]
+    rel = np.einsum("bj,mj->bm", direction, probe) - np.sum(direction * target, axis=1)[:, None]
     d_lo = np.maximum(-rel.min(axis=1), 0.0) / 0.95 + 1e-3
     lo, hi = np.log(d_lo), np.log(np.full(n_cand, 1e3))
     for _ in range(10):
         mid = 0.5 * (lo + hi)
-        pix, _ = _project(K, R, target - np.exp(mid)[:, None] * direction, points)
+        pix, _ = _project(K, R, target - np.exp(mid)[:, None] * direction, probe)
         too_wide = _retinal_width(pix) > goal
         lo = np.where(too_wide, mid, lo)
         hi = np.where(too_wide, hi, mid)
@@ -160,7 +165,7 @@ def _candidate_cameras(rng, K, points, image_size, object_width, noise, n_cand):
     C = target - dist[:, None] * direction
     # Turn each camera about its centre so that the middle of the object's bounding box falls
     # on the middle of the image (a wide lens sees the near parts of the object much larger).
-    pix, _ = _project(K, R, C, points)
+    pix, _ = _project(K, R, C, probe)
     box_mid = 0.5 * (pix.min(axis=1) + pix.max(axis=1))
     Kinv = np.linalg.inv(K)
     ray_from = normalize(homogeneous(box_mid) @ Kinv.T)
@@ -213,10 +218,11 @@ def random_scene(
     K = np.asarray(K, dtype=float)
     for _attempt in range(10):
         points = two_squares(rng, n_points)
+        probe = points[:200]  # distance and heading from a subsample; all points checked
         Rs, ts, Cs = [], [], []
         for _batch in range(10):
             R, t, C, _, valid = _candidate_cameras(
-                rng, K, points, image_size, object_width, noise, max(32, 4 * n_views)
+                rng, K, points, image_size, object_width, noise, max(32, 4 * n_views), probe
             )
             for b in np.flatnonzero(valid):
                 ok = True
