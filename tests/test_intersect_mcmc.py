@@ -9,7 +9,7 @@ import pytest
 from sfmcal.errors import CalibrationError
 from sfmcal.intersect.mcmc import mcmc_intersect, simplex_mutual_point
 from sfmcal.intersect.surfit import grid_coords_to_params, refine_intersection
-from tests.test_intersect_surfit import P1, P2, Q, grid_of, plane_fn, spheres_through
+from test_intersect_surfit import P1, P2, Q, grid_of, plane_fn, spheres_through
 
 
 def flat_grid5(q, rng, n, curv=0.0):

@@ -18,6 +18,14 @@ coordinate ±1 modulo m); with probability ``p_jump`` the position of manifold i
 redrawn uniformly (the seed's occasional random state, applied to one manifold so that it
 can be accepted; it keeps the chain's state space connected).
 
+Departures from the seed, measured: (1) the finish walks up to ``n_walk`` simplices from a best
+state towards the least-squares point of its three simplices before giving up (``n_walk=0`` is
+the seed's plain test; with it the 200 x 500 layout rarely lands in exactly the right three
+triangles); (2) for 3-manifolds the best of several near-meeting finishes is kept. Note also
+that the stationary density 1/D^mu only concentrates at the intersection when mu exceeds the
+state's parameter dimension (3d = 6 or 9): with the seed's mu = 1 the chains wander and the
+walk does the finishing; mu = 11 works well in the Kruppa case.
+
 Vectorisation: a Python loop cannot do 100 000 Metropolis iterations in 50 ms, so
 ``n_chains`` independent chains run side by side as numpy arrays, each for ``n_steps``
 steps. **One iteration = one proposal in one chain**; the total is ``n_chains * n_steps``
@@ -308,63 +316,62 @@ def mcmc_intersect(
         if todo.size:
             raise CalibrationError("could not place MCMC chains on the manifold grids (almost all NaN)")
 
-        DM = np.linalg.norm(X[:, :, None] - X[:, None, :], axis=-1)  # (C, 3, 3) pairwise distances
-        D = DM.sum(axis=(1, 2)) / 2
-        # flat views: row c*3+i is manifold i of chain c (fancy indexing on flat rows is fastest)
-        latf, subf, Xf = lat.reshape(C * 3, d), sub.reshape(C * 3, d), X.reshape(C * 3, k)
-        DMf, DMr = DM.reshape(C * 3, 3), DM.reshape(-1)
-        RS = DMf.sum(axis=1)  # (C*3,) sum of distances from manifold i's point to the other two
-        best_D, best_lat, best_sub = D.copy(), lat.copy(), sub.copy()
-        # all random numbers of the run at once: manifold, lattice/sub-lattice step, acceptance
+        D = (
+            np.linalg.norm(X[:, 0] - X[:, 1], axis=1)
+            + np.linalg.norm(X[:, 0] - X[:, 2], axis=1)
+            + np.linalg.norm(X[:, 1] - X[:, 2], axis=1)
+        )
+        # one int state row per (chain, manifold): lattice (d) then sub-lattice (d); row c*3+i
+        state = np.concatenate([lat, sub], axis=2).reshape(C * 3, 2 * d)
+        Xf = X.reshape(C * 3, k)
+        best_D, best_state = D.copy(), state.reshape(C, 3, 2 * d).copy()
+        # all random numbers of the run at once. A move adds DEL to manifold i's state row
+        # modulo MOD (lattice size for p, q; m for x, y): coarse = ±1 on one lattice axis,
+        # fine = ±1 on one sub-lattice axis, jump = a uniform offset on every axis (which makes
+        # the new position uniform, since (a + U) mod n is uniform for U uniform).
         I = rng.integers(0, 3, size=(n_steps, C))
         coarse = rng.random((n_steps, C)) < p_coarse
-        axis = rng.integers(0, d, size=(n_steps, C))
+        axis = rng.integers(0, d, size=(n_steps, C)) + np.where(coarse, 0, d)
         sign = np.where(rng.random((n_steps, C)) < 0.5, -1, 1)
-        step = np.zeros((n_steps, C, d), np.int64)
-        np.put_along_axis(step, axis[..., None], sign[..., None], axis=2)
-        dlat = np.where(coarse[..., None], step, 0)
-        dsub = np.where(coarse[..., None], 0, step)
-        sqi = L.squares[I]  # (n_steps, C, d)
+        MOD = np.concatenate([L.squares[I], np.full((n_steps, C, d), m)], axis=2)  # (n_steps, C, 2d)
+        DEL = np.zeros((n_steps, C, 2 * d), np.int64)
+        np.put_along_axis(DEL, axis[..., None], sign[..., None], axis=2)
         jump = rng.random((n_steps, C)) < p_jump
-        if jump.any():  # a random jump redraws the whole position of manifold i
-            jt, jc = np.nonzero(jump)
-            dlat[jt, jc] = np.floor(rng.random((jt.size, d)) * sqi[jt, jc]).astype(np.int64)
-            dsub[jt, jc] = rng.integers(0, m, size=(jt.size, d))
+        if jump.any():
+            DEL[jump] = np.floor(rng.random((int(jump.sum()), 2 * d)) * MOD[jump]).astype(np.int64)
         # accept T when u * like(S) < like(T)  <=>  D_T + eps < (D_S + eps) * u^(-1/mu)
         uinv = (rng.random((n_steps, C)) + 1e-300) ** (-1.0 / mu)
-        rows3 = ar * 3
+        rows = (ar * 3)[None, :] + I  # (n_steps, C)
+        X3 = Xf.reshape(C, 3, k)
         for t in range(n_steps):
-            i = I[t]
-            r = rows3 + i
-            jp = jump[t][:, None]
-            la = np.where(jp, dlat[t], np.mod(latf.take(r, axis=0) + dlat[t], sqi[t]))
-            su = np.where(jp, dsub[t], np.mod(subf.take(r, axis=0) + dsub[t], m))
-            pos = position(i, la, su)
-            diff = X - pos[:, None, :]
-            diff *= diff
-            sq2 = diff[..., 0]
+            r = rows[t]
+            st = np.mod(state.take(r, axis=0) + DEL[t], MOD[t])
+            pos = position(I[t], st[:, :d], st[:, d:])
+            old = Xf.take(r, axis=0)
+            dn = X3 - pos[:, None, :]
+            do = X3 - old[:, None, :]
+            dn *= dn
+            do *= do
+            sn, so = dn[..., 0], do[..., 0]
             for kk in range(1, k):
-                sq2 = sq2 + diff[..., kk]
-            nd = np.sqrt(sq2)  # (C, 3)
-            nd.reshape(-1)[r] = 0.0
-            Dn = D - RS.take(r) + (nd[:, 0] + nd[:, 1] + nd[:, 2])
+                sn = sn + dn[..., kk]
+                so = so + do[..., kk]
+            sn = np.sqrt(sn)
+            so = np.sqrt(so)  # the own entry of `so` is 0; subtract the own entry of `sn`
+            Dn = D - (so[:, 0] + so[:, 1] + so[:, 2]) + (sn[:, 0] + sn[:, 1] + sn[:, 2]) - np.sqrt(
+                ((pos - old) ** 2).sum(axis=1)
+            )
             acc = (Dn + eps) < (D + eps) * uinv[t]  # NaN (a hole) is never accepted
             if acc.any():
-                ra, ca, ia = r[acc], ar[acc], i[acc]
-                latf[ra], subf[ra], Xf[ra] = la[acc], su[acc], pos[acc]
-                nda = nd[acc]
-                DMf[ra] = nda
-                for j in range(3):
-                    DMr[(ca * 3 + j) * 3 + ia] = nda[:, j]
-                RS[ca * 3 + 0] = DM[ca, 0].sum(axis=1)
-                RS[ca * 3 + 1] = DM[ca, 1].sum(axis=1)
-                RS[ca * 3 + 2] = DM[ca, 2].sum(axis=1)
-                D[acc] = Dn[acc]
+                ra = r[acc]
+                state[ra] = st[acc]
+                Xf[ra] = pos[acc]
+                D = np.where(acc, Dn, D)
                 better = acc & (D < best_D)
                 if better.any():
                     best_D[better] = D[better]
-                    best_lat[better] = lat[better]
-                    best_sub[better] = sub[better]
+                    best_state[better] = state.reshape(C, 3, 2 * d)[better]
+        best_lat, best_sub = best_state[..., :d], best_state[..., d:]
         total += C * n_steps
         # finish the best states: exact mutual point of their three simplices (with a short walk)
         tried = set()

@@ -1,0 +1,146 @@
+"""Timing and success-rate benchmark of the intersection algorithms on synthetic manifolds.
+
+Run ``python -m sfmcal.intersect.bench`` (``--quick`` for fewer repetitions). Prints one line
+per case: wall-clock and CPU seconds (min and median over repetitions) and, where the
+algorithm is stochastic, how many seeds recovered the known point. Figures are recorded in
+docs/bench/intersect.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from sfmcal.errors import CalibrationError
+from sfmcal.intersect.mcmc import mcmc_intersect
+from sfmcal.intersect.surfit import mutual_intersections
+from sfmcal.intersect.voting import vote
+
+
+def _plane_grid(q, rng, n=50):
+    B = np.linalg.qr(rng.normal(size=(3, 3)))[0][:, :2] * 3
+    u0 = rng.uniform(0.2, 0.8, 2)
+    u = np.linspace(0, 1, n)
+    U, V = np.meshgrid(u, u, indexing="ij")
+    return q + (U - u0[0])[..., None] * B[:, 0] + (V - u0[1])[..., None] * B[:, 1]
+
+
+def _sphere_grids(P1, P2, rng, n=50):
+    mid, a = (P1 + P2) / 2, (P2 - P1) / np.linalg.norm(P2 - P1)
+    u = np.linspace(0, np.pi, n)[:, None]
+    v = (np.arange(n) / n * 2 * np.pi)[None, :]
+    unit = np.stack(np.broadcast_arrays(np.sin(u) * np.cos(v), np.sin(u) * np.sin(v), np.cos(u)), axis=-1)
+    out = []
+    for _ in range(3):
+        w = rng.normal(size=3)
+        w -= (w @ a) * a
+        c = mid + w / np.linalg.norm(w) * rng.uniform(0.5, 1.5)
+        out.append(c + np.linalg.norm(c - P1) * unit)
+    return out
+
+
+def _bent(q, k, d, rng, curv=1.0):
+    B, u0, w = rng.normal(size=(k, d)) * 3, rng.uniform(0.3, 0.7, d), rng.normal(size=k)
+    return lambda p: q + (p - u0) @ B.T + curv * ((p - u0) ** 2).sum(axis=1)[:, None] * w
+
+
+def _time(fn, reps):
+    wall, cpu, out = [], [], None
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return np.array(wall), np.array(cpu), out
+
+
+def _line(name, wall, cpu, extra=""):
+    print(
+        f"{name:48s} wall min {wall.min() * 1e3:8.1f} ms  med {np.median(wall) * 1e3:8.1f} ms | "
+        f"cpu min {cpu.min() * 1e3:8.1f} ms  med {np.median(cpu) * 1e3:8.1f} ms {extra}"
+    )
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    args = ap.parse_args(argv)
+    reps = 5 if args.quick else 20
+    seeds = 4 if args.quick else 10
+    q = np.array([0.3, -0.2, 0.1])
+    P1, P2 = np.array([0.2, 0.1, -0.3]), np.array([-0.4, 0.5, 0.2])
+
+    rng = np.random.default_rng(0)
+    planes = [_plane_grid(q, rng) for _ in range(3)]
+    w, c, res = _time(lambda: mutual_intersections(*planes), reps)
+    _line("SURFIT 3 planes 50x50", w, c, f"points={len(res)} err={np.abs(res.points - q).max():.1e}")
+    spheres = _sphere_grids(P1, P2, np.random.default_rng(5))
+    w, c, res = _time(lambda: mutual_intersections(*spheres, wrap=(False, True)), reps)
+    _line("SURFIT 3 spheres 50x50 (wrapped)", w, c, f"points={len(res)}")
+
+    for name, grids, wrap, truth in (
+        ("planes", planes, None, [q]),
+        ("spheres", spheres, (False, True), [P1, P2]),
+    ):
+        for mu in (1.0,):
+            walls, cpus, ok, restarts = [], [], 0, 0
+            for s in range(seeds):
+                t0, c0 = time.perf_counter(), time.process_time()
+                try:
+                    r = mcmc_intersect(grids, np.random.default_rng(s), mu=mu, wrap=wrap, max_restarts=0)
+                    ok += min(np.linalg.norm(r.point - t) for t in truth) < 0.03
+                except CalibrationError:
+                    restarts += 1
+                walls.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
+            _line(
+                f"MCMC {name} 200 chains x 500 steps (mu={mu:g})",
+                np.array(walls),
+                np.array(cpus),
+                f"one run found the point: {ok}/{seeds}",
+            )
+
+    # Kruppa case: three 3-manifolds in R^5 (16^3 grids)
+    rng = np.random.default_rng(1)
+    q5 = rng.normal(size=5) * 0.3
+    u = np.linspace(0, 1, 16)
+    U = np.stack(np.meshgrid(u, u, u, indexing="ij"), axis=-1).reshape(-1, 3)
+    g5 = [_bent(q5, 5, 3, rng, curv=0.3)(U).reshape(16, 16, 16, 5) / 3 for _ in range(3)]
+    q5 = q5 / 3
+    walls, cpus, ok = [], [], 0
+    for s in range(seeds):
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            r = mcmc_intersect(g5, np.random.default_rng(s), mu=11.0, max_restarts=0)
+            ok += np.abs(r.point - q5).max() < 0.01
+        except CalibrationError:
+            pass
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    _line("MCMC Kruppa R^5 16^3 200x500 (mu=11)", np.array(walls), np.array(cpus), f"found: {ok}/{seeds}")
+
+    for k, d, outlier in ((3, 2, True), (5, 3, False)):
+        walls, cpus, ok, evals = [], [], 0, []
+        for s in range(seeds):
+            rng = np.random.default_rng(100 + s)
+            qq = rng.normal(size=k) * 0.3
+            fs = [_bent(qq, k, d, rng) for _ in range(4 if outlier else 3)]
+            if outlier:
+                fs.append(_bent(qq + np.array([0.9, -0.8, 0.7, 0.5, 0.5])[:k], k, d, rng))
+            t0, c0 = time.perf_counter(), time.process_time()
+            try:
+                r = vote(fs, d, (-2 * np.ones(k), 2 * np.ones(k)), np.random.default_rng(s))
+                ok += np.abs(r.point - qq).max() < 1e-6
+                evals.append(r.n_evaluations)
+            except CalibrationError:
+                pass
+            walls.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
+        name = f"voting R^{k} bent {'4+1 outlier' if outlier else '3'} manifolds"
+        _line(name, np.array(walls), np.array(cpus), f"converged (1e-6): {ok}/{seeds}, median evals {int(np.median(evals)) if evals else 0}")
+
+
+if __name__ == "__main__":
+    main()
