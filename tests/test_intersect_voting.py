@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from sfmcal.errors import CalibrationError
-from sfmcal.intersect.voting import dither, vote
+from sfmcal.intersect.voting import dither, vote, vote_detailed
 
 
 def bent_manifold(q, k, d, rng, curv=1.0, scale=3.0):
@@ -52,7 +52,7 @@ def test_flat_manifolds_solved_by_eq11_at_once(k, d):
     rng = np.random.default_rng(1)
     q = rng.normal(size=k) * 0.3
     fs = [bent_manifold(q, k, d, rng, curv=0.0) for _ in range(3)]
-    res = vote(fs, d, box(k), np.random.default_rng(0))
+    res = vote_detailed(fs, d, box(k), np.random.default_rng(0))
     assert res.linear_solution and res.n_zooms == 0
     assert np.abs(res.point - q).max() < 1e-12
 
@@ -63,7 +63,7 @@ def test_curved_r3_converges_and_drops_an_outlier():
         q = rng.normal(size=3) * 0.3
         fs = [bent_manifold(q, 3, 2, rng) for _ in range(4)]
         fs.append(bent_manifold(q + np.array([0.9, -0.8, 0.7]), 3, 2, rng))  # misses q
-        res = vote(fs, 2, box(3), np.random.default_rng(seed))
+        res = vote_detailed(fs, 2, box(3), np.random.default_rng(seed))
         assert np.abs(res.point - q).max() < 1e-6
         assert res.linear_solution and res.n_zooms >= 5
         assert not res.active[4] and 4 not in res.used
@@ -76,10 +76,11 @@ def test_curved_r5_converges_on_most_seeds():
         q = rng.normal(size=5) * 0.3
         fs = [bent_manifold(q, 5, 3, rng) for _ in range(3)]
         try:
-            res = vote(fs, 3, box(5), np.random.default_rng(seed))
+            point = vote(fs, 3, box(5), np.random.default_rng(seed))
         except CalibrationError:
             continue
-        ok += bool(np.abs(res.point - q).max() < 1e-6)
+        assert point.shape == (5,)
+        ok += bool(np.abs(point - q).max() < 1e-6)
     assert ok >= 4  # measured 5/6 on seeds 0-5; a lost region is a clean CalibrationError
 
 

@@ -26,7 +26,7 @@ from sfmcal.intersect.surfit import (
     sum_distance_score,
     surfit_ransac,
 )
-from sfmcal.intersect.voting import VoteResult, dither, vote
+from sfmcal.intersect.voting import VoteResult, dither, vote, vote_detailed
 
 __all__ = [
     "MCMCResult",
@@ -49,4 +49,5 @@ __all__ = [
     "sum_distance_score",
     "surfit_ransac",
     "vote",
+    "vote_detailed",
 ]

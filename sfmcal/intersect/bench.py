@@ -16,7 +16,7 @@ import numpy as np
 from sfmcal.errors import CalibrationError
 from sfmcal.intersect.mcmc import mcmc_intersect
 from sfmcal.intersect.surfit import mutual_intersections
-from sfmcal.intersect.voting import vote
+from sfmcal.intersect.voting import vote_detailed as vote
 
 
 def _plane_grid(q, rng, n=50):
@@ -84,7 +84,7 @@ def main(argv=None) -> None:
         ("planes", planes, None, [q]),
         ("spheres", spheres, (False, True), [P1, P2]),
     ):
-        for mu in (1.0,):
+        for mu in (1.0, 8.0):
             walls, cpus, ok, restarts = [], [], 0, 0
             for s in range(seeds):
                 t0, c0 = time.perf_counter(), time.process_time()

@@ -20,8 +20,8 @@ can be accepted; it keeps the chain's state space connected).
 
 Departures from the seed, measured: (1) the finish walks up to ``n_walk`` simplices from a best
 state towards the least-squares point of its three simplices before giving up (``n_walk=0`` is
-the seed's plain test; with it the 200 x 500 layout rarely lands in exactly the right three
-triangles); (2) for 3-manifolds the best of several near-meeting finishes is kept. Note also
+the seed's plain test; with it the 200 x 500 layout found the point in 0 of 10 seeds, on planes
+and on spheres, because no chain ends in exactly the right three triangles); (2) for 3-manifolds the best of several near-meeting finishes is kept. Note also
 that the stationary density 1/D^mu only concentrates at the intersection when mu exceeds the
 state's parameter dimension (3d = 6 or 9): with the seed's mu = 1 the chains wander and the
 walk does the finishing; mu = 11 works well in the Kruppa case.

@@ -45,12 +45,12 @@ import numpy as np
 from sfmcal.errors import CalibrationError
 from sfmcal.intersect.normalise import fit_affine_subspace
 
-__all__ = ["VoteResult", "dither", "vote"]
+__all__ = ["VoteResult", "dither", "vote", "vote_detailed"]
 
 
 @dataclass
 class VoteResult:
-    """Outcome of :func:`vote`.
+    """Outcome of :func:`vote_detailed`.
 
     point: (k,); centre, half_width: the final search region (hypercube); n_zooms: zoom-in
     steps made; active: (n,) bool, manifolds still considered at the end; used: indices of the
@@ -114,7 +114,17 @@ def _evaluate(f: Callable, params: np.ndarray, k: int | None) -> np.ndarray:
     return pts
 
 
-def vote(
+def vote(manifolds: Sequence[Callable[[np.ndarray], np.ndarray]], param_dim: int, region, rng, **options) -> np.ndarray:
+    """A mutual intersection point (k,) of n >= 3 manifolds by voting (seed Fig. 8, App. C).
+
+    Same arguments as :func:`vote_detailed` (manifolds: callables f(params (N, d)) -> (N, k);
+    param_dim: d; region: (lo (k,), hi (k,)); rng: Generator; keyword options); returns only
+    the point (k,). Raises CalibrationError when voting fails.
+    """
+    return vote_detailed(manifolds, param_dim, region, rng, **options).point
+
+
+def vote_detailed(
     manifolds: Sequence[Callable[[np.ndarray], np.ndarray]],
     param_dim: int,
     region: tuple[np.ndarray, np.ndarray],
