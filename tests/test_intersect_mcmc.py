@@ -9,7 +9,7 @@ import pytest
 from sfmcal.errors import CalibrationError
 from sfmcal.intersect.mcmc import mcmc_intersect, simplex_mutual_point
 from sfmcal.intersect.surfit import grid_coords_to_params, refine_intersection
-from test_intersect_surfit import P1, P2, Q, grid_of, plane_fn, spheres_through
+from test_intersect_surfit import P1, P2, Q, grid_normal, grid_of, plane_fn, spheres_through
 
 
 def flat_grid5(q, rng, n, curv=0.0):
@@ -73,8 +73,7 @@ def test_spheres_with_holes_find_one_of_the_two_points_on_most_seeds():
 def test_no_intersection_raises():
     rng = np.random.default_rng(4)
     g = grid_of(plane_fn(Q, rng)[0], 20, 20)
-    n = np.cross(g[1, 0] - g[0, 0], g[0, 1] - g[0, 0])
-    n /= np.linalg.norm(n)
+    n = grid_normal(g)
     with pytest.raises(CalibrationError):
         mcmc_intersect([g, g + 0.5 * n, g + n], np.random.default_rng(0), n_chains=50, n_steps=100, max_restarts=1)
 

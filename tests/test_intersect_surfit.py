@@ -56,6 +56,12 @@ def grid_of(f, n1, n2, wrap2=False):
     return f(np.stack([U.ravel(), V.ravel()], axis=1)).reshape(n1, n2, -1)
 
 
+def grid_normal(g):
+    """Unit normal of a planar grid (from its first lattice square)."""
+    n = np.cross(g[1, 0] - g[0, 0], g[0, 1] - g[0, 0])
+    return n / np.linalg.norm(n)
+
+
 Q = np.array([0.3, -0.2, 0.1])
 P1, P2 = np.array([0.2, 0.1, -0.3]), np.array([-0.4, 0.5, 0.2])
 
@@ -90,8 +96,7 @@ def test_fit_plane_recovers_the_plane():
     f, _ = plane_fn(Q, rng)
     g = grid_of(f, 20, 20)
     c, nrm, resid = normalise.fit_plane(g)
-    B = g[1, 0] - g[0, 0], g[0, 1] - g[0, 0]
-    true_n = np.cross(*B) / np.linalg.norm(np.cross(*B))
+    true_n = grid_normal(g)
     assert abs(abs(nrm @ true_n) - 1) < 1e-12
     assert abs((c - Q) @ true_n) < 1e-12
     assert resid < 1e-12
@@ -180,8 +185,7 @@ def test_no_intersection_gives_empty_result():
     rng = np.random.default_rng(4)
     f, _ = plane_fn(Q, rng)
     g = grid_of(f, 30, 30)
-    n = np.cross(g[1, 0] - g[0, 0], g[0, 1] - g[0, 0])
-    n /= np.linalg.norm(n)
+    n = grid_normal(g)
     res = mutual_intersections(g, g + 0.5 * n, g + 1.0 * n)  # three parallel planes
     assert len(res) == 0 and res.points.shape == (0, 3)
     assert len(mutual_intersections(np.full((5, 5, 3), np.nan), g, g)) == 0
@@ -191,8 +195,7 @@ def test_distance_to_grid_is_exact_for_a_plane():
     rng = np.random.default_rng(6)
     f, _ = plane_fn(Q, rng)
     g = grid_of(f, 20, 20)
-    n = np.cross(g[1, 0] - g[0, 0], g[0, 1] - g[0, 0])
-    n /= np.linalg.norm(n)
+    n = grid_normal(g)
     pts = np.stack([Q + 0.25 * n, Q - 0.7 * n, Q])
     assert np.allclose(distance_to_grid(pts, g), [0.25, 0.7, 0.0], atol=1e-12)
     # beyond the patch's corner the distance is to the corner vertex
