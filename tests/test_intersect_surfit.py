@@ -225,3 +225,35 @@ def test_ransac_ranks_the_common_point_first_despite_an_outlier():
 def test_ransac_needs_three_manifolds():
     with pytest.raises(CalibrationError):
         surfit_ransac([np.zeros((3, 3, 3))] * 2, None, np.random.default_rng(0))
+
+
+def test_broad_phase_misses_nothing_against_all_pairs_on_bumpy_grids():
+    """Piecewise-linear truth: random bumpy height-field grids in three orientations meet many
+    times; the hashed broad phase must give exactly the points of the all-pairs computation."""
+    from sfmcal.intersect.surfit import _segment_triangle, _triangle_pair_segments
+
+    rng = np.random.default_rng(11)
+    n = 12
+    u = np.linspace(-1, 1, n)
+    U, V = np.meshgrid(u, u, indexing="ij")
+    gs = []
+    for axes in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        h = 0.5 * rng.normal(size=(n, n))
+        g = np.zeros((n, n, 3))
+        g[..., axes[0]], g[..., axes[1]], g[..., axes[2]] = U, V, h
+        gs.append(g)
+    res = mutual_intersections(*gs)
+    T = [grid_triangles(g)[0] for g in gs]
+    a, b = np.meshgrid(np.arange(len(T[0])), np.arange(len(T[1])), indexing="ij")
+    ok, seg = _triangle_pair_segments(T[0][a.ravel()], T[1][b.ravel()])
+    seg = seg[ok]
+    s, c = np.meshgrid(np.arange(len(seg)), np.arange(len(T[2])), indexing="ij")
+    hit, _, pts = _segment_triangle(seg[s.ravel(), 0], seg[s.ravel(), 1], T[2][c.ravel()])
+    ref = pts[hit]
+    assert len(res) >= 30  # (68 for this seed)
+    # every reference point is found and every found point is a reference point
+    D = np.linalg.norm(res.points[:, None] - ref[None], axis=-1)
+    assert D.min(axis=0).max() < 1e-9 and D.min(axis=1).max() < 1e-9
+    # and each lies on all three surfaces
+    for g in gs:
+        assert distance_to_grid(res.points, g).max() < 1e-9
