@@ -100,3 +100,16 @@ def test_kruppa_case_curved_in_r5_then_refined():
         pt, _, rms = refine_intersection(fs, par)
         ok += np.abs(pt - q).max() < 1e-8
     assert ok == 3
+
+
+def test_grids_of_different_sizes_agree_with_surfit():
+    from sfmcal.intersect.surfit import mutual_intersections
+
+    rng = np.random.default_rng(3)
+    gs = [grid_of(plane_fn(Q, rng)[0], n1, n2) for n1, n2 in [(50, 40), (30, 60), (45, 45)]]
+    gs[2][:5] = np.nan
+    res = mcmc_intersect(gs, np.random.default_rng(0))
+    ref = mutual_intersections(*gs)
+    assert len(ref) == 1
+    assert np.abs(res.point - Q).max() < 1e-9
+    assert np.abs(res.grid_coords - ref.grid_coords[0]).max() < 1e-6
