@@ -98,3 +98,13 @@ def test_region_missed_by_manifolds_raises():
     fs = [bent_manifold(np.zeros(3), 3, 2, rng, curv=0.0, scale=0.1) for _ in range(3)]
     with pytest.raises(CalibrationError, match="search region"):
         vote(fs, 2, (np.full(3, 5.0), np.full(3, 6.0)), np.random.default_rng(0))
+
+
+def test_undefined_parts_of_a_manifold_are_skipped():
+    rng = np.random.default_rng(7)
+    q = rng.normal(size=3) * 0.3
+    fs = [bent_manifold(q, 3, 2, rng) for _ in range(3)]
+    g = fs[0]
+    fs[0] = lambda p: np.where((p[:, 0] > 0.75)[:, None], np.nan, g(p))  # undefined for u > 0.75
+    res = vote_detailed(fs, 2, box(3), np.random.default_rng(1))
+    assert np.abs(res.point - q).max() < 1e-6 and res.linear_solution
