@@ -114,7 +114,13 @@ def _evaluate(f: Callable, params: np.ndarray, k: int | None) -> np.ndarray:
     return pts
 
 
-def vote(manifolds: Sequence[Callable[[np.ndarray], np.ndarray]], param_dim: int, region, rng, **options) -> np.ndarray:
+def vote(
+    manifolds: Sequence[Callable[[np.ndarray], np.ndarray]],
+    param_dim: int,
+    region: tuple[np.ndarray, np.ndarray],
+    rng: np.random.Generator,
+    **options,
+) -> np.ndarray:
     """A mutual intersection point (k,) of n >= 3 manifolds by voting (seed Fig. 8, App. C).
 
     Same arguments as :func:`vote_detailed` (manifolds: callables f(params (N, d)) -> (N, k);
