@@ -2,6 +2,8 @@
 
 A state holds one position per manifold: a lattice position (p, q) and a sub-lattice position
 (x, y) with x, y in [0, m-1] (Fig. 9; (p, q, r, x, y, z) for 3-manifolds, the Kruppa case).
+(p, q) is the lower corner of a lattice square, so p runs over 0..n1-2 for an n1-point axis
+(0..n1-1 on a wrapped axis, whose last square joins the first); moves are modulo that count.
 The sub-lattice position ``s = (x + 1/2) / m`` selects a point of one of the simplices of the
 lattice square/cube:
 
