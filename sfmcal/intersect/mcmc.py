@@ -347,32 +347,30 @@ def mcmc_intersect(
         X3 = Xf.reshape(C, 3, k)
         for t in range(n_steps):
             r = rows[t]
-            st = np.mod(state.take(r, axis=0) + DEL[t], MOD[t])
+            cur = state.take(r, axis=0)
+            st = np.mod(cur + DEL[t], MOD[t])
             pos = position(I[t], st[:, :d], st[:, d:])
             old = Xf.take(r, axis=0)
-            dn = X3 - pos[:, None, :]
-            do = X3 - old[:, None, :]
-            dn *= dn
-            do *= do
-            sn, so = dn[..., 0], do[..., 0]
+            both = np.stack([pos, old])  # (2, C, k): proposed and current point of i
+            sq = X3[None] - both[:, :, None, :]  # (2, C, 3, k)
+            sq *= sq
+            ss = sq[..., 0]
             for kk in range(1, k):
-                sn = sn + dn[..., kk]
-                so = so + do[..., kk]
-            sn = np.sqrt(sn)
-            so = np.sqrt(so)  # the own entry of `so` is 0; subtract the own entry of `sn`
-            Dn = D - (so[:, 0] + so[:, 1] + so[:, 2]) + (sn[:, 0] + sn[:, 1] + sn[:, 2]) - np.sqrt(
-                ((pos - old) ** 2).sum(axis=1)
-            )
+                ss = ss + sq[..., kk]
+            ss = np.sqrt(ss)  # (2, C, 3) distances of the new / old point of i to the three points
+            tot = ss[:, :, 0] + ss[:, :, 1] + ss[:, :, 2]
+            # new D = D - (old row sum) + (new row sum without the new-to-old own entry)
+            Dn = D - tot[1] + tot[0] - ss[0].reshape(-1).take(r)
             acc = (Dn + eps) < (D + eps) * uinv[t]  # NaN (a hole) is never accepted
-            if acc.any():
-                ra = r[acc]
-                state[ra] = st[acc]
-                Xf[ra] = pos[acc]
-                D = np.where(acc, Dn, D)
-                better = acc & (D < best_D)
-                if better.any():
-                    best_D[better] = D[better]
-                    best_state[better] = state.reshape(C, 3, 2 * d)[better]
+            # write every chain's row back (unchanged where rejected): no boolean indexing
+            acc1 = acc[:, None]
+            state[r] = np.where(acc1, st, cur)
+            Xf[r] = np.where(acc1, pos, old)
+            D = np.where(acc, Dn, D)
+            better = D < best_D
+            if better.any():
+                best_D[better] = D[better]
+                best_state[better] = state.reshape(C, 3, 2 * d)[better]
         best_lat, best_sub = best_state[..., :d], best_state[..., d:]
         total += C * n_steps
         # finish the best states: exact mutual point of their three simplices (with a short walk)
