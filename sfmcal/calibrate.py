@@ -1,0 +1,375 @@
+"""The self-calibrator: projective cameras (or tracks) in, K and metric cameras out.
+
+Stratified self-calibration by modulus-constraint manifolds (seed §4.3-4.4, §5, §7.7):
+
+1. image coordinates are normalised (centre 0, half the longer side 1) so that K is O(1);
+2. every pair (i, j) of the projective reconstruction gives ``F_ij`` from the cameras, its
+   motion class (Theorem 1; pure translations and transfocal pairs carry no 2-manifold and are
+   set aside, turntable pairs use the B-2 manifold) and its manifold ``Psi_ij`` (§4.4);
+3. the manifolds are intersected: SURFIT + RANSAC over triples (§5.1, Fig. 7), voting (§5.2),
+   or MCMC (§5.3); every mutual intersection point is a candidate plane at infinity;
+4. each candidate's goodness (§7.7.1: Eq. 18-19 plausibility, Eq. 20-21 rotation residual)
+   ranks them; the best few are refined as the point nearest to *all* manifolds (a joint least
+   squares over the point and each manifold's (kappa, theta)) — beyond the seed, which keeps
+   the triple's grid intersection;
+5. K from the chosen plane by the linear method for ``omega* = K K^T`` and Cholesky; metric
+   cameras ``K [R_i | t_i]``.
+
+``method="modulus-lm"`` is the classical baseline: Eq. 10 minimised directly by multi-start
+Levenberg-Marquardt, ranked by the same goodness. Every failure raises
+:class:`~sfmcal.errors.CalibrationError` (or :class:`~sfmcal.errors.DegenerateError`) with the
+reason; nothing falls back silently.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from sfmcal.errors import CalibrationError, DegenerateError, EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.linalg import fundamental_from_cameras
+from sfmcal.manifolds import ModulusManifold, cell_centres
+from sfmcal.motion import MotionTolerances, classify_motion, normalising_transform
+from sfmcal.stratified import (GoodnessConfig, calibration_from_plane, goodness, infinite_homographies,
+                               metric_cameras)
+
+METHODS = ("surfit", "voting", "mcmc", "kruppa-voting", "kruppa-mcmc", "modulus-lm")
+#: points of a modulus-constraint grid farther than this from the origin of a rounded basis are
+#: dropped (the seed searches ``[-eta, eta]^3`` with eta = 20, §5.2)
+SEARCH_RADIUS = 20.0
+#: a pair is given a special manifold (turntable) or set aside (pure translation, transfocal) only
+#: when it is special to this precision; a merely close-to-special pair keeps its general
+#: manifold, which still passes through the truth of its own F (the loose
+#: ``ESTIMATED_TOLERANCES`` are for reporting motions, not for choosing manifolds)
+CALIBRATION_MOTION_TOLERANCES = MotionTolerances(identity=1e-6, translation=1e-6, transfocal=1e-6, turntable=1e-6)
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A mutual intersection point: ``point`` (3,) in a-space, its ``K`` (3, 3) in pixels (NaN if
+    none), ``goodness`` (lower is better), and the manifolds (pair indices) it came from."""
+
+    point: np.ndarray
+    K: np.ndarray
+    goodness: float
+    manifolds: tuple
+
+
+@dataclass
+class CalibrationResult:
+    """What the calibrator found.
+
+    K: (3, 3) in pixels, ``K[2, 2] = 1``; plane_at_infinity: (3,) the ``a`` with plane
+    ``(-a^T, 1)`` in the basis of the input cameras; candidates: every mutual intersection
+    point found, best first; cameras: (n, 3, 4) metric ``K [R_i | t_i]`` in pixels (NaN rows
+    for unregistered views); timings: seconds per phase; pairs: the (i, j) of every manifold
+    used; motion_classes: the class of every pair; method: the intersection algorithm.
+    """
+
+    K: np.ndarray
+    plane_at_infinity: np.ndarray
+    candidates: list
+    cameras: np.ndarray
+    timings: dict
+    pairs: list
+    motion_classes: dict
+    method: str
+    points: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------ preparation
+@dataclass
+class _Problem:
+    cameras: np.ndarray  # (n, 3, 4) normalised image coordinates
+    T: np.ndarray  # pixels -> normalised
+    image_size: tuple
+    registered: np.ndarray
+    all_pairs: list
+    pairs: list  # pairs with a 2-manifold
+    classes: dict
+    manifolds: list
+    halfspace: np.ndarray | None = None  # (m, 3): the plane at infinity has a.x < 1 for each row
+
+
+def feasible_region(cameras: np.ndarray, points: np.ndarray | None) -> np.ndarray:
+    """Rows x of the constraints ``a . x < 1`` on the plane at infinity ``(-a^T, 1)``.
+
+    In a quasi-affine basis (HZ §21, Theorem 21.7: what
+    :func:`sfmcal.projective.projective_reconstruction` returns) the true plane at infinity
+    separates none of the scene points, so ``1 - a . x_k`` keeps the sign it has at the basis
+    origin for every dehomogenised point ``x_k``. With the points centred (a rounded basis) this
+    bounds a-space to a small convex polytope around the origin, where the seed's §5.2 can only
+    say "a small eta". Without points, the camera centres are used.
+    cameras: (n, 3, 4); points: (4, m) or None. Returns (k, 3).
+    """
+    if points is not None:
+        X = np.asarray(points, float)
+        X = X[:, np.all(np.isfinite(X), axis=0) & (np.abs(X[3]) > 1e-12)]
+        x = (X[:3] / X[3]).T
+    else:
+        from sfmcal.linalg import camera_center
+        C = camera_center(cameras[np.all(np.isfinite(cameras), axis=(1, 2))])
+        C = C[np.abs(C[:, 3]) > 1e-12]
+        x = C[:, :3] / C[:, 3:]
+    return x
+
+
+def _validate_cameras(cameras) -> np.ndarray:
+    cameras = np.asarray(cameras, float)
+    if cameras.ndim != 3 or cameras.shape[1:] != (3, 4):
+        raise SfmcalError(f"cameras must be an (n, 3, 4) array of projective cameras, got shape {cameras.shape}",
+                          EXIT_TOO_LITTLE_DATA)
+    return cameras
+
+
+def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTION_TOLERANCES) -> _Problem:
+    registered = np.all(np.isfinite(cameras), axis=(1, 2))
+    idx = np.flatnonzero(registered)
+    if len(idx) < 3:
+        raise SfmcalError(f"self-calibration needs at least 3 registered views, got {len(idx)}: "
+                          "add images that overlap the others", EXIT_TOO_LITTLE_DATA)
+    T = normalising_transform(image_size)
+    cams = np.einsum("ij,njk->nik", T, np.where(registered[:, None, None], cameras, 0.0))
+    cams /= np.linalg.norm(cams, axis=(1, 2), keepdims=True)
+    all_pairs = list(itertools.combinations(idx.tolist(), 2))
+    classes, pairs, manifolds = {}, [], []
+    for i, j in all_pairs:
+        F = fundamental_from_cameras(cams[i], cams[j])
+        cls = classify_motion(F=F, tolerances=motion_tolerances)
+        classes[(i, j)] = cls
+        if cls in ("general", "turntable"):
+            pairs.append((i, j))
+            manifolds.append(ModulusManifold(cams[i], cams[j], motion=cls))
+    if len(manifolds) < 3:
+        counts = {c: list(classes.values()).count(c) for c in set(classes.values())}
+        raise DegenerateError(
+            f"only {len(manifolds)} view pairs move generally enough for self-calibration "
+            f"(need 3; pair motions: {counts}): take photos from more varied positions and angles")
+    return _Problem(cams, T, tuple(image_size), registered, all_pairs, pairs, classes, manifolds)
+
+
+def _grid(man: ModulusManifold, n: int, halfspace: np.ndarray | None = None) -> np.ndarray:
+    g = man.grid(n, n)
+    bad = ~(np.linalg.norm(g, axis=-1) < SEARCH_RADIUS)
+    if halfspace is not None and len(halfspace):
+        with np.errstate(invalid="ignore"):
+            bad |= ~(np.max(g @ halfspace.T, axis=-1) < 1.0)
+    g[bad] = np.nan
+    return g
+
+
+def _score(problem: _Problem, points: np.ndarray, config: GoodnessConfig):
+    return goodness(problem.cameras, points, problem.all_pairs, problem.image_size, np.linalg.inv(problem.T), config)
+
+
+# ---------------------------------------------------------------------------- refinement
+def _nearest_params(man: ModulusManifold, grid: np.ndarray, q: np.ndarray) -> np.ndarray:
+    n1, n2 = grid.shape[:2]
+    d = np.linalg.norm(grid - q, axis=-1)
+    d = np.where(np.isfinite(d), d, np.inf)
+    i, j = np.unravel_index(np.argmin(d), d.shape)
+    return np.array([cell_centres(n1)[i], cell_centres(n2, 0, np.pi)[j]])
+
+
+def refine_point(problem: _Problem, grids: list, q0: np.ndarray, max_nfev: int = 30) -> np.ndarray:
+    """The point nearest to all manifolds: min over q and each (kappa_k, theta_k) of
+    ``sum_k ||Psi_k(kappa_k, theta_k) - q||^2`` (soft-L1, so one bad manifold cannot drag it),
+    started from q0 and each manifold's nearest grid point. (3,) -> (3,)"""
+    mans = problem.manifolds
+    u0 = np.concatenate([_nearest_params(m, g, q0) for m, g in zip(mans, grids)])
+    M = len(mans)
+    h = 1e-7
+    lo = np.r_[np.full(3, -np.inf), np.tile([0.0, 1e-6], M)]
+    hi = np.r_[np.full(3, np.inf), np.tile([1.0, np.pi - 1e-6], M)]
+
+    def evaluate(x):
+        q, u = x[:3], x[3:].reshape(M, 2)
+        vals, jac = np.empty((M, 3)), np.zeros((3 * M, 3 + 2 * M))
+        for k, m in enumerate(mans):
+            kap = np.array([u[k, 0], u[k, 0] + h, u[k, 0]])
+            th = np.array([u[k, 1], u[k, 1], u[k, 1] + h])
+            y = m(kap, th)
+            vals[k] = y[0]
+            jac[3 * k:3 * k + 3, 3 + 2 * k] = (y[1] - y[0]) / h
+            jac[3 * k:3 * k + 3, 4 + 2 * k] = (y[2] - y[0]) / h
+            jac[3 * k:3 * k + 3, :3] = -np.eye(3)
+        return (vals - q).ravel(), jac
+
+    cache = {}
+
+    def fun(x):
+        r, J = evaluate(x)
+        cache["J"] = J
+        return np.where(np.isfinite(r), r, 1e3)
+
+    def jac(x):
+        J = cache.get("J")
+        return np.where(np.isfinite(J), J, 0.0)
+
+    x0 = np.r_[q0, u0]
+    scale = max(1e-3, float(np.nanmedian(np.abs(fun(x0)))))
+    res = least_squares(fun, x0, jac=jac, bounds=(lo, hi), loss="soft_l1", f_scale=scale,
+                        x_scale="jac", max_nfev=max_nfev)
+    return res.x[:3]
+
+
+# --------------------------------------------------------------------- the modulus constraint
+def modulus_residuals(cameras: np.ndarray, a: np.ndarray, pairs) -> np.ndarray:
+    """The modulus constraint (Eq. 10) for each pair, scale-free: for ``H = H^inf_ij(a)`` with
+    det 1 the characteristic polynomial of a matrix conjugate to a rotation is
+    ``l^3 - t l^2 + t l - 1``, so ``tr(H) - (tr(H)^2 - tr(H^2))/2`` vanishes. a: (..., 3) -> (..., n_pairs)"""
+    H = infinite_homographies(cameras, a, pairs)
+    tr = np.trace(H, axis1=-2, axis2=-1)
+    c1 = 0.5 * (tr**2 - np.trace(H @ H, axis1=-2, axis2=-1))
+    return tr - c1
+
+
+def _modulus_lm(problem: _Problem, rng: np.random.Generator, n_starts: int = 30) -> list:
+    """Classical baseline: Eq. 10 by Levenberg-Marquardt from the origin and random starts."""
+    starts = np.vstack([np.zeros(3), rng.uniform(-3.0, 3.0, size=(n_starts - 1, 3))])
+    out = []
+    for s in starts:
+        f = lambda a: np.nan_to_num(modulus_residuals(problem.cameras, a, problem.all_pairs), nan=1e3)
+        try:
+            res = least_squares(f, s, method="lm", max_nfev=200)
+        except ValueError:
+            continue
+        out.append(res.x)
+    return out
+
+
+# ------------------------------------------------------------------------------- public API
+def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0, *, points=None,
+                      grid_size: int = 50, refine: bool = True,
+                      goodness_config: GoodnessConfig = GoodnessConfig()) -> CalibrationResult:
+    """Self-calibrate from projective cameras of one basis (stratified, seed §4.3-4.4, §5).
+
+    cameras: (n, 3, 4) projective cameras in pixel coordinates, one basis, preferably "rounded"
+    (seed §5.2: points centred and whitened; :func:`sfmcal.projective.projective_reconstruction`
+    gives such a basis); NaN cameras count as unregistered. image_size: (width, height).
+    method: one of :data:`METHODS` (the Kruppa methods need F's only: use
+    :func:`calibrate_tracks` or :func:`sfmcal.kruppa_direct`). seed: for RANSAC/MCMC/voting.
+    points: optional (4, m) points of the basis, returned with the result.
+    Returns :class:`CalibrationResult`. Raises CalibrationError when no plausible K is found.
+    """
+    if method not in METHODS:
+        raise SfmcalError(f"unknown self-calibration method {method!r}: choose one of {', '.join(METHODS)}", 2)
+    if method.startswith("kruppa"):
+        from sfmcal.kruppa_direct import calibrate_kruppa
+        return calibrate_kruppa(cameras, image_size, method, seed)
+    cameras = _validate_cameras(cameras)
+    rng = np.random.default_rng(seed)
+    timings = {}
+    t0 = time.perf_counter()
+    problem = _prepare(cameras, image_size)
+    problem.halfspace = feasible_region(cameras, points)
+    timings["manifolds"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    grids = []
+    if method == "modulus-lm":
+        raw = _modulus_lm(problem, rng)
+        sources = [("lm",)] * len(raw)
+    else:
+        grids = [_grid(m, grid_size, problem.halfspace) for m in problem.manifolds]
+        timings["grids"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        raw, sources = _intersect(problem, grids, method, rng)
+    timings["intersection"] = time.perf_counter() - t0
+    if len(raw) == 0:
+        raise CalibrationError(
+            f"the {len(problem.manifolds)} modulus-constraint manifolds have no mutual intersection "
+            f"({method}); the projective reconstruction may be too noisy or the motion critical")
+
+    t0 = time.perf_counter()
+    raw = np.asarray(raw, float)
+    score, Ks = _score(problem, raw, goodness_config)
+    order = np.argsort(score, kind="stable")
+    candidates = [Candidate(raw[k], Ks[k], float(score[k]), tuple(problem.pairs[m] for m in sources[k])
+                            if sources[k] != ("lm",) else ("lm",)) for k in order]
+    timings["goodness"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    best = candidates[0]
+    if refine and grids and np.isfinite(best.goodness):
+        refined = []
+        for c in candidates[:1]:
+            if np.isfinite(c.goodness):
+                refined.append(refine_point(problem, grids, c.point))
+        if refined:
+            rs, rK = _score(problem, np.asarray(refined), goodness_config)
+            k = int(np.argmin(rs))
+            if rs[k] <= best.goodness or np.isfinite(rs[k]):
+                best = Candidate(np.asarray(refined[k]), rK[k], float(rs[k]), ("refined",) + best.manifolds)
+        timings["refinement"] = time.perf_counter() - t0
+    if not np.isfinite(best.goodness) or best.goodness >= goodness_config.penalty:
+        raise CalibrationError(
+            f"no plausible camera among {len(candidates)} candidate planes at infinity "
+            f"(best goodness {best.goodness:.3g}; the principal point must lie in the middle 30 % of the "
+            "image and the pixel aspect within 15 % of square)")
+    t0 = time.perf_counter()
+    K_n = calibration_from_plane(problem.cameras, best.point, problem.all_pairs)
+    K = np.linalg.inv(problem.T) @ K_n
+    K = K / K[2, 2]
+    metric = np.full(cameras.shape, np.nan)
+    reg = problem.registered
+    metric[reg] = metric_cameras(cameras[reg], best.point, K)
+    timings["metric"] = time.perf_counter() - t0
+    return CalibrationResult(K, best.point, candidates, metric, timings, problem.pairs, problem.classes,
+                             method, points)
+
+
+def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Generator):
+    """Run an intersection algorithm; returns (points (N, 3), sources: tuples of manifold indices)."""
+    if method == "surfit":
+        from sfmcal.intersect.surfit import surfit_ransac
+        cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng)
+        return cands.points, [tuple(t) for t in cands.triples]
+    if method == "mcmc":
+        from sfmcal.intersect.mcmc import mcmc_intersect
+        pts, src = [], []
+        triples = list(itertools.combinations(range(len(grids)), 3))
+        pick = rng.permutation(len(triples))[: min(len(triples), 20)]
+        for t in (triples[k] for k in pick):
+            res = mcmc_intersect([grids[t[0]], grids[t[1]], grids[t[2]]], rng=rng)
+            if res.success:
+                pts.append(res.point)
+                src.append(t)
+        return np.asarray(pts).reshape(-1, 3), src
+    if method == "voting":
+        from sfmcal.intersect.voting import vote
+        fns = [(lambda u, m=m: m(u[:, 0], np.pi * u[:, 1])) for m in problem.manifolds]
+        p = vote(fns, 2, (np.full(3, -20.0), np.full(3, 20.0)), rng)
+        return np.asarray(p).reshape(-1, 3), [tuple(range(len(grids)))]
+    raise SfmcalError(f"unknown method {method!r}", 2)
+
+
+def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, **kwargs) -> CalibrationResult:
+    """Self-calibrate from point tracks: pairwise F (normalised 8-point), one projective
+    reconstruction (with projective bundle adjustment, made quasi-affine and rounded), then
+    :func:`calibrate_cameras`.
+
+    tracks: (n_views, n_points, 2) pixels, NaN where unseen; image_size: (width, height).
+    Returns :class:`CalibrationResult` with ``timings["projective"]`` and ``points`` (4, m).
+    """
+    from sfmcal.projective import projective_reconstruction
+
+    tracks = np.asarray(tracks, float)
+    if tracks.ndim != 3 or tracks.shape[-1] != 2:
+        raise SfmcalError(f"tracks must be an (n_views, n_points, 2) array, got shape {tracks.shape}",
+                          EXIT_TOO_LITTLE_DATA)
+    if method.startswith("kruppa"):
+        from sfmcal.kruppa_direct import calibrate_kruppa_tracks
+        return calibrate_kruppa_tracks(tracks, image_size, method, seed)
+    t0 = time.perf_counter()
+    rec = projective_reconstruction(tracks, rng=np.random.default_rng(seed))
+    t_proj = time.perf_counter() - t0
+    result = calibrate_cameras(rec.cameras, image_size, method, seed, points=rec.points, **kwargs)
+    result.timings = {"projective": t_proj, **result.timings}
+    result.extra["projective_rms_px"] = rec.reprojection_rms
+    return result
