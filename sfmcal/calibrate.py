@@ -79,7 +79,12 @@ class CalibrationResult:
     motion_classes: dict
     method: str
     points: np.ndarray | None = None
+    K_self_calibration: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.K_self_calibration is None:
+            self.K_self_calibration = self.K.copy()
 
 
 # ------------------------------------------------------------------------------ preparation
@@ -349,15 +354,19 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
     raise SfmcalError(f"unknown method {method!r}", 2)
 
 
-def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, **kwargs) -> CalibrationResult:
+def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, *,
+                     bundle_adjust: bool = True, refine_skew: bool = True, **kwargs) -> CalibrationResult:
     """Self-calibrate from point tracks: pairwise F (normalised 8-point), one projective
     reconstruction (with projective bundle adjustment, made quasi-affine and rounded), then
-    :func:`calibrate_cameras`.
+    :func:`calibrate_cameras`; then (``bundle_adjust=True``) a metric bundle adjustment with one
+    shared K started from the self-calibration (:func:`sfmcal.bundle.bundle_adjust`).
 
     tracks: (n_views, n_points, 2) pixels, NaN where unseen; image_size: (width, height).
-    Returns :class:`CalibrationResult` with ``timings["projective"]`` and ``points`` (4, m).
+    refine_skew: let the metric adjustment change K[0, 1] (the seed's cameras have skew).
+    Returns :class:`CalibrationResult`: ``K`` final, ``K_self_calibration`` from the manifolds
+    alone, ``cameras`` metric, ``points`` (4, m) projective; ``timings`` per phase.
     """
-    from sfmcal.projective import projective_reconstruction
+    from sfmcal.projective import projective_reconstruction, triangulate
 
     tracks = np.asarray(tracks, float)
     if tracks.ndim != 3 or tracks.shape[-1] != 2:
@@ -365,11 +374,30 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
                           EXIT_TOO_LITTLE_DATA)
     if method.startswith("kruppa"):
         from sfmcal.kruppa_direct import calibrate_kruppa_tracks
-        return calibrate_kruppa_tracks(tracks, image_size, method, seed)
-    t0 = time.perf_counter()
-    rec = projective_reconstruction(tracks, rng=np.random.default_rng(seed))
-    t_proj = time.perf_counter() - t0
-    result = calibrate_cameras(rec.cameras, image_size, method, seed, points=rec.points, **kwargs)
-    result.timings = {"projective": t_proj, **result.timings}
-    result.extra["projective_rms_px"] = rec.reprojection_rms
+        result = calibrate_kruppa_tracks(tracks, image_size, method, seed)
+    else:
+        t0 = time.perf_counter()
+        rec = projective_reconstruction(tracks, rng=np.random.default_rng(seed))
+        t_proj = time.perf_counter() - t0
+        result = calibrate_cameras(rec.cameras, image_size, method, seed, points=rec.points, **kwargs)
+        result.timings = {"projective": t_proj, **result.timings}
+        result.extra["projective_rms_px"] = rec.reprojection_rms
+    if bundle_adjust:
+        from sfmcal.bundle import bundle_adjust as _ba, decompose_metric_cameras
+
+        t0 = time.perf_counter()
+        reg = np.all(np.isfinite(result.cameras), axis=(1, 2))
+        R = np.full((len(tracks), 3, 3), np.nan)
+        t = np.full((len(tracks), 3), np.nan)
+        R[reg], t[reg] = decompose_metric_cameras(result.cameras[reg], result.K)
+        X = triangulate(result.cameras, tracks)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            X = (X[:3] / X[3]).T
+        ba = _ba(result.K, R, t, X, tracks, refine_skew=refine_skew)
+        result.K = ba.K / ba.K[2, 2]
+        result.cameras = np.where(reg[:, None, None], result.K @ np.concatenate([ba.R, ba.t[:, :, None]], axis=2),
+                                  np.nan)
+        result.extra["metric_points"] = ba.points
+        result.extra["metric_rms_px"] = (ba.rms_before, ba.rms_after)
+        result.timings["bundle_adjustment"] = time.perf_counter() - t0
     return result
