@@ -1,0 +1,416 @@
+"""Direct self-calibration from fundamental matrices alone: Kruppa-constraint manifolds (seed §4.1-4.2).
+
+Every pairwise ``F`` of a camera with fixed K gives a Kruppa-constraint manifold
+``Omega_F : (kappa, theta, gamma) -> R^5`` (:class:`~sfmcal.manifolds.KruppaManifold`) that passes
+through ``K / ||K||_F`` (§4.2); K is their mutual intersection point, found here without any
+projective reconstruction:
+
+1. image coordinates are normalised (:func:`~sfmcal.motion.normalising_transform`: centre 0, half
+   the longer side 1), ``F_n = T^-T F T^-1``; pairs whose motion is not general to the precision of
+   :data:`~sfmcal.calibrate.CALIBRATION_MOTION_TOLERANCES` (Theorem 1) or whose F is not of rank 2
+   are set aside;
+2. each manifold is a map of the unit cube ``u in [0, 1]^3``: ``kappa01 = u1`` (the conditioned kappa
+   of App. C.3), ``theta = pi u2`` and ``gamma = GAMMA_SCALE u3 / (1 - u3)`` (covers ``[0, inf)``;
+   ``gamma >= 0`` suffices since ``Omega(k, t, g) = Omega(k, t, -g)``);
+3. the manifolds are intersected by voting in R^5 (§5.2, App. C.1-C.2: ``method="kruppa-voting"``,
+   all manifolds at once) or by MCMC over ``GRID_SIZE^3`` grids of three manifolds (§5.3,
+   ``method="kruppa-mcmc"``, a few random triples, RANSAC-like);
+4. every intersection point is refined by least squares on the Kruppa equations of *all* pairs,
+   ``F w F^T ~ [e_B]_x w [e_B]_x^T`` with ``w = K K^T`` (§4.1; each side scaled to unit norm; both
+   are positive semi-definite so no sign is lost) over the five entries of K (beyond the seed,
+   which keeps the intersection point);
+5. candidates are ranked by that rms residual plus the plausibility penalty of Eq. 18-19
+   (:func:`~sfmcal.stratified.plausible`); the best gives K, mapped back to pixels.
+
+With projective cameras (``calibrate_kruppa``) or after a projective reconstruction of the tracks
+(``calibrate_kruppa_tracks``, done *after* the direct calibration and only to return cameras), the
+plane at infinity and the metric cameras follow linearly from K: the absolute dual quadric ``Q*``
+with ``P_i Q* P_i^T = lambda_i K K^T`` (:func:`upgrade_with_calibration`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from sfmcal.errors import CalibrationError, DegenerateError, EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.linalg import fundamental_from_cameras, left_null_vector, skew
+from sfmcal.manifolds import KruppaManifold, calibration_from_kruppa_vector, cell_centres, kruppa_vector
+from sfmcal.motion import classify_motion, normalising_transform
+from sfmcal.stratified import GoodnessConfig, plausible
+
+__all__ = ["GAMMA_SCALE", "GRID_SIZE", "kruppa_residuals", "refine_kruppa", "unit_cube_manifold",
+           "kruppa_self_calibration", "upgrade_with_calibration", "calibrate_kruppa",
+           "calibrate_kruppa_tracks"]
+
+#: gamma = GAMMA_SCALE * u / (1 - u): half of the unit interval covers gamma <= 0.25, where the
+#: seed's wide-lens scenes put it (measured: 0.002-0.3 in normalised coordinates)
+GAMMA_SCALE = 0.25
+#: lattice points per axis of the MCMC grids (§5.1: 20-30 is the "bare minimum")
+GRID_SIZE = 20
+#: rough calibration of normalised image coordinates for the kappa conditioning (App. C.3)
+K0_NORMALISED = np.diag([0.5, 0.5, 1.0])
+#: a Kruppa rms residual above this after refinement means the point is no intersection
+MAX_RESIDUAL = 0.05
+
+
+# --------------------------------------------------------------------------- Kruppa equations
+def _params_to_K(p: np.ndarray) -> np.ndarray:
+    """(..., 5) ``(K11, K12, K13, K22, K23)`` with K33 = 1 -> (..., 3, 3)."""
+    p = np.asarray(p, float)
+    z, o = np.zeros_like(p[..., 0]), np.ones_like(p[..., 0])
+    return np.stack([np.stack([p[..., 0], p[..., 1], p[..., 2]], -1),
+                     np.stack([z, p[..., 3], p[..., 4]], -1),
+                     np.stack([z, z, o], -1)], -2)
+
+
+def kruppa_residuals(K: np.ndarray, Fs: np.ndarray) -> np.ndarray:
+    """Residuals of the Kruppa equations (§4.1) ``F w F^T ~ [e_B]_x w [e_B]_x^T``, ``w = K K^T``.
+
+    K: (..., 3, 3); Fs: (n, 3, 3) with ``x_B^T F x_A = 0``. Each side is scaled to unit Frobenius
+    norm (both are positive semi-definite, so the scale is positive); the six upper entries of
+    the difference per pair. Returns (..., n, 6); zero for every pair at the true K.
+    """
+    Fs = np.asarray(Fs, float)
+    e = np.stack([left_null_vector(F) for F in Fs])  # F^T e_B = 0
+    E = np.stack([skew(v) for v in e])
+    w = np.asarray(K, float) @ np.swapaxes(np.asarray(K, float), -1, -2)
+    w = w[..., None, :, :]
+    A = Fs @ w @ np.swapaxes(Fs, -1, -2)
+    B = E @ w @ np.swapaxes(E, -1, -2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        A = A / np.linalg.norm(A, axis=(-2, -1), keepdims=True)
+        B = B / np.linalg.norm(B, axis=(-2, -1), keepdims=True)
+    iu = np.triu_indices(3)
+    return (A - B)[..., iu[0], iu[1]]
+
+
+def refine_kruppa(K0: np.ndarray, Fs: np.ndarray, max_nfev: int = 200) -> tuple[np.ndarray, float]:
+    """Least squares on the Kruppa equations of all pairs over the five entries of K.
+
+    K0: (3, 3) start (K[2,2] is scaled to 1); Fs: (n, 3, 3). Returns (K (3, 3), rms residual).
+    """
+    K0 = np.asarray(K0, float) / K0[2, 2]
+    p0 = K0[np.triu_indices(3)][:5]
+    if not np.all(np.isfinite(p0)):
+        return np.full((3, 3), np.nan), np.inf
+    res = least_squares(lambda p: kruppa_residuals(_params_to_K(p), Fs).ravel(), p0, method="lm",
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=max_nfev)
+    K = _params_to_K(res.x)
+    if K[0, 0] < 0:  # K and diag(-1, -1, 1) K give the same w
+        K[:2] = -K[:2]
+    if K[1, 1] < 0:
+        K[1] = -K[1]
+        K[0, 1] = -K[0, 1]
+    return K, float(np.sqrt(np.mean(res.fun**2)))
+
+
+# ------------------------------------------------------------------------------- the manifolds
+def unit_cube_manifold(man: KruppaManifold, gamma_scale: float = GAMMA_SCALE):
+    """The manifold as a callable on the unit cube: ``f(u (N, 3)) -> (N, 5)`` (module doc, step 2)."""
+
+    def f(u: np.ndarray) -> np.ndarray:
+        u = np.asarray(u, float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = gamma_scale * u[..., 2] / (1.0 - u[..., 2])
+            return man(u[..., 0], np.pi * u[..., 1], g)
+
+    return f
+
+
+def _unit_grid(f, n: int) -> np.ndarray:
+    """(n, n, n, 5) grid of a unit-cube manifold at cell centres."""
+    c = cell_centres(n)
+    U = np.stack(np.meshgrid(c, c, c, indexing="ij"), -1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return f(U)
+
+
+def _prepare_fs(Fs, image_size, tolerances=None):
+    """Normalised F's of general motion and their manifolds; raises when fewer than 3 remain."""
+    from sfmcal.calibrate import CALIBRATION_MOTION_TOLERANCES
+
+    tol = CALIBRATION_MOTION_TOLERANCES if tolerances is None else tolerances
+    Fs = [np.asarray(F, float) for F in Fs]
+    if len(Fs) < 3:
+        raise CalibrationError(f"direct (Kruppa) self-calibration needs at least 3 fundamental matrices, "
+                               f"got {len(Fs)}: use at least 3 views that overlap pairwise")
+    T = normalising_transform(image_size)
+    Ti = np.linalg.inv(T)
+    used, Fn, mans, classes = [], [], [], {}
+    for k, F in enumerate(Fs):
+        if F.shape != (3, 3) or not np.all(np.isfinite(F)):
+            classes[k] = "invalid"
+            continue
+        G = Ti.T @ F @ Ti
+        nrm = np.linalg.norm(G)
+        s = np.linalg.svd(G, compute_uv=False) if nrm > 0 else np.zeros(3)
+        if nrm == 0 or s[1] < 1e-8 * s[0]:
+            classes[k] = "rank < 2"
+            continue
+        G = G / nrm
+        cls = classify_motion(F=G, tolerances=tol)
+        classes[k] = cls
+        if cls != "general":
+            continue
+        try:
+            man = KruppaManifold(G, K0=K0_NORMALISED)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+            classes[k] = "degenerate"
+            continue
+        used.append(k)
+        Fn.append(G)
+        mans.append(man)
+    if len(mans) < 3:
+        counts = {c: list(classes.values()).count(c) for c in set(classes.values())}
+        raise DegenerateError(
+            f"only {len(mans)} of {len(Fs)} fundamental matrices come from general motion "
+            f"(need 3; {counts}): take photos from more varied positions and angles")
+    return T, used, np.asarray(Fn), mans, classes
+
+
+# ------------------------------------------------------------------------------ the calibrator
+def _candidate_points(method, mans, fns, rng, n_triples, grid_size):
+    """Raw intersection points (5-vectors) with the manifold indices they came from."""
+    from sfmcal.intersect.mcmc import mcmc_intersect
+    from sfmcal.intersect.voting import vote
+
+    pts, src = [], []
+    if method == "kruppa-voting":
+        # the plausible part of the unit hypercube of §5.2: K11, K22 > 0 (normalised coordinates)
+        region = (np.array([0.0, -0.5, -0.5, 0.0, -0.5]), np.array([1.0, 0.5, 0.5, 1.0, 0.5]))
+        for _ in range(n_triples):
+            try:
+                pts.append(vote(fns, 3, region, rng))
+                src.append(tuple(range(len(fns))))
+                break
+            except CalibrationError:
+                continue
+        return pts, src
+    triples = list(itertools.combinations(range(len(mans)), 3))
+    order = rng.permutation(len(triples))[:n_triples]
+    grids = {}
+    for t in (triples[k] for k in order):
+        for i in t:
+            if i not in grids:
+                grids[i] = _unit_grid(fns[i], grid_size)
+        try:
+            r = mcmc_intersect([grids[i] for i in t], rng, mu=11.0)
+        except CalibrationError:
+            continue
+        pts.append(r.point)
+        src.append(t)
+    return pts, src
+
+
+def kruppa_self_calibration(Fs, image_size, method: str = "kruppa-mcmc", rng: np.random.Generator | None = None,
+                            *, n_triples: int = 4, grid_size: int = GRID_SIZE,
+                            goodness_config: GoodnessConfig = GoodnessConfig(), details: dict | None = None):
+    """K from fundamental matrices alone by intersecting Kruppa-constraint manifolds (§4.2).
+
+    Fs: list of (3, 3) with ``x_B^T F x_A = 0`` in pixels (at least 3, general motion);
+    image_size: (width, height); method: "kruppa-mcmc" (MCMC over grids of ``n_triples`` random
+    triples) or "kruppa-voting" (voting over all manifolds, retried up to ``n_triples`` times);
+    rng: Generator. details: optional dict filled with timings, used F indices and motion classes.
+    Returns (K (3, 3) in pixels with K[2,2] = 1, candidates: list of
+    :class:`~sfmcal.calibrate.Candidate` best first, ``point`` the refined 5-vector of
+    ``K/||K||`` in normalised coordinates, ``goodness`` the Kruppa rms residual (+ penalty if
+    Eq. 18-19 fail), ``manifolds`` the indices into Fs). Raises CalibrationError / DegenerateError.
+    """
+    from sfmcal.calibrate import Candidate
+
+    if method not in ("kruppa-mcmc", "kruppa-voting"):
+        raise SfmcalError(f"unknown Kruppa method {method!r}: use 'kruppa-mcmc' or 'kruppa-voting'", 2)
+    rng = np.random.default_rng(0) if rng is None else rng
+    timings = {}
+    t0 = time.perf_counter()
+    T, used, Fn, mans, classes = _prepare_fs(Fs, image_size)
+    fns = [unit_cube_manifold(m) for m in mans]
+    timings["manifolds"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pts, src = _candidate_points(method, mans, fns, rng, n_triples, grid_size)
+    timings["intersection"] = time.perf_counter() - t0
+    if not pts:
+        raise CalibrationError(f"the {len(mans)} Kruppa-constraint manifolds have no mutual intersection "
+                               f"({method}); the fundamental matrices may be too noisy or the motion critical")
+    t0 = time.perf_counter()
+    Tinv = np.linalg.inv(T)
+    cands = []
+    for q, s in zip(pts, src):
+        K, rms = refine_kruppa(calibration_from_kruppa_vector(q), Fn)
+        Kpx = Tinv @ K
+        Kpx = Kpx / Kpx[2, 2]
+        score = rms if np.isfinite(rms) else np.inf
+        if not bool(plausible(Kpx, image_size, goodness_config)):
+            score += goodness_config.penalty
+        cands.append(Candidate(kruppa_vector(K), Kpx, float(score), tuple(used[i] for i in s)))
+    cands.sort(key=lambda c: c.goodness)
+    timings["refinement"] = time.perf_counter() - t0
+    if details is not None:
+        details.update(timings=timings, used=used, classes=classes)
+    best = cands[0]
+    if not np.isfinite(best.goodness) or best.goodness >= MAX_RESIDUAL:
+        raise CalibrationError(
+            f"no plausible camera among {len(cands)} Kruppa intersection points (best residual "
+            f"{best.goodness:.3g}; the principal point must lie in the middle 30 % of the image and the "
+            "pixel aspect within 15 % of square)")
+    return best.K, cands
+
+
+# ------------------------------------------------------------------------- metric cameras
+def upgrade_with_calibration(cameras: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Plane at infinity and metric cameras of projective cameras once K is known (linear).
+
+    cameras: (n, 3, 4) projective, one basis, n >= 3; K: (3, 3) in the cameras' image coordinates.
+    Solves ``P_i Q* P_i^T = lambda_i K K^T`` for the absolute dual quadric ``Q*`` (4x4 symmetric,
+    rank 3) by least squares, then ``Q* = H diag(1,1,1,0) H^T``. Returns (a (3,) with plane at
+    infinity ``(-a^T, 1)`` (NaN if it passes through the origin of the basis), metric cameras
+    ``P_i H`` (n, 3, 4) scaled so that ``P = K [R | t]`` with det R = +1).
+    """
+    P = np.asarray(cameras, float)
+    P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
+    w = K @ K.T
+    w = w / np.linalg.norm(w)
+    n = len(P)
+    iq = np.triu_indices(4)
+    iu = np.triu_indices(3)
+    # basis of symmetric 4x4 matrices
+    basis = np.zeros((10, 4, 4))
+    for k, (a, b) in enumerate(zip(*iq)):
+        basis[k, a, b] = basis[k, b, a] = 1.0
+    rows = []
+    for i in range(n):
+        M = np.einsum("ab,kbc,dc->kad", P[i], basis, P[i])[:, iu[0], iu[1]]  # (10, 6)
+        lam = np.zeros((n, 6))
+        lam[i] = -w[iu]
+        rows.append(np.concatenate([M.T, lam.T], axis=1))
+    A = np.concatenate(rows)
+    x = np.linalg.svd(A)[2][-1]
+    Q = np.einsum("k,kab->ab", x[:10], basis)
+    if np.sum(x[10:]) < 0:
+        Q = -Q
+    vals, vecs = np.linalg.eigh(Q)
+    order = np.argsort(vals)[::-1]
+    vals, vecs = vals[order], vecs[:, order]
+    H = np.zeros((4, 4))
+    H[:, :3] = vecs[:, :3] * np.sqrt(np.clip(vals[:3], 0.0, None))
+    H[:, 3] = vecs[:, 3]
+    pi = vecs[:, 3]  # the plane at infinity: Q* pi = 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = -pi[:3] / pi[3] if abs(pi[3]) > 1e-12 * np.linalg.norm(pi) else np.full(3, np.nan)
+    metric = P @ H
+    Kinv = np.linalg.inv(K)
+    out = np.empty_like(metric)
+    for i in range(n):
+        M = Kinv @ metric[i]
+        s = np.cbrt(np.linalg.det(M[:, :3]))
+        out[i] = K @ (M / s)
+    # the world frame of camera 0 (rotation only), so the frame does not depend on the basis
+    R0 = np.linalg.solve(K, out[0, :, :3])
+    U, _, Vt = np.linalg.svd(R0)
+    R0 = U @ Vt
+    G = np.eye(4)
+    G[:3, :3] = R0.T
+    return a, out @ G
+
+
+# ------------------------------------------------------------------------------- the API
+def _result(K, cands, details, method, cameras=None, n_views=None, extra_timings=None):
+    from sfmcal.calibrate import CalibrationResult
+
+    timings = dict(details.get("timings", {}))
+    if extra_timings:
+        timings = {**extra_timings, **timings}
+    pairs = details["pairs"]
+    used_pairs = [pairs[k] for k in details["used"]]
+    classes = {pairs[k]: c for k, c in details["classes"].items()}
+    a = np.full(3, np.nan)
+    metric = np.full((n_views, 3, 4), np.nan)
+    if cameras is not None:
+        t0 = time.perf_counter()
+        reg = np.all(np.isfinite(cameras), axis=(1, 2))
+        try:
+            a, metric[reg] = upgrade_with_calibration(cameras[reg], K)
+        except np.linalg.LinAlgError:
+            pass
+        timings["metric"] = time.perf_counter() - t0
+    return CalibrationResult(K, a, cands, metric, timings, used_pairs, classes, method)
+
+
+def calibrate_kruppa(cameras, image_size, method: str = "kruppa-mcmc", seed: int = 0):
+    """Direct self-calibration of projective cameras: their pairwise F's only (§4.2).
+
+    cameras: (n, 3, 4) projective, pixels (NaN rows: unregistered); image_size: (width, height);
+    method: "kruppa-mcmc" | "kruppa-voting"; seed: for the Generator.
+    Returns :class:`~sfmcal.calibrate.CalibrationResult` with K, candidates, and the plane at
+    infinity and metric cameras computed afterwards from K (:func:`upgrade_with_calibration`).
+    """
+    cameras = np.asarray(cameras, float)
+    if cameras.ndim != 3 or cameras.shape[1:] != (3, 4):
+        raise SfmcalError(f"cameras must be an (n, 3, 4) array, got shape {cameras.shape}", EXIT_TOO_LITTLE_DATA)
+    reg = np.flatnonzero(np.all(np.isfinite(cameras), axis=(1, 2)))
+    if len(reg) < 3:
+        raise CalibrationError(f"direct self-calibration needs at least 3 registered views, got {len(reg)}: "
+                               "add images that overlap the others")
+    pairs = list(itertools.combinations(reg.tolist(), 2))
+    Fs = [fundamental_from_cameras(cameras[i], cameras[j]) for i, j in pairs]
+    details = {}
+    K, cands = kruppa_self_calibration(Fs, image_size, method, np.random.default_rng(seed), details=details)
+    details["pairs"] = pairs
+    return _result(K, cands, details, method, cameras=cameras, n_views=len(cameras))
+
+
+def fundamentals_from_tracks(tracks: np.ndarray, min_common: int = 8):
+    """Normalised 8-point F of every pair of views with at least ``min_common`` common points.
+
+    tracks: (n_views, n_points, 2) pixels, NaN where unseen. Returns (pairs [(i, j)], Fs [(3, 3)]).
+    """
+    from sfmcal.epipolar import normalized_eight_point
+
+    seen = np.all(np.isfinite(tracks), axis=2)
+    pairs, Fs = [], []
+    for i, j in itertools.combinations(range(len(tracks)), 2):
+        both = seen[i] & seen[j]
+        if both.sum() < min_common:
+            continue
+        pairs.append((i, j))
+        Fs.append(normalized_eight_point(tracks[i, both], tracks[j, both]))
+    return pairs, Fs
+
+
+def calibrate_kruppa_tracks(tracks, image_size, method: str = "kruppa-mcmc", seed: int = 0):
+    """Direct self-calibration from point tracks: pairwise F (normalised 8-point), then §4.2.
+
+    tracks: (n_views, n_points, 2) pixels, NaN where unseen; image_size: (width, height).
+    No projective reconstruction is used for K; one is made afterwards
+    (:func:`sfmcal.projective.projective_reconstruction`) only to return the plane at infinity
+    and metric cameras. Returns :class:`~sfmcal.calibrate.CalibrationResult`.
+    """
+    tracks = np.asarray(tracks, float)
+    if tracks.ndim != 3 or tracks.shape[-1] != 2:
+        raise SfmcalError(f"tracks must be an (n_views, n_points, 2) array, got shape {tracks.shape}",
+                          EXIT_TOO_LITTLE_DATA)
+    t0 = time.perf_counter()
+    pairs, Fs = fundamentals_from_tracks(tracks)
+    t_f = time.perf_counter() - t0
+    details = {}
+    K, cands = kruppa_self_calibration(Fs, image_size, method, np.random.default_rng(seed), details=details)
+    details["pairs"] = pairs
+    cameras = None
+    extra = {"fundamental": t_f}
+    try:
+        from sfmcal.projective import projective_reconstruction
+
+        t0 = time.perf_counter()
+        rec = projective_reconstruction(tracks, rng=np.random.default_rng(seed))
+        extra["projective"] = time.perf_counter() - t0
+        cameras = rec.cameras
+    except SfmcalError:
+        pass
+    result = _result(K, cands, details, method, cameras=cameras, n_views=len(tracks), extra_timings=extra)
+    if cameras is not None:
+        result.points = rec.points
+    return result
