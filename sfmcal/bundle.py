@@ -144,7 +144,7 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
         p0 = np.concatenate([np.asarray(intr, float), np.zeros(ncp), X[pts].ravel()])
         r0 = residuals(p0)
         res = least_squares(residuals, p0, jac_sparsity=S.tocsr(), method="trf", x_scale="jac",
-                            loss=loss, f_scale=f_scale, max_nfev=max_nfev, xtol=1e-12, ftol=1e-12)
+                            loss=loss, f_scale=f_scale, max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
         Kp, k1, Rc, tc, Xp = unpack(res.x)
         rms0 = float(np.sqrt(np.mean(r0**2)))
         rms1 = float(np.sqrt(np.mean(res.fun**2)))

@@ -11,7 +11,8 @@ Stratified self-calibration by modulus-constraint manifolds (seed §4.3-4.4, §5
 4. each candidate's goodness (§7.7.1: Eq. 18-19 plausibility, Eq. 20-21 rotation residual)
    ranks them; the best few are refined as the point nearest to *all* manifolds (a joint least
    squares over the point and each manifold's (kappa, theta)) — beyond the seed, which keeps
-   the triple's grid intersection;
+   the triple's grid intersection — and then polished by minimising the seed's own goodness
+   measure (the Eq. 21 rotation residual) with Levenberg-Marquardt;
 5. K from the chosen plane by the linear method for ``omega* = K K^T`` and Cholesky; metric
    cameras ``K [R_i | t_i]``.
 
@@ -223,6 +224,32 @@ def refine_point(problem: _Problem, grids: list, q0: np.ndarray, max_nfev: int =
     return res.x[:3]
 
 
+def rotation_residual_vector(problem: _Problem, a: np.ndarray) -> np.ndarray:
+    """Eq. 20-21 as a residual vector: the entries of ``R_ij R_ij^T - I`` for every pair, with
+    ``R_ij = K^-1 H^inf_ij(a) K`` and K from the linear omega* of ``a`` itself. (9 n_pairs,)"""
+    from sfmcal.linalg import upper_cholesky
+    from sfmcal.stratified import omega_from_homographies
+
+    H = infinite_homographies(problem.cameras, a, problem.all_pairs)
+    K = upper_cholesky(omega_from_homographies(H))
+    if not np.all(np.isfinite(K)):
+        return np.full(9 * len(problem.all_pairs), 1e3)
+    R = np.linalg.solve(K[None], H @ K[None])
+    r = (R @ np.swapaxes(R, -1, -2) - np.eye(3)).ravel()
+    return np.where(np.isfinite(r), r, 1e3)
+
+
+def polish_point(problem: _Problem, a0: np.ndarray) -> np.ndarray:
+    """Polish a plane at infinity by minimising the seed's own goodness (Eq. 21, as the residual
+    vector of :func:`rotation_residual_vector`) with Levenberg-Marquardt. The intersection of
+    noisy manifolds is a compromise between surfaces that meet at shallow angles; the rotation
+    residual weighs every pair's H^inf directly (measured: median K error 3-6x lower at 0.25 px
+    on 5-view scenes, docs/EXPERIMENTS.md). (3,) -> (3,)"""
+    res = least_squares(lambda a: rotation_residual_vector(problem, a), np.asarray(a0, float), method="lm",
+                        max_nfev=200)
+    return res.x
+
+
 # --------------------------------------------------------------------- the modulus constraint
 def modulus_residuals(cameras: np.ndarray, a: np.ndarray, pairs) -> np.ndarray:
     """The modulus constraint (Eq. 10) for each pair, scale-free: for ``H = H^inf_ij(a)`` with
@@ -301,11 +328,12 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
 
     t0 = time.perf_counter()
     best = candidates[0]
-    if refine and grids and np.isfinite(best.goodness):
+    if refine and np.isfinite(best.goodness):
         refined = []
         for c in candidates[:1]:
             if np.isfinite(c.goodness):
-                refined.append(refine_point(problem, grids, c.point))
+                start = refine_point(problem, grids, c.point) if grids else c.point
+                refined.append(polish_point(problem, start))
         if refined:
             rs, rK = _score(problem, np.asarray(refined), goodness_config)
             k = int(np.argmin(rs))
