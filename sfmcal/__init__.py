@@ -8,8 +8,11 @@ fundamental_from_screw(K, R, theta, gamma) -> (3, 3)      Eq. 1 of the seed
 modulus_manifold(P_i, P_j, kappa, theta) -> (..., 3)      Psi of §4.4
 kruppa_manifold(F, kappa, theta, gamma) -> (..., 5)       Omega of §4.1
 classify_motion(F=None, H=None) -> str                    Theorem 1 / Table 2
+calibrate_cameras(cameras, image_size, method="surfit", seed=0) -> CalibrationResult   §4.3-4.4, §5
+calibrate_tracks(tracks, image_size, method="surfit", seed=0) -> CalibrationResult
 """
 
+from sfmcal.calibrate import METHODS, CalibrationResult, Candidate, calibrate_cameras, calibrate_tracks
 from sfmcal.errors import CalibrationError, DegenerateError, SfmcalError
 from sfmcal.manifolds import KruppaManifold, ModulusManifold, kruppa_manifold, modulus_manifold
 from sfmcal.motion import classify_motion
@@ -20,5 +23,6 @@ __all__ = [
     "fundamental_from_screw", "screw_decomposition",
     "modulus_manifold", "kruppa_manifold", "ModulusManifold", "KruppaManifold",
     "classify_motion",
+    "calibrate_cameras", "calibrate_tracks", "CalibrationResult", "Candidate", "METHODS",
 ]
 __version__ = "0.1.0"

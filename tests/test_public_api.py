@@ -11,6 +11,8 @@ PROMISED = {
     "modulus_manifold": ["P_i", "P_j", "kappa", "theta"],
     "kruppa_manifold": ["F", "kappa", "theta", "gamma"],
     "classify_motion": ["F", "H"],
+    "calibrate_cameras": ["cameras", "image_size", "method", "seed"],
+    "calibrate_tracks": ["tracks", "image_size", "method", "seed"],
 }
 
 
@@ -24,6 +26,16 @@ def test_importable_from_a_fresh_interpreter():
     code = "import sfmcal; print(','.join(n for n in %r if callable(getattr(sfmcal, n))))" % list(PROMISED)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out.split(",") == list(PROMISED)
+
+
+def test_calibration_methods_and_result_fields():
+    assert sfmcal.METHODS == ("surfit", "voting", "mcmc", "kruppa-voting", "kruppa-mcmc", "modulus-lm")
+    fields = set(sfmcal.CalibrationResult.__dataclass_fields__)
+    assert {"K", "plane_at_infinity", "candidates", "cameras", "timings"} <= fields
+    for name in PROMISED:
+        if name.startswith("calibrate"):
+            sig = inspect.signature(getattr(sfmcal, name))
+            assert sig.parameters["method"].default == "surfit" and sig.parameters["seed"].default == 0
 
 
 def test_library_never_imports_the_application():

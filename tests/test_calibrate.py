@@ -1,0 +1,116 @@
+"""The stratified self-calibrator (seed §4.3-4.4, §5, §7.7) on synthetic §7.1 scenes."""
+
+import numpy as np
+import pytest
+
+import sfmcal
+from sfmcal.calibrate import calibrate_cameras, calibrate_tracks, feasible_region, modulus_residuals
+from sfmcal.errors import CalibrationError, DegenerateError, SfmcalError
+from sfmcal.projective import projective_reconstruction
+from sfmcal.stratified import calibration_from_plane, infinite_homographies, omega_from_homographies
+from sfmcal.synthetic import random_scene
+
+
+def k_error(K, K2):
+    return np.linalg.norm(K / np.linalg.norm(K) - K2 / np.linalg.norm(K2))
+
+
+def true_plane(points_projective, points_metric):
+    """a of the true plane at infinity in the projective basis: X_m ~ H X_p, plane (-a, 1) ~ H^T e4."""
+    Xp = points_projective
+    Xm = np.c_[points_metric, np.ones(len(points_metric))].T
+    rows = []
+    for k in range(Xp.shape[1]):
+        for a in range(4):
+            for b in range(a + 1, 4):
+                r = np.zeros(16)
+                r[a * 4:(a + 1) * 4] = Xm[b, k] * Xp[:, k]
+                r[b * 4:(b + 1) * 4] = -Xm[a, k] * Xp[:, k]
+                rows.append(r)
+    H = np.linalg.svd(np.array(rows))[2][-1].reshape(4, 4)
+    pi = H.T @ np.array([0, 0, 0, 1.0])
+    return -pi[:3] / pi[3]
+
+
+@pytest.fixture(scope="module")
+def noiseless():
+    out = []
+    for s in range(3):
+        sc = random_scene(np.random.default_rng(100 + s), 5, lens="wide")
+        out.append((sc, projective_reconstruction(sc.tracks, rng=np.random.default_rng(0))))
+    return out
+
+
+@pytest.mark.parametrize("method", ["surfit", "modulus-lm"])
+def test_noiseless_scenes_are_calibrated_exactly(noiseless, method):
+    for sc, rec in noiseless:
+        r = calibrate_cameras(rec.cameras, sc.image_size, method=method, points=rec.points)
+        assert k_error(sc.K, r.K) < 1e-6
+        assert np.linalg.norm(r.plane_at_infinity - true_plane(rec.points, sc.points)) < 1e-6
+        assert len(r.candidates) >= 1 and r.candidates[0].goodness < 1e-2  # grid-level points
+        # metric cameras reproject the tracks and have the form K [R | t]
+        for i, P in enumerate(r.cameras):
+            M = np.linalg.solve(r.K, P[:, :3])
+            assert np.allclose(M @ M.T, np.eye(3), atol=1e-6) and np.linalg.det(M) > 0
+        assert set(r.timings) >= {"manifolds", "intersection", "goodness"}
+
+
+def test_surfit_finds_the_truth_among_all_candidates(noiseless):
+    sc, rec = noiseless[0]
+    r = calibrate_cameras(rec.cameras, sc.image_size, method="surfit", points=rec.points, refine=False)
+    # without refinement the best SURFIT candidate is a 50x50 grid intersection: close, not exact
+    assert 1e-12 < k_error(sc.K, r.K) < 5e-2
+    gs = np.array([c.goodness for c in r.candidates])
+    assert np.all(np.diff(gs) >= 0)  # best first
+    assert all(c.K.shape == (3, 3) for c in r.candidates)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["mcmc", "voting"])
+def test_mcmc_and_voting_on_noiseless_scenes(noiseless, method):
+    for sc, rec in noiseless[:2]:
+        r = calibrate_cameras(rec.cameras, sc.image_size, method=method, points=rec.points, seed=1)
+        assert k_error(sc.K, r.K) < 1e-6
+
+
+def test_calibrate_tracks_with_one_pixel_of_noise():
+    errs = []
+    for s in range(6):
+        sc = random_scene(np.random.default_rng(200 + s), 5, lens="wide", noise=1.0)
+        r = sfmcal.calibrate_tracks(sc.tracks, sc.image_size)
+        errs.append((k_error(sc.K, r.K_self_calibration), k_error(sc.K, r.K)))
+        assert r.timings["projective"] > 0 and "bundle_adjustment" in r.timings
+    e = np.median(np.array(errs), axis=0)
+    assert e[0] < 1e-3 and e[1] < 1e-3
+
+
+def test_the_true_plane_satisfies_the_modulus_constraint_and_the_linear_K(noiseless):
+    sc, rec = noiseless[1]
+    a = true_plane(rec.points, sc.points)
+    pairs = [(0, 1), (0, 2), (1, 3), (2, 4), (3, 4)]
+    assert np.abs(modulus_residuals(rec.cameras, a, pairs)).max() < 1e-8
+    assert np.abs(modulus_residuals(rec.cameras, a + 0.05, pairs)).max() > 1e-4
+    K = calibration_from_plane(rec.cameras, a, pairs)
+    assert k_error(sc.K, K) < 1e-8
+    # the true plane is inside the quasi-affine feasible region
+    assert np.max(feasible_region(rec.cameras, rec.points) @ a) < 1.0
+
+
+def test_errors_are_reported_not_hidden(noiseless):
+    sc, rec = noiseless[0]
+    with pytest.raises(SfmcalError, match="at least 3 registered views"):
+        calibrate_cameras(rec.cameras[:2], sc.image_size)
+    with pytest.raises(SfmcalError, match="unknown self-calibration method"):
+        calibrate_cameras(rec.cameras, sc.image_size, method="magic")
+    with pytest.raises(SfmcalError):
+        calibrate_cameras(np.zeros((4, 3, 3)), sc.image_size)
+    # pure translations carry no manifold: a clear DegenerateError, exit code 6
+    K = sc.K
+    cams = np.stack([K @ np.c_[np.eye(3), np.array([x, 0.1 * x, 0.0])] for x in range(4)])
+    cams[1:, :, 3] += np.array([0.0, 0.0, 0.3])
+    with pytest.raises(DegenerateError) as e:
+        calibrate_cameras(cams, sc.image_size)
+    assert e.value.exit_code == 6
+    # a plane at infinity that is not a real camera: omega* not positive definite
+    with pytest.raises(CalibrationError):
+        calibration_from_plane(rec.cameras, np.array([5.0, -7.0, 3.0]), [(0, 1), (0, 2), (1, 2)])
