@@ -1,0 +1,54 @@
+"""Calibrate stage: the seed's stratified self-calibration of the projective cameras.
+
+Calls :func:`sfmcal.calibrate.calibrate_cameras` (pairwise modulus-constraint manifolds,
+intersected by ``--method``, candidates ranked by the goodness of §7.7.1, then the linear
+``omega*`` and the metric upgrade, §4.3) on the registered cameras of :mod:`pipeline.projective`,
+with the WORKING image size and the run's seed. Its K is the pure self-calibration
+(``K_self_calibration`` in calibration.json). There is no fallback: a CalibrationError (exit 7)
+or DegenerateError (exit 6) reaches the user — a guessed K is never substituted.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.log import get_logger
+from sfmcal.calibrate import Candidate, CalibrationResult, calibrate_cameras
+
+log = get_logger("calibrate")
+
+
+def stage(ctx) -> None:
+    """The ``calibrate`` stage: fills ``ctx.calibration`` (CalibrationResult, working pixels)."""
+    rec = ctx.projective
+    fp = ctx.stage_fingerprint("calibrate", {"method": ctx.config.method, "seed": ctx.config.seed, "v": 1})
+    hit = ctx.out.load_stage("calibrate", fp)
+    if hit is not None:
+        a, meta = hit
+        cands = [Candidate(a["cand_points"][k], a["cand_K"][k], float(a["cand_goodness"][k]), ())
+                 for k in range(len(a["cand_goodness"]))]
+        res = CalibrationResult(a["K"], a["plane"], cands, a["cameras"], meta["timings"],
+                                [tuple(p) for p in meta["pairs"]],
+                                {tuple(int(v) for v in k.split("-")): c for k, c in meta["classes"].items()},
+                                meta["method"], rec.points)
+        ctx.cached.append("calibrate")
+    else:
+        res = calibrate_cameras(rec.cameras, ctx.images.size, method=ctx.config.method, seed=ctx.config.seed,
+                                points=rec.points)
+        ctx.out.save_stage(
+            "calibrate",
+            {"K": res.K, "plane": np.asarray(res.plane_at_infinity, float), "cameras": res.cameras,
+             "cand_points": np.array([c.point for c in res.candidates]).reshape(-1, 3),
+             "cand_K": np.array([c.K for c in res.candidates]).reshape(-1, 3, 3),
+             "cand_goodness": np.array([c.goodness for c in res.candidates], float)},
+            {"timings": {k: float(v) for k, v in res.timings.items()},
+             "pairs": [[int(i), int(j)] for i, j in res.pairs],
+             "classes": {f"{int(k[0])}-{int(k[1])}": str(v) for k, v in res.motion_classes.items()},
+             "method": res.method},
+            fingerprint=fp)
+    ctx.calibration = res
+    g = [c.goodness for c in res.candidates[:3]]
+    ctx.summary.update(self_calibration_candidates=len(res.candidates), calibration_pairs=len(res.pairs))
+    log.info(f"self-calibration ({res.method}): fx {res.K[0, 0]:.1f} fy {res.K[1, 1]:.1f} "
+             f"pp ({res.K[0, 2]:.1f}, {res.K[1, 2]:.1f}) working px; {len(res.candidates)} candidates, "
+             f"best goodness {', '.join(f'{v:.3g}' for v in g)}")

@@ -1,0 +1,70 @@
+"""``OUT/calibration.json``: the calibration a run found, written atomically through ``ctx.out``.
+
+Keys (every K and pixel quantity for the ORIGINAL image size, the images as given)::
+
+    K                    (3, 3) final, after the metric bundle adjustment
+    K_self_calibration   (3, 3) the stratified self-calibration alone, before bundle adjustment
+    image_size           [width, height] of the original images
+    working_size         [width, height] the features were found on
+    method               the intersection algorithm (--method)
+    plane_at_infinity    (3,) a with plane (-a^T, 1) in the projective basis of the cameras
+    registered_images    names of the images with a pose
+    n_images             number of registered images
+    images_used          names of the images in the largest connected group (tracks)
+    points               number of 3D points after bundle adjustment
+    reprojection_error_px  {"mean", "median", "rms"} after bundle adjustment, original px
+    radial_k1            k1 on normalised coordinates (0 unless --radial)
+    motion_classes       {class: pairs} from the two-view stage (pairs with a homography included)
+    seconds              {stage: seconds} of this run (cached stages take ~0)
+    cached               stages reused from the cache
+    seed, config         the run's settings
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+
+def _list(a) -> list:
+    return np.asarray(a, float).tolist()
+
+
+def calibration_document(ctx) -> dict:
+    """The JSON-serialisable dict of the module docstring from a finished run's Context."""
+    m = ctx.metric
+    rec = m.reconstruction
+    cal = ctx.calibration
+    err = m.errors
+    reg_names = [n for n, r in zip(rec.image_names, rec.registered) if r]
+    return {
+        "K": _list(rec.K),
+        "K_self_calibration": _list(rec.K_self_calibration),
+        "image_size": [int(v) for v in ctx.images.original_size],
+        "working_size": [int(v) for v in ctx.images.size],
+        "method": ctx.config.method,
+        "plane_at_infinity": _list(cal.plane_at_infinity),
+        "registered_images": reg_names,
+        "n_images": len(reg_names),
+        "images_used": list(rec.image_names),
+        "points": int(rec.n_points),
+        "reprojection_error_px": {
+            "mean": float(np.mean(err)) if len(err) else None,
+            "median": float(np.median(err)) if len(err) else None,
+            "rms": float(np.sqrt(np.mean(err**2))) if len(err) else None,
+        },
+        "radial_k1": float(rec.radial_k1),
+        "motion_classes": dict(ctx.summary.get("motion_classes", {})),
+        "homography_pairs": int(ctx.summary.get("homography_pairs", 0)),
+        "seconds": {k: round(float(v), 3) for k, v in ctx.timings.items()},
+        "cached": list(ctx.cached),
+        "seed": int(ctx.config.seed),
+        "config": asdict(ctx.config),
+    }
+
+
+def write_calibration_json(ctx) -> Path:
+    """Write ``calibration.json`` into the run's output folder (atomic, in its manifest)."""
+    return ctx.out.write_json(ctx.out.calibration_json, calibration_document(ctx))

@@ -1,0 +1,221 @@
+"""Two-view geometry stage: per matched pair, F or a homography, and the pair's motion class.
+
+For every matched pair ``(i, j)`` (putative matches of :mod:`pipeline.matching`):
+
+1. **F** by :func:`sfmcal.epipolar.ransac_fundamental` (normalised 8-point inside LO-RANSAC,
+   Sampson distance) with an inlier threshold of ``F_THRESHOLD_PX = 1.5`` px on the WORKING
+   image (SIFT keypoints are good to about 0.5 px; 1.5 px is ~3 sigma), then
+   :func:`sfmcal.epipolar.refine_fundamental` (Sampson least squares over rank-2 matrices) on
+   those inliers; the inliers are then re-selected with the refined F.
+2. **H** by :func:`sfmcal.epipolar.ransac_homography` with the same threshold on the symmetric
+   transfer distance.
+3. **Model selection** by Torr's GRIC (Torr, "An assessment of information criteria for motion
+   model selection", CVPR 1997; Torr 1998)::
+
+       GRIC = sum_i min(e_i^2 / sigma^2, lambda3 (r - d)) + lambda1 d n + lambda2 k
+
+   with r = 4 (two image points), lambda1 = log r, lambda2 = log(r n), lambda3 = 2; F: d = 3,
+   k = 7, e^2 = the Sampson error; H: d = 2, k = 8, e^2 = half the squared symmetric transfer
+   distance (first-order 4-D geometric error when H is near a similarity). sigma is the pair's
+   own noise, estimated robustly from the refined F's inliers, ``1.4826 median |Sampson
+   residual|`` (the residual is ~N(0, sigma^2) per match), clipped to
+   ``[GRIC_SIGMA_MIN_PX, GRIC_SIGMA_MAX_PX] = [0.2, 1.0]`` px. The model of lower GRIC wins: a pair explained as well by H as by F is
+   a pure rotation ("unifocal", Theorem 1 (ii)), no motion, or a planar scene — its F is not
+   determined and such a pair poisons a projective reconstruction, so it is kept out of the
+   tracks. If every pair is a homography the stage raises DegenerateError (exit 6).
+4. The **motion class** (:func:`sfmcal.motion.classify_motion` with ``ESTIMATED_TOLERANCES`` and
+   the working image size) of the chosen model is recorded per pair (reported in
+   calibration.json; the calibrator re-classifies from the projective cameras with its own
+   strict tolerances).
+
+A pair whose RANSAC finds fewer than ``MIN_INLIERS = 20`` F inliers is dropped. Results are cached
+in ``cache/two_view.*``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.log import get_logger, progress
+from sfmcal.epipolar import (
+    ransac_fundamental,
+    ransac_homography,
+    refine_fundamental,
+    sampson_distance,
+    transfer_distance,
+)
+from sfmcal.errors import DegenerateError, EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.motion import CLASSES, ESTIMATED_TOLERANCES, classify_motion
+
+log = get_logger("two_view")
+
+F_THRESHOLD_PX = 1.5
+GRIC_SIGMA_MIN_PX = 0.2
+GRIC_SIGMA_MAX_PX = 1.0
+MIN_INLIERS = 20
+_GRIC_R = 4.0
+_GRIC_LAMBDA3 = 2.0
+
+
+@dataclass
+class PairGeometry:
+    """Two-view geometry of one pair (working-image pixels).
+
+    F: (3, 3), ``x_j^T F x_i = 0``; H: (3, 3) ``x_j ~ H x_i`` (NaN if none was found);
+    inliers: (K,) bool over the pair's putative matches, inliers of the chosen model;
+    model: "F" or "H"; motion_class: one of :data:`sfmcal.motion.CLASSES`;
+    gric_F, gric_H: the two criteria; n_F, n_H: inlier counts of the two models;
+    sigma: the noise (px) GRIC used.
+    """
+
+    F: np.ndarray
+    H: np.ndarray
+    inliers: np.ndarray
+    model: str
+    motion_class: str
+    gric_F: float
+    gric_H: float
+    n_F: int
+    n_H: int
+    sigma: float = float("nan")
+
+
+def gric(sq_errors: np.ndarray, sigma: float, d: int, k: int) -> float:
+    """Torr's GRIC of a model of dimension ``d`` with ``k`` parameters.
+
+    sq_errors: (n,) squared 4-D geometric errors (px^2); sigma: noise (px). Lower is better.
+    """
+    e = np.asarray(sq_errors, float)
+    n = len(e)
+    rho = np.minimum(np.nan_to_num(e / sigma**2, nan=np.inf), _GRIC_LAMBDA3 * (_GRIC_R - d))
+    return float(rho.sum() + np.log(_GRIC_R) * d * n + np.log(_GRIC_R * n) * k)
+
+
+def estimate_pair(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, image_size,
+                  threshold: float = F_THRESHOLD_PX, sigma: float | None = None) -> PairGeometry:
+    """F, H, model choice (GRIC) and motion class of one pair.
+
+    x_a, x_b: (K, 2) matched working-image pixels; image_size: (width, height); sigma: the
+    noise (px) for GRIC, default estimated from the F inliers (module docstring).
+    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) when F has fewer than MIN_INLIERS inliers.
+    """
+    x_a = np.asarray(x_a, float)
+    x_b = np.asarray(x_b, float)
+    F, inl = ransac_fundamental(x_a, x_b, rng, threshold=threshold)
+    if inl.sum() < MIN_INLIERS:
+        raise SfmcalError(f"only {int(inl.sum())} F inliers", EXIT_TOO_LITTLE_DATA)
+    F = refine_fundamental(F, x_a[inl], x_b[inl])
+    dF = sampson_distance(F, x_a, x_b)
+    inl_F = dF < threshold
+    if sigma is None:
+        sigma = float(np.clip(1.4826 * np.median(dF[inl_F]), GRIC_SIGMA_MIN_PX, GRIC_SIGMA_MAX_PX))
+    try:
+        H, _ = ransac_homography(x_a, x_b, rng, threshold=threshold)
+        dH = transfer_distance(H, x_a, x_b)
+        inl_H = dH < threshold
+    except SfmcalError:
+        H = np.full((3, 3), np.nan)
+        dH = np.full(len(x_a), np.inf)
+        inl_H = np.zeros(len(x_a), bool)
+    g_F = gric(dF**2, sigma, 3, 7)
+    g_H = gric(0.5 * dH**2, sigma, 2, 8) if np.all(np.isfinite(H)) else np.inf
+    if g_H <= g_F:
+        model, inliers = "H", inl_H
+        cls = classify_motion(H=H, image_size=image_size, tolerances=ESTIMATED_TOLERANCES)
+    else:
+        model, inliers = "F", inl_F
+        cls = classify_motion(F=F, image_size=image_size, tolerances=ESTIMATED_TOLERANCES)
+    return PairGeometry(F, H, inliers, model, cls, g_F, g_H, int(inl_F.sum()), int(inl_H.sum()), sigma)
+
+
+def estimate_two_view(keypoints: list, matches: dict, rng: np.random.Generator, image_size,
+                      images: np.ndarray | None = None, names: list | None = None,
+                      threshold: float = F_THRESHOLD_PX) -> dict:
+    """Run :func:`estimate_pair` on every pair of ``matches``.
+
+    keypoints: one (N_i, 2) array per image; matches: ``{(i, j): (K, 2) int64}``; images: the
+    image indices to use (default all). Returns ``{(i, j): PairGeometry}`` (dropped pairs left out).
+    """
+    use = None if images is None else set(int(k) for k in images)
+    out = {}
+    keys = [k for k in sorted(matches) if use is None or (k[0] in use and k[1] in use)]
+    for i, j in progress(keys, "two-view", total=len(keys)):
+        m = matches[(i, j)]
+        label = f"{names[i]}-{names[j]}" if names else f"{i}-{j}"
+        try:
+            g = estimate_pair(keypoints[i][m[:, 0]], keypoints[j][m[:, 1]], rng, image_size, threshold)
+        except SfmcalError as e:
+            log.debug(f"pair {label} dropped: {e}")
+            continue
+        log.debug(f"pair {label}: {g.model} ({g.motion_class}), F inliers {g.n_F}, H inliers {g.n_H}, "
+                  f"GRIC F {g.gric_F:.0f} H {g.gric_H:.0f} (sigma {g.sigma:.2f} px)")
+        out[(i, j)] = g
+    return out
+
+
+def check_not_degenerate(geoms: dict) -> None:
+    """Raise DegenerateError when no pair has an F (all homographies or none at all)."""
+    if not any(g.model == "F" for g in geoms.values()):
+        if geoms:
+            raise DegenerateError(
+                f"all {len(geoms)} image pairs are related by a homography: the camera only rotated or "
+                "the scene is planar; move the camera sideways between shots and photograph a scene with depth")
+        raise SfmcalError("no image pair has a reliable two-view geometry (too few consistent matches); "
+                          "take more overlapping photographs of a textured scene", EXIT_TOO_LITTLE_DATA)
+
+
+def _pack(geoms: dict) -> dict:
+    keys = sorted(geoms)
+    g = [geoms[k] for k in keys]
+    return {
+        "pairs": np.array(keys, np.int64).reshape(-1, 2),
+        "F": np.array([x.F for x in g]).reshape(-1, 3, 3),
+        "H": np.array([x.H for x in g]).reshape(-1, 3, 3),
+        "model": np.array([x.model == "H" for x in g], bool),
+        "cls": np.array([CLASSES.index(x.motion_class) for x in g], np.int64),
+        "gric": np.array([[x.gric_F, x.gric_H, x.sigma] for x in g]).reshape(-1, 3),
+        "n": np.array([[x.n_F, x.n_H] for x in g], np.int64).reshape(-1, 2),
+        "counts": np.array([len(x.inliers) for x in g], np.int64),
+        "inliers": np.concatenate([x.inliers for x in g]) if g else np.zeros(0, bool),
+    }
+
+
+def _unpack(a: dict) -> dict:
+    parts = np.split(a["inliers"], np.cumsum(a["counts"])[:-1]) if len(a["pairs"]) else []
+    out = {}
+    for k, (i, j) in enumerate(a["pairs"]):
+        out[(int(i), int(j))] = PairGeometry(
+            a["F"][k], a["H"][k], parts[k].astype(bool), "H" if a["model"][k] else "F",
+            CLASSES[int(a["cls"][k])], float(a["gric"][k, 0]), float(a["gric"][k, 1]),
+            int(a["n"][k, 0]), int(a["n"][k, 1]), float(a["gric"][k, 2]))
+    return out
+
+
+def motion_class_counts(geoms: dict) -> dict:
+    """``{class: number of pairs}`` over the pairs of ``geoms``."""
+    out: dict = {}
+    for g in geoms.values():
+        out[g.motion_class] = out.get(g.motion_class, 0) + 1
+    return out
+
+
+def stage(ctx) -> None:
+    """The ``two_view`` stage: fills ``ctx.two_view = {(i, j): PairGeometry}``."""
+    fp = ctx.stage_fingerprint("two_view", {"threshold": F_THRESHOLD_PX, "min_inliers": MIN_INLIERS,
+                                            "sigma": [GRIC_SIGMA_MIN_PX, GRIC_SIGMA_MAX_PX], "v": 2})
+    hit = ctx.out.load_stage("two_view", fp)
+    if hit is not None:
+        geoms = _unpack(hit[0])
+        ctx.cached.append("two_view")
+    else:
+        geoms = estimate_two_view([f.keypoints for f in ctx.features], ctx.matches, ctx.stage_rng("two_view"),
+                                  ctx.images.size, images=ctx.connected, names=ctx.images.names)
+        ctx.out.save_stage("two_view", _pack(geoms), {}, fingerprint=fp)
+    ctx.two_view = geoms
+    counts = motion_class_counts(geoms)
+    n_h = sum(g.model == "H" for g in geoms.values())
+    ctx.summary.update(two_view_pairs=len(geoms), homography_pairs=int(n_h), motion_classes=counts)
+    log.info(f"two-view: {len(geoms) - n_h} pairs with F, {n_h} homographies; classes {counts}")
+    check_not_degenerate(geoms)
