@@ -58,6 +58,8 @@ class PipelineConfig:
     method: intersection algorithm of the self-calibration (``--method``).
     mesh: surface reconstruction (``--mesh``).
     seed: seed of the run's ``numpy.random.Generator`` (``--seed``).
+    refine_skew: let the metric bundle adjustment change the skew K[0, 1] (else held at 0).
+    radial: refine one radial distortion coefficient k1 in the metric bundle adjustment.
     """
 
     max_size: int = images_mod.DEFAULT_MAX_SIZE
@@ -69,6 +71,8 @@ class PipelineConfig:
     method: str = "surfit"
     mesh: str = "poisson"
     seed: int = 0
+    refine_skew: bool = False
+    radial: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -304,6 +308,11 @@ def run_pipeline(
             # our previous products, so no stale result survives beside this run's)
             out.open()
         log.debug(f"stage {name}: {ctx.timings[name]:.2f} s" + (" (cached)" if name in ctx.cached else ""))
+        if name in ("metric", "export") and ctx.metric is not None:
+            # calibration.json as soon as the calibration exists (so a failing export keeps it),
+            # rewritten after the export with its seconds
+            from pipeline.calibration_json import write_calibration_json
+            write_calibration_json(ctx)
     ctx.summary["timings"] = dict(ctx.timings)
     ctx.summary["cached"] = list(ctx.cached)
     return ctx.summary
