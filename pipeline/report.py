@@ -112,9 +112,11 @@ def intrinsics(K: np.ndarray | None, k1: float = 0.0) -> dict[str, float]:
 
 # ------------------------------------------------------------------------------ sections
 def _k_section(rec: MetricReconstruction, calibration) -> str:
-    K_self = getattr(calibration, "K_self_calibration", None)
+    # the reconstruction's copy is in the pixels of the images as given; the calibrator's may be
+    # in those of the downscaled working images
+    K_self = rec.K_self_calibration
     if K_self is None:
-        K_self = rec.K_self_calibration
+        K_self = getattr(calibration, "K_self_calibration", None)
     before = intrinsics(K_self, 0.0)          # the self-calibration has no distortion term
     after = intrinsics(rec.K, rec.radial_k1)
     rows = []
@@ -315,7 +317,7 @@ def _timing_section(timings: dict) -> str:
     return "<h2>Seconds per stage</h2>" + _table(["stage", "seconds", "%"], rows)
 
 
-def _candidates_section(calibration) -> str:
+def _candidates_section(calibration, K_to_original=None) -> str:
     cands = list(getattr(calibration, "candidates", None) or [])
     head = "<h2>Candidate planes at infinity</h2>"
     if not cands:
@@ -323,7 +325,7 @@ def _candidates_section(calibration) -> str:
     rows = []
     for c in cands[:MAX_CANDIDATE_ROWS]:
         p = np.asarray(c.point, float).reshape(-1)
-        k = intrinsics(c.K)
+        k = intrinsics(K_to_original(c.K) if K_to_original is not None and np.all(np.isfinite(c.K)) else c.K)
         src = ", ".join(f"{m[0]}–{m[1]}" if isinstance(m, tuple) and len(m) == 2 else str(m)
                         for m in getattr(c, "manifolds", ()))
         rows.append(["(" + ", ".join(_num(v, ".4g") for v in p) + ")", _num(c.goodness, ".4g"),
@@ -340,14 +342,16 @@ def _candidates_section(calibration) -> str:
 
 # ------------------------------------------------------------------------------ public
 def render_report(rec: MetricReconstruction, calibration, timings: dict | None = None,
-                  projective_cameras: np.ndarray | None = None, title: str = "sfmcal report") -> str:
+                  projective_cameras: np.ndarray | None = None, title: str = "sfmcal report",
+                  K_to_original=None) -> str:
     """The report page as one HTML string (see the module docstring for its sections).
 
     rec: the final reconstruction; calibration: a :class:`sfmcal.calibrate.CalibrationResult`
     (``K_self_calibration``, ``plane_at_infinity`` (3,), ``candidates``, ``method``);
     timings: ``{stage: seconds}``; projective_cameras: ``(n, 3, 4)`` cameras of the projective
     reconstruction the calibrator saw (its plane at infinity is in their basis), or None to draw
-    the manifolds in the metric frame.
+    the manifolds in the metric frame; K_to_original: a function ``(3, 3) -> (3, 3)`` taking the
+    candidates' K (in the pixels the calibrator saw) to the images as given, None if the same.
     """
     parts = [
         _k_section(rec, calibration),
@@ -355,7 +359,7 @@ def render_report(rec: MetricReconstruction, calibration, timings: dict | None =
         _manifold_section(rec, calibration, projective_cameras),
         _cloud_section(rec),
         _timing_section(timings or {}),
-        _candidates_section(calibration),
+        _candidates_section(calibration, K_to_original),
     ]
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     w, h = rec.image_size
@@ -368,11 +372,12 @@ def render_report(rec: MetricReconstruction, calibration, timings: dict | None =
 
 
 def write_report(path: str | os.PathLike, rec: MetricReconstruction, calibration, timings: dict,
-                 projective_cameras: np.ndarray | None = None, opener: Opener | None = None) -> Path:
+                 projective_cameras: np.ndarray | None = None, opener: Opener | None = None,
+                 K_to_original=None) -> Path:
     """Write :func:`render_report` to ``path`` atomically (``opener``: see
     :data:`pipeline.export.Opener`; default a temporary file renamed into place). Returns the path."""
     path = Path(path)
-    page = render_report(rec, calibration, timings, projective_cameras)
+    page = render_report(rec, calibration, timings, projective_cameras, K_to_original=K_to_original)
     with atomic_open(path, "wb", opener) as fh:
         fh.write(page.encode("utf-8"))
     return path
@@ -402,7 +407,8 @@ def stage(ctx) -> None:
     cams = _projective_cameras(ctx.projective)
     if cams is not None and len(cams) != rec.n_images:
         cams = None  # another set of views than the reconstruction's: draw in the metric frame
+    images = getattr(ctx, "images", None)
     path = write_report(ctx.out.report_html, rec, ctx.calibration, dict(ctx.timings), cams,
-                        opener=ctx.out.atomic_write)
+                        opener=ctx.out.atomic_write, K_to_original=getattr(images, "K_to_original", None))
     ctx.summary["report"] = path.name
     log.info(f"report: {path}")
