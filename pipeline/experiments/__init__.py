@@ -1,1 +1,52 @@
-"""Experiments that regenerate the project's measured figures (``sfmcal experiment ...``)."""
+"""Experiments that regenerate the project's measured figures (``sfmcal experiment ...``).
+
+``sfmcal experiment seed`` regenerates the seed's §7-8 synthetic experiments
+(:mod:`pipeline.experiments.seed`); see docs/EXPERIMENTS.md.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+
+@click.group("experiment")
+def command() -> None:
+    """Regenerate measured experiments (the seed's synthetic figures)."""
+
+
+@command.command("seed")
+@click.option("--trials", default=200, show_default=True, type=click.IntRange(min=1),
+              help="Trials per data set (the seed used 204-1700).")
+@click.option("--figures", default="summary,16,17,18,19,20,21,25,26,27,28", show_default=True,
+              help="Comma-separated: summary and/or seed figure numbers 16-21, 25-28.")
+@click.option("-o", "--output", "out_dir", default="docs/experiments", show_default=True,
+              type=click.Path(path_type=Path), help="Folder for figN.csv / figN.png / summary.md.")
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1), help="Processes.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Base seed of every trial.")
+@click.option("--slow-trials", default=None, type=click.IntRange(min=1),
+              help="Cap on trials of the slow voting and Kruppa-voting rows of the summary (Kruppa-MCMC: 5x; default: --trials).")
+def seed_command(trials, figures, out_dir, workers, seed, slow_trials) -> None:
+    """The seed's experiments (Figs. 16-21, 25-28 and the acceptance summary) on our generator."""
+    from tqdm import tqdm
+
+    from pipeline.experiments import seed as seed_mod
+    from sfmcal.errors import EXIT_USAGE, SfmcalError
+
+    figs = [f.strip() for f in figures.split(",") if f.strip()]
+    for f in figs:
+        if f in seed_mod.NOT_RUN:
+            raise SfmcalError(f"figure {f} is not regenerated: {seed_mod.NOT_RUN[f]}; choose from "
+                              f"{', '.join(seed_mod.ALL_FIGURES)}", EXIT_USAGE)
+        if f not in seed_mod.ALL_FIGURES:
+            raise SfmcalError(f"unknown figure {f!r}: choose from {', '.join(seed_mod.ALL_FIGURES)}", EXIT_USAGE)
+    tasks = seed_mod.plan(figs, trials, seed, slow_trials)
+    with tqdm(total=len(tasks), desc="trials", unit="trial") as bar:
+        out = seed_mod.run_experiments(figs, trials, out_dir, workers, seed, slow_trials, bar.update)
+    for f, rows in out.items():
+        failed = sum(r["status"] != "ok" for r in rows)
+        click.echo(f"{'summary' if f == 'summary' else 'Fig. ' + f}: {len(rows)} rows, {failed} failed "
+                   f"({100 * failed / max(len(rows), 1):.1f} %) -> {out_dir}")
+    if "summary" in out:
+        click.echo(seed_mod.summary_table(out["summary"]))

@@ -1,0 +1,498 @@
+"""The seed's synthetic experiments (Manning & Dyer 2003, §7-8, Tables 3-4) on our own generator.
+
+``sfmcal experiment seed --trials N --figures 16,18,20,summary -o docs/experiments`` runs, for each
+figure, the data sets of the seed's signature (Table 3 / Table 4: views, noise, grid, object
+width, lens) with ``ntrials = N`` on :func:`sfmcal.synthetic.random_scene`, writes one CSV per
+figure (one row per trial and method) and a PNG in the style of the seed's figure.
+
+Every trial is seeded from ``(--seed, data set, trial)`` (:func:`trial_seed`): a data set is the
+part of a signature that makes the scene (views, noise, lens, object width, points), so two
+figures that share a data set (Fig. 18 and Fig. 19, the summary's 1-px SURFIT and voting/MCMC
+rows) run the *same* scenes, and a rerun gives the same numbers. Trials that raise
+:class:`~sfmcal.errors.CalibrationError` (or DegenerateError) are kept as ``status=failed``;
+any other exception as ``status=error`` with its message; nothing is dropped.
+
+Error measure (seed §7.1): ``err(K, K') = ||K/||K||_F - K'/||K'||_F||_F``.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import math
+import multiprocessing as mp
+import os
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+#: every column of a figure's CSV, in order
+COLUMNS = (
+    "figure", "dataset", "trial", "seed", "noise", "n_views", "lens", "object_width", "n_points",
+    "n_kappa", "n_theta", "method", "status", "message", "error_K", "error_K_self_calibration",
+    "n_candidates", "n_intersections", "n_plausible", "best_candidate_error", "seconds",
+    "t_scene", "t_projective", "t_manifolds", "t_grids", "t_intersection", "t_goodness",
+    "t_refinement", "t_metric", "t_bundle_adjustment", "n_triples",
+)
+ALL_FIGURES = ("summary", "16", "17", "18", "19", "20", "21", "25", "26", "27", "28")
+#: figures of the seed we do not regenerate, and why
+NOT_RUN = {
+    "29": "MCMC iterations per RANSAC iteration are not a parameter of calibrate_tracks",
+    "30": "RANSAC iterations of the MCMC method are not a parameter of calibrate_tracks",
+}
+
+
+def frobenius_error(K: np.ndarray, K2: np.ndarray) -> float:
+    """The seed's error (§7.1): ``||K/||K||_F - K2/||K2||_F||_F``; K, K2: (3, 3) -> float (NaN if K2 is)."""
+    K = np.asarray(K, float)
+    K2 = np.asarray(K2, float)
+    if not np.all(np.isfinite(K2)):
+        return float("nan")
+    return float(np.linalg.norm(K / np.linalg.norm(K) - K2 / np.linalg.norm(K2)))
+
+
+@dataclass(frozen=True)
+class DataSet:
+    """One signature of Table 3/4: the scene part (views, noise, lens, width, points) and the
+    grid; ``noise`` is a float (fixed radius) or a (lo, hi) range drawn per trial (§7.1)."""
+
+    n_views: int
+    noise: float | tuple
+    lens: str = "wide"
+    object_width: float = 170.0
+    n_kappa: int = 50
+    n_theta: int = 50
+    n_points: int = 100
+    kind: str = "calibrate"  # or "intersections" (Figs. 20-21)
+
+    @property
+    def key(self) -> str:
+        """The scene-making part of the signature (same key = same scenes)."""
+        noise = f"{self.noise[0]:g}-{self.noise[1]:g}" if isinstance(self.noise, tuple) else f"{self.noise:g}"
+        k = f"v{self.n_views}_n{noise}_{self.lens}_w{self.object_width:g}_p{self.n_points}"
+        if self.kind == "intersections":
+            k += f"_g{self.n_kappa}x{self.n_theta}"
+        return k
+
+
+@dataclass(frozen=True)
+class Series:
+    """A line/histogram of a figure: a data set, the methods run on it, a label, and an
+    optional cap on the number of trials (slow methods)."""
+
+    label: str
+    dataset: DataSet
+    methods: tuple = ("surfit",)
+    max_trials: int | None = None
+
+
+def kruppa_available() -> bool:
+    """Whether the direct (Kruppa) methods can be imported (``sfmcal.kruppa_direct``)."""
+    try:
+        import sfmcal.kruppa_direct  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def figure_series(figure: str, slow_trials: int | None = None) -> list[Series]:
+    """The data sets of a figure (Tables 3-4 with our generator); ``slow_trials`` caps voting and
+    Kruppa-voting in the summary (100-200 s a trial) and Kruppa-MCMC at 5x that (~8 s a trial)."""
+    W4 = DataSet(4, (0.0, 4.0))
+    if figure == "summary":
+        out = []
+        for noise in (0.0, 1.0, 2.0, 3.0):
+            out.append(Series(f"SURFIT, modulus-LM, {noise:g} px", DataSet(5, noise), ("surfit", "modulus-lm")))
+        out.append(Series("MCMC, 1 px", DataSet(5, 1.0), ("mcmc",)))
+        out.append(Series("voting, 1 px", DataSet(5, 1.0), ("voting",), slow_trials))
+        if kruppa_available():
+            out.append(Series("Kruppa-MCMC, 0 px", DataSet(5, 0.0), ("kruppa-mcmc",),
+                              None if slow_trials is None else 5 * slow_trials))
+            out.append(Series("Kruppa-voting, 0 px", DataSet(5, 0.0), ("kruppa-voting",), slow_trials))
+        return out
+    if figure == "16":
+        return [Series("4 views, wide lens, width 170", DataSet(4, 2.0))]
+    if figure == "17":
+        return [Series("4 views, wide lens, width 170", DataSet(4, (0.0, 2.0))),
+                Series("4 views, medium lens, width 240", DataSet(4, (0.0, 2.0), "medium", 240.0)),
+                Series("5 views, wide lens, width 170", DataSet(5, (0.0, 2.0)))]
+    if figure == "18":
+        return [Series("4 views, wide lens, width 170", W4),
+                Series("4 views, medium lens, width 240", DataSet(4, (0.0, 4.0), "medium", 240.0)),
+                Series("5 views, wide lens, width 170", DataSet(5, (0.0, 4.0)))]
+    if figure == "19":
+        return [Series("4 views, wide lens, width 170", W4)]
+    if figure == "20":
+        return [Series("300 ka x 100 th", DataSet(3, 0.0, "medium", n_kappa=300, n_theta=100, kind="intersections"))]
+    if figure == "21":
+        return [Series(f"{a} ka x {b} th", DataSet(3, 0.0, "medium", n_kappa=a, n_theta=b, kind="intersections"))
+                for a, b in ((300, 100), (20, 100), (100, 10))]
+    if figure == "25":
+        return [Series(f"{v} views", DataSet(v, (0.0, 4.0)), ("mcmc",)) for v in (3, 4, 5, 6)]
+    if figure == "26":
+        return [Series("4 views", W4, ("mcmc", "surfit"))]
+    if figure == "27":
+        return [Series("3 views, noiseless", DataSet(3, 0.0), ("mcmc",))]
+    if figure == "28":
+        return [Series("4 views, noiseless", DataSet(4, 0.0), ("mcmc",))]
+    raise ValueError(f"unknown figure {figure!r}")
+
+
+def trial_seed(seed: int, dataset: DataSet, trial: int) -> np.random.SeedSequence:
+    """The SeedSequence of one trial: from (--seed, the data set's key, trial index)."""
+    return np.random.SeedSequence([int(seed), zlib.crc32(dataset.key.encode()), int(trial)])
+
+
+# ------------------------------------------------------------------------------------ trials
+def _base_row(dataset: DataSet, trial: int, seed: int, noise: float) -> dict:
+    return {"dataset": dataset.key, "trial": trial, "seed": seed, "noise": noise, "n_views": dataset.n_views,
+            "lens": dataset.lens, "object_width": dataset.object_width, "n_points": dataset.n_points,
+            "n_kappa": dataset.n_kappa, "n_theta": dataset.n_theta}
+
+
+def _calibrate_row(scene, method: str, seed: int, grid: int) -> dict:
+    from sfmcal.calibrate import calibrate_tracks
+    from sfmcal.errors import CalibrationError, DegenerateError
+
+    row = {"method": method}
+    t0 = time.perf_counter()
+    try:
+        # the metric BA is measured on SURFIT (and the slow methods); modulus-LM is reported
+        # from its self-calibration alone (its BA would start from the same basin)
+        ba = method != "modulus-lm"
+        r = calibrate_tracks(scene.tracks, scene.image_size, method=method, seed=seed, bundle_adjust=ba,
+                             grid_size=grid)
+    except (CalibrationError, DegenerateError) as e:
+        row.update(status="failed", message=" ".join(str(e).split())[:200], seconds=time.perf_counter() - t0)
+        return row
+    except Exception as e:  # a bug elsewhere: recorded, not hidden
+        row.update(status="error", message=f"{type(e).__name__}: {' '.join(str(e).split())}"[:200],
+                   seconds=time.perf_counter() - t0)
+        return row
+    row["seconds"] = time.perf_counter() - t0
+    row["status"] = "ok"
+    row["error_K"] = frobenius_error(scene.K, r.K) if ba else float("nan")
+    row["error_K_self_calibration"] = frobenius_error(scene.K, r.K_self_calibration)
+    row["n_candidates"] = len(r.candidates)
+    for k, v in r.timings.items():
+        row[f"t_{k}"] = v
+    row["n_triples"] = math.comb(len(r.pairs), 3)
+    return row
+
+
+def _intersections_row(scene, dataset: DataSet, rng: np.random.Generator) -> dict:
+    """Fig. 20-21: mutual intersection points of the three manifolds of a 3-view scene."""
+    from sfmcal.calibrate import SEARCH_RADIUS, _prepare, _score, feasible_region
+    from sfmcal.intersect.surfit import mutual_intersections
+    from sfmcal.projective import projective_reconstruction
+    from sfmcal.stratified import GoodnessConfig
+
+    row = {"method": "surfit-intersections"}
+    t0 = time.perf_counter()
+    try:
+        rec = projective_reconstruction(scene.tracks, rng)
+        problem = _prepare(rec.cameras, scene.image_size)
+        half = feasible_region(rec.cameras, rec.points)
+        grids = []
+        for man in problem.manifolds[:3]:
+            g = man.grid(dataset.n_kappa, dataset.n_theta)
+            with np.errstate(invalid="ignore"):
+                bad = ~(np.linalg.norm(g, axis=-1) < SEARCH_RADIUS) | ~(np.max(g @ half.T, axis=-1) < 1.0)
+            g[bad] = np.nan
+            grids.append(g)
+        pts = mutual_intersections(*grids).points
+    except Exception as e:
+        row.update(status="failed", message=f"{type(e).__name__}: {' '.join(str(e).split())}"[:200],
+                   seconds=time.perf_counter() - t0)
+        return row
+    row.update(status="ok", n_intersections=len(pts), seconds=time.perf_counter() - t0)
+    if len(pts):
+        cfg = GoodnessConfig()
+        score, Ks = _score(problem, pts, cfg)
+        row["n_plausible"] = int(np.sum(np.isfinite(score) & (score < cfg.penalty)))
+        errs = [frobenius_error(scene.K, Kc) for Kc in Ks]
+        errs = [e for e in errs if np.isfinite(e)]
+        row["best_candidate_error"] = min(errs) if errs else float("nan")
+    else:
+        row["n_plausible"] = 0
+    return row
+
+
+def run_trial(task: tuple) -> list[dict]:
+    """One trial: (dataset, trial, seed, methods) -> rows (one per method). Pure function of its task."""
+    from sfmcal.synthetic import random_scene
+
+    dataset, trial, seed, methods = task
+    ss = trial_seed(seed, dataset, trial)
+    rng = np.random.default_rng(ss)
+    noise = float(rng.uniform(*dataset.noise)) if isinstance(dataset.noise, tuple) else float(dataset.noise)
+    t0 = time.perf_counter()
+    scene = random_scene(rng, dataset.n_views, lens=dataset.lens, object_width=dataset.object_width,
+                         noise=noise, n_points=dataset.n_points)
+    t_scene = time.perf_counter() - t0
+    method_seed = int(ss.generate_state(1)[0] % (2**31))
+    base = _base_row(dataset, trial, seed, noise)
+    rows = []
+    for method in methods:
+        if dataset.kind == "intersections":
+            row = _intersections_row(scene, dataset, np.random.default_rng(method_seed))
+        else:
+            row = _calibrate_row(scene, method, method_seed, dataset.n_kappa)
+        rows.append({**base, "t_scene": t_scene, **row})
+    return rows
+
+
+def _init_worker():
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def plan(figures, trials: int, seed: int, slow_trials: int | None = None) -> list[tuple]:
+    """The de-duplicated tasks of the figures: one per (data set, trial) with the union of methods."""
+    want: dict = {}
+    for fig in figures:
+        for s in figure_series(fig, slow_trials):
+            n = trials if s.max_trials is None else min(trials, s.max_trials)
+            for t in range(n):
+                want.setdefault((s.dataset, t), [])
+                for m in s.methods:
+                    if m not in want[(s.dataset, t)]:
+                        want[(s.dataset, t)].append(m)
+    return [(ds, t, seed, tuple(ms)) for (ds, t), ms in want.items()]
+
+
+def run_tasks(tasks: list[tuple], workers: int = 2, progress=None) -> list[dict]:
+    """Run tasks on ``workers`` processes (spawned, one BLAS thread each); rows in task order."""
+    results: dict = {}
+    if workers <= 1:
+        for k, task in enumerate(tasks):
+            results[k] = run_trial(task)
+            if progress:
+                progress(1)
+    else:
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker) as pool:
+            it = pool.imap_unordered(_indexed_trial, list(enumerate(tasks)), chunksize=1)
+            for k, rows in it:
+                results[k] = rows
+                if progress:
+                    progress(1)
+    return [r for k in sorted(results) for r in results[k]]
+
+
+def _indexed_trial(item):
+    k, task = item
+    return k, run_trial(task)
+
+
+# ------------------------------------------------------------------------------------ outputs
+def rows_for(figure: str, rows: list[dict], slow_trials: int | None = None) -> list[dict]:
+    """The rows of a figure (its data sets and methods), tagged with the figure."""
+    out = []
+    for s in figure_series(figure, slow_trials):
+        for r in rows:
+            if r["dataset"] == s.dataset.key and (r["method"] in s.methods or s.dataset.kind == "intersections"):
+                if s.max_trials is not None and r["trial"] >= s.max_trials:
+                    continue
+                out.append({**r, "figure": figure, "series": s.label})
+    return out
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    """One CSV, the :data:`COLUMNS` plus ``series``; empty cells for missing values. Atomic."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    cols = list(COLUMNS) + ["series"]
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({c: _fmt(r.get(c, "")) for c in cols})
+    os.replace(tmp, path)
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.6g}"
+    return v
+
+
+def _vals(rows, key, **where):
+    out = []
+    for r in rows:
+        if all(r.get(k) == v for k, v in where.items()):
+            x = r.get(key, "")
+            out.append(float(x) if x not in ("", None) else float("nan"))
+    return np.array(out, float)
+
+
+def failure_fraction(rows: list[dict], **where) -> float:
+    """Fraction of rows (matching ``where``) whose status is not ok; NaN if none match."""
+    sel = [r for r in rows if all(r.get(k) == v for k, v in where.items())]
+    return float(np.mean([r["status"] != "ok" for r in sel])) if sel else float("nan")
+
+
+def _median_fail_as_inf(rows, key, **where):
+    """Median error over all trials, a failed trial counting as an infinitely large error."""
+    e = _vals(rows, key, **where)
+    if len(e) == 0:
+        return float("nan")
+    e = np.where(np.isfinite(e), e, np.inf)
+    return float(np.median(e))
+
+
+def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | None = None) -> None:
+    """A PNG in the style of the seed's figure (matplotlib, Agg), about 100 dpi."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=90)
+    series = figure_series(figure, slow_trials)
+    title = f"Fig. {figure} (ours)" if figure != "summary" else "Summary: 5 views, wide, width 170"
+    if figure in ("16", "17", "27", "28"):
+        bins = np.linspace(0, 0.01, 21)
+        for s in series:
+            for m in s.methods:
+                for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
+                    e = _vals(rows, key, series=s.label, method=m)
+                    if len(e) == 0 or not np.any(np.isfinite(e)):
+                        continue
+                    n = len(e)
+                    h, _ = np.histogram(np.clip(e[np.isfinite(e)], 0, bins[-1] - 1e-12), bins)
+                    what = "self-cal." if key == "error_K_self_calibration" else "after BA"
+                    ax.step(bins[:-1], h / n, where="post", ls=ls, label=f"{s.label}, {m}, {what}")
+        ax.set_xlabel("error (Frobenius); last bin: >= 0.0095; failures not shown")
+        ax.set_ylabel("fraction of trials")
+    elif figure in ("18", "25", "26", "summary"):
+        edges = np.arange(0, 4.01, 0.5)
+        for s in series:
+            for m in s.methods:
+                for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
+                    x = _vals(rows, "noise", series=s.label, method=m)
+                    e = _vals(rows, key, series=s.label, method=m)
+                    if len(e) == 0 or not np.any(np.isfinite(e)):
+                        continue
+                    stat = [r for r in rows if r.get("series") == s.label and r.get("method") == m]
+                    ok = np.array([r["status"] == "ok" for r in stat])
+                    e = np.where(ok, e, np.inf)
+                    mids, med = [], []
+                    for lo, hi in zip(edges[:-1], edges[1:]):
+                        sel = (x >= lo) & (x < hi) if hi < 4.0 else (x >= lo) & (x <= hi)
+                        if np.any(sel):
+                            mids.append(0.5 * (lo + hi))
+                            med.append(np.median(e[sel]))
+                    if figure == "summary":
+                        mids = sorted(set(x.tolist()))
+                        med = [np.median(e[x == v]) for v in mids]
+                    what = "self-cal." if key == "error_K_self_calibration" else "after BA"
+                    ax.plot(mids, med, ls=ls, marker="o", ms=3, label=f"{s.label}, {m}, {what}")
+        ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
+        ax.set_yscale("log")
+        ax.set_xlabel("noise radius (px), 0.5 px bins" if figure != "summary" else "noise radius (px)")
+        ax.set_ylabel("median error (Frobenius)")
+    elif figure == "19":
+        for s in series:
+            t = _vals(rows, "t_intersection", series=s.label, method="surfit")
+            n3 = _vals(rows, "n_triples", series=s.label, method="surfit")
+            per = t / np.maximum(n3, 1)
+            per = per[np.isfinite(per)]
+            if len(per):
+                ax.hist(per, bins=30, weights=np.full(len(per), 1 / len(per)), histtype="step",
+                        label=f"{s.label}: SURFIT seconds per RANSAC triple")
+            tot = _vals(rows, "seconds", series=s.label, method="surfit")
+            tot = tot[np.isfinite(tot)]
+            if len(tot):
+                ax.hist(tot, bins=30, weights=np.full(len(tot), 1 / len(tot)), histtype="step",
+                        label=f"{s.label}: whole calibrate_tracks")
+        ax.set_xscale("log")
+        ax.set_xlabel("seconds")
+        ax.set_ylabel("fraction of trials")
+    elif figure in ("20", "21"):
+        for s in series:
+            n = _vals(rows, "n_intersections", series=s.label)
+            total = len(n)
+            n = n[np.isfinite(n)]
+            if total == 0:
+                continue
+            ks = np.arange(0, 9)
+            frac = [np.sum(np.minimum(n, 8) == k) / total for k in ks]
+            ax.plot(ks, frac, marker="o", label=f"{s.label} ({total} trials)")
+        ax.set_xlabel("number of mutual intersection points (8 = 8 or more)")
+        ax.set_ylabel("fraction of trials")
+    ax.set_title(title, fontsize=10)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+SEED_SUMMARY = {
+    ("surfit", 0.0): "-> 0 (Fig. 18)", ("surfit", 1.0): "~2e-4 (Fig. 18, read off the plot)",
+    ("surfit", 2.0): "< 1e-3 (Fig. 18: under 1e-3 to ~2.4 px)", ("surfit", 3.0): "> 1e-3 (Fig. 18)",
+}
+
+
+def summary_table(rows: list[dict]) -> str:
+    """The acceptance table (markdown): medians over the trials, failures counted as infinite error."""
+    lines = ["| method | noise (px) | trials | failed | median err K self-cal. | median err K after metric BA | seed |",
+             "|---|---|---|---|---|---|---|"]
+    methods = []
+    for r in rows:
+        if (r["method"], r["noise"]) not in methods:
+            methods.append((r["method"], r["noise"]))
+    for m, noise in sorted(methods, key=lambda p: (p[1], p[0])):
+        sel = dict(method=m, noise=noise)
+        n = len([r for r in rows if r["method"] == m and r["noise"] == noise])
+        f = failure_fraction(rows, **sel)
+        e_self = _median_fail_as_inf(rows, "error_K_self_calibration", **sel)
+        e_ba = _median_fail_as_inf(rows, "error_K", **sel) if m != "modulus-lm" else float("nan")
+        fmt = lambda v: "—" if math.isnan(v) else ("fail" if math.isinf(v) else f"{v:.2e}")
+        lines.append(f"| {m} | {noise:g} | {n} | {100 * f:.1f} % | {fmt(e_self)} | {fmt(e_ba)} | "
+                     f"{SEED_SUMMARY.get((m, noise), '')} |")
+    if not kruppa_available():
+        lines.append("| kruppa-voting, kruppa-mcmc | 0 | — | — | not available (no sfmcal.kruppa_direct) | — | — |")
+    return "\n".join(lines) + "\n"
+
+
+def intersection_table(rows: list[dict]) -> str:
+    """Fig. 20-21 in numbers (markdown): fraction of trials with 0, 1, 2, 3, >= 4 points."""
+    lines = ["| grid | trials | failed | 0 | 1 | 2 | 3 | >= 4 | 1 or 2 | median plausible |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for label in dict.fromkeys(r["series"] for r in rows):
+        sel = [r for r in rows if r["series"] == label]
+        n = np.array([r.get("n_intersections", np.nan) if r["status"] == "ok" else np.nan for r in sel], float)
+        tot = len(sel)
+        fr = lambda m: f"{100 * np.sum(m) / tot:.1f} %"
+        npl = np.array([r.get("n_plausible", np.nan) for r in sel if r["status"] == "ok"], float)
+        lines.append(f"| {label} | {tot} | {fr(~np.isfinite(n))} | {fr(n == 0)} | {fr(n == 1)} | {fr(n == 2)} | "
+                     f"{fr(n == 3)} | {fr(n >= 4)} | {fr((n == 1) | (n == 2))} | "
+                     f"{np.nanmedian(npl) if len(npl) else float('nan'):g} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_experiments(figures, trials: int, out_dir: Path, workers: int = 2, seed: int = 0,
+                    slow_trials: int | None = None, progress=None) -> dict:
+    """Run the figures and write ``fig<N>.csv``/``fig<N>.png`` (and ``summary.md``) to out_dir.
+    Returns {figure: rows}."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tasks = plan(figures, trials, seed, slow_trials)
+    rows = run_tasks(tasks, workers, progress)
+    out = {}
+    for fig in figures:
+        frows = rows_for(fig, rows, slow_trials)
+        name = "summary" if fig == "summary" else f"fig{fig}"
+        write_csv(out_dir / f"{name}.csv", frows)
+        plot_figure(fig, frows, out_dir / f"{name}.png", slow_trials)
+        if fig == "summary":
+            (out_dir / "summary.md").write_text(summary_table(frows))
+        if fig in ("20", "21"):
+            (out_dir / f"{name}.md").write_text(intersection_table(frows))
+        out[fig] = frows
+    return out
