@@ -1,0 +1,302 @@
+"""The stages after matching, each on small synthetic inputs with exact truths.
+
+two_view: F for a scene with depth, a homography for a pure rotation and for a planar scene,
+DegenerateError when every pair is a homography; tracks: union-find exactness, inconsistent
+tracks, largest image group; projective + calibrate + metric on a synthetic scene through the
+stage functions; the original-size conversion; a CalibrationError reaching the CLI as one line.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import pipeline.calibrate as calibrate_stage
+import pipeline.metric as metric_stage
+import pipeline.projective as projective_stage
+import pipeline.run as run_mod
+from pipeline.calibration_json import calibration_document
+from pipeline.cli import main
+from pipeline.features import Features
+from pipeline.images import ImageSet
+from pipeline.layout import OutputDir
+from pipeline.run import PipelineConfig
+from pipeline.tracks import build_tracks, largest_image_group, pair_inlier_matches, tracks_from_matches
+from pipeline.two_view import PairGeometry, check_not_degenerate, estimate_pair, gric
+from sfmcal.errors import EXIT_CALIBRATION_FAILED, CalibrationError, DegenerateError, SfmcalError
+from sfmcal.linalg import rotation_about_axis
+from sfmcal.synthetic import random_scene
+
+K_TRUE = np.array([[800.0, 0.0, 330.0], [0.0, 780.0, 235.0], [0.0, 0.0, 1.0]])
+SIZE = (640, 480)
+
+
+def project(K, R, t, X):
+    Y = X @ R.T + t
+    return (Y[:, :2] / Y[:, 2:]) @ K[:2, :2].T + K[:2, 2]
+
+
+def with_outliers(rng, x_b, frac, size=SIZE):
+    x_b = x_b.copy()
+    k = rng.choice(len(x_b), int(frac * len(x_b)), replace=False)
+    x_b[k] = rng.uniform([0, 0], size, (len(k), 2))
+    return x_b, k
+
+
+# ----------------------------------------------------------------------------- two-view
+
+
+def test_gric_prefers_fewer_dimensions_for_equal_residuals():
+    e = np.zeros(100)
+    # same zero residuals: H (d=2, k=8) costs 100 log 4 less than F (d=3, k=7) minus log(400)
+    assert gric(e, 1.0, 2, 8) == pytest.approx(gric(e, 1.0, 3, 7) - 100 * np.log(4) + np.log(400))
+    # capped residuals: lambda3 (r - d) per point
+    assert gric(np.full(10, 1e9), 1.0, 3, 7) == pytest.approx(10 * 2 + 30 * np.log(4) + 7 * np.log(40))
+
+
+def test_scene_with_depth_is_an_F_pair_with_its_inliers():
+    rng = np.random.default_rng(1)
+    X = np.column_stack([rng.uniform(-1, 1, 300), rng.uniform(-1, 1, 300), rng.uniform(4, 8, 300)])
+    R = rotation_about_axis(np.array([0.1, 1.0, 0.05]), np.radians(12))
+    t = np.array([-0.8, 0.1, 0.2])
+    xa = project(K_TRUE, np.eye(3), np.zeros(3), X) + rng.normal(0, 0.3, (300, 2))
+    xb = project(K_TRUE, R, t, X) + rng.normal(0, 0.3, (300, 2))
+    xb, bad = with_outliers(rng, xb, 0.2)
+    g = estimate_pair(xa, xb, rng, SIZE)
+    assert g.model == "F" and g.motion_class == "general"
+    truth = np.ones(300, bool)
+    truth[bad] = False
+    assert np.sum(g.inliers & ~truth) <= 3 and np.sum(~g.inliers & truth) <= 6
+    assert 0.2 <= g.sigma <= 0.45  # estimated noise, true 0.3 px
+    # F is the true one: F_true = K^-T [t]x R K^-1 up to scale and sign
+    Ki = np.linalg.inv(K_TRUE)
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F_true = Ki.T @ tx @ R @ Ki
+    F_true /= np.linalg.norm(F_true)
+    F = g.F / np.linalg.norm(g.F)
+    assert min(np.linalg.norm(F - F_true), np.linalg.norm(F + F_true)) < 0.02
+
+
+def test_pure_rotation_is_a_homography_pair():
+    rng = np.random.default_rng(2)
+    X = np.column_stack([rng.uniform(-1, 1, 300), rng.uniform(-1, 1, 300), rng.uniform(3, 9, 300)])
+    R = rotation_about_axis(np.array([0.3, 1.0, 0.1]), np.radians(10))
+    xa = project(K_TRUE, np.eye(3), np.zeros(3), X) + rng.normal(0, 0.3, (300, 2))
+    xb = project(K_TRUE, R, np.zeros(3), X) + rng.normal(0, 0.3, (300, 2))
+    xb, _ = with_outliers(rng, xb, 0.15)
+    g = estimate_pair(xa, xb, rng, SIZE)
+    assert g.model == "H" and g.motion_class == "unifocal"
+    assert g.gric_H < g.gric_F
+    H_true = K_TRUE @ R @ np.linalg.inv(K_TRUE)
+    H = g.H / g.H[2, 2]
+    assert np.allclose(H, H_true / H_true[2, 2], atol=5e-3 * np.abs(H_true).max())
+
+
+def test_planar_scene_is_a_homography_pair():
+    rng = np.random.default_rng(3)
+    X = np.column_stack([rng.uniform(-1, 1, 300), rng.uniform(-1, 1, 300), np.full(300, 6.0)])
+    R = rotation_about_axis(np.array([0.0, 1.0, 0.2]), np.radians(15))
+    t = np.array([-1.5, 0.2, 0.3])
+    xa = project(K_TRUE, np.eye(3), np.zeros(3), X) + rng.normal(0, 0.3, (300, 2))
+    xb = project(K_TRUE, R, t, X) + rng.normal(0, 0.3, (300, 2))
+    g = estimate_pair(xa, xb, rng, SIZE)
+    assert g.model == "H"
+
+
+def _geom(model):
+    return PairGeometry(np.eye(3), np.eye(3), np.ones(30, bool), model, "unifocal", 1.0, 0.0, 30, 30)
+
+
+def test_all_homographies_is_a_degenerate_error():
+    with pytest.raises(DegenerateError, match="only rotated or the scene is planar") as e:
+        check_not_degenerate({(0, 1): _geom("H"), (1, 2): _geom("H")})
+    assert e.value.exit_code == 6
+    check_not_degenerate({(0, 1): _geom("H"), (1, 2): _geom("F")})  # one F pair suffices here
+    with pytest.raises(SfmcalError):
+        check_not_degenerate({})
+
+
+# ----------------------------------------------------------------------------- tracks
+
+
+def test_union_find_tracks_are_exact_and_inconsistent_ones_dropped():
+    # images with 5, 4, 3 keypoints
+    matches = {
+        (0, 1): np.array([[0, 1], [2, 3], [4, 0]]),
+        (1, 2): np.array([[1, 2], [3, 0], [2, 1]]),
+        (0, 2): np.array([[0, 2], [3, 1]]),  # (0,3)-(2,1)-(1,2): track {0:3, 1:2, 2:1}
+    }
+    # 0:0-1:1-2:2 (three views, closed by (0,2)); 0:2-1:3-2:0; 0:4-1:0 (two views);
+    # and (1,2) [2,1] + (0,2) [3,1]: {0:3, 1:2, 2:1}
+    kp, n_bad = build_tracks([5, 4, 3], matches)
+    cols = {tuple(kp[:, c]) for c in range(kp.shape[1])}
+    assert n_bad == 0
+    assert cols == {(0, 1, 2), (2, 3, 0), (4, 0, -1), (3, 2, 1)}
+    # an inconsistent chain: image 0 keypoints 0 and 1 end in one track through image 1
+    bad = {(0, 1): np.array([[0, 0], [1, 1]]), (1, 2): np.array([[0, 0], [1, 0]]), (0, 2): np.array([[2, 1]])}
+    kp, n_bad = build_tracks([3, 2, 2], bad)
+    assert n_bad == 1 and kp.shape[1] == 1 and tuple(kp[:, 0]) == (2, -1, 1)
+
+
+def test_largest_image_group():
+    assert largest_image_group(7, [(0, 1), (1, 2), (4, 5)]).tolist() == [0, 1, 2]
+    assert largest_image_group(7, [(0, 1), (3, 4), (4, 5), (5, 6)]).tolist() == [3, 4, 5, 6]
+
+
+def synthetic_features(scene, rng):
+    """Features whose keypoints are the scene's tracks in a random order per image."""
+    feats, perms = [], []
+    for i in range(len(scene.tracks)):
+        p = rng.permutation(scene.tracks.shape[1])
+        feats.append(Features(scene.tracks[i, p], np.zeros((len(p), 128), np.float32),
+                              np.full((len(p), 3), 10 * i, np.uint8)))
+        perms.append(np.argsort(p))  # point j is keypoint perms[i][j]
+    return feats, perms
+
+
+def test_tracks_from_synthetic_matches_recover_the_points():
+    rng = np.random.default_rng(4)
+    scene = random_scene(rng, 4, n_points=60, noise=0.0)
+    feats, perms = synthetic_features(scene, rng)
+    # every pair sees points; pair (0, 3) kept out as a homography pair
+    matches, geoms = {}, {}
+    for i in range(4):
+        for j in range(i + 1, 4):
+            pts = np.arange(60) if (i, j) != (1, 2) else np.arange(30)
+            matches[(i, j)] = np.stack([perms[i][pts], perms[j][pts]], axis=1)
+            model = "H" if (i, j) == (0, 3) else "F"
+            geoms[(i, j)] = PairGeometry(np.eye(3), np.eye(3), np.ones(len(pts), bool), model, "general",
+                                         0, 0, len(pts), 0)
+    inl = pair_inlier_matches(matches, geoms)
+    assert (0, 3) not in inl
+    tr = tracks_from_matches(feats, inl)
+    assert tr.images.tolist() == [0, 1, 2, 3] and tr.xy.shape == (4, 60, 2)
+    # each track is one scene point: match its xy to the truth
+    j = np.argmin(np.linalg.norm(tr.xy[0][:, None] - scene.tracks[0][None], axis=-1), axis=1)
+    assert sorted(j.tolist()) == list(range(60))
+    assert np.array_equal(tr.xy, scene.tracks[:, j])
+    assert tr.colours.tolist() == [[15, 15, 15]] * 60  # mean of 0, 10, 20, 30
+
+
+def test_too_few_linked_images_is_an_error():
+    rng = np.random.default_rng(5)
+    scene = random_scene(rng, 3, n_points=20)
+    feats, perms = synthetic_features(scene, rng)
+    with pytest.raises(SfmcalError, match="only 2 images") as e:
+        tracks_from_matches(feats, {(0, 1): np.stack([perms[0], perms[1]], axis=1)})
+    assert e.value.exit_code == 5
+
+
+# ----------------------------------------------------------------------------- projective -> metric
+
+
+def image_set(size, scale=(1.0, 1.0), n=5):
+    w, h = size
+    return ImageSet(names=[f"v{i}.png" for i in range(n)], colour=[], grey=[],
+                    original_size=(int(round(w / scale[0])), int(round(h / scale[1]))), size=size,
+                    scale=scale, file_hashes=["x"] * n)
+
+
+def fake_ctx(tmp_path, scene, scale=(1.0, 1.0), **config):
+    n = len(scene.tracks)
+    ctx = SimpleNamespace(
+        out=OutputDir(tmp_path / "out"), config=PipelineConfig(**config), images=image_set(scene.image_size, scale, n),
+        tracks=SimpleNamespace(xy=scene.tracks, images=np.arange(n), colours=np.full((scene.tracks.shape[1], 3), 7, np.uint8)),
+        cached=[], summary={}, timings={"x": 1.0}, fingerprints={},
+    )
+    ctx.stage_fingerprint = lambda name, part: name
+    ctx.stage_rng = lambda name: np.random.default_rng(0)
+    return ctx
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(7)
+    K = np.array([[1000.0, 0.0, 520.0], [0.0, 980.0, 490.0], [0.0, 0.0, 1.0]])
+    return random_scene(rng, 6, n_points=300, noise=0.5, K=K)
+
+
+@pytest.fixture(scope="module")
+def staged(scene, tmp_path_factory):
+    ctx = fake_ctx(tmp_path_factory.mktemp("st"), scene, scale=(0.5, 0.5))
+    projective_stage.stage(ctx)
+    calibrate_stage.stage(ctx)
+    metric_stage.stage(ctx)
+    return ctx
+
+
+def test_projective_stage_registers_every_view(staged):
+    rec = staged.projective
+    assert rec.registered.all() and rec.reprojection_rms < 0.6  # 0.5 px uniform noise: rms 0.29 per coord
+    assert len(rec.selected) == 300
+
+
+def test_select_tracks_longest_first_and_per_image_guard():
+    xy = np.full((3, 5, 2), np.nan)
+    xy[:, 0] = 1.0  # length 3
+    xy[:2, 1] = 1.0  # length 2
+    xy[1:, 2] = 1.0  # length 2
+    xy[[0, 2], 3] = 1.0  # length 2
+    assert projective_stage.select_tracks(xy, max_tracks=2, min_per_image=0).tolist() == [0, 1]
+    # image 2 sees tracks 0, 2, 3: its two longest are 0 and 2; three add 3
+    assert projective_stage.select_tracks(xy, max_tracks=2, min_per_image=2).tolist() == [0, 1, 2]
+    assert projective_stage.select_tracks(xy, max_tracks=2, min_per_image=3).tolist() == [0, 1, 2, 3]
+
+
+def test_calibrate_and_metric_stages_recover_K_in_original_pixels(staged, scene):
+    K = scene.K  # the scene's K is in working pixels; the originals are twice the size
+    Ks = staged.calibration.K
+    assert abs(Ks[0, 0] / K[0, 0] - 1) < 0.03 and abs(Ks[1, 1] / K[1, 1] - 1) < 0.03
+    rec = staged.metric.reconstruction
+    K_work = staged.metric.K_working
+    assert abs(K_work[0, 0] / K[0, 0] - 1) < 0.01 and np.hypot(*(K_work[:2, 2] - K[:2, 2])) < 5
+    assert K_work[0, 1] == 0.0  # skew held
+    # original size: x_orig = (x_work + 0.5) / 0.5 - 0.5
+    assert np.allclose(rec.K[:2, :2], 2 * K_work[:2, :2])
+    assert np.allclose(rec.K[:2, 2], 2 * K_work[:2, 2] + 0.5)
+    assert rec.image_size == (2 * scene.image_size[0], 2 * scene.image_size[1])
+    assert np.allclose(rec.K_self_calibration[0, 0], 2 * Ks[0, 0])
+    err = rec.reprojection_errors()
+    assert np.median(err) < 2 * 0.6  # original px are twice the working px
+    assert rec.registered.all() and rec.n_points >= 290
+
+
+def test_calibration_json_document(staged):
+    staged.metric.errors = staged.metric.reconstruction.reprojection_errors()
+    doc = calibration_document(staged)
+    json.dumps(doc)
+    assert np.allclose(doc["K"], staged.metric.reconstruction.K)
+    assert doc["n_images"] == 6 and doc["points"] == staged.metric.reconstruction.n_points
+    assert doc["image_size"] == list(staged.images.original_size) and doc["method"] == "surfit"
+    assert doc["reprojection_error_px"]["median"] == pytest.approx(float(np.median(staged.metric.errors)))
+    assert doc["radial_k1"] == 0.0 and doc["seconds"] == {"x": 1.0}
+
+
+def test_calibration_error_reaches_the_cli_as_one_line(tmp_path, monkeypatch, capsys, scene):
+    """No fallback: a CalibrationError of the calibrator ends the run with exit 7 and one line."""
+
+    def fake_images(ctx):
+        ctx.images = image_set(scene.image_size, n=len(scene.tracks))
+
+    def fake_upstream(ctx):  # fills what calibrate reads
+        ctx.projective = SimpleNamespace(cameras=scene.cameras, points=np.ones((4, 3)))
+
+    for name in ("images", "features", "matching", "two_view", "tracks"):
+        monkeypatch.setitem(run_mod._REGISTERED, name, fake_images if name == "images" else (lambda ctx: None))
+    monkeypatch.setitem(run_mod._REGISTERED, "projective", fake_upstream)
+
+    def refuse(*a, **k):
+        raise CalibrationError("no plausible camera among 3 candidate planes at infinity")
+
+    monkeypatch.setattr(calibrate_stage, "calibrate_cameras", refuse)
+    out = tmp_path / "o"
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(tmp_path), "-o", str(out), "-q"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == EXIT_CALIBRATION_FAILED
+    assert len(err) == 1 and err[0].startswith("sfmcal: error: no plausible camera")
+    assert not (out / "calibration.json").exists()
