@@ -53,6 +53,14 @@ GAMMA_SCALE = 0.25
 GRID_SIZE = 20
 #: rough calibration of normalised image coordinates for the kappa conditioning (App. C.3)
 K0_NORMALISED = np.diag([0.5, 0.5, 1.0])
+#: the MCMC finish accepts near-meeting tetrahedra this loosely (the Kruppa refinement of every
+#: pair does the rest; with the defaults 0.1 / 0.05 edge half of the 3-view scenes found no point)
+MCMC_BARY_TOL = 0.5
+MCMC_DIST_TOL = 0.05
+#: two refined points closer than this (in K/||K||) are one solution: the search stops there
+CONSENSUS_TOL = 1e-6
+#: options of :func:`~sfmcal.intersect.voting.vote` in R^5
+VOTING_OPTIONS = dict(vote_fraction=0.5, n_vote_voxels=4, linear_tol=1e-3, sufficient_fecund_count=300, max_fecund_count=600, max_backtracks=1, max_zooms=4)
 #: a Kruppa rms residual above this after refinement means the point is no intersection
 MAX_RESIDUAL = 0.05
 
@@ -173,8 +181,10 @@ def _prepare_fs(Fs, image_size, tolerances=None):
 
 
 # ------------------------------------------------------------------------------ the calibrator
-def _candidate_points(method, mans, fns, rng, n_triples, grid_size):
-    """Raw intersection points (5-vectors) with the manifold indices they came from."""
+def _candidate_points(method, mans, fns, rng, n_triples, grid_size, accept):
+    """Intersection points (5-vectors) with the manifold indices they came from.
+
+    accept(point) -> bool: stop early once a point is good enough (RANSAC-style)."""
     from sfmcal.intersect.mcmc import mcmc_intersect
     from sfmcal.intersect.voting import vote
 
@@ -184,37 +194,44 @@ def _candidate_points(method, mans, fns, rng, n_triples, grid_size):
         region = (np.array([0.0, -0.5, -0.5, 0.0, -0.5]), np.array([1.0, 0.5, 0.5, 1.0, 0.5]))
         for _ in range(n_triples):
             try:
-                pts.append(vote(fns, 3, region, rng))
-                src.append(tuple(range(len(fns))))
-                break
+                pts.append(vote(fns, 3, region, rng, **VOTING_OPTIONS))
             except CalibrationError:
                 continue
+            src.append(tuple(range(len(fns))))
+            if accept(pts[-1]):
+                break
         return pts, src
     triples = list(itertools.combinations(range(len(mans)), 3))
-    order = rng.permutation(len(triples))[:n_triples]
+    # a random order of the triples, repeated when there are fewer triples than attempts
+    order = np.concatenate([rng.permutation(len(triples)) for _ in range(-(-n_triples // len(triples)))])
     grids = {}
-    for t in (triples[k] for k in order):
+    for t in (triples[k] for k in order[:n_triples]):
         for i in t:
             if i not in grids:
                 grids[i] = _unit_grid(fns[i], grid_size)
         try:
-            r = mcmc_intersect([grids[i] for i in t], rng, mu=11.0)
+            r = mcmc_intersect([grids[i] for i in t], rng, mu=11.0, bary_tol=MCMC_BARY_TOL,
+                               dist_tol=MCMC_DIST_TOL, max_restarts=1)
         except CalibrationError:
             continue
         pts.append(r.point)
         src.append(t)
+        if accept(r.point):
+            break
     return pts, src
 
 
 def kruppa_self_calibration(Fs, image_size, method: str = "kruppa-mcmc", rng: np.random.Generator | None = None,
-                            *, n_triples: int = 4, grid_size: int = GRID_SIZE,
+                            *, n_triples: int = 6, grid_size: int = GRID_SIZE, accept_residual: float = 1e-4,
                             goodness_config: GoodnessConfig = GoodnessConfig(), details: dict | None = None):
     """K from fundamental matrices alone by intersecting Kruppa-constraint manifolds (§4.2).
 
     Fs: list of (3, 3) with ``x_B^T F x_A = 0`` in pixels (at least 3, general motion);
     image_size: (width, height); method: "kruppa-mcmc" (MCMC over grids of ``n_triples`` random
     triples) or "kruppa-voting" (voting over all manifolds, retried up to ``n_triples`` times);
-    rng: Generator. details: optional dict filled with timings, used F indices and motion classes.
+    rng: Generator. The search stops at the first refined point with Kruppa rms residual below
+    ``accept_residual`` (and plausible), or when two attempts refine to the same plausible K
+    (within :data:`CONSENSUS_TOL`). details: optional dict filled with timings, used F indices and motion classes.
     Returns (K (3, 3) in pixels with K[2,2] = 1, candidates: list of
     :class:`~sfmcal.calibrate.Candidate` best first, ``point`` the refined 5-vector of
     ``K/||K||`` in normalised coordinates, ``goodness`` the Kruppa rms residual (+ penalty if
@@ -231,24 +248,38 @@ def kruppa_self_calibration(Fs, image_size, method: str = "kruppa-mcmc", rng: np
     fns = [unit_cube_manifold(m) for m in mans]
     timings["manifolds"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pts, src = _candidate_points(method, mans, fns, rng, n_triples, grid_size)
-    timings["intersection"] = time.perf_counter() - t0
-    if not pts:
-        raise CalibrationError(f"the {len(mans)} Kruppa-constraint manifolds have no mutual intersection "
-                               f"({method}); the fundamental matrices may be too noisy or the motion critical")
-    t0 = time.perf_counter()
     Tinv = np.linalg.inv(T)
-    cands = []
-    for q, s in zip(pts, src):
+    refined = {}
+    t_refine = [0.0]
+
+    def refine(q):
+        t1 = time.perf_counter()
         K, rms = refine_kruppa(calibration_from_kruppa_vector(q), Fn)
         Kpx = Tinv @ K
         Kpx = Kpx / Kpx[2, 2]
         score = rms if np.isfinite(rms) else np.inf
         if not bool(plausible(Kpx, image_size, goodness_config)):
             score += goodness_config.penalty
-        cands.append(Candidate(kruppa_vector(K), Kpx, float(score), tuple(used[i] for i in s)))
+        v = kruppa_vector(K)
+        # RANSAC consensus: an earlier triple refined to the same plausible K
+        agree = score < goodness_config.penalty and any(
+            s_ < goodness_config.penalty and np.linalg.norm(v - kruppa_vector(K_)) < CONSENSUS_TOL
+            for K_, _, s_ in refined.values())
+        refined[id(q)] = (K, Kpx, float(score))
+        t_refine[0] += time.perf_counter() - t1
+        return score < accept_residual or agree
+
+    pts, src = _candidate_points(method, mans, fns, rng, n_triples, grid_size, refine)
+    timings["intersection"] = time.perf_counter() - t0 - t_refine[0]
+    timings["refinement"] = t_refine[0]
+    if not pts:
+        raise CalibrationError(f"the {len(mans)} Kruppa-constraint manifolds have no mutual intersection "
+                               f"({method}); the fundamental matrices may be too noisy or the motion critical")
+    cands = []
+    for q, s in zip(pts, src):
+        K, Kpx, score = refined[id(q)]
+        cands.append(Candidate(kruppa_vector(K), Kpx, score, tuple(used[i] for i in s)))
     cands.sort(key=lambda c: c.goodness)
-    timings["refinement"] = time.perf_counter() - t0
     if details is not None:
         details.update(timings=timings, used=used, classes=classes)
     best = cands[0]
