@@ -272,6 +272,26 @@ def _manifold_section(rec: MetricReconstruction, calibration, projective_cameras
             + _img(fig, "three modulus-constraint manifolds meeting at the plane at infinity"))
 
 
+def viewing_frame(rec: MetricReconstruction) -> np.ndarray:
+    """A rotation ``(3, 3)`` from the world to a display frame whose z axis is the cameras' mean
+    "up" (minus their image y axis, which points down) and whose x axis is their mean image x
+    axis made orthogonal to it, so that "from above" and "oblique" mean what they say whatever
+    frame the reconstruction happens to be in. Identity when no camera is registered."""
+    R = rec.R[rec.registered]
+    if len(R) == 0:
+        return np.eye(3)
+    up = -R[:, 1, :].mean(axis=0)            # rows of R are the camera axes in the world
+    right = R[:, 0, :].mean(axis=0)
+    if np.linalg.norm(up) < 1e-9:
+        return np.eye(3)
+    z = up / np.linalg.norm(up)
+    x = right - (right @ z) * z
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, [1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.cross(z, [0.0, 1.0, 0.0])
+    x = x / np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z])
+
+
 def _cloud_section(rec: MetricReconstruction) -> str:
     head = "<h2>Sparse cloud and cameras</h2>"
     pts, col = rec.points, rec.colors
@@ -279,16 +299,25 @@ def _cloud_section(rec: MetricReconstruction) -> str:
         pick = np.random.default_rng(0).choice(len(pts), MAX_CLOUD_POINTS, replace=False)
         pts, col = pts[pick], col[pick]
     verts, vcol, _, edges = camera_frusta(rec)
-    allp = np.concatenate([pts, verts]) if len(verts) else pts
-    if len(allp) == 0:
+    M = viewing_frame(rec)
+    pts, verts = pts @ M.T, verts @ M.T
+    if len(pts) + len(verts) == 0:
         return head + '<p class="warn">Nothing to draw: no points and no registered cameras.</p>'
-    lo, hi = np.percentile(allp, 1, axis=0), np.percentile(allp, 99, axis=0)
+    # the box: the middle 96 % of the points (stray points would shrink the scene to a dot) and
+    # every frustum
+    boxp = [np.percentile(pts, [2, 98], axis=0)] if len(pts) else []
     if len(verts):
-        lo, hi = np.minimum(lo, verts.min(0)), np.maximum(hi, verts.max(0))
-    mid, rad = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, 1e-9)
+        boxp.append(np.stack([verts.min(0), verts.max(0)]))
+    boxp = np.concatenate(boxp)
+    lo, hi = boxp.min(0), boxp.max(0)
+    mid, rad = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, 1e-12) * 1.05
+    inside = np.all(np.abs(pts - mid) <= rad, axis=1) if len(pts) else np.zeros(0, bool)
+    pts, col = pts[inside], col[inside]
+    view = (M @ rec.R[rec.registered][:, 2, :].mean(axis=0)) if rec.registered.any() else np.array([1.0, 0, 0])
+    azim = float(np.degrees(np.arctan2(-view[1], -view[0])))  # stand behind the cameras
     fig = Figure(figsize=(10.5, 5.0))
-    views = [(-60, 25, "oblique"), (-90, 89.9, "from above")]
-    for k, (azim, elev, title) in enumerate(views):
+    views = [(azim + 35.0, 28, "oblique, from behind the cameras"), (-90, 90, "from above (plan)")]
+    for k, (az, elev, title) in enumerate(views):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
         if len(pts):
             ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=col / 255.0, s=1.5, depthshade=False, linewidths=0)
@@ -297,14 +326,17 @@ def _cloud_section(rec: MetricReconstruction) -> str:
             ax.add_collection3d(Line3DCollection(segs, colors=vcol[edges[:, 0]] / 255.0, linewidths=1.0))
         ax.set_xlim(mid[0] - rad, mid[0] + rad); ax.set_ylim(mid[1] - rad, mid[1] + rad)
         ax.set_zlim(mid[2] - rad, mid[2] + rad)
-        ax.view_init(elev=elev, azim=azim)
+        ax.view_init(elev=elev, azim=az)
         ax.set_title(title, fontsize=9)
-        ax.tick_params(labelsize=6)
+        ax.set_xticklabels([]); ax.set_yticklabels([]); ax.set_zticklabels([])
     fig.tight_layout()
+    hidden = int((~inside).sum())
     return (head + f'<p class="note">{rec.n_points} points in their image colours'
             + (f" (a random {MAX_CLOUD_POINTS} drawn)" if rec.n_points > MAX_CLOUD_POINTS else "")
-            + f", {int(rec.registered.sum())} camera frusta (apex at the centre, image rectangle at 5 % "
-            "of the scene size). The same data are in sparse.ply and cameras.ply.</p>"
+            + (f"; {hidden} stray points outside the middle 96 % not shown" if hidden else "")
+            + f"; {int(rec.registered.sum())} camera frusta (apex at the centre, image rectangle at 5 % "
+            "of the scene size). Up is the cameras' mean up direction. The same data are in "
+            "sparse.ply and cameras.ply.</p>"
             + _img(fig, "sparse point cloud with camera frusta"))
 
 

@@ -158,3 +158,16 @@ def test_without_projective_cameras_the_manifolds_are_drawn_in_the_metric_frame(
     text = write_report(tmp_path / "r.html", rec, cal, {}, None).read_text()
     assert "the metric frame" in text and "a = (0, 0, 0)" in text
     assert text.count("data:image/png;base64,") == 3
+
+
+def test_viewing_frame_puts_the_cameras_up_on_z():
+    """Cameras whose image y axis is world +y (so 'up' is world −y) and image x axis world +x:
+    the display frame maps −y to +z and keeps x."""
+    R = np.stack([np.eye(3), np.eye(3)])
+    rec = MetricReconstruction(["a", "b"], (10, 10), np.eye(3), None, R, np.zeros((2, 3)),
+                               np.ones(2, bool), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+    from pipeline.report import viewing_frame
+    M = viewing_frame(rec)
+    assert M @ np.array([0.0, -1.0, 0.0]) == pytest.approx([0, 0, 1])
+    assert M @ np.array([1.0, 0.0, 0.0]) == pytest.approx([1, 0, 0])
+    assert np.linalg.det(M) == pytest.approx(1.0)
