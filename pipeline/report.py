@@ -444,3 +444,35 @@ def stage(ctx) -> None:
                         opener=ctx.out.atomic_write, K_to_original=getattr(images, "K_to_original", None))
     ctx.summary["report"] = path.name
     log.info(f"report: {path}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m pipeline.report IMAGE_DIR OUT [--overwrite]``: ``sfmcal run`` (no mesh) with
+    this stage after the export, for as long as ``report`` is not a stage of :mod:`pipeline.run`.
+    A rerun into the same OUT (``--overwrite``) reuses the stage cache."""
+    import argparse
+
+    from pipeline import export, run
+    from pipeline.log import configure
+
+    ap = argparse.ArgumentParser(prog="python -m pipeline.report", description=main.__doc__)
+    ap.add_argument("image_dir")
+    ap.add_argument("out")
+    ap.add_argument("--overwrite", action="store_true")
+    args = ap.parse_args(argv)
+    configure()
+
+    def export_and_report(ctx) -> None:
+        export.stage(ctx)
+        stage(ctx)
+
+    if "report" not in run.STAGE_ORDER:
+        run.register_stage("export", export_and_report)
+    try:
+        run.run_pipeline(args.image_dir, args.out, run.PipelineConfig(mesh="none"), overwrite=args.overwrite)
+    except SfmcalError as err:
+        raise SystemExit(f"error: {err}")
+
+
+if __name__ == "__main__":
+    main()
