@@ -298,12 +298,6 @@ def command(datasets, out_dir, configs, skip_peer, method, seed, threads, overwr
     config = PipelineConfig(method=method, seed=seed, mesh="none")
     cfgs = [c.strip() for c in configs.split(",") if c.strip()]
 
-    def progress(row):
-        state = f"failed: {row['error']}" if "error" in row else \
-            f"focal {_f(row['focal_error_percent'], '.3f')} %, {_f(row.get('seconds'), '.1f')} s"
-        logger.info(f"bench: {row['dataset']} {method_label(row)}: {state}")
-
-    rows = bench_rows(datasets, out.path, cfgs, skip_peer, config, threads, overwrite, progress)
     try:
         import pycolmap
         peer_version = pycolmap.__version__
@@ -312,8 +306,19 @@ def command(datasets, out_dir, configs, skip_peer, method, seed, threads, overwr
     meta = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": machine_description(),
             "pycolmap": peer_version, "datasets": [str(d) for d in datasets], "configs": cfgs,
             "skip_peer": bool(skip_peer), "sfmcal_config": {"method": method, "seed": seed},
-            "load_average": os.getloadavg()[0]}
-    paths = write_bench(out, rows, meta)
+            "load_average_start": os.getloadavg()[0]}
+    done: list[dict] = []
+
+    def progress(row):
+        state = f"failed: {row['error']}" if "error" in row else \
+            f"focal {_f(row['focal_error_percent'], '.3f')} %, {_f(row.get('seconds'), '.1f')} s"
+        logger.info(f"bench: {row['dataset']} {method_label(row)}: {state}")
+        row["load_average"] = os.getloadavg()[0]
+        done.append(row)
+        write_bench(out, done, {**meta, "complete": False})  # what is done survives an interruption
+
+    rows = bench_rows(datasets, out.path, cfgs, skip_peer, config, threads, overwrite, progress)
+    paths = write_bench(out, rows, {**meta, "complete": True, "load_average_end": os.getloadavg()[0]})
     click.echo(markdown_table(rows), nl=False)
     failed = sum("error" in r for r in rows)
     logger.info(f"bench: {len(rows)} rows ({failed} failed) in {paths['md']}")

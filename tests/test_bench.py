@@ -124,6 +124,7 @@ def test_cli_writes_json_md_png_and_records_a_failed_run(dataset, tmp_path, monk
     res = CliRunner().invoke(cli, ["bench", str(dataset), "-o", str(out), "--configs", "default", "-q"])
     assert res.exit_code == 0, res.output
     doc = json.loads((out / "bench.json").read_text())
+    assert doc["complete"] is True and doc["configs"] == ["default"] and "cores" in doc["machine"]
     rows = doc["rows"]
     assert [r["config"] for r in rows] == ["sfmcal (surfit)", "self-calibration", "default"]
     assert rows[0]["error"] == "no plausible camera among 3 candidate planes at infinity"
