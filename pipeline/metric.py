@@ -7,7 +7,8 @@ From the metric cameras of the self-calibration (``K [R_i | t_i]``, working pixe
 2. every track triangulated (DLT, :func:`sfmcal.projective.triangulate`) from the registered
    views; a point is kept if it lies in front of every camera that sees it and reprojects within
    ``PRE_BA_OUTLIER_PX = 10`` px in each (stray matches that the projective step never saw);
-3. :func:`sfmcal.bundle.bundle_adjust` with the Huber loss (``HUBER_PX = 1.5`` px) over
+3. :func:`sfmcal.bundle.bundle_adjust` (first on the tracks of the projective stage, then —
+   all tracks triangulated again with the adjusted cameras — on all of them) with the Huber loss (``HUBER_PX = 1.5`` px) over
    fx, fy, cx, cy, the poses and the points — skew held at 0 unless ``config.refine_skew``, a
    radial k1 only with ``config.radial`` — then observations above ``OUTLIER_PX = 4`` px are
    removed and the adjustment rerun (inside ``bundle_adjust``);
@@ -68,12 +69,22 @@ def triangulate_metric(cameras: np.ndarray, xy: np.ndarray, max_error: float = P
     return Xe
 
 
+def _cameras(K: np.ndarray, R: np.ndarray, t: np.ndarray, reg: np.ndarray) -> np.ndarray:
+    """``K [R_i | t_i]`` (n, 3, 4), NaN rows where not ``reg``."""
+    P = K @ np.concatenate([R, t[:, :, None]], axis=2)
+    return np.where(reg[:, None, None], P, np.nan)
+
+
 def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_skew: bool = False,
-                  refine_k1: bool = False) -> tuple[BundleResult, np.ndarray]:
+                  refine_k1: bool = False, subset: np.ndarray | None = None) -> tuple[BundleResult, np.ndarray]:
     """Decompose, triangulate and bundle-adjust (steps 1-3 of the module docstring).
 
     K: (3, 3) self-calibration; cameras: (n, 3, 4) metric ``K [R | t]`` (NaN rows unregistered);
-    xy: (n, m, 2) working px. Returns (BundleResult, reg (n,) bool).
+    xy: (n, m, 2) working px; subset: optional (k,) track indices for a first adjustment of K and
+    the poses (the tracks of the projective stage): with thousands of points the sparse solver's
+    inexact steps converge slowly from the self-calibration, so K and the poses are first
+    adjusted on that subset, every track is then triangulated again with those cameras, and the
+    final adjustment over all tracks starts close to its optimum. Returns (BundleResult, reg (n,) bool).
     """
     reg = np.all(np.isfinite(cameras), axis=(1, 2))
     n = len(cameras)
@@ -81,16 +92,24 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     t = np.full((n, 3), np.nan)
     R[reg], t[reg] = decompose_metric_cameras(cameras[reg], K)
     Kb = np.asarray(K, float) / K[2, 2]
-    X = triangulate_metric(cameras, xy)
+    if not refine_skew:
+        Kb = Kb.copy()
+        Kb[0, 1] = 0.0
+    opts = dict(refine_skew=refine_skew, refine_k1=refine_k1, loss="huber", f_scale=HUBER_PX,
+                max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX)
+    if subset is not None and 0 < len(subset) < xy.shape[1]:
+        xs = xy[:, subset]
+        Xs = triangulate_metric(_cameras(Kb, R, t, reg), xs)
+        if np.isfinite(Xs).all(axis=1).sum() >= 10:
+            first = bundle_adjust(Kb, R, t, Xs, xs, **opts)
+            Kb, R, t = first.K / first.K[2, 2], first.R, first.t
+            log.debug(f"metric BA on {len(subset)} tracks: RMS {first.rms_before:.2f} -> {first.rms_after:.2f} px")
+    X = triangulate_metric(_cameras(Kb, R, t, reg), xy)
     if np.isfinite(X).all(axis=1).sum() < 10:
         raise SfmcalError("fewer than 10 points triangulate in front of the self-calibrated cameras; the "
                           "calibration is wrong or the views overlap too little: take more overlapping photographs",
                           EXIT_TOO_LITTLE_DATA)
-    if not refine_skew:
-        Kb = Kb.copy()
-        Kb[0, 1] = 0.0
-    ba = bundle_adjust(Kb, R, t, X, xy, refine_skew=refine_skew, refine_k1=refine_k1, loss="huber",
-                       f_scale=HUBER_PX, max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX)
+    ba = bundle_adjust(Kb, R, t, X, xy, **opts)
     return ba, reg
 
 
@@ -131,7 +150,8 @@ def stage(ctx) -> None:
                                      "out": OUTLIER_PX, "v": 1})
     cal = ctx.calibration
     xy = ctx.tracks.xy
-    ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, refine_k1=radial)
+    subset = getattr(ctx.projective, "selected", None)
+    ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, refine_k1=radial, subset=subset)
     rec = build_reconstruction(ba, reg, xy, ctx.images, ctx.tracks.images, ctx.tracks.colours, cal.K)
     err = rec.reprojection_errors()
     ctx.metric = MetricResult(rec, ba.K, np.asarray(cal.K, float), ba, err)
