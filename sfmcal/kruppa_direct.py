@@ -44,7 +44,7 @@ from sfmcal.stratified import GoodnessConfig, plausible
 
 __all__ = ["GAMMA_SCALE", "GRID_SIZE", "kruppa_residuals", "refine_kruppa", "unit_cube_manifold",
            "kruppa_self_calibration", "upgrade_with_calibration", "calibrate_kruppa",
-           "calibrate_kruppa_tracks"]
+           "calibrate_kruppa_tracks", "fundamentals_from_tracks"]
 
 #: gamma = GAMMA_SCALE * u / (1 - u): half of the unit interval covers gamma <= 0.25, where the
 #: seed's wide-lens scenes put it (measured: 0.002-0.3 in normalised coordinates)
@@ -54,15 +54,23 @@ GRID_SIZE = 20
 #: rough calibration of normalised image coordinates for the kappa conditioning (App. C.3)
 K0_NORMALISED = np.diag([0.5, 0.5, 1.0])
 #: the MCMC finish accepts near-meeting tetrahedra this loosely (the Kruppa refinement of every
-#: pair does the rest; with the defaults 0.1 / 0.05 edge half of the 3-view scenes found no point)
+#: pair does the rest; with the defaults 0.1 / 0.05 edge, 3 of 6 3-view scenes found no point)
 MCMC_BARY_TOL = 0.5
 MCMC_DIST_TOL = 0.05
 #: two refined points closer than this (in K/||K||) are one solution: the search stops there
 CONSENSUS_TOL = 1e-6
+#: ... and only when their Kruppa rms residual is below this (1 px noise gives 1e-3 - 3e-3; two
+#: triples can refine to one local minimum, measured 0.0125 on a medium-lens scene)
+CONSENSUS_MAX_RESIDUAL = 5e-3
 #: options of :func:`~sfmcal.intersect.voting.vote` in R^5
-VOTING_OPTIONS = dict(vote_fraction=0.5, n_vote_voxels=4, linear_tol=1e-3, sufficient_fecund_count=300, max_fecund_count=600, max_backtracks=1, max_zooms=4)
-#: a Kruppa rms residual above this after refinement means the point is no intersection
-MAX_RESIDUAL = 0.05
+#: (coarse voxels, half the manifolds to zoom, bounded fecund counts, at most 4 zoom-ins: the region
+#: centre is then close enough for the Kruppa refinement; with the defaults a vote took 25-100 s
+#: and most failed while zooming in)
+VOTING_OPTIONS = dict(vote_fraction=0.5, n_vote_voxels=4, linear_tol=1e-3, sufficient_fecund_count=300,
+                      max_fecund_count=600, max_backtracks=1, max_zooms=4)
+#: a Kruppa rms residual above this after refinement means the point is no intersection (1 px
+#: noise: 1e-3 - 3e-3; a wrong local minimum of a medium-lens scene: 0.0125)
+MAX_RESIDUAL = 0.01
 
 
 # --------------------------------------------------------------------------- Kruppa equations
@@ -231,7 +239,8 @@ def kruppa_self_calibration(Fs, image_size, method: str = "kruppa-mcmc", rng: np
     triples) or "kruppa-voting" (voting over all manifolds, retried up to ``n_triples`` times);
     rng: Generator. The search stops at the first refined point with Kruppa rms residual below
     ``accept_residual`` (and plausible), or when two attempts refine to the same plausible K
-    (within :data:`CONSENSUS_TOL`). details: optional dict filled with timings, used F indices and motion classes.
+    (within :data:`CONSENSUS_TOL`, residual below :data:`CONSENSUS_MAX_RESIDUAL`); otherwise
+    every attempt is made and the least residual wins. details: optional dict filled with timings, used F indices and motion classes.
     Returns (K (3, 3) in pixels with K[2,2] = 1, candidates: list of
     :class:`~sfmcal.calibrate.Candidate` best first, ``point`` the refined 5-vector of
     ``K/||K||`` in normalised coordinates, ``goodness`` the Kruppa rms residual (+ penalty if
@@ -262,7 +271,7 @@ def kruppa_self_calibration(Fs, image_size, method: str = "kruppa-mcmc", rng: np
             score += goodness_config.penalty
         v = kruppa_vector(K)
         # RANSAC consensus: an earlier triple refined to the same plausible K
-        agree = score < goodness_config.penalty and any(
+        agree = score < CONSENSUS_MAX_RESIDUAL and any(
             s_ < goodness_config.penalty and np.linalg.norm(v - kruppa_vector(K_)) < CONSENSUS_TOL
             for K_, _, s_ in refined.values())
         refined[id(q)] = (K, Kpx, float(score))
@@ -283,11 +292,16 @@ def kruppa_self_calibration(Fs, image_size, method: str = "kruppa-mcmc", rng: np
     if details is not None:
         details.update(timings=timings, used=used, classes=classes)
     best = cands[0]
-    if not np.isfinite(best.goodness) or best.goodness >= MAX_RESIDUAL:
+    if not np.isfinite(best.goodness) or best.goodness >= goodness_config.penalty:
         raise CalibrationError(
-            f"no plausible camera among {len(cands)} Kruppa intersection points (best residual "
-            f"{best.goodness:.3g}; the principal point must lie in the middle 30 % of the image and the "
-            "pixel aspect within 15 % of square)")
+            f"no plausible camera among {len(cands)} Kruppa intersection points (the principal point must "
+            "lie in the middle 30 % of the image and the pixel aspect within 15 % of square): "
+            "add views from more varied positions and angles")
+    if best.goodness >= MAX_RESIDUAL:
+        raise CalibrationError(
+            f"the best of {len(cands)} Kruppa intersection points leaves the Kruppa equations unsatisfied "
+            f"(rms residual {best.goodness:.3g} > {MAX_RESIDUAL:g}): the fundamental matrices are too noisy "
+            "or the search missed the intersection; add views or use the stratified methods")
     return best.K, cands
 
 
@@ -460,11 +474,13 @@ def _benchmark(argv=None) -> None:
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--methods", default="kruppa-mcmc,kruppa-voting")
     ap.add_argument("--cases", default="3:0,4:0,5:0,5:1")
+    ap.add_argument("--lens", default="wide", choices=["wide", "medium"])
     args = ap.parse_args(argv)
 
     def err(K, K0):
         return float(np.linalg.norm(K / np.linalg.norm(K) - K0 / np.linalg.norm(K0)))
 
+    print(f"lens: {args.lens}")
     print("| method | views | noise px | trials | median err (direct) | err > 1e-4 | failures "
           "| median err after BA | median s | max s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -473,7 +489,7 @@ def _benchmark(argv=None) -> None:
             nv, noise = int(case.split(":")[0]), float(case.split(":")[1])
             e, eba, ts, fails = [], [], [], 0
             for seed in range(args.trials):
-                sc = random_scene(np.random.default_rng(seed), nv, "wide", noise=noise)
+                sc = random_scene(np.random.default_rng(seed), nv, args.lens, noise=noise)
                 t0 = time.perf_counter()
                 try:
                     r = calibrate_tracks(sc.tracks, sc.image_size, method=method, seed=seed)
