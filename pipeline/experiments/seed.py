@@ -18,7 +18,7 @@ Error measure (seed §7.1): ``err(K, K') = ||K/||K||_F - K'/||K'||_F||_F``.
 from __future__ import annotations
 
 import csv
-import itertools
+import json
 import math
 import multiprocessing as mp
 import os
@@ -263,12 +263,15 @@ def plan(figures, trials: int, seed: int, slow_trials: int | None = None) -> lis
     return [(ds, t, seed, tuple(ms)) for (ds, t), ms in want.items()]
 
 
-def run_tasks(tasks: list[tuple], workers: int = 2, progress=None) -> list[dict]:
-    """Run tasks on ``workers`` processes (spawned, one BLAS thread each); rows in task order."""
+def run_tasks(tasks: list[tuple], workers: int = 2, progress=None, sink=None) -> list[dict]:
+    """Run tasks on ``workers`` processes (spawned, one BLAS thread each); rows in task order.
+    ``sink(rows)`` (optional) gets each trial's rows as soon as they are done (a partial log)."""
     results: dict = {}
     if workers <= 1:
         for k, task in enumerate(tasks):
             results[k] = run_trial(task)
+            if sink:
+                sink(results[k])
             if progress:
                 progress(1)
     else:
@@ -279,6 +282,8 @@ def run_tasks(tasks: list[tuple], workers: int = 2, progress=None) -> list[dict]
             it = pool.imap_unordered(_indexed_trial, list(enumerate(tasks)), chunksize=1)
             for k, rows in it:
                 results[k] = rows
+                if sink:
+                    sink(rows)
                 if progress:
                     progress(1)
     return [r for k in sorted(results) for r in results[k]]
@@ -433,9 +438,10 @@ def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | No
     plt.close(fig)
 
 
+#: what the seed's text says of Fig. 18 (5 views, wide lens); the plot itself is not in our copy
 SEED_SUMMARY = {
-    ("surfit", 0.0): "-> 0 (Fig. 18)", ("surfit", 1.0): "~2e-4 (Fig. 18, read off the plot)",
-    ("surfit", 2.0): "< 1e-3 (Fig. 18: under 1e-3 to ~2.4 px)", ("surfit", 3.0): "> 1e-3 (Fig. 18)",
+    ("surfit", 0.0): "-> 0 as noise -> 0 (§7.2)", ("surfit", 1.0): "< 1e-3 (Fig. 18)",
+    ("surfit", 2.0): "< 1e-3 (Fig. 18: under 1e-3 to ~2.4 px)", ("surfit", 3.0): "> 1e-3 (Fig. 18: above past ~2.4 px)",
 }
 
 
@@ -476,6 +482,30 @@ def intersection_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def noise_bin_table(rows: list[dict]) -> str:
+    """Figs. 18/25/26 in numbers (markdown): per series and method, the median error (self-cal. /
+    after BA) of the trials in each 0.5-px noise bin, failures counted as infinite."""
+    edges = np.arange(0.0, 4.01, 0.5)
+    head = " | ".join(f"{lo:g}-{hi:g}" for lo, hi in zip(edges[:-1], edges[1:]))
+    lines = [f"| series | method | K | {head} | failed |", "|---|---|---|" + "---|" * (len(edges) - 1) + "---|"]
+    for label in dict.fromkeys(r["series"] for r in rows):
+        for m in dict.fromkeys(r["method"] for r in rows if r["series"] == label):
+            sel = [r for r in rows if r["series"] == label and r["method"] == m]
+            x = np.array([float(r["noise"]) for r in sel])
+            ok = np.array([r["status"] == "ok" for r in sel])
+            for key, what in (("error_K_self_calibration", "self-cal."), ("error_K", "after BA")):
+                e = np.array([float(r[key]) if r.get(key) not in ("", None) else np.nan for r in sel])
+                if not np.any(np.isfinite(e)):
+                    continue
+                e = np.where(ok & np.isfinite(e), e, np.inf)
+                cells = []
+                for lo, hi in zip(edges[:-1], edges[1:]):
+                    b = (x >= lo) & ((x < hi) | (hi >= 4.0))
+                    cells.append(f"{np.median(e[b]):.1e} ({b.sum()})" if b.any() else "—")
+                lines.append(f"| {label} | {m} | {what} | " + " | ".join(cells) + f" | {100 * np.mean(~ok):.1f} % |")
+    return "\n".join(lines) + "\n"
+
+
 def run_experiments(figures, trials: int, out_dir: Path, workers: int = 2, seed: int = 0,
                     slow_trials: int | None = None, progress=None) -> dict:
     """Run the figures and write ``fig<N>.csv``/``fig<N>.png`` (and ``summary.md``) to out_dir.
@@ -483,7 +513,16 @@ def run_experiments(figures, trials: int, out_dir: Path, workers: int = 2, seed:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     tasks = plan(figures, trials, seed, slow_trials)
-    rows = run_tasks(tasks, workers, progress)
+    partial = out_dir / "partial_rows.jsonl"  # every finished trial, in case the run is cut short
+    with open(partial, "w") as log:
+        def sink(rows):
+            for r in rows:
+                log.write(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v)
+                                      for k, v in r.items()}) + "\n")
+            log.flush()
+
+        rows = run_tasks(tasks, workers, progress, sink)
+    partial.unlink()
     out = {}
     for fig in figures:
         frows = rows_for(fig, rows, slow_trials)
@@ -492,6 +531,8 @@ def run_experiments(figures, trials: int, out_dir: Path, workers: int = 2, seed:
         plot_figure(fig, frows, out_dir / f"{name}.png", slow_trials)
         if fig == "summary":
             (out_dir / "summary.md").write_text(summary_table(frows))
+        if fig in ("18", "25", "26"):
+            (out_dir / f"{name}.md").write_text(noise_bin_table(frows))
         if fig in ("20", "21"):
             (out_dir / f"{name}.md").write_text(intersection_table(frows))
         out[fig] = frows
