@@ -149,3 +149,13 @@ def test_one_pixel_noise_median_error(method):
         errs_ba.append(k_error(res.K, sc.K))
     assert np.median(errs) < 1e-2
     assert np.median(errs_ba) < 1e-3
+
+
+def test_fundamental_matrices_of_different_cameras_have_no_common_K():
+    """F's of two scenes with different K: no K satisfies all Kruppa equations -> CalibrationError."""
+    sc_a, Fs_a = scene_fs(20, 3)
+    sc_b, Fs_b = scene_fs(21, 3)
+    assert k_error(sc_a.K, sc_b.K) > 0.05
+    with pytest.raises(CalibrationError, match="Kruppa"):
+        kruppa_self_calibration(Fs_a[:2] + Fs_b[:2], sc_a.image_size, "kruppa-mcmc", np.random.default_rng(0),
+                                n_triples=2)
