@@ -9,10 +9,10 @@ Stratified self-calibration by modulus-constraint manifolds (seed §4.3-4.4, §5
 3. the manifolds are intersected: SURFIT + RANSAC over triples (§5.1, Fig. 7), voting (§5.2),
    or MCMC (§5.3); every mutual intersection point is a candidate plane at infinity;
 4. each candidate's goodness (§7.7.1: Eq. 18-19 plausibility, Eq. 20-21 rotation residual)
-   ranks them; the best few are refined as the point nearest to *all* manifolds (a joint least
-   squares over the point and each manifold's (kappa, theta)) — beyond the seed, which keeps
-   the triple's grid intersection — and then polished by minimising the seed's own goodness
-   measure (the Eq. 21 rotation residual) with Levenberg-Marquardt;
+   ranks them; the best is polished by minimising the seed's own goodness measure (the Eq. 21
+   rotation residual of all pairs) with Levenberg-Marquardt — beyond the seed, which keeps the
+   triple's grid intersection (a joint least-squares point nearest to all manifolds was also
+   tried as the polish's start: same result, 0.16 s more CPU per call);
 5. K from the chosen plane by the linear method for ``omega* = K K^T`` and Cholesky; metric
    cameras ``K [R_i | t_i]``.
 
@@ -174,56 +174,6 @@ def _score(problem: _Problem, points: np.ndarray, config: GoodnessConfig):
 
 
 # ---------------------------------------------------------------------------- refinement
-def _nearest_params(man: ModulusManifold, grid: np.ndarray, q: np.ndarray) -> np.ndarray:
-    n1, n2 = grid.shape[:2]
-    d = np.linalg.norm(grid - q, axis=-1)
-    d = np.where(np.isfinite(d), d, np.inf)
-    i, j = np.unravel_index(np.argmin(d), d.shape)
-    return np.array([cell_centres(n1)[i], cell_centres(n2, 0, np.pi)[j]])
-
-
-def refine_point(problem: _Problem, grids: list, q0: np.ndarray, max_nfev: int = 30) -> np.ndarray:
-    """The point nearest to all manifolds: min over q and each (kappa_k, theta_k) of
-    ``sum_k ||Psi_k(kappa_k, theta_k) - q||^2`` (soft-L1, so one bad manifold cannot drag it),
-    started from q0 and each manifold's nearest grid point. (3,) -> (3,)"""
-    mans = problem.manifolds
-    u0 = np.concatenate([_nearest_params(m, g, q0) for m, g in zip(mans, grids)])
-    M = len(mans)
-    h = 1e-7
-    lo = np.r_[np.full(3, -np.inf), np.tile([0.0, 1e-6], M)]
-    hi = np.r_[np.full(3, np.inf), np.tile([1.0, np.pi - 1e-6], M)]
-
-    def evaluate(x):
-        q, u = x[:3], x[3:].reshape(M, 2)
-        vals, jac = np.empty((M, 3)), np.zeros((3 * M, 3 + 2 * M))
-        for k, m in enumerate(mans):
-            kap = np.array([u[k, 0], u[k, 0] + h, u[k, 0]])
-            th = np.array([u[k, 1], u[k, 1], u[k, 1] + h])
-            y = m(kap, th)
-            vals[k] = y[0]
-            jac[3 * k:3 * k + 3, 3 + 2 * k] = (y[1] - y[0]) / h
-            jac[3 * k:3 * k + 3, 4 + 2 * k] = (y[2] - y[0]) / h
-            jac[3 * k:3 * k + 3, :3] = -np.eye(3)
-        return (vals - q).ravel(), jac
-
-    cache = {}
-
-    def fun(x):
-        r, J = evaluate(x)
-        cache["J"] = J
-        return np.where(np.isfinite(r), r, 1e3)
-
-    def jac(x):
-        J = cache.get("J")
-        return np.where(np.isfinite(J), J, 0.0)
-
-    x0 = np.r_[q0, u0]
-    scale = max(1e-3, float(np.nanmedian(np.abs(fun(x0)))))
-    res = least_squares(fun, x0, jac=jac, bounds=(lo, hi), loss="soft_l1", f_scale=scale,
-                        x_scale="jac", max_nfev=max_nfev)
-    return res.x[:3]
-
-
 def rotation_residual_vector(problem: _Problem, a: np.ndarray) -> np.ndarray:
     """Eq. 20-21 as a residual vector: the entries of ``R_ij R_ij^T - I`` for every pair, with
     ``R_ij = K^-1 H^inf_ij(a) K`` and K from the linear omega* of ``a`` itself. (9 n_pairs,)"""
@@ -243,8 +193,8 @@ def polish_point(problem: _Problem, a0: np.ndarray) -> np.ndarray:
     """Polish a plane at infinity by minimising the seed's own goodness (Eq. 21, as the residual
     vector of :func:`rotation_residual_vector`) with Levenberg-Marquardt. The intersection of
     noisy manifolds is a compromise between surfaces that meet at shallow angles; the rotation
-    residual weighs every pair's H^inf directly (measured: median K error 3-6x lower at 0.25 px
-    on 5-view scenes, docs/EXPERIMENTS.md). (3,) -> (3,)"""
+    residual weighs every pair's H^inf directly (measured on 5-view wide-lens scenes: median K
+    error at 1 px 8.5e-4 -> 3.1e-4, at 3 px 2.7e-3 -> 9.5e-4, 10 trials each). (3,) -> (3,)"""
     res = least_squares(lambda a: rotation_residual_vector(problem, a), np.asarray(a0, float), method="lm",
                         max_nfev=200)
     return res.x
@@ -332,8 +282,7 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
         refined = []
         for c in candidates[:1]:
             if np.isfinite(c.goodness):
-                start = refine_point(problem, grids, c.point) if grids else c.point
-                refined.append(polish_point(problem, start))
+                refined.append(polish_point(problem, c.point))
         if refined:
             rs, rK = _score(problem, np.asarray(refined), goodness_config)
             k = int(np.argmin(rs))

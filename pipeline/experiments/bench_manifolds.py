@@ -1,8 +1,9 @@
-"""Timing of the manifold grids (issue 2's benchmark; the seed's §7.3 and §8.3 figures beside).
+"""Timing of the manifold grids and the calibrator (issues 2 and 3; the seed's §7.3 and §8.3 figures beside).
 
-    OMP_NUM_THREADS=1 taskset -c 0 python -m pipeline.experiments.bench_manifolds
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 taskset -c 0 python -m pipeline.experiments.bench_manifolds
 
-Reports the best and the median of ``--repeat`` runs (seconds -> ms). "grid" is the evaluation of
+Reports the best and the median of ``--repeat`` runs of wall time and of the process's CPU time
+(``time.process_time``: the fair "one core" figure on a shared machine). "grid" is the evaluation of
 a 50x50 modulus-constraint grid on a manifold already built for its camera pair; "build" is
 building that manifold (F from the cameras, its split, the kappa conditioning table of App. C.3);
 "public call" is ``sfmcal.modulus_manifold`` on fresh cameras (build + grid).
@@ -22,12 +23,13 @@ from sfmcal.synthetic import random_scene
 
 
 def _time(fn, repeat):
-    out = []
+    wall, cpu = [], []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        out.append(time.perf_counter() - t)
-    return min(out) * 1e3, statistics.median(out) * 1e3
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return min(wall) * 1e3, statistics.median(wall) * 1e3, min(cpu) * 1e3, statistics.median(cpu) * 1e3
 
 
 def main(argv=None) -> None:
@@ -53,10 +55,27 @@ def main(argv=None) -> None:
     km = KruppaManifold(fundamental_from_cameras(P[0], P[1]), K0=scene.K)
     kk, tt, gg = cell_centres(30)[:, None, None], cell_centres(30, 0, np.pi)[None, :, None], np.linspace(0.02, 3.5, 30)[None, None, :]
     rows.append(("Kruppa 30x30x30 grid (built manifold)", _time(lambda: km(kk, tt, gg), max(5, args.repeat // 5)), "(not timed in the seed)"))
-    print("| what | best ms | median ms | seed |")
-    print("| --- | --- | --- | --- |")
-    for name, (best, med), seed in rows:
-        print(f"| {name} | {best:.2f} | {med:.2f} | {seed} |")
+    # issue 3: one SURFIT triple on real modulus-constraint grids, and a whole 5-view calibrate_tracks
+    from sfmcal.calibrate import calibrate_tracks
+    from sfmcal.intersect.surfit import mutual_intersections
+    from sfmcal.projective import projective_reconstruction
+    sc5 = random_scene(np.random.default_rng(1), 5, lens="wide", noise=1.0)
+    rec = projective_reconstruction(sc5.tracks)
+    from sfmcal import calibrate as C
+    prob = C._prepare(rec.cameras, sc5.image_size)
+    region = C.feasible_region(rec.cameras, rec.points)
+    grids = [C._grid(m, 50, region) for m in prob.manifolds[:3]]
+    rows.append(("SURFIT one triple, 50x50 modulus grids of a 1-px scene", _time(lambda: mutual_intersections(*grids), args.repeat),
+                 "0.25-0.75 s per RANSAC iteration (Sun Ultra Sparc)"))
+    rows.append(("calibrate_tracks, 5 views x 100 points, 1 px (SURFIT, no metric BA)",
+                 _time(lambda: calibrate_tracks(sc5.tracks, sc5.image_size, bundle_adjust=False), max(3, args.repeat // 10)),
+                 "30 s - 2 min projective search + 5-15 s (4 views)"))
+    rows.append(("calibrate_tracks, same, with the metric BA",
+                 _time(lambda: calibrate_tracks(sc5.tracks, sc5.image_size), max(3, args.repeat // 10)), "-"))
+    print("| what | wall best ms | wall median ms | CPU best ms | CPU median ms | seed |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name, (best, med, cbest, cmed), seed in rows:
+        print(f"| {name} | {best:.2f} | {med:.2f} | {cbest:.2f} | {cmed:.2f} | {seed} |")
 
 
 if __name__ == "__main__":
