@@ -109,3 +109,17 @@ def test_command_rejects_unknown_and_unrun_figures(tmp_path, capsys):
             main(["experiment", "seed", "--trials", "1", "--figures", fig, "-o", str(tmp_path)])
         assert e.value.code == 2
         assert word in capsys.readouterr().err
+
+
+def test_csv_round_trip_and_trial_major_plan(tmp_path):
+    rows = [{"figure": "18", "dataset": "d", "trial": 3, "seed": 0, "noise": 1.25, "n_views": 5, "method": "surfit",
+             "status": "ok", "error_K": 2.5e-4, "error_K_self_calibration": float("nan"), "series": "s"}]
+    exp.write_csv(tmp_path / "x.csv", rows)
+    (back,) = exp.load_rows(tmp_path / "x.csv")
+    assert back["trial"] == 3 and back["noise"] == 1.25 and back["error_K"] == 2.5e-4
+    assert np.isnan(back["error_K_self_calibration"]) and back["method"] == "surfit" and back["message"] == ""
+    tasks = exp.plan(["18"], 3, 0)
+    assert [t[1] for t in tasks] == [0, 0, 0, 1, 1, 1, 2, 2, 2]
+    assert len({t[0].key for t in tasks}) == 3
+    # Fig. 19 shares Fig. 18's 4-view wide data set: no extra trials
+    assert len(exp.plan(["18", "19"], 3, 0)) == 9

@@ -250,7 +250,8 @@ def _init_worker():
 
 
 def plan(figures, trials: int, seed: int, slow_trials: int | None = None) -> list[tuple]:
-    """The de-duplicated tasks of the figures: one per (data set, trial) with the union of methods."""
+    """The de-duplicated tasks of the figures: one per (data set, trial) with the union of methods,
+    trial-major (all data sets' trial 0, then trial 1, ...)."""
     want: dict = {}
     for fig in figures:
         for s in figure_series(fig, slow_trials):
@@ -260,7 +261,9 @@ def plan(figures, trials: int, seed: int, slow_trials: int | None = None) -> lis
                 for m in s.methods:
                     if m not in want[(s.dataset, t)]:
                         want[(s.dataset, t)].append(m)
-    return [(ds, t, seed, tuple(ms)) for (ds, t), ms in want.items()]
+    # trial-major order: a run cut short still has every data set at about the same count
+    tasks = [(ds, t, seed, tuple(ms)) for (ds, t), ms in want.items()]
+    return sorted(tasks, key=lambda task: task[1])
 
 
 def run_tasks(tasks: list[tuple], workers: int = 2, progress=None, sink=None) -> list[dict]:
@@ -523,17 +526,48 @@ def run_experiments(figures, trials: int, out_dir: Path, workers: int = 2, seed:
 
         rows = run_tasks(tasks, workers, progress, sink)
     partial.unlink()
-    out = {}
-    for fig in figures:
-        frows = rows_for(fig, rows, slow_trials)
-        name = "summary" if fig == "summary" else f"fig{fig}"
-        write_csv(out_dir / f"{name}.csv", frows)
-        plot_figure(fig, frows, out_dir / f"{name}.png", slow_trials)
-        if fig == "summary":
-            (out_dir / "summary.md").write_text(summary_table(frows))
-        if fig in ("18", "25", "26"):
-            (out_dir / f"{name}.md").write_text(noise_bin_table(frows))
-        if fig in ("20", "21"):
-            (out_dir / f"{name}.md").write_text(intersection_table(frows))
-        out[fig] = frows
-    return out
+    return {fig: render(fig, rows, out_dir, slow_trials) for fig in figures}
+
+
+def render(fig: str, rows: list[dict], out_dir: Path, slow_trials: int | None = None) -> list[dict]:
+    """Write a figure's CSV, PNG and (summary, 18/25/26, 20/21) markdown table from its rows."""
+    out_dir = Path(out_dir)
+    frows = rows_for(fig, rows, slow_trials)
+    name = "summary" if fig == "summary" else f"fig{fig}"
+    write_csv(out_dir / f"{name}.csv", frows)
+    plot_figure(fig, frows, out_dir / f"{name}.png", slow_trials)
+    if fig == "summary":
+        (out_dir / "summary.md").write_text(summary_table(frows))
+    if fig in ("18", "25", "26"):
+        (out_dir / f"{name}.md").write_text(noise_bin_table(frows))
+    if fig in ("20", "21"):
+        (out_dir / f"{name}.md").write_text(intersection_table(frows))
+    return frows
+
+
+_INT = ("trial", "seed", "n_views", "n_points", "n_kappa", "n_theta", "n_candidates", "n_intersections",
+        "n_plausible", "n_triples")
+_STR = ("figure", "dataset", "lens", "method", "status", "message", "series")
+
+
+def load_rows(path: Path) -> list[dict]:
+    """Rows back from a figure's CSV or a ``partial_rows.jsonl`` (numbers as numbers, NaN for empty)."""
+    path = Path(path)
+    if path.suffix == ".jsonl":
+        raw = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    else:
+        with open(path, newline="") as f:
+            raw = list(csv.DictReader(f))
+    rows = []
+    for r in raw:
+        r = {**{c: "" for c in COLUMNS}, **r}
+        row = {}
+        for k, v in r.items():
+            if k in _STR or v is None or v == "":
+                row[k] = v if v is not None and (k in _STR or v != "") else ("" if k in _STR else float("nan"))
+            elif k in _INT:
+                row[k] = int(float(v))
+            else:
+                row[k] = float(v)
+        rows.append(row)
+    return rows
