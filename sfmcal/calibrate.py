@@ -359,11 +359,15 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
         result = calibrate_cameras(rec.cameras, image_size, method, seed, points=rec.points, **kwargs)
         result.timings = {"projective": t_proj, **result.timings}
         result.extra["projective_rms_px"] = rec.reprojection_rms
-    if bundle_adjust:
+    reg = np.all(np.isfinite(result.cameras), axis=(1, 2))
+    if bundle_adjust and reg.sum() < 2:
+        # direct (Kruppa) calibration can find K from the F's even when no projective
+        # reconstruction could be made: keep that K and say why there is no adjustment
+        result.extra["bundle_adjustment"] = f"skipped: only {int(reg.sum())} metric cameras"
+    elif bundle_adjust:
         from sfmcal.bundle import bundle_adjust as _ba, decompose_metric_cameras
 
         t0 = time.perf_counter()
-        reg = np.all(np.isfinite(result.cameras), axis=(1, 2))
         R = np.full((len(tracks), 3, 3), np.nan)
         t = np.full((len(tracks), 3), np.nan)
         R[reg], t[reg] = decompose_metric_cameras(result.cameras[reg], result.K)
