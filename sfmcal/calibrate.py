@@ -302,8 +302,30 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     reg = problem.registered
     metric[reg] = metric_cameras(cameras[reg], best.point, K)
     timings["metric"] = time.perf_counter() - t0
-    return CalibrationResult(K, best.point, candidates, metric, timings, problem.pairs, problem.classes,
-                             method, points)
+    result = CalibrationResult(K, best.point, candidates, metric, timings, problem.pairs, problem.classes,
+                               method, points)
+    note_criticality(result)
+    return result
+
+
+def note_criticality(result: CalibrationResult) -> None:
+    """Record in ``result.extra`` how spread the rotation axes of the metric cameras are and,
+    when they are nearly one axis, a warning: the motion is (close to) critical and the
+    principal point and aspect ratio are then poorly determined by self-calibration."""
+    from sfmcal.bundle import decompose_metric_cameras
+    from sfmcal.stratified import NEAR_CRITICAL_AXIS_SPREAD, rotation_axis_spread
+
+    reg = np.all(np.isfinite(result.cameras), axis=(1, 2))
+    if reg.sum() < 3:
+        return
+    R, _ = decompose_metric_cameras(result.cameras[reg], result.K)
+    spread = rotation_axis_spread(R)
+    result.extra["rotation_axis_spread"] = spread.tolist()
+    if spread[1] < NEAR_CRITICAL_AXIS_SPREAD:
+        result.extra["warning"] = (
+            f"the views rotate about nearly one axis (axis spread {spread[1]:.3f} < "
+            f"{NEAR_CRITICAL_AXIS_SPREAD}): a near-critical motion, so the principal point and the "
+            "aspect ratio are poorly determined; add views taken with the camera tilted or rolled")
 
 
 def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Generator):

@@ -179,3 +179,36 @@ def goodness(cameras: np.ndarray, a: np.ndarray, pairs, image_size, to_pixels: n
     score = np.where(ok, rotation_residual(cameras, a, np.where(ok[:, None, None], K, np.eye(3)), pairs), np.inf)
     score = score + np.where(plausible(Kpx, image_size, config), 0.0, config.penalty)
     return score, Kpx
+
+
+# -------------------------------------------------------------- how critical the motion is
+#: below this second singular value of the rotation axes (unit vectors, rows scaled by
+#: 1/sqrt(n)) the views rotate about nearly one axis: a critical motion for the full K
+#: (Sturm 1997; the seed's §6.1 "critical motion sequences"), measured on the shared datasets:
+#: fountain-P11 0.07, Herz-Jesus-P8 0.22, templeRing 0.00, the seed's random scenes > 0.3
+NEAR_CRITICAL_AXIS_SPREAD = 0.1
+
+
+def rotation_axis_spread(R: np.ndarray, min_angle: float = 0.05) -> np.ndarray:
+    """Singular values (3,) of the matrix of the pairwise relative rotation axes (world frame,
+    unit vectors, each row divided by sqrt(n_pairs)), for world-to-camera rotations R (n, 3, 3).
+
+    (1, 0, 0) means every pair rotated about one axis (a turntable or planar motion: K is not
+    determined by self-calibration alone); a large second value means well-spread axes. Pairs
+    that rotated less than ``min_angle`` radians are ignored. NaN rotations are skipped.
+    """
+    R = np.asarray(R, float)
+    R = R[np.all(np.isfinite(R), axis=(1, 2))]
+    axes = []
+    for i in range(len(R)):
+        for j in range(i + 1, len(R)):
+            D = R[j] @ R[i].T
+            w = np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
+            ang = np.arctan2(0.5 * np.linalg.norm(w), 0.5 * (np.trace(D) - 1.0))
+            if ang > min_angle and np.linalg.norm(w) > 1e-12:
+                axes.append(R[i].T @ (w / np.linalg.norm(w)))
+    if len(axes) < 2:
+        return np.array([1.0, 0.0, 0.0])
+    A = np.asarray(axes)
+    A = A * np.sign(A @ A[0])[:, None]
+    return np.linalg.svd(A / np.sqrt(len(A)), compute_uv=False)

@@ -114,3 +114,21 @@ def test_errors_are_reported_not_hidden(noiseless):
     # a plane at infinity that is not a real camera: omega* not positive definite
     with pytest.raises(CalibrationError):
         calibration_from_plane(rec.cameras, np.array([5.0, -7.0, 3.0]), [(0, 1), (0, 2), (1, 2)])
+
+
+def test_rotation_axis_spread_flags_turntable_sequences():
+    from sfmcal.stratified import NEAR_CRITICAL_AXIS_SPREAD, rotation_axis_spread
+    from truth import rotation_about
+    rng = np.random.default_rng(0)
+    axis = np.array([0.1, 1.0, 0.2])
+    ring = np.stack([rotation_about(axis, a) for a in np.linspace(0, 2.0, 8)])
+    s = rotation_axis_spread(ring)
+    assert s[0] == pytest.approx(1.0, abs=1e-9) and s[1] < 1e-9
+    spread = np.stack([rotation_about(rng.normal(size=3), rng.uniform(0.3, 2)) for _ in range(6)])
+    assert rotation_axis_spread(spread)[1] > NEAR_CRITICAL_AXIS_SPREAD
+
+
+def test_calibration_records_the_axis_spread(noiseless):
+    sc, rec = noiseless[0]
+    r = calibrate_cameras(rec.cameras, sc.image_size, points=rec.points)
+    assert len(r.extra["rotation_axis_spread"]) == 3 and "warning" not in r.extra
