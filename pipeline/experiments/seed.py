@@ -377,7 +377,24 @@ def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | No
                     ax.step(bins[:-1], h / n, where="post", ls=ls, label=f"{s.label}, {m}, {what}")
         ax.set_xlabel("error (Frobenius); last bin: >= 0.0095; failures not shown")
         ax.set_ylabel("fraction of trials")
-    elif figure in ("18", "25", "26", "summary"):
+    elif figure == "summary":
+        for m in dict.fromkeys(r["method"] for r in rows):
+            for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
+                sel = [r for r in rows if r["method"] == m]
+                x = np.array([float(r["noise"]) for r in sel])
+                e = np.array([float(r.get(key, np.nan)) if r.get(key, "") != "" else np.nan for r in sel])
+                if not np.any(np.isfinite(e)):
+                    continue
+                e = np.where(np.array([r["status"] == "ok" for r in sel]) & np.isfinite(e), e, np.inf)
+                xs = sorted(set(x.tolist()))
+                med = [np.median(e[x == v]) for v in xs]
+                what = "self-cal." if key == "error_K_self_calibration" else "after BA"
+                ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"{m}, {what}")
+        ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
+        ax.set_yscale("log")
+        ax.set_xlabel("noise radius (px); failed methods (median = inf) not drawn")
+        ax.set_ylabel("median error (Frobenius)")
+    elif figure in ("18", "25", "26"):
         edges = np.arange(0, 4.01, 0.5)
         for s in series:
             for m in s.methods:
