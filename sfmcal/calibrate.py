@@ -278,7 +278,9 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
 
     t0 = time.perf_counter()
     best = candidates[0]
-    if refine and np.isfinite(best.goodness):
+    if refine and method != "modulus-lm" and np.isfinite(best.goodness):
+        # (modulus-lm is the classical baseline of Eq. 10 and is measured as it is: polishing it
+        # by the rotation residual too makes it converge to the same K as the manifolds)
         refined = []
         for c in candidates[:1]:
             if np.isfinite(c.goodness):
@@ -338,17 +340,25 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
         from sfmcal.intersect.mcmc import mcmc_intersect
         pts, src = [], []
         triples = list(itertools.combinations(range(len(grids)), 3))
-        pick = rng.permutation(len(triples))[: min(len(triples), 20)]
+        pick = rng.permutation(len(triples))[: min(len(triples), 10)]
         for t in (triples[k] for k in pick):
-            res = mcmc_intersect([grids[t[0]], grids[t[1]], grids[t[2]]], rng=rng)
-            if res.success:
-                pts.append(res.point)
-                src.append(t)
+            try:  # §5.3: one point (or none) per RANSAC triple; mu = 8 (mu = 1 wanders, see intersect/mcmc.py)
+                res = mcmc_intersect([grids[t[0]], grids[t[1]], grids[t[2]]], rng=rng, mu=8.0)
+            except CalibrationError:
+                continue
+            pts.append(res.point)
+            src.append(t)
         return np.asarray(pts).reshape(-1, 3), src
     if method == "voting":
         from sfmcal.intersect.voting import vote
         fns = [(lambda u, m=m: m(u[:, 0], np.pi * u[:, 1])) for m in problem.manifolds]
-        p = vote(fns, 2, (np.full(3, -20.0), np.full(3, 20.0)), rng)
+        # the search box of §5.2: the extent of the (quasi-affinely feasible) grid points
+        finite = np.concatenate([g[np.all(np.isfinite(g), axis=-1)] for g in grids])
+        lo, hi = np.quantile(finite, 0.02, axis=0), np.quantile(finite, 0.98, axis=0)
+        try:
+            p = vote(fns, 2, (lo, hi), rng)
+        except CalibrationError:
+            return np.zeros((0, 3)), []
         return np.asarray(p).reshape(-1, 3), [tuple(range(len(grids)))]
     raise SfmcalError(f"unknown method {method!r}", 2)
 
