@@ -21,7 +21,7 @@ log = get_logger("calibrate")
 def stage(ctx) -> None:
     """The ``calibrate`` stage: fills ``ctx.calibration`` (CalibrationResult, working pixels)."""
     rec = ctx.projective
-    fp = ctx.stage_fingerprint("calibrate", {"method": ctx.config.method, "seed": ctx.config.seed, "v": 1})
+    fp = ctx.stage_fingerprint("calibrate", {"method": ctx.config.method, "seed": ctx.config.seed, "v": 2})
     hit = ctx.out.load_stage("calibrate", fp)
     if hit is not None:
         a, meta = hit
@@ -30,7 +30,7 @@ def stage(ctx) -> None:
         res = CalibrationResult(a["K"], a["plane"], cands, a["cameras"], meta["timings"],
                                 [tuple(p) for p in meta["pairs"]],
                                 {tuple(int(v) for v in k.split("-")): c for k, c in meta["classes"].items()},
-                                meta["method"], rec.points)
+                                meta["method"], rec.points, extra=dict(meta.get("extra", {})))
         ctx.cached.append("calibrate")
     else:
         res = calibrate_cameras(rec.cameras, ctx.images.size, method=ctx.config.method, seed=ctx.config.seed,
@@ -44,7 +44,8 @@ def stage(ctx) -> None:
             {"timings": {k: float(v) for k, v in res.timings.items()},
              "pairs": [[int(i), int(j)] for i, j in res.pairs],
              "classes": {f"{int(k[0])}-{int(k[1])}": str(v) for k, v in res.motion_classes.items()},
-             "method": res.method},
+             "method": res.method,
+             "extra": {k: res.extra[k] for k in ("rotation_axis_spread", "warning") if k in res.extra}},
             fingerprint=fp)
     ctx.calibration = res
     g = [c.goodness for c in res.candidates[:3]]
@@ -52,3 +53,5 @@ def stage(ctx) -> None:
     log.info(f"self-calibration ({res.method}): fx {res.K[0, 0]:.1f} fy {res.K[1, 1]:.1f} "
              f"pp ({res.K[0, 2]:.1f}, {res.K[1, 2]:.1f}) working px; {len(res.candidates)} candidates, "
              f"best goodness {', '.join(f'{v:.3g}' for v in g)}")
+    if "warning" in res.extra:
+        log.warning(res.extra["warning"])

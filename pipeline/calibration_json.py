@@ -56,6 +56,8 @@ def calibration_document(ctx) -> dict:
             "rms": float(np.sqrt(np.mean(err**2))) if len(err) else None,
         },
         "radial_k1": float(rec.radial_k1),
+        "rotation_axis_spread": cal.extra.get("rotation_axis_spread"),
+        "warnings": [cal.extra["warning"]] if "warning" in cal.extra else [],
         "motion_classes": dict(ctx.summary.get("motion_classes", {})),
         "homography_pairs": int(ctx.summary.get("homography_pairs", 0)),
         "seconds": {k: round(float(v), 3) for k, v in ctx.timings.items()},

@@ -79,14 +79,18 @@ def cli() -> None:
 @click.option("--mesh", type=click.Choice(MESHES), default="poisson", show_default=True,
               help="Surface reconstruction for mesh.ply / mesh.obj.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of every random choice.")
+@click.option("--refine-skew", is_flag=True, help="Let the bundle adjustment refine the skew K[0,1] (held at 0 by default).")
+@click.option("--radial", is_flag=True, help="Refine a radial distortion coefficient k1 in the bundle adjustment.")
 @click.option("--overwrite", is_flag=True,
               help="Reuse an existing output folder: replace sfmcal's own files, keep everything else.")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
 @click.option("-v", "--verbose", is_flag=True, help="Details per stage; tracebacks of internal errors.")
-def run_command(image_dir, out_dir, max_size, method, mesh, seed, overwrite, quiet, verbose) -> None:
+def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, radial, overwrite, quiet,
+                verbose) -> None:
     """Calibrate the camera of the photographs in IMAGE_DIR and write the results to -o OUT."""
     logger = log_mod.configure(quiet=quiet, verbose=verbose)
-    config = PipelineConfig(max_size=max_size, method=method, mesh=mesh, seed=seed)
+    config = PipelineConfig(max_size=max_size, method=method, mesh=mesh, seed=seed, refine_skew=refine_skew,
+                            radial=radial)
     summary = run_pipeline(image_dir, out_dir, config, overwrite=overwrite)
     total = sum(summary.get("timings", {}).values())
     logger.info(f"done in {total:.1f} s; results in {out_dir}")

@@ -218,6 +218,7 @@ def matching_stage(ctx: Context) -> None:
 
 STAGE_ORDER: list[str] = [
     "images", "features", "matching", "two_view", "tracks", "projective", "calibrate", "metric", "export",
+    "report",
 ]
 #: The module each later stage is looked up in (it must define ``stage(ctx) -> None``).
 PLANNED_MODULES: dict[str, str] = {
@@ -227,6 +228,7 @@ PLANNED_MODULES: dict[str, str] = {
     "calibrate": "pipeline.calibrate",
     "metric": "pipeline.metric",
     "export": "pipeline.export",
+    "report": "pipeline.report",
 }
 _REGISTERED: dict[str, StageFn] = {
     "images": images_stage,
