@@ -164,7 +164,9 @@ class OutputDir:
     """
 
     def __init__(self, path: str | os.PathLike, overwrite: bool = False):
-        self.path = Path(path)
+        # absolute from the start: every product path below is built from it, and a relative
+        # one would be joined to itself again wherever a product path is made relative
+        self.path = Path(path).absolute()
         self.overwrite = bool(overwrite)
         self._opened = False
         if self.path.exists() and not self.path.is_dir():

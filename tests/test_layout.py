@@ -137,3 +137,16 @@ def test_fingerprint_is_stable_and_sensitive():
     b[3] += 1e-12
     assert fp != fingerprint("features", {"max": 8000, "ratio": 0.8}, b)
     assert len(fp) == 64
+
+
+def test_relative_output_folder_is_not_nested(tmp_path, monkeypatch):
+    """`sfmcal run IMAGES -o out` from the current directory writes out/calibration.json, not out/out/..."""
+    from pipeline.layout import OutputDir
+
+    monkeypatch.chdir(tmp_path)
+    out = OutputDir("out")
+    out.open()
+    out.write_json(out.calibration_json, {"K": 1})
+    assert (tmp_path / "out" / "calibration.json").is_file()
+    assert not (tmp_path / "out" / "out").exists()
+    assert out.owns(out.calibration_json) and out.owns("calibration.json")
