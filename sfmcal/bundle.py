@@ -100,8 +100,6 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
         ni = len(intr)
         ref, second = 0, 1
         # gauge: camera 0 fixed; camera 1's translation component of largest baseline fixed
-        C = np.stack([-R[c].T @ t[c] for c in cams])
-        base = C[second] - C[ref]
         R0 = R[cams].copy()
         t0 = t[cams].copy()
         free_cam = np.ones((nc, 6), bool)

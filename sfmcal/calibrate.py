@@ -33,7 +33,7 @@ from scipy.optimize import least_squares
 
 from sfmcal.errors import CalibrationError, DegenerateError, EXIT_TOO_LITTLE_DATA, SfmcalError
 from sfmcal.linalg import fundamental_from_cameras
-from sfmcal.manifolds import ModulusManifold, cell_centres
+from sfmcal.manifolds import ModulusManifold
 from sfmcal.motion import MotionTolerances, classify_motion, normalising_transform
 from sfmcal.stratified import (GoodnessConfig, calibration_from_plane, goodness, infinite_homographies,
                                metric_cameras)

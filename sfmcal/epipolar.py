@@ -268,7 +268,6 @@ def refine_fundamental(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.nd
     # (isotropic) normalisation of each image, so weight them back to pixels.
     Ta = normalizing_transform(x_a)
     Tb = normalizing_transform(x_b)
-    xa, xb = apply_normalization(Ta, x_a), apply_normalization(Tb, x_b)
     Fn = np.linalg.inv(Tb).T @ np.asarray(F, dtype=float) @ np.linalg.inv(Ta)
     U, s, Vt = np.linalg.svd(Fn)
     V = Vt.T

@@ -24,7 +24,7 @@ import multiprocessing as mp
 import os
 import time
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np

@@ -79,7 +79,6 @@ def fit_affine_subspace(points: np.ndarray, dim: int) -> tuple[np.ndarray, np.nd
     """
     pts = np.asarray(points, dtype=float)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
-    k = pts.shape[1]
     if pts.shape[0] < dim + 1:
         raise CalibrationError(f"need at least {dim + 1} points to fit a {dim}-flat; sample more points")
     c = pts.mean(axis=0)
