@@ -3,7 +3,7 @@
 Minimises the reprojection error in pixels over the shared intrinsics (fx, fy, cx, cy and
 optionally the skew and a radial k1), every registered camera's pose and every point, with a
 sparse Jacobian (scipy ``least_squares``, ``trf``), an optional robust loss, and the gauge fixed
-by the first camera's pose and the distance to the second camera's centre.
+by the first camera's pose and one translation component (the largest) of the second camera.
 
 Camera model (the same as :mod:`pipeline.reconstruction` and COLMAP's SIMPLE_RADIAL/OPENCV):
 ``u = (R X + t)[:2] / z``, ``u_d = u (1 + k1 |u|^2)``, ``x = K [u_d, 1]``.

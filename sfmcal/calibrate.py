@@ -281,15 +281,10 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     if refine and method != "modulus-lm" and np.isfinite(best.goodness):
         # (modulus-lm is the classical baseline of Eq. 10 and is measured as it is: polishing it
         # by the rotation residual too makes it converge to the same K as the manifolds)
-        refined = []
-        for c in candidates[:1]:
-            if np.isfinite(c.goodness):
-                refined.append(polish_point(problem, c.point))
-        if refined:
-            rs, rK = _score(problem, np.asarray(refined), goodness_config)
-            k = int(np.argmin(rs))
-            if rs[k] <= best.goodness or np.isfinite(rs[k]):
-                best = Candidate(np.asarray(refined[k]), rK[k], float(rs[k]), ("refined",) + best.manifolds)
+        polished = polish_point(problem, best.point)
+        rs, rK = _score(problem, polished[None], goodness_config)
+        if np.isfinite(rs[0]):
+            best = Candidate(polished, rK[0], float(rs[0]), ("refined",) + best.manifolds)
         timings["refinement"] = time.perf_counter() - t0
     if not np.isfinite(best.goodness) or best.goodness >= goodness_config.penalty:
         raise CalibrationError(
