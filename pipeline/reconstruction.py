@@ -156,21 +156,11 @@ class MetricReconstruction:
 
     def per_image_reprojection_error(self) -> np.ndarray:
         """Mean reprojection error (px) of each image's observations, shape ``(n,)``; NaN if none."""
-        err = self.reprojection_errors()
-        n = self.n_images
-        total = np.bincount(self.obs_image, weights=err, minlength=n)
-        count = np.bincount(self.obs_image, minlength=n)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+        return _mean_by(self.obs_image, self.reprojection_errors(), self.n_images)
 
     def per_point_reprojection_error(self) -> np.ndarray:
         """Mean reprojection error (px) of each point's observations, shape ``(m,)``; NaN if none."""
-        err = self.reprojection_errors()
-        m = self.n_points
-        total = np.bincount(self.obs_point, weights=err, minlength=m)
-        count = np.bincount(self.obs_point, minlength=m)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+        return _mean_by(self.obs_point, self.reprojection_errors(), self.n_points)
 
     def scene_extent(self) -> float:
         """A robust size of the scene: the diagonal of the 2–98 % box of points and registered
@@ -184,3 +174,11 @@ class MetricReconstruction:
             return 1.0
         ext = float(np.linalg.norm(allp.max(axis=0) - allp.min(axis=0)))
         return ext if ext > 0 and np.isfinite(ext) else 1.0
+
+
+def _mean_by(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Mean of ``values`` (L,) grouped by ``index`` (L,) into ``n`` bins; NaN for empty bins. (n,)"""
+    total = np.bincount(index, weights=values, minlength=n)
+    count = np.bincount(index, minlength=n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 import sfmcal
-from sfmcal.calibrate import calibrate_cameras, calibrate_tracks, feasible_region, modulus_residuals
+from sfmcal.calibrate import calibrate_cameras, feasible_region, modulus_residuals
 from sfmcal.errors import CalibrationError, DegenerateError, SfmcalError
 from sfmcal.projective import projective_reconstruction
-from sfmcal.stratified import calibration_from_plane, infinite_homographies, omega_from_homographies
+from sfmcal.stratified import calibration_from_plane
 from sfmcal.synthetic import random_scene
 
 

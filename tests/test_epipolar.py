@@ -19,11 +19,9 @@ from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
 from sfmcal.linalg import fundamental_from_cameras, homogeneous
 from sfmcal.synthetic import random_scene
 
+from truth import same_up_to_scale
 
-def _same_up_to_sign(A, B):
-    A = A / np.linalg.norm(A)
-    B = B / np.linalg.norm(B)
-    return min(np.abs(A - B).max(), np.abs(A + B).max())
+
 
 
 def _epipolar(F, xa, xb):
@@ -35,7 +33,7 @@ def test_eight_point_noiseless_is_exact(seed):
     s = random_scene(np.random.default_rng(seed), 2, n_points=60)
     F = normalized_eight_point(s.tracks[0], s.tracks[1])
     assert np.abs(_epipolar(F, s.tracks[0], s.tracks[1])).max() < 1e-9
-    assert _same_up_to_sign(F, fundamental_from_cameras(s.cameras[0], s.cameras[1])) < 1e-9
+    assert same_up_to_scale(F, fundamental_from_cameras(s.cameras[0], s.cameras[1])) < 1e-9
     assert abs(np.linalg.norm(F) - 1) < 1e-12
     assert np.linalg.svd(F, compute_uv=False)[2] < 1e-12  # rank 2
     assert sampson_distance(F, s.tracks[0], s.tracks[1]).max() < 1e-7
@@ -49,8 +47,8 @@ def test_eight_point_exactly_eight_and_batch_agree():
     Ft = fundamental_from_cameras(s.cameras[0], s.cameras[1])
     assert Fb.shape == (10, 3, 3)
     for k in range(10):
-        assert _same_up_to_sign(Fb[k], Ft) < 1e-7
-        assert _same_up_to_sign(Fb[k], normalized_eight_point(xa[k], xb[k])) < 1e-7
+        assert same_up_to_scale(Fb[k], Ft) < 1e-7
+        assert same_up_to_scale(Fb[k], normalized_eight_point(xa[k], xb[k])) < 1e-7
 
 
 def test_weights_zero_ignore_outliers():
@@ -61,7 +59,7 @@ def test_weights_zero_ignore_outliers():
     w = np.ones(50)
     w[:10] = 0
     F = normalized_eight_point(s.tracks[0], xb, weights=w)
-    assert _same_up_to_sign(F, fundamental_from_cameras(s.cameras[0], s.cameras[1])) < 1e-8
+    assert same_up_to_scale(F, fundamental_from_cameras(s.cameras[0], s.cameras[1])) < 1e-8
 
 
 def test_sampson_distance_of_known_offset():
@@ -111,7 +109,7 @@ def test_refine_on_noiseless_stays_exact():
     s = random_scene(np.random.default_rng(6), 2, n_points=40)
     F0 = normalized_eight_point(s.tracks[0], s.tracks[1])
     F1 = refine_fundamental(F0, s.tracks[0], s.tracks[1])
-    assert _same_up_to_sign(F1, F0) < 1e-8
+    assert same_up_to_scale(F1, F0) < 1e-8
 
 
 def test_homography_dlt_and_ransac():
@@ -121,7 +119,7 @@ def test_homography_dlt_and_ransac():
     hb = homogeneous(xa) @ H.T
     xb = hb[:, :2] / hb[:, 2:]
     He = homography_dlt(xa, xb)
-    assert _same_up_to_sign(He, H) < 1e-9
+    assert same_up_to_scale(He, H) < 1e-9
     assert transfer_distance(He, xa, xb).max() < 1e-6
     xb_noisy = xb + rng.uniform(-0.5, 0.5, xb.shape)
     out = rng.random(200) < 0.3

@@ -7,7 +7,7 @@ from scipy.optimize import least_squares
 
 import sfmcal
 from sfmcal import screw
-from sfmcal.conditioning import KappaConditioning, condition_fig31
+from sfmcal.conditioning import condition_fig31
 from sfmcal.linalg import normalize
 from sfmcal.manifolds import KruppaManifold, ModulusManifold, cell_centres, kruppa_vector
 from sfmcal.parameterize import FundamentalSplit, a1_h2, algorithm_c, algorithm_c_printed

@@ -9,7 +9,6 @@ stage functions; the original-size conversion; a CalibrationError reaching the C
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np

@@ -17,12 +17,9 @@ from sfmcal.projective import (
 )
 from sfmcal.synthetic import random_scene
 
+from truth import same_up_to_scale
 
-def _same_up_to_scale(A, B):
-    """max |A/||A|| -+ B/||B|||, the better sign."""
-    A = A / np.linalg.norm(A)
-    B = B / np.linalg.norm(B)
-    return min(np.abs(A - B).max(), np.abs(A + B).max())
+
 
 
 def _solve_point_homography(X_from: np.ndarray, Y_to: np.ndarray) -> np.ndarray:
@@ -47,15 +44,15 @@ def test_triangulate_and_resect_exact():
     assert X.shape == (4, 50)
     np.testing.assert_allclose(np.linalg.norm(X, axis=0), 1.0, atol=1e-12)
     for j in range(50):
-        assert _same_up_to_scale(X[:, j], Y[:, j]) < 1e-9
+        assert same_up_to_scale(X[:, j], Y[:, j]) < 1e-9
     P = resection(Y, s.tracks[2])
-    assert _same_up_to_scale(P, s.cameras[2]) < 1e-9
+    assert same_up_to_scale(P, s.cameras[2]) < 1e-9
     # NaN entries: points seen by < 2 views are NaN, the rest are still exact
     tr = s.tracks.copy()
     tr[1:, 0] = np.nan
     tr[2:, 1] = np.nan
     X2 = triangulate(s.cameras, tr)
-    assert np.all(np.isnan(X2[:, 0])) and _same_up_to_scale(X2[:, 1], Y[:, 1]) < 1e-9
+    assert np.all(np.isnan(X2[:, 0])) and same_up_to_scale(X2[:, 1], Y[:, 1]) < 1e-9
     with pytest.raises(SfmcalError) as err:
         resection(Y[:, :5], s.tracks[0, :5])
     assert err.value.exit_code == EXIT_TOO_LITTLE_DATA
@@ -71,9 +68,9 @@ def test_noiseless_equals_metric_up_to_one_transform(seed):
     Y = _true_homogeneous(s)
     H = _solve_point_homography(r.points, Y)  # Y ~ H X
     for j in range(60):
-        assert _same_up_to_scale(H @ r.points[:, j], Y[:, j]) < 1e-8
+        assert same_up_to_scale(H @ r.points[:, j], Y[:, j]) < 1e-8
     for i in range(5):  # x = P_true Y = P_true H X  =>  P_proj ~ P_true H
-        assert _same_up_to_scale(r.cameras[i], s.cameras[i] @ H) < 1e-8
+        assert same_up_to_scale(r.cameras[i], s.cameras[i] @ H) < 1e-8
 
 
 def test_rounded_quasi_affine_frame():

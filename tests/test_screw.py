@@ -8,14 +8,11 @@ import sfmcal
 from sfmcal import screw
 from sfmcal.linalg import fundamental_from_cameras, frobenius_normalize
 
-from truth import random_K, random_rotation, rotation_about
+from truth import random_K, random_rotation, rotation_about, same_up_to_scale
 
 seeds = st.integers(min_value=0, max_value=2**32 - 1)
 
 
-def same_up_to_scale(A, B):
-    A, B = np.ravel(A) / np.linalg.norm(A), np.ravel(B) / np.linalg.norm(B)
-    return min(np.abs(A - B).max(), np.abs(A + B).max())
 
 
 @settings(max_examples=60, deadline=None)

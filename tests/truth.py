@@ -10,6 +10,13 @@ from sfmcal.linalg import frobenius_normalize, normalize, skew
 from sfmcal.manifolds import KruppaManifold, ModulusManifold
 
 
+def same_up_to_scale(A, B) -> float:
+    """max |A/||A|| -+ B/||B|||, with the better sign (arrays of any shape)."""
+    A = np.ravel(A) / np.linalg.norm(A)
+    B = np.ravel(B) / np.linalg.norm(B)
+    return float(min(np.abs(A - B).max(), np.abs(A + B).max()))
+
+
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
     q = normalize(rng.normal(size=4))
     w, x, y, z = q
@@ -134,7 +141,7 @@ def plane_at_infinity_after(G, a_hat):
 
 
 __all__ = [
-    "random_rotation", "rotation_about", "random_K", "projective_frame", "random_metric_views",
+    "same_up_to_scale", "random_rotation", "rotation_about", "random_K", "projective_frame", "random_metric_views",
     "kappa_of", "general_truth", "turntable_truth", "transfocal_truth", "scale_of",
     "plane_at_infinity_after", "ModulusManifold", "KruppaManifold", "frobenius_normalize",
 ]
