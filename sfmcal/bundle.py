@@ -2,8 +2,9 @@
 
 Minimises the reprojection error in pixels over the shared intrinsics (fx, fy, cx, cy and
 optionally the skew and a radial k1), every registered camera's pose and every point, with a
-sparse Jacobian (scipy ``least_squares``, ``trf``), an optional robust loss, and the gauge fixed
-by the first camera's pose and one translation component (the largest) of the second camera.
+Levenberg–Marquardt with an analytic Jacobian and exact Schur-complement steps
+(:func:`sfmcal.lm.schur_lm`), an optional robust (Huber) loss, and the gauge fixed by the first
+camera's pose and one translation component (the largest) of the second camera.
 
 Camera model (the same as :mod:`pipeline.reconstruction` and COLMAP's SIMPLE_RADIAL/OPENCV):
 ``u = (R X + t)[:2] / z``, ``u_d = u (1 + k1 |u|^2)``, ``x = K [u_d, 1]``.
@@ -14,11 +15,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.linalg import skew
+from sfmcal.lm import schur_lm
+
+
+#: stop when an LM step lowers the robust cost by less than this fraction (the Huber IRLS then
+#: creeps by ~1e-7 per iteration while K moves by < 0.01 px: measured on fountain-P11)
+FTOL = 1e-7
 
 
 @dataclass
@@ -48,26 +54,64 @@ def decompose_metric_cameras(cameras: np.ndarray, K: np.ndarray):
 
 def project(K, k1, R, t, X):
     """Pixels of points X (L, 3) in cameras R (L, 3, 3), t (L, 3). -> (L, 2), depth (L,)"""
-    Y = np.einsum("lij,lj->li", R, X) + t
+    z = np.einsum("lj,lj->l", R[:, 2], X) + t[:, 2]
+    return project_with_jacobian(K, k1, R, t, X, with_jacobian=False), z
+
+
+def project_with_jacobian(K, k1, R, t, X, refine_skew: bool = False, refine_k1: bool = False,
+                          with_jacobian: bool = True):
+    """Pixels of points X (L, 3) in cameras R (L, 3, 3), t (L, 3) (the model of :func:`project`)
+    and, with ``with_jacobian``, the analytic derivatives:
+
+    Jg (L, 2, ni): by (fx, fy, cx, cy[, skew][, k1]); Jc (L, 2, 6): by the camera's left rotation
+    update w (``R <- exp([w]x) R``, at w = 0) and its translation; Jp (L, 2, 3): by the point.
+    Returns x (L, 2), or (x, Jg, Jc, Jp).
+    """
+    RX = np.einsum("lij,lj->li", R, X)
+    Y = RX + t
     z = Y[:, 2]
     u = Y[:, :2] / z[:, None]
-    u = u * (1.0 + k1 * np.sum(u * u, axis=1))[:, None]
-    x = u[:, 0] * K[0, 0] + u[:, 1] * K[0, 1] + K[0, 2]
-    y = u[:, 1] * K[1, 1] + K[1, 2]
-    return np.stack([x, y], axis=1), z
+    r2 = np.sum(u * u, axis=1)
+    dist = 1.0 + k1 * r2
+    ud = u * dist[:, None]
+    x = np.stack([ud[:, 0] * K[0, 0] + ud[:, 1] * K[0, 1] + K[0, 2], ud[:, 1] * K[1, 1] + K[1, 2]], 1)
+    if not with_jacobian:
+        return x
+    L = len(X)
+    A = np.zeros((L, 2, 2))
+    A[:, 0, 0], A[:, 0, 1], A[:, 1, 1] = K[0, 0], K[0, 1], K[1, 1]
+    D = dist[:, None, None] * np.eye(2) + 2.0 * k1 * u[:, :, None] * u[:, None, :]
+    E = np.zeros((L, 2, 3))
+    E[:, 0, 0] = E[:, 1, 1] = 1.0 / z
+    E[:, :, 2] = -u / z[:, None]
+    JY = A @ D @ E  # (L, 2, 3): d pixel / d Y
+    Jc = np.concatenate([-JY @ skew(RX), JY], axis=2)  # dY = w x RX, dY = dt
+    Jp = JY @ R
+    cols = [np.stack([ud[:, 0], np.zeros(L)], 1), np.stack([np.zeros(L), ud[:, 1]], 1),
+            np.tile([1.0, 0.0], (L, 1)), np.tile([0.0, 1.0], (L, 1))]
+    if refine_skew:
+        cols.append(np.stack([ud[:, 1], np.zeros(L)], 1))
+    if refine_k1:
+        d = u * r2[:, None]  # d ud / d k1
+        cols.append(np.stack([K[0, 0] * d[:, 0] + K[0, 1] * d[:, 1], K[1, 1] * d[:, 1]], 1))
+    return x, np.stack(cols, axis=2), Jc, Jp
 
 
 def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_k1: bool = False,
                   loss: str = "linear", f_scale: float = 1.0, max_nfev: int = 100,
                   outlier_threshold: float | None = None) -> BundleResult:
-    """Metric BA with a shared K.
+    """Metric BA with a shared K, by Levenberg–Marquardt with exact Schur-complement steps
+    (:func:`sfmcal.lm.schur_lm`) and an analytic Jacobian.
 
     K: (3, 3) initial; R: (n, 3, 3), t: (n, 3) initial poses (NaN rows = unregistered, kept out);
     points: (m, 3) initial (NaN = not triangulated, kept out); tracks: (n, m, 2) pixels, NaN
     where unseen. refine_skew / refine_k1: also adjust K[0, 1] / a radial k1.
-    loss, f_scale: scipy robust loss (e.g. "huber" with f_scale in pixels).
+    loss, f_scale: "linear" or "huber" (Huber on each observation's residual norm, f_scale px).
+    max_nfev: the most Jacobian evaluations (LM iterations) per adjustment.
     outlier_threshold: if given, observations with a final error above it (px) are removed and
     the adjustment is run once more.
+    Rotations are updated on the left, ``R <- exp([w]x) R``; the gauge (7 dof) is fixed by the
+    first registered camera's pose and one translation component (the largest) of the second's.
     Raises SfmcalError (EXIT_TOO_LITTLE_DATA) with fewer than 2 cameras or 10 observations.
     """
     K = np.asarray(K, float) / K[2, 2]
@@ -84,78 +128,60 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
         raise SfmcalError("bundle adjustment needs at least 2 registered views and 10 observations",
                           EXIT_TOO_LITTLE_DATA)
     inliers = vis.copy()
+    slot = -np.ones(n, np.int64)
+    slot[cams] = np.arange(len(cams))
 
-    def run(vis):
+    def run(vis, K, k1, Rc, tc):
         ci, pj = np.nonzero(vis)
         obs = tracks[ci, pj]
-        cam_index = {c: k for k, c in enumerate(cams)}
-        cslot = np.array([cam_index[c] for c in ci])
+        cslot = slot[ci]
         pts = np.flatnonzero(vis.any(axis=0))
-        pt_index = -np.ones(m, int)
+        pt_index = -np.ones(m, np.int64)
         pt_index[pts] = np.arange(len(pts))
         pslot = pt_index[pj]
-        nc, npnt = len(cams), len(pts)
-        # parameters: intrinsics | camera updates (rotvec 3, t 3) except gauge | points 3
-        intr = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]] + ([K[0, 1]] if refine_skew else []) + ([0.0] if refine_k1 else [])
-        ni = len(intr)
-        ref, second = 0, 1
-        # gauge: camera 0 fixed; camera 1's translation component of largest baseline fixed
-        R0 = R[cams].copy()
-        t0 = t[cams].copy()
-        free_cam = np.ones((nc, 6), bool)
-        free_cam[ref] = False
-        free_cam[second, 3 + int(np.argmax(np.abs(t0[second] - t0[ref])))] = False
-        ncp = int(free_cam.sum())
+        nc = len(cams)
+        ni = 4 + int(refine_skew) + int(refine_k1)
+        fixed = np.zeros(ni + 6 * nc, bool)
+        fixed[ni:ni + 6] = True  # the first camera's rotation and translation
+        fixed[ni + 6 + 3 + int(np.argmax(np.abs(tc[1] - tc[0])))] = True  # and the scale
+        Kvec = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]] + ([K[0, 1]] if refine_skew else []) + ([k1] if refine_k1 else [])
 
-        def unpack(p):
+        def kmat(kv):
             Kp = np.eye(3)
-            Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2] = p[:4]
-            k = 4
+            Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2] = kv[:4]
             if refine_skew:
-                Kp[0, 1] = p[k]
-                k += 1
-            k1 = p[k] if refine_k1 else 0.0
-            upd = np.zeros((nc, 6))
-            upd[free_cam] = p[ni:ni + ncp]
-            Rc = Rotation.from_rotvec(upd[:, :3]).as_matrix() @ R0
-            tc = t0 + upd[:, 3:]
-            Xp = p[ni + ncp:].reshape(npnt, 3)
-            return Kp, k1, Rc, tc, Xp
+                Kp[0, 1] = kv[4]
+            return Kp, (kv[-1] if refine_k1 else 0.0)
 
-        def residuals(p):
-            Kp, k1, Rc, tc, Xp = unpack(p)
-            x, _ = project(Kp, k1, Rc[cslot], tc[cslot], Xp[pslot])
-            return (x - obs).ravel()
+        def evaluate(state, with_jacobian):
+            kv, Rs, ts, Xs = state
+            Kp, k1p = kmat(kv)
+            out = project_with_jacobian(Kp, k1p, Rs[cslot], ts[cslot], Xs[pslot], refine_skew, refine_k1,
+                                        with_jacobian)
+            if not with_jacobian:
+                return out - obs
+            return (out[0] - obs,) + out[1:]
 
-        L = len(obs)
-        # sparsity: each residual pair depends on the intrinsics, its camera's free params, its point
-        cam_cols = -np.ones((nc, 6), int)
-        cam_cols[free_cam] = ni + np.arange(ncp)
-        cols = np.concatenate([np.broadcast_to(np.arange(ni), (L, ni)), cam_cols[cslot],
-                               ni + ncp + 3 * pslot[:, None] + np.arange(3)], axis=1)  # (L, ni+6+3)
-        rr = np.repeat(np.arange(L), cols.shape[1])
-        cc = cols.ravel()
-        keep = cc >= 0
-        rr, cc = rr[keep], cc[keep]
-        S = sp.coo_matrix((np.ones(2 * len(rr), np.int8), (np.r_[2 * rr, 2 * rr + 1], np.r_[cc, cc])),
-                          shape=(2 * L, ni + ncp + 3 * npnt))
-        p0 = np.concatenate([np.asarray(intr, float), np.zeros(ncp), X[pts].ravel()])
-        r0 = residuals(p0)
-        res = least_squares(residuals, p0, jac_sparsity=S.tocsr(), method="trf", x_scale="jac",
-                            loss=loss, f_scale=f_scale, max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
-        Kp, k1, Rc, tc, Xp = unpack(res.x)
+        def update(state, dg, dc, dp):
+            kv, Rs, ts, Xs = state
+            return (kv + dg, Rotation.from_rotvec(dc[:, :3]).as_matrix() @ Rs, ts + dc[:, 3:], Xs + dp)
+
+        state0 = (np.asarray(Kvec, float), Rc, tc, X[pts])
+        r0 = evaluate(state0, False)
+        out = schur_lm(evaluate, update, state0, cslot, pslot, ni, 6, nc, len(pts), fixed=fixed,
+                       loss=loss, f_scale=f_scale, max_iterations=max_nfev, ftol=FTOL)
+        kv, Rs, ts, Xs = out.state
+        Kp, k1p = kmat(kv)
         rms0 = float(np.sqrt(np.mean(r0**2)))
-        rms1 = float(np.sqrt(np.mean(res.fun**2)))
-        err = np.linalg.norm(res.fun.reshape(-1, 2), axis=1)
-        return Kp, k1, Rc, tc, Xp, pts, rms0, rms1, (ci, pj, err)
+        rms1 = float(np.sqrt(np.mean(out.residuals**2)))
+        err = np.linalg.norm(out.residuals, axis=1)
+        return Kp, k1p, Rs, ts, Xs, pts, rms0, rms1, (ci, pj, err)
 
-    Kp, k1, Rc, tc, Xp, pts, rms0, rms1, (ci, pj, err) = run(inliers)
+    Kp, k1, Rc, tc, Xp, pts, rms0, rms1, (ci, pj, err) = run(inliers, K, 0.0, R[cams], t[cams])
     if outlier_threshold is not None and np.any(err > outlier_threshold):
         inliers[ci[err > outlier_threshold], pj[err > outlier_threshold]] = False
-        K = Kp
-        R[cams], t[cams] = Rc, tc
         X[pts] = Xp
-        Kp, k1, Rc, tc, Xp, pts, _, rms1, _ = run(inliers)
+        Kp, k1, Rc, tc, Xp, pts, _, rms1, _ = run(inliers, Kp, k1, Rc, tc)
     R_out, t_out, X_out = R.copy(), t.copy(), X.copy()
     R_out[cams], t_out[cams] = Rc, tc
     X_out[:] = np.nan

@@ -1,0 +1,186 @@
+"""Levenberg–Marquardt for bundle adjustment: exact steps by the Schur complement.
+
+Both bundle adjustments of sfmcal (the projective one of :mod:`sfmcal.projective` and the metric
+one of :mod:`sfmcal.bundle`) minimise a sum of squared 2-vector residuals, one per observation of
+point ``p`` in camera ``c``, that depends on a few *global* parameters (the shared intrinsics),
+on the camera's parameters and on the point's three. The normal equations then have the
+classic arrow shape (Triggs et al., *Bundle Adjustment — A Modern Synthesis*, 2000, §6;
+Hartley & Zisserman §A6.3): eliminating the 3×3 point blocks leaves a small dense system in the
+global + camera parameters (the reduced camera system), which is solved exactly. Exact steps
+matter here: near-critical camera motions make the cost a long, flat, curved valley in which the
+inexact (LSMR) trust-region steps of scipy's sparse ``least_squares`` stall far from the minimum
+(measured on fountain-P11: docs/BENCHMARKS.md §3).
+
+The robust loss is Huber on the norm of each observation's residual, by iteratively reweighted
+least squares: weight ``w = min(1, f_scale / |r|)``, cost ``sum rho(|r|)`` with
+``rho(s) = s^2`` for ``s <= f_scale`` and ``2 f_scale s - f_scale^2`` beyond.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+
+@dataclass
+class LMResult:
+    """state: the final parameters (whatever the caller's ``update`` returns); cost: final robust
+    cost; iterations: Jacobian evaluations; converged: the relative decrease fell below ``ftol``
+    (else the iteration limit stopped it); residuals: (L, 2) final residuals."""
+
+    state: object
+    cost: float
+    iterations: int
+    converged: bool
+    residuals: np.ndarray
+
+
+def robust_cost(r: np.ndarray, loss: str, f_scale: float) -> float:
+    """Sum over observations of rho(|r_o|); r: (L, 2). ``loss`` is "linear" or "huber"."""
+    s2 = np.einsum("li,li->l", r, r)
+    if loss == "linear":
+        return float(s2.sum())
+    s = np.sqrt(s2)
+    return float(np.where(s <= f_scale, s2, 2.0 * f_scale * s - f_scale**2).sum())
+
+
+def _weights(r: np.ndarray, loss: str, f_scale: float) -> np.ndarray:
+    """IRLS weights (L,) of the Huber loss (all ones for "linear")."""
+    if loss == "linear":
+        return np.ones(len(r))
+    s = np.linalg.norm(r, axis=1)
+    return np.minimum(1.0, f_scale / np.maximum(s, 1e-300))
+
+
+def _gram(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Per-observation ``A_l^T B_l`` for A (L, 2, a), B (L, 2, b) -> (L, a, b) (two outer products:
+    much faster than a general einsum at these sizes)."""
+    return A[:, 0, :, None] * B[:, 0, None, :] + A[:, 1, :, None] * B[:, 1, None, :]
+
+
+def _tvec(A: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """Per-observation ``A_l^T e_l`` for A (L, 2, a), e (L, 2) -> (L, a)."""
+    return A[:, 0, :] * e[:, 0, None] + A[:, 1, :] * e[:, 1, None]
+
+
+def _sum_by(index: np.ndarray, vals: np.ndarray, n: int) -> np.ndarray:
+    """Sums of vals (L, ...) grouped by index (L,) into (n, ...)."""
+    k = int(np.prod(vals.shape[1:]))
+    flat = np.bincount((index[:, None] * k + np.arange(k)).reshape(-1), weights=vals.reshape(-1), minlength=n * k)
+    return flat.reshape((n,) + vals.shape[1:])
+
+
+def _scatter(vals: np.ndarray, rows: np.ndarray, cols: np.ndarray, shape: tuple, dense: bool):
+    """The matrix (shape) with entries ``vals`` summed at (rows, cols): ndarray or CSR."""
+    if dense:
+        flat = np.bincount(rows * shape[1] + cols, weights=vals.reshape(-1), minlength=shape[0] * shape[1])
+        return flat.reshape(shape)
+    return sp.csr_matrix((vals.reshape(-1), (rows, cols)), shape=shape)
+
+
+def schur_lm(
+    evaluate: Callable,
+    update: Callable,
+    state,
+    cam_idx: np.ndarray,
+    pt_idx: np.ndarray,
+    n_global: int,
+    n_cam_params: int,
+    n_cams: int,
+    n_points: int,
+    *,
+    fixed: np.ndarray | None = None,
+    loss: str = "linear",
+    f_scale: float = 1.0,
+    max_iterations: int = 100,
+    ftol: float = 1e-10,
+    lam0: float = 1e-3,
+) -> LMResult:
+    """Minimise ``sum_o rho(|r_o|)`` by Levenberg–Marquardt with Schur-complement steps.
+
+    evaluate(state, with_jacobian: bool) -> r (L, 2) or (r, Jg (L, 2, n_global),
+        Jc (L, 2, n_cam_params), Jp (L, 2, 3)): residuals of the L observations and their
+        derivatives with respect to the global, the observing camera's and the point's parameters.
+    update(state, dg (n_global,), dc (n_cams, n_cam_params), dp (n_points, 3)) -> new state
+        (the caller's parameterisation, e.g. a rotation update on the left).
+    cam_idx, pt_idx: (L,) int camera and point of each observation.
+    fixed: optional (n_global + n_cams * n_cam_params,) bool, parameters held (the gauge).
+    loss: "linear" or "huber" (scale ``f_scale``, in the units of r).
+    Marquardt damping: the diagonal of the normal matrix scaled by (1 + lambda); lambda from
+    ``lam0``, divided by 3 on a successful step and multiplied by 10 on a failed one.
+    Stops when a successful step lowers the cost by less than ``ftol`` relatively, or after
+    ``max_iterations`` Jacobian evaluations.
+    Returns an :class:`LMResult`.
+    """
+    cam_idx = np.asarray(cam_idx, np.int64)
+    pt_idx = np.asarray(pt_idx, np.int64)
+    L = len(cam_idx)
+    nc = n_global + n_cams * n_cam_params
+    fixed = np.zeros(nc, bool) if fixed is None else np.asarray(fixed, bool)
+    free = ~fixed
+    # column of each observation's camera-side entries in the reduced system
+    ccols = np.concatenate([np.broadcast_to(np.arange(n_global), (L, n_global)),
+                            n_global + n_cam_params * cam_idx[:, None] + np.arange(n_cam_params)], axis=1)
+    q = n_global + n_cam_params
+    # W (global + camera parameters x point coordinates) as a dense matrix when it is small
+    # (BLAS products), else sparse
+    dense = nc * 3 * n_points <= 4_000_000
+    rows = np.repeat(ccols[:, :, None], 3, axis=2).reshape(-1)
+    colp = np.broadcast_to(3 * pt_idx[:, None, None] + np.arange(3), (L, q, 3)).reshape(-1)
+    r = evaluate(state, False)
+    cost = robust_cost(r, loss, f_scale)
+    lam = lam0
+    it = 0
+    converged = False
+    while it < max_iterations:
+        r, Jg, Jc, Jp = evaluate(state, True)
+        it += 1
+        w = np.sqrt(_weights(r, loss, f_scale))[:, None]
+        A = np.concatenate([Jg, Jc], axis=2) * w[:, :, None]  # (L, 2, q)
+        B = Jp * w[:, :, None]  # (L, 2, 3)
+        e = r * w  # (L, 2)
+        # blocks of the normal equations (sums over observations by bincount)
+        U = np.bincount((ccols[:, :, None] * nc + ccols[:, None, :]).reshape(-1),
+                        weights=_gram(A, A).reshape(-1), minlength=nc * nc).reshape(nc, nc)
+        gc = np.bincount(ccols.reshape(-1), weights=_tvec(A, e).reshape(-1), minlength=nc)
+        V = _sum_by(pt_idx, _gram(B, B), n_points)  # (P, 3, 3)
+        gp = _sum_by(pt_idx, _tvec(B, e), n_points)  # (P, 3)
+        Wo = _gram(A, B)  # (L, q, 3): camera-side x point cross terms
+        Wm = _scatter(Wo, rows, colp, (nc, 3 * n_points), dense)
+        dU = np.diag(U).copy()
+        dV = np.einsum("pii->pi", V).copy()
+        while True:
+            Vl = V + (lam * np.maximum(dV, 1e-12))[:, :, None] * np.eye(3)
+            Vinv = np.linalg.inv(Vl)
+            Vi = Vinv[pt_idx]
+            G = Wo[:, :, 0, None] * Vi[:, None, 0] + Wo[:, :, 1, None] * Vi[:, None, 1] + Wo[:, :, 2, None] * Vi[:, None, 2]  # W V^-1 per observation (L, q, 3)
+            # S = U - sum_p W_p V_p^-1 W_p^T, through a sparse (nc x 3P) matrix W and (3P x nc) V^-1 W^T
+            Gm = _scatter(G, rows, colp, (nc, 3 * n_points), dense)
+            GW = Gm @ Wm.T
+            S = U + np.diag(lam * np.maximum(dU, 1e-12)) - (GW if dense else GW.toarray())
+            b = -(gc - Gm @ gp.reshape(-1))
+            S = S[np.ix_(free, free)]
+            dcf = np.linalg.solve(0.5 * (S + S.T), b[free])
+            dcam = np.zeros(nc)
+            dcam[free] = dcf
+            dp = -np.einsum("pij,pj->pi", Vinv, gp + (Wm.T @ dcam).reshape(n_points, 3))
+            new_state = update(state, dcam[:n_global], dcam[n_global:].reshape(n_cams, n_cam_params), dp)
+            r_new = evaluate(new_state, False)
+            new_cost = robust_cost(r_new, loss, f_scale)
+            if np.isfinite(new_cost) and new_cost < cost:
+                rel = (cost - new_cost) / max(cost, 1e-300)
+                state, cost, r = new_state, new_cost, r_new
+                lam = max(lam / 3.0, 1e-12)
+                if rel < ftol:
+                    converged = True
+                break
+            lam *= 10.0
+            if lam > 1e12:  # no descent direction left: at a minimum to machine precision
+                converged = True
+                break
+        if converged:
+            break
+    return LMResult(state, cost, it, converged, r)

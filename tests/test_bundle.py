@@ -1,0 +1,139 @@
+"""The metric bundle adjustment (sfmcal/bundle.py) and its Levenberg–Marquardt core (sfmcal/lm.py)."""
+
+import numpy as np
+import pytest
+
+from sfmcal.bundle import bundle_adjust, project, project_with_jacobian
+from sfmcal.linalg import rotation_about_axis
+from sfmcal.lm import robust_cost, schur_lm
+from sfmcal.synthetic import random_scene
+
+
+def _scene(seed, noise=0.0, n_views=5):
+    return random_scene(np.random.default_rng(seed), n_views=n_views, noise=noise)
+
+
+@pytest.mark.parametrize("skew,k1", [(False, False), (True, False), (True, True)])
+def test_analytic_jacobian_matches_finite_differences(skew, k1):
+    rng = np.random.default_rng(4)
+    L = 7
+    K = np.array([[800.0, 3.0 if skew else 0.0, 320.0], [0, 780.0, 250.0], [0, 0, 1]])
+    kk = 0.05 if k1 else 0.0
+    R = np.stack([rotation_about_axis(rng.normal(size=3), rng.uniform(0, 1)) for _ in range(L)])
+    t = rng.normal(size=(L, 3)) + [0, 0, 6]
+    X = rng.normal(size=(L, 3))
+    x, Jg, Jc, Jp = project_with_jacobian(K, kk, R, t, X, skew, k1)
+    h = 1e-6
+    # intrinsics
+    names = [(0, 0), (1, 1), (0, 2), (1, 2)] + ([(0, 1)] if skew else [])
+    for j, ij in enumerate(names):
+        K2 = K.copy()
+        K2[ij] += h
+        num = (project_with_jacobian(K2, kk, R, t, X, with_jacobian=False) - x) / h
+        np.testing.assert_allclose(Jg[:, :, j], num, atol=1e-4)
+    if k1:
+        num = (project_with_jacobian(K, kk + h, R, t, X, with_jacobian=False) - x) / h
+        np.testing.assert_allclose(Jg[:, :, -1], num, rtol=1e-4, atol=1e-3)
+    for j in range(3):  # left rotation update, translation, point
+        w = np.zeros(3)
+        w[j] = h
+        Rw = rotation_about_axis(w, h) @ R
+        np.testing.assert_allclose(Jc[:, :, j], (project_with_jacobian(K, kk, Rw, t, X, with_jacobian=False) - x) / h,
+                                   rtol=1e-4, atol=1e-3)
+        t2 = t.copy()
+        t2[:, j] += h
+        np.testing.assert_allclose(Jc[:, :, 3 + j], (project_with_jacobian(K, kk, R, t2, X, with_jacobian=False) - x) / h,
+                                   rtol=1e-4, atol=1e-3)
+        X2 = X.copy()
+        X2[:, j] += h
+        np.testing.assert_allclose(Jp[:, :, j], (project_with_jacobian(K, kk, R, t, X2, with_jacobian=False) - x) / h,
+                                   rtol=1e-4, atol=1e-3)
+    assert np.allclose(project(K, kk, R, t, X)[0], x)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_noiseless_adjustment_returns_the_truth(seed):
+    s = _scene(seed)
+    rng = np.random.default_rng(seed)
+    K0 = s.K.copy()
+    K0[0, 0] *= 1.03
+    K0[1, 1] *= 0.98
+    K0[0, 2] += 6.0
+    K0[1, 2] -= 4.0
+    K0[0, 1] += 2.0
+    X0 = s.points + rng.normal(0.0, 0.01, s.points.shape)
+    ba = bundle_adjust(K0, s.R, s.t, X0, s.tracks, refine_skew=True)
+    assert ba.rms_before > 1.0
+    assert ba.rms_after < 1e-6
+    np.testing.assert_allclose(ba.K, s.K, atol=1e-5)
+    # the gauge: the first camera does not move
+    np.testing.assert_allclose(ba.R[0], s.R[0], atol=1e-12)
+    np.testing.assert_allclose(ba.t[0], s.t[0], atol=1e-12)
+
+
+def test_skew_is_held_unless_asked():
+    s = _scene(5)
+    K0 = s.K.copy()
+    K0[0, 1] = 0.0
+    ba = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, refine_skew=False)
+    assert ba.K[0, 1] == 0.0
+    assert ba.rms_after > 1e-3  # the scene has a skew, so holding it at 0 leaves a residual
+
+
+def test_huber_loss_and_outlier_removal_survive_gross_errors():
+    s = _scene(7, noise=0.5)
+    rng = np.random.default_rng(7)
+    tracks = s.tracks.copy()
+    bad = rng.random(tracks.shape[:2]) < 0.05
+    tracks[bad] += rng.uniform(20.0, 60.0, (bad.sum(), 2)) * rng.choice([-1, 1], (bad.sum(), 2))
+    K0 = s.K.copy()
+    K0[0, 0] *= 1.02
+    clean = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, refine_skew=True)
+    ba = bundle_adjust(K0, s.R, s.t, s.points, tracks, refine_skew=True, loss="huber", f_scale=1.5,
+                       outlier_threshold=4.0)
+    rejected = ~ba.inliers
+    assert (rejected & bad).sum() >= 0.9 * bad.sum()  # the corrupted observations are rejected
+    assert (rejected & ~bad).sum() <= 0.01 * (~bad).sum()  # and hardly any good one
+    err = lambda K: np.abs(K - s.K).max()  # noqa: E731
+    assert err(ba.K) < 2.0 * err(clean.K) + 0.05
+    plain = bundle_adjust(K0, s.R, s.t, s.points, tracks, refine_skew=True)
+    assert np.abs(plain.K - s.K).max() > 10 * np.abs(ba.K - s.K).max()
+
+
+def test_schur_lm_solves_a_small_separable_problem():
+    """Points seen by 'cameras' that are 2-D offsets, with one global scale: r = g * p + c - obs."""
+    rng = np.random.default_rng(0)
+    n_cams, n_pts = 4, 30
+    g_true, c_true, p_true = 1.7, rng.normal(size=(n_cams, 2)), rng.normal(size=(n_pts, 3))
+    ci, pj = np.meshgrid(np.arange(n_cams), np.arange(n_pts), indexing="ij")
+    ci, pj = ci.ravel(), pj.ravel()
+    M = rng.normal(size=(n_cams, 2, 3))  # camera c sees point p through M_c
+
+    def model(state):
+        g, c, p = state
+        return g[0] * np.einsum("lij,lj->li", M[ci], p[pj]) + c[ci]
+
+    obs = model((np.array([g_true]), c_true, p_true))
+
+    def evaluate(state, jac):
+        r = model(state) - obs
+        if not jac:
+            return r
+        g, c, p = state
+        Jg = np.einsum("lij,lj->li", M[ci], p[pj])[:, :, None]
+        Jc = np.broadcast_to(np.eye(2), (len(ci), 2, 2))
+        return r, Jg, Jc, g[0] * M[ci]
+
+    def update(state, dg, dc, dp):
+        return state[0] + dg, state[1] + dc, state[2] + dp
+
+    fixed = np.zeros(1 + 2 * n_cams, bool)
+    fixed[:5] = True  # the gauge: g (scale of p) and the offsets of cameras 0, 1 (a shift of p)
+    c0 = c_true.copy()
+    c0[2:] += 0.3
+    start = (np.array([g_true]), c0, p_true + 0.2 * rng.normal(size=p_true.shape))
+    out = schur_lm(evaluate, update, start, ci, pj, 1, 2, n_cams, n_pts, fixed=fixed)
+    assert out.converged and out.cost < 1e-18
+    np.testing.assert_allclose(out.state[1], c_true, atol=1e-9)
+    np.testing.assert_allclose(out.state[2], p_true, atol=1e-9)
+    assert robust_cost(np.array([[3.0, 4.0]]), "huber", 1.0) == pytest.approx(2 * 5 - 1)
