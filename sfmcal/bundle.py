@@ -21,7 +21,6 @@ from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
 from sfmcal.linalg import skew
 from sfmcal.lm import schur_lm
 
-
 #: stop when an LM step lowers the robust cost by less than this fraction (the Huber IRLS then
 #: creeps by ~1e-7 per iteration while K moves by < 0.01 px: measured on fountain-P11)
 FTOL = 1e-7

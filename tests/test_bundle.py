@@ -94,7 +94,7 @@ def test_huber_loss_and_outlier_removal_survive_gross_errors():
     rejected = ~ba.inliers
     assert (rejected & bad).sum() >= 0.9 * bad.sum()  # the corrupted observations are rejected
     assert (rejected & ~bad).sum() <= 0.01 * (~bad).sum()  # and hardly any good one
-    err = lambda K: np.abs(K - s.K).max()  # noqa: E731
+    err = lambda K: np.abs(K - s.K).max()
     assert err(ba.K) < 2.0 * err(clean.K) + 0.05
     plain = bundle_adjust(K0, s.R, s.t, s.points, tracks, refine_skew=True)
     assert np.abs(plain.K - s.K).max() > 10 * np.abs(ba.K - s.K).max()
@@ -119,7 +119,7 @@ def test_schur_lm_solves_a_small_separable_problem():
         r = model(state) - obs
         if not jac:
             return r
-        g, c, p = state
+        g, _, p = state
         Jg = np.einsum("lij,lj->li", M[ci], p[pj])[:, :, None]
         Jc = np.broadcast_to(np.eye(2), (len(ci), 2, 2))
         return r, Jg, Jc, g[0] * M[ci]
