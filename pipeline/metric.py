@@ -81,10 +81,10 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
 
     K: (3, 3) self-calibration; cameras: (n, 3, 4) metric ``K [R | t]`` (NaN rows unregistered);
     xy: (n, m, 2) working px; subset: optional (k,) track indices for a first adjustment of K and
-    the poses (the tracks of the projective stage): with thousands of points the sparse solver's
-    inexact steps converge slowly from the self-calibration, so K and the poses are first
-    adjusted on that subset, every track is then triangulated again with those cameras, and the
-    final adjustment over all tracks starts close to its optimum. Returns (BundleResult, reg (n,) bool).
+    the poses (the tracks of the projective stage): K and the poses travel the long way from the
+    self-calibration on that subset (tens of iterations when the motion is near-critical), every
+    track is then triangulated again with those cameras, and the final adjustment over all
+    tracks starts close to its optimum. Returns (BundleResult, reg (n,) bool).
     """
     reg = np.all(np.isfinite(cameras), axis=(1, 2))
     n = len(cameras)
@@ -147,7 +147,7 @@ def stage(ctx) -> None:
     refine_skew = bool(getattr(cfg, "refine_skew", False))
     radial = bool(getattr(cfg, "radial", False))
     ctx.stage_fingerprint("metric", {"skew": refine_skew, "radial": radial, "huber": HUBER_PX,
-                                     "out": OUTLIER_PX, "v": 1})
+                                     "out": OUTLIER_PX, "v": 2})
     cal = ctx.calibration
     xy = ctx.tracks.xy
     subset = getattr(ctx.projective, "selected", None)

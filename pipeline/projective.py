@@ -1,9 +1,9 @@
 """Projective stage: all cameras in one projective, quasi-affine, "rounded" basis (seed §4.4).
 
 Calls :func:`sfmcal.projective.projective_reconstruction` (initial pair, triangulation,
-resection, projective bundle adjustment with a sparse Jacobian, quasi-affine + rounded frame) on
-the tracks of :mod:`pipeline.tracks`, in WORKING-image pixels, with the robust loss
-``soft_l1`` (inlier scale ``LOSS_SCALE_PX = 1.5`` px) and observations with a reprojection
+resection, projective bundle adjustment by Schur-complement Levenberg–Marquardt, quasi-affine +
+rounded frame) on the tracks of :mod:`pipeline.tracks`, in WORKING-image pixels, with the robust
+loss ``huber`` (inlier scale ``LOSS_SCALE_PX = 1.5`` px) and observations with a reprojection
 error above ``OUTLIER_PX = 4`` px dropped and the adjustment rerun.
 
 Subsampling (documented choice): the self-calibration needs well-conditioned cameras, not every
@@ -51,7 +51,7 @@ def reconstruct(xy: np.ndarray, rng: np.random.Generator) -> tuple[ProjectiveRec
     Raises SfmcalError (EXIT_TOO_LITTLE_DATA) when fewer than MIN_REGISTERED views register.
     """
     sel = select_tracks(xy)
-    rec = projective_reconstruction(xy[:, sel], rng, loss="soft_l1", loss_scale=LOSS_SCALE_PX,
+    rec = projective_reconstruction(xy[:, sel], rng, loss="huber", loss_scale=LOSS_SCALE_PX,
                                     outlier_threshold=OUTLIER_PX)
     if rec.registered.sum() < MIN_REGISTERED:
         raise SfmcalError(
@@ -65,7 +65,7 @@ def stage(ctx) -> None:
     ``.selected`` the track indices it was built from); cached in ``cache/projective.*``."""
     fp = ctx.stage_fingerprint("projective", {"max": MAX_TRACKS, "min_img": MIN_PER_IMAGE,
                                               "loss": LOSS_SCALE_PX, "out": OUTLIER_PX,
-                                              "seed": ctx.config.seed, "v": 1})
+                                              "seed": ctx.config.seed, "v": 2})
     hit = ctx.out.load_stage("projective", fp)
     if hit is not None:
         a, meta = hit

@@ -24,8 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.optimize import least_squares, linprog
+from scipy.optimize import linprog
 
 from sfmcal.epipolar import (
     apply_normalization,
@@ -36,6 +35,7 @@ from sfmcal.epipolar import (
 )
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
 from sfmcal.linalg import frobenius_normalize, left_null_vector, normalize, skew
+from sfmcal.lm import schur_lm
 
 #: fewest points for a DLT resection (11 dof, 2 equations per point: 6 points)
 MIN_RESECTION_POINTS = 6
@@ -205,72 +205,53 @@ def _complement_bases(V: np.ndarray) -> np.ndarray:
 
 
 def _bundle_adjust(
-    P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs, loss: str = "linear", f_scale: float = 1.0
+    P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs, loss: str = "linear", f_scale: float = 1.0,
+    max_iterations: int = 50,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Projective bundle adjustment (HZ §18.1) of cameras P (c, 3, 4) and points X (4, p).
 
     Observations: camera index cam_idx (K,), point index pt_idx (K,), coordinates obs (K, 2).
-    Every camera moves in the affine chart ``P0 + sum_k d_k B_k`` orthogonal to P0 (11 dof),
-    every point in ``X0 + N e`` orthogonal to X0 (3 dof): scale drops out, the remaining
-    15-dof projective gauge is left to the damping of the trust-region solver. The Jacobian is
-    analytic and sparse (2K x (11c + 3p)). loss, f_scale: as in scipy ``least_squares``
-    (f_scale in the units of obs). Returns the refined P, X (unit norms).
+    Levenberg–Marquardt with exact Schur-complement steps (:func:`sfmcal.lm.schur_lm`) and an
+    analytic Jacobian. At every step each camera moves in the affine chart ``P0 + sum_k d_k B_k``
+    orthogonal to its current P0 (11 dof) and each point in ``X0 + N e`` orthogonal to X0 (3 dof),
+    then both are renormalised: scale drops out, the remaining 15-dof projective gauge is held by
+    the Marquardt damping. loss: "linear" or "huber", f_scale in the units of obs.
+    Returns the refined P, X (unit norms).
     """
-    c, p = P.shape[0], X.shape[1]
-    P0 = frobenius_normalize(P).reshape(c, 12)
-    X0 = normalize(X.T)  # (p, 4)
-    BP = _complement_bases(P0)  # (c, 12, 11)
-    BX = _complement_bases(X0)  # (p, 4, 3)
-    K = len(obs)
+    c = P.shape[0]
+    cam_idx = np.asarray(cam_idx, np.int64)
+    pt_idx = np.asarray(pt_idx, np.int64)
 
-    def unpack(theta):
-        dp = theta[: 11 * c].reshape(c, 11)
-        dx = theta[11 * c :].reshape(p, 3)
-        Pc = (P0 + np.einsum("cij,cj->ci", BP, dp)).reshape(c, 3, 4)
-        Xc = X0 + np.einsum("pij,pj->pi", BX, dx)
-        return Pc, Xc
+    def chart(Pn, Xn):
+        return Pn, Xn, _complement_bases(Pn), _complement_bases(Xn)
 
-    def fun(theta):
-        Pc, Xc = unpack(theta)
-        u = (Pc[cam_idx] @ Xc[pt_idx][:, :, None])[:, :, 0]
-        return (u[:, :2] / u[:, 2:] - obs).ravel()
-
-    # CSR structure is fixed: every residual row has 11 camera and 3 point entries, in
-    # increasing column order (cameras come first), so only the values change per call.
-    indptr = np.arange(0, 14 * 2 * K + 1, 14)
-    cols = np.concatenate(
-        [
-            (11 * cam_idx)[:, None] + np.arange(11)[None, :],
-            (11 * c + 3 * pt_idx)[:, None] + np.arange(3)[None, :],
-        ],
-        axis=1,
-    )  # (K, 14)
-    cols = np.repeat(cols[:, None, :], 2, axis=1).ravel()
-
-    def jac(theta):
-        Pc, Xc = unpack(theta)
-        Pk, Xk = Pc[cam_idx], Xc[pt_idx]
-        u = (Pk @ Xk[:, :, None])[:, :, 0]
+    def evaluate(state, with_jacobian):
+        Pn, Xn, BP, BX = state
+        Pk, Xk = Pn[cam_idx].reshape(-1, 3, 4), Xn[pt_idx]
+        u = np.einsum("kij,kj->ki", Pk, Xk)
         iw = 1.0 / u[:, 2]
-        D = np.zeros((K, 2, 3))
+        r = u[:, :2] * iw[:, None] - obs
+        if not with_jacobian:
+            return r
+        D = np.zeros((len(u), 2, 3))
         D[:, 0, 0] = iw
         D[:, 1, 1] = iw
-        D[:, 0, 2] = -u[:, 0] * iw**2
-        D[:, 1, 2] = -u[:, 1] * iw**2
+        D[:, :, 2] = -u[:, :2] * (iw**2)[:, None]
         # d proj / d vec(P) = D kron(I3, X^T): entry (r, 4a + b) = D[r, a] X[b]
-        dP = (D[:, :, :, None] * Xk[:, None, None, :]).reshape(K, 2, 12)
+        dP = (D[:, :, :, None] * Xk[:, None, None, :]).reshape(len(u), 2, 12)
         Jc = dP @ BP[cam_idx]  # (K, 2, 11)
         Jx = (D @ Pk) @ BX[pt_idx]  # (K, 2, 3)
-        vals = np.concatenate([Jc, Jx], axis=2).ravel()
-        return sp.csr_matrix((vals, cols, indptr), shape=(2 * K, 11 * c + 3 * p))
+        return r, np.zeros((len(u), 2, 0)), Jc, Jx
 
-    theta0 = np.zeros(11 * c + 3 * p)
-    res = least_squares(
-        fun, theta0, jac=jac, method="trf", tr_solver="lsmr", x_scale="jac",
-        ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=50, loss=loss, f_scale=f_scale,
-    )
-    Pc, Xc = unpack(res.x)
-    return frobenius_normalize(Pc), normalize(Xc).T
+    def update(state, dg, dc, dp):
+        Pn, Xn, BP, BX = state
+        return chart(normalize(Pn + np.einsum("cij,cj->ci", BP, dc)), normalize(Xn + np.einsum("pij,pj->pi", BX, dp)))
+
+    state = chart(frobenius_normalize(P).reshape(c, 12), normalize(X.T))
+    out = schur_lm(evaluate, update, state, cam_idx, pt_idx, 0, 11, c, X.shape[1], loss=loss,
+                   f_scale=f_scale, max_iterations=max_iterations, ftol=1e-10)
+    Pn, Xn, _, _ = out.state
+    return Pn.reshape(c, 3, 4), Xn.T
 
 
 def _oriented_centers(P: np.ndarray) -> np.ndarray:
@@ -390,8 +371,8 @@ def projective_reconstruction(
     tracks: (n, m, 2) pixels, NaN where a view does not see a point; n >= 2.
     rng: Generator for the RANSAC of the initial pair's F (stray bad tracks do not spoil the
     start); default ``numpy.random.default_rng(0)``. bundle_adjust: run the projective BA.
-    loss: the BA's loss, "linear" (least squares, the default) or a robust one of scipy
-    ``least_squares`` ("huber", "soft_l1", "cauchy") for tracks with stray bad observations;
+    loss: the BA's loss, "linear" (least squares, the default) or "huber" (on each observation's
+    residual norm, :mod:`sfmcal.lm`) for tracks with stray bad observations;
     loss_scale: its inlier scale in px. outlier_threshold: if given (px), observations whose
     reprojection error after the BA exceeds it are dropped and the BA rerun (up to 3 times);
     a robust loss makes the first round far better at exposing them. The observations kept

@@ -219,7 +219,7 @@ def test_robust_loss_and_outlier_rejection():
     bad = rng.random(tr.shape[:2]) < 0.03
     tr[bad] += rng.choice([-1, 1], size=(bad.sum(), 2)) * rng.uniform(10, 40, (bad.sum(), 2))
     plain = projective_reconstruction(tr)
-    r = projective_reconstruction(tr, loss="soft_l1", outlier_threshold=4.0)
+    r = projective_reconstruction(tr, loss="huber", outlier_threshold=4.0)
     assert np.all(~r.inliers[bad])  # every gross error is dropped ...
     assert (~r.inliers & ~bad).sum() <= 0.02 * (~bad).sum()  # ... and few good ones
     assert 0.4 < r.reprojection_rms < 0.577
