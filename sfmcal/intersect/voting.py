@@ -29,6 +29,17 @@ Algorithm F with the forced-spread sampling of App. C.1 and the range dithering 
   if the system is well posed (smallest/largest singular value > 1e-6) and the point lies
   within 10 × linear_tol × width of every flat; otherwise zooming goes on.
 
+Manifolds from noisy data (``noise_floor=True``; :func:`vote_grid_box`, used by the calibrator)
+only nearly meet: at 1 px on the seed's §7.1 scenes the true plane at infinity lies 1e-4 - 2e-3
+(a-space, rounded basis) from most of the ten manifolds and 0.02 - 0.13 from one or two. Zooming
+on, the voxels became finer than that scatter, no voxel kept 75 % of the votes, and the vote
+backtracked until it failed (measured: 3 of 3 scenes failed after 43-56 s, at voxels of 6e-4).
+So the scatter is the floor: the first zoomed region whose vote fails ends the search, and the
+previous region's winner neighbourhood gives the point by a least-squares Eq. 11 over the local
+flats of the manifolds that voted there (:func:`local_intersection`), or its centre of votes.
+The voxels then end at about the scatter (0.8 - 3.1 sigma on synthetic manifolds shifted by
+sigma). The point is approximate; the calibrator ranks and polishes it like the others'.
+
 Deviations, on purpose: a manifold that cannot make new fecund samples for
 ``max_barren_rounds`` rounds stops sampling in the current region but keeps its votes (the
 seed marks it inactive; here a manifold saturating a small region is not an outlier); it is
@@ -45,7 +56,7 @@ import numpy as np
 from sfmcal.errors import CalibrationError
 from sfmcal.intersect.normalise import fit_affine_subspace
 
-__all__ = ["VoteResult", "dither", "vote", "vote_detailed"]
+__all__ = ["VoteResult", "dither", "local_intersection", "vote", "vote_detailed", "vote_grid_box"]
 
 
 @dataclass
@@ -114,6 +125,46 @@ def _evaluate(f: Callable, params: np.ndarray, k: int | None) -> np.ndarray:
     return pts
 
 
+def local_intersection(
+    samples: Sequence[np.ndarray], d: int, centre: np.ndarray, radius: float, min_manifolds: int = 3
+) -> tuple[np.ndarray, list] | None:
+    """Least-squares mutual point of manifolds that are flat near ``centre`` (Eq. 11 with noise).
+
+    samples: one (N_j, k) array of sample points per manifold; d: the manifolds' dimension;
+    centre: (k,); radius: half-side of the box around ``centre`` whose samples are used.
+    Each manifold with at least 4 (d + 1) samples in the box gets a least-squares d-flat
+    (:func:`~sfmcal.intersect.normalise.fit_affine_subspace`); the flats' normal equations are
+    stacked and solved in least squares (Eq. 11, which for exactly meeting flats is exact; for
+    flats that only nearly meet, the point nearest to all of them). No outlier is rejected here:
+    the caller passes the manifolds that voted near the winner.
+    returns (point (k,), indices into ``samples`` of the flats used), or None when fewer than
+    ``min_manifolds`` flats are usable, the system is ill-posed (smallest / largest singular
+    value <= 1e-6) or its solution lies outside the box (flats meeting at shallow angles, whose
+    least-squares point slides along their common direction: measured 0.095 from the truth on
+    a 1-px scene where the centre of votes was 1e-3 from it).
+    """
+    centre = np.asarray(centre, float)
+    k = centre.size
+    flats = []
+    for j, pts in enumerate(samples):
+        pts = np.asarray(pts, float).reshape(-1, k)
+        pts = pts[np.all(np.abs(pts - centre) <= radius, axis=1)]
+        if len(pts) >= 4 * (d + 1):
+            c0, _, normals, _ = fit_affine_subspace(pts, d)
+            flats.append((j, c0, normals))
+    if len(flats) < min_manifolds or len(flats) * (k - d) < k:
+        return None
+    A = np.concatenate([nm for _, _, nm in flats])
+    b = np.concatenate([nm @ c0 for _, c0, nm in flats])
+    sv = np.linalg.svd(A, compute_uv=False)
+    if sv[-1] <= 1e-6 * sv[0]:
+        return None
+    q = np.linalg.lstsq(A, b, rcond=None)[0]
+    if np.any(np.abs(q - centre) > radius):  # nearly parallel flats: the point slid out of the box
+        return None
+    return q, [j for j, _, _ in flats]
+
+
 def vote(
     manifolds: Sequence[Callable[[np.ndarray], np.ndarray]],
     param_dim: int,
@@ -152,6 +203,7 @@ def vote_detailed(
     wrap: Sequence[bool] | None = None,
     max_backtracks: int = 5,
     com_radius: int | None = None,
+    noise_floor: bool = False,
 ) -> VoteResult:
     """A mutual intersection point of n >= 3 manifolds by voting (seed Fig. 8 with App. C.1–C.2).
 
@@ -172,6 +224,14 @@ def vote_detailed(
     the winner (default 2 as in C.1 step 10.1.1 when there are >= 10 voxels per side, else 1:
     Fig. 8's "immediate neighbours"). max_backtracks: when voting fails in a zoomed region, return to the previous region with
     the voxels around the failed winner barred (C.1 step 8's alternative), at most this often.
+    noise_floor: for manifolds that only nearly meet (made from noisy data): when a zoomed
+    region finds no voxel with enough votes (its voxels have become smaller than the manifolds'
+    mutual scatter) or loses too many manifolds, do not backtrack but stop and return the
+    least-squares Eq. 11 point of the previous region (see :func:`local_intersection`; its
+    centre of votes when that has no solution in the winner's neighbourhood), with
+    ``linear_solution`` False; the zoomed region's sampling is capped at the sufficient count,
+    and the exact Eq. 11 finish needs more flats than determine a point (so that its miss test
+    can reject flats that only nearly meet).
     returns :class:`VoteResult`. Raises CalibrationError when fewer than min_manifolds
     manifolds reach the region or voting finds no voxel with enough votes.
     """
@@ -274,6 +334,7 @@ def vote_detailed(
     barred: list = []  # points whose voxels (and neighbours) may not win in this region
     n_backtracks = 0
     n_zooms = 0
+    last_fit = None  # (point, manifolds used, (centre, half)) of the last region that had a winner
     while True:
         try:
             if n_active() < min_manifolds:
@@ -321,12 +382,18 @@ def vote_detailed(
                     break
                 min_fecund += minimum_fecund_increment
                 all_done = all(m.exhausted for m in mans if m.active)
-                if min_fecund > max_fecund_count or all_done:
+                cap = sufficient_fecund_count if (noise_floor and n_zooms > 0) else max_fecund_count
+                if min_fecund > cap or all_done:
                     raise CalibrationError(
                         f"voting found no voxel shared by {threshold} manifolds (best: {score[best]}) after "
                         f"{n_zooms} zoom-ins; the manifolds may not intersect in the search region"
                     )
         except CalibrationError:
+            if noise_floor and last_fit is not None:
+                # the voxels are finer than the manifolds' scatter: finish in the previous region
+                q, used, (c_prev, h_prev) = last_fit
+                return VoteResult(q, c_prev, h_prev, n_zooms - 1, np.array([m.active for m in mans]), used, False,
+                                  n_eval)
             if not history or n_backtracks >= max_backtracks:
                 raise
             # backtrack to the previous, larger region and bar the voxel that led here
@@ -361,7 +428,15 @@ def vote_detailed(
             c0, _, normals, resid = fit_affine_subspace(man.points, d)
             if resid <= linear_tol * 2 * half:
                 flats.append((j, c0, normals))
-        if len(flats) >= min_manifolds and len(flats) * (k - d) >= k:
+        if noise_floor:  # the fallback of this region, should the next one find no winner
+            fit = local_intersection([mans[j].points for j in voters], d, com, (com_radius + 1) * vsize,
+                                     min_manifolds)
+            last_fit = ((com.copy(), []) if fit is None else (fit[0], [voters[i] for i in fit[1]])) + (
+                (centre.copy(), half),)
+        # with noise_floor, more flats than determine a point (else three noisy flats always
+        # "meet", measured 0.095 from the truth on a 1-px scene, and the miss test is void)
+        enough = len(flats) * (k - d) > k if noise_floor else len(flats) * (k - d) >= k
+        if len(flats) >= min_manifolds and enough:
             A = np.concatenate([nm for _, _, nm in flats])
             b = np.concatenate([nm @ c0 for _, c0, nm in flats])
             q, *_ = np.linalg.lstsq(A, b, rcond=None)
@@ -382,3 +457,30 @@ def vote_detailed(
         half = half / 2
         n_zooms += 1
         reset_region()
+
+
+def vote_grid_box(
+    manifolds: Sequence[Callable[[np.ndarray], np.ndarray]],
+    grids: Sequence[np.ndarray],
+    param_dim: int,
+    rng: np.random.Generator,
+    quantiles: tuple[float, float] = (0.02, 0.98),
+    **options,
+) -> VoteResult:
+    """Voting (:func:`vote_detailed`) for manifolds made from noisy data, in the search box of
+    their sampled grids (seed §5.2).
+
+    manifolds: callables f(params (N, d)) -> (N, k) as for :func:`vote_detailed`; grids: one
+    (..., k) array of lattice points per manifold (NaN where undefined or infeasible), used only
+    for the box: from the ``quantiles`` of all finite lattice points along each axis; param_dim: d;
+    rng: Generator. ``noise_floor`` defaults to True here (the manifolds only nearly meet);
+    other options go to :func:`vote_detailed`. returns :class:`VoteResult`; raises
+    CalibrationError when voting fails.
+    """
+    finite = np.concatenate([np.asarray(g, float).reshape(-1, np.shape(g)[-1]) for g in grids])
+    finite = finite[np.all(np.isfinite(finite), axis=1)]
+    if len(finite) == 0:
+        raise CalibrationError("no manifold grid has a finite point in the search space; check the cameras")
+    lo, hi = np.quantile(finite, quantiles[0], axis=0), np.quantile(finite, quantiles[1], axis=0)
+    options.setdefault("noise_floor", True)
+    return vote_detailed(manifolds, param_dim, (lo, hi), rng, **options)
