@@ -35,10 +35,24 @@ steps. **One iteration = one proposal in one chain**; the total is ``n_chains * 
 end the best states (lowest mutual distance first) are finished by the exact mutual point of
 their three simplices (:func:`simplex_mutual_point`); if none of the best ``n_check`` has one,
 the search restarts with new random chains (seed: "restart with a new random state").
+
+Speed (2-manifolds, the calibrator's case; :func:`_chains_2d`): at each step all chains propose
+a move of the *same* randomly drawn manifold i. Each chain's own sequence of proposals still has
+exactly the law above (manifold uniform per step, move type, axis, sign and jump drawn per chain),
+only the draws of i are shared between chains; manifold i's state in every chain is then one
+contiguous row, so a step is about 20 numpy calls on rows of n_chains values with no scatter:
+a state is two flat indices per manifold (lattice square, sub-lattice point), a proposal is one
+lookup in a neighbour table, its point one lookup in a table of every triangle (B + a E1 + b E2)
+and each chain keeps its three pairwise distances, so a proposal needs two new ones. 100 000
+iterations (200 × 500, ``mu=8``) take about 40 ms CPU on one core instead of 110 ms
+(``python -m sfmcal.intersect.bench --quick``). 3-manifolds (Kruppa) run the general loop
+:func:`_chains_general` (each chain draws its own manifold; positions by
+:meth:`_Lattice.position`), unchanged.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -168,45 +182,6 @@ class _Lattice:
         V = self.vertices(man, lat, off)
         return np.einsum("cv,cvk->ck", w, V)
 
-    def position_function(self, m: int):
-        """A fast ``position(man (C,), lat (C, d), sub (C, d)) -> (C, k)`` for this lattice.
-
-        For 2-manifolds the simplex weights of all m x m sub-lattice positions and the vertices
-        of every triangle are tabulated once, so a position is two gathers and one product.
-        """
-        if self.d != 2:
-            return lambda man, lat, sub: self.position(man, lat, sub, m)
-        s = (np.arange(m) + 0.5) / m
-        S, T = np.meshgrid(s, s, indexing="ij")
-        flat = np.stack([S.ravel(), T.ravel()], axis=1)
-        off, w = self.simplex(flat)
-        up = (S + T > 1).ravel().astype(np.int64)
-        W = w.reshape(m, m, 3)
-        UP = up.reshape(m, m)
-        M = len(self.squares)
-        s1, s2 = int(self.shape[0]) - 1, int(self.shape[1]) - 1
-        pp, qq = np.meshgrid(np.arange(s1), np.arange(s2), indexing="ij")
-        lat = np.stack([pp.ravel(), qq.ravel()], axis=1)
-        tables = []
-        for i in range(M):
-            per_half = []
-            for h in (0, 1):
-                o = off[np.flatnonzero(up == h)[0]]
-                per_half.append(self.vertices(np.full(len(lat), i), lat, np.broadcast_to(o, (len(lat),) + o.shape)))
-            tables.append(np.stack(per_half, axis=1))  # (s1*s2, 2, 3, k)
-        VT = np.stack(tables).reshape(-1, 3, self.k)
-
-        Wf, UPf = W.reshape(m * m, 3), UP.reshape(-1)
-
-        def position(man, lat, sub):
-            xy = sub[:, 0] * m + sub[:, 1]
-            idx = ((man * s1 + lat[:, 0]) * s2 + lat[:, 1]) * 2 + UPf.take(xy)
-            w = Wf.take(xy, axis=0)
-            V = VT.take(idx, axis=0)
-            return w[:, 0:1] * V[:, 0] + w[:, 1:2] * V[:, 1] + w[:, 2:3] * V[:, 2]
-
-        return position
-
     def random_state(self, rng, man, m):
         lat = np.floor(rng.random((len(man), self.d)) * self.squares[man]).astype(np.int64)
         sub = rng.integers(0, m, size=(len(man), self.d))
@@ -242,6 +217,210 @@ def _finish(L: "_Lattice", lat: np.ndarray, sub: np.ndarray, m: int, n_walk: int
             return None
         lat, sub = new_lat, new_sub
     return None
+
+
+@functools.lru_cache(maxsize=8)
+def _sub_tables(m: int):
+    """Tables of the m x m sub-lattice positions (Fig. 9), flat index s = x m + y (cached per m).
+
+    returns nbs (5 m^2,): at dir m^2 + s the neighbour of s in direction dir (0: x-1, 1: x+1,
+    2: y-1, 3: y+1, modulo m; 4: s itself); ab (3, m^2): the coefficients (1, a, b) of the point
+    B + a E1 + b E2 of the square's triangle (:func:`_triangle_table`); up (m^2,) int: 0 for the
+    lower triangle (s_x + s_y <= 1), 1 for the upper one.
+    """
+    x, y = np.divmod(np.arange(m * m), m)
+    nbs = np.concatenate([((x - 1) % m) * m + y, ((x + 1) % m) * m + y, x * m + (y - 1) % m, x * m + (y + 1) % m,
+                          x * m + y])
+    s, t = (x + 0.5) / m, (y + 0.5) / m
+    up = s + t > 1
+    ab = np.stack([np.ones(m * m), np.where(up, 1 - s, s), np.where(up, 1 - t, t)])
+    for a in (nbs, ab, up):
+        a.flags.writeable = False
+    return nbs, ab, up.astype(np.int64)
+
+
+def _triangle_table(L: _Lattice) -> np.ndarray:
+    """Every triangle of every 2-manifold grid as (B, E1, E2): (3, k, 2 * n_sq).
+
+    Column ``h * n_sq + (i * s1 + p) * s2 + q`` (s1 x s2 squares of the padded lattice, n_sq =
+    3 s1 s2) is the lower (h = 0) or upper (h = 1) triangle of square (p, q) of grid i; a
+    sub-lattice point with coefficients (1, a, b) of :func:`_sub_tables` is B + a E1 + b E2,
+    i.e. weights (1 - s - t, s, t) on (g00, g10, g01) below the diagonal and (s + t - 1, 1 - t,
+    1 - s) on (g11, g10, g01) above it, as in :meth:`_Lattice.simplex`. NaN where a hole is.
+    """
+    G = np.moveaxis(L.G.reshape((-1,) + tuple(L.shape) + (L.k,)), -1, 0)  # (k, 3, n1, n2)
+    g00, g10, g01, g11 = G[:, :, :-1, :-1], G[:, :, 1:, :-1], G[:, :, :-1, 1:], G[:, :, 1:, 1:]
+    T = np.empty((3, 2) + g00.shape)  # (B/E1/E2, half, k, 3, s1, s2)
+    T[0, 0] = g00
+    np.subtract(g10, g00, out=T[1, 0])
+    np.subtract(g01, g00, out=T[2, 0])
+    T[0, 1] = g11
+    np.subtract(g01, g11, out=T[1, 1])
+    np.subtract(g10, g11, out=T[2, 1])
+    return np.ascontiguousarray(T.transpose(0, 2, 1, 3, 4, 5)).reshape(3, L.k, -1)
+
+
+def _chains_2d(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_jump):
+    """Run C Metropolis chains side by side on three 2-manifold grids (seed §5.3, Fig. 9).
+
+    lat, sub: (C, 3, 2) int starting lattice / sub-lattice positions; X: (C, 3, k) their points.
+    At each step every chain makes one proposal for the same manifold i (drawn uniformly per
+    step: a chain's own sequence of proposals has exactly the seed's law, and manifold i's state
+    in all chains is then one contiguous row): with probability p_coarse a coarse move (±1 on a
+    random lattice axis), else a fine one (±1 on a random sub-lattice axis), both modulo the
+    axis length; with probability p_jump a uniform redraw instead. A state is two flat indices
+    per manifold (square, sub-lattice point); a proposal is one lookup in a neighbour table, its
+    point one lookup in the triangle table. Each chain keeps its three pairwise distances, so a
+    proposal costs two new distances. Test: accept when ``D_T + eps < (D_S + eps) U``, U =
+    exp(e / mu) with e ~ Exp(1), which is the seed's ``u like(S) < like(T)`` with u = exp(-e)
+    uniform and like = 1/(D + eps)^mu; a NaN D_T (a hole) is never accepted.
+    returns best_D (C,), best_lat (C, 3, 2), best_sub (C, 3, 2): each chain's lowest
+    d12 + d13 + d23 and the state where it was reached.
+    """
+    C, M = len(lat), 3
+    s1, s2 = int(L.shape[0]) - 1, int(L.shape[1]) - 1
+    n_sq, mm = M * s1 * s2, m * m
+    nbs, ab, up = _sub_tables(m)
+    T = _triangle_table(L)
+    up_col = up * n_sq
+    # neighbour table of the squares of every grid (moves modulo the grid's own square count)
+    man, p, q = np.unravel_index(np.arange(n_sq), (M, s1, s2))
+    n_p, n_q = L.squares[man, 0], L.squares[man, 1]
+    base = man * s1 * s2
+    nbl = np.concatenate([base + ((p - 1) % n_p) * s2 + q, base + ((p + 1) % n_p) * s2 + q,
+                          base + p * s2 + (q - 1) % n_q, base + p * s2 + (q + 1) % n_q, base + p * s2 + q])
+    nb = np.concatenate([nbl, nbs])  # one lookup gives the proposed square and sub-lattice point
+    # state (M, 2, C): row i = (square, sub-lattice point) of manifold i in every chain
+    state = np.empty((M, 2, C), np.int64)
+    state[:, 0] = (np.arange(M)[:, None] * s1 + lat[:, :, 0].T) * s2 + lat[:, :, 1].T
+    state[:, 1] = sub[:, :, 0].T * m + sub[:, :, 1].T
+    Xs = np.ascontiguousarray(np.transpose(X, (1, 2, 0)))  # (M, k, C)
+    P = np.stack([np.linalg.norm(Xs[1] - Xs[2], axis=0), np.linalg.norm(Xs[0] - Xs[2], axis=0),
+                  np.linalg.norm(Xs[0] - Xs[1], axis=0)])  # P[i]: distance of the pair without i
+    D = P.sum(axis=0)
+    best_D, best_state = D.copy(), state.copy()
+
+    # all random numbers of the run at once: the manifold of each step; per chain and step a
+    # move code 0-3 (axis 0 -/+, axis 1 -/+) on the lattice (coarse) or, + 4, on the sub-lattice
+    I = rng.integers(0, M, size=n_steps)
+    code = rng.integers(0, 4, size=(n_steps, C))
+    code += (rng.random((n_steps, C), dtype=np.float32) >= p_coarse) * 4
+    off = np.empty((n_steps, 2, C), np.int64)  # added to (square, point) to index nb
+    off[:, 0] = (np.array([0, 1, 2, 3, 4, 4, 4, 4]) * n_sq).take(code)
+    off[:, 1] = (5 * n_sq + np.array([4, 4, 4, 4, 0, 1, 2, 3]) * mm).take(code)
+    # jumps (probability p_jump each): their positions by geometric gaps, then a uniform square
+    # of manifold I[t] and a uniform sub-lattice point
+    n_all = n_steps * C
+    flat = np.zeros(0, np.int64)
+    if p_jump > 0:
+        gaps = rng.geometric(p_jump, size=int(n_all * p_jump + 8 * np.sqrt(n_all * p_jump) + 16))
+        flat = np.cumsum(gaps) - 1
+        while flat[-1] < n_all:  # (practically never) not enough gaps drawn
+            flat = np.concatenate([flat, flat[-1] + np.cumsum(rng.geometric(p_jump, size=len(gaps)))])
+        flat = flat[flat < n_all]
+    jt, jc = np.divmod(flat, C)
+    jump = np.zeros((n_steps, C), bool)
+    jump[jt, jc] = True
+    jman = I[jt]
+    to = np.zeros((n_steps, 2, C), np.int64)
+    jp = np.floor(rng.random(len(jt)) * L.squares[jman, 0]).astype(np.int64)
+    jq = np.floor(rng.random(len(jt)) * L.squares[jman, 1]).astype(np.int64)
+    to[jt, 0, jc] = (jman * s1 + jp) * s2 + jq
+    to[jt, 1, jc] = rng.integers(0, mm, size=len(jt))
+    any_jump = jump.any(axis=1).tolist()
+    U = np.exp(rng.standard_exponential((n_steps, C), dtype=np.float32) * np.float32(1.0 / mu)).astype(float)
+    E = eps * (U - 1.0)  # D_T + eps < (D_S + eps) U  <=>  D_T < D_S U + E
+
+    rows = [(state[i], Xs[i], P[i], P[j], P[l], j, l) for i, (j, l) in enumerate([(1, 2), (2, 0), (0, 1)])]
+    for t, i in enumerate(I.tolist()):
+        st, Xi, Pi, Pj, Pl, j, l = rows[i]
+        new = nb.take(st + off[t])  # (2, C): proposed square and sub-lattice point
+        if any_jump[t]:
+            np.copyto(new, to[t], where=jump[t])
+        s = new[1]
+        pos = (T.take(new[0] + up_col.take(s), axis=2) * ab.take(s, axis=1)[:, None]).sum(axis=0)  # (k, C)
+        dist = Xs - pos  # (M, k, C)
+        dist *= dist
+        dist = dist.sum(axis=1)
+        np.sqrt(dist, out=dist)  # (M, C): distances of the proposed point to the three current points
+        dj, dl = dist[j], dist[l]
+        Dn = Pi + dj
+        Dn += dl
+        acc = Dn < D * U[t] + E[t]
+        np.copyto(st, new, where=acc)
+        np.copyto(Xi, pos, where=acc)
+        np.copyto(Pj, dl, where=acc)
+        np.copyto(Pl, dj, where=acc)
+        np.copyto(D, Dn, where=acc)
+        better = D < best_D
+        np.copyto(best_D, D, where=better)
+        np.copyto(best_state, state, where=better)
+
+    sq_local = best_state[:, 0] - (np.arange(M) * s1 * s2)[:, None]
+    best_lat = np.stack(np.divmod(sq_local, s2), axis=-1).transpose(1, 0, 2)
+    best_sub = np.stack(np.divmod(best_state[:, 1], m), axis=-1).transpose(1, 0, 2)
+    return best_D, best_lat, best_sub
+
+
+def _chains_general(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_jump):
+    """Run C Metropolis chains side by side on grids of any dimension d (used for d = 3).
+
+    Same moves and test as :func:`_chains_2d`, but each chain draws its own manifold per step,
+    a state is (lattice, sub-lattice) integer coordinates and the point is computed by
+    :meth:`_Lattice.position` (Freudenthal tetrahedra). lat, sub: (C, 3, d); X: (C, 3, k).
+    returns best_D (C,), best_lat (C, 3, d), best_sub (C, 3, d).
+    """
+    C, d, k = lat.shape[0], L.d, L.k
+    ar = np.arange(C)
+    D = (np.linalg.norm(X[:, 0] - X[:, 1], axis=1) + np.linalg.norm(X[:, 0] - X[:, 2], axis=1)
+         + np.linalg.norm(X[:, 1] - X[:, 2], axis=1))
+    # one int state row per (chain, manifold): lattice (d) then sub-lattice (d); row c*3+i
+    state = np.concatenate([lat, sub], axis=2).reshape(C * 3, 2 * d)
+    Xf = X.reshape(C * 3, k).copy()
+    best_D, best_state = D.copy(), state.reshape(C, 3, 2 * d).copy()
+    # a move adds DEL to manifold i's state row modulo MOD (lattice size for the lattice axes, m
+    # for the sub-lattice ones): coarse/fine = ±1 on one axis, jump = a uniform offset on every
+    # axis (which makes the new position uniform, since (a + U) mod n is uniform for U uniform)
+    I = rng.integers(0, 3, size=(n_steps, C))
+    coarse = rng.random((n_steps, C)) < p_coarse
+    axis = rng.integers(0, d, size=(n_steps, C)) + np.where(coarse, 0, d)
+    sign = np.where(rng.random((n_steps, C)) < 0.5, -1, 1)
+    MOD = np.concatenate([L.squares[I], np.full((n_steps, C, d), m)], axis=2)  # (n_steps, C, 2d)
+    DEL = np.zeros((n_steps, C, 2 * d), np.int64)
+    np.put_along_axis(DEL, axis[..., None], sign[..., None], axis=2)
+    jump = rng.random((n_steps, C)) < p_jump
+    if jump.any():
+        DEL[jump] = np.floor(rng.random((int(jump.sum()), 2 * d)) * MOD[jump]).astype(np.int64)
+    # accept T when u * like(S) < like(T)  <=>  D_T + eps < (D_S + eps) * u^(-1/mu)
+    uinv = (rng.random((n_steps, C)) + 1e-300) ** (-1.0 / mu)
+    rows = (ar * 3)[None, :] + I  # (n_steps, C)
+    X3 = Xf.reshape(C, 3, k)
+    for t in range(n_steps):
+        r = rows[t]
+        cur = state.take(r, axis=0)
+        st = np.mod(cur + DEL[t], MOD[t])
+        pos = L.position(I[t], st[:, :d], st[:, d:], m)
+        old = Xf.take(r, axis=0)
+        both = np.stack([pos, old])  # (2, C, k): proposed and current point of i
+        sq = X3[None] - both[:, :, None, :]  # (2, C, 3, k)
+        sq *= sq
+        ss = sq[..., 0]
+        for kk in range(1, k):
+            ss = ss + sq[..., kk]
+        ss = np.sqrt(ss)  # (2, C, 3) distances of the new / old point of i to the three points
+        tot = ss[:, :, 0] + ss[:, :, 1] + ss[:, :, 2]
+        # new D = D - (old row sum) + (new row sum without the new-to-old own entry)
+        Dn = D - tot[1] + tot[0] - ss[0].reshape(-1).take(r)
+        acc = (Dn + eps) < (D + eps) * uinv[t]  # NaN (a hole) is never accepted
+        acc1 = acc[:, None]
+        state[r] = np.where(acc1, st, cur)
+        Xf[r] = np.where(acc1, pos, old)
+        D = np.where(acc, Dn, D)
+        better = D < best_D
+        if better.any():
+            best_D[better] = D[better]
+            best_state[better] = state.reshape(C, 3, 2 * d)[better]
+    return best_D, best_state[..., :d], best_state[..., d:]
 
 
 def mcmc_intersect(
@@ -294,10 +473,9 @@ def mcmc_intersect(
             g0 = np.asarray(grids[0], dtype=float)
             edge = np.linalg.norm(np.diff(g0, axis=0), axis=-1)
             dist_tol = 0.05 * float(np.nanmedian(edge))
-    position = L.position_function(m)
     C = int(n_chains)
-    ar = np.arange(C)
     man_all = np.tile(np.arange(3), C)
+    chains = _chains_2d if d == 2 else _chains_general
     total = 0
     for attempt in range(max_restarts + 1):
         # random valid starting states
@@ -317,61 +495,7 @@ def mcmc_intersect(
             todo = todo[~ok]
         if todo.size:
             raise CalibrationError("could not place MCMC chains on the manifold grids (almost all NaN)")
-
-        D = (
-            np.linalg.norm(X[:, 0] - X[:, 1], axis=1)
-            + np.linalg.norm(X[:, 0] - X[:, 2], axis=1)
-            + np.linalg.norm(X[:, 1] - X[:, 2], axis=1)
-        )
-        # one int state row per (chain, manifold): lattice (d) then sub-lattice (d); row c*3+i
-        state = np.concatenate([lat, sub], axis=2).reshape(C * 3, 2 * d)
-        Xf = X.reshape(C * 3, k)
-        best_D, best_state = D.copy(), state.reshape(C, 3, 2 * d).copy()
-        # all random numbers of the run at once. A move adds DEL to manifold i's state row
-        # modulo MOD (lattice size for p, q; m for x, y): coarse = ±1 on one lattice axis,
-        # fine = ±1 on one sub-lattice axis, jump = a uniform offset on every axis (which makes
-        # the new position uniform, since (a + U) mod n is uniform for U uniform).
-        I = rng.integers(0, 3, size=(n_steps, C))
-        coarse = rng.random((n_steps, C)) < p_coarse
-        axis = rng.integers(0, d, size=(n_steps, C)) + np.where(coarse, 0, d)
-        sign = np.where(rng.random((n_steps, C)) < 0.5, -1, 1)
-        MOD = np.concatenate([L.squares[I], np.full((n_steps, C, d), m)], axis=2)  # (n_steps, C, 2d)
-        DEL = np.zeros((n_steps, C, 2 * d), np.int64)
-        np.put_along_axis(DEL, axis[..., None], sign[..., None], axis=2)
-        jump = rng.random((n_steps, C)) < p_jump
-        if jump.any():
-            DEL[jump] = np.floor(rng.random((int(jump.sum()), 2 * d)) * MOD[jump]).astype(np.int64)
-        # accept T when u * like(S) < like(T)  <=>  D_T + eps < (D_S + eps) * u^(-1/mu)
-        uinv = (rng.random((n_steps, C)) + 1e-300) ** (-1.0 / mu)
-        rows = (ar * 3)[None, :] + I  # (n_steps, C)
-        X3 = Xf.reshape(C, 3, k)
-        for t in range(n_steps):
-            r = rows[t]
-            cur = state.take(r, axis=0)
-            st = np.mod(cur + DEL[t], MOD[t])
-            pos = position(I[t], st[:, :d], st[:, d:])
-            old = Xf.take(r, axis=0)
-            both = np.stack([pos, old])  # (2, C, k): proposed and current point of i
-            sq = X3[None] - both[:, :, None, :]  # (2, C, 3, k)
-            sq *= sq
-            ss = sq[..., 0]
-            for kk in range(1, k):
-                ss = ss + sq[..., kk]
-            ss = np.sqrt(ss)  # (2, C, 3) distances of the new / old point of i to the three points
-            tot = ss[:, :, 0] + ss[:, :, 1] + ss[:, :, 2]
-            # new D = D - (old row sum) + (new row sum without the new-to-old own entry)
-            Dn = D - tot[1] + tot[0] - ss[0].reshape(-1).take(r)
-            acc = (Dn + eps) < (D + eps) * uinv[t]  # NaN (a hole) is never accepted
-            # write every chain's row back (unchanged where rejected): no boolean indexing
-            acc1 = acc[:, None]
-            state[r] = np.where(acc1, st, cur)
-            Xf[r] = np.where(acc1, pos, old)
-            D = np.where(acc, Dn, D)
-            better = D < best_D
-            if better.any():
-                best_D[better] = D[better]
-                best_state[better] = state.reshape(C, 3, 2 * d)[better]
-        best_lat, best_sub = best_state[..., :d], best_state[..., d:]
+        best_D, best_lat, best_sub = chains(L, rng, lat, sub, X, int(n_steps), m, mu, eps, p_coarse, p_jump)
         total += C * n_steps
         # finish the best states: exact mutual point of their three simplices (with a short walk)
         tried = set()
