@@ -260,11 +260,44 @@ def _triangle_table(L: _Lattice) -> np.ndarray:
     return np.ascontiguousarray(T.transpose(0, 2, 1, 3, 4, 5)).reshape(3, L.k, -1)
 
 
-def _chains_2d(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_jump):
+def _starts_2d(L: _Lattice, T: np.ndarray, rng: np.random.Generator, C: int, m: int):
+    """C random starting states on three 2-manifold grids, uniform over the states whose point
+    is finite (what drawing uniform states and redrawing those on a hole gives), drawn directly.
+
+    T: :func:`_triangle_table`. returns lat (C, 3, 2), sub (C, 3, 2) int and their points
+    X (C, 3, k). Raises CalibrationError when a grid has no finite triangle.
+    """
+    M = 3
+    s1, s2 = int(L.shape[0]) - 1, int(L.shape[1]) - 1
+    n_sq = M * s1 * s2
+    nbs, ab, up = _sub_tables(m)
+    in_half = np.argsort(up, kind="stable")  # the sub-lattice points of the lower, then the upper triangle
+    count = np.bincount(up, minlength=2)
+    first = np.array([0, count[0]])
+    ok = np.all(np.isfinite(T), axis=(0, 1)).reshape(2, M, s1 * s2)
+    # weight of (half, square): its number of sub-lattice points if the triangle is finite
+    w = ok * count[:, None, None]
+    lat = np.empty((C, M, 2), np.int64)
+    sub = np.empty((C, M, 2), np.int64)
+    X = np.empty((C, M, L.k))
+    for i in range(M):
+        cw = np.cumsum(w[:, i].ravel())
+        if cw[-1] == 0:
+            raise CalibrationError("could not place MCMC chains on the manifold grids (almost all NaN)")
+        pick = np.searchsorted(cw, rng.random(C) * cw[-1], side="right")  # (C,) index h * s1 s2 + square
+        h, sq = np.divmod(pick, s1 * s2)
+        s = in_half.take(first[h] + np.floor(rng.random(C) * count[h]).astype(np.int64))  # uniform in the half
+        lat[:, i] = np.stack(np.divmod(sq, s2), axis=1)
+        sub[:, i] = np.stack(np.divmod(s, m), axis=1)
+        X[:, i] = (T.take(h * n_sq + i * s1 * s2 + sq, axis=2) * ab.take(s, axis=1)[:, None]).sum(axis=0).T
+    return lat, sub, X
+
+
+def _chains_2d(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_jump, T):
     """Run C Metropolis chains side by side on three 2-manifold grids (seed §5.3, Fig. 9).
 
-    lat, sub: (C, 3, 2) int starting lattice / sub-lattice positions; X: (C, 3, k) their points.
-    At each step every chain makes one proposal for the same manifold i (drawn uniformly per
+    lat, sub: (C, 3, 2) int starting lattice / sub-lattice positions; X: (C, 3, k) their points;
+    T: :func:`_triangle_table`. At each step every chain makes one proposal for the same manifold i (drawn uniformly per
     step: a chain's own sequence of proposals has exactly the seed's law, and manifold i's state
     in all chains is then one contiguous row): with probability p_coarse a coarse move (±1 on a
     random lattice axis), else a fine one (±1 on a random sub-lattice axis), both modulo the
@@ -281,7 +314,6 @@ def _chains_2d(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_j
     s1, s2 = int(L.shape[0]) - 1, int(L.shape[1]) - 1
     n_sq, mm = M * s1 * s2, m * m
     nbs, ab, up = _sub_tables(m)
-    T = _triangle_table(L)
     up_col = up * n_sq
     # neighbour table of the squares of every grid (moves modulo the grid's own square count)
     man, p, q = np.unravel_index(np.arange(n_sq), (M, s1, s2))
@@ -360,6 +392,30 @@ def _chains_2d(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_j
     best_lat = np.stack(np.divmod(sq_local, s2), axis=-1).transpose(1, 0, 2)
     best_sub = np.stack(np.divmod(best_state[:, 1], m), axis=-1).transpose(1, 0, 2)
     return best_D, best_lat, best_sub
+
+
+def _starts_general(L: _Lattice, rng: np.random.Generator, C: int, m: int):
+    """C random starting states (any d): uniform states, those on a hole redrawn (up to 200 times).
+    returns lat (C, 3, d), sub (C, 3, d) int and their points X (C, 3, k)."""
+    d, k = L.d, L.k
+    man_all = np.tile(np.arange(3), C)
+    lat = np.zeros((C, 3, d), np.int64)
+    sub = np.zeros((C, 3, d), np.int64)
+    X = np.full((C, 3, k), np.nan)
+    todo = np.arange(C * 3)
+    for _ in range(200):
+        if todo.size == 0:
+            break
+        man = man_all[todo]
+        la, su = L.random_state(rng, man, m)
+        pos = L.position(man, la, su, m)
+        ok = np.all(np.isfinite(pos), axis=1)
+        c, i = todo[ok] // 3, todo[ok] % 3
+        lat[c, i], sub[c, i], X[c, i] = la[ok], su[ok], pos[ok]
+        todo = todo[~ok]
+    if todo.size:
+        raise CalibrationError("could not place MCMC chains on the manifold grids (almost all NaN)")
+    return lat, sub, X
 
 
 def _chains_general(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_jump):
@@ -474,28 +530,15 @@ def mcmc_intersect(
             edge = np.linalg.norm(np.diff(g0, axis=0), axis=-1)
             dist_tol = 0.05 * float(np.nanmedian(edge))
     C = int(n_chains)
-    man_all = np.tile(np.arange(3), C)
-    chains = _chains_2d if d == 2 else _chains_general
+    T = _triangle_table(L) if d == 2 else None
     total = 0
     for attempt in range(max_restarts + 1):
-        # random valid starting states
-        lat = np.zeros((C, 3, d), np.int64)
-        sub = np.zeros((C, 3, d), np.int64)
-        X = np.full((C, 3, k), np.nan)
-        todo = np.arange(C * 3)
-        for _ in range(200):
-            if todo.size == 0:
-                break
-            man = man_all[todo]
-            la, su = L.random_state(rng, man, m)
-            pos = L.position(man, la, su, m)
-            ok = np.all(np.isfinite(pos), axis=1)
-            c, i = todo[ok] // 3, todo[ok] % 3
-            lat[c, i], sub[c, i], X[c, i] = la[ok], su[ok], pos[ok]
-            todo = todo[~ok]
-        if todo.size:
-            raise CalibrationError("could not place MCMC chains on the manifold grids (almost all NaN)")
-        best_D, best_lat, best_sub = chains(L, rng, lat, sub, X, int(n_steps), m, mu, eps, p_coarse, p_jump)
+        if d == 2:
+            lat, sub, X = _starts_2d(L, T, rng, C, m)
+            best_D, best_lat, best_sub = _chains_2d(L, rng, lat, sub, X, int(n_steps), m, mu, eps, p_coarse, p_jump, T)
+        else:
+            lat, sub, X = _starts_general(L, rng, C, m)
+            best_D, best_lat, best_sub = _chains_general(L, rng, lat, sub, X, int(n_steps), m, mu, eps, p_coarse, p_jump)
         total += C * n_steps
         # finish the best states: exact mutual point of their three simplices (with a short walk)
         tried = set()
