@@ -113,3 +113,126 @@ def test_grids_of_different_sizes_agree_with_surfit():
     assert len(ref) == 1
     assert np.abs(res.point - Q).max() < 1e-9
     assert np.abs(res.grid_coords - ref.grid_coords[0]).max() < 1e-6
+
+
+# ----------------------------------------------------------------- the vectorised 2-manifold kernel
+from sfmcal.intersect.mcmc import (  # noqa: E402
+    _chains_2d,
+    _chains_general,
+    _Lattice,
+    _starts_2d,
+    _sub_tables,
+    _triangle_table,
+)
+
+
+def _holey_lattice(rng, wrap=(False, True)):
+    gs = [rng.normal(size=(7, 5, 3)), rng.normal(size=(6, 6, 3)), rng.normal(size=(7, 6, 3))]
+    gs[1][2, 3] = np.nan
+    gs[2][0, :2] = np.nan
+    return _Lattice(gs, wrap)
+
+
+def _table_points(L, T, man, lat, sub, m):
+    s1, s2 = L.shape[0] - 1, L.shape[1] - 1
+    _, ab, up = _sub_tables(m)
+    col = up[sub[:, 0] * m + sub[:, 1]] * 3 * s1 * s2 + (man * s1 + lat[:, 0]) * s2 + lat[:, 1]
+    return (T.take(col, axis=2) * ab.take(sub[:, 0] * m + sub[:, 1], axis=1)[:, None]).sum(axis=0).T
+
+
+def test_triangle_table_gives_the_lattice_positions_and_holes():
+    rng = np.random.default_rng(0)
+    L = _holey_lattice(rng)
+    T = _triangle_table(L)
+    m = 7
+    man = np.repeat(np.arange(3), 400)
+    lat = np.stack([rng.integers(0, L.squares[man, 0]), rng.integers(0, L.squares[man, 1])], axis=1)
+    sub = rng.integers(0, m, size=(len(man), 2))
+    ref = L.position(man, lat, sub, m)  # Fig. 9 weights on the two triangles
+    got = _table_points(L, T, man, lat, sub, m)
+    assert np.array_equal(np.isnan(got), np.isnan(ref)) and np.isnan(ref).any()
+    assert np.nanmax(np.abs(got - ref)) < 1e-14
+
+
+def test_starts_are_uniform_over_the_finite_states():
+    rng = np.random.default_rng(1)
+    L = _holey_lattice(rng)
+    T = _triangle_table(L)
+    m, C = 3, 60_000
+    lat, sub, X = _starts_2d(L, T, np.random.default_rng(2), C, m)
+    man = np.tile(np.arange(3), C)
+    lat2, sub2 = lat.reshape(-1, 2), sub.reshape(-1, 2)
+    assert np.all(lat2 < L.squares[man]) and np.all((sub2 >= 0) & (sub2 < m))
+    assert np.all(np.isfinite(X))
+    assert np.abs(X.reshape(-1, 3) - L.position(man, lat2, sub2, m)).max() < 1e-14  # the points of these states
+    # every finite state of grid 2 is drawn with the same frequency (binomial, 5 sigma)
+    n1, n2 = L.squares[2]
+    pp, qq, xx, yy = np.meshgrid(np.arange(n1), np.arange(n2), np.arange(m), np.arange(m), indexing="ij")
+    every = np.stack([pp.ravel(), qq.ravel(), xx.ravel(), yy.ravel()], axis=1)
+    valid = np.all(np.isfinite(L.position(np.full(len(every), 2), every[:, :2], every[:, 2:], m)), axis=1)
+    code = lambda s: ((s[:, 0] * n2 + s[:, 1]) * m + s[:, 2]) * m + s[:, 3]  # noqa: E731
+    counts = np.bincount(code(np.c_[lat[:, 2], sub[:, 2]]), minlength=len(every))
+    assert np.all(counts[~valid] == 0) and (~valid).sum() > 0
+    expect = C / valid.sum()
+    assert np.abs(counts[valid] - expect).max() < 5 * np.sqrt(expect)
+
+
+def test_best_states_reproduce_their_distance_and_follow_the_general_loop():
+    """The 2-manifold kernel (all chains move the same manifold per step) against the general
+    loop (each chain draws its own): same starts, same Metropolis law per chain, so the same
+    distribution of the chains' best distances (measured ratios of medians 0.94-1.12 at 400
+    chains); the best states reproduce their reported distance exactly."""
+    rng = np.random.default_rng(3)
+    gs = [grid_of(plane_fn(Q, rng)[0], 30, 30) for _ in range(3)]
+    gs[0][10:20, 10:20] = np.nan
+    L = _Lattice(gs, None)
+    T = _triangle_table(L)
+    m, C = 100, 600
+    lat, sub, X = _starts_2d(L, T, np.random.default_rng(4), C, m)
+    D0 = sum(np.linalg.norm(X[:, a] - X[:, b], axis=1) for a, b in ((0, 1), (0, 2), (1, 2)))
+    args = (500, m, 8.0, 1e-6, 0.5, 0.01)
+    best_D, best_lat, best_sub = _chains_2d(L, np.random.default_rng(5), lat, sub, X, *args, T)
+    general_D = _chains_general(L, np.random.default_rng(6), lat, sub, X, *args)[0]
+    man = np.tile(np.arange(3), C)
+    Xb = L.position(man, best_lat.reshape(-1, 2), best_sub.reshape(-1, 2), m).reshape(C, 3, 3)
+    Db = sum(np.linalg.norm(Xb[:, a] - Xb[:, b], axis=1) for a, b in ((0, 1), (0, 2), (1, 2)))
+    assert np.abs(Db - best_D).max() < 1e-12
+    assert np.all(best_D <= D0) and np.median(best_D) < 0.7 * np.median(D0)
+    for q in (0.25, 0.5, 0.75):
+        assert 0.8 < np.quantile(best_D, q) / np.quantile(general_D, q) < 1.25
+
+
+def test_calibrator_configuration_on_planes_with_holes():
+    rng = np.random.default_rng(6)
+    gs = [grid_of(plane_fn(Q, rng)[0], 50, 50) for _ in range(3)]
+    for g in gs:
+        g[np.hypot(*np.meshgrid(np.arange(50) - 10, np.arange(50) - 40, indexing="ij")) < 12] = np.nan
+    for seed in range(3):
+        res = mcmc_intersect(gs, np.random.default_rng(seed), mu=8.0)  # as calibrate._intersect calls it
+        assert np.abs(res.point - Q).max() < 1e-9
+
+
+def test_grid_without_a_finite_triangle_cannot_hold_chains():
+    rng = np.random.default_rng(7)
+    gs = [grid_of(plane_fn(Q, rng)[0], 20, 20) for _ in range(3)]
+    gs[1][::2, ::2] = np.nan  # finite points, but every triangle has a hole vertex
+    gs[1][1::2, 1::2] = np.nan
+    with pytest.raises(CalibrationError, match="could not place"):
+        mcmc_intersect(gs, np.random.default_rng(0))
+
+
+@pytest.mark.slow
+def test_hundred_thousand_iterations_in_well_under_a_tenth_of_a_second():
+    """Issue 3 asks for <= 50 ms; this guards against a return to the ~110 ms loop with a
+    margin for a loaded machine (measured ~40 ms CPU, bench --quick)."""
+    import time
+
+    rng = np.random.default_rng(8)
+    gs = [grid_of(plane_fn(Q, rng)[0], 50, 50) for _ in range(3)]
+    cpu = []
+    for seed in range(5):
+        c0 = time.process_time()
+        res = mcmc_intersect(gs, np.random.default_rng(seed), mu=8.0, max_restarts=0)
+        cpu.append(time.process_time() - c0)
+        assert res.n_iterations == 100_000
+    assert min(cpu) < 0.075

@@ -9,6 +9,7 @@ docs/bench/intersect.md.
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 
 import numpy as np
@@ -44,6 +45,25 @@ def _sphere_grids(P1, P2, rng, n=50):
 def _bent(q, k, d, rng, curv=1.0):
     B, u0, w = rng.normal(size=(k, d)) * 3, rng.uniform(0.3, 0.7, d), rng.normal(size=k)
     return lambda p: q + (p - u0) @ B.T + curv * ((p - u0) ** 2).sum(axis=1)[:, None] * w
+
+
+def _calibrator_triples(seed: int, n_views: int = 5, grid_size: int = 50, n_triples: int = 10):
+    """The grid triples the calibrator's MCMC intersects (``calibrate._intersect``, method "mcmc"):
+    the modulus manifolds of a noiseless §7.1 scene on grid_size² grids with the quasi-affine
+    feasible region's holes (NaN), as ``calibrate_cameras`` builds them. -> list of 3-lists of
+    (grid_size, grid_size, 3) grids (at most n_triples)."""
+    from sfmcal.calibrate import _grid, _prepare, _validate_cameras, feasible_region
+    from sfmcal.projective import projective_reconstruction
+    from sfmcal.synthetic import random_scene
+
+    sc = random_scene(np.random.default_rng(seed), n_views, lens="wide")
+    rec = projective_reconstruction(sc.tracks, rng=np.random.default_rng(0))
+    cameras = _validate_cameras(rec.cameras)
+    problem = _prepare(cameras, sc.image_size)
+    half = feasible_region(cameras, rec.points)
+    grids = [_grid(m, grid_size, half) for m in problem.manifolds]
+    triples = list(itertools.combinations(range(len(grids)), 3))[:n_triples]
+    return [[grids[i] for i in t] for t in triples]
 
 
 def _time(fn, reps):
@@ -101,6 +121,22 @@ def main(argv=None) -> None:
                 np.array(cpus),
                 f"one run found the point: {ok}/{seeds}",
             )
+
+    # the calibrator's configuration: its own grids (holes included) and its call, mu = 8 and the
+    # default 200 x 500 chains; one run per call (max_restarts=0), so each time is 100 000 iterations
+    walls, cpus, ok, n = [], [], 0, 0
+    for scene in range(2 if args.quick else 4):
+        for s, triple in enumerate(_calibrator_triples(300 + scene)):
+            t0, c0 = time.perf_counter(), time.process_time()
+            try:
+                r = mcmc_intersect(triple, np.random.default_rng(s), mu=8.0, max_restarts=0)
+                ok += r.n_iterations == 100_000
+            except CalibrationError:
+                pass
+            walls.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
+            n += 1
+    _line("MCMC calibrator grids 50x50 200x500 (mu=8)", np.array(walls), np.array(cpus), f"one run found a point: {ok}/{n}")
 
     # Kruppa case: three 3-manifolds in R^5 (16^3 grids)
     rng = np.random.default_rng(1)
