@@ -103,12 +103,87 @@ def test_command_writes_wellformed_csv_and_png(tmp_path):
     assert (out / "fig20.md").read_text().startswith("| grid |")
 
 
-def test_command_rejects_unknown_and_unrun_figures(tmp_path, capsys):
-    for fig, word in (("99", "unknown figure"), ("29", "not regenerated")):
-        with pytest.raises(SystemExit) as e:
-            main(["experiment", "seed", "--trials", "1", "--figures", fig, "-o", str(tmp_path)])
-        assert e.value.code == 2
-        assert word in capsys.readouterr().err
+def test_command_rejects_unknown_figures(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["experiment", "seed", "--trials", "1", "--figures", "99", "-o", str(tmp_path)])
+    assert e.value.code == 2
+    assert "unknown figure" in capsys.readouterr().err
+
+
+def test_mcmc_method_names_carry_table4_parameters():
+    assert exp.mcmc_method(5000, 30) == "mcmc/it=5000/r=30"
+    assert exp.parse_method("mcmc/it=5000/r=30") == ("mcmc", {"mcmc_iterations": 5000, "ransac_iterations": 30,
+                                                             "mcmc_restarts": 0})
+    assert exp.parse_method("surfit") == ("surfit", {})
+    with pytest.raises(ValueError):
+        exp.parse_method("mcmc/n=3")
+    # Figs. 29-30 vary one parameter each on one data set (the same scenes); Table 4's values
+    s29, s30 = exp.figure_series("29"), exp.figure_series("30")
+    assert [exp.parse_method(s.methods[0])[1]["mcmc_iterations"] for s in s29] == [5000, 10000, 50000, 100000, 200000]
+    assert [exp.parse_method(s.methods[0])[1]["ransac_iterations"] for s in s30] == [5, 10, 30, 50, 100]
+    assert len({s.dataset.key for s in s29 + s30}) == 1
+    # the shared setting (100000 iterations, 30 RANSAC) and Fig. 28's are run once per trial
+    (task,) = exp.plan(["28", "29", "30"], 1, 0)
+    assert len(task[3]) == 9 and len(set(task[3])) == 9
+
+
+def test_mcmc_options_reach_the_calibrator(monkeypatch):
+    """ransac_iterations = number of mcmc_intersect calls; mcmc_iterations = chains x steps."""
+    import sfmcal.intersect.mcmc as mc
+
+    calls = []
+    real = mc.mcmc_intersect
+
+    def spy(grids, rng, **kw):
+        calls.append(kw)
+        return real(grids, rng, **kw)
+
+    monkeypatch.setattr(mc, "mcmc_intersect", spy)
+    (row,) = exp.run_trial((exp.DataSet(4, 0.0), 2, 0, (exp.mcmc_method(4000, 7),)))  # a seeded trial that succeeds
+    assert len(calls) == 7
+    assert all(k["n_chains"] * k["n_steps"] == 4000 and k["max_restarts"] == 0 for k in calls)
+    assert row["ransac_iterations"] == 7 and row["mcmc_iterations"] == 4000 and row["n_triples"] == 7
+    assert row["status"] == "ok", row.get("message")
+    assert 1 <= row["n_candidates"] <= 7
+    assert row["error_K_self_calibration"] < 1e-6  # noiseless: an intersection is the truth
+
+
+def test_mcmc_ransac_iterations_repeat_triples_beyond_their_number(monkeypatch):
+    import sfmcal.intersect.mcmc as mc
+    from sfmcal import calibrate as cal
+
+    seen = []
+
+    def fake(grids, rng, **kw):
+        seen.append(tuple(id(g) for g in grids))
+        raise cal.CalibrationError("none")
+
+    monkeypatch.setattr(mc, "mcmc_intersect", fake)
+    grids = [np.zeros((2, 2, 3)) + k for k in range(4)]  # 4 manifolds: 4 triples
+    pts, src = cal._intersect(None, grids, "mcmc", np.random.default_rng(0), ransac_iterations=10)
+    assert pts.shape == (0, 3) and src == []
+    assert len(seen) == 10
+    # every triple once in each block of 4 draws
+    assert len(set(seen[:4])) == 4 and len(set(seen[4:8])) == 4
+    with pytest.raises(cal.SfmcalError):
+        cal._intersect(None, grids, "mcmc", np.random.default_rng(0), mcmc_iterations=0)
+
+
+def test_mcmc_table_and_figure_29_png(tmp_path):
+    rows = []
+    for k, n in enumerate((5000, 100000)):
+        m = exp.mcmc_method(n, 30)
+        for t, (st, e) in enumerate((("ok", 1e-4 * (k + 1)), ("ok", 3e-4), ("failed", float("nan")))):
+            rows.append({"series": f"{n} MCMC iterations", "method": m, "status": st, "trial": t,
+                         "error_K_self_calibration": e, "error_K": e, "n_candidates": 3, "n_triples": 30,
+                         "t_intersection": 2.0, "mcmc_iterations": n, "ransac_iterations": 30})
+    md = exp.mcmc_table(rows).splitlines()
+    assert len(md) == 4
+    # 3 trials, one failed (inf): the median is the larger finite error
+    assert "| 5000 MCMC iterations | mcmc/it=5000/r=30 | 3 | 33.3 % | 3.00e-04 |" in md[2]
+    assert "| 66.7 % | 0.10 | 2.00 |" in md[2]
+    exp.plot_figure("29", rows, tmp_path / "f.png")
+    assert (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_csv_round_trip_and_trial_major_plan(tmp_path):
@@ -123,3 +198,32 @@ def test_csv_round_trip_and_trial_major_plan(tmp_path):
     assert len({t[0].key for t in tasks}) == 3
     # Fig. 19 shares Fig. 18's 4-view wide data set: no extra trials
     assert len(exp.plan(["18", "19"], 3, 0)) == 9
+
+
+def test_bootstrap_median_ci_brackets_the_median_and_counts_failures_as_inf():
+    from pipeline.experiments.ml_bound import bootstrap_median_ci
+
+    rng = np.random.default_rng(0)
+    x = np.arange(1.0, 102.0)  # median 51
+    m, lo, hi = bootstrap_median_ci(x, rng)
+    assert m == 51.0 and 40.0 < lo < 51.0 < hi < 62.0
+    m, lo, hi = bootstrap_median_ci([1.0, np.nan, np.nan], rng)  # 2 of 3 failed: the median is inf
+    assert m == np.inf and hi == np.inf
+
+
+def test_ml_floor_trial_is_the_runners_scene_and_the_ba_reaches_it():
+    from pipeline.experiments.ml_bound import ml_trial, summarise
+
+    row0 = ml_trial((0, 0, 0.0, 30, False))  # noiseless: the BA from the truth stays at the truth
+    assert row0["error_K_ml"] < 1e-10 and row0["rms_ml"] < 1e-8
+    row = ml_trial((0, 0, 1.0, 100, True))
+    # the same scene and seed as the summary's 1-px SURFIT trial 0 of `sfmcal experiment seed`
+    (ref,) = exp.run_trial((exp.DataSet(5, 1.0), 0, 0, ("surfit",)))
+    assert row["error_K_ba"] == pytest.approx(ref["error_K"], rel=1e-9)
+    assert row["error_K_self_calibration"] == pytest.approx(ref["error_K_self_calibration"], rel=1e-9)
+    # uniform noise in [-1, 1]: RMS 1/sqrt(3) at the truth, lower at the least-squares minimum
+    assert 0.5 < row["rms_truth"] < 0.65 and row["rms_ml"] < row["rms_truth"]
+    assert 1e-5 < row["error_K_ml"] < 5e-3
+    # the BA from the self-calibration ends in the ML minimum: the same cost and the same K
+    assert row["rms_ba"] == pytest.approx(row["rms_ml"], rel=1e-5) and row["K_ba_vs_ml"] < 1e-5
+    assert "| err K, ML (BA from the truth) |" in summarise([row])

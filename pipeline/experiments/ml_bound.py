@@ -50,7 +50,7 @@ def bootstrap_median_ci(x, rng: np.random.Generator, n_boot: int = 2000, level: 
     idx = rng.integers(0, len(x), size=(n_boot, len(x)))
     meds = np.median(x[idx], axis=1)
     a = (1.0 - level) / 2.0
-    lo, hi = np.quantile(meds, [a, 1.0 - a])
+    lo, hi = np.quantile(meds, [a, 1.0 - a], method="inverted_cdf")  # no interpolation (inf-safe)
     return float(np.median(x)), float(lo), float(hi)
 
 
@@ -115,7 +115,8 @@ def _col(rows, key):
 def summarise(rows: list[dict], seed: int = 0) -> str:
     """Markdown: medians with bootstrap 95 % intervals, and the cost comparison."""
     rng = np.random.default_rng(seed)
-    out = [f"trials: {len(rows)}, noise {rows[0]['noise']:g} px, {rows[0]['n_points']} points, 5 views, wide, width 170",
+    noise, n_points = float(rows[0]["noise"]), int(float(rows[0]["n_points"]))
+    out = [f"trials: {len(rows)}, noise {noise:g} px, {n_points} points, 5 views, wide, width 170",
            "", "| quantity | median | bootstrap 95 % |", "|---|---|---|"]
 
     def line(name, x):
@@ -155,7 +156,7 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         w = csv.DictWriter(f, fieldnames=FIELDS, extrasaction="ignore")
         w.writeheader()
         for r in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) and not math.isnan(v) else
+            w.writerow({k: (f"{v:.12g}" if isinstance(v, float) and not math.isnan(v) else
                             ("" if isinstance(v, float) else v)) for k, v in ((k, r.get(k, "")) for k in FIELDS)})
     os.replace(tmp, path)
 

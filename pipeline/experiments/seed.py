@@ -35,14 +35,33 @@ COLUMNS = (
     "n_kappa", "n_theta", "method", "status", "message", "error_K", "error_K_self_calibration",
     "n_candidates", "n_intersections", "n_plausible", "best_candidate_error", "seconds",
     "t_scene", "t_projective", "t_manifolds", "t_grids", "t_intersection", "t_goodness",
-    "t_refinement", "t_metric", "t_bundle_adjustment", "n_triples",
+    "t_refinement", "t_metric", "t_bundle_adjustment", "n_triples", "mcmc_iterations", "ransac_iterations",
 )
-ALL_FIGURES = ("summary", "16", "17", "18", "19", "20", "21", "25", "26", "27", "28")
-#: figures of the seed we do not regenerate, and why
-NOT_RUN = {
-    "29": "MCMC iterations per RANSAC iteration are not a parameter of calibrate_tracks",
-    "30": "RANSAC iterations of the MCMC method are not a parameter of calibrate_tracks",
-}
+ALL_FIGURES = ("summary", "16", "17", "18", "19", "20", "21", "25", "26", "27", "28", "29", "30")
+#: figures of the seed we do not regenerate, and why (none left)
+NOT_RUN: dict = {}
+
+
+def mcmc_method(iterations: int, ransac: int) -> str:
+    """The method name of MCMC with the seed's Table 4 parameters: ``mcmc/it=<mcmc iterations per
+    RANSAC iteration>/r=<RANSAC iterations>``, one search per RANSAC iteration (no reruns)."""
+    return f"mcmc/it={int(iterations)}/r={int(ransac)}"
+
+
+def parse_method(method: str) -> tuple[str, dict]:
+    """``"mcmc/it=5000/r=30"`` -> ``("mcmc", {"mcmc_iterations": 5000, "ransac_iterations": 30,
+    "mcmc_restarts": 0})``; a plain name -> (name, {})."""
+    base, *opts = method.split("/")
+    if not opts:
+        return base, {}
+    names = {"it": "mcmc_iterations", "r": "ransac_iterations"}
+    kw = {"mcmc_restarts": 0}
+    for o in opts:
+        k, _, v = o.partition("=")
+        if k not in names or not v.isdigit():
+            raise ValueError(f"bad method option {o!r} in {method!r}")
+        kw[names[k]] = int(v)
+    return base, kw
 
 
 def frobenius_error(K: np.ndarray, K2: np.ndarray) -> float:
@@ -130,14 +149,21 @@ def figure_series(figure: str, slow_trials: int | None = None) -> list[Series]:
     if figure == "21":
         return [Series(f"{a} ka x {b} th", DataSet(3, 0.0, "medium", n_kappa=a, n_theta=b, kind="intersections"))
                 for a, b in ((300, 100), (20, 100), (100, 10))]
+    # Table 4: MCMC with 100000 iterations per RANSAC iteration, 50 or 100 RANSAC iterations
     if figure == "25":
-        return [Series(f"{v} views", DataSet(v, (0.0, 4.0)), ("mcmc",)) for v in (3, 4, 5, 6)]
+        return [Series(f"{v} views", DataSet(v, (0.0, 4.0)), (mcmc_method(100_000, 50),)) for v in (3, 4, 5, 6)]
     if figure == "26":
-        return [Series("4 views", W4, ("mcmc", "surfit"))]
+        return [Series("4 views", W4, (mcmc_method(100_000, 50), "surfit"))]
     if figure == "27":
-        return [Series("3 views, noiseless", DataSet(3, 0.0), ("mcmc",))]
+        return [Series("3 views, noiseless", DataSet(3, 0.0), (mcmc_method(100_000, 100),))]
     if figure == "28":
-        return [Series("4 views, noiseless", DataSet(4, 0.0), ("mcmc",))]
+        return [Series("4 views, noiseless", DataSet(4, 0.0), (mcmc_method(100_000, 100),))]
+    if figure == "29":  # MCMC iterations per RANSAC iteration, 30 RANSAC iterations; the same scenes
+        return [Series(f"{n} MCMC iterations", DataSet(4, 0.0), (mcmc_method(n, 30),))
+                for n in (5_000, 10_000, 50_000, 100_000, 200_000)]
+    if figure == "30":  # RANSAC iterations, 100000 MCMC iterations each; the same scenes as Fig. 29
+        return [Series(f"{r} RANSAC iterations", DataSet(4, 0.0), (mcmc_method(100_000, r),))
+                for r in (5, 10, 30, 50, 100)]
     raise ValueError(f"unknown figure {figure!r}")
 
 
@@ -158,13 +184,16 @@ def _calibrate_row(scene, method: str, seed: int, grid: int) -> dict:
     from sfmcal.errors import CalibrationError, DegenerateError
 
     row = {"method": method}
+    base, options = parse_method(method)
+    row["mcmc_iterations"] = options.get("mcmc_iterations", "")
+    row["ransac_iterations"] = row["n_triples"] = options.get("ransac_iterations", "")
     t0 = time.perf_counter()
     try:
         # the metric BA is measured on SURFIT (and the slow methods); modulus-LM is reported
         # from its self-calibration alone (its BA would start from the same basin)
-        ba = method != "modulus-lm"
-        r = calibrate_tracks(scene.tracks, scene.image_size, method=method, seed=seed, bundle_adjust=ba,
-                             grid_size=grid)
+        ba = base != "modulus-lm"
+        r = calibrate_tracks(scene.tracks, scene.image_size, method=base, seed=seed, bundle_adjust=ba,
+                             grid_size=grid, **options)
     except (CalibrationError, DegenerateError) as e:
         row.update(status="failed", message=" ".join(str(e).split())[:200], seconds=time.perf_counter() - t0)
         return row
@@ -179,7 +208,8 @@ def _calibrate_row(scene, method: str, seed: int, grid: int) -> dict:
     row["n_candidates"] = len(r.candidates)
     for k, v in r.timings.items():
         row[f"t_{k}"] = v
-    row["n_triples"] = math.comb(len(r.pairs), 3)
+    n3 = math.comb(len(r.pairs), 3)
+    row["n_triples"] = options.get("ransac_iterations", min(n3, 10) if base == "mcmc" else n3)
     return row
 
 
@@ -421,6 +451,24 @@ def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | No
         ax.set_yscale("log")
         ax.set_xlabel("noise radius (px), 0.5 px bins" if figure != "summary" else "noise radius (px)")
         ax.set_ylabel("median error (Frobenius)")
+    elif figure in ("29", "30"):
+        key_x = "mcmc_iterations" if figure == "29" else "ransac_iterations"
+        for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
+            xs, med = [], []
+            for s in series:
+                sel = [r for r in rows if r.get("series") == s.label]
+                if not sel:
+                    continue
+                xs.append(float(sel[0][key_x]))
+                med.append(_median_fail_as_inf(sel, key))
+            what = "self-cal." if key == "error_K_self_calibration" else "after BA"
+            if any(np.isfinite(med)):
+                ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"MCMC, {what}")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(("MCMC iterations per RANSAC iteration (30 RANSAC iterations)" if figure == "29" else
+                       "RANSAC iterations (100000 MCMC iterations each)") + "; failure = inf")
+        ax.set_ylabel("median error (Frobenius)")
     elif figure == "19":
         for s in series:
             t = _vals(rows, "t_intersection", series=s.label, method="surfit")
@@ -526,6 +574,31 @@ def noise_bin_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def mcmc_table(rows: list[dict]) -> str:
+    """Figs. 27-30 in numbers (markdown): per series, trials, failures, the median errors (failures
+    infinite), the fraction of trials under 1e-3 (self-cal.), the median share of RANSAC
+    iterations whose MCMC search found a point, and the median intersection time."""
+    head = ("| series | method | trials | failed | median err self-cal. | median err after BA | "
+            "self-cal. < 1e-3 | RANSAC iterations with a point | median s intersection |")
+    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
+    fmt = lambda v: "fail" if math.isinf(v) else ("—" if math.isnan(v) else f"{v:.2e}")
+    for label in dict.fromkeys(r["series"] for r in rows):
+        for m in dict.fromkeys(r["method"] for r in rows if r["series"] == label):
+            sel = [r for r in rows if r["series"] == label and r["method"] == m]
+            ok = np.array([r["status"] == "ok" for r in sel])
+            e = np.where(ok, _vals(sel, "error_K_self_calibration"), np.inf)
+            share = _vals(sel, "n_candidates") / _vals(sel, "n_triples")
+            share = share[ok & np.isfinite(share)]
+            t = _vals(sel, "t_intersection")
+            t = t[np.isfinite(t)]
+            lines.append(f"| {label} | {m} | {len(sel)} | {100 * np.mean(~ok):.1f} % | "
+                         f"{fmt(_median_fail_as_inf(sel, 'error_K_self_calibration'))} | "
+                         f"{fmt(_median_fail_as_inf(sel, 'error_K'))} | {100 * np.mean(e < 1e-3):.1f} % | "
+                         f"{np.median(share) if len(share) else float('nan'):.2f} | "
+                         f"{np.median(t) if len(t) else float('nan'):.2f} |")
+    return "\n".join(lines) + "\n"
+
+
 def run_experiments(figures, trials: int, out_dir: Path, workers: int = 2, seed: int = 0,
                     slow_trials: int | None = None, progress=None) -> dict:
     """Run the figures and write ``fig<N>.csv``/``fig<N>.png`` (and ``summary.md``) to out_dir.
@@ -559,11 +632,13 @@ def render(fig: str, rows: list[dict], out_dir: Path, slow_trials: int | None = 
         (out_dir / f"{name}.md").write_text(noise_bin_table(frows))
     if fig in ("20", "21"):
         (out_dir / f"{name}.md").write_text(intersection_table(frows))
+    if fig in ("27", "28", "29", "30"):
+        (out_dir / f"{name}.md").write_text(mcmc_table(frows))
     return frows
 
 
 _INT = ("trial", "seed", "n_views", "n_points", "n_kappa", "n_theta", "n_candidates", "n_intersections",
-        "n_plausible", "n_triples")
+        "n_plausible", "n_triples", "mcmc_iterations", "ransac_iterations")
 _STR = ("figure", "dataset", "lens", "method", "status", "message", "series")
 
 
