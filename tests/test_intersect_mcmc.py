@@ -5,11 +5,30 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_intersect_surfit import (
+    P1,
+    P2,
+    Q,
+    grid_normal,
+    grid_of,
+    plane_fn,
+    spheres_through,
+)
 
 from sfmcal.errors import CalibrationError
-from sfmcal.intersect.mcmc import mcmc_intersect, simplex_mutual_point
+from sfmcal.intersect.mcmc import (
+    _chains_2d,
+    _chains_general,
+    _finish,
+    _finish_first,
+    _Lattice,
+    _starts_2d,
+    _sub_tables,
+    _triangle_table,
+    mcmc_intersect,
+    simplex_mutual_point,
+)
 from sfmcal.intersect.surfit import grid_coords_to_params, refine_intersection
-from test_intersect_surfit import P1, P2, Q, grid_normal, grid_of, plane_fn, spheres_through
 
 
 def flat_grid5(q, rng, n, curv=0.0):
@@ -97,7 +116,7 @@ def test_kruppa_case_curved_in_r5_then_refined():
         res = mcmc_intersect(gs, np.random.default_rng(seed), mu=11)
         assert np.abs(res.point - q).max() < 0.01  # nearly-meeting tetrahedra, tolerance-checked
         par = grid_coords_to_params(res.grid_coords, (16, 16, 16))
-        pt, _, rms = refine_intersection(fs, par)
+        pt, _, _ = refine_intersection(fs, par)
         ok += np.abs(pt - q).max() < 1e-8
     assert ok == 3
 
@@ -116,14 +135,6 @@ def test_grids_of_different_sizes_agree_with_surfit():
 
 
 # ----------------------------------------------------------------- the vectorised 2-manifold kernel
-from sfmcal.intersect.mcmc import (  # noqa: E402
-    _chains_2d,
-    _chains_general,
-    _Lattice,
-    _starts_2d,
-    _sub_tables,
-    _triangle_table,
-)
 
 
 def _holey_lattice(rng, wrap=(False, True)):
@@ -170,7 +181,7 @@ def test_starts_are_uniform_over_the_finite_states():
     pp, qq, xx, yy = np.meshgrid(np.arange(n1), np.arange(n2), np.arange(m), np.arange(m), indexing="ij")
     every = np.stack([pp.ravel(), qq.ravel(), xx.ravel(), yy.ravel()], axis=1)
     valid = np.all(np.isfinite(L.position(np.full(len(every), 2), every[:, :2], every[:, 2:], m)), axis=1)
-    code = lambda s: ((s[:, 0] * n2 + s[:, 1]) * m + s[:, 2]) * m + s[:, 3]  # noqa: E731
+    code = lambda s: ((s[:, 0] * n2 + s[:, 1]) * m + s[:, 2]) * m + s[:, 3]
     counts = np.bincount(code(np.c_[lat[:, 2], sub[:, 2]]), minlength=len(every))
     assert np.all(counts[~valid] == 0) and (~valid).sum() > 0
     expect = C / valid.sum()
@@ -200,6 +211,36 @@ def test_best_states_reproduce_their_distance_and_follow_the_general_loop():
     assert np.all(best_D <= D0) and np.median(best_D) < 0.7 * np.median(D0)
     for q in (0.25, 0.5, 0.75):
         assert 0.8 < np.quantile(best_D, q) / np.quantile(general_D, q) < 1.25
+
+
+def test_batched_finish_returns_the_first_state_the_sequential_finish_accepts():
+    rng = np.random.default_rng(9)
+    fs = spheres_through(P1, P2, rng)
+    gs = [grid_of(f, 40, 40, wrap2=True) for f in fs]
+    L = _Lattice(gs, (False, True))
+    T = _triangle_table(L)
+    tol = 1e-9 * float(np.ptp(L.G[np.all(np.isfinite(L.G), axis=1)], axis=0).max())
+    outcomes = []
+    for seed in range(6):
+        r = np.random.default_rng(seed)
+        lat, sub, X = _starts_2d(L, T, r, 100, 100)
+        best_D, bl, bs = _chains_2d(L, r, lat, sub, X, 150 * (1 + seed % 3), 100, 8.0, 1e-6, 0.5, 0.01, T)
+        order = np.argsort(best_D)[:20]
+        seq = next(((k, f) for k, c in enumerate(order) if (f := _finish(L, bl[c], bs[c], 100, 8, 1e-9, tol))), None)
+        bat = _finish_first(L, bl[order], bs[order], 100, 8, 1e-9, tol)
+        assert (seq is None) == (bat is None)
+        if seq is not None:
+            assert seq[0] == bat[0] and np.abs(seq[1][0] - bat[1][0]).max() < 1e-12
+            assert np.abs(seq[1][1] - bat[1][1]).max() < 1e-9
+        outcomes.append(None if seq is None else seq[0])
+    assert max(outcomes) >= 1  # some runs' very best state has no mutual point: a later one is taken
+    # parallel planes: no state succeeds, neither way
+    g = grid_of(plane_fn(Q, rng)[0], 20, 20)
+    n = grid_normal(g)
+    L = _Lattice([g, g + 0.5 * n, g + n], None)
+    lat, sub, X = _starts_2d(L, _triangle_table(L), np.random.default_rng(0), 20, 100)
+    assert all(_finish(L, lat[c], sub[c], 100, 8, 1e-9, tol) is None for c in range(20))
+    assert _finish_first(L, lat, sub, 100, 8, 1e-9, tol) is None
 
 
 def test_calibrator_configuration_on_planes_with_holes():

@@ -43,24 +43,28 @@ only the draws of i are shared between chains; manifold i's state in every chain
 contiguous row, so a step is about 20 numpy calls on rows of n_chains values with no scatter:
 a state is two flat indices per manifold (lattice square, sub-lattice point), a proposal is one
 lookup in a neighbour table, its point one lookup in a table of every triangle (B + a E1 + b E2)
-and each chain keeps its three pairwise distances, so a proposal needs two new ones. 100 000
-iterations (200 × 500, ``mu=8``) take about 40 ms CPU on one core instead of 110 ms
+and each chain keeps its three pairwise distances, so a proposal needs two new ones. Starting
+states are drawn directly from the finite triangles (:func:`_starts_2d`, the law of drawing
+uniform states and redrawing those on holes, without the redraw loop that cost up to 40 ms on
+the calibrator's holey grids), and the best states' finishing walks run side by side
+(:func:`_finish_first`, the first success in order, as one after the other). 100 000 iterations
+(200 × 500, ``mu=8``) take about 40 ms CPU on one core instead of 110 ms, finish included
 (``python -m sfmcal.intersect.bench --quick``). 3-manifolds (Kruppa) run the general loop
 :func:`_chains_general` (each chain draws its own manifold; positions by
-:meth:`_Lattice.position`), unchanged.
+:meth:`_Lattice.position`) and the sequential finish, unchanged (bit-identical results).
 """
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 from sfmcal.errors import CalibrationError
 
-__all__ = ["MCMCResult", "simplex_mutual_point", "mcmc_intersect"]
+__all__ = ["MCMCResult", "mcmc_intersect", "simplex_mutual_point"]
 
 
 @dataclass
@@ -188,7 +192,7 @@ class _Lattice:
         return lat, sub
 
 
-def _finish(L: "_Lattice", lat: np.ndarray, sub: np.ndarray, m: int, n_walk: int, bary_tol: float, dist_tol: float):
+def _finish(L: _Lattice, lat: np.ndarray, sub: np.ndarray, m: int, n_walk: int, bary_tol: float, dist_tol: float):
     """Mutual point of the three simplices of a state, walking towards it if it lies outside.
 
     lat, sub: (3, d). The least-squares point of the simplices' affine hulls has (extrapolated)
@@ -217,6 +221,78 @@ def _finish(L: "_Lattice", lat: np.ndarray, sub: np.ndarray, m: int, n_walk: int
             return None
         lat, sub = new_lat, new_sub
     return None
+
+
+def _mutual_points(S: np.ndarray):
+    """:func:`simplex_mutual_point` for a batch: S (B, 3, d+1, k) -> points (B, k), barycentric
+    coordinates (B, 3, d+1), rms pairwise distances (B,). The least-squares problem is solved by
+    the pseudo-inverse with lstsq's cut-off (eps * max(3k, 3d))."""
+    B, n, v, k = S.shape
+    d = v - 1
+    V0 = S[:, :, 0]  # (B, 3, k)
+    E = np.swapaxes(S[:, :, 1:] - V0[:, :, None], 2, 3)  # (B, 3, k, d)
+    pairs = ((0, 1), (0, 2), (1, 2))
+    A = np.zeros((B, 3 * k, 3 * d))
+    b = np.empty((B, 3 * k))
+    for r, (i, j) in enumerate(pairs):
+        A[:, r * k : (r + 1) * k, i * d : (i + 1) * d] = E[:, i]
+        A[:, r * k : (r + 1) * k, j * d : (j + 1) * d] = -E[:, j]
+        b[:, r * k : (r + 1) * k] = V0[:, j] - V0[:, i]
+    w = np.einsum("bij,bj->bi", np.linalg.pinv(A, rcond=np.finfo(float).eps * 3 * max(k, d)), b).reshape(B, n, d)
+    X = V0 + np.einsum("bnkd,bnd->bnk", E, w)
+    bary = np.concatenate([1 - w.sum(axis=2, keepdims=True), w], axis=2)
+    rms = np.sqrt(np.mean([np.sum((X[:, i] - X[:, j]) ** 2, axis=1) for i, j in pairs], axis=0))
+    return X.mean(axis=1), bary, rms
+
+
+def _finish_first(L: _Lattice, lat: np.ndarray, sub: np.ndarray, m: int, n_walk: int, bary_tol: float,
+                  dist_tol: float):
+    """:func:`_finish` of B states side by side; the first state (in the given order) that succeeds.
+
+    lat, sub: (B, 3, d). The walks are independent, so this is what finishing the states one
+    after the other and stopping at the first success gives (up to the rounding of the batched
+    least squares). -> (index into B, (point (k,), coords (3, d), rms)) or None.
+    """
+    lat, sub = lat.copy(), sub.copy()
+    B, d = lat.shape[0], L.d
+    man = np.tile(np.arange(3), B)
+    sq = L.squares[man].reshape(B, 3, d)
+    alive = np.ones(B, bool)  # still walking
+    found = {}
+    for _ in range(n_walk + 1):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        off, _ = L.simplex((sub[idx].reshape(-1, d) + 0.5) / m)
+        V = L.vertices(man[: 3 * idx.size], lat[idx].reshape(-1, d), off).reshape(idx.size, 3, d + 1, L.k)
+        off = off.reshape(idx.size, 3, d + 1, d)
+        finite = np.all(np.isfinite(V), axis=(1, 2, 3))
+        alive[idx[~finite]] = False
+        idx, V, off = idx[finite], V[finite], off[finite]
+        if idx.size == 0:
+            break
+        point, bary, rms = _mutual_points(V)
+        coords = lat[idx] + np.einsum("bnv,bnvd->bnd", bary, off.astype(float))
+        ok = np.all(bary >= -bary_tol, axis=(1, 2)) & (rms <= dist_tol)
+        for r in np.flatnonzero(ok):
+            found[int(idx[r])] = (point[r], coords[r], float(rms[r]))
+        alive[idx[ok]] = False
+        if found and not alive[: min(found)].any():
+            break  # no state ahead of the first success is still walking
+        # the others move to the simplices containing their least-squares point's coordinates
+        walk = ~ok & np.all(np.isfinite(coords), axis=(1, 2))
+        alive[idx[~ok & ~walk]] = False
+        idx, coords = idx[walk], coords[walk]
+        c = np.clip(coords, 0.0, sq[idx] - 1e-9)
+        new_lat = np.minimum(np.floor(c).astype(np.int64), sq[idx] - 1)
+        new_sub = np.clip(np.floor((c - new_lat) * m).astype(np.int64), 0, m - 1)
+        same = np.all(new_lat == lat[idx], axis=(1, 2)) & np.all(new_sub == sub[idx], axis=(1, 2))
+        alive[idx[same]] = False
+        lat[idx], sub[idx] = new_lat, new_sub
+    if not found:
+        return None
+    first = min(found)
+    return first, found[first]
 
 
 @functools.lru_cache(maxsize=8)
@@ -270,7 +346,7 @@ def _starts_2d(L: _Lattice, T: np.ndarray, rng: np.random.Generator, C: int, m: 
     M = 3
     s1, s2 = int(L.shape[0]) - 1, int(L.shape[1]) - 1
     n_sq = M * s1 * s2
-    nbs, ab, up = _sub_tables(m)
+    _, ab, up = _sub_tables(m)
     in_half = np.argsort(up, kind="stable")  # the sub-lattice points of the lower, then the upper triangle
     count = np.bincount(up, minlength=2)
     first = np.array([0, count[0]])
@@ -516,7 +592,7 @@ def mcmc_intersect(
     if len(grids) != 3:
         raise ValueError(f"mcmc_intersect intersects exactly 3 manifolds, got {len(grids)}")
     L = _Lattice(grids, wrap)
-    d, k = L.d, L.k
+    d = L.d
     finite = L.G[np.all(np.isfinite(L.G), axis=1)]
     if len(finite) == 0:
         raise CalibrationError("manifold grids contain no finite points; check the manifold sampling")
@@ -541,9 +617,16 @@ def mcmc_intersect(
             best_D, best_lat, best_sub = _chains_general(L, rng, lat, sub, X, int(n_steps), m, mu, eps, p_coarse, p_jump)
         total += C * n_steps
         # finish the best states: exact mutual point of their three simplices (with a short walk)
+        order = np.argsort(best_D)[: max(1, n_check)]
+        if d == 2:  # the first success is returned: all walks side by side
+            first = _finish_first(L, best_lat[order], best_sub[order], m, n_walk, bary_tol, dist_tol)
+            if first is not None:
+                c, (point, coords, rms) = int(order[first[0]]), first[1]
+                return MCMCResult(point, coords, rms, float(best_D[c]), total, attempt)
+            continue
         tried = set()
         found_all = []
-        for c in np.argsort(best_D)[: max(1, n_check)]:
+        for c in order:
             key = (tuple(best_lat[c].ravel()), tuple(best_sub[c].ravel()))
             if key in tried:
                 continue
@@ -551,8 +634,8 @@ def mcmc_intersect(
             found = _finish(L, best_lat[c], best_sub[c], m, n_walk, bary_tol, dist_tol)
             if found is not None:
                 found_all.append((found[2], int(c), found))
-                if found[2] <= 1e-12 * max(dist_tol, 1e-300) or d == 2:
-                    break  # an exact triangle intersection cannot be improved on
+                if found[2] <= 1e-12 * max(dist_tol, 1e-300):
+                    break  # an exact intersection cannot be improved on
         if found_all:
             _, c, (point, coords, rms) = min(found_all, key=lambda t: t[0])
             return MCMCResult(point, coords, rms, float(best_D[c]), total, attempt)
