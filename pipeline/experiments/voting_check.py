@@ -9,9 +9,10 @@ scene and method seed through :func:`sfmcal.calibrate.calibrate_tracks` with
 ``bundle_adjust=False``: the error is the seed's ``||K/||K|| - K'/||K'||||_F`` of
 ``K_self_calibration`` (manifold intersection, goodness ranking and the Eq. 21 polish; no metric
 bundle adjustment). A method written ``name:raw`` (e.g. ``voting:raw``) is run with
-``refine=False``: the K of the intersection point itself, before the polish. Prints one markdown table (trials, success rate, median / 90th percentile
-error, median ratio to SURFIT on the same trial, median seconds per call) and, with ``--csv``,
-writes one row per trial and method.
+``refine=False``: the K of the intersection point itself, before the polish. Prints one
+markdown table (trials, success rate, median / 90th percentile error, median ratio to SURFIT
+on the same trial, median wall and CPU seconds per call of ``calibrate_tracks``, projective
+reconstruction included) and, with ``--csv``, writes one row per trial and method.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ def run_one(task: tuple) -> list[dict]:
     rows = []
     for method in methods:
         row = {"trial": trial, "method": method, "status": "ok", "error": float("nan"), "message": ""}
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             name, _, variant = method.partition(":")
             r = calibrate_tracks(scene.tracks, scene.image_size, method=name, seed=method_seed,
@@ -54,9 +55,10 @@ def run_one(task: tuple) -> list[dict]:
             row["t_intersection"] = r.timings.get("intersection", float("nan"))
         except (CalibrationError, DegenerateError) as e:
             row.update(status="failed", message=" ".join(str(e).split())[:160])
-        except Exception as e:  # a bug: recorded, not hidden
+        except Exception as e:  # noqa: BLE001 - a bug: recorded, not hidden
             row.update(status="error", message=f"{type(e).__name__}: {e}"[:160])
         row["seconds"] = time.perf_counter() - t0
+        row["cpu_seconds"] = time.process_time() - c0
         rows.append(row)
     return rows
 
@@ -65,7 +67,7 @@ def summarise(rows: list[dict], methods) -> str:
     """The markdown table of the rows (one line per method)."""
     by = {(r["trial"], r["method"]): r for r in rows}
     trials = sorted({r["trial"] for r in rows})
-    lines = ["| method | trials | success | median error | 90 % error | median ratio to SURFIT | median s/call |",
+    lines = ["| method | trials | success | median error | 90 % error | median ratio to SURFIT | median s/call (CPU) |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for m in methods:
         rs = [by[(t, m)] for t in trials if (t, m) in by]
@@ -77,8 +79,9 @@ def summarise(rows: list[dict], methods) -> str:
         p90 = f"{np.quantile(err, 0.9):.2e}" if len(err) else "-"
         rat = f"{np.median(ratios):.2f}" if ratios else "-"
         sec = np.median([r["seconds"] for r in rs]) if rs else float("nan")
+        cpu = np.median([r["cpu_seconds"] for r in rs]) if rs else float("nan")
         lines.append(f"| {m} | {len(rs)} | {len(ok)}/{len(rs)} ({100 * len(ok) / max(len(rs), 1):.0f} %) | {med} | "
-                     f"{p90} | {rat} | {sec:.1f} |")
+                     f"{p90} | {rat} | {sec:.1f} ({cpu:.1f}) |")
     return "\n".join(lines)
 
 
@@ -111,7 +114,7 @@ def main(argv=None) -> None:
     print(summarise(rows, methods))
     print(f"({len(tasks)} trials, {time.perf_counter() - t0:.0f} s wall, {args.workers} workers)")
     if args.csv:
-        keys = ["trial", "method", "status", "error", "seconds", "t_intersection", "message"]
+        keys = ["trial", "method", "status", "error", "seconds", "cpu_seconds", "t_intersection", "message"]
         tmp = args.csv + ".tmp"
         with open(tmp, "w", newline="") as fh:
             w = csv.DictWriter(fh, keys, extrasaction="ignore")

@@ -30,15 +30,18 @@ Algorithm F with the forced-spread sampling of App. C.1 and the range dithering 
   within 10 × linear_tol × width of every flat; otherwise zooming goes on.
 
 Manifolds from noisy data (``noise_floor=True``; :func:`vote_grid_box`, used by the calibrator)
-only nearly meet: at 1 px on the seed's §7.1 scenes the true plane at infinity lies 1e-4 - 2e-3
-(a-space, rounded basis) from most of the ten manifolds and 0.02 - 0.13 from one or two. Zooming
-on, the voxels became finer than that scatter, no voxel kept 75 % of the votes, and the vote
-backtracked until it failed (measured: 3 of 3 scenes failed after 43-56 s, at voxels of 6e-4).
-So the scatter is the floor: the first zoomed region whose vote fails ends the search, and the
-previous region's winner neighbourhood gives the point by a least-squares Eq. 11 over the local
-flats of the manifolds that voted there (:func:`local_intersection`), or its centre of votes.
-The voxels then end at about the scatter (0.8 - 3.1 sigma on synthetic manifolds shifted by
-sigma). The point is approximate; the calibrator ranks and polishes it like the others'.
+only nearly meet: at 1 px on the seed's §7.1 scenes (5 views, wide lens) the true plane at
+infinity lies 1e-4 - 3e-3 (a-space, rounded basis) from most of the ten manifolds and up to
+0.13 from one or two; the search box holds it (30 of 30 scenes). Zooming on, the voxels became
+as fine as that scatter, no voxel kept 75 % of the votes, and the vote backtracked until it
+failed (measured: 3 of 3 scenes failed after 43-56 s, at voxels of 6e-4 - 3e-3). So the scatter
+is the floor: the first zoomed region whose vote fails ends the search, and the previous
+region's winner neighbourhood gives the point, by a least-squares Eq. 11 over the local flats
+of the manifolds that voted there (:func:`local_intersection`), or else its centre of votes.
+Measured on 30 such scenes: final voxels 1.8 x (median) the 75 %-quantile distance of the truth
+from the manifolds, the truth inside the final region in 29, the point 1.8e-3 (median, max
+1.1e-2) from it, 1.1 s CPU (median, max 2.9 s). The point is approximate; the calibrator ranks
+and polishes it like every other method's candidates.
 
 Deviations, on purpose: a manifold that cannot make new fecund samples for
 ``max_barren_rounds`` rounds stops sampling in the current region but keeps its votes (the
@@ -48,8 +51,8 @@ dropped only when it leaves the region. Δ is recomputed every round, not only a
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import numpy as np
 
