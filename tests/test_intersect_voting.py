@@ -108,3 +108,48 @@ def test_undefined_parts_of_a_manifold_are_skipped():
     fs[0] = lambda p: np.where((p[:, 0] > 0.75)[:, None], np.nan, g(p))  # undefined for u > 0.75
     res = vote_detailed(fs, 2, box(3), np.random.default_rng(1))
     assert np.abs(res.point - q).max() < 1e-6 and res.linear_solution
+
+
+# ------------------------------------------------------------------ noisy manifolds (noise_floor)
+def test_local_intersection_is_exact_for_flats_and_skips_absent_ones():
+    from sfmcal.intersect.voting import local_intersection
+
+    rng = np.random.default_rng(11)
+    q = np.array([0.2, -0.1, 0.3])
+    fs = [bent_manifold(q, 3, 2, rng, curv=0.0) for _ in range(3)]
+    samples = [f(rng.random((20000, 2))) for f in fs]
+    # a fourth flat, parallel to the first, 0.3 away: it misses the box (its corner reaches
+    # 0.2 * |n|_1 = 0.30 along the normal n here) and must not pull the point
+    n0 = np.linalg.svd(samples[0] - samples[0].mean(0), full_matrices=False)[2][-1]
+    samples.append(samples[0] + 0.3 * n0)
+    q_hat, used = local_intersection(samples, 2, q + 0.01, radius=0.2)
+    assert used == [0, 1, 2]
+    assert np.abs(q_hat - q).max() < 1e-12
+    # a flat 0.1 away is inside the box: least squares between it and the others
+    samples[3] = samples[0] + 0.1 * n0
+    q_hat, used = local_intersection(samples, 2, q, radius=0.2)
+    assert used == [0, 1, 2, 3] and 0.01 < np.linalg.norm(q_hat - q) < 0.1
+    assert local_intersection(samples[:2], 2, q, radius=0.2) is None  # two planes meet in a line
+
+
+def test_noise_floor_stops_where_the_voxels_reach_the_scatter():
+    """Eight curved manifolds that miss a common point by ~sigma (each shifted by a random
+    sigma-vector) plus one outlier: with noise_floor the vote stops zooming when the voxels are
+    about as fine as the scatter (measured 0.8-3.1 sigma on seeds 0-4, both sigmas) and returns
+    the least-squares Eq. 11 point (measured 0.6-1.6 sigma from q); ten times the scatter stops
+    about log2(10) = 3.3 zooms earlier."""
+    zooms = {}
+    for sigma in (1e-3, 1e-2):
+        for seed in range(3):
+            rng = np.random.default_rng(300 + seed)
+            q = rng.normal(size=3) * 0.3
+            fs = [bent_manifold(q + sigma * rng.normal(size=3), 3, 2, rng) for _ in range(8)]
+            fs.append(bent_manifold(q + np.array([0.9, -0.8, 0.7]), 3, 2, rng))
+            res = vote_detailed(fs, 2, box(3), np.random.default_rng(seed), noise_floor=True)
+            assert not res.linear_solution and res.used == list(range(8))  # the outlier is not used
+            voxel = 2 * res.half_width / 10
+            assert 0.5 * sigma < voxel < 5 * sigma
+            assert np.linalg.norm(res.point - q) < 3 * sigma
+            zooms[sigma, seed] = res.n_zooms
+    for seed in range(3):
+        assert 2 <= zooms[1e-3, seed] - zooms[1e-2, seed] <= 5
