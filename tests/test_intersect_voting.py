@@ -153,3 +153,24 @@ def test_noise_floor_stops_where_the_voxels_reach_the_scatter():
             zooms[sigma, seed] = res.n_zooms
     for seed in range(3):
         assert 2 <= zooms[1e-3, seed] - zooms[1e-2, seed] <= 5
+
+
+def test_vote_grid_box_searches_the_box_of_the_grids():
+    from sfmcal.intersect.voting import vote_grid_box
+
+    sigma = 1e-3
+    rng = np.random.default_rng(310)
+    q = rng.normal(size=3) * 0.3
+    fs = [bent_manifold(q + sigma * rng.normal(size=3), 3, 2, rng) for _ in range(6)]
+    u = (np.arange(30) + 0.5) / 30
+    uu = np.stack(np.meshgrid(u, u, indexing="ij"), axis=-1).reshape(-1, 2)
+    grids = [f(uu).reshape(30, 30, 3) for f in fs]
+    grids[0][:5] = np.nan  # undefined lattice points are ignored
+    res = vote_grid_box(fs, grids, 2, np.random.default_rng(0))
+    pts = np.concatenate([g.reshape(-1, 3) for g in grids])
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    lo, hi = np.quantile(pts, 0.02, axis=0), np.quantile(pts, 0.98, axis=0)
+    assert np.linalg.norm(res.point - q) < 3 * sigma and not res.linear_solution  # noise_floor is on
+    assert res.n_zooms >= 5 and np.all(np.abs(res.centre - (lo + hi) / 2) <= np.max(hi - lo) / 2)
+    with pytest.raises(CalibrationError, match="finite point"):
+        vote_grid_box(fs, [np.full((3, 3, 3), np.nan)] * 6, 2, np.random.default_rng(0))
