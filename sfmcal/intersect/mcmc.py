@@ -373,11 +373,12 @@ def _chains_2d(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_j
     """Run C Metropolis chains side by side on three 2-manifold grids (seed §5.3, Fig. 9).
 
     lat, sub: (C, 3, 2) int starting lattice / sub-lattice positions; X: (C, 3, k) their points;
-    T: :func:`_triangle_table`. At each step every chain makes one proposal for the same manifold i (drawn uniformly per
-    step: a chain's own sequence of proposals has exactly the seed's law, and manifold i's state
-    in all chains is then one contiguous row): with probability p_coarse a coarse move (±1 on a
-    random lattice axis), else a fine one (±1 on a random sub-lattice axis), both modulo the
-    axis length; with probability p_jump a uniform redraw instead. A state is two flat indices
+    T: :func:`_triangle_table`. At each step every chain makes one proposal for the same
+    manifold i (drawn uniformly per step: a chain's own sequence of proposals has exactly the
+    seed's law, and manifold i's state in all chains is then one contiguous row): with
+    probability p_coarse a coarse move (±1 on a random lattice axis), else a fine one (±1 on a
+    random sub-lattice axis), both modulo the axis length; with probability p_jump a uniform
+    redraw instead. A state is two flat indices
     per manifold (square, sub-lattice point); a proposal is one lookup in a neighbour table, its
     point one lookup in the triangle table. Each chain keeps its three pairwise distances, so a
     proposal costs two new distances. Test: accept when ``D_T + eps < (D_S + eps) U``, U =
@@ -436,7 +437,9 @@ def _chains_2d(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_j
     to[jt, 0, jc] = (jman * s1 + jp) * s2 + jq
     to[jt, 1, jc] = rng.integers(0, mm, size=len(jt))
     any_jump = jump.any(axis=1).tolist()
-    U = np.exp(rng.standard_exponential((n_steps, C), dtype=np.float32) * np.float32(1.0 / mu)).astype(float)
+    with np.errstate(over="ignore"):
+        U = np.exp(rng.standard_exponential((n_steps, C), dtype=np.float32) * np.float32(1.0 / mu)).astype(float)
+    np.minimum(U, 1e300, out=U)  # (a tiny mu: "accept", without inf * 0 at D = 0)
     E = eps * (U - 1.0)  # D_T + eps < (D_S + eps) U  <=>  D_T < D_S U + E
 
     rows = [(state[i], Xs[i], P[i], P[j], P[l], j, l) for i, (j, l) in enumerate([(1, 2), (2, 0), (0, 1)])]
