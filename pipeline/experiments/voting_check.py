@@ -31,15 +31,15 @@ DATASET = DataSet(5, 1.0)
 
 
 def run_one(task: tuple) -> list[dict]:
-    """One trial: (trial, seed, methods) -> one row per method (status ok / failed / error)."""
+    """One trial: (trial, seed, methods, noise px) -> one row per method (status ok / failed / error)."""
     from sfmcal.calibrate import calibrate_tracks
     from sfmcal.errors import CalibrationError, DegenerateError
     from sfmcal.synthetic import random_scene
 
-    trial, seed, methods = task
-    ss = trial_seed(seed, DATASET, trial)
+    trial, seed, methods, noise = task
+    ds = DataSet(DATASET.n_views, float(noise))
+    ss = trial_seed(seed, ds, trial)
     rng = np.random.default_rng(ss)
-    ds = DATASET
     scene = random_scene(rng, ds.n_views, lens=ds.lens, object_width=ds.object_width, noise=float(ds.noise),
                          n_points=ds.n_points)
     method_seed = int(ss.generate_state(1)[0] % (2**31))
@@ -91,11 +91,12 @@ def main(argv=None) -> None:
     ap.add_argument("--first", type=int, default=0, help="first trial index")
     ap.add_argument("--seed", type=int, default=0, help="the experiment seed (as sfmcal experiment seed --seed)")
     ap.add_argument("--methods", default="surfit,voting")
+    ap.add_argument("--noise", type=float, default=1.0, help="px of uniform noise (another value: other scenes)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--csv", default=None, help="write one row per trial and method here")
     args = ap.parse_args(argv)
     methods = tuple(args.methods.split(","))
-    tasks = [(t, args.seed, methods) for t in range(args.first, args.first + args.trials)]
+    tasks = [(t, args.seed, methods, args.noise) for t in range(args.first, args.first + args.trials)]
     rows: list[dict] = []
     t0 = time.perf_counter()
     if args.workers <= 1:
@@ -112,7 +113,7 @@ def main(argv=None) -> None:
         if r["status"] != "ok":
             print(f"trial {r['trial']} {r['method']}: {r['status']}: {r['message']}")
     print(summarise(rows, methods))
-    print(f"({len(tasks)} trials, {time.perf_counter() - t0:.0f} s wall, {args.workers} workers)")
+    print(f"({len(tasks)} trials at {args.noise:g} px, {time.perf_counter() - t0:.0f} s wall, {args.workers} workers)")
     if args.csv:
         keys = ["trial", "method", "status", "error", "seconds", "cpu_seconds", "t_intersection", "message"]
         tmp = args.csv + ".tmp"
