@@ -24,6 +24,10 @@ from sfmcal.lm import schur_lm
 #: stop when an LM step lowers the robust cost by less than this fraction (the Huber IRLS then
 #: creeps by ~1e-7 per iteration while K moves by < 0.01 px: measured on fountain-P11)
 FTOL = 1e-7
+#: ... or when it moves no intrinsic by more than this fraction of fx + fy (fx, fy, cx, cy, skew;
+#: k1 absolute): 2e-3 px for 1000 px focal lengths (the reweighting then creeps on by ~5e-4 px
+#: per iteration for tens of iterations: measured on fountain-P11)
+K_XTOL = 1e-6
 
 
 @dataclass
@@ -168,7 +172,9 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
         state0 = (np.asarray(Kvec, float), Rc, tc, X[pts])
         r0 = evaluate(state0, False)
         out = schur_lm(evaluate, update, state0, cslot, pslot, ni, 6, nc, len(pts), fixed=fixed,
-                       loss=loss, f_scale=f_scale, max_iterations=max_nfev, ftol=FTOL)
+                       loss=loss, f_scale=f_scale, max_iterations=max_nfev, ftol=FTOL,
+                       global_scale=np.r_[[abs(K[0, 0]) + abs(K[1, 1])] * (ni - int(refine_k1)), [1.0] * int(refine_k1)],
+                       global_xtol=K_XTOL)
         kv, Rs, ts, Xs = out.state
         Kp, k1p = kmat(kv)
         rms0 = float(np.sqrt(np.mean(r0**2)))

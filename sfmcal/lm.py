@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from threadpoolctl import threadpool_limits
 
 
 @dataclass
@@ -98,6 +99,8 @@ def schur_lm(
     max_iterations: int = 100,
     ftol: float = 1e-10,
     lam0: float = 1e-3,
+    global_scale: np.ndarray | None = None,
+    global_xtol: float = 0.0,
 ) -> LMResult:
     """Minimise ``sum_o rho(|r_o|)`` by Levenberg–Marquardt with Schur-complement steps.
 
@@ -111,10 +114,24 @@ def schur_lm(
     loss: "linear" or "huber" (scale ``f_scale``, in the units of r).
     Marquardt damping: the diagonal of the normal matrix scaled by (1 + lambda); lambda from
     ``lam0``, divided by 3 on a successful step and multiplied by 10 on a failed one.
-    Stops when a successful step lowers the cost by less than ``ftol`` relatively, or after
-    ``max_iterations`` Jacobian evaluations.
+    Stops when a successful step lowers the cost by less than ``ftol`` relatively; or, given
+    ``global_scale`` (n_global,) and ``global_xtol``, when it lowers it by less than 1e-5 and moves
+    every global parameter by less than ``global_xtol * global_scale`` (a robust loss's
+    reweighting can creep on for many iterations after the global parameters have settled);
+    or after ``max_iterations`` Jacobian evaluations.
+    BLAS runs on one thread here: the products are small (tens of parameters by thousands of
+    point coordinates), and OpenBLAS's threads made them ~6x slower on a loaded 2-core machine
+    (measured on Herz-Jesus-P8's projective adjustment).
     Returns an :class:`LMResult`.
     """
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points,
+                        fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol)
+
+
+def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points,
+             fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol) -> LMResult:
+    """The iterations of :func:`schur_lm` (same arguments)."""
     cam_idx = np.asarray(cam_idx, np.int64)
     pt_idx = np.asarray(pt_idx, np.int64)
     L = len(cam_idx)
@@ -175,6 +192,9 @@ def schur_lm(
                 state, cost, r = new_state, new_cost, r_new
                 lam = max(lam / 3.0, 1e-12)
                 if rel < ftol:
+                    converged = True
+                elif (global_scale is not None and rel < 1e-5
+                      and np.all(np.abs(dcam[:n_global]) < global_xtol * np.asarray(global_scale))):
                     converged = True
                 break
             lam *= 10.0

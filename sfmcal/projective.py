@@ -34,7 +34,7 @@ from sfmcal.epipolar import (
     ransac_fundamental,
 )
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
-from sfmcal.linalg import frobenius_normalize, left_null_vector, normalize, skew
+from sfmcal.linalg import frobenius_normalize, left_null_vector, normalize, null_vector, skew
 from sfmcal.lm import schur_lm
 
 #: fewest points for a DLT resection (11 dof, 2 equations per point: 6 points)
@@ -206,7 +206,7 @@ def _complement_bases(V: np.ndarray) -> np.ndarray:
 
 def _bundle_adjust(
     P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs, loss: str = "linear", f_scale: float = 1.0,
-    max_iterations: int = 50,
+    max_iterations: int = 200,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Projective bundle adjustment (HZ §18.1) of cameras P (c, 3, 4) and points X (4, p).
 
@@ -214,8 +214,12 @@ def _bundle_adjust(
     Levenberg–Marquardt with exact Schur-complement steps (:func:`sfmcal.lm.schur_lm`) and an
     analytic Jacobian. At every step each camera moves in the affine chart ``P0 + sum_k d_k B_k``
     orthogonal to its current P0 (11 dof) and each point in ``X0 + N e`` orthogonal to X0 (3 dof),
-    then both are renormalised: scale drops out, the remaining 15-dof projective gauge is held by
-    the Marquardt damping. loss: "linear" or "huber", f_scale in the units of obs.
+    then both are renormalised, so scale drops out. The 15-dof projective gauge is fixed: the
+    first camera is held, and the second camera does not move along ``e w^T`` (w in R^4, e its
+    image of the first camera's centre), the action on it of the transformations ``I + C w^T``
+    that leave the first camera in place (its last 4 chart directions, held). Without this the
+    reduced system is singular up to the damping and LM crawls (measured on Herz-Jesus-P8: 50
+    iterations without converging). loss: "linear" or "huber", f_scale in the units of obs.
     Returns the refined P, X (unit norms).
     """
     c = P.shape[0]
@@ -223,7 +227,15 @@ def _bundle_adjust(
     pt_idx = np.asarray(pt_idx, np.int64)
 
     def chart(Pn, Xn):
-        return Pn, Xn, _complement_bases(Pn), _complement_bases(Xn)
+        BP = _complement_bases(Pn)
+        if c > 1:  # the second camera's basis: 7 free directions, then the 4 gauge directions
+            C0 = null_vector(Pn[0].reshape(3, 4))
+            e = Pn[1].reshape(3, 4) @ C0
+            G = np.einsum("i,kj->kij", e, np.eye(4)).reshape(4, 12)  # e u_k^T
+            G = G - np.outer(G @ Pn[1], Pn[1])  # within the chart (orthogonal to P1)
+            Q, _ = np.linalg.qr(np.concatenate([Pn[1][:, None], G.T], axis=1), mode="complete")
+            BP[1] = np.concatenate([Q[:, 5:], Q[:, 1:5]], axis=1)
+        return Pn, Xn, BP, _complement_bases(Xn)
 
     def evaluate(state, with_jacobian):
         Pn, Xn, BP, BX = state
@@ -248,8 +260,12 @@ def _bundle_adjust(
         return chart(normalize(Pn + np.einsum("cij,cj->ci", BP, dc)), normalize(Xn + np.einsum("pij,pj->pi", BX, dp)))
 
     state = chart(frobenius_normalize(P).reshape(c, 12), normalize(X.T))
-    out = schur_lm(evaluate, update, state, cam_idx, pt_idx, 0, 11, c, X.shape[1], loss=loss,
-                   f_scale=f_scale, max_iterations=max_iterations, ftol=1e-10)
+    fixed = np.zeros(11 * c, bool)
+    fixed[:11] = True
+    if c > 1:
+        fixed[11 + 7:22] = True
+    out = schur_lm(evaluate, update, state, cam_idx, pt_idx, 0, 11, c, X.shape[1], fixed=fixed,
+                   loss=loss, f_scale=f_scale, max_iterations=max_iterations, ftol=1e-10)
     Pn, Xn, _, _ = out.state
     return Pn.reshape(c, 3, 4), Xn.T
 
