@@ -191,9 +191,7 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
                 rel = (cost - new_cost) / max(cost, 1e-300)
                 state, cost, r = new_state, new_cost, r_new
                 lam = max(lam / 3.0, 1e-12)
-                if rel < ftol:
-                    converged = True
-                elif (global_scale is not None and rel < 1e-5
+                if rel < ftol or (global_scale is not None and rel < 1e-5
                       and np.all(np.abs(dcam[:n_global]) < global_xtol * np.asarray(global_scale))):
                     converged = True
                 break

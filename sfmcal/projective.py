@@ -34,7 +34,13 @@ from sfmcal.epipolar import (
     ransac_fundamental,
 )
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
-from sfmcal.linalg import frobenius_normalize, left_null_vector, normalize, null_vector, skew
+from sfmcal.linalg import (
+    frobenius_normalize,
+    left_null_vector,
+    normalize,
+    null_vector,
+    skew,
+)
 from sfmcal.lm import schur_lm
 
 #: fewest points for a DLT resection (11 dof, 2 equations per point: 6 points)
