@@ -466,9 +466,26 @@ def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | No
                 ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"MCMC, {what}")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel(("MCMC iterations per RANSAC iteration (30 RANSAC iterations)" if figure == "29" else
-                       "RANSAC iterations (100000 MCMC iterations each)") + "; failure = inf")
-        ax.set_ylabel("median error (Frobenius)")
+        ax.set_xlabel("MCMC iterations per RANSAC iteration (30 RANSAC it.)" if figure == "29" else
+                      "RANSAC iterations (100000 MCMC it. each)")
+        ax.set_ylabel("median error (Frobenius; a failure = inf)")
+        # noiseless data: the median error is ~1e-16 wherever most trials succeed, so the
+        # failures (right axis) are what these two figures measure
+        ax2 = ax.twinx()
+        xs, fail, share = [], [], []
+        for s in series:
+            sel = [r for r in rows if r.get("series") == s.label]
+            if sel:
+                xs.append(float(sel[0][key_x]))
+                fail.append(100 * failure_fraction(sel))
+                ok = [r for r in sel if r["status"] == "ok"]
+                share.append(100 * float(np.median(_vals(ok, "n_candidates") / _vals(ok, "n_triples"))) if ok
+                             else 0.0)
+        ax2.plot(xs, fail, color="C3", marker="s", ms=4, label="failed trials (%)")
+        ax2.plot(xs, share, color="C2", marker="^", ms=4, ls=":", label="RANSAC iterations with a point (%, median)")
+        ax2.set_ylim(0, 100)
+        ax2.set_ylabel("%")
+        ax2.legend(fontsize=6, loc="center right")
     elif figure == "19":
         for s in series:
             t = _vals(rows, "t_intersection", series=s.label, method="surfit")
