@@ -113,7 +113,9 @@ def schur_lm(
     fixed: optional (n_global + n_cams * n_cam_params,) bool, parameters held (the gauge).
     loss: "linear" or "huber" (scale ``f_scale``, in the units of r).
     Marquardt damping: the diagonal of the normal matrix scaled by (1 + lambda); lambda from
-    ``lam0``, divided by 3 on a successful step and multiplied by 10 on a failed one.
+    ``lam0``, updated by Nielsen's rule (Madsen, Nielsen & Tingleff, *Methods for Non-Linear
+    Least Squares Problems*, 2004, §3.2): times ``max(1/3, 1 - (2 rho - 1)^3)`` after a step with
+    gain ratio rho, times nu = 2, 4, 8, … after failed ones.
     Stops when a successful step lowers the cost by less than ``ftol`` relatively; or, given
     ``global_scale`` (n_global,) and ``global_xtol``, when it lowers it by less than 1e-5 and moves
     every global parameter by less than ``global_xtol * global_scale`` (a robust loss's
@@ -150,6 +152,7 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
     r = evaluate(state, False)
     cost = robust_cost(r, loss, f_scale)
     lam = lam0
+    nu = 2.0
     it = 0
     converged = False
     while it < max_iterations:
@@ -189,13 +192,19 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
             new_cost = robust_cost(r_new, loss, f_scale)
             if np.isfinite(new_cost) and new_cost < cost:
                 rel = (cost - new_cost) / max(cost, 1e-300)
+                # Nielsen's damping update from the gain ratio rho = actual / predicted decrease
+                pred = (-(gc @ dcam) - np.sum(gp * dp) + lam * (np.sum(np.maximum(dU, 1e-12) * dcam**2)
+                                                                + np.sum(np.maximum(dV, 1e-12) * dp**2)))
+                rho = (cost - new_cost) / pred if pred > 0 else 1.0
                 state, cost, r = new_state, new_cost, r_new
-                lam = max(lam / 3.0, 1e-12)
+                lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 1e-12)
+                nu = 2.0
                 if rel < ftol or (global_scale is not None and rel < 1e-5
                       and np.all(np.abs(dcam[:n_global]) < global_xtol * np.asarray(global_scale))):
                     converged = True
                 break
-            lam *= 10.0
+            lam *= nu
+            nu *= 2.0
             if lam > 1e12:  # no descent direction left: at a minimum to machine precision
                 converged = True
                 break

@@ -45,6 +45,12 @@ from sfmcal.lm import schur_lm
 
 #: fewest points for a DLT resection (11 dof, 2 equations per point: 6 points)
 MIN_RESECTION_POINTS = 6
+#: the projective BA stops when an LM step lowers the cost by less than this fraction
+BA_FTOL = 1e-10
+#: with outlier removal, the first BA round only has to expose the gross errors: with them in,
+#: the robust loss's reweighting converges slowly (~180 iterations on fountain-P11), without
+#: them the next round converges in tens
+FIRST_ROUND_ITERATIONS = 40
 
 
 def _view_normalizations(tracks: np.ndarray, vis: np.ndarray) -> np.ndarray:
@@ -271,7 +277,7 @@ def _bundle_adjust(
     if c > 1:
         fixed[11 + 7:22] = True
     out = schur_lm(evaluate, update, state, cam_idx, pt_idx, 0, 11, c, X.shape[1], fixed=fixed,
-                   loss=loss, f_scale=f_scale, max_iterations=max_iterations, ftol=1e-10)
+                   loss=loss, f_scale=f_scale, max_iterations=max_iterations, ftol=BA_FTOL)
     Pn, Xn, _, _ = out.state
     return Pn.reshape(c, 3, 4), Xn.T
 
@@ -454,8 +460,10 @@ def projective_reconstruction(
     if bundle_adjust:
         for _round in range(4):
             ci, pj = np.nonzero(obs_mask)
+            first = _round == 0 and outlier_threshold is not None
             Pr, Xr = _bundle_adjust(
-                Pr, Xr, ci, pj, xs[ci, pj], loss=loss, f_scale=loss_scale * T[0, 0]
+                Pr, Xr, ci, pj, xs[ci, pj], loss=loss, f_scale=loss_scale * T[0, 0],
+                max_iterations=FIRST_ROUND_ITERATIONS if first else 200,
             )
             if outlier_threshold is None:
                 break
