@@ -35,12 +35,13 @@ infinity lies 1e-4 - 3e-3 (a-space, rounded basis) from most of the ten manifold
 0.13 from one or two; the search box holds it (30 of 30 scenes). Zooming on, the voxels became
 as fine as that scatter, no voxel kept 75 % of the votes, and the vote backtracked until it
 failed (measured: 3 of 3 scenes failed after 43-56 s, at voxels of 6e-4 - 3e-3). So the scatter
-is the floor: the first zoomed region whose vote fails ends the search, and the previous
-region's winner neighbourhood gives the point, by a least-squares Eq. 11 over the local flats
+is the floor: the first zoomed region whose vote fails ends the search (once two zooms have
+succeeded; before that a failure backtracks, as a coarse winner may be a crowd of sheets
+elsewhere), and the previous region's winner neighbourhood gives the point, by a least-squares Eq. 11 over the local flats
 of the manifolds that voted there (:func:`local_intersection`), or else its centre of votes.
-Measured on 30 such scenes: final voxels 1.8 x (median) the 75 %-quantile distance of the truth
+Measured on 30 such scenes: final voxels 1.7 x (median) the 75 %-quantile distance of the truth
 from the manifolds, the truth inside the final region in 29, the point 1.8e-3 (median, max
-1.1e-2) from it, 1.1 s CPU (median, max 2.9 s). The point is approximate; the calibrator ranks
+1.1e-2) from it, 1.1 s CPU (median, max 3.2 s). The point is approximate; the calibrator ranks
 and polishes it like every other method's candidates.
 
 Deviations, on purpose: a manifold that cannot make new fecund samples for
@@ -207,6 +208,7 @@ def vote_detailed(
     max_backtracks: int = 5,
     com_radius: int | None = None,
     noise_floor: bool = False,
+    min_noise_zooms: int = 2,
 ) -> VoteResult:
     """A mutual intersection point of n >= 3 manifolds by voting (seed Fig. 8 with App. C.1–C.2).
 
@@ -232,7 +234,11 @@ def vote_detailed(
     mutual scatter) or loses too many manifolds, do not backtrack but stop and return the
     least-squares Eq. 11 point of the previous region (see :func:`local_intersection`; its
     centre of votes when that has no solution in the winner's neighbourhood), with
-    ``linear_solution`` False; the zoomed region's sampling is capped at the sufficient count,
+    ``linear_solution`` False (a failure in the first ``min_noise_zooms`` zoomed regions, whose
+    voxels are still coarse, is rather a spurious winner of crowded sheets and backtracks as
+    usual: measured on a 1-px scene whose first winner was 0.42 from the truth); a region whose
+    failure finishes has its sampling capped at the sufficient count (the others grow it as
+    usual: capped, a correct coarse winner was lost on another 1-px scene),
     and the exact Eq. 11 finish needs more flats than determine a point (so that its miss test
     can reject flats that only nearly meet).
     returns :class:`VoteResult`. Raises CalibrationError when fewer than min_manifolds
@@ -385,14 +391,15 @@ def vote_detailed(
                     break
                 min_fecund += minimum_fecund_increment
                 all_done = all(m.exhausted for m in mans if m.active)
-                cap = sufficient_fecund_count if (noise_floor and n_zooms > 0) else max_fecund_count
+                at_floor = noise_floor and n_zooms - 1 >= min_noise_zooms  # a failure here finishes
+                cap = sufficient_fecund_count if at_floor else max_fecund_count
                 if min_fecund > cap or all_done:
                     raise CalibrationError(
                         f"voting found no voxel shared by {threshold} manifolds (best: {score[best]}) after "
                         f"{n_zooms} zoom-ins; the manifolds may not intersect in the search region"
                     )
         except CalibrationError:
-            if noise_floor and last_fit is not None:
+            if noise_floor and last_fit is not None and n_zooms - 1 >= min_noise_zooms:
                 # the voxels are finer than the manifolds' scatter: finish in the previous region
                 q, used, (c_prev, h_prev) = last_fit
                 return VoteResult(q, c_prev, h_prev, n_zooms - 1, np.array([m.active for m in mans]), used, False,
