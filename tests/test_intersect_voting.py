@@ -174,3 +174,35 @@ def test_vote_grid_box_searches_the_box_of_the_grids():
     assert res.n_zooms >= 5 and np.all(np.abs(res.centre - (lo + hi) / 2) <= np.max(hi - lo) / 2)
     with pytest.raises(CalibrationError, match="finite point"):
         vote_grid_box(fs, [np.full((3, 3, 3), np.nan)] * 6, 2, np.random.default_rng(0))
+
+
+# ---------------------------------------------------------------- inside the calibrator at 1 px
+def _calibrate_1px(seed, method, **kw):
+    from sfmcal.calibrate import calibrate_tracks
+    from sfmcal.synthetic import random_scene
+
+    sc = random_scene(np.random.default_rng(seed), 5, lens="wide", object_width=170.0, noise=1.0)
+    r = calibrate_tracks(sc.tracks, sc.image_size, method=method, seed=seed, bundle_adjust=False, **kw)
+    K, K2 = sc.K / np.linalg.norm(sc.K), r.K_self_calibration / np.linalg.norm(r.K_self_calibration)
+    return float(np.linalg.norm(K - K2)), r
+
+
+def test_calibrator_voting_at_1px_matches_surfit():
+    """Issue 3: voting succeeds on a 1-px §7.1 scene within 3x SURFIT's error (after the same
+    ranking and Eq. 21 polish), in a few seconds (before the noise floor: failed after ~40 s)."""
+    e_s, _ = _calibrate_1px(500, "surfit")
+    e_v, r = _calibrate_1px(500, "voting")
+    assert r.method == "voting" and len(r.candidates) == 1
+    assert e_v < 3 * e_s and e_v < 3e-3
+    assert r.timings["intersection"] < 20
+
+
+@pytest.mark.slow
+def test_calibrator_voting_at_1px_on_several_scenes():
+    for seed in (501, 502, 503, 504):
+        e_s, _ = _calibrate_1px(seed, "surfit")
+        e_v, _ = _calibrate_1px(seed, "voting")
+        assert e_v < 3 * e_s and e_v < 3e-3
+        # the vote itself (before the polish) lands near the polished plane
+        e_raw, _ = _calibrate_1px(seed, "voting", refine=False)
+        assert e_raw < 0.05
