@@ -228,7 +228,8 @@ def _modulus_lm(problem: _Problem, rng: np.random.Generator, n_starts: int = 30)
 # ------------------------------------------------------------------------------- public API
 def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0, *, points=None,
                       grid_size: int = 50, refine: bool = True,
-                      goodness_config: GoodnessConfig = GoodnessConfig()) -> CalibrationResult:
+                      goodness_config: GoodnessConfig = GoodnessConfig(), mcmc_iterations: int | None = None,
+                      ransac_iterations: int | None = None, mcmc_restarts: int | None = None) -> CalibrationResult:
     """Self-calibrate from projective cameras of one basis (stratified, seed §4.3-4.4, §5).
 
     cameras: (n, 3, 4) projective cameras in pixel coordinates, one basis, preferably "rounded"
@@ -237,6 +238,11 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     method: one of :data:`METHODS` (the Kruppa methods need F's only: use
     :func:`calibrate_tracks` or :func:`sfmcal.kruppa_direct`). seed: for RANSAC/MCMC/voting.
     points: optional (4, m) points of the basis, returned with the result.
+    mcmc_iterations, ransac_iterations, mcmc_restarts (``method="mcmc"`` only; seed §5.3, §8.5,
+    Table 4): Metropolis iterations per RANSAC iteration (200 chains x ``mcmc_iterations / 200``
+    steps), the number of RANSAC iterations (random triples of manifolds; None: every triple at
+    most once, at most 10), and the reruns of a triple's search when it finds no point; None
+    for the iterations or the reruns: the defaults of :func:`sfmcal.intersect.mcmc.mcmc_intersect`.
     Returns :class:`CalibrationResult`. Raises CalibrationError when no plausible K is found.
     """
     if method not in METHODS:
@@ -261,7 +267,8 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
         grids = [_grid(m, grid_size, problem.halfspace) for m in problem.manifolds]
         timings["grids"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        raw, sources = _intersect(problem, grids, method, rng)
+        raw, sources = _intersect(problem, grids, method, rng, mcmc_iterations=mcmc_iterations,
+                                  ransac_iterations=ransac_iterations, mcmc_restarts=mcmc_restarts)
     timings["intersection"] = time.perf_counter() - t0
     if len(raw) == 0:
         raise CalibrationError(
@@ -325,36 +332,53 @@ def note_criticality(result: CalibrationResult) -> None:
             "aspect ratio are poorly determined; add views taken with the camera tilted or rolled")
 
 
-def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Generator):
-    """Run an intersection algorithm; returns (points (N, 3), sources: tuples of manifold indices)."""
+def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Generator, *,
+               mcmc_iterations: int | None = None, ransac_iterations: int | None = None,
+               mcmc_restarts: int | None = None):
+    """Run an intersection algorithm; returns (points (N, 3), sources: tuples of manifold indices).
+    The mcmc_* and ransac_iterations options are those of :func:`calibrate_cameras`."""
     if method == "surfit":
         from sfmcal.intersect.surfit import surfit_ransac
         cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng)
         return cands.points, [tuple(t) for t in cands.triples]
     if method == "mcmc":
         from sfmcal.intersect.mcmc import mcmc_intersect
+        if any(v is not None and v < low for v, low in ((mcmc_iterations, 1), (ransac_iterations, 1),
+                                                          (mcmc_restarts, 0))):
+            raise SfmcalError(f"MCMC needs mcmc_iterations >= 1, ransac_iterations >= 1 and mcmc_restarts >= 0, got "
+                              f"{mcmc_iterations}, {ransac_iterations}, {mcmc_restarts}", 2)
+        options = {} if mcmc_restarts is None else {"max_restarts": int(mcmc_restarts)}
+        if mcmc_iterations is not None:
+            options["n_chains"] = min(200, int(mcmc_iterations))
+            options["n_steps"] = max(1, int(round(mcmc_iterations / options["n_chains"])))
         pts, src = [], []
         triples = list(itertools.combinations(range(len(grids)), 3))
-        pick = rng.permutation(len(triples))[: min(len(triples), 10)]
+        n_ransac = min(len(triples), 10) if ransac_iterations is None else int(ransac_iterations)
+        # §8.5: each RANSAC iteration draws three manifolds at random; here every triple is drawn
+        # once (random order) before any is drawn again, so few iterations cover distinct triples
+        # and more iterations than triples rerun the (stochastic) search on the same ones
+        n_perm = -(-n_ransac // len(triples))
+        pick = np.concatenate([rng.permutation(len(triples)) for _ in range(n_perm)])[:n_ransac]
         for t in (triples[k] for k in pick):
             try:  # §5.3: one point (or none) per RANSAC triple; mu = 8 (mu = 1 wanders, see intersect/mcmc.py)
-                res = mcmc_intersect([grids[t[0]], grids[t[1]], grids[t[2]]], rng=rng, mu=8.0)
+                res = mcmc_intersect([grids[t[0]], grids[t[1]], grids[t[2]]], rng=rng, mu=8.0, **options)
             except CalibrationError:
                 continue
             pts.append(res.point)
             src.append(t)
         return np.asarray(pts).reshape(-1, 3), src
     if method == "voting":
-        from sfmcal.intersect.voting import vote
+        # §5.2 voting in the box of the (quasi-affinely feasible) grid points; it stops zooming
+        # where the voxels become finer than the noisy manifolds' scatter and finishes by a
+        # least-squares Eq. 11 (intersect/voting.py: noise_floor); the point is then ranked
+        # and polished (Eq. 21) like every other method's candidates
+        from sfmcal.intersect.voting import vote_grid_box
         fns = [(lambda u, m=m: m(u[:, 0], np.pi * u[:, 1])) for m in problem.manifolds]
-        # the search box of §5.2: the extent of the (quasi-affinely feasible) grid points
-        finite = np.concatenate([g[np.all(np.isfinite(g), axis=-1)] for g in grids])
-        lo, hi = np.quantile(finite, 0.02, axis=0), np.quantile(finite, 0.98, axis=0)
         try:
-            p = vote(fns, 2, (lo, hi), rng)
+            res = vote_grid_box(fns, grids, 2, rng)
         except CalibrationError:
             return np.zeros((0, 3)), []
-        return np.asarray(p).reshape(-1, 3), [tuple(range(len(grids)))]
+        return np.asarray(res.point).reshape(-1, 3), [tuple(range(len(grids)))]
     raise SfmcalError(f"unknown method {method!r}", 2)
 
 
