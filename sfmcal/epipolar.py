@@ -150,9 +150,10 @@ def sampson_residual(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndar
     """
     ua = homogeneous(x_a)
     ub = homogeneous(x_b)
-    Fa = np.einsum("...ij,nj->...ni", F, ua)  # (..., N, 3) epipolar lines in B
-    Fb = np.einsum("...ji,nj->...ni", F, ub)  # lines in A
-    num = np.einsum("...ni,ni->...n", Fa, ub)
+    # matmul, not einsum: ~4x faster over RANSAC's batches of hypotheses
+    Fa = ua @ np.swapaxes(F, -1, -2)  # (..., N, 3) epipolar lines in B
+    Fb = ub @ F  # lines in A
+    num = np.sum(Fa * ub, axis=-1)
     den = Fa[..., 0] ** 2 + Fa[..., 1] ** 2 + Fb[..., 0] ** 2 + Fb[..., 1] ** 2
     with np.errstate(divide="ignore", invalid="ignore"):
         return num / np.sqrt(den)
@@ -318,10 +319,10 @@ def transfer_distance(H: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.nda
     ua = homogeneous(x_a)
     ub = homogeneous(x_b)
     with np.errstate(divide="ignore", invalid="ignore"):
-        fa = np.einsum("...ij,nj->...ni", H, ua)
+        fa = ua @ np.swapaxes(H, -1, -2)
         fa = fa[..., :2] / fa[..., 2:]
         Hinv = np.linalg.inv(H)
-        fb = np.einsum("...ij,nj->...ni", Hinv, ub)
+        fb = ub @ np.swapaxes(Hinv, -1, -2)
         fb = fb[..., :2] / fb[..., 2:]
         d2 = np.sum((fa - x_b) ** 2, axis=-1) + np.sum((fb - x_a) ** 2, axis=-1)
     return np.sqrt(0.5 * d2)
