@@ -19,8 +19,8 @@ def command() -> None:
 @command.command("seed")
 @click.option("--trials", default=200, show_default=True, type=click.IntRange(min=1),
               help="Trials per data set (the seed used 204-1700).")
-@click.option("--figures", default="summary,16,17,18,19,20,21,25,26,27,28", show_default=True,
-              help="Comma-separated: summary and/or seed figure numbers 16-21, 25-28.")
+@click.option("--figures", default="summary,16,17,18,19,20,21,25,26,27,28,29,30", show_default=True,
+              help="Comma-separated: summary and/or seed figure numbers 16-21, 25-30.")
 @click.option("-o", "--output", "out_dir", default="docs/experiments", show_default=True,
               type=click.Path(path_type=Path), help="Folder for figN.csv / figN.png / summary.md.")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1), help="Processes.")
@@ -28,7 +28,7 @@ def command() -> None:
 @click.option("--slow-trials", default=None, type=click.IntRange(min=1),
               help="Cap on trials of the slow voting and Kruppa-voting rows of the summary (Kruppa-MCMC: 5x; default: --trials).")
 def seed_command(trials, figures, out_dir, workers, seed, slow_trials) -> None:
-    """The seed's experiments (Figs. 16-21, 25-28 and the acceptance summary) on our generator."""
+    """The seed's experiments (Figs. 16-21, 25-30 and the acceptance summary) on our generator."""
     from tqdm import tqdm
 
     from pipeline.experiments import seed as seed_mod
