@@ -118,8 +118,9 @@ def kruppa_available() -> bool:
 
 
 def figure_series(figure: str, slow_trials: int | None = None) -> list[Series]:
-    """The data sets of a figure (Tables 3-4 with our generator); ``slow_trials`` caps voting and
-    Kruppa-voting in the summary (100-200 s a trial) and Kruppa-MCMC at 5x that (~8 s a trial)."""
+    """The data sets of a figure (Tables 3-4 with our generator); ``slow_trials`` caps voting
+    (~1-2 s a trial since its noise floor) and Kruppa-voting (100-200 s a trial) in the summary,
+    and Kruppa-MCMC at 5x that (~8 s a trial)."""
     W4 = DataSet(4, (0.0, 4.0))
     if figure == "summary":
         out = []
