@@ -8,9 +8,9 @@ From the metric cameras of the self-calibration (``K [R_i | t_i]``, working pixe
    views; a point is kept if it lies in front of every camera that sees it and reprojects within
    ``PRE_BA_OUTLIER_PX = 10`` px in each (stray matches that the projective step never saw);
 3. :func:`sfmcal.bundle.bundle_adjust` (first on the tracks of the projective stage, then —
-   all tracks triangulated again with the adjusted cameras — on all of them) with the Huber loss (``HUBER_PX = 1.5`` px) over
+   all tracks triangulated again with the adjusted cameras — on all of them) with the Huber loss (``HUBER_PX = 1`` px) over
    fx, fy, cx, cy, the poses and the points — skew held at 0 unless ``config.refine_skew``, a
-   radial k1 only with ``config.radial`` — then observations above ``OUTLIER_PX = 4`` px are
+   radial k1 only with ``config.radial`` — then observations above ``OUTLIER_PX = 2`` px are
    removed and the adjustment rerun (inside ``bundle_adjust``);
 4. K converted to the original image size (:meth:`ImageSet.K_to_original`), observations by
    :meth:`ImageSet.to_original`; poses and k1 (on normalised coordinates) are unchanged by the
@@ -36,8 +36,11 @@ from sfmcal.projective import triangulate
 log = get_logger("metric")
 
 PRE_BA_OUTLIER_PX = 10.0
-HUBER_PX = 1.5
-OUTLIER_PX = 4.0
+# SIFT keypoints are good to ~0.3 px; observations 2-4 px off pulled the principal point by
+# 3-4 px on Herz-Jesus-P8 (5.1 px off with 1.5 / 4 px, 2.2 px with 1 / 2 px; fountain-P11 2.5 ->
+# 2.0 px): measured with metric_bundle on the cached tracks, docs/BENCHMARKS.md §3
+HUBER_PX = 1.0
+OUTLIER_PX = 2.0
 MAX_NFEV = 100
 
 
@@ -147,7 +150,7 @@ def stage(ctx) -> None:
     refine_skew = bool(getattr(cfg, "refine_skew", False))
     radial = bool(getattr(cfg, "radial", False))
     ctx.stage_fingerprint("metric", {"skew": refine_skew, "radial": radial, "huber": HUBER_PX,
-                                     "out": OUTLIER_PX, "v": 2})
+                                     "out": OUTLIER_PX, "v": 3})
     cal = ctx.calibration
     xy = ctx.tracks.xy
     subset = getattr(ctx.projective, "selected", None)
