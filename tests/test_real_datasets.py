@@ -1,0 +1,35 @@
+"""Issue 4's acceptance on the real photographs: `sfmcal run` on fountain-P11 and Herz-Jesus-P8
+registers every image and lands within 0.2 % in focal length and 3 px in principal point of the
+ground truth after bundle adjustment, and within 3 % in focal length from self-calibration alone.
+
+Slow (~20-40 s a dataset): `python -m pytest -m slow tests/test_real_datasets.py`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.datasets import load_ground_truth
+from pipeline.metrics import focal_error_percent, principal_point_error_px
+from pipeline.run import PipelineConfig, run_pipeline
+
+DATASETS = (Path(__file__).resolve().parent.parent.parent / "shared" / "datasets").resolve()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["fountain-P11", "Herz-Jesus-P8"])
+def test_strecha_dataset_meets_issue_4(name, tmp_path):
+    if not (DATASETS / name).is_dir():
+        pytest.skip("../shared/datasets not present")
+    gt = load_ground_truth(DATASETS / name)
+    run_pipeline(DATASETS / name / "images", tmp_path / "out", PipelineConfig(mesh="none"))
+    doc = json.loads((tmp_path / "out" / "calibration.json").read_text())
+    assert len(doc["registered_images"]) == doc["n_images"] == len(gt.image_names)
+    K, K_self = np.array(doc["K"]), np.array(doc["K_self_calibration"])
+    assert focal_error_percent(K, gt.K).mean <= 0.2
+    assert principal_point_error_px(K, gt.K) <= 3.0
+    assert focal_error_percent(K_self, gt.K).mean <= 3.0
