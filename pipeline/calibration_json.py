@@ -57,7 +57,10 @@ def calibration_document(ctx) -> dict:
         },
         "radial_k1": float(rec.radial_k1),
         "rotation_axis_spread": cal.extra.get("rotation_axis_spread"),
-        "warnings": [cal.extra["warning"]] if "warning" in cal.extra else [],
+        "warnings": ([cal.extra["warning"]] if "warning" in cal.extra else [])
+        + ([] if m.ba.converged else [(f"the metric bundle adjustment stopped after {m.ba.iterations} "
+                                       "iterations without converging")]),
+        "bundle_adjustment": {"converged": bool(m.ba.converged), "iterations": int(m.ba.iterations)},
         "motion_classes": dict(ctx.summary.get("motion_classes", {})),
         "homography_pairs": int(ctx.summary.get("homography_pairs", 0)),
         "seconds": {k: round(float(v), 3) for k, v in ctx.timings.items()},

@@ -113,6 +113,9 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
                           "calibration is wrong or the views overlap too little: take more overlapping photographs",
                           EXIT_TOO_LITTLE_DATA)
     ba = bundle_adjust(Kb, R, t, X, xy, **opts)
+    if not ba.converged:
+        log.warning(f"the metric bundle adjustment stopped after {ba.iterations} iterations without converging "
+                    f"(RMS {ba.rms_after:.2f} px): K may still be moving; the calibration is reported as it stands")
     return ba, reg
 
 

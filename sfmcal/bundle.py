@@ -32,7 +32,9 @@ K_XTOL = 1e-6
 
 @dataclass
 class BundleResult:
-    """K (3, 3); R (n, 3, 3); t (n, 3); points (m, 3); k1; rms_px before and after; inliers (n, m)."""
+    """K (3, 3); R (n, 3, 3); t (n, 3); points (m, 3); k1; rms_px before and after; inliers (n, m);
+    converged: the (last) LM run stopped by its tolerances, not by ``max_nfev``; iterations: LM
+    iterations of all runs."""
 
     K: np.ndarray
     R: np.ndarray
@@ -42,6 +44,8 @@ class BundleResult:
     rms_before: float
     rms_after: float
     inliers: np.ndarray
+    converged: bool = True
+    iterations: int = 0
 
 
 def decompose_metric_cameras(cameras: np.ndarray, K: np.ndarray):
@@ -180,15 +184,16 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
         rms0 = float(np.sqrt(np.mean(r0**2)))
         rms1 = float(np.sqrt(np.mean(out.residuals**2)))
         err = np.linalg.norm(out.residuals, axis=1)
-        return Kp, k1p, Rs, ts, Xs, pts, rms0, rms1, (ci, pj, err)
+        return Kp, k1p, Rs, ts, Xs, pts, rms0, rms1, (ci, pj, err), (out.converged, out.iterations)
 
-    Kp, k1, Rc, tc, Xp, pts, rms0, rms1, (ci, pj, err) = run(inliers, K, 0.0, R[cams], t[cams])
+    Kp, k1, Rc, tc, Xp, pts, rms0, rms1, (ci, pj, err), (conv, its) = run(inliers, K, 0.0, R[cams], t[cams])
     if outlier_threshold is not None and np.any(err > outlier_threshold):
         inliers[ci[err > outlier_threshold], pj[err > outlier_threshold]] = False
         X[pts] = Xp
-        Kp, k1, Rc, tc, Xp, pts, _, rms1, _ = run(inliers, Kp, k1, Rc, tc)
+        Kp, k1, Rc, tc, Xp, pts, _, rms1, _, (conv, its2) = run(inliers, Kp, k1, Rc, tc)
+        its += its2
     R_out, t_out, X_out = R.copy(), t.copy(), X.copy()
     R_out[cams], t_out[cams] = Rc, tc
     X_out[:] = np.nan
     X_out[pts] = Xp
-    return BundleResult(Kp, R_out, t_out, X_out, float(k1), rms0, rms1, inliers)
+    return BundleResult(Kp, R_out, t_out, X_out, float(k1), rms0, rms1, inliers, bool(conv), int(its))

@@ -65,6 +65,9 @@ def test_noiseless_adjustment_returns_the_truth(seed):
     ba = bundle_adjust(K0, s.R, s.t, X0, s.tracks, refine_skew=True)
     assert ba.rms_before > 1.0
     assert ba.rms_after < 1e-6
+    assert ba.converged and 0 < ba.iterations < 100
+    capped = bundle_adjust(K0, s.R, s.t, X0, s.tracks, refine_skew=True, max_nfev=1)
+    assert not capped.converged and capped.iterations == 1
     np.testing.assert_allclose(ba.K, s.K, atol=1e-5)
     # the gauge: the first camera does not move
     np.testing.assert_allclose(ba.R[0], s.R[0], atol=1e-12)

@@ -273,6 +273,11 @@ def test_calibration_json_document(staged):
     assert doc["image_size"] == list(staged.images.original_size) and doc["method"] == "surfit"
     assert doc["reprojection_error_px"]["median"] == pytest.approx(float(np.median(staged.metric.errors)))
     assert doc["radial_k1"] == 0.0 and doc["seconds"] == {"x": 1.0}
+    assert doc["bundle_adjustment"] == {"converged": True, "iterations": staged.metric.ba.iterations}
+    assert staged.metric.ba.iterations > 0 and not any("bundle adjustment" in w for w in doc["warnings"])
+    staged.metric.ba.converged = False  # a BA stopped by its iteration cap is said so
+    assert any("without converging" in w for w in calibration_document(staged)["warnings"])
+    staged.metric.ba.converged = True
 
 
 def test_calibration_error_reaches_the_cli_as_one_line(tmp_path, monkeypatch, capsys, scene):
