@@ -443,14 +443,11 @@ def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | No
                         if np.any(sel):
                             mids.append(0.5 * (lo + hi))
                             med.append(np.median(e[sel]))
-                    if figure == "summary":
-                        mids = sorted(set(x.tolist()))
-                        med = [np.median(e[x == v]) for v in mids]
                     what = "self-cal." if key == "error_K_self_calibration" else "after BA"
                     ax.plot(mids, med, ls=ls, marker="o", ms=3, label=f"{s.label}, {m}, {what}")
         ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
         ax.set_yscale("log")
-        ax.set_xlabel("noise radius (px), 0.5 px bins" if figure != "summary" else "noise radius (px)")
+        ax.set_xlabel("noise radius (px), 0.5 px bins")
         ax.set_ylabel("median error (Frobenius)")
     elif figure in ("29", "30"):
         key_x = "mcmc_iterations" if figure == "29" else "ransac_iterations"
