@@ -29,8 +29,8 @@ from threadpoolctl import threadpool_limits
 @dataclass
 class LMResult:
     """state: the final parameters (whatever the caller's ``update`` returns); cost: final robust
-    cost; iterations: Jacobian evaluations; converged: the relative decrease fell below ``ftol``
-    (else the iteration limit stopped it); residuals: (L, 2) final residuals."""
+    cost; iterations: Jacobian evaluations; converged: a stopping rule of :func:`schur_lm` ended it
+    (not the iteration limit); residuals: (L, 2) final residuals."""
 
     state: object
     cost: float
@@ -177,7 +177,7 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
             Vinv = np.linalg.inv(Vl)
             Vi = Vinv[pt_idx]
             G = Wo[:, :, 0, None] * Vi[:, None, 0] + Wo[:, :, 1, None] * Vi[:, None, 1] + Wo[:, :, 2, None] * Vi[:, None, 2]  # W V^-1 per observation (L, q, 3)
-            # S = U - sum_p W_p V_p^-1 W_p^T, through a sparse (nc x 3P) matrix W and (3P x nc) V^-1 W^T
+            # S = U - sum_p W_p V_p^-1 W_p^T, as the product of the (nc x 3P) matrices W V^-1 and W
             Gm = _scatter(G, rows, colp, (nc, 3 * n_points), dense)
             GW = Gm @ Wm.T
             S = U + np.diag(lam * np.maximum(dU, 1e-12)) - (GW if dense else GW.toarray())
