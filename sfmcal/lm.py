@@ -25,6 +25,10 @@ import numpy as np
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
+#: the reduced system's W (global + camera parameters x 3 point coordinates) is held dense up to
+#: this many entries (32 MB), sparse beyond
+DENSE_MAX_ENTRIES = 4_000_000
+
 
 @dataclass
 class LMResult:
@@ -146,7 +150,7 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
     q = n_global + n_cam_params
     # W (global + camera parameters x point coordinates) as a dense matrix when it is small
     # (BLAS products), else sparse
-    dense = nc * 3 * n_points <= 4_000_000
+    dense = nc * 3 * n_points <= DENSE_MAX_ENTRIES
     rows = np.repeat(ccols[:, :, None], 3, axis=2).reshape(-1)
     colp = np.broadcast_to(3 * pt_idx[:, None, None] + np.arange(3), (L, q, 3)).reshape(-1)
     r = evaluate(state, False)

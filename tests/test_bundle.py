@@ -140,3 +140,18 @@ def test_schur_lm_solves_a_small_separable_problem():
     np.testing.assert_allclose(out.state[1], c_true, atol=1e-9)
     np.testing.assert_allclose(out.state[2], p_true, atol=1e-9)
     assert robust_cost(np.array([[3.0, 4.0]]), "huber", 1.0) == pytest.approx(2 * 5 - 1)
+
+
+def test_sparse_and_dense_reduced_systems_agree(monkeypatch):
+    """Large problems keep W sparse (sfmcal.lm.DENSE_MAX_ENTRIES); both paths take the same steps."""
+    from sfmcal import lm
+
+    s = _scene(3, noise=1.0)
+    K0 = s.K.copy()
+    K0[0, 0] *= 1.02
+    dense = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, refine_skew=True, loss="huber", f_scale=1.5)
+    monkeypatch.setattr(lm, "DENSE_MAX_ENTRIES", 0)
+    sparse = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, refine_skew=True, loss="huber", f_scale=1.5)
+    assert dense.iterations == sparse.iterations
+    np.testing.assert_allclose(sparse.K, dense.K, rtol=1e-9)
+    np.testing.assert_allclose(sparse.points, dense.points, rtol=1e-7, atol=1e-9)
