@@ -20,14 +20,16 @@ def command() -> None:
 @click.option("--trials", default=200, show_default=True, type=click.IntRange(min=1),
               help="Trials per data set (the seed used 204-1700).")
 @click.option("--figures", default="summary,16,17,18,19,20,21,25,26,27,28,29,30", show_default=True,
-              help="Comma-separated: summary and/or seed figure numbers 16-21, 25-30.")
+              help="Comma-separated: summary, points (the point-count sweep) and/or seed figure numbers 16-21, 25-30.")
 @click.option("-o", "--output", "out_dir", default="docs/experiments", show_default=True,
               type=click.Path(path_type=Path), help="Folder for figN.csv / figN.png / summary.md.")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1), help="Processes.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Base seed of every trial.")
 @click.option("--slow-trials", default=None, type=click.IntRange(min=1),
               help="Cap on trials of the slow voting and Kruppa-voting rows of the summary (Kruppa-MCMC: 5x; default: --trials).")
-def seed_command(trials, figures, out_dir, workers, seed, slow_trials) -> None:
+@click.option("--points", "n_points", default=None, type=click.IntRange(min=8),
+              help="Feature points per scene for every figure but 'points' (the seed does not give its count). [default: 100]")
+def seed_command(trials, figures, out_dir, workers, seed, slow_trials, n_points) -> None:
     """The seed's experiments (Figs. 16-21, 25-30 and the acceptance summary) on our generator."""
     from tqdm import tqdm
 
@@ -41,9 +43,10 @@ def seed_command(trials, figures, out_dir, workers, seed, slow_trials) -> None:
                               f"{', '.join(seed_mod.ALL_FIGURES)}", EXIT_USAGE)
         if f not in seed_mod.ALL_FIGURES:
             raise SfmcalError(f"unknown figure {f!r}: choose from {', '.join(seed_mod.ALL_FIGURES)}", EXIT_USAGE)
-    tasks = seed_mod.plan(figs, trials, seed, slow_trials)
+    tasks = seed_mod.plan(figs, trials, seed, slow_trials, n_points)
     with tqdm(total=len(tasks), desc="trials", unit="trial") as bar:
-        out = seed_mod.run_experiments(figs, trials, out_dir, workers, seed, slow_trials, bar.update)
+        out = seed_mod.run_experiments(figs, trials, out_dir, workers, seed, slow_trials, bar.update,
+                                       n_points)
     for f, rows in out.items():
         failed = sum(r["status"] != "ok" for r in rows)
         click.echo(f"{'summary' if f == 'summary' else 'Fig. ' + f}: {len(rows)} rows, {failed} failed "

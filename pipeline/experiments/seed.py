@@ -24,7 +24,7 @@ import multiprocessing as mp
 import os
 import time
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +37,7 @@ COLUMNS = (
     "t_scene", "t_projective", "t_manifolds", "t_grids", "t_intersection", "t_goodness",
     "t_refinement", "t_metric", "t_bundle_adjustment", "n_triples", "mcmc_iterations", "ransac_iterations",
 )
-ALL_FIGURES = ("summary", "16", "17", "18", "19", "20", "21", "25", "26", "27", "28", "29", "30")
+ALL_FIGURES = ("summary", "points", "16", "17", "18", "19", "20", "21", "25", "26", "27", "28", "29", "30")
 #: figures of the seed we do not regenerate, and why (none left)
 NOT_RUN: dict = {}
 
@@ -117,10 +117,29 @@ def kruppa_available() -> bool:
     return True
 
 
-def figure_series(figure: str, slow_trials: int | None = None) -> list[Series]:
+#: the point counts of the ``points`` sweep, and its noise: the radius at which the seed's Fig. 18
+#: (5 views, wide lens) crosses 1e-3 ("almost 2.4 pixels", §7.2)
+POINTS_SWEEP = (50, 100, 150, 200, 300)
+POINTS_SWEEP_NOISE = 2.4
+
+
+def figure_series(figure: str, slow_trials: int | None = None, n_points: int | None = None) -> list[Series]:
     """The data sets of a figure (Tables 3-4 with our generator); ``slow_trials`` caps voting
     (~1-2 s a trial since its noise floor) and Kruppa-voting (100-200 s a trial) in the summary,
-    and Kruppa-MCMC at 5x that (~8 s a trial)."""
+    and Kruppa-MCMC at 5x that (~8 s a trial). ``n_points`` (default: the DataSet default, 100)
+    sets the feature points per scene of every figure but ``points``, whose series *are* point
+    counts (:data:`POINTS_SWEEP`, 5 views, wide lens, noise :data:`POINTS_SWEEP_NOISE`): the seed
+    does not give its point count, and the sweep measures which count makes our self-calibration
+    cross 1e-3 where the seed's Fig. 18 does."""
+    if figure == "points":
+        return [Series(f"{p} points", DataSet(5, POINTS_SWEEP_NOISE, n_points=p)) for p in POINTS_SWEEP]
+    series = _figure_series(figure, slow_trials)
+    if n_points is not None:
+        series = [replace(s, dataset=replace(s.dataset, n_points=int(n_points))) for s in series]
+    return series
+
+
+def _figure_series(figure: str, slow_trials: int | None) -> list[Series]:
     W4 = DataSet(4, (0.0, 4.0))
     if figure == "summary":
         out = []
@@ -280,12 +299,13 @@ def _init_worker():
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-def plan(figures, trials: int, seed: int, slow_trials: int | None = None) -> list[tuple]:
+def plan(figures, trials: int, seed: int, slow_trials: int | None = None,
+         n_points: int | None = None) -> list[tuple]:
     """The de-duplicated tasks of the figures: one per (data set, trial) with the union of methods,
     trial-major (all data sets' trial 0, then trial 1, ...)."""
     want: dict = {}
     for fig in figures:
-        for s in figure_series(fig, slow_trials):
+        for s in figure_series(fig, slow_trials, n_points):
             n = trials if s.max_trials is None else min(trials, s.max_trials)
             for t in range(n):
                 want.setdefault((s.dataset, t), [])
@@ -329,10 +349,11 @@ def _indexed_trial(item):
 
 
 # ------------------------------------------------------------------------------------ outputs
-def rows_for(figure: str, rows: list[dict], slow_trials: int | None = None) -> list[dict]:
+def rows_for(figure: str, rows: list[dict], slow_trials: int | None = None,
+             n_points: int | None = None) -> list[dict]:
     """The rows of a figure (its data sets and methods), tagged with the figure."""
     out = []
-    for s in figure_series(figure, slow_trials):
+    for s in figure_series(figure, slow_trials, n_points):
         for r in rows:
             if r["dataset"] == s.dataset.key and (r["method"] in s.methods or s.dataset.kind == "intersections"):
                 if s.max_trials is not None and r["trial"] >= s.max_trials:
@@ -384,7 +405,8 @@ def _median_fail_as_inf(rows, key, **where):
     return float(np.median(e))
 
 
-def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | None = None) -> None:
+def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | None = None,
+                n_points: int | None = None) -> None:
     """A PNG in the style of the seed's figure (matplotlib, Agg), about 100 dpi."""
     import matplotlib
 
@@ -392,8 +414,9 @@ def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | No
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=90)
-    series = figure_series(figure, slow_trials)
-    title = f"Fig. {figure} (ours)" if figure != "summary" else "Summary: 5 views, wide, width 170"
+    series = figure_series(figure, slow_trials, n_points)
+    npts = series[0].dataset.n_points if series else 100
+    title = f"Fig. {figure} (ours)" if figure != "summary" else f"Summary: 5 views, wide, width 170, {npts} points"
     if figure in ("16", "17", "27", "28"):
         bins = np.linspace(0, 0.01, 21)
         for s in series:
@@ -424,6 +447,18 @@ def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | No
         ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
         ax.set_yscale("log")
         ax.set_xlabel("noise radius (px); failed methods (median = inf) not drawn")
+        ax.set_ylabel("median error (Frobenius)")
+    elif figure == "points":
+        for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
+            xs = sorted({int(r["n_points"]) for r in rows})
+            med = [_median_fail_as_inf([r for r in rows if int(r["n_points"]) == p], key) for p in xs]
+            what = "self-cal." if key == "error_K_self_calibration" else "after BA"
+            ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"SURFIT, {what}")
+        ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        title = f"Points per scene: 5 views, wide, width 170, noise {POINTS_SWEEP_NOISE:g} px"
+        ax.set_xlabel("feature points per scene")
         ax.set_ylabel("median error (Frobenius)")
     elif figure in ("18", "25", "26"):
         edges = np.arange(0, 4.01, 0.5)
@@ -550,6 +585,26 @@ def summary_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def points_table(rows: list[dict]) -> str:
+    """The ``points`` sweep in numbers (markdown): per point count, trials, failures, the median
+    error of K_self_calibration and of K after BA (percentile-bootstrap 95 %, failures infinite)."""
+    from pipeline.experiments.ml_bound import bootstrap_median_ci
+
+    lines = ["| points | noise (px) | trials | failed | median err K self-cal. (95 %) | median err K after BA (95 %) |",
+             "|---|---|---|---|---|---|"]
+    fmt = lambda m, lo, hi: "fail" if math.isinf(m) else f"{m:.2e} ({lo:.2e} - {hi:.2e})"
+    for p in sorted({int(r["n_points"]) for r in rows}):
+        sel = [r for r in rows if int(r["n_points"]) == p]
+        ok = np.array([r["status"] == "ok" for r in sel])
+        cells = []
+        for key in ("error_K_self_calibration", "error_K"):
+            e = np.where(ok, _vals(sel, key), np.inf)
+            cells.append(fmt(*bootstrap_median_ci(e, np.random.default_rng(p))))
+        lines.append(f"| {p} | {float(sel[0]['noise']):g} | {len(sel)} | {100 * np.mean(~ok):.1f} % | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def intersection_table(rows: list[dict]) -> str:
     """Fig. 20-21 in numbers (markdown): fraction of trials with 0, 1, 2, 3, >= 4 points."""
     lines = ["| grid | trials | failed | 0 | 1 | 2 | 3 | >= 4 | 1 or 2 | median plausible |", "|---|---|---|---|---|---|---|---|---|---|"]
@@ -615,12 +670,12 @@ def mcmc_table(rows: list[dict]) -> str:
 
 
 def run_experiments(figures, trials: int, out_dir: Path, workers: int = 2, seed: int = 0,
-                    slow_trials: int | None = None, progress=None) -> dict:
+                    slow_trials: int | None = None, progress=None, n_points: int | None = None) -> dict:
     """Run the figures and write ``fig<N>.csv``/``fig<N>.png`` (and ``summary.md``) to out_dir.
     Returns {figure: rows}."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    tasks = plan(figures, trials, seed, slow_trials)
+    tasks = plan(figures, trials, seed, slow_trials, n_points)
     partial = out_dir / "partial_rows.jsonl"  # every finished trial, in case the run is cut short
     with open(partial, "w") as log:
         def sink(rows):
@@ -631,18 +686,21 @@ def run_experiments(figures, trials: int, out_dir: Path, workers: int = 2, seed:
 
         rows = run_tasks(tasks, workers, progress, sink)
     partial.unlink()
-    return {fig: render(fig, rows, out_dir, slow_trials) for fig in figures}
+    return {fig: render(fig, rows, out_dir, slow_trials, n_points) for fig in figures}
 
 
-def render(fig: str, rows: list[dict], out_dir: Path, slow_trials: int | None = None) -> list[dict]:
-    """Write a figure's CSV, PNG and (summary, 18/25/26, 20/21) markdown table from its rows."""
+def render(fig: str, rows: list[dict], out_dir: Path, slow_trials: int | None = None,
+           n_points: int | None = None) -> list[dict]:
+    """Write a figure's CSV, PNG and (summary, points, 18/25/26, 20/21) markdown table from its rows."""
     out_dir = Path(out_dir)
-    frows = rows_for(fig, rows, slow_trials)
-    name = "summary" if fig == "summary" else f"fig{fig}"
+    frows = rows_for(fig, rows, slow_trials, n_points)
+    name = fig if fig in ("summary", "points") else f"fig{fig}"
     write_csv(out_dir / f"{name}.csv", frows)
-    plot_figure(fig, frows, out_dir / f"{name}.png", slow_trials)
+    plot_figure(fig, frows, out_dir / f"{name}.png", slow_trials, n_points)
     if fig == "summary":
         (out_dir / "summary.md").write_text(summary_table(frows))
+    if fig == "points":
+        (out_dir / "points.md").write_text(points_table(frows))
     if fig in ("18", "25", "26"):
         (out_dir / f"{name}.md").write_text(noise_bin_table(frows))
     if fig in ("20", "21"):
