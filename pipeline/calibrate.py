@@ -4,8 +4,13 @@ Calls :func:`sfmcal.calibrate.calibrate_cameras` (pairwise modulus-constraint ma
 intersected by ``--method``, candidates ranked by the goodness of §7.7.1, then the linear
 ``omega*`` and the metric upgrade, §4.3) on the registered cameras of :mod:`pipeline.projective`,
 with the WORKING image size and the run's seed. Its K is the pure self-calibration
-(``K_self_calibration`` in calibration.json). There is no fallback: a CalibrationError (exit 7)
-or DegenerateError (exit 6) reaches the user — a guessed K is never substituted.
+(``K_self_calibration`` in calibration.json). A CalibrationError (exit 7) or DegenerateError
+(exit 6) reaches the user — a guessed K is never substituted. The one exception is stated, not
+silent: with ``--critical-motion constrain`` (the default), when the stratified calibration
+fails and the views are confirmed to rotate about one axis (a critical motion), the focal length
+is calibrated under the assumptions of :data:`sfmcal.constrained.ASSUMPTIONS`; the result
+carries them (``assumptions`` and a warning in calibration.json, a WARNING in the log) and the
+metric stage keeps them.
 """
 
 from __future__ import annotations
@@ -17,11 +22,16 @@ from sfmcal.calibrate import Candidate, CalibrationResult, calibrate_cameras
 
 log = get_logger("calibrate")
 
+#: the entries of ``CalibrationResult.extra`` kept in the stage cache (and read by later stages)
+EXTRA_KEYS = ("rotation_axis_spread", "warning", "assumptions", "stratified_failure")
+
 
 def stage(ctx) -> None:
     """The ``calibrate`` stage: fills ``ctx.calibration`` (CalibrationResult, working pixels)."""
     rec = ctx.projective
-    fp = ctx.stage_fingerprint("calibrate", {"method": ctx.config.method, "seed": ctx.config.seed, "v": 2})
+    critical = getattr(ctx.config, "critical_motion", "fail")
+    fp = ctx.stage_fingerprint("calibrate", {"method": ctx.config.method, "seed": ctx.config.seed,
+                                             "critical": critical, "v": 3})
     hit = ctx.out.load_stage("calibrate", fp)
     if hit is not None:
         a, meta = hit
@@ -34,7 +44,7 @@ def stage(ctx) -> None:
         ctx.cached.append("calibrate")
     else:
         res = calibrate_cameras(rec.cameras, ctx.images.size, method=ctx.config.method, seed=ctx.config.seed,
-                                points=rec.points)
+                                points=rec.points, critical_motion=critical)
         ctx.out.save_stage(
             "calibrate",
             {"K": res.K, "plane": np.asarray(res.plane_at_infinity, float), "cameras": res.cameras,
@@ -45,7 +55,7 @@ def stage(ctx) -> None:
              "pairs": [[int(i), int(j)] for i, j in res.pairs],
              "classes": {f"{int(k[0])}-{int(k[1])}": str(v) for k, v in res.motion_classes.items()},
              "method": res.method,
-             "extra": {k: res.extra[k] for k in ("rotation_axis_spread", "warning") if k in res.extra}},
+             "extra": {k: res.extra[k] for k in EXTRA_KEYS if k in res.extra}},
             fingerprint=fp)
     ctx.calibration = res
     g = [c.goodness for c in res.candidates[:3]]

@@ -14,6 +14,13 @@ Keys (every K and pixel quantity for the ORIGINAL image size, the images as give
     points               number of 3D points after bundle adjustment
     reprojection_error_px  {"mean", "median", "rms"} after bundle adjustment, original px
     radial_k1            k1 on normalised coordinates (0 unless --radial)
+    assumptions          what K was NOT calibrated but assumed: [] normally; on a critical motion
+                         with --critical-motion constrain, ["zero skew", "square pixels",
+                         "principal point at the image centre"] (only the focal length is measured)
+    stratified_failure   why the full self-calibration failed (only when assumptions were made)
+    rotation_axis_spread singular values of the rotation axes (second < 0.1: near-critical)
+    warnings             what the user should know: near-critical motion, assumptions, BA capped
+    bundle_adjustment    {"converged", "iterations"} of the metric bundle adjustment
     motion_classes       {class: pairs} from the two-view stage (pairs with a homography included)
     seconds              {stage: seconds} of this run (cached stages take ~0)
     cached               stages reused from the cache
@@ -56,6 +63,8 @@ def calibration_document(ctx) -> dict:
             "rms": float(np.sqrt(np.mean(err**2))) if len(err) else None,
         },
         "radial_k1": float(rec.radial_k1),
+        "assumptions": list(cal.extra.get("assumptions", [])),
+        **({"stratified_failure": cal.extra["stratified_failure"]} if "stratified_failure" in cal.extra else {}),
         "rotation_axis_spread": cal.extra.get("rotation_axis_spread"),
         "warnings": ([cal.extra["warning"]] if "warning" in cal.extra else [])
         + ([] if m.ba.converged else [(f"the metric bundle adjustment stopped after {m.ba.iterations} "

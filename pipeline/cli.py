@@ -19,7 +19,7 @@ import click
 
 from pipeline import log as log_mod
 from pipeline.images import DEFAULT_MAX_SIZE
-from pipeline.run import MESHES, METHODS, PipelineConfig, run_pipeline
+from pipeline.run import CRITICAL_MOTION, MESHES, METHODS, PipelineConfig, run_pipeline
 from sfmcal.errors import EXIT_INTERNAL, SfmcalError
 
 EXIT_INTERRUPTED = 130
@@ -81,16 +81,20 @@ def cli() -> None:
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of every random choice.")
 @click.option("--refine-skew", is_flag=True, help="Let the bundle adjustment refine the skew K[0,1] (held at 0 by default).")
 @click.option("--radial", is_flag=True, help="Refine a radial distortion coefficient k1 in the bundle adjustment.")
+@click.option("--critical-motion", type=click.Choice(CRITICAL_MOTION), default=CRITICAL_MOTION[0], show_default=True,
+              help="If the views rotate about one axis (a turntable: the full K cannot be self-calibrated): "
+                   "'constrain' calibrates the focal length ASSUMING zero skew, square pixels and a centred "
+                   "principal point, and says so; 'fail' stops with exit 7.")
 @click.option("--overwrite", is_flag=True,
               help="Reuse an existing output folder: replace sfmcal's own files, keep everything else.")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
 @click.option("-v", "--verbose", is_flag=True, help="Details per stage; tracebacks of internal errors.")
-def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, radial, overwrite, quiet,
-                verbose) -> None:
+def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, radial, critical_motion, overwrite,
+                quiet, verbose) -> None:
     """Calibrate the camera of the photographs in IMAGE_DIR and write the results to -o OUT."""
     logger = log_mod.configure(quiet=quiet, verbose=verbose)
     config = PipelineConfig(max_size=max_size, method=method, mesh=mesh, seed=seed, refine_skew=refine_skew,
-                            radial=radial)
+                            radial=radial, critical_motion=critical_motion)
     summary = run_pipeline(image_dir, out_dir, config, overwrite=overwrite)
     total = sum(summary.get("timings", {}).values())
     logger.info(f"done in {total:.1f} s; results in {out_dir}")

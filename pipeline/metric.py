@@ -79,7 +79,8 @@ def _cameras(K: np.ndarray, R: np.ndarray, t: np.ndarray, reg: np.ndarray) -> np
 
 
 def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_skew: bool = False,
-                  refine_k1: bool = False, subset: np.ndarray | None = None) -> tuple[BundleResult, np.ndarray]:
+                  refine_k1: bool = False, subset: np.ndarray | None = None,
+                  constrained: bool = False) -> tuple[BundleResult, np.ndarray]:
     """Decompose, triangulate and bundle-adjust (steps 1-3 of the module docstring).
 
     K: (3, 3) self-calibration; cameras: (n, 3, 4) metric ``K [R | t]`` (NaN rows unregistered);
@@ -87,7 +88,11 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     the poses (the tracks of the projective stage): K and the poses travel the long way from the
     self-calibration on that subset (tens of iterations when the motion is near-critical), every
     track is then triangulated again with those cameras, and the final adjustment over all
-    tracks starts close to its optimum. Returns (BundleResult, reg (n,) bool).
+    tracks starts close to its optimum. constrained: the self-calibration made the assumptions
+    of :data:`sfmcal.constrained.ASSUMPTIONS` (a critical motion); the adjustment keeps them (one
+    focal length, the principal point held at K's, no skew), since the images do not determine
+    those directions (on templeRing, started at the truth, a free K walks 15 % away at the same
+    cost). Returns (BundleResult, reg (n,) bool).
     """
     reg = np.all(np.isfinite(cameras), axis=(1, 2))
     n = len(cameras)
@@ -95,11 +100,14 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     t = np.full((n, 3), np.nan)
     R[reg], t[reg] = decompose_metric_cameras(cameras[reg], K)
     Kb = np.asarray(K, float) / K[2, 2]
+    if constrained:
+        refine_skew = False
     if not refine_skew:
         Kb = Kb.copy()
         Kb[0, 1] = 0.0
     opts = dict(refine_skew=refine_skew, refine_k1=refine_k1, loss="huber", f_scale=HUBER_PX,
-                max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX)
+                max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX, square_pixels=constrained,
+                fix_principal_point=constrained)
     if subset is not None and 0 < len(subset) < xy.shape[1]:
         xs = xy[:, subset]
         Xs = triangulate_metric(_cameras(Kb, R, t, reg), xs)
@@ -152,12 +160,17 @@ def stage(ctx) -> None:
     cfg = ctx.config
     refine_skew = bool(getattr(cfg, "refine_skew", False))
     radial = bool(getattr(cfg, "radial", False))
-    ctx.stage_fingerprint("metric", {"skew": refine_skew, "radial": radial, "huber": HUBER_PX,
-                                     "out": OUTLIER_PX, "v": 3})
     cal = ctx.calibration
+    constrained = "assumptions" in cal.extra
+    ctx.stage_fingerprint("metric", {"skew": refine_skew, "radial": radial, "huber": HUBER_PX,
+                                     "out": OUTLIER_PX, "constrained": constrained, "v": 4})
+    if constrained and refine_skew:
+        log.warning("--refine-skew ignored: the motion is critical and the skew is held at 0 (an assumption "
+                    "of the constrained calibration)")
     xy = ctx.tracks.xy
     subset = getattr(ctx.projective, "selected", None)
-    ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, refine_k1=radial, subset=subset)
+    ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, refine_k1=radial, subset=subset,
+                            constrained=constrained)
     rec = build_reconstruction(ba, reg, xy, ctx.images, ctx.tracks.images, ctx.tracks.colours, cal.K)
     err = rec.reprojection_errors()
     ctx.metric = MetricResult(rec, ba.K, np.asarray(cal.K, float), ba, err)

@@ -45,6 +45,10 @@ METHODS = ("surfit", "voting", "mcmc", "kruppa-voting", "kruppa-mcmc", "modulus-
 MESHES = ("poisson", "bpa", "none")
 
 
+#: the choices of ``--critical-motion`` (the first is the default)
+CRITICAL_MOTION = ("constrain", "fail")
+
+
 @dataclass
 class PipelineConfig:
     """Every setting of a run, with its default (the CLI's options map onto these).
@@ -60,6 +64,10 @@ class PipelineConfig:
     seed: seed of the run's ``numpy.random.Generator`` (``--seed``).
     refine_skew: let the metric bundle adjustment change the skew K[0, 1] (else held at 0).
     radial: refine one radial distortion coefficient k1 in the metric bundle adjustment.
+    critical_motion: when self-calibration fails because the views rotate about one axis,
+    "constrain" calibrates the focal length alone under stated assumptions (zero skew, square
+    pixels, centred principal point; reported in calibration.json), "fail" stops with exit 7
+    (``--critical-motion``; :func:`sfmcal.calibrate.calibrate_cameras`).
     """
 
     max_size: int = images_mod.DEFAULT_MAX_SIZE
@@ -73,8 +81,12 @@ class PipelineConfig:
     seed: int = 0
     refine_skew: bool = False
     radial: bool = False
+    critical_motion: str = "constrain"
 
     def __post_init__(self) -> None:
+        if self.critical_motion not in CRITICAL_MOTION:
+            raise SfmcalError(f"unknown --critical-motion {self.critical_motion!r}; choose one of "
+                              f"{', '.join(CRITICAL_MOTION)}", EXIT_USAGE)
         if self.method not in METHODS:
             raise SfmcalError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}", EXIT_USAGE)
         if self.mesh not in MESHES:

@@ -104,7 +104,38 @@ def project_with_jacobian(K, k1, R, t, X, refine_skew: bool = False, refine_k1: 
     return x, np.stack(cols, axis=2), Jc, Jp
 
 
+def intrinsics_map(K: np.ndarray, k1: float, *, refine_skew: bool = False, refine_k1: bool = False,
+                   square_pixels: bool = False, fix_principal_point: bool = False):
+    """The intrinsics the BA adjusts, as an affine map onto the full vector
+    ``(fx, fy, cx, cy[, skew][, k1])`` of :func:`project_with_jacobian`: ``full = A @ q + b``.
+
+    square_pixels ties fx = fy (one focal length, their mean to start); fix_principal_point holds
+    (cx, cy) at K's. K: (3, 3), k1: float -> q0 (nq,), A (nf, nq), b (nf,).
+    """
+    full = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]] + ([K[0, 1]] if refine_skew else []) + ([k1] if refine_k1 else [])
+    nf = len(full)
+    cols, q0 = [], []
+    if square_pixels:
+        cols.append(np.eye(nf)[0] + np.eye(nf)[1])
+        q0.append(0.5 * (full[0] + full[1]))
+    else:
+        cols += [np.eye(nf)[0], np.eye(nf)[1]]
+        q0 += full[:2]
+    if not fix_principal_point:
+        cols += [np.eye(nf)[2], np.eye(nf)[3]]
+        q0 += full[2:4]
+    for k in range(4, nf):
+        cols.append(np.eye(nf)[k])
+        q0.append(full[k])
+    A = np.stack(cols, axis=1)
+    b = np.zeros(nf)
+    if fix_principal_point:
+        b[2:4] = full[2:4]
+    return np.asarray(q0, float), A, b
+
+
 def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_k1: bool = False,
+                  square_pixels: bool = False, fix_principal_point: bool = False,
                   loss: str = "linear", f_scale: float = 1.0, max_nfev: int = 100,
                   outlier_threshold: float | None = None) -> BundleResult:
     """Metric BA with a shared K, by Levenberg–Marquardt with exact Schur-complement steps
@@ -113,6 +144,8 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     K: (3, 3) initial; R: (n, 3, 3), t: (n, 3) initial poses (NaN rows = unregistered, kept out);
     points: (m, 3) initial (NaN = not triangulated, kept out); tracks: (n, m, 2) pixels, NaN
     where unseen. refine_skew / refine_k1: also adjust K[0, 1] / a radial k1.
+    square_pixels: one focal length (fx = fy); fix_principal_point: hold (cx, cy) at K's — the
+    assumptions a critical motion needs (:mod:`sfmcal.constrained`); see :func:`intrinsics_map`.
     loss, f_scale: "linear" or "huber" (Huber on each observation's residual norm, f_scale px).
     max_nfev: the most Jacobian evaluations (LM iterations) per adjustment.
     outlier_threshold: if given, observations with a final error above it (px) are removed and
@@ -147,13 +180,15 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
         pt_index[pts] = np.arange(len(pts))
         pslot = pt_index[pj]
         nc = len(cams)
-        ni = 4 + int(refine_skew) + int(refine_k1)
+        q0, A, b = intrinsics_map(K, k1, refine_skew=refine_skew, refine_k1=refine_k1,
+                                  square_pixels=square_pixels, fix_principal_point=fix_principal_point)
+        ni = len(q0)
         fixed = np.zeros(ni + 6 * nc, bool)
         fixed[ni:ni + 6] = True  # the first camera's rotation and translation
         fixed[ni + 6 + 3 + int(np.argmax(np.abs(tc[1] - tc[0])))] = True  # and the scale
-        Kvec = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]] + ([K[0, 1]] if refine_skew else []) + ([k1] if refine_k1 else [])
 
-        def kmat(kv):
+        def kmat(q):
+            kv = A @ q + b
             Kp = np.eye(3)
             Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2] = kv[:4]
             if refine_skew:
@@ -161,19 +196,19 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
             return Kp, (kv[-1] if refine_k1 else 0.0)
 
         def evaluate(state, with_jacobian):
-            kv, Rs, ts, Xs = state
-            Kp, k1p = kmat(kv)
+            q, Rs, ts, Xs = state
+            Kp, k1p = kmat(q)
             out = project_with_jacobian(Kp, k1p, Rs[cslot], ts[cslot], Xs[pslot], refine_skew, refine_k1,
                                         with_jacobian)
             if not with_jacobian:
                 return out - obs
-            return (out[0] - obs,) + out[1:]
+            return (out[0] - obs, out[1] @ A) + out[2:]
 
         def update(state, dg, dc, dp):
             kv, Rs, ts, Xs = state
             return (kv + dg, Rotation.from_rotvec(dc[:, :3]).as_matrix() @ Rs, ts + dc[:, 3:], Xs + dp)
 
-        state0 = (np.asarray(Kvec, float), Rc, tc, X[pts])
+        state0 = (q0, Rc, tc, X[pts])
         r0 = evaluate(state0, False)
         out = schur_lm(evaluate, update, state0, cslot, pslot, ni, 6, nc, len(pts), fixed=fixed,
                        loss=loss, f_scale=f_scale, max_iterations=max_nfev, ftol=FTOL,

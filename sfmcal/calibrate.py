@@ -35,8 +35,8 @@ from sfmcal.errors import CalibrationError, DegenerateError, EXIT_TOO_LITTLE_DAT
 from sfmcal.linalg import fundamental_from_cameras
 from sfmcal.manifolds import ModulusManifold
 from sfmcal.motion import MotionTolerances, classify_motion, normalising_transform
-from sfmcal.stratified import (GoodnessConfig, calibration_from_plane, goodness, infinite_homographies,
-                               metric_cameras)
+from sfmcal.stratified import (NEAR_CRITICAL_AXIS_SPREAD, GoodnessConfig, calibration_from_plane, goodness,
+                               infinite_homographies, metric_cameras, rotation_axis_spread)
 
 METHODS = ("surfit", "voting", "mcmc", "kruppa-voting", "kruppa-mcmc", "modulus-lm")
 #: points of a modulus-constraint grid farther than this from the origin of a rounded basis are
@@ -229,7 +229,8 @@ def _modulus_lm(problem: _Problem, rng: np.random.Generator, n_starts: int = 30)
 def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0, *, points=None,
                       grid_size: int = 50, refine: bool = True,
                       goodness_config: GoodnessConfig = GoodnessConfig(), mcmc_iterations: int | None = None,
-                      ransac_iterations: int | None = None, mcmc_restarts: int | None = None) -> CalibrationResult:
+                      ransac_iterations: int | None = None, mcmc_restarts: int | None = None,
+                      critical_motion: str = "fail") -> CalibrationResult:
     """Self-calibrate from projective cameras of one basis (stratified, seed §4.3-4.4, §5).
 
     cameras: (n, 3, 4) projective cameras in pixel coordinates, one basis, preferably "rounded"
@@ -243,8 +244,19 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     steps), the number of RANSAC iterations (random triples of manifolds; None: every triple at
     most once, at most 10), and the reruns of a triple's search when it finds no point; None
     for the iterations or the reruns: the defaults of :func:`sfmcal.intersect.mcmc.mcmc_intersect`.
+    critical_motion: what to do with a critical motion (the views rotate about one axis, so the
+    images cannot determine the full K). ``"fail"`` (default): nothing special — a failure is
+    raised, a success is returned with a warning if the axes are nearly one. ``"constrain"``:
+    the focal length is also calibrated alone under :data:`sfmcal.constrained.ASSUMPTIONS`
+    (:mod:`sfmcal.constrained`), and that result is returned, with ``extra["assumptions"]`` and
+    ``extra["warning"]`` saying so, when the stratified calibration failed and the constrained
+    rotations' axes spread less than :data:`sfmcal.stratified.NEAR_CRITICAL_AXIS_SPREAD`, or when
+    it succeeded but they spread less than :data:`CRITICAL_AXIS_SPREAD` (its K is then one of a
+    family the images cannot tell apart). A failure on a motion that is not critical is raised.
     Returns :class:`CalibrationResult`. Raises CalibrationError when no plausible K is found.
     """
+    if critical_motion not in ("fail", "constrain"):
+        raise SfmcalError(f"critical_motion must be 'fail' or 'constrain', got {critical_motion!r}", 2)
     if method not in METHODS:
         raise SfmcalError(f"unknown self-calibration method {method!r}: choose one of {', '.join(METHODS)}", 2)
     if method.startswith("kruppa"):
@@ -270,6 +282,86 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
         raw, sources = _intersect(problem, grids, method, rng, mcmc_iterations=mcmc_iterations,
                                   ransac_iterations=ransac_iterations, mcmc_restarts=mcmc_restarts)
     timings["intersection"] = time.perf_counter() - t0
+    try:
+        result = _stratified_result(problem, cameras, raw, sources, method, points, timings, refine, goodness_config)
+    except CalibrationError as err:
+        if critical_motion != "constrain":
+            raise
+        fit = _constrained_fit(problem, cameras, raw, timings, err)
+        if not fit[4][1] < NEAR_CRITICAL_AXIS_SPREAD:
+            raise CalibrationError(
+                f"{err} (the motion is not critical: under the assumptions of zero skew, square pixels and a "
+                f"centred principal point the rotation axes spread {fit[4][1]:.2f} >= {NEAR_CRITICAL_AXIS_SPREAD}, "
+                "so the failure is not the motion's; the projective reconstruction may be wrong)") from err
+        return _constrained_result(problem, method, points, timings, fit, f"the stratified calibration failed: {err}")
+    if critical_motion == "constrain":
+        # a critical motion does not determine the full K, so a stratified K found there is one of a
+        # family, however plausible (on an 8-view synthetic turntable at 0.5 px: fx 25 px for 800,
+        # its rotations' axes spread 0.64): decide by the rotations of the constrained solution
+        try:
+            fit = _constrained_fit(problem, cameras, raw, timings, None)
+        except CalibrationError:
+            return result
+        if fit[4][1] < CRITICAL_AXIS_SPREAD:
+            Ks = result.K
+            return _constrained_result(
+                problem, method, points, timings, fit,
+                f"its stratified K (fx {Ks[0, 0]:.1f}, fy {Ks[1, 1]:.1f}, pp ({Ks[0, 2]:.1f}, {Ks[1, 2]:.1f})) "
+                "is one of a family the images cannot tell apart and was set aside")
+    return result
+
+
+#: below this second singular value of the rotation axes of the constrained solution, the motion
+#: is taken as critical even when the stratified calibration found a plausible K (measured: the
+#: turntable templeRing 0.006, synthetic turntables at 0.5 px 0.0005-0.001; the near-critical but
+#: self-calibrating fountain-P11 0.07, Herz-Jesus-P8 0.22)
+CRITICAL_AXIS_SPREAD = 0.02
+
+
+def _constrained_fit(problem: _Problem, cameras: np.ndarray, raw, timings: dict, err: CalibrationError | None):
+    """:func:`sfmcal.constrained.constrained_calibration` from the intersection points ``raw`` and
+    the axis spread of its rotations: -> (K, a, metric cameras, cost, spread (3,)). A failure of
+    the constrained fit is raised, joined to ``err`` (the stratified failure) if there is one."""
+    from sfmcal.bundle import decompose_metric_cameras
+    from sfmcal.constrained import constrained_calibration
+
+    t0 = time.perf_counter()
+    try:
+        K, a, metric, cost = constrained_calibration(cameras, problem.cameras, problem.T, problem.image_size,
+                                                     problem.all_pairs, np.asarray(raw, float).reshape(-1, 3),
+                                                     problem.registered, problem.halfspace)
+    except CalibrationError as err2:
+        if err is None:
+            raise
+        raise CalibrationError(f"{err}; {err2}") from err
+    R, _ = decompose_metric_cameras(metric[problem.registered], K)
+    timings["constrained"] = time.perf_counter() - t0
+    return K, a, metric, cost, rotation_axis_spread(R)
+
+
+def _constrained_result(problem: _Problem, method: str, points, timings: dict, fit, why: str) -> CalibrationResult:
+    """The CalibrationResult of a constrained fit (:func:`_constrained_fit`) on a critical motion,
+    carrying its assumptions and a warning that says ``why`` the stratified K was not used."""
+    from sfmcal.constrained import ASSUMPTIONS
+
+    K, a, metric, cost, spread = fit
+    cand = Candidate(a, K, float(2.0 * cost), ("constrained",))
+    result = CalibrationResult(K, a, [cand], metric, timings, problem.pairs, problem.classes, f"{method}+constrained",
+                               points)
+    result.extra["rotation_axis_spread"] = spread.tolist()
+    result.extra["assumptions"] = list(ASSUMPTIONS)
+    result.extra["stratified_failure"] = " ".join(why.split())
+    result.extra["warning"] = (
+        f"the views rotate about one axis (axis spread {spread[1]:.3f}): a critical motion, from which the full K "
+        f"cannot be self-calibrated ({' '.join(why.split())}). Calibrated the focal length alone, ASSUMING "
+        f"{', '.join(ASSUMPTIONS)}; to calibrate the full K add views taken with the camera tilted or rolled")
+    return result
+
+
+def _stratified_result(problem: _Problem, cameras: np.ndarray, raw, sources, method: str, points, timings: dict,
+                       refine: bool, goodness_config: GoodnessConfig) -> CalibrationResult:
+    """Rank the intersection points ``raw`` (N, 3) by goodness, polish the best and upgrade (§4.3,
+    §7.7.1). Raises CalibrationError when there is none or none is plausible."""
     if len(raw) == 0:
         raise CalibrationError(
             f"the {len(problem.manifolds)} modulus-constraint manifolds have no mutual intersection "
@@ -391,6 +483,9 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
 
     tracks: (n_views, n_points, 2) pixels, NaN where unseen; image_size: (width, height).
     refine_skew: let the metric adjustment change K[0, 1] (the seed's cameras have skew).
+    kwargs: passed to :func:`calibrate_cameras` (e.g. ``critical_motion="constrain"``; a
+    constrained result is then bundle-adjusted under the same assumptions: one focal length,
+    the principal point held at the centre, no skew).
     Returns :class:`CalibrationResult`: ``K`` final, ``K_self_calibration`` from the manifolds
     alone, ``cameras`` metric, ``points`` (4, m) projective; ``timings`` per phase.
     """
@@ -425,7 +520,9 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
         X = triangulate(result.cameras, tracks)
         with np.errstate(invalid="ignore", divide="ignore"):
             X = (X[:3] / X[3]).T
-        ba = _ba(result.K, R, t, X, tracks, refine_skew=refine_skew)
+        constrained = "assumptions" in result.extra  # critical motion: keep the assumptions
+        ba = _ba(result.K, R, t, X, tracks, refine_skew=refine_skew and not constrained,
+                 square_pixels=constrained, fix_principal_point=constrained)
         result.K = ba.K / ba.K[2, 2]
         result.cameras = np.where(reg[:, None, None], result.K @ np.concatenate([ba.R, ba.t[:, :, None]], axis=2),
                                   np.nan)

@@ -23,6 +23,10 @@ from sfmcal.linalg import is_positive_definite, upper_cholesky
 
 _SYM = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 
+#: candidates per batched SVD of :func:`omega_from_homographies` (a critical motion can give
+#: 10^5 intersection points: one batch of them with 15 pairs needed 7.7 GiB)
+OMEGA_CHUNK = 2048
+
 
 def infinite_homographies(cameras: np.ndarray, a: np.ndarray, pairs) -> np.ndarray:
     """Eq. 9 for the given pairs (i, j): ``H^inf_ij(a)`` with det 1.
@@ -34,10 +38,15 @@ def infinite_homographies(cameras: np.ndarray, a: np.ndarray, pairs) -> np.ndarr
     A = cameras[:, :, :3] + cameras[:, :, 3][:, :, None] * a[..., None, None, :]  # (..., n, 3, 3)
     i = np.array([p[0] for p in pairs])
     j = np.array([p[1] for p in pairs])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        H = A[..., j, :, :] @ np.linalg.inv(A[..., i, :, :])
+    Ai = A[..., i, :, :]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        scale = np.max(np.abs(Ai), axis=(-2, -1)) ** 3
+        singular = ~(np.abs(np.linalg.det(Ai)) > 1e-14 * scale)  # also NaN
+        Ai = np.where(singular[..., None, None], np.eye(3), Ai)  # a batched inv raises on one singular
+        H = A[..., j, :, :] @ np.linalg.inv(Ai)
         d = np.linalg.det(H)
-        return H / np.cbrt(d)[..., None, None]
+        H = H / np.cbrt(d)[..., None, None]
+    return np.where(singular[..., None, None], np.nan, H)
 
 
 def omega_equations(H: np.ndarray) -> np.ndarray:
@@ -70,7 +79,11 @@ def omega_from_homographies(H: np.ndarray) -> np.ndarray:
     A = omega_equations(H)
     A = A.reshape(A.shape[:-3] + (-1, 6))
     A = np.where(np.isfinite(A), A, 0.0)
-    w = np.linalg.svd(A)[2][..., -1, :]
+    flat = A.reshape((-1,) + A.shape[-2:])
+    w = np.empty(flat.shape[:1] + (6,))
+    for k in range(0, len(flat), OMEGA_CHUNK):  # bounded memory for many candidates
+        w[k:k + OMEGA_CHUNK] = np.linalg.svd(flat[k:k + OMEGA_CHUNK], full_matrices=False)[2][:, -1, :]
+    w = w.reshape(A.shape[:-2] + (6,))
     W = np.zeros(w.shape[:-1] + (3, 3))
     for k, (p, q) in enumerate(_SYM):
         W[..., p, q] = w[..., k]

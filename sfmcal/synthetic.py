@@ -265,3 +265,51 @@ def random_scene(
         tracks_clean=clean,
         image_size=(int(image_size[0]), int(image_size[1])),
     )
+
+
+def turntable_scene(
+    rng: np.random.Generator,
+    n_views: int,
+    K: np.ndarray,
+    noise: float = 0.0,
+    image_size: tuple[int, int] = (640, 480),
+    n_points: int = 300,
+    elevation_deg: float = 25.0,
+    arc_deg: float = 300.0,
+) -> SyntheticScene:
+    """A turntable sequence: ``n_views`` cameras with one K on a horizontal circle around the world
+    y axis (the turntable's), all at one height looking at the object at the origin, spread over
+    ``arc_deg`` degrees of azimuth — like Middlebury's templeRing. Every pair rotates about the
+    same axis: a critical motion (Sturm 1997; the seed's §6.1) for the full K.
+
+    K: (3, 3); noise: d of "d pixels of uniform noise"; image_size: (w, h); n_points: m random
+    points in a unit cube at the origin; elevation_deg: how far the cameras look down on it.
+    The distance is chosen so the object fills about half the image. Returns a
+    :class:`SyntheticScene` (all points in front of every camera and inside every image).
+    """
+    if n_views < 3 or n_points < 8:
+        raise SfmcalError("turntable_scene needs n_views >= 3 and n_points >= 8", EXIT_USAGE)
+    K = np.asarray(K, dtype=float)
+    w, h = image_size
+    points = rng.uniform(-0.5, 0.5, (n_points, 3))
+    dist = 1.8 * K[0, 0] / min(w, h)  # the unit cube spans ~ half the shorter side
+    az = np.radians(np.linspace(0.0, arc_deg, n_views, endpoint=False) + rng.uniform(-3, 3, n_views))
+    el = np.radians(elevation_deg)
+    C = dist * np.stack([np.cos(el) * np.sin(az), np.full(n_views, np.sin(el)), np.cos(el) * np.cos(az)], 1)
+    # look at the origin with the camera's x axis horizontal (no roll about the optical axis)
+    z = -normalize(C)
+    x = normalize(np.cross([0.0, -1.0, 0.0], z))
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], axis=1)
+    t = -np.einsum("nij,nj->ni", R, C)
+    cameras = K @ np.concatenate([R, t[:, :, None]], axis=2)
+    Xh = np.concatenate([points, np.ones((n_points, 1))], axis=1)
+    proj = np.einsum("nij,mj->nmi", cameras, Xh)
+    if not np.all(proj[..., 2] > 0):
+        raise SfmcalError("turntable_scene: a point is behind a camera", EXIT_USAGE)
+    clean = proj[..., :2] / proj[..., 2:3]
+    if not (np.all(clean > noise + 1) and np.all(clean[..., 0] < w - 2 - noise) and np.all(clean[..., 1] < h - 2 - noise)):
+        raise SfmcalError("turntable_scene: the object leaves the image; use a longer focal length", EXIT_USAGE)
+    tracks = clean + rng.uniform(-noise, noise, clean.shape) if noise > 0 else clean.copy()
+    return SyntheticScene(K=K, R=R, t=t, cameras=cameras, points=points, tracks=tracks, tracks_clean=clean,
+                          image_size=(int(w), int(h)))

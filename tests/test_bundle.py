@@ -155,3 +155,21 @@ def test_sparse_and_dense_reduced_systems_agree(monkeypatch):
     assert dense.iterations == sparse.iterations
     np.testing.assert_allclose(sparse.K, dense.K, rtol=1e-9)
     np.testing.assert_allclose(sparse.points, dense.points, rtol=1e-7, atol=1e-9)
+
+
+def test_square_pixels_and_a_held_principal_point_are_kept_and_reach_the_truth():
+    """The assumptions of a critical motion (sfmcal.constrained): one focal length, (cx, cy) held."""
+    s = random_scene(np.random.default_rng(11), 5, lens="wide", n_points=150,
+                     K=np.array([[230.0, 0.0, 490.0], [0.0, 230.0, 515.0], [0.0, 0.0, 1.0]]))
+    K0 = s.K.copy()
+    K0[0, 0] *= 1.04
+    K0[1, 1] *= 1.01
+    ba = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, square_pixels=True, fix_principal_point=True)
+    assert ba.K[0, 0] == ba.K[1, 1] and ba.K[0, 1] == 0.0
+    assert tuple(ba.K[:2, 2]) == (490.0, 515.0)  # held exactly
+    assert ba.rms_after < 1e-6 and abs(ba.K[0, 0] - 230.0) < 1e-5  # the truth has these constraints
+    # with a wrong held principal point the focal length cannot reach zero residual
+    K1 = K0.copy()
+    K1[0, 2] += 20.0
+    off = bundle_adjust(K1, s.R, s.t, s.points, s.tracks, square_pixels=True, fix_principal_point=True)
+    assert off.K[0, 2] == 510.0 and off.rms_after > 1e-2

@@ -132,3 +132,18 @@ def test_calibration_records_the_axis_spread(noiseless):
     sc, rec = noiseless[0]
     r = calibrate_cameras(rec.cameras, sc.image_size, points=rec.points)
     assert len(r.extra["rotation_axis_spread"]) == 3 and "warning" not in r.extra
+
+
+def test_infinite_homographies_of_a_singular_plane_are_nan_not_an_error(noiseless):
+    """A batch of planes at infinity where one makes H_i + e_i a^T singular: that one is NaN (a
+    batched inverse used to raise LinAlgError for the whole batch, on a turntable scene)."""
+    from sfmcal.stratified import infinite_homographies
+    sc, rec = noiseless[0]
+    P = rec.cameras
+    H0, e0 = P[0, :, :3], P[0, :, 3]
+    # (H0 + e0 a^T)^T v = 0 for a = -H0^T v / (v . e0), any v with v . e0 != 0
+    v = np.linalg.solve(H0.T, np.array([1.0, 0.0, 0.0]))
+    a_bad = -H0.T @ v / (v @ e0)
+    assert abs(np.linalg.det(H0 + np.outer(e0, a_bad))) < 1e-9 * np.abs(H0).max() ** 3
+    H = infinite_homographies(P, np.stack([np.zeros(3), a_bad]), [(0, 1), (1, 2)])
+    assert np.all(np.isfinite(H[0])) and np.all(np.isnan(H[1, 0])) and np.all(np.isfinite(H[1, 1]))

@@ -257,3 +257,19 @@ def test_broad_phase_misses_nothing_against_all_pairs_on_bumpy_grids():
     # and each lies on all three surfaces
     for g in gs:
         assert distance_to_grid(res.points, g).max() < 1e-9
+
+
+def test_merging_close_points_matches_the_pairwise_rule():
+    """_merge_close (k-d tree) drops every point within tol of an earlier one, as the dense rule."""
+    from sfmcal.intersect.surfit import _merge_close
+
+    rng = np.random.default_rng(3)
+    centres = rng.normal(size=(40, 3))
+    pts = np.concatenate([centres, centres[:25] + rng.normal(0, 1e-4, (25, 3)), rng.normal(size=(30, 3))])
+    pts = pts[rng.permutation(len(pts))]
+    tol = 1e-3
+    D = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    dense = np.flatnonzero(~np.tril(D < tol, k=-1).any(axis=1))
+    keep = _merge_close(pts, tol)
+    assert np.array_equal(keep, dense) and len(keep) == 70
+    assert _merge_close(np.zeros((1, 3)), tol).tolist() == [0]

@@ -304,3 +304,31 @@ def test_calibration_error_reaches_the_cli_as_one_line(tmp_path, monkeypatch, ca
     assert e.value.code == EXIT_CALIBRATION_FAILED
     assert len(err) == 1 and err[0].startswith("sfmcal: error: no plausible camera")
     assert not (out / "calibration.json").exists()
+
+
+def test_a_turntable_run_is_calibrated_under_stated_assumptions(tmp_path):
+    """--critical-motion constrain (the default): the calibrate stage reports the assumptions,
+    the metric stage keeps them, calibration.json says so; with 'fail' the run stops (exit 7)."""
+    from sfmcal.constrained import ASSUMPTIONS, centred_calibration
+    from sfmcal.synthetic import turntable_scene
+
+    K = centred_calibration(700.0, (640, 480))
+    scene = turntable_scene(np.random.default_rng(3), 8, K, noise=0.5)
+    ctx = fake_ctx(tmp_path / "a", scene, method="modulus-lm")
+    projective_stage.stage(ctx)
+    calibrate_stage.stage(ctx)
+    assert ctx.calibration.extra["assumptions"] == list(ASSUMPTIONS)
+    metric_stage.stage(ctx)
+    rec = ctx.metric.reconstruction
+    assert rec.K[0, 0] == rec.K[1, 1] and rec.K[0, 1] == 0.0
+    assert np.allclose(rec.K[:2, 2], [319.5, 239.5]) and abs(rec.K[0, 0] / 700.0 - 1) < 0.01
+    doc = calibration_document(ctx)
+    assert doc["assumptions"] == list(ASSUMPTIONS) and any("ASSUMING" in w for w in doc["warnings"])
+    assert doc["stratified_failure"] and doc["config"]["critical_motion"] == "constrain"
+    strict = fake_ctx(tmp_path / "b", scene, method="modulus-lm", critical_motion="fail")
+    projective_stage.stage(strict)
+    with pytest.raises(CalibrationError):
+        calibrate_stage.stage(strict)
+    with pytest.raises(SfmcalError) as e:
+        PipelineConfig(critical_motion="guess")
+    assert e.value.exit_code == 2

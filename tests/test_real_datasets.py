@@ -1,6 +1,8 @@
 """Issue 4's acceptance on the real photographs: `sfmcal run` on fountain-P11 and Herz-Jesus-P8
 registers every image and lands within 0.2 % in focal length and 3 px in principal point of the
-ground truth after bundle adjustment, and within 3 % in focal length from self-calibration alone.
+ground truth after bundle adjustment, and within 3 % in focal length from self-calibration alone;
+on the turntable templeRing (a critical motion) within 1.5 % in focal length, calibrated under
+the assumptions calibration.json states.
 
 Slow (~20-40 s a dataset): `python -m pytest -m slow tests/test_real_datasets.py`.
 """
@@ -16,6 +18,7 @@ import pytest
 from pipeline.datasets import load_ground_truth
 from pipeline.metrics import focal_error_percent, principal_point_error_px
 from pipeline.run import PipelineConfig, run_pipeline
+from sfmcal.errors import CalibrationError
 
 DATASETS = (Path(__file__).resolve().parent.parent.parent / "shared" / "datasets").resolve()
 
@@ -33,3 +36,22 @@ def test_strecha_dataset_meets_issue_4(name, tmp_path):
     assert focal_error_percent(K, gt.K).mean <= 0.2
     assert principal_point_error_px(K, gt.K) <= 3.0
     assert focal_error_percent(K_self, gt.K).mean <= 3.0
+
+
+@pytest.mark.slow
+def test_templering_turntable_meets_issue_4_under_stated_assumptions(tmp_path):
+    name = "templeRing"
+    if not (DATASETS / name).is_dir():
+        pytest.skip("../shared/datasets not present")
+    gt = load_ground_truth(DATASETS / name)
+    run_pipeline(DATASETS / name / "images", tmp_path / "out", PipelineConfig(mesh="none"))
+    doc = json.loads((tmp_path / "out" / "calibration.json").read_text())
+    assert len(doc["registered_images"]) == doc["n_images"] == len(gt.image_names)
+    assert doc["assumptions"] == ["zero skew", "square pixels", "principal point at the image centre"]
+    assert doc["rotation_axis_spread"][1] < 0.02 and any("ASSUMING" in w for w in doc["warnings"])
+    K = np.array(doc["K"])
+    assert focal_error_percent(K, gt.K).mean <= 1.5
+    with pytest.raises(CalibrationError) as e:  # without the assumptions the run refuses (exit 7)
+        run_pipeline(DATASETS / name / "images", tmp_path / "strict",
+                     PipelineConfig(mesh="none", critical_motion="fail"))
+    assert e.value.exit_code == 7

@@ -223,10 +223,9 @@ def _box_pairs(
         parts2.append(big2[q2])
     p1 = np.concatenate(parts1)
     p2 = np.concatenate(parts2)
-    key = np.unique(p1 * n2 + p2)
-    p1, p2 = key // n2, key % n2
-    ok = _overlap(lo1[p1], hi1[p1], lo2[p2], hi2[p2])
-    return p1[ok], p2[ok]
+    ok = _overlap(lo1[p1], hi1[p1], lo2[p2], hi2[p2])  # the exact test first: fewer keys to sort
+    key = np.unique(p1[ok] * n2 + p2[ok])
+    return key // n2, key % n2
 
 
 # --------------------------------------------------------------------------------------------
@@ -303,12 +302,19 @@ def _barycentric(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
 
 
 def _merge_close(points: np.ndarray, tol: float) -> np.ndarray:
-    """Indices of points kept after dropping any point within tol of an earlier one."""
+    """Indices of points kept after dropping any point within tol of an earlier one.
+
+    By a k-d tree (O(P log P) memory and time): manifolds of a critical motion share whole
+    curves, and a noiseless turntable triple gives tens of thousands of "intersection points"
+    (23 000 in one 6-view scene, where a dense P x P distance matrix needed 12 GiB)."""
     if len(points) <= 1:
         return np.arange(len(points))
-    D = np.linalg.norm(points[:, None] - points[None], axis=-1)
-    earlier = np.tril(D < tol, k=-1)
-    return np.flatnonzero(~earlier.any(axis=1))
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(points).query_pairs(tol, output_type="ndarray")  # rows (i, j), i < j
+    drop = np.zeros(len(points), bool)
+    drop[pairs[:, 1]] = True
+    return np.flatnonzero(~drop)
 
 
 def mutual_intersections(

@@ -1,0 +1,131 @@
+"""Self-calibration under stated assumptions, for critical motions (seed §6.1, §7.7.1).
+
+When every view rotates about one axis (a turntable, a camera walked around an object at one
+height: Sturm's critical motion sequences, the seed's §6.1), the images do not determine the
+full K: the stratified calibrator's candidates then fall outside the plausible region of
+Eq. 18-19, and a bundle adjustment started at the true K walks off along a flat valley (on
+templeRing, from the ground truth: fx 15 % and cx 200 px away at an unchanged 0.262 px RMS).
+What the images do determine, once the usual assumptions are *made* — zero skew, square pixels
+and the principal point at the image centre — is the focal length.
+
+This module makes those assumptions explicitly and says so. It minimises the seed's own goodness,
+the rotation residual of Eq. 20-21,
+
+    sum_ij ||R_ij R_ij^T - I||^2,   R_ij = K(f)^-1 H^inf_ij(a) K(f)   (Eq. 9 for H^inf_ij),
+
+over the plane at infinity ``a`` (3) and the one focal length ``f`` of
+``K(f) = [[f, 0, cx0], [0, f, cy0], [0, 0, 1]]`` with ``(cx0, cy0)`` the image centre, by
+Levenberg-Marquardt from the stratified calibrator's manifold intersection points (the modulus
+constraints still place the plane at infinity; only K's free directions are fixed here) and a
+few focal lengths each. It is used by :func:`sfmcal.calibrate.calibrate_cameras` with
+``critical_motion="constrain"`` only when the full self-calibration has failed *and* the
+constrained solution's rotations confirm the motion is critical; the result carries the
+assumptions and a warning in ``extra``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from sfmcal.errors import CalibrationError
+from sfmcal.stratified import infinite_homographies, metric_cameras
+
+#: the assumptions the constrained calibration makes (reported in results and calibration.json)
+ASSUMPTIONS = ("zero skew", "square pixels", "principal point at the image centre")
+
+#: starting focal lengths, in units of half the longer image side (the normalised coordinates
+#: of :func:`sfmcal.motion.normalising_transform`): 0.5 is a 127 degree lens, 8 a 14 degree one
+START_FOCALS = (0.5, 1.0, 2.0, 4.0, 8.0)
+
+
+def centred_calibration(f_px: float, image_size) -> np.ndarray:
+    """``K(f)`` (3, 3): focal length ``f_px`` in pixels, zero skew, square pixels, principal point
+    at the image centre ``((w - 1) / 2, (h - 1) / 2)`` (pixel origin at the top-left pixel's centre)."""
+    w, h = (float(v) for v in image_size)
+    return np.array([[f_px, 0.0, (w - 1) / 2.0], [0.0, f_px, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def constrained_residual(cameras_n: np.ndarray, pairs, x: np.ndarray) -> np.ndarray:
+    """Eq. 20-21 as a residual vector under the assumptions: the entries of ``R R^T - I`` of every
+    pair, ``R = K^-1 H^inf(a) K`` with ``K = diag(f, f, 1)`` in normalised coordinates.
+
+    cameras_n: (n, 3, 4) projective cameras in normalised image coordinates (image centre at 0,
+    half the longer side 1); pairs: (i, j) sequence; x: (4,) = (a (3), log f). -> (9 n_pairs,)
+    (1e3 where H^inf is undefined)."""
+    a, f = x[:3], np.exp(x[3])
+    K = np.diag([f, f, 1.0])
+    H = infinite_homographies(cameras_n, a, pairs)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        R = np.linalg.solve(K[None], H @ K[None])
+        r = (R @ np.swapaxes(R, -1, -2) - np.eye(3)).ravel()
+    return np.where(np.isfinite(r), r, 1e3)
+
+
+#: Levenberg-Marquardt runs of :func:`constrained_fit`: the best (plane, focal) pairs of the
+#: start grid (a critical motion can give 10^5 manifold intersection points)
+MAX_STARTS = 12
+
+
+def constrained_costs(cameras_n: np.ndarray, pairs, a: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """:func:`constrained_residual`'s sum of squares for every plane a (N, 3) x focal f (F,),
+    batched. -> (N, F) (inf where undefined)."""
+    H = infinite_homographies(cameras_n, np.asarray(a, float), pairs)  # (N, P, 3, 3)
+    f = np.asarray(f, float)
+    S = np.stack([f, f, np.ones_like(f)], axis=-1)  # K = diag(S): R = K^-1 H K
+    with np.errstate(invalid="ignore", over="ignore"):
+        R = H[:, None] * S[None, :, None, None, :] / S[None, :, None, :, None]
+        E = R @ np.swapaxes(R, -1, -2) - np.eye(3)
+        c = np.sum(E**2, axis=(-3, -2, -1))
+    return np.where(np.isfinite(c), c, np.inf)
+
+
+def constrained_fit(cameras_n: np.ndarray, pairs, starts: np.ndarray, halfspace: np.ndarray | None = None,
+                    start_focals=START_FOCALS, max_starts: int = MAX_STARTS) -> tuple[np.ndarray, float, float]:
+    """The best (a, f) of :func:`constrained_residual`, by LM from the ``max_starts`` best
+    (plane, focal) pairs of start planes x start focals (:func:`constrained_costs`).
+
+    cameras_n: (n, 3, 4) normalised; starts: (N, 3) planes at infinity (e.g. manifold intersection
+    points; the origin is always added); halfspace: optional (k, 3) rows ``c`` with ``c . a < 1``
+    for a plane at infinity that does not cut the scene (:func:`sfmcal.calibrate.feasible_region`).
+    Returns a (3,), f (normalised units), cost (half the sum of squared residuals).
+    Raises CalibrationError when no start converges to a feasible plane.
+    """
+    starts = np.vstack([np.zeros(3), np.asarray(starts, float).reshape(-1, 3)])
+    starts = starts[np.all(np.isfinite(starts), axis=1)]
+    focals = np.asarray(start_focals, float)
+    cost = np.concatenate([constrained_costs(cameras_n, pairs, starts[k:k + 1024], focals)
+                           for k in range(0, len(starts), 1024)])
+    order = np.argsort(cost, axis=None, kind="stable")[:max_starts]
+    best = None
+    for k in order:
+        a0, f0 = starts[k // len(focals)], focals[k % len(focals)]
+        r = least_squares(lambda x: constrained_residual(cameras_n, pairs, x), np.r_[a0, np.log(f0)],
+                          method="lm", max_nfev=200)
+        if not np.all(np.isfinite(r.x)):
+            continue
+        if halfspace is not None and len(halfspace) and not np.max(halfspace @ r.x[:3]) < 1.0:
+            continue
+        if best is None or r.cost < best.cost:
+            best = r
+    if best is None:
+        raise CalibrationError("the constrained self-calibration (zero skew, square pixels, centred principal "
+                               "point) found no plane at infinity that leaves the scene whole")
+    return best.x[:3], float(np.exp(best.x[3])), float(best.cost)
+
+
+def constrained_calibration(cameras: np.ndarray, cameras_n: np.ndarray, T: np.ndarray, image_size, pairs,
+                            starts: np.ndarray, registered: np.ndarray,
+                            halfspace: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """K, a and metric cameras under :data:`ASSUMPTIONS`.
+
+    cameras: (n, 3, 4) in pixels (NaN rows unregistered); cameras_n: the same in normalised
+    coordinates ``T @ P`` (each scaled to unit norm); T: (3, 3) pixels -> normalised; pairs: the
+    (i, j) used; starts: (N, 3); registered: (n,) bool.
+    Returns K (3, 3) pixels, a (3,), metric cameras (n, 3, 4) pixels, cost.
+    """
+    a, f_n, cost = constrained_fit(cameras_n, pairs, starts, halfspace)
+    K = centred_calibration(f_n / T[0, 0], image_size)
+    metric = np.full(np.shape(cameras), np.nan)
+    metric[registered] = metric_cameras(np.asarray(cameras)[registered], a, K)
+    return K, a, metric, cost

@@ -1,0 +1,98 @@
+"""Self-calibration of a critical (turntable) motion under stated assumptions (sfmcal.constrained).
+
+A turntable sequence does not determine the full K (Sturm 1997; the seed's §6.1): the stratified
+calibrator finds no plausible K there. With ``critical_motion="constrain"`` the focal length is
+calibrated assuming zero skew, square pixels and a centred principal point, and the result says
+so; when the motion is *not* critical a failure is never turned into an assumed K.
+"""
+
+import numpy as np
+import pytest
+
+from sfmcal.calibrate import calibrate_cameras, calibrate_tracks
+from sfmcal.bundle import decompose_metric_cameras
+from sfmcal.constrained import (ASSUMPTIONS, centred_calibration, constrained_costs, constrained_residual)
+from sfmcal.errors import CalibrationError, SfmcalError
+from sfmcal.motion import normalising_transform
+from sfmcal.projective import projective_reconstruction
+from sfmcal.stratified import GoodnessConfig, rotation_axis_spread
+from sfmcal.synthetic import random_scene, turntable_scene
+
+SIZE = (640, 480)
+K_TRUE = centred_calibration(800.0, SIZE)
+
+
+@pytest.fixture(scope="module")
+def ring():
+    sc = turntable_scene(np.random.default_rng(1), 6, K_TRUE, image_size=SIZE)
+    return sc, projective_reconstruction(sc.tracks, rng=np.random.default_rng(0))
+
+
+def test_turntable_scene_is_a_critical_motion(ring):
+    sc, _ = ring
+    s = rotation_axis_spread(sc.R)
+    assert s[0] == pytest.approx(1.0, abs=1e-12) and s[1] < 1e-12
+    assert np.allclose(sc.K, K_TRUE) and sc.tracks.shape == (6, 300, 2)
+
+
+def test_full_self_calibration_of_a_turntable_fails_without_assumptions(ring):
+    sc, rec = ring
+    with pytest.raises(CalibrationError, match="no plausible camera"):
+        calibrate_cameras(rec.cameras, SIZE, method="modulus-lm", points=rec.points)  # default: "fail"
+    with pytest.raises(SfmcalError, match="critical_motion"):
+        calibrate_cameras(rec.cameras, SIZE, method="modulus-lm", critical_motion="guess")
+
+
+def test_constrained_calibration_of_a_noiseless_turntable_is_exact(ring):
+    sc, rec = ring
+    r = calibrate_cameras(rec.cameras, SIZE, method="modulus-lm", points=rec.points, critical_motion="constrain")
+    assert r.method == "modulus-lm+constrained"
+    assert np.allclose(r.K, K_TRUE, rtol=0, atol=1e-8)
+    assert r.extra["assumptions"] == list(ASSUMPTIONS)
+    assert "ASSUMING" in r.extra["warning"] and "no plausible camera" in r.extra["stratified_failure"]
+    assert r.extra["rotation_axis_spread"][1] < 1e-8
+    # the metric cameras are the true ones up to a similarity of the world, which leaves the
+    # camera-to-camera rotations R_i R_0^T unchanged
+    R, _ = decompose_metric_cameras(r.cameras, r.K)
+    for i in range(1, 6):
+        assert np.allclose(R[i] @ R[0].T, sc.R[i] @ sc.R[0].T, atol=1e-7)
+
+
+def test_a_failure_on_a_non_critical_motion_is_never_turned_into_an_assumed_k():
+    sc = random_scene(np.random.default_rng(5), 5, lens="wide")
+    rec = projective_reconstruction(sc.tracks, rng=np.random.default_rng(0))
+    impossible = GoodnessConfig(principal=(0.0, 0.01))  # no candidate can be plausible
+    with pytest.raises(CalibrationError, match="the motion is not critical"):
+        calibrate_cameras(rec.cameras, sc.image_size, method="modulus-lm", points=rec.points,
+                          goodness_config=impossible, critical_motion="constrain")
+
+
+def test_batched_costs_equal_the_residual():
+    sc = turntable_scene(np.random.default_rng(2), 4, K_TRUE, image_size=SIZE, noise=0.5)
+    rec = projective_reconstruction(sc.tracks, rng=np.random.default_rng(0))
+    T = normalising_transform(SIZE)
+    cams = np.einsum("ij,njk->nik", T, rec.cameras)
+    cams /= np.linalg.norm(cams, axis=(1, 2), keepdims=True)
+    pairs = [(0, 1), (0, 2), (1, 3), (2, 3)]
+    a = np.random.default_rng(3).normal(size=(5, 3))
+    f = np.array([0.7, 2.5])
+    c = constrained_costs(cams, pairs, a, f)
+    assert c.shape == (5, 2)
+    for i in range(5):
+        for j in range(2):
+            r = constrained_residual(cams, pairs, np.r_[a[i], np.log(f[j])])
+            assert c[i, j] == pytest.approx(np.sum(r**2), rel=1e-10)
+
+
+def test_calibrate_tracks_keeps_the_assumptions_through_the_bundle_adjustment():
+    sc = turntable_scene(np.random.default_rng(4), 8, K_TRUE, image_size=SIZE, noise=0.5)
+    r = calibrate_tracks(sc.tracks, SIZE, method="modulus-lm", critical_motion="constrain")
+    # here the stratified calibration "succeeds" (fx 25 px for 800, inside the plausible region):
+    # the constrained rotations show the motion is critical, and that K is set aside, saying so
+    assert "set aside" in r.extra["stratified_failure"] and r.extra["assumptions"] == list(ASSUMPTIONS)
+    K = r.K
+    assert K[0, 0] == K[1, 1] and K[0, 1] == 0.0  # one focal length, no skew
+    assert np.allclose(K[:2, 2], [(SIZE[0] - 1) / 2, (SIZE[1] - 1) / 2], atol=1e-9)  # held at the centre
+    assert abs(K[0, 0] / 800.0 - 1) < 0.005  # 0.5 px of noise on 300 points
+    assert r.extra["metric_rms_px"][1] < 0.35  # uniform 0.5 px: 0.29 px per coordinate
+    assert abs(r.K_self_calibration[0, 0] / 800.0 - 1) < 0.01
