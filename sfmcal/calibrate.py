@@ -25,6 +25,7 @@ reason; nothing falls back silently.
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -283,7 +284,23 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
                                   ransac_iterations=ransac_iterations, mcmc_restarts=mcmc_restarts)
     timings["intersection"] = time.perf_counter() - t0
     try:
-        result = _stratified_result(problem, cameras, raw, sources, method, points, timings, refine, goodness_config)
+        try:
+            result = _stratified_result(problem, cameras, raw, sources, method, points, timings, refine,
+                                        goodness_config)
+        except CalibrationError:
+            n_all = math.comb(len(grids), 3)
+            if method != "surfit" or n_all <= SURFIT_TRIPLES:
+                raise
+            # more RANSAC iterations (seed Fig. 7) before giving up: the first triples' surfaces can
+            # meet too shallowly for a 50x50 grid to catch the point (1 % of noiseless 200-point
+            # scenes; with 120 triples both such scenes calibrate exactly)
+            t0 = time.perf_counter()
+            from sfmcal.intersect.surfit import surfit_ransac
+            cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng, n_iters=min(n_all, SURFIT_MORE_TRIPLES))
+            raw, sources = cands.points, [tuple(t) for t in cands.triples]
+            timings["intersection_more_triples"] = time.perf_counter() - t0
+            result = _stratified_result(problem, cameras, raw, sources, method, points, timings, refine,
+                                        goodness_config)
     except CalibrationError as err:
         if critical_motion != "constrain":
             raise
@@ -309,6 +326,12 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
                 f"its stratified K (fx {Ks[0, 0]:.1f}, fy {Ks[1, 1]:.1f}, pp ({Ks[0, 2]:.1f}, {Ks[1, 2]:.1f})) "
                 "is one of a family the images cannot tell apart and was set aside")
     return result
+
+
+#: SURFIT's RANSAC iterations (triples of manifolds; all if there are at most this many), and
+#: how many are drawn when none of their points is a plausible camera
+SURFIT_TRIPLES = 20
+SURFIT_MORE_TRIPLES = 120
 
 
 #: below this second singular value of the rotation axes of the constrained solution, the motion
@@ -431,7 +454,7 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
     The mcmc_* and ransac_iterations options are those of :func:`calibrate_cameras`."""
     if method == "surfit":
         from sfmcal.intersect.surfit import surfit_ransac
-        cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng)
+        cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng, max_all_triples=SURFIT_TRIPLES)
         return cands.points, [tuple(t) for t in cands.triples]
     if method == "mcmc":
         from sfmcal.intersect.mcmc import mcmc_intersect

@@ -147,3 +147,19 @@ def test_infinite_homographies_of_a_singular_plane_are_nan_not_an_error(noiseles
     assert abs(np.linalg.det(H0 + np.outer(e0, a_bad))) < 1e-9 * np.abs(H0).max() ** 3
     H = infinite_homographies(P, np.stack([np.zeros(3), a_bad]), [(0, 1), (1, 2)])
     assert np.all(np.isfinite(H[0])) and np.all(np.isnan(H[1, 0])) and np.all(np.isfinite(H[1, 1]))
+
+
+def test_surfit_draws_more_triples_before_giving_up():
+    """A noiseless 200-point scene whose first 20 SURFIT triples give no plausible point (their
+    surfaces meet too shallowly for the 50x50 grid) calibrates exactly with more RANSAC iterations."""
+    from pipeline.experiments.seed import DataSet, trial_seed
+    from sfmcal.calibrate import SURFIT_TRIPLES
+
+    ds = DataSet(5, 0.0, n_points=200)
+    ss = trial_seed(0, ds, 71)
+    sc = random_scene(np.random.default_rng(ss), 5, lens="wide", noise=0.0, n_points=200)
+    seed = int(ss.generate_state(1)[0] % (2**31))
+    rec = projective_reconstruction(sc.tracks, rng=np.random.default_rng(seed))
+    r = calibrate_cameras(rec.cameras, sc.image_size, points=rec.points, seed=seed)
+    assert "intersection_more_triples" in r.timings and SURFIT_TRIPLES == 20
+    assert k_error(sc.K, r.K) < 1e-9
