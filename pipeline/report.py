@@ -397,9 +397,14 @@ def render_report(rec: MetricReconstruction, calibration, timings: dict | None =
     w, h = rec.image_size
     meta = (f"{int(rec.registered.sum())} of {rec.n_images} images registered, {rec.n_points} points, "
             f"{w}×{h} px; written {stamp}")
+    extra = getattr(calibration, "extra", None) or {}
+    banner = "".join(f'<p class="warn"><b>Warning:</b> {_esc(w)}</p>' for w in [extra.get("warning")] if w)
+    if extra.get("assumptions"):
+        banner += ('<p class="warn"><b>Assumed, not calibrated:</b> '
+                   f'{_esc(", ".join(extra["assumptions"]))}.</p>')
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>{_esc(title)}</title><style>{_STYLE}</style></head><body>"
-            f"<h1>{_esc(title)}</h1><p class=\"meta\">{meta}</p>" + "".join(parts)
+            f"<h1>{_esc(title)}</h1><p class=\"meta\">{meta}</p>" + banner + "".join(parts)
             + "</body></html>\n")
 
 

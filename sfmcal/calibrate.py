@@ -19,7 +19,10 @@ Stratified self-calibration by modulus-constraint manifolds (seed §4.3-4.4, §5
 ``method="modulus-lm"`` is the classical baseline: Eq. 10 minimised directly by multi-start
 Levenberg-Marquardt, ranked by the same goodness. Every failure raises
 :class:`~sfmcal.errors.CalibrationError` (or :class:`~sfmcal.errors.DegenerateError`) with the
-reason; nothing falls back silently.
+reason; nothing falls back silently. SURFIT draws 120 triples instead of 20 before it gives up.
+A critical motion (every view rotating about one axis) cannot give the full K: with
+``critical_motion="constrain"`` the focal length is calibrated under stated assumptions
+(:mod:`sfmcal.constrained`), and the result carries them in ``extra``.
 """
 
 from __future__ import annotations
@@ -254,6 +257,7 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     rotations' axes spread less than :data:`sfmcal.stratified.NEAR_CRITICAL_AXIS_SPREAD`, or when
     it succeeded but they spread less than :data:`CRITICAL_AXIS_SPREAD` (its K is then one of a
     family the images cannot tell apart). A failure on a motion that is not critical is raised.
+    (The Kruppa methods calibrate from the F's alone and ignore ``critical_motion``.)
     Returns :class:`CalibrationResult`. Raises CalibrationError when no plausible K is found.
     """
     if critical_motion not in ("fail", "constrain"):
@@ -368,7 +372,7 @@ def _constrained_result(problem: _Problem, method: str, points, timings: dict, f
     from sfmcal.constrained import ASSUMPTIONS
 
     K, a, metric, cost, spread = fit
-    cand = Candidate(a, K, float(2.0 * cost), ("constrained",))
+    cand = Candidate(a, K, float(2.0 * cost), ("constrained",))  # goodness: the sum of squares of Eq. 21's entries
     result = CalibrationResult(K, a, [cand], metric, timings, problem.pairs, problem.classes, f"{method}+constrained",
                                points)
     result.extra["rotation_axis_spread"] = spread.tolist()

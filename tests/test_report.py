@@ -171,3 +171,17 @@ def test_viewing_frame_puts_the_cameras_up_on_z():
     assert M @ np.array([0.0, -1.0, 0.0]) == pytest.approx([0, 0, 1])
     assert M @ np.array([1.0, 0.0, 0.0]) == pytest.approx([1, 0, 0])
     assert np.linalg.det(M) == pytest.approx(1.0)
+
+
+def test_assumptions_and_warnings_of_the_calibration_are_shown_at_the_top(tmp_path, scene):
+    import copy
+    sc, pr, cal, rec = scene
+    plain = (tmp_path / "a.html")
+    write_report(plain, rec, cal, {}, pr.cameras)
+    assert "Assumed, not calibrated" not in plain.read_text(encoding="utf-8")
+    c2 = copy.copy(cal)
+    c2.extra = {"warning": "the views rotate about one axis", "assumptions": ["zero skew", "square pixels"]}
+    text = write_report(tmp_path / "b.html", rec, c2, {}, pr.cameras).read_text(encoding="utf-8")
+    top = text.split("<h2>", 1)[0]
+    assert "Assumed, not calibrated:</b> zero skew, square pixels." in top
+    assert "the views rotate about one axis" in top
