@@ -58,7 +58,8 @@ class SfmcalRun:
 
     K, K_self_calibration: (3, 3), the images as given; names (m,), R (m, 3, 3) world-to-camera,
     t (m, 3): the registered images' poses (None if the COLMAP export is missing); seconds: wall
-    time of :func:`run_pipeline`; timings: {stage: seconds}."""
+    time of :func:`run_pipeline`; timings: {stage: seconds}; assumptions: what K was assumed,
+    not calibrated (calibration.json's ``assumptions``; [] normally)."""
 
     K: np.ndarray
     K_self_calibration: np.ndarray | None
@@ -67,6 +68,7 @@ class SfmcalRun:
     t: np.ndarray | None
     seconds: float
     timings: dict = field(default_factory=dict)
+    assumptions: list = field(default_factory=list)
 
 
 def run_sfmcal(images_dir: str | Path, out_dir: str | Path, config: PipelineConfig,
@@ -87,7 +89,7 @@ def run_sfmcal(images_dir: str | Path, out_dir: str | Path, config: PipelineConf
     if (out_dir / "colmap").is_dir():
         _, names, R, t, _ = read_colmap_model(out_dir / "colmap")
     timings = dict(summary.get("timings") or doc.get("seconds") or {})
-    return SfmcalRun(K, K_self, names, R, t, seconds, timings)
+    return SfmcalRun(K, K_self, names, R, t, seconds, timings, list(doc.get("assumptions") or []))
 
 
 def _failure(err: BaseException) -> dict:
@@ -132,6 +134,7 @@ def bench_rows(datasets: list[str | Path], out: str | Path, configs: list[str] =
         images = path / "images"
         base = {"dataset": name, "total": len(gt.image_names)}
         label = f"sfmcal ({config.method})"
+        assumed = lambda run: {"assumptions": run.assumptions} if run.assumptions else {}
         try:
             run = run_sfmcal(images, Path(out) / name / "sfmcal", config, overwrite=overwrite)
         except Exception as err:  # recorded, never hidden, never fatal to the bench
@@ -142,12 +145,13 @@ def bench_rows(datasets: list[str | Path], out: str | Path, configs: list[str] =
         else:
             est = {"K": run.K, "names": run.names, "R": run.R, "t": run.t}
             emit({**base, "tool": "sfmcal", "config": label, **compare(est, gt),
-                  "seconds": run.seconds, "timings": run.timings, "K": run.K.tolist()})
+                  "seconds": run.seconds, "timings": run.timings, "K": run.K.tolist(), **assumed(run)})
             if run.K_self_calibration is not None:
                 self_s = sum(float(v) for k, v in run.timings.items() if k in SELF_CALIBRATION_STAGES)
                 row = {**base, "tool": "sfmcal", "config": "self-calibration",
                        **compare({"K": run.K_self_calibration}, gt),
-                       "seconds": self_s if run.timings else None, "K": run.K_self_calibration.tolist()}
+                       "seconds": self_s if run.timings else None, "K": run.K_self_calibration.tolist(),
+                       **assumed(run)}
                 row["registered"] = None  # the self-calibration alone has no poses of its own
                 emit(row)
         if skip_peer:
@@ -180,7 +184,10 @@ def _f(v, spec: str) -> str:
 def method_label(row: dict) -> str:
     """``"sfmcal (surfit)"``, ``"sfmcal self-calibration"``, ``"pycolmap default"`` …"""
     if row["tool"] == "sfmcal":
-        return "sfmcal self-calibration" if row["config"] == "self-calibration" else row["config"]
+        name = "sfmcal self-calibration" if row["config"] == "self-calibration" else row["config"]
+        if row.get("assumptions"):  # a critical motion: only the focal length was calibrated
+            name += f", assuming {', '.join(row['assumptions'])}"
+        return name
     return f"pycolmap {row['config']}"
 
 

@@ -166,3 +166,10 @@ def test_skip_peer_and_bad_dataset(dataset, tmp_path, monkeypatch):
     res = CliRunner().invoke(cli, ["bench", str(dataset), str(tmp_path / "empty"), "-o", str(tmp_path / "x")])
     assert res.exit_code != 0 and "no ground truth recognised" in str(res.exception)
     assert not (tmp_path / "x" / "bench.json").exists()
+
+
+def test_a_run_under_assumptions_is_labelled_with_them():
+    row = {"tool": "sfmcal", "config": "sfmcal (surfit)", "assumptions": ["zero skew", "square pixels"]}
+    assert bench.method_label(row) == "sfmcal (surfit), assuming zero skew, square pixels"
+    assert bench.method_label({**row, "config": "self-calibration"}).startswith("sfmcal self-calibration, assuming")
+    assert bench.method_label({"tool": "sfmcal", "config": "sfmcal (surfit)"}) == "sfmcal (surfit)"
