@@ -227,3 +227,21 @@ def test_ml_floor_trial_is_the_runners_scene_and_the_ba_reaches_it():
     # the BA from the self-calibration ends in the ML minimum: the same cost and the same K
     assert row["rms_ba"] == pytest.approx(row["rms_ml"], rel=1e-5) and row["K_ba_vs_ml"] < 1e-5
     assert "| err K, ML (BA from the truth) |" in summarise([row])
+
+
+def test_points_option_and_the_points_sweep():
+    """--points sets every figure's point count but the sweep's own; the sweep's table has one row
+    per count with failures counted as infinite errors."""
+    assert {s.dataset.n_points for s in exp.figure_series("summary")} == {100}
+    assert {s.dataset.n_points for s in exp.figure_series("summary", n_points=200)} == {200}
+    sweep = exp.figure_series("points", n_points=999)
+    assert [s.dataset.n_points for s in sweep] == list(exp.POINTS_SWEEP)
+    assert all(s.dataset.noise == exp.POINTS_SWEEP_NOISE and s.dataset.n_views == 5 for s in sweep)
+    tasks = exp.plan(["summary"], 2, 0, 1, n_points=150)
+    assert tasks and all(t[0].n_points == 150 and "_p150" in t[0].key for t in tasks)
+    rows = [{"n_points": p, "noise": 2.4, "status": s, "error_K_self_calibration": e, "error_K": e / 2}
+            for p, s, e in ((50, "ok", 2e-3), (50, "ok", 4e-3), (50, "failed", float("nan")),
+                            (200, "ok", 1e-3))]
+    table = exp.points_table(rows).splitlines()
+    assert len(table) == 4 and table[2].startswith("| 50 | 2.4 | 3 | 33.3 % | 4.00e-03")
+    assert table[3].startswith("| 200 | 2.4 | 1 | 0.0 % | 1.00e-03")
