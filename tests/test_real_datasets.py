@@ -23,15 +23,23 @@ from sfmcal.errors import CalibrationError
 DATASETS = (Path(__file__).resolve().parent.parent.parent / "shared" / "datasets").resolve()
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", ["fountain-P11", "Herz-Jesus-P8"])
-def test_strecha_dataset_meets_issue_4(name, tmp_path):
+def _run(name: str, out: Path):
+    """The default run on a shared dataset (skipped when absent): -> (ground truth, calibration.json);
+    every image must be registered."""
     if not (DATASETS / name).is_dir():
         pytest.skip("../shared/datasets not present")
     gt = load_ground_truth(DATASETS / name)
-    run_pipeline(DATASETS / name / "images", tmp_path / "out", PipelineConfig(mesh="none"))
-    doc = json.loads((tmp_path / "out" / "calibration.json").read_text())
+    run_pipeline(DATASETS / name / "images", out, PipelineConfig(mesh="none"))
+    doc = json.loads((out / "calibration.json").read_text())
     assert len(doc["registered_images"]) == doc["n_images"] == len(gt.image_names)
+    return gt, doc
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["fountain-P11", "Herz-Jesus-P8"])
+def test_strecha_dataset_meets_issue_4(name, tmp_path):
+    gt, doc = _run(name, tmp_path / "out")
+    assert doc["assumptions"] == []
     K, K_self = np.array(doc["K"]), np.array(doc["K_self_calibration"])
     assert focal_error_percent(K, gt.K).mean <= 0.2
     assert principal_point_error_px(K, gt.K) <= 3.0
@@ -41,12 +49,7 @@ def test_strecha_dataset_meets_issue_4(name, tmp_path):
 @pytest.mark.slow
 def test_templering_turntable_meets_issue_4_under_stated_assumptions(tmp_path):
     name = "templeRing"
-    if not (DATASETS / name).is_dir():
-        pytest.skip("../shared/datasets not present")
-    gt = load_ground_truth(DATASETS / name)
-    run_pipeline(DATASETS / name / "images", tmp_path / "out", PipelineConfig(mesh="none"))
-    doc = json.loads((tmp_path / "out" / "calibration.json").read_text())
-    assert len(doc["registered_images"]) == doc["n_images"] == len(gt.image_names)
+    gt, doc = _run(name, tmp_path / "out")
     assert doc["assumptions"] == ["zero skew", "square pixels", "principal point at the image centre"]
     assert doc["rotation_axis_spread"][1] < 0.02 and any("ASSUMING" in w for w in doc["warnings"])
     K = np.array(doc["K"])
