@@ -18,9 +18,10 @@ over the plane at infinity ``a`` (3) and the one focal length ``f`` of
 Levenberg-Marquardt from the stratified calibrator's manifold intersection points (the modulus
 constraints still place the plane at infinity; only K's free directions are fixed here) and a
 few focal lengths each. It is used by :func:`sfmcal.calibrate.calibrate_cameras` with
-``critical_motion="constrain"`` only when the full self-calibration has failed *and* the
-constrained solution's rotations confirm the motion is critical; the result carries the
-assumptions and a warning in ``extra``.
+``critical_motion="constrain"`` only when the constrained solution's rotations confirm the
+motion is critical: the stratified calibration failed and their axes spread < 0.1, or it
+succeeded but they spread < 0.02 (its K then being one of a family the images cannot tell
+apart). The result carries the assumptions and a warning in ``extra``.
 """
 
 from __future__ import annotations
