@@ -293,15 +293,25 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
                                         goodness_config)
         except CalibrationError:
             n_all = math.comb(len(grids), 3)
-            if method != "surfit" or n_all <= SURFIT_TRIPLES:
+            if method == "surfit" and n_all > SURFIT_TRIPLES:
+                # more RANSAC iterations (seed Fig. 7) before giving up: the first triples' surfaces
+                # can meet too shallowly for a 50x50 grid to catch the point (1 % of noiseless
+                # 200-point scenes; with 120 triples both such scenes calibrate exactly)
+                t0 = time.perf_counter()
+                from sfmcal.intersect.surfit import surfit_ransac
+                cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng, n_iters=min(n_all, SURFIT_MORE_TRIPLES))
+                raw, sources = cands.points, [tuple(t) for t in cands.triples]
+            elif method == "mcmc" and ransac_iterations is None and n_all > MCMC_TRIPLES:
+                # the same for MCMC's default 10 RANSAC iterations (seed §8.5); an explicit
+                # ransac_iterations (Table 4's 50 or 100) is run as asked
+                t0 = time.perf_counter()
+                more, more_src = _intersect(problem, grids, method, rng, mcmc_iterations=mcmc_iterations,
+                                            ransac_iterations=min(n_all, MCMC_MORE_TRIPLES),
+                                            mcmc_restarts=mcmc_restarts)
+                raw = np.concatenate([np.asarray(raw, float).reshape(-1, 3), more])
+                sources = list(sources) + list(more_src)
+            else:
                 raise
-            # more RANSAC iterations (seed Fig. 7) before giving up: the first triples' surfaces can
-            # meet too shallowly for a 50x50 grid to catch the point (1 % of noiseless 200-point
-            # scenes; with 120 triples both such scenes calibrate exactly)
-            t0 = time.perf_counter()
-            from sfmcal.intersect.surfit import surfit_ransac
-            cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng, n_iters=min(n_all, SURFIT_MORE_TRIPLES))
-            raw, sources = cands.points, [tuple(t) for t in cands.triples]
             timings["intersection_more_triples"] = time.perf_counter() - t0
             result = _stratified_result(problem, cameras, raw, sources, method, points, timings, refine,
                                         goodness_config)
@@ -336,6 +346,10 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
 #: how many are drawn when none of their points is a plausible camera
 SURFIT_TRIPLES = 20
 SURFIT_MORE_TRIPLES = 120
+#: MCMC's default RANSAC iterations (each a Metropolis search on a triple), and how many more
+#: triples are searched when none of their points is a plausible camera
+MCMC_TRIPLES = 10
+MCMC_MORE_TRIPLES = 30
 
 
 #: below this second singular value of the rotation axes of the constrained solution, the motion
@@ -472,7 +486,7 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
             options["n_steps"] = max(1, int(round(mcmc_iterations / options["n_chains"])))
         pts, src = [], []
         triples = list(itertools.combinations(range(len(grids)), 3))
-        n_ransac = min(len(triples), 10) if ransac_iterations is None else int(ransac_iterations)
+        n_ransac = min(len(triples), MCMC_TRIPLES) if ransac_iterations is None else int(ransac_iterations)
         # §8.5: each RANSAC iteration draws three manifolds at random; here every triple is drawn
         # once (random order) before any is drawn again, so few iterations cover distinct triples
         # and more iterations than triples rerun the (stochastic) search on the same ones

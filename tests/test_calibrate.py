@@ -163,3 +163,20 @@ def test_surfit_draws_more_triples_before_giving_up():
     r = calibrate_cameras(rec.cameras, sc.image_size, points=rec.points, seed=seed)
     assert "intersection_more_triples" in r.timings and SURFIT_TRIPLES == 20
     assert k_error(sc.K, r.K) < 1e-9
+
+
+def test_mcmc_searches_more_triples_before_giving_up():
+    """A 1-px 200-point scene whose 10 default MCMC triples find no mutual intersection point
+    calibrates after 30 more (an explicit ransac_iterations is run as asked and fails)."""
+    from pipeline.experiments.seed import DataSet, trial_seed
+
+    ds = DataSet(5, 1.0, n_points=200)
+    ss = trial_seed(0, ds, 14)
+    sc = random_scene(np.random.default_rng(ss), 5, lens="wide", noise=1.0, n_points=200)
+    seed = int(ss.generate_state(1)[0] % (2**31))
+    rec = projective_reconstruction(sc.tracks, rng=np.random.default_rng(seed))
+    r = calibrate_cameras(rec.cameras, sc.image_size, method="mcmc", points=rec.points, seed=seed)
+    assert "intersection_more_triples" in r.timings and k_error(sc.K, r.K) < 1e-3
+    with pytest.raises(CalibrationError):
+        calibrate_cameras(rec.cameras, sc.image_size, method="mcmc", points=rec.points, seed=seed,
+                          ransac_iterations=10)
