@@ -242,6 +242,12 @@ def test_points_option_and_the_points_sweep():
     rows = [{"n_points": p, "noise": 2.4, "status": s, "error_K_self_calibration": e, "error_K": e / 2}
             for p, s, e in ((50, "ok", 2e-3), (50, "ok", 4e-3), (50, "failed", float("nan")),
                             (200, "ok", 1e-3))]
+    rows += [{**rows[-1], "method": "surfit/raw", "error_K_self_calibration": 3e-3}]
+    for r in rows[:4]:
+        r["method"] = "surfit"
     table = exp.points_table(rows).splitlines()
-    assert len(table) == 4 and table[2].startswith("| 50 | 2.4 | 3 | 33.3 % | 4.00e-03")
-    assert table[3].startswith("| 200 | 2.4 | 1 | 0.0 % | 1.00e-03")
+    assert len(table) == 5 and table[2].startswith("| surfit | 50 | 2.4 | 3 | 33.3 % | 4.00e-03")
+    assert table[3].startswith("| surfit | 200 | 2.4 | 1 | 0.0 % | 1.00e-03")
+    assert table[4].startswith("| surfit/raw | 200 | 2.4 | 1 | 0.0 % | 3.00e-03")
+    assert exp.parse_method("surfit/raw") == ("surfit", {"refine": False})
+    assert all(s.methods == ("surfit", "surfit/raw") for s in sweep)

@@ -50,10 +50,13 @@ def mcmc_method(iterations: int, ransac: int) -> str:
 
 def parse_method(method: str) -> tuple[str, dict]:
     """``"mcmc/it=5000/r=30"`` -> ``("mcmc", {"mcmc_iterations": 5000, "ransac_iterations": 30,
-    "mcmc_restarts": 0})``; a plain name -> (name, {})."""
+    "mcmc_restarts": 0})``; ``"surfit/raw"`` -> ``("surfit", {"refine": False})`` (the seed's own
+    estimate: the triple's grid intersection point, no Eq. 21 polish); a plain name -> (name, {})."""
     base, *opts = method.split("/")
     if not opts:
         return base, {}
+    if opts == ["raw"]:
+        return base, {"refine": False}
     names = {"it": "mcmc_iterations", "r": "ransac_iterations"}
     kw = {"mcmc_restarts": 0}
     for o in opts:
@@ -131,8 +134,9 @@ def figure_series(figure: str, slow_trials: int | None = None, n_points: int | N
     counts (:data:`POINTS_SWEEP`, 5 views, wide lens, noise :data:`POINTS_SWEEP_NOISE`): the seed
     does not give its point count, and the sweep measures which count makes our self-calibration
     cross 1e-3 where the seed's Fig. 18 does."""
-    if figure == "points":
-        return [Series(f"{p} points", DataSet(5, POINTS_SWEEP_NOISE, n_points=p)) for p in POINTS_SWEEP]
+    if figure == "points":  # ours, and the seed's own estimate (no polish) on the same scenes
+        return [Series(f"{p} points", DataSet(5, POINTS_SWEEP_NOISE, n_points=p), ("surfit", "surfit/raw"))
+                for p in POINTS_SWEEP]
     series = _figure_series(figure, slow_trials)
     if n_points is not None:
         series = [replace(s, dataset=replace(s.dataset, n_points=int(n_points))) for s in series]
@@ -449,11 +453,14 @@ def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | No
         ax.set_xlabel("noise radius (px); failed methods (median = inf) not drawn")
         ax.set_ylabel("median error (Frobenius)")
     elif figure == "points":
-        for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
-            xs = sorted({int(r["n_points"]) for r in rows})
-            med = [_median_fail_as_inf([r for r in rows if int(r["n_points"]) == p], key) for p in xs]
-            what = "self-cal." if key == "error_K_self_calibration" else "after BA"
-            ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"SURFIT, {what}")
+        for method in dict.fromkeys(r["method"] for r in rows):
+            mrows = [r for r in rows if r["method"] == method]
+            for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
+                xs = sorted({int(r["n_points"]) for r in mrows})
+                med = [_median_fail_as_inf([r for r in mrows if int(r["n_points"]) == p], key) for p in xs]
+                what = "self-cal." if key == "error_K_self_calibration" else "after BA"
+                name = "seed's estimate (grid point, no polish)" if method == "surfit/raw" else "SURFIT + Eq. 21 polish"
+                ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"{name}, {what}")
         ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
         ax.set_xscale("log")
         ax.set_yscale("log")
@@ -590,18 +597,19 @@ def points_table(rows: list[dict]) -> str:
     error of K_self_calibration and of K after BA (percentile-bootstrap 95 %, failures infinite)."""
     from pipeline.experiments.ml_bound import bootstrap_median_ci
 
-    lines = ["| points | noise (px) | trials | failed | median err K self-cal. (95 %) | median err K after BA (95 %) |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| method | points | noise (px) | trials | failed | median err K self-cal. (95 %) | "
+             "median err K after BA (95 %) |", "|---|---|---|---|---|---|---|"]
     fmt = lambda m, lo, hi: "fail" if math.isinf(m) else f"{m:.2e} ({lo:.2e} - {hi:.2e})"
-    for p in sorted({int(r["n_points"]) for r in rows}):
-        sel = [r for r in rows if int(r["n_points"]) == p]
-        ok = np.array([r["status"] == "ok" for r in sel])
-        cells = []
-        for key in ("error_K_self_calibration", "error_K"):
-            e = np.where(ok, _vals(sel, key), np.inf)
-            cells.append(fmt(*bootstrap_median_ci(e, np.random.default_rng(p))))
-        lines.append(f"| {p} | {float(sel[0]['noise']):g} | {len(sel)} | {100 * np.mean(~ok):.1f} % | "
-                     + " | ".join(cells) + " |")
+    for method in dict.fromkeys(r.get("method", "surfit") for r in rows):
+        for p in sorted({int(r["n_points"]) for r in rows if r.get("method", "surfit") == method}):
+            sel = [r for r in rows if int(r["n_points"]) == p and r.get("method", "surfit") == method]
+            ok = np.array([r["status"] == "ok" for r in sel])
+            cells = []
+            for key in ("error_K_self_calibration", "error_K"):
+                e = np.where(ok, _vals(sel, key), np.inf)
+                cells.append(fmt(*bootstrap_median_ci(e, np.random.default_rng(p))))
+            lines.append(f"| {method} | {p} | {float(sel[0]['noise']):g} | {len(sel)} | {100 * np.mean(~ok):.1f} % | "
+                         + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
