@@ -65,7 +65,7 @@ def stage(ctx) -> None:
     ``.selected`` the track indices it was built from); cached in ``cache/projective.*``."""
     fp = ctx.stage_fingerprint("projective", {"max": MAX_TRACKS, "min_img": MIN_PER_IMAGE,
                                               "loss": LOSS_SCALE_PX, "out": OUTLIER_PX,
-                                              "seed": ctx.config.seed, "v": 4})
+                                              "seed": ctx.config.seed, "v": 5})
     hit = ctx.out.load_stage("projective", fp)
     if hit is not None:
         a, meta = hit

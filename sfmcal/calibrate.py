@@ -318,7 +318,7 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     except CalibrationError as err:
         if critical_motion != "constrain":
             raise
-        fit = _constrained_fit(problem, cameras, raw, timings, err)
+        fit = _constrained_fit(problem, cameras, _constrained_starts(raw, grids), timings, err)
         if not fit[4][1] < NEAR_CRITICAL_AXIS_SPREAD:
             raise CalibrationError(
                 f"{err} (the motion is not critical: under the assumptions of zero skew, square pixels and a "
@@ -330,7 +330,7 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
         # family, however plausible (on an 8-view synthetic turntable at 0.5 px: fx 25 px for 800,
         # its rotations' axes spread 0.64): decide by the rotations of the constrained solution
         try:
-            fit = _constrained_fit(problem, cameras, raw, timings, None)
+            fit = _constrained_fit(problem, cameras, _constrained_starts(raw, grids), timings, None)
         except CalibrationError:
             return result
         if fit[4][1] < CRITICAL_AXIS_SPREAD:
@@ -357,6 +357,22 @@ MCMC_MORE_TRIPLES = 30
 #: turntable templeRing 0.006, synthetic turntables at 0.5 px 0.0005-0.001; the near-critical but
 #: self-calibrating fountain-P11 0.07, Herz-Jesus-P8 0.22)
 CRITICAL_AXIS_SPREAD = 0.02
+
+
+#: manifold grid points offered as starts of the constrained fit (beside the intersection points)
+CONSTRAINED_GRID_STARTS = 20000
+
+
+def _constrained_starts(raw, grids: list) -> np.ndarray:
+    """Start planes for the constrained fit: the intersection points ``raw`` (N, 3) and, evenly
+    subsampled, at most :data:`CONSTRAINED_GRID_STARTS` finite grid points of the manifolds (the
+    true plane lies on every manifold even when no intersection point was found: templeRing with
+    ``--seed 1`` gave none)."""
+    raw = np.asarray(raw, float).reshape(-1, 3)
+    pts = np.concatenate([g.reshape(-1, 3) for g in grids]) if grids else np.zeros((0, 3))
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    step = max(1, -(-len(pts) // CONSTRAINED_GRID_STARTS))
+    return np.concatenate([raw, pts[::step]])
 
 
 def _constrained_fit(problem: _Problem, cameras: np.ndarray, raw, timings: dict, err: CalibrationError | None):

@@ -177,8 +177,19 @@ def _rms(cameras, points, tracks) -> float:
     return float(np.sqrt(np.mean(r**2))) if r.size else float("nan")
 
 
+#: initial pairs tried (best conditioned first) while the reconstruction ends non-quasi-affine
+MAX_INITIAL_PAIRS = 3
+
+
 def _choose_initial_pair(xn: np.ndarray, vis: np.ndarray) -> tuple[int, int]:
-    """The pair with (nearly) the most common points whose 8-point system is best conditioned.
+    """The pair with (nearly) the most common points whose 8-point system is best conditioned
+    (the first of :func:`_rank_initial_pairs`)."""
+    return _rank_initial_pairs(xn, vis)[0]
+
+
+def _rank_initial_pairs(xn: np.ndarray, vis: np.ndarray) -> list[tuple[int, int]]:
+    """Candidate initial pairs, best first: of the (at most 10) pairs with nearly the most common
+    points, by the conditioning of their 8-point system.
 
     Conditioning: sigma_8 / sigma_1 of the normalised design matrix (HZ §11.2): a large gap
     above the smallest singular value means F is well determined (small for too little
@@ -195,7 +206,7 @@ def _choose_initial_pair(xn: np.ndarray, vis: np.ndarray) -> tuple[int, int]:
         )
     order = np.argsort(-counts, kind="stable")
     cand = [k for k in order[:10] if counts[k] >= max(8, 0.7 * counts[order[0]])]
-    best, best_cond = None, -1.0
+    scored = []
     for k in cand:
         i, j = iu[0][k], iu[1][k]
         both = vis[i] & vis[j]
@@ -204,10 +215,8 @@ def _choose_initial_pair(xn: np.ndarray, vis: np.ndarray) -> tuple[int, int]:
             apply_normalization(normalizing_transform(xa), xa), apply_normalization(normalizing_transform(xb), xb)
         )
         s = np.linalg.svd(A, compute_uv=False)
-        cond = s[7] / s[0]
-        if cond > best_cond:
-            best, best_cond = (int(i), int(j)), cond
-    return best
+        scored.append((-(s[7] / s[0]), len(scored), (int(i), int(j))))
+    return [pair for _, _, pair in sorted(scored)]
 
 
 def _complement_bases(V: np.ndarray) -> np.ndarray:
@@ -423,7 +432,26 @@ def projective_reconstruction(
     T = normalizing_transform(np.where(vis[..., None], tracks, 0.0).reshape(-1, 2), vis.ravel())
     xn = apply_normalization(T, np.where(vis[..., None], tracks, np.nan))
 
-    i0, j0 = _choose_initial_pair(xn, vis)
+    # a start whose linear reconstruction lands in a wrong basin ends non-quasi-affine after the
+    # BA (templeRing's tracks with --seed 1: pair (0, 1), linear RMS 570 px, BA 0.53 px, no
+    # plane at infinity separating the scene); the next-best pairs are tried before giving it back
+    best = None
+    for i0, j0 in _rank_initial_pairs(xn, vis)[:MAX_INITIAL_PAIRS]:
+        rec = _reconstruct_from(tracks, xn, vis, T, i0, j0, rng, bundle_adjust, loss, loss_scale,
+                                outlier_threshold)
+        if rec.quasi_affine:
+            return rec
+        if best is None or rec.reprojection_rms < best.reprojection_rms:
+            best = rec
+    return best
+
+
+def _reconstruct_from(tracks, xn, vis, T, i0: int, j0: int, rng, bundle_adjust: bool, loss: str,
+                      loss_scale: float, outlier_threshold) -> ProjectiveReconstruction:
+    """:func:`projective_reconstruction` from the initial pair (i0, j0): F by RANSAC, canonical
+    cameras, resection and triangulation, the projective BA, quasi-affine rounding. tracks (n, m, 2)
+    px; xn the same normalised by T (3, 3); vis (n, m)."""
+    n, m, _ = tracks.shape
     both = vis[i0] & vis[j0]
     _, inl = ransac_fundamental(xn[i0, both], xn[j0, both], rng, threshold=3.0 * T[0, 0])
     F = normalized_eight_point(xn[i0, both][inl], xn[j0, both][inl])

@@ -227,3 +227,37 @@ def test_robust_loss_and_outlier_rejection():
     res_plain = reprojection_residuals(plain.cameras, plain.points, s.tracks_clean)
     assert np.sqrt(np.nanmean(res**2)) < 0.6 < np.sqrt(np.nanmean(res_plain**2))
     assert plain.inliers.sum() == np.isfinite(tr[..., 0]).sum()  # nothing dropped by default
+
+
+def test_a_non_quasi_affine_start_is_retried_from_the_next_initial_pair(monkeypatch):
+    """The reconstruction from the best-conditioned pair may end in a wrong basin (not quasi-
+    affine: templeRing with --seed 1); the next pairs are tried, and if none is quasi-affine the
+    one with the lowest reprojection RMS is returned (still flagged)."""
+    import sfmcal.projective as proj
+    from sfmcal.synthetic import random_scene
+
+    sc = random_scene(np.random.default_rng(2), 5, noise=0.5)
+    real = proj._reconstruct_from
+    tried = []
+
+    def first_fails(tracks, xn, vis, T, i0, j0, *rest):
+        rec = real(tracks, xn, vis, T, i0, j0, *rest)
+        tried.append((i0, j0))
+        if len(tried) == 1:
+            rec.quasi_affine = False
+        return rec
+
+    monkeypatch.setattr(proj, "_reconstruct_from", first_fails)
+    rec = proj.projective_reconstruction(sc.tracks, rng=np.random.default_rng(0))
+    assert len(tried) == 2 and tried[0] != tried[1] and rec.quasi_affine and rec.initial_pair == tried[1]
+
+    rms = iter([3.0, 1.0, 2.0])
+
+    def all_fail(*args):
+        rec = real(*args)
+        rec.quasi_affine, rec.reprojection_rms = False, next(rms)
+        return rec
+
+    monkeypatch.setattr(proj, "_reconstruct_from", all_fail)
+    rec = proj.projective_reconstruction(sc.tracks, rng=np.random.default_rng(0))
+    assert not rec.quasi_affine and rec.reprojection_rms == 1.0 and proj.MAX_INITIAL_PAIRS == 3
