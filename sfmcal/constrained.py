@@ -47,19 +47,25 @@ def centred_calibration(f_px: float, image_size) -> np.ndarray:
     return np.array([[f_px, 0.0, (w - 1) / 2.0], [0.0, f_px, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
-def constrained_residual(cameras_n: np.ndarray, pairs, x: np.ndarray) -> np.ndarray:
-    """Eq. 20-21 as a residual vector under the assumptions: the entries of ``R R^T - I`` of every
-    pair, ``R = K^-1 H^inf(a) K`` with ``K = diag(f, f, 1)`` in normalised coordinates.
+def rotation_errors(cameras_n: np.ndarray, pairs, a: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Eq. 20-21 under the assumptions, batched: ``R R^T - I`` of every pair for every plane
+    ``a`` (N, 3) x focal ``f`` (F,), ``R = K^-1 H^inf(a) K`` with ``K = diag(f, f, 1)`` in
+    normalised coordinates (image centre at 0, half the longer side 1).
 
-    cameras_n: (n, 3, 4) projective cameras in normalised image coordinates (image centre at 0,
-    half the longer side 1); pairs: (i, j) sequence; x: (4,) = (a (3), log f). -> (9 n_pairs,)
-    (1e3 where H^inf is undefined)."""
-    a, f = x[:3], np.exp(x[3])
-    K = np.diag([f, f, 1.0])
-    H = infinite_homographies(cameras_n, a, pairs)
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        R = np.linalg.solve(K[None], H @ K[None])
-        r = (R @ np.swapaxes(R, -1, -2) - np.eye(3)).ravel()
+    cameras_n: (n, 3, 4) normalised projective cameras; pairs: (i, j) sequence.
+    -> (N, F, n_pairs, 3, 3), NaN where H^inf is undefined."""
+    H = infinite_homographies(cameras_n, np.asarray(a, float).reshape(-1, 3), pairs)  # (N, P, 3, 3)
+    f = np.asarray(f, float).reshape(-1)
+    S = np.stack([f, f, np.ones_like(f)], axis=-1)  # K = diag(S): (K^-1 H K)_rc = H_rc S_c / S_r
+    with np.errstate(invalid="ignore", over="ignore"):
+        R = H[:, None] * S[None, :, None, None, :] / S[None, :, None, :, None]
+        return R @ np.swapaxes(R, -1, -2) - np.eye(3)
+
+
+def constrained_residual(cameras_n: np.ndarray, pairs, x: np.ndarray) -> np.ndarray:
+    """:func:`rotation_errors` of one (a, f) as the residual vector of the LM: x (4,) = (a (3),
+    log f) -> (9 n_pairs,) (1e3 where H^inf is undefined)."""
+    r = rotation_errors(cameras_n, pairs, x[:3], np.exp(x[3:4])).ravel()
     return np.where(np.isfinite(r), r, 1e3)
 
 
@@ -69,15 +75,9 @@ MAX_STARTS = 12
 
 
 def constrained_costs(cameras_n: np.ndarray, pairs, a: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """:func:`constrained_residual`'s sum of squares for every plane a (N, 3) x focal f (F,),
-    batched. -> (N, F) (inf where undefined)."""
-    H = infinite_homographies(cameras_n, np.asarray(a, float), pairs)  # (N, P, 3, 3)
-    f = np.asarray(f, float)
-    S = np.stack([f, f, np.ones_like(f)], axis=-1)  # K = diag(S): R = K^-1 H K
-    with np.errstate(invalid="ignore", over="ignore"):
-        R = H[:, None] * S[None, :, None, None, :] / S[None, :, None, :, None]
-        E = R @ np.swapaxes(R, -1, -2) - np.eye(3)
-        c = np.sum(E**2, axis=(-3, -2, -1))
+    """:func:`constrained_residual`'s sum of squares for every plane a (N, 3) x focal f (F,).
+    -> (N, F) (inf where undefined)."""
+    c = np.sum(rotation_errors(cameras_n, pairs, a, f) ** 2, axis=(-3, -2, -1))
     return np.where(np.isfinite(c), c, np.inf)
 
 

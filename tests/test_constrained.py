@@ -15,7 +15,7 @@ from sfmcal.constrained import (ASSUMPTIONS, centred_calibration, constrained_co
 from sfmcal.errors import CalibrationError, SfmcalError
 from sfmcal.motion import normalising_transform
 from sfmcal.projective import projective_reconstruction
-from sfmcal.stratified import GoodnessConfig, rotation_axis_spread
+from sfmcal.stratified import GoodnessConfig, infinite_homographies, rotation_axis_spread
 from sfmcal.synthetic import random_scene, turntable_scene
 
 SIZE = (640, 480)
@@ -80,8 +80,14 @@ def test_batched_costs_equal_the_residual():
     assert c.shape == (5, 2)
     for i in range(5):
         for j in range(2):
+            # an independent R = K^-1 H K, by solve, from Eq. 9's H^inf
+            K = np.diag([f[j], f[j], 1.0])
+            H = infinite_homographies(cams, a[i], pairs)
+            R = np.linalg.solve(K[None], H @ K[None])
+            E = R @ np.swapaxes(R, -1, -2) - np.eye(3)
             r = constrained_residual(cams, pairs, np.r_[a[i], np.log(f[j])])
-            assert c[i, j] == pytest.approx(np.sum(r**2), rel=1e-10)
+            np.testing.assert_allclose(r, E.ravel(), rtol=1e-10, atol=1e-12)
+            assert c[i, j] == pytest.approx(np.sum(E**2), rel=1e-10)
 
 
 def test_calibrate_tracks_keeps_the_assumptions_through_the_bundle_adjustment():
