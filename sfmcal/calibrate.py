@@ -31,6 +31,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -319,10 +320,10 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
         if critical_motion != "constrain":
             raise
         fit = _constrained_fit(problem, cameras, _constrained_starts(raw, grids), timings, err)
-        if not fit[4][1] < NEAR_CRITICAL_AXIS_SPREAD:
+        if not fit.spread[1] < NEAR_CRITICAL_AXIS_SPREAD:
             raise CalibrationError(
                 f"{err} (the motion is not critical: under the assumptions of zero skew, square pixels and a "
-                f"centred principal point the rotation axes spread {fit[4][1]:.2f} >= {NEAR_CRITICAL_AXIS_SPREAD}, "
+                f"centred principal point the rotation axes spread {fit.spread[1]:.2f} >= {NEAR_CRITICAL_AXIS_SPREAD}, "
                 "so the failure is not the motion's; the projective reconstruction may be wrong)") from err
         return _constrained_result(problem, method, points, timings, fit, f"the stratified calibration failed: {err}")
     if critical_motion == "constrain":
@@ -333,7 +334,7 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
             fit = _constrained_fit(problem, cameras, _constrained_starts(raw, grids), timings, None)
         except CalibrationError:
             return result
-        if fit[4][1] < CRITICAL_AXIS_SPREAD:
+        if fit.spread[1] < CRITICAL_AXIS_SPREAD:
             Ks = result.K
             return _constrained_result(
                 problem, method, points, timings, fit,
@@ -375,10 +376,19 @@ def _constrained_starts(raw, grids: list) -> np.ndarray:
     return np.concatenate([raw, pts[::step]])
 
 
-def _constrained_fit(problem: _Problem, cameras: np.ndarray, raw, timings: dict, err: CalibrationError | None):
-    """:func:`sfmcal.constrained.constrained_calibration` from the intersection points ``raw`` and
-    the axis spread of its rotations: -> (K, a, metric cameras, cost, spread (3,)). A failure of
-    the constrained fit is raised, joined to ``err`` (the stratified failure) if there is one."""
+class _ConstrainedFit(NamedTuple):
+    K: np.ndarray  # (3, 3) pixels, under sfmcal.constrained.ASSUMPTIONS
+    a: np.ndarray  # (3,) plane at infinity
+    cameras: np.ndarray  # (n, 3, 4) metric, pixels
+    cost: float  # half the sum of squares of the Eq. 21 entries
+    spread: np.ndarray  # (3,) rotation_axis_spread of the metric cameras
+
+
+def _constrained_fit(problem: _Problem, cameras: np.ndarray, raw, timings: dict,
+                     err: CalibrationError | None) -> _ConstrainedFit:
+    """:func:`sfmcal.constrained.constrained_calibration` from the start planes ``raw`` (N, 3) and
+    the axis spread of its rotations. A failure of the constrained fit is raised, joined to
+    ``err`` (the stratified failure) if there is one."""
     from sfmcal.bundle import decompose_metric_cameras
     from sfmcal.constrained import constrained_calibration
 
@@ -393,10 +403,11 @@ def _constrained_fit(problem: _Problem, cameras: np.ndarray, raw, timings: dict,
         raise CalibrationError(f"{err}; {err2}") from err
     R, _ = decompose_metric_cameras(metric[problem.registered], K)
     timings["constrained"] = time.perf_counter() - t0
-    return K, a, metric, cost, rotation_axis_spread(R)
+    return _ConstrainedFit(K, a, metric, cost, rotation_axis_spread(R))
 
 
-def _constrained_result(problem: _Problem, method: str, points, timings: dict, fit, why: str) -> CalibrationResult:
+def _constrained_result(problem: _Problem, method: str, points, timings: dict, fit: _ConstrainedFit,
+                        why: str) -> CalibrationResult:
     """The CalibrationResult of a constrained fit (:func:`_constrained_fit`) on a critical motion,
     carrying its assumptions and a warning that says ``why`` the stratified K was not used."""
     from sfmcal.constrained import ASSUMPTIONS
