@@ -181,12 +181,6 @@ def _rms(cameras, points, tracks) -> float:
 MAX_INITIAL_PAIRS = 3
 
 
-def _choose_initial_pair(xn: np.ndarray, vis: np.ndarray) -> tuple[int, int]:
-    """The pair with (nearly) the most common points whose 8-point system is best conditioned
-    (the first of :func:`_rank_initial_pairs`)."""
-    return _rank_initial_pairs(xn, vis)[0]
-
-
 def _rank_initial_pairs(xn: np.ndarray, vis: np.ndarray) -> list[tuple[int, int]]:
     """Candidate initial pairs, best first: of the (at most 10) pairs with nearly the most common
     points, by the conditioning of their 8-point system.
