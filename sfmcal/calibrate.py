@@ -288,34 +288,31 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
         raw, sources = _intersect(problem, grids, method, rng, mcmc_iterations=mcmc_iterations,
                                   ransac_iterations=ransac_iterations, mcmc_restarts=mcmc_restarts)
     timings["intersection"] = time.perf_counter() - t0
+    rank = lambda raw, sources: _stratified_result(problem, cameras, raw, sources, method, points, timings, refine,
+                                                   goodness_config)
     try:
         try:
-            result = _stratified_result(problem, cameras, raw, sources, method, points, timings, refine,
-                                        goodness_config)
+            result = rank(raw, sources)
         except CalibrationError:
+            # more RANSAC iterations (seed Fig. 7, §8.5) before giving up: the first triples'
+            # surfaces can meet too shallowly for a 50x50 grid to catch the point (1 % of noiseless
+            # 200-point scenes; with 120 SURFIT triples both such scenes calibrate exactly); an
+            # explicit MCMC ransac_iterations (Table 4's 50 or 100) is run as asked
             n_all = math.comb(len(grids), 3)
-            if method == "surfit" and n_all > SURFIT_TRIPLES:
-                # more RANSAC iterations (seed Fig. 7) before giving up: the first triples' surfaces
-                # can meet too shallowly for a 50x50 grid to catch the point (1 % of noiseless
-                # 200-point scenes; with 120 triples both such scenes calibrate exactly)
-                t0 = time.perf_counter()
-                from sfmcal.intersect.surfit import surfit_ransac
-                cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng, n_iters=min(n_all, SURFIT_MORE_TRIPLES))
-                raw, sources = cands.points, [tuple(t) for t in cands.triples]
-            elif method == "mcmc" and ransac_iterations is None and n_all > MCMC_TRIPLES:
-                # the same for MCMC's default 10 RANSAC iterations (seed §8.5); an explicit
-                # ransac_iterations (Table 4's 50 or 100) is run as asked
-                t0 = time.perf_counter()
-                more, more_src = _intersect(problem, grids, method, rng, mcmc_iterations=mcmc_iterations,
-                                            ransac_iterations=min(n_all, MCMC_MORE_TRIPLES),
-                                            mcmc_restarts=mcmc_restarts)
-                raw = np.concatenate([np.asarray(raw, float).reshape(-1, 3), more])
-                sources = list(sources) + list(more_src)
-            else:
+            more = {"surfit": SURFIT_MORE_TRIPLES, "mcmc": MCMC_MORE_TRIPLES if ransac_iterations is None else 0}
+            first = {"surfit": SURFIT_TRIPLES, "mcmc": MCMC_TRIPLES}
+            if n_all <= first.get(method, n_all) or not more.get(method):
                 raise
+            t0 = time.perf_counter()
+            extra, extra_src = _intersect(problem, grids, method, rng, mcmc_iterations=mcmc_iterations,
+                                          ransac_iterations=min(n_all, more[method]), mcmc_restarts=mcmc_restarts)
+            if method == "surfit":  # a fresh draw of 120 over all triples replaces the first 20's points
+                raw, sources = extra, extra_src
+            else:  # MCMC's points of the first triples are kept beside the new ones
+                raw = np.concatenate([np.asarray(raw, float).reshape(-1, 3), np.asarray(extra, float).reshape(-1, 3)])
+                sources = list(sources) + list(extra_src)
             timings["intersection_more_triples"] = time.perf_counter() - t0
-            result = _stratified_result(problem, cameras, raw, sources, method, points, timings, refine,
-                                        goodness_config)
+            result = rank(raw, sources)
     except CalibrationError as err:
         if critical_motion != "constrain":
             raise
@@ -497,9 +494,10 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
                mcmc_restarts: int | None = None):
     """Run an intersection algorithm; returns (points (N, 3), sources: tuples of manifold indices).
     The mcmc_* and ransac_iterations options are those of :func:`calibrate_cameras`."""
-    if method == "surfit":
+    if method == "surfit":  # ransac_iterations: None for the default (all triples if few, else 20)
         from sfmcal.intersect.surfit import surfit_ransac
-        cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng, max_all_triples=SURFIT_TRIPLES)
+        cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng, n_iters=ransac_iterations,
+                              max_all_triples=SURFIT_TRIPLES)
         return cands.points, [tuple(t) for t in cands.triples]
     if method == "mcmc":
         from sfmcal.intersect.mcmc import mcmc_intersect
