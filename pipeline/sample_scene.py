@@ -59,6 +59,8 @@ AMBIENT = 0.38
 DIFFUSE = 0.62
 #: Colour of rays that hit nothing (flat: no features there). RGB in [0, 1].
 BACKGROUND_RGB = np.array([0.80, 0.84, 0.88])
+#: The point the cameras look at (jittered per view), near the box vertex, metres.
+TARGET = np.array([0.42, 0.42, 0.28])
 
 
 # --------------------------------------------------------------------------------------------
@@ -363,12 +365,13 @@ def rotation_angle(R: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
 
 
-def camera_poses(rng: np.random.Generator, n_views: int) -> list:
+def camera_poses(rng: np.random.Generator, n_views: int, distance=(2.2, 3.4), min_baseline: float = 0.3) -> list:
     """``n_views`` poses [(R (3, 3), t (3,))] around the box vertex, from general motions.
 
-    Centres lie in the open octant (azimuth 12-78°, elevation 18-58°, 2.2-3.4 m from a target
-    near the vertex, jittered), roll within ±22°; each view is 10-35° of rotation from the
-    previous one and ≥ 0.3 m away, so the motion is neither pure rotation nor on one circle.
+    Centres lie in the open octant (azimuth 12-78°, elevation 18-58°, ``distance`` = 2.2-3.4 m
+    by default from a target near the vertex, jittered), roll within ±22°; each view is 10-35°
+    of rotation from the previous one and ≥ ``min_baseline`` (0.3 m) away, so the motion is
+    neither pure rotation nor on one circle. The defaults give the committed sample set's poses.
     """
     poses: list = []
     for _ in range(200000):
@@ -376,14 +379,14 @@ def camera_poses(rng: np.random.Generator, n_views: int) -> list:
             break
         az = np.deg2rad(rng.uniform(12, 78))
         el = np.deg2rad(rng.uniform(18, 58))
-        dist = rng.uniform(2.2, 3.4)
-        target = np.array([0.42, 0.42, 0.28]) + rng.uniform(-0.12, 0.12, 3)
+        dist = rng.uniform(distance[0], distance[1])
+        target = TARGET + rng.uniform(-0.12, 0.12, 3)
         C = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         R = look_at(C, target, np.deg2rad(rng.uniform(-22, 22)))
         if poses:
             Rp, tp = poses[-1]
             ang = np.rad2deg(rotation_angle(R @ Rp.T))
-            if not 10.0 <= ang <= 35.0 or np.linalg.norm(C + Rp.T @ tp) < 0.3:
+            if not 10.0 <= ang <= 35.0 or np.linalg.norm(C + Rp.T @ tp) < min_baseline:
                 continue
         poses.append((R, -R @ C))
     if len(poses) < n_views:  # pragma: no cover - the sampler accepts easily
@@ -544,6 +547,14 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def write_png(path: Path, image: np.ndarray) -> None:
+    """Write an (h, w, 3) uint8 RGB image as a PNG (compression 9), atomically."""
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    if not ok:  # pragma: no cover
+        raise SfmcalError(f"could not encode {path.name}", EXIT_OUTPUT)
+    _write_atomic(Path(path), buf.tobytes())
+
+
 def generate(out_dir, seed: int = DEFAULT_SEED, n_views: int = DEFAULT_VIEWS, size=DEFAULT_SIZE,
              supersample: int = 2, quiet: bool = False) -> dict:
     """Render the sample set into ``out_dir``: view_00.png, ... and ground_truth.json.
@@ -576,10 +587,7 @@ def generate(out_dir, seed: int = DEFAULT_SEED, n_views: int = DEFAULT_VIEWS, si
         t1 = time.perf_counter()
         image, _, _ = render(scene, K, R, t, size, supersample)
         name = f"view_{i:02d}.png"
-        ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
-        if not ok:  # pragma: no cover
-            raise SfmcalError(f"could not encode {name}", EXIT_OUTPUT)
-        _write_atomic(out / name, buf.tobytes())
+        write_png(out / name, image)
         gt["images"].append({"name": name, "R": R.tolist(), "t": t.tolist(), "center": (-R.T @ t).tolist()})
         if not quiet:
             print(f"{name}: {time.perf_counter() - t1:.1f} s", file=sys.stderr)
