@@ -1,7 +1,9 @@
 """Experiments that regenerate the project's measured figures (``sfmcal experiment ...``).
 
 ``sfmcal experiment seed`` regenerates the seed's §7-8 synthetic experiments
-(:mod:`pipeline.experiments.seed`); see docs/EXPERIMENTS.md.
+(:mod:`pipeline.experiments.seed`); see docs/EXPERIMENTS.md. ``sfmcal experiment corpus -o DIR``
+renders and calibrates issue 11's robustness corpus (:mod:`pipeline.experiments.corpus`); see
+docs/BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import click
 
 @click.group("experiment")
 def command() -> None:
-    """Regenerate measured experiments (the seed's synthetic figures)."""
+    """Regenerate measured experiments (the seed's synthetic figures, the robustness corpus)."""
 
 
 @command.command("seed")
@@ -53,3 +55,38 @@ def seed_command(trials, figures, out_dir, workers, seed, slow_trials, n_points)
                    f"({100 * failed / max(len(rows), 1):.1f} %) -> {out_dir}")
     if "summary" in out:
         click.echo(seed_mod.summary_table(out["summary"]))
+
+
+@command.command("corpus")
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Folder for scene_XX/ (images, ground truth, the run) and corpus.json / corpus.md.")
+@click.option("--scenes", "n_scenes", default=20, show_default=True, type=click.IntRange(min=1),
+              help="Number of scenes (scene i is the same whatever the number).")
+@click.option("--seed", default=0, show_default=True, type=int, help="Master seed of the scene specifications.")
+@click.option("--only", default=None, help="Comma-separated scene numbers to render and run, e.g. 3,7 (default: all).")
+@click.option("--render-only", is_flag=True, help="Render the scenes (cached) and stop.")
+@click.option("--reuse-cache", is_flag=True,
+              help="Keep each scene's previous pipeline output and its stage cache (default: a fresh run).")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
+def corpus_command(out_dir, n_scenes, seed, only, render_only, reuse_cache, quiet) -> None:
+    """The robustness corpus (issue 11): rendered scenes with varied K and camera paths, calibrated
+    end to end and measured against their ground truth; writes OUT/corpus.json and OUT/corpus.md."""
+    import shlex
+
+    from pipeline import log as log_mod
+    from pipeline.experiments import corpus as corpus_mod
+    from pipeline.experiments.corpus_table import markdown_table, pass_line
+    from pipeline.peer import machine_description
+
+    log_mod.configure(quiet=quiet)
+    indices = corpus_mod.parse_only(only, n_scenes)
+    cmd = (f"sfmcal experiment corpus -o {shlex.quote(str(out_dir))} --scenes {n_scenes} --seed {seed}"
+           + (f" --only {','.join(map(str, indices))}" if only else "")
+           + (" --render-only" if render_only else "") + (" --reuse-cache" if reuse_cache else ""))
+    rows = corpus_mod.run_corpus(out_dir, n_scenes, seed, indices, render_only, reuse_cache, command=cmd,
+                                 machine=machine_description())
+    if render_only:
+        click.echo(f"rendered {len(indices)} scenes into {out_dir}")
+        return
+    click.echo(markdown_table(rows), nl=False)
+    click.echo(pass_line(rows))
