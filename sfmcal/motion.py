@@ -23,19 +23,36 @@ with ``F^S = (F + F^T)/2`` and ``e^T F = 0``. The tests are scale-free ratios he
 Symmetry of F is preserved by a common change of image coordinates (``T^-T F T^-1``), so the
 classes do not depend on the coordinates, but the ratios' numbers do; pass ``image_size`` to
 measure them in normalised coordinates (centre at the origin, half the longer side = 1), as the
-thresholds assume. Exact (noiseless) matrices use :data:`EXACT_TOLERANCES`; matrices estimated
-from noisy matches need the larger :data:`ESTIMATED_TOLERANCES` (measured in
-``docs/MOTION_CLASSES.md``; a motion close to a special class is then reported as that class,
-which is what a calibrator must know: its manifold is numerically the special one).
+thresholds assume. Exact (noiseless) matrices use :data:`EXACT_TOLERANCES` (and the calibrator
+its own strict ``CALIBRATION_MOTION_TOLERANCES`` on projective cameras); the looser
+:data:`ESTIMATED_TOLERANCES` of an earlier threshold study on noisy matrices are kept for that
+study only — fixed thresholds on matrix entries cannot know a pair's noise or its number of
+matches, so the pipeline no longer uses them (with them, all 18 neighbouring pairs of the
+templeRing views, turntable steps of ~7.7 degrees, were called pure translations).
+
+**Classes of estimated motions are decided on the data, not by thresholds**
+(:func:`select_motion_class`). Every class of Theorem 1 is a model of the matches with its own
+number k of parameters (HZ 2nd ed. §9.3: pure translation F = [e]_x, 2 dof, §9.3.1; planar /
+turntable motion, det F^S = 0, 6 dof, §9.3.2 and the seed's Eq. 12-14; transfocal F e = 0 =
+e^T F, both epipoles one point, 5 dof, the seed's Eq. 15-17; general F, 7 dof, §9.2.4;
+no motion H = I, 0; a homography, 8). Each constrained F is fitted to the pair's F inliers by
+least squares on the Sampson residual (HZ §11.4.3) over a parametrisation that satisfies its
+constraint exactly (:func:`fit_constrained_fundamental`), and the class of lowest Torr GRIC
+(:func:`gric`, with the pair's noise sigma estimated from the data) wins: a
+special class only when the data cannot tell it from the general F at that noise.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import least_squares
 
-from sfmcal.linalg import left_null_vector
+from sfmcal.epipolar import normalizing_transform as _isotropic_transform, sampson_distance, \
+    sampson_residual, transfer_distance
+from sfmcal.linalg import frobenius_normalize, homogeneous, left_null_vector, normalize, \
+    rotation_about_axis, skew, unskew
 
 CLASSES = ("no motion", "pure translation", "unifocal", "turntable", "transfocal", "general")
 
@@ -52,7 +69,8 @@ class MotionTolerances:
 
 #: For matrices computed from exact cameras (double precision).
 EXACT_TOLERANCES = MotionTolerances(identity=1e-9, translation=1e-9, transfocal=1e-9, turntable=1e-9)
-#: For matrices estimated from matches with about 1 px of noise (see docs/MOTION_CLASSES.md).
+#: Thresholds measured on matrices estimated with about 1 px of noise (docs/MOTION_CLASSES.md,
+#: "The threshold study"); superseded for estimated matrices by :func:`select_motion_class`.
 ESTIMATED_TOLERANCES = MotionTolerances(identity=5e-3, translation=0.025, transfocal=0.08, turntable=0.03)
 
 
@@ -115,3 +133,217 @@ def classify_motion(F: np.ndarray | None = None, H: np.ndarray | None = None, *,
     if r["turntable_ratio"] < tol.turntable:  # (v)
         return "turntable"
     return "general"  # (vi)
+
+
+# ----------------------------------------------------------------------------- model selection
+
+#: GRIC's dimension of the data (two image points) and its robust cap (Torr 1998)
+GRIC_R = 4.0
+GRIC_LAMBDA3 = 2.0
+
+
+def gric(sq_errors: np.ndarray, sigma: float, d: int, k: int) -> float:
+    """Torr's GRIC of a model of dimension ``d`` with ``k`` parameters (lower is better).
+
+    ``GRIC = sum_i min(e_i^2 / sigma^2, lambda3 (r - d)) + lambda1 d n + lambda2 k`` with r = 4,
+    lambda1 = log r, lambda2 = log(r n), lambda3 = 2 (Torr, "An assessment of information
+    criteria for motion model selection", CVPR 1997). F: d = 3, k = 7; H: d = 2, k = 8.
+    sq_errors: (n,) squared geometric errors (px^2); sigma: noise (px).
+    """
+    e = np.asarray(sq_errors, float)
+    n = len(e)
+    rho = np.minimum(np.nan_to_num(e / sigma**2, nan=np.inf), GRIC_LAMBDA3 * (GRIC_R - d))
+    return float(rho.sum() + np.log(GRIC_R) * d * n + np.log(GRIC_R * n) * k)
+
+
+#: Parameters k of each class as a model of two-view matches. The F classes are 3-dimensional
+#: varieties of the 4-D correspondence space (d = 3), the H classes 2-dimensional (d = 2):
+#: pure translation F = [e]_x (HZ §9.3.1, 2 dof); transfocal F e = e^T F = 0 (seed Eq. 15, 5);
+#: turntable det F^S = det F = 0 (HZ §9.3.2, seed Eq. 12, 6); general F (HZ §9.2.4, 7);
+#: no motion H = I (0); any other homography (8).
+F_CLASS_PARAMETERS = {"pure translation": 2, "transfocal": 5, "turntable": 6, "general": 7}
+H_CLASS_PARAMETERS = {"no motion": 0, "unifocal": 8}
+
+
+@dataclass
+class MotionSelection:
+    """The class chosen on the data and what it was chosen from.
+
+    motion_class: one of :data:`CLASSES`; gric: ``{class: GRIC}`` of the candidates (lower is
+    better); F: ``{class: (3, 3)}`` the fitted F of each F class (pixels, ||F||_F = 1; empty
+    for the H classes); sigma: the noise (px) GRIC used.
+    """
+
+    motion_class: str
+    gric: dict
+    F: dict = field(default_factory=dict)
+    sigma: float = float("nan")
+
+
+def _common_transform(x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """ONE isotropic normalisation T (HZ §4.4.4) of both images' points (2N, 2) -> (3, 3).
+
+    The classes are properties of the symmetric part of F, which survives only a change of
+    coordinates common to both images (``T^-T F T^-1``), so the two views share T.
+    """
+    return _isotropic_transform(np.concatenate([x_a, x_b], axis=0))
+
+
+def _translation_F(p: np.ndarray) -> np.ndarray:
+    """Pure translation: ``F = [e]_x`` with p = e (3,) (HZ Eq. 9.7). -> (3, 3)"""
+    return skew(p)
+
+
+def _transfocal_F(p: np.ndarray, U0: np.ndarray) -> np.ndarray:
+    """Transfocal: ``F = U [[A, 0], [0, 0]] U^T`` with U = U0 exp([w]_x) orthogonal; the third
+    column of U is the common epipole e, so F e = 0 and e^T F = 0. p = (w (3), A (4)) -> (3, 3)"""
+    U = U0 @ rotation_about_axis(p[:3], np.linalg.norm(p[:3]))
+    B = np.zeros((3, 3))
+    B[:2, :2] = p[3:7].reshape(2, 2)
+    return U @ B @ U.T
+
+
+def _turntable_F(p: np.ndarray) -> np.ndarray:
+    """Turntable: ``F = (p q^T + q p^T)/2 + [p x b]_x`` with p = (p, q, b) (9,). -> (3, 3)
+
+    Any rank-2 indefinite symmetric part is ``sym(p q^T)`` (a real line pair: the seed's Eq. 14,
+    ``l13 l12^T + l12 l13^T``; HZ §9.3.2's ``l_s l_h^T + l_h l_s^T``), so det F^S = 0; and
+    ``det(S + [a]_x) = det S + a^T S a = (a.p)(a.q)`` for such S, so a = p x b keeps det F = 0.
+    """
+    u, v, b = p[0:3], p[3:6], p[6:9]
+    return 0.5 * (np.outer(u, v) + np.outer(v, u)) + skew(np.cross(u, b))
+
+
+def _sampson_jacobian(F: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> np.ndarray:
+    """d r_i / d F of the signed Sampson residuals ``r = x_b^T F x_a / sqrt(den)`` (HZ Eq. 11.9).
+
+    F: (3, 3); ua, ub: (N, 3) homogeneous pixels -> (N, 9), row-major F.
+    """
+    Fa = ua @ F.T  # (N, 3)
+    Fb = ub @ F
+    num = np.sum(Fa * ub, axis=1)
+    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Fb[:, 0] ** 2 + Fb[:, 1] ** 2
+    # d den / d F_jk = 2 (F x_a)_j x_a,k [j < 2] + 2 (F^T x_b)_k x_b,j [k < 2]
+    ga = np.zeros_like(Fa)
+    ga[:, :2] = Fa[:, :2]
+    gb = np.zeros_like(Fb)
+    gb[:, :2] = Fb[:, :2]
+    dden = 2.0 * (ga[:, :, None] * ua[:, None, :] + ub[:, :, None] * gb[:, None, :])
+    dnum = ub[:, :, None] * ua[:, None, :]
+    J = dnum / np.sqrt(den)[:, None, None] - 0.5 * (num / den**1.5)[:, None, None] * dden
+    return J.reshape(len(ua), 9)
+
+
+def _fit(model, p0: np.ndarray, T: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """Sampson least squares (HZ §11.4.3) of ``F = T^T model(p) T`` in pixels; -> F (3, 3), ||F|| = 1.
+
+    Levenberg-Marquardt with the Jacobian ``dr/dF dF/dp``: dr/dF analytic
+    (:func:`_sampson_jacobian`), dF/dp by forward differences of the (cheap) parametrisation.
+    """
+    ua, ub = homogeneous(x_a), homogeneous(x_b)
+    scale = np.linalg.norm(model(p0))
+
+    def F_of(p):
+        return T.T @ (model(p) / scale) @ T
+
+    def residuals(p):
+        return np.nan_to_num(sampson_residual(F_of(p), x_a, x_b), nan=1e6)
+
+    def jacobian(p):
+        F0, h = F_of(p), 1e-7 * max(1.0, float(np.linalg.norm(p)))
+        dF = np.stack([(F_of(p + h * np.eye(len(p))[k]) - F0).ravel() / h for k in range(len(p))], axis=1)
+        return np.nan_to_num(_sampson_jacobian(F0, ua, ub) @ dF)
+
+    r = least_squares(residuals, p0, jac=jacobian, method="lm")
+    return frobenius_normalize(F_of(r.x))
+
+
+def fit_constrained_fundamental(motion_class: str, x_a: np.ndarray, x_b: np.ndarray,
+                                F0: np.ndarray | None = None) -> np.ndarray:
+    """The F of ``motion_class`` closest to the matches: least squares on the Sampson residuals.
+
+    motion_class: "pure translation", "transfocal" or "turntable" (a parametrisation that
+    satisfies the class's constraint exactly, see :data:`F_CLASS_PARAMETERS`);
+    x_a, x_b: (N, 2) pixel matches (inliers), N >= 9, ``x_b^T F x_a = 0``;
+    F0: (3, 3) a general F of the pair to start from (needed for "transfocal" and "turntable").
+    Returns F (3, 3) in pixels, ||F||_F = 1.
+    """
+    x_a = np.asarray(x_a, float)
+    x_b = np.asarray(x_b, float)
+    T = _common_transform(x_a, x_b)
+    Ti = np.linalg.inv(T)
+    if motion_class == "pure translation":
+        # linear start: x_b^T [e]_x x_a = e . (x_a x x_b), the smallest right singular vector
+        c = np.cross(homogeneous(x_a) @ T.T, homogeneous(x_b) @ T.T)
+        e0 = np.linalg.svd(c, full_matrices=False)[2][-1]
+        return _fit(_translation_F, e0, T, x_a, x_b)
+    if F0 is None:
+        raise ValueError(f"fitting a {motion_class} F needs a general F0 to start from")
+    G = frobenius_normalize(Ti.T @ np.asarray(F0, float) @ Ti)  # F0 in the common frame
+    if motion_class == "transfocal":
+        e_r, e_l = normalize(np.linalg.svd(G)[2][-1]), left_null_vector(G)
+        e = normalize(e_r + np.sign(e_r @ e_l or 1.0) * e_l)  # the mean of the two epipoles
+        U0 = np.linalg.svd(np.eye(3) - np.outer(e, e))[0]  # columns: e^perp basis, then +-e
+        U0 = U0 if np.linalg.det(U0) > 0 else U0 * np.array([1.0, 1.0, -1.0])
+        A0 = (U0.T @ G @ U0)[:2, :2]
+        return _fit(lambda p: _transfocal_F(p, U0), np.r_[0.0, 0.0, 0.0, A0.ravel()], T, x_a, x_b)
+    if motion_class == "turntable":
+        return _fit(_turntable_F, _turntable_start(G), T, x_a, x_b)
+    raise ValueError(f"no constrained fit for motion class {motion_class!r}")
+
+
+def _turntable_start(G: np.ndarray) -> np.ndarray:
+    """(p, q, b) (9,) of :func:`_turntable_F` near G (3, 3): the rank-2 part of G^S written as
+    sym(p q^T) (its two largest-magnitude eigenvalues, given opposite signs if they have the
+    same), and b with p x b the part of G^A's vector orthogonal to the one of p, q nearer to it."""
+    lam, V = np.linalg.eigh(0.5 * (G + G.T))
+    order = np.argsort(-np.abs(lam))
+    (l1, l2), (u1, u2) = lam[order[:2]], V[:, order[:2]].T
+    if l1 * l2 >= 0:  # definite (or rank < 2): the nearest line pair is not close; start anyway
+        l2 = -np.sign(l1) * max(abs(l2), 1e-3 * abs(l1))
+    (lp, up), (lm, um) = sorted([(l1, u1), (l2, u2)], key=lambda t: -t[0])
+    p = np.sqrt(lp) * up + np.sqrt(-lm) * um
+    q = np.sqrt(lp) * up - np.sqrt(-lm) * um
+    a = unskew(G)
+    if abs(normalize(q) @ a) < abs(normalize(p) @ a):
+        p, q = q, p
+    a_perp = a - (normalize(p) @ a) * normalize(p)
+    b = np.cross(a_perp, p) / (p @ p)
+    return np.r_[p, q, b]
+
+
+def select_motion_class(x_a: np.ndarray, x_b: np.ndarray, sigma: float, *, F: np.ndarray | None = None,
+                        H: np.ndarray | None = None, inliers: np.ndarray | None = None) -> MotionSelection:
+    """The class of Theorem 1 the matches support, by Torr's GRIC over the classes as models.
+
+    x_a, x_b: (N, 2) the pair's putative matches (pixels); sigma: the noise (px) per image
+    coordinate, estimated from the data (e.g. ``1.4826 median |Sampson residual|``);
+    F: (3, 3) the pair's general F (Sampson-refined on its inliers) — then the F classes of
+    :data:`F_CLASS_PARAMETERS` compete: each constrained F is fitted to the ``inliers`` (N,)
+    bool (default all) by :func:`fit_constrained_fundamental`, and its GRIC (d = 3, squared
+    Sampson errors of all N matches, each capped at lambda3 (r - d) = 2) is compared; or
+    H: (3, 3) the pair's homography — then "no motion" (H = I) against "unifocal" (H; d = 2,
+    e^2 = half the squared symmetric transfer distance, HZ Eq. 4.7).
+    The lowest GRIC wins (ties to fewer parameters): with k parameters a model pays
+    ``log(4 N)`` per parameter, so a constrained class wins only if its extra squared error,
+    in units of sigma^2, is below ``log(4 N)`` times the parameters it saves.
+    """
+    if (F is None) == (H is None):
+        raise ValueError("select_motion_class takes exactly one of F or H")
+    x_a = np.asarray(x_a, float)
+    x_b = np.asarray(x_b, float)
+    if H is not None:
+        H = np.asarray(H, float)
+        g = {"no motion": gric(0.5 * transfer_distance(np.eye(3), x_a, x_b) ** 2, sigma, 2, 0),
+             "unifocal": gric(0.5 * transfer_distance(H, x_a, x_b) ** 2, sigma, 2, 8)}
+        return MotionSelection(min(g, key=lambda c: (g[c], H_CLASS_PARAMETERS[c])), g, {}, float(sigma))
+    inl = np.ones(len(x_a), bool) if inliers is None else np.asarray(inliers, bool)
+    Fs = {"general": frobenius_normalize(np.asarray(F, float))}
+    for cls in ("pure translation", "transfocal", "turntable"):
+        try:
+            Fs[cls] = fit_constrained_fundamental(cls, x_a[inl], x_b[inl], F0=Fs["general"])
+        except (np.linalg.LinAlgError, ValueError):
+            continue  # a fit that cannot be made is a model the data do not support
+    g = {c: gric(sampson_distance(Fc, x_a, x_b) ** 2, sigma, 3, F_CLASS_PARAMETERS[c]) for c, Fc in Fs.items()}
+    best = min(g, key=lambda c: (g[c], F_CLASS_PARAMETERS[c]))
+    return MotionSelection(best, g, Fs, float(sigma))
