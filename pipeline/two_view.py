@@ -23,10 +23,15 @@ For every matched pair ``(i, j)`` (putative matches of :mod:`pipeline.matching`)
    a pure rotation ("unifocal", Theorem 1 (ii)), no motion, or a planar scene — its F is not
    determined and such a pair poisons a projective reconstruction, so it is kept out of the
    tracks. If every pair is a homography the stage raises DegenerateError (exit 6).
-4. The **motion class** (:func:`sfmcal.motion.classify_motion` with ``ESTIMATED_TOLERANCES`` and
-   the working image size) of the chosen model is recorded per pair (reported in
-   calibration.json; the calibrator re-classifies from the projective cameras with its own
-   strict tolerances).
+4. The **motion class** of Theorem 1 within the chosen model, by GRIC again
+   (:func:`sfmcal.motion.select_motion_class`, same sigma): for an F pair, each constrained F
+   (pure translation k = 2, transfocal k = 5, turntable k = 6) is fitted to the F inliers by
+   Sampson least squares and competes with the general F (k = 7), all with d = 3; for an H pair,
+   "no motion" (H = I, k = 0) competes with the homography (k = 8, "unifocal"). A special class
+   wins only when its extra squared error is below ``log(4 n) sigma^2`` per parameter saved —
+   no fixed thresholds on matrix entries. Recorded per pair with every candidate's GRIC
+   (reported in calibration.json; the calibrator re-classifies from the projective cameras with
+   its own strict tolerances). The class does not decide which pairs make tracks: the model does.
 
 A pair whose RANSAC finds fewer than ``MIN_INLIERS = 20`` F inliers is dropped. Results are cached
 in ``cache/two_view.*``.
@@ -34,7 +39,7 @@ in ``cache/two_view.*``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -47,7 +52,7 @@ from sfmcal.epipolar import (
     transfer_distance,
 )
 from sfmcal.errors import DegenerateError, EXIT_TOO_LITTLE_DATA, SfmcalError
-from sfmcal.motion import CLASSES, ESTIMATED_TOLERANCES, classify_motion
+from sfmcal.motion import CLASSES, gric, select_motion_class
 
 log = get_logger("two_view")
 
@@ -55,8 +60,6 @@ F_THRESHOLD_PX = 1.5
 GRIC_SIGMA_MIN_PX = 0.2
 GRIC_SIGMA_MAX_PX = 1.0
 MIN_INLIERS = 20
-_GRIC_R = 4.0
-_GRIC_LAMBDA3 = 2.0
 
 
 @dataclass
@@ -67,7 +70,8 @@ class PairGeometry:
     inliers: (K,) bool over the pair's putative matches, inliers of the chosen model;
     model: "F" or "H"; motion_class: one of :data:`sfmcal.motion.CLASSES`;
     gric_F, gric_H: the two criteria; n_F, n_H: inlier counts of the two models;
-    sigma: the noise (px) GRIC used.
+    sigma: the noise (px) GRIC used; class_gric: ``{class: GRIC}`` of the classes that competed
+    for ``motion_class`` (step 4 of the module docstring).
     """
 
     F: np.ndarray
@@ -80,24 +84,15 @@ class PairGeometry:
     n_F: int
     n_H: int
     sigma: float = float("nan")
-
-
-def gric(sq_errors: np.ndarray, sigma: float, d: int, k: int) -> float:
-    """Torr's GRIC of a model of dimension ``d`` with ``k`` parameters.
-
-    sq_errors: (n,) squared 4-D geometric errors (px^2); sigma: noise (px). Lower is better.
-    """
-    e = np.asarray(sq_errors, float)
-    n = len(e)
-    rho = np.minimum(np.nan_to_num(e / sigma**2, nan=np.inf), _GRIC_LAMBDA3 * (_GRIC_R - d))
-    return float(rho.sum() + np.log(_GRIC_R) * d * n + np.log(_GRIC_R * n) * k)
+    class_gric: dict = field(default_factory=dict)
 
 
 def estimate_pair(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, image_size,
                   threshold: float = F_THRESHOLD_PX, sigma: float | None = None) -> PairGeometry:
     """F, H, model choice (GRIC) and motion class of one pair.
 
-    x_a, x_b: (K, 2) matched working-image pixels; image_size: (width, height); sigma: the
+    x_a, x_b: (K, 2) matched working-image pixels; image_size: (width, height), kept for the
+    callers (the GRIC decisions need no image normalisation); sigma: the
     noise (px) for GRIC, default estimated from the F inliers (module docstring).
     Raises SfmcalError (EXIT_TOO_LITTLE_DATA) when F has fewer than MIN_INLIERS inliers.
     """
@@ -123,11 +118,12 @@ def estimate_pair(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, im
     g_H = gric(0.5 * dH**2, sigma, 2, 8) if np.all(np.isfinite(H)) else np.inf
     if g_H <= g_F:
         model, inliers = "H", inl_H
-        cls = classify_motion(H=H, image_size=image_size, tolerances=ESTIMATED_TOLERANCES)
+        sel = select_motion_class(x_a, x_b, sigma, H=H)
     else:
         model, inliers = "F", inl_F
-        cls = classify_motion(F=F, image_size=image_size, tolerances=ESTIMATED_TOLERANCES)
-    return PairGeometry(F, H, inliers, model, cls, g_F, g_H, int(inl_F.sum()), int(inl_H.sum()), sigma)
+        sel = select_motion_class(x_a, x_b, sigma, F=F, inliers=inl_F)
+    return PairGeometry(F, H, inliers, model, sel.motion_class, g_F, g_H, int(inl_F.sum()), int(inl_H.sum()),
+                        sigma, sel.gric)
 
 
 def estimate_two_view(keypoints: list, matches: dict, rng: np.random.Generator, image_size,
@@ -176,6 +172,7 @@ def _pack(geoms: dict) -> dict:
         "model": np.array([x.model == "H" for x in g], bool),
         "cls": np.array([CLASSES.index(x.motion_class) for x in g], np.int64),
         "gric": np.array([[x.gric_F, x.gric_H, x.sigma] for x in g]).reshape(-1, 3),
+        "class_gric": np.array([[x.class_gric.get(c, np.inf) for c in CLASSES] for x in g]).reshape(-1, len(CLASSES)),
         "n": np.array([[x.n_F, x.n_H] for x in g], np.int64).reshape(-1, 2),
         "counts": np.array([len(x.inliers) for x in g], np.int64),
         "inliers": np.concatenate([x.inliers for x in g]) if g else np.zeros(0, bool),
@@ -189,7 +186,8 @@ def _unpack(a: dict) -> dict:
         out[(int(i), int(j))] = PairGeometry(
             a["F"][k], a["H"][k], parts[k].astype(bool), "H" if a["model"][k] else "F",
             CLASSES[int(a["cls"][k])], float(a["gric"][k, 0]), float(a["gric"][k, 1]),
-            int(a["n"][k, 0]), int(a["n"][k, 1]), float(a["gric"][k, 2]))
+            int(a["n"][k, 0]), int(a["n"][k, 1]), float(a["gric"][k, 2]),
+            {c: float(v) for c, v in zip(CLASSES, a["class_gric"][k]) if np.isfinite(v)})
     return out
 
 
@@ -204,7 +202,7 @@ def motion_class_counts(geoms: dict) -> dict:
 def stage(ctx) -> None:
     """The ``two_view`` stage: fills ``ctx.two_view = {(i, j): PairGeometry}``."""
     fp = ctx.stage_fingerprint("two_view", {"threshold": F_THRESHOLD_PX, "min_inliers": MIN_INLIERS,
-                                            "sigma": [GRIC_SIGMA_MIN_PX, GRIC_SIGMA_MAX_PX], "v": 2})
+                                            "sigma": [GRIC_SIGMA_MIN_PX, GRIC_SIGMA_MAX_PX], "v": 3})
     hit = ctx.out.load_stage("two_view", fp)
     if hit is not None:
         geoms = _unpack(hit[0])

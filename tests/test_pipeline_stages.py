@@ -106,6 +106,26 @@ def test_planar_scene_is_a_homography_pair():
     assert g.model == "H"
 
 
+def test_two_view_class_is_chosen_by_gric_and_survives_the_cache():
+    """A turntable step (sfmcal.synthetic.turntable_scene, ~7.5 degrees, 0.5 px): F, class
+    "turntable" with the lowest of the four F classes' GRIC; packed and unpacked unchanged."""
+    from pipeline.two_view import _pack, _unpack
+    from sfmcal.motion import F_CLASS_PARAMETERS
+    from sfmcal.synthetic import turntable_scene
+
+    K = np.array([[700.0, 0.0, 319.5], [0.0, 700.0, 239.5], [0.0, 0.0, 1.0]])
+    sc = turntable_scene(np.random.default_rng(8), 8, K, noise=0.5, arc_deg=60.0)
+    rng = np.random.default_rng(9)
+    xb, _ = with_outliers(rng, sc.tracks[1], 0.15)
+    g = estimate_pair(sc.tracks[0], xb, rng, SIZE)
+    assert g.model == "F" and g.motion_class == "turntable"
+    assert set(g.class_gric) == set(F_CLASS_PARAMETERS) and min(g.class_gric, key=g.class_gric.get) == "turntable"
+    assert g.class_gric["general"] == pytest.approx(g.gric_F)  # the same criterion as the F/H choice
+    back = _unpack(_pack({(0, 1): g}))[(0, 1)]
+    assert back.motion_class == g.motion_class and back.class_gric == g.class_gric
+    assert np.array_equal(back.inliers, g.inliers)
+
+
 def _geom(model):
     return PairGeometry(np.eye(3), np.eye(3), np.ones(30, bool), model, "unifocal", 1.0, 0.0, 30, 30)
 
