@@ -4,7 +4,13 @@ Pairs (:func:`make_pairs`): every pair while there are at most ``EXHAUSTIVE_MAX_
 images (435 pairs; exhaustive is what COLMAP recommends for small sets and finds every overlap);
 beyond that, a sequential window: each image with the next ``SEQUENTIAL_WINDOW = 10`` in name
 order (photographs of a walk around an object are usually taken in order), which keeps the cost
-linear in the number of images.
+linear in the number of images. The window is **cyclic**: the last images are also paired with
+the first ones. A walk around an object ends where it began (a turntable ring's last view is
+7.5 degrees from its first), and without those pairs the ring is an open chain, which one weak
+spot — a few views whose pairs all fail — cuts in two, so the images past it are lost (the
+tracks stage keeps only the largest linked group). Closed, it needs two cuts. For a walk that
+does not close, the ``window (window + 1) / 2`` extra pairs share no features and are dropped
+by the ``MIN_PAIR_MATCHES`` rule below.
 
 Matches (:func:`match_descriptors`): exact nearest neighbours by brute force in numpy (blocks of
 rows against all columns, one BLAS product per block), then
@@ -40,11 +46,14 @@ _BLOCK_ROWS = 1024
 
 
 def make_pairs(
-    n_images: int, exhaustive_max: int = EXHAUSTIVE_MAX_IMAGES, window: int = SEQUENTIAL_WINDOW
+    n_images: int, exhaustive_max: int = EXHAUSTIVE_MAX_IMAGES, window: int = SEQUENTIAL_WINDOW,
+    cyclic: bool = True,
 ) -> np.ndarray:
     """Image pairs to match, (P, 2) int64 with i < j, sorted.
 
-    All pairs if ``n_images <= exhaustive_max``, else (i, i + k) for k = 1..window.
+    All pairs if ``n_images <= exhaustive_max``, else (i, i + k) for k = 1..window, with
+    ``i + k`` taken modulo ``n_images`` if ``cyclic`` (the module docstring says why), else
+    only ``i + k < n_images``.
     """
     n = int(n_images)
     if n <= exhaustive_max:
@@ -52,8 +61,11 @@ def make_pairs(
     else:
         i = np.repeat(np.arange(n), window)
         j = i + np.tile(np.arange(1, window + 1), n)
-        keep = j < n
-        i, j = i[keep], j[keep]
+        if cyclic:
+            j = j % n
+        keep = (j < n) & (j != i)
+        ij = np.unique(np.sort(np.stack([i[keep], j[keep]], axis=1), axis=1), axis=0)
+        i, j = ij[:, 0], ij[:, 1]
     return np.stack([i, j], axis=1).astype(np.int64).reshape(-1, 2)
 
 

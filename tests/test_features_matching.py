@@ -124,10 +124,15 @@ def test_pairs_exhaustive_then_sequential():
     p = make_pairs(5)
     assert p.shape == (10, 2) and np.all(p[:, 0] < p[:, 1])
     assert len(make_pairs(30)) == 435
-    p = make_pairs(40, exhaustive_max=30, window=10)
+    p = make_pairs(40, exhaustive_max=30, window=10, cyclic=False)
     assert len(p) == 10 * 30 + sum(range(10))
     assert np.all((p[:, 1] - p[:, 0] >= 1) & (p[:, 1] - p[:, 0] <= 10)) and p.max() == 39
     assert len({tuple(x) for x in p}) == len(p)
+    # cyclic (the default): the last 10 images are also paired with the first ones
+    p = make_pairs(40, exhaustive_max=30, window=10)
+    d = p[:, 1] - p[:, 0]
+    assert len(p) == 40 * 10 and len({tuple(x) for x in p}) == len(p) and np.all(p[:, 0] < p[:, 1])
+    assert np.all(np.minimum(d, 40 - d) <= 10) and [0, 39] in p.tolist()
 
 
 def test_too_few_matches_dropped_and_connectivity(views, caplog):
