@@ -29,20 +29,17 @@ import numpy as np
 
 from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
-from sfmcal.bundle import BundleResult, bundle_adjust, decompose_metric_cameras
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
-from sfmcal.projective import triangulate
+from sfmcal.bundle import BundleResult
+from sfmcal.metric import (  # noqa: F401  (the stage's constants and steps live in the library)
+    HUBER_PX,
+    MAX_NFEV,
+    OUTLIER_PX,
+    PRE_BA_OUTLIER_PX,
+    metric_bundle,
+    triangulate_metric,
+)
 
 log = get_logger("metric")
-
-PRE_BA_OUTLIER_PX = 10.0
-# SIFT keypoints are good to ~0.3 px; observations 2-4 px off pulled the principal point by
-# 3-4 px on Herz-Jesus-P8 (5.1 px off with 1.5 / 4 px, 2.2 px with 1 / 2 px; fountain-P11 2.5 ->
-# 2.0 px): measured with metric_bundle on the cached tracks, docs/BENCHMARKS.md §3
-HUBER_PX = 1.0
-OUTLIER_PX = 2.0
-MAX_NFEV = 100
-
 
 @dataclass
 class MetricResult:
@@ -54,77 +51,6 @@ class MetricResult:
     K_self_working: np.ndarray
     ba: BundleResult
     errors: np.ndarray
-
-
-def triangulate_metric(cameras: np.ndarray, xy: np.ndarray, max_error: float = PRE_BA_OUTLIER_PX) -> np.ndarray:
-    """Euclidean points (m, 3), NaN where a track cannot be triangulated in front of its cameras
-    within ``max_error`` px. cameras: (n, 3, 4) metric (NaN = unregistered); xy: (n, m, 2)."""
-    X = triangulate(cameras, xy)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        Xe = (X[:3] / X[3]).T
-    reg = np.all(np.isfinite(cameras), axis=(1, 2))
-    vis = np.all(np.isfinite(xy), axis=-1) & reg[:, None]
-    u = np.einsum("nij,mj->nmi", np.nan_to_num(cameras), np.concatenate([np.nan_to_num(Xe), np.ones((len(Xe), 1))], 1))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        err = np.linalg.norm(u[..., :2] / u[..., 2:] - xy, axis=-1)
-        ok = np.all(~vis | ((u[..., 2] > 0) & (err < max_error)), axis=0) & np.all(np.isfinite(Xe), axis=1)
-    Xe[~ok] = np.nan
-    return Xe
-
-
-def _cameras(K: np.ndarray, R: np.ndarray, t: np.ndarray, reg: np.ndarray) -> np.ndarray:
-    """``K [R_i | t_i]`` (n, 3, 4), NaN rows where not ``reg``."""
-    P = K @ np.concatenate([R, t[:, :, None]], axis=2)
-    return np.where(reg[:, None, None], P, np.nan)
-
-
-def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_skew: bool = False,
-                  refine_k1: bool = False, subset: np.ndarray | None = None,
-                  constrained: bool = False) -> tuple[BundleResult, np.ndarray]:
-    """Decompose, triangulate and bundle-adjust (steps 1-3 of the module docstring).
-
-    K: (3, 3) self-calibration; cameras: (n, 3, 4) metric ``K [R | t]`` (NaN rows unregistered);
-    xy: (n, m, 2) working px; subset: optional (k,) track indices for a first adjustment of K and
-    the poses (the tracks of the projective stage): K and the poses travel the long way from the
-    self-calibration on that subset (tens of iterations when the motion is near-critical), every
-    track is then triangulated again with those cameras, and the final adjustment over all
-    tracks starts close to its optimum. constrained: the self-calibration made the assumptions
-    of :data:`sfmcal.constrained.ASSUMPTIONS` (a critical motion); the adjustment keeps them (one
-    focal length, the principal point held at K's, no skew), since the images do not determine
-    those directions (on templeRing, started at the truth, a free K walks 15 % away at the same
-    cost). Returns (BundleResult, reg (n,) bool).
-    """
-    reg = np.all(np.isfinite(cameras), axis=(1, 2))
-    n = len(cameras)
-    R = np.full((n, 3, 3), np.nan)
-    t = np.full((n, 3), np.nan)
-    R[reg], t[reg] = decompose_metric_cameras(cameras[reg], K)
-    Kb = np.asarray(K, float) / K[2, 2]
-    if constrained:
-        refine_skew = False
-    if not refine_skew:
-        Kb = Kb.copy()
-        Kb[0, 1] = 0.0
-    opts = dict(refine_skew=refine_skew, refine_k1=refine_k1, loss="huber", f_scale=HUBER_PX,
-                max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX, square_pixels=constrained,
-                fix_principal_point=constrained)
-    if subset is not None and 0 < len(subset) < xy.shape[1]:
-        xs = xy[:, subset]
-        Xs = triangulate_metric(_cameras(Kb, R, t, reg), xs)
-        if np.isfinite(Xs).all(axis=1).sum() >= 10:
-            first = bundle_adjust(Kb, R, t, Xs, xs, **opts)
-            Kb, R, t = first.K / first.K[2, 2], first.R, first.t
-            log.debug(f"metric BA on {len(subset)} tracks: RMS {first.rms_before:.2f} -> {first.rms_after:.2f} px")
-    X = triangulate_metric(_cameras(Kb, R, t, reg), xy)
-    if np.isfinite(X).all(axis=1).sum() < 10:
-        raise SfmcalError("fewer than 10 points triangulate in front of the self-calibrated cameras; the "
-                          "calibration is wrong or the views overlap too little: take more overlapping photographs",
-                          EXIT_TOO_LITTLE_DATA)
-    ba = bundle_adjust(Kb, R, t, X, xy, **opts)
-    if not ba.converged:
-        log.warning(f"the metric bundle adjustment stopped after {ba.iterations} iterations without converging "
-                    f"(RMS {ba.rms_after:.2f} px): K may still be moving; the calibration is reported as it stands")
-    return ba, reg
 
 
 def build_reconstruction(ba: BundleResult, reg: np.ndarray, xy: np.ndarray, images, image_index: np.ndarray,
@@ -163,14 +89,15 @@ def stage(ctx) -> None:
     cal = ctx.calibration
     constrained = "assumptions" in cal.extra
     ctx.stage_fingerprint("metric", {"skew": refine_skew, "radial": radial, "huber": HUBER_PX,
-                                     "out": OUTLIER_PX, "constrained": constrained, "v": 4})
+                                     "out": OUTLIER_PX, "constrained": constrained,
+                                     "sigma": round(float(getattr(ctx.projective, "sigma", 0.0)), 6), "v": 5})
     if constrained and refine_skew:
         log.warning("--refine-skew ignored: the motion is critical and the skew is held at 0 (an assumption "
                     "of the constrained calibration)")
     xy = ctx.tracks.xy
     subset = getattr(ctx.projective, "selected", None)
     ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, refine_k1=radial, subset=subset,
-                            constrained=constrained)
+                            constrained=constrained, sigma=getattr(ctx.projective, "sigma", None))
     rec = build_reconstruction(ba, reg, xy, ctx.images, ctx.tracks.images, ctx.tracks.colours, cal.K)
     err = rec.reprojection_errors()
     ctx.metric = MetricResult(rec, ba.K, np.asarray(cal.K, float), ba, err)

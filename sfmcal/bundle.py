@@ -105,17 +105,21 @@ def project_with_jacobian(K, k1, R, t, X, refine_skew: bool = False, refine_k1: 
 
 
 def intrinsics_map(K: np.ndarray, k1: float, *, refine_skew: bool = False, refine_k1: bool = False,
-                   square_pixels: bool = False, fix_principal_point: bool = False):
+                   square_pixels: bool = False, fix_principal_point: bool = False, fix_focal: bool = False):
     """The intrinsics the BA adjusts, as an affine map onto the full vector
     ``(fx, fy, cx, cy[, skew][, k1])`` of :func:`project_with_jacobian`: ``full = A @ q + b``.
 
     square_pixels ties fx = fy (one focal length, their mean to start); fix_principal_point holds
-    (cx, cy) at K's. K: (3, 3), k1: float -> q0 (nq,), A (nf, nq), b (nf,).
+    (cx, cy) at K's; fix_focal holds (fx, fy) at K's (a two-view start of
+    :mod:`sfmcal.incremental`, where the focal length is barely determined).
+    K: (3, 3), k1: float -> q0 (nq,), A (nf, nq), b (nf,).
     """
     full = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]] + ([K[0, 1]] if refine_skew else []) + ([k1] if refine_k1 else [])
     nf = len(full)
     cols, q0 = [], []
-    if square_pixels:
+    if fix_focal:
+        pass
+    elif square_pixels:
         cols.append(np.eye(nf)[0] + np.eye(nf)[1])
         q0.append(0.5 * (full[0] + full[1]))
     else:
@@ -127,15 +131,17 @@ def intrinsics_map(K: np.ndarray, k1: float, *, refine_skew: bool = False, refin
     for k in range(4, nf):
         cols.append(np.eye(nf)[k])
         q0.append(full[k])
-    A = np.stack(cols, axis=1)
+    A = np.stack(cols, axis=1) if cols else np.zeros((nf, 0))
     b = np.zeros(nf)
+    if fix_focal:
+        b[:2] = full[:2]
     if fix_principal_point:
         b[2:4] = full[2:4]
     return np.asarray(q0, float), A, b
 
 
 def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_k1: bool = False,
-                  square_pixels: bool = False, fix_principal_point: bool = False,
+                  square_pixels: bool = False, fix_principal_point: bool = False, fix_focal: bool = False,
                   loss: str = "linear", f_scale: float = 1.0, max_nfev: int = 100,
                   outlier_threshold: float | None = None) -> BundleResult:
     """Metric BA with a shared K, by Levenberg–Marquardt with exact Schur-complement steps
@@ -145,7 +151,8 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     points: (m, 3) initial (NaN = not triangulated, kept out); tracks: (n, m, 2) pixels, NaN
     where unseen. refine_skew / refine_k1: also adjust K[0, 1] / a radial k1.
     square_pixels: one focal length (fx = fy); fix_principal_point: hold (cx, cy) at K's — the
-    assumptions a critical motion needs (:mod:`sfmcal.constrained`); see :func:`intrinsics_map`.
+    assumptions a critical motion needs (:mod:`sfmcal.constrained`); fix_focal: hold fx, fy; see
+    :func:`intrinsics_map`.
     loss, f_scale: "linear" or "huber" (Huber on each observation's residual norm, f_scale px).
     max_nfev: the most Jacobian evaluations (LM iterations) per adjustment.
     outlier_threshold: if given, observations with a final error above it (px) are removed and
@@ -181,7 +188,8 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
         pslot = pt_index[pj]
         nc = len(cams)
         q0, A, b = intrinsics_map(K, k1, refine_skew=refine_skew, refine_k1=refine_k1,
-                                  square_pixels=square_pixels, fix_principal_point=fix_principal_point)
+                                  square_pixels=square_pixels, fix_principal_point=fix_principal_point,
+                                  fix_focal=fix_focal)
         ni = len(q0)
         fixed = np.zeros(ni + 6 * nc, bool)
         fixed[ni:ni + 6] = True  # the first camera's rotation and translation

@@ -541,58 +541,70 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
 
 
 def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, *,
-                     bundle_adjust: bool = True, refine_skew: bool = True, **kwargs) -> CalibrationResult:
-    """Self-calibrate from point tracks: pairwise F (normalised 8-point), one projective
-    reconstruction (with projective bundle adjustment, made quasi-affine and rounded), then
-    :func:`calibrate_cameras`; then (``bundle_adjust=True``) a metric bundle adjustment with one
-    shared K started from the self-calibration (:func:`sfmcal.bundle.bundle_adjust`).
+                     bundle_adjust: bool = True, refine_skew: bool = False, refine_k1: bool = False,
+                     initial_threshold: float | None = None, **kwargs) -> CalibrationResult:
+    """Self-calibrate from point tracks by the same path as ``sfmcal run`` after its tracks stage.
 
-    tracks: (n_views, n_points, 2) pixels, NaN where unseen; image_size: (width, height).
-    refine_skew: let the metric adjustment change K[0, 1] (the seed's cameras have skew).
+    1. the projective reconstruction of the selected tracks (:func:`sfmcal.incremental.select_tracks`),
+       grown view by view with cheirality at every step and released into one projective basis
+       (:func:`sfmcal.incremental.incremental_projective_reconstruction`);
+    2. :func:`calibrate_cameras` (the seed's stratified self-calibration);
+    3. with ``bundle_adjust``, the robust metric bundle adjustment of :func:`sfmcal.metric.metric_bundle`
+       (Huber, outliers removed, first on the selected tracks, then on all of them), skew held at 0
+       unless ``refine_skew`` (the seed's synthetic cameras have skew: its experiments pass True),
+       a radial k1 with ``refine_k1``.
+
+    tracks: (n_views, n_points, 2) pixels, NaN where unseen; image_size: (width, height);
+    initial_threshold: the inlier bound (px) the tracks were verified under (default
+    :data:`sfmcal.incremental.INITIAL_F_THRESHOLD_PX`, the two-view stage's F threshold).
     kwargs: passed to :func:`calibrate_cameras` (e.g. ``critical_motion="constrain"``; a
     constrained result is then bundle-adjusted under the same assumptions: one focal length,
     the principal point held at the centre, no skew).
     Returns :class:`CalibrationResult`: ``K`` final, ``K_self_calibration`` from the manifolds
-    alone, ``cameras`` metric, ``points`` (4, m) projective; ``timings`` per phase.
+    alone, ``cameras`` metric, ``points`` (4, m) projective; ``timings`` per phase;
+    ``extra["projective"]`` the :class:`~sfmcal.projective.ProjectiveReconstruction` (over the
+    selected tracks ``extra["selected"]``).
     """
-    from sfmcal.projective import projective_reconstruction, triangulate
+    from sfmcal.incremental import INITIAL_F_THRESHOLD_PX, incremental_projective_reconstruction, select_tracks
 
     tracks = np.asarray(tracks, float)
     if tracks.ndim != 3 or tracks.shape[-1] != 2:
         raise SfmcalError(f"tracks must be an (n_views, n_points, 2) array, got shape {tracks.shape}",
                           EXIT_TOO_LITTLE_DATA)
+    sel = None
     if method.startswith("kruppa"):
         from sfmcal.kruppa_direct import calibrate_kruppa_tracks
         result = calibrate_kruppa_tracks(tracks, image_size, method, seed)
     else:
         t0 = time.perf_counter()
-        rec = projective_reconstruction(tracks, rng=np.random.default_rng(seed))
+        sel = select_tracks(tracks)
+        rec = incremental_projective_reconstruction(
+            tracks[:, sel], image_size, rng=np.random.default_rng(seed),
+            initial_threshold=INITIAL_F_THRESHOLD_PX if initial_threshold is None else initial_threshold)
         t_proj = time.perf_counter() - t0
         result = calibrate_cameras(rec.cameras, image_size, method, seed, points=rec.points, **kwargs)
         result.timings = {"projective": t_proj, **result.timings}
         result.extra["projective_rms_px"] = rec.reprojection_rms
+        result.extra["projective"] = rec
+        result.extra["selected"] = sel
     reg = np.all(np.isfinite(result.cameras), axis=(1, 2))
     if bundle_adjust and reg.sum() < 2:
         # direct (Kruppa) calibration can find K from the F's even when no projective
         # reconstruction could be made: keep that K and say why there is no adjustment
         result.extra["bundle_adjustment"] = f"skipped: only {int(reg.sum())} metric cameras"
     elif bundle_adjust:
-        from sfmcal.bundle import bundle_adjust as _ba, decompose_metric_cameras
+        from sfmcal.metric import metric_bundle
 
         t0 = time.perf_counter()
-        R = np.full((len(tracks), 3, 3), np.nan)
-        t = np.full((len(tracks), 3), np.nan)
-        R[reg], t[reg] = decompose_metric_cameras(result.cameras[reg], result.K)
-        X = triangulate(result.cameras, tracks)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            X = (X[:3] / X[3]).T
         constrained = "assumptions" in result.extra  # critical motion: keep the assumptions
-        ba = _ba(result.K, R, t, X, tracks, refine_skew=refine_skew and not constrained,
-                 square_pixels=constrained, fix_principal_point=constrained)
+        ba, reg = metric_bundle(result.K, result.cameras, tracks, refine_skew=refine_skew, refine_k1=refine_k1,
+                                subset=sel, constrained=constrained,
+                                sigma=result.extra["projective"].sigma if "projective" in result.extra else None)
         result.K = ba.K / ba.K[2, 2]
         result.cameras = np.where(reg[:, None, None], result.K @ np.concatenate([ba.R, ba.t[:, :, None]], axis=2),
                                   np.nan)
         result.extra["metric_points"] = ba.points
         result.extra["metric_rms_px"] = (ba.rms_before, ba.rms_after)
+        result.extra["metric_bundle"] = ba
         result.timings["bundle_adjustment"] = time.perf_counter() - t0
     return result

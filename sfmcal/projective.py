@@ -145,7 +145,10 @@ class ProjectiveReconstruction:
     frames are quasi-affine for the points (HZ §21, Hartley 1998); the one with the larger
     margin was kept, and in the other the true plane at infinity passes between the cameras
     and the scene (never through the scene); inliers: (n, m) bool, the observations used
-    in the final bundle adjustment.
+    in the final bundle adjustment; unregistered: {view: reason} for the views left out;
+    sigma: the reprojection noise estimated from the final residuals (px);
+    bootstrap_focal: the refined focal length of the metric bootstrap of
+    :mod:`sfmcal.incremental` (px; it chose the basin, it does not enter K).
     """
 
     cameras: np.ndarray
@@ -159,6 +162,9 @@ class ProjectiveReconstruction:
     reprojection_rms_linear: float = float("nan")
     centres_ambiguous: bool = False
     inliers: np.ndarray = field(default=None)
+    unregistered: dict = field(default_factory=dict)
+    sigma: float = float("nan")
+    bootstrap_focal: float = float("nan")
 
 
 def reprojection_residuals(cameras: np.ndarray, points: np.ndarray, tracks: np.ndarray) -> np.ndarray:

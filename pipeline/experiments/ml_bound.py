@@ -84,7 +84,8 @@ def ml_trial(task: tuple) -> dict:
     if selfcal:
         t0 = time.perf_counter()
         try:
-            r = calibrate_tracks(sc.tracks, sc.image_size, method="surfit", seed=method_seed, bundle_adjust=True)
+            r = calibrate_tracks(sc.tracks, sc.image_size, method="surfit", seed=method_seed, bundle_adjust=True,
+                                     refine_skew=True)
         except Exception as e:  # recorded, counted as an infinite error
             row.update(status="failed", message=f"{type(e).__name__}: {' '.join(str(e).split())}"[:200])
         else:

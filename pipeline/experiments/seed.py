@@ -216,7 +216,7 @@ def _calibrate_row(scene, method: str, seed: int, grid: int) -> dict:
         # the metric BA is measured on SURFIT (and the slow methods); modulus-LM is reported
         # from its self-calibration alone (its BA would start from the same basin)
         ba = base != "modulus-lm"
-        r = calibrate_tracks(scene.tracks, scene.image_size, method=base, seed=seed, bundle_adjust=ba,
+        r = calibrate_tracks(scene.tracks, scene.image_size, method=base, seed=seed, bundle_adjust=ba, refine_skew=True,
                              grid_size=grid, **options)
     except (CalibrationError, DegenerateError) as e:
         row.update(status="failed", message=" ".join(str(e).split())[:200], seconds=time.perf_counter() - t0)

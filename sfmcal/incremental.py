@@ -1,0 +1,658 @@
+"""A projective reconstruction grown view by view, cheirality held at every step.
+
+Why (the robustness issue): resecting every view by a plain DLT on every triangulated point and
+then running one projective bundle adjustment throws cameras far off on real photographs (a few
+wrong matches; linear starts 57 to 50 166 px RMS) and the adjustment converges in a frame that
+no real scene produces (no plane separates the points from the camera centres, HZ §21.4).
+
+Here the reconstruction is grown like an incremental mapper (Schönberger & Frahm, "Structure-
+from-Motion Revisited", CVPR 2016), in the Euclidean frame of a GUESSED camera: one focal length
+``f0`` (default ``1.2 max(w, h)``, any value within a factor of ~2 works: the test bootstraps with
+0.6 f0 and 1.6 f0) refined on the way, the principal point held at the image centre, no skew.
+Then that metric structure is RELEASED: every camera gets its 11 projective degrees of freedom
+in the projective bundle adjustment of :func:`sfmcal.projective._bundle_adjust`, which converges
+to the projective maximum-likelihood estimate — the same for any bootstrap in its basin, so the
+calibrated K does not depend on the guess (``tests/test_incremental.py`` and the slow castle-P19
+test measure it). The guess only chooses the basin; K is decided by the seed's self-calibration.
+
+Steps (:func:`grow_reconstruction`):
+
+1. **initial pair**: of the pairs sharing the most tracks, one whose matches are not explained by
+   a homography (Torr's GRIC, :func:`sfmcal.epipolar.gric`: real parallax), F by the normalised
+   8-point algorithm in RANSAC (:func:`sfmcal.epipolar.ransac_fundamental`), ``E = K0^T F K0``
+   and the one of its four (R, t) with the points in front of both cameras (HZ §9.6.3,
+   Result 9.19, ``cv2.recoverPose``);
+2. **next view**: the unregistered view that sees the most triangulated points, resected by
+   RANSAC around a minimal pose solver (P3P, ``cv2.solvePnPRansac``) then refined (LM) on its
+   inliers; a view with fewer than ``MIN_RESECTION_INLIERS`` inliers waits until more of its
+   points are triangulated;
+3. **new points**: tracks seen by two registered views are triangulated (DLT, HZ §12.2) and
+   kept only with positive depth in every view that sees them (the cheirality of HZ §21.1) and a
+   parallax above what the noise could produce;
+4. **bundle adjustment** (:func:`sfmcal.bundle.bundle_adjust`, Huber) of the poses, the points and
+   the one focal length each time the model has grown by ``GROWTH``, and at the end;
+5. **outliers**: an observation is an inlier while its reprojection error, standardised for the
+   point's leverage (:func:`_standardise`), is below the 99.9 % chi-square bound at the noise
+   ``sigma`` (2 dof: ``sqrt(-2 ln 0.001) sigma = 3.72 sigma``); sigma is re-estimated after every
+   adjustment from the inliers' residuals (:func:`_sigma`), never below the bound the tracks
+   were verified under (SIFT's noise grows with the keypoint's scale). Inlier sets are recomputed
+   from the current state each time, so an observation rejected under an early focal length
+   comes back once the model is right.
+
+:func:`incremental_projective_reconstruction` then releases (projective BA, the same chi-square
+outlier test) and makes the frame quasi-affine and rounded (:func:`sfmcal.projective._quasi_affine_rounded`,
+HZ §21.4, seed §4.4). Every point kept has positive depth in every camera that sees it and the
+plane at infinity of the bootstrap separates the points from the centres, so the linear program
+finds a plane by construction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from sfmcal.bundle import bundle_adjust
+from sfmcal.epipolar import (
+    apply_normalization,
+    gric,
+    normalizing_transform,
+    ransac_fundamental,
+    ransac_homography,
+    sampson_distance,
+    transfer_distance,
+)
+from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.projective import (
+    ProjectiveReconstruction,
+    _bundle_adjust,
+    _quasi_affine_rounded,
+    _rms,
+    reprojection_residuals,
+    triangulate,
+)
+
+#: the bootstrap focal length as a multiple of the long image side (COLMAP's default prior)
+DEFAULT_FOCAL_FACTOR = 1.2
+#: chi-square 99.9 % bound of a 2-D Gaussian error's norm, in sigmas: sqrt(-2 ln 0.001)
+CHI2_BOUND = float(np.sqrt(-2.0 * np.log(1e-3)))
+#: the Huber loss turns linear at the 90 % quantile of the inliers' error norm: sqrt(-2 ln 0.1) sigma
+HUBER_SIGMAS = float(np.sqrt(-2.0 * np.log(0.1)))
+#: a global bundle adjustment each time the registered views have grown by this factor
+GROWTH = 1.25
+#: fewest resection inliers: four times the 3 points a pose needs, so the pose is overdetermined
+MIN_RESECTION_INLIERS = 12
+#: initial pairs tried (most shared tracks first) before the best grown model is kept
+MAX_INITIAL_PAIRS = 3
+#: candidate initial pairs examined (F, H and GRIC each)
+INITIAL_CANDIDATES = 8
+#: iterations of the adjustments while growing (they start near their optimum) and at the end
+GROWING_ITERATIONS = 30
+FINAL_ITERATIONS = 100
+#: the inlier threshold of the initial pair's F in px (as the two-view stage, ~3 sigma of SIFT)
+INITIAL_F_THRESHOLD_PX = 1.5
+
+
+#: tracks used by the projective reconstruction: the longest MAX_TRACKS, and each view's
+#: MIN_PER_IMAGE longest (the self-calibration needs well-conditioned cameras, not every point)
+MAX_TRACKS = 2000
+MIN_PER_IMAGE = 60
+
+
+def select_tracks(xy: np.ndarray, max_tracks: int = MAX_TRACKS, min_per_image: int = MIN_PER_IMAGE) -> np.ndarray:
+    """Indices (k,) sorted of the tracks used: the ``max_tracks`` longest, plus each image's
+    ``min_per_image`` longest. xy: (n, m, 2) with NaN where unseen."""
+    vis = np.all(np.isfinite(xy), axis=-1)
+    L = vis.sum(axis=0)
+    order = np.argsort(-L, kind="stable")
+    chosen = np.zeros(len(L), bool)
+    chosen[order[:max_tracks]] = True
+    for r in range(vis.shape[0]):  # a loop over images
+        own = order[vis[r, order]][:min_per_image]
+        chosen[own] = True
+    return np.flatnonzero(chosen)
+
+
+@dataclass
+class Growth:
+    """A Euclidean reconstruction under the bootstrap camera (working pixels).
+
+    K: (3, 3) bootstrap K with its refined focal length; R: (n, 3, 3), t: (n, 3) world-to-camera,
+    NaN for unregistered views; points: (m, 3), NaN for untriangulated tracks; inliers: (n, m)
+    bool, the observations in use; registered: (n,) bool; sigma: the noise estimate (px);
+    initial_pair: (i, j); rms: reprojection RMS over the inliers (px); unregistered: {view:
+    reason} for the views left out; adjustments: how many bundle adjustments ran;
+    sigma_floor: the least sigma (px), the tracks' own inlier bound over ``CHI2_BOUND``.
+    """
+
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    points: np.ndarray
+    inliers: np.ndarray
+    registered: np.ndarray
+    sigma: float
+    initial_pair: tuple[int, int]
+    rms: float = float("nan")
+    unregistered: dict = field(default_factory=dict)
+    adjustments: int = 0
+    sigma_floor: float = 0.0
+
+
+def _sigma(err: np.ndarray, inliers: np.ndarray) -> float:
+    """Noise sigma (px) from the reprojection error norms (n, m) of the ``inliers`` (n, m): the
+    unbiased residual variance ``sum |r|^2 / (2 L - 3 p)`` over the points p seen by >= 2 inliers
+    (L observations; each point absorbs 3 of its 2k coordinates' noise, HZ §A6.1; the cameras'
+    few dof are neglected). A median would be robust but the norm of a point's residual is not
+    Rayleigh-distributed when the point has few views (a two-view point leaves one dof), and the
+    outliers are already out (the chi-square bound). NaN with no residual dof."""
+    k = inliers.sum(axis=0)
+    use = inliers & (k >= 2)[None, :]
+    dof = 2 * use.sum() - 3 * int((k >= 2).sum())
+    e = err[use]
+    return float(np.sqrt(np.sum(e**2) / dof)) if dof > 0 and np.all(np.isfinite(e)) else float("nan")
+
+
+def _standardise(err: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Error norms (n, m) divided by ``sqrt(1 - 3 / (2 k_j))``, k_j the views of point j in ``seen``.
+
+    A point fitted to its own k observations absorbs 3 of their 2k coordinates' noise (the mean
+    leverage of a least-squares fit is p / N, HZ §A6.1): a two-view point's residual is half the
+    noise. Undeflated, the median would estimate sigma too small, the chi-square bound would
+    reject good observations, and sigma would shrink again. Views with k < 2 get NaN.
+    """
+    k = seen.sum(axis=0).astype(float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(k >= 2, np.sqrt(np.maximum(1.0 - 1.5 / k, 1e-12)), np.nan)
+    return err / f[None, :]
+
+
+def _classify(err: np.ndarray, z: np.ndarray, seen: np.ndarray, sigma: float) -> np.ndarray:
+    """Inlier observations (n, m) bool: seen, in front (z > 0) and within the chi-square bound at
+    ``sigma`` once standardised (:func:`_standardise`) over the point's candidate inliers (the
+    observations within the bound before standardising: a superset, standardising only enlarges)."""
+    bound = CHI2_BOUND * sigma
+    cand = seen & (err < bound)
+    with np.errstate(invalid="ignore"):
+        return cand & (_standardise(err, cand) < bound) & (z > 0)
+
+
+def _project(K: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (n, m, 2) and depths (n, m) of points X (m, 3) in cameras K [R_i | t_i] (n views)."""
+    Y = np.einsum("nij,mj->nmi", R, X) + t[:, None, :]
+    z = Y[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = Y[..., :2] / z[..., None]
+    x = np.einsum("ij,nmj->nmi", K[:2, :2], u) + K[:2, 2]
+    return x, z
+
+
+def _errors(K, R, t, X, tracks) -> tuple[np.ndarray, np.ndarray]:
+    """Reprojection error norms (n, m) (NaN where unseen / unknown) and depths (n, m)."""
+    x, z = _project(K, np.nan_to_num(R), np.nan_to_num(t), np.nan_to_num(X))
+    err = np.linalg.norm(x - tracks, axis=-1)
+    bad = ~(np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(t), axis=1))
+    err[bad] = np.nan
+    err[:, ~np.all(np.isfinite(X), axis=1)] = np.nan
+    return err, z
+
+
+def _cameras(K, R, t, reg) -> np.ndarray:
+    """``K [R_i | t_i]`` (n, 3, 4), NaN rows where not ``reg``."""
+    P = K @ np.concatenate([np.nan_to_num(R), np.nan_to_num(t)[:, :, None]], axis=2)
+    return np.where(reg[:, None, None], P, np.nan)
+
+
+def _max_parallax(R, t, X, use) -> np.ndarray:
+    """Largest angle (m,) rad between the rays to each point X (m, 3) from the views ``use`` (n, m)."""
+    C = -np.einsum("nji,nj->ni", np.nan_to_num(R), np.nan_to_num(t))  # centres (n, 3)
+    d = X[None] - C[:, None]
+    d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
+    d = np.where(use[..., None], d, np.nan)
+    cos = np.einsum("amk,bmk->abm", d, d)
+    with np.errstate(invalid="ignore"):
+        return np.arccos(np.clip(np.nanmin(np.where(np.isnan(cos), np.inf, cos), axis=(0, 1)), -1, 1))
+
+
+def _triangulate_checked(K, R, t, reg, tracks, cols, sigma, min_parallax):
+    """Triangulate tracks ``cols`` (k,) from the registered views; keep those in front of every
+    view that sees them, within the chi-square bound at ``sigma`` (:func:`_classify`), with
+    parallax above ``min_parallax`` rad.
+
+    Returns X (k, 3) with NaN rows for the rejected tracks. Observations beyond the bound are left
+    out and the point triangulated once more from the rest (a wrong match in a long track).
+    """
+    sub = np.where(reg[:, None, None], tracks[:, cols], np.nan)
+    cams = _cameras(K, R, t, reg)
+    seen = np.all(np.isfinite(sub), axis=-1)
+    use = seen
+    X = np.full((len(cols), 3), np.nan)
+    for _pass in range(2):
+        Xh = triangulate(cams, np.where(use[..., None], sub, np.nan))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            X = (Xh[:3] / Xh[3]).T
+        err, z = _errors(K, R, t, X, sub)
+        good = _classify(err, z, seen, sigma)
+        if np.array_equal(good, use):
+            break
+        use = good
+    err, z = _errors(K, R, t, X, sub)
+    use = _classify(err, z, seen, sigma)
+    in_front = np.all(~(seen & (err < CHI2_BOUND * sigma)) | (z > 0), axis=0)
+    ok = (use.sum(axis=0) >= 2) & in_front & np.all(np.isfinite(X), axis=1)
+    ok &= _max_parallax(R, t, X, use) > min_parallax
+    X[~ok] = np.nan
+    return X
+
+
+def _initial_candidates(tracks: np.ndarray, vis: np.ndarray, K0: np.ndarray, rng: np.random.Generator,
+                        threshold: float) -> list:
+    """Candidate initial pairs, best first: ``[(i, j, R, t, sigma), ...]`` with (R, t) of view j
+    relative to view i (unit baseline), for the pairs (of the ``INITIAL_CANDIDATES`` sharing the
+    most tracks) whose matches GRIC explains better by F than by a homography, ordered by the
+    number of F inliers in front of both cameras."""
+    n = vis.shape[0]
+    common = vis.astype(float) @ vis.T.astype(float)
+    iu = np.triu_indices(n, 1)
+    order = np.argsort(-common[iu], kind="stable")
+    out = []
+    for k in order[:INITIAL_CANDIDATES]:
+        i, j = int(iu[0][k]), int(iu[1][k])
+        both = vis[i] & vis[j]
+        if both.sum() < 2 * MIN_RESECTION_INLIERS:
+            continue
+        xa, xb = tracks[i, both], tracks[j, both]
+        try:
+            F, inl = ransac_fundamental(xa, xb, rng, threshold=threshold)
+        except SfmcalError:
+            continue
+        dF = sampson_distance(F, xa, xb)
+        sigma = max(1.4826 * float(np.median(dF[inl])), 1e-3)
+        try:
+            H, _ = ransac_homography(xa, xb, rng, threshold=threshold)
+            g_H = gric(0.5 * transfer_distance(H, xa, xb) ** 2, sigma, 2, 8)
+        except SfmcalError:
+            g_H = np.inf
+        g_F = gric(dF**2, sigma, 3, 7)
+        if g_H <= g_F:  # a homography explains the matches: no parallax to start from
+            continue
+        E = K0.T @ F @ K0
+        pa = np.ascontiguousarray(xa[inl], dtype=np.float64)
+        pb = np.ascontiguousarray(xb[inl], dtype=np.float64)
+        n_front, R, t, _ = cv2.recoverPose(E, pa, pb, K0)
+        out.append((int(n_front), i, j, R, t.ravel() / max(np.linalg.norm(t), 1e-300), sigma))
+    out.sort(key=lambda c: -c[0])
+    return [c[1:] for c in out]
+
+
+def _resect(K, X, x, mask, thr, seed: int):
+    """Pose (R (3, 3), t (3,)) of a view from points X (m, 3) and its pixels x (m, 2) where
+    ``mask`` (m,), by P3P in RANSAC then LM on the inliers; None with too few inliers."""
+    idx = np.flatnonzero(mask)
+    if len(idx) < MIN_RESECTION_INLIERS:
+        return None
+    obj = np.ascontiguousarray(X[idx], dtype=np.float64)
+    # in normalised coordinates K^-1 x: OpenCV's camera has no skew, K here may have one
+    xh = np.concatenate([x[idx], np.ones((len(idx), 1))], axis=1) @ np.linalg.inv(K).T
+    img = np.ascontiguousarray(xh[:, :2] / xh[:, 2:], dtype=np.float64)
+    f = np.sqrt(abs(K[0, 0] * K[1, 1]))
+    cv2.setRNGSeed(seed)
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, np.eye(3), None, iterationsCount=1000,
+                                             reprojectionError=thr / f, confidence=0.9999, flags=cv2.SOLVEPNP_AP3P)
+    if not ok or inl is None or len(inl) < MIN_RESECTION_INLIERS:
+        return None
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], np.eye(3), None, rvec, tvec)
+    return cv2.Rodrigues(rvec)[0], tvec.ravel()
+
+
+def _reresect(g: Growth, tracks: np.ndarray, vis: np.ndarray, seed: int) -> None:
+    """Resect every registered view again against the current points and keep the new pose where
+    more observations agree with it: a view placed early under a poor K keeps a wrong pose that
+    the adjustment cannot leave (its observations are outliers of that pose)."""
+    tri = np.all(np.isfinite(g.points), axis=1)
+    bound = CHI2_BOUND * g.sigma
+    changed = False
+    for k in np.flatnonzero(g.registered):
+        pose = _resect(g.K, g.points, tracks[k], vis[k] & tri, bound, seed + int(k))
+        if pose is None:
+            continue
+        e_old, z_old = _errors(g.K, g.R[k:k + 1], g.t[k:k + 1], g.points, tracks[k:k + 1])
+        e_new, z_new = _errors(g.K, pose[0][None], pose[1][None], g.points, tracks[k:k + 1])
+        if ((e_new < bound) & (z_new > 0)).sum() > ((e_old < bound) & (z_old > 0)).sum():
+            g.R[k], g.t[k] = pose
+            changed = True
+    if changed:
+        _triangulate_new(g, tracks, vis)
+
+
+def _adjust(g: Growth, tracks: np.ndarray, vis: np.ndarray, max_nfev: int, fix_focal: bool) -> None:
+    """Bundle-adjust ``g`` in place (poses, points, one focal length unless ``fix_focal``), then
+    re-estimate sigma and recompute the inliers and the points from the adjusted state."""
+    obs = np.where(g.inliers[..., None], tracks, np.nan)
+    R = np.where(g.registered[:, None, None], g.R, np.nan)
+    t = np.where(g.registered[:, None], g.t, np.nan)
+    # from three views on, the whole K (focal lengths, principal point, skew) is free, so the bootstrap
+    # can fit any pinhole camera and its residuals are the noise, not a wrong model
+    ba = bundle_adjust(g.K, R, t, g.points, obs, refine_skew=not fix_focal, square_pixels=fix_focal,
+                       fix_principal_point=fix_focal, fix_focal=fix_focal,
+                       loss="huber", f_scale=HUBER_SIGMAS * g.sigma, max_nfev=max_nfev)
+    g.K = ba.K / ba.K[2, 2]
+    g.R = np.where(g.registered[:, None, None], ba.R, np.nan)
+    g.t = np.where(g.registered[:, None], ba.t, np.nan)
+    keep = np.all(np.isfinite(g.points), axis=1) & np.all(np.isfinite(ba.points), axis=1)
+    g.points = np.where(keep[:, None], ba.points, np.nan)
+    g.adjustments += 1
+    _refilter(g, tracks, vis)
+
+
+def _refilter(g: Growth, tracks: np.ndarray, vis: np.ndarray) -> None:
+    """Re-estimate sigma from every observation of the triangulated points, then take as inliers
+    the observations within the chi-square bound and in front; drop points left with < 2."""
+    err, z = _errors(g.K, g.R, g.t, g.points, tracks)
+    seen = vis & g.registered[:, None] & np.all(np.isfinite(g.points), axis=1)[None]
+    g.sigma = max(_sigma(err, g.inliers & seen), g.sigma_floor)
+    g.inliers = _classify(err, z, seen, g.sigma)
+    # a point with a depth of the wrong sign in a view that sees it is not a point of the scene
+    behind = np.any(seen & (err < CHI2_BOUND * g.sigma) & (z <= 0), axis=0)
+    bad = (g.inliers.sum(axis=0) < 2) | behind
+    g.points[bad] = np.nan
+    g.inliers[:, bad] = False
+    g.rms = float(np.sqrt(np.mean(err[g.inliers] ** 2))) if g.inliers.any() else float("nan")
+
+
+def _min_parallax(g: Growth) -> float:
+    """The smallest parallax (rad) a new point must have: the angle the chi-square bound of the
+    noise subtends in two views (sqrt 2 sigma / f each way), so its depth has a certain sign."""
+    if not np.isfinite(g.sigma):  # the first points, before any noise estimate: cheirality only
+        return 0.0
+    return CHI2_BOUND * np.sqrt(2.0) * g.sigma / g.K[0, 0]
+
+
+def _triangulate_new(g: Growth, tracks: np.ndarray, vis: np.ndarray) -> None:
+    """Triangulate (checked) every untriangulated track seen by two registered views."""
+    tri = np.all(np.isfinite(g.points), axis=1)
+    cand = np.flatnonzero(~tri & ((vis & g.registered[:, None]).sum(axis=0) >= 2))
+    if len(cand):
+        g.points[cand] = _triangulate_checked(g.K, g.R, g.t, g.registered, tracks, cand, g.sigma,
+                                              _min_parallax(g))
+    err, z = _errors(g.K, g.R, g.t, g.points, tracks)
+    seen = vis & g.registered[:, None] & np.all(np.isfinite(g.points), axis=1)[None]
+    g.inliers = _classify(err, z, seen, g.sigma)
+
+
+def _grow_from(tracks, vis, K0, i0, j0, R01, t01, seed: int, pnp_threshold: float) -> Growth:
+    """Grow a reconstruction from the initial pair (i0, j0) with view j0's pose (R01, t01)."""
+    n, m, _ = tracks.shape
+    g = Growth(K=K0.copy(), R=np.full((n, 3, 3), np.nan), t=np.full((n, 3), np.nan),
+               points=np.full((m, 3), np.nan), inliers=np.zeros((n, m), bool), registered=np.zeros(n, bool),
+               sigma=np.inf, initial_pair=(i0, j0), sigma_floor=pnp_threshold / CHI2_BOUND)
+    g.R[i0], g.t[i0] = np.eye(3), np.zeros(3)
+    g.R[j0], g.t[j0] = R01, t01
+    g.registered[[i0, j0]] = True
+    # the first points: cheirality only. Under a guessed K the two views cannot fit F exactly (5 dof
+    # of a calibrated pair against F's 7), so their errors are larger than the noise; sigma is
+    # then estimated from those errors and shrinks as the focal length is refined
+    g.sigma = np.inf
+    _triangulate_new(g, tracks, vis)
+    _refilter(g, tracks, vis)
+    if np.all(np.isfinite(g.points), axis=1).sum() < MIN_RESECTION_INLIERS:
+        g.unregistered = {k: "the initial pair triangulated too few points" for k in range(n) if not g.registered[k]}
+        return g
+    _adjust(g, tracks, vis, GROWING_ITERATIONS, fix_focal=True)
+    last_ba = 2
+    waiting: dict[int, int] = {}  # view -> triangulated points it saw when its resection failed
+    while True:
+        tri = np.all(np.isfinite(g.points), axis=1)
+        counts = np.where(g.registered, -1, (vis & tri[None]).sum(axis=1))
+        order = [int(k) for k in np.argsort(-counts, kind="stable")
+                 if counts[k] >= MIN_RESECTION_INLIERS and counts[k] > waiting.get(int(k), -1)]
+        if not order:
+            break
+        k = order[0]
+        pose = _resect(g.K, g.points, tracks[k], vis[k] & tri, CHI2_BOUND * g.sigma, seed + k)
+        if pose is None:
+            waiting[k] = int(counts[k])
+            continue
+        g.R[k], g.t[k] = pose
+        g.registered[k] = True
+        waiting.clear()  # the model changed: every waiting view may now resect
+        _triangulate_new(g, tracks, vis)
+        if g.registered.sum() >= GROWTH * last_ba:
+            _adjust(g, tracks, vis, GROWING_ITERATIONS, fix_focal=False)
+            _reresect(g, tracks, vis, seed)
+            _triangulate_new(g, tracks, vis)
+            last_ba = int(g.registered.sum())
+    _reresect(g, tracks, vis, seed)
+    _adjust(g, tracks, vis, FINAL_ITERATIONS, fix_focal=g.registered.sum() < 3)
+    _triangulate_new(g, tracks, vis)
+    _refilter(g, tracks, vis)
+    # a view left with fewer inliers than a pose needs is not placed (its camera would be a guess)
+    weak = g.registered & (g.inliers.sum(axis=1) < MIN_RESECTION_INLIERS)
+    for k in np.flatnonzero(weak):
+        g.unregistered[int(k)] = (f"only {int(g.inliers[k].sum())} of its observations agree with the model "
+                                  f"(a pose needs {MIN_RESECTION_INLIERS})")
+    if weak.any():
+        g.registered &= ~weak
+        g.R[weak], g.t[weak] = np.nan, np.nan
+        g.inliers[weak] = False
+        _refilter(g, tracks, vis)
+    tri = np.all(np.isfinite(g.points), axis=1)
+    for k in np.flatnonzero(~g.registered & ~weak):
+        seen = int((vis[k] & tri).sum())
+        g.unregistered[int(k)] = (f"resection failed: fewer than {MIN_RESECTION_INLIERS} of its {seen} "
+                                  "triangulated points agree with one pose" if seen >= MIN_RESECTION_INLIERS else
+                                  f"it sees {seen} triangulated points (a pose needs {MIN_RESECTION_INLIERS})")
+    return g
+
+
+def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator | None = None,
+                        focal: float | None = None,
+                        initial_threshold: float = INITIAL_F_THRESHOLD_PX) -> Growth:
+    """Grow a Euclidean reconstruction under a guessed camera (module docstring, steps 1-5).
+
+    tracks: (n, m, 2) pixels, NaN where unseen; image_size: (width, height); focal: the
+    bootstrap focal length in px (default ``DEFAULT_FOCAL_FACTOR * max(w, h)``); rng: for the
+    initial pair's RANSAC (default ``default_rng(0)``). Up to ``MAX_INITIAL_PAIRS`` initial
+    pairs are tried while some view stays unregistered; the model with the most views wins
+    (then the most inlier observations). Returns a :class:`Growth`.
+    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) when no pair can start a reconstruction.
+    """
+    tracks = np.asarray(tracks, float)
+    rng = np.random.default_rng(0) if rng is None else rng
+    n = tracks.shape[0]
+    w, h = image_size
+    f0 = float(focal) if focal is not None else DEFAULT_FOCAL_FACTOR * max(w, h)
+    K0 = np.array([[f0, 0.0, (w - 1) / 2.0], [0.0, f0, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    vis = np.all(np.isfinite(tracks), axis=-1)
+    cands = _initial_candidates(tracks, vis, K0, rng, initial_threshold)
+    if not cands:
+        raise SfmcalError(
+            "no pair of views can start the reconstruction: every pair sharing many tracks is explained by a "
+            "homography (a pure rotation or a planar scene) or shares too few tracks; move the camera between "
+            "shots", EXIT_TOO_LITTLE_DATA)
+    seed = int(rng.integers(2**31 - 1))
+    best = None
+    for i0, j0, R01, t01, _sigma0 in cands[:MAX_INITIAL_PAIRS]:
+        g = _grow_from(tracks, vis, K0, i0, j0, R01, t01, seed, initial_threshold)
+        if best is None or (g.registered.sum(), g.inliers.sum()) > (best.registered.sum(), best.inliers.sum()):
+            best = g
+        if best.registered.all():
+            break
+    return best
+
+
+def _norm_errors(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, scale: float) -> np.ndarray:
+    """Reprojection error norms (c, m) in px of points X (4, m) in cameras P (c, 3, 4), both in
+    the normalised coordinates of xn (c, m, 2); NaN where not ``seen``."""
+    return np.linalg.norm(reprojection_residuals(P, X, np.where(seen[..., None], xn, np.nan)), axis=-1) * scale
+
+
+def _refine_points(P: np.ndarray, X: np.ndarray, xn: np.ndarray, use: np.ndarray, iterations: int = 5) -> np.ndarray:
+    """Gauss–Newton on each point's reprojection error (the geometric triangulation of HZ §12.3,
+    started at the DLT, which minimises an algebraic error that a skewed projective frame makes
+    a poor proxy), all points at once. P: (c, 3, 4); X: (4, m); xn: (c, m, 2); use: (c, m) bool.
+    Each step moves X in the chart orthogonal to it (3 dof). Returns X (4, m), unit columns."""
+    from sfmcal.projective import _complement_bases
+
+    X = X / np.maximum(np.linalg.norm(X, axis=0), 1e-300)
+    for _ in range(iterations):
+        u = np.einsum("cij,jm->cmi", P, X)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            iw = 1.0 / u[..., 2]
+            r = u[..., :2] * iw[..., None] - xn
+        ok = use & np.isfinite(r).all(axis=-1)
+        r = np.where(ok[..., None], r, 0.0)
+        D = np.zeros(u.shape[:2] + (2, 3))
+        D[..., 0, 0] = D[..., 1, 1] = np.where(ok, iw, 0.0)
+        D[..., :, 2] = np.where(ok[..., None], -u[..., :2] * (iw**2)[..., None], 0.0)
+        N = _complement_bases(X.T)  # (m, 4, 3)
+        J = np.einsum("cmab,cbk,mkl->cmal", D, P, N)  # (c, m, 2, 3)
+        A = np.einsum("cmai,cmaj->mij", J, J) + 1e-12 * np.eye(3)
+        b = np.einsum("cmai,cma->mi", J, r)
+        step = -np.linalg.solve(A, b[..., None])[..., 0]
+        X = X + np.einsum("mkl,ml->km", N, step)
+        X = X / np.maximum(np.linalg.norm(X, axis=0), 1e-300)
+    return X
+
+
+def _robust_triangulate(P: np.ndarray, xn: np.ndarray, seen: np.ndarray, bound: float) -> np.ndarray:
+    """Each track's point from the views that agree on it: the DLT of all its views refined
+    (:func:`_refine_points`); where fewer than two views then lie within ``bound`` (a wrong
+    match in the track), the best pair of views (most views within the bound: a RANSAC over the
+    track's view pairs, all tracks at once per pair); then refined on the views within the bound.
+    P: (c, 3, 4); xn: (c, m, 2); seen: (c, m); bound in the units of xn. Returns X (4, m)."""
+    def within(X):
+        d = np.linalg.norm(reprojection_residuals(P, X, np.where(seen[..., None], xn, np.nan)), axis=-1)
+        return seen & (d < bound)
+
+    X = _refine_points(P, triangulate(P, np.where(seen[..., None], xn, np.nan)), xn, seen)
+    near = within(X)
+    bad = np.flatnonzero(near.sum(axis=0) < 2)
+    if len(bad):
+        best = near[:, bad].sum(axis=0)
+        c = P.shape[0]
+        for a in range(c):  # the view pairs (c^2 / 2 small DLTs over the failing tracks)
+            for b in range(a + 1, c):
+                has = seen[a, bad] & seen[b, bad]
+                if not has.any():
+                    continue
+                cols = bad[has]
+                two = np.zeros_like(seen[:, cols])
+                two[[a, b]] = True
+                Xp = triangulate(P, np.where(two[..., None], xn[:, cols], np.nan))
+                d = np.linalg.norm(reprojection_residuals(P, Xp, np.where(seen[:, cols, None], xn[:, cols], np.nan)),
+                                   axis=-1)
+                cnt = (seen[:, cols] & (d < bound)).sum(axis=0)
+                better = cnt > best[has]
+                X[:, cols[better]] = Xp[:, better]
+                best[np.flatnonzero(has)[better]] = cnt[better]
+        near = within(X)
+    again = near.sum(axis=0) >= 2
+    X[:, again] = _refine_points(P, X[:, again], xn[:, again], near[:, again])
+    return X
+
+
+def _release(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, mask: np.ndarray, scale: float,
+             sigma_floor: float, max_rounds: int = 6):
+    """The projective bundle adjustment of the grown model, its inliers decided by its own residuals.
+
+    P: (c, 3, 4) cameras, X: (4, m) points (any values where ``mask`` has < 2 entries), in the
+    normalised coordinates of xn (c, m, 2); seen: (c, m) the observations; mask: (c, m) the
+    growth's inliers; scale: px per normalised unit; sigma_floor: the least sigma (px).
+    Each round adjusts (Huber, all 11 dof per camera: HZ §18.1) on the current inliers, then
+    re-triangulates every track seen twice (DLT) and takes as inliers the observations within the
+    chi-square bound (standardised) whose depth sign agrees with the track's (the sign
+    conditions ``P_i X_j = w_ij x_ij``, w_ij > 0, of HZ §21.1); until the inliers stop changing.
+    So the final set is a function of the projective solution, not of the bootstrap that led
+    there (the same observations from any start in the basin: the same K).
+    Returns (P, X (4, m), mask (c, m), sigma px, rounds).
+    """
+    sigma = sigma_floor
+    for rounds in range(1, max_rounds + 1):
+        tri = mask.sum(axis=0) >= 2
+        ci, pj = np.nonzero(mask[:, tri])
+        P, Xt = _bundle_adjust(P, X[:, tri], ci, pj, xn[:, tri][ci, pj], loss="huber",
+                               f_scale=HUBER_SIGMAS * sigma / scale, max_iterations=200)
+        X = X.copy()
+        X[:, tri] = Xt
+        d = _norm_errors(P, X, xn, seen, scale)
+        sigma = max(_sigma(d, mask), sigma_floor)
+        # every other track seen twice: triangulated from all its views, then again from those
+        # within the bound (a wrong match in a long track), whatever the growth made of it
+        new = ~tri & (seen.sum(axis=0) >= 2)
+        if new.any():
+            Xn = _robust_triangulate(P, xn[:, new], seen[:, new], CHI2_BOUND * sigma / scale)
+            X[:, new] = Xn
+            d[:, new] = _norm_errors(P, Xn, xn[:, new], seen[:, new], scale)
+        # cheirality (HZ §21.1): the growth's plane at infinity (0, 0, 0, 1) separated its points
+        # (X_4 = 1) from its cameras (all in front: w_ij > 0); the adjustment moves the frame only
+        # as far as the data need, so a point of the scene keeps X_4 > 0 and w_ij > 0 in every
+        # view that sees it. A track that needs X_4 < 0 lies beyond the plane at infinity of the
+        # scene (a wrong track that is consistent only projectively) and has no inliers.
+        X = X * np.where(X[3] < 0, -1.0, 1.0)[None, :]
+        w = np.einsum("cj,jm->cm", P[:, 2, :], X)
+        cand = seen & (d < CHI2_BOUND * sigma)
+        with np.errstate(invalid="ignore"):
+            new_mask = cand & (_standardise(d, cand) < CHI2_BOUND * sigma) & (w > 0)
+        new_mask &= (new_mask.sum(axis=0) >= 2)[None, :]
+        if np.array_equal(new_mask, mask):
+            break
+        mask = new_mask
+    return P, X, mask, sigma, rounds
+
+
+def incremental_projective_reconstruction(
+    tracks: np.ndarray, image_size, rng: np.random.Generator | None = None, focal: float | None = None,
+    initial_threshold: float = INITIAL_F_THRESHOLD_PX,
+) -> ProjectiveReconstruction:
+    """All views in one projective, quasi-affine, rounded basis, grown with cheirality at every step.
+
+    tracks: (n, m, 2) pixels, NaN where unseen; image_size: (width, height); focal: the bootstrap
+    focal length (px; it chooses the basin, not the result); rng: default ``default_rng(0)``;
+    initial_threshold: the inlier bound (px) the tracks were verified under (the two-view stage's
+    F threshold): the least chi-square bound used, since SIFT's noise grows with the keypoint's
+    scale and a median-based sigma describes only the finest keypoints.
+    :func:`grow_reconstruction`, then the release (:func:`_release`): the cameras ``K [R_i | t_i]``
+    and the points go into the projective bundle adjustment, all 11 dof per camera, in the
+    coordinates normalised by one similarity of all tracks, the inliers re-decided from its own
+    residuals; then the quasi-affine rounded frame (HZ §21.4, seed §4.4).
+    Returns a :class:`~sfmcal.projective.ProjectiveReconstruction` (cameras in pixel
+    coordinates; ``unregistered`` says why each missing view is missing).
+    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) when no pair can start a reconstruction.
+    """
+    tracks = np.asarray(tracks, float)
+    if tracks.ndim != 3 or tracks.shape[-1] != 2 or tracks.shape[0] < 2:
+        raise SfmcalError(f"tracks must be an (n_views >= 2, n_points, 2) array, got shape {tracks.shape}: "
+                          "use at least two images", EXIT_TOO_LITTLE_DATA)
+    n, m, _ = tracks.shape
+    g = grow_reconstruction(tracks, image_size, rng, focal, initial_threshold)
+    reg = g.registered
+    vis = np.all(np.isfinite(tracks), axis=-1)
+    T = normalizing_transform(np.where(vis[..., None], tracks, 0.0).reshape(-1, 2), vis.ravel())
+    xn = apply_normalization(T, np.where(vis[..., None], tracks, np.nan))
+    scale = 1.0 / T[0, 0]
+    tri0 = np.all(np.isfinite(g.points), axis=1)
+    X0 = np.concatenate([np.nan_to_num(g.points), np.ones((m, 1))], axis=1).T
+    mask0 = g.inliers[reg] & tri0[None]
+    P, X, mask, sigma, _ = _release(T @ _cameras(g.K, g.R, g.t, reg)[reg], X0, xn[reg], vis[reg], mask0, scale,
+                                    g.sigma_floor)
+    tri = mask.sum(axis=0) >= 2
+    Pr, Xr, front_t, quasi_affine, ambiguous = _quasi_affine_rounded(P, X[:, tri], mask[:, tri])
+    cams = np.full((n, 3, 4), np.nan)
+    cams[reg] = np.linalg.inv(T) @ Pr
+    cams[reg] /= np.linalg.norm(cams[reg], axis=(1, 2), keepdims=True)
+    points = np.full((4, m), np.nan)
+    points[:, tri] = Xr
+    in_front = np.zeros(m, bool)
+    in_front[tri] = front_t
+    inliers = np.zeros((n, m), bool)
+    inliers[np.ix_(reg, tri)] = mask[:, tri]
+    return ProjectiveReconstruction(
+        cameras=cams, points=points,
+        reprojection_rms=_rms(cams, points, np.where(inliers[..., None], tracks, np.nan)),
+        registered=reg.copy(), triangulated=tri, in_front=in_front, quasi_affine=quasi_affine,
+        initial_pair=g.initial_pair, reprojection_rms_linear=g.rms, centres_ambiguous=ambiguous,
+        inliers=inliers, unregistered=dict(g.unregistered), sigma=float(sigma), bootstrap_focal=float(g.K[0, 0]),
+    )

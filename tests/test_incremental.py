@@ -1,0 +1,120 @@
+"""The projective reconstruction grown view by view (sfmcal.incremental): every view placed,
+cheirality held, wrong matches rejected, and the result independent of the bootstrap camera."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sfmcal.calibrate import calibrate_cameras, calibrate_tracks
+from sfmcal.incremental import (
+    _sigma,
+    _standardise,
+    incremental_projective_reconstruction,
+)
+from sfmcal.synthetic import random_scene
+
+
+def _rel(K, K_true):
+    return np.abs(np.array([K[0, 0], K[1, 1]]) / np.array([K_true[0, 0], K_true[1, 1]]) - 1)
+
+
+def _corrupt(tracks: np.ndarray, rng: np.random.Generator, fraction: float, image_size) -> np.ndarray:
+    """Replace ``fraction`` of the observations by points drawn anywhere in the image (wrong matches)."""
+    out = tracks.copy()
+    seen = np.flatnonzero(np.all(np.isfinite(tracks), axis=-1).ravel())
+    bad = rng.choice(seen, size=int(fraction * len(seen)), replace=False)
+    flat = out.reshape(-1, 2)
+    flat[bad] = rng.uniform([0, 0], image_size, size=(len(bad), 2))
+    return out
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(11)
+    return random_scene(rng, 8, lens="wide", noise=0.5, n_points=300, image_size=(1000, 1000))
+
+
+def test_sigma_of_two_view_points_is_not_deflated():
+    """A point fitted to its own two views absorbs 3 of their 4 coordinates' noise: the raw
+    residual norms understate sigma by half; the residual variance over the residual dof does not.
+    Simulated exactly: 4000 two-view points' residuals are the projection of Gaussian noise
+    (sigma = 0.7) onto the 1-D orthogonal complement of the point's 3-D tangent."""
+    rng = np.random.default_rng(0)
+    m, sigma = 4000, 0.7
+    J = rng.normal(size=(m, 4, 3))  # each point's Jacobian (4 coordinates by 3 dof)
+    Q, _ = np.linalg.qr(J, mode="complete")
+    n = Q[:, :, 3]  # the residual direction
+    e = rng.normal(scale=sigma, size=(m, 4))
+    r = np.einsum("mi,mi->m", n, e)[:, None] * n  # (m, 4)
+    err = np.stack([np.linalg.norm(r[:, :2], axis=1), np.linalg.norm(r[:, 2:], axis=1)])  # (2, m)
+    naive = np.sqrt(np.mean(err**2) / 2)  # RMS per coordinate, as if no dof were absorbed
+    assert naive < 0.6 * sigma  # 0.5 sigma in expectation: the deflation
+    # sum |r|^2 / sigma^2 is chi-square with m = 4000 dof: relative sd of the estimate 1/sqrt(2m) = 1.1 %
+    assert abs(_sigma(err, np.ones((2, m), bool)) / sigma - 1) < 0.06
+
+
+def test_standardised_errors_have_the_noise_scale():
+    """The leverage correction: a two-view point's observation error is scaled by 2
+    (sqrt(1 - 3/4) = 1/2), a 4-view one's by sqrt(8/5); unseen entries give NaN."""
+    err = np.ones((4, 3))
+    seen = np.array([[1, 1, 1], [1, 1, 0], [0, 1, 0], [0, 1, 0]], bool)
+    s = _standardise(err, seen)
+    assert np.allclose(s[:, 0], 2.0) and np.allclose(s[:, 1], np.sqrt(8 / 5)) and np.all(np.isnan(s[:, 2]))
+
+
+def test_every_view_is_placed_and_the_frame_is_quasi_affine(scene):
+    rec = incremental_projective_reconstruction(scene.tracks, scene.image_size, np.random.default_rng(0))
+    assert rec.registered.all() and not rec.unregistered
+    assert rec.quasi_affine
+    # cheirality (HZ §21): every kept point has w > 0 and positive depth in every view seeing it
+    assert rec.in_front[rec.triangulated].all()
+    # the noise is uniform +-0.5 px per coordinate: sigma 0.29 px, RMS over both coordinates 0.29
+    assert rec.reprojection_rms < 0.5
+
+
+def test_wrong_matches_are_rejected_and_the_calibration_holds(scene):
+    """8 % of the observations replaced by random image points: the plain DLT chain is thrown
+    off; the grown reconstruction rejects them (chi-square bound) and K is still right."""
+    rng = np.random.default_rng(5)
+    bad_tracks = _corrupt(scene.tracks, rng, 0.08, scene.image_size)
+    wrong = np.any(bad_tracks != scene.tracks, axis=-1) & np.all(np.isfinite(scene.tracks), axis=-1)
+    rec = incremental_projective_reconstruction(bad_tracks, scene.image_size, np.random.default_rng(0))
+    assert rec.registered.all() and rec.quasi_affine
+    # an observation 3.7 sigma off is rejected; a random point is almost never that close
+    assert (rec.inliers & wrong).sum() <= 0.01 * wrong.sum()
+    assert (rec.inliers & ~wrong).sum() >= 0.9 * (np.all(np.isfinite(scene.tracks), axis=-1) & ~wrong).sum()
+    res = calibrate_cameras(rec.cameras, scene.image_size, method="surfit", seed=0, points=rec.points)
+    assert np.all(_rel(res.K, scene.K) < 0.02)
+
+
+def test_the_bootstrap_focal_length_does_not_reach_K(scene):
+    """Bootstraps at 0.6 and 1.6 times the default focal length release to the same projective
+    reconstruction: the self-calibrated K agrees far below its noise (1e-3 relative)."""
+    Ks = []
+    for factor in (0.6, 1.6):
+        rec = incremental_projective_reconstruction(scene.tracks, scene.image_size, np.random.default_rng(0),
+                                                    focal=1.2 * 1000 * factor)
+        res = calibrate_cameras(rec.cameras, scene.image_size, method="surfit", seed=0, points=rec.points)
+        Ks.append(res.K / res.K[2, 2])
+    assert np.abs(Ks[0] - Ks[1]).max() / Ks[0][0, 0] < 1e-3
+
+
+def test_a_view_that_cannot_be_placed_is_named_with_its_reason(scene):
+    tracks = scene.tracks.copy()
+    tracks[3, 8:] = np.nan  # view 3 keeps 8 points: fewer than a pose needs (12)
+    rec = incremental_projective_reconstruction(tracks, scene.image_size, np.random.default_rng(0))
+    assert not rec.registered[3] and rec.registered.sum() == 7
+    assert 3 in rec.unregistered and "pose needs" in rec.unregistered[3]
+
+
+def test_calibrate_tracks_runs_the_robust_path(scene):
+    """The library call and `sfmcal run` share the path: wrong matches are removed by the
+    projective and metric stages of calibrate_tracks too."""
+    rng = np.random.default_rng(9)
+    bad_tracks = _corrupt(scene.tracks, rng, 0.05, scene.image_size)
+    res = calibrate_tracks(bad_tracks, scene.image_size, refine_skew=True)
+    assert res.extra["projective"].registered.all()
+    wrong = np.any(bad_tracks != scene.tracks, axis=-1) & np.all(np.isfinite(scene.tracks), axis=-1)
+    assert res.extra["metric_bundle"].inliers[wrong].mean() <= 0.02
+    assert np.all(_rel(res.K, scene.K) < 0.01)
