@@ -366,21 +366,3 @@ def ransac_homography(
     inliers[idx_ok] = inl
     return H, inliers
 
-
-#: GRIC's dimension of the data (two image points) and its robust cap (Torr 1998)
-GRIC_R = 4.0
-GRIC_LAMBDA3 = 2.0
-
-
-def gric(sq_errors: np.ndarray, sigma: float, d: int, k: int) -> float:
-    """Torr's GRIC of a model of dimension ``d`` with ``k`` parameters (lower is better).
-
-    ``GRIC = sum_i min(e_i^2 / sigma^2, lambda3 (r - d)) + lambda1 d n + lambda2 k`` with r = 4,
-    lambda1 = log r, lambda2 = log(r n), lambda3 = 2 (Torr, "An assessment of information
-    criteria for motion model selection", CVPR 1997). F: d = 3, k = 7; H: d = 2, k = 8.
-    sq_errors: (n,) squared geometric errors (px^2); sigma: noise (px).
-    """
-    e = np.asarray(sq_errors, float)
-    n = len(e)
-    rho = np.minimum(np.nan_to_num(e / sigma**2, nan=np.inf), GRIC_LAMBDA3 * (GRIC_R - d))
-    return float(rho.sum() + np.log(GRIC_R) * d * n + np.log(GRIC_R * n) * k)

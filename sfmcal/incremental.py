@@ -18,7 +18,7 @@ test measure it). The guess only chooses the basin; K is decided by the seed's s
 Steps (:func:`grow_reconstruction`):
 
 1. **initial pair**: of the pairs sharing the most tracks, one whose matches are not explained by
-   a homography (Torr's GRIC, :func:`sfmcal.epipolar.gric`: real parallax), F by the normalised
+   a homography (Torr's GRIC, :func:`sfmcal.motion.gric`: real parallax), F by the normalised
    8-point algorithm in RANSAC (:func:`sfmcal.epipolar.ransac_fundamental`), ``E = K0^T F K0``
    and the one of its four (R, t) with the points in front of both cameras (HZ §9.6.3,
    Result 9.19, ``cv2.recoverPose``);
@@ -56,7 +56,6 @@ import numpy as np
 from sfmcal.bundle import bundle_adjust
 from sfmcal.epipolar import (
     apply_normalization,
-    gric,
     normalizing_transform,
     ransac_fundamental,
     ransac_homography,
@@ -64,6 +63,7 @@ from sfmcal.epipolar import (
     transfer_distance,
 )
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.motion import gric
 from sfmcal.projective import (
     ProjectiveReconstruction,
     _bundle_adjust,
