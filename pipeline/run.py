@@ -204,7 +204,7 @@ def matching_stage(ctx: Context) -> None:
     fp = ctx.stage_fingerprint(
         "matching",
         {"ratio": c.ratio, "exhaustive_max": c.exhaustive_max, "window": c.window,
-         "min_pair_matches": c.min_pair_matches, "v": 1},
+         "min_pair_matches": c.min_pair_matches, "v": 2},
     )
     hit = ctx.out.load_stage("matching", fp)
     if hit is not None:

@@ -542,7 +542,8 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
 
 def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, *,
                      bundle_adjust: bool = True, refine_skew: bool = False, refine_k1: bool = False,
-                     initial_threshold: float | None = None, **kwargs) -> CalibrationResult:
+                     initial_threshold: float | None = None, bootstrap_focal: float | None = None,
+                     **kwargs) -> CalibrationResult:
     """Self-calibrate from point tracks by the same path as ``sfmcal run`` after its tracks stage.
 
     1. the projective reconstruction of the selected tracks (:func:`sfmcal.incremental.select_tracks`),
@@ -557,6 +558,9 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
     tracks: (n_views, n_points, 2) pixels, NaN where unseen; image_size: (width, height);
     initial_threshold: the inlier bound (px) the tracks were verified under (default
     :data:`sfmcal.incremental.INITIAL_F_THRESHOLD_PX`, the two-view stage's F threshold).
+    bootstrap_focal: the guessed focal length (px) the projective reconstruction is grown under
+    (default ``1.2 max(w, h)``); it chooses the basin, not K, and matters only for lenses far
+    outside the default's basin (the seed's synthetic "wide" lens: f = 0.2 w, a 136 degree field).
     kwargs: passed to :func:`calibrate_cameras` (e.g. ``critical_motion="constrain"``; a
     constrained result is then bundle-adjusted under the same assumptions: one focal length,
     the principal point held at the centre, no skew).
@@ -579,7 +583,7 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
         t0 = time.perf_counter()
         sel = select_tracks(tracks)
         rec = incremental_projective_reconstruction(
-            tracks[:, sel], image_size, rng=np.random.default_rng(seed),
+            tracks[:, sel], image_size, rng=np.random.default_rng(seed), focal=bootstrap_focal,
             initial_threshold=INITIAL_F_THRESHOLD_PX if initial_threshold is None else initial_threshold)
         t_proj = time.perf_counter() - t0
         result = calibrate_cameras(rec.cameras, image_size, method, seed, points=rec.points, **kwargs)

@@ -77,14 +77,21 @@ from sfmcal.projective import (
 DEFAULT_FOCAL_FACTOR = 1.2
 #: chi-square 99.9 % bound of a 2-D Gaussian error's norm, in sigmas: sqrt(-2 ln 0.001)
 CHI2_BOUND = float(np.sqrt(-2.0 * np.log(1e-3)))
-#: the Huber loss turns linear at the 90 % quantile of the inliers' error norm: sqrt(-2 ln 0.1) sigma
-HUBER_SIGMAS = float(np.sqrt(-2.0 * np.log(0.1)))
+#: the Huber loss turns linear at the 99 % quantile of the inliers' error norm, sqrt(-2 ln 0.01) sigma:
+#: the chi-square bound already removes the gross errors, so the loss is least squares for almost
+#: every inlier (a 90 % knee cost the 1-px synthetic self-calibration ~25 % of its accuracy)
+HUBER_SIGMAS = float(np.sqrt(-2.0 * np.log(0.01)))
 #: a global bundle adjustment each time the registered views have grown by this factor
 GROWTH = 1.25
 #: fewest resection inliers: four times the 3 points a pose needs, so the pose is overdetermined
 MIN_RESECTION_INLIERS = 12
 #: initial pairs tried (most shared tracks first) before the best grown model is kept
 MAX_INITIAL_PAIRS = 3
+#: the growth is repeated from its refined focal length when that ends beyond this factor of the
+#: guess (up to MAX_RESTARTS times): a guess within it lies in the basin of every set we measured
+#: (0.6x-1.6x the default on castle-P19 and the rendered corpus give the same model)
+RESTART_RATIO = 1.5
+MAX_RESTARTS = 4
 #: candidate initial pairs examined (F, H and GRIC each)
 INITIAL_CANDIDATES = 8
 #: iterations of the adjustments while growing (they start near their optimum) and at the end
@@ -473,13 +480,40 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
             "homography (a pure rotation or a planar scene) or shares too few tracks; move the camera between "
             "shots", EXIT_TOO_LITTLE_DATA)
     seed = int(rng.integers(2**31 - 1))
+
+    def score(g):
+        return (int(g.registered.sum()), int(g.inliers.sum()))
+
     best = None
     for i0, j0, R01, t01, _sigma0 in cands[:MAX_INITIAL_PAIRS]:
         g = _grow_from(tracks, vis, K0, i0, j0, R01, t01, seed, initial_threshold)
-        if best is None or (g.registered.sum(), g.inliers.sum()) > (best.registered.sum(), best.inliers.sum()):
+        if best is None or score(g) > score(best):
             best = g
         if best.registered.all():
             break
+    # the guess chooses the basin: when the focal length refined on the way ends far from the
+    # guess (beyond RESTART_RATIO either way), the growth may have been held back by a poor start
+    # (views placed under a K several times off); it is grown again from the refined focal length
+    # and from a ladder of guesses on that side (factors of 2), and the model that explains the
+    # most observations is kept
+    ratio = best.K[0, 0] / K0[0, 0]
+    if np.isfinite(ratio) and ratio > 0 and not (1.0 / RESTART_RATIO <= ratio <= RESTART_RATIO):
+        side = 0.5 if ratio < 1 else 2.0
+        guesses = [best.K[0, 0]] + [f0 * side**k for k in range(1, MAX_RESTARTS + 1)]
+        tried = [f0]
+        for f in guesses:
+            if any(1.0 / RESTART_RATIO <= f / t <= RESTART_RATIO for t in tried):
+                continue
+            tried.append(f)
+            Kf = K0.copy()
+            Kf[0, 0] = Kf[1, 1] = f
+            cf = _initial_candidates(tracks, vis, Kf, rng, initial_threshold)
+            if not cf:
+                continue
+            i0, j0, R01, t01, _sigma0 = cf[0]
+            g = _grow_from(tracks, vis, Kf, i0, j0, R01, t01, seed, initial_threshold)
+            if score(g) > score(best):
+                best = g
     return best
 
 

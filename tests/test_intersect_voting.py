@@ -182,7 +182,8 @@ def _calibrate_1px(seed, method, **kw):
     from sfmcal.synthetic import random_scene
 
     sc = random_scene(np.random.default_rng(seed), 5, lens="wide", object_width=170.0, noise=1.0)
-    r = calibrate_tracks(sc.tracks, sc.image_size, method=method, seed=seed, bundle_adjust=False, **kw)
+    r = calibrate_tracks(sc.tracks, sc.image_size, method=method, seed=seed, bundle_adjust=False,
+                         bootstrap_focal=0.2 * sc.image_size[0], **kw)
     K, K2 = sc.K / np.linalg.norm(sc.K), r.K_self_calibration / np.linalg.norm(r.K_self_calibration)
     return float(np.linalg.norm(K - K2)), r
 

@@ -53,8 +53,45 @@ def test_templering_turntable_meets_issue_4_under_stated_assumptions(tmp_path):
     assert doc["assumptions"] == ["zero skew", "square pixels", "principal point at the image centre"]
     assert doc["rotation_axis_spread"][1] < 0.02 and any("ASSUMING" in w for w in doc["warnings"])
     K = np.array(doc["K"])
-    assert focal_error_percent(K, gt.K).mean <= 1.5
+    assert focal_error_percent(K, gt.K).mean <= 1.0  # issue 11's limit
     with pytest.raises(CalibrationError) as e:  # without the assumptions the run refuses (exit 7)
         run_pipeline(DATASETS / name / "images", tmp_path / "strict",
                      PipelineConfig(mesh="none", critical_motion="fail"))
     assert e.value.exit_code == 7
+
+
+@pytest.mark.slow
+def test_castle_calibrates_every_image(tmp_path):
+    """Issue 11: castle-P19 (the courtyard on which the DLT-chain reconstruction ended non-quasi-affine,
+    exit 7) registers all 19 images within 0.3 % in focal length and 4 px in principal point."""
+    gt, doc = _run("castle-P19", tmp_path / "out")
+    assert doc["assumptions"] == []
+    K, K_self = np.array(doc["K"]), np.array(doc["K_self_calibration"])
+    assert focal_error_percent(K, gt.K).mean <= 0.3
+    assert principal_point_error_px(K, gt.K) <= 4.0
+    assert focal_error_percent(K_self, gt.K).mean <= 3.0
+
+
+@pytest.mark.slow
+def test_castle_K_does_not_depend_on_the_bootstrap_focal_length(tmp_path):
+    """Issue 11: the projective reconstruction is grown under a guessed focal length and then
+    released; bootstraps at 0.6 and 1.6 times the default give the same K (1e-3 relative)."""
+    if not (DATASETS / "castle-P19").is_dir():
+        pytest.skip("../shared/datasets not present")
+    from pipeline.layout import OutputDir
+    from pipeline.run import Context, resolve_stage
+    from sfmcal.calibrate import calibrate_tracks
+    from sfmcal.incremental import DEFAULT_FOCAL_FACTOR
+
+    out = OutputDir(tmp_path / "stages", overwrite=True)
+    ctx = Context(image_dir=DATASETS / "castle-P19" / "images", out=out, config=PipelineConfig(mesh="none"),
+                  rng=np.random.default_rng(0))
+    for name in ("images", "features", "matching", "two_view", "tracks"):
+        resolve_stage(name)(ctx)
+        if name == "images":
+            out.open()
+    size = ctx.images.size
+    Ks = [calibrate_tracks(ctx.tracks.xy, size, bootstrap_focal=f * DEFAULT_FOCAL_FACTOR * max(size),
+                           critical_motion="constrain").K for f in (0.6, 1.6)]
+    rel = np.abs(Ks[0] - Ks[1]).max() / Ks[0][0, 0]
+    assert rel <= 1e-3, (Ks, rel)

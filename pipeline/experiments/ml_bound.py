@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sfmcal.synthetic import LENS_WIDTH_FACTOR
+
 from pipeline.experiments.seed import DataSet, frobenius_error, trial_seed
 
 FIELDS = ("trial", "noise", "n_points", "error_K_ml", "rms_ml", "rms_truth", "error_K_self_calibration",
@@ -85,7 +87,7 @@ def ml_trial(task: tuple) -> dict:
         t0 = time.perf_counter()
         try:
             r = calibrate_tracks(sc.tracks, sc.image_size, method="surfit", seed=method_seed, bundle_adjust=True,
-                                     refine_skew=True)
+                                     refine_skew=True, bootstrap_focal=LENS_WIDTH_FACTOR[ds.lens] * sc.image_size[0])
         except Exception as e:  # recorded, counted as an infinite error
             row.update(status="failed", message=f"{type(e).__name__}: {' '.join(str(e).split())}"[:200])
         else:

@@ -203,9 +203,10 @@ def _base_row(dataset: DataSet, trial: int, seed: int, noise: float) -> dict:
             "n_kappa": dataset.n_kappa, "n_theta": dataset.n_theta}
 
 
-def _calibrate_row(scene, method: str, seed: int, grid: int) -> dict:
+def _calibrate_row(scene, method: str, seed: int, grid: int, lens: str = "wide") -> dict:
     from sfmcal.calibrate import calibrate_tracks
     from sfmcal.errors import CalibrationError, DegenerateError
+    from sfmcal.synthetic import LENS_WIDTH_FACTOR
 
     row = {"method": method}
     base, options = parse_method(method)
@@ -216,7 +217,10 @@ def _calibrate_row(scene, method: str, seed: int, grid: int) -> dict:
         # the metric BA is measured on SURFIT (and the slow methods); modulus-LM is reported
         # from its self-calibration alone (its BA would start from the same basin)
         ba = base != "modulus-lm"
+        # the seed's lenses (f = 0.2 w "wide": a 136 degree field) lie outside the basin of the
+        # default bootstrap guess; the lens class's nominal focal length is the guess (not K)
         r = calibrate_tracks(scene.tracks, scene.image_size, method=base, seed=seed, bundle_adjust=ba, refine_skew=True,
+                             bootstrap_focal=LENS_WIDTH_FACTOR[lens] * scene.image_size[0],
                              grid_size=grid, **options)
     except (CalibrationError, DegenerateError) as e:
         row.update(status="failed", message=" ".join(str(e).split())[:200], seconds=time.perf_counter() - t0)
@@ -294,7 +298,7 @@ def run_trial(task: tuple) -> list[dict]:
         if dataset.kind == "intersections":
             row = _intersections_row(scene, dataset, np.random.default_rng(method_seed))
         else:
-            row = _calibrate_row(scene, method, method_seed, dataset.n_kappa)
+            row = _calibrate_row(scene, method, method_seed, dataset.n_kappa, dataset.lens)
         rows.append({**base, "t_scene": t_scene, **row})
     return rows
 
