@@ -251,7 +251,7 @@ def test_the_command_renders_runs_and_keeps_earlier_rows(tmp_path, monkeypatch, 
 @pytest.mark.slow
 def test_one_corpus_scene_end_to_end(tmp_path):
     """Scene 2 of the default corpus (arc, 800x600, 8 views) rendered and calibrated: a sanity
-    bound, not issue 11's limit (measured at commit 3e09bc0: focal 0.03 %, pp 3.4 px)."""
+    bound, not issue 11's limit (measured at commit 5700b54: focal 0.027 %, pp 3.43 px)."""
     spec = corpus.scene_spec(corpus.DEFAULT_SEED, 2)
     d = tmp_path / spec.name
     corpus.render_scene(spec, d)
