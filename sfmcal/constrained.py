@@ -97,9 +97,14 @@ def constrained_fit(cameras_n: np.ndarray, pairs, starts: np.ndarray, halfspace:
     focals = np.asarray(start_focals, float)
     cost = np.concatenate([constrained_costs(cameras_n, pairs, starts[k:k + 1024], focals)
                            for k in range(0, len(starts), 1024)])
-    order = np.argsort(cost, axis=None, kind="stable")[:max_starts]
-    best = None
+    # the best starts first; an LM run that ends outside the feasible region does not count, and the
+    # next starts are tried until max_starts runs ended feasible (or 4 max_starts were tried: a
+    # rounded frame can put the cheapest starts in the basin of an infeasible minimum)
+    order = np.argsort(cost, axis=None, kind="stable")[:4 * max_starts]
+    best, n_feasible = None, 0
     for k in order:
+        if n_feasible >= max_starts:
+            break
         a0, f0 = starts[k // len(focals)], focals[k % len(focals)]
         r = least_squares(lambda x: constrained_residual(cameras_n, pairs, x), np.r_[a0, np.log(f0)],
                           method="lm", max_nfev=200)
@@ -107,6 +112,7 @@ def constrained_fit(cameras_n: np.ndarray, pairs, starts: np.ndarray, halfspace:
             continue
         if halfspace is not None and len(halfspace) and not np.max(halfspace @ r.x[:3]) < 1.0:
             continue
+        n_feasible += 1
         if best is None or r.cost < best.cost:
             best = r
     if best is None:

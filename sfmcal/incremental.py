@@ -673,7 +673,10 @@ def incremental_projective_reconstruction(
     P, X, mask, sigma, _ = _release(T @ _cameras(g.K, g.R, g.t, reg)[reg], X0, xn[reg], vis[reg], mask0, scale,
                                     g.sigma_floor)
     tri = mask.sum(axis=0) >= 2
-    Pr, Xr, front_t, quasi_affine, ambiguous = _quasi_affine_rounded(P, X[:, tri], mask[:, tri])
+    # the bootstrap's plane at infinity (0, 0, 0, 1), with its points and cameras in front, settles the
+    # orientation where the images leave two quasi-affine frames (HZ §21, Hartley 1998)
+    Pr, Xr, front_t, quasi_affine, ambiguous = _quasi_affine_rounded(P, X[:, tri], mask[:, tri],
+                                                                     prefer=np.array([0.0, 0.0, 0.0, 1.0]))
     cams = np.full((n, 3, 4), np.nan)
     cams[reg] = np.linalg.inv(T) @ Pr
     cams[reg] /= np.linalg.norm(cams[reg], axis=(1, 2), keepdims=True)

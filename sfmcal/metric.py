@@ -72,8 +72,9 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     focal length, the principal point held at K's, no skew), since the images do not determine
     those directions (on templeRing, started at the truth, a free K walks 15 % away at the same
     cost). sigma: the tracks' noise (px, the projective stage's estimate): the Huber scale and the
-    outlier bound are ``HUBER_PX`` and ``OUTLIER_PX`` or, for noisier tracks, the 90 % quantile of
-    the error norm (``2.15 sigma``) and ``CHI2_BOUND sigma`` (:mod:`sfmcal.incremental`). Returns (BundleResult, reg (n,) bool).
+    outlier bound, ``HUBER_PX`` and ``OUTLIER_PX``, were measured on SIFT tracks, whose sigma sits at
+    the projective stage's floor (``INITIAL_F_THRESHOLD_PX / CHI2_BOUND`` = 0.40 px); noisier
+    tracks widen both in proportion to sigma (:mod:`sfmcal.incremental`). Returns (BundleResult, reg (n,) bool).
     """
     reg = np.all(np.isfinite(cameras), axis=(1, 2))
     n = len(cameras)
@@ -88,11 +89,11 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
         Kb[0, 1] = 0.0
     # the robust scales: those measured on SIFT tracks, or wider when the tracks are noisier (the
     # projective stage's sigma: Huber at its 90 % quantile, outliers beyond the chi-square bound)
-    from sfmcal.incremental import CHI2_BOUND
+    from sfmcal.incremental import CHI2_BOUND, INITIAL_F_THRESHOLD_PX
     s = 0.0 if sigma is None or not np.isfinite(sigma) else float(sigma)
-    knee = np.sqrt(-2.0 * np.log(0.1))  # the 90 % quantile of the inliers' error norm, in sigmas
-    opts = dict(refine_skew=refine_skew, refine_k1=refine_k1, loss="huber", f_scale=max(HUBER_PX, knee * s),
-                max_nfev=MAX_NFEV, outlier_threshold=max(OUTLIER_PX, CHI2_BOUND * s), square_pixels=constrained,
+    wider = max(1.0, s / (INITIAL_F_THRESHOLD_PX / CHI2_BOUND))  # the noise over SIFT's (the floor of sigma)
+    opts = dict(refine_skew=refine_skew, refine_k1=refine_k1, loss="huber", f_scale=HUBER_PX * wider,
+                max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX * wider, square_pixels=constrained,
                 fix_principal_point=constrained)
     if subset is not None and 0 < len(subset) < xy.shape[1]:
         xs = xy[:, subset]

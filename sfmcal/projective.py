@@ -322,7 +322,7 @@ def _orient_signs(w: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return s, sigma
 
 
-def _separating_plane(Xu: np.ndarray, Cu: np.ndarray) -> tuple[np.ndarray, float]:
+def _separating_plane(Xu: np.ndarray, Cu: np.ndarray, prefer: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """Plane v (4,) with v.X_j > 0 for all points and delta v.C_i > 0 (one delta) for all
     centres, maximising the margin (HZ ch. 21, as a linear program).
 
@@ -331,9 +331,17 @@ def _separating_plane(Xu: np.ndarray, Cu: np.ndarray) -> tuple[np.ndarray, float
     points by a plane, both are feasible (Hartley, "Cheirality", IJCV 1998: the orientation is
     then not fixed by the images) and only one puts the true plane at infinity outside
     both; the larger margin is kept (in our synthetic trials it was the right one), and
-    ``n_feasible == 2`` tells the caller.
+    ``n_feasible == 2`` tells the caller. prefer: (4,) a plane known to be the plane at infinity
+    approximately (the metric bootstrap's, :mod:`sfmcal.incremental`): when both signs are
+    feasible, the sign of the centres on its side is kept, not the larger margin (a turntable's
+    centres and points are separable, and the larger margin can be the wrong frame).
     """
     best_v, best_t, n_feasible = None, -np.inf, 0
+    preferred = None
+    if prefer is not None:
+        side = np.sign(np.sum(np.sign(Cu @ prefer))) * np.sign(np.sum(np.sign(Xu @ prefer)))
+        preferred = float(side) if side != 0 else None
+    found = {}
     for delta in (1.0, -1.0):
         A = np.concatenate([-Xu, -delta * Cu], axis=0)
         A_ub = np.concatenate([A, np.ones((len(A), 1))], axis=1)
@@ -343,16 +351,20 @@ def _separating_plane(Xu: np.ndarray, Cu: np.ndarray) -> tuple[np.ndarray, float
         )
         if res.status == 0 and -res.fun > 1e-9:
             n_feasible += 1
+            found[delta] = (res.x[:4], -res.fun)
         if res.status == 0 and -res.fun > best_t:
             best_v, best_t = res.x[:4], -res.fun
+    if n_feasible == 2 and preferred in found:
+        best_v, best_t = found[preferred]
     return best_v, best_t, n_feasible
 
 
-def _quasi_affine_rounded(P: np.ndarray, X: np.ndarray, seen: np.ndarray):
+def _quasi_affine_rounded(P: np.ndarray, X: np.ndarray, seen: np.ndarray, prefer: np.ndarray | None = None):
     """Make the frame quasi-affine (HZ §21) and rounded (seed §4.4, §5.2).
 
     P: (c, 3, 4), X: (4, p) with seen (c, p). Returns P' (c, 3, 4) unit Frobenius norm,
-    X' (4, p) with X'[3] = 1, in_front (p,) bool, quasi_affine bool.
+    X' (4, p) with X'[3] = 1, in_front (p,) bool, quasi_affine bool. prefer: (4,) an approximate
+    plane at infinity that settles the orientation when two frames are feasible (:func:`_separating_plane`).
     """
     w = np.einsum("cj,jp->cp", P[:, 2, :], X)
     s, sigma = _orient_signs(w, seen)
@@ -362,7 +374,7 @@ def _quasi_affine_rounded(P: np.ndarray, X: np.ndarray, seen: np.ndarray):
     consistent = ~np.any(seen & (w <= 0), axis=0)
     Xu = normalize(X.T)
     Cu = normalize(_oriented_centers(P))
-    v, margin, n_feasible = _separating_plane(Xu[consistent], Cu)
+    v, margin, n_feasible = _separating_plane(Xu[consistent], Cu, prefer)
     quasi_affine = v is not None and margin > 1e-9
     if quasi_affine:
         v = v / np.linalg.norm(v)

@@ -84,7 +84,8 @@ def test_calibrate_cameras_kruppa_gives_plane_at_infinity_and_metric_cameras():
 
 def test_calibrate_tracks_kruppa_direct_noiseless():
     sc = random_scene(np.random.default_rng(7), 4, "wide")
-    res = sfmcal.calibrate_tracks(sc.tracks, sc.image_size, method="kruppa-voting", seed=0)
+    res = sfmcal.calibrate_tracks(sc.tracks, sc.image_size, method="kruppa-voting", seed=0,
+                                  refine_skew=True)  # the seed's cameras have skew
     assert k_error(res.K_self_calibration, sc.K) < 1e-6
     assert k_error(res.K, sc.K) < 1e-6
     assert np.all(np.isfinite(res.cameras))

@@ -98,8 +98,10 @@ def test_kruppa_manifold_passes_through_the_true_K(seed):
         kappa, theta, gamma = general_truth(man, K_px, Rs[i], ts[i], Rs[j], ts[j])
         assert np.allclose(man.calibration(kappa, theta, gamma), K_px, rtol=1e-9, atol=1e-9 * 600)
         assert np.allclose(man(kappa, theta, gamma), kruppa_vector(K_px), atol=1e-12)
+        # the public function is the class: equal, NaN included (without K0 this point can sit on
+        # the default chart's singular set: seed 3996 gives NaN from both on an Intel Xeon's BLAS)
         assert np.allclose(sfmcal.kruppa_manifold(F, kappa, theta, gamma),
-                           KruppaManifold(F)(kappa, theta, gamma), atol=1e-12)
+                           KruppaManifold(F)(kappa, theta, gamma), atol=1e-12, equal_nan=True)
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])

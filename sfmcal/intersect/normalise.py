@@ -85,7 +85,10 @@ def fit_affine_subspace(points: np.ndarray, dim: int) -> tuple[np.ndarray, np.nd
     X = pts - c
     evals, evecs = np.linalg.eigh(X.T @ X)  # ascending; = squared singular values of X
     evals, evecs = evals[::-1], evecs[:, ::-1]
-    resid = float(np.sqrt(max(np.sum(evals[dim:]), 0.0) / pts.shape[0]))
+    # the distances themselves, not sqrt of the small eigenvalues: those carry the rounding of
+    # X^T X (eps |X|^2), i.e. sqrt(eps) |X| ~ 1e-8 |X| for points exactly on the flat
+    d = X @ evecs[:, dim:]
+    resid = float(np.sqrt(np.sum(d**2) / pts.shape[0]))
     return c, evecs[:, :dim].T, evecs[:, dim:].T, resid
 
 
