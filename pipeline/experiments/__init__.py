@@ -2,8 +2,9 @@
 
 ``sfmcal experiment seed`` regenerates the seed's §7-8 synthetic experiments
 (:mod:`pipeline.experiments.seed`); see docs/EXPERIMENTS.md. ``sfmcal experiment corpus -o DIR``
-renders and calibrates issue 11's robustness corpus (:mod:`pipeline.experiments.corpus`); see
-docs/BENCHMARKS.md.
+renders and calibrates issue 11's robustness corpus (:mod:`pipeline.experiments.corpus`);
+``sfmcal experiment projective DATASET... -o DIR`` times the projective stage
+(:mod:`pipeline.experiments.projective_speed`); see docs/BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -90,3 +91,19 @@ def corpus_command(out_dir, n_scenes, seed, only, render_only, reuse_cache, quie
         return
     click.echo(markdown_table(rows), nl=False)
     click.echo(pass_line(rows))
+
+
+@command.command("projective")
+@click.argument("datasets", nargs=-1, required=True, type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Folder for each dataset's stage cache and projective_speed.md.")
+@click.option("--repeat", default=3, show_default=True, type=click.IntRange(min=1), help="Timed runs per dataset.")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
+def projective_command(datasets, out_dir, repeat, quiet) -> None:
+    """The projective stage's time on each DATASET (images/ inside): the stages before it run once
+    (cached), the stage itself `--repeat` times; writes OUT/projective_speed.md (issue 11's target)."""
+    from pipeline import log as log_mod
+    from pipeline.experiments import projective_speed
+
+    log_mod.configure(quiet=quiet)
+    click.echo(projective_speed.main(list(datasets), out_dir, repeat), nl=False)
