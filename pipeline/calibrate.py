@@ -19,11 +19,33 @@ import numpy as np
 
 from pipeline.log import get_logger
 from sfmcal.calibrate import Candidate, CalibrationResult, calibrate_cameras
+from sfmcal.errors import SfmcalError
+from sfmcal.projective import reprojection_residuals
 
 log = get_logger("calibrate")
 
 #: the entries of ``CalibrationResult.extra`` kept in the stage cache (and read by later stages)
 EXTRA_KEYS = ("rotation_axis_spread", "warning", "assumptions", "stratified_failure")
+
+
+def describe_projective(rec, xy: np.ndarray, names: list[str], worst: int = 3) -> str:
+    """What the projective stage gave the calibrator, for a failure's message: the views placed,
+    the fit, the quasi-affinity, and the ``worst`` views by their reprojection RMS over their inlier
+    observations (the least consistent, where to look first). xy: (n, m, 2) the tracks ``rec`` was
+    built from; names: (n,) image names."""
+    reg = np.asarray(rec.registered, bool)
+    r = reprojection_residuals(np.nan_to_num(rec.cameras), np.nan_to_num(rec.points), xy)
+    use = np.asarray(rec.inliers, bool) if rec.inliers is not None else np.all(np.isfinite(xy), axis=-1)
+    with np.errstate(invalid="ignore"):
+        per_view = np.sqrt(np.nanmean(np.where(use[..., None], r, np.nan) ** 2, axis=(1, 2)))
+    order = [k for k in np.argsort(-np.nan_to_num(per_view, nan=-1.0)) if reg[k]][:worst]
+    parts = [f"the projective stage placed {int(reg.sum())} of {len(reg)} views (RMS {rec.reprojection_rms:.2f} px"
+             + (f", noise sigma {rec.sigma:.2f} px" if np.isfinite(getattr(rec, "sigma", np.nan)) else "")
+             + ("" if rec.quasi_affine else ", NOT quasi-affine") + ")",
+             "least consistent views: " + ", ".join(f"{names[k]} ({per_view[k]:.2f} px)" for k in order)]
+    if getattr(rec, "unregistered", None):
+        parts.append("not placed: " + ", ".join(names[k] for k in sorted(rec.unregistered)))
+    return "; ".join(parts)
 
 
 def stage(ctx) -> None:
@@ -43,8 +65,14 @@ def stage(ctx) -> None:
                                 meta["method"], rec.points, extra=dict(meta.get("extra", {})))
         ctx.cached.append("calibrate")
     else:
-        res = calibrate_cameras(rec.cameras, ctx.images.size, method=ctx.config.method, seed=ctx.config.seed,
-                                points=rec.points, critical_motion=critical)
+        try:
+            res = calibrate_cameras(rec.cameras, ctx.images.size, method=ctx.config.method, seed=ctx.config.seed,
+                                    points=rec.points, critical_motion=critical)
+        except SfmcalError as err:
+            names = [ctx.images.names[k] for k in ctx.tracks.images]
+            xy = ctx.tracks.xy[:, getattr(rec, "selected", slice(None))]
+            msg = f"{err} [step: self-calibration; {describe_projective(rec, xy, names)}]"
+            raise (SfmcalError(msg, err.exit_code) if type(err) is SfmcalError else type(err)(msg)) from err
         ctx.out.save_stage(
             "calibrate",
             {"K": res.K, "plane": np.asarray(res.plane_at_infinity, float), "cameras": res.cameras,

@@ -307,7 +307,12 @@ def test_calibration_error_reaches_the_cli_as_one_line(tmp_path, monkeypatch, ca
         ctx.images = image_set(scene.image_size, n=len(scene.tracks))
 
     def fake_upstream(ctx):  # fills what calibrate reads
-        ctx.projective = SimpleNamespace(cameras=scene.cameras, points=np.ones((4, 3)))
+        n, m = scene.tracks.shape[:2]
+        X = np.c_[scene.points, np.ones(m)].T
+        ctx.tracks = SimpleNamespace(images=np.arange(n), xy=scene.tracks)
+        ctx.projective = SimpleNamespace(cameras=scene.cameras, points=X, registered=np.ones(n, bool),
+                                         inliers=np.all(np.isfinite(scene.tracks), axis=-1), reprojection_rms=0.3,
+                                         sigma=0.4, quasi_affine=True, unregistered={}, selected=np.arange(m))
 
     for name in ("images", "features", "matching", "two_view", "tracks"):
         monkeypatch.setitem(run_mod._REGISTERED, name, fake_images if name == "images" else (lambda ctx: None))
@@ -323,6 +328,8 @@ def test_calibration_error_reaches_the_cli_as_one_line(tmp_path, monkeypatch, ca
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == EXIT_CALIBRATION_FAILED
     assert len(err) == 1 and err[0].startswith("sfmcal: error: no plausible camera")
+    # the message names the step and the views to look at first (issue 11)
+    assert "[step: self-calibration; the projective stage placed" in err[0] and "least consistent views:" in err[0]
     assert not (out / "calibration.json").exists()
 
 
