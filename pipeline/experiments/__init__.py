@@ -107,3 +107,20 @@ def projective_command(datasets, out_dir, repeat, quiet) -> None:
 
     log_mod.configure(quiet=quiet)
     click.echo(projective_speed.main(list(datasets), out_dir, repeat), nl=False)
+
+
+@command.command("floor")
+@click.argument("datasets", nargs=-1, required=True, type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Folder for each dataset's stage cache and truth_floor.md.")
+@click.option("--run", "runs", multiple=True, type=click.Path(path_type=Path, exists=True, file_okay=False),
+              help="A finished run's output folder (calibration.json), one per DATASET in order.")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
+def floor_command(datasets, out_dir, runs, quiet) -> None:
+    """The maximum-likelihood floor of each DATASET's tracks: a bundle adjustment started at the
+    ground truth (:mod:`pipeline.experiments.truth_floor`); writes OUT/truth_floor.md."""
+    from pipeline import log as log_mod
+    from pipeline.experiments import truth_floor
+
+    log_mod.configure(quiet=quiet)
+    click.echo(truth_floor.main(list(datasets), out_dir, list(runs)), nl=False)
