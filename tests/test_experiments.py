@@ -251,3 +251,30 @@ def test_points_option_and_the_points_sweep():
     assert table[4].startswith("| surfit/raw | 200 | 2.4 | 1 | 0.0 % | 3.00e-03")
     assert exp.parse_method("surfit/raw") == ("surfit", {"refine": False})
     assert all(s.methods == ("surfit", "surfit/raw") for s in sweep)
+
+
+@pytest.mark.slow
+def test_truth_floor_and_projective_speed_on_the_sample_images(tmp_path):
+    """`sfmcal experiment floor` and `projective` on the rendered sample set (exact ground truth):
+    a BA from the truth stays near the truth (the renderer's K is the tracks' ML point to ~1 px),
+    and the projective stage places every view in a quasi-affine frame."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from pipeline.experiments import projective_speed, truth_floor
+    from pipeline.experiments.corpus import middlebury_par
+
+    src = Path(__file__).resolve().parent.parent / "sample_images"
+    sample = tmp_path / "sample_images"  # a dataset folder: images/ and a Middlebury _par.txt
+    (sample / "images").mkdir(parents=True)
+    for f in src.glob("view_*.png"):
+        shutil.copy(f, sample / "images" / f.name)
+    (sample / "sample_par.txt").write_text(middlebury_par(json.loads((src / "ground_truth.json").read_text())))
+    rows = truth_floor.truth_floor(sample, tmp_path / "floor")
+    focal, pp, rms = rows["robust"]
+    assert focal < 0.2 and pp < 2.0 and rms < 0.5
+    ctx = projective_speed.tracks_of(sample, tmp_path / "speed")
+    row = projective_speed.time_projective(ctx, 1)
+    assert row["quasi_affine"] and row["views"] == f"{len(ctx.tracks.images)}/{len(ctx.tracks.images)}"
+    assert "| sample_images |" in projective_speed.markdown({"sample_images": row})
