@@ -579,6 +579,7 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
     if method.startswith("kruppa"):
         from sfmcal.kruppa_direct import calibrate_kruppa_tracks
         result = calibrate_kruppa_tracks(tracks, image_size, method, seed)
+        sel = result.extra.get("selected")
     else:
         t0 = time.perf_counter()
         sel = select_tracks(tracks)

@@ -430,9 +430,10 @@ def calibrate_kruppa_tracks(tracks, image_size, method: str = "kruppa-mcmc", see
     """Direct self-calibration from point tracks: pairwise F (normalised 8-point), then §4.2.
 
     tracks: (n_views, n_points, 2) pixels, NaN where unseen; image_size: (width, height).
-    No projective reconstruction is used for K; one is made afterwards
-    (:func:`sfmcal.projective.projective_reconstruction`) only to return the plane at infinity
-    and metric cameras. Returns :class:`~sfmcal.calibrate.CalibrationResult`.
+    No projective reconstruction is used for K; one is made afterwards, by the same path as the
+    stratified methods (:func:`sfmcal.incremental.incremental_projective_reconstruction` of the
+    selected tracks, grown under the Kruppa K's focal length as its bootstrap guess), only to
+    return the plane at infinity and metric cameras. Returns :class:`~sfmcal.calibrate.CalibrationResult`.
     """
     tracks = np.asarray(tracks, float)
     if tracks.ndim != 3 or tracks.shape[-1] != 2:
@@ -447,17 +448,23 @@ def calibrate_kruppa_tracks(tracks, image_size, method: str = "kruppa-mcmc", see
     cameras = None
     extra = {"fundamental": t_f}
     try:
-        from sfmcal.projective import projective_reconstruction
+        from sfmcal.incremental import incremental_projective_reconstruction, select_tracks
 
         t0 = time.perf_counter()
-        rec = projective_reconstruction(tracks, rng=np.random.default_rng(seed))
+        sel = select_tracks(tracks)
+        f = float(np.sqrt(abs(K[0, 0] * K[1, 1]))) if np.all(np.isfinite(K)) else None
+        rec = incremental_projective_reconstruction(tracks[:, sel], image_size, rng=np.random.default_rng(seed),
+                                                    focal=f)
         extra["projective"] = time.perf_counter() - t0
         cameras = rec.cameras
     except SfmcalError:
         pass
     result = _result(K, cands, details, method, cameras=cameras, n_views=len(tracks), extra_timings=extra)
     if cameras is not None:
-        result.points = rec.points
+        result.points = np.full((4, tracks.shape[1]), np.nan)
+        result.points[:, sel] = rec.points
+        result.extra["projective"] = rec
+        result.extra["selected"] = sel
     return result
 
 
