@@ -415,7 +415,11 @@ def projective_reconstruction(
     loss_scale: float = 2.0,
     outlier_threshold: float | None = None,
 ) -> ProjectiveReconstruction:
-    """Projective cameras and points for all views from point tracks, quasi-affine and rounded.
+    """Projective cameras and points for all views from point tracks, quasi-affine and rounded,
+    by the DLT chain (no RANSAC in the resection, no cheirality while growing). Kept for exact
+    synthetic experiments (the seed's figures, the manifold benchmarks); ``sfmcal run`` and
+    :func:`sfmcal.calibrate_tracks` use :func:`sfmcal.incremental.incremental_projective_reconstruction`,
+    which holds on real photographs where this one ends non-quasi-affine (castle-P19: exit 7).
 
     tracks: (n, m, 2) pixels, NaN where a view does not see a point; n >= 2.
     rng: Generator for the RANSAC of the initial pair's F (stray bad tracks do not spoil the
