@@ -87,9 +87,10 @@ GROWTH = 1.25
 MIN_RESECTION_INLIERS = 12
 #: initial pairs tried (most shared tracks first) before the best grown model is kept
 MAX_INITIAL_PAIRS = 3
-#: the growth is repeated from its refined focal length when that ends beyond this factor of the
-#: guess (up to MAX_RESTARTS times): a guess within it lies in the basin of every set we measured
-#: (0.6x-1.6x the default on castle-P19 and the rendered corpus give the same model)
+#: the growth is repeated from its refined focal length, and from a ladder of guesses on that side,
+#: when that ends beyond this factor of the guess (up to MAX_RESTARTS more growths): castle-P19
+#: grown from 0.6x and 1.6x the default ends at the same focal length (docs/BENCHMARKS.md §5), and the
+#: seed's 136-degree synthetic lenses (f = 0.2 w, 6x below the default) need the ladder
 RESTART_RATIO = 1.5
 MAX_RESTARTS = 4
 #: candidate initial pairs examined (F, H and GRIC each)
