@@ -1,13 +1,15 @@
 """Metric bundle adjustment with one shared K (the step after self-calibration).
 
 Minimises the reprojection error in pixels over the shared intrinsics (fx, fy, cx, cy and
-optionally the skew and a radial k1), every registered camera's pose and every point, with a
+optionally the skew and radial k1, k2), every registered camera's pose and every point, with a
 Levenberg–Marquardt with an analytic Jacobian and exact Schur-complement steps
 (:func:`sfmcal.lm.schur_lm`), an optional robust (Huber) loss, and the gauge fixed by the first
 camera's pose and one translation component (the largest) of the second camera.
 
 Camera model (the same as :mod:`pipeline.reconstruction` and COLMAP's SIMPLE_RADIAL/OPENCV):
-``u = (R X + t)[:2] / z``, ``u_d = u (1 + k1 |u|^2)``, ``x = K [u_d, 1]``.
+``u = (R X + t)[:2] / z``, ``u_d = u (1 + k1 r^2 + k2 r^4)`` with ``r = |u|`` (the polynomial radial
+model of Hartley & Zisserman §7.4, on normalised coordinates), ``x = K [u_d, 1]``. k2 = 0 is COLMAP's
+SIMPLE_RADIAL / OPENCV with k1 only; k1, k2 its RADIAL / OPENCV.
 """
 
 from __future__ import annotations
@@ -34,7 +36,8 @@ K_XTOL = 1e-6
 class BundleResult:
     """K (3, 3); R (n, 3, 3); t (n, 3); points (m, 3); k1; rms_px before and after; inliers (n, m);
     converged: the (last) LM run stopped by its tolerances, not by ``max_nfev``; iterations: LM
-    iterations of all runs."""
+    iterations of all runs; k2: the second radial coefficient (0 unless refined); cost: the final
+    LM cost (robust if the loss is; the sum of squared residuals of the inliers for "linear")."""
 
     K: np.ndarray
     R: np.ndarray
@@ -46,6 +49,8 @@ class BundleResult:
     inliers: np.ndarray
     converged: bool = True
     iterations: int = 0
+    k2: float = 0.0
+    cost: float = float("nan")
 
 
 def decompose_metric_cameras(cameras: np.ndarray, K: np.ndarray):
@@ -59,18 +64,18 @@ def decompose_metric_cameras(cameras: np.ndarray, K: np.ndarray):
     return R, M[:, :, 3]
 
 
-def project(K, k1, R, t, X):
+def project(K, k1, R, t, X, k2: float = 0.0):
     """Pixels of points X (L, 3) in cameras R (L, 3, 3), t (L, 3). -> (L, 2), depth (L,)"""
     z = np.einsum("lj,lj->l", R[:, 2], X) + t[:, 2]
-    return project_with_jacobian(K, k1, R, t, X, with_jacobian=False), z
+    return project_with_jacobian(K, k1, R, t, X, with_jacobian=False, k2=k2), z
 
 
 def project_with_jacobian(K, k1, R, t, X, refine_skew: bool = False, refine_k1: bool = False,
-                          with_jacobian: bool = True):
+                          with_jacobian: bool = True, *, k2: float = 0.0, refine_k2: bool = False):
     """Pixels of points X (L, 3) in cameras R (L, 3, 3), t (L, 3) (the model of :func:`project`)
     and, with ``with_jacobian``, the analytic derivatives:
 
-    Jg (L, 2, ni): by (fx, fy, cx, cy[, skew][, k1]); Jc (L, 2, 6): by the camera's left rotation
+    Jg (L, 2, ni): by (fx, fy, cx, cy[, skew][, k1][, k2]); Jc (L, 2, 6): by the camera's left rotation
     update w (``R <- exp([w]x) R``, at w = 0) and its translation; Jp (L, 2, 3): by the point.
     Returns x (L, 2), or (x, Jg, Jc, Jp).
     """
@@ -79,7 +84,7 @@ def project_with_jacobian(K, k1, R, t, X, refine_skew: bool = False, refine_k1: 
     z = Y[:, 2]
     u = Y[:, :2] / z[:, None]
     r2 = np.sum(u * u, axis=1)
-    dist = 1.0 + k1 * r2
+    dist = 1.0 + k1 * r2 + k2 * r2 * r2
     ud = u * dist[:, None]
     x = np.stack([ud[:, 0] * K[0, 0] + ud[:, 1] * K[0, 1] + K[0, 2], ud[:, 1] * K[1, 1] + K[1, 2]], 1)
     if not with_jacobian:
@@ -87,7 +92,8 @@ def project_with_jacobian(K, k1, R, t, X, refine_skew: bool = False, refine_k1: 
     L = len(X)
     A = np.zeros((L, 2, 2))
     A[:, 0, 0], A[:, 0, 1], A[:, 1, 1] = K[0, 0], K[0, 1], K[1, 1]
-    D = dist[:, None, None] * np.eye(2) + 2.0 * k1 * u[:, :, None] * u[:, None, :]
+    # d ud / d u = dist I + u (d dist / d u)^T, d dist / d u = (2 k1 + 4 k2 r^2) u
+    D = dist[:, None, None] * np.eye(2) + (2.0 * k1 + 4.0 * k2 * r2)[:, None, None] * u[:, :, None] * u[:, None, :]
     E = np.zeros((L, 2, 3))
     E[:, 0, 0] = E[:, 1, 1] = 1.0 / z
     E[:, :, 2] = -u / z[:, None]
@@ -101,20 +107,25 @@ def project_with_jacobian(K, k1, R, t, X, refine_skew: bool = False, refine_k1: 
     if refine_k1:
         d = u * r2[:, None]  # d ud / d k1
         cols.append(np.stack([K[0, 0] * d[:, 0] + K[0, 1] * d[:, 1], K[1, 1] * d[:, 1]], 1))
+    if refine_k2:
+        d = u * (r2 * r2)[:, None]  # d ud / d k2
+        cols.append(np.stack([K[0, 0] * d[:, 0] + K[0, 1] * d[:, 1], K[1, 1] * d[:, 1]], 1))
     return x, np.stack(cols, axis=2), Jc, Jp
 
 
 def intrinsics_map(K: np.ndarray, k1: float, *, refine_skew: bool = False, refine_k1: bool = False,
-                   square_pixels: bool = False, fix_principal_point: bool = False, fix_focal: bool = False):
+                   square_pixels: bool = False, fix_principal_point: bool = False, fix_focal: bool = False,
+                   k2: float = 0.0, refine_k2: bool = False):
     """The intrinsics the BA adjusts, as an affine map onto the full vector
-    ``(fx, fy, cx, cy[, skew][, k1])`` of :func:`project_with_jacobian`: ``full = A @ q + b``.
+    ``(fx, fy, cx, cy[, skew][, k1][, k2])`` of :func:`project_with_jacobian`: ``full = A @ q + b``.
 
     square_pixels ties fx = fy (one focal length, their mean to start); fix_principal_point holds
     (cx, cy) at K's; fix_focal holds (fx, fy) at K's (a two-view start of
     :mod:`sfmcal.incremental`, where the focal length is barely determined).
     K: (3, 3), k1: float -> q0 (nq,), A (nf, nq), b (nf,).
     """
-    full = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]] + ([K[0, 1]] if refine_skew else []) + ([k1] if refine_k1 else [])
+    full = ([K[0, 0], K[1, 1], K[0, 2], K[1, 2]] + ([K[0, 1]] if refine_skew else []) + ([k1] if refine_k1 else [])
+            + ([k2] if refine_k2 else []))
     nf = len(full)
     cols, q0 = [], []
     if fix_focal:
@@ -143,13 +154,15 @@ def intrinsics_map(K: np.ndarray, k1: float, *, refine_skew: bool = False, refin
 def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_k1: bool = False,
                   square_pixels: bool = False, fix_principal_point: bool = False, fix_focal: bool = False,
                   loss: str = "linear", f_scale: float = 1.0, max_nfev: int = 100,
-                  outlier_threshold: float | None = None) -> BundleResult:
+                  outlier_threshold: float | None = None, refine_k2: bool = False, k1: float = 0.0,
+                  k2: float = 0.0) -> BundleResult:
     """Metric BA with a shared K, by Levenberg–Marquardt with exact Schur-complement steps
     (:func:`sfmcal.lm.schur_lm`) and an analytic Jacobian.
 
     K: (3, 3) initial; R: (n, 3, 3), t: (n, 3) initial poses (NaN rows = unregistered, kept out);
     points: (m, 3) initial (NaN = not triangulated, kept out); tracks: (n, m, 2) pixels, NaN
-    where unseen. refine_skew / refine_k1: also adjust K[0, 1] / a radial k1.
+    where unseen. refine_skew / refine_k1 / refine_k2: also adjust K[0, 1] / the radial k1 / k2
+    (k1, k2: their starting values; a coefficient not refined is held at its value).
     square_pixels: one focal length (fx = fy); fix_principal_point: hold (cx, cy) at K's — the
     assumptions a critical motion needs (:mod:`sfmcal.constrained`); fix_focal: hold fx, fy; see
     :func:`intrinsics_map`.
@@ -178,7 +191,10 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     slot = -np.ones(n, np.int64)
     slot[cams] = np.arange(len(cams))
 
-    def run(vis, K, k1, Rc, tc):
+    nk = int(refine_k1) + int(refine_k2)
+
+    def run(vis, K, k, Rc, tc):
+        k1, k2 = k
         ci, pj = np.nonzero(vis)
         obs = tracks[ci, pj]
         cslot = slot[ci]
@@ -189,7 +205,7 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
         nc = len(cams)
         q0, A, b = intrinsics_map(K, k1, refine_skew=refine_skew, refine_k1=refine_k1,
                                   square_pixels=square_pixels, fix_principal_point=fix_principal_point,
-                                  fix_focal=fix_focal)
+                                  fix_focal=fix_focal, k2=k2, refine_k2=refine_k2)
         ni = len(q0)
         fixed = np.zeros(ni + 6 * nc, bool)
         fixed[ni:ni + 6] = True  # the first camera's rotation and translation
@@ -201,13 +217,13 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
             Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2] = kv[:4]
             if refine_skew:
                 Kp[0, 1] = kv[4]
-            return Kp, (kv[-1] if refine_k1 else 0.0)
+            return Kp, (kv[4 + int(refine_skew)] if refine_k1 else k1), (kv[-1] if refine_k2 else k2)
 
         def evaluate(state, with_jacobian):
             q, Rs, ts, Xs = state
-            Kp, k1p = kmat(q)
+            Kp, k1p, k2p = kmat(q)
             out = project_with_jacobian(Kp, k1p, Rs[cslot], ts[cslot], Xs[pslot], refine_skew, refine_k1,
-                                        with_jacobian)
+                                        with_jacobian, k2=k2p, refine_k2=refine_k2)
             if not with_jacobian:
                 return out - obs
             return (out[0] - obs, out[1] @ A) + out[2:]
@@ -220,23 +236,25 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
         r0 = evaluate(state0, False)
         out = schur_lm(evaluate, update, state0, cslot, pslot, ni, 6, nc, len(pts), fixed=fixed,
                        loss=loss, f_scale=f_scale, max_iterations=max_nfev, ftol=FTOL,
-                       global_scale=np.r_[[abs(K[0, 0]) + abs(K[1, 1])] * (ni - int(refine_k1)), [1.0] * int(refine_k1)],
+                       global_scale=np.r_[[abs(K[0, 0]) + abs(K[1, 1])] * (ni - nk), [1.0] * nk],
                        global_xtol=K_XTOL)
         kv, Rs, ts, Xs = out.state
-        Kp, k1p = kmat(kv)
+        Kp, k1p, k2p = kmat(kv)
         rms0 = float(np.sqrt(np.mean(r0**2)))
         rms1 = float(np.sqrt(np.mean(out.residuals**2)))
         err = np.linalg.norm(out.residuals, axis=1)
-        return Kp, k1p, Rs, ts, Xs, pts, rms0, rms1, (ci, pj, err), (out.converged, out.iterations)
+        return Kp, (k1p, k2p), Rs, ts, Xs, pts, rms0, rms1, (ci, pj, err), (out.converged, out.iterations, out.cost)
 
-    Kp, k1, Rc, tc, Xp, pts, rms0, rms1, (ci, pj, err), (conv, its) = run(inliers, K, 0.0, R[cams], t[cams])
+    Kp, kk, Rc, tc, Xp, pts, rms0, rms1, (ci, pj, err), (conv, its, cost) = run(inliers, K, (k1, k2), R[cams],
+                                                                                 t[cams])
     if outlier_threshold is not None and np.any(err > outlier_threshold):
         inliers[ci[err > outlier_threshold], pj[err > outlier_threshold]] = False
         X[pts] = Xp
-        Kp, k1, Rc, tc, Xp, pts, _, rms1, _, (conv, its2) = run(inliers, Kp, k1, Rc, tc)
+        Kp, kk, Rc, tc, Xp, pts, _, rms1, _, (conv, its2, cost) = run(inliers, Kp, kk, Rc, tc)
         its += its2
     R_out, t_out, X_out = R.copy(), t.copy(), X.copy()
     R_out[cams], t_out[cams] = Rc, tc
     X_out[:] = np.nan
     X_out[pts] = Xp
-    return BundleResult(Kp, R_out, t_out, X_out, float(k1), rms0, rms1, inliers, bool(conv), int(its))
+    return BundleResult(Kp, R_out, t_out, X_out, float(kk[0]), rms0, rms1, inliers, bool(conv), int(its),
+                        float(kk[1]), float(cost))

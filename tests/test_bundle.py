@@ -13,42 +13,50 @@ def _scene(seed, noise=0.0, n_views=5):
     return random_scene(np.random.default_rng(seed), n_views=n_views, noise=noise)
 
 
-@pytest.mark.parametrize("skew,k1", [(False, False), (True, False), (True, True)])
-def test_analytic_jacobian_matches_finite_differences(skew, k1):
+@pytest.mark.parametrize("skew,k1,k2", [(False, False, False), (True, False, False), (True, True, False),
+                                         (True, True, True), (False, True, True)])
+def test_analytic_jacobian_matches_finite_differences(skew, k1, k2):
     rng = np.random.default_rng(4)
     L = 7
     K = np.array([[800.0, 3.0 if skew else 0.0, 320.0], [0, 780.0, 250.0], [0, 0, 1]])
     kk = 0.05 if k1 else 0.0
+    k2v = -0.03 if k2 else 0.0
     R = np.stack([rotation_about_axis(rng.normal(size=3), rng.uniform(0, 1)) for _ in range(L)])
     t = rng.normal(size=(L, 3)) + [0, 0, 6]
     X = rng.normal(size=(L, 3))
-    x, Jg, Jc, Jp = project_with_jacobian(K, kk, R, t, X, skew, k1)
+    x, Jg, Jc, Jp = project_with_jacobian(K, kk, R, t, X, skew, k1, k2=k2v, refine_k2=k2)
+
+    def fd(K, kk, R, t, X, with_jacobian):  # the model at the same k2 throughout
+        return project_with_jacobian(K, kk, R, t, X, with_jacobian=with_jacobian, k2=k2v)
     h = 1e-6
     # intrinsics
     names = [(0, 0), (1, 1), (0, 2), (1, 2)] + ([(0, 1)] if skew else [])
     for j, ij in enumerate(names):
         K2 = K.copy()
         K2[ij] += h
-        num = (project_with_jacobian(K2, kk, R, t, X, with_jacobian=False) - x) / h
+        num = (fd(K2, kk, R, t, X, with_jacobian=False) - x) / h
         np.testing.assert_allclose(Jg[:, :, j], num, atol=1e-4)
     if k1:
-        num = (project_with_jacobian(K, kk + h, R, t, X, with_jacobian=False) - x) / h
+        num = (fd(K, kk + h, R, t, X, with_jacobian=False) - x) / h
+        np.testing.assert_allclose(Jg[:, :, len(names)], num, rtol=1e-4, atol=1e-3)
+    if k2:  # d x / d k2 = K[:2, :2] u r^4, exactly linear in k2: forward differences are exact to rounding
+        num = (project_with_jacobian(K, kk, R, t, X, with_jacobian=False, k2=k2v + h) - x) / h
         np.testing.assert_allclose(Jg[:, :, -1], num, rtol=1e-4, atol=1e-3)
     for j in range(3):  # left rotation update, translation, point
         w = np.zeros(3)
         w[j] = h
         Rw = rotation_about_axis(w, h) @ R
-        np.testing.assert_allclose(Jc[:, :, j], (project_with_jacobian(K, kk, Rw, t, X, with_jacobian=False) - x) / h,
+        np.testing.assert_allclose(Jc[:, :, j], (fd(K, kk, Rw, t, X, with_jacobian=False) - x) / h,
                                    rtol=1e-4, atol=1e-3)
         t2 = t.copy()
         t2[:, j] += h
-        np.testing.assert_allclose(Jc[:, :, 3 + j], (project_with_jacobian(K, kk, R, t2, X, with_jacobian=False) - x) / h,
+        np.testing.assert_allclose(Jc[:, :, 3 + j], (fd(K, kk, R, t2, X, with_jacobian=False) - x) / h,
                                    rtol=1e-4, atol=1e-3)
         X2 = X.copy()
         X2[:, j] += h
-        np.testing.assert_allclose(Jp[:, :, j], (project_with_jacobian(K, kk, R, t, X2, with_jacobian=False) - x) / h,
+        np.testing.assert_allclose(Jp[:, :, j], (fd(K, kk, R, t, X2, with_jacobian=False) - x) / h,
                                    rtol=1e-4, atol=1e-3)
-    assert np.allclose(project(K, kk, R, t, X)[0], x)
+    assert np.allclose(project(K, kk, R, t, X, k2=k2v)[0], x)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
