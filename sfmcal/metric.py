@@ -17,10 +17,13 @@ From the metric cameras of the self-calibration (``K [R_i | t_i]``):
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
-from sfmcal.bundle import BundleResult, bundle_adjust, decompose_metric_cameras
+from sfmcal.bundle import (BundleResult, bundle_adjust, decompose_metric_cameras, intrinsics_map,
+                           project_with_jacobian)
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
 from sfmcal.projective import triangulate
 
@@ -51,6 +54,14 @@ def triangulate_metric(cameras: np.ndarray, xy: np.ndarray, max_error: float = P
     return Xe
 
 
+def robust_widening(sigma: float | None) -> float:
+    """The factor on ``HUBER_PX`` and ``OUTLIER_PX``: 1 for SIFT tracks, wider when the tracks are
+    noisier (the projective stage's sigma over the floor of sigma, ``INITIAL_F_THRESHOLD_PX / CHI2_BOUND``)."""
+    from sfmcal.incremental import CHI2_BOUND, INITIAL_F_THRESHOLD_PX
+    s = 0.0 if sigma is None or not np.isfinite(sigma) else float(sigma)
+    return max(1.0, s / (INITIAL_F_THRESHOLD_PX / CHI2_BOUND))
+
+
 def _cameras(K: np.ndarray, R: np.ndarray, t: np.ndarray, reg: np.ndarray) -> np.ndarray:
     """``K [R_i | t_i]`` (n, 3, 4), NaN rows where not ``reg``."""
     P = K @ np.concatenate([R, t[:, :, None]], axis=2)
@@ -59,7 +70,8 @@ def _cameras(K: np.ndarray, R: np.ndarray, t: np.ndarray, reg: np.ndarray) -> np
 
 def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_skew: bool = False,
                   refine_k1: bool = False, subset: np.ndarray | None = None,
-                  constrained: bool = False, sigma: float | None = None) -> tuple[BundleResult, np.ndarray]:
+                  constrained: bool = False, sigma: float | None = None,
+                  refine_k2: bool = False) -> tuple[BundleResult, np.ndarray]:
     """Decompose, triangulate and bundle-adjust (steps 1-3 of the module docstring).
 
     K: (3, 3) self-calibration; cameras: (n, 3, 4) metric ``K [R | t]`` (NaN rows unregistered);
@@ -74,7 +86,9 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     cost). sigma: the tracks' noise (px, the projective stage's estimate): the Huber scale and the
     outlier bound, ``HUBER_PX`` and ``OUTLIER_PX``, were measured on SIFT tracks, whose sigma sits at
     the projective stage's floor (``INITIAL_F_THRESHOLD_PX / CHI2_BOUND`` = 0.40 px); noisier
-    tracks widen both in proportion to sigma (:mod:`sfmcal.incremental`). Returns (BundleResult, reg (n,) bool).
+    tracks widen both in proportion to sigma (:mod:`sfmcal.incremental`). refine_k2: also a second radial
+    coefficient (with refine_k1: the radial2 model of :func:`select_camera_model`).
+    Returns (BundleResult, reg (n,) bool).
     """
     reg = np.all(np.isfinite(cameras), axis=(1, 2))
     n = len(cameras)
@@ -87,12 +101,8 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     if not refine_skew:
         Kb = Kb.copy()
         Kb[0, 1] = 0.0
-    # the robust scales: those measured on SIFT tracks, or wider when the tracks are noisier (the
-    # projective stage's sigma: Huber at its 90 % quantile, outliers beyond the chi-square bound)
-    from sfmcal.incremental import CHI2_BOUND, INITIAL_F_THRESHOLD_PX
-    s = 0.0 if sigma is None or not np.isfinite(sigma) else float(sigma)
-    wider = max(1.0, s / (INITIAL_F_THRESHOLD_PX / CHI2_BOUND))  # the noise over SIFT's (the floor of sigma)
-    opts = dict(refine_skew=refine_skew, refine_k1=refine_k1, loss="huber", f_scale=HUBER_PX * wider,
+    wider = robust_widening(sigma)
+    opts = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, loss="huber", f_scale=HUBER_PX * wider,
                 max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX * wider, square_pixels=constrained,
                 fix_principal_point=constrained)
     if subset is not None and 0 < len(subset) < xy.shape[1]:
@@ -114,3 +124,185 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     return ba, reg
 
 
+
+
+# ------------------------------------------------------------------ camera model selection
+#: the camera models of :func:`select_camera_model`, simplest first: (refine_k1, refine_k2)
+CAMERA_MODELS = {"pinhole": (False, False), "radial": (True, False), "radial2": (True, True)}
+#: a simpler model is rejected when its likelihood-ratio statistic exceeds the chi-square quantile
+#: at this level (10.83 for one added parameter, 13.82 for two)
+LR_LEVEL = 0.999
+
+
+@dataclass
+class ModelFit:
+    """One camera model fitted by least squares on the common observations.
+
+    name: a key of :data:`CAMERA_MODELS`; ba: its BundleResult; ssr: sum of squared residuals (px^2)
+    over the ``observations`` (each a 2-vector); n_params: all adjusted parameters after the gauge
+    (intrinsics, 6 per camera minus 7, 3 per point); dof = 2 observations - n_params;
+    sigma2 = ssr / dof (px^2); k: (k1, k2); sigma_k: their standard deviations (NaN if not refined)."""
+
+    name: str
+    ba: BundleResult
+    ssr: float
+    observations: int
+    n_params: int
+    dof: int
+    sigma2: float
+    k: tuple[float, float]
+    sigma_k: tuple[float, float]
+
+
+@dataclass
+class ModelSelection:
+    """chosen: the simplest model no more complex one rejects; fits: name -> ModelFit; tests: one
+    dict per (simpler, more complex) pair: ``statistic = (ssr_simple - ssr_complex) / sigma2_complex``,
+    ``dof`` (added parameters), ``threshold`` (chi-square quantile at ``level``), ``rejected``;
+    inliers: (n, m) the common observations (those of the robust radial2 fit)."""
+
+    chosen: str
+    fits: dict
+    tests: list
+    level: float
+    inliers: np.ndarray
+
+    def summary(self) -> dict:
+        """JSON-ready figures of the test: per model SSR, dof, sigma, k, sigma_k; the tests."""
+        return {"rule": f"likelihood ratio: (SSR_simple - SSR_complex) / sigma^2_complex ~ chi-square(added parameters) "
+                        f"under the simpler model; a model is kept if no more complex one rejects it at the "
+                        f"{100 * self.level:g} % level; the simplest kept model is chosen",
+                "level": self.level, "chosen": self.chosen,
+                "observations": int(next(iter(self.fits.values())).observations),
+                "models": {name: {"ssr_px2": f.ssr, "dof": f.dof, "sigma_px": float(np.sqrt(f.sigma2)),
+                                  "k1": f.k[0], "k2": f.k[1], "sigma_k1": f.sigma_k[0], "sigma_k2": f.sigma_k[1]}
+                           for name, f in self.fits.items()},
+                "tests": self.tests}
+
+
+def intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
+                          refine_k2: bool = False, square_pixels: bool = False,
+                          fix_principal_point: bool = False) -> tuple[np.ndarray, float, int]:
+    """``(J^T J)^-1`` of the adjusted intrinsics (nq, nq) at the BA's optimum, the poses and the points
+    marginalised (Hartley & Zisserman §A6.3, §5.2.4: the covariance is sigma^2 times the inverse of
+    the normal matrix; the points eliminated by the Schur complement, the gauge of
+    :func:`sfmcal.bundle.bundle_adjust` held). Over ``ba.inliers`` of the points with >= 2 of them.
+    xy: (n, m, 2) the tracks the BA saw. Returns (cov without sigma^2 (nq, nq) over
+    :func:`sfmcal.bundle.intrinsics_map`'s q, ssr px^2, residual dof). NaN if singular."""
+    X = np.asarray(ba.points, float)
+    reg = np.all(np.isfinite(ba.R), axis=(1, 2)) & np.all(np.isfinite(ba.t), axis=1)
+    vis = (np.asarray(ba.inliers, bool) & reg[:, None] & np.all(np.isfinite(X), axis=1)[None, :]
+           & np.all(np.isfinite(xy), axis=-1))
+    vis &= (vis.sum(axis=0) >= 2)[None, :]
+    ci, pj = np.nonzero(vis)
+    cams = np.flatnonzero(reg)
+    slot = -np.ones(len(reg), np.int64)
+    slot[cams] = np.arange(len(cams))
+    pts = np.unique(pj)
+    pslot = -np.ones(X.shape[0], np.int64)
+    pslot[pts] = np.arange(len(pts))
+    K = np.asarray(ba.K, float)
+    _, A, _ = intrinsics_map(K, ba.k1, refine_skew=refine_skew, refine_k1=refine_k1, square_pixels=square_pixels,
+                             fix_principal_point=fix_principal_point, k2=ba.k2, refine_k2=refine_k2)
+    x, Jg, Jc, Jp = project_with_jacobian(K, ba.k1, ba.R[ci], ba.t[ci], X[pj], refine_skew, refine_k1,
+                                          k2=ba.k2, refine_k2=refine_k2)
+    r = x - xy[ci, pj]
+    Jq = Jg @ A
+    nq, nc, npt, L = Jq.shape[2], len(cams), len(pts), len(ci)
+    # the camera side: intrinsics then 6 per camera, the gauge columns (first camera; the second's
+    # largest translation component) dropped
+    ncs = nq + 6 * nc
+    t1 = ba.t[cams[1]] - ba.t[cams[0]]
+    keep = np.ones(ncs, bool)
+    keep[nq:nq + 6] = False
+    keep[nq + 6 + 3 + int(np.argmax(np.abs(t1)))] = False
+    B = np.concatenate([Jq, Jc], axis=2)  # (L, 2, nq + 6)
+    cols = np.concatenate([np.broadcast_to(np.arange(nq), (L, nq)), nq + 6 * slot[ci][:, None] + np.arange(6)], 1)
+    rows = np.arange(2 * L).reshape(L, 2)
+    Jcs = sp.csc_matrix((B.reshape(-1), (np.repeat(rows, nq + 6, axis=1).reshape(-1),
+                                         np.repeat(cols[:, None, :], 2, axis=1).reshape(-1))), shape=(2 * L, ncs))
+    Jcs = Jcs[:, np.flatnonzero(keep)]
+    Jps = sp.csc_matrix((Jp.reshape(-1), (np.repeat(rows, 3, axis=1).reshape(-1),
+                                          np.repeat((3 * pslot[pj][:, None] + np.arange(3))[:, None, :], 2,
+                                                    axis=1).reshape(-1))), shape=(2 * L, 3 * npt))
+    U = (Jcs.T @ Jcs).toarray()
+    W = (Jcs.T @ Jps).tocsr()
+    V = np.zeros((npt, 3, 3))
+    np.add.at(V, pslot[pj], np.einsum("lki,lkj->lij", Jp, Jp))
+    with np.errstate(all="ignore"):
+        Vinv = np.linalg.pinv(V)
+    S = U - (W @ sp.block_diag(list(Vinv), format="csr") @ W.T).toarray()
+    dof = 2 * L - int(keep.sum()) - 3 * npt
+    try:
+        cov = np.linalg.inv(0.5 * (S + S.T))[:nq, :nq]
+    except np.linalg.LinAlgError:
+        cov = np.full((nq, nq), np.nan)
+    return cov, float(np.sum(r**2)), dof
+
+
+def select_camera_model(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, constrained: bool = False,
+                        sigma: float | None = None, level: float = LR_LEVEL,
+                        models: tuple[str, ...] = tuple(CAMERA_MODELS)) -> ModelSelection:
+    """Pinhole, radial (k1) or radial2 (k1, k2) — HZ §7.4's polynomial model — decided from the
+    residuals of the metric bundle adjustment by likelihood-ratio tests.
+
+    ba: the robust metric BA (any model, normally the pinhole one of :func:`metric_bundle`);
+    xy: (n, m, 2) its tracks (working px). Steps:
+
+    1. the most complex model is adjusted robustly from ``ba`` (Huber, outliers removed as in
+       :func:`metric_bundle`); its inliers are the common observations of every model (the most
+       complex model's, so a distortion is not hidden by calling the bent corners outliers);
+    2. every model is adjusted by plain least squares on those observations (Gaussian errors: its
+       SSR is its -2 log-likelihood up to sigma^2);
+    3. for a simpler model s and a more complex c with d more parameters, under s,
+       ``(SSR_s - SSR_c) / sigma^2`` is chi-square with d dof (Wilks; nested least squares, HZ
+       §A6 / Seber & Wild §5.3); sigma^2 is estimated by the complex model's residual variance,
+       ``SSR_c / dof_c``; s is rejected when the statistic exceeds ``chi2.ppf(level, d)``;
+    4. the simplest model that no more complex one rejects is chosen.
+
+    k's sigma: ``sqrt(sigma2 diag((J^T J)^-1))`` of each model's fit, the poses and points
+    marginalised (:func:`intrinsics_covariance`). Returns a :class:`ModelSelection`.
+    """
+    from scipy.stats import chi2
+
+    wider = robust_widening(sigma)
+    common = dict(refine_skew=refine_skew and not constrained, square_pixels=constrained,
+                  fix_principal_point=constrained, max_nfev=MAX_NFEV)
+    top = models[-1]
+    k1f, k2f = CAMERA_MODELS[top]
+    robust = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, refine_k1=k1f, refine_k2=k2f, k1=ba.k1, k2=ba.k2,
+                           loss="huber", f_scale=HUBER_PX * wider, outlier_threshold=OUTLIER_PX * wider, **common)
+    inl = robust.inliers & np.all(np.isfinite(robust.points), axis=1)[None, :]
+    inl &= (inl.sum(axis=0) >= 2)[None, :]
+    xs = np.where(inl[..., None], xy, np.nan)
+    fits = {}
+    for name in models:
+        f1, f2 = CAMERA_MODELS[name]
+        start = robust if (f1 or f2) else ba
+        fit = bundle_adjust(start.K, start.R, start.t, start.points, xs, refine_k1=f1, refine_k2=f2,
+                            k1=start.k1 if f1 else 0.0, k2=start.k2 if f2 else 0.0, loss="linear", **common)
+        cov, ssr, dof = intrinsics_covariance(fit, xs, refine_skew=common["refine_skew"], refine_k1=f1,
+                                              refine_k2=f2, square_pixels=constrained,
+                                              fix_principal_point=constrained)
+        s2 = ssr / dof if dof > 0 else float("nan")
+        sd = np.sqrt(np.maximum(np.diag(cov), 0.0) * s2)
+        nk = int(f1) + int(f2)
+        sk = (float(sd[len(sd) - nk]) if f1 else float("nan"), float(sd[-1]) if f2 else float("nan"))
+        L = int(np.all(np.isfinite(xs), axis=-1).sum())
+        fits[name] = ModelFit(name, fit, ssr, L, 2 * L - dof, dof, s2, (fit.k1, fit.k2), sk)
+    tests, rejected = [], set()
+    for i, s_name in enumerate(models):
+        for c_name in models[i + 1:]:
+            s, c = fits[s_name], fits[c_name]
+            d = sum(CAMERA_MODELS[c_name]) - sum(CAMERA_MODELS[s_name])
+            stat = (s.ssr - c.ssr) / c.sigma2
+            thr = float(chi2.ppf(level, d))
+            tests.append({"simple": s_name, "complex": c_name, "statistic": float(stat), "dof": int(d),
+                          "threshold": thr, "rejected": bool(stat > thr)})
+            if stat > thr:
+                rejected.add(s_name)
+    chosen = next((m for m in models if m not in rejected), models[-1])
+    log.info("camera model: " + "; ".join(f"{t['simple']} vs {t['complex']}: {t['statistic']:.1f} "
+                                          f"({'rejected' if t['rejected'] else 'kept'} at {t['threshold']:.2f})"
+                                          for t in tests) + f" -> {chosen}")
+    return ModelSelection(chosen, fits, tests, level, inl)
