@@ -196,10 +196,11 @@ def write_cameras_ply(path: str | os.PathLike, rec: MetricReconstruction,
 
 # --------------------------------------------------------------------------- COLMAP text
 def colmap_camera(rec: MetricReconstruction) -> tuple[str, np.ndarray]:
-    """The COLMAP camera model name and its parameters for ``rec.K`` and ``rec.radial_k1``.
+    """The COLMAP camera model name and its parameters for ``rec.K``, ``rec.radial_k1``, ``rec.radial_k2``.
 
-    PINHOLE (fx, fy, cx, cy) when k1 == 0; SIMPLE_RADIAL (f, cx, cy, k) when k1 != 0 and fx == fy;
-    OPENCV (fx, fy, cx, cy, k1, 0, 0, 0) when k1 != 0 and fx != fy. cx, cy get +0.5 (COLMAP's
+    PINHOLE (fx, fy, cx, cy) when k1 == k2 == 0; when fx == fy, SIMPLE_RADIAL (f, cx, cy, k) with k2 == 0
+    and RADIAL (f, cx, cy, k1, k2) otherwise; when fx != fy, OPENCV (fx, fy, cx, cy, k1, k2, 0, 0) —
+    the same polynomial u (1 + k1 r^2 + k2 r^4) (COLMAP's OpenCV model with p1 = p2 = 0). cx, cy get +0.5 (COLMAP's
     pixel origin). COLMAP has no skew: a non-zero ``K[0, 1]`` is dropped with a warning.
     """
     K = rec.K / rec.K[2, 2]
@@ -208,12 +209,14 @@ def colmap_camera(rec: MetricReconstruction) -> tuple[str, np.ndarray]:
     if abs(K[0, 1]) > 1e-9 * abs(fx):
         log.warning("COLMAP has no skew parameter: K[0, 1] = %.4g is dropped in colmap/cameras.txt",
                     K[0, 1])
-    k1 = rec.radial_k1
-    if k1 == 0.0:
+    k1, k2 = rec.radial_k1, getattr(rec, "radial_k2", 0.0)
+    if k1 == 0.0 and k2 == 0.0:
         return "PINHOLE", np.array([fx, fy, cx, cy])
     if abs(fx - fy) <= 1e-12 * abs(fx):
-        return "SIMPLE_RADIAL", np.array([fx, cx, cy, k1])
-    return "OPENCV", np.array([fx, fy, cx, cy, k1, 0.0, 0.0, 0.0])
+        if k2 == 0.0:
+            return "SIMPLE_RADIAL", np.array([fx, cx, cy, k1])
+        return "RADIAL", np.array([fx, cx, cy, k1, k2])
+    return "OPENCV", np.array([fx, fy, cx, cy, k1, k2, 0.0, 0.0])
 
 
 def _quaternions_wxyz(R: np.ndarray) -> np.ndarray:

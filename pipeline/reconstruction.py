@@ -1,6 +1,6 @@
 """The metric reconstruction: the one object the metric stage hands to the exports.
 
-A :class:`MetricReconstruction` holds one camera (shared K, optional radial k1), one pose per
+A :class:`MetricReconstruction` holds one camera (shared K, optional radial k1, k2), one pose per
 image, the 3D points with their colours, and the 2D observations as flat arrays. It is plain
 data: the exports (:mod:`pipeline.export`, :mod:`pipeline.mesh`) and the report read it; the
 metric stage builds it.
@@ -9,10 +9,10 @@ Camera model (the projection every consumer of this object must use, see :meth:`
 
     X_cam = R_i @ X + t_i                      # world -> camera i (R_i world-to-camera)
     u = X_cam[:2] / X_cam[2]                   # normalised image coordinates
-    u_d = u * (1 + k1 * |u|^2)                 # one radial term on the normalised coordinates
+    u_d = u * (1 + k1 |u|^2 + k2 |u|^4)        # radial terms on the normalised coordinates (HZ §7.4)
     x = K @ [u_d, 1]                           # pixels, origin at the CENTRE of the top-left pixel
 
-This is COLMAP's SIMPLE_RADIAL / OPENCV(k2=p1=p2=0) distortion when skew is 0, so the COLMAP
+This is COLMAP's SIMPLE_RADIAL / RADIAL / OPENCV(p1=p2=0) distortion when skew is 0, so the COLMAP
 export is exact. Pixel coordinates are in the ORIGINAL image size (the images as given, not the
 downscaled copies the features were found on).
 """
@@ -57,7 +57,11 @@ class MetricReconstruction:
     obs_xy: (L, 2) float
         Observed pixel position, original image size, origin at the centre of the top-left pixel.
     radial_k1: float
-        One radial distortion coefficient on normalised coordinates (see module docstring).
+        The first radial distortion coefficient on normalised coordinates (see module docstring).
+    radial_k2: float
+        The second (the r^4 term); 0 unless the camera model is radial2.
+    camera_model: str
+        "pinhole", "radial" or "radial2" (:mod:`pipeline.distortion`).
     """
 
     image_names: list[str]
@@ -73,6 +77,8 @@ class MetricReconstruction:
     obs_image: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     obs_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     radial_k1: float = 0.0
+    radial_k2: float = 0.0
+    camera_model: str = "pinhole"
 
     def __post_init__(self) -> None:
         self.image_names = [str(s) for s in self.image_names]
@@ -94,6 +100,7 @@ class MetricReconstruction:
         self.obs_image = np.asarray(self.obs_image, dtype=np.int64).reshape(-1)
         self.obs_xy = np.asarray(self.obs_xy, dtype=float).reshape(-1, 2)
         self.radial_k1 = float(self.radial_k1)
+        self.radial_k2 = float(self.radial_k2)
         L = len(self.obs_point)
         if len(self.obs_image) != L or len(self.obs_xy) != L:
             raise SfmcalError(
@@ -142,7 +149,8 @@ class MetricReconstruction:
         z = Xc[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = Xc[:, :2] / z[:, None]
-        u = u * (1.0 + self.radial_k1 * np.sum(u * u, axis=1))[:, None]
+        r2 = np.sum(u * u, axis=1)
+        u = u * (1.0 + self.radial_k1 * r2 + self.radial_k2 * r2 * r2)[:, None]
         x = u @ self.K[:2, :2].T + self.K[:2, 2]
         x[~(z > 0)] = np.nan
         return x

@@ -24,6 +24,7 @@ import scipy.sparse as sp
 
 from sfmcal.bundle import (BundleResult, bundle_adjust, decompose_metric_cameras, intrinsics_map,
                            project_with_jacobian)
+from sfmcal.distortion import undistort_pixels
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
 from sfmcal.projective import triangulate
 
@@ -71,7 +72,7 @@ def _cameras(K: np.ndarray, R: np.ndarray, t: np.ndarray, reg: np.ndarray) -> np
 def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_skew: bool = False,
                   refine_k1: bool = False, subset: np.ndarray | None = None,
                   constrained: bool = False, sigma: float | None = None,
-                  refine_k2: bool = False) -> tuple[BundleResult, np.ndarray]:
+                  refine_k2: bool = False, k_start: tuple[float, float] = (0.0, 0.0)) -> tuple[BundleResult, np.ndarray]:
     """Decompose, triangulate and bundle-adjust (steps 1-3 of the module docstring).
 
     K: (3, 3) self-calibration; cameras: (n, 3, 4) metric ``K [R | t]`` (NaN rows unregistered);
@@ -87,7 +88,10 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     outlier bound, ``HUBER_PX`` and ``OUTLIER_PX``, were measured on SIFT tracks, whose sigma sits at
     the projective stage's floor (``INITIAL_F_THRESHOLD_PX / CHI2_BOUND`` = 0.40 px); noisier
     tracks widen both in proportion to sigma (:mod:`sfmcal.incremental`). refine_k2: also a second radial
-    coefficient (with refine_k1: the radial2 model of :func:`select_camera_model`).
+    coefficient (with refine_k1: the radial2 model of :func:`select_camera_model`). k_start: (k1, k2)
+    to start from (a distortion found before); the tracks are triangulated undistorted by it
+    (:func:`sfmcal.distortion.undistort_pixels`: the pinhole cameras of the self-calibration then
+    reproject them within the pre-BA bound even in the bent corners).
     Returns (BundleResult, reg (n,) bool).
     """
     reg = np.all(np.isfinite(cameras), axis=(1, 2))
@@ -105,19 +109,25 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     opts = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, loss="huber", f_scale=HUBER_PX * wider,
                 max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX * wider, square_pixels=constrained,
                 fix_principal_point=constrained)
+    k = tuple(float(v) for v in k_start)
+
+    def straight(x, K, k):  # the tracks a pinhole camera K would have seen (x itself without distortion)
+        return x if k == (0.0, 0.0) else undistort_pixels(x, K, *k)
+
     if subset is not None and 0 < len(subset) < xy.shape[1]:
         xs = xy[:, subset]
-        Xs = triangulate_metric(_cameras(Kb, R, t, reg), xs)
+        Xs = triangulate_metric(_cameras(Kb, R, t, reg), straight(xs, Kb, k))
         if np.isfinite(Xs).all(axis=1).sum() >= 10:
-            first = bundle_adjust(Kb, R, t, Xs, xs, **opts)
+            first = bundle_adjust(Kb, R, t, Xs, xs, k1=k[0], k2=k[1], **opts)
             Kb, R, t = first.K / first.K[2, 2], first.R, first.t
+            k = (first.k1, first.k2)
             log.debug(f"metric BA on {len(subset)} tracks: RMS {first.rms_before:.2f} -> {first.rms_after:.2f} px")
-    X = triangulate_metric(_cameras(Kb, R, t, reg), xy)
+    X = triangulate_metric(_cameras(Kb, R, t, reg), straight(xy, Kb, k))
     if np.isfinite(X).all(axis=1).sum() < 10:
         raise SfmcalError("fewer than 10 points triangulate in front of the self-calibrated cameras; the "
                           "calibration is wrong or the views overlap too little: take more overlapping photographs",
                           EXIT_TOO_LITTLE_DATA)
-    ba = bundle_adjust(Kb, R, t, X, xy, **opts)
+    ba = bundle_adjust(Kb, R, t, X, xy, k1=k[0], k2=k[1], **opts)
     if not ba.converged:
         log.warning(f"the metric bundle adjustment stopped after {ba.iterations} iterations without converging "
                     f"(RMS {ba.rms_after:.2f} px): K may still be moving; the calibration is reported as it stands")

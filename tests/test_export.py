@@ -45,7 +45,7 @@ def sphere_points(rng: np.random.Generator, m: int) -> np.ndarray:
     return RADIUS * v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
-def make_rec(seed: int = 0, m_sphere: int = 3000, planes: bool = True, k1: float = 0.0,
+def make_rec(seed: int = 0, m_sphere: int = 3000, planes: bool = True, k1: float = 0.0, k2: float = 0.0,
              K: np.ndarray = K_TRUE, n_cams: int = 6, unregistered=(4,),
              around: bool = False) -> MetricReconstruction:
     """The synthetic scene; ``around``: cameras all around the sphere (else over ~100°) and the
@@ -78,7 +78,7 @@ def make_rec(seed: int = 0, m_sphere: int = 3000, planes: bool = True, k1: float
     registered[list(unregistered)] = False
     names = [f"img_{i:03d}.png" for i in range(n_cams)]
     rec0 = MetricReconstruction(names, (W, H), K, None, R, t, registered, X, colors,
-                                radial_k1=k1)
+                                radial_k1=k1, radial_k2=k2)
     ii, jj = np.meshgrid(np.arange(n_cams), np.arange(len(X)), indexing="ij")
     ii, jj = ii.ravel(), jj.ravel()
     xy = rec0.project(X[jj], ii)
@@ -94,7 +94,7 @@ def make_rec(seed: int = 0, m_sphere: int = 3000, planes: bool = True, k1: float
         ok &= seen[jj]
         jj = new[jj]
     return MetricReconstruction(names, (W, H), K, K * 1.01, R, t, registered, X, colors,
-                                obs_point=jj[ok], obs_image=ii[ok], obs_xy=xy[ok], radial_k1=k1)
+                                obs_point=jj[ok], obs_image=ii[ok], obs_xy=xy[ok], radial_k1=k1, radial_k2=k2)
 
 
 @pytest.fixture(scope="module")
@@ -183,13 +183,15 @@ def test_cameras_ply_default_scale_is_five_percent_of_extent(rec):
 
 
 # ----------------------------------------------------------------------- COLMAP text
-@pytest.mark.parametrize("k1,K,model", [
-    (0.0, K_TRUE, "PINHOLE"),
-    (-0.06, np.array([[805.0, 0, 318.2], [0, 805.0, 241.9], [0, 0, 1]]), "SIMPLE_RADIAL"),
-    (0.04, K_TRUE, "OPENCV"),
+@pytest.mark.parametrize("k1,k2,K,model", [
+    (0.0, 0.0, K_TRUE, "PINHOLE"),
+    (-0.06, 0.0, np.array([[805.0, 0, 318.2], [0, 805.0, 241.9], [0, 0, 1]]), "SIMPLE_RADIAL"),
+    (-0.06, 0.02, np.array([[805.0, 0, 318.2], [0, 805.0, 241.9], [0, 0, 1]]), "RADIAL"),
+    (0.04, 0.0, K_TRUE, "OPENCV"),
+    (-0.1, 0.03, K_TRUE, "OPENCV"),
 ])
-def test_colmap_model_loads_in_pycolmap(tmp_path, k1, K, model):
-    rec = make_rec(m_sphere=800, k1=k1, K=K)
+def test_colmap_model_loads_in_pycolmap(tmp_path, k1, k2, K, model):
+    rec = make_rec(m_sphere=800, k1=k1, k2=k2, K=K)
     assert colmap_camera(rec)[0] == model
     folder = write_colmap_text(tmp_path / "colmap", rec)
     r = pycolmap.Reconstruction(str(folder))
