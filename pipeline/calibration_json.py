@@ -13,7 +13,12 @@ Keys (every K and pixel quantity for the ORIGINAL image size, the images as give
     images_used          names of the images in the largest connected group (tracks)
     points               number of 3D points after bundle adjustment
     reprojection_error_px  {"mean", "median", "rms"} after bundle adjustment, original px
-    radial_k1            k1 on normalised coordinates (0 unless --radial)
+    radial_k1            k1 on normalised coordinates (0 for the pinhole model)
+    camera_model         "pinhole", "radial" (k1) or "radial2" (k1, k2): --camera-model, or by auto the
+                         simplest model a likelihood-ratio test does not reject (:mod:`pipeline.distortion`)
+    distortion           {model, k1, k2, sigma_k1, sigma_k2, test: the test's figures (per model SSR,
+                         dof, sigma, k; each statistic, threshold, rejected), outer_iterations: the
+                         self-calibration redone on the undistorted tracks (one iteration)}
     assumptions          what K was NOT calibrated but assumed: [] normally; on a critical motion
                          with --critical-motion constrain, ["zero skew", "square pixels",
                          "principal point at the image centre"] (only the focal length is measured)
@@ -24,6 +29,10 @@ Keys (every K and pixel quantity for the ORIGINAL image size, the images as give
     motion_classes       {class: pairs} from the two-view stage (pairs with a homography included)
     seconds              {stage: seconds} of this run (cached stages take ~0)
     cached               stages reused from the cache
+    verified             every acceptance check passed (:mod:`pipeline.checks`); false only under
+                         --accept-unverified (otherwise a failing result writes diagnosis.json instead)
+    checks               [{name, value, limit, passed, what_to_do, detail}] the acceptance checks
+    failed_checks        names of the checks that failed (only when not verified)
     seed, config         the run's settings
 """
 
@@ -46,6 +55,11 @@ def calibration_document(ctx) -> dict:
     cal = ctx.calibration
     err = m.errors
     reg_names = [n for n, r in zip(rec.image_names, rec.registered) if r]
+    checks = (getattr(ctx, "extra", None) or {}).get("checks")
+    verified = {} if checks is None else {
+        "verified": all(c["passed"] for c in checks), "checks": checks,
+        **({"failed_checks": [c["name"] for c in checks if not c["passed"]]}
+           if not all(c["passed"] for c in checks) else {})}
     return {
         "K": _list(rec.K),
         "K_self_calibration": _list(rec.K_self_calibration),
@@ -63,6 +77,8 @@ def calibration_document(ctx) -> dict:
             "rms": float(np.sqrt(np.mean(err**2))) if len(err) else None,
         },
         "radial_k1": float(rec.radial_k1),
+        "camera_model": getattr(rec, "camera_model", "pinhole"),
+        "distortion": (getattr(ctx, "extra", None) or {}).get("distortion"),
         "assumptions": list(cal.extra.get("assumptions", [])),
         **({"stratified_failure": cal.extra["stratified_failure"]} if "stratified_failure" in cal.extra else {}),
         "rotation_axis_spread": cal.extra.get("rotation_axis_spread"),
@@ -70,6 +86,7 @@ def calibration_document(ctx) -> dict:
         + ([] if m.ba.converged else [(f"the metric bundle adjustment stopped after {m.ba.iterations} "
                                        "iterations without converging")]),
         "bundle_adjustment": {"converged": bool(m.ba.converged), "iterations": int(m.ba.iterations)},
+        **verified,
         "motion_classes": dict(ctx.summary.get("motion_classes", {})),
         "homography_pairs": int(ctx.summary.get("homography_pairs", 0)),
         "seconds": {k: round(float(v), 3) for k, v in ctx.timings.items()},

@@ -3,7 +3,8 @@
 Failures a user can act on (:class:`sfmcal.errors.SfmcalError`) print one line,
 ``sfmcal: error: <what is wrong and what to do>``, on stderr and exit with the error's code
 (documented in :mod:`sfmcal.errors`: 3 input, 4 output folder, 5 too little data, 6 degenerate
-geometry, 7 calibration failed; 2 is click's usage error). Ctrl-C prints one line and exits 130;
+geometry, 7 calibration failed or failed an acceptance check; 2 is click's usage error).
+Ctrl-C prints one line and exits 130;
 every file is written atomically, so nothing half-written is left. Any other exception is a bug:
 one line and exit 1, the traceback only with ``--verbose``.
 """
@@ -85,16 +86,19 @@ def cli() -> None:
               help="If the views rotate about one axis (a turntable: the full K cannot be self-calibrated): "
                    "'constrain' calibrates the focal length ASSUMING zero skew, square pixels and a centred "
                    "principal point, and says so; 'fail' stops with exit 7.")
+@click.option("--accept-unverified", is_flag=True,
+              help="Write calibration.json even when an acceptance check fails (marked \"verified\": false); "
+                   "by default such a run writes diagnosis.json and exits 7.")
 @click.option("--overwrite", is_flag=True,
               help="Reuse an existing output folder: replace sfmcal's own files, keep everything else.")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
 @click.option("-v", "--verbose", is_flag=True, help="Details per stage; tracebacks of internal errors.")
-def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, radial, critical_motion, overwrite,
-                quiet, verbose) -> None:
+def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, radial, critical_motion,
+                accept_unverified, overwrite, quiet, verbose) -> None:
     """Calibrate the camera of the photographs in IMAGE_DIR and write the results to -o OUT."""
     logger = log_mod.configure(quiet=quiet, verbose=verbose)
     config = PipelineConfig(max_size=max_size, method=method, mesh=mesh, seed=seed, refine_skew=refine_skew,
-                            radial=radial, critical_motion=critical_motion)
+                            radial=radial, critical_motion=critical_motion, accept_unverified=accept_unverified)
     summary = run_pipeline(image_dir, out_dir, config, overwrite=overwrite)
     total = sum(summary.get("timings", {}).values())
     logger.info(f"done in {total:.1f} s; results in {out_dir}")

@@ -4,7 +4,8 @@ Every file the application writes goes through :class:`OutputDir`, which knows w
 lives, writes it atomically and records it in a manifest::
 
     OUT/
-      calibration.json      K, K before bundle adjustment, image size, method, timings
+      calibration.json      K, K before bundle adjustment, image size, method, timings, checks
+      diagnosis.json        instead of calibration.json when an acceptance check failed
       sparse.ply            metric points with colours
       cameras.ply           camera frusta
       mesh.ply, mesh.obj    surface mesh
@@ -186,6 +187,11 @@ class OutputDir:
     @property
     def calibration_json(self) -> Path:
         return self.path / "calibration.json"
+
+    @property
+    def diagnosis_json(self) -> Path:
+        """Every acceptance check of a result that failed one (written instead of calibration.json)."""
+        return self.path / "diagnosis.json"
 
     @property
     def sparse_ply(self) -> Path:

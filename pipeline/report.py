@@ -349,6 +349,30 @@ def _timing_section(timings: dict) -> str:
     return "<h2>Seconds per stage</h2>" + _table(["stage", "seconds", "%"], rows)
 
 
+def _fmt_check_value(v: Any) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(_fmt_check_value(x) for x in v) + "]"
+    if isinstance(v, bool) or v is None or isinstance(v, str):
+        return _esc(v)
+    return _esc(f"{v:.4g}")
+
+
+def _checks_section(checks: list | None) -> str:
+    """The acceptance checks of :mod:`pipeline.checks` (name, value, limit, passed) as a table."""
+    if not checks:
+        return ""
+    rows = [[_esc(c["name"]), _fmt_check_value(c["value"]), _fmt_check_value(c["limit"]),
+             "passed" if c["passed"] else "<b>FAILED</b>"] for c in checks]
+    ok = all(c["passed"] for c in checks)
+    note = ("<p>Every check passed: calibration.json is marked <code>\"verified\": true</code>.</p>" if ok else
+            '<p class="warn"><b>Not verified:</b> the result failed a check and was written only because of '
+            "<code>--accept-unverified</code> (<code>\"verified\": false</code>).</p>")
+    return ("<h2>Acceptance checks</h2>" + note
+            + _table(["check", "value", "limit", "result"], rows,
+                     row_class=lambda r: "" if checks[r]["passed"] else "warn")
+            + "<p>How each limit is derived: docs/CHECKS.md.</p>")
+
+
 def _candidates_section(calibration, K_to_original=None) -> str:
     cands = list(getattr(calibration, "candidates", None) or [])
     head = "<h2>Candidate planes at infinity</h2>"
@@ -375,7 +399,7 @@ def _candidates_section(calibration, K_to_original=None) -> str:
 # ------------------------------------------------------------------------------ public
 def render_report(rec: MetricReconstruction, calibration, timings: dict | None = None,
                   projective_cameras: np.ndarray | None = None, title: str = "sfmcal report",
-                  K_to_original=None) -> str:
+                  K_to_original=None, checks: list | None = None) -> str:
     """The report page as one HTML string (see the module docstring for its sections).
 
     rec: the final reconstruction; calibration: a :class:`sfmcal.calibrate.CalibrationResult`
@@ -383,10 +407,12 @@ def render_report(rec: MetricReconstruction, calibration, timings: dict | None =
     timings: ``{stage: seconds}``; projective_cameras: ``(n, 3, 4)`` cameras of the projective
     reconstruction the calibrator saw (its plane at infinity is in their basis), or None to draw
     the manifolds in the metric frame; K_to_original: a function ``(3, 3) -> (3, 3)`` taking the
-    candidates' K (in the pixels the calibrator saw) to the images as given, None if the same.
+    candidates' K (in the pixels the calibrator saw) to the images as given, None if the same;
+    checks: the acceptance checks (:func:`pipeline.checks.run_checks`), shown as a table.
     """
     parts = [
         _k_section(rec, calibration),
+        _checks_section(checks),
         _reprojection_section(rec),
         _manifold_section(rec, calibration, projective_cameras),
         _cloud_section(rec),
@@ -410,11 +436,11 @@ def render_report(rec: MetricReconstruction, calibration, timings: dict | None =
 
 def write_report(path: str | os.PathLike, rec: MetricReconstruction, calibration, timings: dict,
                  projective_cameras: np.ndarray | None = None, opener: Opener | None = None,
-                 K_to_original=None) -> Path:
+                 K_to_original=None, checks: list | None = None) -> Path:
     """Write :func:`render_report` to ``path`` atomically (``opener``: see
     :data:`pipeline.export.Opener`; default a temporary file renamed into place). Returns the path."""
     path = Path(path)
-    page = render_report(rec, calibration, timings, projective_cameras, K_to_original=K_to_original)
+    page = render_report(rec, calibration, timings, projective_cameras, K_to_original=K_to_original, checks=checks)
     with atomic_open(path, "wb", opener) as fh:
         fh.write(page.encode("utf-8"))
     return path
@@ -446,7 +472,8 @@ def stage(ctx) -> None:
         cams = None  # another set of views than the reconstruction's: draw in the metric frame
     images = getattr(ctx, "images", None)
     path = write_report(ctx.out.report_html, rec, ctx.calibration, dict(ctx.timings), cams,
-                        opener=ctx.out.atomic_write, K_to_original=getattr(images, "K_to_original", None))
+                        opener=ctx.out.atomic_write, K_to_original=getattr(images, "K_to_original", None),
+                        checks=(getattr(ctx, "extra", None) or {}).get("checks"))
     ctx.summary["report"] = path.name
     log.info(f"report: {path}")
 

@@ -68,6 +68,9 @@ class PipelineConfig:
     "constrain" calibrates the focal length alone under stated assumptions (zero skew, square
     pixels, centred principal point; reported in calibration.json), "fail" stops with exit 7
     (``--critical-motion``; :func:`sfmcal.calibrate.calibrate_cameras`).
+    accept_unverified: write calibration.json (``"verified": false``) even when an acceptance
+    check of :mod:`pipeline.checks` fails; by default such a run writes ``diagnosis.json``
+    instead and stops with exit 7 (``--accept-unverified``).
     """
 
     max_size: int = images_mod.DEFAULT_MAX_SIZE
@@ -82,6 +85,7 @@ class PipelineConfig:
     refine_skew: bool = False
     radial: bool = False
     critical_motion: str = "constrain"
+    accept_unverified: bool = False
 
     def __post_init__(self) -> None:
         if self.critical_motion not in CRITICAL_MOTION:
@@ -280,6 +284,45 @@ def resolve_stage(name: str) -> StageFn | None:
     return fn if callable(fn) else None
 
 
+def verify_result(ctx: Context) -> None:
+    """The acceptance checks of :mod:`pipeline.checks` on the metric result, before calibration.json.
+
+    Stores them in ``ctx.extra["checks"]`` (calibration.json and report.html list them). If one
+    fails: without ``config.accept_unverified``, writes ``OUT/diagnosis.json`` (every check) and
+    raises CalibrationError (exit 7) with one line naming the failed checks; with it, logs a
+    warning and lets the run write calibration.json marked ``"verified": false``.
+    """
+    from pipeline import checks as checks_mod
+    from sfmcal.errors import CalibrationError
+
+    checks = checks_mod.run_checks(ctx)
+    ctx.extra["checks"] = checks
+    bad = checks_mod.failed(checks)
+    ctx.summary["verified"] = not bad
+    ctx.summary["failed_checks"] = [c["name"] for c in bad]
+    for c in checks:
+        log.debug(f"check {c['name']}: value {c['value']}, limit {c['limit']}, "
+                  + ("passed" if c["passed"] else "FAILED"))
+    if not bad:
+        log.info(f"checks: all {len(checks)} passed")
+        return
+    if getattr(ctx.config, "accept_unverified", False):
+        log.warning(f"accepted unverified (--accept-unverified): failed {', '.join(c['name'] for c in bad)}; "
+                    "calibration.json is marked \"verified\": false")
+        return
+    path = ctx.out.write_json(ctx.out.diagnosis_json, {
+        "verified": False, "failed": [c["name"] for c in bad], "checks": checks,
+        "K": np.asarray(ctx.metric.reconstruction.K, float).tolist(),
+        "K_self_calibration": np.asarray(ctx.metric.reconstruction.K_self_calibration, float).tolist(),
+        "image_size": [int(v) for v in ctx.images.original_size],
+        "assumptions": list(ctx.calibration.extra.get("assumptions", [])),
+        "config": asdict(ctx.config)})
+    ctx.summary["timings"] = dict(ctx.timings)
+    err = CalibrationError(checks_mod.failure_message(bad, path))
+    err.summary = ctx.summary
+    raise err
+
+
 def run_pipeline(
     image_dir: str | Path,
     out_dir: str | Path | OutputDir,
@@ -322,6 +365,8 @@ def run_pipeline(
             # our previous products, so no stale result survives beside this run's)
             out.open()
         log.debug(f"stage {name}: {ctx.timings[name]:.2f} s" + (" (cached)" if name in ctx.cached else ""))
+        if name == "metric" and ctx.metric is not None:
+            verify_result(ctx)
         if name in ("metric", "export") and ctx.metric is not None:
             # calibration.json as soon as the calibration exists (so a failing export keeps it),
             # rewritten after the export with its seconds

@@ -16,7 +16,8 @@ code  meaning
 4     output problem: output folder exists (use --overwrite) or is not writable
 5     not enough data: too few usable images, matches or registered views
 6     degenerate geometry: pure rotation, planar scene, critical motion
-7     self-calibration failed: no plausible K / plane at infinity was found
+7     self-calibration failed: no plausible K / plane at infinity was found, or the result
+      failed an acceptance check (pipeline.checks; OUT/diagnosis.json holds the evidence)
 ====  ===========================================================================
 """
 

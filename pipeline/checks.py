@@ -1,0 +1,472 @@
+"""Acceptance checks: a result checks itself before ``calibration.json`` is written (issue 17).
+
+:func:`run_checks` computes, from a finished metric stage, a list of named checks, each a dict
+``{name, value, limit, passed, what_to_do}`` (plus ``detail`` where a number needs context).
+``pipeline.run.run_pipeline`` runs them after the metric stage; if one fails, calibration.json is
+not written, ``OUT/diagnosis.json`` holds every check and the run exits 7 (unless
+``--accept-unverified``). The limits come from the measured noise and counts, not from the
+shared datasets:
+
+``self_calibration_residual`` (the seed's goodness, §7.7.1)
+    The seed's goodness is the Eq. 21 rotation residual ``sum_ij ||I - R_ij R_ij^T||_F`` *plus*
+    a penalty of 1e3 for each candidate outside the Eq. 18-19 plausibility window; the penalty
+    makes it incomparable across runs (castle-P19's raw candidates score ~1e3: all carry the
+    penalty, while the polished plane that is used has none), and the residual itself grows with
+    the number of pairs, the noise and the lens. So the Eq. 21 residual is recomputed at the chosen
+    plane at infinity and K_self over every pair of registered views, and divided by its size
+    under noise alone, measured by a parametric bootstrap (:func:`noise_bootstrap`): the metric
+    BA's cameras and points (exact rotations: Eq. 21 is 0 there) observed at the same
+    observations with Gaussian noise of the measured sigma, points triangulated and cameras
+    resected again from the noisy data, Eq. 21 evaluated at the true plane and K; ``BOOTSTRAP =
+    16`` replicates. The value is measured / bootstrap mean; the limit ``MODEL_SLACK = 3`` times
+    the bootstrap's own 99.9 % quantile over its mean (``1 + 3.29 sd / mean``, normal
+    approximation). The slack covers what the bootstrap leaves out (non-Gaussian tails of real
+    keypoints, a near-critical motion's systematic part: castle-P19 sits at 2.2). A plane at
+    infinity or a K that is wrong leaves a residual that does not shrink with the noise. (A
+    first-order model, ``d_i = sigma / (rho_i sqrt(N_i))`` per camera block, was tried first: it
+    predicted 0.020 on fountain-P11 where the residual is 0.133 and the bootstrap 0.134.)
+``observations_kept``
+    The share of the projective stage's inlier observations (its selected tracks) that the metric
+    reconstruction keeps as inliers. Both reject beyond a chi-square bound at the noise: the
+    projective at ``CHI2_BOUND = 3.72 sigma`` (99.9 %), the metric BA at ``b = OUTLIER_PX *
+    max(1, sigma / 0.40)`` (about 5 sigma). Under a right model the metric residuals have the
+    projective noise (the metric model has fewer dof: a little more residual, not a different
+    distribution), so it loses ``exp(-b^2 / 2 sigma^2)`` of them (<< 1 %). The limit is the loss
+    if the metric residuals were ``KAPPA = 3`` times the noise (a model error of ``sqrt(8)
+    sigma``): kept >= ``1 - exp(-b^2 / (2 (KAPPA sigma)^2))`` (75 % at b = 5 sigma), less a
+    binomial 3.29-sigma allowance for few observations. The failing consumer set kept 24 points
+    of 4575 tracks.
+``bundle_adjustment_converged``
+    :attr:`sfmcal.bundle.BundleResult.converged`: the last LM run stopped by its tolerances, not
+    by its iteration cap (K may still be moving otherwise).
+``aspect_ratio``, ``skew``, ``principal_point``, ``focal_length`` (K plausible)
+    Plausibility windows: fx/fy in the seed's Eq. 18 window (``GoodnessConfig.aspect`` 0.85-1.15),
+    the principal point in its Eq. 19 central region (``GoodnessConfig.principal``: 35-65 % of
+    the width and the height), ``|skew| / fx <= SKEW_MAX = 0.01`` (0.6 degrees from square: pixel
+    arrays are orthogonal, HZ §6.2.4), the focal length within the fields of view a pinhole lens
+    has, 5 to 150 degrees across the image width (wider is a fisheye, outside the model; narrower
+    carries no projective distortion to self-calibrate from). A value outside its window still
+    passes when the data measure it precisely: its 99.9 % half-interval (3.29 standard deviations
+    of the covariance of the metric bundle adjustment, JtJ inverse at the optimum by the Schur
+    complement, scaled by its residual variance) below the issue's accuracy target: 1 % for the
+    aspect ratio, 3 % for the focal length, 1 % of the image width for the principal point.
+    What a run assumed (``assumptions``: zero skew, square pixels, the principal point at the
+    centre on a critical motion) is set, not measured: those checks pass with ``"assumed"``.
+``self_calibration_agrees``
+    The focal length of the self-calibration against the final one: ``|f_self - f| /
+    sqrt(var_self + var)``. var is the BA's (above). var_self is the spread of the bootstrap's
+    self-calibrations (each replicate's plane at infinity refitted by the polish of the seed's
+    goodness, Eq. 21 by LM, and K from its linear omega*), its standard deviation multiplied by
+    the residual ratio of ``self_calibration_residual`` when that exceeds 1 (the Birge ratio: a
+    fit worse than its noise has errors larger than the noise predicts). The limit is the
+    two-sided 99.9 % quantile of Student's t with (replicates - 1) dof (4.07 for 16: the
+    variance is estimated from them). Where the bootstrap has no K (the constrained calibration of
+    a critical motion: K is not a function of the plane alone) the stated bound is
+    ``AGREE_RELATIVE = 5 %`` relative.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import scipy.sparse as sp
+
+from sfmcal.bundle import intrinsics_map, project_with_jacobian
+from sfmcal.incremental import CHI2_BOUND, INITIAL_F_THRESHOLD_PX
+from sfmcal.linalg import upper_cholesky
+from sfmcal.metric import OUTLIER_PX
+from sfmcal.motion import normalising_transform
+from sfmcal.stratified import GoodnessConfig, infinite_homographies, omega_from_homographies, rotation_residual
+
+#: two-sided 99.9 % quantile of a normal, in standard deviations
+Z999 = 3.2905
+#: factor for what the first-order model of the Eq. 21 residual leaves out (module docstring)
+MODEL_SLACK = 3.0
+#: the metric residuals' inflation over the noise at which the observations-kept limit is set
+KAPPA = 3.0
+#: |skew| / fx bound (0.6 degrees from square)
+SKEW_MAX = 0.01
+#: fields of view (degrees, across the image width) of a pinhole lens
+FOV_RANGE_DEG = (5.0, 150.0)
+#: "small uncertainty": the 99.9 % half-interval below the issue's accuracy targets
+PRECISE_ASPECT = 0.01
+PRECISE_FOCAL = 0.03
+PRECISE_PP_FRACTION = 0.01
+#: replicates of the noise bootstrap (:func:`noise_bootstrap`)
+BOOTSTRAP = 16
+#: stated bound on the self-calibration's focal length when it has no covariance
+AGREE_RELATIVE = 0.05
+
+
+def _check(name: str, value, limit, passed: bool, what_to_do: str, **detail) -> dict:
+    d = {"name": name, "value": _plain(value), "limit": _plain(limit), "passed": bool(passed),
+         "what_to_do": what_to_do}
+    if detail:
+        d["detail"] = {k: _plain(v) for k, v in detail.items()}
+    return d
+
+
+def _plain(v):
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        return None if not math.isfinite(v) else round(v, 6 if abs(v) < 1e3 else 3)
+    return v
+
+
+# ------------------------------------------------------------------------- (a) Eq. 21 residual
+def _normalised(cameras: np.ndarray, image_size) -> tuple[np.ndarray, np.ndarray]:
+    T = normalising_transform(image_size)
+    reg = np.all(np.isfinite(cameras), axis=(1, 2))
+    cams = np.einsum("ij,njk->nik", T, np.where(reg[:, None, None], cameras, 0.0))
+    cams /= np.linalg.norm(cams, axis=(1, 2), keepdims=True)
+    return cams, T
+
+
+def _residual_vector(cams: np.ndarray, a: np.ndarray, pairs, K: np.ndarray | None = None) -> np.ndarray:
+    """Eq. 21's entries (upper triangles of ``R R^T - I`` of every pair, ``R = K^-1 H^inf(a) K``), K from
+    the linear omega* of ``a`` when not given (the polish of :func:`sfmcal.calibrate.polish_point`)."""
+    H = infinite_homographies(cams, a, pairs)
+    if K is None:
+        K = upper_cholesky(omega_from_homographies(H))
+    R = np.linalg.solve(K[None], H @ K[None])
+    E = R @ np.swapaxes(R, -1, -2) - np.eye(3)
+    iu = np.triu_indices(3)
+    return np.nan_to_num(E[:, iu[0], iu[1]].ravel(), nan=1e3)
+
+
+def noise_bootstrap(ba, xy: np.ndarray, use: np.ndarray, sigma: float, image_size, *, replicates: int = BOOTSTRAP,
+                    refit: bool = True, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The self-calibration's Eq. 21 residual and K under noise alone, by a parametric bootstrap.
+
+    The metric BA's cameras ``K [R_i | t_i]`` and points are taken as the truth (their rotations
+    are exact: Eq. 21 is 0 there, with the plane at infinity at a = 0); their projections at the
+    observations ``use`` (n, m) get Gaussian noise ``sigma`` px per coordinate; the points are
+    triangulated again (DLT) and every camera resected (normalised DLT, HZ §7.1) from the noisy
+    points and observations, as a projective reconstruction of such data would place them.
+    Returns (residual (B,): Eq. 21 at the true plane and K of each replicate; K (B, 5): fx, fy,
+    cx, cy, skew of the plane refitted by the polish of the seed's goodness, NaN if ``refit`` is off).
+    """
+    from scipy.optimize import least_squares
+
+    from sfmcal.projective import resection, triangulate
+
+    rng = np.random.default_rng(seed)
+    reg = np.all(np.isfinite(ba.R), axis=(1, 2))
+    idx = np.flatnonzero(reg)
+    pairs = list(itertools.combinations(range(len(idx)), 2))
+    K = np.asarray(ba.K, float)
+    P = K @ np.concatenate([ba.R[idx], ba.t[idx][:, :, None]], axis=2)
+    X = np.asarray(ba.points, float)
+    ok = use[idx] & np.all(np.isfinite(X), axis=1)[None, :]
+    ok &= (ok.sum(axis=0) >= 2)[None, :]
+    cols = np.flatnonzero(ok.any(axis=0))
+    ok = ok[:, cols]
+    Xh = np.concatenate([X[cols], np.ones((len(cols), 1))], axis=1).T
+    u = np.einsum("nij,jm->nmi", P, Xh)
+    x0 = u[..., :2] / u[..., 2:]
+    T = normalising_transform(image_size)
+    Tinv = np.linalg.inv(T)
+    Kn = T @ K
+    Kn = Kn / Kn[2, 2]
+    res, Ks = np.full(replicates, np.nan), np.full((replicates, 5), np.nan)
+    for b in range(replicates):
+        xn = np.where(ok[..., None], x0 + rng.normal(0.0, sigma, x0.shape), np.nan)
+        Xb = triangulate(P, xn)
+        try:
+            Pb = np.stack([resection(Xb, xn[k]) for k in range(len(idx))])
+        except Exception:  # a view with too few points: no replicate
+            continue
+        cams, _ = _normalised(Pb, image_size)
+        res[b] = float(rotation_residual(cams, np.zeros(3), Kn, pairs))
+        if refit:
+            a = least_squares(lambda a: _residual_vector(cams, a, pairs), np.zeros(3), method="lm", max_nfev=200).x
+            Kb = Tinv @ upper_cholesky(omega_from_homographies(infinite_homographies(cams, a, pairs)))
+            Kb = Kb / Kb[2, 2]
+            Ks[b] = [Kb[0, 0], Kb[1, 1], Kb[0, 2], Kb[1, 2], Kb[0, 1]]
+    return res, Ks
+
+
+def check_rotation_residual(projective, calibration, image_size, boot_residuals: np.ndarray) -> dict:
+    """(a): the Eq. 21 residual at the chosen plane and K_self over its size under noise alone
+    (the bootstrap's mean, :func:`noise_bootstrap`)."""
+    reg = np.asarray(projective.registered, bool)
+    pairs = list(itertools.combinations(np.flatnonzero(reg).tolist(), 2))
+    cams, T = _normalised(np.asarray(projective.cameras, float), image_size)
+    Kn = T @ np.asarray(calibration.K, float)
+    Kn = Kn / Kn[2, 2]
+    measured = float(rotation_residual(cams, np.asarray(calibration.plane_at_infinity, float), Kn, pairs))
+    boot = np.asarray(boot_residuals, float)
+    boot = boot[np.isfinite(boot)]
+    expected = float(np.mean(boot)) if len(boot) else float("nan")
+    ratio = measured / expected if expected > 0 else float("nan")
+    # the 99.9 % quantile of the noise-only residual over its mean (normal approximation), times the slack
+    limit = MODEL_SLACK * (1.0 + Z999 * float(np.std(boot, ddof=1)) / expected) if len(boot) > 1 else float("nan")
+    return _check("self_calibration_residual", ratio, limit,
+                  bool(ratio <= limit) if np.isfinite(ratio) and np.isfinite(limit) else True,
+                  "the self-calibration's rotations are inconsistent beyond the noise: the plane at infinity or K is "
+                  "wrong; check the images come from one camera with fixed zoom and little distortion (try --radial), "
+                  "and add views with varied rotations", residual=measured, expected_from_noise=expected,
+                  bootstrap_spread=float(np.std(boot)) if len(boot) else None, pairs=len(pairs),
+                  sigma_px=float(projective.sigma))
+
+
+# ---------------------------------------------------------------------- (b) observations kept
+def check_observations_kept(projective, ba, selected, sigma: float) -> dict:
+    """(b): the share of the projective inlier observations kept by the metric reconstruction."""
+    p_inl = np.asarray(projective.inliers, bool)
+    sel = np.arange(p_inl.shape[1]) if selected is None else np.asarray(selected)
+    m_inl = np.asarray(ba.inliers, bool)[:, sel] & np.all(np.isfinite(ba.points[sel]), axis=1)[None, :]
+    m_inl &= (m_inl.sum(axis=0) >= 2)[None, :]
+    total = int(p_inl.sum())
+    kept = int((p_inl & m_inl).sum())
+    share = kept / total if total else 0.0
+    s = max(float(sigma) if np.isfinite(sigma) else 0.0, 1e-9)
+    b = OUTLIER_PX * max(1.0, s / (INITIAL_F_THRESHOLD_PX / CHI2_BOUND))
+    lost = math.exp(-(b / s) ** 2 / (2.0 * KAPPA**2))
+    limit = max(0.0, 1.0 - lost - Z999 * math.sqrt(lost * (1.0 - lost) / max(total, 1)))
+    return _check("observations_kept", share, limit, share >= limit,
+                  "the metric reconstruction lost most of the observations the projective one explained: the "
+                  "self-calibrated K is wrong (or the lens distorts: try --radial); take more overlapping photographs",
+                  kept=kept, projective_inliers=total, metric_points=int(np.all(np.isfinite(ba.points), axis=1).sum()),
+                  outlier_bound_sigmas=b / s)
+
+
+# -------------------------------------------------------------------- (c) BA converged
+def check_converged(ba) -> dict:
+    return _check("bundle_adjustment_converged", bool(ba.converged), True, bool(ba.converged),
+                  "the metric bundle adjustment hit its iteration cap while K was still moving: the self-calibration "
+                  "started it far from a minimum; take more photographs with varied viewpoints",
+                  iterations=int(ba.iterations), rms_px=float(ba.rms_after))
+
+
+# --------------------------------------------------------- covariance of K from the BA Jacobian
+def intrinsics_covariance(ba, xy: np.ndarray, registered: np.ndarray, *, refine_skew: bool = False,
+                          refine_k1: bool = False, constrained: bool = False) -> np.ndarray:
+    """Covariance (5, 5) of (fx, fy, cx, cy, skew) of the metric BA at its optimum (working px):
+    ``sigma^2 (J^T J)^-1`` over the adjusted parameters (gauge: the first camera's pose and one
+    translation component of the second, as :func:`sfmcal.bundle.bundle_adjust`), the points
+    eliminated by the Schur complement; sigma^2 the inliers' residual variance. Entries the BA
+    held (skew unless refined; on a constrained run the principal point and fx = fy) carry what
+    the held parametrisation gives (0 for a held one). NaN if singular."""
+    K, k1 = np.asarray(ba.K, float), float(ba.k1)
+    X = np.asarray(ba.points, float)
+    reg = np.asarray(registered, bool) & np.all(np.isfinite(ba.R), axis=(1, 2))
+    vis = (np.asarray(ba.inliers, bool) & reg[:, None] & np.all(np.isfinite(X), axis=1)[None, :]
+           & np.all(np.isfinite(xy), axis=-1))
+    vis &= (vis.sum(axis=0) >= 2)[None, :]
+    ci, pj = np.nonzero(vis)
+    cams = np.flatnonzero(reg)
+    slot = -np.ones(len(reg), np.int64)
+    slot[cams] = np.arange(len(cams))
+    pts = np.unique(pj)
+    pslot = -np.ones(X.shape[0], np.int64)
+    pslot[pts] = np.arange(len(pts))
+    q0, A, _ = intrinsics_map(K, k1, refine_skew=refine_skew, refine_k1=refine_k1, square_pixels=constrained,
+                              fix_principal_point=constrained)
+    x, Jg, Jc, Jp = project_with_jacobian(K, k1, ba.R[ci], ba.t[ci], X[pj], refine_skew, refine_k1)
+    r = x - xy[ci, pj]
+    Jq = Jg @ A
+    nq, nc, npt, L = Jq.shape[2], len(cams), len(pts), len(ci)
+    # columns: intrinsics, 6 per camera, 3 per point; gauge columns dropped
+    rows = np.arange(2 * L).reshape(L, 2)
+    cc = nq + 6 * slot[ci][:, None] + np.arange(6)
+    pc = nq + 6 * nc + 3 * pslot[pj][:, None] + np.arange(3)
+    R_ = np.concatenate([np.repeat(rows[:, :, None], nq, 2).reshape(-1), np.repeat(rows[:, :, None], 6, 2).reshape(-1),
+                         np.repeat(rows[:, :, None], 3, 2).reshape(-1)])
+    C_ = np.concatenate([np.broadcast_to(np.arange(nq), (L, 2, nq)).reshape(-1),
+                         np.broadcast_to(cc[:, None, :], (L, 2, 6)).reshape(-1),
+                         np.broadcast_to(pc[:, None, :], (L, 2, 3)).reshape(-1)])
+    V_ = np.concatenate([Jq.reshape(-1), Jc.reshape(-1), Jp.reshape(-1)])
+    J = sp.csc_matrix((V_, (R_, C_)), shape=(2 * L, nq + 6 * nc + 3 * npt))
+    t1 = ba.t[cams[1]] - ba.t[cams[0]]
+    fixed = set(range(nq, nq + 6)) | {nq + 6 + 3 + int(np.argmax(np.abs(t1)))}
+    ncam = nq + 6 * nc
+    keep_c = np.array([k for k in range(ncam) if k not in fixed])
+    Jc_ = J[:, keep_c]
+    Jp_ = J[:, ncam:]
+    U = (Jc_.T @ Jc_).toarray()
+    W = (Jc_.T @ Jp_).tocsr()
+    # the point blocks are 3x3 on the diagonal: invert them one by one
+    Jpd = Jp.reshape(L, 2, 3)
+    V = np.zeros((npt, 3, 3))
+    np.add.at(V, pslot[pj], np.einsum("lki,lkj->lij", Jpd, Jpd))
+    with np.errstate(all="ignore"):
+        Vinv = np.linalg.pinv(V)
+    Vi = sp.block_diag(list(Vinv), format="csr") if npt else sp.csr_matrix((0, 0))
+    S = U - (W @ Vi @ W.T).toarray()
+    dof = 2 * L - len(keep_c) - 3 * npt
+    s2 = float(np.sum(r**2) / dof) if dof > 0 else float("nan")
+    try:
+        cov_c = np.linalg.inv(0.5 * (S + S.T))
+    except np.linalg.LinAlgError:
+        return np.full((5, 5), np.nan)
+    cov_q = s2 * cov_c[:nq, :nq]
+    cov_full = A @ cov_q @ A.T  # (fx, fy, cx, cy[, skew][, k1])
+    out = np.zeros((5, 5))
+    out[:4, :4] = cov_full[:4, :4]
+    if refine_skew:
+        out[4, :4] = out[:4, 4] = cov_full[4, :4]
+        out[4, 4] = cov_full[4, 4]
+    return out
+
+
+# ----------------------------------------------------------------------------- (d) K plausible
+def check_plausible(K: np.ndarray, cov: np.ndarray, size, assumptions, refine_skew: bool,
+                    config: GoodnessConfig = GoodnessConfig()) -> list[dict]:
+    """(d): aspect ratio, skew, principal point, focal length of K (3, 3) with covariance cov (5, 5)
+    of (fx, fy, cx, cy, skew), both in the pixels of ``size = (w, h)``."""
+    w, h = (float(v) for v in size)
+    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0)) if np.all(np.isfinite(cov)) else np.full(5, np.nan)
+    assumed = set(assumptions or ())
+    out = []
+    # aspect fy / fx (Eq. 18 bounds fx / fy: the same window inverted)
+    r = fy / fx
+    lo, hi = 1.0 / config.aspect[1], 1.0 / config.aspect[0]
+    g = np.array([-fy / fx**2, 1.0 / fx])
+    sd_r = float(np.sqrt(max(g @ cov[:2, :2] @ g, 0.0))) if np.isfinite(sd[0]) else float("nan")
+    precise = bool(np.isfinite(sd_r) and Z999 * sd_r < PRECISE_ASPECT * r)
+    if "square pixels" in assumed:
+        out.append(_check("aspect_ratio", r, "assumed", True, "", assumed=True))
+    else:
+        out.append(_check("aspect_ratio", r, [lo, hi], (lo <= r <= hi) or precise,
+                          "the pixel aspect ratio is implausible and not well measured: check the images are not "
+                          "resampled anisotropically; take views with more varied rotations (tilt and roll the camera)",
+                          std=sd_r, precise=precise))
+    # skew
+    if "zero skew" in assumed or not refine_skew:
+        out.append(_check("skew", s / fx, "held at 0" if not refine_skew else "assumed", True, "", assumed=True))
+    else:
+        sd_s = sd[4] / fx
+        precise = bool(np.isfinite(sd_s) and Z999 * sd_s < SKEW_MAX)
+        out.append(_check("skew", s / fx, SKEW_MAX, abs(s / fx) <= SKEW_MAX or precise,
+                          "the skew is implausible: rerun without --refine-skew", std=sd_s))
+    # principal point
+    u, v = cx / w, cy / h
+    plo, phi = config.principal
+    if "principal point at the image centre" in assumed:
+        out.append(_check("principal_point", [u, v], "assumed", True, "", assumed=True))
+    else:
+        sd_pp = float(max(sd[2], sd[3]))
+        precise = bool(np.isfinite(sd_pp) and Z999 * sd_pp < PRECISE_PP_FRACTION * w)
+        inside = plo <= u <= phi and plo <= v <= phi
+        out.append(_check("principal_point", [u, v], [plo, phi], inside or precise,
+                          "the principal point lies outside the image's central region and is not well measured: "
+                          "take views with more varied rotations (tilt and roll the camera); cropped images move it",
+                          std_px=[sd[2], sd[3]], precise=precise))
+    # focal length from the fields of view of a pinhole lens
+    f = 0.5 * (fx + fy)
+    f_lo = 0.5 * w / math.tan(math.radians(FOV_RANGE_DEG[1]) / 2)
+    f_hi = 0.5 * w / math.tan(math.radians(FOV_RANGE_DEG[0]) / 2)
+    sd_f = 0.5 * math.sqrt(max(cov[0, 0] + cov[1, 1] + 2 * cov[0, 1], 0.0)) if np.isfinite(sd[0]) else float("nan")
+    precise = bool(np.isfinite(sd_f) and Z999 * sd_f < PRECISE_FOCAL * f)
+    fov = 2 * math.degrees(math.atan(0.5 * w / f)) if f > 0 else float("nan")
+    out.append(_check("focal_length", f, [f_lo, f_hi], (f_lo <= f <= f_hi) or (f > 0 and precise),
+                      "the focal length is outside what a pinhole lens gives (a field of view of 5-150 degrees): a "
+                      "fisheye lens is outside the model; otherwise the calibration failed", fov_deg=fov, std=sd_f))
+    return out
+
+
+# ---------------------------------------------------------------------- (e) agreement
+def check_agreement(K_self: np.ndarray, cov_self: np.ndarray, K: np.ndarray, cov: np.ndarray,
+                    inflate: float = 1.0, replicates: int = BOOTSTRAP) -> dict:
+    """(e): the focal length of the self-calibration against the final one. cov_self: the noise
+    bootstrap's covariance of K_self, its standard deviation multiplied by ``inflate`` (the Eq. 21
+    residual over its noise-only size when above 1, the Birge ratio); the limit the two-sided 99.9 %
+    quantile of Student's t with ``replicates - 1`` dof (the variance is estimated from them)."""
+    from scipy.stats import t as student_t
+
+    f_s = 0.5 * (K_self[0, 0] + K_self[1, 1])
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    var = lambda c: 0.25 * (c[0, 0] + c[1, 1] + 2 * c[0, 1])
+    what = ("the self-calibration and the bundle adjustment disagree on the focal length beyond their uncertainties: "
+            "one of them is wrong; take more photographs with varied rotations, check for lens distortion (--radial)")
+    rel = abs(f_s - f) / f
+    if np.all(np.isfinite(cov_self)) and np.all(np.isfinite(cov)):
+        v_s = var(cov_self) * max(1.0, float(inflate)) ** 2
+        sd = math.sqrt(max(v_s + var(cov), 1e-300))
+        z = abs(f_s - f) / sd
+        limit = float(student_t.ppf(1.0 - 0.0005, max(int(replicates) - 1, 1)))
+        return _check("self_calibration_agrees", z, limit, z <= limit, what, f_self=f_s, f_final=f, relative=rel,
+                      std_self=math.sqrt(max(v_s, 0.0)), std_final=math.sqrt(max(var(cov), 0.0)),
+                      inflate=max(1.0, float(inflate)), units="standard deviations")
+    return _check("self_calibration_agrees", rel, AGREE_RELATIVE, rel <= AGREE_RELATIVE, what, f_self=f_s,
+                  f_final=f, units="relative (no covariance of the self-calibration)")
+
+
+# ------------------------------------------------------------------------------- all of them
+def _to_original_cov(cov: np.ndarray, scale) -> np.ndarray:
+    sx, sy = (float(v) for v in scale)
+    d = np.array([1 / sx, 1 / sy, 1 / sx, 1 / sy, 1 / sx])
+    return cov * d[:, None] * d[None, :]
+
+
+def run_checks(ctx) -> list[dict]:
+    """Every check of the module docstring on a Context after the metric stage (ctx.projective,
+    ctx.calibration, ctx.metric, ctx.tracks, ctx.images, ctx.config). Quantities in pixels are
+    in the ORIGINAL images (as calibration.json). Returns the list of check dicts."""
+    proj, cal, m = ctx.projective, ctx.calibration, ctx.metric
+    ba = m.ba
+    cfg = ctx.config
+    sel = getattr(proj, "selected", None)
+    xy = np.asarray(ctx.tracks.xy, float)
+    size_w = tuple(ctx.images.size)
+    size_o = tuple(ctx.images.original_size)
+    scale = tuple(ctx.images.scale)
+    assumptions = list(cal.extra.get("assumptions", []))
+    constrained = bool(assumptions)
+    refine_skew = bool(getattr(cfg, "refine_skew", False)) and not constrained
+    reg = np.all(np.isfinite(ba.R), axis=(1, 2))
+    sigma = float(proj.sigma)
+    # the bootstrap's observations: the metric inliers of the tracks the projective stage used
+    use = np.zeros(np.asarray(ba.inliers).shape, bool)
+    cols = np.arange(use.shape[1]) if sel is None else np.asarray(sel)
+    use[:, cols] = np.asarray(ba.inliers, bool)[:, cols]
+    boot_res, boot_K = noise_bootstrap(ba, xy, use, sigma, size_w, refit=not constrained,
+                                       seed=int(getattr(cfg, "seed", 0)))
+    checks = [check_rotation_residual(proj, cal, size_w, boot_res),
+              check_observations_kept(proj, ba, sel, sigma),
+              check_converged(ba)]
+    try:
+        cov_w = intrinsics_covariance(ba, xy, reg, refine_skew=refine_skew,
+                                      refine_k1=bool(getattr(cfg, "radial", False)) or float(ba.k1) != 0.0,
+                                      constrained=constrained)
+    except (ValueError, IndexError, np.linalg.LinAlgError):
+        cov_w = np.full((5, 5), np.nan)
+    good = np.all(np.isfinite(boot_K), axis=1)
+    cov_self_w = np.cov(boot_K[good].T) if good.sum() >= 4 else np.full((5, 5), np.nan)
+    K = np.asarray(m.reconstruction.K, float)
+    K_self = np.asarray(m.reconstruction.K_self_calibration, float)
+    cov = _to_original_cov(cov_w, scale)
+    cov_self = _to_original_cov(cov_self_w, scale)
+    checks += check_plausible(K, cov, size_o, assumptions, refine_skew)
+    ratio = checks[0]["value"]
+    checks.append(check_agreement(K_self, cov_self, K, cov, inflate=ratio if ratio is not None else 1.0,
+                                  replicates=int(good.sum())))
+    return checks
+
+
+def failed(checks: list[dict]) -> list[dict]:
+    return [c for c in checks if not c["passed"]]
+
+
+def failure_message(bad: list[dict], out_path) -> str:
+    """One line naming the failed checks, what to do, and where the evidence is."""
+    def fmt(v):
+        if isinstance(v, list):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+    parts = [f"{c['name']} {fmt(c['value'])} (limit {fmt(c['limit'])})" for c in bad]
+    return (f"the calibration failed its acceptance checks: {'; '.join(parts)}. {bad[0]['what_to_do']}. "
+            f"No calibration.json was written; every check's value is in {out_path}; "
+            "--accept-unverified writes the result anyway, marked \"verified\": false")

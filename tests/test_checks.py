@@ -1,0 +1,279 @@
+"""The acceptance checks of pipeline.checks (issue 17): each trips on data made to fail exactly it;
+a failing check ends the run with exit 7, one line, diagnosis.json and no calibration.json;
+--accept-unverified writes calibration.json marked "verified": false; a good synthetic run and
+the sample images pass every check."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import pipeline.calibrate as calibrate_stage
+import pipeline.checks as checks_mod
+import pipeline.metric as metric_stage
+import pipeline.projective as projective_stage
+import pipeline.run as run_mod
+from pipeline.calibration_json import calibration_document
+from pipeline.cli import main
+from pipeline.report import render_report
+from sfmcal.errors import EXIT_CALIBRATION_FAILED
+from sfmcal.synthetic import random_scene
+from test_pipeline_stages import fake_ctx
+
+ROOT = Path(__file__).resolve().parents[1]
+ALL = {"self_calibration_residual", "observations_kept", "bundle_adjustment_converged", "aspect_ratio", "skew",
+       "principal_point", "focal_length", "self_calibration_agrees"}
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(7)
+    K = np.array([[1000.0, 0.0, 520.0], [0.0, 980.0, 490.0], [0.0, 0.0, 1.0]])
+    return random_scene(rng, 6, n_points=300, noise=0.5, K=K)
+
+
+@pytest.fixture(scope="module")
+def good(scene, tmp_path_factory):
+    """A synthetic run through the projective, calibrate and metric stages (6 views, 0.5 px)."""
+    ctx = fake_ctx(tmp_path_factory.mktemp("chk"), scene, scale=(0.5, 0.5))
+    ctx.extra = {}
+    projective_stage.stage(ctx)
+    calibrate_stage.stage(ctx)
+    metric_stage.stage(ctx)
+    return ctx
+
+
+def variant(ctx, **fields):
+    """A shallow copy of ctx whose metric (reconstruction, ba) and calibration may be changed."""
+    new = copy.copy(ctx)
+    new.metric = copy.copy(ctx.metric)
+    new.metric.reconstruction = copy.copy(ctx.metric.reconstruction)
+    new.metric.ba = dataclasses.replace(ctx.metric.ba)
+    new.calibration = copy.copy(ctx.calibration)
+    new.config = dataclasses.replace(ctx.config, **fields)
+    return new
+
+
+def failed_names(ctx) -> set[str]:
+    checks = checks_mod.run_checks(ctx)
+    assert {c["name"] for c in checks} == ALL
+    for c in checks:
+        json.dumps(c)
+        assert set(c) >= {"name", "value", "limit", "passed", "what_to_do"}
+    return {c["name"] for c in checks if not c["passed"]}
+
+
+@pytest.fixture
+def imprecise(monkeypatch):
+    """The BA's covariance of K made wide (5 % of the focal length in every entry): the data then do
+    not measure K precisely, so a K outside the plausibility windows must fail."""
+    def wide(ba, *a, **k):
+        f = 0.5 * (ba.K[0, 0] + ba.K[1, 1])
+        return np.diag([(0.05 * f) ** 2] * 5)
+    monkeypatch.setattr(checks_mod, "intrinsics_covariance", wide)
+
+
+def test_a_good_synthetic_run_passes_every_check(good):
+    checks = checks_mod.run_checks(good)
+    assert [c["name"] for c in checks if not c["passed"]] == []
+    by = {c["name"]: c for c in checks}
+    assert 0.3 < by["self_calibration_residual"]["value"] < 3.0  # the noise bootstrap predicts the residual
+    assert by["observations_kept"]["value"] > 0.95
+
+
+def test_residual_check_trips_on_a_wrong_self_calibration(good):
+    bad = variant(good)
+    K = bad.calibration.K.copy()
+    K[:2, :2] *= 1.25  # the plane at infinity kept, K 25 % off: the H^inf are no longer rotations
+    bad.calibration.K = K
+    assert failed_names(bad) == {"self_calibration_residual"}
+
+
+def test_observations_kept_trips_when_the_metric_step_loses_most_tracks(good):
+    bad = variant(good)
+    inl = bad.metric.ba.inliers.copy()
+    inl[:, : int(0.7 * inl.shape[1])] = False  # 70 % of the tracks gone
+    bad.metric.ba.inliers = inl
+    assert failed_names(bad) == {"observations_kept"}
+
+
+def test_converged_check_trips_on_a_capped_bundle_adjustment(good):
+    bad = variant(good)
+    bad.metric.ba.converged = False
+    assert failed_names(bad) == {"bundle_adjustment_converged"}
+
+
+def _with_K(ctx, change):
+    """K (original px) of the reconstruction changed by ``change(K)``, the self-calibration's with it
+    (so the agreement check sees the same focal length)."""
+    bad = variant(ctx)
+    rec = bad.metric.reconstruction
+    rec.K = change(rec.K.copy())
+    rec.K_self_calibration = change(rec.K_self_calibration.copy())
+    return bad
+
+
+def test_aspect_check_trips_on_an_implausible_imprecise_aspect(good, imprecise):
+    def stretch(K):
+        K[0, 0] *= 0.83  # fy / fx = 1.2 * 0.98, outside 0.87-1.18
+        K[1, 1] *= 1.0
+        return K
+    assert failed_names(_with_K(good, stretch)) == {"aspect_ratio"}
+
+
+def test_aspect_outside_the_window_passes_when_measured_precisely(good):
+    def stretch(K):
+        K[0, 0] *= 0.83
+        return K
+    checks = checks_mod.run_checks(_with_K(good, stretch))
+    aspect = next(c for c in checks if c["name"] == "aspect_ratio")
+    assert aspect["passed"] and aspect["detail"]["precise"] and aspect["value"] > aspect["limit"][1]
+
+
+def test_skew_check_trips_on_a_large_refined_skew(good, imprecise):
+    def skew(K):
+        K[0, 1] = 0.05 * K[0, 0]
+        return K
+    bad = _with_K(good, skew)
+    bad.config = dataclasses.replace(bad.config, refine_skew=True)
+    assert failed_names(bad) == {"skew"}
+    bad.config = dataclasses.replace(bad.config, refine_skew=False)  # held at 0: not measured, not checked
+    assert failed_names(bad) == set()
+
+
+def test_principal_point_check_trips_outside_the_central_region(good, imprecise):
+    def shift(K):
+        K[0, 2] = 0.8 * good.images.original_size[0]
+        return K
+    assert failed_names(_with_K(good, shift)) == {"principal_point"}
+
+
+def test_principal_point_assumed_on_a_critical_motion_is_not_checked(good, imprecise):
+    def shift(K):
+        K[0, 2] = 0.8 * good.images.original_size[0]
+        return K
+    bad = _with_K(good, shift)
+    bad.calibration.extra = dict(bad.calibration.extra, assumptions=["zero skew", "square pixels",
+                                                                     "principal point at the image centre"])
+    by = {c["name"]: c for c in checks_mod.run_checks(bad)}
+    assert by["principal_point"]["passed"] and by["principal_point"]["limit"] == "assumed"
+    assert by["aspect_ratio"]["limit"] == "assumed"
+
+
+def test_focal_check_trips_beyond_a_pinhole_field_of_view(good, imprecise):
+    def fisheye(K):
+        K[:2, :2] *= 0.05 * good.images.original_size[0] / K[0, 0]  # f = 0.05 w: a 169 degree field
+        return K
+    assert failed_names(_with_K(good, fisheye)) == {"focal_length"}
+
+
+def test_agreement_check_trips_when_self_calibration_and_ba_disagree(good):
+    bad = variant(good)
+    rec = bad.metric.reconstruction
+    Ks = rec.K_self_calibration.copy()
+    Ks[:2, :2] *= 1.10
+    rec.K_self_calibration = Ks
+    assert failed_names(bad) == {"self_calibration_agrees"}
+
+
+def test_covariance_of_K_matches_the_scatter_of_repeated_noise(scene):
+    """The BA covariance (JtJ inverse) predicts the focal length's spread over noise draws within a factor 2."""
+    from sfmcal.bundle import bundle_adjust
+
+    n = len(scene.cameras)
+    R, t, X, x0 = scene.R, scene.t, scene.points, scene.tracks_clean
+    rng = np.random.default_rng(1)
+    fs, sds = [], []
+    for _ in range(12):
+        xy = x0 + rng.normal(0, 0.5, x0.shape)
+        ba = bundle_adjust(scene.K, R, t, X, xy, max_nfev=50)
+        fs.append(ba.K[0, 0])
+        sds.append(np.sqrt(checks_mod.intrinsics_covariance(ba, xy, np.ones(n, bool))[0, 0]))
+    ratio = np.std(fs, ddof=1) / np.mean(sds)
+    assert 0.5 < ratio < 2.0, ratio
+
+
+# ------------------------------------------------------------------------ through the pipeline
+def _fake_run(monkeypatch, good, converged: bool):
+    """Register stages that hand ``good``'s results to run_pipeline (the metric one with its BA
+    marked converged or not); export and report do nothing."""
+    def images(ctx):
+        ctx.images = good.images
+
+    def upstream(ctx):
+        ctx.tracks = good.tracks
+
+    def projective(ctx):
+        ctx.projective = good.projective
+
+    def calibrate(ctx):
+        ctx.calibration = good.calibration
+
+    def metric(ctx):
+        ctx.metric = copy.copy(good.metric)
+        ctx.metric.ba = dataclasses.replace(good.metric.ba, converged=converged)
+
+    reg = dict(run_mod._REGISTERED)
+    monkeypatch.setattr(run_mod, "_REGISTERED", reg)
+    reg.update(images=images, features=lambda c: None, matching=lambda c: None, two_view=lambda c: None,
+               tracks=upstream, projective=projective, calibrate=calibrate, metric=metric,
+               export=lambda c: None, report=lambda c: None)
+
+
+def test_a_failing_check_exits_7_with_one_line_and_a_diagnosis(tmp_path, monkeypatch, capsys, good):
+    _fake_run(monkeypatch, good, converged=False)
+    out = tmp_path / "o"
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(tmp_path), "-o", str(out), "-q"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == EXIT_CALIBRATION_FAILED
+    assert len(err) == 1 and err[0].startswith("sfmcal: error: the calibration failed its acceptance checks")
+    assert "bundle_adjustment_converged" in err[0] and "--accept-unverified" in err[0]
+    assert not (out / "calibration.json").exists()
+    diag = json.loads((out / "diagnosis.json").read_text())
+    assert diag["verified"] is False and diag["failed"] == ["bundle_adjustment_converged"]
+    assert {c["name"] for c in diag["checks"]} == ALL
+    assert "diagnosis.json" in json.loads((out / ".sfmcal-manifest.json").read_text())["files"]
+
+
+def test_accept_unverified_writes_calibration_marked_unverified(tmp_path, monkeypatch, capsys, good):
+    _fake_run(monkeypatch, good, converged=False)
+    out = tmp_path / "o"
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(tmp_path), "-o", str(out), "-q", "--accept-unverified"])
+    assert e.value.code == 0
+    doc = json.loads((out / "calibration.json").read_text())
+    assert doc["verified"] is False and doc["failed_checks"] == ["bundle_adjustment_converged"]
+    assert {c["name"] for c in doc["checks"]} == ALL and not (out / "diagnosis.json").exists()
+
+
+def test_a_verified_result_lists_its_checks_in_calibration_json_and_the_report(tmp_path, monkeypatch, good):
+    _fake_run(monkeypatch, good, converged=True)
+    out = tmp_path / "o"
+    run_mod.run_pipeline(tmp_path, out, run_mod.PipelineConfig(mesh="none"))
+    doc = json.loads((out / "calibration.json").read_text())
+    assert doc["verified"] is True and "failed_checks" not in doc
+    assert [c["passed"] for c in doc["checks"]] == [True] * len(ALL)
+    page = render_report(good.metric.reconstruction, good.calibration, checks=doc["checks"])
+    assert "Acceptance checks" in page and "observations_kept" in page and "FAILED" not in page
+    failing = [dict(c, passed=False) if c["name"] == "skew" else c for c in doc["checks"]]
+    assert "FAILED" in render_report(good.metric.reconstruction, good.calibration, checks=failing)
+    good.extra["checks"] = doc["checks"]
+    assert calibration_document(good)["verified"] is True
+
+
+@pytest.mark.slow
+def test_the_sample_images_pass_every_check(tmp_path):
+    """`sfmcal run sample_images` (about 40 s): verified, every check passed."""
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(ROOT / "sample_images"), "-o", str(tmp_path / "out"), "-q", "--mesh", "none"])
+    assert e.value.code == 0
+    doc = json.loads((tmp_path / "out" / "calibration.json").read_text())
+    assert doc["verified"] is True, [c for c in doc["checks"] if not c["passed"]]
+    assert {c["name"] for c in doc["checks"]} == ALL
