@@ -13,7 +13,12 @@ Keys (every K and pixel quantity for the ORIGINAL image size, the images as give
     images_used          names of the images in the largest connected group (tracks)
     points               number of 3D points after bundle adjustment
     reprojection_error_px  {"mean", "median", "rms"} after bundle adjustment, original px
-    radial_k1            k1 on normalised coordinates (0 unless --radial)
+    radial_k1            k1 on normalised coordinates (0 for the pinhole model)
+    camera_model         "pinhole", "radial" (k1) or "radial2" (k1, k2): --camera-model, or by auto the
+                         simplest model a likelihood-ratio test does not reject (:mod:`pipeline.distortion`)
+    distortion           {model, k1, k2, sigma_k1, sigma_k2, test: the test's figures (per model SSR,
+                         dof, sigma, k; each statistic, threshold, rejected), outer_iterations: the
+                         self-calibration redone on the undistorted tracks (one iteration)}
     assumptions          what K was NOT calibrated but assumed: [] normally; on a critical motion
                          with --critical-motion constrain, ["zero skew", "square pixels",
                          "principal point at the image centre"] (only the focal length is measured)
@@ -72,6 +77,8 @@ def calibration_document(ctx) -> dict:
             "rms": float(np.sqrt(np.mean(err**2))) if len(err) else None,
         },
         "radial_k1": float(rec.radial_k1),
+        "camera_model": getattr(rec, "camera_model", "pinhole"),
+        "distortion": (getattr(ctx, "extra", None) or {}).get("distortion"),
         "assumptions": list(cal.extra.get("assumptions", [])),
         **({"stratified_failure": cal.extra["stratified_failure"]} if "stratified_failure" in cal.extra else {}),
         "rotation_axis_spread": cal.extra.get("rotation_axis_spread"),

@@ -81,7 +81,11 @@ def cli() -> None:
               help="Surface reconstruction for mesh.ply / mesh.obj.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of every random choice.")
 @click.option("--refine-skew", is_flag=True, help="Let the bundle adjustment refine the skew K[0,1] (held at 0 by default).")
-@click.option("--radial", is_flag=True, help="Refine a radial distortion coefficient k1 in the bundle adjustment.")
+@click.option("--radial", is_flag=True, help="Alias of --camera-model radial.")
+@click.option("--camera-model", type=click.Choice(("auto", "pinhole", "radial", "radial2")), default="auto",
+              show_default=True,
+              help="Lens model: pinhole, radial (k1), radial2 (k1, k2), or auto: the simplest one the residuals "
+                   "of the bundle adjustment do not reject (likelihood-ratio test at 99.9 %).")
 @click.option("--critical-motion", type=click.Choice(CRITICAL_MOTION), default=CRITICAL_MOTION[0], show_default=True,
               help="If the views rotate about one axis (a turntable: the full K cannot be self-calibrated): "
                    "'constrain' calibrates the focal length ASSUMING zero skew, square pixels and a centred "
@@ -93,12 +97,13 @@ def cli() -> None:
               help="Reuse an existing output folder: replace sfmcal's own files, keep everything else.")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
 @click.option("-v", "--verbose", is_flag=True, help="Details per stage; tracebacks of internal errors.")
-def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, radial, critical_motion,
+def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, radial, camera_model, critical_motion,
                 accept_unverified, overwrite, quiet, verbose) -> None:
     """Calibrate the camera of the photographs in IMAGE_DIR and write the results to -o OUT."""
     logger = log_mod.configure(quiet=quiet, verbose=verbose)
     config = PipelineConfig(max_size=max_size, method=method, mesh=mesh, seed=seed, refine_skew=refine_skew,
-                            radial=radial, critical_motion=critical_motion, accept_unverified=accept_unverified)
+                            radial=radial, camera_model=camera_model, critical_motion=critical_motion,
+                            accept_unverified=accept_unverified)
     summary = run_pipeline(image_dir, out_dir, config, overwrite=overwrite)
     total = sum(summary.get("timings", {}).values())
     logger.info(f"done in {total:.1f} s; results in {out_dir}")

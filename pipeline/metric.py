@@ -9,11 +9,15 @@ From the metric cameras of the self-calibration (``K [R_i | t_i]``, working pixe
    ``PRE_BA_OUTLIER_PX = 10`` px in each (stray matches that the projective step never saw);
 3. :func:`sfmcal.bundle.bundle_adjust` (first on the tracks of the projective stage, then —
    all tracks triangulated again with the adjusted cameras — on all of them) with the Huber loss (``HUBER_PX = 1`` px) over
-   fx, fy, cx, cy, the poses and the points — skew held at 0 unless ``config.refine_skew``, a
-   radial k1 only with ``config.radial`` — then observations above ``OUTLIER_PX = 2`` px are
-   removed and the adjustment rerun (inside ``bundle_adjust``);
+   fx, fy, cx, cy, the poses and the points — skew held at 0 unless ``config.refine_skew`` — then
+   observations above ``OUTLIER_PX = 2`` px are removed and the adjustment rerun (inside
+   ``bundle_adjust``); the lens model (pinhole, radial k1, radial2 k1 k2) is decided from its
+   residuals by :mod:`pipeline.distortion` (``config.camera_model``, default auto), which, when
+   distortion is kept, redoes the projective reconstruction and the self-calibration on the
+   undistorted tracks and adjusts again (``ctx.calibration`` and ``ctx.projective`` are then the
+   straight-ray ones; the first pass's stay in ``ctx.extra["first_pass"]``);
 4. K converted to the original image size (:meth:`ImageSet.K_to_original`), observations by
-   :meth:`ImageSet.to_original`; poses and k1 (on normalised coordinates) are unchanged by the
+   :meth:`ImageSet.to_original`; poses and k1, k2 (on normalised coordinates) are unchanged by the
    resize. The result, a :class:`~pipeline.reconstruction.MetricReconstruction`, goes to
    ``ctx.metric`` for the export stage; points keep the colours of their tracks.
 
@@ -27,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.distortion import fit_lens
 from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
 from sfmcal.bundle import BundleResult
@@ -54,7 +59,8 @@ class MetricResult:
 
 
 def build_reconstruction(ba: BundleResult, reg: np.ndarray, xy: np.ndarray, images, image_index: np.ndarray,
-                         colours: np.ndarray, K_self_working: np.ndarray) -> MetricReconstruction:
+                         colours: np.ndarray, K_self_working: np.ndarray,
+                         camera_model: str = "pinhole") -> MetricReconstruction:
     """The MetricReconstruction in ORIGINAL pixels from a BundleResult in working pixels.
 
     xy: (n, m, 2) working px; images: the ImageSet; image_index: (n,) indices into it;
@@ -76,7 +82,7 @@ def build_reconstruction(ba: BundleResult, reg: np.ndarray, xy: np.ndarray, imag
         R=R, t=t, registered=reg,
         points=ba.points[keep], colors=colours[keep],
         obs_point=new_index[pj], obs_image=ci, obs_xy=images.to_original(xy[ci, pj]),
-        radial_k1=ba.k1,
+        radial_k1=ba.k1, radial_k2=ba.k2, camera_model=camera_model,
     )
 
 
@@ -90,17 +96,24 @@ def stage(ctx) -> None:
     constrained = "assumptions" in cal.extra
     ctx.stage_fingerprint("metric", {"skew": refine_skew, "radial": radial, "huber": HUBER_PX,
                                      "out": OUTLIER_PX, "constrained": constrained,
-                                     "sigma": round(float(getattr(ctx.projective, "sigma", 0.0)), 6), "v": 5})
+                                     "camera_model": getattr(cfg, "camera_model", "auto"),
+                                     "sigma": round(float(getattr(ctx.projective, "sigma", 0.0)), 6), "v": 6})
     if constrained and refine_skew:
         log.warning("--refine-skew ignored: the motion is critical and the skew is held at 0 (an assumption "
                     "of the constrained calibration)")
     xy = ctx.tracks.xy
-    subset = getattr(ctx.projective, "selected", None)
-    ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, refine_k1=radial, subset=subset,
-                            constrained=constrained, sigma=getattr(ctx.projective, "sigma", None))
-    rec = build_reconstruction(ba, reg, xy, ctx.images, ctx.tracks.images, ctx.tracks.colours, cal.K)
+    lens = fit_lens(ctx, refine_skew)
+    ba, reg = lens.ba, lens.reg
+    if getattr(ctx, "extra", None) is None:  # a bare context (tests) has no ``extra``
+        ctx.extra = {}
+    if lens.calibration is not cal:  # the self-calibration redone on straight rays
+        ctx.extra["first_pass"] = {"calibration": cal, "projective": ctx.projective}
+        ctx.calibration, ctx.projective, cal = lens.calibration, lens.projective, lens.calibration
+    ctx.extra["distortion"] = lens.document
+    rec = build_reconstruction(ba, reg, xy, ctx.images, ctx.tracks.images, ctx.tracks.colours, cal.K, lens.model)
     err = rec.reprojection_errors()
     ctx.metric = MetricResult(rec, ba.K, np.asarray(cal.K, float), ba, err)
+    ctx.summary.update(camera_model=lens.model, distortion={"k1": ba.k1, "k2": ba.k2})
     ctx.summary.update(registered_images=int(reg.sum()), points=int(rec.n_points),
                        reprojection_error_px={"mean": float(np.mean(err)), "median": float(np.median(err)),
                                               "rms": float(np.sqrt(np.mean(err**2)))})

@@ -63,7 +63,11 @@ class PipelineConfig:
     mesh: surface reconstruction (``--mesh``).
     seed: seed of the run's ``numpy.random.Generator`` (``--seed``).
     refine_skew: let the metric bundle adjustment change the skew K[0, 1] (else held at 0).
-    radial: refine one radial distortion coefficient k1 in the metric bundle adjustment.
+    radial: refine one radial distortion coefficient k1 in the metric bundle adjustment (an alias of
+    ``camera_model="radial"``; ``--radial``).
+    camera_model: "pinhole", "radial" (k1), "radial2" (k1, k2) or "auto" (decided from the residuals
+    of the metric bundle adjustment by likelihood-ratio tests; :mod:`pipeline.distortion`,
+    ``--camera-model``).
     critical_motion: when self-calibration fails because the views rotate about one axis,
     "constrain" calibrates the focal length alone under stated assumptions (zero skew, square
     pixels, centred principal point; reported in calibration.json), "fail" stops with exit 7
@@ -84,10 +88,16 @@ class PipelineConfig:
     seed: int = 0
     refine_skew: bool = False
     radial: bool = False
+    camera_model: str = "auto"
     critical_motion: str = "constrain"
     accept_unverified: bool = False
 
     def __post_init__(self) -> None:
+        if self.radial and self.camera_model == "auto":
+            self.camera_model = "radial"
+        if self.camera_model not in ("pinhole", "radial", "radial2", "auto"):
+            raise SfmcalError(f"unknown --camera-model {self.camera_model!r}; choose one of pinhole, radial, "
+                              f"radial2, auto", EXIT_USAGE)
         if self.critical_motion not in CRITICAL_MOTION:
             raise SfmcalError(f"unknown --critical-motion {self.critical_motion!r}; choose one of "
                               f"{', '.join(CRITICAL_MOTION)}", EXIT_USAGE)

@@ -1,0 +1,140 @@
+"""The lens model of a run, decided from the data, and the self-calibration redone on straight rays.
+
+Called by the metric stage (:func:`pipeline.metric.stage`) in place of a single
+:func:`sfmcal.metric.metric_bundle`:
+
+1. ``--camera-model auto`` (the default): the pinhole metric bundle adjustment, then
+   :func:`sfmcal.metric.select_camera_model` — pinhole, radial (k1), radial2 (k1, k2) by
+   likelihood-ratio tests at 99.9 % on the common observations. ``pinhole|radial|radial2``: that model.
+2. If the model has distortion, one outer iteration (Hartley & Zisserman §7.4: correct the
+   measurements, then treat the camera as linear): the tracks are undistorted with the k found
+   (:func:`sfmcal.distortion.undistort_pixels`, working px), the projective reconstruction
+   (:func:`pipeline.projective.reconstruct`) and the self-calibration
+   (:func:`sfmcal.calibrate.calibrate_cameras`, the run's method, seed and critical-motion rule) run
+   again on them — so ``K_self_calibration`` comes from straight rays — and the metric bundle
+   adjustment with the model is started from that calibration and k on the original tracks.
+   One iteration only (stated in calibration.json): the k of the first pass is within its sigma
+   of the final one on the distortion corpus (docs/BENCHMARKS.md), so a second pass would
+   change the undistorted tracks by a fraction of their noise.
+   If the second self-calibration fails, the first one is kept and a warning says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.log import get_logger
+from sfmcal.bundle import BundleResult
+from sfmcal.distortion import undistort_pixels
+from sfmcal.errors import SfmcalError
+from sfmcal.metric import CAMERA_MODELS, ModelSelection, metric_bundle, select_camera_model
+
+log = get_logger("distortion")
+
+#: the outer iterations (undistort, projective, self-calibration, metric BA) when distortion is kept
+OUTER_ITERATIONS = 1
+
+
+@dataclass
+class LensResult:
+    """ba, reg: the final metric BA (working px) and registered views; model: the camera model;
+    selection: the ModelSelection of ``auto`` (None for a fixed model); calibration, projective:
+    the self-calibration and projective reconstruction the final BA started from (the straight-ray
+    ones when distortion was kept); document: the ``distortion`` entry of calibration.json."""
+
+    ba: BundleResult
+    reg: np.ndarray
+    model: str
+    selection: ModelSelection | None
+    calibration: object
+    projective: object
+    document: dict = field(default_factory=dict)
+
+
+def fit_lens(ctx, refine_skew: bool) -> LensResult:
+    """Steps 1-2 of the module docstring on a Context after the calibrate stage
+    (ctx.calibration, ctx.projective, ctx.tracks, ctx.images, ctx.config)."""
+    cfg = ctx.config
+    wanted = getattr(cfg, "camera_model", "auto")
+    if wanted == "auto" and bool(getattr(cfg, "radial", False)):
+        wanted = "radial"
+    cal, proj = ctx.calibration, ctx.projective
+    xy = ctx.tracks.xy
+    constrained = "assumptions" in cal.extra
+    sigma = getattr(proj, "sigma", None)
+    subset = getattr(proj, "selected", None)
+    selection = None
+    if wanted == "auto":
+        ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, subset=subset,
+                                constrained=constrained, sigma=sigma)
+        selection = select_camera_model(ba, xy, refine_skew=refine_skew, constrained=constrained, sigma=sigma)
+        model = selection.chosen
+        if model == "pinhole":
+            return LensResult(ba, reg, model, selection, cal, proj, _document(model, ba, selection, None))
+        fit = selection.fits[model]
+        K0, k0 = fit.ba.K, fit.k
+    else:
+        model = wanted
+        f1, f2 = CAMERA_MODELS[model]
+        ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, refine_k1=f1, refine_k2=f2,
+                                subset=subset, constrained=constrained, sigma=sigma)
+        if model == "pinhole":
+            return LensResult(ba, reg, model, None, cal, proj, _document(model, ba, None, None))
+        K0, k0 = ba.K, (ba.k1, ba.k2)
+    f1, f2 = CAMERA_MODELS[model]
+    outer = []
+    for it in range(OUTER_ITERATIONS):
+        straight = undistort_pixels(xy, K0, *k0)
+        try:
+            proj2, cal2 = _recalibrate(ctx, straight)
+        except SfmcalError as err:
+            log.warning(f"the self-calibration on the undistorted tracks failed ({err}); K_self_calibration is "
+                        "the one from the distorted tracks")
+            outer.append({"iteration": it + 1, "k_undistorted_with": list(map(float, k0)), "failed": str(err)})
+            break
+        constrained2 = "assumptions" in cal2.extra
+        ba2, reg2 = metric_bundle(cal2.K, cal2.cameras, xy, refine_skew=refine_skew, refine_k1=f1, refine_k2=f2,
+                                  subset=getattr(proj2, "selected", None), constrained=constrained2,
+                                  sigma=getattr(proj2, "sigma", None), k_start=tuple(k0))
+        outer.append({"iteration": it + 1, "k_undistorted_with": list(map(float, k0)),
+                      "K_self_calibration_working": np.asarray(cal2.K, float).tolist(),
+                      "projective_rms_px": float(proj2.reprojection_rms), "k_after": [ba2.k1, ba2.k2]})
+        ba, reg, cal, proj = ba2, reg2, cal2, proj2
+        K0, k0 = ba.K, (ba.k1, ba.k2)
+    log.info(f"lens: {model}, k1 {ba.k1:.5f}, k2 {ba.k2:.5f}; self-calibration redone on the undistorted tracks "
+             f"({len(outer)} outer iteration)")
+    return LensResult(ba, reg, model, selection, cal, proj, _document(model, ba, selection, outer))
+
+
+def _recalibrate(ctx, straight: np.ndarray):
+    """The projective reconstruction and the self-calibration of the undistorted tracks ``straight``
+    (n, m, 2) working px, with the run's seed, method and critical-motion rule."""
+    from pipeline.projective import reconstruct
+    from sfmcal.calibrate import calibrate_cameras
+
+    names = [ctx.images.names[k] for k in ctx.tracks.images]
+    rec, sel = reconstruct(straight, ctx.stage_rng("projective"), ctx.images.size, names)
+    rec.selected = sel
+    cal = calibrate_cameras(rec.cameras, ctx.images.size, method=ctx.config.method, seed=ctx.config.seed,
+                            points=rec.points, critical_motion=getattr(ctx.config, "critical_motion", "fail"))
+    log.info(f"straight rays: projective RMS {rec.reprojection_rms:.2f} px; K_self_calibration fx {cal.K[0, 0]:.1f} "
+             f"fy {cal.K[1, 1]:.1f} pp ({cal.K[0, 2]:.1f}, {cal.K[1, 2]:.1f}) (working px)")
+    return rec, cal
+
+
+def _document(model: str, ba: BundleResult, selection: ModelSelection | None, outer: list | None) -> dict:
+    """The ``distortion`` entry of calibration.json: k1, k2 (normalised coordinates), their sigma,
+    the model test's figures and the outer iterations."""
+    sk = (float("nan"), float("nan"))
+    if selection is not None:
+        sk = selection.fits[model].sigma_k
+    doc = {"model": model, "k1": float(ba.k1), "k2": float(ba.k2),
+           "sigma_k1": None if not np.isfinite(sk[0]) else float(sk[0]),
+           "sigma_k2": None if not np.isfinite(sk[1]) else float(sk[1]),
+           "test": selection.summary() if selection is not None else None,
+           "outer_iterations": outer or [],
+           "note": ("k on normalised coordinates: u_d = u (1 + k1 r^2 + k2 r^4); sigma_k from the model test's "
+                    "least-squares fit (sigma^2 (J^T J)^-1, poses and points marginalised)")}
+    return doc
