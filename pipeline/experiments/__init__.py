@@ -4,7 +4,8 @@
 (:mod:`pipeline.experiments.seed`); see docs/EXPERIMENTS.md. ``sfmcal experiment corpus -o DIR``
 renders and calibrates issue 11's robustness corpus (:mod:`pipeline.experiments.corpus`);
 ``sfmcal experiment projective DATASET... -o DIR`` times the projective stage
-(:mod:`pipeline.experiments.projective_speed`); see docs/BENCHMARKS.md.
+(:mod:`pipeline.experiments.projective_speed`); ``sfmcal experiment distortion -o DIR`` renders and
+calibrates issue 16's distortion corpus (:mod:`pipeline.experiments.distortion_corpus`); see docs/BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -124,3 +125,28 @@ def floor_command(datasets, out_dir, runs, quiet) -> None:
 
     log_mod.configure(quiet=quiet)
     click.echo(truth_floor.main(list(datasets), out_dir, list(runs)), nl=False)
+
+
+@command.command("distortion")
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Folder for set_XX/ (distorted images, ground truth, the run) and distortion.json / .md.")
+@click.option("--only", default=None, help="Comma-separated set numbers, e.g. 0,7 (default: all).")
+@click.option("--render-only", is_flag=True, help="Render the sets (cached) and stop.")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
+def distortion_command(out_dir, only, render_only, quiet) -> None:
+    """The distortion corpus (issue 16): rendered sets through radial lenses (k1 -0.25..+0.15, some
+    k1 + k2), calibrated with the defaults and measured against the truth; writes OUT/distortion.md."""
+    import shlex
+
+    from pipeline import log as log_mod
+    from pipeline.experiments import distortion_corpus as dc
+    from pipeline.peer import machine_description
+
+    log_mod.configure(quiet=quiet)
+    indices = dc.parse_only(only, len(dc.LENSES)) if only else None
+    cmd = f"sfmcal experiment distortion -o {shlex.quote(str(out_dir))}" + (f" --only {only}" if only else "")
+    rows = dc.run_distortion_corpus(out_dir, indices, render_only, command=cmd, machine=machine_description())
+    if render_only:
+        click.echo(f"rendered into {out_dir}")
+        return
+    click.echo((Path(out_dir) / "distortion.md").read_text(encoding="utf-8") if rows else "", nl=False)
