@@ -1,0 +1,161 @@
+"""Issue 16: radial distortion found and calibrated without being asked.
+
+The k2 column of the BA's Jacobian; the lens model chosen by likelihood ratio (pinhole kept on a
+pinhole scene, radial found on the same scene through a k1 = -0.1 lens); the undistort / distort
+round trip; the self-calibration redone on straight rays through the pipeline's stages; and (slow)
+a Strecha set, whose images are undistorted, staying pinhole.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import pipeline.calibrate as calibrate_stage
+import pipeline.metric as metric_stage
+import pipeline.projective as projective_stage
+from pipeline.images import ImageSet
+from pipeline.layout import OutputDir
+from pipeline.run import PipelineConfig
+from sfmcal.bundle import project_with_jacobian
+from sfmcal.distortion import distort_normalised, distort_pixels, undistort_normalised, undistort_pixels
+from sfmcal.linalg import rotation_about_axis
+from sfmcal.metric import LR_LEVEL, metric_bundle, select_camera_model
+from sfmcal.synthetic import random_scene
+
+#: a realistic lens for random_scene: focal 800 px on 1000x1000 (HZ §7.4's barrel at k1 < 0)
+K_LENS = np.array([[800.0, 0.0, 505.0], [0.0, 790.0, 492.0], [0.0, 0.0, 1.0]])
+NOISE_PX = 0.5
+
+
+def test_k2_jacobian_column_matches_finite_differences():
+    """x depends linearly on k2 (d x / d k2 = K[:2, :2] u r^4), so a forward difference is exact up
+    to rounding: |x| ~ 1e3 px, eps 2e-16, step 1e-6 -> ~1e-7 px / 1e-6 = 1e-1 relative worst, far less
+    in practice; 1e-6 relative is 30x the rounding of these magnitudes."""
+    rng = np.random.default_rng(3)
+    L = 9
+    K = np.array([[800.0, 2.0, 320.0], [0.0, 780.0, 250.0], [0.0, 0.0, 1.0]])
+    R = np.stack([rotation_about_axis(rng.normal(size=3), rng.uniform(0, 1)) for _ in range(L)])
+    t = rng.normal(size=(L, 3)) + [0, 0, 3]
+    X = rng.normal(size=(L, 3))
+    k1, k2, h = -0.1, 0.03, 1e-3
+    x, Jg, _, _ = project_with_jacobian(K, k1, R, t, X, True, True, k2=k2, refine_k2=True)
+    num = (project_with_jacobian(K, k1, R, t, X, with_jacobian=False, k2=k2 + h)
+           - project_with_jacobian(K, k1, R, t, X, with_jacobian=False, k2=k2 - h)) / (2 * h)
+    np.testing.assert_allclose(Jg[:, :, -1], num, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("k1,k2", [(-0.25, 0.0), (0.15, 0.0), (-0.2, 0.05), (0.08, -0.02)])
+def test_undistort_inverts_distort(k1, k2):
+    """Within the monotone range of r (1 + k1 r^2 + k2 r^4) (|u| <= 0.8 here) the fixed point
+    converges to its tolerance, 1e-12 normalised = 1e-9 px at 1000 px focal; both directions."""
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-0.55, 0.55, (5000, 2))
+    np.testing.assert_allclose(undistort_normalised(distort_normalised(u, k1, k2), k1, k2), u, atol=1e-11)
+    x = rng.uniform([0, 0], [1024, 768], (5000, 2))
+    K = np.array([[1000.0, 0.0, 500.0], [0.0, 990.0, 380.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(distort_pixels(undistort_pixels(x, K, k1, k2), K, k1, k2), x, atol=1e-8)
+    np.testing.assert_allclose(undistort_pixels(distort_pixels(x, K, k1, k2), K, k1, k2), x, atol=1e-8)
+    nan = np.full((3, 2), np.nan)
+    assert np.isnan(undistort_pixels(nan, K, k1, k2)).all()
+
+
+def _lens_scene(seed: int, k1: float):
+    """A random §7.1 scene through the lens (K_LENS, k1), Gaussian noise NOISE_PX on each coordinate."""
+    rng = np.random.default_rng(seed)
+    s = random_scene(rng, 8, n_points=300, K=K_LENS, object_width=250)
+    xy = distort_pixels(s.tracks_clean, K_LENS, k1) + rng.normal(0.0, NOISE_PX, s.tracks_clean.shape)
+    return s, xy
+
+
+def test_likelihood_ratio_keeps_pinhole_on_a_pinhole_scene():
+    """Under the pinhole model each statistic is chi-square with 1 or 2 dof: P(> 10.83 | 1 dof) =
+    0.001, so the seeded scene stays pinhole; k1's sigma covers the k1 the radial fit finds
+    (|k1| < 4 sigma: a 6e-5 two-sided chance)."""
+    s, xy = _lens_scene(0, 0.0)
+    ba, _ = metric_bundle(K_LENS, s.cameras, xy, sigma=NOISE_PX)
+    sel = select_camera_model(ba, xy, sigma=NOISE_PX)
+    assert sel.chosen == "pinhole" and sel.level == LR_LEVEL
+    assert all(not t["rejected"] and t["statistic"] < t["threshold"] for t in sel.tests)
+    radial = sel.fits["radial"]
+    assert abs(radial.k[0]) < 4 * radial.sigma_k[0]
+    # the residual sigma estimates the noise: sqrt(SSR / dof) within 5 % of 0.5 px (~2 x 2400 residuals)
+    assert abs(np.sqrt(sel.fits["pinhole"].sigma2) / NOISE_PX - 1) < 0.05
+
+
+def test_likelihood_ratio_finds_the_radial_lens():
+    """The same scene through k1 = -0.1: the pinhole model is rejected by orders of magnitude, radial2
+    does not improve on radial (k2 = 0 is true), and k1 is found within 4 sigma."""
+    s, xy = _lens_scene(0, -0.1)
+    ba, _ = metric_bundle(K_LENS, s.cameras, xy, sigma=NOISE_PX)
+    sel = select_camera_model(ba, xy, sigma=NOISE_PX)
+    assert sel.chosen == "radial"
+    by = {(t["simple"], t["complex"]): t for t in sel.tests}
+    assert by[("pinhole", "radial")]["statistic"] > 100 * by[("pinhole", "radial")]["threshold"]
+    assert not by[("radial", "radial2")]["rejected"]
+    radial = sel.fits["radial"]
+    assert abs(radial.k[0] + 0.1) < 4 * radial.sigma_k[0]
+    assert np.hypot(*(radial.ba.K[:2, 2] - K_LENS[:2, 2])) < 2.0  # the pinhole fit is pulled 3-10 px
+    json.dumps(sel.summary())
+
+
+def _ctx(tmp_path, xy, size, **config):
+    n = len(xy)
+    images = ImageSet(names=[f"v{i}.png" for i in range(n)], colour=[], grey=[], original_size=size, size=size,
+                      scale=(1.0, 1.0), file_hashes=["x"] * n)
+    ctx = SimpleNamespace(out=OutputDir(tmp_path / "out"), config=PipelineConfig(**config), images=images,
+                          tracks=SimpleNamespace(xy=xy, images=np.arange(n), colours=np.full((xy.shape[1], 3), 7, np.uint8)),
+                          cached=[], summary={}, timings={}, fingerprints={}, extra={})
+    ctx.stage_fingerprint = lambda name, part: name
+    ctx.stage_rng = lambda name: np.random.default_rng(0)
+    return ctx
+
+
+def test_outer_iteration_gives_the_self_calibration_straight_rays(tmp_path):
+    """Through the projective, calibrate and metric stages on a distorted scene (k1 = -0.05; at -0.08
+    and -0.1 the self-calibration of the bent rays of some seeded scenes finds no plausible K at
+    all): auto keeps radial, and K_self_calibration — redone on the undistorted tracks — lands on
+    the true principal point (within 3 px at 0.5 px noise, measured 0.14 px; the first pass, on bent
+    rays, 14 px off), the final K within 1 px."""
+    s, xy = _lens_scene(2, -0.05)
+    ctx = _ctx(tmp_path, xy, s.image_size, mesh="none")
+    projective_stage.stage(ctx)
+    calibrate_stage.stage(ctx)
+    metric_stage.stage(ctx)
+    assert ctx.summary["camera_model"] == "radial"
+    first = ctx.extra["first_pass"]["calibration"].K
+    K_self = ctx.calibration.K
+    pp = lambda K: float(np.hypot(*(K[:2, 2] / K[2, 2] - K_LENS[:2, 2])))  # noqa: E731
+    assert pp(K_self) < 3.0 and pp(K_self) < pp(first)
+    assert ctx.metric.reconstruction.camera_model == "radial"
+    K = ctx.metric.K_working
+    assert pp(K) < 1.0 and abs(K[0, 0] / K_LENS[0, 0] - 1) < 2e-3
+    doc = ctx.extra["distortion"]
+    assert doc["model"] == "radial" and len(doc["outer_iterations"]) == 1
+    assert abs(doc["k1"] + 0.05) < 4 * doc["sigma_k1"] + 1e-3
+
+
+DATASETS = (Path(__file__).resolve().parent.parent.parent / "shared" / "datasets").resolve()
+
+
+@pytest.mark.slow
+def test_strecha_set_stays_pinhole(tmp_path):
+    """fountain-P11's images are undistorted (Strecha et al. 2008): auto keeps the pinhole model, so
+    K is the pinhole run's (issue 16's acceptance: K does not get worse)."""
+    from pipeline.datasets import load_ground_truth
+    from pipeline.metrics import focal_error_percent, principal_point_error_px
+    from pipeline.run import run_pipeline
+
+    name = "fountain-P11"
+    if not (DATASETS / name).is_dir():
+        pytest.skip("../shared/datasets not present")
+    gt = load_ground_truth(DATASETS / name)
+    run_pipeline(DATASETS / name / "images", tmp_path / "out", PipelineConfig(mesh="none"))
+    doc = json.loads((tmp_path / "out" / "calibration.json").read_text())
+    assert doc["camera_model"] == "pinhole" and doc["radial_k1"] == 0.0
+    K = np.array(doc["K"])
+    assert focal_error_percent(K, gt.K).mean <= 0.2 and principal_point_error_px(K, gt.K) <= 3.0
