@@ -132,8 +132,10 @@ def floor_command(datasets, out_dir, runs, quiet) -> None:
               help="Folder for set_XX/ (distorted images, ground truth, the run) and distortion.json / .md.")
 @click.option("--only", default=None, help="Comma-separated set numbers, e.g. 0,7 (default: all).")
 @click.option("--render-only", is_flag=True, help="Render the sets (cached) and stop.")
+@click.option("--peer", is_flag=True,
+              help="Run pycolmap's default on each set and add it to an earlier run's distortion.json (sfmcal not rerun).")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
-def distortion_command(out_dir, only, render_only, quiet) -> None:
+def distortion_command(out_dir, only, render_only, peer, quiet) -> None:
     """The distortion corpus (issue 16): rendered sets through radial lenses (k1 -0.25..+0.15, some
     k1 + k2), calibrated with the defaults and measured against the truth; writes OUT/distortion.md."""
     import shlex
@@ -144,8 +146,10 @@ def distortion_command(out_dir, only, render_only, quiet) -> None:
 
     log_mod.configure(quiet=quiet)
     indices = dc.parse_only(only, len(dc.LENSES)) if only else None
-    cmd = f"sfmcal experiment distortion -o {shlex.quote(str(out_dir))}" + (f" --only {only}" if only else "")
-    rows = dc.run_distortion_corpus(out_dir, indices, render_only, command=cmd, machine=machine_description())
+    cmd = (f"sfmcal experiment distortion -o {shlex.quote(str(out_dir))}" + (f" --only {only}" if only else "")
+           + (" --peer" if peer else ""))
+    rows = dc.run_distortion_corpus(out_dir, indices, render_only, command=cmd, machine=machine_description(),
+                                    peer=peer)
     if render_only:
         click.echo(f"rendered into {out_dir}")
         return

@@ -10,6 +10,7 @@ on every set with ``PipelineConfig(mesh="none")`` — no option about distortion
     DIR/set_XX/ground_truth.json   the sample set's format + "distortion": {k1, k2} + "spec"
     DIR/set_XX/scene_par.txt       K and poses in Middlebury form (no distortion in that format)
     DIR/set_XX/out/                the pipeline's output folder
+    DIR/set_XX/pycolmap/           with ``--peer``: pycolmap's default (SIMPLE_RADIAL) on the same images
 
 Rendering (Hartley & Zisserman §7.4's model, ``u_d = u (1 + k1 r^2 + k2 r^4)`` on normalised
 coordinates): each view is ray cast as a pinhole image at the true K by the sample-scene renderer
@@ -223,25 +224,37 @@ def within_limits(row: dict) -> bool:
             and (row["k1_error_percent"] is None or row["k1_error_percent"] <= LIMITS["k1_percent"]))
 
 
+def _peer_cell(row: dict) -> str:
+    p = row.get("pycolmap")
+    if p is None:
+        return "not run"
+    if "error" in p:
+        return "failed: " + p["error"][:60]
+    k = p["camera_params"][3:] if p.get("camera_model") == "SIMPLE_RADIAL" else p["camera_params"][4:]
+    return (f"{p['focal_error_percent']:.2f} / {p['pp_error_px']:.1f} ({', '.join(f'{v:+.3f}' for v in k)}; "
+            f"{p['registered']} reg., {p['seconds']:.0f} s)")
+
+
 def markdown(rows: list, meta: dict) -> str:
     """The table of the rows (one per set) with the command, machine, date and commit."""
     lines = [f"Command: `{meta.get('command', '')}` · machine: {meta.get('machine', '')} · date: {meta.get('date', '')} "
              f"· commit: {(meta.get('commit') or '')[:7]} · wall {meta.get('wall_seconds', 0.0):.0f} s", "",
              "| set | size | fx, fy, cx, cy (true) | k1, k2 (true) | model | k1 found (σ) | k1 err % | focal % | pp px "
-             "| K_self focal % | K_self pp px | s | within |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| K_self focal % | K_self pp px | s | within | pycolmap default focal % / pp px (k) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in sorted(rows, key=lambda r: r["index"]):
         K = np.asarray(r["K_true"])
         head = (f"| {r['set']} | {r['image_size'][0]}x{r['image_size'][1]} | {K[0, 0]:.0f}, {K[1, 1]:.0f}, "
                 f"{K[0, 2]:.0f}, {K[1, 2]:.0f} | {r['k1_true']:+.2f}, {r['k2_true']:+.2f} |")
         if r.get("exit_code") != 0:
-            lines.append(head + f" exit {r.get('exit_code')}: {r.get('error', '')[:80]} | | | | | | | {r['seconds']:.0f} | no |")
+            lines.append(head + f" exit {r.get('exit_code')}: {r.get('error', '')[:80]} | | | | | | | {r['seconds']:.0f} | no "
+                         f"| {_peer_cell(r)} |")
             continue
         sk = f" ({r['sigma_k1']:.4f})" if r.get("sigma_k1") is not None else ""
         ke = f"{r['k1_error_percent']:.2f}" if r["k1_error_percent"] is not None else "—"
         lines.append(head + f" {r['camera_model']} | {r['k1']:+.4f}{sk} | {ke} | {r['focal_error_percent']:.3f} | "
                      f"{r['pp_error_px']:.2f} | {r['self_focal_error_percent']:.2f} | {r['self_pp_error_px']:.2f} | "
-                     f"{r['seconds']:.0f} | {'yes' if r['within_limits'] else 'no'} |")
+                     f"{r['seconds']:.0f} | {'yes' if r['within_limits'] else 'no'} | {_peer_cell(r)} |")
     n = sum(bool(r["within_limits"]) for r in rows)
     lines += ["", f"{n} of {len(rows)} sets within issue 16's limits (focal ≤ {LIMITS['focal_percent']} %, pp ≤ "
               f"{LIMITS['pp_px']} px, K_self ≤ {LIMITS['self_focal_percent']} % / {LIMITS['self_pp_px']} px, "
@@ -249,18 +262,57 @@ def markdown(rows: list, meta: dict) -> str:
     return "\n".join(lines)
 
 
-def run_distortion_corpus(out_dir, only=None, render_only: bool = False, command: str = "", machine: str = "") -> list:
-    """Render (cached) and run the sets ``only`` (indices; None: all); writes distortion.json/.md."""
+def peer_row(spec: LensSpec, set_dir: Path) -> dict:
+    """pycolmap's default (:func:`pipeline.peer.run_peer`, SIMPLE_RADIAL, pp held at the centre) on the
+    set's images: focal %, pp px, its k, seconds; or the error."""
+    from pipeline.peer import run_peer
+
+    try:
+        res = run_peer(Path(set_dir) / "images", Path(set_dir) / "pycolmap", "default")
+    except SfmcalError as err:
+        return {"error": " ".join(str(err).split())}
+    m = measure(res.K, spec.K)
+    return {"focal_error_percent": m["focal"], "pp_error_px": m["pp"], "camera_model": res.camera_model,
+            "camera_params": [float(v) for v in res.camera_params], "registered": int(res.registered),
+            "seconds": float(res.seconds)}
+
+
+def run_distortion_corpus(out_dir, only=None, render_only: bool = False, command: str = "", machine: str = "",
+                          peer: bool = False) -> list:
+    """Render (cached) and run the sets ``only`` (indices; None: all); writes distortion.json/.md.
+    ``peer``: run pycolmap's default on each set instead and add it to the rows of an earlier
+    distortion.json (the sfmcal results are kept, not rerun)."""
     out_dir = Path(out_dir)
     todo = list(range(len(LENSES))) if only is None else list(only)
     meta = {"command": command, "commit": git_commit(), "machine": machine,
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "load_average_start": os.getloadavg()[0]}
+    previous = {}
+    if peer:
+        try:
+            old = json.loads((out_dir / "distortion.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError) as err:
+            raise SfmcalError(f"--peer needs an earlier run's {out_dir / 'distortion.json'} ({err}); run "
+                              f"`sfmcal experiment distortion -o {out_dir}` first", EXIT_OUTPUT)
+        previous = {r["index"]: r for r in old["sets"]}
+        meta = {**old["meta"], "peer_command": command, "peer_date": meta["date"]}
     rows, t0 = [], time.perf_counter()
     for i in todo:
         spec = lens_spec(i)
         set_dir = out_dir / spec.name
         rs = render_set(spec, set_dir)
         if render_only:
+            continue
+        if peer:
+            if i not in previous:
+                continue
+            row = previous[i]
+            row["pycolmap"] = peer_row(spec, set_dir)
+            rows = [previous[k] for k in sorted(previous)]
+            with atomic_write(out_dir / "distortion.json", "w") as fh:
+                fh.write(json.dumps({"meta": meta, "sets": rows}, indent=2) + "\n")
+            with atomic_write(out_dir / "distortion.md", "w") as fh:
+                fh.write(markdown(rows, meta))
+            log.info(f"distortion corpus: {spec.name}: pycolmap {row['pycolmap']}")
             continue
         row = run_set(spec, set_dir)
         row["render_seconds"] = rs
