@@ -185,9 +185,15 @@ class ModelSelection:
                 "level": self.level, "chosen": self.chosen,
                 "observations": int(next(iter(self.fits.values())).observations),
                 "models": {name: {"ssr_px2": f.ssr, "dof": f.dof, "sigma_px": float(np.sqrt(f.sigma2)),
-                                  "k1": f.k[0], "k2": f.k[1], "sigma_k1": f.sigma_k[0], "sigma_k2": f.sigma_k[1]}
+                                  "k1": f.k[0], "k2": f.k[1], "sigma_k1": _finite(f.sigma_k[0]),
+                                  "sigma_k2": _finite(f.sigma_k[1])}
                            for name, f in self.fits.items()},
                 "tests": self.tests}
+
+
+def _finite(v: float) -> float | None:
+    """v, or None (JSON null) when NaN: a coefficient the model does not have."""
+    return float(v) if np.isfinite(v) else None
 
 
 def intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
