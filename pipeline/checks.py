@@ -251,14 +251,14 @@ def check_converged(ba) -> dict:
 
 # --------------------------------------------------------- covariance of K from the BA Jacobian
 def intrinsics_covariance(ba, xy: np.ndarray, registered: np.ndarray, *, refine_skew: bool = False,
-                          refine_k1: bool = False, constrained: bool = False) -> np.ndarray:
+                          refine_k1: bool = False, constrained: bool = False, refine_k2: bool = False) -> np.ndarray:
     """Covariance (5, 5) of (fx, fy, cx, cy, skew) of the metric BA at its optimum (working px):
     ``sigma^2 (J^T J)^-1`` over the adjusted parameters (gauge: the first camera's pose and one
     translation component of the second, as :func:`sfmcal.bundle.bundle_adjust`), the points
     eliminated by the Schur complement; sigma^2 the inliers' residual variance. Entries the BA
     held (skew unless refined; on a constrained run the principal point and fx = fy) carry what
     the held parametrisation gives (0 for a held one). NaN if singular."""
-    K, k1 = np.asarray(ba.K, float), float(ba.k1)
+    K, k1, k2 = np.asarray(ba.K, float), float(ba.k1), float(getattr(ba, "k2", 0.0))
     X = np.asarray(ba.points, float)
     reg = np.asarray(registered, bool) & np.all(np.isfinite(ba.R), axis=(1, 2))
     vis = (np.asarray(ba.inliers, bool) & reg[:, None] & np.all(np.isfinite(X), axis=1)[None, :]
@@ -271,9 +271,11 @@ def intrinsics_covariance(ba, xy: np.ndarray, registered: np.ndarray, *, refine_
     pts = np.unique(pj)
     pslot = -np.ones(X.shape[0], np.int64)
     pslot[pts] = np.arange(len(pts))
+    extra = {"k2": k2, "refine_k2": True} if refine_k2 else {}  # (an sfmcal without k2 takes no such keywords)
     q0, A, _ = intrinsics_map(K, k1, refine_skew=refine_skew, refine_k1=refine_k1, square_pixels=constrained,
-                              fix_principal_point=constrained)
-    x, Jg, Jc, Jp = project_with_jacobian(K, k1, ba.R[ci], ba.t[ci], X[pj], refine_skew, refine_k1)
+                              fix_principal_point=constrained, **extra)
+    proj_extra = {"k2": k2, "refine_k2": True} if refine_k2 else ({"k2": k2} if k2 != 0.0 else {})
+    x, Jg, Jc, Jp = project_with_jacobian(K, k1, ba.R[ci], ba.t[ci], X[pj], refine_skew, refine_k1, **proj_extra)
     r = x - xy[ci, pj]
     Jq = Jg @ A
     nq, nc, npt, L = Jq.shape[2], len(cams), len(pts), len(ci)
@@ -311,7 +313,7 @@ def intrinsics_covariance(ba, xy: np.ndarray, registered: np.ndarray, *, refine_
     except np.linalg.LinAlgError:
         return np.full((5, 5), np.nan)
     cov_q = s2 * cov_c[:nq, :nq]
-    cov_full = A @ cov_q @ A.T  # (fx, fy, cx, cy[, skew][, k1])
+    cov_full = A @ cov_q @ A.T  # (fx, fy, cx, cy[, skew][, k1][, k2])
     out = np.zeros((5, 5))
     out[:4, :4] = cov_full[:4, :4]
     if refine_skew:
@@ -440,7 +442,7 @@ def run_checks(ctx) -> list[dict]:
     try:
         cov_w = intrinsics_covariance(ba, xy, reg, refine_skew=refine_skew,
                                       refine_k1=bool(getattr(cfg, "radial", False)) or float(ba.k1) != 0.0,
-                                      constrained=constrained)
+                                      refine_k2=float(getattr(ba, "k2", 0.0)) != 0.0, constrained=constrained)
     except (ValueError, IndexError, np.linalg.LinAlgError):
         cov_w = np.full((5, 5), np.nan)
     good = np.all(np.isfinite(boot_K), axis=1)
@@ -467,6 +469,7 @@ def failure_message(bad: list[dict], out_path) -> str:
             return "[" + ", ".join(fmt(x) for x in v) + "]"
         return f"{v:.4g}" if isinstance(v, float) else str(v)
     parts = [f"{c['name']} {fmt(c['value'])} (limit {fmt(c['limit'])})" for c in bad]
-    return (f"the calibration failed its acceptance checks: {'; '.join(parts)}. {bad[0]['what_to_do']}. "
+    todo = bad[0]["what_to_do"]
+    return (f"the calibration failed its acceptance checks: {'; '.join(parts)}. {todo[:1].upper() + todo[1:]}. "
             f"No calibration.json was written; every check's value is in {out_path}; "
             "--accept-unverified writes the result anyway, marked \"verified\": false")
