@@ -259,7 +259,7 @@ def _initial_candidates(tracks: np.ndarray, vis: np.ndarray, K0: np.ndarray, rng
     """Candidate initial pairs, best first: ``[(i, j, R, t, sigma), ...]`` with (R, t) of view j
     relative to view i (unit baseline), for the pairs (of the ``INITIAL_CANDIDATES`` sharing the
     most tracks) whose matches GRIC explains better by F than by a homography, ordered by the
-    number of F inliers in front of both cameras."""
+    depth information of their points, (F inliers in front of both cameras) x (median parallax)^2."""
     n = vis.shape[0]
     common = vis.astype(float) @ vis.T.astype(float)
     iu = np.triu_indices(n, 1)
@@ -286,10 +286,22 @@ def _initial_candidates(tracks: np.ndarray, vis: np.ndarray, K0: np.ndarray, rng
         if g_H <= g_F:  # a homography explains the matches: no parallax to start from
             continue
         E = K0.T @ F @ K0
-        pa = np.ascontiguousarray(xa[inl], dtype=np.float64)
-        pb = np.ascontiguousarray(xb[inl], dtype=np.float64)
-        n_front, R, t, _ = cv2.recoverPose(E, pa, pb, K0)
-        out.append((int(n_front), i, j, R, t.ravel() / max(np.linalg.norm(t), 1e-300), sigma))
+        Kinv = np.linalg.inv(K0)  # normalised coordinates: OpenCV's camera has no skew, K0 may have one
+        na = np.concatenate([xa[inl], np.ones((int(inl.sum()), 1))], axis=1) @ Kinv.T
+        nb = np.concatenate([xb[inl], np.ones((int(inl.sum()), 1))], axis=1) @ Kinv.T
+        pa = np.ascontiguousarray(na[:, :2] / na[:, 2:], dtype=np.float64)
+        pb = np.ascontiguousarray(nb[:, :2] / nb[:, 2:], dtype=np.float64)
+        n_front, R, t, front, Xh = cv2.recoverPose(E, pa, pb, np.eye(3), distanceThresh=1e6)
+        t = t.ravel() / max(np.linalg.norm(t), 1e-300)
+        # parallax: the angle at each point in front between the rays from the two centres
+        X = (Xh[:3] / Xh[3]).T[front.ravel() > 0]
+        r1 = X / np.linalg.norm(X, axis=1, keepdims=True)
+        r2 = X + R.T @ t  # X - C2, C2 = -R^T t
+        r2 = r2 / np.linalg.norm(r2, axis=1, keepdims=True)
+        angle = float(np.median(np.arccos(np.clip(np.sum(r1 * r2, axis=1), -1, 1)))) if len(X) else 0.0
+        # a start's structure is as good as the depth information of its points: n angle^2 (each
+        # point's depth is known to sigma / (f angle), HZ §12.6)
+        out.append((int(n_front) * angle**2, i, j, R, t, sigma))
     out.sort(key=lambda c: -c[0])
     return [c[1:] for c in out]
 
@@ -492,6 +504,17 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
             best = g
         if best.registered.all():
             break
+    # grown once more from its own refined K (focal lengths, principal point, skew): views and points
+    # placed early under the guess (a principal point 0.6 f off centre in the seed's synthetic
+    # cameras) are placed again under a K near the data's, and the model depends on the guess only
+    # through the first growth's K; the one that explains more observations is kept
+    K1 = best.K.copy()
+    c1 = _initial_candidates(tracks, vis, K1, rng, initial_threshold)
+    if c1:
+        i0, j0, R01, t01, _sigma0 = c1[0]
+        g = _grow_from(tracks, vis, K1, i0, j0, R01, t01, seed, initial_threshold)
+        if score(g) > score(best):
+            best = g
     # the guess chooses the basin: when the focal length refined on the way ends far from the
     # guess (beyond RESTART_RATIO either way), the growth may have been held back by a poor start
     # (views placed under a K several times off); it is grown again from the refined focal length

@@ -306,7 +306,8 @@ def kruppa_self_calibration(Fs, image_size, method: str = "kruppa-mcmc", rng: np
 
 
 # ------------------------------------------------------------------------- metric cameras
-def upgrade_with_calibration(cameras: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def upgrade_with_calibration(cameras: np.ndarray, K: np.ndarray,
+                             points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Plane at infinity and metric cameras of projective cameras once K is known (linear).
 
     cameras: (n, 3, 4) projective, one basis, n >= 3; K: (3, 3) in the cameras' image coordinates.
@@ -314,6 +315,10 @@ def upgrade_with_calibration(cameras: np.ndarray, K: np.ndarray) -> tuple[np.nda
     rank 3) by least squares, then ``Q* = H diag(1,1,1,0) H^T``. Returns (a (3,) with plane at
     infinity ``(-a^T, 1)`` (NaN if it passes through the origin of the basis), metric cameras
     ``P_i H`` (n, 3, 4) scaled so that ``P = K [R | t]`` with det R = +1).
+    points: optional (4, m) projective points of the same basis: ``Q*`` fixes H only up to a
+    reflection, and with det R = +1 imposed a reflected upgrade puts the scene behind the cameras;
+    the reflection in which most points are in front is kept (HZ §21.1). Without points the
+    frame is the linear solution's, which may be either.
     """
     P = np.asarray(cameras, float)
     P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
@@ -346,13 +351,32 @@ def upgrade_with_calibration(cameras: np.ndarray, K: np.ndarray) -> tuple[np.nda
     pi = vecs[:, 3]  # the plane at infinity: Q* pi = 0
     with np.errstate(divide="ignore", invalid="ignore"):
         a = -pi[:3] / pi[3] if abs(pi[3]) > 1e-12 * np.linalg.norm(pi) else np.full(3, np.nan)
-    metric = P @ H
     Kinv = np.linalg.inv(K)
-    out = np.empty_like(metric)
-    for i in range(n):
-        M = Kinv @ metric[i]
-        s = np.cbrt(np.linalg.det(M[:, :3]))
-        out[i] = K @ (M / s)
+
+    def normalised(Hm):
+        metric = P @ Hm
+        out = np.empty_like(metric)
+        for i in range(n):
+            M = Kinv @ metric[i]
+            s = np.cbrt(np.linalg.det(M[:, :3]))
+            out[i] = K @ (M / s)
+        return out
+
+    out = normalised(H)
+    if points is not None:
+        X = np.asarray(points, float)
+        X = X[:, np.all(np.isfinite(X), axis=0)]
+
+        def in_front(out_, Hm):
+            Xm = np.linalg.solve(Hm, X)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                depth = np.einsum("nj,jm->nm", out_[:, 2, :], Xm) / Xm[3]
+            return int(np.sum(depth > 0))
+
+        H_ref = H @ np.diag([1.0, 1.0, -1.0, 1.0])
+        out_ref = normalised(H_ref)
+        if in_front(out_ref, H_ref) > in_front(out, H):
+            out = out_ref
     # the world frame of camera 0 (rotation only), so the frame does not depend on the basis
     R0 = np.linalg.solve(K, out[0, :, :3])
     U, _, Vt = np.linalg.svd(R0)
@@ -363,7 +387,7 @@ def upgrade_with_calibration(cameras: np.ndarray, K: np.ndarray) -> tuple[np.nda
 
 
 # ------------------------------------------------------------------------------- the API
-def _result(K, cands, details, method, cameras=None, n_views=None, extra_timings=None):
+def _result(K, cands, details, method, cameras=None, n_views=None, extra_timings=None, points=None):
     from sfmcal.calibrate import CalibrationResult
 
     timings = dict(details.get("timings", {}))
@@ -378,7 +402,7 @@ def _result(K, cands, details, method, cameras=None, n_views=None, extra_timings
         t0 = time.perf_counter()
         reg = np.all(np.isfinite(cameras), axis=(1, 2))
         try:
-            a, metric[reg] = upgrade_with_calibration(cameras[reg], K)
+            a, metric[reg] = upgrade_with_calibration(cameras[reg], K, points)
         except np.linalg.LinAlgError:
             pass
         timings["metric"] = time.perf_counter() - t0
@@ -459,7 +483,8 @@ def calibrate_kruppa_tracks(tracks, image_size, method: str = "kruppa-mcmc", see
         cameras = rec.cameras
     except SfmcalError:
         pass
-    result = _result(K, cands, details, method, cameras=cameras, n_views=len(tracks), extra_timings=extra)
+    result = _result(K, cands, details, method, cameras=cameras, n_views=len(tracks), extra_timings=extra,
+                     points=rec.points if cameras is not None else None)
     if cameras is not None:
         result.points = np.full((4, tracks.shape[1]), np.nan)
         result.points[:, sel] = rec.points

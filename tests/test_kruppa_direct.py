@@ -141,7 +141,8 @@ def test_one_pixel_noise_median_error(method):
     for seed in range(6):
         sc = random_scene(np.random.default_rng(seed), 5, "wide", noise=1.0)
         try:
-            res = sfmcal.calibrate_tracks(sc.tracks, sc.image_size, method=method, seed=seed)
+            res = sfmcal.calibrate_tracks(sc.tracks, sc.image_size, method=method, seed=seed,
+                                          refine_skew=True)  # the seed's cameras have skew
         except CalibrationError:
             errs.append(np.inf)
             errs_ba.append(np.inf)
