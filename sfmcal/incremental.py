@@ -81,8 +81,9 @@ CHI2_BOUND = float(np.sqrt(-2.0 * np.log(1e-3)))
 #: the chi-square bound already removes the gross errors, so the loss is least squares for almost
 #: every inlier (a 90 % knee cost the 1-px synthetic self-calibration ~25 % of its accuracy)
 HUBER_SIGMAS = float(np.sqrt(-2.0 * np.log(0.01)))
-#: a global bundle adjustment each time the registered views have grown by this factor
-GROWTH = 1.25
+#: a global bundle adjustment each time the registered views have grown by this factor (every view
+#: is also resected again after each: a pose placed under a poorer model is replaced)
+GROWTH = 1.5
 #: fewest resection inliers: four times the 3 points a pose needs, so the pose is overdetermined
 MIN_RESECTION_INLIERS = 12
 #: initial pairs tried (most shared tracks first) before the best grown model is kept
@@ -96,8 +97,8 @@ MAX_RESTARTS = 4
 #: candidate initial pairs examined (F, H and GRIC each)
 INITIAL_CANDIDATES = 8
 #: iterations of the adjustments while growing (they start near their optimum) and at the end
-GROWING_ITERATIONS = 30
-FINAL_ITERATIONS = 100
+GROWING_ITERATIONS = 15
+FINAL_ITERATIONS = 50
 #: the inlier threshold of the initial pair's F in px (as the two-view stage, ~3 sigma of SIFT)
 INITIAL_F_THRESHOLD_PX = 1.5
 
@@ -506,7 +507,7 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
             break
     # grown once more from its own refined K (focal lengths, principal point, skew): views and points
     # placed early under the guess (a principal point 0.6 f off centre in the seed's synthetic
-    # cameras) are placed again under a K near the data's, and the model depends on the guess only
+    # cameras) are placed again under a K near the data's, so the model depends on the guess only
     # through the first growth's K; the one that explains more observations is kept
     K1 = best.K.copy()
     c1 = _initial_candidates(tracks, vis, K1, rng, initial_threshold)
@@ -613,7 +614,7 @@ def _robust_triangulate(P: np.ndarray, xn: np.ndarray, seen: np.ndarray, bound: 
 
 
 def _release(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, mask: np.ndarray, scale: float,
-             sigma_floor: float, max_rounds: int = 6):
+             sigma_floor: float, max_rounds: int = 4):
     """The projective bundle adjustment of the grown model, its inliers decided by its own residuals.
 
     P: (c, 3, 4) cameras, X: (4, m) points (any values where ``mask`` has < 2 entries), in the

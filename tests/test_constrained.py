@@ -93,12 +93,27 @@ def test_batched_costs_equal_the_residual():
 def test_calibrate_tracks_keeps_the_assumptions_through_the_bundle_adjustment():
     sc = turntable_scene(np.random.default_rng(4), 8, K_TRUE, image_size=SIZE, noise=0.5)
     r = calibrate_tracks(sc.tracks, SIZE, method="modulus-lm", critical_motion="constrain")
-    # here the stratified calibration "succeeds" (fx 25 px for 800, inside the plausible region):
-    # the constrained rotations show the motion is critical, and that K is set aside, saying so
-    assert "set aside" in r.extra["stratified_failure"] and r.extra["assumptions"] == list(ASSUMPTIONS)
+    # the stratified calibration fails on the grown reconstruction of this turntable (on the DLT
+    # chain's it "succeeded" with fx 25: the next test); either way the constrained K is the result
+    assert r.extra["assumptions"] == list(ASSUMPTIONS)
+    assert "failed" in r.extra["stratified_failure"] or "set aside" in r.extra["stratified_failure"]
     K = r.K
     assert K[0, 0] == K[1, 1] and K[0, 1] == 0.0  # one focal length, no skew
     assert np.allclose(K[:2, 2], [(SIZE[0] - 1) / 2, (SIZE[1] - 1) / 2], atol=1e-9)  # held at the centre
     assert abs(K[0, 0] / 800.0 - 1) < 0.005  # 0.5 px of noise on 300 points
     assert r.extra["metric_rms_px"][1] < 0.35  # uniform 0.5 px: 0.29 px per coordinate
     assert abs(r.K_self_calibration[0, 0] / 800.0 - 1) < 0.01
+
+
+def test_a_plausible_stratified_K_on_a_critical_motion_is_set_aside():
+    """On the DLT chain's reconstruction of the same turntable the stratified calibration
+    "succeeds" (fx 25 px for 800, inside the plausible region): the constrained rotations show the
+    motion is critical, and that K is set aside, saying so."""
+    from sfmcal.calibrate import calibrate_cameras
+    from sfmcal.projective import projective_reconstruction
+
+    sc = turntable_scene(np.random.default_rng(4), 8, K_TRUE, image_size=SIZE, noise=0.5)
+    rec = projective_reconstruction(sc.tracks, np.random.default_rng(4))
+    r = calibrate_cameras(rec.cameras, SIZE, method="modulus-lm", points=rec.points, critical_motion="constrain")
+    assert "set aside" in r.extra["stratified_failure"] and r.extra["assumptions"] == list(ASSUMPTIONS)
+    assert abs(r.K[0, 0] / 800.0 - 1) < 0.01
