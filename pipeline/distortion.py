@@ -42,7 +42,8 @@ class LensResult:
     """ba, reg: the final metric BA (working px) and registered views; model: the camera model;
     selection: the ModelSelection of ``auto`` (None for a fixed model); calibration, projective:
     the self-calibration and projective reconstruction the final BA started from (the straight-ray
-    ones when distortion was kept); document: the ``distortion`` entry of calibration.json."""
+    ones when distortion was kept); document: the ``distortion`` entry of calibration.json (with
+    ``K_pinhole_working``, the pinhole adjustment's K, when auto kept a distortion)."""
 
     ba: BundleResult
     reg: np.ndarray
@@ -75,6 +76,7 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
             return LensResult(ba, reg, model, selection, cal, proj, _document(model, ba, selection, None))
         fit = selection.fits[model]
         K0, k0 = fit.ba.K, fit.k
+        K_pinhole = ba.K
     else:
         model = wanted
         f1, f2 = CAMERA_MODELS[model]
@@ -105,7 +107,10 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
         K0, k0 = ba.K, (ba.k1, ba.k2)
     log.info(f"lens: {model}, k1 {ba.k1:.5f}, k2 {ba.k2:.5f}; self-calibration redone on the undistorted tracks "
              f"({len(outer)} outer iteration)")
-    return LensResult(ba, reg, model, selection, cal, proj, _document(model, ba, selection, outer))
+    doc = _document(model, ba, selection, outer)
+    if selection is not None:  # the robust pinhole adjustment the test started from, for comparison
+        doc["K_pinhole_working"] = np.asarray(K_pinhole, float).tolist()
+    return LensResult(ba, reg, model, selection, cal, proj, doc)
 
 
 def _recalibrate(ctx, straight: np.ndarray):
