@@ -27,7 +27,7 @@ import numpy as np
 
 from pipeline.log import get_logger
 from sfmcal.bundle import BundleResult
-from sfmcal.distortion import undistort_pixels
+from sfmcal.distortion import distort_pixels, undistort_pixels
 from sfmcal.errors import SfmcalError
 from sfmcal.metric import CAMERA_MODELS, ModelSelection, metric_bundle, select_camera_model
 
@@ -43,7 +43,8 @@ class LensResult:
     selection: the ModelSelection of ``auto`` (None for a fixed model); calibration, projective:
     the self-calibration and projective reconstruction the final BA started from (the straight-ray
     ones when distortion was kept); document: the ``distortion`` entry of calibration.json (with
-    ``K_pinhole_working``, the pinhole adjustment's K, when auto kept a distortion)."""
+    ``K_pinhole_working``, the pinhole adjustment's K, when auto kept a distortion, and
+    ``max_displacement_px``, :func:`max_displacement` of the final lens)."""
 
     ba: BundleResult
     reg: np.ndarray
@@ -73,7 +74,7 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
         selection = select_camera_model(ba, xy, refine_skew=refine_skew, constrained=constrained, sigma=sigma)
         model = selection.chosen
         if model == "pinhole":
-            return LensResult(ba, reg, model, selection, cal, proj, _document(model, ba, selection, None))
+            return LensResult(ba, reg, model, selection, cal, proj, _document(model, ba, selection, None, ctx))
         fit = selection.fits[model]
         K0, k0 = fit.ba.K, fit.k
         K_pinhole = ba.K
@@ -83,7 +84,7 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
         ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, refine_k1=f1, refine_k2=f2,
                                 subset=subset, constrained=constrained, sigma=sigma)
         if model == "pinhole":
-            return LensResult(ba, reg, model, None, cal, proj, _document(model, ba, None, None))
+            return LensResult(ba, reg, model, None, cal, proj, _document(model, ba, None, None, ctx))
         K0, k0 = ba.K, (ba.k1, ba.k2)
     f1, f2 = CAMERA_MODELS[model]
     outer = []
@@ -107,10 +108,21 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
         K0, k0 = ba.K, (ba.k1, ba.k2)
     log.info(f"lens: {model}, k1 {ba.k1:.5f}, k2 {ba.k2:.5f}; self-calibration redone on the undistorted tracks "
              f"({len(outer)} outer iteration)")
-    doc = _document(model, ba, selection, outer)
+    doc = _document(model, ba, selection, outer, ctx)
     if selection is not None:  # the robust pinhole adjustment the test started from, for comparison
         doc["K_pinhole_working"] = np.asarray(K_pinhole, float).tolist()
     return LensResult(ba, reg, model, selection, cal, proj, doc)
+
+
+def max_displacement(K: np.ndarray, k1: float, k2: float, size) -> float:
+    """The largest shift |distorted - pinhole| (working px) the lens (K, k1, k2) makes over an image of
+    ``size`` (w, h), on a grid of every 4th pixel and the corners (with k1, k2 of opposite signs the
+    largest shift can lie inside the image). How much the distortion found matters, beside sigma."""
+    w, h = size
+    xs = np.r_[np.arange(0, w, 4.0), w - 1.0]
+    ys = np.r_[np.arange(0, h, 4.0), h - 1.0]
+    grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+    return float(np.max(np.linalg.norm(distort_pixels(grid, K, k1, k2) - grid, axis=1)))
 
 
 def _recalibrate(ctx, straight: np.ndarray):
@@ -129,7 +141,7 @@ def _recalibrate(ctx, straight: np.ndarray):
     return rec, cal
 
 
-def _document(model: str, ba: BundleResult, selection: ModelSelection | None, outer: list | None) -> dict:
+def _document(model: str, ba: BundleResult, selection: ModelSelection | None, outer: list | None, ctx) -> dict:
     """The ``distortion`` entry of calibration.json: k1, k2 (normalised coordinates), their sigma,
     the model test's figures and the outer iterations."""
     sk = (float("nan"), float("nan"))
@@ -140,6 +152,7 @@ def _document(model: str, ba: BundleResult, selection: ModelSelection | None, ou
            "sigma_k2": None if not np.isfinite(sk[1]) else float(sk[1]),
            "test": selection.summary() if selection is not None else None,
            "outer_iterations": outer or [],
+           "max_displacement_px": max_displacement(ba.K, ba.k1, ba.k2, ctx.images.size),
            "note": ("k on normalised coordinates: u_d = u (1 + k1 r^2 + k2 r^4); sigma_k from the model test's "
                     "least-squares fit (sigma^2 (J^T J)^-1, poses and points marginalised)")}
     return doc
