@@ -159,3 +159,15 @@ def test_strecha_set_stays_pinhole(tmp_path):
     assert doc["camera_model"] == "pinhole" and doc["radial_k1"] == 0.0
     K = np.array(doc["K"])
     assert focal_error_percent(K, gt.K).mean <= 0.2 and principal_point_error_px(K, gt.K) <= 3.0
+
+
+def test_camera_model_option_and_radial_alias():
+    """--radial is --camera-model radial; auto is the default; an unknown model is a usage error (exit 2)."""
+    from sfmcal.errors import EXIT_USAGE, SfmcalError
+
+    assert PipelineConfig().camera_model == "auto"
+    assert PipelineConfig(radial=True).camera_model == "radial"
+    assert PipelineConfig(radial=True, camera_model="radial2").camera_model == "radial2"
+    with pytest.raises(SfmcalError) as e:
+        PipelineConfig(camera_model="fisheye")
+    assert e.value.exit_code == EXIT_USAGE
