@@ -6,7 +6,9 @@ true cameras, and :func:`sfmcal.bundle.bundle_adjust` runs from the true K and p
 the metric stage's options (Huber ``HUBER_PX``, outliers beyond ``OUTLIER_PX`` removed) and by plain
 least squares. Its K is the maximum-likelihood floor of those tracks: an estimate that ends there
 cannot be improved by the estimator, only by the data. Beside it, the K of a finished run's
-``calibration.json`` when ``OUT_RUN`` (``--run``) is given.
+``calibration.json`` when ``OUT_RUN`` (``--run``) is given. A rendered lens with ``"distortion": {k1, k2}`` in its
+``ground_truth.json`` (:mod:`pipeline.experiments.distortion_corpus`) is adjusted with that radial
+model (k started at the truth and refined; the tracks triangulated undistorted).
 
     sfmcal experiment floor /tmp/corpus/scene_02 -o /tmp/floor --run /tmp/corpus/scene_02/out
 """
@@ -22,6 +24,7 @@ from pipeline.datasets import load_ground_truth
 from pipeline.experiments.projective_speed import tracks_of
 from pipeline.metrics import focal_error_percent, principal_point_error_px
 from sfmcal.bundle import bundle_adjust
+from sfmcal.distortion import undistort_pixels
 from sfmcal.metric import HUBER_PX, MAX_NFEV, OUTLIER_PX, triangulate_metric
 
 
@@ -36,15 +39,27 @@ def truth_floor(dataset: Path, out: Path) -> dict:
     Kw = ims.K_to_working(gt.K)
     R, t = gt.R[order], gt.t[order]
     xy = ctx.tracks.xy
-    X = triangulate_metric(Kw @ np.concatenate([R, t[:, :, None]], axis=2), xy)
+    k1, k2 = _true_distortion(Path(dataset))
+    lens = dict(refine_k1=bool(k1 or k2), refine_k2=bool(k2), k1=k1, k2=k2)
+    X = triangulate_metric(Kw @ np.concatenate([R, t[:, :, None]], axis=2),
+                           undistort_pixels(xy, Kw, k1, k2) if (k1 or k2) else xy)
     rows = {}
     for label, opts in (("robust", dict(loss="huber", f_scale=HUBER_PX, outlier_threshold=OUTLIER_PX)),
                         ("least_squares", dict(loss="linear"))):
-        ba = bundle_adjust(Kw, R, t, X, xy, max_nfev=2 * MAX_NFEV, **opts)
+        ba = bundle_adjust(Kw, R, t, X, xy, max_nfev=2 * MAX_NFEV, **lens, **opts)
         K = ims.K_to_original(ba.K)
         rows[label] = (float(focal_error_percent(K, gt.K).mean), float(principal_point_error_px(K, gt.K)),
                        float(ba.rms_after))
     return rows
+
+
+def _true_distortion(dataset: Path) -> tuple[float, float]:
+    """(k1, k2) of a rendered lens's ground_truth.json, (0, 0) when it has none."""
+    try:
+        d = json.loads((dataset / "ground_truth.json").read_text(encoding="utf-8")).get("distortion") or {}
+    except (OSError, ValueError):
+        d = {}
+    return float(d.get("k1", 0.0)), float(d.get("k2", 0.0))
 
 
 def main(datasets: list[Path], out: Path, runs: list[Path] | None = None) -> str:
