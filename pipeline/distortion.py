@@ -29,7 +29,7 @@ from pipeline.log import get_logger
 from sfmcal.bundle import BundleResult
 from sfmcal.distortion import distort_pixels, undistort_pixels
 from sfmcal.errors import SfmcalError
-from sfmcal.metric import CAMERA_MODELS, ModelSelection, metric_bundle, select_camera_model
+from sfmcal.metric import CAMERA_MODELS, ModelSelection, intrinsics_covariance, metric_bundle, select_camera_model
 
 log = get_logger("distortion")
 
@@ -147,6 +147,18 @@ def _document(model: str, ba: BundleResult, selection: ModelSelection | None, ou
     sk = (float("nan"), float("nan"))
     if selection is not None:
         sk = selection.fits[model].sigma_k
+    elif model != "pinhole":  # a model asked for: sigma from the final adjustment's J^T J at its optimum
+        f1, f2 = CAMERA_MODELS[model]
+        constrained = "assumptions" in ctx.calibration.extra
+        try:
+            cov, ssr, dof = intrinsics_covariance(ba, ctx.tracks.xy, refine_skew=bool(getattr(ctx.config, "refine_skew", False))
+                                                  and not constrained,
+                                                  refine_k1=f1, refine_k2=f2, square_pixels=constrained,
+                                                  fix_principal_point=constrained)
+            sd = np.sqrt(np.maximum(np.diag(cov), 0.0) * ssr / dof)
+            sk = (float(sd[-(int(f1) + int(f2))]), float(sd[-1]) if f2 else float("nan"))
+        except (ValueError, IndexError, np.linalg.LinAlgError):
+            pass
     doc = {"model": model, "k1": float(ba.k1), "k2": float(ba.k2),
            "sigma_k1": None if not np.isfinite(sk[0]) else float(sk[0]),
            "sigma_k2": None if not np.isfinite(sk[1]) else float(sk[1]),
