@@ -77,6 +77,8 @@ from sfmcal.projective import (
 DEFAULT_FOCAL_FACTOR = 1.2
 #: chi-square 99.9 % bound of a 2-D Gaussian error's norm, in sigmas: sqrt(-2 ln 0.001)
 CHI2_BOUND = float(np.sqrt(-2.0 * np.log(1e-3)))
+#: median of a 2-D Gaussian error's norm, in sigmas (Rayleigh): sqrt(2 ln 2)
+RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))
 #: the Huber loss turns linear at the 99 % quantile of the inliers' error norm, sqrt(-2 ln 0.01) sigma:
 #: the chi-square bound already removes the gross errors, so the loss is least squares for almost
 #: every inlier (a 90 % knee cost the 1-px synthetic self-calibration ~25 % of its accuracy)
@@ -373,7 +375,13 @@ def _refilter(g: Growth, tracks: np.ndarray, vis: np.ndarray) -> None:
     the observations within the chi-square bound and in front; drop points left with < 2."""
     err, z = _errors(g.K, g.R, g.t, g.points, tracks)
     seen = vis & g.registered[:, None] & np.all(np.isfinite(g.points), axis=1)[None]
-    g.sigma = max(_sigma(err, g.inliers & seen), g.sigma_floor)
+    # sigma from the inliers' residual dof, unless most of ALL the observations of the model's points
+    # disagree more than that (their median, standardised, Rayleigh): then the model is what is
+    # wrong (views placed under a K far from the data's), not the majority of the observations, and
+    # the bound widens so that the adjustment sees them (breakdown point 50 %)
+    prev = g.inliers & seen
+    s_med = float(np.nanmedian(_standardise(err, seen)[seen]) / RAYLEIGH_MEDIAN) if seen.any() else 0.0
+    g.sigma = max(_sigma(err, prev), s_med, g.sigma_floor)
     g.inliers = _classify(err, z, seen, g.sigma)
     # a point with a depth of the wrong sign in a view that sees it is not a point of the scene
     behind = np.any(seen & (err < CHI2_BOUND * g.sigma) & (z <= 0), axis=0)
