@@ -67,6 +67,7 @@ from sfmcal.motion import gric
 from sfmcal.projective import (
     ProjectiveReconstruction,
     _bundle_adjust,
+    _complement_bases,
     _quasi_affine_rounded,
     _rms,
     reprojection_residuals,
@@ -238,7 +239,6 @@ def _triangulate_checked(K, R, t, reg, tracks, cols, sigma, min_parallax):
     cams = _cameras(K, R, t, reg)
     seen = np.all(np.isfinite(sub), axis=-1)
     use = seen
-    X = np.full((len(cols), 3), np.nan)
     for _pass in range(2):
         Xh = triangulate(cams, np.where(use[..., None], sub, np.nan))
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -248,8 +248,7 @@ def _triangulate_checked(K, R, t, reg, tracks, cols, sigma, min_parallax):
         if np.array_equal(good, use):
             break
         use = good
-    err, z = _errors(K, R, t, X, sub)
-    use = _classify(err, z, seen, sigma)
+    use = good  # the inliers of the last X
     in_front = np.all(~(seen & (err < CHI2_BOUND * sigma)) | (z > 0), axis=0)
     ok = (use.sum(axis=0) >= 2) & in_front & np.all(np.isfinite(X), axis=1)
     ok &= _max_parallax(R, t, X, use) > min_parallax
@@ -259,7 +258,7 @@ def _triangulate_checked(K, R, t, reg, tracks, cols, sigma, min_parallax):
 
 def _initial_candidates(tracks: np.ndarray, vis: np.ndarray, K0: np.ndarray, rng: np.random.Generator,
                         threshold: float) -> list:
-    """Candidate initial pairs, best first: ``[(i, j, R, t, sigma), ...]`` with (R, t) of view j
+    """Candidate initial pairs, best first: ``[(i, j, R, t), ...]`` with (R, t) of view j
     relative to view i (unit baseline), for the pairs (of the ``INITIAL_CANDIDATES`` sharing the
     most tracks) whose matches GRIC explains better by F than by a homography, ordered by the
     depth information of their points, (F inliers in front of both cameras) x (median parallax)^2."""
@@ -304,7 +303,7 @@ def _initial_candidates(tracks: np.ndarray, vis: np.ndarray, K0: np.ndarray, rng
         angle = float(np.median(np.arccos(np.clip(np.sum(r1 * r2, axis=1), -1, 1)))) if len(X) else 0.0
         # a start's structure is as good as the depth information of its points: n angle^2 (each
         # point's depth is known to sigma / (f angle), HZ §12.6)
-        out.append((int(n_front) * angle**2, i, j, R, t, sigma))
+        out.append((int(n_front) * angle**2, i, j, R, t))
     out.sort(key=lambda c: -c[0])
     return [c[1:] for c in out]
 
@@ -490,7 +489,6 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     """
     tracks = np.asarray(tracks, float)
     rng = np.random.default_rng(0) if rng is None else rng
-    n = tracks.shape[0]
     w, h = image_size
     f0 = float(focal) if focal is not None else DEFAULT_FOCAL_FACTOR * max(w, h)
     K0 = np.array([[f0, 0.0, (w - 1) / 2.0], [0.0, f0, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
@@ -504,12 +502,17 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     seed = int(rng.integers(2**31 - 1))
 
     def score(g):
-        return (int(g.registered.sum()), int(g.inliers.sum()))
+        return (int(g.registered.sum()), int(g.inliers.sum())) if g is not None else (-1, -1)
+
+    def grow_under(K):
+        """The growth from the best initial pair under K, or None when no pair can start."""
+        c = _initial_candidates(tracks, vis, K, rng, initial_threshold)
+        return _grow_from(tracks, vis, K, *c[0], seed, initial_threshold) if c else None
 
     best = None
-    for i0, j0, R01, t01, _sigma0 in cands[:MAX_INITIAL_PAIRS]:
-        g = _grow_from(tracks, vis, K0, i0, j0, R01, t01, seed, initial_threshold)
-        if best is None or score(g) > score(best):
+    for cand in cands[:MAX_INITIAL_PAIRS]:
+        g = _grow_from(tracks, vis, K0, *cand, seed, initial_threshold)
+        if score(g) > score(best):
             best = g
         if best.registered.all():
             break
@@ -517,13 +520,9 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     # placed early under the guess (a principal point 0.6 f off centre in the seed's synthetic
     # cameras) are placed again under a K near the data's, so the model depends on the guess only
     # through the first growth's K; the one that explains more observations is kept
-    K1 = best.K.copy()
-    c1 = _initial_candidates(tracks, vis, K1, rng, initial_threshold)
-    if c1:
-        i0, j0, R01, t01, _sigma0 = c1[0]
-        g = _grow_from(tracks, vis, K1, i0, j0, R01, t01, seed, initial_threshold)
-        if score(g) > score(best):
-            best = g
+    g = grow_under(best.K.copy())
+    if score(g) > score(best):
+        best = g
     # the guess chooses the basin: when the focal length refined on the way ends far from the
     # guess (beyond RESTART_RATIO either way), the growth may have been held back by a poor start
     # (views placed under a K several times off); it is grown again from the refined focal length
@@ -540,11 +539,7 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
             tried.append(f)
             Kf = K0.copy()
             Kf[0, 0] = Kf[1, 1] = f
-            cf = _initial_candidates(tracks, vis, Kf, rng, initial_threshold)
-            if not cf:
-                continue
-            i0, j0, R01, t01, _sigma0 = cf[0]
-            g = _grow_from(tracks, vis, Kf, i0, j0, R01, t01, seed, initial_threshold)
+            g = grow_under(Kf)
             if score(g) > score(best):
                 best = g
     return best
@@ -561,8 +556,6 @@ def _refine_points(P: np.ndarray, X: np.ndarray, xn: np.ndarray, use: np.ndarray
     started at the DLT, which minimises an algebraic error that a skewed projective frame makes
     a poor proxy), all points at once. P: (c, 3, 4); X: (4, m); xn: (c, m, 2); use: (c, m) bool.
     Each step moves X in the chart orthogonal to it (3 dof). Returns X (4, m), unit columns."""
-    from sfmcal.projective import _complement_bases
-
     X = X / np.maximum(np.linalg.norm(X, axis=0), 1e-300)
     for _ in range(iterations):
         u = np.einsum("cij,jm->cmi", P, X)
