@@ -71,12 +71,12 @@ import itertools
 import math
 
 import numpy as np
-import scipy.sparse as sp
 
-from sfmcal.bundle import intrinsics_map, project_with_jacobian
+from sfmcal.bundle import intrinsics_map
 from sfmcal.incremental import CHI2_BOUND, INITIAL_F_THRESHOLD_PX
 from sfmcal.linalg import upper_cholesky
 from sfmcal.metric import OUTLIER_PX
+from sfmcal.metric import intrinsics_covariance as metric_intrinsics_covariance
 from sfmcal.motion import normalising_transform
 from sfmcal.stratified import GoodnessConfig, infinite_homographies, omega_from_homographies, rotation_residual
 
@@ -250,70 +250,23 @@ def check_converged(ba) -> dict:
 
 
 # --------------------------------------------------------- covariance of K from the BA Jacobian
-def intrinsics_covariance(ba, xy: np.ndarray, registered: np.ndarray, *, refine_skew: bool = False,
-                          refine_k1: bool = False, constrained: bool = False, refine_k2: bool = False) -> np.ndarray:
+def intrinsics_covariance(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
+                          constrained: bool = False, refine_k2: bool = False) -> np.ndarray:
     """Covariance (5, 5) of (fx, fy, cx, cy, skew) of the metric BA at its optimum (working px):
-    ``sigma^2 (J^T J)^-1`` over the adjusted parameters (gauge: the first camera's pose and one
-    translation component of the second, as :func:`sfmcal.bundle.bundle_adjust`), the points
-    eliminated by the Schur complement; sigma^2 the inliers' residual variance. Entries the BA
-    held (skew unless refined; on a constrained run the principal point and fx = fy) carry what
-    the held parametrisation gives (0 for a held one). NaN if singular."""
-    K, k1, k2 = np.asarray(ba.K, float), float(ba.k1), float(getattr(ba, "k2", 0.0))
-    X = np.asarray(ba.points, float)
-    reg = np.asarray(registered, bool) & np.all(np.isfinite(ba.R), axis=(1, 2))
-    vis = (np.asarray(ba.inliers, bool) & reg[:, None] & np.all(np.isfinite(X), axis=1)[None, :]
-           & np.all(np.isfinite(xy), axis=-1))
-    vis &= (vis.sum(axis=0) >= 2)[None, :]
-    ci, pj = np.nonzero(vis)
-    cams = np.flatnonzero(reg)
-    slot = -np.ones(len(reg), np.int64)
-    slot[cams] = np.arange(len(cams))
-    pts = np.unique(pj)
-    pslot = -np.ones(X.shape[0], np.int64)
-    pslot[pts] = np.arange(len(pts))
-    extra = {"k2": k2, "refine_k2": True} if refine_k2 else {}  # (an sfmcal without k2 takes no such keywords)
-    q0, A, _ = intrinsics_map(K, k1, refine_skew=refine_skew, refine_k1=refine_k1, square_pixels=constrained,
-                              fix_principal_point=constrained, **extra)
-    proj_extra = {"k2": k2, "refine_k2": True} if refine_k2 else ({"k2": k2} if k2 != 0.0 else {})
-    x, Jg, Jc, Jp = project_with_jacobian(K, k1, ba.R[ci], ba.t[ci], X[pj], refine_skew, refine_k1, **proj_extra)
-    r = x - xy[ci, pj]
-    Jq = Jg @ A
-    nq, nc, npt, L = Jq.shape[2], len(cams), len(pts), len(ci)
-    # columns: intrinsics, 6 per camera, 3 per point; gauge columns dropped
-    rows = np.arange(2 * L).reshape(L, 2)
-    cc = nq + 6 * slot[ci][:, None] + np.arange(6)
-    pc = nq + 6 * nc + 3 * pslot[pj][:, None] + np.arange(3)
-    R_ = np.concatenate([np.repeat(rows[:, :, None], nq, 2).reshape(-1), np.repeat(rows[:, :, None], 6, 2).reshape(-1),
-                         np.repeat(rows[:, :, None], 3, 2).reshape(-1)])
-    C_ = np.concatenate([np.broadcast_to(np.arange(nq), (L, 2, nq)).reshape(-1),
-                         np.broadcast_to(cc[:, None, :], (L, 2, 6)).reshape(-1),
-                         np.broadcast_to(pc[:, None, :], (L, 2, 3)).reshape(-1)])
-    V_ = np.concatenate([Jq.reshape(-1), Jc.reshape(-1), Jp.reshape(-1)])
-    J = sp.csc_matrix((V_, (R_, C_)), shape=(2 * L, nq + 6 * nc + 3 * npt))
-    t1 = ba.t[cams[1]] - ba.t[cams[0]]
-    fixed = set(range(nq, nq + 6)) | {nq + 6 + 3 + int(np.argmax(np.abs(t1)))}
-    ncam = nq + 6 * nc
-    keep_c = np.array([k for k in range(ncam) if k not in fixed])
-    Jc_ = J[:, keep_c]
-    Jp_ = J[:, ncam:]
-    U = (Jc_.T @ Jc_).toarray()
-    W = (Jc_.T @ Jp_).tocsr()
-    # the point blocks are 3x3 on the diagonal: invert them one by one
-    Jpd = Jp.reshape(L, 2, 3)
-    V = np.zeros((npt, 3, 3))
-    np.add.at(V, pslot[pj], np.einsum("lki,lkj->lij", Jpd, Jpd))
-    with np.errstate(all="ignore"):
-        Vinv = np.linalg.pinv(V)
-    Vi = sp.block_diag(list(Vinv), format="csr") if npt else sp.csr_matrix((0, 0))
-    S = U - (W @ Vi @ W.T).toarray()
-    dof = 2 * L - len(keep_c) - 3 * npt
-    s2 = float(np.sum(r**2) / dof) if dof > 0 else float("nan")
-    try:
-        cov_c = np.linalg.inv(0.5 * (S + S.T))
-    except np.linalg.LinAlgError:
+    ``sigma^2 (J^T J)^-1`` of :func:`sfmcal.metric.intrinsics_covariance` (poses and points
+    marginalised, the BA's gauge held) mapped from the adjusted parameters onto (fx, fy, cx, cy,
+    skew) by :func:`sfmcal.bundle.intrinsics_map`; sigma^2 the inliers' residual variance over the
+    residual dof. Entries the BA held (skew unless refined; on a constrained run the principal point
+    and fx = fy) carry what the held parametrisation gives (0 for a held one). NaN if singular."""
+    cov_q, ssr, dof = metric_intrinsics_covariance(ba, xy, refine_skew=refine_skew, refine_k1=refine_k1,
+                                                   refine_k2=refine_k2, square_pixels=constrained,
+                                                   fix_principal_point=constrained)
+    if not np.all(np.isfinite(cov_q)) or dof <= 0:
         return np.full((5, 5), np.nan)
-    cov_q = s2 * cov_c[:nq, :nq]
-    cov_full = A @ cov_q @ A.T  # (fx, fy, cx, cy[, skew][, k1][, k2])
+    _, A, _ = intrinsics_map(np.asarray(ba.K, float), float(ba.k1), refine_skew=refine_skew, refine_k1=refine_k1,
+                             square_pixels=constrained, fix_principal_point=constrained,
+                             k2=float(getattr(ba, "k2", 0.0)), refine_k2=refine_k2)
+    cov_full = A @ ((ssr / dof) * cov_q) @ A.T  # (fx, fy, cx, cy[, skew][, k1][, k2])
     out = np.zeros((5, 5))
     out[:4, :4] = cov_full[:4, :4]
     if refine_skew:
@@ -428,7 +381,6 @@ def run_checks(ctx) -> list[dict]:
     assumptions = list(cal.extra.get("assumptions", []))
     constrained = bool(assumptions)
     refine_skew = bool(getattr(cfg, "refine_skew", False)) and not constrained
-    reg = np.all(np.isfinite(ba.R), axis=(1, 2))
     sigma = float(proj.sigma)
     # the bootstrap's observations: the metric inliers of the tracks the projective stage used
     use = np.zeros(np.asarray(ba.inliers).shape, bool)
@@ -440,7 +392,7 @@ def run_checks(ctx) -> list[dict]:
               check_observations_kept(proj, ba, sel, sigma),
               check_converged(ba)]
     try:
-        cov_w = intrinsics_covariance(ba, xy, reg, refine_skew=refine_skew,
+        cov_w = intrinsics_covariance(ba, xy, refine_skew=refine_skew,
                                       refine_k1=bool(getattr(cfg, "radial", False)) or float(ba.k1) != 0.0,
                                       refine_k2=float(getattr(ba, "k2", 0.0)) != 0.0, constrained=constrained)
     except (ValueError, IndexError, np.linalg.LinAlgError):

@@ -9,7 +9,6 @@ import copy
 import dataclasses
 import json
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -23,19 +22,11 @@ from pipeline.calibration_json import calibration_document
 from pipeline.cli import main
 from pipeline.report import render_report
 from sfmcal.errors import EXIT_CALIBRATION_FAILED
-from sfmcal.synthetic import random_scene
-from test_pipeline_stages import fake_ctx
+from test_pipeline_stages import fake_ctx, scene  # noqa: F401  (scene: the shared 6-view fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
 ALL = {"self_calibration_residual", "observations_kept", "bundle_adjustment_converged", "aspect_ratio", "skew",
        "principal_point", "focal_length", "self_calibration_agrees"}
-
-
-@pytest.fixture(scope="module")
-def scene():
-    rng = np.random.default_rng(7)
-    K = np.array([[1000.0, 0.0, 520.0], [0.0, 980.0, 490.0], [0.0, 0.0, 1.0]])
-    return random_scene(rng, 6, n_points=300, noise=0.5, K=K)
 
 
 @pytest.fixture(scope="module")
@@ -186,7 +177,6 @@ def test_covariance_of_K_matches_the_scatter_of_repeated_noise(scene):
     """The BA covariance (JtJ inverse) predicts the focal length's spread over noise draws within a factor 2."""
     from sfmcal.bundle import bundle_adjust
 
-    n = len(scene.cameras)
     R, t, X, x0 = scene.R, scene.t, scene.points, scene.tracks_clean
     rng = np.random.default_rng(1)
     fs, sds = [], []
@@ -194,7 +184,7 @@ def test_covariance_of_K_matches_the_scatter_of_repeated_noise(scene):
         xy = x0 + rng.normal(0, 0.5, x0.shape)
         ba = bundle_adjust(scene.K, R, t, X, xy, max_nfev=50)
         fs.append(ba.K[0, 0])
-        sds.append(np.sqrt(checks_mod.intrinsics_covariance(ba, xy, np.ones(n, bool))[0, 0]))
+        sds.append(np.sqrt(checks_mod.intrinsics_covariance(ba, xy)[0, 0]))
     ratio = np.std(fs, ddof=1) / np.mean(sds)
     assert 0.5 < ratio < 2.0, ratio
 

@@ -186,6 +186,15 @@ def middlebury_par(gt: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def write_ground_truth(scene_dir: Path, gt: dict) -> None:
+    """``scene_dir/scene_par.txt`` (Middlebury, for ``sfmcal bench``) and ``ground_truth.json``
+    (the sample set's format), each written atomically; the latter last, as it marks the render done."""
+    with atomic_write(Path(scene_dir) / "scene_par.txt", "w") as fh:
+        fh.write(middlebury_par(gt))
+    with atomic_write(Path(scene_dir) / "ground_truth.json", "w") as fh:
+        fh.write(json.dumps(gt, indent=2) + "\n")
+
+
 def render_scene(spec: SceneSpec, scene_dir: Path, force: bool = False) -> float | None:
     """Render ``spec`` into ``scene_dir`` (images/, ground_truth.json, scene_par.txt).
 
@@ -207,10 +216,7 @@ def render_scene(spec: SceneSpec, scene_dir: Path, force: bool = False) -> float
     for im, (R, t) in zip(gt["images"], spec.poses):
         image, _, _ = ss.render(scene, spec.K, R, t, spec.image_size, SUPERSAMPLE)
         ss.write_png(images / im["name"], image)
-    with atomic_write(scene_dir / "scene_par.txt", "w") as fh:
-        fh.write(middlebury_par(gt))
-    with atomic_write(scene_dir / "ground_truth.json", "w") as fh:
-        fh.write(json.dumps(gt, indent=2) + "\n")
+    write_ground_truth(scene_dir, gt)
     seconds = time.perf_counter() - t0
     log.info(f"corpus: {spec.name} rendered ({spec.n_views} views, {spec.path}) in {seconds:.1f} s")
     return seconds

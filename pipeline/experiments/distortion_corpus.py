@@ -36,7 +36,13 @@ import cv2
 import numpy as np
 
 from pipeline import sample_scene as ss
-from pipeline.experiments.corpus import _fresh_output, git_commit, measure, middlebury_par, parse_only  # noqa: F401
+from pipeline.experiments.corpus import (  # noqa: F401  (parse_only: re-exported for the CLI)
+    _fresh_output,
+    git_commit,
+    measure,
+    parse_only,
+    write_ground_truth,
+)
 from pipeline.layout import atomic_write
 from pipeline.log import get_logger
 from pipeline.run import PipelineConfig, run_pipeline
@@ -175,10 +181,7 @@ def render_set(spec: LensSpec, set_dir: Path) -> float | None:
     scene = ss.build_scene(spec.seed)
     for im, (R, t) in zip(gt["images"], spec.poses):
         ss.write_png(set_dir / "images" / im["name"], render_distorted(scene, spec, R, t))
-    with atomic_write(set_dir / "scene_par.txt", "w") as fh:
-        fh.write(middlebury_par(gt))
-    with atomic_write(set_dir / "ground_truth.json", "w") as fh:
-        fh.write(json.dumps(gt, indent=2) + "\n")
+    write_ground_truth(set_dir, gt)
     seconds = time.perf_counter() - t0
     log.info(f"distortion corpus: {spec.name} rendered in {seconds:.1f} s")
     return seconds
