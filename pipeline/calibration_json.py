@@ -79,6 +79,7 @@ def calibration_document(ctx) -> dict:
         "radial_k1": float(rec.radial_k1),
         "camera_model": getattr(rec, "camera_model", "pinhole"),
         "distortion": (getattr(ctx, "extra", None) or {}).get("distortion"),
+        "noise": (getattr(ctx, "extra", None) or {}).get("noise"),
         "assumptions": list(cal.extra.get("assumptions", [])),
         **({"stratified_failure": cal.extra["stratified_failure"]} if "stratified_failure" in cal.extra else {}),
         "rotation_axis_spread": cal.extra.get("rotation_axis_spread"),

@@ -64,13 +64,14 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
         wanted = "radial"
     cal, proj = ctx.calibration, ctx.projective
     xy = ctx.tracks.xy
+    scales = getattr(ctx.tracks, "scale", None)  # keypoint sizes: the BA weights (sfmcal.metric.scale_noise)
     constrained = "assumptions" in cal.extra
     sigma = getattr(proj, "sigma", None)
     subset = getattr(proj, "selected", None)
     selection = None
     if wanted == "auto":
         ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, subset=subset,
-                                constrained=constrained, sigma=sigma)
+                                constrained=constrained, sigma=sigma, scales=scales)
         selection = select_camera_model(ba, xy, refine_skew=refine_skew, constrained=constrained, sigma=sigma)
         model = selection.chosen
         if model == "pinhole":
@@ -82,7 +83,7 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
         model = wanted
         f1, f2 = CAMERA_MODELS[model]
         ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, refine_k1=f1, refine_k2=f2,
-                                subset=subset, constrained=constrained, sigma=sigma)
+                                subset=subset, constrained=constrained, sigma=sigma, scales=scales)
         if model == "pinhole":
             return LensResult(ba, reg, model, None, cal, proj, _document(model, ba, None, None, ctx))
         K0, k0 = ba.K, (ba.k1, ba.k2)
@@ -100,7 +101,7 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
         constrained2 = "assumptions" in cal2.extra
         ba2, reg2 = metric_bundle(cal2.K, cal2.cameras, xy, refine_skew=refine_skew, refine_k1=f1, refine_k2=f2,
                                   subset=getattr(proj2, "selected", None), constrained=constrained2,
-                                  sigma=getattr(proj2, "sigma", None), k_start=tuple(k0))
+                                  sigma=getattr(proj2, "sigma", None), k_start=tuple(k0), scales=scales)
         outer.append({"iteration": it + 1, "k_undistorted_with": list(map(float, k0)),
                       "K_self_calibration_working": np.asarray(cal2.K, float).tolist(),
                       "projective_rms_px": float(proj2.reprojection_rms), "k_after": [ba2.k1, ba2.k2]})

@@ -16,7 +16,15 @@ for the ~1000 inliers per pair a good F needs on 1–2 MP images, and it bounds 
 matching cost (quadratic in this number).
 
 Keypoints are in working-image pixels with the origin at the centre of the top-left pixel
-(OpenCV's convention already).
+(OpenCV's convention already). Each keeps its size (OpenCV's ``KeyPoint.size``, the diameter of
+its neighbourhood, proportional to the detection scale): the metric bundle adjustment weights an
+observation by the noise its scale predicts (:func:`sfmcal.metric.scale_noise`).
+
+OpenCV's SIFT returns one keypoint per dominant orientation, so a location with two or three
+orientations comes back two or three times at the same pixel (9 959 of the 28 121 observations of
+the sample images' model shared their pixel with another point's). Only the strongest keypoint of
+each location is kept (:func:`unique_locations`): two 3D points never share an observation, and
+no pixel is counted twice in a bundle adjustment.
 """
 
 from __future__ import annotations
@@ -36,11 +44,17 @@ class Features:
     keypoints: (N, 2) float64, (x, y) working-image pixels.
     descriptors: (N, 128) float32 RootSIFT, unit L2 norm.
     colours: (N, 3) uint8 RGB of the pixel under each keypoint.
+    sizes: (N,) float64 keypoint size in working px (OpenCV's ``KeyPoint.size``), NaN if unknown.
     """
 
     keypoints: np.ndarray
     descriptors: np.ndarray
     colours: np.ndarray
+    sizes: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.sizes is None:
+            self.sizes = np.full(len(self.keypoints), np.nan)
 
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
@@ -62,13 +76,23 @@ def sample_colours(colour: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
     return colour[yi, xi].astype(np.uint8)
 
 
+def unique_locations(xy: np.ndarray) -> np.ndarray:
+    """(k,) sorted indices of the first keypoint at each distinct location of ``xy`` (N, 2)
+    (bit-identical coordinates: OpenCV gives the orientations of one extremum the same position)."""
+    if len(xy) == 0:
+        return np.zeros(0, np.int64)
+    _, first = np.unique(np.ascontiguousarray(xy), axis=0, return_index=True)
+    return np.sort(first)
+
+
 def extract_features(
     grey: np.ndarray, colour: np.ndarray | None = None, max_features: int = DEFAULT_MAX_FEATURES
 ) -> Features:
     """SIFT + RootSIFT of one image.
 
     grey: (h, w) uint8; colour: (h, w, 3) uint8 RGB or None (grey is used for the colours).
-    Returns at most ``max_features`` features, strongest first.
+    Returns the strongest of the ``max_features`` strongest keypoints at each location (at most
+    ``max_features``), strongest first.
     """
     if grey.ndim != 2 or grey.dtype != np.uint8:
         raise ValueError(f"grey image must be (h, w) uint8, got {grey.shape} {grey.dtype}")
@@ -76,16 +100,18 @@ def extract_features(
     kps, desc = sift.detectAndCompute(grey, None)
     if desc is None or len(kps) == 0:
         return Features(
-            np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros((0, 3), np.uint8)
+            np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0)
         )
     xy = cv2.KeyPoint_convert(kps).astype(np.float64).reshape(-1, 2)
     response = np.fromiter((k.response for k in kps), dtype=np.float64, count=len(kps))
+    size = np.fromiter((k.size for k in kps), dtype=np.float64, count=len(kps))
     order = np.argsort(-response, kind="stable")[: int(max_features)]
+    order = order[unique_locations(xy[order])]  # the strongest orientation of each location
     xy = xy[order]
     desc = rootsift(desc[order])
     if colour is None:
         colour = np.repeat(grey[:, :, None], 3, axis=2)
-    return Features(xy, desc, sample_colours(colour, xy))
+    return Features(xy, desc, sample_colours(colour, xy), size[order])
 
 
 def pack_features(features: list[Features]) -> dict[str, np.ndarray]:
@@ -95,17 +121,20 @@ def pack_features(features: list[Features]) -> dict[str, np.ndarray]:
         "keypoints": np.concatenate([f.keypoints for f in features]).reshape(-1, 2),
         "descriptors": np.concatenate([f.descriptors for f in features]).reshape(-1, 128),
         "colours": np.concatenate([f.colours for f in features]).reshape(-1, 3),
+        "sizes": np.concatenate([f.sizes for f in features]).reshape(-1),
     }
 
 
 def unpack_features(arrays: dict[str, np.ndarray]) -> list[Features]:
     """Inverse of :func:`pack_features`."""
     cuts = np.cumsum(arrays["counts"])[:-1]
+    sizes = arrays["sizes"] if "sizes" in arrays else np.full(len(arrays["keypoints"]), np.nan)
     return [
-        Features(k, d, c)
-        for k, d, c in zip(
+        Features(k, d, c, z)
+        for k, d, c, z in zip(
             np.split(arrays["keypoints"], cuts),
             np.split(arrays["descriptors"], cuts),
             np.split(arrays["colours"], cuts),
+            np.split(sizes, cuts),
         )
     ]

@@ -11,7 +11,9 @@ From the metric cameras of the self-calibration (``K [R_i | t_i]``, working pixe
    all tracks triangulated again with the adjusted cameras — on all of them) with the Huber loss (``HUBER_PX = 1`` px) over
    fx, fy, cx, cy, the poses and the points — skew held at 0 unless ``config.refine_skew`` — then
    observations above ``OUTLIER_PX = 2`` px are removed and the adjustment rerun (inside
-   ``bundle_adjust``); the lens model (pinhole, radial k1, radial2 k1 k2) is decided from its
+   ``bundle_adjust``); then repeated as a weighted least squares, each observation weighted by
+   the noise its keypoint's size predicts, the law estimated from the residuals and iterated
+   (:func:`sfmcal.metric.reweight_by_scale`; the law goes to calibration.json as ``noise``); the lens model (pinhole, radial k1, radial2 k1 k2) is decided from its
    residuals by :mod:`pipeline.distortion` (``config.camera_model``, default auto), which, when
    distortion is kept, redoes the projective reconstruction and the self-calibration on the
    undistorted tracks and adjusts again (``ctx.calibration`` and ``ctx.projective`` are then the
@@ -41,6 +43,7 @@ from sfmcal.metric import (  # noqa: F401  (the stage's constants and steps live
     OUTLIER_PX,
     PRE_BA_OUTLIER_PX,
     metric_bundle,
+    scale_noise,
     triangulate_metric,
 )
 
@@ -97,7 +100,7 @@ def stage(ctx) -> None:
     ctx.stage_fingerprint("metric", {"skew": refine_skew, "radial": radial, "huber": HUBER_PX,
                                      "out": OUTLIER_PX, "constrained": constrained,
                                      "camera_model": getattr(cfg, "camera_model", "auto"),
-                                     "sigma": round(float(getattr(ctx.projective, "sigma", 0.0)), 6), "v": 6})
+                                     "sigma": round(float(getattr(ctx.projective, "sigma", 0.0)), 6), "v": 7})
     if constrained and refine_skew:
         log.warning("--refine-skew ignored: the motion is critical and the skew is held at 0 (an assumption "
                     "of the constrained calibration)")
@@ -110,6 +113,11 @@ def stage(ctx) -> None:
         ctx.extra["first_pass"] = {"calibration": cal, "projective": ctx.projective}
         ctx.calibration, ctx.projective, cal = lens.calibration, lens.projective, lens.calibration
     ctx.extra["distortion"] = lens.document
+    noise = scale_noise(ba, xy, ctx.tracks.scale) if getattr(ctx.tracks, "scale", None) is not None else None
+    ctx.extra["noise"] = None if noise is None else {
+        "weighted": ba.weights is not None, **noise.summary(),
+        "note": "sigma of one residual coordinate (px, robust, leverage-standardised) per bin of keypoint size; "
+                "the metric bundle adjustment weights each observation by sigma_ref / sigma(its size)"}
     rec = build_reconstruction(ba, reg, xy, ctx.images, ctx.tracks.images, ctx.tracks.colours, cal.K, lens.model)
     err = rec.reprojection_errors()
     ctx.metric = MetricResult(rec, ba.K, np.asarray(cal.K, float), ba, err)

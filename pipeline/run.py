@@ -192,7 +192,7 @@ def images_stage(ctx: Context) -> None:
 
 def features_stage(ctx: Context) -> None:
     """SIFT + RootSIFT per image; cached as ``cache/features.*``."""
-    fp = ctx.stage_fingerprint("features", {"max_features": ctx.config.max_features, "v": 1})
+    fp = ctx.stage_fingerprint("features", {"max_features": ctx.config.max_features, "v": 2})
     hit = ctx.out.load_stage("features", fp)
     if hit is not None and len(hit[0]["counts"]) == len(ctx.images):
         ctx.features = features_mod.unpack_features(hit[0])

@@ -32,13 +32,19 @@ MIN_VIEWS = 3
 class Tracks:
     """images: (n,) int indices into the ImageSet; xy: (n, m, 2) working px, NaN unseen;
     keypoint: (n, m) int64 keypoint index, -1 unseen; colours: (m, 3) uint8 RGB;
-    n_inconsistent: tracks dropped for holding two keypoints of one image."""
+    n_inconsistent: tracks dropped for holding two keypoints of one image;
+    scale: (n, m) float64 keypoint size of each observation (working px), NaN unseen or unknown."""
 
     images: np.ndarray
     xy: np.ndarray
     keypoint: np.ndarray
     colours: np.ndarray
     n_inconsistent: int = 0
+    scale: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.scale is None:
+            self.scale = np.full(self.xy.shape[:2], np.nan)
 
     @property
     def lengths(self) -> np.ndarray:
@@ -121,15 +127,17 @@ def tracks_from_matches(features: list, inlier_matches: dict, names: list | None
     kp = kp[:, keep]
     n, m = kp.shape
     xy = np.full((n, m, 2), np.nan)
+    scale = np.full((n, m), np.nan)
     col = np.zeros((m, 3))
     for r, img in enumerate(group):  # a loop over images, not points
         seen = kp[r] >= 0
         xy[r, seen] = features[img].keypoints[kp[r, seen]]
+        scale[r, seen] = features[img].sizes[kp[r, seen]]
         col[seen] += features[img].colours[kp[r, seen]]
     col /= np.maximum((kp >= 0).sum(axis=0), 1)[:, None]
     if n_bad:
         log.debug(f"dropped {n_bad} inconsistent tracks (two keypoints of one image)")
-    return Tracks(group.astype(np.int64), xy, kp, np.clip(np.rint(col), 0, 255).astype(np.uint8), n_bad)
+    return Tracks(group.astype(np.int64), xy, kp, np.clip(np.rint(col), 0, 255).astype(np.uint8), n_bad, scale)
 
 
 def pair_inlier_matches(matches: dict, two_view: dict) -> dict:
@@ -139,7 +147,7 @@ def pair_inlier_matches(matches: dict, two_view: dict) -> dict:
 
 def stage(ctx) -> None:
     """The ``tracks`` stage: fills ``ctx.tracks`` (:class:`Tracks`); cheap, not cached."""
-    ctx.stage_fingerprint("tracks", {"min_views": MIN_VIEWS, "v": 1})
+    ctx.stage_fingerprint("tracks", {"min_views": MIN_VIEWS, "v": 2})
     tr = tracks_from_matches(ctx.features, pair_inlier_matches(ctx.matches, ctx.two_view), ctx.images.names)
     ctx.tracks = tr
     L = tr.lengths

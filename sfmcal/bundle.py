@@ -37,7 +37,8 @@ class BundleResult:
     """K (3, 3); R (n, 3, 3); t (n, 3); points (m, 3); k1; rms_px before and after; inliers (n, m);
     converged: the (last) LM run stopped by its tolerances, not by ``max_nfev``; iterations: LM
     iterations of all runs; k2: the second radial coefficient (0 unless refined); cost: the final
-    LM cost (robust if the loss is; the sum of squared residuals of the inliers for "linear")."""
+    LM cost (robust if the loss is; the sum of squared residuals of the inliers for "linear");
+    weights: (n, m) the observation weights the adjustment used (None: all 1)."""
 
     K: np.ndarray
     R: np.ndarray
@@ -51,6 +52,7 @@ class BundleResult:
     iterations: int = 0
     k2: float = 0.0
     cost: float = float("nan")
+    weights: np.ndarray | None = None
 
 
 def decompose_metric_cameras(cameras: np.ndarray, K: np.ndarray):
@@ -155,7 +157,7 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
                   square_pixels: bool = False, fix_principal_point: bool = False, fix_focal: bool = False,
                   loss: str = "linear", f_scale: float = 1.0, max_nfev: int = 100,
                   outlier_threshold: float | None = None, refine_k2: bool = False, k1: float = 0.0,
-                  k2: float = 0.0) -> BundleResult:
+                  k2: float = 0.0, weights: np.ndarray | None = None) -> BundleResult:
     """Metric BA with a shared K, by Levenberg–Marquardt with exact Schur-complement steps
     (:func:`sfmcal.lm.schur_lm`) and an analytic Jacobian.
 
@@ -170,6 +172,10 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     max_nfev: the most Jacobian evaluations (LM iterations) per adjustment.
     outlier_threshold: if given, observations with a final error above it (px) are removed and
     the adjustment is run once more.
+    weights: (n, m) positive, or None (all 1): each observation's residual is multiplied by its
+    weight before the loss (a weighted least squares, HZ §A6.1: weight = sigma_ref / sigma of that
+    observation, so residuals stay in pixels of an observation of noise sigma_ref and ``f_scale``,
+    ``outlier_threshold`` keep their meaning). ``rms_before``/``rms_after`` are unweighted.
     Rotations are updated on the left, ``R <- exp([w]x) R``; the gauge (7 dof) is fixed by the
     first registered camera's pose and one translation component (the largest) of the second's.
     Raises SfmcalError (EXIT_TOO_LITTLE_DATA) with fewer than 2 cameras or 10 observations.
@@ -192,11 +198,18 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     slot[cams] = np.arange(len(cams))
 
     nk = int(refine_k1) + int(refine_k2)
+    if weights is None:
+        W = np.ones((n, m))
+    else:
+        W = np.asarray(weights, float)
+        if W.shape != (n, m) or not np.all(np.isfinite(W[vis]) & (W[vis] > 0)):
+            raise ValueError(f"weights must be ({n}, {m}) positive where observed, got {W.shape}")
 
     def run(vis, K, k, Rc, tc):
         k1, k2 = k
         ci, pj = np.nonzero(vis)
         obs = tracks[ci, pj]
+        w = W[ci, pj][:, None]
         cslot = slot[ci]
         pts = np.flatnonzero(vis.any(axis=0))
         pt_index = -np.ones(m, np.int64)
@@ -225,8 +238,9 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
             out = project_with_jacobian(Kp, k1p, Rs[cslot], ts[cslot], Xs[pslot], refine_skew, refine_k1,
                                         with_jacobian, k2=k2p, refine_k2=refine_k2)
             if not with_jacobian:
-                return out - obs
-            return (out[0] - obs, out[1] @ A) + out[2:]
+                return w * (out - obs)
+            w3 = w[:, :, None]
+            return (w * (out[0] - obs), w3 * (out[1] @ A), w3 * out[2], w3 * out[3])
 
         def update(state, dg, dc, dp):
             kv, Rs, ts, Xs = state
@@ -240,9 +254,9 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
                        global_xtol=K_XTOL)
         kv, Rs, ts, Xs = out.state
         Kp, k1p, k2p = kmat(kv)
-        rms0 = float(np.sqrt(np.mean(r0**2)))
-        rms1 = float(np.sqrt(np.mean(out.residuals**2)))
-        err = np.linalg.norm(out.residuals, axis=1)
+        rms0 = float(np.sqrt(np.mean((r0 / w)**2)))
+        rms1 = float(np.sqrt(np.mean((out.residuals / w)**2)))
+        err = np.linalg.norm(out.residuals, axis=1)  # weighted: in pixels of a sigma_ref observation
         return Kp, (k1p, k2p), Rs, ts, Xs, pts, rms0, rms1, (ci, pj, err), (out.converged, out.iterations, out.cost)
 
     Kp, kk, Rc, tc, Xp, pts, rms0, rms1, (ci, pj, err), (conv, its, cost) = run(inliers, K, (k1, k2), R[cams],
@@ -257,4 +271,4 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     X_out[:] = np.nan
     X_out[pts] = Xp
     return BundleResult(Kp, R_out, t_out, X_out, float(kk[0]), rms0, rms1, inliers, bool(conv), int(its),
-                        float(kk[1]), float(cost))
+                        float(kk[1]), float(cost), None if weights is None else W)

@@ -543,7 +543,7 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
 def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, *,
                      bundle_adjust: bool = True, refine_skew: bool = False, refine_k1: bool = False,
                      initial_threshold: float | None = None, bootstrap_focal: float | None = None,
-                     **kwargs) -> CalibrationResult:
+                     scales=None, **kwargs) -> CalibrationResult:
     """Self-calibrate from point tracks by the same path as ``sfmcal run`` after its tracks stage.
 
     1. the projective reconstruction of the selected tracks (:func:`sfmcal.incremental.select_tracks`),
@@ -553,9 +553,12 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
     3. with ``bundle_adjust``, the robust metric bundle adjustment of :func:`sfmcal.metric.metric_bundle`
        (Huber, outliers removed, first on the selected tracks, then on all of them), skew held at 0
        unless ``refine_skew`` (the seed's synthetic cameras have skew: its experiments pass True),
-       a radial k1 with ``refine_k1``.
+       a radial k1 with ``refine_k1``; with ``scales``, weighted by the noise law of the keypoint
+       scales (:func:`sfmcal.metric.reweight_by_scale`).
 
     tracks: (n_views, n_points, 2) pixels, NaN where unseen; image_size: (width, height);
+    scales: optional (n_views, n_points) keypoint size of each observation (px, e.g. OpenCV's
+    ``KeyPoint.size``; NaN unknown);
     initial_threshold: the inlier bound (px) the tracks were verified under (default
     :data:`sfmcal.incremental.INITIAL_F_THRESHOLD_PX`, the two-view stage's F threshold).
     bootstrap_focal: the guessed focal length (px) the projective reconstruction is grown under
@@ -604,7 +607,8 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
         constrained = "assumptions" in result.extra  # critical motion: keep the assumptions
         ba, reg = metric_bundle(result.K, result.cameras, tracks, refine_skew=refine_skew, refine_k1=refine_k1,
                                 subset=sel, constrained=constrained,
-                                sigma=result.extra["projective"].sigma if "projective" in result.extra else None)
+                                sigma=result.extra["projective"].sigma if "projective" in result.extra else None,
+                                scales=None if scales is None else np.asarray(scales, float))
         result.K = ba.K / ba.K[2, 2]
         result.cameras = np.where(reg[:, None, None], result.K @ np.concatenate([ba.R, ba.t[:, :, None]], axis=2),
                                   np.nan)

@@ -11,7 +11,9 @@ From the metric cameras of the self-calibration (``K [R_i | t_i]``):
    all tracks triangulated again with the adjusted cameras — on all of them) with the Huber loss
    (``HUBER_PX = 1`` px) over fx, fy, cx, cy, the poses and the points — skew held at 0 unless
    ``refine_skew``, a radial k1 only with ``refine_k1`` — then observations above ``OUTLIER_PX = 2``
-   px are removed and the adjustment rerun (inside ``bundle_adjust``).
+   px are removed and the adjustment rerun (inside ``bundle_adjust``);
+4. given the keypoint sizes, the adjustment repeated as a weighted least squares under the noise
+   law of the sizes, estimated from its own residuals and iterated (:func:`reweight_by_scale`).
 """
 
 from __future__ import annotations
@@ -63,6 +65,115 @@ def robust_widening(sigma: float | None) -> float:
     return max(1.0, s / (INITIAL_F_THRESHOLD_PX / CHI2_BOUND))
 
 
+# ------------------------------------------------------------------ noise by keypoint scale
+#: a SIFT keypoint's location error grows with the scale it was detected at (the DoG extremum is
+#: interpolated on that octave's grid: Zeisl, Georgel, Schweiger, Steinbach & Navab, "Estimation of
+#: location uncertainty for scale invariant feature points", BMVC 2009). Measured on the rendered
+#: corpus (docs/BENCHMARKS.md §4): the median error from the truth grows five-fold from the finest
+#: keypoints (size 2 px) to the coarsest eighth (size > 7 px). The law is estimated per run from the
+#: adjustment's own residuals, in quantile bins of scale: at most NOISE_BINS bins of at least
+#: NOISE_MIN_PER_BIN observations each (the relative error of a MAD from N samples is about
+#: 0.8 / sqrt(N): 6 % at 200).
+NOISE_BINS = 8
+NOISE_MIN_PER_BIN = 200
+NOISE_RTOL = 0.8 / np.sqrt(2 * NOISE_MIN_PER_BIN)
+NOISE_ITERATIONS = 4
+
+
+@dataclass
+class ScaleNoise:
+    """The tracks' noise as a function of keypoint scale.
+
+    sizes: (b,) median keypoint size (px, OpenCV's ``KeyPoint.size``) of each bin, increasing;
+    sigma: (b,) px, robust sigma of one residual component per bin (1.4826 x the median absolute
+    component); observations: (b,) per bin; sigma_ref: px, the median of sigma over the observations."""
+
+    sizes: np.ndarray
+    sigma: np.ndarray
+    observations: np.ndarray
+    sigma_ref: float
+
+    def sigma_of(self, scales: np.ndarray) -> np.ndarray:
+        """sigma (px) of observations of keypoint size ``scales`` (any shape; NaN -> sigma_ref):
+        linear in log size between the bins' medians, constant beyond them."""
+        s = np.asarray(scales, float)
+        out = np.full(s.shape, self.sigma_ref)
+        ok = np.isfinite(s) & (s > 0)
+        out[ok] = np.interp(np.log(s[ok]), np.log(self.sizes), self.sigma)
+        return out
+
+    def weights(self, scales: np.ndarray) -> np.ndarray:
+        """sigma_ref / sigma (the weights of :func:`sfmcal.bundle.bundle_adjust`), shape of ``scales``."""
+        return self.sigma_ref / self.sigma_of(scales)
+
+    def summary(self) -> dict:
+        """JSON-ready: the bins and sigma_ref."""
+        return {"keypoint_size_px": self.sizes.tolist(), "sigma_px": self.sigma.tolist(),
+                "observations": self.observations.tolist(), "sigma_ref_px": self.sigma_ref}
+
+
+def scale_noise(ba: BundleResult, xy: np.ndarray, scales: np.ndarray) -> ScaleNoise | None:
+    """The noise law of :class:`ScaleNoise` from the residuals (unweighted, px, standardised by their
+    leverage) of ``ba``'s inlier observations. xy: (n, m, 2) the BA's tracks; scales: (n, m) keypoint sizes (NaN unknown).
+    None when fewer than 2 bins of ``NOISE_MIN_PER_BIN`` observations with a known size exist, or
+    when a bin's sigma is not positive."""
+    X = np.asarray(ba.points, float)
+    sc = np.asarray(scales, float)
+    vis = (np.asarray(ba.inliers, bool) & np.all(np.isfinite(X), axis=1)[None, :]
+           & np.all(np.isfinite(xy), axis=-1) & np.isfinite(sc) & (sc > 0))
+    vis &= np.all(np.isfinite(ba.R), axis=(1, 2))[:, None]
+    ci, pj = np.nonzero(vis)
+    b = min(NOISE_BINS, len(ci) // NOISE_MIN_PER_BIN)
+    if b < 2:
+        return None
+    x, _, _, Jp = project_with_jacobian(ba.K, ba.k1, ba.R[ci], ba.t[ci], X[pj], k2=ba.k2)
+    # a point fitted to its own observations absorbs part of their noise, the heavily weighted
+    # ones most: standardise each residual by sqrt(1 - h), h its leverage in its point's
+    # weighted least squares (HZ §A6.1; the shared cameras' leverage, ~(6 n + 4) / L, is ignored)
+    w2 = (np.ones(len(ci)) if ba.weights is None else np.asarray(ba.weights, float)[ci, pj]) ** 2
+    JtJ = np.einsum("lki,lkj->lij", Jp, Jp)
+    V = np.zeros((X.shape[0], 3, 3))
+    np.add.at(V, pj, w2[:, None, None] * JtJ)
+    with np.errstate(all="ignore"):
+        Vinv = np.linalg.pinv(V)
+    h = 0.5 * w2 * np.einsum("lij,lji->l", Vinv[pj], JtJ)
+    comp = np.abs(x - xy[ci, pj]) / np.sqrt(np.clip(1.0 - h, 1e-6, 1.0))[:, None]  # (L, 2)
+    s = sc[ci, pj]
+    order = np.argsort(s, kind="stable")
+    groups = np.array_split(order, b)  # equal-count bins of increasing size
+    sizes = np.array([np.median(s[g]) for g in groups])
+    sigma = np.array([1.4826 * np.median(comp[g]) for g in groups])
+    if not np.all(sigma > 0) or np.any(np.diff(sizes) <= 0):
+        return None
+    per_obs = np.interp(np.log(s), np.log(sizes), sigma)
+    return ScaleNoise(sizes, sigma, np.array([len(g) for g in groups]), float(np.median(per_obs)))
+
+
+def reweight_by_scale(ba: BundleResult, xy: np.ndarray, scales: np.ndarray, **opts) -> tuple[BundleResult, ScaleNoise | None]:
+    """Feasible generalised least squares (Carroll & Ruppert, *Transformation and Weighting in
+    Regression*, 1988, §2): the noise law from ``ba``'s residuals, the adjustment repeated with its
+    weights, the law estimated again from the weighted fit's residuals, ... An unweighted fit's
+    residuals understate the law (the noisy observations pull the points, and the precise ones
+    then carry their share of the error: measured 2x too high on the finest bin in
+    ``tests/test_noise_model.py``), so the law is iterated until no bin's sigma moves by more than
+    ``NOISE_RTOL`` (the relative sd of a MAD of NOISE_MIN_PER_BIN observations), at most
+    ``NOISE_ITERATIONS`` times. xy: (n, m, 2); scales: (n, m); opts: :func:`bundle_adjust`'s options.
+    Returns (the last weighted BundleResult, its law), or (ba, None) when there is no law."""
+    noise = scale_noise(ba, xy, scales)
+    for _ in range(NOISE_ITERATIONS):
+        if noise is None:
+            break
+        ba = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, k1=ba.k1, k2=ba.k2, weights=noise.weights(scales), **opts)
+        new = scale_noise(ba, xy, scales)
+        if new is None or len(new.sigma) != len(noise.sigma):
+            break
+        moved = float(np.max(np.abs(new.sigma / noise.sigma - 1)))
+        noise = new
+        if moved < NOISE_RTOL:
+            break
+    return ba, noise
+
+
 def _cameras(K: np.ndarray, R: np.ndarray, t: np.ndarray, reg: np.ndarray) -> np.ndarray:
     """``K [R_i | t_i]`` (n, 3, 4), NaN rows where not ``reg``."""
     P = K @ np.concatenate([R, t[:, :, None]], axis=2)
@@ -72,7 +183,8 @@ def _cameras(K: np.ndarray, R: np.ndarray, t: np.ndarray, reg: np.ndarray) -> np
 def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_skew: bool = False,
                   refine_k1: bool = False, subset: np.ndarray | None = None,
                   constrained: bool = False, sigma: float | None = None,
-                  refine_k2: bool = False, k_start: tuple[float, float] = (0.0, 0.0)) -> tuple[BundleResult, np.ndarray]:
+                  refine_k2: bool = False, k_start: tuple[float, float] = (0.0, 0.0),
+                  scales: np.ndarray | None = None) -> tuple[BundleResult, np.ndarray]:
     """Decompose, triangulate and bundle-adjust (steps 1-3 of the module docstring).
 
     K: (3, 3) self-calibration; cameras: (n, 3, 4) metric ``K [R | t]`` (NaN rows unregistered);
@@ -92,6 +204,12 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     to start from (a distortion found before); the tracks are triangulated undistorted by it
     (:func:`sfmcal.distortion.undistort_pixels`: the pinhole cameras of the self-calibration then
     reproject them within the pre-BA bound even in the bent corners).
+    scales: (n, m) the keypoint size of each observation (NaN unknown), or None: the adjustment
+    is then repeated as a weighted least squares, each observation weighted by
+    ``sigma_ref / sigma(size)`` of the noise law :func:`scale_noise` estimates from the
+    adjustment's residuals, iterated (:func:`reweight_by_scale`; HZ §A6.1: the ML estimate under
+    heteroscedastic Gaussian noise);
+    the returned BundleResult's ``weights`` hold them.
     Returns (BundleResult, reg (n,) bool).
     """
     reg = np.all(np.isfinite(cameras), axis=(1, 2))
@@ -128,6 +246,12 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
                           "calibration is wrong or the views overlap too little: take more overlapping photographs",
                           EXIT_TOO_LITTLE_DATA)
     ba = bundle_adjust(Kb, R, t, X, xy, k1=k[0], k2=k[1], **opts)
+    noise = None
+    if scales is not None:
+        ba, noise = reweight_by_scale(ba, xy, scales, **opts)
+    if noise is not None:
+        log.debug("metric BA weighted by keypoint scale: sigma " + ", ".join(
+            f"{v:.2f}" for v in noise.sigma) + " px at sizes " + ", ".join(f"{v:.1f}" for v in noise.sizes))
     if not ba.converged:
         log.warning(f"the metric bundle adjustment stopped after {ba.iterations} iterations without converging "
                     f"(RMS {ba.rms_after:.2f} px): K may still be moving; the calibration is reported as it stands")
@@ -203,8 +327,9 @@ def intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool
     marginalised (Hartley & Zisserman §A6.3, §5.2.4: the covariance is sigma^2 times the inverse of
     the normal matrix; the points eliminated by the Schur complement, the gauge of
     :func:`sfmcal.bundle.bundle_adjust` held). Over ``ba.inliers`` of the points with >= 2 of them.
-    xy: (n, m, 2) the tracks the BA saw. Returns (cov without sigma^2 (nq, nq) over
-    :func:`sfmcal.bundle.intrinsics_map`'s q, ssr px^2, residual dof). NaN if singular."""
+    xy: (n, m, 2) the tracks the BA saw. A weighted BA (``ba.weights``) is whitened by its weights:
+    sigma^2 is then that of an observation of weight 1. Returns (cov without sigma^2 (nq, nq) over
+    :func:`sfmcal.bundle.intrinsics_map`'s q, ssr px^2 (weighted), residual dof). NaN if singular."""
     X = np.asarray(ba.points, float)
     reg = np.all(np.isfinite(ba.R), axis=(1, 2)) & np.all(np.isfinite(ba.t), axis=1)
     vis = (np.asarray(ba.inliers, bool) & reg[:, None] & np.all(np.isfinite(X), axis=1)[None, :]
@@ -224,6 +349,9 @@ def intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool
                                           k2=ba.k2, refine_k2=refine_k2)
     r = x - xy[ci, pj]
     Jq = Jg @ A
+    if ba.weights is not None:  # the weighted least squares the BA solved (its whitened residuals)
+        w = np.asarray(ba.weights, float)[ci, pj][:, None]
+        r, Jq, Jc, Jp = w * r, w[:, :, None] * Jq, w[:, :, None] * Jc, w[:, :, None] * Jp
     nq, nc, npt, L = Jq.shape[2], len(cams), len(pts), len(ci)
     # the camera side: intrinsics then 6 per camera, the gauge columns (first camera; the second's
     # largest translation component) dropped
@@ -286,6 +414,7 @@ def select_camera_model(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool =
                   fix_principal_point=constrained, max_nfev=MAX_NFEV)
     top = models[-1]
     k1f, k2f = CAMERA_MODELS[top]
+    common["weights"] = ba.weights  # the weighted least squares of a scale-weighted ba (metric_bundle's scales)
     robust = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, refine_k1=k1f, refine_k2=k2f, k1=ba.k1, k2=ba.k2,
                            loss="huber", f_scale=HUBER_PX * wider, outlier_threshold=OUTLIER_PX * wider, **common)
     inl = robust.inliers & np.all(np.isfinite(robust.points), axis=1)[None, :]

@@ -181,3 +181,57 @@ def test_square_pixels_and_a_held_principal_point_are_kept_and_reach_the_truth()
     K1[0, 2] += 20.0
     off = bundle_adjust(K1, s.R, s.t, s.points, s.tracks, square_pixels=True, fix_principal_point=True)
     assert off.K[0, 2] == 510.0 and off.rms_after > 1e-2
+
+
+def _heteroscedastic(seed, n_views=6, n_points=300):
+    """A scene whose observations have a noise sigma_i known per observation: sizes s_i uniform in
+    log between 1.8 and 16 px, sigma_i = 0.03 s_i (Gaussian, per component)."""
+    s = random_scene(np.random.default_rng(seed), n_views=n_views, n_points=n_points, lens="medium")
+    rng = np.random.default_rng(seed + 100)
+    size = np.exp(rng.uniform(np.log(1.8), np.log(16.0), s.tracks.shape[:2]))
+    sigma = 0.03 * size
+    tracks = s.tracks + rng.normal(size=s.tracks.shape) * sigma[..., None]
+    return s, tracks, size, sigma
+
+
+def test_constant_weights_change_nothing_and_a_zero_weight_removes_an_observation():
+    s, tracks, _, _ = _heteroscedastic(0)
+    K0 = s.K * np.array([[1.02, 1, 1], [0, 0.99, 1], [0, 0, 1]])
+    plain = bundle_adjust(K0, s.R, s.t, s.points, tracks, refine_skew=True)
+    scaled = bundle_adjust(K0, s.R, s.t, s.points, tracks, weights=np.full(tracks.shape[:2], 3.0), refine_skew=True)
+    # the same minimiser (the cost is scaled by 9): agreement to the LM's stopping tolerance
+    # (K_XTOL = 1e-6 of fx + fy per step, a few steps)
+    tol = 1e-5 * (s.K[0, 0] + s.K[1, 1])
+    np.testing.assert_allclose(scaled.K, plain.K, atol=tol)
+    assert scaled.rms_after == pytest.approx(plain.rms_after, rel=1e-6)  # rms is unweighted
+    # a gross error with a weight of 1e-9 is as good as absent
+    bad = tracks.copy()
+    bad[2, 5] += [300.0, -250.0]
+    w = np.ones(tracks.shape[:2])
+    w[2, 5] = 1e-9
+    gone = tracks.copy()
+    gone[2, 5] = np.nan
+    a = bundle_adjust(K0, s.R, s.t, s.points, bad, weights=w, refine_skew=True)
+    b = bundle_adjust(K0, s.R, s.t, s.points, gone, refine_skew=True)
+    np.testing.assert_allclose(a.K, b.K, atol=tol)
+    with pytest.raises(ValueError, match="weights"):
+        bundle_adjust(K0, s.R, s.t, s.points, tracks, weights=-w)
+
+
+def test_weighted_residual_variance_is_that_of_a_unit_weight_observation():
+    """Weights sigma_ref / sigma_i whiten the noise: SSR / dof of the weighted fit estimates sigma_ref^2
+    (HZ §A6.1), and intrinsics_covariance of a weighted BA is whitened by the same weights."""
+    from sfmcal.metric import intrinsics_covariance
+
+    s, tracks, size, sigma = _heteroscedastic(1)
+    sigma_ref = float(np.median(sigma))
+    ba = bundle_adjust(s.K, s.R, s.t, s.points, tracks, weights=sigma_ref / sigma, refine_skew=True)
+    cov, ssr, dof = intrinsics_covariance(ba, tracks, refine_skew=True)
+    # SSR / sigma_ref^2 ~ chi-square(dof): 5 standard deviations (sqrt(2 dof)) either side
+    z = (ssr / sigma_ref**2 - dof) / np.sqrt(2 * dof)
+    assert abs(z) < 5, z
+    unweighted = bundle_adjust(s.K, s.R, s.t, s.points, tracks, refine_skew=True)
+    _, ssr_u, _ = intrinsics_covariance(unweighted, tracks, refine_skew=True)
+    # the unweighted residuals are those of the raw sigma_i, whose mean square is far above sigma_ref^2
+    assert ssr_u / dof > 1.5 * sigma_ref**2
+    assert np.all(np.diag(cov) > 0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -55,7 +56,7 @@ def test_keypoints_are_unbiased():
     f = extract_features(img)
     d = np.linalg.norm(f.keypoints[:, None] - pts[None], axis=2)
     near = d.min(axis=1) < 1.5
-    assert near.sum() > 100
+    assert near.sum() > 40  # of the 60 blobs (one keypoint per location: pipeline.features.unique_locations)
     bias = np.median(f.keypoints[near] - pts[d.argmin(axis=1)[near]], axis=0)
     assert np.abs(bias).max() < 0.03  # OpenCV's default upscale gives +0.25 px here
 
@@ -67,7 +68,7 @@ def test_features_shapes_cap_and_colours(views):
     assert f.descriptors.shape == (len(f), 128) and f.descriptors.dtype == np.float32
     assert 500 < len(f) <= 3000
     capped = extract_features(ims.grey[0], ims.colour[0], max_features=200)
-    assert len(capped) == 200
+    assert 100 < len(capped) <= 200  # the 200 strongest, one per location
     xi, yi = np.rint(f.keypoints).astype(int).T
     assert np.array_equal(f.colours, ims.colour[0][yi, xi])
     back = unpack_features(pack_features(feats))
@@ -166,3 +167,23 @@ def test_fountain_three_views_match(tmp_path):
     xa, xb = feats[0].keypoints[m[:, 0]], feats[1].keypoints[m[:, 1]]
     F, mask = cv2.findFundamentalMat(xa, xb, cv2.FM_RANSAC, 1.0, 0.999)
     assert F is not None and mask.mean() > 0.8
+
+
+def test_one_keypoint_per_location_with_its_size():
+    """OpenCV's SIFT gives one keypoint per dominant orientation, several at one pixel; only the
+    strongest of each location is kept, with its size. A track holds one keypoint per image
+    (pipeline.tracks), so no two 3D points can then share an observation pixel."""
+    ims = load_images(Path(__file__).resolve().parents[1] / "sample_images")
+    grey = ims.grey[0]
+    raw = cv2.SIFT_create(nfeatures=8000, enable_precise_upscale=True).detect(grey, None)
+    raw_xy = cv2.KeyPoint_convert(raw)
+    assert len(np.unique(raw_xy, axis=0)) < 0.95 * len(raw_xy)  # the detector repeats locations
+    f = extract_features(grey, ims.colour[0])
+    assert len(np.unique(f.keypoints, axis=0)) == len(f)
+    assert f.sizes.shape == (len(f),) and np.all(np.isfinite(f.sizes)) and np.all(f.sizes > 0)
+    # the size is the detector's at that location (the strongest orientation's)
+    by_xy = {tuple(p): k.size for p, k in zip(raw_xy.astype(np.float64), raw)}
+    assert all(by_xy[tuple(p)] == s for p, s in zip(f.keypoints[:200], f.sizes[:200]))
+    back = unpack_features(pack_features([f, f]))
+    assert np.array_equal(back[1].sizes, f.sizes)
+    assert np.all(np.isnan(unpack_features({k: v for k, v in pack_features([f]).items() if k != "sizes"})[0].sizes))

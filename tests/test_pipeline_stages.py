@@ -172,7 +172,7 @@ def synthetic_features(scene, rng):
     for i in range(len(scene.tracks)):
         p = rng.permutation(scene.tracks.shape[1])
         feats.append(Features(scene.tracks[i, p], np.zeros((len(p), 128), np.float32),
-                              np.full((len(p), 3), 10 * i, np.uint8)))
+                              np.full((len(p), 3), 10 * i, np.uint8), 2.0 + i + p / len(p)))
         perms.append(np.argsort(p))  # point j is keypoint perms[i][j]
     return feats, perms
 
@@ -199,6 +199,8 @@ def test_tracks_from_synthetic_matches_recover_the_points():
     assert sorted(j.tolist()) == list(range(60))
     assert np.array_equal(tr.xy, scene.tracks[:, j])
     assert tr.colours.tolist() == [[15, 15, 15]] * 60  # mean of 0, 10, 20, 30
+    # each observation carries its keypoint's size (point j is keypoint perms[i][j] of size 2 + i + p/60)
+    assert np.array_equal(tr.scale, np.stack([f.sizes[tr.keypoint[i]] for i, f in enumerate(feats)]))
 
 
 def test_too_few_linked_images_is_an_error():
