@@ -174,6 +174,29 @@ def reweight_by_scale(ba: BundleResult, xy: np.ndarray, scales: np.ndarray, **op
     return ba, noise
 
 
+def drop_points_behind(ba: BundleResult) -> BundleResult:
+    """``ba`` without the points that lie behind a camera observing them (cheirality, HZ §21.1):
+    the adjustment does not constrain depth signs, and a point seen along nearly parallel rays
+    can be carried through infinity (two of castle-P19's 4 992 points, at 1e6 scene units).
+    Those points become NaN and their observations leave ``inliers``; everything else is ``ba``'s."""
+    from dataclasses import replace
+
+    X = np.asarray(ba.points, float)
+    reg = np.all(np.isfinite(ba.R), axis=(1, 2)) & np.all(np.isfinite(ba.t), axis=1)
+    vis = np.asarray(ba.inliers, bool) & reg[:, None] & np.all(np.isfinite(X), axis=1)[None, :]
+    R = np.where(reg[:, None, None], ba.R, 0.0)
+    t = np.where(reg[:, None], ba.t, 0.0)
+    z = np.einsum("nj,mj->nm", R[:, 2], np.nan_to_num(X)) + t[:, 2:3]
+    behind = np.any(vis & ~(z > 0), axis=0)
+    if not behind.any():
+        return ba
+    log.debug(f"{int(behind.sum())} points behind a camera that sees them removed after the bundle adjustment")
+    X = X.copy()
+    X[behind] = np.nan
+    inliers = np.asarray(ba.inliers, bool) & ~behind[None, :]
+    return replace(ba, points=X, inliers=inliers)
+
+
 def _cameras(K: np.ndarray, R: np.ndarray, t: np.ndarray, reg: np.ndarray) -> np.ndarray:
     """``K [R_i | t_i]`` (n, 3, 4), NaN rows where not ``reg``."""
     P = K @ np.concatenate([R, t[:, :, None]], axis=2)
@@ -252,6 +275,7 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     if noise is not None:
         log.debug("metric BA weighted by keypoint scale: sigma " + ", ".join(
             f"{v:.2f}" for v in noise.sigma) + " px at sizes " + ", ".join(f"{v:.1f}" for v in noise.sizes))
+    ba = drop_points_behind(ba)
     if not ba.converged:
         log.warning(f"the metric bundle adjustment stopped after {ba.iterations} iterations without converging "
                     f"(RMS {ba.rms_after:.2f} px): K may still be moving; the calibration is reported as it stands")

@@ -73,3 +73,19 @@ def test_scale_noise_summary_is_json_ready():
     law = ScaleNoise(np.array([2.0, 4.0]), np.array([0.1, 0.3]), np.array([200, 200]), 0.2)
     assert law.sigma_of(np.array([1.0, 3.0, 8.0])) == pytest.approx([0.1, 0.1 + 0.2 * np.log(1.5) / np.log(2), 0.3])
     json.dumps(law.summary())
+
+
+def test_points_carried_behind_a_camera_are_dropped():
+    from sfmcal.metric import drop_points_behind
+
+    s = random_scene(np.random.default_rng(9), n_views=4, n_points=50, lens="medium")
+    ba = bundle_adjust(s.K, s.R, s.t, s.points, s.tracks, refine_skew=True)
+    assert drop_points_behind(ba) is ba  # all in front: unchanged
+    X = ba.points.copy()
+    C = -np.einsum("ji,j->i", ba.R[2], ba.t[2])  # camera 2's centre
+    X[7] = C + (C - X[7]) * 5.0  # mirrored through camera 2's centre: behind it
+    from dataclasses import replace
+    out = drop_points_behind(replace(ba, points=X))
+    assert np.isnan(out.points[7]).all() and not out.inliers[:, 7].any()
+    assert np.isfinite(np.delete(out.points, 7, axis=0)).all()
+    assert np.array_equal(np.delete(out.inliers, 7, axis=1), np.delete(ba.inliers, 7, axis=1))
