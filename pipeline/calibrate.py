@@ -48,6 +48,14 @@ def describe_projective(rec, xy: np.ndarray, names: list[str], worst: int = 3) -
     return "; ".join(parts)
 
 
+def _candidate_points(candidates) -> np.ndarray:
+    """(c, d) the candidates' points for the cache: d = 3 (a plane at infinity, the modulus
+    methods) or 5 (a Kruppa vector, ``--method kruppa-*``); (0, 3) when there are none."""
+    if not candidates:
+        return np.zeros((0, 3))
+    return np.array([np.ravel(c.point) for c in candidates], float).reshape(len(candidates), -1)
+
+
 def stage(ctx) -> None:
     """The ``calibrate`` stage: fills ``ctx.calibration`` (CalibrationResult, working pixels)."""
     rec = ctx.projective
@@ -76,8 +84,8 @@ def stage(ctx) -> None:
         ctx.out.save_stage(
             "calibrate",
             {"K": res.K, "plane": np.asarray(res.plane_at_infinity, float), "cameras": res.cameras,
-             "cand_points": np.array([c.point for c in res.candidates]).reshape(-1, 3),
-             "cand_K": np.array([c.K for c in res.candidates]).reshape(-1, 3, 3),
+             "cand_points": _candidate_points(res.candidates),
+             "cand_K": np.array([c.K for c in res.candidates], float).reshape(-1, 3, 3),
              "cand_goodness": np.array([c.goodness for c in res.candidates], float)},
             {"timings": {k: float(v) for k, v in res.timings.items()},
              "pairs": [[int(i), int(j)] for i, j in res.pairs],

@@ -11,10 +11,28 @@ one line and exit 1, the traceback only with ``--verbose``.
 
 from __future__ import annotations
 
-import importlib
+import os
+import signal
 import sys
-import traceback
-from pathlib import Path
+
+
+def _interrupted_during_start_up(signum, frame):
+    sys.stderr.write("sfmcal: interrupted during start-up; nothing was written\n")
+    raise SystemExit(130)
+
+
+# Ctrl-C while the libraries load (about 0.5 s) ends with one line, not an import traceback; only
+# when started as the command (`sfmcal`, `python -m pipeline.cli`), never for a program importing us
+_START_UP_SIGINT = (
+    signal.signal(signal.SIGINT, _interrupted_during_start_up)
+    if (__name__ == "__main__" or os.path.basename(sys.argv[0] if sys.argv else "") == "sfmcal")
+    and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    else None
+)
+
+import importlib  # noqa: E402
+import traceback  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import click
 
@@ -22,6 +40,9 @@ from pipeline import log as log_mod
 from pipeline.images import DEFAULT_MAX_SIZE
 from pipeline.run import CRITICAL_MOTION, MESHES, METHODS, PipelineConfig, run_pipeline
 from sfmcal.errors import EXIT_INTERNAL, SfmcalError
+
+if _START_UP_SIGINT is not None:  # loaded: Ctrl-C is main()'s again (one line, exit 130)
+    signal.signal(signal.SIGINT, _START_UP_SIGINT)
 
 EXIT_INTERRUPTED = 130
 
@@ -79,7 +100,8 @@ def cli() -> None:
               help="How the screw-transform manifolds are intersected.")
 @click.option("--mesh", type=click.Choice(MESHES), default="poisson", show_default=True,
               help="Surface reconstruction for mesh.ply / mesh.obj.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed of every random choice.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0),
+              help="Seed of every random choice (a whole number >= 0).")
 @click.option("--refine-skew", is_flag=True, help="Let the bundle adjustment refine the skew K[0,1] (held at 0 by default).")
 @click.option("--radial", is_flag=True, help="Alias of --camera-model radial.")
 @click.option("--camera-model", type=click.Choice(("auto", "pinhole", "radial", "radial2")), default="auto",

@@ -29,6 +29,11 @@ from sfmcal.errors import EXIT_INPUT, EXIT_TOO_LITTLE_DATA, SfmcalError
 log = get_logger("images")
 
 IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff"})
+#: Picture formats that are not read (named in the message when too few images remain).
+OTHER_PICTURE_EXTENSIONS = frozenset({".webp", ".bmp", ".gif", ".heic", ".heif", ".jp2", ".avif", ".pgm",
+                                      ".ppm", ".pnm", ".exr", ".dng", ".cr2", ".nef", ".arw", ".raw"})
+#: An image whose shorter side is below this many pixels is "too small" (skipped).
+MIN_SIDE = 16
 #: Self-calibration needs at least three views (the seed's modulus constraint, §4.4).
 MIN_IMAGES = 3
 #: Default long-side limit in pixels (``--max-size``).
@@ -138,12 +143,54 @@ def find_image_files(folder: str | os.PathLike) -> tuple[list[Path], list[str]]:
             EXIT_INPUT,
         )
     files, others = [], []
-    for p in folder.iterdir():
-        if not p.is_file():
-            continue
-        (files if p.suffix.lower() in IMAGE_EXTENSIONS else others).append(p)
+    try:
+        for p in folder.iterdir():
+            if not p.is_file():
+                continue
+            (files if p.suffix.lower() in IMAGE_EXTENSIONS else others).append(p)
+    except PermissionError as e:
+        raise SfmcalError(
+            f"cannot read the image folder '{folder}' (permission denied: it needs the r and x "
+            "permissions); fix them, e.g. chmod u+rx, or copy the photographs elsewhere",
+            EXIT_INPUT,
+        ) from e
+    except OSError as e:
+        raise SfmcalError(f"cannot read the image folder '{folder}' ({e.strerror or e}); pass a readable "
+                          "folder", EXIT_INPUT) from e
     files.sort(key=lambda p: _natural_key(p.name))
     return files, sorted(p.name for p in others)
+
+
+def _printable(name: str) -> str:
+    """A file name as the user's shell shows it, even when it is not valid UTF-8."""
+    return os.fsencode(name).decode("utf-8", "backslashreplace")
+
+
+def check_names(names: list[str], folder: Path) -> None:
+    """Refuse, before any work (exit 3), image file names the outputs cannot carry.
+
+    - not valid UTF-8: calibration.json, the COLMAP model and the report are UTF-8 text;
+    - with white space: COLMAP's text model (``colmap/images.txt``) ends a name at the first
+      space (COLMAP and pycolmap read ``my photo.png`` back as ``my``), so the run would
+      otherwise stop at the export, after the whole calibration.
+    """
+    bad_utf8 = []
+    for n in names:
+        try:
+            n.encode("utf-8")
+        except UnicodeEncodeError:
+            bad_utf8.append(_printable(n))
+    if bad_utf8:
+        raise SfmcalError(
+            f"{len(bad_utf8)} image file names in '{_printable(str(folder))}' are not valid UTF-8 "
+            f"({_list_names(bad_utf8, 3)}); the outputs are UTF-8 text: rename them "
+            "(e.g. convmv -f latin1 -t utf8)", EXIT_INPUT)
+    spaced = [repr(n) for n in names if any(ch.isspace() for ch in n)]
+    if spaced:
+        raise SfmcalError(
+            f"{len(spaced)} image file names in '{folder}' contain white space ({_list_names(spaced, 3)}), which "
+            "COLMAP's text model (colmap/images.txt) cannot hold; rename them (e.g. spaces to _) before running",
+            EXIT_INPUT)
 
 
 def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE) -> ImageSet:
@@ -173,7 +220,10 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE) -> 
     folder = Path(folder)
     files, others = find_image_files(folder)
     if not files:
-        extra = f" (it holds {len(others)} other files: {_list_names(others, 3)})" if others else ""
+        pictures = [n for n in others if Path(n).suffix.lower() in OTHER_PICTURE_EXTENSIONS]
+        extra = f" (it holds {len(others)} other files: {_list_names(pictures + [n for n in others if n not in pictures], 3)}" \
+                + (f"; {len(pictures)} of them pictures in formats that are not read: convert them" if pictures else "") \
+                + ")" if others else ""
         raise SfmcalError(
             f"no images (.jpg, .jpeg, .png, .tif, .tiff) in '{folder}'{extra}; "
             "pass the folder that holds your photographs",
@@ -181,6 +231,10 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE) -> 
         )
     if others:
         log.debug(f"ignoring {len(others)} files that are not images: {_list_names(others)}")
+    check_names([p.name for p in files], folder)
+    pictures = [n for n in others if Path(n).suffix.lower() in OTHER_PICTURE_EXTENSIONS]
+    ignored = (f"; {_list_names(pictures, 3)} {'is' if len(pictures) == 1 else 'are'} ignored: only .jpg, .jpeg, "
+               ".png, .tif and .tiff are read (convert them)") if pictures else ""
 
     decoded = []  # (name, file_hash, pixel_hash, original (w, h), working BGR image)
     unreadable = []
@@ -192,8 +246,12 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE) -> 
             continue
         buf = np.frombuffer(data, dtype=np.uint8)
         img = cv2.imdecode(buf, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION) if buf.size else None
-        if img is None or img.ndim != 3 or img.shape[0] < 2 or img.shape[1] < 2:
+        if img is None or img.ndim != 3:
             unreadable.append((path.name, "is not a readable image"))
+            continue
+        if min(img.shape[:2]) < MIN_SIDE:
+            unreadable.append((path.name, f"is too small ({img.shape[1]}x{img.shape[0]} px; at least "
+                                          f"{MIN_SIDE} px on each side are needed)"))
             continue
         h, w = img.shape[:2]
         pixel_hash = hashlib.sha1(np.ascontiguousarray(img).tobytes()).hexdigest()
@@ -204,10 +262,14 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE) -> 
 
     skipped = list(unreadable)
     if len(decoded) < MIN_IMAGES:
-        why = f" ({_list_names([n for n, _ in unreadable])} could not be read as images)" if unreadable else ""
+        small = [n for n, r in unreadable if r.startswith("is too small")]
+        bad = [n for n, r in unreadable if not r.startswith("is too small")]
+        why = "; ".join(([f"{_list_names(bad)} could not be read as images"] if bad else [])
+                        + ([f"{_list_names(small)} {'is' if len(small) == 1 else 'are'} too small "
+                            f"(under {MIN_SIDE} px)"] if small else []))
         raise SfmcalError(
-            f"only {len(decoded)} usable images in '{folder}'{why}; self-calibration needs at least "
-            f"{MIN_IMAGES} photographs of one scene from one camera",
+            f"only {len(decoded)} usable images in '{folder}'{f' ({why})' if why else ''}; self-calibration needs "
+            f"at least {MIN_IMAGES} photographs of one scene from one camera{ignored}",
             EXIT_TOO_LITTLE_DATA,
         )
 
@@ -239,7 +301,7 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE) -> 
         dups = [f"{n} = {seen[h]}" for n, _, h, _, _ in decoded if seen[h] != n]
         raise SfmcalError(
             f"only {len(kept)} distinct images in '{folder}' (exact duplicates: {_list_names(dups)}); "
-            f"self-calibration needs at least {MIN_IMAGES} different photographs of one scene",
+            f"self-calibration needs at least {MIN_IMAGES} different photographs of one scene{ignored}",
             EXIT_TOO_LITTLE_DATA,
         )
     for name, reason in skipped:

@@ -14,17 +14,27 @@ lives, writes it atomically and records it in a manifest::
       cache/<stage>.npz     one stage's arrays   } a rerun skips a stage whose fingerprint
       cache/<stage>.json    its meta+fingerprint } (inputs + configuration) is unchanged
       .sfmcal-manifest.json the files sfmcal wrote here (relative paths)
+      .sfmcal-lock          held while a run writes here
 
 Rules that protect a user's data:
 
 - an existing, non-empty folder is refused unless ``overwrite=True`` (``--overwrite``);
-- with ``overwrite``, only files listed in the manifest are ever replaced or removed: our previous
-  products are removed when the folder is first written to (the stage cache is kept, its
-  fingerprints decide whether it is still valid); a file we did not write is never touched, and
-  writing over one of the same name is refused;
+- with ``overwrite``, only files listed in the manifest are ever replaced or removed, and only
+  when the entry is a plain relative path inside the folder (no absolute path, no ``..``, no
+  symbolic link leading out): a file we did not write is never touched, and writing over one of
+  the same name is refused;
+- a run (:meth:`OutputDir.transaction`) holds the folder's lock (``.sfmcal-lock``: a second run
+  into the same folder is refused with exit 4), writes its products into a staging folder and
+  moves them into place only when they are complete; then it removes the previous run's
+  products it did not replace. An interrupted or failing run leaves the previous result as it
+  was (the stage cache is kept: its fingerprints decide whether it is still valid, and an entry
+  that cannot be read is recomputed with a warning);
 - every write goes to a temporary name in the same folder, is fsync'ed, then renamed over the
   target with :func:`os.replace`; an exception (KeyboardInterrupt included) deletes the temporary
-  file and leaves any previous file intact.
+  file and leaves any previous file intact; the temporary files a SIGKILL leaves are removed by
+  the next run;
+- OS errors on the output side (disk full, read-only file system, permission denied, a file in
+  the way) are SfmcalError with exit 4 and one line.
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import secrets
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -148,6 +159,59 @@ def fingerprint(*parts: Any) -> str:
     return h.hexdigest()
 
 
+#: the lock file of a run (``fcntl.flock``): a second run into the same folder is refused
+LOCK_NAME = ".sfmcal-lock"
+#: a run's products are written into ``OUT/.sfmcal-staging-<pid>-<hex>/`` and moved into place
+#: when they are complete (:meth:`OutputDir.transaction`)
+STAGING_PREFIX = ".sfmcal-staging-"
+_STAGING_RE = re.compile(r"^\.sfmcal-staging-\d+-[0-9a-f]{8}$")
+#: the temporary names of :func:`atomic_write`: ``.<stem>.tmp-<pid>-<8 hex><suffix>``
+_TMP_RE = re.compile(r"^\..*\.tmp-\d+-[0-9a-f]{8}(\.[A-Za-z0-9]+)?$")
+#: names at the top of the folder that are the folder's own machinery, never products
+_RESERVED = frozenset({MANIFEST_NAME, LOCK_NAME})
+
+
+def output_error(err: OSError, path: str | os.PathLike, doing: str = "write") -> SfmcalError:
+    """An OS error on the output side as the one-line SfmcalError (exit 4) a user can act on."""
+    import errno
+
+    code = getattr(err, "errno", None)
+    why = {
+        errno.ENOSPC: "the disk is full; free some space",
+        errno.EROFS: "the file system is read-only; choose a writable output folder with -o",
+        errno.EACCES: "permission denied; choose a folder you can write to with -o",
+        errno.EPERM: "operation not permitted; choose a folder you can write to with -o",
+        errno.ENOTDIR: "a part of the path is a file, not a folder; choose another output folder with -o",
+        errno.EEXIST: "something of that name is in the way; move it or choose another output folder with -o",
+        errno.EISDIR: "a folder of that name is in the way; move it or choose another output folder with -o",
+        errno.ENAMETOOLONG: "the path is too long; choose a shorter output folder with -o",
+        errno.ELOOP: "too many symbolic links; choose another output folder with -o",
+    }.get(code)
+    if code == getattr(errno, "EDQUOT", -1):
+        why = "the disk quota is exceeded; free some space"
+    if why is None:
+        why = f"{err.strerror or err}; check the output folder or choose another with -o"
+    return SfmcalError(f"cannot {doing} '{path}': {why}", EXIT_OUTPUT)
+
+
+def _confined(rel: Any) -> str | None:
+    """``rel`` as a clean relative POSIX path inside the folder, or None if it is not one.
+
+    A manifest entry is only trusted when it is a relative path of plain names: no absolute
+    path, no ``..`` or ``.``, no empty part, no backslash, not the folder's own machinery.
+    """
+    if not isinstance(rel, str) or not rel or "\\" in rel or "\x00" in rel:
+        return None
+    if rel.startswith("/") or os.path.isabs(rel):
+        return None
+    parts = rel.split("/")
+    if any(p in ("", ".", "..") for p in parts):
+        return None
+    if rel in _RESERVED or _STAGING_RE.match(parts[0]):
+        return None
+    return rel
+
+
 class OutputDir:
     """The output folder of one run: named paths, atomic writes, manifest and stage cache.
 
@@ -161,7 +225,8 @@ class OutputDir:
     Raises
     ------
     SfmcalError (EXIT_OUTPUT)
-        ``path`` is a file, or an existing non-empty folder and ``overwrite`` is False.
+        ``path`` is a file or a broken symbolic link, one of its parents is a file, or it is an
+        existing non-empty folder and ``overwrite`` is False.
     """
 
     def __init__(self, path: str | os.PathLike, overwrite: bool = False):
@@ -170,12 +235,29 @@ class OutputDir:
         self.path = Path(path).absolute()
         self.overwrite = bool(overwrite)
         self._opened = False
+        self._staging: Path | None = None  # inside a transaction: where products are written
+        self._staged: set[str] = set()
+        self._lock_fd: int | None = None
+        if self.path.is_symlink() and not self.path.exists():
+            raise SfmcalError(f"output path '{self.path}' is a broken symbolic link (to "
+                              f"'{os.readlink(self.path)}'); remove it or choose another folder with -o",
+                              EXIT_OUTPUT)
         if self.path.exists() and not self.path.is_dir():
             raise SfmcalError(
                 f"output path '{self.path}' is a file, not a folder; choose another folder with -o",
                 EXIT_OUTPUT,
             )
-        if self.path.is_dir() and any(self.path.iterdir()) and not self.overwrite:
+        for parent in self.path.parents:  # the first existing ancestor must be a folder
+            if parent.exists() or parent.is_symlink():
+                if not parent.is_dir():
+                    raise SfmcalError(f"cannot create the output folder '{self.path}': '{parent}' is a file, "
+                                      "not a folder; choose another folder with -o", EXIT_OUTPUT)
+                break
+        try:
+            non_empty = self.path.is_dir() and any(self.path.iterdir())
+        except OSError as e:
+            raise output_error(e, self.path, "read the output folder") from e
+        if non_empty and not self.overwrite:
             raise SfmcalError(
                 f"output folder '{self.path}' exists and is not empty; pass --overwrite to replace "
                 "sfmcal's own files in it (yours are kept) or choose another folder with -o",
@@ -235,12 +317,21 @@ class OutputDir:
     def _read_manifest(self) -> set[str]:
         try:
             data = json.loads(self.manifest_path.read_text(encoding="utf-8"))
-            return {str(p) for p in data.get("files", [])}
+            entries = data.get("files", [])
+            if not isinstance(entries, list):
+                raise ValueError("'files' is not a list")
         except FileNotFoundError:
             return set()
         except (OSError, ValueError, AttributeError):
             log.warning(f"ignoring unreadable {self.manifest_path}; no file there counts as sfmcal's")
             return set()
+        owned = {c for c in map(_confined, entries) if c is not None}
+        if len(owned) < len(entries):
+            bad = [e for e in entries if _confined(e) is None]
+            log.warning(f"ignoring {len(bad)} entries of {self.manifest_path} that are not plain paths inside the "
+                        f"folder ({', '.join(repr(b) for b in bad[:3])}{' ...' if len(bad) > 3 else ''}); "
+                        "they are never removed")
+        return owned
 
     def _write_manifest(self) -> None:
         doc = {"tool": "sfmcal", "format": 1, "files": sorted(self._owned)}
@@ -248,14 +339,23 @@ class OutputDir:
             json.dump(doc, f, indent=1)
 
     def _rel(self, path: Path) -> str:
+        """``path``'s relative POSIX path in the folder, its last part not followed if a link.
+
+        Raises SfmcalError (EXIT_OUTPUT) when ``path`` is outside the folder or leads out of it
+        through a symbolic link.
+        """
         path = Path(path)
         if not path.is_absolute():
             path = self.path / path
+        root = self.path.resolve()
         try:
-            rel = path.resolve().relative_to(self.path.resolve())
+            rel = (path.parent.resolve().relative_to(root) / path.name).as_posix()
         except ValueError:
-            raise ValueError(f"{path} is not inside the output folder {self.path}") from None
-        return rel.as_posix()
+            raise SfmcalError(f"'{path}' is not inside the output folder '{self.path}' (a symbolic link leading "
+                              "out of it?); sfmcal writes only inside -o", EXIT_OUTPUT) from None
+        if _confined(rel) is None and rel not in _RESERVED:
+            raise SfmcalError(f"'{path}' is not a path inside the output folder '{self.path}'", EXIT_OUTPUT)
+        return rel
 
     def owns(self, path: str | os.PathLike) -> bool:
         """True if ``path`` (inside the folder) was written by sfmcal (is in the manifest)."""
@@ -266,65 +366,243 @@ class OutputDir:
         """Relative paths of the files sfmcal wrote here, sorted."""
         return sorted(self._owned)
 
-    def open(self) -> None:
-        """Create the folder and its manifest; under ``overwrite``, remove our previous products.
+    def _removable(self, rel: str) -> Path | None:
+        """The path of manifest entry ``rel`` if it may be removed: a regular file (not a link)
+        whose folder is inside ours (no symbolic link on the way leads out); else None."""
+        p = self.path / rel
+        try:
+            p.parent.resolve().relative_to(self.path.resolve())
+        except (ValueError, OSError):
+            return None
+        return p if (p.is_file() and not p.is_symlink()) else None
 
-        Called by the first write; calling it again does nothing. Previous products are the
-        manifest's files outside ``cache/`` — files we did not write are never touched.
+    def _remove_products(self, rels: list[str]) -> list[str]:
+        """Remove the given manifest entries (never the cache) that are safe to remove."""
+        removed = []
+        for rel in sorted(rels):
+            if rel.split("/", 1)[0] == CACHE_DIR:
+                continue
+            p = self._removable(rel)
+            if p is not None:
+                p.unlink()
+                removed.append(rel)
+            self._owned.discard(rel)
+        for rel in sorted({r.rsplit("/", 1)[0] for r in removed if "/" in r}, reverse=True):
+            try:
+                (self.path / rel).rmdir()  # only if now empty
+            except OSError:
+                pass
+        if removed:
+            log.debug(f"removed {len(removed)} files of a previous run: {', '.join(removed)}")
+        return removed
+
+    def open(self) -> None:
+        """Create the folder and its manifest.
+
+        Inside :meth:`transaction` (what :func:`pipeline.run.run_pipeline` uses) it also takes
+        the folder's lock (a second run is refused, exit 4) and removes what an interrupted run
+        of ours left behind (``.tmp-`` files of :func:`atomic_write`, staging folders); the
+        previous products stay until the new ones are complete. Outside a transaction, under
+        ``overwrite``, the previous products (the manifest's files outside ``cache/``) are
+        removed here. Files we did not write are never touched. Calling it again does nothing.
         """
         if self._opened:
             return
         try:
             self.path.mkdir(parents=True, exist_ok=True)
-            removed = []
-            for rel in sorted(self._owned):
-                if rel.split("/", 1)[0] == CACHE_DIR:
-                    continue
-                p = self.path / rel
-                if p.is_file() or p.is_symlink():
-                    p.unlink()
-                    removed.append(rel)
-                self._owned.discard(rel)
-            for rel in sorted({r.rsplit("/", 1)[0] for r in removed if "/" in r}, reverse=True):
-                try:
-                    (self.path / rel).rmdir()  # only if now empty
-                except OSError:
-                    pass
-            if removed:
-                log.debug(f"removed {len(removed)} files of a previous run: {', '.join(removed)}")
+            if self._staging is not None:
+                self._lock()
+                self._remove_leftovers()
+            cache = self.cache_dir
+            if (cache.exists() or cache.is_symlink()) and not (cache.is_dir() and not cache.is_symlink()):
+                raise SfmcalError(f"'{cache}' is in the way of sfmcal's stage cache (it is a "
+                                  f"{'symbolic link' if cache.is_symlink() else 'file'}, not sfmcal's folder); "
+                                  "move it away or choose another output folder with -o", EXIT_OUTPUT)
+            if self._staging is None:
+                self._remove_products(list(self._owned))
             self._write_manifest()
-        except PermissionError as e:
-            raise SfmcalError(
-                f"cannot write to output folder '{self.path}' ({e.strerror}); choose a writable folder with -o",
-                EXIT_OUTPUT,
-            ) from e
+        except OSError as e:
+            self._unlock()
+            raise output_error(e, self.path, "write to the output folder") from e
+        except BaseException:
+            self._unlock()
+            raise
         self._opened = True
 
+    # ------------------------------------------------------------------ lock, leftovers
+    def _lock(self) -> None:
+        """Take ``OUT/.sfmcal-lock`` (flock, not waiting); SfmcalError EXIT_OUTPUT if another run has it."""
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX: no lock
+            return
+        path = self.path / LOCK_NAME
+        for _ in range(5):
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                try:
+                    other = os.read(fd, 32).decode("ascii", "replace").strip()
+                finally:
+                    os.close(fd)
+                raise SfmcalError(
+                    f"another sfmcal run{f' (process {other})' if other else ''} is writing into '{self.path}'; "
+                    "wait for it to finish or choose another output folder with -o", EXIT_OUTPUT) from None
+            try:
+                same = os.stat(path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:  # not a lock file the previous holder removed as we opened it
+                os.ftruncate(fd, 0)
+                os.write(fd, f"{os.getpid()}\n".encode())
+                self._lock_fd = fd
+                return
+            os.close(fd)
+        raise SfmcalError(f"could not take the lock of '{self.path}'; is another sfmcal run starting there?",
+                          EXIT_OUTPUT)
+
+    def _unlock(self) -> None:
+        if self._lock_fd is None:
+            return
+        try:
+            (self.path / LOCK_NAME).unlink()
+        except OSError:
+            pass
+        os.close(self._lock_fd)  # releases the flock
+        self._lock_fd = None
+
+    def _remove_leftovers(self) -> None:
+        """Under the lock: remove the temporary files and staging folders of interrupted runs."""
+        import shutil
+
+        stale = []
+        for folder in (self.path, self.cache_dir, self.colmap_dir):
+            if not folder.is_dir() or folder.is_symlink():
+                continue
+            for p in folder.iterdir():
+                if _TMP_RE.match(p.name) and p.is_file() and not p.is_symlink():
+                    p.unlink()
+                    stale.append(p)
+        for p in self.path.iterdir():
+            if _STAGING_RE.match(p.name) and p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+                stale.append(p)
+        if stale:
+            log.info(f"removed {len(stale)} temporary files of an interrupted run: "
+                     + ", ".join(p.relative_to(self.path).as_posix() for p in stale[:3])
+                     + (" ..." if len(stale) > 3 else ""))
+
+    # ------------------------------------------------------------------ the transaction
+    @contextmanager
+    def transaction(self) -> Iterator[OutputDir]:
+        """A run's writes, all or nothing for the products.
+
+        Inside it the folder is locked (at :meth:`open`), the stage cache is written in place
+        (each entry atomically, keyed by its fingerprint), and every other file is written into
+        a staging folder. On a clean exit :meth:`commit` moves the new products into place and
+        only then removes the previous run's products that this run did not write again; on an
+        exception (KeyboardInterrupt included) the staging folder is deleted and the previous
+        products are left exactly as they were. The lock is released either way.
+        """
+        if self._staging is not None:
+            raise RuntimeError("OutputDir.transaction() is not reentrant")
+        self._staging = self.path / f"{STAGING_PREFIX}{os.getpid()}-{secrets.token_hex(4)}"
+        self._staged = set()
+        try:
+            yield self
+            self.commit()
+        finally:
+            self._discard()
+            self._staging = None
+            self._unlock()
+
+    def _staged_path(self, rel: str) -> Path:
+        return self._staging / rel  # type: ignore[operator]
+
+    def commit(self) -> None:
+        """Move the staged products into place, then remove the previous products not replaced.
+
+        The manifest lists old and new files while the renames happen, so even a kill in
+        between leaves only files of ours that a rerun recognises. Called by
+        :meth:`transaction` on success; callers may call it earlier to keep what was written
+        so far (the run that ends with a diagnosis.json does). Does nothing outside a transaction.
+        """
+        if self._staging is None or not self._opened:
+            return
+        staged = sorted(self._staged)
+        previous = [r for r in self._owned if r.split("/", 1)[0] != CACHE_DIR and r not in self._staged]
+        try:
+            for rel in staged:  # refuse before anything moves
+                self._check_target(self.path / rel, rel)
+            self._owned |= set(staged)
+            self._write_manifest()
+            for rel in staged:
+                final = self.path / rel
+                final.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(self._staged_path(rel), final)
+                _fsync_dir(final.parent)
+            self._staged = set()
+            self._remove_products(previous)
+            self._write_manifest()
+        except OSError as e:
+            raise output_error(e, self.path, "move the new results into") from e
+        self._discard()
+
+    def _discard(self) -> None:
+        """Delete the staging folder (only files this run wrote are in it)."""
+        import shutil
+
+        if self._staging is not None and self._staging.is_dir() and not self._staging.is_symlink():
+            shutil.rmtree(self._staging, ignore_errors=True)
+        self._staged = set()
+
     # ------------------------------------------------------------------ writing
+    def _check_target(self, path: Path, rel: str) -> None:
+        """Refuse (EXIT_OUTPUT) to write ``path`` over something we did not write."""
+        here = self.path
+        for part in rel.split("/")[:-1]:  # every folder on the way must be a plain folder
+            here = here / part
+            if here.is_symlink() or (here.exists() and not here.is_dir()):
+                raise SfmcalError(f"'{here}' is in the way (a {'symbolic link' if here.is_symlink() else 'file'} "
+                                  "sfmcal did not write where it keeps its own folder); move it away or choose "
+                                  "another output folder with -o", EXIT_OUTPUT)
+        if (path.exists() or path.is_symlink()) and (rel not in self._owned or path.is_symlink() or path.is_dir()):
+            raise SfmcalError(
+                f"'{path}' was not written by sfmcal and would be replaced; move it away or choose "
+                "another output folder with -o",
+                EXIT_OUTPUT,
+            )
+
     @contextmanager
     def atomic_write(self, path: str | os.PathLike, mode: str | None = None) -> Iterator[Any]:
         """:func:`atomic_write` of a file inside the folder, recorded in the manifest.
 
         ``path`` may be relative to the folder. Refuses (SfmcalError EXIT_OUTPUT) to replace a
-        file of the same name that sfmcal did not write.
+        file of the same name that sfmcal did not write. Inside :meth:`transaction`, files
+        outside ``cache/`` go to the staging folder until :meth:`commit`. OS errors (disk
+        full, read-only, permission) become SfmcalError EXIT_OUTPUT.
         """
         self.open()
         path = Path(path)
         if not path.is_absolute():
             path = self.path / path
         rel = self._rel(path)
-        if rel == MANIFEST_NAME:
-            raise ValueError("the manifest is written by OutputDir itself")
-        if path.exists() and rel not in self._owned:
-            raise SfmcalError(
-                f"'{path}' was not written by sfmcal and would be replaced; move it away or choose "
-                "another output folder with -o",
-                EXIT_OUTPUT,
-            )
-        with atomic_write(path, mode) as target:
-            yield target
-        self._owned.add(rel)
-        self._write_manifest()
+        if rel in _RESERVED:
+            raise ValueError("the manifest and the lock are written by OutputDir itself")
+        self._check_target(path, rel)
+        staged = self._staging is not None and rel.split("/", 1)[0] != CACHE_DIR
+        target = self._staged_path(rel) if staged else path
+        try:
+            with atomic_write(target, mode) as handle:
+                yield handle
+            if staged:
+                self._staged.add(rel)
+            else:
+                self._owned.add(rel)
+                self._write_manifest()
+        except OSError as e:
+            raise output_error(e, path) from e
 
     def write_json(self, path: str | os.PathLike, obj: Any) -> Path:
         """Write ``obj`` as indented JSON, atomically. Returns the absolute path."""
@@ -364,20 +642,26 @@ class OutputDir:
         """``(arrays, meta)`` cached by :meth:`save_stage` under this ``fingerprint``, else None.
 
         None when nothing is cached, the fingerprint differs (inputs or configuration changed),
-        or the files are unreadable; the caller then recomputes the stage.
+        or the files cannot be read (truncated, bit-flipped, not a zip: a one-line warning says
+        so); the caller then recomputes the stage and overwrites the entry.
         """
         npz, js = self.stage_paths(name)
         if not (npz.is_file() and js.is_file()) or not (self.owns(npz) and self.owns(js)):
             return None
         try:
             doc = json.loads(js.read_text(encoding="utf-8"))
-            if doc.get("format") != CACHE_FORMAT or doc.get("fingerprint") != fingerprint:
+            if not isinstance(doc, dict) or doc.get("format") != CACHE_FORMAT or doc.get("fingerprint") != fingerprint:
                 return None
             with np.load(npz, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
             if sorted(arrays) != sorted(doc.get("arrays", [])):
-                return None
-            return arrays, doc.get("meta", {})
-        except (OSError, ValueError, KeyError) as e:
-            log.debug(f"cache of stage {name!r} unreadable ({e}); recomputing")
+                raise ValueError(f"it holds the arrays {sorted(arrays)}, its index lists {doc.get('arrays')}")
+            meta = doc.get("meta", {})
+            if not isinstance(meta, dict):
+                raise ValueError("its meta data is not a JSON object")
+            return arrays, meta
+        except Exception as e:  # noqa: BLE001 - zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError...
+            why = " ".join(f"{type(e).__name__}: {e}".split())[:160]
+            log.warning(f"the cache entry {npz.relative_to(self.path).as_posix()} cannot be read ({why}); "
+                        f"recomputing the {name} stage")
             return None

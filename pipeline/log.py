@@ -20,8 +20,11 @@ a terminal and never under ``--quiet``.
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
 import sys
+import warnings
 from collections.abc import Iterable, Iterator
 from typing import TypeVar
 
@@ -59,6 +62,32 @@ class _StreamByName(logging.StreamHandler):
     def stream(self, value):  # StreamHandler.__init__ assigns it; we always look it up instead
         pass
 
+    def handleError(self, record: logging.LogRecord) -> None:
+        """A reader that went away (``sfmcal run ... | head -1``) ends the output quietly.
+
+        The stream is pointed at the null device, so this run's later lines (and the
+        interpreter's last flush) go nowhere instead of printing a logging traceback per line;
+        the run itself goes on and its results and exit code are unchanged. Any other error is
+        reported as :class:`logging.StreamHandler` does.
+        """
+        exc = sys.exc_info()[1]
+        if isinstance(exc, BrokenPipeError) or (isinstance(exc, OSError) and exc.errno == errno.EPIPE):
+            _silence(self._stream_name)
+            return
+        super().handleError(record)
+
+
+def _silence(stream_name: str) -> None:
+    """Point ``sys.<stream_name>`` (and its file descriptor) at the null device."""
+    stream = getattr(sys, stream_name)
+    try:
+        fd = stream.fileno()
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, fd)
+        os.close(null)
+    except (OSError, ValueError, AttributeError):  # no real descriptor (a test's capture): drop the lines
+        setattr(sys, stream_name, open(os.devnull, "w"))
+
 
 class _BelowWarning(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
@@ -90,6 +119,9 @@ def configure(quiet: bool = False, verbose: bool = False) -> logging.Logger:
     logger.addHandler(out)
     logger.addHandler(err)
     logger.setLevel(logging.WARNING if quiet else logging.DEBUG if verbose else logging.INFO)
+    # the report draws image names with matplotlib: a CJK or emoji name it has no glyph for is
+    # drawn as boxes, which is all the user needs to know (not one warning per glyph)
+    warnings.filterwarnings("ignore", message=r"Glyph \d+ .*missing from (current )?font", category=UserWarning)
     return logger
 
 

@@ -354,6 +354,19 @@ def run_pipeline(
         image_dir=Path(image_dir), out=out, config=config, rng=np.random.default_rng(config.seed)
     )
     ctx.summary["config"] = asdict(config)
+    # the products go to a staging folder and replace the previous ones only when complete: an
+    # interrupted or failing run leaves the previous result (the cache is written in place)
+    with out.transaction():
+        _run_stages(ctx)
+    ctx.summary["timings"] = dict(ctx.timings)
+    ctx.summary["cached"] = list(ctx.cached)
+    return ctx.summary
+
+
+def _run_stages(ctx: Context) -> None:
+    from sfmcal.errors import CalibrationError
+
+    out = ctx.out
     for name in STAGE_ORDER:
         fn = resolve_stage(name)
         if fn is None:
@@ -371,17 +384,18 @@ def run_pipeline(
         fn(ctx)
         ctx.timings[name] = time.perf_counter() - t0
         if name == "images":
-            # the inputs are valid: only now create the folder (under --overwrite this removes
-            # our previous products, so no stale result survives beside this run's)
+            # the inputs are valid: only now create the folder and take its lock (the previous
+            # products stay until this run's are complete)
             out.open()
         log.debug(f"stage {name}: {ctx.timings[name]:.2f} s" + (" (cached)" if name in ctx.cached else ""))
         if name == "metric" and ctx.metric is not None:
-            verify_result(ctx)
+            try:
+                verify_result(ctx)
+            except CalibrationError:
+                out.commit()  # diagnosis.json is this run's complete result
+                raise
         if name in ("metric", "export") and ctx.metric is not None:
-            # calibration.json as soon as the calibration exists (so a failing export keeps it),
-            # rewritten after the export with its seconds
+            # calibration.json as soon as the calibration exists, rewritten after the export
+            # with its seconds (both into the staging folder: it appears with the other products)
             from pipeline.calibration_json import write_calibration_json
             write_calibration_json(ctx)
-    ctx.summary["timings"] = dict(ctx.timings)
-    ctx.summary["cached"] = list(ctx.cached)
-    return ctx.summary

@@ -36,7 +36,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy.optimize import least_squares
 
-from sfmcal.errors import CalibrationError, DegenerateError, EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import (EXIT_TOO_LITTLE_DATA, ArgumentTypeError, CalibrationError, DegenerateError,
+                           InvalidArgumentError, SfmcalError, check_array, check_choice, check_image_size, check_seed)
 from sfmcal.linalg import fundamental_from_cameras
 from sfmcal.manifolds import ModulusManifold
 from sfmcal.motion import MotionTolerances, classify_motion, normalising_transform
@@ -131,11 +132,15 @@ def feasible_region(cameras: np.ndarray, points: np.ndarray | None) -> np.ndarra
 
 
 def _validate_cameras(cameras) -> np.ndarray:
-    cameras = np.asarray(cameras, float)
-    if cameras.ndim != 3 or cameras.shape[1:] != (3, 4):
-        raise SfmcalError(f"cameras must be an (n, 3, 4) array of projective cameras, got shape {cameras.shape}",
-                          EXIT_TOO_LITTLE_DATA)
-    return cameras
+    """(n, 3, 4) projective cameras; a camera with a NaN counts as unregistered; no infinities."""
+    return check_array("cameras", cameras, (None, 3, 4), allow_nan=True)
+
+
+def _validate_common(image_size, method, seed) -> None:
+    """The arguments every public entry point shares (InvalidArgumentError / ArgumentTypeError)."""
+    check_image_size(image_size)
+    check_choice("self-calibration method", method, METHODS)
+    check_seed(seed)
 
 
 def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTION_TOLERANCES) -> _Problem:
@@ -261,14 +266,14 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     (The Kruppa methods calibrate from the F's alone and ignore ``critical_motion``.)
     Returns :class:`CalibrationResult`. Raises CalibrationError when no plausible K is found.
     """
-    if critical_motion not in ("fail", "constrain"):
-        raise SfmcalError(f"critical_motion must be 'fail' or 'constrain', got {critical_motion!r}", 2)
-    if method not in METHODS:
-        raise SfmcalError(f"unknown self-calibration method {method!r}: choose one of {', '.join(METHODS)}", 2)
+    check_choice("critical_motion", critical_motion, ("fail", "constrain"))
+    _validate_common(image_size, method, seed)
+    cameras = _validate_cameras(cameras)
+    if points is not None:
+        points = check_array("points", points, (4, None), allow_nan=True)
     if method.startswith("kruppa"):
         from sfmcal.kruppa_direct import calibrate_kruppa
         return calibrate_kruppa(cameras, image_size, method, seed)
-    cameras = _validate_cameras(cameras)
     rng = np.random.default_rng(seed)
     timings = {}
     t0 = time.perf_counter()
@@ -571,10 +576,15 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
     """
     from sfmcal.incremental import INITIAL_F_THRESHOLD_PX, incremental_projective_reconstruction, select_tracks
 
-    tracks = np.asarray(tracks, float)
-    if tracks.ndim != 3 or tracks.shape[-1] != 2:
-        raise SfmcalError(f"tracks must be an (n_views, n_points, 2) array, got shape {tracks.shape}",
-                          EXIT_TOO_LITTLE_DATA)
+    _validate_common(image_size, method, seed)
+    tracks = check_array("tracks", tracks, (None, None, 2), allow_nan=True)
+    for name, v in (("initial_threshold", initial_threshold), ("bootstrap_focal", bootstrap_focal)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float, np.number))):
+            raise ArgumentTypeError(f"{name} must be a number > 0 or None, got {v!r}")
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise InvalidArgumentError(f"{name} must be a finite number > 0 or None, got {v!r}")
+    if "critical_motion" in kwargs:
+        check_choice("critical_motion", kwargs["critical_motion"], ("fail", "constrain"))
     sel = None
     if method.startswith("kruppa"):
         from sfmcal.kruppa_direct import calibrate_kruppa_tracks

@@ -23,6 +23,7 @@ from functools import lru_cache
 import numpy as np
 
 from sfmcal.conditioning import KappaConditioning
+from sfmcal.errors import check_array
 from sfmcal.linalg import fundamental_from_cameras, upper_cholesky
 from sfmcal.parameterize import (
     FundamentalSplit,
@@ -183,9 +184,11 @@ def modulus_manifold(P_i, P_j, kappa, theta) -> np.ndarray:
     NaN where the map is undefined. General motion (Algorithms B-1 and D); for other motions
     use :class:`ModulusManifold`.
     """
-    P_i = np.ascontiguousarray(P_i, dtype=float)
-    P_j = np.ascontiguousarray(P_j, dtype=float)
-    return _modulus_cached(P_i.tobytes(), P_j.tobytes())(kappa, theta)
+    P_i = np.ascontiguousarray(check_array("P_i", P_i, (3, 4)))
+    P_j = np.ascontiguousarray(check_array("P_j", P_j, (3, 4)))
+    kappa, theta = _parameters(kappa=kappa, theta=theta)
+    with np.errstate(all="ignore"):  # NaN where undefined, as documented
+        return _modulus_cached(P_i.tobytes(), P_j.tobytes())(kappa, theta)
 
 
 def kruppa_manifold(F, kappa, theta, gamma) -> np.ndarray:
@@ -194,5 +197,28 @@ def kruppa_manifold(F, kappa, theta, gamma) -> np.ndarray:
     Returns (..., 5): the first five entries of ``K / ||K||_F`` (§4.1), K from Algorithm A-1 and
     RQ. General motion; for other motions use :class:`KruppaManifold`.
     """
-    F = np.ascontiguousarray(F, dtype=float)
-    return _kruppa_cached(F.tobytes())(kappa, theta, gamma)
+    F = np.ascontiguousarray(check_array("F", F, (3, 3)))
+    kappa, theta, gamma = _parameters(kappa=kappa, theta=theta, gamma=gamma)
+    with np.errstate(all="ignore"):  # NaN where undefined, as documented
+        return _kruppa_cached(F.tobytes())(kappa, theta, gamma)
+
+
+def _parameters(**params) -> list:
+    """The manifold parameters as float arrays that broadcast together (NaN allowed: the result
+    is NaN there); else InvalidArgumentError / ArgumentTypeError naming the parameter."""
+    from sfmcal.errors import ArgumentTypeError, InvalidArgumentError
+
+    out = []
+    for name, v in params.items():
+        if v is None or isinstance(v, (str, bytes, dict, set)):
+            raise ArgumentTypeError(f"{name} must be a number or an array of numbers, got {type(v).__name__}")
+        try:
+            out.append(np.asarray(v, dtype=float))
+        except (TypeError, ValueError, OverflowError) as e:
+            raise ArgumentTypeError(f"{name} must be a number or an array of numbers ({e})") from None
+    try:
+        np.broadcast_shapes(*(a.shape for a in out))
+    except ValueError:
+        raise InvalidArgumentError("the parameters " + ", ".join(params) + " must broadcast together, got shapes "
+                                   + ", ".join(str(a.shape) for a in out)) from None
+    return out

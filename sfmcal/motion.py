@@ -120,8 +120,20 @@ def classify_motion(F: np.ndarray | None = None, H: np.ndarray | None = None, *,
     Returns one of ``"no motion"``, ``"pure translation"``, ``"unifocal"``, ``"turntable"``,
     ``"transfocal"``, ``"general"``.
     """
+    from sfmcal.errors import ArgumentTypeError, check_array, check_image_size
+
     if (F is None) == (H is None):
         raise ValueError("classify_motion takes exactly one of F or H")
+    if F is not None:
+        F = check_array("F", F, (3, 3))
+        if not np.any(F):
+            raise ValueError("F must not be the zero matrix")
+    else:
+        H = check_array("H", H, (3, 3))
+    if image_size is not None:
+        check_image_size(image_size)
+    if tolerances is not None and not isinstance(tolerances, MotionTolerances):
+        raise ArgumentTypeError(f"tolerances must be a MotionTolerances or None, got {type(tolerances).__name__}")
     tol = EXACT_TOLERANCES if tolerances is None else tolerances
     r = motion_ratios(F=F, H=H, image_size=image_size)
     if H is not None:  # Theorem 1 (i)-(ii)

@@ -190,8 +190,8 @@ def test_interrupt_exit_130_nothing_half_written(tmp_path, capsys, views_dir, st
     rc, _, err = cli(capsys, "run", views_dir, "-o", out, "--overwrite")
     assert rc == 130 and len(err.strip().splitlines()) == 1 and "interrupted" in err
     assert not (out / "sparse.ply").exists()
-    assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
-    assert before == '{\n  "stub": true\n}\n'
+    assert not [p for p in out.rglob("*") if ".tmp-" in p.name or ".sfmcal-staging-" in p.name]
+    assert before == '{\n  "stub": true\n}\n' and (out / "calibration.json").read_text() == before
 
 
 def test_overwrite_keeps_user_file(tmp_path, capsys, views_dir, stub_stages):
@@ -201,14 +201,16 @@ def test_overwrite_keeps_user_file(tmp_path, capsys, views_dir, stub_stages):
     assert cli(capsys, "run", views_dir, "-o", out, "--overwrite")[0] == 0
     assert (out / "my_notes.txt").read_text() == "mine"
     assert (out / "calibration.json").is_file()
-    # a rerun that stops early leaves no stale result of ours, and still keeps the user's file
+    # a rerun that stops early keeps the previous result whole (issue 12 item 5: the new products
+    # replace the old ones only when complete), and still keeps the user's file
+    previous = (out / "calibration.json").read_text()
     stub_stages_missing = {s: f"pipeline._absent_{s}" for s in LATER}
     for s in LATER:
         run_mod._REGISTERED.pop(s)
     assert run_mod.PLANNED_MODULES == stub_stages_missing
     rc, _, err = cli(capsys, "run", views_dir, "-o", out, "--overwrite")
     assert rc == EXIT_INTERNAL and "not available" in err
-    assert not (out / "calibration.json").exists() and (out / "my_notes.txt").read_text() == "mine"
+    assert (out / "calibration.json").read_text() == previous and (out / "my_notes.txt").read_text() == "mine"
 
 
 # ----------------------------------------------------------------------------- the stage cache
