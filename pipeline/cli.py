@@ -17,8 +17,11 @@ import sys
 
 
 def _interrupted_during_start_up(signum, frame):
+    # os._exit, not SystemExit: an import that catches everything would swallow the exception
+    # and the run would go on; nothing is open or written yet, so there is nothing to clean up
     sys.stderr.write("sfmcal: interrupted during start-up; nothing was written\n")
-    raise SystemExit(130)
+    sys.stderr.flush()
+    os._exit(130)
 
 
 # Ctrl-C while the libraries load (about 0.5 s) ends with one line, not an import traceback; only
