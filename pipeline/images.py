@@ -182,13 +182,15 @@ def check_names(names: list[str], folder: Path) -> None:
             bad_utf8.append(_printable(n))
     if bad_utf8:
         raise SfmcalError(
-            f"{len(bad_utf8)} image file names in '{_printable(str(folder))}' are not valid UTF-8 "
+            f"{len(bad_utf8)} image file name{'s' if len(bad_utf8) > 1 else ''} in '{_printable(str(folder))}' "
+            f"{'are' if len(bad_utf8) > 1 else 'is'} not valid UTF-8 "
             f"({_list_names(bad_utf8, 3)}); the outputs are UTF-8 text: rename them "
             "(e.g. convmv -f latin1 -t utf8)", EXIT_INPUT)
     spaced = [repr(n) for n in names if any(ch.isspace() for ch in n)]
     if spaced:
         raise SfmcalError(
-            f"{len(spaced)} image file names in '{folder}' contain white space ({_list_names(spaced, 3)}), which "
+            f"{len(spaced)} image file name{'s' if len(spaced) > 1 else ''} in '{folder}' "
+            f"contain{'' if len(spaced) > 1 else 's'} white space ({_list_names(spaced, 3)}), which "
             "COLMAP's text model (colmap/images.txt) cannot hold; rename them (e.g. spaces to _) before running",
             EXIT_INPUT)
 

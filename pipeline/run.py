@@ -105,6 +105,8 @@ class PipelineConfig:
             raise SfmcalError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}", EXIT_USAGE)
         if self.mesh not in MESHES:
             raise SfmcalError(f"unknown --mesh {self.mesh!r}; choose one of {', '.join(MESHES)}", EXIT_USAGE)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise SfmcalError(f"--seed must be a whole number >= 0, got {self.seed!r}", EXIT_USAGE)
 
 
 @dataclass

@@ -273,7 +273,7 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
         points = check_array("points", points, (4, None), allow_nan=True)
     if method.startswith("kruppa"):
         from sfmcal.kruppa_direct import calibrate_kruppa
-        return calibrate_kruppa(cameras, image_size, method, seed)
+        return calibrate_kruppa(cameras, image_size, method, seed, points=points)
     rng = np.random.default_rng(seed)
     timings = {}
     t0 = time.perf_counter()

@@ -11,9 +11,12 @@ Exit codes (documented in README.md):
 code  meaning
 ====  ===========================================================================
 1     unexpected internal error (a bug: please report it)
-2     bad command-line usage (click's own code)
-3     input problem: missing/empty folder, unreadable or mixed-size images
-4     output problem: output folder exists (use --overwrite) or is not writable
+2     bad command-line usage (click's own code); a library argument of the wrong value, shape
+      or type (:class:`InvalidArgumentError`, a ValueError; :class:`ArgumentTypeError`, a TypeError)
+3     input problem: missing/empty/unreadable folder, unreadable, too small or mixed-size images,
+      file names with white space or not UTF-8
+4     output problem: output folder exists (use --overwrite), is not writable, disk full,
+      read-only, a file in the way, another run writing into it
 5     not enough data: too few usable images, matches or registered views
 6     degenerate geometry: pure rotation, planar scene, critical motion
 7     self-calibration failed: no plausible K / plane at infinity was found, or the result

@@ -409,11 +409,13 @@ def _result(K, cands, details, method, cameras=None, n_views=None, extra_timings
     return CalibrationResult(K, a, cands, metric, timings, used_pairs, classes, method)
 
 
-def calibrate_kruppa(cameras, image_size, method: str = "kruppa-mcmc", seed: int = 0):
+def calibrate_kruppa(cameras, image_size, method: str = "kruppa-mcmc", seed: int = 0, points=None):
     """Direct self-calibration of projective cameras: their pairwise F's only (§4.2).
 
     cameras: (n, 3, 4) projective, pixels (NaN rows: unregistered); image_size: (width, height);
-    method: "kruppa-mcmc" | "kruppa-voting"; seed: for the Generator.
+    method: "kruppa-mcmc" | "kruppa-voting"; seed: for the Generator; points: optional (4, m)
+    points of the basis, which choose the reflection of the metric upgrade that puts the scene in
+    front of the cameras (:func:`upgrade_with_calibration`; K does not depend on them).
     Returns :class:`~sfmcal.calibrate.CalibrationResult` with K, candidates, and the plane at
     infinity and metric cameras computed afterwards from K (:func:`upgrade_with_calibration`).
     """
@@ -429,7 +431,7 @@ def calibrate_kruppa(cameras, image_size, method: str = "kruppa-mcmc", seed: int
     details = {}
     K, cands = kruppa_self_calibration(Fs, image_size, method, np.random.default_rng(seed), details=details)
     details["pairs"] = pairs
-    return _result(K, cands, details, method, cameras=cameras, n_views=len(cameras))
+    return _result(K, cands, details, method, cameras=cameras, n_views=len(cameras), points=points)
 
 
 def fundamentals_from_tracks(tracks: np.ndarray, min_common: int = 8):

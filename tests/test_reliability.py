@@ -460,6 +460,16 @@ def test_item8_negative_seed_is_a_usage_error(tmp_path, capsys):
     assert rc == EXIT_USAGE and "--seed" in err and "Traceback" not in err
 
 
+def test_item8_negative_seed_refused_by_the_config_too():
+    from pipeline.run import PipelineConfig
+
+    for seed in (-1, 1.5, "0"):
+        with pytest.raises(SfmcalError) as e:
+            PipelineConfig(seed=seed)
+        assert e.value.exit_code == EXIT_USAGE and "--seed" in str(e.value)
+    assert PipelineConfig(seed=np.int64(3)).seed == 3
+
+
 def test_item8_closed_pipe_ends_quietly(tmp_path, views):
     """``sfmcal run ... | head -1``: the reader leaves after one line; no logging tracebacks."""
     p = subprocess.Popen(sfmcal_cmd() + ["run", str(views), "-o", str(tmp_path / "o")], stdout=subprocess.PIPE,
