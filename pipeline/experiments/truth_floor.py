@@ -8,7 +8,10 @@ least squares. Its K is the maximum-likelihood floor of those tracks: an estimat
 cannot be improved by the estimator, only by the data. Beside it, the K of a finished run's
 ``calibration.json`` when ``OUT_RUN`` (``--run``) is given. A rendered lens with ``"distortion": {k1, k2}`` in its
 ``ground_truth.json`` (:mod:`pipeline.experiments.distortion_corpus`) is adjusted with that radial
-model (k started at the truth and refined; the tracks triangulated undistorted).
+model (k started at the truth and refined; the tracks triangulated undistorted). A third row
+starts from the robust one and reweights by keypoint scale as the metric stage does
+(:func:`sfmcal.metric.reweight_by_scale`): the floor of the weighted estimator. Beside the table,
+the tracks' error from the truth per bin of keypoint size (the noise law, measured).
 
     sfmcal experiment floor /tmp/corpus/scene_02 -o /tmp/floor --run /tmp/corpus/scene_02/out
 """
@@ -25,7 +28,7 @@ from pipeline.experiments.projective_speed import tracks_of
 from pipeline.metrics import focal_error_percent, principal_point_error_px
 from sfmcal.bundle import bundle_adjust
 from sfmcal.distortion import undistort_pixels
-from sfmcal.metric import HUBER_PX, MAX_NFEV, OUTLIER_PX, triangulate_metric
+from sfmcal.metric import HUBER_PX, MAX_NFEV, OUTLIER_PX, reweight_by_scale, triangulate_metric
 
 
 def truth_floor(dataset: Path, out: Path) -> dict:
@@ -44,13 +47,41 @@ def truth_floor(dataset: Path, out: Path) -> dict:
     X = triangulate_metric(Kw @ np.concatenate([R, t[:, :, None]], axis=2),
                            undistort_pixels(xy, Kw, k1, k2) if (k1 or k2) else xy)
     rows = {}
-    for label, opts in (("robust", dict(loss="huber", f_scale=HUBER_PX, outlier_threshold=OUTLIER_PX)),
-                        ("least_squares", dict(loss="linear"))):
+    robust_opts = dict(loss="huber", f_scale=HUBER_PX, outlier_threshold=OUTLIER_PX)
+    for label, opts in (("robust", robust_opts), ("least_squares", dict(loss="linear"))):
         ba = bundle_adjust(Kw, R, t, X, xy, max_nfev=2 * MAX_NFEV, **lens, **opts)
-        K = ims.K_to_original(ba.K)
-        rows[label] = (float(focal_error_percent(K, gt.K).mean), float(principal_point_error_px(K, gt.K)),
-                       float(ba.rms_after))
+        rows[label] = _errors(ims, ba, gt)
+        if label == "robust":
+            robust = ba
+    lens_refine = {k: v for k, v in lens.items() if k.startswith("refine")}
+    weighted, _ = reweight_by_scale(robust, xy, ctx.tracks.scale, max_nfev=2 * MAX_NFEV, **lens_refine, **robust_opts)
+    rows["weighted"] = _errors(ims, weighted, gt)
+    rows["noise_by_size"] = _error_by_size(Kw, R, t, X, xy, ctx.tracks.scale, k1, k2)
     return rows
+
+
+def _errors(ims, ba, gt) -> tuple[float, float, float]:
+    """(focal %, pp px, rms px) of a BundleResult in working px against the truth."""
+    K = ims.K_to_original(ba.K)
+    return (float(focal_error_percent(K, gt.K).mean), float(principal_point_error_px(K, gt.K)), float(ba.rms_after))
+
+
+def _error_by_size(K, R, t, X, xy, scales, k1, k2, bins: int = 8) -> list[tuple[float, float, float, int]]:
+    """The tracks' error from the truth (the true cameras, points triangulated from them) in ``bins``
+    equal-count bins of keypoint size -> [(size low, size high, median error px, count)] (errors
+    beyond 5 px, stray matches, left out)."""
+    from sfmcal.bundle import project
+
+    ci, pj = np.nonzero(np.all(np.isfinite(xy), axis=-1) & np.all(np.isfinite(X), axis=1)[None, :] & np.isfinite(scales))
+    x, _ = project(K, k1, R[ci], t[ci], X[pj], k2=k2)
+    e = np.linalg.norm(x - xy[ci, pj], axis=1)
+    s = scales[ci, pj]
+    keep = e < 5.0
+    e, s = e[keep], s[keep]
+    out = []
+    for g in np.array_split(np.argsort(s, kind="stable"), bins):
+        out.append((float(s[g].min()), float(s[g].max()), float(np.median(e[g])), int(len(g))))
+    return out
 
 
 def _true_distortion(dataset: Path) -> tuple[float, float]:
@@ -65,7 +96,8 @@ def _true_distortion(dataset: Path) -> tuple[float, float]:
 def main(datasets: list[Path], out: Path, runs: list[Path] | None = None) -> str:
     """A Markdown table of :func:`truth_floor` per dataset, with each run's K beside it."""
     lines = ["| dataset | BA from the truth, metric-stage options: focal % / pp px | the same, least squares | "
-             "sfmcal run: focal % / pp px |", "| --- | --- | --- | --- |"]
+             "the same, weighted by keypoint scale | sfmcal run: focal % / pp px |", "| --- | --- | --- | --- | --- |"]
+    noise = []
     runs = list(runs or [])
     for k, d in enumerate(datasets):
         rows = truth_floor(Path(d), Path(out) / Path(d).name)
@@ -75,9 +107,14 @@ def main(datasets: list[Path], out: Path, runs: list[Path] | None = None) -> str
             gt = load_ground_truth(d)
             K = np.array(doc["K"])
             ours = f"{focal_error_percent(K, gt.K).mean:.3f} / {principal_point_error_px(K, gt.K):.2f}"
-        r, q = rows["robust"], rows["least_squares"]
-        lines.append(f"| {Path(d).name} | {r[0]:.3f} / {r[1]:.2f} | {q[0]:.3f} / {q[1]:.2f} | {ours} |")
-    table = "\n".join(lines) + "\n"
+        r, q, w = rows["robust"], rows["least_squares"], rows["weighted"]
+        lines.append(f"| {Path(d).name} | {r[0]:.3f} / {r[1]:.2f} | {q[0]:.3f} / {q[1]:.2f} | {w[0]:.3f} / {w[1]:.2f} | {ours} |")
+        by = rows["noise_by_size"]
+        noise += ["", f"{Path(d).name}: median error from the truth (px) per bin of keypoint size", "",
+                  "| keypoint size (px) | " + " | ".join(f"{a:.1f}–{b:.1f}" for a, b, _, _ in by) + " |",
+                  "| --- |" + " --- |" * len(by),
+                  "| median error (px) | " + " | ".join(f"{e:.3f}" for _, _, e, _ in by) + " |"]
+    table = "\n".join(lines + noise) + "\n"
     Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "truth_floor.md").write_text(table)
     return table
