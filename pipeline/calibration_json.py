@@ -4,6 +4,13 @@ Keys (every K and pixel quantity for the ORIGINAL image size, the images as give
 
     K                    (3, 3) final, after the metric bundle adjustment
     K_self_calibration   (3, 3) the stratified self-calibration alone, before bundle adjustment
+    K_std                1 sigma of K from the metric bundle adjustment's covariance
+                         (:mod:`pipeline.uncertainty`): {fx, fy, cx, cy, skew, k1, k2} (None where held
+                         or not in the model), sigma_px, dof, held, pp_over_f, covariance {order, matrix}
+    units                the units of the exported poses and points (:mod:`pipeline.scale`):
+                         {units: "arbitrary" (COLMAP's normalisation: camera centres' 10-90 % box 10 units
+                         across) or "metres" (--scale-distance), description, scale, origin, camera_extent,
+                         median_point_depth}; {units: null, ...} until the export stage has run
     image_size           [width, height] of the original images
     working_size         [width, height] the features were found on
     method               the intersection algorithm (--method)
@@ -60,9 +67,18 @@ def calibration_document(ctx) -> dict:
         "verified": all(c["passed"] for c in checks), "checks": checks,
         **({"failed_checks": [c["name"] for c in checks if not c["passed"]]}
            if not all(c["passed"] for c in checks) else {})}
+    extra = getattr(ctx, "extra", None)
+    if extra is None:
+        extra = ctx.extra = {}
+    if "K_std" not in extra:  # computed once: calibration.json is written twice
+        from pipeline.uncertainty import k_std_document
+        extra["K_std"] = k_std_document(ctx)
     return {
         "K": _list(rec.K),
         "K_self_calibration": _list(rec.K_self_calibration),
+        "K_std": extra["K_std"],
+        "units": extra.get("units") or {
+            "units": None, "description": "not exported yet: the export stage scales the reconstruction"},
         "image_size": [int(v) for v in ctx.images.original_size],
         "working_size": [int(v) for v in ctx.images.size],
         "method": ctx.config.method,

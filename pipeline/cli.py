@@ -93,17 +93,25 @@ def cli() -> None:
 @click.option("--accept-unverified", is_flag=True,
               help="Write calibration.json even when an acceptance check fails (marked \"verified\": false); "
                    "by default such a run writes diagnosis.json and exits 7.")
+@click.option("--scale-distance", nargs=3, type=(str, str, float), default=None, metavar="IMG_A IMG_B METRES",
+              help="The distance in metres between the camera centres of two images: the exports are then in "
+                   "metres (otherwise arbitrary units, scaled as COLMAP normalises).")
+@click.option("--colmap-text", is_flag=True, help="Write the COLMAP model (colmap/sparse/0) as text, not binary.")
+@click.option("--undistort", is_flag=True,
+              help="Also write undistorted images and a PINHOLE COLMAP model in OUT/undistorted (for tools that "
+                   "accept pinhole cameras only, such as gaussian-splatting).")
 @click.option("--overwrite", is_flag=True,
               help="Reuse an existing output folder: replace sfmcal's own files, keep everything else.")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
 @click.option("-v", "--verbose", is_flag=True, help="Details per stage; tracebacks of internal errors.")
 def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, radial, camera_model, critical_motion,
-                accept_unverified, overwrite, quiet, verbose) -> None:
+                accept_unverified, scale_distance, colmap_text, undistort, overwrite, quiet, verbose) -> None:
     """Calibrate the camera of the photographs in IMAGE_DIR and write the results to -o OUT."""
     logger = log_mod.configure(quiet=quiet, verbose=verbose)
     config = PipelineConfig(max_size=max_size, method=method, mesh=mesh, seed=seed, refine_skew=refine_skew,
                             radial=radial, camera_model=camera_model, critical_motion=critical_motion,
-                            accept_unverified=accept_unverified)
+                            accept_unverified=accept_unverified, scale_distance=scale_distance or None,
+                            colmap_text=colmap_text, undistort=undistort)
     summary = run_pipeline(image_dir, out_dir, config, overwrite=overwrite)
     total = sum(summary.get("timings", {}).values())
     logger.info(f"done in {total:.1f} s; results in {out_dir}")

@@ -5,11 +5,16 @@
 - :func:`write_cameras_ply` — one frustum per registered camera (apex at the centre, the image
   rectangle at a small depth), vertices coloured per camera, triangles and edges, so the poses can
   be seen beside the points.
-- :func:`write_colmap_text` — ``cameras.txt``, ``images.txt``, ``points3D.txt`` in COLMAP's text
-  format (https://colmap.github.io/format.html), loadable by ``pycolmap.Reconstruction(folder)``
-  and so by COLMAP's dense stereo, NeRF and Gaussian-splatting tools.
+- :func:`write_colmap_model` — the COLMAP model built as a ``pycolmap.Reconstruction``
+  (:func:`colmap_reconstruction`) and written by pycolmap, binary or text
+  (https://colmap.github.io/format.html); :func:`link_images` puts the input images beside it, so
+  ``OUT/colmap`` is a COLMAP project (``images/``, ``sparse/0/``) that COLMAP, gaussian-splatting
+  and nerfstudio open as it is.
 - :func:`read_colmap_model` — K, names and poses of a COLMAP model (text or binary), back in this
   project's conventions.
+- :func:`stage` — the export stage: the scale of :mod:`pipeline.scale`, then every file above,
+  ``transforms.json`` and ``camera.yaml`` (:mod:`pipeline.interop`), the mesh
+  (:mod:`pipeline.mesh`) and, with ``--undistort``, :mod:`pipeline.undistort`.
 
 Pixel convention. This project puts the pixel origin at the centre of the top-left pixel; COLMAP
 puts it at the upper-left corner of that pixel (the centre of the top-left pixel is (0.5, 0.5)).
@@ -29,7 +34,6 @@ from pathlib import Path
 from typing import IO, ContextManager
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from sfmcal.errors import EXIT_INPUT, EXIT_INTERNAL, EXIT_OUTPUT, SfmcalError
 
@@ -219,126 +223,143 @@ def colmap_camera(rec: MetricReconstruction) -> tuple[str, np.ndarray]:
     return "OPENCV", np.array([fx, fy, cx, cy, k1, k2, 0.0, 0.0])
 
 
-def _quaternions_wxyz(R: np.ndarray) -> np.ndarray:
-    """(n, 4) unit quaternions (qw, qx, qy, qz), qw >= 0, of (n, 3, 3) rotations (Hamilton, as
-    COLMAP)."""
-    q = Rotation.from_matrix(R).as_quat()          # scipy: (x, y, z, w)
-    q = q[:, [3, 0, 1, 2]]
-    q[q[:, 0] < 0] *= -1.0
-    return q
-
-
 def _check_name(name: str) -> None:
-    if not name or any(ch.isspace() for ch in name):
-        raise SfmcalError(f"image name {name!r} contains white space, which COLMAP's text format "
-                          "cannot hold; rename the image file", EXIT_INPUT)
+    if not name or any(ch.isspace() for ch in name) or "/" in name or "\\" in name:
+        raise SfmcalError(f"image name {name!r} contains white space or a folder separator, which COLMAP's "
+                          "text format and the images/ folder cannot hold; rename the image file", EXIT_INPUT)
 
 
-def _format_records(head_fmt: str, heads: list, item_fmt: str, sep: str, items: list,
-                    counts: np.ndarray) -> str:
-    """Format r records of one text file in a single ``%`` operation (C speed, no per-value
-    Python formatting): record j is ``head_fmt % heads[:, j]`` followed by ``counts[j]`` items
-    ``item_fmt % items[:, l]`` joined by ``sep``; records end with a newline.
+def colmap_reconstruction(rec: MetricReconstruction):
+    """A ``pycolmap.Reconstruction`` of ``rec``: camera 1 (:func:`colmap_camera`), one image per
+    REGISTERED image (IMAGE_ID = index + 1, its keypoints the observations in registered images, in
+    the order of ``rec.obs_*``, + 0.5 for COLMAP's pixel origin), one point per point
+    (POINT3D_ID = index + 1) with its colour and track; each point's error is its mean
+    reprojection error as pycolmap computes it."""
+    import pycolmap
 
-    heads: list of h columns, each (r,); items: list of k columns, each (L,), sorted by record;
-    counts: (r,) items per record, summing to L.
-    """
-    counts = np.asarray(counts, dtype=np.int64)
-    r, h, k = len(counts), len(heads), len(items)
-    if r == 0:
-        return ""
-    L = int(counts.sum())
-    before = np.cumsum(counts) - counts                       # items before record j
-    start = h * np.arange(r) + k * before                     # first value of record j
-    vals = np.empty(h * r + k * L, dtype=object)
-    for c, col in enumerate(heads):
-        vals[start + c] = list(col.tolist() if isinstance(col, np.ndarray) else col)
-    rec_of = np.repeat(np.arange(r), counts)
-    pos = start[rec_of] + h + k * (np.arange(L) - before[rec_of])
-    for c, col in enumerate(items):
-        vals[pos + c] = np.asarray(col).tolist()
-    fmts = [head_fmt + sep.join([item_fmt] * c) for c in counts.tolist()]
-    return ("\n".join(fmts) + "\n") % tuple(vals)
-
-
-def colmap_text(rec: MetricReconstruction) -> dict[str, str]:
-    """The three files of COLMAP's text format as strings: ``{"cameras.txt": …, "images.txt": …,
-    "points3D.txt": …}``. IMAGE_ID = index + 1 (registered images only), POINT3D_ID = index + 1,
-    CAMERA_ID = 1. Observations in unregistered images are left out."""
     w, h = rec.image_size
     model, params = colmap_camera(rec)
-    cameras = ("# Camera list with one line of data per camera:\n"
-               "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
-               "# Number of cameras: 1\n"
-               f"1 {model} {w} {h} " + " ".join(f"{p:.17g}" for p in params) + "\n")
-
-    reg = rec.registered
-    keep = reg[rec.obs_image]
-    o_img, o_pt, o_xy = rec.obs_image[keep], rec.obs_point[keep], rec.obs_xy[keep]
-    # Order observations by image (stable, so each image keeps the given order): POINT2D_IDX.
+    r = pycolmap.Reconstruction()
+    r.add_camera_with_trivial_rig(pycolmap.Camera(model=model, width=int(w), height=int(h),
+                                                  params=np.asarray(params, float), camera_id=1))
+    keep = rec.registered[rec.obs_image]
+    o_img, o_pt, o_xy = rec.obs_image[keep], rec.obs_point[keep], rec.obs_xy[keep] + COLMAP_PIXEL_OFFSET
     order = np.argsort(o_img, kind="stable")
-    o_img, o_pt, o_xy = o_img[order], o_pt[order], o_xy[order] + COLMAP_PIXEL_OFFSET
-    n = rec.n_images
-    counts = np.bincount(o_img, minlength=n)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    o_img, o_pt, o_xy = o_img[order], o_pt[order], o_xy[order]
+    counts = np.bincount(o_img, minlength=rec.n_images)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     p2d_idx = np.arange(len(o_img)) - starts[o_img]
-
-    q = _quaternions_wxyz(rec.R) if n else np.zeros((0, 4))
-    ids = np.flatnonzero(reg)
-    for i in ids:
+    for i in np.flatnonzero(rec.registered):
         _check_name(rec.image_names[i])
-    mean_obs = len(o_img) / max(len(ids), 1)
-    header = ("# Image list with two lines of data per image:\n"
-              "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
-              "#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
-              f"# Number of images: {len(ids)}, mean observations per image: {mean_obs:.6g}\n")
-    images = header + _format_records(
-        "%d" + " %.17g" * 7 + " 1 %s\n",
-        [ids + 1, *q[ids].T, *rec.t[ids].T, [rec.image_names[i] for i in ids]],
-        "%.10f %.10f %d", " ", [o_xy[:, 0], o_xy[:, 1], o_pt + 1], counts[ids])
-
-    # points3D: track = (IMAGE_ID, POINT2D_IDX) pairs, grouped per point.
-    err = _point_errors(rec, keep)
+        im = pycolmap.Image(name=rec.image_names[i], keypoints=o_xy[starts[i]:starts[i] + counts[i]],
+                            camera_id=1, image_id=int(i) + 1)
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(rec.R[i]), rec.t[i])
+        r.add_image_with_trivial_frame(im, pose)
     by_pt = np.argsort(o_pt, kind="stable")
     pt_counts = np.bincount(o_pt, minlength=rec.n_points)
-    mean_track = len(o_img) / max(rec.n_points, 1)
-    header = ("# 3D point list with one line of data per point:\n"
-              "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
-              f"# Number of points: {rec.n_points}, mean track length: {mean_track:.6g}\n")
-    points3d = header + _format_records(
-        "%d %.17g %.17g %.17g %d %d %d %.10g",
-        [np.arange(1, rec.n_points + 1), *rec.points.T, *rec.colors.T.astype(np.int64), err],
-        " %d %d", "", [o_img[by_pt] + 1, p2d_idx[by_pt]], pt_counts)
-    return {"cameras.txt": cameras, "images.txt": images, "points3D.txt": points3d}
+    pt_starts = np.concatenate([[0], np.cumsum(pt_counts)[:-1]]).astype(np.int64)
+    track_img = (o_img[by_pt] + 1).tolist()
+    track_idx = p2d_idx[by_pt].tolist()
+    for j in range(rec.n_points):
+        a, b = int(pt_starts[j]), int(pt_starts[j] + pt_counts[j])
+        track = pycolmap.Track([pycolmap.TrackElement(track_img[k], track_idx[k]) for k in range(a, b)])
+        pid = r.add_point3D(rec.points[j], track, rec.colors[j])
+        if pid != j + 1:  # a fresh Reconstruction numbers its points 1, 2, ...
+            raise SfmcalError(f"pycolmap numbered point {j} as {pid}; this is a bug, please report it",
+                              EXIT_INTERNAL)
+    r.update_point_3d_errors()
+    return r
 
 
-def _point_errors(rec: MetricReconstruction, keep: np.ndarray) -> np.ndarray:
-    """(m,) mean reprojection error (px) per point over the kept observations; 0 where none."""
-    if len(rec.obs_point) == 0:
-        return np.zeros(rec.n_points)
-    e = rec.reprojection_errors()[keep]
-    p = rec.obs_point[keep]
-    tot = np.bincount(p, weights=e, minlength=rec.n_points)
-    cnt = np.bincount(p, minlength=rec.n_points)
-    out = np.where(cnt > 0, tot / np.maximum(cnt, 1), 0.0)
-    return np.nan_to_num(out, nan=0.0)
+def colmap_files(rec: MetricReconstruction, text: bool = False) -> dict[str, bytes]:
+    """``{file name: bytes}`` of the COLMAP model of ``rec`` as pycolmap writes it: binary
+    (``cameras.bin``, ``images.bin``, ``points3D.bin`` and, from COLMAP 3.12, ``rigs.bin``,
+    ``frames.bin``) or, with ``text``, the same as ``.txt``."""
+    import tempfile
+
+    r = colmap_reconstruction(rec)
+    with tempfile.TemporaryDirectory(prefix="sfmcal-colmap-") as tmp:
+        (r.write_text if text else r.write_binary)(tmp)
+        return {p.name: p.read_bytes() for p in sorted(Path(tmp).iterdir()) if p.is_file()}
+
+
+def write_colmap_model(folder: str | os.PathLike, rec: MetricReconstruction, text: bool = False,
+                       opener: Opener | None = None) -> Path:
+    """Write the COLMAP model of ``rec`` (:func:`colmap_reconstruction`, through pycolmap) into
+    ``folder`` (created if missing), binary or with ``text`` the text format, every file or none
+    (see :func:`_atomic_write_many`). ``opener``: see :data:`Opener`. Returns the folder."""
+    folder = Path(folder)
+    _atomic_write_many({folder / name: data for name, data in colmap_files(rec, text).items()}, opener)
+    return folder
 
 
 def write_colmap_text(folder: str | os.PathLike, rec: MetricReconstruction,
                       opener: Opener | None = None) -> Path:
-    """Write ``cameras.txt``, ``images.txt``, ``points3D.txt`` (COLMAP's text format) into
-    ``folder`` (created if missing), all three or none (see :func:`_atomic_write_many`).
-    ``opener``: see :data:`Opener`. Returns the folder."""
-    folder = Path(folder)
-    files = colmap_text(rec)
-    _atomic_write_many({folder / name: text.encode("utf-8") for name, text in files.items()},
-                       opener)
-    return folder
+    """:func:`write_colmap_model` in COLMAP's text format (``cameras.txt``, ``images.txt``,
+    ``points3D.txt``, ``rigs.txt``, ``frames.txt``)."""
+    return write_colmap_model(folder, rec, text=True, opener=opener)
+
+
+def link_images(folder: str | os.PathLike, names: list[str], source: str | os.PathLike, out=None
+                ) -> tuple[Path, str]:
+    """Make ``folder/<name>`` point at ``source/<name>`` for every name: a symbolic link (absolute
+    target), or a copy where the file system refuses links. Each link is made under a temporary
+    name and renamed into place (atomic); with ``out`` (a :class:`pipeline.layout.OutputDir`), each
+    is recorded in its manifest, and a file of that name that sfmcal did not write is refused
+    (SfmcalError, exit 4). Returns (folder, "symlink" or "copy")."""
+    import secrets
+    import shutil
+
+    folder, source = Path(folder), Path(source).absolute()
+    if out is not None:
+        out.open()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise SfmcalError(f"cannot create {folder}: {err.strerror or err}; choose a writable output folder "
+                          "with -o", EXIT_OUTPUT) from err
+    how = "symlink"
+    for name in names:
+        _check_name(name)
+        src, dst = source / name, folder / name
+        if not src.is_file():
+            raise SfmcalError(f"cannot link {dst}: the input image {src} is gone; rerun with the images in "
+                              "place", EXIT_INPUT)
+        rel = None
+        if out is not None:
+            rel = dst.absolute().relative_to(out.path).as_posix()
+            if (dst.exists() or dst.is_symlink()) and rel not in out._owned:
+                raise SfmcalError(f"'{dst}' was not written by sfmcal and would be replaced; move it away or "
+                                  "choose another output folder with -o", EXIT_OUTPUT)
+        tmp = folder / f".{name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+        try:
+            if how == "symlink":
+                try:
+                    os.symlink(src, tmp)
+                except OSError:
+                    how = "copy"
+            if how == "copy":
+                shutil.copyfile(src, tmp)
+            os.replace(tmp, dst)
+        except OSError as err:
+            raise SfmcalError(f"cannot write {dst}: {err.strerror or err}; choose a writable output folder "
+                              "with -o", EXIT_OUTPUT) from err
+        finally:
+            if tmp.is_symlink() or tmp.exists():
+                tmp.unlink()
+        if out is not None:
+            # OutputDir records what its own atomic_write wrote; a link is made here (its atomic_write
+            # would fsync the target through the link, and the input may be read-only)
+            out._owned.add(rel)
+    if out is not None and names:
+        out._write_manifest()
+    return folder, how
 
 
 def read_colmap_model(folder: str | os.PathLike
                       ) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray, np.ndarray]:
-    """Read a COLMAP model (text or binary) with pycolmap, in this project's conventions.
+    """Read a COLMAP model (text or binary) with pycolmap, in this project's conventions. ``folder``
+    holds the model files, or is a COLMAP project whose model is in ``sparse/0`` (``OUT/colmap``).
 
     Returns
     -------
@@ -351,6 +372,8 @@ def read_colmap_model(folder: str | os.PathLike
     import pycolmap
 
     folder = Path(folder)
+    if (folder / "sparse" / "0").is_dir() and not any((folder / f"cameras{e}").exists() for e in (".bin", ".txt")):
+        folder = folder / "sparse" / "0"  # a COLMAP project (OUT/colmap): its first model
     if not folder.is_dir():
         raise SfmcalError(f"COLMAP model folder {folder} does not exist; give the folder that holds "
                           "cameras.txt/images.txt/points3D.txt (or the .bin files)", EXIT_INPUT)
@@ -378,24 +401,45 @@ def read_colmap_model(folder: str | os.PathLike
 
 
 # --------------------------------------------------------------------------- the export stage
-def write_exports(out, rec: MetricReconstruction, mesh: str = "poisson") -> dict[str, str]:
+#: where the COLMAP project goes inside OUT: the model in sparse/0, the images beside it
+COLMAP_MODEL = "colmap/sparse/0"
+COLMAP_IMAGES = "colmap/images"
+
+
+def write_exports(out, rec: MetricReconstruction, mesh: str = "poisson", *, image_dir=None,
+                  colmap_text: bool = False, undistort: bool = False) -> dict[str, str]:
     """Write every 3D product of a run into the output folder ``out`` (a
     :class:`pipeline.layout.OutputDir`; each file recorded in its manifest):
-    ``sparse.ply``, ``cameras.ply``, ``colmap/{cameras,images,points3D}.txt`` and, unless
-    ``mesh == "none"``, ``mesh.ply`` + ``mesh.obj``. A mesh that cannot be built (too few points)
-    is skipped with a warning — the other products are still worth having.
 
-    Returns ``{product: path relative to out}`` of what was written. ``calibration.json`` and
+    - ``sparse.ply``, ``cameras.ply``;
+    - ``colmap/sparse/0/`` (the model through pycolmap, binary or with ``colmap_text`` text) and,
+      when ``image_dir`` (the input images' folder) is given, ``colmap/images/`` linking them: a
+      COLMAP project that gaussian-splatting's ``train.py -s OUT/colmap`` and nerfstudio open;
+    - ``transforms.json`` (nerfstudio) and ``camera.yaml`` (OpenCV), :mod:`pipeline.interop`;
+    - unless ``mesh == "none"``, ``mesh.ply`` + ``mesh.obj``; a mesh that cannot be built (too few
+      points) is skipped with a warning — the other products are still worth having;
+    - with ``undistort`` (and ``image_dir``), ``undistorted/`` (:mod:`pipeline.undistort`).
+
+    ``rec`` is exported as given (the stage scales it first, :mod:`pipeline.scale`). Returns
+    ``{product: path relative to out}`` of what was written. ``calibration.json`` and
     ``report.html`` are not written here.
     """
+    from pipeline.interop import write_camera_yaml, write_transforms_json
     from pipeline.mesh import build_mesh, write_mesh
 
     opener = out.atomic_write
     written = {
         "sparse_ply": write_sparse_ply(out.sparse_ply, rec, opener=opener),
         "cameras_ply": write_cameras_ply(out.cameras_ply, rec, opener=opener),
-        "colmap": write_colmap_text(out.colmap_dir, rec, opener=opener),
+        "colmap_model": write_colmap_model(out.path / COLMAP_MODEL, rec, text=colmap_text, opener=opener),
     }
+    names = [n for n, r in zip(rec.image_names, rec.registered) if r]
+    if image_dir is not None:
+        written["colmap_images"], how = link_images(out.path / COLMAP_IMAGES, names, image_dir, out=out)
+        log.debug(f"export: {len(names)} images in {COLMAP_IMAGES} ({how})")
+    written["transforms_json"] = write_transforms_json(out.path / "transforms.json", rec, opener=opener,
+                                                       image_folder=COLMAP_IMAGES)
+    written["camera_yaml"] = write_camera_yaml(out.path / "camera.yaml", rec, opener=opener)
     if mesh != "none":
         try:
             m = build_mesh(rec, mesh)
@@ -404,19 +448,48 @@ def write_exports(out, rec: MetricReconstruction, mesh: str = "poisson") -> dict
         else:
             write_mesh(out.mesh_ply, out.mesh_obj, m, opener=opener)
             written["mesh_ply"], written["mesh_obj"] = out.mesh_ply, out.mesh_obj
+    if undistort:
+        if image_dir is None:
+            log.warning("--undistort: the input images' folder is not known; no undistorted images written")
+        else:
+            from pipeline.undistort import write_undistorted
+            written["undistorted"] = write_undistorted(out, out.path / COLMAP_MODEL, out.path / COLMAP_IMAGES)
     log.info(f"export: {rec.n_points} points, {int(rec.registered.sum())} cameras"
              + (", mesh" if "mesh_ply" in written else "") + f" in {out.path}")
-    return {k: Path(v).relative_to(out.path).as_posix() for k, v in written.items()}
+    return {k: Path(v).absolute().relative_to(out.path).as_posix() for k, v in written.items()}
 
 
 def stage(ctx) -> None:
     """The ``export`` stage of :mod:`pipeline.run`: reads ``ctx.metric`` (a
-    :class:`MetricReconstruction`, or an object with a ``.reconstruction`` one) and
-    ``ctx.config.mesh``; fills ``ctx.exports`` and ``ctx.summary["exports"]``."""
+    :class:`MetricReconstruction`, or an object with a ``.reconstruction`` one) and the settings
+    ``ctx.config.mesh``, ``scale_distance``, ``colmap_text``, ``undistort``; moves the
+    reconstruction by the similarity of :func:`pipeline.scale.normalise` (the scaled one replaces
+    ``ctx.metric``'s, so the report and the exports agree; ``ctx.extra["units"]`` says what was
+    done); fills ``ctx.exports`` and ``ctx.summary["exports"]``."""
+    from pipeline.scale import normalise
+
     rec = ctx.metric if isinstance(ctx.metric, MetricReconstruction) else \
         getattr(ctx.metric, "reconstruction", None)
     if not isinstance(rec, MetricReconstruction):
         raise SfmcalError("the export stage found no metric reconstruction (ctx.metric); this is a "
                           "bug, please report it", EXIT_INTERNAL)
-    ctx.exports = write_exports(ctx.out, rec, getattr(ctx.config, "mesh", "poisson"))
+    cfg = ctx.config
+    rec, units = normalise(rec, getattr(cfg, "scale_distance", None))
+    if isinstance(ctx.metric, MetricReconstruction):
+        ctx.metric = rec
+    else:
+        ctx.metric.reconstruction = rec
+    if getattr(ctx, "extra", None) is None:
+        ctx.extra = {}
+    ctx.extra["units"] = units
+    log.info(f"export: units {units['units']} (x{units['scale']:.4g}); camera extent {units['camera_extent']:.3g}, "
+             f"median point depth {units['median_point_depth']:.3g}")
+    images = getattr(ctx, "images", None)
+    image_dir = getattr(images, "folder", None) or getattr(ctx, "image_dir", None)
+    if image_dir is not None and Path(image_dir).is_file():
+        image_dir = Path(image_dir).parent
+    ctx.exports = write_exports(ctx.out, rec, getattr(cfg, "mesh", "poisson"), image_dir=image_dir,
+                                colmap_text=bool(getattr(cfg, "colmap_text", False)),
+                                undistort=bool(getattr(cfg, "undistort", False)))
     ctx.summary["exports"] = dict(ctx.exports)
+    ctx.summary["units"] = units["units"]

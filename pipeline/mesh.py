@@ -13,7 +13,15 @@ into a coloured triangle mesh:
    ``trim_factor`` × that point's local spacing (median distance to its 6 nearest neighbours, so a
    sparse wall beside a dense object keeps its surface); or ball pivoting (Bernardini et al.
    1999) with radii of 1, 2, 4 × the median local spacing and 1, 2 × its 90th percentile;
-4. vertex colours from the nearest input points (inverse-distance weights over 4 neighbours).
+4. clean-up: degenerate and duplicated triangles and non-manifold edges removed, then the
+   connected components smaller than ``MIN_COMPONENT_FRACTION`` of the largest dropped (the
+   largest is kept, and a separate surface of comparable size such as a wall beside an object;
+   debris goes);
+5. vertex colours from the nearest input points (inverse-distance weights over 4 neighbours).
+
+Deterministic: Poisson runs on one thread (with several, open3d's octree gives different faces
+run to run), every other step is sequential, so two runs with the same points write byte-identical
+files.
 
 :func:`write_mesh` writes ``mesh.ply`` (binary) and ``mesh.obj`` atomically.
 """
@@ -41,6 +49,29 @@ LOCAL_NEIGHBOURS = 6
 #: Fewer points than this carry no surface worth meshing (normals from ~15 neighbours need a few
 #: dozen points before they mean anything).
 MIN_MESH_POINTS = 50
+#: connected components with fewer faces than this fraction of the largest one's are dropped
+MIN_COMPONENT_FRACTION = 0.05
+
+
+def keep_large_components(V: np.ndarray, F: np.ndarray, fraction: float = MIN_COMPONENT_FRACTION
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """(V, F) without the connected components (faces sharing vertices) that have fewer faces than
+    ``fraction`` of the largest; unreferenced vertices removed, order otherwise kept."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if len(F) == 0:
+        return V, F
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]]])
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(V), len(V)))
+    _, label = connected_components(g, directed=False)
+    per_face = label[F[:, 0]]
+    size = np.bincount(per_face)
+    F = F[size[per_face] >= fraction * size.max()]
+    used = np.zeros(len(V), bool)
+    used[F.ravel()] = True
+    new = np.cumsum(used) - 1
+    return V[used], new[F]
 
 
 def poisson_depth(n_points: int) -> int:
@@ -154,7 +185,7 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
     if method == "poisson":
         d = poisson_depth(len(pts)) if depth is None else int(depth)
         mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-            pcd, depth=d, scale=1.1, linear_fit=False)
+            pcd, depth=d, scale=1.1, linear_fit=False, n_threads=1)
         dens = np.asarray(dens)
         if len(dens):
             mesh.remove_vertices_by_mask(dens < np.quantile(dens, density_quantile))
@@ -174,9 +205,9 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
         mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(pcd, radii)
     mesh.remove_degenerate_triangles()
     mesh.remove_duplicated_triangles()
+    mesh.remove_non_manifold_edges()
     mesh.remove_unreferenced_vertices()
-    V = np.asarray(mesh.vertices).copy()
-    F = np.asarray(mesh.triangles).copy()
+    V, F = keep_large_components(np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).copy())
     if len(F) == 0:
         raise SfmcalError(f"the {method} mesh came out empty from {len(pts)} points; "
                           "use --mesh none or try --mesh "

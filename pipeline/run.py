@@ -75,6 +75,12 @@ class PipelineConfig:
     accept_unverified: write calibration.json (``"verified": false``) even when an acceptance
     check of :mod:`pipeline.checks` fails; by default such a run writes ``diagnosis.json``
     instead and stops with exit 7 (``--accept-unverified``).
+    scale_distance: ``(IMG_A, IMG_B, METRES)``, the known distance between two camera centres: the
+    exports are in metres (``--scale-distance``); None: COLMAP's normalisation, arbitrary units
+    (:mod:`pipeline.scale`).
+    colmap_text: the COLMAP model in text rather than binary form (``--colmap-text``).
+    undistort: also write undistorted images and a PINHOLE model in ``OUT/undistorted``
+    (``--undistort``, :mod:`pipeline.undistort`).
     """
 
     max_size: int = images_mod.DEFAULT_MAX_SIZE
@@ -91,6 +97,9 @@ class PipelineConfig:
     camera_model: str = "auto"
     critical_motion: str = "constrain"
     accept_unverified: bool = False
+    scale_distance: tuple | None = None
+    colmap_text: bool = False
+    undistort: bool = False
 
     def __post_init__(self) -> None:
         if self.radial and self.camera_model == "auto":

@@ -1,0 +1,104 @@
+"""``K_std``: the 1σ uncertainty of the calibration, from the metric bundle adjustment.
+
+The covariance of the adjusted intrinsics is ``σ² (JᵀJ)⁻¹`` at the bundle adjustment's optimum,
+the poses and the points marginalised by the Schur complement and the gauge of
+:func:`sfmcal.bundle.bundle_adjust` held (first camera fixed, one translation component of the
+second): :func:`sfmcal.metric.intrinsics_covariance` (Hartley & Zisserman §A6.3, §5.2.4). It is
+mapped by :func:`sfmcal.bundle.intrinsics_map` from the parameters the adjustment moved onto
+(fx, fy, cx, cy[, skew][, k1][, k2]); σ² is the inliers' residual variance, SSR over the residual
+degrees of freedom. Parameters the adjustment held have no σ: skew unless ``--refine-skew``; on a
+critical motion constrained by assumptions (zero skew, square pixels, centred principal point),
+the principal point (and fx = fy share one σ).
+
+What it is worth. The covariance is first order and only as good as σ: it assumes independent
+Gaussian pixel errors of one size, which SIFT tracks roughly have; correlated errors (a lens model
+that does not fit, repeated texture) make it too small. Its coverage on synthetic scenes, where
+the truth is known, is measured by :mod:`pipeline.experiments.kstd_coverage` (docs/BENCHMARKS.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sfmcal.bundle import intrinsics_map
+from sfmcal.metric import intrinsics_covariance
+
+#: the order of the full intrinsics vector of :func:`sfmcal.bundle.intrinsics_map`
+FULL_ORDER = ("fx", "fy", "cx", "cy", "skew", "k1", "k2")
+
+
+def k_covariance(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
+                 refine_k2: bool = False, constrained: bool = False) -> tuple[list[str], np.ndarray, float, int]:
+    """Covariance of (fx, fy, cx, cy[, skew][, k1][, k2]) at the optimum of the bundle adjustment ``ba``
+    over the tracks ``xy`` (n, m, 2), in the pixels of ``xy``.
+
+    Returns (names of the entries, covariance (p, p) — rows of held parameters are 0 —, σ px (the
+    residual standard deviation), residual dof). NaN covariance when JᵀJ is singular or dof <= 0.
+    """
+    k2 = float(getattr(ba, "k2", 0.0))
+    cov_q, ssr, dof = intrinsics_covariance(ba, xy, refine_skew=refine_skew, refine_k1=refine_k1,
+                                            refine_k2=refine_k2, square_pixels=constrained,
+                                            fix_principal_point=constrained)
+    _, A, _ = intrinsics_map(np.asarray(ba.K, float), float(ba.k1), refine_skew=refine_skew, refine_k1=refine_k1,
+                             square_pixels=constrained, fix_principal_point=constrained, k2=k2, refine_k2=refine_k2)
+    names = ["fx", "fy", "cx", "cy"] + (["skew"] if refine_skew else []) + (["k1"] if refine_k1 else []) \
+        + (["k2"] if refine_k2 else [])
+    if dof <= 0 or not np.all(np.isfinite(cov_q)):
+        return names, np.full((len(names), len(names)), np.nan), float("nan"), int(dof)
+    s2 = ssr / dof
+    return names, A @ (s2 * cov_q) @ A.T, float(np.sqrt(s2)), int(dof)
+
+
+def _to_original(names: list[str], cov: np.ndarray, scale) -> np.ndarray:
+    """The covariance in the pixels of the images as given: fx, cx, skew scale by 1/sx, fy, cy by
+    1/sy (``x_orig = (x_work + 0.5) / s - 0.5``); k1, k2 are on normalised coordinates."""
+    sx, sy = (float(v) for v in scale)
+    d = np.array([{"fx": 1 / sx, "cx": 1 / sx, "skew": 1 / sx, "fy": 1 / sy, "cy": 1 / sy}.get(n, 1.0)
+                  for n in names])
+    return cov * d[:, None] * d[None, :]
+
+
+def k_std_document(ctx) -> dict | None:
+    """The ``K_std`` entry of calibration.json from a finished metric stage (``ctx.metric.ba``,
+    ``ctx.tracks.xy``, ``ctx.images.scale``, the camera model, ``ctx.config.refine_skew``, the
+    calibration's assumptions): ``{fx, fy, cx, cy, skew, k1, k2}`` 1σ in the original pixels (None for
+    a parameter the adjustment held or the model does not have), ``sigma_px`` (the residual σ, original
+    px), ``dof``, ``held`` (names), ``covariance`` ({order, matrix}) and ``pp_over_f`` (mean σ of cx, cy
+    over mean σ of fx, fy: how much less the principal point is determined than the focal length).
+    None when the metric stage left no bundle adjustment (a bare context)."""
+    m = getattr(ctx, "metric", None)
+    ba = getattr(m, "ba", None)
+    tracks = getattr(ctx, "tracks", None)
+    if ba is None or tracks is None:
+        return None
+    rec = m.reconstruction
+    cal = ctx.calibration
+    constrained = bool((getattr(cal, "extra", None) or {}).get("assumptions"))
+    refine_skew = bool(getattr(ctx.config, "refine_skew", False)) and not constrained
+    model = getattr(rec, "camera_model", "pinhole")
+    f1, f2 = model in ("radial", "radial2"), model == "radial2"
+    try:
+        names, cov, sigma, dof = k_covariance(ba, np.asarray(tracks.xy, float), refine_skew=refine_skew,
+                                              refine_k1=f1, refine_k2=f2, constrained=constrained)
+    except (ValueError, IndexError, np.linalg.LinAlgError):
+        return None
+    scale = tuple(getattr(ctx.images, "scale", (1.0, 1.0)))
+    cov = _to_original(names, cov, scale)
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    held = (["cx", "cy"] if constrained else []) + ([] if refine_skew else ["skew"])
+    doc: dict = {}
+    for key in FULL_ORDER:
+        if key in names and key not in held and np.isfinite(sd[names.index(key)]):
+            doc[key] = float(sd[names.index(key)])
+        else:
+            doc[key] = None
+    s_f = [doc[k] for k in ("fx", "fy") if doc[k]]
+    s_c = [doc[k] for k in ("cx", "cy") if doc[k]]
+    doc.update(
+        sigma_px=float(sigma / np.mean(scale)) if np.isfinite(sigma) else None, dof=int(dof), held=held,
+        pp_over_f=float(np.mean(s_c) / np.mean(s_f)) if s_f and s_c else None,
+        covariance={"order": names, "matrix": cov.tolist() if np.all(np.isfinite(cov)) else None},
+        note=("1 sigma, original px (k on normalised coordinates): sigma^2 (J^T J)^-1 of the metric bundle "
+              "adjustment, poses and points marginalised, sigma the residual standard deviation; first order, "
+              "assumes independent pixel errors of one size"))
+    return doc
