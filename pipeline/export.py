@@ -229,12 +229,13 @@ def _check_name(name: str) -> None:
                           "text format and the images/ folder cannot hold; rename the image file", EXIT_INPUT)
 
 
-def colmap_reconstruction(rec: MetricReconstruction):
+def colmap_reconstruction(rec: MetricReconstruction, points: bool = True):
     """A ``pycolmap.Reconstruction`` of ``rec``: camera 1 (:func:`colmap_camera`), one image per
     REGISTERED image (IMAGE_ID = index + 1, its keypoints the observations in registered images, in
     the order of ``rec.obs_*``, + 0.5 for COLMAP's pixel origin), one point per point
     (POINT3D_ID = index + 1) with its colour and track; each point's error is its mean
-    reprojection error as pycolmap computes it."""
+    reprojection error as pycolmap computes it. ``points=False``: the camera and the posed images
+    only (no keypoints, no points)."""
     import pycolmap
 
     w, h = rec.image_size
@@ -251,10 +252,12 @@ def colmap_reconstruction(rec: MetricReconstruction):
     p2d_idx = np.arange(len(o_img)) - starts[o_img]
     for i in np.flatnonzero(rec.registered):
         _check_name(rec.image_names[i])
-        im = pycolmap.Image(name=rec.image_names[i], keypoints=o_xy[starts[i]:starts[i] + counts[i]],
-                            camera_id=1, image_id=int(i) + 1)
+        kp = o_xy[starts[i]:starts[i] + counts[i]] if points else np.zeros((0, 2))
+        im = pycolmap.Image(name=rec.image_names[i], keypoints=kp, camera_id=1, image_id=int(i) + 1)
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(rec.R[i]), rec.t[i])
         r.add_image_with_trivial_frame(im, pose)
+    if not points:
+        return r
     by_pt = np.argsort(o_pt, kind="stable")
     pt_counts = np.bincount(o_pt, minlength=rec.n_points)
     pt_starts = np.concatenate([[0], np.cumsum(pt_counts)[:-1]]).astype(np.int64)

@@ -6,10 +6,10 @@ breaks every tool with an absolute threshold (gaussian-splatting culls points ne
 nerfstudio's near planes, open3d voxel sizes). Before the exports, the reconstruction is moved by
 a similarity ``X' = s (X - c)`` (no rotation), as COLMAP's ``Reconstruction::Normalize`` does:
 
-- by default (:func:`normalising_similarity`): ``c`` is the mean of the registered camera centres
-  (per axis, between their 10th and 90th percentiles) and ``s`` makes the diagonal of the box
-  between those percentiles ``EXTENT = 10`` units long — COLMAP's own convention, so the units are arbitrary but sized like
-  COLMAP's;
+- by default (:func:`normalising_similarity`): COLMAP's own normalisation, computed by pycolmap's
+  ``Reconstruction.normalize`` on the registered cameras: ``c`` the mean camera centre and ``s``
+  such that the box between the centres' 10th and 90th percentiles is about ``EXTENT = 10`` units
+  across — the units are arbitrary, sized like COLMAP's;
 - with a known distance between two camera centres (``--scale-distance IMG_A IMG_B METRES``,
   :func:`metric_similarity`): ``s`` makes that distance the given number of metres; the centre is
   the same.
@@ -35,34 +35,35 @@ EXTENT = 10.0
 PERCENTILES = (0.1, 0.9)
 
 
-def _percentile_box(C: np.ndarray, p0: float, p1: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-axis (lo, hi, mean) of the (n, 3) centres as COLMAP's ``Normalize`` takes them: each axis
-    sorted, lo and hi the values at index ``floor(p0 (n - 1))`` and ``floor(p1 (n - 1))`` (the whole
-    range for n <= 3), mean the mean of the sorted values between them."""
-    S = np.sort(np.asarray(C, float), axis=0)
-    n = len(S)
-    i0, i1 = (int(p0 * (n - 1)), int(p1 * (n - 1))) if n > 3 else (0, n - 1)
-    return S[i0], S[i1], S[i0:i1 + 1].mean(axis=0)
+def _percentile_box(C: np.ndarray, p0: float, p1: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis (lo, hi) of (n, 3) coordinates at the percentiles p0, p1 (linear interpolation)."""
+    lo, hi = np.quantile(np.asarray(C, float), [p0, p1], axis=0)
+    return lo, hi
 
 
 def normalising_similarity(rec: MetricReconstruction, extent: float = EXTENT,
                            percentiles: tuple[float, float] = PERCENTILES) -> tuple[float, np.ndarray]:
-    """``(s, c)`` of COLMAP's normalisation (``Reconstruction::Normalize``, ``use_images``): c (3,)
-    the per-axis mean of the registered camera centres between the percentiles, s the factor that
-    makes the diagonal of their percentile box ``extent`` long. With fewer than two registered
-    cameras or coincident centres, the points' box is used; if that is degenerate too, ``s = 1``."""
-    C = rec.centers()[rec.registered]
-    if len(C) == 0:
-        C = rec.points
-    if len(C) == 0:
+    """``(s, c)`` of COLMAP's normalisation, computed by COLMAP itself: ``Reconstruction.normalize``
+    (pycolmap; ``use_images``, ``extent``, the percentiles) on the registered cameras' poses; its
+    similarity has no rotation, so ``X' = s X + t`` is ``s (X - c)`` with ``c = -t / s``. With fewer
+    than two registered cameras, or coincident centres, the points' percentile box is used (s makes
+    its diagonal ``extent``, c its middle); if that is degenerate too, ``s = 1``."""
+    from pipeline.export import colmap_reconstruction
+
+    if int(rec.registered.sum()) >= 2:
+        sim = colmap_reconstruction(rec, points=False).normalize(
+            fixed_scale=False, extent=float(extent), min_percentile=float(percentiles[0]),
+            max_percentile=float(percentiles[1]), use_images=True)
+        s = float(sim.scale)
+        if np.isfinite(s) and s > 0 and np.allclose(np.asarray(sim.rotation.matrix()), np.eye(3), atol=1e-12):
+            C = rec.centers()[rec.registered]
+            if np.ptp(C, axis=0).max() > 0:
+                return s, -np.asarray(sim.translation, float) / s
+    if len(rec.points) < 2:
         return 1.0, np.zeros(3)
-    lo, hi, c = _percentile_box(C, *percentiles)
+    lo, hi = _percentile_box(rec.points, *percentiles)
     diag = float(np.linalg.norm(hi - lo))
-    if not diag > 0 and len(rec.points) >= 2:
-        lo, hi, _ = _percentile_box(rec.points, *percentiles)
-        diag = float(np.linalg.norm(hi - lo))
-    s = extent / diag if diag > 0 and np.isfinite(diag) else 1.0
-    return s, c
+    return (extent / diag if diag > 0 and np.isfinite(diag) else 1.0), 0.5 * (lo + hi)
 
 
 def metric_similarity(rec: MetricReconstruction, name_a: str, name_b: str, metres: float
@@ -115,7 +116,8 @@ def normalise(rec: MetricReconstruction, scale_distance=None) -> tuple[MetricRec
 
     scale_distance: None, or ``(IMG_A, IMG_B, METRES)``. The document: ``units`` ("metres" or
     "arbitrary"), ``description`` (one sentence), ``scale`` (s), ``origin`` (c, in the frame of the
-    bundle adjustment), ``camera_extent`` (the diagonal of the centres' 10-90 % box after),
+    bundle adjustment), ``camera_extent`` (the diagonal of the centres' 10-90 %
+    box after, percentiles interpolated),
     ``median_point_depth`` (after), and with a distance, the images and metres it came from.
     """
     if scale_distance:
@@ -127,12 +129,13 @@ def normalise(rec: MetricReconstruction, scale_distance=None) -> tuple[MetricRec
     else:
         s, c = normalising_similarity(rec)
         desc = (f"arbitrary: self-calibration cannot measure size; centred on the mean camera centre and scaled "
-                f"as COLMAP normalises (the 10-90 % box of the camera centres has a {EXTENT:g}-unit diagonal); "
+                f"as COLMAP normalises (Reconstruction.normalize: the 10-90 % box of the camera centres about "
+                f"{EXTENT:g} units across); "
                 "give --scale-distance IMG_A IMG_B METRES for metres")
         units = "arbitrary"
     out = apply_similarity(rec, s, c)
     C = out.centers()[out.registered]
-    lo, hi, _ = _percentile_box(C, *PERCENTILES) if len(C) else (np.nan, np.nan, None)
+    lo, hi = _percentile_box(C, *PERCENTILES) if len(C) else (np.nan, np.nan)
     extent = float(np.linalg.norm(np.asarray(hi) - np.asarray(lo)))
     doc = {"units": units, "description": desc, "scale": float(s), "origin": [float(v) for v in c],
            "camera_extent": extent, "median_point_depth": median_point_depth(out)}

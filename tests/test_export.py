@@ -1,4 +1,4 @@
-"""Exports loaded back with the tools a user would open them with (open3d, trimesh, pycolmap).
+"""Exports loaded back with the tools a user would open them with (open3d, trimesh, pycolmap, OpenCV).
 
 The scene is synthetic and exact: points on a unit sphere and on two textured planes behind it,
 six cameras (one unregistered) looking at the sphere, a K with fx != fy and an off-centre
@@ -436,17 +436,219 @@ def test_export_stage_writes_every_product(tmp_path):
     from types import SimpleNamespace
 
     rec = make_rec(seed=1, m_sphere=1500, planes=False, n_cams=8, unregistered=(), around=True)
+    src = tmp_path / "images"
+    src.mkdir()
+    for name in rec.image_names:
+        (src / name).write_bytes(b"not really a png " + name.encode())
     out = OutputDir(tmp_path / "out")
     ctx = SimpleNamespace(metric=rec, out=out, config=SimpleNamespace(mesh="bpa"), summary={},
-                          exports=None)
+                          exports=None, images=SimpleNamespace(folder=src), extra={})
     export.stage(ctx)
     assert ctx.exports == {"sparse_ply": "sparse.ply", "cameras_ply": "cameras.ply",
-                           "colmap": "colmap", "mesh_ply": "mesh.ply", "mesh_obj": "mesh.obj"}
-    assert set(out.owned_files) >= {"sparse.ply", "cameras.ply", "mesh.ply", "mesh.obj",
-                                    "colmap/images.txt"}
+                           "colmap_model": "colmap/sparse/0", "colmap_images": "colmap/images",
+                           "transforms_json": "transforms.json", "camera_yaml": "camera.yaml",
+                           "mesh_ply": "mesh.ply", "mesh_obj": "mesh.obj"}
+    assert set(out.owned_files) >= {"sparse.ply", "cameras.ply", "mesh.ply", "mesh.obj", "transforms.json",
+                                    "camera.yaml", "colmap/sparse/0/images.bin", "colmap/sparse/0/cameras.bin",
+                                    "colmap/sparse/0/points3D.bin"} | {f"colmap/images/{n}" for n in rec.image_names}
+    for name in rec.image_names:  # links to the inputs, same bytes
+        assert (out.path / "colmap/images" / name).read_bytes() == (src / name).read_bytes()
+    # the stage scaled the reconstruction (COLMAP's normalisation) and exported the scaled one
+    scaled = ctx.metric
+    assert ctx.extra["units"]["units"] == "arbitrary" and ctx.summary["units"] == "arbitrary"
+    assert 5 < ctx.extra["units"]["camera_extent"] < 20  # COLMAP's "about 10 units"
+    np.testing.assert_allclose(scaled.reprojection_errors(), rec.reprojection_errors(), atol=1e-9)
     assert len(o3d.io.read_point_cloud(str(out.sparse_ply)).points) == rec.n_points
+    np.testing.assert_allclose(np.asarray(o3d.io.read_point_cloud(str(out.sparse_ply)).points), scaled.points)
     assert len(trimesh.load(str(out.mesh_obj), process=False).faces) > 500
-    assert pycolmap.Reconstruction(str(out.colmap_dir)).num_points3D() == rec.n_points
+    r = pycolmap.Reconstruction(str(out.path / "colmap/sparse/0"))
+    assert r.num_points3D() == rec.n_points and r.num_reg_images() == 8
+    _, names, R, t, _ = read_colmap_model(out.path / "colmap")  # the project folder finds sparse/0
+    np.testing.assert_allclose(t, scaled.t, atol=1e-9)
+
+
+def test_colmap_binary_and_text_are_the_same_model(rec, tmp_path):
+    from pipeline.export import colmap_files, write_colmap_model
+
+    binary = colmap_files(rec)
+    assert {"cameras.bin", "images.bin", "points3D.bin"} <= set(binary)
+    write_colmap_model(tmp_path / "b", rec)
+    write_colmap_model(tmp_path / "t", rec, text=True)
+    assert {p.name for p in (tmp_path / "t").iterdir()} >= {"cameras.txt", "images.txt", "points3D.txt"}
+    a, b = read_colmap_model(tmp_path / "b"), read_colmap_model(tmp_path / "t")
+    for x, y in zip(a, b):
+        if isinstance(x, list):
+            assert x == y
+        else:
+            np.testing.assert_allclose(x, y, atol=1e-9)
+
+
+def test_link_images_symlinks_or_copies_and_refuses_foreign_files(tmp_path, monkeypatch):
+    from pipeline.export import link_images
+
+    src = tmp_path / "in"
+    src.mkdir()
+    for n in ("a.png", "b.png"):
+        (src / n).write_bytes(n.encode() * 10)
+    out = OutputDir(tmp_path / "out")
+    folder, how = link_images(out.path / "colmap/images", ["a.png", "b.png"], src, out=out)
+    assert how == "symlink" and (folder / "a.png").is_symlink()
+    assert (folder / "b.png").read_bytes() == b"b.png" * 10
+    assert {"colmap/images/a.png", "colmap/images/b.png"} <= set(out.owned_files)
+    # a second run over our own links replaces them
+    link_images(out.path / "colmap/images", ["a.png"], src, out=out)
+
+    def no_links(*a, **k):
+        raise OSError(1, "Operation not permitted")
+
+    monkeypatch.setattr(export.os, "symlink", no_links)
+    out2 = OutputDir(tmp_path / "out2")
+    folder, how = link_images(out2.path / "imgs", ["a.png", "b.png"], src, out=out2)
+    assert how == "copy" and not (folder / "a.png").is_symlink()
+    assert (folder / "a.png").read_bytes() == b"a.png" * 10
+    assert [p.name for p in folder.iterdir() if p.name.startswith(".")] == []
+    # a file of the user's in the way is never replaced
+    (out2.path / "imgs" / "mine.png").write_bytes(b"user")
+    (src / "mine.png").write_bytes(b"input")
+    with pytest.raises(SfmcalError) as e:
+        link_images(out2.path / "imgs", ["mine.png"], src, out=out2)
+    assert e.value.exit_code == EXIT_OUTPUT and (out2.path / "imgs" / "mine.png").read_bytes() == b"user"
+
+
+# ----------------------------------------------------------------------- scale
+def test_scale_is_colmaps_normalisation(tmp_path):
+    from pipeline.export import colmap_reconstruction
+    from pipeline.scale import apply_similarity, median_point_depth, normalise, normalising_similarity
+
+    rec = make_rec(seed=2, m_sphere=500, n_cams=9, unregistered=(3,))
+    # shrink it to the size a self-calibration leaves (the sample images: cameras 0.0006 across)
+    small = apply_similarity(rec, 1.3e-4, np.array([0.2, -0.1, 3.0]))
+    s, c = normalising_similarity(small)
+    model = colmap_reconstruction(small)
+    sim = model.normalize()  # pycolmap's own: extent 10, percentiles 0.1-0.9, camera centres
+    ours = apply_similarity(small, s, c)
+    by_name = {im.name: im for im in model.images.values()}
+    for i in np.flatnonzero(small.registered):
+        np.testing.assert_allclose(ours.centers()[i], by_name[small.image_names[i]].projection_center(),
+                                   rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(s, sim.scale, rtol=1e-9)
+    # K and every reprojection unchanged; the depth now 1-100 units
+    np.testing.assert_allclose(ours.reprojection_errors(), small.reprojection_errors(), atol=1e-7)
+    assert median_point_depth(small) < 1e-3 and 1 < median_point_depth(ours) < 100
+    out, doc = normalise(small)
+    assert doc["units"] == "arbitrary" and 5 < doc["camera_extent"] < 20
+    np.testing.assert_array_equal(out.K, small.K)
+
+
+def test_scale_distance_makes_metres():
+    from pipeline.scale import normalise
+
+    rec = make_rec(seed=2, m_sphere=300, n_cams=6, unregistered=(4,))
+    C = rec.centers()
+    d = np.linalg.norm(C[0] - C[2])
+    out, doc = normalise(rec, ("img_000.png", "img_002.png", 1.75))
+    assert doc["units"] == "metres" and doc["scale"] == pytest.approx(1.75 / d)
+    assert np.linalg.norm(out.centers()[0] - out.centers()[2]) == pytest.approx(1.75, rel=1e-12)
+    np.testing.assert_allclose(out.reprojection_errors(), rec.reprojection_errors(), atol=1e-9)
+    for bad in (("img_000.png", "img_004.png", 1.0), ("img_000.png", "nope.png", 1.0),
+                ("img_000.png", "img_002.png", -1.0), ("img_001.png", "img_001.png", 1.0)):
+        with pytest.raises(SfmcalError) as e:
+            normalise(rec, bad)
+        assert e.value.exit_code == 2
+
+
+# ----------------------------------------------------------------------- transforms.json, camera.yaml
+@pytest.mark.parametrize("k1,k2", [(0.0, 0.0), (-0.07, 0.02)])
+def test_transforms_json_poses_reproject_the_points(tmp_path, k1, k2):
+    import json
+
+    from pipeline.interop import world_to_camera_from_opengl, write_transforms_json
+
+    rec = make_rec(m_sphere=600, k1=k1, k2=k2)
+    doc = json.loads(write_transforms_json(tmp_path / "transforms.json", rec).read_text())
+    assert (doc["w"], doc["h"]) == (W, H)
+    assert doc["camera_model"] == ("PINHOLE" if k1 == 0 else "OPENCV")
+    assert ("k1" in doc) == (k1 != 0) and doc.get("k1", 0.0) == k1 and doc.get("k2", 0.0) == k2
+    reg = np.flatnonzero(rec.registered)
+    assert [f["file_path"] for f in doc["frames"]] == [f"colmap/images/{rec.image_names[i]}" for i in reg]
+    for f, i in zip(doc["frames"], reg):
+        M = np.array(f["transform_matrix"])
+        assert M.shape == (4, 4)
+        np.testing.assert_allclose(M[:3, 3], rec.centers()[i], atol=1e-12)  # camera-to-world
+        # OpenGL: the camera looks down its -z axis, towards the points it sees
+        sel = rec.obs_image == i
+        look = -M[:3, 2]
+        assert np.all((rec.points[rec.obs_point[sel]] - M[:3, 3]) @ look > 0)
+        R, t = world_to_camera_from_opengl(M)
+        Xc = rec.points[rec.obs_point[sel]] @ R.T + t
+        u = Xc[:, :2] / Xc[:, 2:]
+        r2 = (u ** 2).sum(1, keepdims=True)
+        u = u * (1 + doc.get("k1", 0) * r2 + doc.get("k2", 0) * r2 ** 2)
+        x = np.stack([doc["fl_x"] * u[:, 0] + doc["cx"], doc["fl_y"] * u[:, 1] + doc["cy"]], 1)
+        # nerfstudio's pixel (i, j) centre is at (i + 0.5, j + 0.5), as COLMAP's
+        np.testing.assert_allclose(x - 0.5, rec.obs_xy[sel], atol=1e-8)
+
+
+@pytest.mark.parametrize("k1,k2", [(0.0, 0.0), (-0.07, 0.02)])
+def test_camera_yaml_reads_back_in_opencv(tmp_path, k1, k2):
+    import cv2
+
+    from pipeline.interop import write_camera_yaml
+
+    rec = make_rec(m_sphere=300, k1=k1, k2=k2)
+    path = write_camera_yaml(tmp_path / "camera.yaml", rec)
+    assert path.read_text().startswith("%YAML:1.0\n")
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    K = fs.getNode("camera_matrix").mat()
+    dist = fs.getNode("distortion_coefficients").mat()
+    assert int(fs.getNode("image_width").real()) == W and int(fs.getNode("image_height").real()) == H
+    fs.release()
+    np.testing.assert_array_equal(K, rec.K)
+    np.testing.assert_array_equal(dist.ravel(), [k1, k2, 0, 0, 0])
+    # OpenCV's own projection with the file's camera gives our observations (same pixel origin, same model)
+    i = int(np.flatnonzero(rec.registered)[0])
+    sel = rec.obs_image == i
+    x, _ = cv2.projectPoints(rec.points[rec.obs_point[sel]], cv2.Rodrigues(rec.R[i])[0], rec.t[i], K, dist)
+    np.testing.assert_allclose(x.reshape(-1, 2), rec.obs_xy[sel], atol=1e-8)
+
+
+# ----------------------------------------------------------------------- mesh determinism
+_MESH_SCRIPT = """
+import pickle, sys
+from pipeline.mesh import build_mesh, write_mesh
+rec = pickle.load(open(sys.argv[1], "rb"))
+write_mesh(sys.argv[2] + ".ply", sys.argv[2] + ".obj", build_mesh(rec, sys.argv[3]))
+"""
+
+
+@pytest.mark.parametrize("method", ["poisson", "bpa"])
+def test_mesh_files_are_byte_identical_across_processes(sphere_rec, tmp_path, method):
+    """Two processes, the same points: the same bytes (open3d's multi-threaded Poisson was not)."""
+    import pickle
+    import subprocess
+    import sys
+
+    with open(tmp_path / "rec.pkl", "wb") as f:
+        pickle.dump(sphere_rec, f)
+    for k in "ab":
+        subprocess.run([sys.executable, "-c", _MESH_SCRIPT, str(tmp_path / "rec.pkl"), str(tmp_path / k), method],
+                       check=True, timeout=300)
+    for ext in (".ply", ".obj"):
+        a, b = (tmp_path / f"a{ext}").read_bytes(), (tmp_path / f"b{ext}").read_bytes()
+        assert len(a) > 10000 and a == b
+
+
+def test_small_mesh_components_are_dropped():
+    from pipeline.mesh import keep_large_components
+
+    big = trimesh.creation.icosphere(subdivisions=3)
+    small = trimesh.creation.icosphere(subdivisions=0)
+    V = np.concatenate([small.vertices + 5, big.vertices])
+    F = np.concatenate([small.faces, big.faces + len(small.vertices)])
+    V2, F2 = keep_large_components(V, F)
+    assert len(F2) == len(big.faces) and len(V2) == len(big.vertices)
+    np.testing.assert_allclose(V2, big.vertices)
+    np.testing.assert_array_equal(F2, big.faces)
 
 
 def test_export_stage_skips_an_impossible_mesh(tmp_path, caplog):
@@ -454,11 +656,71 @@ def test_export_stage_skips_an_impossible_mesh(tmp_path, caplog):
 
     rec = make_rec(m_sphere=20, planes=False)
     ctx = SimpleNamespace(metric=SimpleNamespace(reconstruction=rec), out=OutputDir(tmp_path / "o"),
-                          config=SimpleNamespace(mesh="poisson"), summary={}, exports=None)
+                          config=SimpleNamespace(mesh="poisson"), summary={}, exports=None, extra={})
     with caplog.at_level("WARNING", logger="sfmcal"):
         export.stage(ctx)
     assert "mesh_ply" not in ctx.exports and not (tmp_path / "o" / "mesh.ply").exists()
     assert "no mesh written" in caplog.text
-    assert (tmp_path / "o" / "sparse.ply").exists()
+    assert (tmp_path / "o" / "sparse.ply").exists() and (tmp_path / "o" / "transforms.json").exists()
+    assert not (tmp_path / "o" / "colmap" / "images").exists()  # no input folder known: no links
     with pytest.raises(SfmcalError):
         export.stage(SimpleNamespace(metric=None, out=ctx.out, config=ctx.config, summary={}))
+
+
+# ----------------------------------------------------------------------- --undistort
+def test_undistort_writes_pinhole_model_and_images_that_agree(tmp_path):
+    """Blobs drawn at the distorted observations land, in COLMAP's undistorted images, where the
+    undistorted PINHOLE model puts those points."""
+    import cv2
+
+    from pipeline.export import link_images, write_colmap_model
+    from pipeline.undistort import write_undistorted
+
+    rec = make_rec(m_sphere=400, planes=True, k1=-0.2, k2=0.0, K=np.array([[805.0, 0, 318.2],
+                                                                                [0, 805.0, 241.9], [0, 0, 1]]))
+    src = tmp_path / "in"
+    src.mkdir()
+    yy, xx = np.mgrid[0:H, 0:W].astype(float)
+    chosen = {}
+    for i in np.flatnonzero(rec.registered):
+        sel = np.flatnonzero(rec.obs_image == i)
+        xy = rec.obs_xy[sel]
+        # five well-separated observations, the farthest from the centre first (the most bent)
+        pick = sel[np.argsort(-np.hypot(xy[:, 0] - W / 2, xy[:, 1] - H / 2))][:200:40]
+        chosen[i] = pick
+        img = sum(np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 2.0 ** 2)) for x, y in rec.obs_xy[pick])
+        cv2.imwrite(str(src / rec.image_names[i]), np.round(255 * img / img.max()).astype(np.uint8))
+    out = OutputDir(tmp_path / "out")
+    write_colmap_model(out.path / "colmap/sparse/0", rec, opener=out.atomic_write)
+    names = [rec.image_names[i] for i in np.flatnonzero(rec.registered)]
+    link_images(out.path / "colmap/images", names, src, out=out)
+    folder = write_undistorted(out, out.path / "colmap/sparse/0", out.path / "colmap/images")
+    assert sorted(p.name for p in (folder / "images").iterdir()) == sorted(names)
+    assert {"undistorted/sparse/0/cameras.bin", "undistorted/sparse/0/images.bin"} <= set(out.owned_files)
+    u = pycolmap.Reconstruction(str(folder / "sparse/0"))
+    cam = u.cameras[1]
+    assert cam.model_name == "PINHOLE" and u.num_reg_images() == len(names)
+    worst = moved = 0.0
+    for im in u.images.values():
+        i = rec.image_names.index(im.name)
+        img = cv2.imread(str(folder / "images" / im.name), cv2.IMREAD_GRAYSCALE).astype(float)
+        assert img.shape == (cam.height, cam.width)
+        sel = np.flatnonzero(rec.obs_image == i)
+        for j in chosen[i]:
+            k = int(np.flatnonzero(sel == j)[0])      # its POINT2D_IDX: the order of the observations
+            x, y = np.asarray(im.points2D[k].xy) - COLMAP_PIXEL_OFFSET
+            X = u.points3D[im.points2D[k].point3D_id].xyz
+            np.testing.assert_allclose(cam.img_from_cam(im.cam_from_world() * X) - COLMAP_PIXEL_OFFSET, [x, y],
+                                       atol=1e-6)  # the pinhole model reprojects the point exactly
+            x0, y0 = int(round(x)), int(round(y))
+            Kd, Ku = rec.K, cam.calibration_matrix()  # the same ray in both cameras, not the same pixel
+            moved = max(moved, float(np.hypot(*(rec.obs_xy[j] - Kd[:2, 2] - (np.array([x, y]) + 0.5 - Ku[:2, 2])))))
+            if not (4 <= x0 < cam.width - 4 and 4 <= y0 < cam.height - 4):
+                continue
+            win = img[y0 - 4:y0 + 5, x0 - 4:x0 + 5]
+            wy, wx = np.mgrid[y0 - 4:y0 + 5, x0 - 4:x0 + 5]
+            c = np.array([(win * wx).sum(), (win * wy).sum()]) / win.sum()
+            worst = max(worst, float(np.hypot(*(c - [x, y]))))
+    # the blobs moved by up to tens of px (measured 24 px); they sit where the model says within a fraction
+    # of a px (measured 0.13 px)
+    assert moved > 5 and worst < 0.5, (moved, worst)
