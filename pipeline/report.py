@@ -4,15 +4,19 @@
 PNG drawn with matplotlib's Agg canvas, the style sheet is inline) with, in this order:
 
 1. the camera found: K from the self-calibration alone (before bundle adjustment) beside the
-   final, bundle-adjusted K — fx, fy, cx, cy, skew, k1 — and their difference;
+   final, bundle-adjusted K — fx, fy, cx, cy, skew, k1 — their difference and the final K's 1σ
+   (calibration.json's ``K_std``); then the motion: the rotation axes' spread and the two-view
+   motion classes;
 2. the per-image reprojection errors (mean px over each registered image's observations), as a
    table and a bar chart;
 3. three modulus-constraint manifolds ``Psi_ij`` (seed §4.4) of three views meeting at the plane
    at infinity, like the seed's Fig. 6: each surface is the 40×40 grid of
    :meth:`sfmcal.manifolds.ModulusManifold.grid`, clipped to a box around the point found;
-4. the sparse cloud (point colours) with the camera frusta (:func:`pipeline.export.camera_frusta`);
+4. the sparse cloud (point colours) with the camera frusta (:func:`pipeline.export.camera_frusta`)
+   and a scale bar in the exports' units;
 5. seconds per stage;
-6. the candidate planes at infinity with their goodness (seed §7.7.1, lower is better).
+6. the candidate planes at infinity with their goodness (seed §7.7.1, lower is better);
+7. links to every file of the run (the stage's list: the output folder's manifest, cache left out).
 
 :func:`stage` is the pipeline stage (``stage(ctx) -> None``) that writes ``OUT/report.html``.
 """
@@ -111,7 +115,7 @@ def intrinsics(K: np.ndarray | None, k1: float = 0.0) -> dict[str, float]:
 
 
 # ------------------------------------------------------------------------------ sections
-def _k_section(rec: MetricReconstruction, calibration) -> str:
+def _k_section(rec: MetricReconstruction, calibration, k_std: dict | None = None) -> str:
     # the reconstruction's copy is in the pixels of the images as given; the calibrator's may be
     # in those of the downscaled working images
     K_self = rec.K_self_calibration
@@ -125,8 +129,21 @@ def _k_section(rec: MetricReconstruction, calibration) -> str:
         d = after[key] - before[key]
         rel = (f" ({100 * d / abs(before[key]):+.2f} %)" if key in ("fx", "fy") and np.isfinite(d)
                and before[key] else "")
-        rows.append([key, _num(before[key], spec), _num(after[key], spec), _num(d, "+" + spec) + rel])
+        row = [key, _num(before[key], spec), _num(after[key], spec), _num(d, "+" + spec) + rel]
+        if k_std is not None:
+            sd = k_std.get(key)
+            row.append("±" + _num(sd, ".2g" if key == "k1" else ".3f") if sd is not None else "held")
+        rows.append(row)
     method = getattr(calibration, "method", "")
+    sigma_note = ""
+    if k_std is not None:
+        sigma_note = (f" <b>±1σ</b>: from the metric bundle adjustment's covariance (poses and points marginalised), "
+                      f"the pixel noise estimated from its residuals, σ = {_num(k_std.get('sigma_px'), '.3f')} px; "
+                      "first order, and only as good as that noise estimate (its coverage on synthetic scenes: "
+                      "docs/BENCHMARKS.md). <i>held</i>: not adjusted, so no σ.")
+        if k_std.get("pp_over_f") is not None:
+            sigma_note += (f" The principal point is {_num(k_std['pp_over_f'], '.2g')}× as uncertain as the focal "
+                           "length (much above 1 when the rotations are near-critical).")
     w, h = rec.image_size
     return (
         "<h2>The camera found</h2>"
@@ -134,9 +151,56 @@ def _k_section(rec: MetricReconstruction, calibration) -> str:
         "top-left pixel. <b>Self-calibration</b>: the plane at infinity where the modulus-constraint "
         f"manifolds meet ({_esc(method) or 'method not recorded'}), then ω* = KKᵀ and Cholesky (seed "
         "§4.3), nothing known of the lens. <b>Bundle adjusted</b>: the metric bundle adjustment "
-        "started from it.</p>"
-        + _table(["", "self-calibration", "bundle adjusted", "difference"], rows)
+        f"started from it.{sigma_note}</p>"
+        + _table(["", "self-calibration", "bundle adjusted", "difference"] + (["±1σ"] if k_std is not None else []),
+                 rows)
     )
+
+
+def _motion_section(motion: dict | None) -> str:
+    """How the views rotate: the singular values of the rotation axes and the two-view motion classes."""
+    if not motion:
+        return ""
+    spread = motion.get("rotation_axis_spread")
+    classes = motion.get("motion_classes") or {}
+    rows = []
+    if spread is not None:
+        sv = [float(v) for v in spread]
+        near = len(sv) > 1 and sv[1] < 0.1
+        rows.append(["rotation axis spread (singular values)", ", ".join(_num(v, ".3f") for v in sv),
+                     "near-critical: the views turn about nearly one axis" if near else
+                     "the rotation axes are varied"])
+    for name, count in sorted(classes.items()):
+        rows.append([f"pairs in motion class <i>{_esc(name)}</i>", str(int(count)), ""])
+    if not rows:
+        return ""
+    return ("<h2>Motion</h2>"
+            '<p class="note">The rotation axes of the view pairs, as unit vectors: their singular values (second '
+            "below 0.1: near-critical, the principal point and the aspect are then poorly determined); the "
+            "two-view motion classes (docs/MOTION_CLASSES.md).</p>"
+            + _table(["", "value", "meaning"], rows))
+
+
+def _files_section(files: list[str] | None, units: dict | None) -> str:
+    """Links (relative to the report) to every file of the run, folders of images folded."""
+    if not files:
+        return ""
+    groups: dict[str, list[str]] = {}
+    plain = []
+    for f in sorted(files):
+        folder = f.rsplit("/", 1)[0] if "/" in f else ""
+        if folder.endswith("images"):
+            groups.setdefault(folder, []).append(f)
+        else:
+            plain.append(f)
+    items = [f'<li><a href="{_esc(f)}">{_esc(f)}</a></li>' for f in plain]
+    for folder, fs in groups.items():
+        links = " ".join(f'<a href="{_esc(f)}">{_esc(f.rsplit("/", 1)[1])}</a>' for f in fs)
+        items.append(f"<li><details><summary>{_esc(folder)}/ ({len(fs)} images)</summary>{links}</details></li>")
+    unit = ""
+    if units and units.get("description"):
+        unit = f'<p class="note">Units of the poses, points and meshes: {_esc(units["description"])}.</p>'
+    return "<h2>Files of this run</h2>" + unit + "<ul>" + "".join(items) + "</ul>"
 
 
 def per_image_errors(rec: MetricReconstruction) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -292,7 +356,14 @@ def viewing_frame(rec: MetricReconstruction) -> np.ndarray:
     return np.stack([x, np.cross(z, x), z])
 
 
-def _cloud_section(rec: MetricReconstruction) -> str:
+def scale_bar_length(width: float) -> float:
+    """A round length (1, 2 or 5 × 10^k) of at most 30 % of ``width`` (> 0) for a scale bar."""
+    target = 0.3 * float(width)
+    k = np.floor(np.log10(target))
+    return float(max(m * 10.0 ** k for m in (1.0, 2.0, 5.0) if m * 10.0 ** k <= target))
+
+
+def _cloud_section(rec: MetricReconstruction, units: dict | None = None) -> str:
     head = "<h2>Sparse cloud and cameras</h2>"
     pts, col = rec.points, rec.colors
     if len(pts) > MAX_CLOUD_POINTS:
@@ -315,6 +386,9 @@ def _cloud_section(rec: MetricReconstruction) -> str:
     pts, col = pts[inside], col[inside]
     view = (M @ rec.R[rec.registered][:, 2, :].mean(axis=0)) if rec.registered.any() else np.array([1.0, 0, 0])
     azim = float(np.degrees(np.arctan2(-view[1], -view[0])))  # stand behind the cameras
+    bar = scale_bar_length(2 * rad)
+    unit = "m" if (units or {}).get("units") == "metres" else "units"
+    bar_from = np.array([mid[0] - 0.9 * rad, mid[1] - 0.9 * rad, mid[2] - rad])
     fig = Figure(figsize=(10.5, 5.0))
     views = [(azim + 35.0, 28, "oblique, from behind the cameras"), (-90, 90, "from above (plan)")]
     for k, (az, elev, title) in enumerate(views):
@@ -326,6 +400,10 @@ def _cloud_section(rec: MetricReconstruction) -> str:
             ax.add_collection3d(Line3DCollection(segs, colors=vcol[edges[:, 0]] / 255.0, linewidths=1.0))
         ax.set_xlim(mid[0] - rad, mid[0] + rad); ax.set_ylim(mid[1] - rad, mid[1] + rad)
         ax.set_zlim(mid[2] - rad, mid[2] + rad)
+        ax.set_proj_type("ortho")  # so the scale bar is true to length in the plan
+        ax.plot([bar_from[0], bar_from[0] + bar], [bar_from[1]] * 2, [bar_from[2]] * 2, color="#111", lw=3)
+        ax.text(bar_from[0] + bar / 2, bar_from[1] + 0.04 * rad, bar_from[2], f"{bar:g} {unit}", fontsize=8,
+                ha="center")
         ax.view_init(elev=elev, azim=az)
         ax.set_title(title, fontsize=9)
         ax.set_xticklabels([]); ax.set_yticklabels([]); ax.set_zticklabels([])
@@ -335,8 +413,8 @@ def _cloud_section(rec: MetricReconstruction) -> str:
             + (f" (a random {MAX_CLOUD_POINTS} drawn)" if rec.n_points > MAX_CLOUD_POINTS else "")
             + (f"; {hidden} stray points outside the middle 96 % not shown" if hidden else "")
             + f"; {int(rec.registered.sum())} camera frusta (apex at the centre, image rectangle at 5 % "
-            "of the scene size). Up is the cameras' mean up direction. The same data are in "
-            "sparse.ply and cameras.ply.</p>"
+            f"of the scene size). Up is the cameras' mean up direction. The black bar is {bar:g} {unit} long "
+            "(orthographic views). The same data are in sparse.ply and cameras.ply.</p>"
             + _img(fig, "sparse point cloud with camera frusta"))
 
 
@@ -399,7 +477,8 @@ def _candidates_section(calibration, K_to_original=None) -> str:
 # ------------------------------------------------------------------------------ public
 def render_report(rec: MetricReconstruction, calibration, timings: dict | None = None,
                   projective_cameras: np.ndarray | None = None, title: str = "sfmcal report",
-                  K_to_original=None, checks: list | None = None) -> str:
+                  K_to_original=None, checks: list | None = None, k_std: dict | None = None,
+                  motion: dict | None = None, files: list[str] | None = None, units: dict | None = None) -> str:
     """The report page as one HTML string (see the module docstring for its sections).
 
     rec: the final reconstruction; calibration: a :class:`sfmcal.calibrate.CalibrationResult`
@@ -408,16 +487,21 @@ def render_report(rec: MetricReconstruction, calibration, timings: dict | None =
     reconstruction the calibrator saw (its plane at infinity is in their basis), or None to draw
     the manifolds in the metric frame; K_to_original: a function ``(3, 3) -> (3, 3)`` taking the
     candidates' K (in the pixels the calibrator saw) to the images as given, None if the same;
-    checks: the acceptance checks (:func:`pipeline.checks.run_checks`), shown as a table.
+    checks: the acceptance checks (:func:`pipeline.checks.run_checks`), shown as a table;
+    k_std: calibration.json's ``K_std`` (a ±1σ column); motion: ``{rotation_axis_spread,
+    motion_classes}``; files: the run's files, relative to the report's folder (linked); units:
+    calibration.json's ``units`` (the scale bar's unit).
     """
     parts = [
-        _k_section(rec, calibration),
+        _k_section(rec, calibration, k_std),
+        _motion_section(motion),
         _checks_section(checks),
         _reprojection_section(rec),
         _manifold_section(rec, calibration, projective_cameras),
-        _cloud_section(rec),
+        _cloud_section(rec, units),
         _timing_section(timings or {}),
         _candidates_section(calibration, K_to_original),
+        _files_section(files, units),
     ]
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     w, h = rec.image_size
@@ -436,11 +520,13 @@ def render_report(rec: MetricReconstruction, calibration, timings: dict | None =
 
 def write_report(path: str | os.PathLike, rec: MetricReconstruction, calibration, timings: dict,
                  projective_cameras: np.ndarray | None = None, opener: Opener | None = None,
-                 K_to_original=None, checks: list | None = None) -> Path:
+                 K_to_original=None, checks: list | None = None, **sections) -> Path:
     """Write :func:`render_report` to ``path`` atomically (``opener``: see
-    :data:`pipeline.export.Opener`; default a temporary file renamed into place). Returns the path."""
+    :data:`pipeline.export.Opener`; default a temporary file renamed into place); ``sections``: the
+    keyword arguments k_std, motion, files, units of :func:`render_report`. Returns the path."""
     path = Path(path)
-    page = render_report(rec, calibration, timings, projective_cameras, K_to_original=K_to_original, checks=checks)
+    page = render_report(rec, calibration, timings, projective_cameras, K_to_original=K_to_original, checks=checks,
+                         **sections)
     with atomic_open(path, "wb", opener) as fh:
         fh.write(page.encode("utf-8"))
     return path
@@ -471,9 +557,15 @@ def stage(ctx) -> None:
     if cams is not None and len(cams) != rec.n_images:
         cams = None  # another set of views than the reconstruction's: draw in the metric frame
     images = getattr(ctx, "images", None)
+    extra = getattr(ctx, "extra", None) or {}
+    cal_extra = getattr(ctx.calibration, "extra", None) or {}
+    motion = {"rotation_axis_spread": cal_extra.get("rotation_axis_spread"),
+              "motion_classes": (getattr(ctx, "summary", None) or {}).get("motion_classes")}
+    files = sorted({f for f in ctx.out.owned_files if not f.startswith("cache/")} | {"report.html"})
     path = write_report(ctx.out.report_html, rec, ctx.calibration, dict(ctx.timings), cams,
                         opener=ctx.out.atomic_write, K_to_original=getattr(images, "K_to_original", None),
-                        checks=(getattr(ctx, "extra", None) or {}).get("checks"))
+                        checks=extra.get("checks"), k_std=extra.get("K_std"), motion=motion, files=files,
+                        units=extra.get("units"))
     ctx.summary["report"] = path.name
     log.info(f"report: {path}")
 

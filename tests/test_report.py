@@ -150,7 +150,9 @@ def test_stage_writes_report_into_the_output_folder(tmp_path, scene):
     stage(ctx)
     assert out.owns(out.report_html) and ctx.summary["report"] == "report.html"
     page = _parse(out.report_html)
-    assert len(page.imgs) == 3 and len(page.tables[1]) - 1 == 5
+    # tables: K, the motion (the calibration's rotation-axis spread), the per-image errors, ...
+    assert len(page.imgs) == 3 and page.tables[1][1][0].startswith("rotation axis spread")
+    assert len(page.tables[2]) - 1 == 5
 
 
 def test_without_projective_cameras_the_manifolds_are_drawn_in_the_metric_frame(tmp_path, scene):
@@ -185,3 +187,46 @@ def test_assumptions_and_warnings_of_the_calibration_are_shown_at_the_top(tmp_pa
     top = text.split("<h2>", 1)[0]
     assert "Assumed, not calibrated:</b> zero skew, square pixels." in top
     assert "the views rotate about one axis" in top
+
+
+def test_report_shows_sigma_motion_scale_bar_and_links_every_file(tmp_path, scene):
+    """The stage with what a run leaves in ctx: K ± σ, the rotation-axis spread and motion
+    classes, a scale bar in the exports' units, and a link to every file of the run."""
+    import copy
+
+    from pipeline.report import scale_bar_length
+
+    sc, pr, cal, rec = scene
+    out = OutputDir(tmp_path / "out")
+    for name in ("calibration.json", "sparse.ply", "colmap/sparse/0/cameras.bin", "colmap/images/v0.png",
+                 "colmap/images/v1.png", "cache/features.npz"):
+        with out.atomic_write(out.path / name, "wb") as f:
+            f.write(b"x")
+    c2 = copy.copy(cal)
+    c2.extra = dict(cal.extra, rotation_axis_spread=[0.8, 0.05, 0.01])
+    k_std = {"fx": 0.19, "fy": 0.17, "cx": 0.15, "cy": 0.17, "skew": None, "k1": None, "k2": None,
+             "sigma_px": 0.32, "pp_over_f": 0.89}
+    units = {"units": "metres", "description": "metres: the distance between the camera centres of v0.png and "
+                                               "v1.png was given as 2 m"}
+    ctx = types.SimpleNamespace(metric=rec, calibration=c2, projective=types.SimpleNamespace(cameras=pr.cameras),
+                                timings={"images": 0.1}, out=out, summary={"motion_classes": {"general": 9, "pure rotation": 1}},
+                                extra={"K_std": k_std, "units": units})
+    stage(ctx)
+    text = out.report_html.read_text(encoding="utf-8")
+    page = _parse(out.report_html)
+    k_table = page.tables[0]
+    assert k_table[0][-1] == "±1σ"
+    rows = {r[0]: r for r in k_table[1:]}
+    assert rows["fx"][-1] == "±0.190" and rows["cy"][-1] == "±0.170" and rows["skew"][-1] == "held"
+    motion = {r[0]: r[1:] for r in page.tables[1][1:]}
+    assert motion["rotation axis spread (singular values)"][0] == "0.800, 0.050, 0.010"
+    assert "near-critical" in motion["rotation axis spread (singular values)"][1]
+    assert motion["pairs in motion class general"][0] == "9"
+    # links: every file of the manifest but the cache, and the report itself; each one exists
+    hrefs = [h for h in page.links if not h.startswith("data:")]
+    assert sorted(hrefs) == sorted(["calibration.json", "sparse.ply", "colmap/sparse/0/cameras.bin",
+                                    "colmap/images/v0.png", "colmap/images/v1.png", "report.html"])
+    assert all((out.path / h).exists() for h in hrefs)
+    # the scale bar: a round length in metres, named in the note and drawn
+    assert "The black bar is" in text and " m long" in text and "Units of the poses" in text
+    assert scale_bar_length(10.0) == 2.0 and scale_bar_length(0.7) == 0.2 and scale_bar_length(3.4e-3) == 1e-3
