@@ -59,7 +59,7 @@ def test_every_export_exists_and_loads(run_out):
     for name in ("mesh.ply", "mesh.obj"):
         mesh = trimesh.load(run_out / name, force="mesh")
         assert len(mesh.faces) > 100
-    rec = pycolmap.Reconstruction(str(run_out / "colmap"))
+    rec = pycolmap.Reconstruction(str(run_out / "colmap" / "sparse" / "0"))
     assert rec.num_reg_images() == doc["n_images"] and rec.num_points3D() > 0
     cam = next(iter(rec.cameras.values()))
     # COLMAP's pixel origin is the corner of the top-left pixel: cx_colmap = cx + 0.5
