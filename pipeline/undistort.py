@@ -24,7 +24,7 @@ from pathlib import Path
 
 from sfmcal.errors import EXIT_OUTPUT, SfmcalError
 
-from pipeline.log import get_logger
+from pipeline.log import get_logger, is_verbose
 
 log = get_logger("export")
 
@@ -39,13 +39,18 @@ def write_undistorted(out, model_dir: str | Path, image_dir: str | Path, folder:
     folder = Path(folder) if folder is not None else out.path / "undistorted"
     out.open()
     tmp = Path(tempfile.mkdtemp(prefix="sfmcal-undistort-"))
+    level = pycolmap.logging.minloglevel
     try:
+        if not is_verbose():  # COLMAP's own progress lines only with --verbose
+            pycolmap.logging.minloglevel = int(pycolmap.logging.WARNING)
         try:
             pycolmap.undistort_images(str(tmp), str(model_dir), str(image_dir), output_type="COLMAP",
                                       copy_policy=pycolmap.FileCopyType.copy)
         except Exception as err:  # pycolmap raises plain RuntimeError/ValueError
             raise SfmcalError(f"COLMAP's undistorter failed on {model_dir}: {err}; run without --undistort",
                               EXIT_OUTPUT) from err
+        finally:
+            pycolmap.logging.minloglevel = level
         files = {}
         for p in sorted((tmp / "images").rglob("*")):
             if p.is_file():
