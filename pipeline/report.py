@@ -142,8 +142,10 @@ def _k_section(rec: MetricReconstruction, calibration, k_std: dict | None = None
                       "first order, and only as good as that noise estimate (its coverage on synthetic scenes: "
                       "docs/BENCHMARKS.md). <i>held</i>: not adjusted, so no σ.")
         if k_std.get("pp_over_f") is not None:
-            sigma_note += (f" The principal point is {_num(k_std['pp_over_f'], '.2g')}× as uncertain as the focal "
-                           "length (much above 1 when the rotations are near-critical).")
+            sigma_note += (f" Mean σ of the principal point over that of the focal lengths: "
+                           f"{_num(k_std['pp_over_f'], '.2g')}. Near-critical rotations inflate the σ of the "
+                           "parameters along their common axis (fy and cy for a vertical one, measured in "
+                           "docs/BENCHMARKS.md §7), so read the four σ, not that ratio.")
     w, h = rec.image_size
     return (
         "<h2>The camera found</h2>"
@@ -176,8 +178,8 @@ def _motion_section(motion: dict | None) -> str:
         return ""
     return ("<h2>Motion</h2>"
             '<p class="note">The rotation axes of the view pairs, as unit vectors: their singular values (second '
-            "below 0.1: near-critical, the principal point and the aspect are then poorly determined); the "
-            "two-view motion classes (docs/MOTION_CLASSES.md).</p>"
+            "below 0.1: near-critical, the intrinsics along the common axis are then poorly determined, as "
+            "the ±1σ above shows); the two-view motion classes (docs/MOTION_CLASSES.md).</p>"
             + _table(["", "value", "meaning"], rows))
 
 

@@ -64,7 +64,8 @@ def k_std_document(ctx) -> dict | None:
     calibration's assumptions): ``{fx, fy, cx, cy, skew, k1, k2}`` 1σ in the original pixels (None for
     a parameter the adjustment held or the model does not have), ``sigma_px`` (the residual σ, original
     px), ``dof``, ``held`` (names), ``covariance`` ({order, matrix}) and ``pp_over_f`` (mean σ of cx, cy
-    over mean σ of fx, fy: how much less the principal point is determined than the focal length).
+    over mean σ of fx, fy; on near-critical turntables it stays near 0.8 while σ(fy) and σ(cy) grow
+    together, docs/BENCHMARKS.md §7: read the four σ).
     None when the metric stage left no bundle adjustment (a bare context)."""
     m = getattr(ctx, "metric", None)
     ba = getattr(m, "ba", None)
