@@ -223,19 +223,24 @@ def colmap_camera(rec: MetricReconstruction) -> tuple[str, np.ndarray]:
     return "OPENCV", np.array([fx, fy, cx, cy, k1, k2, 0.0, 0.0])
 
 
-def _check_name(name: str) -> None:
-    if not name or any(ch.isspace() for ch in name) or "/" in name or "\\" in name:
-        raise SfmcalError(f"image name {name!r} contains white space or a folder separator, which COLMAP's "
-                          "text format and the images/ folder cannot hold; rename the image file", EXIT_INPUT)
+def _check_name(name: str, text: bool = False) -> None:
+    """Refuse a name the images/ folder cannot hold (a folder separator), or, in COLMAP's text
+    format (``text``), one with white space (its reader ends the name at the first space). The
+    binary model carries any other name."""
+    if not name or "/" in name or "\\" in name or (text and any(ch.isspace() for ch in name)):
+        raise SfmcalError(f"image name {name!r} contains {'white space or ' if text else ''}a folder separator, "
+                          f"which {'COLMAP text format and ' if text else ''}the images/ folder cannot hold; "
+                          "rename the image file", EXIT_INPUT)
 
 
-def colmap_reconstruction(rec: MetricReconstruction, points: bool = True):
+def colmap_reconstruction(rec: MetricReconstruction, points: bool = True, text: bool = False):
     """A ``pycolmap.Reconstruction`` of ``rec``: camera 1 (:func:`colmap_camera`), one image per
     REGISTERED image (IMAGE_ID = index + 1, its keypoints the observations in registered images, in
     the order of ``rec.obs_*``, + 0.5 for COLMAP's pixel origin), one point per point
     (POINT3D_ID = index + 1) with its colour and track; each point's error is its mean
     reprojection error as pycolmap computes it. ``points=False``: the camera and the posed images
-    only (no keypoints, no points)."""
+    only (no keypoints, no points). ``text``: it is for COLMAP's text format (no white space in
+    names, :func:`_check_name`)."""
     import pycolmap
 
     w, h = rec.image_size
@@ -251,7 +256,7 @@ def colmap_reconstruction(rec: MetricReconstruction, points: bool = True):
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     p2d_idx = np.arange(len(o_img)) - starts[o_img]
     for i in np.flatnonzero(rec.registered):
-        _check_name(rec.image_names[i])
+        _check_name(rec.image_names[i], text)
         kp = o_xy[starts[i]:starts[i] + counts[i]] if points else np.zeros((0, 2))
         im = pycolmap.Image(name=rec.image_names[i], keypoints=kp, camera_id=1, image_id=int(i) + 1)
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(rec.R[i]), rec.t[i])
@@ -280,7 +285,7 @@ def colmap_files(rec: MetricReconstruction, text: bool = False) -> dict[str, byt
     ``frames.bin``) or, with ``text``, the same as ``.txt``."""
     import tempfile
 
-    r = colmap_reconstruction(rec)
+    r = colmap_reconstruction(rec, text=text)
     with tempfile.TemporaryDirectory(prefix="sfmcal-colmap-") as tmp:
         (r.write_text if text else r.write_binary)(tmp)
         return {p.name: p.read_bytes() for p in sorted(Path(tmp).iterdir()) if p.is_file()}
