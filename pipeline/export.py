@@ -311,21 +311,15 @@ def write_colmap_text(folder: str | os.PathLike, rec: MetricReconstruction,
 def link_images(folder: str | os.PathLike, names: list[str], source: str | os.PathLike, out=None
                 ) -> tuple[Path, str]:
     """Make ``folder/<name>`` point at ``source/<name>`` for every name: a symbolic link (absolute
-    target), or a copy where the file system refuses links. Each link is made under a temporary
-    name and renamed into place (atomic); with ``out`` (a :class:`pipeline.layout.OutputDir`), each
-    is recorded in its manifest, and a file of that name that sfmcal did not write is refused
-    (SfmcalError, exit 4). Returns (folder, "symlink" or "copy")."""
+    target), or a copy where the file system refuses links, each made under a temporary name and
+    renamed into place (atomic). With ``out`` (a :class:`pipeline.layout.OutputDir`) through
+    :meth:`~pipeline.layout.OutputDir.link`: recorded in its manifest, staged with the run's other
+    products, and a file of that name that sfmcal did not write is refused (SfmcalError, exit 4).
+    Returns (folder, "symlink" or "copy": the last link's)."""
     import secrets
     import shutil
 
     folder, source = Path(folder), Path(source).absolute()
-    if out is not None:
-        out.open()
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise SfmcalError(f"cannot create {folder}: {err.strerror or err}; choose a writable output folder "
-                          "with -o", EXIT_OUTPUT) from err
     how = "symlink"
     for name in names:
         _check_name(name)
@@ -333,20 +327,16 @@ def link_images(folder: str | os.PathLike, names: list[str], source: str | os.Pa
         if not src.is_file():
             raise SfmcalError(f"cannot link {dst}: the input image {src} is gone; rerun with the images in "
                               "place", EXIT_INPUT)
-        rel = None
         if out is not None:
-            rel = dst.absolute().relative_to(out.path).as_posix()
-            if (dst.exists() or dst.is_symlink()) and rel not in out._owned:
-                raise SfmcalError(f"'{dst}' was not written by sfmcal and would be replaced; move it away or "
-                                  "choose another output folder with -o", EXIT_OUTPUT)
+            how = out.link(dst, src)
+            continue
         tmp = folder / f".{name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
         try:
-            if how == "symlink":
-                try:
-                    os.symlink(src, tmp)
-                except OSError:
-                    how = "copy"
-            if how == "copy":
+            folder.mkdir(parents=True, exist_ok=True)
+            try:
+                os.symlink(src, tmp)
+            except OSError:
+                how = "copy"
                 shutil.copyfile(src, tmp)
             os.replace(tmp, dst)
         except OSError as err:
@@ -355,12 +345,6 @@ def link_images(folder: str | os.PathLike, names: list[str], source: str | os.Pa
         finally:
             if tmp.is_symlink() or tmp.exists():
                 tmp.unlink()
-        if out is not None:
-            # OutputDir records what its own atomic_write wrote; a link is made here (its atomic_write
-            # would fsync the target through the link, and the input may be read-only)
-            out._owned.add(rel)
-    if out is not None and names:
-        out._write_manifest()
     return folder, how
 
 
@@ -461,7 +445,8 @@ def write_exports(out, rec: MetricReconstruction, mesh: str = "poisson", *, imag
             log.warning("--undistort: the input images' folder is not known; no undistorted images written")
         else:
             from pipeline.undistort import write_undistorted
-            written["undistorted"] = write_undistorted(out, out.path / COLMAP_MODEL, out.path / COLMAP_IMAGES)
+            # the model and the links of this run, where they are until the run commits (staging)
+            written["undistorted"] = write_undistorted(out, out.location(COLMAP_MODEL), out.location(COLMAP_IMAGES))
     log.info(f"export: {rec.n_points} points, {int(rec.registered.sum())} cameras"
              + (", mesh" if "mesh_ply" in written else "") + f" in {out.path}")
     return {k: Path(v).absolute().relative_to(out.path).as_posix() for k, v in written.items()}

@@ -321,11 +321,15 @@ class OutputDir:
             if not isinstance(entries, list):
                 raise ValueError("'files' is not a list")
         except FileNotFoundError:
+            self._links = set()
             return set()
         except (OSError, ValueError, AttributeError):
             log.warning(f"ignoring unreadable {self.manifest_path}; no file there counts as sfmcal's")
+            self._links = set()
             return set()
         owned = {c for c in map(_confined, entries) if c is not None}
+        links = data.get("links", []) if isinstance(data, dict) else []
+        self._links = {c for c in map(_confined, links if isinstance(links, list) else []) if c is not None} & owned
         if len(owned) < len(entries):
             bad = [e for e in entries if _confined(e) is None]
             log.warning(f"ignoring {len(bad)} entries of {self.manifest_path} that are not plain paths inside the "
@@ -334,7 +338,8 @@ class OutputDir:
         return owned
 
     def _write_manifest(self) -> None:
-        doc = {"tool": "sfmcal", "format": 1, "files": sorted(self._owned)}
+        doc = {"tool": "sfmcal", "format": 1, "files": sorted(self._owned),
+               "links": sorted(self._links & self._owned)}
         with atomic_write(self.manifest_path, "w") as f:
             json.dump(doc, f, indent=1)
 
@@ -362,19 +367,31 @@ class OutputDir:
         return self._rel(Path(path)) in self._owned
 
     @property
+    def run_files(self) -> list[str]:
+        """Relative paths of the products this run has written so far, sorted: inside
+        :meth:`transaction` the staged ones (what :meth:`commit` will put in place), outside it
+        the manifest's files. The cache is not included."""
+        files = self._staged if self._staging is not None else self._owned
+        return sorted(f for f in files if f.split("/", 1)[0] != CACHE_DIR)
+
+    @property
     def owned_files(self) -> list[str]:
         """Relative paths of the files sfmcal wrote here, sorted."""
         return sorted(self._owned)
 
     def _removable(self, rel: str) -> Path | None:
         """The path of manifest entry ``rel`` if it may be removed: a regular file (not a link)
-        whose folder is inside ours (no symbolic link on the way leads out); else None."""
+        whose folder is inside ours (no symbolic link on the way leads out), or a symbolic link
+        that :meth:`link` made (the manifest's ``links``: removing a link never touches its
+        target); else None."""
         p = self.path / rel
         try:
             p.parent.resolve().relative_to(self.path.resolve())
         except (ValueError, OSError):
             return None
-        return p if (p.is_file() and not p.is_symlink()) else None
+        if p.is_symlink():
+            return p if rel in self._links else None
+        return p if p.is_file() else None
 
     def _remove_products(self, rels: list[str]) -> list[str]:
         """Remove the given manifest entries (never the cache) that are safe to remove."""
@@ -567,7 +584,9 @@ class OutputDir:
                 raise SfmcalError(f"'{here}' is in the way (a {'symbolic link' if here.is_symlink() else 'file'} "
                                   "sfmcal did not write where it keeps its own folder); move it away or choose "
                                   "another output folder with -o", EXIT_OUTPUT)
-        if (path.exists() or path.is_symlink()) and (rel not in self._owned or path.is_symlink() or path.is_dir()):
+        ours_link = path.is_symlink() and rel in self._links  # a link :meth:`link` made
+        if (path.exists() or path.is_symlink()) and (rel not in self._owned or (path.is_symlink() and not ours_link)
+                                                     or (path.is_dir() and not path.is_symlink())):
             raise SfmcalError(
                 f"'{path}' was not written by sfmcal and would be replaced; move it away or choose "
                 "another output folder with -o",
@@ -603,6 +622,64 @@ class OutputDir:
                 self._write_manifest()
         except OSError as e:
             raise output_error(e, path) from e
+
+    def link(self, path: str | os.PathLike, target: str | os.PathLike) -> str:
+        """Make ``path`` (inside the folder) a symbolic link to ``target`` (an input file outside
+        it, e.g. an image of the COLMAP project's ``images/``), or a copy of it where the file
+        system refuses links; atomically (a temporary name, then a rename), recorded in the
+        manifest as a link of ours, staged like every product inside :meth:`transaction`.
+        Refuses (SfmcalError EXIT_OUTPUT) to replace a file sfmcal did not write. Returns
+        "symlink" or "copy"."""
+        import shutil
+
+        self.open()
+        path = Path(path)
+        if not path.is_absolute():
+            path = self.path / path
+        rel = self._rel(path)
+        if rel in _RESERVED or rel.split("/", 1)[0] == CACHE_DIR:
+            raise ValueError(f"{rel!r} cannot be a link")
+        self._check_target(path, rel)
+        staged = self._staging is not None
+        final = self._staged_path(rel) if staged else path
+        tmp = final.parent / f".{final.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+        how = "symlink"
+        try:
+            final.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.symlink(Path(target).absolute(), tmp)
+            except OSError:
+                how = "copy"
+                shutil.copyfile(target, tmp)
+            os.replace(tmp, final)
+        except OSError as e:
+            raise output_error(e, path) from e
+        finally:
+            if tmp.is_symlink() or tmp.exists():
+                tmp.unlink()
+        if how == "symlink":
+            self._links.add(rel)
+        else:
+            self._links.discard(rel)
+        if staged:
+            self._staged.add(rel)
+        else:
+            self._owned.add(rel)
+            self._write_manifest()
+        return how
+
+    def location(self, path: str | os.PathLike) -> Path:
+        """Where a product (file or folder) of this run can be read now: inside a transaction,
+        under the staging folder if this run has written it there; else its place in the folder.
+        (Reading back a product of the same run, e.g. the COLMAP model for the undistorter.)"""
+        path = Path(path)
+        if not path.is_absolute():
+            path = self.path / path
+        if self._staging is not None:
+            rel = self._rel(path)
+            if rel in self._staged or any(r.startswith(rel.rstrip("/") + "/") for r in self._staged):
+                return self._staged_path(rel)
+        return path
 
     def write_json(self, path: str | os.PathLike, obj: Any) -> Path:
         """Write ``obj`` as indented JSON, atomically. Returns the absolute path."""

@@ -563,7 +563,7 @@ def stage(ctx) -> None:
     cal_extra = getattr(ctx.calibration, "extra", None) or {}
     motion = {"rotation_axis_spread": cal_extra.get("rotation_axis_spread"),
               "motion_classes": (getattr(ctx, "summary", None) or {}).get("motion_classes")}
-    files = sorted({f for f in ctx.out.owned_files if not f.startswith("cache/")} | {"report.html"})
+    files = sorted(set(ctx.out.run_files) | {"report.html"})
     path = write_report(ctx.out.report_html, rec, ctx.calibration, dict(ctx.timings), cams,
                         opener=ctx.out.atomic_write, K_to_original=getattr(images, "K_to_original", None),
                         checks=extra.get("checks"), k_std=extra.get("K_std"), motion=motion, files=files,

@@ -150,3 +150,36 @@ def test_relative_output_folder_is_not_nested(tmp_path, monkeypatch):
     assert (tmp_path / "out" / "calibration.json").is_file()
     assert not (tmp_path / "out" / "out").exists()
     assert out.owns(out.calibration_json) and out.owns("calibration.json")
+
+
+def test_links_are_staged_products_and_a_rerun_removes_only_the_link(tmp_path):
+    """OutputDir.link (colmap/images/ of the COLMAP project): staged like any product, readable at
+    OutputDir.location until the commit, listed in run_files; a later run that does not make it
+    again removes the link and never its target."""
+    src = tmp_path / "input.png"
+    src.write_bytes(b"image bytes")
+    out_path = tmp_path / "out"
+    od = OutputDir(out_path, overwrite=True)
+    with od.transaction():
+        od.open()
+        assert od.link("colmap/images/input.png", src) == "symlink"
+        assert not (out_path / "colmap" / "images" / "input.png").exists()  # not before the commit
+        staged = od.location("colmap/images")
+        assert staged != out_path / "colmap" / "images" and (staged / "input.png").read_bytes() == b"image bytes"
+        assert "colmap/images/input.png" in od.run_files
+    final = out_path / "colmap" / "images" / "input.png"
+    assert final.is_symlink() and final.read_bytes() == b"image bytes"
+    assert od.location("colmap/images") == out_path / "colmap" / "images"
+    # the same link again: ours, so replaced without complaint
+    od2 = OutputDir(out_path, overwrite=True)
+    with od2.transaction():
+        od2.open()
+        od2.link("colmap/images/input.png", src)
+    assert final.is_symlink()
+    # a run that does not link it: the link goes, the input stays
+    od3 = OutputDir(out_path, overwrite=True)
+    with od3.transaction():
+        od3.open()
+        od3.write_json("calibration.json", {})
+    assert not final.is_symlink() and not final.exists()
+    assert src.read_bytes() == b"image bytes"

@@ -557,10 +557,23 @@ def test_item8_missing_glyph_warnings_are_silenced():
 
 
 def test_item8_ctrl_c_during_start_up_prints_one_line(tmp_path):
+    """SIGINT while the libraries load. The interpreter's own start-up (before any of our code runs:
+    a Ctrl-C there is Python's "Fatal Python error: init_import_site") is waited out: the signal is
+    sent once numpy is mapped into the process (the first heavy import, after the CLI's handler),
+    then 0, 0.1 and 0.3 s later, while OpenCV, open3d and pycolmap still load."""
     results = []
-    for delay in (0.05, 0.15, 0.3):
+    for delay in (0.0, 0.1, 0.3):
         p = subprocess.Popen(sfmcal_cmd() + ["run", str(tmp_path / "missing"), "-o", str(tmp_path / "o")],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=sfmcal_env())
+        deadline = time.monotonic() + 60
+        maps = Path(f"/proc/{p.pid}/maps")
+        while time.monotonic() < deadline and p.poll() is None:
+            try:
+                if "numpy" in maps.read_text():
+                    break
+            except OSError:
+                break
+            time.sleep(0.005)
         time.sleep(delay)
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=60)
