@@ -166,13 +166,14 @@ def _printable(name: str) -> str:
     return os.fsencode(name).decode("utf-8", "backslashreplace")
 
 
-def check_names(names: list[str], folder: Path) -> None:
+def check_names(names: list[str], folder: Path, colmap_text: bool = False) -> None:
     """Refuse, before any work (exit 3), image file names the outputs cannot carry.
 
     - not valid UTF-8: calibration.json, the COLMAP model and the report are UTF-8 text;
-    - with white space: COLMAP's text model (``colmap/images.txt``) ends a name at the first
-      space (COLMAP and pycolmap read ``my photo.png`` back as ``my``), so the run would
-      otherwise stop at the export, after the whole calibration.
+    - with white space, when the COLMAP model is to be written as text (``colmap_text``,
+      ``--colmap-text``): COLMAP's text model ends a name at the first space (COLMAP and pycolmap
+      read ``my photo.png`` back as ``my``). The binary model, the PLY and JSON outputs carry
+      any name, so by default such names are used as they are.
     """
     bad_utf8 = []
     for n in names:
@@ -186,22 +187,25 @@ def check_names(names: list[str], folder: Path) -> None:
             f"{'are' if len(bad_utf8) > 1 else 'is'} not valid UTF-8 "
             f"({_list_names(bad_utf8, 3)}); the outputs are UTF-8 text: rename them "
             "(e.g. convmv -f latin1 -t utf8)", EXIT_INPUT)
-    spaced = [repr(n) for n in names if any(ch.isspace() for ch in n)]
+    spaced = [repr(n) for n in names if any(ch.isspace() for ch in n)] if colmap_text else []
     if spaced:
         raise SfmcalError(
             f"{len(spaced)} image file name{'s' if len(spaced) > 1 else ''} in '{folder}' "
             f"contain{'' if len(spaced) > 1 else 's'} white space ({_list_names(spaced, 3)}), which "
-            "COLMAP's text model (colmap/images.txt) cannot hold; rename them (e.g. spaces to _) before running",
+            "COLMAP's text model (--colmap-text) cannot hold; rename them (e.g. spaces to _) or leave out "
+            "--colmap-text (the binary model carries any name)",
             EXIT_INPUT)
 
 
-def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE) -> ImageSet:
+def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, colmap_text: bool = False) -> ImageSet:
     """Load one camera's photographs from ``folder``.
 
     Parameters
     ----------
     folder: a folder of ``.jpg/.jpeg/.png/.tif/.tiff`` files (any letter case).
     max_size: the working images' long side is at most this many pixels (default 1600).
+    colmap_text: the COLMAP model will be written as text: names with white space are refused
+    (:func:`check_names`).
 
     Returns
     -------
@@ -233,7 +237,7 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE) -> 
         )
     if others:
         log.debug(f"ignoring {len(others)} files that are not images: {_list_names(others)}")
-    check_names([p.name for p in files], folder)
+    check_names([p.name for p in files], folder, colmap_text)
     pictures = [n for n in others if Path(n).suffix.lower() in OTHER_PICTURE_EXTENSIONS]
     ignored = (f"; {_list_names(pictures, 3)} {'is' if len(pictures) == 1 else 'are'} ignored: only .jpg, .jpeg, "
                ".png, .tif and .tiff are read (convert them)") if pictures else ""

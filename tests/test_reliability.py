@@ -432,14 +432,35 @@ def test_item8_image_folder_without_x_permission_is_exit_3(tmp_path, capsys, mon
 # ----------------------------------------------------------------------------- item 7: white space
 
 
-def test_item7_names_with_white_space_refused_before_any_work(tmp_path, capsys):
+def test_item7_names_with_white_space_refused_before_any_work_with_colmap_text(tmp_path, capsys):
     imgs = tmp_path / "imgs"
     write_views(imgs, n=3, seed=2)
     (imgs / "view1.png").rename(imgs / "my photo.png")
-    rc, _, err = cli(capsys, "run", imgs, "-o", tmp_path / "out")
+    rc, _, err = cli(capsys, "run", imgs, "-o", tmp_path / "out", "--colmap-text")
     line = one_error_line(err)
     assert rc == EXIT_INPUT and "'my photo.png'" in line and "white space" in line
     assert not (tmp_path / "out").exists()  # no half output: nothing at all
+
+
+def test_item7_names_with_white_space_are_read_and_carried_by_the_binary_model(tmp_path):
+    """By default (binary COLMAP model) a name with white space is used as it is: the images stage
+    reads it, and the model written by pycolmap gives it back whole."""
+    from pipeline.export import write_colmap_model
+    from pipeline.images import load_images
+    from dataclasses import replace
+
+    from test_export import make_rec
+
+    imgs = tmp_path / "imgs"
+    write_views(imgs, n=3, seed=2)
+    (imgs / "view1.png").rename(imgs / "my photo.png")
+    assert "my photo.png" in load_images(imgs).names
+    pycolmap = pytest.importorskip("pycolmap")
+    rec = make_rec()
+    spaced = [f"my photo {i}.png" if i % 2 else n for i, n in enumerate(rec.image_names)]
+    write_colmap_model(tmp_path / "model", replace(rec, image_names=spaced))
+    names = {im.name for im in pycolmap.Reconstruction(str(tmp_path / "model")).images.values()}
+    assert names == {n for n, r in zip(spaced, rec.registered) if r} and any(" " in n for n in names)
 
 
 def test_item7_colmap_text_cannot_carry_white_space(tmp_path):
@@ -536,10 +557,23 @@ def test_item8_missing_glyph_warnings_are_silenced():
 
 
 def test_item8_ctrl_c_during_start_up_prints_one_line(tmp_path):
+    """SIGINT while the libraries load. The interpreter's own start-up (before any of our code runs:
+    a Ctrl-C there is Python's "Fatal Python error: init_import_site") is waited out: the signal is
+    sent once numpy is mapped into the process (the first heavy import, after the CLI's handler),
+    then 0, 0.1 and 0.3 s later, while OpenCV, open3d and pycolmap still load."""
     results = []
-    for delay in (0.05, 0.15, 0.3):
+    for delay in (0.0, 0.1, 0.3):
         p = subprocess.Popen(sfmcal_cmd() + ["run", str(tmp_path / "missing"), "-o", str(tmp_path / "o")],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=sfmcal_env())
+        deadline = time.monotonic() + 60
+        maps = Path(f"/proc/{p.pid}/maps")
+        while time.monotonic() < deadline and p.poll() is None:
+            try:
+                if "numpy" in maps.read_text():
+                    break
+            except OSError:
+                break
+            time.sleep(0.005)
         time.sleep(delay)
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=60)
