@@ -99,7 +99,8 @@ def k_std_document(ctx) -> dict | None:
         sigma_px=float(sigma / np.mean(scale)) if np.isfinite(sigma) else None, dof=int(dof), held=held,
         pp_over_f=float(np.mean(s_c) / np.mean(s_f)) if s_f and s_c else None,
         covariance={"order": names, "matrix": cov.tolist() if np.all(np.isfinite(cov)) else None},
-        note=("1 sigma, original px (k on normalised coordinates): sigma^2 (J^T J)^-1 of the metric bundle "
-              "adjustment, poses and points marginalised, sigma the residual standard deviation; first order, "
-              "assumes independent pixel errors of one size"))
+        note=("1 sigma, original px (k on normalised coordinates): sigma^2 (J^T W^2 J)^-1 of the metric bundle "
+              "adjustment, poses and points marginalised, W its observation weights (by keypoint size, see "
+              "'noise'; none: all 1), sigma the residual standard deviation of a unit-weight observation; "
+              "first order, assumes independent pixel errors"))
     return doc
