@@ -175,3 +175,19 @@ def test_two_runs_with_the_same_seed_write_byte_identical_meshes(run_out, tmp_pa
                     "--seed", "0", "--overwrite"], check=True, timeout=900)
     for n, data in first.items():
         assert len(data) > 100000 and (again / n).read_bytes() == data
+
+
+def test_no_two_points_share_an_observation_pixel(model):
+    """Issue 13 item 6: OpenCV repeats a keypoint per dominant orientation; one keypoint per location is
+    kept (pipeline.features.unique_locations), so fewer than 1 % of the model's observations may
+    share their pixel with an observation of another 3D point in the same image (9 959 of 28 121 did)."""
+    rows = []
+    for image_id, im in model.images.items():
+        for p in im.points2D:
+            if p.has_point3D():
+                rows.append((image_id, p.xy[0], p.xy[1], p.point3D_id))
+    a = np.array(rows)
+    assert len(a) > 10000
+    _, inverse, counts = np.unique(a[:, :3], axis=0, return_inverse=True, return_counts=True)
+    shared = counts[inverse.ravel()] > 1
+    assert shared.sum() < 0.01 * len(a), shared.sum()
