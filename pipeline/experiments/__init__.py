@@ -5,7 +5,9 @@
 renders and calibrates issue 11's robustness corpus (:mod:`pipeline.experiments.corpus`);
 ``sfmcal experiment projective DATASET... -o DIR`` times the projective stage
 (:mod:`pipeline.experiments.projective_speed`); ``sfmcal experiment distortion -o DIR`` renders and
-calibrates issue 16's distortion corpus (:mod:`pipeline.experiments.distortion_corpus`); see docs/BENCHMARKS.md.
+calibrates issue 16's distortion corpus (:mod:`pipeline.experiments.distortion_corpus`); ``sfmcal experiment
+consumer -o DIR`` renders and runs issue 17's consumer-camera stand-ins
+(:mod:`pipeline.experiments.consumer_corpus`); see docs/BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -154,3 +156,30 @@ def distortion_command(out_dir, only, render_only, peer, quiet) -> None:
         click.echo(f"rendered into {out_dir}")
         return
     click.echo((Path(out_dir) / "distortion.md").read_text(encoding="utf-8") if rows else "", nl=False)
+
+
+@command.command("consumer")
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Folder for set_XX/ (JPEGs, ground truth, the run, run.log) and consumer.json / consumer.md.")
+@click.option("--only", default=None, help="Comma-separated set numbers, e.g. 0,10 (default: all).")
+@click.option("--render-only", is_flag=True, help="Render the sets (cached) and stop.")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
+def consumer_command(out_dir, only, render_only, quiet) -> None:
+    """Consumer-camera stand-ins (issue 17): rendered JPEG sets of a square-pixel zoom camera with
+    lens distortion, run through `sfmcal run` (defaults, --mesh none) and judged by issue 17's
+    acceptance (within 3 % focal and 1 % aspect, or exit 7 with diagnosis.json); writes OUT/consumer.md."""
+    import shlex
+
+    from pipeline import log as log_mod
+    from pipeline.experiments import consumer_corpus as cc
+    from pipeline.peer import machine_description
+
+    log_mod.configure(quiet=quiet)
+    indices = cc.parse_only(only, cc.N_SETS) if only else None
+    cmd = (f"sfmcal experiment consumer -o {shlex.quote(str(out_dir))}" + (f" --only {only}" if only else "")
+           + (" --render-only" if render_only else ""))
+    rows = cc.run_consumer_corpus(out_dir, indices, render_only, command=cmd, machine=machine_description())
+    if render_only:
+        click.echo(f"rendered into {out_dir}")
+        return
+    click.echo((Path(out_dir) / "consumer.md").read_text(encoding="utf-8") if rows else "", nl=False)
