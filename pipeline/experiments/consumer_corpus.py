@@ -57,6 +57,7 @@ diagnosis.json), ``CONFIDENT WRONG K`` (exit 0 outside the limits: what must nev
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shlex
@@ -94,7 +95,8 @@ ISSUE_SET = 10
 ISSUE_F_WIDTHS = 1051.0 / 1024.0
 ISSUE_VIEWS = 11
 RENDER_SIZE = (2048, 1536)
-DELIVERED_WIDTH = 1024
+#: a ``downscaled`` set's images over the render (2048 -> 1024 wide)
+DELIVERED_SCALE = 0.5
 FOCAL_RANGE = (0.7, 1.6)  # image widths (a 2.3x zoom)
 PP_OFFSET = 0.03  # of the width (cx) and of the height (cy)
 K1_RANGE = (-0.15, 0.05)
@@ -117,8 +119,9 @@ ASPECT_LIMIT_PERCENT = 1.0
 
 @dataclass(frozen=True)
 class ConsumerSpec:
-    """One set: index, texture seed, path, delivery, the render's K (at RENDER_SIZE), k1, k2, the
-    sensor (vignetting, noise), the JPEG qualities (camera, delivered; None for ``camera``), poses."""
+    """One set: index, texture seed, path, delivery, the render's K (at ``render_size``), k1, k2,
+    the sensor (vignetting, noise), the JPEG qualities (camera, delivered; None for ``camera``),
+    poses; ``render_size`` is :data:`RENDER_SIZE` (tests render smaller: :func:`at_render_size`)."""
 
     index: int
     seed: int
@@ -133,6 +136,7 @@ class ConsumerSpec:
     jpeg_quality: int | None
     distance: float
     poses: tuple
+    render_size: tuple = RENDER_SIZE
 
     @property
     def name(self) -> str:
@@ -145,19 +149,17 @@ class ConsumerSpec:
     @property
     def scale(self) -> float:
         """Delivered over rendered size (1 for ``camera``)."""
-        return DELIVERED_WIDTH / RENDER_SIZE[0] if self.delivery == "downscaled" else 1.0
+        return DELIVERED_SCALE if self.delivery == "downscaled" else 1.0
 
     @property
     def image_size(self) -> tuple:
         """(w, h) of the saved images."""
-        return tuple(int(round(v * self.scale)) for v in RENDER_SIZE)
+        return tuple(int(round(v * self.scale)) for v in self.render_size)
 
     @property
     def K(self) -> np.ndarray:
         """K of the saved images (pixel-centre convention of :mod:`pipeline.images`)."""
-        s = self.scale
-        A = np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5], [0.0, 0.0, 1.0]])
-        return A @ self.K_render
+        return _rescale(self.K_render, self.scale)
 
     def ground_truth(self) -> dict:
         w, h = self.image_size
@@ -173,11 +175,23 @@ class ConsumerSpec:
                            "origin at the centre of the top-left pixel; world: box vertex at the origin, z up, metres",
             "spec": {"index": self.index, "master_seed": MASTER_SEED, "path": self.path,
                      "near_critical": self.path in NEAR_CRITICAL, "delivery": self.delivery,
-                     "render_size": list(RENDER_SIZE), "K_render": self.K_render.tolist(),
+                     "render_size": list(self.render_size), "K_render": self.K_render.tolist(),
                      "vignetting": self.vignetting, "noise_grey_levels": self.noise,
                      "camera_jpeg_quality": self.camera_quality, "jpeg_quality": self.jpeg_quality,
                      "distance": self.distance, "n_views": self.n_views, "render_version": RENDER_VERSION},
         }
+
+
+def _rescale(K: np.ndarray, s: float) -> np.ndarray:
+    """K of an image resized by ``s``: ``x' = (x + 0.5) s - 0.5`` (:meth:`pipeline.images.ImageSet._affine`)."""
+    A = np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5], [0.0, 0.0, 1.0]])
+    return A @ np.asarray(K, float)
+
+
+def at_render_size(spec: "ConsumerSpec", size) -> "ConsumerSpec":
+    """The same set rendered at ``size`` (w, h) of the same aspect (K_render rescaled): for tests."""
+    return dataclasses.replace(spec, K_render=_rescale(spec.K_render, size[0] / spec.render_size[0]),
+                               render_size=tuple(size))
 
 
 def consumer_spec(index: int) -> ConsumerSpec:
@@ -231,15 +245,12 @@ def decode_jpeg(data: bytes) -> np.ndarray:
     return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
-def render_view(scene, spec: ConsumerSpec, R, t, rng: np.random.Generator, size=RENDER_SIZE) -> bytes:
+def render_view(scene, spec: ConsumerSpec, R, t, rng: np.random.Generator) -> bytes:
     """One delivered view as JPEG bytes: pinhole render, lens, vignetting, noise, camera JPEG,
-    then (``downscaled``) INTER_AREA to the delivered size and JPEG again. ``size`` other than
-    :data:`RENDER_SIZE` (tests only) renders K_render scaled to it."""
+    then (``downscaled``) INTER_AREA to the delivered size and JPEG again."""
+    size = spec.render_size
     w, h = size
-    K = spec.K_render.copy()
-    if tuple(size) != tuple(RENDER_SIZE):
-        s = w / RENDER_SIZE[0]
-        K = np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5], [0.0, 0.0, 1.0]]) @ K
+    K = spec.K_render
     mx, my = _margin(K, spec.k1, spec.k2, size)
     Kw = K.copy()
     Kw[0, 2] += mx
@@ -252,9 +263,7 @@ def render_view(scene, spec: ConsumerSpec, R, t, rng: np.random.Generator, size=
     data = encode_jpeg(np.clip(np.round(img), 0, 255).astype(np.uint8), spec.camera_quality)
     if spec.delivery == "camera":
         return data
-    dw = int(round(w * spec.scale))
-    dh = int(round(h * spec.scale))
-    small = cv2.resize(decode_jpeg(data), (dw, dh), interpolation=cv2.INTER_AREA)
+    small = cv2.resize(decode_jpeg(data), spec.image_size, interpolation=cv2.INTER_AREA)
     return encode_jpeg(small, spec.jpeg_quality)
 
 
