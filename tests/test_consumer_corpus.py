@@ -135,3 +135,17 @@ def test_one_full_set_gets_an_acceptable_verdict(tmp_path):
     """Set 1 at full size through `sfmcal run`: calibrated or refused, never a confident wrong K."""
     rows = cc.run_consumer_corpus(tmp_path, only=[1])
     assert rows[0]["verdict"] in ("calibrated", "refused")
+
+
+def test_jitter_sets_move_K_from_shot_to_shot_about_the_nominal_one(specs):
+    for s in specs:
+        per_shot = s.ground_truth()["spec"].get("per_shot_K")
+        if s.index not in cc.JITTER_SETS:
+            assert per_shot is None and s.jitter is None
+            continue
+        Ks = np.array(per_shot)
+        assert Ks.shape == (s.n_views, 3, 3)
+        assert np.all(Ks[:, 0, 0] == Ks[:, 1, 1])  # still square pixels
+        rel_f = Ks[:, 0, 0] / s.K[0, 0] - 1
+        dpp = (Ks[:, :2, 2] - s.K[:2, 2]) / s.image_size[0]
+        assert 0 < np.abs(rel_f).max() < 5 * cc.JITTER_F and 0 < np.abs(dpp).max() < 5 * cc.JITTER_PP

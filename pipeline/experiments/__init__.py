@@ -163,8 +163,10 @@ def distortion_command(out_dir, only, render_only, peer, quiet) -> None:
               help="Folder for set_XX/ (JPEGs, ground truth, the run, run.log) and consumer.json / consumer.md.")
 @click.option("--only", default=None, help="Comma-separated set numbers, e.g. 0,10 (default: all).")
 @click.option("--render-only", is_flag=True, help="Render the sets (cached) and stop.")
+@click.option("--peer", is_flag=True,
+              help="Run pycolmap's default on the sets and add it to an earlier run's consumer.json (sfmcal not rerun).")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
-def consumer_command(out_dir, only, render_only, quiet) -> None:
+def consumer_command(out_dir, only, render_only, peer, quiet) -> None:
     """Consumer-camera stand-ins (issue 17): rendered JPEG sets of a square-pixel zoom camera with
     lens distortion, run through `sfmcal run` (defaults, --mesh none) and judged by issue 17's
     acceptance (within 3 % focal and 1 % aspect, or exit 7 with diagnosis.json); writes OUT/consumer.md."""
@@ -177,8 +179,9 @@ def consumer_command(out_dir, only, render_only, quiet) -> None:
     log_mod.configure(quiet=quiet)
     indices = cc.parse_only(only, cc.N_SETS) if only else None
     cmd = (f"sfmcal experiment consumer -o {shlex.quote(str(out_dir))}" + (f" --only {only}" if only else "")
-           + (" --render-only" if render_only else ""))
-    rows = cc.run_consumer_corpus(out_dir, indices, render_only, command=cmd, machine=machine_description())
+           + (" --render-only" if render_only else "") + (" --peer" if peer else ""))
+    rows = cc.run_consumer_corpus(out_dir, indices, render_only, command=cmd, machine=machine_description(),
+                                  peer=peer)
     if render_only:
         click.echo(f"rendered into {out_dir}")
         return

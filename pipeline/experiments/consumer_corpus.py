@@ -40,6 +40,9 @@ What a set draws (:func:`consumer_spec`, ``numpy.random.default_rng([MASTER_SEED
 
 Set :data:`ISSUE_SET` is given like the issue's: 11 views, f = 1051 px at 1024 wide, a hand-held
 level walk-around (how a user photographs an object); its lens and sensor are drawn as above.
+The sets :data:`JITTER_SETS` add what a hand-held consumer camera does between shots: f moves by
+focus breathing (sd :data:`JITTER_F` relative) and the principal point by optical image
+stabilisation (sd :data:`JITTER_PP` of the width); they are judged against the nominal K.
 
 The pinhole image is ray cast by the sample-scene renderer (supersample 1 at 2048 wide: the
 downscale to 1024 averages 2x2) on a canvas widened by the lens's largest border displacement and
@@ -81,19 +84,25 @@ from pipeline.experiments.corpus import (  # noqa: F401  (parse_only: re-exporte
     parse_only,
     write_ground_truth,
 )
-from pipeline.experiments.distortion_corpus import _margin, distortion_maps
+from pipeline.experiments.distortion_corpus import _margin, _peer_cell, distortion_maps, peer_row
 from pipeline.layout import atomic_write
 from pipeline.log import get_logger
 from sfmcal.errors import EXIT_OUTPUT, SfmcalError
 
 log = get_logger("consumer-corpus")
 
-N_SETS = 11
+N_SETS = 13
 MASTER_SEED = 17
 #: the set given like issue 17's: 11 views, f = 1051 px at 1024 wide, a hand-held level walk-around
 ISSUE_SET = 10
 ISSUE_F_WIDTHS = 1051.0 / 1024.0
 ISSUE_VIEWS = 11
+#: sets whose K moves a little from shot to shot, as a hand-held consumer camera's does: focus
+#: breathing (f) and optical image stabilisation (the principal point); the ground truth's K is
+#: the nominal one, the per-shot K are in its "spec"
+JITTER_SETS = frozenset({11, 12})
+JITTER_F = 0.003  # standard deviation of f / f
+JITTER_PP = 0.003  # standard deviation of the principal point, in image widths
 RENDER_SIZE = (2048, 1536)
 #: a ``downscaled`` set's images over the render (2048 -> 1024 wide)
 DELIVERED_SCALE = 0.5
@@ -137,6 +146,8 @@ class ConsumerSpec:
     distance: float
     poses: tuple
     render_size: tuple = RENDER_SIZE
+    #: per-shot multipliers and shifts (n_views, 3): f (1 + df), cx + dx w, cy + dy w; None: none
+    jitter: np.ndarray | None = None
 
     @property
     def name(self) -> str:
@@ -161,6 +172,17 @@ class ConsumerSpec:
         """K of the saved images (pixel-centre convention of :mod:`pipeline.images`)."""
         return _rescale(self.K_render, self.scale)
 
+    def view_K_render(self, k: int) -> np.ndarray:
+        """K of shot ``k`` at the render size (the nominal K unless the set has :data:`JITTER_SETS`' jitter)."""
+        K = self.K_render.copy()
+        if self.jitter is not None:
+            df, dx, dy = self.jitter[k]
+            K[0, 0] *= 1 + df
+            K[1, 1] *= 1 + df
+            K[0, 2] += dx * self.render_size[0]
+            K[1, 2] += dy * self.render_size[0]
+        return K
+
     def ground_truth(self) -> dict:
         w, h = self.image_size
         return {
@@ -178,7 +200,10 @@ class ConsumerSpec:
                      "render_size": list(self.render_size), "K_render": self.K_render.tolist(),
                      "vignetting": self.vignetting, "noise_grey_levels": self.noise,
                      "camera_jpeg_quality": self.camera_quality, "jpeg_quality": self.jpeg_quality,
-                     "distance": self.distance, "n_views": self.n_views, "render_version": RENDER_VERSION},
+                     "distance": self.distance, "n_views": self.n_views, "render_version": RENDER_VERSION,
+                     **({} if self.jitter is None else {
+                         "per_shot_K": [_rescale(self.view_K_render(k), self.scale).tolist()
+                                        for k in range(self.n_views)]})},
         }
 
 
@@ -218,8 +243,11 @@ def consumer_spec(index: int) -> ConsumerSpec:
     path = "walkaround-level" if index == ISSUE_SET else PATH_CYCLE[index % len(PATH_CYCLE)]
     poses = tuple(camera_path(path, rng, n_views, distance))
     delivery = "camera" if index in CAMERA_DELIVERY else "downscaled"
+    jitter = None
+    if index in JITTER_SETS:
+        jitter = rng.normal(0.0, 1.0, (n_views, 3)) * np.array([JITTER_F, JITTER_PP, JITTER_PP])
     return ConsumerSpec(int(index), seed, path, delivery, K, k1, k2, vignetting, noise, camera_quality,
-                        jpeg_quality if delivery == "downscaled" else None, distance, poses)
+                        jpeg_quality if delivery == "downscaled" else None, distance, poses, jitter=jitter)
 
 
 # ------------------------------------------------------------------------------- rendering
@@ -245,12 +273,12 @@ def decode_jpeg(data: bytes) -> np.ndarray:
     return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
-def render_view(scene, spec: ConsumerSpec, R, t, rng: np.random.Generator) -> bytes:
-    """One delivered view as JPEG bytes: pinhole render, lens, vignetting, noise, camera JPEG,
-    then (``downscaled``) INTER_AREA to the delivered size and JPEG again."""
+def render_view(scene, spec: ConsumerSpec, R, t, rng: np.random.Generator, K_render=None) -> bytes:
+    """One delivered view as JPEG bytes: pinhole render at ``K_render`` (default: the set's), lens,
+    vignetting, noise, camera JPEG, then (``downscaled``) INTER_AREA to the delivered size and JPEG again."""
     size = spec.render_size
     w, h = size
-    K = spec.K_render
+    K = spec.K_render if K_render is None else np.asarray(K_render, float)
     mx, my = _margin(K, spec.k1, spec.k2, size)
     Kw = K.copy()
     Kw[0, 2] += mx
@@ -284,8 +312,8 @@ def render_set(spec: ConsumerSpec, set_dir: Path) -> float | None:
         raise SfmcalError(f"cannot create {set_dir}: {err}; choose another -o", EXIT_OUTPUT)
     scene = ss.build_scene(spec.seed)
     rng = np.random.default_rng([MASTER_SEED, spec.index, 1])  # the sensor noise
-    for im, (R, t) in zip(gt["images"], spec.poses):
-        ss._write_atomic(set_dir / "images" / im["name"], render_view(scene, spec, R, t, rng))
+    for k, (im, (R, t)) in enumerate(zip(gt["images"], spec.poses)):
+        ss._write_atomic(set_dir / "images" / im["name"], render_view(scene, spec, R, t, rng, spec.view_K_render(k)))
     write_ground_truth(set_dir, gt)
     seconds = time.perf_counter() - t0
     log.info(f"consumer corpus: {spec.name} rendered ({spec.n_views} views, {spec.path}) in {seconds:.1f} s")
@@ -400,8 +428,8 @@ def markdown(rows: list, meta: dict) -> str:
              f"· commit: {(meta.get('commit') or '')[:7]} · load average at start "
              f"{la if la is None else f'{la:.2f}'} · wall {meta.get('wall_seconds', 0.0):.0f} s", "",
              "| set | path | delivered (JPEG q) | views | f, cx, cy (true) | k1, k2 (true) | exit | focal % | aspect % "
-             "| pp px | model | k1 found | checks / diagnosis | s | verdict |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| pp px | model | k1 found | checks / diagnosis | s | verdict | pycolmap default focal % / pp px (k) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in sorted(rows, key=lambda r: r["index"]):
         K = np.asarray(r["K_true"])
         q = f"q {r['camera_quality']}" if r["jpeg_quality"] is None else f"q {r['camera_quality']} → {r['jpeg_quality']}"
@@ -411,14 +439,14 @@ def markdown(rows: list, meta: dict) -> str:
         if "focal_error_percent" in r:
             lines.append(head + f" {r['focal_error_percent']:.2f} | {r['aspect_error_percent']:.2f} | "
                          f"{r['pp_error_px']:.1f} | {r['camera_model']} | {r['k1']:+.3f} | {_checks_cell(r['checks'])} "
-                         f"| {r['seconds']:.0f} | {r['verdict']} |")
+                         f"| {r['seconds']:.0f} | {r['verdict']} | {_peer_cell(r)} |")
         elif r.get("diagnosis"):
             d = r["diagnosis"]
             lines.append(head + f" ({d['focal_error_percent']:.2f}) | ({d['aspect_error_percent']:.2f}) | "
                          f"({d['pp_error_px']:.1f}) | — | — | diagnosis: {_checks_cell(d['checks'])} "
-                         f"| {r['seconds']:.0f} | {r['verdict']} |")
+                         f"| {r['seconds']:.0f} | {r['verdict']} | {_peer_cell(r)} |")
         else:
-            lines.append(head + f" | | | | | {(r.get('error') or '')[:100]} | {r['seconds']:.0f} | {r['verdict']} |")
+            lines.append(head + f" | | | | | {(r.get('error') or '')[:100]} | {r['seconds']:.0f} | {r['verdict']} | {_peer_cell(r)} |")
     counts = {}
     for r in rows:
         key = r["verdict"] if not r["verdict"].startswith("other exit") else "other exit"
@@ -429,24 +457,48 @@ def markdown(rows: list, meta: dict) -> str:
     return "\n".join(lines)
 
 
-def run_consumer_corpus(out_dir, only=None, render_only: bool = False, command: str = "", machine: str = "") -> list:
+def _write(out_dir: Path, rows: dict, meta: dict) -> None:
+    ordered = [rows[k] for k in sorted(rows)]
+    with atomic_write(out_dir / "consumer.json", "w") as fh:
+        fh.write(json.dumps({"meta": meta, "sets": ordered}, indent=2) + "\n")
+    with atomic_write(out_dir / "consumer.md", "w") as fh:
+        fh.write(markdown(ordered, meta))
+
+
+def run_consumer_corpus(out_dir, only=None, render_only: bool = False, command: str = "", machine: str = "",
+                        peer: bool = False) -> list:
     """Render (cached) and run the sets ``only`` (indices; None: all); writes consumer.json/.md.
-    Rows of sets not rerun are kept from an earlier consumer.json."""
+    Rows of sets not rerun are kept from an earlier consumer.json. ``peer``: instead, run
+    pycolmap's default (:func:`pipeline.experiments.distortion_corpus.peer_row`) on those sets and
+    add it to their rows of the earlier consumer.json (sfmcal is not rerun)."""
     out_dir = Path(out_dir)
     todo = list(range(N_SETS)) if only is None else list(only)
     meta = {"command": command, "commit": git_commit(), "machine": machine,
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "load_average_start": os.getloadavg()[0]}
     rows = {}
     try:
-        rows = {r["index"]: r for r in json.loads((out_dir / "consumer.json").read_text(encoding="utf-8"))["sets"]}
+        old = json.loads((out_dir / "consumer.json").read_text(encoding="utf-8"))
+        rows = {r["index"]: r for r in old["sets"]}
     except (OSError, ValueError, KeyError, TypeError):
-        pass
+        old = None
+    if peer:
+        if old is None:
+            raise SfmcalError(f"--peer needs an earlier run's {out_dir / 'consumer.json'}; run "
+                              f"`sfmcal experiment consumer -o {out_dir}` first", EXIT_OUTPUT)
+        meta = {**old["meta"], "peer_command": command, "peer_date": meta["date"],
+                "peer_load_average_start": meta["load_average_start"]}
     t0 = time.perf_counter()
     for i in todo:
         spec = consumer_spec(i)
         set_dir = out_dir / spec.name
         rs = render_set(spec, set_dir)
         if render_only:
+            continue
+        if peer:
+            if i in rows:
+                rows[i]["pycolmap"] = peer_row(spec, set_dir)
+                log.info(f"consumer corpus: {spec.name}: pycolmap {rows[i]['pycolmap']}")
+                _write(out_dir, rows, meta)
             continue
         row = run_set(spec, set_dir)
         row.update(render_seconds=rs, commit=meta["commit"], date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -456,9 +508,5 @@ def run_consumer_corpus(out_dir, only=None, render_only: bool = False, command: 
                  + (f", focal {row['focal_error_percent']:.2f} %, aspect {row['aspect_error_percent']:.2f} %"
                     if "focal_error_percent" in row else "") + f", {row['seconds']:.0f} s")
         meta.update(wall_seconds=time.perf_counter() - t0, load_average_end=os.getloadavg()[0])
-        ordered = [rows[k] for k in sorted(rows)]
-        with atomic_write(out_dir / "consumer.json", "w") as fh:
-            fh.write(json.dumps({"meta": meta, "sets": ordered}, indent=2) + "\n")
-        with atomic_write(out_dir / "consumer.md", "w") as fh:
-            fh.write(markdown(ordered, meta))
+        _write(out_dir, rows, meta)
     return [rows[k] for k in sorted(rows)] if not render_only else []
