@@ -122,14 +122,35 @@ def cli() -> None:
               help="Reuse an existing output folder: replace sfmcal's own files, keep everything else.")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
 @click.option("-v", "--verbose", is_flag=True, help="Details per stage; tracebacks of internal errors.")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Processes of this machine for the per-image and per-pair work (default: every core; "
+                   "1: this process alone). The result is the same for every value.")
+@click.option("--scheduler", metavar="ADDRESS", default=None,
+              help="Run the per-image and per-pair work on the dask.distributed cluster whose scheduler "
+                   "listens at ADDRESS (tcp://host:port; README, 'Running on several machines'). "
+                   "The result is the same as without it.")
+@click.option("--profile", "profile_path", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Write a cProfile (pstats) file of the run to this path (this process only: use "
+                   "--workers 1 to see the per-image and per-pair work in it).")
 def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, radial, camera_model, critical_motion,
-                accept_unverified, overwrite, quiet, verbose) -> None:
+                accept_unverified, overwrite, quiet, verbose, workers, scheduler, profile_path) -> None:
     """Calibrate the camera of the photographs in IMAGE_DIR and write the results to -o OUT."""
     logger = log_mod.configure(quiet=quiet, verbose=verbose)
+    from pipeline.parallel import default_workers
     config = PipelineConfig(max_size=max_size, method=method, mesh=mesh, seed=seed, refine_skew=refine_skew,
                             radial=radial, camera_model=camera_model, critical_motion=critical_motion,
-                            accept_unverified=accept_unverified)
-    summary = run_pipeline(image_dir, out_dir, config, overwrite=overwrite)
+                            accept_unverified=accept_unverified,
+                            workers=default_workers() if workers is None else workers, scheduler=scheduler)
+    if profile_path is None:
+        summary = run_pipeline(image_dir, out_dir, config, overwrite=overwrite)
+    else:
+        import cProfile
+        profiler = cProfile.Profile()
+        try:
+            summary = profiler.runcall(run_pipeline, image_dir, out_dir, config, overwrite=overwrite)
+        finally:  # a failing run's profile is written too: where it spent its time is the point
+            profiler.dump_stats(str(profile_path))
+        logger.info(f"profile written to {profile_path} (python -m pstats {profile_path})")
     total = sum(summary.get("timings", {}).values())
     logger.info(f"done in {total:.1f} s; results in {out_dir}")
 

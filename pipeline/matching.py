@@ -117,22 +117,36 @@ def match_descriptors(
     return np.stack([idx, nn[idx]], axis=1).astype(np.int64)
 
 
+def _match_task(descriptors: list, item) -> np.ndarray:
+    """One pair's matches (a task of :mod:`pipeline.parallel`): item = (i, j, ratio)."""
+    i, j, ratio = item
+    return match_descriptors(descriptors[i], descriptors[j], ratio=ratio)
+
+
 def match_pairs(
     descriptors: list[np.ndarray],
     pairs: np.ndarray,
     ratio: float = RATIO,
     min_matches: int = MIN_PAIR_MATCHES,
     names: list[str] | None = None,
+    mapper=None,
 ) -> dict[tuple[int, int], np.ndarray]:
     """Match every pair of ``pairs`` (P, 2); keep those with at least ``min_matches``.
 
     descriptors: one (N_i, 128) array per image. Returns ``{(i, j): (K, 2) int64}`` with rows
     (feature index in image i, feature index in image j), K >= min_matches.
+    mapper: ``mapper(fn, items, shared=, stage=)`` that runs the pairs as tasks
+    (:meth:`pipeline.run.Context.map`, any engine of :mod:`pipeline.parallel`); default a loop here.
     """
     out: dict[tuple[int, int], np.ndarray] = {}
     dropped = []
-    for i, j in progress([tuple(map(int, p)) for p in pairs], "matching", total=len(pairs)):
-        m = match_descriptors(descriptors[i], descriptors[j], ratio=ratio)
+    keys = [tuple(map(int, p)) for p in pairs]
+    items = [(i, j, float(ratio)) for i, j in keys]
+    if mapper is None:
+        found = [_match_task(descriptors, it) for it in progress(items, "matching", total=len(items))]
+    else:
+        found = mapper(_match_task, items, shared=list(descriptors), stage="matching")
+    for (i, j), m in zip(keys, found):
         label = f"{names[i]}-{names[j]}" if names else f"{i}-{j}"
         log.debug(f"pair {label}: {len(m)} matches")
         if len(m) >= min_matches:

@@ -36,7 +36,7 @@ from pipeline import features as features_mod
 from pipeline import images as images_mod
 from pipeline import matching as matching_mod
 from pipeline.layout import OutputDir, fingerprint
-from pipeline.log import get_logger, progress
+from pipeline.log import get_logger
 from sfmcal.errors import EXIT_INTERNAL, EXIT_USAGE, SfmcalError
 
 log = get_logger("run")
@@ -75,6 +75,14 @@ class PipelineConfig:
     accept_unverified: write calibration.json (``"verified": false``) even when an acceptance
     check of :mod:`pipeline.checks` fails; by default such a run writes ``diagnosis.json``
     instead and stops with exit 7 (``--accept-unverified``).
+    workers: processes of this machine for the per-image and per-pair work (``--workers``; 1: this
+    process alone; the command line's default is every core); scheduler: the address of a
+    dask.distributed scheduler that runs that work instead (``--scheduler``). Neither changes a
+    result (:mod:`pipeline.parallel`), so neither enters a stage's fingerprint.
+    pair_streams: give each image pair's two-view RANSAC a random stream of its own, so the
+    two-view stage runs as tasks on the executor too; off by default because it draws other
+    samples than the single stream of earlier versions (K on sample_images moves by 0.04 px):
+    :func:`pipeline.two_view.estimate_two_view`.
     """
 
     max_size: int = images_mod.DEFAULT_MAX_SIZE
@@ -91,6 +99,9 @@ class PipelineConfig:
     camera_model: str = "auto"
     critical_motion: str = "constrain"
     accept_unverified: bool = False
+    workers: int = 1
+    scheduler: str | None = None
+    pair_streams: bool = False
 
     def __post_init__(self) -> None:
         if self.radial and self.camera_model == "auto":
@@ -107,6 +118,8 @@ class PipelineConfig:
             raise SfmcalError(f"unknown --mesh {self.mesh!r}; choose one of {', '.join(MESHES)}", EXIT_USAGE)
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise SfmcalError(f"--seed must be a whole number >= 0, got {self.seed!r}", EXIT_USAGE)
+        if isinstance(self.workers, bool) or not isinstance(self.workers, (int, np.integer)) or self.workers < 1:
+            raise SfmcalError(f"--workers must be a whole number >= 1, got {self.workers!r}", EXIT_USAGE)
 
 
 @dataclass
@@ -146,6 +159,15 @@ class Context:
     fingerprints: dict = field(default_factory=dict)
     cached: list = field(default_factory=list)
     summary: dict = field(default_factory=dict)
+    executor: Any = None
+
+    def map(self, fn: Callable, items, shared: Any = None, stage: str = "tasks") -> list:
+        """``[fn(shared, item) for item in items]`` on the run's executor (:mod:`pipeline.parallel`;
+        this process alone when there is none)."""
+        if self.executor is None:
+            from pipeline.parallel import SerialExecutor
+            self.executor = SerialExecutor()
+        return self.executor.map(fn, items, shared=shared, stage=stage)
 
     def stage_rng(self, name: str) -> np.random.Generator:
         """A Generator of its own for stage ``name``, seeded by ``(config.seed, name)``.
@@ -192,6 +214,12 @@ def images_stage(ctx: Context) -> None:
     )
 
 
+def _features_task(max_features: int, item) -> features_mod.Features:
+    """One image's features (a task of :mod:`pipeline.parallel`): item = (grey, colour)."""
+    grey, colour = item
+    return features_mod.extract_features(grey, colour, max_features=max_features)
+
+
 def features_stage(ctx: Context) -> None:
     """SIFT + RootSIFT per image; cached as ``cache/features.*``."""
     fp = ctx.stage_fingerprint("features", {"max_features": ctx.config.max_features, "v": 2})
@@ -201,10 +229,8 @@ def features_stage(ctx: Context) -> None:
         ctx.cached.append("features")
     else:
         ims = ctx.images
-        ctx.features = [
-            features_mod.extract_features(ims.grey[k], ims.colour[k], max_features=ctx.config.max_features)
-            for k in progress(range(len(ims)), "features", total=len(ims))
-        ]
+        ctx.features = ctx.map(_features_task, [(ims.grey[k], ims.colour[k]) for k in range(len(ims))],
+                               shared=ctx.config.max_features, stage="features")
         ctx.out.save_stage(
             "features", features_mod.pack_features(ctx.features), {"names": ims.names}, fingerprint=fp
         )
@@ -229,7 +255,7 @@ def matching_stage(ctx: Context) -> None:
     else:
         ctx.matches = matching_mod.match_pairs(
             [f.descriptors for f in ctx.features], ctx.pairs, ratio=c.ratio,
-            min_matches=c.min_pair_matches, names=ctx.images.names,
+            min_matches=c.min_pair_matches, names=ctx.images.names, mapper=ctx.map,
         )
         ctx.out.save_stage(
             "matching", matching_mod.pack_matches(ctx.matches), {"n_pairs_tried": len(ctx.pairs)},
@@ -356,10 +382,15 @@ def run_pipeline(
         image_dir=Path(image_dir), out=out, config=config, rng=np.random.default_rng(config.seed)
     )
     ctx.summary["config"] = asdict(config)
+    from pipeline.parallel import make_executor
     # the products go to a staging folder and replace the previous ones only when complete: an
     # interrupted or failing run leaves the previous result (the cache is written in place)
-    with out.transaction():
-        _run_stages(ctx)
+    with make_executor(config.workers, config.scheduler) as ctx.executor:
+        try:
+            with out.transaction():
+                _run_stages(ctx)
+        finally:
+            ctx.summary["parallel"] = ctx.executor.describe()
     ctx.summary["timings"] = dict(ctx.timings)
     ctx.summary["cached"] = list(ctx.cached)
     return ctx.summary

@@ -126,24 +126,57 @@ def estimate_pair(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, im
                         sigma, sel.gric)
 
 
+def pair_rng(base_seed: int, i: int, j: int) -> np.random.Generator:
+    """The random stream of pair (i, j) alone: its RANSAC draws do not depend on which pairs ran
+    before it, in this process or on another worker (:mod:`pipeline.parallel`)."""
+    return np.random.default_rng([int(base_seed), int(i), int(j)])
+
+
+def _pair_task(shared, item):
+    """One pair's geometry (a task of :mod:`pipeline.parallel`): PairGeometry, or the reason
+    (str) it was dropped. shared = (keypoints, image_size, threshold, base_seed), item = (i, j, m)."""
+    keypoints, image_size, threshold, base_seed = shared
+    i, j, m = item
+    rng = pair_rng(base_seed, i, j) if isinstance(base_seed, (int, np.integer)) else base_seed
+    try:
+        return estimate_pair(keypoints[i][m[:, 0]], keypoints[j][m[:, 1]], rng, image_size, threshold)
+    except SfmcalError as e:
+        return str(e)
+
+
 def estimate_two_view(keypoints: list, matches: dict, rng: np.random.Generator, image_size,
                       images: np.ndarray | None = None, names: list | None = None,
-                      threshold: float = F_THRESHOLD_PX) -> dict:
+                      threshold: float = F_THRESHOLD_PX, mapper=None, per_pair: bool = False) -> dict:
     """Run :func:`estimate_pair` on every pair of ``matches``.
 
     keypoints: one (N_i, 2) array per image; matches: ``{(i, j): (K, 2) int64}``; images: the
-    image indices to use (default all). Returns ``{(i, j): PairGeometry}`` (dropped pairs left out).
+    image indices to use (default all).
+    per_pair False (default): the pairs run one after the other here, drawing from ``rng`` in
+    turn (each pair's draws depend on how many the pairs before it took, so they cannot be
+    farmed out); True: ``rng`` draws one base seed and each pair has a stream of its own
+    (:func:`pair_rng`), so the pairs are independent tasks and run by ``mapper(fn, items,
+    shared=, stage=)`` (:meth:`pipeline.run.Context.map`, any engine of :mod:`pipeline.parallel`)
+    with the same result on every engine. The two modes draw different RANSAC samples (measured on
+    sample_images: K moves by 0.04 px; docs/BENCHMARKS.md, "Speed and distribution").
+    Returns ``{(i, j): PairGeometry}`` (dropped pairs left out).
     """
     use = None if images is None else set(int(k) for k in images)
     out = {}
     keys = [k for k in sorted(matches) if use is None or (k[0] in use and k[1] in use)]
-    for i, j in progress(keys, "two-view", total=len(keys)):
-        m = matches[(i, j)]
+    items = [(i, j, matches[(i, j)]) for i, j in keys]
+    if per_pair:
+        shared = (list(keypoints), tuple(image_size), float(threshold), int(rng.integers(0, 2**63 - 1)))
+        if mapper is None:
+            found = [_pair_task(shared, it) for it in progress(items, "two-view", total=len(items))]
+        else:
+            found = mapper(_pair_task, items, shared=shared, stage="two_view")
+    else:
+        shared = (keypoints, image_size, threshold, rng)  # one stream, in pair order, in this process
+        found = [_pair_task(shared, it) for it in progress(items, "two-view", total=len(items))]
+    for (i, j), g in zip(keys, found):
         label = f"{names[i]}-{names[j]}" if names else f"{i}-{j}"
-        try:
-            g = estimate_pair(keypoints[i][m[:, 0]], keypoints[j][m[:, 1]], rng, image_size, threshold)
-        except SfmcalError as e:
-            log.debug(f"pair {label} dropped: {e}")
+        if isinstance(g, str):
+            log.debug(f"pair {label} dropped: {g}")
             continue
         log.debug(f"pair {label}: {g.model} ({g.motion_class}), F inliers {g.n_F}, H inliers {g.n_H}, "
                   f"GRIC F {g.gric_F:.0f} H {g.gric_H:.0f} (sigma {g.sigma:.2f} px)")
@@ -202,14 +235,17 @@ def motion_class_counts(geoms: dict) -> dict:
 def stage(ctx) -> None:
     """The ``two_view`` stage: fills ``ctx.two_view = {(i, j): PairGeometry}``."""
     fp = ctx.stage_fingerprint("two_view", {"threshold": F_THRESHOLD_PX, "min_inliers": MIN_INLIERS,
-                                            "sigma": [GRIC_SIGMA_MIN_PX, GRIC_SIGMA_MAX_PX], "v": 3})
+                                            "sigma": [GRIC_SIGMA_MIN_PX, GRIC_SIGMA_MAX_PX], "v": 3,
+                                            **({"pair_streams": True} if getattr(ctx.config, "pair_streams", False)
+                                               else {})})
     hit = ctx.out.load_stage("two_view", fp)
     if hit is not None:
         geoms = _unpack(hit[0])
         ctx.cached.append("two_view")
     else:
         geoms = estimate_two_view([f.keypoints for f in ctx.features], ctx.matches, ctx.stage_rng("two_view"),
-                                  ctx.images.size, images=ctx.connected, names=ctx.images.names)
+                                  ctx.images.size, images=ctx.connected, names=ctx.images.names,
+                                  mapper=ctx.map, per_pair=bool(getattr(ctx.config, "pair_streams", False)))
         ctx.out.save_stage("two_view", _pack(geoms), {}, fingerprint=fp)
     ctx.two_view = geoms
     counts = motion_class_counts(geoms)

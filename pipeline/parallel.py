@@ -1,0 +1,207 @@
+"""Where the per-image and per-pair work runs: in this process, a local pool, or a dask cluster.
+
+The embarrassingly parallel stages (features per image, matching and two-view geometry per pair)
+hand their tasks to an :class:`Executor` and get the results back **in task order**, whatever
+ran them, so a run's result does not depend on the engine:
+
+- :class:`SerialExecutor` (``--workers 1``, the library default): a plain loop here;
+- :class:`LocalPoolExecutor` (``--workers N``, N > 1; the command line's default is every core
+  this process may use): N forked worker processes of this machine;
+- :class:`DaskExecutor` (``--scheduler ADDRESS``): the tasks of a ``dask.distributed`` cluster
+  (``dask scheduler`` + ``dask worker ADDRESS`` on each machine; README "Running on several
+  machines").
+
+A task is ``fn(shared, item)``: ``shared`` is the data many tasks read (the descriptors of every
+image for matching, the keypoints for two-view), sent once per stage (inherited by the forked
+pool, scattered to the dask workers), ``item`` what one task alone needs. ``fn`` must be a
+module-level function (it is pickled by reference).
+
+Determinism: every task computes exactly what the loop would (same inputs, same code), BLAS on one
+thread in every engine (:func:`_one_thread`) so no reduction is split differently, and a task
+that draws random numbers gets its own stream from the run seed and the task's key
+(:func:`task_rng`), never a stream shared between tasks — so the order in which workers finish
+cannot change a draw. The per-stage task counts and which worker ran how many are recorded
+(:attr:`Executor.record`, ``summary["parallel"]``).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import uuid
+import zlib
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from pipeline.log import get_logger, progress
+from sfmcal.errors import EXIT_USAGE, SfmcalError
+
+log = get_logger("parallel")
+
+#: data the forked pool's workers inherit (set just before the pool forks, cleared after)
+_SHARED: dict[str, Any] = {}
+
+
+def default_workers() -> int:
+    """Every core this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def task_seed(seed: int, stage: str, *key: int) -> list[int]:
+    """The entropy of a task's random stream: the run seed, the stage's name, the task's key."""
+    return [int(seed), zlib.crc32(stage.encode())] + [int(k) for k in key]
+
+
+def task_rng(seed: int, stage: str, *key: int) -> np.random.Generator:
+    """A Generator of the task ``(stage, *key)`` alone, from the run's ``seed``: the same draws
+    whichever worker runs the task and in whatever order the tasks run."""
+    return np.random.default_rng(task_seed(seed, stage, *key))
+
+
+def _one_thread(fn: Callable, shared: Any, item: Any) -> Any:
+    with threadpool_limits(limits=1, user_api="blas"):
+        return fn(shared, item)
+
+
+def _pool_task(args):
+    fn, item = args
+    return _one_thread(fn, _SHARED["data"], item)
+
+
+def _dask_task(fn: Callable, shared: Any, item: Any):
+    from distributed import get_worker
+
+    return _one_thread(fn, shared, item), get_worker().address
+
+
+class Executor:
+    """Runs ``fn(shared, item)`` for every item and returns the results in item order.
+
+    ``record``: ``{stage: {"tasks": n, "workers": {worker: n}}}`` of what ran where.
+    """
+
+    engine = "serial"
+    workers = 1
+
+    def __init__(self) -> None:
+        self.record: dict[str, dict] = {}
+
+    def map(self, fn: Callable, items: Sequence, shared: Any = None, stage: str = "tasks") -> list:
+        items = list(items)
+        out, where = self._map(fn, items, shared, stage)
+        rec = self.record.setdefault(stage, {"tasks": 0, "workers": {}})
+        rec["tasks"] += len(items)
+        for w in where:
+            rec["workers"][w] = rec["workers"].get(w, 0) + 1
+        return out
+
+    def _map(self, fn, items, shared, stage):
+        return ([_one_thread(fn, shared, it) for it in progress(items, stage, total=len(items))],
+                ["main"] * len(items))
+
+    def describe(self) -> dict:
+        return {"engine": self.engine, "workers": self.workers,
+                "stages": {k: {"tasks": v["tasks"], "workers": dict(v["workers"])} for k, v in self.record.items()}}
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class SerialExecutor(Executor):
+    """Every task in this process, one after the other."""
+
+
+class LocalPoolExecutor(Executor):
+    """``workers`` processes forked from this one for each stage's tasks (they inherit ``shared``
+    and the loaded libraries, so nothing is imported or copied to start them)."""
+
+    engine = "local"
+
+    def __init__(self, workers: int) -> None:
+        super().__init__()
+        self.workers = int(workers)
+
+    def _map(self, fn, items, shared, stage):
+        n = min(self.workers, len(items))
+        if n <= 1 or "fork" not in mp.get_all_start_methods():
+            return super()._map(fn, items, shared, stage)
+        _SHARED["data"] = shared
+        try:
+            with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("fork")) as pool:
+                futures = [pool.submit(_pool_task, (fn, it)) for it in items]
+                out = [f.result() for f in progress(futures, stage, total=len(futures))]
+        finally:
+            _SHARED.clear()
+        return out, [f"local-{n}"] * len(items)
+
+
+class DaskExecutor(Executor):
+    """The tasks of a dask.distributed cluster whose scheduler listens at ``address``
+    (``tcp://host:port``). ``shared`` is scattered to the workers once per stage; each task has a
+    key ``sfmcal-<stage>-<k>-<run>`` (so the cluster's logs and dashboard show what it is)."""
+
+    engine = "dask"
+
+    def __init__(self, address: str, timeout: float = 30.0) -> None:
+        super().__init__()
+        try:
+            from distributed import Client
+        except ImportError as err:  # pragma: no cover - a dependency
+            raise SfmcalError(f"--scheduler needs dask.distributed ({err}); pip install distributed",
+                              EXIT_USAGE) from err
+        try:
+            self.client = Client(address, timeout=timeout, set_as_default=False)
+        except (OSError, TimeoutError) as err:
+            raise SfmcalError(f"cannot reach the dask scheduler at {address!r} ({err}); start one with "
+                              "'dask scheduler' and workers with 'dask worker ADDRESS', or drop --scheduler",
+                              EXIT_USAGE) from err
+        self.address = address
+        self.run_id = uuid.uuid4().hex[:8]
+        self.workers = len(self.client.scheduler_info().get("workers", {}))
+        log.info(f"dask: scheduler {address}, {self.workers} workers")
+
+    def _map(self, fn, items, shared, stage):
+        if not items:
+            return [], []
+        shared_f = self.client.scatter(shared, broadcast=True, hash=False) if shared is not None else None
+        futures = [self.client.submit(_dask_task, fn, shared_f, it, key=f"sfmcal-{stage}-{k}-{self.run_id}",
+                                      pure=False)
+                   for k, it in enumerate(items)]
+        try:
+            done = [f.result() for f in progress(futures, stage, total=len(futures))]
+        finally:
+            for f in futures:
+                f.release()
+            if shared_f is not None:
+                shared_f.release()
+        return [d[0] for d in done], [d[1] for d in done]
+
+    def describe(self) -> dict:
+        return dict(super().describe(), scheduler=self.address)
+
+    def close(self) -> None:
+        self.client.close()
+
+
+def make_executor(workers: int | None = 1, scheduler: str | None = None) -> Executor:
+    """The executor of a run: dask when ``scheduler`` is given, else a local pool of ``workers``
+    processes (None: :func:`default_workers`), else (1) this process alone."""
+    if scheduler:
+        return DaskExecutor(scheduler)
+    n = default_workers() if workers is None else int(workers)
+    if n < 1:
+        raise SfmcalError(f"--workers must be at least 1, got {n}", EXIT_USAGE)
+    return SerialExecutor() if n == 1 else LocalPoolExecutor(n)
