@@ -42,6 +42,9 @@ from sfmcal.errors import EXIT_USAGE, SfmcalError
 
 log = get_logger("parallel")
 
+#: seconds to wait for the dask scheduler before giving up (exit 2)
+CONNECT_TIMEOUT_S = 10.0
+
 #: data the forked pool's workers inherit (set just before the pool forks, cleared after)
 _SHARED: dict[str, Any] = {}
 
@@ -155,7 +158,7 @@ class DaskExecutor(Executor):
 
     engine = "dask"
 
-    def __init__(self, address: str, timeout: float = 30.0) -> None:
+    def __init__(self, address: str, timeout: float | None = None) -> None:
         super().__init__()
         try:
             from distributed import Client
@@ -163,7 +166,8 @@ class DaskExecutor(Executor):
             raise SfmcalError(f"--scheduler needs dask.distributed ({err}); pip install distributed",
                               EXIT_USAGE) from err
         try:
-            self.client = Client(address, timeout=timeout, set_as_default=False)
+            self.client = Client(address, timeout=CONNECT_TIMEOUT_S if timeout is None else timeout,
+                                 set_as_default=False)
         except (OSError, TimeoutError) as err:
             raise SfmcalError(f"cannot reach the dask scheduler at {address!r} ({err}); start one with "
                               "'dask scheduler' and workers with 'dask worker ADDRESS', or drop --scheduler",
@@ -176,7 +180,8 @@ class DaskExecutor(Executor):
     def _map(self, fn, items, shared, stage):
         if not items:
             return [], []
-        shared_f = self.client.scatter(shared, broadcast=True, hash=False) if shared is not None else None
+        # one future for the whole object (scatter would split a list into one future per entry)
+        shared_f = self.client.scatter([shared], broadcast=True, hash=False)[0] if shared is not None else None
         futures = [self.client.submit(_dask_task, fn, shared_f, it, key=f"sfmcal-{stage}-{k}-{self.run_id}",
                                       pure=False)
                    for k, it in enumerate(items)]

@@ -1,0 +1,137 @@
+"""The engines of :mod:`pipeline.parallel` give the result of a plain loop (issue 14 item 3).
+
+- the executors return every task's result in task order, and a task's random stream depends on
+  its key only (not on the order or the process it runs in);
+- the forked local pool gives the loop's matches bit for bit;
+- ``sfmcal run --scheduler tcp://127.0.0.1:PORT`` on a dask ``LocalCluster`` of two worker
+  processes gives the K of a run in this process bit for bit, with every per-image and per-pair
+  stage (features, matching, two-view with per-pair streams) the same, and the workers' own
+  logs show they ran those tasks.
+
+The input is small so the cluster test is fast: six of the sample images at 400 px, no mesh
+(a local run takes about 5 s).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import parallel as parallel_mod
+from pipeline.cli import main
+from pipeline.matching import match_pairs, make_pairs
+from pipeline.parallel import LocalPoolExecutor, SerialExecutor, make_executor, task_rng
+from pipeline.run import PipelineConfig, run_pipeline
+from sfmcal.errors import SfmcalError
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "sample_images"
+
+
+def _square(shared, item):
+    return shared * item * item
+
+
+def _draw(shared, item):
+    return task_rng(shared, "test", item).random(3)
+
+
+def test_executors_keep_task_order_and_per_task_streams():
+    items = list(range(7))
+    serial = SerialExecutor().map(_square, items, shared=3, stage="sq")
+    assert serial == [3 * k * k for k in items]
+    pool = LocalPoolExecutor(2)
+    assert pool.map(_square, items, shared=3, stage="sq") == serial
+    assert pool.record["sq"]["tasks"] == 7 and sum(pool.record["sq"]["workers"].values()) == 7
+    # a task's stream is its key's: the same in any order and any process, different between keys
+    fwd = pool.map(_draw, items, shared=5)
+    back = SerialExecutor().map(_draw, items[::-1], shared=5)[::-1]
+    assert all(np.array_equal(a, b) for a, b in zip(fwd, back))
+    assert not np.array_equal(fwd[0], fwd[1])
+
+
+def test_make_executor_choices():
+    assert isinstance(make_executor(1), SerialExecutor)
+    assert isinstance(make_executor(2), LocalPoolExecutor)
+    with pytest.raises(SfmcalError):
+        make_executor(0)
+    with pytest.raises(SfmcalError):
+        PipelineConfig(workers=0)
+
+
+def test_local_pool_matches_bit_for_bit():
+    rng = np.random.default_rng(3)
+    base = rng.normal(size=(300, 128)).astype(np.float32)
+    descs = [base + 0.05 * rng.normal(size=base.shape).astype(np.float32) for _ in range(4)]
+    descs = [d / np.linalg.norm(d, axis=1, keepdims=True) for d in descs]
+    pairs = make_pairs(4)
+    loop = match_pairs(descs, pairs, min_matches=20)
+    pool = LocalPoolExecutor(2)
+    farmed = match_pairs(descs, pairs, min_matches=20, mapper=pool.map)
+    assert sorted(loop) == sorted(farmed) and len(loop) == 6
+    assert all(np.array_equal(loop[k], farmed[k]) for k in loop)
+    assert pool.record["matching"]["tasks"] == 6
+
+
+@pytest.fixture(scope="module")
+def tiny_images(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("tiny")
+    for k in range(6):
+        (d / f"view_{k:02d}.png").symlink_to(SAMPLE / f"view_{k:02d}.png")
+    return d
+
+
+def _cache(out: Path, stage: str) -> dict:
+    with np.load(out / "cache" / f"{stage}.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_dask_local_cluster_same_k_and_workers_ran_the_tasks(tiny_images, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    local = tmp_path / "local"
+    run_pipeline(tiny_images, local, PipelineConfig(max_size=400, mesh="none", pair_streams=True, workers=1))
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        remote = tmp_path / "dask"
+        config = PipelineConfig(max_size=400, mesh="none", pair_streams=True, scheduler=cluster.scheduler_address)
+        summary = run_pipeline(tiny_images, remote, config)
+        # what each worker process says it executed (its own transition log)
+        ran = client.run(lambda dask_worker: sorted({str(e[0]) for e in dask_worker.state.log
+                                                     if str(e[0]).startswith("sfmcal-") and e[2] == "memory"}))
+    assert len(ran) == 2
+    keys = [k for ks in ran.values() for k in ks]
+    n_pairs = summary["pairs_tried"]
+    assert sum(k.startswith("sfmcal-features-") for k in keys) == 6
+    assert sum(k.startswith("sfmcal-matching-") for k in keys) == n_pairs == 15
+    assert sum(k.startswith("sfmcal-two_view-") for k in keys) == summary["pairs_matched"]
+    assert all(ks for ks in ran.values()), f"a worker ran nothing: {ran}"
+    par = summary["parallel"]
+    assert par["engine"] == "dask" and par["stages"]["features"]["tasks"] == 6
+    assert set(par["stages"]["matching"]["workers"]) <= set(ran)
+    # the same result as the run in this process, bit for bit
+    K_local = json.loads((local / "calibration.json").read_text())["K"]
+    K_dask = json.loads((remote / "calibration.json").read_text())["K"]
+    assert K_dask == K_local
+    for stage in ("features", "matching", "two_view"):
+        a, b = _cache(local, stage), _cache(remote, stage)
+        assert a.keys() == b.keys()
+        for k in a:
+            if k == "class_gric":
+                # the GRIC of the constrained-F candidates (scipy least_squares; recorded, it decides
+                # no class here and never reaches K) differs at ~1e-5 relative between processes —
+                # as between two runs of the version before issue 14 (measured: 3e-5 at most)
+                assert np.allclose(a[k], b[k], rtol=1e-4, equal_nan=True), (stage, k)
+                continue
+            assert np.array_equal(a[k], b[k], equal_nan=True), (stage, k)
+
+
+def test_scheduler_unreachable_is_a_usage_error(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("distributed")
+    monkeypatch.setattr(parallel_mod, "CONNECT_TIMEOUT_S", 1.0)
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(SAMPLE), "-o", str(tmp_path / "o"), "-q", "--scheduler", "tcp://127.0.0.1:9"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "dask scheduler" in err and len(err.strip().splitlines()) == 1
