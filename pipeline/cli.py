@@ -41,7 +41,7 @@ import click
 
 from pipeline import log as log_mod
 from pipeline.images import DEFAULT_MAX_SIZE
-from pipeline.run import CRITICAL_MOTION, MESHES, METHODS, PipelineConfig, run_pipeline
+from pipeline.run import CRITICAL_MOTION, MESHES, METHODS, PAIRS, PipelineConfig, run_pipeline
 from sfmcal.errors import EXIT_INTERNAL, SfmcalError
 
 if _START_UP_SIGINT is not None:  # loaded: Ctrl-C is main()'s again (one line, exit 130)
@@ -129,18 +129,24 @@ def cli() -> None:
               help="Run the per-image and per-pair work on the dask.distributed cluster whose scheduler "
                    "listens at ADDRESS (tcp://host:port; README, 'Running on several machines'). "
                    "The result is the same as without it.")
+@click.option("--pairs", "pairs", type=click.Choice(PAIRS), default=PAIRS[0], show_default=True,
+              help="Which image pairs to match: all (exhaustive), each with the next 10 in name order "
+                   "(sequential, cyclic), each with its 10 most similar by a vocabulary of the set's own "
+                   "SIFT descriptors (retrieval, for unordered collections); auto: exhaustive up to 30 "
+                   "images, retrieval beyond.")
 @click.option("--profile", "profile_path", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Write a cProfile (pstats) file of the run to this path (this process only: use "
                    "--workers 1 to see the per-image and per-pair work in it).")
 def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, radial, camera_model, critical_motion,
-                accept_unverified, overwrite, quiet, verbose, workers, scheduler, profile_path) -> None:
+                accept_unverified, overwrite, quiet, verbose, workers, scheduler, pairs, profile_path) -> None:
     """Calibrate the camera of the photographs in IMAGE_DIR and write the results to -o OUT."""
     logger = log_mod.configure(quiet=quiet, verbose=verbose)
     from pipeline.parallel import default_workers
     config = PipelineConfig(max_size=max_size, method=method, mesh=mesh, seed=seed, refine_skew=refine_skew,
                             radial=radial, camera_model=camera_model, critical_motion=critical_motion,
                             accept_unverified=accept_unverified,
-                            workers=default_workers() if workers is None else workers, scheduler=scheduler)
+                            workers=default_workers() if workers is None else workers, scheduler=scheduler,
+                            pairs=pairs)
     if profile_path is None:
         summary = run_pipeline(image_dir, out_dir, config, overwrite=overwrite)
     else:

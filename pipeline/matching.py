@@ -69,6 +69,70 @@ def make_pairs(
     return np.stack([i, j], axis=1).astype(np.int64).reshape(-1, 2)
 
 
+#: the vocabulary of :func:`retrieval_pairs`: words, descriptors sampled per image to build it
+VOCABULARY_WORDS = 1024
+VOCABULARY_SAMPLE_PER_IMAGE = 500
+KMEANS_ITERATIONS = 8
+#: each image is paired with its RETRIEVAL_NEIGHBOURS most similar images (``--pairs retrieval``)
+RETRIEVAL_NEIGHBOURS = SEQUENTIAL_WINDOW
+
+
+def retrieval_pairs(descriptors: list[np.ndarray], k: int = RETRIEVAL_NEIGHBOURS, seed: int = 0,
+                    words: int = VOCABULARY_WORDS, sample: int = VOCABULARY_SAMPLE_PER_IMAGE) -> np.ndarray:
+    """Pairs of an unordered collection by image retrieval, (P, 2) int64, i < j, sorted, P <= N k.
+
+    A bag of visual words built from the set's own descriptors (Sivic & Zisserman, ICCV 2003;
+    COLMAP's vocabulary-tree matching is the same idea at scale): ``words`` centres by k-means
+    (Lloyd, ``KMEANS_ITERATIONS``, started from descriptors drawn with ``seed``) over at most ``sample`` descriptors of each image; every descriptor is
+    assigned to its nearest word; each image becomes its tf-idf histogram (idf = log(N / images
+    holding the word)), L2-normalised; each image is paired with the ``k`` images of highest cosine
+    similarity. The work is N * sample * words for the vocabulary and N^2 * words for the
+    similarities (a small dense product), against N^2 descriptor matchings for exhaustive pairs.
+    """
+    n = len(descriptors)
+    k = int(min(k, n - 1))
+    if n < 2 or k < 1:
+        return np.zeros((0, 2), np.int64)
+    rng = np.random.default_rng([int(seed), 14])
+    picks = [d[rng.choice(len(d), min(len(d), sample), replace=False)] for d in descriptors if len(d)]
+    train = np.concatenate(picks).astype(np.float32)
+    centres = _kmeans(train, int(min(words, max(2, len(train) // 4))), rng)
+    hist = np.zeros((n, len(centres)))
+    for i, d in enumerate(descriptors):
+        if len(d):
+            hist[i] = np.bincount(_nearest(np.asarray(d, np.float32), centres), minlength=len(centres))
+    df = np.count_nonzero(hist, axis=0)
+    idf = np.log(n / np.maximum(df, 1))
+    v = hist * idf
+    v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+    sim = v @ v.T
+    np.fill_diagonal(sim, -np.inf)
+    nearest = np.argsort(-sim, axis=1, kind="stable")[:, :k]
+    ij = np.sort(np.stack([np.repeat(np.arange(n), k), nearest.reshape(-1)], axis=1), axis=1)
+    return np.unique(ij, axis=0).astype(np.int64).reshape(-1, 2)
+
+
+def _nearest(x: np.ndarray, centres: np.ndarray, block: int = 4096) -> np.ndarray:
+    """Index of the nearest centre of each row of x (Euclidean; blocks of rows, one product each)."""
+    c2 = np.einsum("ij,ij->i", centres, centres)
+    return np.concatenate([np.argmin(c2[None, :] - 2.0 * (x[s:s + block] @ centres.T), axis=1)
+                           for s in range(0, len(x), block)]) if len(x) else np.zeros(0, np.int64)
+
+
+def _kmeans(x: np.ndarray, n_words: int, rng: np.random.Generator, iterations: int = KMEANS_ITERATIONS) -> np.ndarray:
+    """Lloyd's k-means of the rows of x from ``n_words`` of them drawn by ``rng``; an emptied centre
+    keeps its place. -> (n_words, D)"""
+    centres = x[rng.choice(len(x), n_words, replace=False)].copy()
+    for _ in range(iterations):
+        w = _nearest(x, centres)
+        counts = np.bincount(w, minlength=n_words)
+        sums = np.zeros_like(centres)
+        np.add.at(sums, w, x)
+        full = counts > 0
+        centres[full] = sums[full] / counts[full, None]
+    return centres
+
+
 def match_descriptors(
     desc_a: np.ndarray,
     desc_b: np.ndarray,

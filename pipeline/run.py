@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from pipeline import features as features_mod
 from pipeline import images as images_mod
@@ -44,6 +45,9 @@ log = get_logger("run")
 METHODS = ("surfit", "voting", "mcmc", "kruppa-voting", "kruppa-mcmc", "modulus-lm")
 MESHES = ("poisson", "bpa", "none")
 
+
+#: the choices of ``--pairs`` (the first is the default)
+PAIRS = ("auto", "exhaustive", "sequential", "retrieval")
 
 #: the choices of ``--critical-motion`` (the first is the default)
 CRITICAL_MOTION = ("constrain", "fail")
@@ -79,6 +83,11 @@ class PipelineConfig:
     process alone; the command line's default is every core); scheduler: the address of a
     dask.distributed scheduler that runs that work instead (``--scheduler``). Neither changes a
     result (:mod:`pipeline.parallel`), so neither enters a stage's fingerprint.
+    pairs: which image pairs are matched (``--pairs``): "exhaustive" (all), "sequential" (the cyclic
+    window of ``window`` in name order, for a walk or a turntable), "retrieval" (each image with its
+    ``window`` most similar by a vocabulary of the set's own descriptors, for an unordered
+    collection: :func:`pipeline.matching.retrieval_pairs`), "auto" (default): exhaustive up to
+    ``exhaustive_max`` images, retrieval beyond.
     pair_streams: give each image pair's two-view RANSAC a random stream of its own, so the
     two-view stage runs as tasks on the executor too; off by default because it draws other
     samples than the single stream of earlier versions (K on sample_images moves by 0.04 px):
@@ -102,6 +111,7 @@ class PipelineConfig:
     workers: int = 1
     scheduler: str | None = None
     pair_streams: bool = False
+    pairs: str = "auto"
 
     def __post_init__(self) -> None:
         if self.radial and self.camera_model == "auto":
@@ -112,6 +122,8 @@ class PipelineConfig:
         if self.critical_motion not in CRITICAL_MOTION:
             raise SfmcalError(f"unknown --critical-motion {self.critical_motion!r}; choose one of "
                               f"{', '.join(CRITICAL_MOTION)}", EXIT_USAGE)
+        if self.pairs not in PAIRS:
+            raise SfmcalError(f"unknown --pairs {self.pairs!r}; choose one of {', '.join(PAIRS)}", EXIT_USAGE)
         if self.method not in METHODS:
             raise SfmcalError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}", EXIT_USAGE)
         if self.mesh not in MESHES:
@@ -242,11 +254,21 @@ def features_stage(ctx: Context) -> None:
 def matching_stage(ctx: Context) -> None:
     """Pair list, ratio + mutual matching, connectivity check; cached as ``cache/matching.*``."""
     c = ctx.config
-    ctx.pairs = matching_mod.make_pairs(len(ctx.images), c.exhaustive_max, c.window)
+    n = len(ctx.images)
+    mode = getattr(c, "pairs", "auto")
+    if mode == "auto":
+        mode = "exhaustive" if n <= c.exhaustive_max else "retrieval"
+    if mode == "retrieval":
+        ctx.pairs = matching_mod.retrieval_pairs([f.descriptors for f in ctx.features], c.window, seed=c.seed)
+    else:
+        ctx.pairs = matching_mod.make_pairs(n, n if mode == "exhaustive" else 0, c.window)
+    ctx.summary["pair_selection"] = mode
     fp = ctx.stage_fingerprint(
         "matching",
         {"ratio": c.ratio, "exhaustive_max": c.exhaustive_max, "window": c.window,
-         "min_pair_matches": c.min_pair_matches, "v": 2},
+         "min_pair_matches": c.min_pair_matches, "v": 2,
+         # the pairs themselves: how they were chosen is then in the fingerprint whatever the mode
+         **({} if mode == "exhaustive" else {"pairs": zlib.crc32(np.ascontiguousarray(ctx.pairs).tobytes())})},
     )
     hit = ctx.out.load_stage("matching", fp)
     if hit is not None:
@@ -385,7 +407,12 @@ def run_pipeline(
     from pipeline.parallel import make_executor
     # the products go to a staging folder and replace the previous ones only when complete: an
     # interrupted or failing run leaves the previous result (the cache is written in place)
-    with make_executor(config.workers, config.scheduler) as ctx.executor:
+    # BLAS on one thread for the whole run: its products are small (the bundle adjustments, the
+    # DLTs' SVDs, RANSAC batches), and OpenBLAS's threads made a 1000 x 12 SVD 38 ms instead of
+    # 0.12 ms on this loaded 2-core machine (the same bits: docs/BENCHMARKS.md, issue 14); the
+    # cores are used by the executor's tasks instead
+    with make_executor(config.workers, config.scheduler) as ctx.executor, \
+            threadpool_limits(limits=1, user_api="blas"):
         try:
             with out.transaction():
                 _run_stages(ctx)
