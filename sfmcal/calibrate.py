@@ -143,7 +143,77 @@ def _validate_common(image_size, method, seed) -> None:
     check_seed(seed)
 
 
-def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTION_TOLERANCES) -> _Problem:
+#: the manifolds of at most ``max(MANIFOLD_PAIRS_MIN, MANIFOLD_PAIRS_PER_VIEW * n)`` pairs are built:
+#: all of them up to 20 views (190 pairs, every set measured before issue 14), then a number
+#: linear in the views instead of n (n - 1) / 2 (780 at 40 views): :func:`select_manifold_pairs`
+MANIFOLD_PAIRS_MIN = 200
+MANIFOLD_PAIRS_PER_VIEW = 5
+#: every view keeps at least this many of its best pairs in the subset
+MANIFOLD_PAIRS_PER_VIEW_MIN = 3
+
+
+def max_manifold_pairs(n_views: int) -> int:
+    """The bound on the manifold pairs of ``n_views`` registered views."""
+    return max(MANIFOLD_PAIRS_MIN, MANIFOLD_PAIRS_PER_VIEW * int(n_views))
+
+
+def pair_parallax(cameras: np.ndarray, points: np.ndarray | None, pairs) -> np.ndarray:
+    """The median angle (radians) at the scene points between the rays to the two camera centres of
+    each pair, in the (quasi-affine, rounded) frame of the cameras (n, 3, 4) and points (4, m):
+    the conditioning score of :func:`select_manifold_pairs` — a pair whose views barely turn about
+    the scene gives a modulus manifold nearly through every plane (the seed's small-rotation
+    degeneracy). Without finite points, the distance between the centres. -> (len(pairs),)"""
+    from sfmcal.linalg import camera_center
+
+    C = np.array([camera_center(P) if np.all(np.isfinite(P)) else np.full(4, np.nan) for P in cameras])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        C = C[:, :3] / C[:, 3:]
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    X = None
+    if points is not None:
+        X = np.asarray(points, float)
+        finite = np.all(np.isfinite(X), axis=0) & (np.abs(X[3]) > 1e-12)
+        X = X[:3, finite] / X[3, finite]
+        if X.shape[1] > 500:  # an even subsample is plenty for a median
+            X = X[:, :: -(-X.shape[1] // 500)]
+    if X is None or X.shape[1] == 0:
+        return np.linalg.norm(C[pairs[:, 0]] - C[pairs[:, 1]], axis=1)
+    a = C[pairs[:, 0], :, None] - X[None]  # (P, 3, m)
+    b = C[pairs[:, 1], :, None] - X[None]
+    cos = np.sum(a * b, axis=1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+    return np.nan_to_num(np.median(np.arccos(np.clip(cos, -1.0, 1.0)), axis=1), nan=0.0)
+
+
+def select_manifold_pairs(pairs, score: np.ndarray, n_max: int,
+                          per_view_min: int = MANIFOLD_PAIRS_PER_VIEW_MIN) -> list:
+    """The bounded, well-conditioned subset of ``pairs`` whose manifolds are built.
+
+    The rule (checked by tests/test_calibrate_pairs.py): all pairs when there are at most
+    ``n_max``; else at most ``n_max`` of them: first each view's ``per_view_min`` pairs of highest
+    ``score`` (every view keeps constraints of its own), then the remaining pairs of highest score
+    until ``n_max``. Ties by the pair order; the result is in the order of ``pairs``."""
+    pairs = [tuple(p) for p in pairs]
+    if len(pairs) <= n_max:
+        return pairs
+    score = np.asarray(score, float)
+    order = np.argsort(-score, kind="stable")
+    keep = np.zeros(len(pairs), bool)
+    degree: dict = {}
+    for k in order:  # each view's best pairs first
+        i, j = pairs[k]
+        if degree.get(i, 0) < per_view_min or degree.get(j, 0) < per_view_min:
+            keep[k] = True
+            degree[i] = degree.get(i, 0) + 1
+            degree[j] = degree.get(j, 0) + 1
+    for k in order:
+        if keep.sum() >= n_max:
+            break
+        keep[k] = True
+    return [p for p, kept in zip(pairs, keep) if kept]
+
+
+def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTION_TOLERANCES,
+             points: np.ndarray | None = None) -> _Problem:
     registered = np.all(np.isfinite(cameras), axis=(1, 2))
     idx = np.flatnonzero(registered)
     if len(idx) < 3:
@@ -160,7 +230,10 @@ def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTI
         classes[(i, j)] = cls
         if cls in ("general", "turntable"):
             pairs.append((i, j))
-            manifolds.append(ModulusManifold(cams[i], cams[j], motion=cls))
+    n_max = max_manifold_pairs(len(idx))
+    if len(pairs) > n_max:  # a bounded subset (issue 14); up to the bound every pair, as before
+        pairs = select_manifold_pairs(pairs, pair_parallax(cameras, points, pairs), n_max)
+    manifolds = [ModulusManifold(cams[i], cams[j], motion=classes[(i, j)]) for i, j in pairs]
     if len(manifolds) < 3:
         counts = {c: list(classes.values()).count(c) for c in set(classes.values())}
         raise DegenerateError(
@@ -277,7 +350,7 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     rng = np.random.default_rng(seed)
     timings = {}
     t0 = time.perf_counter()
-    problem = _prepare(cameras, image_size)
+    problem = _prepare(cameras, image_size, points=points)
     problem.halfspace = feasible_region(cameras, points)
     timings["manifolds"] = time.perf_counter() - t0
 
