@@ -134,11 +134,16 @@ def cli() -> None:
                    "(sequential, cyclic), each with its 10 most similar by a vocabulary of the set's own "
                    "SIFT descriptors (retrieval, for unordered collections); auto: exhaustive up to 30 "
                    "images, retrieval beyond.")
+@click.option("--pair-streams", is_flag=True,
+              help="Give each image pair's two-view RANSAC a random stream of its own, so the two-view stage "
+                   "runs on the workers (--workers, --scheduler) too. It draws other samples than the default "
+                   "single stream: K differs slightly (0.04 px on sample_images).")
 @click.option("--profile", "profile_path", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Write a cProfile (pstats) file of the run to this path (this process only: use "
                    "--workers 1 to see the per-image and per-pair work in it).")
 def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, radial, camera_model, critical_motion,
-                accept_unverified, overwrite, quiet, verbose, workers, scheduler, pairs, profile_path) -> None:
+                accept_unverified, overwrite, quiet, verbose, workers, scheduler, pairs, pair_streams,
+                profile_path) -> None:
     """Calibrate the camera of the photographs in IMAGE_DIR and write the results to -o OUT."""
     logger = log_mod.configure(quiet=quiet, verbose=verbose)
     from pipeline.parallel import default_workers
@@ -146,7 +151,7 @@ def run_command(image_dir, out_dir, max_size, method, mesh, seed, refine_skew, r
                             radial=radial, camera_model=camera_model, critical_motion=critical_motion,
                             accept_unverified=accept_unverified,
                             workers=default_workers() if workers is None else workers, scheduler=scheduler,
-                            pairs=pairs)
+                            pairs=pairs, pair_streams=pair_streams)
     if profile_path is None:
         summary = run_pipeline(image_dir, out_dir, config, overwrite=overwrite)
     else:

@@ -73,6 +73,36 @@ def _one_thread(fn: Callable, shared: Any, item: Any) -> Any:
         return fn(shared, item)
 
 
+def _pool_child_init() -> None:
+    """In each forked worker: die with the parent (a killed run leaves no worker behind) and let
+    go of the output folder's lock, which the fork shared (else the lock outlives a killed run and
+    the next run into the folder is refused as "another run writing there")."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+        if os.getppid() != _PARENT_PID.get("pid"):  # the parent died before the line above
+            os._exit(1)
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
+    from pipeline.layout import LOCK_NAME
+
+    try:
+        fds = os.listdir("/proc/self/fd")
+    except OSError:  # pragma: no cover - no /proc
+        return
+    for fd in fds:
+        try:
+            if os.readlink(f"/proc/self/fd/{fd}").endswith("/" + LOCK_NAME):
+                os.close(int(fd))
+        except OSError:
+            pass
+
+
+_PARENT_PID: dict[str, int] = {}
+
+
 def _pool_task(args):
     fn, item = args
     return _one_thread(fn, _SHARED["data"], item)
@@ -142,8 +172,10 @@ class LocalPoolExecutor(Executor):
         if n <= 1 or "fork" not in mp.get_all_start_methods():
             return super()._map(fn, items, shared, stage)
         _SHARED["data"] = shared
+        _PARENT_PID["pid"] = os.getpid()
         try:
-            with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("fork")) as pool:
+            with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("fork"),
+                                     initializer=_pool_child_init) as pool:
                 futures = [pool.submit(_pool_task, (fn, it)) for it in items]
                 out = [f.result() for f in progress(futures, stage, total=len(futures))]
         finally:
