@@ -73,6 +73,10 @@ def make_pairs(
 VOCABULARY_WORDS = 1024
 VOCABULARY_SAMPLE_PER_IMAGE = 500
 KMEANS_ITERATIONS = 8
+#: at most this many descriptors train the vocabulary (fewer per image in a large set)
+VOCABULARY_TRAIN_MAX = 50_000
+#: an image's bag of words is made of its first (strongest) BAG_FEATURES descriptors
+BAG_FEATURES = 3000
 #: each image is paired with its RETRIEVAL_NEIGHBOURS most similar images (``--pairs retrieval``)
 RETRIEVAL_NEIGHBOURS = SEQUENTIAL_WINDOW
 
@@ -86,21 +90,26 @@ def retrieval_pairs(descriptors: list[np.ndarray], k: int = RETRIEVAL_NEIGHBOURS
     (Lloyd, ``KMEANS_ITERATIONS``, started from descriptors drawn with ``seed``) over at most ``sample`` descriptors of each image; every descriptor is
     assigned to its nearest word; each image becomes its tf-idf histogram (idf = log(N / images
     holding the word)), L2-normalised; each image is paired with the ``k`` images of highest cosine
-    similarity. The work is N * sample * words for the vocabulary and N^2 * words for the
-    similarities (a small dense product), against N^2 descriptor matchings for exhaustive pairs.
+    similarity. Each bag holds the image's first ``BAG_FEATURES`` descriptors (the strongest:
+    :func:`pipeline.features.extract_features` sorts them so), and at most
+    ``VOCABULARY_TRAIN_MAX`` descriptors train the vocabulary. The work is linear in N for the
+    vocabulary and the bags, N^2 * words for the similarities (one small dense product), against
+    N^2 descriptor matchings for exhaustive pairs.
     """
     n = len(descriptors)
     k = int(min(k, n - 1))
     if n < 2 or k < 1:
         return np.zeros((0, 2), np.int64)
     rng = np.random.default_rng([int(seed), 14])
+    sample = max(50, min(sample, VOCABULARY_TRAIN_MAX // n))  # the vocabulary's cost stays bounded
     picks = [d[rng.choice(len(d), min(len(d), sample), replace=False)] for d in descriptors if len(d)]
     train = np.concatenate(picks).astype(np.float32)
     centres = _kmeans(train, int(min(words, max(2, len(train) // 4))), rng)
     hist = np.zeros((n, len(centres)))
     for i, d in enumerate(descriptors):
         if len(d):
-            hist[i] = np.bincount(_nearest(np.asarray(d, np.float32), centres), minlength=len(centres))
+            d = np.asarray(d[:BAG_FEATURES], np.float32)  # the strongest (features come strongest first)
+            hist[i] = np.bincount(_nearest(d, centres), minlength=len(centres))
     df = np.count_nonzero(hist, axis=0)
     idf = np.log(n / np.maximum(df, 1))
     v = hist * idf
