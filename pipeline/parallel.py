@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import threading
 import uuid
 import zlib
 from collections.abc import Callable, Sequence
@@ -108,10 +109,32 @@ def _pool_task(args):
     return _one_thread(fn, _SHARED["data"], item)
 
 
-def _dask_task(fn: Callable, shared: Any, item: Any):
+#: in each dask worker: the shared data of the stages it works on, as plain pickle rebuilt it
+_WORKER_SHARED: dict[str, Any] = {}
+_WORKER_LOCK = threading.Lock()
+
+
+def _plain(obj: Any) -> Any:
+    """``obj`` rebuilt by plain pickle (protocol 4: every array copied into memory numpy
+    allocated). dask's own serialisation hands arrays over in its network buffers, whose other
+    alignment can change the last bit of numpy's vectorised loops (measured: K 1.6e-12 px off a
+    local run); rebuilt like this, the tasks see what a forked worker sees and K is the same bit
+    for bit."""
+    import pickle
+
+    return pickle.loads(pickle.dumps(obj, protocol=4))
+
+
+def _dask_task(fn: Callable, shared: Any, item: Any, shared_key: str | None = None):
     from distributed import get_worker
 
-    return _one_thread(fn, shared, item), get_worker().address
+    if shared_key is not None:
+        with _WORKER_LOCK:  # a worker may run several threads
+            if shared_key not in _WORKER_SHARED:
+                _WORKER_SHARED.clear()  # one stage at a time: the previous stage's data is done with
+                _WORKER_SHARED[shared_key] = _plain(shared)
+            shared = _WORKER_SHARED[shared_key]
+    return _one_thread(fn, shared, _plain(item)), get_worker().address
 
 
 class Executor:
@@ -214,8 +237,9 @@ class DaskExecutor(Executor):
             return [], []
         # one future for the whole object (scatter would split a list into one future per entry)
         shared_f = self.client.scatter([shared], broadcast=True, hash=False)[0] if shared is not None else None
-        futures = [self.client.submit(_dask_task, fn, shared_f, it, key=f"sfmcal-{stage}-{k}-{self.run_id}",
-                                      pure=False)
+        shared_key = None if shared_f is None else f"{stage}-{self.run_id}-{shared_f.key}"
+        futures = [self.client.submit(_dask_task, fn, shared_f, it, shared_key,
+                                      key=f"sfmcal-{stage}-{k}-{self.run_id}", pure=False)
                    for k, it in enumerate(items)]
         try:
             done = [f.result() for f in progress(futures, stage, total=len(futures))]
@@ -224,7 +248,8 @@ class DaskExecutor(Executor):
                 f.release()
             if shared_f is not None:
                 shared_f.release()
-        return [d[0] for d in done], [d[1] for d in done]
+        # the results rebuilt by plain pickle too, so this process computes on them as on a local run's
+        return [_plain(d[0]) for d in done], [d[1] for d in done]
 
     def describe(self) -> dict:
         return dict(super().describe(), scheduler=self.address)

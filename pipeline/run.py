@@ -404,7 +404,7 @@ def run_pipeline(
         image_dir=Path(image_dir), out=out, config=config, rng=np.random.default_rng(config.seed)
     )
     ctx.summary["config"] = asdict(config)
-    from pipeline.parallel import make_executor
+    from pipeline.parallel import SerialExecutor, make_executor
     # the products go to a staging folder and replace the previous ones only when complete: an
     # interrupted or failing run leaves the previous result (the cache is written in place)
     # BLAS on one thread for the whole run: its products are small (the bundle adjustments, the
@@ -414,7 +414,9 @@ def run_pipeline(
     with make_executor(config.workers, config.scheduler) as ctx.executor, \
             threadpool_limits(limits=1, user_api="blas"):
         try:
-            with out.transaction():
+            from sfmcal.calibrate import use_mapper
+            # the calibrator's grids and SURFIT triples go to the executor too (same result)
+            with out.transaction(), use_mapper(ctx.map if not isinstance(ctx.executor, SerialExecutor) else None):
                 _run_stages(ctx)
         finally:
             ctx.summary["parallel"] = ctx.executor.describe()

@@ -27,6 +27,8 @@ A critical motion (every view rotating about one axis) cannot give the full K: w
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import itertools
 import math
 import time
@@ -141,6 +143,29 @@ def _validate_common(image_size, method, seed) -> None:
     check_image_size(image_size)
     check_choice("self-calibration method", method, METHODS)
     check_seed(seed)
+
+
+#: the ``mapper(fn, items, shared=, stage=)`` that runs the calibrator's independent work (the
+#: manifold grids per pair, the SURFIT triples) as tasks; None: a loop here (:func:`use_mapper`)
+_MAPPER: contextvars.ContextVar = contextvars.ContextVar("sfmcal_calibrate_mapper", default=None)
+
+
+@contextlib.contextmanager
+def use_mapper(mapper):
+    """Within the block, the calibrator hands its grids and SURFIT triples to ``mapper(fn, items,
+    shared=, stage=)`` (which must return ``[fn(shared, item) for item in items]``, in order — a
+    pool or a dask cluster: :mod:`pipeline.parallel`). The result is the same as without it."""
+    token = _MAPPER.set(mapper)
+    try:
+        yield
+    finally:
+        _MAPPER.reset(token)
+
+
+def _grid_task(shared, manifold) -> np.ndarray:
+    """One manifold's grid (a task): shared = (grid size, halfspace)."""
+    n, halfspace = shared
+    return _grid(manifold, n, halfspace)
 
 
 #: the manifolds of at most ``max(MANIFOLD_PAIRS_MIN, MANIFOLD_PAIRS_PER_VIEW * n)`` pairs are built:
@@ -360,7 +385,11 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
         raw = _modulus_lm(problem, rng)
         sources = [("lm",)] * len(raw)
     else:
-        grids = [_grid(m, grid_size, problem.halfspace) for m in problem.manifolds]
+        mapper = _MAPPER.get()
+        if mapper is None:
+            grids = [_grid(m, grid_size, problem.halfspace) for m in problem.manifolds]
+        else:
+            grids = mapper(_grid_task, problem.manifolds, shared=(grid_size, problem.halfspace), stage="grids")
         timings["grids"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         raw, sources = _intersect(problem, grids, method, rng, mcmc_iterations=mcmc_iterations,
@@ -575,7 +604,7 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
     if method == "surfit":  # ransac_iterations: None for the default (all triples if few, else 20)
         from sfmcal.intersect.surfit import surfit_ransac
         cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng, n_iters=ransac_iterations,
-                              max_all_triples=SURFIT_TRIPLES)
+                              max_all_triples=SURFIT_TRIPLES, mapper=_MAPPER.get())
         return cands.points, [tuple(t) for t in cands.triples]
     if method == "mcmc":
         from sfmcal.intersect.mcmc import mcmc_intersect

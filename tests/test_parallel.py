@@ -3,10 +3,11 @@
 - the executors return every task's result in task order, and a task's random stream depends on
   its key only (not on the order or the process it runs in);
 - the forked local pool gives the loop's matches bit for bit;
-- ``sfmcal run --scheduler tcp://127.0.0.1:PORT`` on a dask ``LocalCluster`` of two worker
-  processes gives the K of a run in this process bit for bit, with every per-image and per-pair
-  stage (features, matching, two-view with per-pair streams) the same, and the workers' own
-  logs show they ran those tasks.
+- a run on a dask ``LocalCluster`` of two worker processes (``PipelineConfig(scheduler=...)``, what
+  ``sfmcal run --scheduler tcp://127.0.0.1:PORT`` makes) gives the K of a run in this process bit for
+  bit, with every per-image and per-pair stage (features, matching, two-view with per-pair streams)
+  the same, and the workers' own logs show they ran those tasks and the calibrator's (manifold
+  grids, SURFIT triples).
 
 The input is small so the cluster test is fast: six of the sample images at 400 px, no mesh
 (a local run takes about 5 s).
@@ -107,6 +108,9 @@ def test_dask_local_cluster_same_k_and_workers_ran_the_tasks(tiny_images, tmp_pa
     assert sum(k.startswith("sfmcal-features-") for k in keys) == 6
     assert sum(k.startswith("sfmcal-matching-") for k in keys) == n_pairs == 15
     assert sum(k.startswith("sfmcal-two_view-") for k in keys) == summary["pairs_matched"]
+    # the calibrator's manifold grids (one per pair it uses) and SURFIT triples went there too
+    assert sum(k.startswith("sfmcal-grids-") for k in keys) == summary["calibration_pairs"] > 0
+    assert sum(k.startswith("sfmcal-surfit-") for k in keys) == summary["parallel"]["stages"]["surfit"]["tasks"] > 0
     assert all(ks for ks in ran.values()), f"a worker ran nothing: {ran}"
     par = summary["parallel"]
     assert par["engine"] == "dask" and par["stages"]["features"]["tasks"] == 6

@@ -432,6 +432,12 @@ def sum_distance_score(grids: Sequence[np.ndarray], wrap: tuple[bool, bool] = (F
     return score
 
 
+def _triple_task(shared, t) -> SurfitResult:
+    """The mutual intersections of one triple ``t`` of ``shared = (grids, wrap)`` (a task)."""
+    grids, wrap = shared
+    return mutual_intersections(grids[t[0]], grids[t[1]], grids[t[2]], wrap)
+
+
 def surfit_ransac(
     grids: Sequence[np.ndarray],
     score: Callable[[np.ndarray], float] | None,
@@ -439,6 +445,7 @@ def surfit_ransac(
     n_iters: int | None = None,
     wrap: tuple[bool, bool] = (False, False),
     max_all_triples: int = 20,
+    mapper: Callable | None = None,
 ) -> SurfitCandidates:
     """RANSAC over triples of manifolds, every mutual intersection point scored (seed Fig. 7, Alg. E).
 
@@ -448,6 +455,9 @@ def surfit_ransac(
     ``max_all_triples`` of them, otherwise 20); a triple is never drawn twice.
     returns :class:`SurfitCandidates` with all points of all triples tried, sorted by score
     (empty if no triple intersects; the caller decides whether that is a failure).
+    mapper: optional ``mapper(fn, items, shared=, stage=)`` returning ``[fn(shared, item) ...]`` in
+    item order (e.g. a pool or a dask cluster: :mod:`pipeline.parallel`); the triples' intersections
+    are then computed as tasks, with the same result (the triples are drawn before, here).
     """
     n = len(grids)
     if n < 3:
@@ -461,8 +471,11 @@ def surfit_ransac(
         pick = rng.choice(len(triples), size=n_iters, replace=False)
         triples = [triples[i] for i in pick]
     pts, scs, tri, gcs = [], [], [], []
-    for t in triples:
-        res = mutual_intersections(grids[t[0]], grids[t[1]], grids[t[2]], wrap)
+    if mapper is None:
+        found = [_triple_task((grids, wrap), t) for t in triples]
+    else:
+        found = mapper(_triple_task, triples, shared=(list(grids), wrap), stage="surfit")
+    for t, res in zip(triples, found):
         for p, gc in zip(res.points, res.grid_coords):
             pts.append(p)
             scs.append(float(score(p)))
