@@ -135,8 +135,7 @@ def _kmeans(x: np.ndarray, n_words: int, rng: np.random.Generator, iterations: i
     for _ in range(iterations):
         w = _nearest(x, centres)
         counts = np.bincount(w, minlength=n_words)
-        sums = np.zeros_like(centres)
-        np.add.at(sums, w, x)
+        sums = coo_matrix((np.ones(len(x), np.float32), (w, np.arange(len(x)))), shape=(n_words, len(x))).tocsr() @ x
         full = counts > 0
         centres[full] = sums[full] / counts[full, None]
     return centres

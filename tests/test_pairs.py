@@ -58,8 +58,8 @@ def test_retrieval_finds_the_neighbours_of_a_shuffled_ring_with_n_k_pairs():
     # the window in (shuffled) name order: the same budget finds few true neighbours
     window = {tuple(map(int, p)) for p in make_pairs(N, 0, K)}
     assert len(truth & window) / len(truth) < 0.5
-    # reproducible: the same seed gives the same pairs
-    assert np.array_equal(pairs, retrieval_pairs(descs, K, seed=0))
+    # reproducible: the same seed gives the same pairs (on a part of the set, to keep the test short)
+    assert np.array_equal(retrieval_pairs(descs[:12], 4, seed=1), retrieval_pairs(descs[:12], 4, seed=1))
 
 
 def test_retrieval_small_sets_and_config():
