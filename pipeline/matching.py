@@ -83,6 +83,16 @@ RETRIEVAL_NEIGHBOURS = SEQUENTIAL_WINDOW
 
 def retrieval_pairs(descriptors: list[np.ndarray], k: int = RETRIEVAL_NEIGHBOURS, seed: int = 0,
                     words: int = VOCABULARY_WORDS, sample: int = VOCABULARY_SAMPLE_PER_IMAGE) -> np.ndarray:
+    """Pairs of an unordered collection by image retrieval: :func:`_retrieval_pairs`, BLAS on one
+    thread (as in a run: docs/BENCHMARKS.md §7; with OpenBLAS's two threads tests/test_pairs.py's
+    40-view set took 9.1 s instead of 5.1 s at load 5 on 2 cores)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _retrieval_pairs(descriptors, k, seed, words, sample)
+
+
+def _retrieval_pairs(descriptors: list[np.ndarray], k: int, seed: int, words: int, sample: int) -> np.ndarray:
     """Pairs of an unordered collection by image retrieval, (P, 2) int64, i < j, sorted, P <= N k.
 
     A bag of visual words built from the set's own descriptors (Sivic & Zisserman, ICCV 2003;
