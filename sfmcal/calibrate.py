@@ -108,6 +108,8 @@ class _Problem:
     classes: dict
     manifolds: list
     halfspace: np.ndarray | None = None  # (m, 3): the plane at infinity has a.x < 1 for each row
+    # the pairs of the constrained fit: all pairs, or the bounded subset when one was taken
+    fit_pairs: list | None = None
 
 
 def feasible_region(cameras: np.ndarray, points: np.ndarray | None) -> np.ndarray:
@@ -170,7 +172,9 @@ def _grid_task(shared, manifold) -> np.ndarray:
 
 #: the manifolds of at most ``max(MANIFOLD_PAIRS_MIN, MANIFOLD_PAIRS_PER_VIEW * n)`` pairs are built:
 #: all of them up to 20 views (190 pairs, every set measured before issue 14), then a number
-#: linear in the views instead of n (n - 1) / 2 (780 at 40 views): :func:`select_manifold_pairs`
+#: linear in the views instead of n (n - 1) / 2 (780 at 40 views): :func:`select_manifold_pairs`;
+#: when the subset is taken, the constrained (critical-motion) fit uses it too. The goodness
+#: ranking and the polish keep every pair (their cost is per candidate, small)
 MANIFOLD_PAIRS_MIN = 200
 MANIFOLD_PAIRS_PER_VIEW = 5
 #: every view keeps at least this many of its best pairs in the subset
@@ -256,15 +260,20 @@ def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTI
         if cls in ("general", "turntable"):
             pairs.append((i, j))
     n_max = max_manifold_pairs(len(idx))
+    fit_pairs = all_pairs
     if len(pairs) > n_max:  # a bounded subset (issue 14); up to the bound every pair, as before
         pairs = select_manifold_pairs(pairs, pair_parallax(cameras, points, pairs), n_max)
+        # the constrained fit scores 20 000 start planes on its pairs: on the subset too (at 40
+        # views it was 110 s of the stage on all 780 pairs)
+        fit_pairs = list(pairs)
     manifolds = [ModulusManifold(cams[i], cams[j], motion=classes[(i, j)]) for i, j in pairs]
     if len(manifolds) < 3:
         counts = {c: list(classes.values()).count(c) for c in set(classes.values())}
         raise DegenerateError(
             f"only {len(manifolds)} view pairs move generally enough for self-calibration "
             f"(need 3; pair motions: {counts}): take photos from more varied positions and angles")
-    return _Problem(cams, T, tuple(image_size), registered, all_pairs, pairs, classes, manifolds)
+    return _Problem(cams, T, tuple(image_size), registered, all_pairs, pairs, classes, manifolds,
+                    fit_pairs=fit_pairs)
 
 
 def _grid(man: ModulusManifold, n: int, halfspace: np.ndarray | None = None) -> np.ndarray:
@@ -499,7 +508,8 @@ def _constrained_fit(problem: _Problem, cameras: np.ndarray, raw, timings: dict,
     t0 = time.perf_counter()
     try:
         K, a, metric, cost = constrained_calibration(cameras, problem.cameras, problem.T, problem.image_size,
-                                                     problem.all_pairs, np.asarray(raw, float).reshape(-1, 3),
+                                                     problem.fit_pairs or problem.all_pairs,
+                                                     np.asarray(raw, float).reshape(-1, 3),
                                                      problem.registered, problem.halfspace)
     except CalibrationError as err2:
         if err is None:
