@@ -69,6 +69,88 @@ def make_pairs(
     return np.stack([i, j], axis=1).astype(np.int64).reshape(-1, 2)
 
 
+#: the vocabulary of :func:`retrieval_pairs`: words, descriptors sampled per image to build it
+VOCABULARY_WORDS = 1024
+VOCABULARY_SAMPLE_PER_IMAGE = 500
+KMEANS_ITERATIONS = 8
+#: at most this many descriptors train the vocabulary (fewer per image in a large set)
+VOCABULARY_TRAIN_MAX = 50_000
+#: an image's bag of words is made of its first (strongest) BAG_FEATURES descriptors
+BAG_FEATURES = 3000
+#: each image is paired with its RETRIEVAL_NEIGHBOURS most similar images (``--pairs retrieval``)
+RETRIEVAL_NEIGHBOURS = SEQUENTIAL_WINDOW
+
+
+def retrieval_pairs(descriptors: list[np.ndarray], k: int = RETRIEVAL_NEIGHBOURS, seed: int = 0,
+                    words: int = VOCABULARY_WORDS, sample: int = VOCABULARY_SAMPLE_PER_IMAGE) -> np.ndarray:
+    """Pairs of an unordered collection by image retrieval: :func:`_retrieval_pairs`, BLAS on one
+    thread (as in a run: docs/BENCHMARKS.md §9; with OpenBLAS's two threads tests/test_pairs.py's
+    40-view set took 9.1 s instead of 5.1 s at load 5 on 2 cores)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _retrieval_pairs(descriptors, k, seed, words, sample)
+
+
+def _retrieval_pairs(descriptors: list[np.ndarray], k: int, seed: int, words: int, sample: int) -> np.ndarray:
+    """Pairs of an unordered collection by image retrieval, (P, 2) int64, i < j, sorted, P <= N k.
+
+    A bag of visual words built from the set's own descriptors (Sivic & Zisserman, ICCV 2003;
+    COLMAP's vocabulary-tree matching is the same idea at scale): ``words`` centres by k-means
+    (Lloyd, ``KMEANS_ITERATIONS``, started from descriptors drawn with ``seed``) over at most ``sample`` descriptors of each image; every descriptor is
+    assigned to its nearest word; each image becomes its tf-idf histogram (idf = log(N / images
+    holding the word)), L2-normalised; each image is paired with the ``k`` images of highest cosine
+    similarity. Each bag holds the image's first ``BAG_FEATURES`` descriptors (the strongest:
+    :func:`pipeline.features.extract_features` sorts them so), and at most
+    ``VOCABULARY_TRAIN_MAX`` descriptors train the vocabulary. The work is linear in N for the
+    vocabulary and the bags, N^2 * words for the similarities (one small dense product), against
+    N^2 descriptor matchings for exhaustive pairs.
+    """
+    n = len(descriptors)
+    k = int(min(k, n - 1))
+    if n < 2 or k < 1:
+        return np.zeros((0, 2), np.int64)
+    rng = np.random.default_rng([int(seed), 14])
+    sample = max(50, min(sample, VOCABULARY_TRAIN_MAX // n))  # the vocabulary's cost stays bounded
+    picks = [d[rng.choice(len(d), min(len(d), sample), replace=False)] for d in descriptors if len(d)]
+    train = np.concatenate(picks).astype(np.float32)
+    centres = _kmeans(train, int(min(words, max(2, len(train) // 4))), rng)
+    hist = np.zeros((n, len(centres)))
+    for i, d in enumerate(descriptors):
+        if len(d):
+            d = np.asarray(d[:BAG_FEATURES], np.float32)  # the strongest (features come strongest first)
+            hist[i] = np.bincount(_nearest(d, centres), minlength=len(centres))
+    df = np.count_nonzero(hist, axis=0)
+    idf = np.log(n / np.maximum(df, 1))
+    v = hist * idf
+    v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+    sim = v @ v.T
+    np.fill_diagonal(sim, -np.inf)
+    nearest = np.argsort(-sim, axis=1, kind="stable")[:, :k]
+    ij = np.sort(np.stack([np.repeat(np.arange(n), k), nearest.reshape(-1)], axis=1), axis=1)
+    return np.unique(ij, axis=0).astype(np.int64).reshape(-1, 2)
+
+
+def _nearest(x: np.ndarray, centres: np.ndarray, block: int = 4096) -> np.ndarray:
+    """Index of the nearest centre of each row of x (Euclidean; blocks of rows, one product each)."""
+    c2 = np.einsum("ij,ij->i", centres, centres)
+    return np.concatenate([np.argmin(c2[None, :] - 2.0 * (x[s:s + block] @ centres.T), axis=1)
+                           for s in range(0, len(x), block)]) if len(x) else np.zeros(0, np.int64)
+
+
+def _kmeans(x: np.ndarray, n_words: int, rng: np.random.Generator, iterations: int = KMEANS_ITERATIONS) -> np.ndarray:
+    """Lloyd's k-means of the rows of x from ``n_words`` of them drawn by ``rng``; an emptied centre
+    keeps its place. -> (n_words, D)"""
+    centres = x[rng.choice(len(x), n_words, replace=False)].copy()
+    for _ in range(iterations):
+        w = _nearest(x, centres)
+        counts = np.bincount(w, minlength=n_words)
+        sums = coo_matrix((np.ones(len(x), np.float32), (w, np.arange(len(x)))), shape=(n_words, len(x))).tocsr() @ x
+        full = counts > 0
+        centres[full] = sums[full] / counts[full, None]
+    return centres
+
+
 def match_descriptors(
     desc_a: np.ndarray,
     desc_b: np.ndarray,
@@ -117,22 +199,36 @@ def match_descriptors(
     return np.stack([idx, nn[idx]], axis=1).astype(np.int64)
 
 
+def _match_task(descriptors: list, item) -> np.ndarray:
+    """One pair's matches (a task of :mod:`pipeline.parallel`): item = (i, j, ratio)."""
+    i, j, ratio = item
+    return match_descriptors(descriptors[i], descriptors[j], ratio=ratio)
+
+
 def match_pairs(
     descriptors: list[np.ndarray],
     pairs: np.ndarray,
     ratio: float = RATIO,
     min_matches: int = MIN_PAIR_MATCHES,
     names: list[str] | None = None,
+    mapper=None,
 ) -> dict[tuple[int, int], np.ndarray]:
     """Match every pair of ``pairs`` (P, 2); keep those with at least ``min_matches``.
 
     descriptors: one (N_i, 128) array per image. Returns ``{(i, j): (K, 2) int64}`` with rows
     (feature index in image i, feature index in image j), K >= min_matches.
+    mapper: ``mapper(fn, items, shared=, stage=)`` that runs the pairs as tasks
+    (:meth:`pipeline.run.Context.map`, any engine of :mod:`pipeline.parallel`); default a loop here.
     """
     out: dict[tuple[int, int], np.ndarray] = {}
     dropped = []
-    for i, j in progress([tuple(map(int, p)) for p in pairs], "matching", total=len(pairs)):
-        m = match_descriptors(descriptors[i], descriptors[j], ratio=ratio)
+    keys = [tuple(map(int, p)) for p in pairs]
+    items = [(i, j, float(ratio)) for i, j in keys]
+    if mapper is None:
+        found = [_match_task(descriptors, it) for it in progress(items, "matching", total=len(items))]
+    else:
+        found = mapper(_match_task, items, shared=list(descriptors), stage="matching")
+    for (i, j), m in zip(keys, found):
         label = f"{names[i]}-{names[j]}" if names else f"{i}-{j}"
         log.debug(f"pair {label}: {len(m)} matches")
         if len(m) >= min_matches:

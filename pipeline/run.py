@@ -31,12 +31,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from pipeline import features as features_mod
 from pipeline import images as images_mod
 from pipeline import matching as matching_mod
 from pipeline.layout import OutputDir, fingerprint
-from pipeline.log import get_logger, progress
+from pipeline.log import get_logger
 from sfmcal.errors import EXIT_INTERNAL, EXIT_USAGE, SfmcalError
 
 log = get_logger("run")
@@ -44,6 +45,9 @@ log = get_logger("run")
 METHODS = ("surfit", "voting", "mcmc", "kruppa-voting", "kruppa-mcmc", "modulus-lm")
 MESHES = ("poisson", "bpa", "none")
 
+
+#: the choices of ``--pairs`` (the first is the default)
+PAIRS = ("auto", "exhaustive", "sequential", "retrieval")
 
 #: the choices of ``--critical-motion`` (the first is the default)
 CRITICAL_MOTION = ("constrain", "fail")
@@ -81,6 +85,19 @@ class PipelineConfig:
     colmap_text: the COLMAP model in text rather than binary form (``--colmap-text``).
     undistort: also write undistorted images and a PINHOLE model in ``OUT/undistorted``
     (``--undistort``, :mod:`pipeline.undistort`).
+    workers: processes of this machine for the per-image and per-pair work (``--workers``; 1: this
+    process alone; the command line's default is every core); scheduler: the address of a
+    dask.distributed scheduler that runs that work instead (``--scheduler``). Neither changes a
+    result (:mod:`pipeline.parallel`), so neither enters a stage's fingerprint.
+    pairs: which image pairs are matched (``--pairs``): "exhaustive" (all), "sequential" (the cyclic
+    window of ``window`` in name order, for a walk or a turntable), "retrieval" (each image with its
+    ``window`` most similar by a vocabulary of the set's own descriptors, for an unordered
+    collection: :func:`pipeline.matching.retrieval_pairs`), "auto" (default): exhaustive up to
+    ``exhaustive_max`` images, retrieval beyond.
+    pair_streams: give each image pair's two-view RANSAC a random stream of its own, so the
+    two-view stage runs as tasks on the executor too; off by default because it draws other
+    samples than the single stream of earlier versions (K on sample_images moves by 0.04 px):
+    :func:`pipeline.two_view.estimate_two_view`.
     """
 
     max_size: int = images_mod.DEFAULT_MAX_SIZE
@@ -100,6 +117,10 @@ class PipelineConfig:
     scale_distance: tuple | None = None
     colmap_text: bool = False
     undistort: bool = False
+    workers: int = 1
+    scheduler: str | None = None
+    pair_streams: bool = False
+    pairs: str = "auto"
 
     def __post_init__(self) -> None:
         if self.radial and self.camera_model == "auto":
@@ -110,12 +131,16 @@ class PipelineConfig:
         if self.critical_motion not in CRITICAL_MOTION:
             raise SfmcalError(f"unknown --critical-motion {self.critical_motion!r}; choose one of "
                               f"{', '.join(CRITICAL_MOTION)}", EXIT_USAGE)
+        if self.pairs not in PAIRS:
+            raise SfmcalError(f"unknown --pairs {self.pairs!r}; choose one of {', '.join(PAIRS)}", EXIT_USAGE)
         if self.method not in METHODS:
             raise SfmcalError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}", EXIT_USAGE)
         if self.mesh not in MESHES:
             raise SfmcalError(f"unknown --mesh {self.mesh!r}; choose one of {', '.join(MESHES)}", EXIT_USAGE)
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise SfmcalError(f"--seed must be a whole number >= 0, got {self.seed!r}", EXIT_USAGE)
+        if isinstance(self.workers, bool) or not isinstance(self.workers, (int, np.integer)) or self.workers < 1:
+            raise SfmcalError(f"--workers must be a whole number >= 1, got {self.workers!r}", EXIT_USAGE)
 
 
 @dataclass
@@ -155,6 +180,15 @@ class Context:
     fingerprints: dict = field(default_factory=dict)
     cached: list = field(default_factory=list)
     summary: dict = field(default_factory=dict)
+    executor: Any = None
+
+    def map(self, fn: Callable, items, shared: Any = None, stage: str = "tasks") -> list:
+        """``[fn(shared, item) for item in items]`` on the run's executor (:mod:`pipeline.parallel`;
+        this process alone when there is none)."""
+        if self.executor is None:
+            from pipeline.parallel import SerialExecutor
+            self.executor = SerialExecutor()
+        return self.executor.map(fn, items, shared=shared, stage=stage)
 
     def stage_rng(self, name: str) -> np.random.Generator:
         """A Generator of its own for stage ``name``, seeded by ``(config.seed, name)``.
@@ -202,6 +236,12 @@ def images_stage(ctx: Context) -> None:
     )
 
 
+def _features_task(max_features: int, item) -> features_mod.Features:
+    """One image's features (a task of :mod:`pipeline.parallel`): item = (grey, colour)."""
+    grey, colour = item
+    return features_mod.extract_features(grey, colour, max_features=max_features)
+
+
 def features_stage(ctx: Context) -> None:
     """SIFT + RootSIFT per image; cached as ``cache/features.*``."""
     fp = ctx.stage_fingerprint("features", {"max_features": ctx.config.max_features, "v": 2})
@@ -211,10 +251,8 @@ def features_stage(ctx: Context) -> None:
         ctx.cached.append("features")
     else:
         ims = ctx.images
-        ctx.features = [
-            features_mod.extract_features(ims.grey[k], ims.colour[k], max_features=ctx.config.max_features)
-            for k in progress(range(len(ims)), "features", total=len(ims))
-        ]
+        ctx.features = ctx.map(_features_task, [(ims.grey[k], ims.colour[k]) for k in range(len(ims))],
+                               shared=ctx.config.max_features, stage="features")
         ctx.out.save_stage(
             "features", features_mod.pack_features(ctx.features), {"names": ims.names}, fingerprint=fp
         )
@@ -226,11 +264,21 @@ def features_stage(ctx: Context) -> None:
 def matching_stage(ctx: Context) -> None:
     """Pair list, ratio + mutual matching, connectivity check; cached as ``cache/matching.*``."""
     c = ctx.config
-    ctx.pairs = matching_mod.make_pairs(len(ctx.images), c.exhaustive_max, c.window)
+    n = len(ctx.images)
+    mode = getattr(c, "pairs", "auto")
+    if mode == "auto":
+        mode = "exhaustive" if n <= c.exhaustive_max else "retrieval"
+    if mode == "retrieval":
+        ctx.pairs = matching_mod.retrieval_pairs([f.descriptors for f in ctx.features], c.window, seed=c.seed)
+    else:
+        ctx.pairs = matching_mod.make_pairs(n, n if mode == "exhaustive" else 0, c.window)
+    ctx.summary["pair_selection"] = mode
     fp = ctx.stage_fingerprint(
         "matching",
         {"ratio": c.ratio, "exhaustive_max": c.exhaustive_max, "window": c.window,
-         "min_pair_matches": c.min_pair_matches, "v": 2},
+         "min_pair_matches": c.min_pair_matches, "v": 2,
+         # the pairs themselves: how they were chosen is then in the fingerprint whatever the mode
+         **({} if mode == "exhaustive" else {"pairs": zlib.crc32(np.ascontiguousarray(ctx.pairs).tobytes())})},
     )
     hit = ctx.out.load_stage("matching", fp)
     if hit is not None:
@@ -239,7 +287,7 @@ def matching_stage(ctx: Context) -> None:
     else:
         ctx.matches = matching_mod.match_pairs(
             [f.descriptors for f in ctx.features], ctx.pairs, ratio=c.ratio,
-            min_matches=c.min_pair_matches, names=ctx.images.names,
+            min_matches=c.min_pair_matches, names=ctx.images.names, mapper=ctx.map,
         )
         ctx.out.save_stage(
             "matching", matching_mod.pack_matches(ctx.matches), {"n_pairs_tried": len(ctx.pairs)},
@@ -366,10 +414,22 @@ def run_pipeline(
         image_dir=Path(image_dir), out=out, config=config, rng=np.random.default_rng(config.seed)
     )
     ctx.summary["config"] = asdict(config)
+    from pipeline.parallel import SerialExecutor, make_executor
     # the products go to a staging folder and replace the previous ones only when complete: an
     # interrupted or failing run leaves the previous result (the cache is written in place)
-    with out.transaction():
-        _run_stages(ctx)
+    # BLAS on one thread for the whole run: its products are small (the bundle adjustments, the
+    # DLTs' SVDs, RANSAC batches), and OpenBLAS's threads made a 1000 x 12 SVD 38 ms instead of
+    # 0.12 ms on this loaded 2-core machine (the same bits: docs/BENCHMARKS.md, issue 14); the
+    # cores are used by the executor's tasks instead
+    with make_executor(config.workers, config.scheduler) as ctx.executor, \
+            threadpool_limits(limits=1, user_api="blas"):
+        try:
+            from sfmcal.calibrate import use_mapper
+            # the calibrator's grids and SURFIT triples go to the executor too (same result)
+            with out.transaction(), use_mapper(ctx.map if not isinstance(ctx.executor, SerialExecutor) else None):
+                _run_stages(ctx)
+        finally:
+            ctx.summary["parallel"] = ctx.executor.describe()
     ctx.summary["timings"] = dict(ctx.timings)
     ctx.summary["cached"] = list(ctx.cached)
     return ctx.summary

@@ -27,6 +27,8 @@ A critical motion (every view rotating about one axis) cannot give the full K: w
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import itertools
 import math
 import time
@@ -106,6 +108,8 @@ class _Problem:
     classes: dict
     manifolds: list
     halfspace: np.ndarray | None = None  # (m, 3): the plane at infinity has a.x < 1 for each row
+    # the pairs of the constrained fit: all pairs, or the bounded subset when one was taken
+    fit_pairs: list | None = None
 
 
 def feasible_region(cameras: np.ndarray, points: np.ndarray | None) -> np.ndarray:
@@ -143,7 +147,102 @@ def _validate_common(image_size, method, seed) -> None:
     check_seed(seed)
 
 
-def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTION_TOLERANCES) -> _Problem:
+#: the ``mapper(fn, items, shared=, stage=)`` that runs the calibrator's independent work (the
+#: manifold grids per pair, the SURFIT triples) as tasks; None: a loop here (:func:`use_mapper`)
+_MAPPER: contextvars.ContextVar = contextvars.ContextVar("sfmcal_calibrate_mapper", default=None)
+
+
+@contextlib.contextmanager
+def use_mapper(mapper):
+    """Within the block, the calibrator hands its grids and SURFIT triples to ``mapper(fn, items,
+    shared=, stage=)`` (which must return ``[fn(shared, item) for item in items]``, in order — a
+    pool or a dask cluster: :mod:`pipeline.parallel`). The result is the same as without it."""
+    token = _MAPPER.set(mapper)
+    try:
+        yield
+    finally:
+        _MAPPER.reset(token)
+
+
+def _grid_task(shared, manifold) -> np.ndarray:
+    """One manifold's grid (a task): shared = (grid size, halfspace)."""
+    n, halfspace = shared
+    return _grid(manifold, n, halfspace)
+
+
+#: the manifolds of at most ``max(MANIFOLD_PAIRS_MIN, MANIFOLD_PAIRS_PER_VIEW * n)`` pairs are built:
+#: all of them up to 20 views (190 pairs, every set measured before issue 14), then a number
+#: linear in the views instead of n (n - 1) / 2 (780 at 40 views): :func:`select_manifold_pairs`;
+#: when the subset is taken, the constrained (critical-motion) fit uses it too. The goodness
+#: ranking and the polish keep every pair (their cost is per candidate, small)
+MANIFOLD_PAIRS_MIN = 200
+MANIFOLD_PAIRS_PER_VIEW = 5
+#: every view keeps at least this many of its best pairs in the subset
+MANIFOLD_PAIRS_PER_VIEW_MIN = 3
+
+
+def max_manifold_pairs(n_views: int) -> int:
+    """The bound on the manifold pairs of ``n_views`` registered views."""
+    return max(MANIFOLD_PAIRS_MIN, MANIFOLD_PAIRS_PER_VIEW * int(n_views))
+
+
+def pair_parallax(cameras: np.ndarray, points: np.ndarray | None, pairs) -> np.ndarray:
+    """The median angle (radians) at the scene points between the rays to the two camera centres of
+    each pair, in the (quasi-affine, rounded) frame of the cameras (n, 3, 4) and points (4, m):
+    the conditioning score of :func:`select_manifold_pairs` — a pair whose views barely turn about
+    the scene gives a modulus manifold nearly through every plane (the seed's small-rotation
+    degeneracy). Without finite points, the distance between the centres. -> (len(pairs),)"""
+    from sfmcal.linalg import camera_center
+
+    C = np.array([camera_center(P) if np.all(np.isfinite(P)) else np.full(4, np.nan) for P in cameras])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        C = C[:, :3] / C[:, 3:]
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    X = None
+    if points is not None:
+        X = np.asarray(points, float)
+        finite = np.all(np.isfinite(X), axis=0) & (np.abs(X[3]) > 1e-12)
+        X = X[:3, finite] / X[3, finite]
+        if X.shape[1] > 500:  # an even subsample is plenty for a median
+            X = X[:, :: -(-X.shape[1] // 500)]
+    if X is None or X.shape[1] == 0:
+        return np.linalg.norm(C[pairs[:, 0]] - C[pairs[:, 1]], axis=1)
+    a = C[pairs[:, 0], :, None] - X[None]  # (P, 3, m)
+    b = C[pairs[:, 1], :, None] - X[None]
+    cos = np.sum(a * b, axis=1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+    return np.nan_to_num(np.median(np.arccos(np.clip(cos, -1.0, 1.0)), axis=1), nan=0.0)
+
+
+def select_manifold_pairs(pairs, score: np.ndarray, n_max: int,
+                          per_view_min: int = MANIFOLD_PAIRS_PER_VIEW_MIN) -> list:
+    """The bounded, well-conditioned subset of ``pairs`` whose manifolds are built.
+
+    The rule (checked by tests/test_calibrate_pairs.py): all pairs when there are at most
+    ``n_max``; else at most ``n_max`` of them: first each view's ``per_view_min`` pairs of highest
+    ``score`` (every view keeps constraints of its own), then the remaining pairs of highest score
+    until ``n_max``. Ties by the pair order; the result is in the order of ``pairs``."""
+    pairs = [tuple(p) for p in pairs]
+    if len(pairs) <= n_max:
+        return pairs
+    score = np.asarray(score, float)
+    order = np.argsort(-score, kind="stable")
+    keep = np.zeros(len(pairs), bool)
+    degree: dict = {}
+    for k in order:  # each view's best pairs first
+        i, j = pairs[k]
+        if degree.get(i, 0) < per_view_min or degree.get(j, 0) < per_view_min:
+            keep[k] = True
+            degree[i] = degree.get(i, 0) + 1
+            degree[j] = degree.get(j, 0) + 1
+    for k in order:
+        if keep.sum() >= n_max:
+            break
+        keep[k] = True
+    return [p for p, kept in zip(pairs, keep) if kept]
+
+
+def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTION_TOLERANCES,
+             points: np.ndarray | None = None) -> _Problem:
     registered = np.all(np.isfinite(cameras), axis=(1, 2))
     idx = np.flatnonzero(registered)
     if len(idx) < 3:
@@ -160,13 +259,21 @@ def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTI
         classes[(i, j)] = cls
         if cls in ("general", "turntable"):
             pairs.append((i, j))
-            manifolds.append(ModulusManifold(cams[i], cams[j], motion=cls))
+    n_max = max_manifold_pairs(len(idx))
+    fit_pairs = all_pairs
+    if len(pairs) > n_max:  # a bounded subset (issue 14); up to the bound every pair, as before
+        pairs = select_manifold_pairs(pairs, pair_parallax(cameras, points, pairs), n_max)
+        # the constrained fit scores 20 000 start planes on its pairs: on the subset too (at 40
+        # views it was 110 s of the stage on all 780 pairs)
+        fit_pairs = list(pairs)
+    manifolds = [ModulusManifold(cams[i], cams[j], motion=classes[(i, j)]) for i, j in pairs]
     if len(manifolds) < 3:
         counts = {c: list(classes.values()).count(c) for c in set(classes.values())}
         raise DegenerateError(
             f"only {len(manifolds)} view pairs move generally enough for self-calibration "
             f"(need 3; pair motions: {counts}): take photos from more varied positions and angles")
-    return _Problem(cams, T, tuple(image_size), registered, all_pairs, pairs, classes, manifolds)
+    return _Problem(cams, T, tuple(image_size), registered, all_pairs, pairs, classes, manifolds,
+                    fit_pairs=fit_pairs)
 
 
 def _grid(man: ModulusManifold, n: int, halfspace: np.ndarray | None = None) -> np.ndarray:
@@ -277,7 +384,7 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     rng = np.random.default_rng(seed)
     timings = {}
     t0 = time.perf_counter()
-    problem = _prepare(cameras, image_size)
+    problem = _prepare(cameras, image_size, points=points)
     problem.halfspace = feasible_region(cameras, points)
     timings["manifolds"] = time.perf_counter() - t0
 
@@ -287,7 +394,11 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
         raw = _modulus_lm(problem, rng)
         sources = [("lm",)] * len(raw)
     else:
-        grids = [_grid(m, grid_size, problem.halfspace) for m in problem.manifolds]
+        mapper = _MAPPER.get()
+        if mapper is None:
+            grids = [_grid(m, grid_size, problem.halfspace) for m in problem.manifolds]
+        else:
+            grids = mapper(_grid_task, problem.manifolds, shared=(grid_size, problem.halfspace), stage="grids")
         timings["grids"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         raw, sources = _intersect(problem, grids, method, rng, mcmc_iterations=mcmc_iterations,
@@ -397,7 +508,8 @@ def _constrained_fit(problem: _Problem, cameras: np.ndarray, raw, timings: dict,
     t0 = time.perf_counter()
     try:
         K, a, metric, cost = constrained_calibration(cameras, problem.cameras, problem.T, problem.image_size,
-                                                     problem.all_pairs, np.asarray(raw, float).reshape(-1, 3),
+                                                     problem.fit_pairs or problem.all_pairs,
+                                                     np.asarray(raw, float).reshape(-1, 3),
                                                      problem.registered, problem.halfspace)
     except CalibrationError as err2:
         if err is None:
@@ -502,7 +614,7 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
     if method == "surfit":  # ransac_iterations: None for the default (all triples if few, else 20)
         from sfmcal.intersect.surfit import surfit_ransac
         cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng, n_iters=ransac_iterations,
-                              max_all_triples=SURFIT_TRIPLES)
+                              max_all_triples=SURFIT_TRIPLES, mapper=_MAPPER.get())
         return cands.points, [tuple(t) for t in cands.triples]
     if method == "mcmc":
         from sfmcal.intersect.mcmc import mcmc_intersect
