@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.export import COLMAP_PIXEL_OFFSET, Opener, atomic_open
+from pipeline.writers import COLMAP_PIXEL_OFFSET, Opener, atomic_open
 from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
 

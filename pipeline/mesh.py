@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 
 from sfmcal.errors import SfmcalError, EXIT_TOO_LITTLE_DATA, EXIT_USAGE
 
-from pipeline.export import Opener, atomic_open
+from pipeline.writers import Opener, atomic_open
 from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
 

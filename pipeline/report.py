@@ -36,7 +36,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
-from pipeline.export import Opener, atomic_open, camera_frusta
+from pipeline.writers import Opener, atomic_open, camera_frusta
 from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
 from sfmcal.errors import EXIT_INTERNAL, SfmcalError

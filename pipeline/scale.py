@@ -48,7 +48,7 @@ def normalising_similarity(rec: MetricReconstruction, extent: float = EXTENT,
     similarity has no rotation, so ``X' = s X + t`` is ``s (X - c)`` with ``c = -t / s``. With fewer
     than two registered cameras, or coincident centres, the points' percentile box is used (s makes
     its diagonal ``extent``, c its middle); if that is degenerate too, ``s = 1``."""
-    from pipeline.export import colmap_reconstruction
+    from pipeline.writers import colmap_reconstruction
 
     if int(rec.registered.sum()) >= 2:
         sim = colmap_reconstruction(rec, points=False).normalize(

@@ -147,7 +147,7 @@ def _unit_grid(f, n: int) -> np.ndarray:
 
 def _prepare_fs(Fs, image_size, tolerances=None):
     """Normalised F's of general motion and their manifolds; raises when fewer than 3 remain."""
-    from sfmcal.calibrate import CALIBRATION_MOTION_TOLERANCES
+    from sfmcal.results import CALIBRATION_MOTION_TOLERANCES
 
     tol = CALIBRATION_MOTION_TOLERANCES if tolerances is None else tolerances
     Fs = [np.asarray(F, float) for F in Fs]
@@ -246,7 +246,7 @@ def kruppa_self_calibration(Fs, image_size, method: str = "kruppa-mcmc", rng: np
     ``K/||K||`` in normalised coordinates, ``goodness`` the Kruppa rms residual (+ penalty if
     Eq. 18-19 fail), ``manifolds`` the indices into Fs). Raises CalibrationError / DegenerateError.
     """
-    from sfmcal.calibrate import Candidate
+    from sfmcal.results import Candidate
 
     if method not in ("kruppa-mcmc", "kruppa-voting"):
         raise SfmcalError(f"unknown Kruppa method {method!r}: use 'kruppa-mcmc' or 'kruppa-voting'", 2)
@@ -388,7 +388,7 @@ def upgrade_with_calibration(cameras: np.ndarray, K: np.ndarray,
 
 # ------------------------------------------------------------------------------- the API
 def _result(K, cands, details, method, cameras=None, n_views=None, extra_timings=None, points=None):
-    from sfmcal.calibrate import CalibrationResult
+    from sfmcal.results import CalibrationResult
 
     timings = dict(details.get("timings", {}))
     if extra_timings:
@@ -493,53 +493,3 @@ def calibrate_kruppa_tracks(tracks, image_size, method: str = "kruppa-mcmc", see
         result.extra["projective"] = rec
         result.extra["selected"] = sel
     return result
-
-
-# ------------------------------------------------------------------------------- benchmark
-def _benchmark(argv=None) -> None:
-    """``python -m sfmcal.kruppa_direct [--trials N] [--methods M,...]``: errors and times on §7.1 scenes
-    (wide lens, 1000x1000, object width 170 px) through :func:`sfmcal.calibrate_tracks`."""
-    import argparse
-
-    from sfmcal.calibrate import calibrate_tracks
-    from sfmcal.synthetic import random_scene
-
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--trials", type=int, default=10)
-    ap.add_argument("--methods", default="kruppa-mcmc,kruppa-voting")
-    ap.add_argument("--cases", default="3:0,4:0,5:0,5:1")
-    ap.add_argument("--lens", default="wide", choices=["wide", "medium"])
-    args = ap.parse_args(argv)
-
-    def err(K, K0):
-        return float(np.linalg.norm(K / np.linalg.norm(K) - K0 / np.linalg.norm(K0)))
-
-    print(f"lens: {args.lens}")
-    print("| method | views | noise px | trials | median err (direct) | err > 1e-4 | failures "
-          "| median err after BA | median s | max s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for method in args.methods.split(","):
-        for case in args.cases.split(","):
-            nv, noise = int(case.split(":")[0]), float(case.split(":")[1])
-            e, eba, ts, fails = [], [], [], 0
-            for seed in range(args.trials):
-                sc = random_scene(np.random.default_rng(seed), nv, args.lens, noise=noise)
-                t0 = time.perf_counter()
-                try:
-                    r = calibrate_tracks(sc.tracks, sc.image_size, method=method, seed=seed)
-                except SfmcalError:
-                    fails += 1
-                    e.append(np.inf)
-                    eba.append(np.inf)
-                    ts.append(time.perf_counter() - t0)
-                    continue
-                ts.append(time.perf_counter() - t0)
-                e.append(err(r.K_self_calibration, sc.K))
-                eba.append(err(r.K, sc.K))
-            e = np.asarray(e)
-            print(f"| {method} | {nv} | {noise:g} | {args.trials} | {np.median(e):.2e} | {int(np.sum(e > 1e-4))} "
-                  f"| {fails} | {np.median(eba):.2e} | {np.median(ts):.2f} | {np.max(ts):.2f} |", flush=True)
-
-
-if __name__ == "__main__":
-    _benchmark()

@@ -201,7 +201,7 @@ def test_csv_round_trip_and_trial_major_plan(tmp_path):
 
 
 def test_bootstrap_median_ci_brackets_the_median_and_counts_failures_as_inf():
-    from pipeline.experiments.ml_bound import bootstrap_median_ci
+    from pipeline.experiments.seed import bootstrap_median_ci
 
     rng = np.random.default_rng(0)
     x = np.arange(1.0, 102.0)  # median 51

@@ -17,6 +17,7 @@ import pytest
 import trimesh
 
 import pipeline.export as export
+import pipeline.writers as writers
 from pipeline.export import (COLMAP_PIXEL_OFFSET, camera_frusta, colmap_camera, read_colmap_model,
                              write_cameras_ply, write_colmap_text, write_sparse_ply)
 from pipeline.layout import OutputDir, atomic_write
@@ -287,7 +288,7 @@ def test_interrupted_writes_leave_no_partial_file(rec, tmp_path, monkeypatch):
         raise KeyboardInterrupt
 
     # The header is already written to the temporary file when the body fails.
-    monkeypatch.setattr(export, "_vertex_records", boom)
+    monkeypatch.setattr(writers, "_vertex_records", boom)
     with pytest.raises(KeyboardInterrupt):
         write_sparse_ply(tmp_path / "sparse.ply", rec)
     with pytest.raises(KeyboardInterrupt):
@@ -501,7 +502,7 @@ def test_link_images_symlinks_or_copies_and_refuses_foreign_files(tmp_path, monk
     def no_links(*a, **k):
         raise OSError(1, "Operation not permitted")
 
-    monkeypatch.setattr(export.os, "symlink", no_links)
+    monkeypatch.setattr(writers.os, "symlink", no_links)
     out2 = OutputDir(tmp_path / "out2")
     folder, how = link_images(out2.path / "imgs", ["a.png", "b.png"], src, out=out2)
     assert how == "copy" and not (folder / "a.png").is_symlink()

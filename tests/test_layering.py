@@ -1,6 +1,7 @@
-"""The layering of the code (issue 15 item 6, first half): the library ``sfmcal`` never imports the
-application ``pipeline``, at module level or inside a function (found by reading every module's
-syntax tree, so an import that is never executed by the tests still counts)."""
+"""The layering of the code (issue 15 item 6): the library ``sfmcal`` never imports the application
+``pipeline``, and no module imports another that imports it back (directly or round a longer
+loop) — at module level or inside a function: found by reading every module's syntax tree, so an
+import that the tests never execute still counts."""
 
 from __future__ import annotations
 
@@ -44,3 +45,64 @@ def test_the_library_never_imports_the_application():
                  for p in sorted((ROOT / "sfmcal").rglob("*.py"))}
     offenders = {k: v for k, v in offenders.items() if v}
     assert not offenders, offenders
+
+
+def import_graph() -> dict[str, set[str]]:
+    """{module: the project's modules it imports} over sfmcal/ and pipeline/ (a name imported from
+    a module counts as that module; a package's __init__ is the package)."""
+    mods = {}
+    for pkg in ("sfmcal", "pipeline"):
+        for p in (ROOT / pkg).rglob("*.py"):
+            parts = p.relative_to(ROOT).with_suffix("").parts
+            mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p
+    graph = {}
+    for m, p in mods.items():
+        deps = set()
+        for d in imported_modules(p):
+            parts = d.split(".")
+            while parts and ".".join(parts) not in mods:
+                parts = parts[:-1]
+            if parts and ".".join(parts) != m:
+                deps.add(".".join(parts))
+        graph[m] = deps
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_cycle_finder_finds_a_loop():
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_cycles():
+    assert cycles(import_graph()) == []

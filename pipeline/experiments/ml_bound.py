@@ -35,25 +35,10 @@ import numpy as np
 
 from sfmcal.synthetic import LENS_WIDTH_FACTOR
 
-from pipeline.experiments.seed import DataSet, frobenius_error, trial_seed
+from pipeline.experiments.seed import DataSet, bootstrap_median_ci, frobenius_error, trial_seed
 
 FIELDS = ("trial", "noise", "n_points", "error_K_ml", "rms_ml", "rms_truth", "error_K_self_calibration",
           "error_K_ba", "rms_ba", "K_ba_vs_ml", "status", "message", "t_ml", "t_selfcal")
-
-
-def bootstrap_median_ci(x, rng: np.random.Generator, n_boot: int = 2000, level: float = 0.95):
-    """Median of x (n,) and its percentile-bootstrap interval: -> (median, lo, hi).
-
-    Non-finite values (failed trials) count as +inf, as in the experiment tables."""
-    x = np.asarray(x, float)
-    x = np.where(np.isfinite(x), x, np.inf)
-    if len(x) == 0:
-        return float("nan"), float("nan"), float("nan")
-    idx = rng.integers(0, len(x), size=(n_boot, len(x)))
-    meds = np.median(x[idx], axis=1)
-    a = (1.0 - level) / 2.0
-    lo, hi = np.quantile(meds, [a, 1.0 - a], method="inverted_cdf")  # no interpolation (inf-safe)
-    return float(np.median(x)), float(lo), float(hi)
 
 
 def ml_trial(task: tuple) -> dict:

@@ -596,11 +596,24 @@ def summary_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def bootstrap_median_ci(x, rng: np.random.Generator, n_boot: int = 2000, level: float = 0.95):
+    """Median of x (n,) and its percentile-bootstrap interval: -> (median, lo, hi).
+
+    Non-finite values (failed trials) count as +inf, as in the experiment tables."""
+    x = np.asarray(x, float)
+    x = np.where(np.isfinite(x), x, np.inf)
+    if len(x) == 0:
+        return float("nan"), float("nan"), float("nan")
+    idx = rng.integers(0, len(x), size=(n_boot, len(x)))
+    meds = np.median(x[idx], axis=1)
+    a = (1.0 - level) / 2.0
+    lo, hi = np.quantile(meds, [a, 1.0 - a], method="inverted_cdf")  # no interpolation (inf-safe)
+    return float(np.median(x)), float(lo), float(hi)
+
+
 def points_table(rows: list[dict]) -> str:
     """The ``points`` sweep in numbers (markdown): per point count, trials, failures, the median
     error of K_self_calibration and of K after BA (percentile-bootstrap 95 %, failures infinite)."""
-    from pipeline.experiments.ml_bound import bootstrap_median_ci
-
     lines = ["| method | points | noise (px) | trials | failed | median err K self-cal. (95 %) | "
              "median err K after BA (95 %) |", "|---|---|---|---|---|---|---|"]
     fmt = lambda m, lo, hi: "fail" if math.isinf(m) else f"{m:.2e} ({lo:.2e} - {hi:.2e})"
