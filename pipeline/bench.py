@@ -47,10 +47,6 @@ log = log_mod.get_logger("bench")
 #: stages whose seconds count toward the self-calibration alone (everything up to ``calibrate``)
 SELF_CALIBRATION_STAGES = ("images", "features", "matching", "two_view", "tracks", "projective", "calibrate")
 
-METRIC_KEYS = ("focal_error_percent", "fx_error_percent", "fy_error_percent", "principal_point_error_px",
-               "frobenius_error", "center_error_median", "center_error_max", "center_error_relative_median",
-               "rotation_error_median_deg", "rotation_error_max_deg", "similarity_scale", "registered", "total")
-
 
 @dataclass
 class SfmcalRun:

@@ -282,14 +282,6 @@ def colmap_K_to_ours(K_colmap: np.ndarray) -> np.ndarray:
     return K
 
 
-def our_K_to_colmap(K: np.ndarray) -> np.ndarray:
-    """``(3, 3)`` our K → COLMAP's convention (``cx + 0.5``, ``cy + 0.5``)."""
-    K = np.array(K, dtype=float)
-    K[0, 2] += 0.5
-    K[1, 2] += 0.5
-    return K
-
-
 def read_K_txt(k_file: Path, images_dir: Path) -> GroundTruth:
     """``K.txt``: a 3×3 matrix; intrinsics only (R, t, centers are ``None``)."""
     k_file = Path(k_file)

@@ -125,11 +125,6 @@ def configure(quiet: bool = False, verbose: bool = False) -> logging.Logger:
     return logger
 
 
-def is_quiet() -> bool:
-    """True after ``configure(quiet=True)``."""
-    return _state["quiet"]
-
-
 def is_verbose() -> bool:
     """True after ``configure(verbose=True)`` (and not quiet)."""
     return _state["verbose"]

@@ -136,12 +136,6 @@ def homogeneous(x: np.ndarray) -> np.ndarray:
     return np.concatenate([x, np.ones_like(x[..., :1])], axis=-1)
 
 
-def dehomogeneous(x: np.ndarray) -> np.ndarray:
-    """Divide by the last coordinate and drop it: (..., n+1) -> (..., n)."""
-    x = np.asarray(x, dtype=float)
-    return x[..., :-1] / x[..., -1:]
-
-
 def rotation_about_axis(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rodrigues rotation matrix about ``axis`` (any length) by ``angle`` radians.
 
