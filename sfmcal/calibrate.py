@@ -609,7 +609,7 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
         except CalibrationError:
             return np.zeros((0, 3)), []
         return np.asarray(res.point).reshape(-1, 3), [tuple(range(len(grids)))]
-    raise SfmcalError(f"unknown method {method!r}", 2)
+    raise InvalidArgumentError(f"method: unknown method {method!r}")
 
 
 def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, *,

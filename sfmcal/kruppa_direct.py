@@ -36,7 +36,7 @@ import time
 import numpy as np
 from scipy.optimize import least_squares
 
-from sfmcal.errors import CalibrationError, DegenerateError, EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import EXIT_TOO_LITTLE_DATA, CalibrationError, DegenerateError, InvalidArgumentError, SfmcalError
 from sfmcal.linalg import fundamental_from_cameras, left_null_vector, skew
 from sfmcal.manifolds import KruppaManifold, calibration_from_kruppa_vector, cell_centres, kruppa_vector
 from sfmcal.motion import classify_motion, normalising_transform
@@ -249,7 +249,7 @@ def kruppa_self_calibration(Fs, image_size, method: str = "kruppa-mcmc", rng: np
     from sfmcal.results import Candidate
 
     if method not in ("kruppa-mcmc", "kruppa-voting"):
-        raise SfmcalError(f"unknown Kruppa method {method!r}: use 'kruppa-mcmc' or 'kruppa-voting'", 2)
+        raise InvalidArgumentError(f"method: unknown Kruppa method {method!r}: use 'kruppa-mcmc' or 'kruppa-voting'")
     rng = np.random.default_rng(0) if rng is None else rng
     timings = {}
     t0 = time.perf_counter()
