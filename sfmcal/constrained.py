@@ -74,10 +74,18 @@ def constrained_residual(cameras_n: np.ndarray, pairs, x: np.ndarray) -> np.ndar
 MAX_STARTS = 12
 
 
+#: planes per block of :func:`constrained_costs`: the (block, F, pairs, 3, 3) intermediates stay
+#: in cache (templeRing's 20 000 start planes x 5 focals x 171 pairs were 1.2 GB at once)
+COST_BLOCK = 256
+
+
 def constrained_costs(cameras_n: np.ndarray, pairs, a: np.ndarray, f: np.ndarray) -> np.ndarray:
     """:func:`constrained_residual`'s sum of squares for every plane a (N, 3) x focal f (F,).
-    -> (N, F) (inf where undefined)."""
-    c = np.sum(rotation_errors(cameras_n, pairs, a, f) ** 2, axis=(-3, -2, -1))
+    -> (N, F) (inf where undefined). Evaluated in blocks of ``COST_BLOCK`` planes: each value is
+    computed exactly as in one batch (every operation is per matrix), only the memory differs."""
+    a = np.asarray(a, float).reshape(-1, 3)
+    c = np.concatenate([np.sum(rotation_errors(cameras_n, pairs, a[k:k + COST_BLOCK], f) ** 2, axis=(-3, -2, -1))
+                        for k in range(0, len(a), COST_BLOCK)]) if len(a) else np.zeros((0, np.size(f)))
     return np.where(np.isfinite(c), c, np.inf)
 
 

@@ -117,3 +117,19 @@ def test_a_plausible_stratified_K_on_a_critical_motion_is_set_aside():
     r = calibrate_cameras(rec.cameras, SIZE, method="modulus-lm", points=rec.points, critical_motion="constrain")
     assert "set aside" in r.extra["stratified_failure"] and r.extra["assumptions"] == list(ASSUMPTIONS)
     assert abs(r.K[0, 0] / 800.0 - 1) < 0.01
+
+
+def test_costs_in_blocks_are_the_costs_in_one_batch(monkeypatch):
+    """constrained_costs evaluates its planes in blocks (memory): every value bit for bit as in one batch."""
+    import sfmcal.constrained as constrained
+
+    rng = np.random.default_rng(3)
+    P = rng.normal(size=(6, 3, 4))
+    pairs = [(i, j) for i in range(6) for j in range(i + 1, 6)]
+    a = rng.normal(size=(1000, 3)) * 0.2
+    f = np.array([0.7, 1.0, 1.9])
+    blocked = constrained.constrained_costs(P, pairs, a, f)
+    monkeypatch.setattr(constrained, "COST_BLOCK", 10**9)
+    whole = constrained.constrained_costs(P, pairs, a, f)
+    assert blocked.shape == (1000, 3) and np.array_equal(blocked, whole)
+    assert constrained.constrained_costs(P, pairs, np.zeros((0, 3)), f).shape == (0, 3)
