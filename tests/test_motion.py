@@ -8,7 +8,7 @@ import sfmcal
 from sfmcal.epipolar import homography_dlt, normalized_eight_point
 from sfmcal.linalg import fundamental_from_cameras
 from sfmcal.motion import CLASSES, ESTIMATED_TOLERANCES, motion_ratios
-from sfmcal.motion_pairs import camera_pair
+from pipeline.experiments.motion_pairs import camera_pair
 from sfmcal import screw
 
 SIZE = (1024, 768)

@@ -41,7 +41,7 @@ from sfmcal.motion import (
     fit_constrained_fundamental,
     select_motion_class,
 )
-from sfmcal.motion_pairs import camera_pair
+from pipeline.experiments.motion_pairs import camera_pair
 from sfmcal.synthetic import turntable_scene
 
 K = np.array([[900.0, 2.0, 530.0], [0.0, 880.0, 371.0], [0.0, 0.0, 1.0]])

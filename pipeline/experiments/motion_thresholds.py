@@ -1,6 +1,6 @@
 """Measure the Table 2 test ratios on estimated matrices, to choose the classifier's tolerances.
 
-For each motion class of Table 1, random camera pairs (``sfmcal.motion_pairs``) view 200 points;
+For each motion class of Table 1, random camera pairs (``pipeline.experiments.motion_pairs``) view 200 points;
 the projections get uniform noise; F comes from the normalised 8-point algorithm (H from the
 normalised DLT for the homography classes); the ratios of ``sfmcal.motion.motion_ratios`` are
 measured in normalised image coordinates. Prints a markdown table of quantiles.
@@ -16,7 +16,7 @@ import numpy as np
 
 from sfmcal.epipolar import homography_dlt, normalized_eight_point
 from sfmcal.motion import CLASSES, ESTIMATED_TOLERANCES, classify_motion, motion_ratios
-from sfmcal.motion_pairs import camera_pair
+from pipeline.experiments.motion_pairs import camera_pair
 
 IMAGE_SIZE = (1024, 768)
 K = np.array([[900.0, 0.0, 530.0], [0.0, 880.0, 371.0], [0.0, 0.0, 1.0]])

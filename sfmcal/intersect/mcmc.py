@@ -49,7 +49,7 @@ uniform states and redrawing those on holes, without the redraw loop that cost u
 the calibrator's holey grids), and the best states' finishing walks run side by side
 (:func:`_finish_first`, the first success in order, as one after the other). 100 000 iterations
 (200 × 500, ``mu=8``) take about 40 ms CPU on one core instead of 110 ms, finish included
-(``python -m sfmcal.intersect.bench --quick``). 3-manifolds (Kruppa) run the general loop
+(``python -m pipeline.experiments.intersect_bench --quick``). 3-manifolds (Kruppa) run the general loop
 :func:`_chains_general` (each chain draws its own manifold; positions by
 :meth:`_Lattice.position`) and the sequential finish, unchanged (bit-identical results).
 """

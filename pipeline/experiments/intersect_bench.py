@@ -1,6 +1,6 @@
 """Timing and success-rate benchmark of the intersection algorithms on synthetic manifolds.
 
-Run ``python -m sfmcal.intersect.bench`` (``--quick`` for fewer repetitions). Prints one line
+Run ``python -m pipeline.experiments.intersect_bench`` (``--quick`` for fewer repetitions). Prints one line
 per case: wall-clock and CPU seconds (min and median over repetitions) and, where the
 algorithm is stochastic, how many seeds recovered the known point. Figures are recorded in
 docs/bench/intersect.md.
