@@ -226,6 +226,8 @@ def images_stage(ctx: Context) -> None:
     ims = images_mod.load_images(ctx.image_dir, max_size=ctx.config.max_size,
                                  colmap_text=bool(getattr(ctx.config, "colmap_text", False)))
     ctx.images = ims
+    from pipeline.scale import check_scale_distance
+    check_scale_distance(getattr(ctx.config, "scale_distance", None), list(ims.names))  # before any work
     ctx.stage_fingerprint("images", ims.fingerprint_parts())
     ctx.summary.update(
         images=list(ims.names),

@@ -66,6 +66,24 @@ def normalising_similarity(rec: MetricReconstruction, extent: float = EXTENT,
     return (extent / diag if diag > 0 and np.isfinite(diag) else 1.0), 0.5 * (lo + hi)
 
 
+def check_scale_distance(scale_distance, names: list[str]) -> None:
+    """Refuse a ``--scale-distance IMG_A IMG_B METRES`` that cannot work, before any work is done
+    (SfmcalError, exit 2): the names must be two different images of the set (``names``), the
+    distance positive. Whether both get registered is only known at the export
+    (:func:`metric_similarity`)."""
+    if not scale_distance:
+        return
+    a, b, metres = scale_distance
+    if not (np.isfinite(float(metres)) and float(metres) > 0):
+        raise SfmcalError(f"--scale-distance needs a positive distance in metres, got {metres}", EXIT_USAGE)
+    for name in (a, b):
+        if name not in names:
+            raise SfmcalError(f"--scale-distance: {name!r} is not one of the images ({', '.join(names[:8])}"
+                              f"{' …' if len(names) > 8 else ''}); give the file names of two of them", EXIT_USAGE)
+    if a == b:
+        raise SfmcalError("--scale-distance needs two different images", EXIT_USAGE)
+
+
 def metric_similarity(rec: MetricReconstruction, name_a: str, name_b: str, metres: float
                       ) -> tuple[float, np.ndarray]:
     """``(s, c)`` that makes the distance between the centres of images ``name_a`` and ``name_b``

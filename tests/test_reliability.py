@@ -473,6 +473,21 @@ def test_item7_colmap_text_cannot_carry_white_space(tmp_path):
     assert names == ["my"]
 
 
+def test_scale_distance_with_an_unknown_image_is_refused_before_any_work(tmp_path, capsys):
+    """--scale-distance names are checked against the image set at the images stage: a typo costs
+    no calibration (it used to surface at the export, after the whole run)."""
+    imgs = tmp_path / "imgs"
+    write_views(imgs, n=3, seed=2)
+    names = sorted(p.name for p in imgs.iterdir())
+    for args, what in (([names[0], "nope.png", "1.5"], "'nope.png' is not one of the images"),
+                       ([names[0], names[0], "1.5"], "two different images"),
+                       ([names[0], names[1], "-2"], "positive distance")):
+        rc, _, err = cli(capsys, "run", imgs, "-o", tmp_path / "out", "--scale-distance", *args)
+        line = one_error_line(err)
+        assert rc == EXIT_USAGE and what in line, (args, line)
+        assert not (tmp_path / "out").exists()
+
+
 # ----------------------------------------------------------------------------- item 8: the smaller ones
 
 
