@@ -59,7 +59,7 @@ def _candidate_points(candidates) -> np.ndarray:
 def stage(ctx) -> None:
     """The ``calibrate`` stage: fills ``ctx.calibration`` (CalibrationResult, working pixels)."""
     rec = ctx.projective
-    critical = getattr(ctx.config, "critical_motion", "fail")
+    critical = getattr(ctx.config, "critical_motion", default_critical_motion())
     fp = ctx.stage_fingerprint("calibrate", {"method": ctx.config.method, "seed": ctx.config.seed,
                                              "critical": critical, "v": 3})
     hit = ctx.out.load_stage("calibrate", fp)
@@ -101,3 +101,11 @@ def stage(ctx) -> None:
              f"best goodness {', '.join(f'{v:.3g}' for v in g)}")
     if "warning" in res.extra:
         log.warning(res.extra["warning"])
+
+
+def default_critical_motion() -> str:
+    """The run's default ``critical_motion`` (:class:`pipeline.run.PipelineConfig`'s), for a context
+    without a config field of that name (the library's own default is "fail")."""
+    from pipeline.run import PipelineConfig
+
+    return PipelineConfig.critical_motion

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.calibrate import default_critical_motion
 from pipeline.log import get_logger
 from sfmcal.bundle import BundleResult
 from sfmcal.distortion import distort_pixels, undistort_pixels
@@ -136,7 +137,7 @@ def _recalibrate(ctx, straight: np.ndarray):
     rec, sel = reconstruct(straight, ctx.stage_rng("projective"), ctx.images.size, names)
     rec.selected = sel
     cal = calibrate_cameras(rec.cameras, ctx.images.size, method=ctx.config.method, seed=ctx.config.seed,
-                            points=rec.points, critical_motion=getattr(ctx.config, "critical_motion", "fail"))
+                            points=rec.points, critical_motion=getattr(ctx.config, "critical_motion", default_critical_motion()))
     log.info(f"straight rays: projective RMS {rec.reprojection_rms:.2f} px; K_self_calibration fx {cal.K[0, 0]:.1f} "
              f"fy {cal.K[1, 1]:.1f} pp ({cal.K[0, 2]:.1f}, {cal.K[1, 2]:.1f}) (working px)")
     return rec, cal
