@@ -82,7 +82,7 @@ from pipeline.experiments.corpus import (  # noqa: F401  (parse_only: re-exporte
     git_commit,
     measure,
     parse_only,
-    write_ground_truth,
+    render_into,
 )
 from pipeline.experiments.distortion_corpus import _margin, _peer_cell, distortion_maps, peer_row
 from pipeline.layout import atomic_write
@@ -296,28 +296,14 @@ def render_view(scene, spec: ConsumerSpec, R, t, rng: np.random.Generator, K_ren
 
 
 def render_set(spec: ConsumerSpec, set_dir: Path) -> float | None:
-    """Render ``spec`` into ``set_dir`` unless it is there; returns seconds or None (cached)."""
-    set_dir = Path(set_dir)
-    gt = json.loads(json.dumps(spec.ground_truth()))
-    try:
-        if json.loads((set_dir / "ground_truth.json").read_text(encoding="utf-8")) == gt and all(
-                (set_dir / "images" / im["name"]).is_file() for im in gt["images"]):
-            return None
-    except (OSError, ValueError):
-        pass
-    t0 = time.perf_counter()
-    try:
-        (set_dir / "images").mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise SfmcalError(f"cannot create {set_dir}: {err}; choose another -o", EXIT_OUTPUT)
-    scene = ss.build_scene(spec.seed)
-    rng = np.random.default_rng([MASTER_SEED, spec.index, 1])  # the sensor noise
-    for k, (im, (R, t)) in enumerate(zip(gt["images"], spec.poses)):
-        ss._write_atomic(set_dir / "images" / im["name"], render_view(scene, spec, R, t, rng, spec.view_K_render(k)))
-    write_ground_truth(set_dir, gt)
-    seconds = time.perf_counter() - t0
-    log.info(f"consumer corpus: {spec.name} rendered ({spec.n_views} views, {spec.path}) in {seconds:.1f} s")
-    return seconds
+    """Render ``spec`` into ``set_dir`` unless it is there (:func:`pipeline.experiments.corpus.render_into`);
+    returns seconds or None (cached)."""
+    rng = np.random.default_rng([MASTER_SEED, spec.index, 1])  # the sensor noise, drawn view after view
+
+    def write_view(scene, k, path, R, t):
+        ss._write_atomic(path, render_view(scene, spec, R, t, rng, spec.view_K_render(k)))
+
+    return render_into(spec, set_dir, write_view, f"consumer corpus ({spec.n_views} views, {spec.path})")
 
 
 # ------------------------------------------------------------------------------- running

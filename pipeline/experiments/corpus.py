@@ -195,31 +195,41 @@ def write_ground_truth(scene_dir: Path, gt: dict) -> None:
         fh.write(json.dumps(gt, indent=2) + "\n")
 
 
-def render_scene(spec: SceneSpec, scene_dir: Path, force: bool = False) -> float | None:
-    """Render ``spec`` into ``scene_dir`` (images/, ground_truth.json, scene_par.txt).
+def render_into(spec, set_dir: Path, write_view, what: str, force: bool = False) -> float | None:
+    """Render a set of any corpus into ``set_dir`` (images/, ground_truth.json, scene_par.txt),
+    unless it is there (:func:`is_rendered`) or ``force``.
 
-    Returns the seconds it took, or None when the scene was already there (:func:`is_rendered`).
-    The images are written first and the ground truth last, each atomically, so an interrupted
-    render is redone.
+    spec: a spec with ``seed``, ``poses``, ``name`` and ``ground_truth()``; write_view(scene, k,
+    path, R, t): renders view k (of ``sample_scene.build_scene(spec.seed)``) and writes it to path,
+    atomically; what: the log line's words. The images are written first and the ground truth
+    last, so an interrupted render is redone. Returns the seconds it took, or None (cached).
     """
-    scene_dir = Path(scene_dir)
-    if not force and is_rendered(spec, scene_dir):
+    set_dir = Path(set_dir)
+    if not force and is_rendered(spec, set_dir):
         return None
     t0 = time.perf_counter()
-    images = scene_dir / "images"
+    images = set_dir / "images"
     try:
         images.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise SfmcalError(f"cannot create {images}: {err}; choose another -o", EXIT_OUTPUT)
     scene = ss.build_scene(spec.seed)
     gt = spec.ground_truth()
-    for im, (R, t) in zip(gt["images"], spec.poses):
-        image, _, _ = ss.render(scene, spec.K, R, t, spec.image_size, SUPERSAMPLE)
-        ss.write_png(images / im["name"], image)
-    write_ground_truth(scene_dir, gt)
+    for k, (im, (R, t)) in enumerate(zip(gt["images"], spec.poses)):
+        write_view(scene, k, images / im["name"], R, t)
+    write_ground_truth(set_dir, gt)
     seconds = time.perf_counter() - t0
-    log.info(f"corpus: {spec.name} rendered ({spec.n_views} views, {spec.path}) in {seconds:.1f} s")
+    log.info(f"{what}: {spec.name} rendered in {seconds:.1f} s")
     return seconds
+
+
+def render_scene(spec: SceneSpec, scene_dir: Path, force: bool = False) -> float | None:
+    """Render ``spec`` into ``scene_dir`` by :func:`render_into` (the pinhole renderer at K)."""
+    def write_view(scene, k, path, R, t):
+        image, _, _ = ss.render(scene, spec.K, R, t, spec.image_size, SUPERSAMPLE)
+        ss.write_png(path, image)
+
+    return render_into(spec, scene_dir, write_view, f"corpus ({spec.n_views} views, {spec.path})", force)
 
 
 # ------------------------------------------------------------------------------- running

@@ -41,7 +41,7 @@ from pipeline.experiments.corpus import (  # noqa: F401  (parse_only: re-exporte
     git_commit,
     measure,
     parse_only,
-    write_ground_truth,
+    render_into,
 )
 from pipeline.layout import atomic_write
 from pipeline.log import get_logger
@@ -164,27 +164,12 @@ def render_distorted(scene, spec: LensSpec, R, t) -> np.ndarray:
 
 
 def render_set(spec: LensSpec, set_dir: Path) -> float | None:
-    """Render ``spec`` into ``set_dir`` unless it is there; returns seconds or None (cached)."""
-    set_dir = Path(set_dir)
-    gt = json.loads(json.dumps(spec.ground_truth()))
-    try:
-        if json.loads((set_dir / "ground_truth.json").read_text(encoding="utf-8")) == gt and all(
-                (set_dir / "images" / im["name"]).is_file() for im in gt["images"]):
-            return None
-    except (OSError, ValueError):
-        pass
-    t0 = time.perf_counter()
-    try:
-        (set_dir / "images").mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise SfmcalError(f"cannot create {set_dir}: {err}; choose another -o", EXIT_OUTPUT)
-    scene = ss.build_scene(spec.seed)
-    for im, (R, t) in zip(gt["images"], spec.poses):
-        ss.write_png(set_dir / "images" / im["name"], render_distorted(scene, spec, R, t))
-    write_ground_truth(set_dir, gt)
-    seconds = time.perf_counter() - t0
-    log.info(f"distortion corpus: {spec.name} rendered in {seconds:.1f} s")
-    return seconds
+    """Render ``spec`` into ``set_dir`` unless it is there (:func:`pipeline.experiments.corpus.render_into`);
+    returns seconds or None (cached)."""
+    def write_view(scene, k, path, R, t):
+        ss.write_png(path, render_distorted(scene, spec, R, t))
+
+    return render_into(spec, set_dir, write_view, "distortion corpus")
 
 
 def run_set(spec: LensSpec, set_dir: Path) -> dict:
