@@ -259,11 +259,8 @@ def test_a_verified_result_lists_its_checks_in_calibration_json_and_the_report(t
 
 
 @pytest.mark.slow
-def test_the_sample_images_pass_every_check(tmp_path):
-    """`sfmcal run sample_images` (about 40 s): verified, every check passed."""
-    with pytest.raises(SystemExit) as e:
-        main(["run", str(ROOT / "sample_images"), "-o", str(tmp_path / "out"), "-q", "--mesh", "none"])
-    assert e.value.code == 0
-    doc = json.loads((tmp_path / "out" / "calibration.json").read_text())
+def test_the_sample_images_pass_every_check(sample_run):
+    """`sfmcal run sample_images` (conftest.py's run, shared): verified, every check passed."""
+    doc = json.loads((sample_run / "calibration.json").read_text())
     assert doc["verified"] is True, [c for c in doc["checks"] if not c["passed"]]
     assert {c["name"] for c in doc["checks"]} == ALL

@@ -2,7 +2,8 @@
 (issue 13's acceptance, on the sample images): the COLMAP project with pycolmap, transforms.json as
 nerfstudio reads it, camera.yaml with OpenCV's FileStorage, the scale, K_std, the undistorted project.
 
-One run (about 45 s) serves the whole module; the two-run mesh determinism is in the slow tier (a
+One run (about 45 s, conftest.py's ``sample_run``, shared with test_run_end_to_end.py and
+test_checks.py) serves the whole module; the two-run mesh determinism is in the slow tier (a
 second run, from the first's cache) — the same determinism across processes is tested fast on a
 synthetic scene in test_export.py.
 """
@@ -17,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.cli import main
 from pipeline.export import COLMAP_PIXEL_OFFSET
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,12 +25,8 @@ SAMPLE = ROOT / "sample_images"
 
 
 @pytest.fixture(scope="module")
-def run_out(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("outputs") / "out"
-    with pytest.raises(SystemExit) as e:
-        main(["run", str(SAMPLE), "-o", str(out), "-q", "--seed", "0", "--undistort"])
-    assert e.value.code == 0
-    return out
+def run_out(sample_run) -> Path:
+    return sample_run  # conftest.py: one run of sample_images with --undistort for the session
 
 
 @pytest.fixture(scope="module")

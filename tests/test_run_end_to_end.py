@@ -14,19 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "sample_images"
 
 
 @pytest.fixture(scope="module")
-def run_out(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("e2e") / "out"
-    with pytest.raises(SystemExit) as e:
-        main(["run", str(SAMPLE), "-o", str(out), "-q", "--seed", "0"])
-    assert e.value.code == 0
-    return out
+def run_out(sample_run) -> Path:
+    return sample_run  # conftest.py: `sfmcal run sample_images -o OUT -q --seed 0 --undistort`
 
 
 @pytest.mark.slow
