@@ -84,7 +84,7 @@ from pipeline.experiments.corpus import (  # noqa: F401  (parse_only: re-exporte
     parse_only,
     render_into,
 )
-from pipeline.experiments.distortion_corpus import _margin, _peer_cell, distortion_maps, peer_row
+from pipeline.experiments.distortion_corpus import _margin, _peer_cell, distortion_maps, lens_ground_truth, peer_row
 from pipeline.layout import atomic_write
 from pipeline.log import get_logger
 from sfmcal.errors import EXIT_OUTPUT, SfmcalError
@@ -184,27 +184,15 @@ class ConsumerSpec:
         return K
 
     def ground_truth(self) -> dict:
-        w, h = self.image_size
-        return {
-            "image_size": [int(w), int(h)], "K": self.K.tolist(),
-            "distortion": {"k1": self.k1, "k2": self.k2,
-                           "model": "u_d = u (1 + k1 r^2 + k2 r^4), u = K^-1 x normalised (HZ 7.4)"},
-            "images": [{"name": f"view_{i:02d}.jpg", "R": R.tolist(), "t": t.tolist(), "center": (-R.T @ t).tolist()}
-                       for i, (R, t) in enumerate(self.poses)],
-            "generator": f"sfmcal experiment consumer -o DIR --only {self.index}",
-            "seed": int(self.seed),
-            "conventions": "x_d = K [u_d, 1], u = (R X + t)[:2] / z, R world-to-camera, center = -R^T t; pixel "
-                           "origin at the centre of the top-left pixel; world: box vertex at the origin, z up, metres",
-            "spec": {"index": self.index, "master_seed": MASTER_SEED, "path": self.path,
-                     "near_critical": self.path in NEAR_CRITICAL, "delivery": self.delivery,
-                     "render_size": list(self.render_size), "K_render": self.K_render.tolist(),
-                     "vignetting": self.vignetting, "noise_grey_levels": self.noise,
-                     "camera_jpeg_quality": self.camera_quality, "jpeg_quality": self.jpeg_quality,
-                     "distance": self.distance, "n_views": self.n_views, "render_version": RENDER_VERSION,
-                     **({} if self.jitter is None else {
-                         "per_shot_K": [_rescale(self.view_K_render(k), self.scale).tolist()
-                                        for k in range(self.n_views)]})},
-        }
+        details = {"index": self.index, "master_seed": MASTER_SEED, "path": self.path,
+                   "near_critical": self.path in NEAR_CRITICAL, "delivery": self.delivery,
+                   "render_size": list(self.render_size), "K_render": self.K_render.tolist(),
+                   "vignetting": self.vignetting, "noise_grey_levels": self.noise,
+                   "camera_jpeg_quality": self.camera_quality, "jpeg_quality": self.jpeg_quality,
+                   "distance": self.distance, "n_views": self.n_views, "render_version": RENDER_VERSION}
+        if self.jitter is not None:
+            details["per_shot_K"] = [_rescale(self.view_K_render(k), self.scale).tolist() for k in range(self.n_views)]
+        return lens_ground_truth(self, "jpg", f"sfmcal experiment consumer -o DIR --only {self.index}", details)
 
 
 def _rescale(K: np.ndarray, s: float) -> np.ndarray:

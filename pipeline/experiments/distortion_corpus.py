@@ -97,20 +97,28 @@ class LensSpec:
         return f"set_{self.index:02d}"
 
     def ground_truth(self) -> dict:
-        w, h = self.image_size
-        return {
-            "image_size": [int(w), int(h)], "K": self.K.tolist(),
-            "distortion": {"k1": self.k1, "k2": self.k2,
-                           "model": "u_d = u (1 + k1 r^2 + k2 r^4), u = K^-1 x normalised (HZ 7.4)"},
-            "images": [{"name": f"view_{i:02d}.png", "R": R.tolist(), "t": t.tolist(), "center": (-R.T @ t).tolist()}
-                       for i, (R, t) in enumerate(self.poses)],
-            "generator": "sfmcal experiment distortion -o DIR",
-            "seed": int(self.seed),
-            "conventions": "x_d = K [u_d, 1], u = (R X + t)[:2] / z, R world-to-camera, center = -R^T t; pixel "
-                           "origin at the centre of the top-left pixel; world: box vertex at the origin, z up, metres",
-            "spec": {"index": self.index, "master_seed": MASTER_SEED, "supersample": SUPERSAMPLE,
-                     "render_version": RENDER_VERSION},
-        }
+        return lens_ground_truth(self, "png", "sfmcal experiment distortion -o DIR",
+                                 {"index": self.index, "master_seed": MASTER_SEED, "supersample": SUPERSAMPLE,
+                                  "render_version": RENDER_VERSION})
+
+
+def lens_ground_truth(spec, extension: str, generator: str, details: dict) -> dict:
+    """The ground_truth.json of a rendered set through a radial lens (this corpus's and
+    :mod:`pipeline.experiments.consumer_corpus`'s): ``spec`` has image_size, K (3, 3), k1, k2, poses
+    [(R, t)] and seed; the views are ``view_XX.<extension>``; details: the ``spec`` entry."""
+    w, h = spec.image_size
+    return {
+        "image_size": [int(w), int(h)], "K": spec.K.tolist(),
+        "distortion": {"k1": spec.k1, "k2": spec.k2,
+                       "model": "u_d = u (1 + k1 r^2 + k2 r^4), u = K^-1 x normalised (HZ 7.4)"},
+        "images": [{"name": f"view_{i:02d}.{extension}", "R": R.tolist(), "t": t.tolist(),
+                    "center": (-R.T @ t).tolist()} for i, (R, t) in enumerate(spec.poses)],
+        "generator": generator,
+        "seed": int(spec.seed),
+        "conventions": "x_d = K [u_d, 1], u = (R X + t)[:2] / z, R world-to-camera, center = -R^T t; pixel "
+                       "origin at the centre of the top-left pixel; world: box vertex at the origin, z up, metres",
+        "spec": details,
+    }
 
 
 def lens_spec(index: int) -> LensSpec:
