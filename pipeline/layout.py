@@ -105,6 +105,29 @@ def atomic_write(path: str | os.PathLike, mode: str | None = None) -> Iterator[A
         raise
 
 
+def atomic_link(path: str | os.PathLike, target: str | os.PathLike) -> str:
+    """Make ``path`` a symbolic link to ``target`` (absolute), or a copy of it where the file system
+    refuses links, all at once: under a temporary name in the same folder, then :func:`os.replace`
+    (no temporary is left behind). OSError as the system gives it. Returns "symlink" or "copy"."""
+    import shutil
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+    how = "symlink"
+    try:
+        try:
+            os.symlink(Path(target).absolute(), tmp)
+        except OSError:
+            how = "copy"
+            shutil.copyfile(target, tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.is_symlink() or tmp.exists():
+            tmp.unlink()
+    return how
+
+
 def _fsync_dir(folder: Path) -> None:
     try:
         fd = os.open(folder, os.O_RDONLY)
@@ -630,8 +653,6 @@ class OutputDir:
         manifest as a link of ours, staged like every product inside :meth:`transaction`.
         Refuses (SfmcalError EXIT_OUTPUT) to replace a file sfmcal did not write. Returns
         "symlink" or "copy"."""
-        import shutil
-
         self.open()
         path = Path(path)
         if not path.is_absolute():
@@ -641,22 +662,10 @@ class OutputDir:
             raise ValueError(f"{rel!r} cannot be a link")
         self._check_target(path, rel)
         staged = self._staging is not None
-        final = self._staged_path(rel) if staged else path
-        tmp = final.parent / f".{final.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
-        how = "symlink"
         try:
-            final.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                os.symlink(Path(target).absolute(), tmp)
-            except OSError:
-                how = "copy"
-                shutil.copyfile(target, tmp)
-            os.replace(tmp, final)
+            how = atomic_link(self._staged_path(rel) if staged else path, target)
         except OSError as e:
             raise output_error(e, path) from e
-        finally:
-            if tmp.is_symlink() or tmp.exists():
-                tmp.unlink()
         if how == "symlink":
             self._links.add(rel)
         else:

@@ -37,7 +37,7 @@ import numpy as np
 
 from sfmcal.errors import EXIT_INPUT, EXIT_INTERNAL, EXIT_OUTPUT, SfmcalError
 
-from pipeline.layout import atomic_write
+from pipeline.layout import atomic_link, atomic_write
 from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
 
@@ -312,13 +312,10 @@ def link_images(folder: str | os.PathLike, names: list[str], source: str | os.Pa
                 ) -> tuple[Path, str]:
     """Make ``folder/<name>`` point at ``source/<name>`` for every name: a symbolic link (absolute
     target), or a copy where the file system refuses links, each made under a temporary name and
-    renamed into place (atomic). With ``out`` (a :class:`pipeline.layout.OutputDir`) through
-    :meth:`~pipeline.layout.OutputDir.link`: recorded in its manifest, staged with the run's other
-    products, and a file of that name that sfmcal did not write is refused (SfmcalError, exit 4).
-    Returns (folder, "symlink" or "copy": the last link's)."""
-    import secrets
-    import shutil
-
+    renamed into place (:func:`pipeline.layout.atomic_link`). With ``out`` (a
+    :class:`pipeline.layout.OutputDir`) through :meth:`~pipeline.layout.OutputDir.link`: recorded in
+    its manifest, staged with the run's other products, and a file of that name that sfmcal did not
+    write is refused (SfmcalError, exit 4). Returns (folder, "symlink" or "copy": the last link's)."""
     folder, source = Path(folder), Path(source).absolute()
     how = "symlink"
     for name in names:
@@ -330,21 +327,11 @@ def link_images(folder: str | os.PathLike, names: list[str], source: str | os.Pa
         if out is not None:
             how = out.link(dst, src)
             continue
-        tmp = folder / f".{name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
         try:
-            folder.mkdir(parents=True, exist_ok=True)
-            try:
-                os.symlink(src, tmp)
-            except OSError:
-                how = "copy"
-                shutil.copyfile(src, tmp)
-            os.replace(tmp, dst)
+            how = atomic_link(dst, src)
         except OSError as err:
             raise SfmcalError(f"cannot write {dst}: {err.strerror or err}; choose a writable output folder "
                               "with -o", EXIT_OUTPUT) from err
-        finally:
-            if tmp.is_symlink() or tmp.exists():
-                tmp.unlink()
     return folder, how
 
 

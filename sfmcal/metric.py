@@ -19,7 +19,7 @@ From the metric cameras of the self-calibration (``K [R_i | t_i]``):
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -179,8 +179,6 @@ def drop_points_behind(ba: BundleResult) -> BundleResult:
     the adjustment does not constrain depth signs, and a point seen along nearly parallel rays
     can be carried through infinity (two of castle-P19's 4 992 points, at 1e6 scene units).
     Those points become NaN and their observations leave ``inliers``; everything else is ``ba``'s."""
-    from dataclasses import replace
-
     X = np.asarray(ba.points, float)
     reg = np.all(np.isfinite(ba.R), axis=(1, 2)) & np.all(np.isfinite(ba.t), axis=1)
     vis = np.asarray(ba.inliers, bool) & reg[:, None] & np.all(np.isfinite(X), axis=1)[None, :]
