@@ -26,12 +26,13 @@ from sfmcal.intersect.surfit import (
     sum_distance_score,
     surfit_ransac,
 )
-from sfmcal.intersect.voting import VoteResult, dither, vote, vote_detailed
+from sfmcal.intersect.voting import VoteParameters, VoteResult, dither, vote, vote_detailed
 
 __all__ = [
     "MCMCResult",
     "SurfitCandidates",
     "SurfitResult",
+    "VoteParameters",
     "VoteResult",
     "apply",
     "distance_to_grid",
