@@ -59,6 +59,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -369,56 +370,55 @@ def _starts_2d(L: _Lattice, T: np.ndarray, rng: np.random.Generator, C: int, m: 
     return lat, sub, X
 
 
-def _chains_2d(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_jump, T):
-    """Run C Metropolis chains side by side on three 2-manifold grids (seed §5.3, Fig. 9).
-
-    lat, sub: (C, 3, 2) int starting lattice / sub-lattice positions; X: (C, 3, k) their points;
-    T: :func:`_triangle_table`. At each step every chain makes one proposal for the same
-    manifold i (drawn uniformly per step: a chain's own sequence of proposals has exactly the
-    seed's law, and manifold i's state in all chains is then one contiguous row): with
-    probability p_coarse a coarse move (±1 on a random lattice axis), else a fine one (±1 on a
-    random sub-lattice axis), both modulo the axis length; with probability p_jump a uniform
-    redraw instead. A state is two flat indices
-    per manifold (square, sub-lattice point); a proposal is one lookup in a neighbour table, its
-    point one lookup in the triangle table. Each chain keeps its three pairwise distances, so a
-    proposal costs two new distances. Test: accept when ``D_T + eps < (D_S + eps) U``, U =
-    exp(e / mu) with e ~ Exp(1), which is the seed's ``u like(S) < like(T)`` with u = exp(-e)
-    uniform and like = 1/(D + eps)^mu; a NaN D_T (a hole) is never accepted.
-    returns best_D (C,), best_lat (C, 3, 2), best_sub (C, 3, 2): each chain's lowest
-    d12 + d13 + d23 and the state where it was reached.
-    """
-    C, M = len(lat), 3
+def _neighbour_table_2d(L: _Lattice, m: int) -> np.ndarray:
+    """The neighbour table of the 2-manifold chains' states: entries 0-4 n_sq of the squares of
+    every grid (axis 0 -/+, axis 1 -/+, stay; moves modulo the grid's own square count), then
+    those of the sub-lattice points (:func:`_sub_tables`). One lookup gives the proposed square
+    and sub-lattice point. returns (5 n_sq + 5 m^2,) int."""
+    M = 3
     s1, s2 = int(L.shape[0]) - 1, int(L.shape[1]) - 1
-    n_sq, mm = M * s1 * s2, m * m
-    nbs, ab, up = _sub_tables(m)
-    up_col = up * n_sq
-    # neighbour table of the squares of every grid (moves modulo the grid's own square count)
+    n_sq = M * s1 * s2
+    nbs, _, _ = _sub_tables(m)
     man, p, q = np.unravel_index(np.arange(n_sq), (M, s1, s2))
     n_p, n_q = L.squares[man, 0], L.squares[man, 1]
     base = man * s1 * s2
     nbl = np.concatenate([base + ((p - 1) % n_p) * s2 + q, base + ((p + 1) % n_p) * s2 + q,
                           base + p * s2 + (q - 1) % n_q, base + p * s2 + (q + 1) % n_q, base + p * s2 + q])
-    nb = np.concatenate([nbl, nbs])  # one lookup gives the proposed square and sub-lattice point
-    # state (M, 2, C): row i = (square, sub-lattice point) of manifold i in every chain
-    state = np.empty((M, 2, C), np.int64)
-    state[:, 0] = (np.arange(M)[:, None] * s1 + lat[:, :, 0].T) * s2 + lat[:, :, 1].T
-    state[:, 1] = sub[:, :, 0].T * m + sub[:, :, 1].T
-    Xs = np.ascontiguousarray(np.transpose(X, (1, 2, 0)))  # (M, k, C)
-    P = np.stack([np.linalg.norm(Xs[1] - Xs[2], axis=0), np.linalg.norm(Xs[0] - Xs[2], axis=0),
-                  np.linalg.norm(Xs[0] - Xs[1], axis=0)])  # P[i]: distance of the pair without i
-    D = P.sum(axis=0)
-    best_D, best_state = D.copy(), state.copy()
+    return np.concatenate([nbl, nbs])
 
-    # all random numbers of the run at once: the manifold of each step; per chain and step a
-    # move code 0-3 (axis 0 -/+, axis 1 -/+) on the lattice (coarse) or, + 4, on the sub-lattice
+
+class _Moves2d(NamedTuple):
+    """All random numbers of a 2-manifold run (seed Fig. 9's proposals and tests), drawn at once.
+
+    I: (n_steps,) the manifold of each step; off: (n_steps, 2, C) added to (square, point) to
+    index the neighbour table; jump: (n_steps, C) bool, to: (n_steps, 2, C) the uniform redraws
+    and their states; any_jump: per step; U, E: (n_steps, C) the acceptance test
+    ``D_T < D_S U + E``.
+    """
+
+    I: np.ndarray
+    off: np.ndarray
+    jump: np.ndarray
+    to: np.ndarray
+    any_jump: list
+    U: np.ndarray
+    E: np.ndarray
+
+
+def _moves_2d(L: _Lattice, rng: np.random.Generator, C: int, n_steps: int, m: int, mu: float, eps: float,
+              p_coarse: float, p_jump: float) -> _Moves2d:
+    """Fig. 9's proposals for C chains and n_steps steps: per chain and step a move code 0-3
+    (axis 0 -/+, axis 1 -/+) on the lattice (coarse, probability p_coarse) or, + 4, on the
+    sub-lattice; jumps (probability p_jump each) at positions drawn by geometric gaps, to a
+    uniform square of manifold I[t] and a uniform sub-lattice point; U = exp(e / mu), e ~ Exp(1)."""
+    M, s1, s2 = 3, int(L.shape[0]) - 1, int(L.shape[1]) - 1
+    n_sq, mm = M * s1 * s2, m * m
     I = rng.integers(0, M, size=n_steps)
     code = rng.integers(0, 4, size=(n_steps, C))
     code += (rng.random((n_steps, C), dtype=np.float32) >= p_coarse) * 4
     off = np.empty((n_steps, 2, C), np.int64)  # added to (square, point) to index nb
     off[:, 0] = (np.array([0, 1, 2, 3, 4, 4, 4, 4]) * n_sq).take(code)
     off[:, 1] = (5 * n_sq + np.array([4, 4, 4, 4, 0, 1, 2, 3]) * mm).take(code)
-    # jumps (probability p_jump each): their positions by geometric gaps, then a uniform square
-    # of manifold I[t] and a uniform sub-lattice point
     n_all = n_steps * C
     flat = np.zeros(0, np.int64)
     if p_jump > 0:
@@ -441,9 +441,55 @@ def _chains_2d(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_j
         U = np.exp(rng.standard_exponential((n_steps, C), dtype=np.float32) * np.float32(1.0 / mu)).astype(float)
     np.minimum(U, 1e300, out=U)  # (a tiny mu: "accept", without inf * 0 at D = 0)
     E = eps * (U - 1.0)  # D_T + eps < (D_S + eps) U  <=>  D_T < D_S U + E
+    return _Moves2d(I, off, jump, to, any_jump, U, E)
+
+
+def _state_2d(L: _Lattice, lat: np.ndarray, sub: np.ndarray, X: np.ndarray, m: int):
+    """The 2-manifold chains' states as flat indices: state (3, 2, C), row i = (square,
+    sub-lattice point) of manifold i in every chain; Xs (3, k, C) their points; P (3, C), P[i]
+    the distance of the pair without i; D (C,) = d12 + d13 + d23."""
+    C, M = len(lat), 3
+    s1, s2 = int(L.shape[0]) - 1, int(L.shape[1]) - 1
+    state = np.empty((M, 2, C), np.int64)
+    state[:, 0] = (np.arange(M)[:, None] * s1 + lat[:, :, 0].T) * s2 + lat[:, :, 1].T
+    state[:, 1] = sub[:, :, 0].T * m + sub[:, :, 1].T
+    Xs = np.ascontiguousarray(np.transpose(X, (1, 2, 0)))  # (M, k, C)
+    P = np.stack([np.linalg.norm(Xs[1] - Xs[2], axis=0), np.linalg.norm(Xs[0] - Xs[2], axis=0),
+                  np.linalg.norm(Xs[0] - Xs[1], axis=0)])  # P[i]: distance of the pair without i
+    return state, Xs, P, P.sum(axis=0)
+
+
+def _chains_2d(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_jump, T):
+    """Run C Metropolis chains side by side on three 2-manifold grids (seed §5.3, Fig. 9).
+
+    lat, sub: (C, 3, 2) int starting lattice / sub-lattice positions; X: (C, 3, k) their points;
+    T: :func:`_triangle_table`. At each step every chain makes one proposal for the same
+    manifold i (drawn uniformly per step: a chain's own sequence of proposals has exactly the
+    seed's law, and manifold i's state in all chains is then one contiguous row): with
+    probability p_coarse a coarse move (±1 on a random lattice axis), else a fine one (±1 on a
+    random sub-lattice axis), both modulo the axis length; with probability p_jump a uniform
+    redraw instead (:func:`_moves_2d`). A state is two flat indices
+    per manifold (square, sub-lattice point); a proposal is one lookup in a neighbour table
+    (:func:`_neighbour_table_2d`), its
+    point one lookup in the triangle table. Each chain keeps its three pairwise distances, so a
+    proposal costs two new distances. Test: accept when ``D_T + eps < (D_S + eps) U``, U =
+    exp(e / mu) with e ~ Exp(1), which is the seed's ``u like(S) < like(T)`` with u = exp(-e)
+    uniform and like = 1/(D + eps)^mu; a NaN D_T (a hole) is never accepted.
+    returns best_D (C,), best_lat (C, 3, 2), best_sub (C, 3, 2): each chain's lowest
+    d12 + d13 + d23 and the state where it was reached.
+    """
+    M = 3
+    s1, s2 = int(L.shape[0]) - 1, int(L.shape[1]) - 1
+    nb = _neighbour_table_2d(L, m)
+    _, ab, up = _sub_tables(m)
+    up_col = up * (M * s1 * s2)
+    state, Xs, P, D = _state_2d(L, lat, sub, X, m)
+    best_D, best_state = D.copy(), state.copy()
+    mv = _moves_2d(L, rng, len(lat), n_steps, m, mu, eps, p_coarse, p_jump)
+    U, E, off, jump, to, any_jump = mv.U, mv.E, mv.off, mv.jump, mv.to, mv.any_jump
 
     rows = [(state[i], Xs[i], P[i], P[j], P[l], j, l) for i, (j, l) in enumerate([(1, 2), (2, 0), (0, 1)])]
-    for t, i in enumerate(I.tolist()):
+    for t, i in enumerate(mv.I.tolist()):
         st, Xi, Pi, Pj, Pl, j, l = rows[i]
         new = nb.take(st + off[t])  # (2, C): proposed square and sub-lattice point
         if any_jump[t]:
@@ -558,6 +604,62 @@ def _chains_general(L: _Lattice, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse
     return best_D, best_state[..., :d], best_state[..., d:]
 
 
+def _run_chains(L: _Lattice, T: np.ndarray | None, rng: np.random.Generator, C: int, n_steps: int, m: int,
+                mu: float, eps: float, p_coarse: float, p_jump: float):
+    """One run of Fig. 9: C chains from random starts, n_steps steps each (:func:`_chains_2d`
+    with the triangle table T for 2-manifolds, else :func:`_chains_general`).
+    returns best_D (C,), best_lat (C, 3, d), best_sub (C, 3, d)."""
+    if L.d == 2:
+        lat, sub, X = _starts_2d(L, T, rng, C, m)
+        return _chains_2d(L, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_jump, T)
+    lat, sub, X = _starts_general(L, rng, C, m)
+    return _chains_general(L, rng, lat, sub, X, n_steps, m, mu, eps, p_coarse, p_jump)
+
+
+def _success_tolerances(L: _Lattice, grids: Sequence[np.ndarray], bary_tol: float | None,
+                        dist_tol: float | None) -> tuple[float, float]:
+    """The success test of a finished simplex point (see :func:`mcmc_intersect`), defaults
+    filled in: 2-manifolds 1e-9 and 1e-9 x the data extent, 3-manifolds 0.1 and 0.05 x the
+    median lattice edge of the first grid. returns (bary_tol, dist_tol)."""
+    d = L.d
+    finite = L.G[np.all(np.isfinite(L.G), axis=1)]
+    if len(finite) == 0:
+        raise CalibrationError("manifold grids contain no finite points; check the manifold sampling")
+    if bary_tol is None:
+        bary_tol = 1e-9 if d == 2 else 0.1
+    if dist_tol is None:
+        if d == 2:
+            dist_tol = 1e-9 * float(np.ptp(finite, axis=0).max())
+        else:
+            g0 = np.asarray(grids[0], dtype=float)
+            edge = np.linalg.norm(np.diff(g0, axis=0), axis=-1)
+            dist_tol = 0.05 * float(np.nanmedian(edge))
+    return bary_tol, dist_tol
+
+
+def _finish_best(L: _Lattice, order: np.ndarray, best_lat: np.ndarray, best_sub: np.ndarray, m: int, n_walk: int,
+                 bary_tol: float, dist_tol: float) -> tuple[int, tuple] | None:
+    """Finish the best states of a 3-manifold run (``order``: chains by best D) one by one
+    (:func:`_finish`, each distinct state once); of those that pass, the one with the smallest
+    residual (an exact one ends the search). returns (chain, (point, coords, rms)) or None."""
+    tried = set()
+    found_all = []
+    for c in order:
+        key = (tuple(best_lat[c].ravel()), tuple(best_sub[c].ravel()))
+        if key in tried:
+            continue
+        tried.add(key)
+        found = _finish(L, best_lat[c], best_sub[c], m, n_walk, bary_tol, dist_tol)
+        if found is not None:
+            found_all.append((found[2], int(c), found))
+            if found[2] <= 1e-12 * max(dist_tol, 1e-300):
+                break  # an exact intersection cannot be improved on
+    if not found_all:
+        return None
+    _, c, found = min(found_all, key=lambda t: t[0])
+    return c, found
+
+
 def mcmc_intersect(
     grids: Sequence[np.ndarray],
     rng: np.random.Generator,
@@ -595,52 +697,22 @@ def mcmc_intersect(
     if len(grids) != 3:
         raise ValueError(f"mcmc_intersect intersects exactly 3 manifolds, got {len(grids)}")
     L = _Lattice(grids, wrap)
-    d = L.d
-    finite = L.G[np.all(np.isfinite(L.G), axis=1)]
-    if len(finite) == 0:
-        raise CalibrationError("manifold grids contain no finite points; check the manifold sampling")
-    if bary_tol is None:
-        bary_tol = 1e-9 if d == 2 else 0.1
-    if dist_tol is None:
-        if d == 2:
-            dist_tol = 1e-9 * float(np.ptp(finite, axis=0).max())
-        else:
-            g0 = np.asarray(grids[0], dtype=float)
-            edge = np.linalg.norm(np.diff(g0, axis=0), axis=-1)
-            dist_tol = 0.05 * float(np.nanmedian(edge))
+    bary_tol, dist_tol = _success_tolerances(L, grids, bary_tol, dist_tol)
     C = int(n_chains)
-    T = _triangle_table(L) if d == 2 else None
+    T = _triangle_table(L) if L.d == 2 else None
     total = 0
     for attempt in range(max_restarts + 1):
-        if d == 2:
-            lat, sub, X = _starts_2d(L, T, rng, C, m)
-            best_D, best_lat, best_sub = _chains_2d(L, rng, lat, sub, X, int(n_steps), m, mu, eps, p_coarse, p_jump, T)
-        else:
-            lat, sub, X = _starts_general(L, rng, C, m)
-            best_D, best_lat, best_sub = _chains_general(L, rng, lat, sub, X, int(n_steps), m, mu, eps, p_coarse, p_jump)
+        best_D, best_lat, best_sub = _run_chains(L, T, rng, C, int(n_steps), m, mu, eps, p_coarse, p_jump)
         total += C * n_steps
         # finish the best states: exact mutual point of their three simplices (with a short walk)
         order = np.argsort(best_D)[: max(1, n_check)]
-        if d == 2:  # the first success is returned: all walks side by side
+        if L.d == 2:  # the first success is returned: all walks side by side
             first = _finish_first(L, best_lat[order], best_sub[order], m, n_walk, bary_tol, dist_tol)
-            if first is not None:
-                c, (point, coords, rms) = int(order[first[0]]), first[1]
-                return MCMCResult(point, coords, rms, float(best_D[c]), total, attempt)
-            continue
-        tried = set()
-        found_all = []
-        for c in order:
-            key = (tuple(best_lat[c].ravel()), tuple(best_sub[c].ravel()))
-            if key in tried:
-                continue
-            tried.add(key)
-            found = _finish(L, best_lat[c], best_sub[c], m, n_walk, bary_tol, dist_tol)
-            if found is not None:
-                found_all.append((found[2], int(c), found))
-                if found[2] <= 1e-12 * max(dist_tol, 1e-300):
-                    break  # an exact intersection cannot be improved on
-        if found_all:
-            _, c, (point, coords, rms) = min(found_all, key=lambda t: t[0])
+            found = None if first is None else (int(order[first[0]]), first[1])
+        else:
+            found = _finish_best(L, order, best_lat, best_sub, m, n_walk, bary_tol, dist_tol)
+        if found is not None:
+            c, (point, coords, rms) = found
             return MCMCResult(point, coords, rms, float(best_D[c]), total, attempt)
     raise CalibrationError(
         f"MCMC found no mutual intersection of the three manifolds in {max_restarts + 1} runs of "

@@ -164,6 +164,40 @@ def _brute_pairs(lo1, hi1, lo2, hi2):
     return np.concatenate(out1).astype(np.int64), np.concatenate(out2).astype(np.int64)
 
 
+def _hash_cells(lo: np.ndarray, hi: np.ndarray, origin: np.ndarray, h: float):
+    """The spatial-hash cells (side h from ``origin``) of boxes lo, hi (N, k) covering at most 3
+    cells per axis. returns (box index (E,), cell hash code (E,)) one entry per box and cell,
+    and the indices of the larger boxes."""
+    k = lo.shape[1]
+    off = np.array(np.meshgrid(*([np.arange(3)] * k), indexing="ij")).reshape(k, -1).T  # (3^k, k)
+    hk = _HASH[np.arange(k) % len(_HASH)]
+    a = np.floor((lo - origin) / h).astype(np.int64)
+    size = np.floor((hi - origin) / h).astype(np.int64) - a + 1
+    fits = _all_last(size <= 3)
+    small = np.flatnonzero(fits)
+    use = _all_last(off[None] < size[small, None, :])  # (S, 3^k)
+    r, o = np.nonzero(use)
+    cc = (a[small[r]] + off[o]) * hk
+    code = cc[:, 0].copy()
+    for d in range(1, k):
+        code ^= cc[:, d]
+    return small[r], code, np.flatnonzero(~fits)
+
+
+def _shared_cell_pairs(idx1: np.ndarray, code1: np.ndarray, idx2: np.ndarray, code2: np.ndarray):
+    """Every pair (idx1[a], idx2[b]) of entries with the same cell code (a sort-merge join).
+    returns (p1 (P,), p2 (P,))."""
+    o1 = np.argsort(code1, kind="stable")
+    o2 = np.argsort(code2, kind="stable")
+    code1, idx1 = code1[o1], idx1[o1]
+    code2s, idx2s = code2[o2], idx2[o2]
+    left = np.searchsorted(code2s, code1, "left")
+    cnt = np.searchsorted(code2s, code1, "right") - left
+    p1 = np.repeat(idx1, cnt)
+    starts = np.repeat(left - (np.cumsum(cnt) - cnt), cnt)
+    return p1, idx2s[np.arange(p1.size) + starts]
+
+
 def _box_pairs(
     lo1: np.ndarray, hi1: np.ndarray, lo2: np.ndarray, hi2: np.ndarray, depth: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -179,38 +213,13 @@ def _box_pairs(
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     if n1 * n2 <= _BRUTE or depth > 6:
         return _brute_pairs(lo1, hi1, lo2, hi2)
-    k = lo1.shape[1]
     h = max(float(np.median((hi1 - lo1).max(axis=1))), float(np.median((hi2 - lo2).max(axis=1))))
     if not h > 0:
         h = float(max((hi1 - lo1).max(), (hi2 - lo2).max(), 1e-300))
     origin = np.minimum(lo1.min(axis=0), lo2.min(axis=0))
-    off = np.array(np.meshgrid(*([np.arange(3)] * k), indexing="ij")).reshape(k, -1).T  # (3^k, k)
-    hk = _HASH[np.arange(k) % len(_HASH)]
-
-    def cells(lo, hi):
-        a = np.floor((lo - origin) / h).astype(np.int64)
-        size = np.floor((hi - origin) / h).astype(np.int64) - a + 1
-        fits = _all_last(size <= 3)
-        small = np.flatnonzero(fits)
-        use = _all_last(off[None] < size[small, None, :])  # (S, 3^k)
-        r, o = np.nonzero(use)
-        cc = (a[small[r]] + off[o]) * hk
-        code = cc[:, 0].copy()
-        for d in range(1, k):
-            code ^= cc[:, d]
-        return small[r], code, np.flatnonzero(~fits)
-
-    idx1, code1, big1 = cells(lo1, hi1)
-    idx2, code2, big2 = cells(lo2, hi2)
-    o1 = np.argsort(code1, kind="stable")
-    o2 = np.argsort(code2, kind="stable")
-    code1, idx1 = code1[o1], idx1[o1]
-    code2s, idx2s = code2[o2], idx2[o2]
-    left = np.searchsorted(code2s, code1, "left")
-    cnt = np.searchsorted(code2s, code1, "right") - left
-    p1 = np.repeat(idx1, cnt)
-    starts = np.repeat(left - (np.cumsum(cnt) - cnt), cnt)
-    p2 = idx2s[np.arange(p1.size) + starts]
+    idx1, code1, big1 = _hash_cells(lo1, hi1, origin, h)
+    idx2, code2, big2 = _hash_cells(lo2, hi2, origin, h)
+    p1, p2 = _shared_cell_pairs(idx1, code1, idx2, code2)
     parts1, parts2 = [p1], [p2]
     if big1.size:
         q1, q2 = _box_pairs(lo1[big1], hi1[big1], lo2, hi2, depth + 1)
