@@ -202,6 +202,73 @@ def relative_motion(R_a, t_a, R_b, t_b) -> np.ndarray:
     return D
 
 
+def _rotation_angle(Rd: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """Angle alpha in [0, pi] of the rotation Rd (3, 3), with its unnormalised axis 2 sin(alpha) w
+    (3,) and sin(alpha)."""
+    w_unnorm = np.array([Rd[2, 1] - Rd[1, 2], Rd[0, 2] - Rd[2, 0], Rd[1, 0] - Rd[0, 1]])
+    cos_a = np.clip((np.trace(Rd) - 1.0) / 2.0, -1.0, 1.0)
+    sin_a = 0.5 * np.linalg.norm(w_unnorm)
+    return np.arctan2(sin_a, cos_a), w_unnorm, sin_a
+
+
+def _rotation_axis(Rd: np.ndarray, alpha: float, w_unnorm: np.ndarray, sin_a: float) -> np.ndarray:
+    """Unit axis w (3,) of the rotation Rd by alpha > 0 (at alpha = pi: the eigenvector of eigenvalue 1)."""
+    if np.pi - alpha < 1e-6:
+        # theta = pi: the axis is the eigenvector of eigenvalue 1.
+        vals, vecs = np.linalg.eig(Rd)
+        w = np.real(vecs[:, np.argmin(np.abs(vals - 1.0))])
+        return normalize(w)
+    return w_unnorm / (2.0 * sin_a)
+
+
+def _axis_foot(Rd: np.ndarray, td: np.ndarray, w: np.ndarray, C_a: np.ndarray):
+    """The screw axis of the motion (Rd, td) about w: tau, the translation along w; foot (3,), the
+    point of the axis nearest to C_a; radial = C_a - foot (3,); d = |radial|."""
+    tau = float(td @ w)  # translation along w
+    # A point p on the axis: (I - Rd) p = td - tau w, solved in the plane perpendicular to w.
+    p = np.linalg.lstsq(np.eye(3) - Rd, td - tau * w, rcond=None)[0]
+    p = p - (p @ w) * w
+    foot = p + ((C_a - p) @ w) * w  # the point of the axis nearest to C_a
+    radial = C_a - foot
+    return tau, foot, radial, float(np.linalg.norm(radial))
+
+
+def _transfocal_frame(K, R_a, R_b, t_b, C_a, alpha: float, w: np.ndarray) -> ScrewDecomposition:
+    """§6.3: the transfocal frame, origin at C_a, z axis along the motion so that B's centre is
+    (0, 0, 1)."""
+    C_b = -R_b.T @ t_b
+    zt = normalize(C_b - C_a)
+    x = normalize(np.cross(zt, np.array([1.0, 0.0, 0.0])))
+    if np.linalg.norm(np.cross(zt, np.array([1.0, 0.0, 0.0]))) < 1e-3:
+        x = normalize(np.cross(zt, np.array([0.0, 1.0, 0.0])))
+    y = np.cross(zt, x)
+    B = np.stack([x, y, zt], axis=1)
+    s = float(np.linalg.norm(C_b - C_a))
+    T = np.eye(4)
+    T[:3, :3] = s * B
+    T[:3, 3] = C_a
+    # rotation about +zt: Rd rotates by alpha about w; zt = +-w
+    theta = float(alpha) if (zt @ w) < 0 else -float(alpha)
+    R = R_a @ B
+    return ScrewDecomposition(K, R, theta, 1.0, zt, C_a, 0.0, T, "transfocal")
+
+
+def _screw_frame(K, R_a, alpha: float, z: np.ndarray, foot: np.ndarray, radial: np.ndarray, d: float, tau: float,
+                 tol: float) -> ScrewDecomposition:
+    """§2, App. A: the screw frame, z along the axis, origin at its foot, x towards C_a, the
+    centre-to-axis distance d as the unit; gamma = tau / d (0: turntable)."""
+    u = radial / d
+    v = np.cross(z, u)
+    B = np.stack([u, v, z], axis=1)  # screw frame axes in world coordinates (right-handed)
+    T = np.eye(4)
+    T[:3, :3] = d * B
+    T[:3, 3] = foot
+    gamma = float(tau / d)
+    cls = "general" if abs(gamma) > tol else "turntable"
+    R = R_a @ B
+    return ScrewDecomposition(K, R, float(alpha), gamma, z, foot, d, T, cls)
+
+
 def screw_decomposition(K, R_a, t_a, R_b, t_b, tol: float = 1e-9) -> ScrewDecomposition:
     """Chasles' decomposition of two metric cameras ``K[R_a|t_a]``, ``K[R_b|t_b]`` into a scenario.
 
@@ -213,6 +280,9 @@ def screw_decomposition(K, R_a, t_a, R_b, t_b, tol: float = 1e-9) -> ScrewDecomp
 
     K: (3,3); R_a, R_b: (3,3) world-to-camera rotations; t_a, t_b: (3,).
     ``tol`` (relative) decides whether theta, gamma or the centre-to-axis distance is zero.
+    The steps: the relative motion's rotation angle and axis (:func:`_rotation_angle`,
+    :func:`_rotation_axis`), the axis' foot (:func:`_axis_foot`), then the frame
+    (:func:`_transfocal_frame` or :func:`_screw_frame`).
     """
     K = np.asarray(K, float) / K[2, 2]
     R_a, R_b = np.asarray(R_a, float), np.asarray(R_b, float)
@@ -221,12 +291,7 @@ def screw_decomposition(K, R_a, t_a, R_b, t_b, tol: float = 1e-9) -> ScrewDecomp
     Rd, td = D[:3, :3], D[:3, 3]
     C_a = -R_a.T @ t_a
     scale = max(1.0, np.linalg.norm(C_a), np.linalg.norm(td))
-
-    # Rotation axis and angle of Rd (rotation by alpha about w).
-    w_unnorm = np.array([Rd[2, 1] - Rd[1, 2], Rd[0, 2] - Rd[2, 0], Rd[1, 0] - Rd[0, 1]])
-    cos_a = np.clip((np.trace(Rd) - 1.0) / 2.0, -1.0, 1.0)
-    sin_a = 0.5 * np.linalg.norm(w_unnorm)
-    alpha = np.arctan2(sin_a, cos_a)  # in [0, pi]
+    alpha, w_unnorm, sin_a = _rotation_angle(Rd)  # rotation by alpha about w
     if alpha < tol:
         # No rotation: pure translation or no motion. The screw axis is parallel to td.
         if np.linalg.norm(td) < tol * scale:
@@ -235,23 +300,11 @@ def screw_decomposition(K, R_a, t_a, R_b, t_b, tol: float = 1e-9) -> ScrewDecomp
             cls = "pure translation"
         w = normalize(td) if np.linalg.norm(td) > 0 else np.array([0.0, 0.0, 1.0])
         return ScrewDecomposition(K, R_a, 0.0, float(np.linalg.norm(td)), w, C_a, np.inf, np.eye(4), cls)
-    if np.pi - alpha < 1e-6:
-        # theta = pi: the axis is the eigenvector of eigenvalue 1.
-        vals, vecs = np.linalg.eig(Rd)
-        w = np.real(vecs[:, np.argmin(np.abs(vals - 1.0))])
-        w = normalize(w)
-    else:
-        w = w_unnorm / (2.0 * sin_a)
+    w = _rotation_axis(Rd, alpha, w_unnorm, sin_a)
     # D rotates by +alpha about w; the seed's Pi_B = Pi_A S(-gamma, -theta) means the scene moves
     # by S(-gamma, -theta): rotation -theta about +z. Take +z = -w so that theta = alpha in [0, pi].
     z = -w
-    tau = float(td @ w)  # translation along w
-    # A point p on the axis: (I - Rd) p = td - tau w, solved in the plane perpendicular to w.
-    p = np.linalg.lstsq(np.eye(3) - Rd, td - tau * w, rcond=None)[0]
-    p = p - (p @ w) * w
-    foot = p + ((C_a - p) @ w) * w  # the point of the axis nearest to C_a
-    radial = C_a - foot
-    d = float(np.linalg.norm(radial))
+    tau, foot, radial, d = _axis_foot(Rd, td, w, C_a)
     # S(-gamma, -theta) translates the scene by -gamma along +z; D translates it by tau along
     # w = -z, i.e. by -tau along +z. Hence gamma = tau, in units of the centre-to-axis distance d.
     if d < tol * scale:
@@ -259,29 +312,5 @@ def screw_decomposition(K, R_a, t_a, R_b, t_b, tol: float = 1e-9) -> ScrewDecomp
         if abs(tau) < tol * scale:
             cls = "unifocal"
             return ScrewDecomposition(K, R_a, float(alpha), 0.0, z, foot, 0.0, np.eye(4), cls)
-        # Frame: origin at C_a, z axis along the motion so that B's centre is (0, 0, 1).
-        C_b = -R_b.T @ t_b
-        zt = normalize(C_b - C_a)
-        x = normalize(np.cross(zt, np.array([1.0, 0.0, 0.0])))
-        if np.linalg.norm(np.cross(zt, np.array([1.0, 0.0, 0.0]))) < 1e-3:
-            x = normalize(np.cross(zt, np.array([0.0, 1.0, 0.0])))
-        y = np.cross(zt, x)
-        B = np.stack([x, y, zt], axis=1)
-        s = float(np.linalg.norm(C_b - C_a))
-        T = np.eye(4)
-        T[:3, :3] = s * B
-        T[:3, 3] = C_a
-        # rotation about +zt: Rd rotates by alpha about w; zt = +-w
-        theta = float(alpha) if (zt @ w) < 0 else -float(alpha)
-        R = R_a @ B
-        return ScrewDecomposition(K, R, theta, 1.0, zt, C_a, 0.0, T, "transfocal")
-    u = radial / d
-    v = np.cross(z, u)
-    B = np.stack([u, v, z], axis=1)  # screw frame axes in world coordinates (right-handed)
-    T = np.eye(4)
-    T[:3, :3] = d * B
-    T[:3, 3] = foot
-    gamma = float(tau / d)
-    cls = "general" if abs(gamma) > tol else "turntable"
-    R = R_a @ B
-    return ScrewDecomposition(K, R, float(alpha), gamma, z, foot, d, T, cls)
+        return _transfocal_frame(K, R_a, R_b, t_b, C_a, alpha, w)
+    return _screw_frame(K, R_a, alpha, z, foot, radial, d, tau, tol)

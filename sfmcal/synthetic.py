@@ -188,6 +188,40 @@ def _candidate_cameras(rng, K, points, image_size, object_width, noise, n_cand, 
     return R, t, C, pix, valid
 
 
+def _in_general_motion(R_b: np.ndarray, C_b: np.ndarray, Rs: list, Cs: list) -> bool:
+    """Whether a camera (R_b (3, 3), centre C_b (3,)) is in general motion with every camera
+    placed so far (relative rotation >= _MIN_PAIR_ROTATION_DEG, baseline >= _MIN_BASELINE)."""
+    for Ra, Ca in zip(Rs, Cs):
+        cos_angle = (np.trace(R_b @ Ra.T) - 1.0) / 2.0
+        angle = np.degrees(np.arccos(np.clip(cos_angle, -1.0, 1.0)))
+        if angle < _MIN_PAIR_ROTATION_DEG or np.linalg.norm(C_b - Ca) < _MIN_BASELINE:
+            return False
+    return True
+
+
+def _place_cameras(rng: np.random.Generator, K: np.ndarray, n_views: int, n_points: int, image_size,
+                   object_width: float, noise: float) -> tuple[np.ndarray, list, list]:
+    """One attempt at a §7.1 scene: the object (:func:`two_squares`) and up to 10 batches of
+    candidate cameras (:func:`_candidate_cameras`), kept in order when valid and in general
+    motion with those kept before. returns points (m, 3) and the lists of R (3, 3) and t (3,)
+    kept (fewer than n_views when the attempt failed)."""
+    points = two_squares(rng, n_points)
+    probe = points[:200]  # distance and heading from a subsample; all points checked
+    Rs, ts, Cs = [], [], []
+    for _batch in range(10):
+        R, t, C, _, valid = _candidate_cameras(
+            rng, K, points, image_size, object_width, noise, max(32, 4 * n_views), probe
+        )
+        for b in np.flatnonzero(valid):
+            if _in_general_motion(R[b], C[b], Rs, Cs):
+                Rs.append(R[b])
+                ts.append(t[b])
+                Cs.append(C[b])
+                if len(Rs) == n_views:
+                    return points, Rs, ts
+    return points, Rs, ts
+
+
 def random_scene(
     rng: np.random.Generator,
     n_views: int,
@@ -217,29 +251,7 @@ def random_scene(
         K = random_K(rng, image_size, lens)
     K = np.asarray(K, dtype=float)
     for _attempt in range(10):
-        points = two_squares(rng, n_points)
-        probe = points[:200]  # distance and heading from a subsample; all points checked
-        Rs, ts, Cs = [], [], []
-        for _batch in range(10):
-            R, t, C, _, valid = _candidate_cameras(
-                rng, K, points, image_size, object_width, noise, max(32, 4 * n_views), probe
-            )
-            for b in np.flatnonzero(valid):
-                ok = True
-                for Ra, Ca in zip(Rs, Cs):
-                    cos_angle = (np.trace(R[b] @ Ra.T) - 1.0) / 2.0
-                    angle = np.degrees(np.arccos(np.clip(cos_angle, -1.0, 1.0)))
-                    if angle < _MIN_PAIR_ROTATION_DEG or np.linalg.norm(C[b] - Ca) < _MIN_BASELINE:
-                        ok = False
-                        break
-                if ok:
-                    Rs.append(R[b])
-                    ts.append(t[b])
-                    Cs.append(C[b])
-                    if len(Rs) == n_views:
-                        break
-            if len(Rs) == n_views:
-                break
+        points, Rs, ts = _place_cameras(rng, K, n_views, n_points, image_size, object_width, noise)
         if len(Rs) == n_views:
             break
     else:
