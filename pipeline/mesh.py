@@ -116,6 +116,102 @@ def _transfer_colors(vertices: np.ndarray, pts: np.ndarray, colors: np.ndarray,
     return np.clip(rgba, 0, 255).astype(np.uint8)
 
 
+def _open3d():
+    """open3d, imported when a mesh is built (only meshing needs it, and it is slow to import)."""
+    import open3d
+
+    return open3d
+
+
+def _mesh_points(rec: MetricReconstruction, remove_outliers: bool):
+    """The finite points of ``rec`` to mesh, without statistical outliers (20 neighbours, 2.5 σ)
+    when ``remove_outliers`` and there are enough. returns (indices (n,) into rec.points, the
+    open3d point cloud of those points)."""
+    o3d = _open3d()
+    keep = np.flatnonzero(np.all(np.isfinite(rec.points), axis=1))
+    if len(keep) < MIN_MESH_POINTS:
+        raise SfmcalError(f"only {len(keep)} 3D points, too few to mesh (need {MIN_MESH_POINTS}); "
+                          "use --mesh none or give more, better-overlapping images",
+                          EXIT_TOO_LITTLE_DATA)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rec.points[keep]))
+    if remove_outliers and len(keep) > 2 * MIN_MESH_POINTS:
+        _, inl = pcd.remove_statistical_outlier(nb_neighbors=20, std_ratio=2.5)
+        inl = np.asarray(inl, dtype=np.int64)
+        if len(inl) >= MIN_MESH_POINTS:
+            keep = keep[inl]
+            pcd = pcd.select_by_index(inl.tolist())
+    return keep, pcd
+
+
+def _local_spacing(pts: np.ndarray, tree: cKDTree) -> np.ndarray:
+    """(n,) local spacing of the points (n, 3): the median distance to the nearest
+    LOCAL_NEIGHBOURS points, so that sparse parts of the scene (a wall with few points beside a
+    dense object) are judged by their own density; capped at 10 x the global spacing so isolated
+    points do not hold big faces."""
+    k_loc = min(LOCAL_NEIGHBOURS, len(pts) - 1)
+    nn = tree.query(pts, k=k_loc + 1)[0][:, 1:]
+    spacing = float(np.median(nn[:, 0]))
+    local = np.minimum(np.median(nn, axis=1), 10.0 * np.median(nn[:, 0]))
+    if not spacing > 0:
+        raise SfmcalError("the 3D points coincide, nothing to mesh; use --mesh none",
+                          EXIT_TOO_LITTLE_DATA)
+    return local
+
+
+def _orient_normals(pcd, rec: MetricReconstruction, keep: np.ndarray, knn: int) -> None:
+    """Estimate the cloud's normals from ``knn`` neighbours and turn each towards
+    :func:`orientation_targets` (in place)."""
+    o3d = _open3d()
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=min(knn, len(keep) - 1)))
+    normals = np.asarray(pcd.normals)
+    target = orientation_targets(rec, keep)
+    flip = np.einsum("ij,ij->i", normals, target) < 0
+    normals[flip] *= -1.0
+    pcd.normals = o3d.utility.Vector3dVector(normals)
+
+
+def _poisson_mesh(pcd, tree: cKDTree, local: np.ndarray, depth: int | None, density_quantile: float,
+                  trim_factor: float):
+    """Screened Poisson (one thread, see the module doc); vertices of low density dropped, then
+    faces farther from the nearest input point than trim_factor x its local spacing."""
+    o3d = _open3d()
+    d = poisson_depth(len(local)) if depth is None else int(depth)
+    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+        pcd, depth=d, scale=1.1, linear_fit=False, n_threads=1)
+    dens = np.asarray(dens)
+    if len(dens):
+        mesh.remove_vertices_by_mask(dens < np.quantile(dens, density_quantile))
+    V = np.asarray(mesh.vertices)
+    F = np.asarray(mesh.triangles)
+    if len(F):
+        dv, jv = tree.query(V)
+        far = dv > trim_factor * local[jv]
+        dc, jc = tree.query(V[F].mean(axis=1))
+        bad = far[F].any(axis=1) | (dc > trim_factor * local[jc])
+        mesh.remove_triangles_by_mask(bad)
+        mesh.remove_unreferenced_vertices()
+    return mesh
+
+
+def _ball_pivoting_mesh(pcd, local: np.ndarray):
+    """Ball pivoting with radii from the local spacing's median and 90 % quantile."""
+    o3d = _open3d()
+    s50, s90 = np.quantile(local, [0.5, 0.9])
+    radii = np.unique(np.round([s50, 2.0 * s50, 4.0 * s50, s90, 2.0 * s90], 12))
+    radii = o3d.utility.DoubleVector(radii.tolist())
+    return o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(pcd, radii)
+
+
+def _clean_mesh(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """Degenerate, duplicated and non-manifold parts removed, small components dropped
+    (:func:`keep_large_components`). returns V (V, 3), F (F, 3)."""
+    mesh.remove_degenerate_triangles()
+    mesh.remove_duplicated_triangles()
+    mesh.remove_non_manifold_edges()
+    mesh.remove_unreferenced_vertices()
+    return keep_large_components(np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).copy())
+
+
 def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int | None = None,
                density_quantile: float = 0.05, trim_factor: float = 2.0, knn: int = 15,
                remove_outliers: bool = True) -> trimesh.Trimesh | None:
@@ -147,67 +243,17 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
                           EXIT_USAGE)
     if method == "none":
         return None
-    import open3d as o3d
-
-    keep = np.flatnonzero(np.all(np.isfinite(rec.points), axis=1))
-    if len(keep) < MIN_MESH_POINTS:
-        raise SfmcalError(f"only {len(keep)} 3D points, too few to mesh (need {MIN_MESH_POINTS}); "
-                          "use --mesh none or give more, better-overlapping images",
-                          EXIT_TOO_LITTLE_DATA)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rec.points[keep]))
-    if remove_outliers and len(keep) > 2 * MIN_MESH_POINTS:
-        _, inl = pcd.remove_statistical_outlier(nb_neighbors=20, std_ratio=2.5)
-        inl = np.asarray(inl, dtype=np.int64)
-        if len(inl) >= MIN_MESH_POINTS:
-            keep = keep[inl]
-            pcd = pcd.select_by_index(inl.tolist())
+    keep, pcd = _mesh_points(rec, remove_outliers)
     pts = rec.points[keep]
     colors = rec.colors[keep]
     tree = cKDTree(pts)
-    k_loc = min(LOCAL_NEIGHBOURS, len(pts) - 1)
-    nn = tree.query(pts, k=k_loc + 1)[0][:, 1:]
-    spacing = float(np.median(nn[:, 0]))
-    # Local spacing: the median distance to the nearest LOCAL_NEIGHBOURS points, so that sparse
-    # parts of the scene (a wall with few points beside a dense object) are judged by their own
-    # density; capped at 10 x the global spacing so isolated points do not hold big faces.
-    local = np.minimum(np.median(nn, axis=1), 10.0 * np.median(nn[:, 0]))
-    if not spacing > 0:
-        raise SfmcalError("the 3D points coincide, nothing to mesh; use --mesh none",
-                          EXIT_TOO_LITTLE_DATA)
-
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=min(knn, len(pts) - 1)))
-    normals = np.asarray(pcd.normals)
-    target = orientation_targets(rec, keep)
-    flip = np.einsum("ij,ij->i", normals, target) < 0
-    normals[flip] *= -1.0
-    pcd.normals = o3d.utility.Vector3dVector(normals)
-
+    local = _local_spacing(pts, tree)
+    _orient_normals(pcd, rec, keep, knn)
     if method == "poisson":
-        d = poisson_depth(len(pts)) if depth is None else int(depth)
-        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-            pcd, depth=d, scale=1.1, linear_fit=False, n_threads=1)
-        dens = np.asarray(dens)
-        if len(dens):
-            mesh.remove_vertices_by_mask(dens < np.quantile(dens, density_quantile))
-        V = np.asarray(mesh.vertices)
-        F = np.asarray(mesh.triangles)
-        if len(F):
-            dv, jv = tree.query(V)
-            far = dv > trim_factor * local[jv]
-            dc, jc = tree.query(V[F].mean(axis=1))
-            bad = far[F].any(axis=1) | (dc > trim_factor * local[jc])
-            mesh.remove_triangles_by_mask(bad)
-            mesh.remove_unreferenced_vertices()
+        mesh = _poisson_mesh(pcd, tree, local, depth, density_quantile, trim_factor)
     else:
-        s50, s90 = np.quantile(local, [0.5, 0.9])
-        radii = np.unique(np.round([s50, 2.0 * s50, 4.0 * s50, s90, 2.0 * s90], 12))
-        radii = o3d.utility.DoubleVector(radii.tolist())
-        mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(pcd, radii)
-    mesh.remove_degenerate_triangles()
-    mesh.remove_duplicated_triangles()
-    mesh.remove_non_manifold_edges()
-    mesh.remove_unreferenced_vertices()
-    V, F = keep_large_components(np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).copy())
+        mesh = _ball_pivoting_mesh(pcd, local)
+    V, F = _clean_mesh(mesh)
     if len(F) == 0:
         raise SfmcalError(f"the {method} mesh came out empty from {len(pts)} points; "
                           "use --mesh none or try --mesh "
