@@ -10,7 +10,7 @@ Each DATASET is a folder with ``images/`` and ground truth in a format
 - pycolmap: :func:`pipeline.peer.run_peer` for each ``--configs`` entry (``default``, ``pinhole``,
   ``global``) into ``OUT/<name>/pycolmap``.
 
-Every row carries the metrics of :func:`pipeline.metrics.compare` (focal error %, principal-point
+Every row carries the metrics of :func:`pipeline.ground_truth_errors.compare` (focal error %, principal-point
 error px, normalised Frobenius error of K, camera-centre error after a similarity alignment,
 rotation error, registered images) and the wall-clock seconds. A run that fails — sfmcal's
 self-calibration refusing a dataset, pycolmap registering nothing, or a bug — becomes a row with
@@ -37,7 +37,7 @@ from pipeline import log as log_mod
 from pipeline.datasets import load_ground_truth
 from pipeline.export import read_colmap_model
 from pipeline.layout import OutputDir
-from pipeline.metrics import compare
+from pipeline.ground_truth_errors import compare
 from pipeline.peer import CONFIGS, machine_description, run_peer
 from pipeline.run import METHODS, PipelineConfig, run_pipeline
 from sfmcal.errors import EXIT_INTERNAL, EXIT_USAGE, SfmcalError

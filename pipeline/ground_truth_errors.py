@@ -142,6 +142,49 @@ def _get(est: Any, key: str):
     return getattr(est, key, None)
 
 
+_POSE_KEYS = ("center_error_median", "center_error_max", "center_error_relative_median",
+              "rotation_error_median_deg", "rotation_error_max_deg", "similarity_scale")
+
+
+def _intrinsic_errors(K: np.ndarray, K_gt: np.ndarray) -> dict:
+    """Focal (mean, fx, fy; percent), principal-point (px) and §7.1 Frobenius errors of K (3, 3)."""
+    fe = focal_error_percent(K, K_gt)
+    return {
+        "focal_error_percent": fe.mean,
+        "fx_error_percent": fe.fx,
+        "fy_error_percent": fe.fy,
+        "principal_point_error_px": principal_point_error_px(K, K_gt),
+        "frobenius_error": frobenius_error(K, K_gt),
+    }
+
+
+def _common_images(names, gt_names) -> list[tuple[int, int]]:
+    """(estimate index, ground-truth index) of the images both name (base names matched)."""
+    names = [PurePath(str(n)).name for n in (names or [])]
+    gt_index = {PurePath(n).name: i for i, n in enumerate(gt_names)}
+    return [(j, gt_index[n]) for j, n in enumerate(names) if n in gt_index]
+
+
+def _pose_errors(R_est: np.ndarray, t_est: np.ndarray, common: list[tuple[int, int]], gt) -> dict:
+    """Centre and rotation errors of the common images after the Umeyama similarity.
+    R_est (m, 3, 3), t_est (m, 3): the estimate's poses; common: from :func:`_common_images`."""
+    je = np.array([j for j, _ in common])
+    jg = np.array([i for _, i in common])
+    R_e = R_est[je]
+    t_e = t_est[je]
+    C_e = -np.einsum("nji,nj->ni", R_e, t_e)
+    ce = camera_center_errors(C_e, gt.centers[jg])
+    rot = rotation_errors_deg(R_e, gt.R[jg], ce.similarity[1])
+    return {
+        "center_error_median": float(np.median(ce.errors)),
+        "center_error_max": float(ce.errors.max()),
+        "center_error_relative_median": float(np.median(ce.relative)),
+        "rotation_error_median_deg": float(np.median(rot)),
+        "rotation_error_max_deg": float(rot.max()),
+        "similarity_scale": ce.similarity[0],
+    }
+
+
 def compare(est: Any, gt) -> dict:
     """All metrics of one estimate against a :class:`~pipeline.datasets.GroundTruth`.
 
@@ -164,42 +207,12 @@ def compare(est: Any, gt) -> dict:
     ``rotation_error_median_deg``, ``rotation_error_max_deg``, ``similarity_scale``;
     otherwise those are ``None``.
     """
-    K = np.asarray(_get(est, "K"), float)
-    fe = focal_error_percent(K, gt.K)
-    out = {
-        "focal_error_percent": fe.mean,
-        "fx_error_percent": fe.fx,
-        "fy_error_percent": fe.fy,
-        "principal_point_error_px": principal_point_error_px(K, gt.K),
-        "frobenius_error": frobenius_error(K, gt.K),
-        "total": len(gt.image_names),
-        "center_error_median": None,
-        "center_error_max": None,
-        "center_error_relative_median": None,
-        "rotation_error_median_deg": None,
-        "rotation_error_max_deg": None,
-        "similarity_scale": None,
-    }
-    names = [PurePath(str(n)).name for n in (_get(est, "names") or [])]
-    gt_index = {PurePath(n).name: i for i, n in enumerate(gt.image_names)}
-    common = [(j, gt_index[n]) for j, n in enumerate(names) if n in gt_index]
+    out = {**_intrinsic_errors(np.asarray(_get(est, "K"), float), gt.K), "total": len(gt.image_names),
+           **dict.fromkeys(_POSE_KEYS)}
+    common = _common_images(_get(est, "names"), gt.image_names)
     out["registered"] = len({i for _, i in common})
     R_est, t_est = _get(est, "R"), _get(est, "t")
     if R_est is None or t_est is None or not gt.has_poses or len(common) < 3:
         return out
-    je = np.array([j for j, _ in common])
-    jg = np.array([i for _, i in common])
-    R_e = np.asarray(R_est, float)[je]
-    t_e = np.asarray(t_est, float)[je]
-    C_e = -np.einsum("nji,nj->ni", R_e, t_e)
-    ce = camera_center_errors(C_e, gt.centers[jg])
-    rot = rotation_errors_deg(R_e, gt.R[jg], ce.similarity[1])
-    out.update({
-        "center_error_median": float(np.median(ce.errors)),
-        "center_error_max": float(ce.errors.max()),
-        "center_error_relative_median": float(np.median(ce.relative)),
-        "rotation_error_median_deg": float(np.median(rot)),
-        "rotation_error_max_deg": float(rot.max()),
-        "similarity_scale": ce.similarity[0],
-    })
+    out.update(_pose_errors(np.asarray(R_est, float), np.asarray(t_est, float), common, gt))
     return out

@@ -18,7 +18,7 @@ the top-left pixel): ``cx_ours = cx_colmap − 0.5``. Of several models, the lar
 registered images) is returned.
 
 ``python -m pipeline.peer DATASET…`` runs every config on every dataset one after another and
-prints the markdown table of :func:`pipeline.metrics.compare` against the ground truth.
+prints the markdown table of :func:`pipeline.ground_truth_errors.compare` against the ground truth.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.datasets import colmap_K_to_ours, list_images, load_ground_truth
-from pipeline.metrics import compare
+from pipeline.ground_truth_errors import compare
 from sfmcal.errors import EXIT_INPUT, EXIT_TOO_LITTLE_DATA, SfmcalError
 
 CONFIGS = ("default", "pinhole", "global")

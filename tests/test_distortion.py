@@ -147,7 +147,7 @@ def test_strecha_set_stays_pinhole(tmp_path):
     """fountain-P11's images are undistorted (Strecha et al. 2008): auto keeps the pinhole model, so
     K is the pinhole run's (issue 16's acceptance: K does not get worse)."""
     from pipeline.datasets import load_ground_truth
-    from pipeline.metrics import focal_error_percent, principal_point_error_px
+    from pipeline.ground_truth_errors import focal_error_percent, principal_point_error_px
     from pipeline.run import run_pipeline
 
     name = "fountain-P11"

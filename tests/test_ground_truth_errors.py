@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.datasets import GroundTruth
-from pipeline.metrics import (align_similarity, camera_center_errors, compare, focal_error_percent,
+from pipeline.ground_truth_errors import (align_similarity, camera_center_errors, compare, focal_error_percent,
                               frobenius_error, principal_point_error_px, rotation_angle_deg,
                               rotation_errors_deg, scene_extent)
 from sfmcal.linalg import rotation_about_axis

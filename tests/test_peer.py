@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.datasets import load_ground_truth
-from pipeline.metrics import compare
+from pipeline.ground_truth_errors import compare
 from pipeline.peer import CONFIGS, _options, markdown_table, run_peer
 from sfmcal.errors import EXIT_INPUT, SfmcalError
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from pipeline.datasets import load_ground_truth
-from pipeline.metrics import focal_error_percent, principal_point_error_px
+from pipeline.ground_truth_errors import focal_error_percent, principal_point_error_px
 from pipeline.run import PipelineConfig, run_pipeline
 from sfmcal.errors import CalibrationError
 

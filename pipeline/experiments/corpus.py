@@ -48,7 +48,7 @@ from pipeline.experiments.camera_paths import NEAR_CRITICAL, camera_path
 from pipeline.experiments.corpus_table import corpus_markdown, within_limits
 from pipeline.layout import MANIFEST_NAME, atomic_write, fingerprint
 from pipeline.log import get_logger
-from pipeline.metrics import focal_error_percent, principal_point_error_px
+from pipeline.ground_truth_errors import focal_error_percent, principal_point_error_px
 from pipeline.run import PipelineConfig, run_pipeline
 from sfmcal.errors import EXIT_INTERNAL, EXIT_OUTPUT, EXIT_USAGE, SfmcalError
 from sfmcal.stratified import rotation_axis_spread

@@ -25,7 +25,7 @@ import numpy as np
 
 from pipeline.datasets import load_ground_truth
 from pipeline.experiments.projective_speed import tracks_of
-from pipeline.metrics import focal_error_percent, principal_point_error_px
+from pipeline.ground_truth_errors import focal_error_percent, principal_point_error_px
 from sfmcal.bundle import bundle_adjust
 from sfmcal.distortion import undistort_pixels
 from sfmcal.metric import HUBER_PX, MAX_NFEV, OUTLIER_PX, reweight_by_scale, triangulate_metric
