@@ -413,9 +413,184 @@ def _median_fail_as_inf(rows, key, **where):
     return float(np.median(e))
 
 
+#: the two K errors every figure plots: (row key, line style)
+_ERROR_KEYS = (("error_K_self_calibration", "-"), ("error_K", "--"))
+
+
+def _stage(key: str) -> str:
+    """The legend's name of an error key: before or after the bundle adjustment."""
+    return "self-cal." if key == "error_K_self_calibration" else "after BA"
+
+
+def _plot_error_histograms(ax, rows: list[dict], series: list[Series]) -> None:
+    """Figs. 16, 17, 27, 28: the distribution of the K error (bins of 0.0005 up to 0.01)."""
+    bins = np.linspace(0, 0.01, 21)
+    for s in series:
+        for m in s.methods:
+            for key, ls in _ERROR_KEYS:
+                e = _vals(rows, key, series=s.label, method=m)
+                if len(e) == 0 or not np.any(np.isfinite(e)):
+                    continue
+                n = len(e)
+                h, _ = np.histogram(np.clip(e[np.isfinite(e)], 0, bins[-1] - 1e-12), bins)
+                ax.step(bins[:-1], h / n, where="post", ls=ls, label=f"{s.label}, {m}, {_stage(key)}")
+    ax.set_xlabel("error (Frobenius); last bin: >= 0.0095; failures not shown")
+    ax.set_ylabel("fraction of trials")
+
+
+def _plot_summary(ax, rows: list[dict], series: list[Series]) -> None:
+    """The acceptance summary: median K error (a failure = inf) per method against the noise."""
+    for m in dict.fromkeys(r["method"] for r in rows):
+        for key, ls in _ERROR_KEYS:
+            sel = [r for r in rows if r["method"] == m]
+            x = np.array([float(r["noise"]) for r in sel])
+            e = np.array([float(r.get(key, np.nan)) if r.get(key, "") != "" else np.nan for r in sel])
+            if not np.any(np.isfinite(e)):
+                continue
+            e = np.where(np.array([r["status"] == "ok" for r in sel]) & np.isfinite(e), e, np.inf)
+            xs = sorted(set(x.tolist()))
+            med = [np.median(e[x == v]) for v in xs]
+            ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"{m}, {_stage(key)}")
+    ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
+    ax.set_yscale("log")
+    ax.set_xlabel("noise radius (px); failed methods (median = inf) not drawn")
+    ax.set_ylabel("median error (Frobenius)")
+
+
+def _plot_points(ax, rows: list[dict], series: list[Series]) -> None:
+    """The point-count sweep: median K error against the feature points per scene."""
+    for method in dict.fromkeys(r["method"] for r in rows):
+        mrows = [r for r in rows if r["method"] == method]
+        for key, ls in _ERROR_KEYS:
+            xs = sorted({int(r["n_points"]) for r in mrows})
+            med = [_median_fail_as_inf([r for r in mrows if int(r["n_points"]) == p], key) for p in xs]
+            name = "seed's estimate (grid point, no polish)" if method == "surfit/raw" else "SURFIT + Eq. 21 polish"
+            ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"{name}, {_stage(key)}")
+    ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("feature points per scene")
+    ax.set_ylabel("median error (Frobenius)")
+
+
+def _plot_noise_bins(ax, rows: list[dict], series: list[Series]) -> None:
+    """Figs. 18, 25, 26: median K error (a failure = inf) in 0.5 px bins of the noise radius."""
+    edges = np.arange(0, 4.01, 0.5)
+    for s in series:
+        for m in s.methods:
+            for key, ls in _ERROR_KEYS:
+                x = _vals(rows, "noise", series=s.label, method=m)
+                e = _vals(rows, key, series=s.label, method=m)
+                if len(e) == 0 or not np.any(np.isfinite(e)):
+                    continue
+                stat = [r for r in rows if r.get("series") == s.label and r.get("method") == m]
+                ok = np.array([r["status"] == "ok" for r in stat])
+                e = np.where(ok, e, np.inf)
+                mids, med = [], []
+                for lo, hi in zip(edges[:-1], edges[1:]):
+                    sel = (x >= lo) & (x < hi) if hi < 4.0 else (x >= lo) & (x <= hi)
+                    if np.any(sel):
+                        mids.append(0.5 * (lo + hi))
+                        med.append(np.median(e[sel]))
+                ax.plot(mids, med, ls=ls, marker="o", ms=3, label=f"{s.label}, {m}, {_stage(key)}")
+    ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
+    ax.set_yscale("log")
+    ax.set_xlabel("noise radius (px), 0.5 px bins")
+    ax.set_ylabel("median error (Frobenius)")
+
+
+def _plot_iterations(ax, rows: list[dict], series: list[Series], key_x: str) -> None:
+    """Figs. 29 (``key_x`` "mcmc_iterations") and 30 ("ransac_iterations"): median K error, and
+    on the right axis the failed trials and the RANSAC iterations that found a point."""
+    for key, ls in _ERROR_KEYS:
+        xs, med = [], []
+        for s in series:
+            sel = [r for r in rows if r.get("series") == s.label]
+            if not sel:
+                continue
+            xs.append(float(sel[0][key_x]))
+            med.append(_median_fail_as_inf(sel, key))
+        if any(np.isfinite(med)):
+            ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"MCMC, {_stage(key)}")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("MCMC iterations per RANSAC iteration (30 RANSAC it.)" if key_x == "mcmc_iterations" else
+                  "RANSAC iterations (100000 MCMC it. each)")
+    ax.set_ylabel("median error (Frobenius; a failure = inf)")
+    # noiseless data: the median error is ~1e-16 wherever most trials succeed, so the
+    # failures (right axis) are what these two figures measure
+    ax2 = ax.twinx()
+    xs, fail, share = [], [], []
+    for s in series:
+        sel = [r for r in rows if r.get("series") == s.label]
+        if sel:
+            xs.append(float(sel[0][key_x]))
+            fail.append(100 * failure_fraction(sel))
+            ok = [r for r in sel if r["status"] == "ok"]
+            share.append(100 * float(np.median(_vals(ok, "n_candidates") / _vals(ok, "n_triples"))) if ok
+                         else 0.0)
+    ax2.plot(xs, fail, color="C3", marker="s", ms=4, label="failed trials (%)")
+    ax2.plot(xs, share, color="C2", marker="^", ms=4, ls=":", label="RANSAC iterations with a point (%, median)")
+    ax2.set_ylim(0, 100)
+    ax2.set_ylabel("%")
+    ax2.legend(fontsize=6, loc="center right")
+
+
+def _plot_timings(ax, rows: list[dict], series: list[Series]) -> None:
+    """Fig. 19: SURFIT's seconds per RANSAC triple and the whole calibration's seconds."""
+    for s in series:
+        t = _vals(rows, "t_intersection", series=s.label, method="surfit")
+        n3 = _vals(rows, "n_triples", series=s.label, method="surfit")
+        per = t / np.maximum(n3, 1)
+        per = per[np.isfinite(per)]
+        if len(per):
+            ax.hist(per, bins=30, weights=np.full(len(per), 1 / len(per)), histtype="step",
+                    label=f"{s.label}: SURFIT seconds per RANSAC triple")
+        tot = _vals(rows, "seconds", series=s.label, method="surfit")
+        tot = tot[np.isfinite(tot)]
+        if len(tot):
+            ax.hist(tot, bins=30, weights=np.full(len(tot), 1 / len(tot)), histtype="step",
+                    label=f"{s.label}: whole calibrate_tracks")
+    ax.set_xscale("log")
+    ax.set_xlabel("seconds")
+    ax.set_ylabel("fraction of trials")
+
+
+def _plot_intersection_counts(ax, rows: list[dict], series: list[Series]) -> None:
+    """Figs. 20, 21: the distribution of the number of mutual intersection points (8 or more: 8)."""
+    for s in series:
+        n = _vals(rows, "n_intersections", series=s.label)
+        total = len(n)
+        n = n[np.isfinite(n)]
+        if total == 0:
+            continue
+        ks = np.arange(0, 9)
+        frac = [np.sum(np.minimum(n, 8) == k) / total for k in ks]
+        ax.plot(ks, frac, marker="o", label=f"{s.label} ({total} trials)")
+    ax.set_xlabel("number of mutual intersection points (8 = 8 or more)")
+    ax.set_ylabel("fraction of trials")
+
+
+#: figure -> its plotter (ax, rows, series)
+_PLOTTERS = {
+    **dict.fromkeys(("16", "17", "27", "28"), _plot_error_histograms),
+    "summary": _plot_summary,
+    "points": _plot_points,
+    **dict.fromkeys(("18", "25", "26"), _plot_noise_bins),
+    "29": lambda ax, rows, series: _plot_iterations(ax, rows, series, "mcmc_iterations"),
+    "30": lambda ax, rows, series: _plot_iterations(ax, rows, series, "ransac_iterations"),
+    "19": _plot_timings,
+    **dict.fromkeys(("20", "21"), _plot_intersection_counts),
+}
+
+
 def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | None = None,
                 n_points: int | None = None) -> None:
-    """A PNG in the style of the seed's figure (matplotlib, Agg), about 100 dpi."""
+    """A PNG in the style of the seed's figure (matplotlib, Agg), about 100 dpi.
+
+    figure: one of :data:`ALL_FIGURES`; rows: the figure's trial rows (:func:`rows_for`);
+    path: the PNG to write. The plot of each figure is its function in :data:`_PLOTTERS`.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -425,140 +600,10 @@ def plot_figure(figure: str, rows: list[dict], path: Path, slow_trials: int | No
     series = figure_series(figure, slow_trials, n_points)
     npts = series[0].dataset.n_points if series else 100
     title = f"Fig. {figure} (ours)" if figure != "summary" else f"Summary: 5 views, wide, width 170, {npts} points"
-    if figure in ("16", "17", "27", "28"):
-        bins = np.linspace(0, 0.01, 21)
-        for s in series:
-            for m in s.methods:
-                for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
-                    e = _vals(rows, key, series=s.label, method=m)
-                    if len(e) == 0 or not np.any(np.isfinite(e)):
-                        continue
-                    n = len(e)
-                    h, _ = np.histogram(np.clip(e[np.isfinite(e)], 0, bins[-1] - 1e-12), bins)
-                    what = "self-cal." if key == "error_K_self_calibration" else "after BA"
-                    ax.step(bins[:-1], h / n, where="post", ls=ls, label=f"{s.label}, {m}, {what}")
-        ax.set_xlabel("error (Frobenius); last bin: >= 0.0095; failures not shown")
-        ax.set_ylabel("fraction of trials")
-    elif figure == "summary":
-        for m in dict.fromkeys(r["method"] for r in rows):
-            for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
-                sel = [r for r in rows if r["method"] == m]
-                x = np.array([float(r["noise"]) for r in sel])
-                e = np.array([float(r.get(key, np.nan)) if r.get(key, "") != "" else np.nan for r in sel])
-                if not np.any(np.isfinite(e)):
-                    continue
-                e = np.where(np.array([r["status"] == "ok" for r in sel]) & np.isfinite(e), e, np.inf)
-                xs = sorted(set(x.tolist()))
-                med = [np.median(e[x == v]) for v in xs]
-                what = "self-cal." if key == "error_K_self_calibration" else "after BA"
-                ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"{m}, {what}")
-        ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
-        ax.set_yscale("log")
-        ax.set_xlabel("noise radius (px); failed methods (median = inf) not drawn")
-        ax.set_ylabel("median error (Frobenius)")
-    elif figure == "points":
-        for method in dict.fromkeys(r["method"] for r in rows):
-            mrows = [r for r in rows if r["method"] == method]
-            for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
-                xs = sorted({int(r["n_points"]) for r in mrows})
-                med = [_median_fail_as_inf([r for r in mrows if int(r["n_points"]) == p], key) for p in xs]
-                what = "self-cal." if key == "error_K_self_calibration" else "after BA"
-                name = "seed's estimate (grid point, no polish)" if method == "surfit/raw" else "SURFIT + Eq. 21 polish"
-                ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"{name}, {what}")
-        ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
+    if figure == "points":
         title = f"Points per scene: 5 views, wide, width 170, noise {POINTS_SWEEP_NOISE:g} px"
-        ax.set_xlabel("feature points per scene")
-        ax.set_ylabel("median error (Frobenius)")
-    elif figure in ("18", "25", "26"):
-        edges = np.arange(0, 4.01, 0.5)
-        for s in series:
-            for m in s.methods:
-                for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
-                    x = _vals(rows, "noise", series=s.label, method=m)
-                    e = _vals(rows, key, series=s.label, method=m)
-                    if len(e) == 0 or not np.any(np.isfinite(e)):
-                        continue
-                    stat = [r for r in rows if r.get("series") == s.label and r.get("method") == m]
-                    ok = np.array([r["status"] == "ok" for r in stat])
-                    e = np.where(ok, e, np.inf)
-                    mids, med = [], []
-                    for lo, hi in zip(edges[:-1], edges[1:]):
-                        sel = (x >= lo) & (x < hi) if hi < 4.0 else (x >= lo) & (x <= hi)
-                        if np.any(sel):
-                            mids.append(0.5 * (lo + hi))
-                            med.append(np.median(e[sel]))
-                    what = "self-cal." if key == "error_K_self_calibration" else "after BA"
-                    ax.plot(mids, med, ls=ls, marker="o", ms=3, label=f"{s.label}, {m}, {what}")
-        ax.axhline(1e-3, color="gray", lw=0.8, ls=":")
-        ax.set_yscale("log")
-        ax.set_xlabel("noise radius (px), 0.5 px bins")
-        ax.set_ylabel("median error (Frobenius)")
-    elif figure in ("29", "30"):
-        key_x = "mcmc_iterations" if figure == "29" else "ransac_iterations"
-        for key, ls in (("error_K_self_calibration", "-"), ("error_K", "--")):
-            xs, med = [], []
-            for s in series:
-                sel = [r for r in rows if r.get("series") == s.label]
-                if not sel:
-                    continue
-                xs.append(float(sel[0][key_x]))
-                med.append(_median_fail_as_inf(sel, key))
-            what = "self-cal." if key == "error_K_self_calibration" else "after BA"
-            if any(np.isfinite(med)):
-                ax.plot(xs, med, ls=ls, marker="o", ms=4, label=f"MCMC, {what}")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("MCMC iterations per RANSAC iteration (30 RANSAC it.)" if figure == "29" else
-                      "RANSAC iterations (100000 MCMC it. each)")
-        ax.set_ylabel("median error (Frobenius; a failure = inf)")
-        # noiseless data: the median error is ~1e-16 wherever most trials succeed, so the
-        # failures (right axis) are what these two figures measure
-        ax2 = ax.twinx()
-        xs, fail, share = [], [], []
-        for s in series:
-            sel = [r for r in rows if r.get("series") == s.label]
-            if sel:
-                xs.append(float(sel[0][key_x]))
-                fail.append(100 * failure_fraction(sel))
-                ok = [r for r in sel if r["status"] == "ok"]
-                share.append(100 * float(np.median(_vals(ok, "n_candidates") / _vals(ok, "n_triples"))) if ok
-                             else 0.0)
-        ax2.plot(xs, fail, color="C3", marker="s", ms=4, label="failed trials (%)")
-        ax2.plot(xs, share, color="C2", marker="^", ms=4, ls=":", label="RANSAC iterations with a point (%, median)")
-        ax2.set_ylim(0, 100)
-        ax2.set_ylabel("%")
-        ax2.legend(fontsize=6, loc="center right")
-    elif figure == "19":
-        for s in series:
-            t = _vals(rows, "t_intersection", series=s.label, method="surfit")
-            n3 = _vals(rows, "n_triples", series=s.label, method="surfit")
-            per = t / np.maximum(n3, 1)
-            per = per[np.isfinite(per)]
-            if len(per):
-                ax.hist(per, bins=30, weights=np.full(len(per), 1 / len(per)), histtype="step",
-                        label=f"{s.label}: SURFIT seconds per RANSAC triple")
-            tot = _vals(rows, "seconds", series=s.label, method="surfit")
-            tot = tot[np.isfinite(tot)]
-            if len(tot):
-                ax.hist(tot, bins=30, weights=np.full(len(tot), 1 / len(tot)), histtype="step",
-                        label=f"{s.label}: whole calibrate_tracks")
-        ax.set_xscale("log")
-        ax.set_xlabel("seconds")
-        ax.set_ylabel("fraction of trials")
-    elif figure in ("20", "21"):
-        for s in series:
-            n = _vals(rows, "n_intersections", series=s.label)
-            total = len(n)
-            n = n[np.isfinite(n)]
-            if total == 0:
-                continue
-            ks = np.arange(0, 9)
-            frac = [np.sum(np.minimum(n, 8) == k) / total for k in ks]
-            ax.plot(ks, frac, marker="o", label=f"{s.label} ({total} trials)")
-        ax.set_xlabel("number of mutual intersection points (8 = 8 or more)")
-        ax.set_ylabel("fraction of trials")
+    if figure in _PLOTTERS:
+        _PLOTTERS[figure](ax, rows, series)
     ax.set_title(title, fontsize=10)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=6)
