@@ -9,6 +9,7 @@ docs/bench/intersect.md.
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import time
 
@@ -83,15 +84,25 @@ def _line(name, wall, cpu, extra=""):
     )
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
-    args = ap.parse_args(argv)
-    reps = 5 if args.quick else 20
-    seeds = 4 if args.quick else 10
-    q = np.array([0.3, -0.2, 0.1])
-    P1, P2 = np.array([0.2, 0.1, -0.3]), np.array([-0.4, 0.5, 0.2])
+def _timed_trials(trials) -> tuple[np.ndarray, np.ndarray, int]:
+    """Wall-clock and CPU seconds (n,) of each trial and how many succeeded. trials: zero-argument
+    callables returning whether they found the point (a CalibrationError counts as a failure);
+    whatever a trial needs is made before it is called, outside its time."""
+    walls, cpus, ok = [], [], 0
+    for trial in trials:
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            ok += trial()
+        except CalibrationError:
+            pass
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return np.array(walls), np.array(cpus), ok
 
+
+def _bench_surfit(reps: int, q: np.ndarray, P1: np.ndarray, P2: np.ndarray) -> tuple[list, list]:
+    """SURFIT (seed §5.1) on three planes through q and three spheres through P1 and P2 (50x50
+    grids); returns the grids (planes, spheres) for the MCMC rows."""
     rng = np.random.default_rng(0)
     planes = [_plane_grid(q, rng) for _ in range(3)]
     w, c, res = _time(lambda: mutual_intersections(*planes), reps)
@@ -99,83 +110,94 @@ def main(argv=None) -> None:
     spheres = _sphere_grids(P1, P2, np.random.default_rng(5))
     w, c, res = _time(lambda: mutual_intersections(*spheres, wrap=(False, True)), reps)
     _line("SURFIT 3 spheres 50x50 (wrapped)", w, c, f"points={len(res)}")
+    return planes, spheres
 
+
+def _bench_mcmc_synthetic(seeds: int, planes: list, spheres: list, truths: tuple) -> None:
+    """MCMC (seed §5.3) on the planes and spheres, mu = 1 and 8, one run per seed."""
     for name, grids, wrap, truth in (
-        ("planes", planes, None, [q]),
-        ("spheres", spheres, (False, True), [P1, P2]),
+        ("planes", planes, None, truths[0]),
+        ("spheres", spheres, (False, True), truths[1]),
     ):
         for mu in (1.0, 8.0):
-            walls, cpus, ok, restarts = [], [], 0, 0
-            for s in range(seeds):
-                t0, c0 = time.perf_counter(), time.process_time()
-                try:
-                    r = mcmc_intersect(grids, np.random.default_rng(s), mu=mu, wrap=wrap, max_restarts=0)
-                    ok += min(np.linalg.norm(r.point - t) for t in truth) < 0.03
-                except CalibrationError:
-                    restarts += 1
-                walls.append(time.perf_counter() - t0)
-                cpus.append(time.process_time() - c0)
-            _line(
-                f"MCMC {name} 200 chains x 500 steps (mu={mu:g})",
-                np.array(walls),
-                np.array(cpus),
-                f"one run found the point: {ok}/{seeds}",
-            )
+            def trial(s, grids=grids, wrap=wrap, truth=truth, mu=mu):
+                r = mcmc_intersect(grids, np.random.default_rng(s), mu=mu, wrap=wrap, max_restarts=0)
+                return min(np.linalg.norm(r.point - t) for t in truth) < 0.03
 
-    # the calibrator's configuration: its own grids (holes included) and its call, mu = 8 and the
-    # default 200 x 500 chains; one run per call (max_restarts=0), so each time is 100 000 iterations
-    walls, cpus, ok, n = [], [], 0, 0
-    for scene in range(2 if args.quick else 4):
-        for s, triple in enumerate(_calibrator_triples(300 + scene)):
-            t0, c0 = time.perf_counter(), time.process_time()
-            try:
-                r = mcmc_intersect(triple, np.random.default_rng(s), mu=8.0, max_restarts=0)
-                ok += r.n_iterations == 100_000
-            except CalibrationError:
-                pass
-            walls.append(time.perf_counter() - t0)
-            cpus.append(time.process_time() - c0)
-            n += 1
-    _line("MCMC calibrator grids 50x50 200x500 (mu=8)", np.array(walls), np.array(cpus), f"one run found a point: {ok}/{n}")
+            walls, cpus, ok = _timed_trials(functools.partial(trial, s) for s in range(seeds))
+            _line(f"MCMC {name} 200 chains x 500 steps (mu={mu:g})", walls, cpus,
+                  f"one run found the point: {ok}/{seeds}")
 
-    # Kruppa case: three 3-manifolds in R^5 (16^3 grids)
+
+def _bench_mcmc_calibrator(n_scenes: int) -> None:
+    """The calibrator's configuration: its own grids (holes included) and its call, mu = 8 and the
+    default 200 x 500 chains; one run per call (max_restarts=0), so each time is 100 000 iterations."""
+    def trial(triple, s):
+        return mcmc_intersect(triple, np.random.default_rng(s), mu=8.0, max_restarts=0).n_iterations == 100_000
+
+    trials = (functools.partial(trial, triple, s) for scene in range(n_scenes)
+              for s, triple in enumerate(_calibrator_triples(300 + scene)))
+    walls, cpus, ok = _timed_trials(trials)
+    _line("MCMC calibrator grids 50x50 200x500 (mu=8)", walls, cpus, f"one run found a point: {ok}/{len(walls)}")
+
+
+def _bench_mcmc_kruppa(seeds: int) -> None:
+    """The Kruppa case: three bent 3-manifolds in R^5 on 16^3 grids, mu = 11."""
     rng = np.random.default_rng(1)
     q5 = rng.normal(size=5) * 0.3
     u = np.linspace(0, 1, 16)
     U = np.stack(np.meshgrid(u, u, u, indexing="ij"), axis=-1).reshape(-1, 3)
     g5 = [_bent(q5, 5, 3, rng, curv=0.3)(U).reshape(16, 16, 16, 5) / 3 for _ in range(3)]
     q5 = q5 / 3
-    walls, cpus, ok = [], [], 0
-    for s in range(seeds):
-        t0, c0 = time.perf_counter(), time.process_time()
-        try:
-            r = mcmc_intersect(g5, np.random.default_rng(s), mu=11.0, max_restarts=0)
-            ok += np.abs(r.point - q5).max() < 0.01
-        except CalibrationError:
-            pass
-        walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
-    _line("MCMC Kruppa R^5 16^3 200x500 (mu=11)", np.array(walls), np.array(cpus), f"found: {ok}/{seeds}")
 
+    def trial(s):
+        return np.abs(mcmc_intersect(g5, np.random.default_rng(s), mu=11.0, max_restarts=0).point - q5).max() < 0.01
+
+    walls, cpus, ok = _timed_trials(functools.partial(trial, s) for s in range(seeds))
+    _line("MCMC Kruppa R^5 16^3 200x500 (mu=11)", walls, cpus, f"found: {ok}/{seeds}")
+
+
+def _bench_voting(seeds: int) -> None:
+    """Voting (seed §5.2) on bent manifolds: 4 + 1 outlier in R^3, 3 in R^5."""
     for k, d, outlier in ((3, 2, True), (5, 3, False)):
-        walls, cpus, ok, evals = [], [], 0, []
-        for s in range(seeds):
-            rng = np.random.default_rng(100 + s)
-            qq = rng.normal(size=k) * 0.3
-            fs = [_bent(qq, k, d, rng) for _ in range(4 if outlier else 3)]
-            if outlier:
-                fs.append(_bent(qq + np.array([0.9, -0.8, 0.7, 0.5, 0.5])[:k], k, d, rng))
-            t0, c0 = time.perf_counter(), time.process_time()
-            try:
-                r = vote(fs, d, (-2 * np.ones(k), 2 * np.ones(k)), np.random.default_rng(s))
-                ok += np.abs(r.point - qq).max() < 1e-6
-                evals.append(r.n_evaluations)
-            except CalibrationError:
-                pass
-            walls.append(time.perf_counter() - t0)
-            cpus.append(time.process_time() - c0)
+        evals = []
+
+        def trials(k=k, d=d, outlier=outlier):
+            for s in range(seeds):
+                rng = np.random.default_rng(100 + s)
+                qq = rng.normal(size=k) * 0.3
+                fs = [_bent(qq, k, d, rng) for _ in range(4 if outlier else 3)]
+                if outlier:
+                    fs.append(_bent(qq + np.array([0.9, -0.8, 0.7, 0.5, 0.5])[:k], k, d, rng))
+                yield functools.partial(_vote_trial, fs, d, k, qq, s, evals)
+
+        walls, cpus, ok = _timed_trials(trials())
         name = f"voting R^{k} bent {'4+1 outlier' if outlier else '3'} manifolds"
-        _line(name, np.array(walls), np.array(cpus), f"converged (1e-6): {ok}/{seeds}, median evals {int(np.median(evals)) if evals else 0}")
+        _line(name, walls, cpus, f"converged (1e-6): {ok}/{seeds}, median evals {int(np.median(evals)) if evals else 0}")
+
+
+def _vote_trial(fs: list, d: int, k: int, q: np.ndarray, s: int, evals: list) -> bool:
+    """One vote in the box [-2, 2]^k; its evaluations appended to ``evals``; whether it met q."""
+    r = vote(fs, d, (-2 * np.ones(k), 2 * np.ones(k)), np.random.default_rng(s))
+    ok = np.abs(r.point - q).max() < 1e-6
+    evals.append(r.n_evaluations)
+    return ok
+
+
+def main(argv=None) -> None:
+    """Print the benchmark's lines (``--quick``: 5 repetitions and 4 seeds instead of 20 and 10)."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    args = ap.parse_args(argv)
+    reps = 5 if args.quick else 20
+    seeds = 4 if args.quick else 10
+    q = np.array([0.3, -0.2, 0.1])
+    P1, P2 = np.array([0.2, 0.1, -0.3]), np.array([-0.4, 0.5, 0.2])
+    planes, spheres = _bench_surfit(reps, q, P1, P2)
+    _bench_mcmc_synthetic(seeds, planes, spheres, ([q], [P1, P2]))
+    _bench_mcmc_calibrator(2 if args.quick else 4)
+    _bench_mcmc_kruppa(seeds)
+    _bench_voting(seeds)
 
 
 if __name__ == "__main__":
