@@ -129,60 +129,68 @@ def floor_command(datasets, out_dir, runs, quiet) -> None:
     click.echo(truth_floor.main(list(datasets), out_dir, list(runs)), nl=False)
 
 
-@command.command("distortion")
-@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
-              help="Folder for set_XX/ (distorted images, ground truth, the run) and distortion.json / .md.")
-@click.option("--only", default=None, help="Comma-separated set numbers, e.g. 0,7 (default: all).")
-@click.option("--render-only", is_flag=True, help="Render the sets (cached) and stop.")
-@click.option("--peer", is_flag=True,
-              help="Run pycolmap's default on each set and add it to an earlier run's distortion.json (sfmcal not rerun).")
-@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
-def distortion_command(out_dir, only, render_only, peer, quiet) -> None:
-    """The distortion corpus (issue 16): rendered sets through radial lenses (k1 -0.25..+0.15, some
-    k1 + k2), calibrated with the defaults and measured against the truth; writes OUT/distortion.md."""
+def _rendered_corpus_options(folder_help: str, only_example: str, peer_help: str):
+    """The options of a rendered-corpus command (distortion, consumer): -o, --only, --render-only,
+    --peer, -q."""
+    options = [
+        click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path), help=folder_help),
+        click.option("--only", default=None, help=f"Comma-separated set numbers, e.g. {only_example} (default: all)."),
+        click.option("--render-only", is_flag=True, help="Render the sets (cached) and stop."),
+        click.option("--peer", is_flag=True, help=peer_help),
+        click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors."),
+    ]
+
+    def decorate(f):
+        for option in reversed(options):
+            f = option(f)
+        return f
+
+    return decorate
+
+
+def _run_rendered_corpus(name: str, run, n_sets: int, out_dir: Path, only: str | None, render_only: bool,
+                         peer: bool, quiet: bool) -> None:
+    """What a rendered-corpus command does: ``run`` (``run_distortion_corpus`` or
+    ``run_consumer_corpus``) on the sets ``only`` (of n_sets), recording the command that
+    reproduces it, then prints OUT/<name>.md (or where the sets were rendered)."""
     import shlex
 
     from pipeline import log as log_mod
-    from pipeline.experiments import distortion_corpus as dc
+    from pipeline.experiments.corpus import parse_only
     from pipeline.peer import machine_description
 
     log_mod.configure(quiet=quiet)
-    indices = dc.parse_only(only, len(dc.LENSES)) if only else None
-    cmd = (f"sfmcal experiment distortion -o {shlex.quote(str(out_dir))}" + (f" --only {only}" if only else "")
-           + (" --peer" if peer else ""))
-    rows = dc.run_distortion_corpus(out_dir, indices, render_only, command=cmd, machine=machine_description(),
-                                    peer=peer)
+    indices = parse_only(only, n_sets) if only else None
+    cmd = (f"sfmcal experiment {name} -o {shlex.quote(str(out_dir))}" + (f" --only {only}" if only else "")
+           + (" --render-only" if render_only else "") + (" --peer" if peer else ""))
+    rows = run(out_dir, indices, render_only, command=cmd, machine=machine_description(), peer=peer)
     if render_only:
         click.echo(f"rendered into {out_dir}")
         return
-    click.echo((Path(out_dir) / "distortion.md").read_text(encoding="utf-8") if rows else "", nl=False)
+    click.echo((Path(out_dir) / f"{name}.md").read_text(encoding="utf-8") if rows else "", nl=False)
+
+
+@command.command("distortion")
+@_rendered_corpus_options(
+    "Folder for set_XX/ (distorted images, ground truth, the run) and distortion.json / .md.", "0,7",
+    "Run pycolmap's default on each set and add it to an earlier run's distortion.json (sfmcal not rerun).")
+def distortion_command(out_dir, only, render_only, peer, quiet) -> None:
+    """The distortion corpus (issue 16): rendered sets through radial lenses (k1 -0.25..+0.15, some
+    k1 + k2), calibrated with the defaults and measured against the truth; writes OUT/distortion.md."""
+    from pipeline.experiments import distortion_corpus as dc
+
+    _run_rendered_corpus("distortion", dc.run_distortion_corpus, len(dc.LENSES), out_dir, only, render_only, peer,
+                         quiet)
 
 
 @command.command("consumer")
-@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
-              help="Folder for set_XX/ (JPEGs, ground truth, the run, run.log) and consumer.json / consumer.md.")
-@click.option("--only", default=None, help="Comma-separated set numbers, e.g. 0,10 (default: all).")
-@click.option("--render-only", is_flag=True, help="Render the sets (cached) and stop.")
-@click.option("--peer", is_flag=True,
-              help="Run pycolmap's default on the sets and add it to an earlier run's consumer.json (sfmcal not rerun).")
-@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
+@_rendered_corpus_options(
+    "Folder for set_XX/ (JPEGs, ground truth, the run, run.log) and consumer.json / consumer.md.", "0,10",
+    "Run pycolmap's default on the sets and add it to an earlier run's consumer.json (sfmcal not rerun).")
 def consumer_command(out_dir, only, render_only, peer, quiet) -> None:
     """Consumer-camera stand-ins (issue 17): rendered JPEG sets of a square-pixel zoom camera with
     lens distortion, run through `sfmcal run` (defaults, --mesh none) and judged by issue 17's
     acceptance (within 3 % focal and 1 % aspect, or exit 7 with diagnosis.json); writes OUT/consumer.md."""
-    import shlex
-
-    from pipeline import log as log_mod
     from pipeline.experiments import consumer_corpus as cc
-    from pipeline.peer import machine_description
 
-    log_mod.configure(quiet=quiet)
-    indices = cc.parse_only(only, cc.N_SETS) if only else None
-    cmd = (f"sfmcal experiment consumer -o {shlex.quote(str(out_dir))}" + (f" --only {only}" if only else "")
-           + (" --render-only" if render_only else "") + (" --peer" if peer else ""))
-    rows = cc.run_consumer_corpus(out_dir, indices, render_only, command=cmd, machine=machine_description(),
-                                  peer=peer)
-    if render_only:
-        click.echo(f"rendered into {out_dir}")
-        return
-    click.echo((Path(out_dir) / "consumer.md").read_text(encoding="utf-8") if rows else "", nl=False)
+    _run_rendered_corpus("consumer", cc.run_consumer_corpus, cc.N_SETS, out_dir, only, render_only, peer, quiet)

@@ -75,16 +75,18 @@ import numpy as np
 
 from pipeline import sample_scene as ss
 from pipeline.experiments.camera_paths import NEAR_CRITICAL, camera_path
-from pipeline.experiments.corpus import (  # noqa: F401  (parse_only: re-exported for the CLI)
+from pipeline.experiments.corpus import (
     DISTANCE_PER_FOCAL,
     DISTANCE_RANGE,
+    NumberedSet,
     _fresh_output,
-    git_commit,
     measure,
-    parse_only,
     render_into,
+    rendered_sets,
+    run_meta,
 )
-from pipeline.experiments.distortion_corpus import _margin, _peer_cell, distortion_maps, lens_ground_truth, peer_row
+from pipeline.experiments.distortion_corpus import (_margin, _peer_cell, distortion_maps, lens_ground_truth, meta_line,
+                                                    peer_row)
 from pipeline.layout import atomic_write
 from pipeline.log import get_logger
 from sfmcal.errors import EXIT_OUTPUT, SfmcalError
@@ -127,7 +129,7 @@ ASPECT_LIMIT_PERCENT = 1.0
 
 
 @dataclass(frozen=True)
-class ConsumerSpec:
+class ConsumerSpec(NumberedSet):
     """One set: index, texture seed, path, delivery, the render's K (at ``render_size``), k1, k2,
     the sensor (vignetting, noise), the JPEG qualities (camera, delivered; None for ``camera``),
     poses; ``render_size`` is :data:`RENDER_SIZE` (tests render smaller: :func:`at_render_size`)."""
@@ -148,14 +150,7 @@ class ConsumerSpec:
     render_size: tuple = RENDER_SIZE
     #: per-shot multipliers and shifts (n_views, 3): f (1 + df), cx + dx w, cy + dy w; None: none
     jitter: np.ndarray | None = None
-
-    @property
-    def name(self) -> str:
-        return f"set_{self.index:02d}"
-
-    @property
-    def n_views(self) -> int:
-        return len(self.poses)
+    PREFIX = "set"
 
     @property
     def scale(self) -> float:
@@ -397,10 +392,7 @@ def _short(v) -> str:
 
 def markdown(rows: list, meta: dict) -> str:
     """The table (one row per set) with the command, machine, date, commit and load."""
-    la = meta.get("load_average_start")
-    lines = [f"Command: `{meta.get('command', '')}` · machine: {meta.get('machine', '')} · date: {meta.get('date', '')} "
-             f"· commit: {(meta.get('commit') or '')[:7]} · load average at start "
-             f"{la if la is None else f'{la:.2f}'} · wall {meta.get('wall_seconds', 0.0):.0f} s", "",
+    lines = [meta_line(meta, load_average=True), "",
              "| set | path | delivered (JPEG q) | views | f, cx, cy (true) | k1, k2 (true) | exit | focal % | aspect % "
              "| pp px | model | k1 found | checks / diagnosis | s | verdict | pycolmap default focal % / pp px (k) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -447,8 +439,7 @@ def run_consumer_corpus(out_dir, only=None, render_only: bool = False, command: 
     add it to their rows of the earlier consumer.json (sfmcal is not rerun)."""
     out_dir = Path(out_dir)
     todo = list(range(N_SETS)) if only is None else list(only)
-    meta = {"command": command, "commit": git_commit(), "machine": machine,
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "load_average_start": os.getloadavg()[0]}
+    meta = run_meta(command, machine)
     rows = {}
     try:
         old = json.loads((out_dir / "consumer.json").read_text(encoding="utf-8"))
@@ -462,12 +453,7 @@ def run_consumer_corpus(out_dir, only=None, render_only: bool = False, command: 
         meta = {**old["meta"], "peer_command": command, "peer_date": meta["date"],
                 "peer_load_average_start": meta["load_average_start"]}
     t0 = time.perf_counter()
-    for i in todo:
-        spec = consumer_spec(i)
-        set_dir = out_dir / spec.name
-        rs = render_set(spec, set_dir)
-        if render_only:
-            continue
+    for i, spec, set_dir, rs in rendered_sets(todo, consumer_spec, render_set, out_dir, render_only):
         if peer:
             if i in rows:
                 rows[i]["pycolmap"] = peer_row(spec, set_dir)

@@ -72,8 +72,23 @@ SUPERSAMPLE = 2
 RENDER_VERSION = 1
 
 
+class NumberedSet:
+    """``name`` (``<PREFIX>_XX`` from ``index``) and ``n_views`` (the number of ``poses``) of a
+    corpus's scene or set specification."""
+
+    PREFIX = "scene"
+
+    @property
+    def name(self) -> str:
+        return f"{self.PREFIX}_{self.index:02d}"
+
+    @property
+    def n_views(self) -> int:
+        return len(self.poses)
+
+
 @dataclass(frozen=True)
-class SceneSpec:
+class SceneSpec(NumberedSet):
     """One scene of the corpus.
 
     index: position in the corpus (``scene_XX``); master_seed: the corpus's seed; seed: texture
@@ -89,14 +104,6 @@ class SceneSpec:
     K: np.ndarray
     distance: float
     poses: tuple
-
-    @property
-    def name(self) -> str:
-        return f"scene_{self.index:02d}"
-
-    @property
-    def n_views(self) -> int:
-        return len(self.poses)
 
     @property
     def near_critical(self) -> bool:
@@ -259,6 +266,20 @@ def base_row(spec: SceneSpec) -> dict:
             "spec_fingerprint": fingerprint(_jsonable(spec.ground_truth()))}
 
 
+def run_recorded(images: Path, out: Path, config: PipelineConfig, row: dict) -> dict | None:
+    """Run the pipeline on ``images`` into ``out``; its calibration.json, or None with the failure
+    recorded in ``row`` (``exit_code``, ``error``): a :class:`SfmcalError`, or any other exception
+    as an internal error (exit code 1); KeyboardInterrupt is not caught."""
+    try:
+        run_pipeline(images, out, config, overwrite=True)
+        return json.loads((out / "calibration.json").read_text(encoding="utf-8"))
+    except SfmcalError as err:
+        row.update(exit_code=int(err.exit_code), error=" ".join(str(err).split()))
+    except Exception as err:  # a bug: recorded, the corpus goes on
+        row.update(exit_code=EXIT_INTERNAL, error=f"internal error: {type(err).__name__}: {' '.join(str(err).split())}")
+    return None
+
+
 def run_scene(spec: SceneSpec, scene_dir: Path, config: PipelineConfig | None = None,
               reuse_cache: bool = False) -> dict:
     """Run the pipeline on a rendered scene; return its result row.
@@ -274,14 +295,8 @@ def run_scene(spec: SceneSpec, scene_dir: Path, config: PipelineConfig | None = 
         _fresh_output(out)
     row = base_row(spec)
     t0 = time.perf_counter()
-    try:
-        run_pipeline(scene_dir / "images", out, config, overwrite=True)
-        doc = json.loads((out / "calibration.json").read_text(encoding="utf-8"))
-    except SfmcalError as err:
-        row.update(exit_code=int(err.exit_code), error=" ".join(str(err).split()))
-    except Exception as err:  # a bug: recorded, the corpus goes on
-        row.update(exit_code=EXIT_INTERNAL, error=f"internal error: {type(err).__name__}: {' '.join(str(err).split())}")
-    else:
+    doc = run_recorded(scene_dir / "images", out, config, row)
+    if doc is not None:
         final = measure(doc["K"], spec.K)
         row.update(exit_code=0, K=doc["K"], K_self_calibration=doc.get("K_self_calibration"),
                    focal_error_percent=final["focal"], fx_error_percent=final["fx"], fy_error_percent=final["fy"],
@@ -310,6 +325,25 @@ def git_commit() -> str | None:
     if res.returncode != 0:
         return None
     return res.stdout.strip() or None
+
+
+def run_meta(command: str, machine: str) -> dict:
+    """The start of a corpus document's meta: the command, commit, machine, date (UTC) and load
+    average at the start."""
+    return {"command": command, "commit": git_commit(), "machine": machine,
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "load_average_start": os.getloadavg()[0]}
+
+
+def rendered_sets(todo: list, spec_of, render, out_dir: Path, render_only: bool):
+    """Render (cached) the sets ``todo`` (indices) in order: ``spec_of(i)`` the spec, ``render(spec,
+    folder)`` its renderer (returns seconds). Yields (index, spec, folder, render seconds) of each
+    set once rendered, to be run (nothing when ``render_only``)."""
+    for i in todo:
+        spec = spec_of(i)
+        set_dir = out_dir / spec.name
+        rs = render(spec, set_dir)
+        if not render_only:
+            yield i, spec, set_dir, rs
 
 
 def parse_only(text: str | None, n_scenes: int) -> list:

@@ -27,7 +27,6 @@ and whose images are all there is not rendered again.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,18 +35,12 @@ import cv2
 import numpy as np
 
 from pipeline import sample_scene as ss
-from pipeline.experiments.corpus import (  # noqa: F401  (parse_only: re-exported for the CLI)
-    _fresh_output,
-    git_commit,
-    measure,
-    parse_only,
-    render_into,
-)
+from pipeline.experiments.corpus import _fresh_output, measure, render_into, rendered_sets, run_meta, run_recorded
 from pipeline.layout import atomic_write
 from pipeline.log import get_logger
-from pipeline.run import PipelineConfig, run_pipeline
+from pipeline.run import PipelineConfig
 from sfmcal.distortion import undistort_pixels
-from sfmcal.errors import EXIT_INTERNAL, EXIT_OUTPUT, SfmcalError
+from sfmcal.errors import EXIT_OUTPUT, SfmcalError
 
 log = get_logger("distortion-corpus")
 
@@ -187,14 +180,8 @@ def run_set(spec: LensSpec, set_dir: Path) -> dict:
     row = {"set": spec.name, "index": spec.index, "image_size": list(spec.image_size), "K_true": spec.K.tolist(),
            "k1_true": spec.k1, "k2_true": spec.k2}
     t0 = time.perf_counter()
-    try:
-        run_pipeline(Path(set_dir) / "images", out, PipelineConfig(mesh="none"), overwrite=True)
-        doc = json.loads((out / "calibration.json").read_text(encoding="utf-8"))
-    except SfmcalError as err:
-        row.update(exit_code=int(err.exit_code), error=" ".join(str(err).split()))
-    except Exception as err:  # a bug: recorded, the corpus goes on
-        row.update(exit_code=EXIT_INTERNAL, error=f"internal error: {type(err).__name__}: {err}")
-    else:
+    doc = run_recorded(Path(set_dir) / "images", out, PipelineConfig(mesh="none"), row)
+    if doc is not None:
         final, selfcal = measure(doc["K"], spec.K), measure(doc["K_self_calibration"], spec.K)
         dist = doc.get("distortion") or {}
         k1 = float(dist.get("k1", doc.get("radial_k1", 0.0)))
@@ -231,10 +218,18 @@ def _peer_cell(row: dict) -> str:
             f"{p['registered']} reg., {p['seconds']:.0f} s)")
 
 
+def meta_line(meta: dict, load_average: bool = False) -> str:
+    """The first line of a corpus table: the command, machine, date, commit, (with
+    ``load_average``: the load average at the start,) wall seconds."""
+    la = meta.get("load_average_start")
+    load = f" · load average at start {la if la is None else f'{la:.2f}'}" if load_average else ""
+    return (f"Command: `{meta.get('command', '')}` · machine: {meta.get('machine', '')} · date: {meta.get('date', '')} "
+            f"· commit: {(meta.get('commit') or '')[:7]}{load} · wall {meta.get('wall_seconds', 0.0):.0f} s")
+
+
 def markdown(rows: list, meta: dict) -> str:
     """The table of the rows (one per set) with the command, machine, date and commit."""
-    lines = [f"Command: `{meta.get('command', '')}` · machine: {meta.get('machine', '')} · date: {meta.get('date', '')} "
-             f"· commit: {(meta.get('commit') or '')[:7]} · wall {meta.get('wall_seconds', 0.0):.0f} s", "",
+    lines = [meta_line(meta), "",
              "| set | size | fx, fy, cx, cy (true) | k1, k2 (true) | model | k1 found (σ) | k1 err % | focal % | pp px "
              "| K_self focal % | K_self pp px | s | within | pycolmap default focal % / pp px (k) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -280,8 +275,7 @@ def run_distortion_corpus(out_dir, only=None, render_only: bool = False, command
     distortion.json (the sfmcal results are kept, not rerun)."""
     out_dir = Path(out_dir)
     todo = list(range(len(LENSES))) if only is None else list(only)
-    meta = {"command": command, "commit": git_commit(), "machine": machine,
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "load_average_start": os.getloadavg()[0]}
+    meta = run_meta(command, machine)
     previous = {}
     if peer:
         try:
@@ -292,12 +286,7 @@ def run_distortion_corpus(out_dir, only=None, render_only: bool = False, command
         previous = {r["index"]: r for r in old["sets"]}
         meta = {**old["meta"], "peer_command": command, "peer_date": meta["date"]}
     rows, t0 = [], time.perf_counter()
-    for i in todo:
-        spec = lens_spec(i)
-        set_dir = out_dir / spec.name
-        rs = render_set(spec, set_dir)
-        if render_only:
-            continue
+    for i, spec, set_dir, rs in rendered_sets(todo, lens_spec, render_set, out_dir, render_only):
         if peer:
             if i not in previous:
                 continue
