@@ -77,7 +77,7 @@ from sfmcal.incremental import CHI2_BOUND, INITIAL_F_THRESHOLD_PX
 from sfmcal.linalg import upper_cholesky
 from sfmcal.metric import OUTLIER_PX
 from sfmcal.metric import intrinsics_covariance as metric_intrinsics_covariance
-from sfmcal.motion import normalising_transform
+from sfmcal.motion import image_normalising_transform
 from sfmcal.stratified import GoodnessConfig, infinite_homographies, omega_from_homographies, rotation_residual
 
 #: two-sided 99.9 % quantile of a normal, in standard deviations
@@ -125,7 +125,7 @@ def _plain(v):
 
 # ------------------------------------------------------------------------- (a) Eq. 21 residual
 def _normalised(cameras: np.ndarray, image_size) -> tuple[np.ndarray, np.ndarray]:
-    T = normalising_transform(image_size)
+    T = image_normalising_transform(image_size)
     reg = np.all(np.isfinite(cameras), axis=(1, 2))
     cams = np.einsum("ij,njk->nik", T, np.where(reg[:, None, None], cameras, 0.0))
     cams /= np.linalg.norm(cams, axis=(1, 2), keepdims=True)
@@ -174,7 +174,7 @@ def noise_bootstrap(ba, xy: np.ndarray, use: np.ndarray, sigma: float, image_siz
     Xh = np.concatenate([X[cols], np.ones((len(cols), 1))], axis=1).T
     u = np.einsum("nij,jm->nmi", P, Xh)
     x0 = u[..., :2] / u[..., 2:]
-    T = normalising_transform(image_size)
+    T = image_normalising_transform(image_size)
     Tinv = np.linalg.inv(T)
     Kn = T @ K
     Kn = Kn / Kn[2, 2]

@@ -41,7 +41,7 @@ from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
 from sfmcal.errors import EXIT_INTERNAL, SfmcalError
 from sfmcal.manifolds import ModulusManifold
-from sfmcal.motion import normalising_transform
+from sfmcal.motion import image_normalising_transform
 
 log = get_logger("report")
 
@@ -274,9 +274,9 @@ def manifold_grids(cameras: np.ndarray, pairs: list[tuple[int, int]], image_size
     """``ModulusManifold(P_i, P_j).grid(n, n)`` of each pair, shape ``(n, n, 3)`` each.
 
     ``cameras (v, 3, 4)`` projective, one basis, in pixels; they are first moved to normalised
-    image coordinates (:func:`sfmcal.motion.normalising_transform`), as the calibrator does —
+    image coordinates (:func:`sfmcal.motion.image_normalising_transform`), as the calibrator does —
     that changes only the image side, so the a-space (and the plane at infinity) is the same."""
-    T = normalising_transform(image_size)
+    T = image_normalising_transform(image_size)
     P = T[None] @ np.asarray(cameras, float)
     return [ModulusManifold(P[i], P[j]).grid(n, n) for i, j in pairs]
 

@@ -42,7 +42,7 @@ from sfmcal.errors import (EXIT_TOO_LITTLE_DATA, ArgumentTypeError, CalibrationE
                            InvalidArgumentError, SfmcalError, check_array, check_choice, check_image_size, check_seed)
 from sfmcal.linalg import fundamental_from_cameras
 from sfmcal.manifolds import ModulusManifold
-from sfmcal.motion import classify_motion, normalising_transform
+from sfmcal.motion import classify_motion, image_normalising_transform
 from sfmcal.results import CALIBRATION_MOTION_TOLERANCES, CalibrationResult, Candidate  # noqa: F401  (their home is below the calibrators)
 from sfmcal.stratified import (NEAR_CRITICAL_AXIS_SPREAD, GoodnessConfig, calibration_from_plane, goodness,
                                infinite_homographies, metric_cameras, rotation_axis_spread)
@@ -203,7 +203,7 @@ def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTI
     if len(idx) < 3:
         raise SfmcalError(f"self-calibration needs at least 3 registered views, got {len(idx)}: "
                           "add images that overlap the others", EXIT_TOO_LITTLE_DATA)
-    T = normalising_transform(image_size)
+    T = image_normalising_transform(image_size)
     cams = np.einsum("ij,njk->nik", T, np.where(registered[:, None, None], cameras, 0.0))
     cams /= np.linalg.norm(cams, axis=(1, 2), keepdims=True)
     all_pairs = list(itertools.combinations(idx.tolist(), 2))

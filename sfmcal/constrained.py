@@ -36,7 +36,7 @@ from sfmcal.stratified import infinite_homographies, metric_cameras
 ASSUMPTIONS = ("zero skew", "square pixels", "principal point at the image centre")
 
 #: starting focal lengths, in units of half the longer image side (the normalised coordinates
-#: of :func:`sfmcal.motion.normalising_transform`): 0.5 is a 127 degree lens, 8 a 14 degree one
+#: of :func:`sfmcal.motion.image_normalising_transform`): 0.5 is a 127 degree lens, 8 a 14 degree one
 START_FOCALS = (0.5, 1.0, 2.0, 4.0, 8.0)
 
 

@@ -5,7 +5,7 @@ Every pairwise ``F`` of a camera with fixed K gives a Kruppa-constraint manifold
 through ``K / ||K||_F`` (§4.2); K is their mutual intersection point, found here without any
 projective reconstruction:
 
-1. image coordinates are normalised (:func:`~sfmcal.motion.normalising_transform`: centre 0, half
+1. image coordinates are normalised (:func:`~sfmcal.motion.image_normalising_transform`: centre 0, half
    the longer side 1), ``F_n = T^-T F T^-1``; pairs whose motion is not general to the precision of
    :data:`~sfmcal.calibrate.CALIBRATION_MOTION_TOLERANCES` (Theorem 1) or whose F is not of rank 2
    are set aside;
@@ -39,7 +39,7 @@ from scipy.optimize import least_squares
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, CalibrationError, DegenerateError, InvalidArgumentError, SfmcalError
 from sfmcal.linalg import fundamental_from_cameras, left_null_vector, skew
 from sfmcal.manifolds import KruppaManifold, calibration_from_kruppa_vector, cell_centres, kruppa_vector
-from sfmcal.motion import classify_motion, normalising_transform
+from sfmcal.motion import classify_motion, image_normalising_transform
 from sfmcal.stratified import GoodnessConfig, plausible
 
 __all__ = ["GAMMA_SCALE", "GRID_SIZE", "kruppa_residuals", "refine_kruppa", "unit_cube_manifold",
@@ -154,7 +154,7 @@ def _prepare_fs(Fs, image_size, tolerances=None):
     if len(Fs) < 3:
         raise CalibrationError(f"direct (Kruppa) self-calibration needs at least 3 fundamental matrices, "
                                f"got {len(Fs)}: use at least 3 views that overlap pairwise")
-    T = normalising_transform(image_size)
+    T = image_normalising_transform(image_size)
     Ti = np.linalg.inv(T)
     used, Fn, mans, classes = [], [], [], {}
     for k, F in enumerate(Fs):

@@ -74,8 +74,11 @@ EXACT_TOLERANCES = MotionTolerances(identity=1e-9, translation=1e-9, transfocal=
 ESTIMATED_TOLERANCES = MotionTolerances(identity=5e-3, translation=0.025, transfocal=0.08, turntable=0.03)
 
 
-def normalising_transform(image_size) -> np.ndarray:
-    """T taking pixels to coordinates with the image centre at 0 and half the longer side 1. (3, 3)"""
+def image_normalising_transform(image_size) -> np.ndarray:
+    """T (3, 3) taking pixels to coordinates with the image centre at 0 and half the longer side 1.
+
+    image_size: (w, h). Fixed by the image, not by the points (unlike Hartley's
+    :func:`sfmcal.epipolar.normalizing_transform`, which whitens a point set)."""
     w, h = (float(v) for v in image_size)
     s = 2.0 / max(w, h)
     return np.array([[s, 0.0, -s * (w - 1) / 2.0], [0.0, s, -s * (h - 1) / 2.0], [0.0, 0.0, 1.0]])
@@ -83,7 +86,7 @@ def normalising_transform(image_size) -> np.ndarray:
 
 def motion_ratios(F: np.ndarray | None = None, H: np.ndarray | None = None, image_size=None) -> dict:
     """The scale-free test quantities of Table 2 for F (3, 3) or H (3, 3). Returns a dict of floats."""
-    T = None if image_size is None else normalising_transform(image_size)
+    T = None if image_size is None else image_normalising_transform(image_size)
     if H is not None:
         H = np.asarray(H, float)
         if T is not None:

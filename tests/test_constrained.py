@@ -13,7 +13,7 @@ from sfmcal.calibrate import calibrate_cameras, calibrate_tracks
 from sfmcal.bundle import decompose_metric_cameras
 from sfmcal.constrained import (ASSUMPTIONS, centred_calibration, constrained_costs, constrained_residual)
 from sfmcal.errors import CalibrationError, SfmcalError
-from sfmcal.motion import normalising_transform
+from sfmcal.motion import image_normalising_transform
 from sfmcal.projective import projective_reconstruction
 from sfmcal.stratified import GoodnessConfig, infinite_homographies, rotation_axis_spread
 from sfmcal.synthetic import random_scene, turntable_scene
@@ -70,7 +70,7 @@ def test_a_failure_on_a_non_critical_motion_is_never_turned_into_an_assumed_k():
 def test_batched_costs_equal_the_residual():
     sc = turntable_scene(np.random.default_rng(2), 4, K_TRUE, image_size=SIZE, noise=0.5)
     rec = projective_reconstruction(sc.tracks, rng=np.random.default_rng(0))
-    T = normalising_transform(SIZE)
+    T = image_normalising_transform(SIZE)
     cams = np.einsum("ij,njk->nik", T, rec.cameras)
     cams /= np.linalg.norm(cams, axis=(1, 2), keepdims=True)
     pairs = [(0, 1), (0, 2), (1, 3), (2, 3)]

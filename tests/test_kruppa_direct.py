@@ -10,7 +10,7 @@ from sfmcal.errors import CalibrationError, DegenerateError, SfmcalError
 from sfmcal.kruppa_direct import (fundamentals_from_tracks, kruppa_residuals, kruppa_self_calibration,
                                   refine_kruppa)
 from sfmcal.linalg import fundamental_from_cameras, skew
-from sfmcal.motion import normalising_transform
+from sfmcal.motion import image_normalising_transform
 from sfmcal.synthetic import random_scene
 
 
@@ -28,7 +28,7 @@ def scene_fs(seed, n_views, noise=0.0):
 
 def test_kruppa_equations_vanish_at_the_true_K_only():
     sc, Fs = scene_fs(11, 4)
-    T = normalising_transform(sc.image_size)  # the calibrator works in normalised coordinates
+    T = image_normalising_transform(sc.image_size)  # the calibrator works in normalised coordinates
     Ti = np.linalg.inv(T)
     Fn = np.asarray([Ti.T @ F @ Ti for F in Fs])
     Kn = T @ sc.K
