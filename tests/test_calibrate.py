@@ -155,7 +155,7 @@ def test_infinite_homographies_of_a_singular_plane_are_nan_not_an_error(noiseles
 def test_surfit_draws_more_triples_before_giving_up():
     """A noiseless 200-point scene whose first 20 SURFIT triples give no plausible point (their
     surfaces meet too shallowly for the 50x50 grid) calibrates exactly with more RANSAC iterations."""
-    from pipeline.experiments.seed import DataSet, trial_seed
+    from pipeline.experiments.paper import DataSet, trial_seed
     from sfmcal.calibrate import SURFIT_TRIPLES
 
     ds = DataSet(5, 0.0, n_points=200)
@@ -171,7 +171,7 @@ def test_surfit_draws_more_triples_before_giving_up():
 def test_mcmc_searches_more_triples_before_giving_up():
     """A 1-px 200-point scene whose 10 default MCMC triples find no mutual intersection point
     calibrates after 30 more (an explicit ransac_iterations is run as asked and fails)."""
-    from pipeline.experiments.seed import DataSet, trial_seed
+    from pipeline.experiments.paper import DataSet, trial_seed
 
     ds = DataSet(5, 1.0, n_points=200)
     ss = trial_seed(0, ds, 14)

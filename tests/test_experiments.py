@@ -1,4 +1,4 @@
-"""`sfmcal experiment seed`: the seed's experiments on our generator (pipeline/experiments/seed.py)."""
+"""`sfmcal experiment seed`: the seed's experiments on our generator (pipeline/experiments/paper.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
-from pipeline.experiments import seed as exp
+from pipeline.experiments import paper as exp
 from sfmcal.synthetic import random_scene
 
 
@@ -201,7 +201,7 @@ def test_csv_round_trip_and_trial_major_plan(tmp_path):
 
 
 def test_bootstrap_median_ci_brackets_the_median_and_counts_failures_as_inf():
-    from pipeline.experiments.seed import bootstrap_median_ci
+    from pipeline.experiments.paper import bootstrap_median_ci
 
     rng = np.random.default_rng(0)
     x = np.arange(1.0, 102.0)  # median 51

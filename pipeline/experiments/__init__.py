@@ -1,7 +1,7 @@
 """Experiments that regenerate the project's measured figures (``sfmcal experiment ...``).
 
 ``sfmcal experiment seed`` regenerates the seed's §7-8 synthetic experiments
-(:mod:`pipeline.experiments.seed`); see docs/EXPERIMENTS.md. ``sfmcal experiment corpus -o DIR``
+(:mod:`pipeline.experiments.paper`); see docs/EXPERIMENTS.md. ``sfmcal experiment corpus -o DIR``
 renders and calibrates issue 11's robustness corpus (:mod:`pipeline.experiments.corpus`);
 ``sfmcal experiment projective DATASET... -o DIR`` times the projective stage
 (:mod:`pipeline.experiments.projective_speed`); ``sfmcal experiment distortion -o DIR`` renders and
@@ -39,7 +39,7 @@ def seed_command(trials, figures, out_dir, workers, seed, slow_trials, n_points)
     """The seed's experiments (Figs. 16-21, 25-30 and the acceptance summary) on our generator."""
     from tqdm import tqdm
 
-    from pipeline.experiments import seed as seed_mod
+    from pipeline.experiments import paper as seed_mod
     from sfmcal.errors import EXIT_USAGE, SfmcalError
 
     figs = [f.strip() for f in figures.split(",") if f.strip()]

@@ -1,7 +1,7 @@
 """The maximum-likelihood floor of the K error on the seed's synthetic scenes (issue 3).
 
 For the *same* seeded scenes as ``sfmcal experiment seed`` (5 views, wide lens, object width 170,
-uniform noise of ``--noise`` px; :func:`pipeline.experiments.seed.trial_seed`), this runs the
+uniform noise of ``--noise`` px; :func:`pipeline.experiments.paper.trial_seed`), this runs the
 metric bundle adjustment of :mod:`sfmcal.bundle` with the options :func:`sfmcal.calibrate_tracks`
 gives it (one shared K with skew, linear loss, ``max_nfev=100``) **started at the true K, poses
 and points**. Under the §7.1 noise model every coordinate is displaced independently by the same
@@ -35,7 +35,7 @@ import numpy as np
 
 from sfmcal.synthetic import LENS_WIDTH_FACTOR
 
-from pipeline.experiments.seed import DataSet, bootstrap_median_ci, frobenius_error, trial_seed
+from pipeline.experiments.paper import DataSet, bootstrap_median_ci, frobenius_error, trial_seed
 
 FIELDS = ("trial", "noise", "n_points", "error_K_ml", "rms_ml", "rms_truth", "error_K_self_calibration",
           "error_K_ba", "rms_ba", "K_ba_vs_ml", "status", "message", "t_ml", "t_selfcal")
@@ -45,7 +45,7 @@ def ml_trial(task: tuple) -> dict:
     """One scene: (trial, seed, noise, n_points, selfcal) -> row of :data:`FIELDS`.
 
     The scene, and the seed of calibrate_tracks, are exactly those of
-    ``pipeline.experiments.seed.run_trial`` for ``DataSet(5, noise, n_points=n_points)``."""
+    ``pipeline.experiments.paper.run_trial`` for ``DataSet(5, noise, n_points=n_points)``."""
     from sfmcal.bundle import bundle_adjust, project
     from sfmcal.calibrate import calibrate_tracks
     from sfmcal.synthetic import random_scene

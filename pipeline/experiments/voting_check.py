@@ -3,7 +3,7 @@
 ``python -m pipeline.experiments.voting_check --trials 30 --workers 2 [--methods surfit,voting,mcmc]``
 
 The scenes are the seed experiment's "5 views, wide lens, object width 170 px, 1 px" data set
-(:mod:`pipeline.experiments.seed`: same :func:`~pipeline.experiments.seed.trial_seed`, so trial t
+(:mod:`pipeline.experiments.paper`: same :func:`~pipeline.experiments.paper.trial_seed`, so trial t
 here is trial t of ``sfmcal experiment seed``'s summary rows). Every method runs on the same
 scene and method seed through :func:`sfmcal.calibrate.calibrate_tracks` with
 ``bundle_adjust=False``: the error is the seed's ``||K/||K|| - K'/||K'||||_F`` of
@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from pipeline.experiments.seed import DataSet, frobenius_error, trial_seed
+from pipeline.experiments.paper import DataSet, frobenius_error, trial_seed
 
 DATASET = DataSet(5, 1.0)
 

@@ -1,4 +1,6 @@
-"""The seed's synthetic experiments (Manning & Dyer 2003, §7-8, Tables 3-4) on our own generator.
+"""The seed paper's synthetic experiments (Manning & Dyer 2003, §7-8, Tables 3-4) on our own generator.
+
+(The module is named after the paper; the CLI command keeps its name, ``sfmcal experiment seed``.)
 
 ``sfmcal experiment seed --trials N --figures 16,18,20,summary -o docs/experiments`` runs, for each
 figure, the data sets of the seed's signature (Table 3 / Table 4: views, noise, grid, object
