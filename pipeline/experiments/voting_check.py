@@ -25,7 +25,8 @@ import time
 
 import numpy as np
 
-from pipeline.experiments.paper import DataSet, frobenius_error, trial_seed
+from pipeline.experiments.paper import DataSet, trial_seed
+from pipeline.ground_truth_errors import frobenius_error
 
 DATASET = DataSet(5, 1.0)
 
