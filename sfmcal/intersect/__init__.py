@@ -15,17 +15,9 @@ The algorithms intersect any parameterised manifolds, given as lattice grids
 
 from sfmcal.intersect.mcmc import MCMCResult, mcmc_intersect, simplex_mutual_point
 from sfmcal.intersect.normalise import apply, fit_affine_subspace, fit_normalisation, fit_plane, invert
-from sfmcal.intersect.surfit import (
-    SurfitCandidates,
-    SurfitResult,
-    distance_to_grid,
-    grid_coords_to_params,
-    grid_triangles,
-    mutual_intersections,
-    refine_intersection,
-    sum_distance_score,
-    surfit_ransac,
-)
+from sfmcal.intersect.surfit import (SurfitCandidates, SurfitResult, distance_to_grid, grid_coords_to_params,
+                                     grid_triangles, mutual_intersections, refine_intersection, sum_distance_score,
+                                     surfit_ransac)
 from sfmcal.intersect.voting import VoteParameters, VoteResult, dither, vote, vote_detailed
 
 __all__ = [
