@@ -35,7 +35,7 @@ import numpy as np
 
 from sfmcal.synthetic import LENS_WIDTH_FACTOR
 
-from pipeline.experiments.paper import DataSet, bootstrap_median_ci, trial_seed
+from pipeline.experiments.paper import DataSet, bootstrap_median_ci, trial_scene
 from pipeline.ground_truth_errors import frobenius_error
 
 FIELDS = ("trial", "noise", "n_points", "error_K_ml", "rms_ml", "rms_truth", "error_K_self_calibration",
@@ -49,15 +49,10 @@ def ml_trial(task: tuple) -> dict:
     ``pipeline.experiments.paper.run_trial`` for ``DataSet(5, noise, n_points=n_points)``."""
     from sfmcal.bundle import bundle_adjust, project
     from sfmcal.calibrate import calibrate_tracks
-    from sfmcal.synthetic import random_scene
 
     trial, seed, noise, n_points, selfcal = task
     ds = DataSet(5, float(noise), n_points=n_points)
-    ss = trial_seed(seed, ds, trial)
-    rng = np.random.default_rng(ss)
-    sc = random_scene(rng, ds.n_views, lens=ds.lens, object_width=ds.object_width, noise=float(noise),
-                      n_points=n_points)
-    method_seed = int(ss.generate_state(1)[0] % (2**31))
+    _, sc, method_seed = trial_scene(ds, trial, seed)
     row = {"trial": trial, "noise": float(noise), "n_points": n_points, "status": "ok", "message": ""}
     t0 = time.perf_counter()
     # the ML estimate nearest the truth: the calibrator's metric BA, started at the truth

@@ -274,19 +274,27 @@ def _intersections_row(scene, dataset: DataSet, rng: np.random.Generator) -> dic
     return row
 
 
-def run_trial(task: tuple) -> list[dict]:
-    """One trial: (dataset, trial, seed, methods) -> rows (one per method). Pure function of its task."""
+def trial_scene(dataset: DataSet, trial: int, seed: int):
+    """The §7.1 scene of trial ``trial`` of ``dataset`` under the base seed ``seed``
+    (:func:`trial_seed`), the same for every experiment that runs that trial: returns (noise px,
+    :class:`~sfmcal.synthetic.SyntheticScene`, the seed of the trial's methods). A noise range
+    (lo, hi) is drawn first from the trial's Generator, which then makes the scene."""
     from sfmcal.synthetic import random_scene
 
-    dataset, trial, seed, methods = task
     ss = trial_seed(seed, dataset, trial)
     rng = np.random.default_rng(ss)
     noise = float(rng.uniform(*dataset.noise)) if isinstance(dataset.noise, tuple) else float(dataset.noise)
-    t0 = time.perf_counter()
     scene = random_scene(rng, dataset.n_views, lens=dataset.lens, object_width=dataset.object_width,
                          noise=noise, n_points=dataset.n_points)
+    return noise, scene, int(ss.generate_state(1)[0] % (2**31))
+
+
+def run_trial(task: tuple) -> list[dict]:
+    """One trial: (dataset, trial, seed, methods) -> rows (one per method). Pure function of its task."""
+    dataset, trial, seed, methods = task
+    t0 = time.perf_counter()
+    noise, scene, method_seed = trial_scene(dataset, trial, seed)
     t_scene = time.perf_counter() - t0
-    method_seed = int(ss.generate_state(1)[0] % (2**31))
     base = _base_row(dataset, trial, seed, noise)
     rows = []
     for method in methods:

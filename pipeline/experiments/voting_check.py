@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from pipeline.experiments.paper import DataSet, trial_seed
+from pipeline.experiments.paper import DataSet, trial_scene
 from pipeline.ground_truth_errors import frobenius_error
 
 DATASET = DataSet(5, 1.0)
@@ -35,15 +35,10 @@ def run_one(task: tuple) -> list[dict]:
     """One trial: (trial, seed, methods, noise px) -> one row per method (status ok / failed / error)."""
     from sfmcal.calibrate import calibrate_tracks
     from sfmcal.errors import CalibrationError, DegenerateError
-    from sfmcal.synthetic import random_scene
 
     trial, seed, methods, noise = task
     ds = DataSet(DATASET.n_views, float(noise))
-    ss = trial_seed(seed, ds, trial)
-    rng = np.random.default_rng(ss)
-    scene = random_scene(rng, ds.n_views, lens=ds.lens, object_width=ds.object_width, noise=float(ds.noise),
-                         n_points=ds.n_points)
-    method_seed = int(ss.generate_state(1)[0] % (2**31))
+    _, scene, method_seed = trial_scene(ds, trial, seed)
     rows = []
     for method in methods:
         row = {"trial": trial, "method": method, "status": "ok", "error": float("nan"), "message": ""}
