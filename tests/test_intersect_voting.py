@@ -207,3 +207,30 @@ def test_calibrator_voting_at_1px_on_several_scenes():
         # the vote itself (before the polish) lands near the polished plane
         e_raw, _ = _calibrate_1px(seed, "voting", refine=False)
         assert e_raw < 0.05
+
+
+def test_vote_parameters_fill_in_the_app_c1_defaults():
+    from sfmcal.intersect.voting import VoteParameters
+
+    r3 = VoteParameters().resolved(3, 2)  # 10 voting voxels, 20 fecund per side: 0.4 * 20^2 < 300
+    assert (r3.n_vote_voxels, r3.com_radius, r3.sufficient_fecund_count, r3.max_fecund_count) == (10, 2, 300, 1200)
+    r5 = VoteParameters().resolved(5, 3)  # 6 voting voxels, 12 fecund per side: int(0.4 * 12^3) = 691
+    assert (r5.n_vote_voxels, r5.com_radius, r5.sufficient_fecund_count, r5.max_fecund_count) == (6, 1, 691, 2764)
+    given = VoteParameters(n_vote_voxels=8, sufficient_fecund_count=500, max_fecund_count=700).resolved(3, 2)
+    assert (given.com_radius, given.sufficient_fecund_count, given.max_fecund_count) == (1, 500, 700)
+
+
+def test_parameters_dataclass_and_keyword_options_vote_alike():
+    from sfmcal.intersect.voting import VoteParameters
+
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=3) * 0.3
+    fs = [bent_manifold(q, 3, 2, rng) for _ in range(4)]
+    a = vote_detailed(fs, 2, box(3), np.random.default_rng(0), VoteParameters(n_vote_voxels=8, max_zooms=4))
+    b = vote_detailed(fs, 2, box(3), np.random.default_rng(0), n_vote_voxels=8, max_zooms=4)
+    c = vote_detailed(fs, 2, box(3), np.random.default_rng(0), VoteParameters(n_vote_voxels=8), max_zooms=4)
+    for r in (b, c):
+        assert np.array_equal(a.point, r.point) and a.n_zooms == r.n_zooms == 4
+        assert a.n_evaluations == r.n_evaluations and a.linear_solution == r.linear_solution
+    with pytest.raises(TypeError):
+        vote_detailed(fs, 2, box(3), np.random.default_rng(0), n_voxels=8)
