@@ -15,6 +15,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from sfmcal.linalg import frobenius_normalize
 
 
 class FocalError(NamedTuple):
@@ -41,15 +42,10 @@ def principal_point_error_px(K_est: np.ndarray, K_gt: np.ndarray) -> float:
     return float(np.hypot(K_est[0, 2] - K_gt[0, 2], K_est[1, 2] - K_gt[1, 2]))
 
 
-def frobenius_error(K_a: np.ndarray, K_b: np.ndarray) -> float:
-    """The seed's §7.1 error ``‖K/‖K‖_F − K'/‖K'‖_F‖_F`` of two ``(3, 3)`` K's (symmetric); NaN
-    when either is not finite (the NaN K of a failed calibration). The project's one K error:
-    the experiments (:mod:`pipeline.experiments.paper`) and the benchmarks use it."""
-    K_a = np.asarray(K_a, float)
-    K_b = np.asarray(K_b, float)
-    if not (np.all(np.isfinite(K_a)) and np.all(np.isfinite(K_b))):
-        return float("nan")
-    return float(np.linalg.norm(K_a / np.linalg.norm(K_a) - K_b / np.linalg.norm(K_b)))
+def frobenius_error(K_est: np.ndarray, K_gt: np.ndarray) -> float:
+    """The seed's §7.1 error ``‖K/‖K‖_F − K'/‖K'‖_F‖_F`` of two ``(3, 3)`` K's."""
+    return float(np.linalg.norm(frobenius_normalize(np.asarray(K_est, float))
+                                - frobenius_normalize(np.asarray(K_gt, float))))
 
 
 def align_similarity(centers_est: np.ndarray, centers_gt: np.ndarray

@@ -7,7 +7,6 @@ import time
 
 import numpy as np
 
-from pipeline.ground_truth_errors import frobenius_error
 from sfmcal.errors import SfmcalError
 
 
@@ -25,6 +24,9 @@ def main(argv=None) -> None:
     ap.add_argument("--cases", default="3:0,4:0,5:0,5:1")
     ap.add_argument("--lens", default="wide", choices=["wide", "medium"])
     args = ap.parse_args(argv)
+
+    def err(K, K0):
+        return float(np.linalg.norm(K / np.linalg.norm(K) - K0 / np.linalg.norm(K0)))
 
     print(f"lens: {args.lens}")
     print("| method | views | noise px | trials | median err (direct) | err > 1e-4 | failures "
@@ -46,8 +48,8 @@ def main(argv=None) -> None:
                     ts.append(time.perf_counter() - t0)
                     continue
                 ts.append(time.perf_counter() - t0)
-                e.append(frobenius_error(r.K_self_calibration, sc.K))
-                eba.append(frobenius_error(r.K, sc.K))
+                e.append(err(r.K_self_calibration, sc.K))
+                eba.append(err(r.K, sc.K))
             e = np.asarray(e)
             print(f"| {method} | {nv} | {noise:g} | {args.trials} | {np.median(e):.2e} | {int(np.sum(e > 1e-4))} "
                   f"| {fails} | {np.median(eba):.2e} | {np.median(ts):.2f} | {np.max(ts):.2f} |", flush=True)

@@ -35,8 +35,7 @@ import numpy as np
 
 from sfmcal.synthetic import LENS_WIDTH_FACTOR
 
-from pipeline.experiments.paper import DataSet, bootstrap_median_ci, trial_scene
-from pipeline.ground_truth_errors import frobenius_error
+from pipeline.experiments.paper import DataSet, bootstrap_median_ci, frobenius_error, trial_scene
 
 FIELDS = ("trial", "noise", "n_points", "error_K_ml", "rms_ml", "rms_truth", "error_K_self_calibration",
           "error_K_ba", "rms_ba", "K_ba_vs_ml", "status", "message", "t_ml", "t_selfcal")

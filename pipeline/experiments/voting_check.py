@@ -25,8 +25,7 @@ import time
 
 import numpy as np
 
-from pipeline.experiments.paper import DataSet, trial_scene
-from pipeline.ground_truth_errors import frobenius_error
+from pipeline.experiments.paper import DataSet, frobenius_error, trial_scene
 
 DATASET = DataSet(5, 1.0)
 
