@@ -81,12 +81,47 @@ COST_BLOCK = 256
 
 def constrained_costs(cameras_n: np.ndarray, pairs, a: np.ndarray, f: np.ndarray) -> np.ndarray:
     """:func:`constrained_residual`'s sum of squares for every plane a (N, 3) x focal f (F,).
-    -> (N, F) (inf where undefined). Evaluated in blocks of ``COST_BLOCK`` planes: each value is
-    computed exactly as in one batch (every operation is per matrix), only the memory differs."""
+    -> (N, F) (inf where undefined).
+
+    With ``D = diag(f, f, 1)``, ``R R^T = D^-1 H D^2 H^T D^-1`` and ``H D^2 H^T = f^2 P + Q``,
+    where ``P = H_:2 H_:2^T`` (the first two columns) and ``Q = h_3 h_3^T`` do not depend on f:
+    the six distinct entries of P and Q are formed once per (plane, pair) and every focal length
+    costs a few multiplications, not a 3 x 3 product (:func:`rotation_errors` per focal length,
+    5 times the work; the two agree to rounding: ``tests/test_constrained.py``). Evaluated in
+    blocks of ``COST_BLOCK`` planes so the intermediates stay in cache."""
     a = np.asarray(a, float).reshape(-1, 3)
-    c = np.concatenate([np.sum(rotation_errors(cameras_n, pairs, a[k:k + COST_BLOCK], f) ** 2, axis=(-3, -2, -1))
-                        for k in range(0, len(a), COST_BLOCK)]) if len(a) else np.zeros((0, np.size(f)))
+    f = np.asarray(f, float).reshape(-1)
+    if not len(a):
+        return np.zeros((0, len(f)))
+    c = np.concatenate([_block_costs(cameras_n, pairs, a[k:k + COST_BLOCK], f)
+                        for k in range(0, len(a), COST_BLOCK)])
     return np.where(np.isfinite(c), c, np.inf)
+
+
+def _block_costs(cameras_n: np.ndarray, pairs, a: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """:func:`constrained_costs` of one block: a (N, 3), f (F,) -> (N, F) (NaN where undefined)."""
+    H = infinite_homographies(cameras_n, a, pairs)  # (N, P, 3, 3)
+    col = [[H[..., r, c] for c in range(3)] for r in range(3)]  # (N, P) each
+
+    def pq(r: int, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """Entry (r, c) of P and of Q, (N, 1, P) for broadcasting against the focal axis."""
+        return ((col[r][0] * col[c][0] + col[r][1] * col[c][1])[:, None],
+                (col[r][2] * col[c][2])[:, None])
+
+    f2 = (f * f)[None, :, None]  # (1, F, 1), broadcast against (N, 1, P)
+    fs = np.abs(f)[None, :, None]
+    with np.errstate(invalid="ignore", over="ignore"):
+        # the 2 x 2 block: P + Q / f^2 - I; the (r, 3) entries: (f^2 P + Q) / f, twice each; (3, 3)
+        per_pair = 0.0
+        for (r, c), weight in (((0, 0), 1.0), ((1, 1), 1.0), ((0, 1), 2.0)):
+            p, q = pq(r, c)
+            per_pair = per_pair + weight * (p + q / f2 - float(r == c)) ** 2
+        for r in (0, 1):
+            p, q = pq(r, 2)
+            per_pair = per_pair + 2.0 * ((f2 * p + q) / fs) ** 2
+        p, q = pq(2, 2)
+        per_pair = per_pair + (f2 * p + q - 1.0) ** 2  # (N, F, P)
+        return per_pair.sum(axis=-1)
 
 
 def constrained_fit(cameras_n: np.ndarray, pairs, starts: np.ndarray, halfspace: np.ndarray | None = None,

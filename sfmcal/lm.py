@@ -71,19 +71,68 @@ def _tvec(A: np.ndarray, e: np.ndarray) -> np.ndarray:
     return A[:, 0, :] * e[:, 0, None] + A[:, 1, :] * e[:, 1, None]
 
 
-def _sum_by(index: np.ndarray, vals: np.ndarray, n: int) -> np.ndarray:
-    """Sums of vals (L, ...) grouped by index (L,) into (n, ...)."""
-    k = int(np.prod(vals.shape[1:]))
-    flat = np.bincount((index[:, None] * k + np.arange(k)).reshape(-1), weights=vals.reshape(-1), minlength=n * k)
-    return flat.reshape((n,) + vals.shape[1:])
+class _Layout:
+    """Index arrays of one :func:`schur_lm` problem, built once (not at every iteration).
 
+    ccols (L, q): the reduced-system column of each observation's global + camera parameters;
+    order (L,): the observations sorted by camera; bounds (n_cams + 1,): each camera's slice of
+    ``order``; w_flat (L q 3,): the flat (row, point column) index of each entry of W."""
 
-def _scatter(vals: np.ndarray, rows: np.ndarray, cols: np.ndarray, shape: tuple, dense: bool):
-    """The matrix (shape) with entries ``vals`` summed at (rows, cols): ndarray or CSR."""
-    if dense:
-        flat = np.bincount(rows * shape[1] + cols, weights=vals.reshape(-1), minlength=shape[0] * shape[1])
-        return flat.reshape(shape)
-    return sp.csr_matrix((vals.reshape(-1), (rows, cols)), shape=shape)
+    def __init__(self, cam_idx: np.ndarray, pt_idx: np.ndarray, n_global: int, n_cam_params: int,
+                 n_cams: int, n_points: int):
+        L = len(cam_idx)
+        self.n_global, self.n_cam_params, self.n_cams, self.n_points = n_global, n_cam_params, n_cams, n_points
+        self.nc = n_global + n_cams * n_cam_params
+        self.q = n_global + n_cam_params
+        self.ccols = np.concatenate([np.broadcast_to(np.arange(n_global), (L, n_global)),
+                                     n_global + n_cam_params * cam_idx[:, None] + np.arange(n_cam_params)], axis=1)
+        self.order = np.argsort(cam_idx, kind="stable")
+        self.bounds = np.r_[0, np.cumsum(np.bincount(cam_idx, minlength=n_cams))]
+        self.pt_idx = pt_idx
+        self.pt_flat3 = (3 * pt_idx[:, None] + np.arange(3)).reshape(-1)
+        self.pt_flat9 = (9 * pt_idx[:, None] + np.arange(9)).reshape(-1)
+        # W (global + camera parameters x point coordinates) as a dense matrix when it is small
+        # (BLAS products), else sparse
+        self.dense = self.nc * 3 * n_points <= DENSE_MAX_ENTRIES
+        self.rows = np.repeat(self.ccols[:, :, None], 3, axis=2).reshape(-1)
+        self.cols = np.broadcast_to(3 * pt_idx[:, None, None] + np.arange(3), (L, self.q, 3)).reshape(-1)
+        self.w_flat = self.rows * (3 * n_points) + self.cols if self.dense else None
+
+    def camera_block(self, A: np.ndarray) -> np.ndarray:
+        """``U = sum_l A_l^T A_l`` placed at the observations' columns, (nc, nc), for A (L, 2, q):
+        one BLAS product per camera over its observations (U is block diagonal in the cameras,
+        plus the global rows and columns)."""
+        g, p, q = self.n_global, self.n_cam_params, self.q
+        As = A[self.order]
+        M = np.zeros((self.n_cams, q, q))
+        for c in range(self.n_cams):
+            lo, hi = self.bounds[c], self.bounds[c + 1]
+            if hi > lo:
+                blk = As[lo:hi].reshape(-1, q)
+                M[c] = blk.T @ blk
+        U = np.zeros((self.nc, self.nc))
+        U[:g, :g] = M[:, :g, :g].sum(axis=0)
+        cam = g + p * np.arange(self.n_cams)[:, None] + np.arange(p)  # (n_cams, p)
+        U[cam[:, :, None], cam[:, None, :]] = M[:, g:, g:]
+        if g:
+            U[:g, cam.reshape(-1)] = np.swapaxes(M[:, :g, g:], 0, 1).reshape(g, -1)
+            U[cam.reshape(-1), :g] = M[:, g:, :g].reshape(-1, g)
+        return U
+
+    def point_sums(self, vals: np.ndarray) -> np.ndarray:
+        """Sums of vals (L, 3) or (L, 3, 3) per point -> (n_points, ...)."""
+        flat = self.pt_flat3 if vals.ndim == 2 else self.pt_flat9
+        k = vals[0].size
+        return np.bincount(flat, weights=vals.reshape(-1), minlength=self.n_points * k).reshape(
+            (self.n_points,) + vals.shape[1:])
+
+    def w_matrix(self, vals: np.ndarray):
+        """The (nc, 3 n_points) matrix with entries ``vals`` (L, q, 3) summed at the observations'
+        (row, point column): ndarray or CSR."""
+        shape = (self.nc, 3 * self.n_points)
+        if self.dense:
+            return np.bincount(self.w_flat, weights=vals.reshape(-1), minlength=shape[0] * shape[1]).reshape(shape)
+        return sp.csr_matrix((vals.reshape(-1), (self.rows, self.cols)), shape=shape)
 
 
 def schur_lm(
@@ -140,19 +189,10 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
     """The iterations of :func:`schur_lm` (same arguments)."""
     cam_idx = np.asarray(cam_idx, np.int64)
     pt_idx = np.asarray(pt_idx, np.int64)
-    L = len(cam_idx)
-    nc = n_global + n_cams * n_cam_params
+    lay = _Layout(cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points)
+    nc, dense = lay.nc, lay.dense
     fixed = np.zeros(nc, bool) if fixed is None else np.asarray(fixed, bool)
     free = ~fixed
-    # column of each observation's camera-side entries in the reduced system
-    ccols = np.concatenate([np.broadcast_to(np.arange(n_global), (L, n_global)),
-                            n_global + n_cam_params * cam_idx[:, None] + np.arange(n_cam_params)], axis=1)
-    q = n_global + n_cam_params
-    # W (global + camera parameters x point coordinates) as a dense matrix when it is small
-    # (BLAS products), else sparse
-    dense = nc * 3 * n_points <= DENSE_MAX_ENTRIES
-    rows = np.repeat(ccols[:, :, None], 3, axis=2).reshape(-1)
-    colp = np.broadcast_to(3 * pt_idx[:, None, None] + np.arange(3), (L, q, 3)).reshape(-1)
     r = evaluate(state, False)
     cost = robust_cost(r, loss, f_scale)
     lam = lam0
@@ -166,14 +206,13 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
         A = np.concatenate([Jg, Jc], axis=2) * w[:, :, None]  # (L, 2, q)
         B = Jp * w[:, :, None]  # (L, 2, 3)
         e = r * w  # (L, 2)
-        # blocks of the normal equations (sums over observations by bincount)
-        U = np.bincount((ccols[:, :, None] * nc + ccols[:, None, :]).reshape(-1),
-                        weights=_gram(A, A).reshape(-1), minlength=nc * nc).reshape(nc, nc)
-        gc = np.bincount(ccols.reshape(-1), weights=_tvec(A, e).reshape(-1), minlength=nc)
-        V = _sum_by(pt_idx, _gram(B, B), n_points)  # (P, 3, 3)
-        gp = _sum_by(pt_idx, _tvec(B, e), n_points)  # (P, 3)
+        # blocks of the normal equations: U by one product per camera, the rest summed by bincount
+        U = lay.camera_block(A)
+        gc = np.bincount(lay.ccols.reshape(-1), weights=_tvec(A, e).reshape(-1), minlength=nc)
+        V = lay.point_sums(_gram(B, B))  # (P, 3, 3)
+        gp = lay.point_sums(_tvec(B, e))  # (P, 3)
         Wo = _gram(A, B)  # (L, q, 3): camera-side x point cross terms
-        Wm = _scatter(Wo, rows, colp, (nc, 3 * n_points), dense)
+        Wm = lay.w_matrix(Wo)
         dU = np.diag(U).copy()
         dV = np.einsum("pii->pi", V).copy()
         while True:
@@ -182,7 +221,7 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
             Vi = Vinv[pt_idx]
             G = Wo[:, :, 0, None] * Vi[:, None, 0] + Wo[:, :, 1, None] * Vi[:, None, 1] + Wo[:, :, 2, None] * Vi[:, None, 2]  # W V^-1 per observation (L, q, 3)
             # S = U - sum_p W_p V_p^-1 W_p^T, as the product of the (nc x 3P) matrices W V^-1 and W
-            Gm = _scatter(G, rows, colp, (nc, 3 * n_points), dense)
+            Gm = lay.w_matrix(G)
             GW = Gm @ Wm.T
             S = U + np.diag(lam * np.maximum(dU, 1e-12)) - (GW if dense else GW.toarray())
             b = -(gc - Gm @ gp.reshape(-1))

@@ -36,16 +36,18 @@ def infinite_homographies(cameras: np.ndarray, a: np.ndarray, pairs) -> np.ndarr
     """
     a = np.asarray(a, float)
     A = cameras[:, :, :3] + cameras[:, :, 3][:, :, None] * a[..., None, None, :]  # (..., n, 3, 3)
-    i = np.array([p[0] for p in pairs])
-    j = np.array([p[1] for p in pairs])
-    Ai = A[..., i, :, :]
+    i = np.array([p[0] for p in pairs], np.int64)
+    j = np.array([p[1] for p in pairs], np.int64)
+    # each camera's inverse once (n of them), not once per pair (n (n - 1) / 2): LAPACK inverts
+    # each matrix of a batch on its own, so the values are those of a per-pair inversion
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        scale = np.max(np.abs(Ai), axis=(-2, -1)) ** 3
-        singular = ~(np.abs(np.linalg.det(Ai)) > 1e-14 * scale)  # also NaN
-        Ai = np.where(singular[..., None, None], np.eye(3), Ai)  # a batched inv raises on one singular
-        H = A[..., j, :, :] @ np.linalg.inv(Ai)
+        scale = np.max(np.abs(A), axis=(-2, -1)) ** 3
+        singular = ~(np.abs(np.linalg.det(A)) > 1e-14 * scale)  # also NaN
+        Ainv = np.linalg.inv(np.where(singular[..., None, None], np.eye(3), A))  # a batched inv raises on one singular
+        H = A[..., j, :, :] @ Ainv[..., i, :, :]
         d = np.linalg.det(H)
         H = H / np.cbrt(d)[..., None, None]
+        singular = singular[..., i]
     return np.where(singular[..., None, None], np.nan, H)
 
 

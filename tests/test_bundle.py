@@ -150,6 +150,29 @@ def test_schur_lm_solves_a_small_separable_problem():
     assert robust_cost(np.array([[3.0, 4.0]]), "huber", 1.0) == pytest.approx(2 * 5 - 1)
 
 
+@pytest.mark.parametrize("n_global", [0, 3])
+def test_camera_block_is_the_normal_matrix_of_the_dense_jacobian(n_global):
+    """U = J^T J of the camera-side Jacobian, by one product per camera (sfmcal.lm._Layout), for
+    observations in no particular order and a camera that observes nothing: every entry within the
+    rounding bound of two sums of 2L products, 2 gamma_2L (|J|^T |J|) (Higham, Accuracy and
+    Stability of Numerical Algorithms, §3.1)."""
+    from sfmcal.lm import _Layout
+
+    rng = np.random.default_rng(5)
+    L, n_cams, n_cam_params, n_points = 400, 6, 4, 50
+    ci = rng.choice([0, 1, 2, 4, 5], size=L)  # camera 3 observes nothing
+    pj = rng.integers(0, n_points, L)
+    A = rng.normal(size=(L, 2, n_global + n_cam_params)) * rng.uniform(0.1, 10, size=(L, 1, 1))
+    lay = _Layout(ci, pj, n_global, n_cam_params, n_cams, n_points)
+    J = np.zeros((2 * L, lay.nc))
+    for o in range(L):  # the dense Jacobian, one observation at a time
+        J[2 * o:2 * o + 2, lay.ccols[o]] = A[o]
+    bound = 2 * (2 * L * np.finfo(float).eps) / (1 - 2 * L * np.finfo(float).eps) * (np.abs(J).T @ np.abs(J))
+    U = lay.camera_block(A)
+    assert np.all(np.abs(U - J.T @ J) <= bound)
+    assert np.all(U[:, n_global + 3 * n_cam_params:n_global + 4 * n_cam_params] == 0)
+
+
 def test_sparse_and_dense_reduced_systems_agree(monkeypatch):
     """Large problems keep W sparse (sfmcal.lm.DENSE_MAX_ENTRIES); both paths take the same steps."""
     from sfmcal import lm

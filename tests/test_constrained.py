@@ -133,3 +133,5 @@ def test_costs_in_blocks_are_the_costs_in_one_batch(monkeypatch):
     whole = constrained.constrained_costs(P, pairs, a, f)
     assert blocked.shape == (1000, 3) and np.array_equal(blocked, whole)
     assert constrained.constrained_costs(P, pairs, np.zeros((0, 3)), f).shape == (0, 3)
+    # a plane that makes a camera's H_i + e_i a^T singular (here: NaN) costs inf, not NaN
+    assert np.all(constrained.constrained_costs(P, pairs, np.full((1, 3), np.nan), f) == np.inf)
