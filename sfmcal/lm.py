@@ -22,12 +22,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
-#: the reduced system's W (global + camera parameters x 3 point coordinates) is held dense up to
-#: this many entries (32 MB), sparse beyond
-DENSE_MAX_ENTRIES = 4_000_000
+
+#: observation pairs gathered at once by :meth:`_Layout.schur_product`: two (p, 3 x this) arrays,
+#: 2 x 26 MB for the projective adjustment's 11 camera parameters
+PAIR_CHUNK = 100_000
 
 
 @dataclass
@@ -75,8 +75,10 @@ class _Layout:
     """Index arrays of one :func:`schur_lm` problem, built once (not at every iteration).
 
     ccols (L, q): the reduced-system column of each observation's global + camera parameters;
-    order (L,): the observations sorted by camera; bounds (n_cams + 1,): each camera's slice of
-    ``order``; w_flat (L q 3,): the flat (row, point column) index of each entry of W."""
+    order (L,): the observations sorted by camera, bounds (n_cams + 1,) each camera's slice of it;
+    pair_a, pair_b (M,): every ordered pair of observations of one point whose cameras satisfy
+    ``cam(a) <= cam(b)``, sorted by that camera pair, with pair_cams (S, 2) the camera pairs and
+    pair_bounds (S + 1,) their slices (the blocks of the Schur complement that are not zero)."""
 
     def __init__(self, cam_idx: np.ndarray, pt_idx: np.ndarray, n_global: int, n_cam_params: int,
                  n_cams: int, n_points: int):
@@ -84,19 +86,44 @@ class _Layout:
         self.n_global, self.n_cam_params, self.n_cams, self.n_points = n_global, n_cam_params, n_cams, n_points
         self.nc = n_global + n_cams * n_cam_params
         self.q = n_global + n_cam_params
+        self.cam_idx, self.pt_idx = cam_idx, pt_idx
         self.ccols = np.concatenate([np.broadcast_to(np.arange(n_global), (L, n_global)),
                                      n_global + n_cam_params * cam_idx[:, None] + np.arange(n_cam_params)], axis=1)
         self.order = np.argsort(cam_idx, kind="stable")
         self.bounds = np.r_[0, np.cumsum(np.bincount(cam_idx, minlength=n_cams))]
-        self.pt_idx = pt_idx
+        self.cam_cols = n_global + n_cam_params * np.arange(n_cams)[:, None] + np.arange(n_cam_params)
         self.pt_flat3 = (3 * pt_idx[:, None] + np.arange(3)).reshape(-1)
         self.pt_flat9 = (9 * pt_idx[:, None] + np.arange(9)).reshape(-1)
-        # W (global + camera parameters x point coordinates) as a dense matrix when it is small
-        # (BLAS products), else sparse
-        self.dense = self.nc * 3 * n_points <= DENSE_MAX_ENTRIES
-        self.rows = np.repeat(self.ccols[:, :, None], 3, axis=2).reshape(-1)
-        self.cols = np.broadcast_to(3 * pt_idx[:, None, None] + np.arange(3), (L, self.q, 3)).reshape(-1)
-        self.w_flat = self.rows * (3 * n_points) + self.cols if self.dense else None
+        self._pairs_of_points()
+
+    def _pairs_of_points(self) -> None:
+        """The observation pairs of every point (k^2 for a point seen k times), kept where the
+        first camera is not after the second and grouped by camera pair."""
+        by_pt = np.argsort(self.pt_idx, kind="stable")
+        k = np.bincount(self.pt_idx, minlength=self.n_points)
+        start = np.r_[0, np.cumsum(k)[:-1]]
+        kk = k[self.pt_idx[by_pt]]  # each sorted observation's point's count
+        a = np.repeat(by_pt, kk)
+        first = np.repeat(start[self.pt_idx[by_pt]], kk)  # its point's first sorted position
+        within = np.arange(len(a)) - np.repeat(np.cumsum(kk) - kk, kk)
+        b = by_pt[first + within]
+        ca, cb = self.cam_idx[a], self.cam_idx[b]
+        keep = ca <= cb
+        a, b, key = a[keep], b[keep], (ca * self.n_cams + cb)[keep]
+        o = np.argsort(key, kind="stable")
+        self.pair_a, self.pair_b, key = a[o], b[o], key[o]
+        cuts = np.flatnonzero(np.diff(key)) + 1
+        self.pair_bounds = np.r_[0, cuts, len(key)]
+        first_keys = key[self.pair_bounds[:-1]] if len(key) else key
+        self.pair_cams = np.stack([first_keys // self.n_cams, first_keys % self.n_cams], axis=1).tolist()
+        # runs of camera pairs of at most PAIR_CHUNK observation pairs (one camera pair may exceed it)
+        ends = self.pair_bounds[1:]
+        chunks, s0 = [], 0
+        while s0 < len(ends):
+            s1 = max(s0 + 1, int(np.searchsorted(ends, self.pair_bounds[s0] + PAIR_CHUNK, side="right")))
+            chunks.append((s0, s1))
+            s0 = s1
+        self.pair_chunks = chunks
 
     def camera_block(self, A: np.ndarray) -> np.ndarray:
         """``U = sum_l A_l^T A_l`` placed at the observations' columns, (nc, nc), for A (L, 2, q):
@@ -112,27 +139,62 @@ class _Layout:
                 M[c] = blk.T @ blk
         U = np.zeros((self.nc, self.nc))
         U[:g, :g] = M[:, :g, :g].sum(axis=0)
-        cam = g + p * np.arange(self.n_cams)[:, None] + np.arange(p)  # (n_cams, p)
+        cam = self.cam_cols
         U[cam[:, :, None], cam[:, None, :]] = M[:, g:, g:]
         if g:
             U[:g, cam.reshape(-1)] = np.swapaxes(M[:, :g, g:], 0, 1).reshape(g, -1)
             U[cam.reshape(-1), :g] = M[:, g:, :g].reshape(-1, g)
         return U
 
+    def schur_product(self, G: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """``sum_p W_p V_p^-1 W_p^T`` (nc, nc) from G = W V^-1 and W per observation (L, q, 3).
+
+        Global x global and global x camera blocks from each point's sum over its observations;
+        camera x camera blocks by one BLAS product per camera pair that shares points (over the
+        pairs of observations of those points), mirrored below the diagonal (Triggs et al. 2000,
+        §6.1: the reduced camera system is sparse in the camera pairs)."""
+        g, p = self.n_global, self.n_cam_params
+        S = np.zeros((self.nc, self.nc))
+        # camera-side rows, coordinates last: (p, L, 3), so that one gather gives every pair of a
+        # chunk as (p, 3 n) with each camera pair's columns contiguous (BLAS on views, no copies)
+        Gc = np.ascontiguousarray(G[:, g:, :].transpose(1, 0, 2))
+        Wc = np.ascontiguousarray(W[:, g:, :].transpose(1, 0, 2))
+        for s0, s1 in self.pair_chunks:
+            lo0 = self.pair_bounds[s0]
+            X = Gc[:, self.pair_a[lo0:self.pair_bounds[s1]], :].reshape(p, -1)
+            Y = Wc[:, self.pair_b[lo0:self.pair_bounds[s1]], :].reshape(p, -1)
+            for s in range(s0, s1):
+                lo, hi = 3 * (self.pair_bounds[s] - lo0), 3 * (self.pair_bounds[s + 1] - lo0)
+                blk = X[:, lo:hi] @ Y[:, lo:hi].T
+                c1, c2 = self.pair_cams[s]
+                r1, r2 = g + p * c1, g + p * c2
+                S[r1:r1 + p, r2:r2 + p] = blk
+                if c1 != c2:
+                    S[r2:r2 + p, r1:r1 + p] = blk.T
+        if g:
+            Gg = self.point_sums(G[:, :g, :])  # (P, g, 3): sum over the point's observations
+            Wg = self.point_sums(W[:, :g, :])
+            S[:g, :g] = np.einsum("pia,pja->ij", Gg, Wg)
+            # global x camera: observation l of camera c adds Gg_p W_l^T, summed per camera
+            gc = np.einsum("lia,jla->lij", Gg[self.pt_idx], Wc)  # (L, g, p)
+            flat = (self.cam_idx[:, None, None] * (g * p) + np.arange(g * p).reshape(g, p)).reshape(-1)
+            blocks = np.bincount(flat, weights=gc.reshape(-1), minlength=self.n_cams * g * p).reshape(self.n_cams, g, p)
+            cam = self.cam_cols.reshape(-1)
+            S[:g, cam] = np.swapaxes(blocks, 0, 1).reshape(g, -1)
+            S[cam, :g] = S[:g, cam].T
+        return S
+
+    def camera_sums(self, vals: np.ndarray) -> np.ndarray:
+        """``sum_l vals_l`` placed at the observations' columns: vals (L, q) -> (nc,)."""
+        return np.bincount(self.ccols.reshape(-1), weights=vals.reshape(-1), minlength=self.nc)
+
     def point_sums(self, vals: np.ndarray) -> np.ndarray:
-        """Sums of vals (L, 3) or (L, 3, 3) per point -> (n_points, ...)."""
-        flat = self.pt_flat3 if vals.ndim == 2 else self.pt_flat9
+        """Sums of vals (L, ...) per point -> (n_points, ...)."""
         k = vals[0].size
+        flat = self.pt_flat3 if k == 3 else self.pt_flat9 if k == 9 else \
+            (k * self.pt_idx[:, None] + np.arange(k)).reshape(-1)
         return np.bincount(flat, weights=vals.reshape(-1), minlength=self.n_points * k).reshape(
             (self.n_points,) + vals.shape[1:])
-
-    def w_matrix(self, vals: np.ndarray):
-        """The (nc, 3 n_points) matrix with entries ``vals`` (L, q, 3) summed at the observations'
-        (row, point column): ndarray or CSR."""
-        shape = (self.nc, 3 * self.n_points)
-        if self.dense:
-            return np.bincount(self.w_flat, weights=vals.reshape(-1), minlength=shape[0] * shape[1]).reshape(shape)
-        return sp.csr_matrix((vals.reshape(-1), (self.rows, self.cols)), shape=shape)
 
 
 def schur_lm(
@@ -190,7 +252,7 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
     cam_idx = np.asarray(cam_idx, np.int64)
     pt_idx = np.asarray(pt_idx, np.int64)
     lay = _Layout(cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points)
-    nc, dense = lay.nc, lay.dense
+    nc = lay.nc
     fixed = np.zeros(nc, bool) if fixed is None else np.asarray(fixed, bool)
     free = ~fixed
     r = evaluate(state, False)
@@ -208,11 +270,10 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
         e = r * w  # (L, 2)
         # blocks of the normal equations: U by one product per camera, the rest summed by bincount
         U = lay.camera_block(A)
-        gc = np.bincount(lay.ccols.reshape(-1), weights=_tvec(A, e).reshape(-1), minlength=nc)
+        gc = lay.camera_sums(_tvec(A, e))
         V = lay.point_sums(_gram(B, B))  # (P, 3, 3)
         gp = lay.point_sums(_tvec(B, e))  # (P, 3)
-        Wo = _gram(A, B)  # (L, q, 3): camera-side x point cross terms
-        Wm = lay.w_matrix(Wo)
+        Wo = _gram(A, B)  # (L, q, 3): camera-side x point cross terms (the blocks of W)
         dU = np.diag(U).copy()
         dV = np.einsum("pii->pi", V).copy()
         while True:
@@ -220,16 +281,16 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
             Vinv = np.linalg.inv(Vl)
             Vi = Vinv[pt_idx]
             G = Wo[:, :, 0, None] * Vi[:, None, 0] + Wo[:, :, 1, None] * Vi[:, None, 1] + Wo[:, :, 2, None] * Vi[:, None, 2]  # W V^-1 per observation (L, q, 3)
-            # S = U - sum_p W_p V_p^-1 W_p^T, as the product of the (nc x 3P) matrices W V^-1 and W
-            Gm = lay.w_matrix(G)
-            GW = Gm @ Wm.T
-            S = U + np.diag(lam * np.maximum(dU, 1e-12)) - (GW if dense else GW.toarray())
-            b = -(gc - Gm @ gp.reshape(-1))
+            # the reduced camera system S = U - sum_p W_p V_p^-1 W_p^T, b = -(g_c - W V^-1 g_p)
+            S = U + np.diag(lam * np.maximum(dU, 1e-12)) - lay.schur_product(G, Wo)
+            b = -(gc - lay.camera_sums(np.einsum("lia,la->li", G, gp[pt_idx])))
             S = S[np.ix_(free, free)]
             dcf = np.linalg.solve(0.5 * (S + S.T), b[free])
             dcam = np.zeros(nc)
             dcam[free] = dcf
-            dp = -np.einsum("pij,pj->pi", Vinv, gp + (Wm.T @ dcam).reshape(n_points, 3))
+            # back-substitution: dp = -V^-1 (g_p + W^T dcam)
+            Wt_dcam = lay.point_sums(np.einsum("lia,li->la", Wo, dcam[lay.ccols]))
+            dp = -np.einsum("pij,pj->pi", Vinv, gp + Wt_dcam)
             new_state = update(state, dcam[:n_global], dcam[n_global:].reshape(n_cams, n_cam_params), dp)
             r_new = evaluate(new_state, False)
             new_cost = robust_cost(r_new, loss, f_scale)

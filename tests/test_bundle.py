@@ -173,19 +173,46 @@ def test_camera_block_is_the_normal_matrix_of_the_dense_jacobian(n_global):
     assert np.all(U[:, n_global + 3 * n_cam_params:n_global + 4 * n_cam_params] == 0)
 
 
-def test_sparse_and_dense_reduced_systems_agree(monkeypatch):
-    """Large problems keep W sparse (sfmcal.lm.DENSE_MAX_ENTRIES); both paths take the same steps."""
+@pytest.mark.parametrize("n_global", [0, 2])
+def test_schur_product_is_the_dense_w_v_inverse_w_transpose(n_global, monkeypatch):
+    """sum_p W_p V_p^-1 W_p^T by camera-pair products (sfmcal.lm._Layout.schur_product) equals the
+    dense (nc x 3P) matrices' G W^T, for observations in no order, points seen by one to all
+    cameras and a camera that observes nothing; within 2 gamma_n (|G| |W|^T), n = 3 L the longest
+    sum (Higham §3.1)."""
+    from sfmcal.lm import _Layout
+
+    rng = np.random.default_rng(6)
+    n_cams, n_cam_params, n_points = 5, 3, 40
+    ci, pj = [], []
+    for p in range(n_points):  # point p seen by 1 + p % 4 of cameras 0, 1, 2, 4
+        cams = rng.choice([0, 1, 2, 4], size=1 + p % 4, replace=False)
+        ci += list(cams)
+        pj += [p] * len(cams)
+    shuffle = rng.permutation(len(ci))
+    ci, pj = np.array(ci)[shuffle], np.array(pj)[shuffle]
+    L, q = len(ci), n_global + n_cam_params
+    Wo = rng.normal(size=(L, q, 3))
+    M = rng.normal(size=(n_points, 3, 3))
+    V = M @ np.swapaxes(M, 1, 2) + 0.1 * np.eye(3)  # symmetric positive definite, as J_p^T J_p
+    G = Wo @ np.linalg.inv(V)[pj]  # W V^-1 (what makes the product symmetric)
+    lay = _Layout(ci, pj, n_global, n_cam_params, n_cams, n_points)
+    Gm = np.zeros((lay.nc, 3 * n_points))
+    Wm = np.zeros((lay.nc, 3 * n_points))
+    for o in range(L):  # the dense matrices, one observation at a time (global rows summed)
+        Gm[lay.ccols[o], 3 * pj[o]:3 * pj[o] + 3] += G[o]
+        Wm[lay.ccols[o], 3 * pj[o]:3 * pj[o] + 3] += Wo[o]
+    eps = np.finfo(float).eps * 3 * L
+    bound = 2 * eps / (1 - eps) * (np.abs(Gm) @ np.abs(Wm).T) + 1e-300
+    S = lay.schur_product(G, Wo)
+    assert np.all(np.abs(S - Gm @ Wm.T) <= bound)
+    cam3 = slice(n_global + 3 * n_cam_params, n_global + 4 * n_cam_params)
+    assert np.all(S[cam3] == 0) and np.all(S[:, cam3] == 0)
+    # gathered in chunks of a few observation pairs (memory): the same products, bit for bit
     from sfmcal import lm
 
-    s = _scene(3, noise=1.0)
-    K0 = s.K.copy()
-    K0[0, 0] *= 1.02
-    dense = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, refine_skew=True, loss="huber", f_scale=1.5)
-    monkeypatch.setattr(lm, "DENSE_MAX_ENTRIES", 0)
-    sparse = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, refine_skew=True, loss="huber", f_scale=1.5)
-    assert dense.iterations == sparse.iterations
-    np.testing.assert_allclose(sparse.K, dense.K, rtol=1e-9)
-    np.testing.assert_allclose(sparse.points, dense.points, rtol=1e-7, atol=1e-9)
+    monkeypatch.setattr(lm, "PAIR_CHUNK", 5)
+    small = _Layout(ci, pj, n_global, n_cam_params, n_cams, n_points)
+    assert len(small.pair_chunks) > len(lay.pair_chunks) and np.array_equal(small.schur_product(G, Wo), S)
 
 
 def test_square_pixels_and_a_held_principal_point_are_kept_and_reach_the_truth():
