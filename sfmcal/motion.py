@@ -223,7 +223,8 @@ def _turntable_F(p: np.ndarray) -> np.ndarray:
     ``det(S + [a]_x) = det S + a^T S a = (a.p)(a.q)`` for such S, so a = p x b keeps det F = 0.
     """
     u, v, b = p[0:3], p[3:6], p[6:9]
-    return 0.5 * (np.outer(u, v) + np.outer(v, u)) + skew(np.cross(u, b))
+    a = np.array([u[1] * b[2] - u[2] * b[1], u[2] * b[0] - u[0] * b[2], u[0] * b[1] - u[1] * b[0]])  # u x b
+    return 0.5 * (np.outer(u, v) + np.outer(v, u)) + skew(a)
 
 
 def _sampson_jacobian(F: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> np.ndarray:
