@@ -113,7 +113,7 @@ class _Layout:
         o = np.argsort(key, kind="stable")
         self.pair_a, self.pair_b, key = a[o], b[o], key[o]
         cuts = np.flatnonzero(np.diff(key)) + 1
-        self.pair_bounds = np.r_[0, cuts, len(key)]
+        self.pair_bounds = np.r_[0, cuts, len(key)].tolist()
         first_keys = key[self.pair_bounds[:-1]] if len(key) else key
         self.pair_cams = np.stack([first_keys // self.n_cams, first_keys % self.n_cams], axis=1).tolist()
         # runs of camera pairs of at most PAIR_CHUNK observation pairs (one camera pair may exceed it)
@@ -155,18 +155,19 @@ class _Layout:
         §6.1: the reduced camera system is sparse in the camera pairs)."""
         g, p = self.n_global, self.n_cam_params
         S = np.zeros((self.nc, self.nc))
-        # camera-side rows, coordinates last: (p, L, 3), so that one gather gives every pair of a
-        # chunk as (p, 3 n) with each camera pair's columns contiguous (BLAS on views, no copies)
-        Gc = np.ascontiguousarray(G[:, g:, :].transpose(1, 0, 2))
-        Wc = np.ascontiguousarray(W[:, g:, :].transpose(1, 0, 2))
+        # camera-side rows last: (L, 3, p), so that one gather along the first axis gives a chunk's
+        # pairs as a contiguous (3 n, p) with each camera pair's rows contiguous (BLAS on views)
+        Gc = np.ascontiguousarray(G[:, g:, :].transpose(0, 2, 1))
+        Wc = np.ascontiguousarray(W[:, g:, :].transpose(0, 2, 1))
+        bounds, cams = self.pair_bounds, self.pair_cams
         for s0, s1 in self.pair_chunks:
-            lo0 = self.pair_bounds[s0]
-            X = Gc[:, self.pair_a[lo0:self.pair_bounds[s1]], :].reshape(p, -1)
-            Y = Wc[:, self.pair_b[lo0:self.pair_bounds[s1]], :].reshape(p, -1)
+            lo0, hi0 = bounds[s0], bounds[s1]
+            X = Gc[self.pair_a[lo0:hi0]].reshape(-1, p)
+            Y = Wc[self.pair_b[lo0:hi0]].reshape(-1, p)
             for s in range(s0, s1):
-                lo, hi = 3 * (self.pair_bounds[s] - lo0), 3 * (self.pair_bounds[s + 1] - lo0)
-                blk = X[:, lo:hi] @ Y[:, lo:hi].T
-                c1, c2 = self.pair_cams[s]
+                lo, hi = 3 * (bounds[s] - lo0), 3 * (bounds[s + 1] - lo0)
+                blk = X[lo:hi].T @ Y[lo:hi]
+                c1, c2 = cams[s]
                 r1, r2 = g + p * c1, g + p * c2
                 S[r1:r1 + p, r2:r2 + p] = blk
                 if c1 != c2:
@@ -176,7 +177,7 @@ class _Layout:
             Wg = self.point_sums(W[:, :g, :])
             S[:g, :g] = np.einsum("pia,pja->ij", Gg, Wg)
             # global x camera: observation l of camera c adds Gg_p W_l^T, summed per camera
-            gc = np.einsum("lia,jla->lij", Gg[self.pt_idx], Wc)  # (L, g, p)
+            gc = np.einsum("lia,laj->lij", Gg[self.pt_idx], Wc)  # (L, g, p)
             flat = (self.cam_idx[:, None, None] * (g * p) + np.arange(g * p).reshape(g, p)).reshape(-1)
             blocks = np.bincount(flat, weights=gc.reshape(-1), minlength=self.n_cams * g * p).reshape(self.n_cams, g, p)
             cam = self.cam_cols.reshape(-1)
