@@ -11,8 +11,8 @@ lives, writes it atomically and records it in a manifest::
       mesh.ply, mesh.obj    surface mesh
       colmap/               cameras.txt, images.txt, points3D.txt (COLMAP text model)
       report.html           the page a person looks at
-      cache/<stage>.npz     one stage's arrays   } a rerun skips a stage whose fingerprint
-      cache/<stage>.json    its meta+fingerprint } (inputs + configuration) is unchanged
+      cache/<stage>.npz     one stage's product: its arrays    } a rerun skips a stage whose
+      cache/<stage>.json    its other fields + its fingerprint } fingerprint is unchanged
       .sfmcal-manifest.json the files sfmcal wrote here (relative paths)
       .sfmcal-lock          held while a run writes here
 
@@ -35,15 +35,31 @@ Rules that protect a user's data:
   the next run;
 - OS errors on the output side (disk full, read-only file system, permission denied, a file in
   the way) are SfmcalError with exit 4 and one line.
+
+The stage cache stores each stage's product, a dataclass (or a list of them), field by field
+(:meth:`OutputDir.save_product` / :meth:`OutputDir.load_product`, by :func:`encode_product` and
+:func:`decode_product`): its arrays go to the npz, everything else to the JSON, and loading rebuilds
+the same dataclasses with the same values, dtypes and types (bit for bit). The key of an entry is
+derived, never versioned by hand: :func:`code_fingerprint` hashes the source of the stage's module,
+of the modules it uses, and of the modules defining the product's dataclasses, with the product's
+field names and types; the run chains it with the inputs and the settings
+(:meth:`pipeline.run.Context.stage_fingerprint`).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
+import importlib
+import inspect
 import json
 import os
 import re
 import secrets
+import sys
+import types
+import typing
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -180,6 +196,157 @@ def fingerprint(*parts: Any) -> str:
     for p in parts:
         feed(p)
     return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------- the products' codec
+#: the packages whose dataclasses a cache entry may hold (anything else is refused on load)
+_PRODUCT_PACKAGES = ("pipeline", "sfmcal")
+
+
+def encode_product(product: Any) -> tuple[dict[str, np.ndarray], Any]:
+    """A product (a dataclass, a list of them, ...) -> ``(arrays, tree)`` for the stage cache.
+
+    ``arrays``: ``{"a<k>": ndarray}``, every array of the product in the order met; ``tree``: a
+    JSON-serialisable description of the rest, field by field, where an array is ``{"@array": k}``.
+    Handled: dataclasses of :data:`_PRODUCT_PACKAGES` (every field, in declaration order), numpy
+    arrays (not object arrays) and scalars (dtype kept), None, bool, int, float (NaN and inf
+    included), str, tuples, lists and dicts (any hashable keys of these kinds, in their order).
+    TypeError for anything else: a product is plain data.
+    """
+    arrays: dict[str, np.ndarray] = {}
+
+    def enc(x: Any) -> Any:
+        if isinstance(x, np.ndarray):
+            if x.dtype == object:
+                raise TypeError("object arrays cannot be cached")
+            key = f"a{len(arrays)}"
+            arrays[key] = x
+            return {"@array": key}
+        if isinstance(x, np.generic):
+            return {"@scalar": x.dtype.str, "v": enc(x.item())}
+        if x is None or isinstance(x, (bool, int, str)):
+            return x
+        if isinstance(x, float):
+            return x if np.isfinite(x) else {"@float": repr(x)}
+        if dataclasses.is_dataclass(x) and not isinstance(x, type):
+            cls = type(x)
+            if cls.__module__.split(".")[0] not in _PRODUCT_PACKAGES:
+                raise TypeError(f"cannot cache a {cls.__module__}.{cls.__qualname__}")
+            return {"@dataclass": f"{cls.__module__}:{cls.__qualname__}",
+                    "fields": {f.name: enc(getattr(x, f.name)) for f in dataclasses.fields(x)}}
+        if isinstance(x, tuple):
+            return {"@tuple": [enc(v) for v in x]}
+        if isinstance(x, list):
+            return [enc(v) for v in x]
+        if isinstance(x, dict):
+            return {"@dict": [[enc(k), enc(v)] for k, v in x.items()]}
+        raise TypeError(f"cannot cache a {type(x).__name__}")
+
+    return arrays, enc(product)
+
+
+def _product_class(name: str) -> type:
+    """The dataclass ``module:qualname`` of a cache entry (only of :data:`_PRODUCT_PACKAGES`)."""
+    module, _, qualname = name.partition(":")
+    if module.split(".")[0] not in _PRODUCT_PACKAGES:
+        raise ValueError(f"it names a class outside sfmcal: {name!r}")
+    obj: Any = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    if not (isinstance(obj, type) and dataclasses.is_dataclass(obj)):
+        raise ValueError(f"{name!r} is not a dataclass")
+    return obj
+
+
+def decode_product(arrays: dict[str, np.ndarray], tree: Any) -> Any:
+    """Inverse of :func:`encode_product`: the same dataclasses, arrays, scalars and containers.
+
+    Dataclasses are rebuilt through their constructor (init fields; the others set after it).
+    ValueError when the tree does not describe a product (an unknown class, a missing field).
+    """
+    def dec(x: Any) -> Any:
+        if isinstance(x, list):
+            return [dec(v) for v in x]
+        if not isinstance(x, dict):
+            return x
+        if "@array" in x:
+            return arrays[x["@array"]]
+        if "@scalar" in x:
+            return np.dtype(x["@scalar"]).type(dec(x["v"]))
+        if "@float" in x:
+            return float(x["@float"])
+        if "@tuple" in x:
+            return tuple(dec(v) for v in x["@tuple"])
+        if "@dict" in x:
+            return {_hashable(dec(k)): dec(v) for k, v in x["@dict"]}
+        if "@dataclass" in x:
+            cls = _product_class(x["@dataclass"])
+            values = {k: dec(v) for k, v in x["fields"].items()}
+            declared = {f.name: f for f in dataclasses.fields(cls)}
+            if set(values) != set(declared):
+                raise ValueError(f"its {cls.__qualname__} has the fields {sorted(values)}, the class {sorted(declared)}")
+            obj = cls(**{k: v for k, v in values.items() if declared[k].init})
+            for k, v in values.items():
+                if not declared[k].init:
+                    object.__setattr__(obj, k, v)
+            return obj
+        raise ValueError(f"unknown entry {sorted(x)[:3]}")
+
+    return dec(tree)
+
+
+def _hashable(key: Any) -> Any:
+    return tuple(_hashable(v) for v in key) if isinstance(key, list) else key
+
+
+def _dataclasses_in(tp: Any, seen: set) -> None:
+    """Every dataclass reachable from the annotation ``tp`` (its fields' annotations, recursively)."""
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        if tp in seen:
+            return
+        seen.add(tp)
+        hints = typing.get_type_hints(tp, sys.modules[tp.__module__].__dict__)
+        for f in dataclasses.fields(tp):
+            _dataclasses_in(hints.get(f.name), seen)
+        return
+    for arg in typing.get_args(tp):
+        _dataclasses_in(arg, seen)
+
+
+@functools.lru_cache(maxsize=None)
+def _module_source(name: str) -> str:
+    module = sys.modules.get(name) or importlib.import_module(name)
+    try:
+        return inspect.getsource(module)
+    except (OSError, TypeError):  # pragma: no cover - a module without a source file
+        return name
+
+
+def _modules_used(module: types.ModuleType) -> set[str]:
+    """The modules of sfmcal that ``module`` uses directly: those it imports, and those defining the
+    functions and classes it imports by name."""
+    used = set()
+    for value in vars(module).values():
+        name = value.__name__ if isinstance(value, types.ModuleType) else getattr(value, "__module__", None)
+        if isinstance(name, str) and name.split(".")[0] in _PRODUCT_PACKAGES and name in sys.modules:
+            used.add(name)
+    return used
+
+
+def code_fingerprint(module: str, product_type: Any) -> str:
+    """SHA-256 hex of what decides a stage's product besides its inputs and settings: the source of
+    the stage's module ``module`` and of the modules it uses directly (:func:`_modules_used`), and,
+    for every dataclass reachable from the annotation ``product_type`` (e.g. ``list[Features]``),
+    its module's source and its field names and annotations. Editing any of them changes the key of
+    the stage's cache entry and of every stage after it (the keys are chained), so no version number
+    has to be bumped by hand."""
+    mod = sys.modules.get(module) or importlib.import_module(module)
+    classes: set = set()
+    _dataclasses_in(product_type, classes)
+    names = sorted(_modules_used(mod) | {module} | {c.__module__ for c in classes})
+    schema = sorted((f"{c.__module__}:{c.__qualname__}", [(f.name, str(f.type)) for f in dataclasses.fields(c)])
+                    for c in classes)
+    return fingerprint(str(product_type), schema, [(n, _module_source(n)) for n in names])
 
 
 #: the lock file of a run (``fcntl.flock``): a second run into the same folder is refused
@@ -750,4 +917,29 @@ class OutputDir:
             why = " ".join(f"{type(e).__name__}: {e}".split())[:160]
             log.warning(f"the cache entry {npz.relative_to(self.path).as_posix()} cannot be read ({why}); "
                         f"recomputing the {name} stage")
+            return None
+
+    def save_product(self, name: str, product: Any, *, fingerprint: str) -> None:
+        """Cache stage ``name``'s product (a dataclass, a list of them...: :func:`encode_product`)
+        under ``fingerprint``, through :meth:`save_stage` (its arrays in the npz, the rest in the JSON)."""
+        arrays, tree = encode_product(product)
+        self.save_stage(name, arrays, {"product": tree}, fingerprint=fingerprint)
+
+    def load_product(self, name: str, product_type: Any, fingerprint: str) -> Any | None:
+        """The product :meth:`save_product` cached for stage ``name`` under ``fingerprint``, rebuilt
+        (:func:`decode_product`), else None (nothing cached, another fingerprint, or an entry that
+        cannot be read or is not a ``product_type``: a one-line warning, and the stage is recomputed)."""
+        hit = self.load_stage(name, fingerprint)
+        if hit is None:
+            return None
+        arrays, meta = hit
+        origin = typing.get_origin(product_type) or product_type
+        try:
+            product = decode_product(arrays, meta["product"])
+            if not isinstance(product, origin):
+                raise ValueError(f"it holds a {type(product).__name__}, not a {origin.__name__}")
+            return product
+        except Exception as e:  # noqa: BLE001 - KeyError, ValueError, TypeError, AttributeError, ImportError...
+            why = " ".join(f"{type(e).__name__}: {e}".split())[:160]
+            log.warning(f"the cache entry {CACHE_DIR}/{name}.npz cannot be read ({why}); recomputing the {name} stage")
             return None
