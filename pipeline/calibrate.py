@@ -17,18 +17,19 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.images import ImageSet
+from pipeline.layout import StageCache
 from pipeline.log import get_logger
-from sfmcal.calibrate import Candidate, CalibrationResult, calibrate_cameras
+from pipeline.projective import ProjectiveResult
+from pipeline.tracks import Tracks
+from sfmcal.calibrate import CalibrationResult, calibrate_cameras
 from sfmcal.errors import SfmcalError
-from sfmcal.projective import reprojection_residuals
+from sfmcal.projective import ProjectiveReconstruction, reprojection_residuals
 
 log = get_logger("calibrate")
 
-#: the entries of ``CalibrationResult.extra`` kept in the stage cache (and read by later stages)
-EXTRA_KEYS = ("rotation_axis_spread", "warning", "assumptions", "stratified_failure")
 
-
-def describe_projective(rec, xy: np.ndarray, names: list[str], worst: int = 3) -> str:
+def describe_projective(rec: ProjectiveReconstruction, xy: np.ndarray, names: list[str], worst: int = 3) -> str:
     """What the projective stage gave the calibrator, for a failure's message: the views placed,
     the fit, the quasi-affinity, and the ``worst`` views by their reprojection RMS over their inlier
     observations (the least consistent, where to look first). xy: (n, m, 2) the tracks ``rec`` was
@@ -40,72 +41,37 @@ def describe_projective(rec, xy: np.ndarray, names: list[str], worst: int = 3) -
         per_view = np.sqrt(np.nanmean(np.where(use[..., None], r, np.nan) ** 2, axis=(1, 2)))
     order = [k for k in np.argsort(-np.nan_to_num(per_view, nan=-1.0)) if reg[k]][:worst]
     parts = [f"the projective stage placed {int(reg.sum())} of {len(reg)} views (RMS {rec.reprojection_rms:.2f} px"
-             + (f", noise sigma {rec.sigma:.2f} px" if np.isfinite(getattr(rec, "sigma", np.nan)) else "")
+             + (f", noise sigma {rec.sigma:.2f} px" if np.isfinite(rec.sigma) else "")
              + ("" if rec.quasi_affine else ", NOT quasi-affine") + ")",
              "least consistent views: " + ", ".join(f"{names[k]} ({per_view[k]:.2f} px)" for k in order)]
-    if getattr(rec, "unregistered", None):
+    if rec.unregistered:
         parts.append("not placed: " + ", ".join(names[k] for k in sorted(rec.unregistered)))
     return "; ".join(parts)
 
 
-def _candidate_points(candidates) -> np.ndarray:
-    """(c, d) the candidates' points for the cache: d = 3 (a plane at infinity, the modulus
-    methods) or 5 (a Kruppa vector, ``--method kruppa-*``); (0, 3) when there are none."""
-    if not candidates:
-        return np.zeros((0, 3))
-    return np.array([np.ravel(c.point) for c in candidates], float).reshape(len(candidates), -1)
+def self_calibrate(projective: ProjectiveResult, tracks: Tracks, images: ImageSet, method: str, seed: int,
+                   critical_motion: str, cache: StageCache) -> CalibrationResult:
+    """The calibrate stage: :func:`sfmcal.calibrate.calibrate_cameras` of the projective cameras
+    (n, 3, 4) and points (4, k), working pixels, ``method``, ``seed``, ``critical_motion`` (from
+    ``cache`` when it holds the result). A failure's message names the step and the views to look at
+    first (:func:`describe_projective`)."""
+    rec = projective
 
-
-def stage(ctx) -> None:
-    """The ``calibrate`` stage: fills ``ctx.calibration`` (CalibrationResult, working pixels)."""
-    rec = ctx.projective
-    critical = getattr(ctx.config, "critical_motion", default_critical_motion())
-    fp = ctx.stage_fingerprint("calibrate", {"method": ctx.config.method, "seed": ctx.config.seed,
-                                             "critical": critical, "v": 3})
-    hit = ctx.out.load_stage("calibrate", fp)
-    if hit is not None:
-        a, meta = hit
-        cands = [Candidate(a["cand_points"][k], a["cand_K"][k], float(a["cand_goodness"][k]), ())
-                 for k in range(len(a["cand_goodness"]))]
-        res = CalibrationResult(a["K"], a["plane"], cands, a["cameras"], meta["timings"],
-                                [tuple(p) for p in meta["pairs"]],
-                                {tuple(int(v) for v in k.split("-")): c for k, c in meta["classes"].items()},
-                                meta["method"], rec.points, extra=dict(meta.get("extra", {})))
-        ctx.cached.append("calibrate")
-    else:
+    def compute() -> CalibrationResult:
         try:
-            res = calibrate_cameras(rec.cameras, ctx.images.size, method=ctx.config.method, seed=ctx.config.seed,
-                                    points=rec.points, critical_motion=critical)
+            return calibrate_cameras(rec.cameras, images.size, method=method, seed=seed,
+                                     points=rec.points, critical_motion=critical_motion)
         except SfmcalError as err:
-            names = [ctx.images.names[k] for k in ctx.tracks.images]
-            xy = ctx.tracks.xy[:, getattr(rec, "selected", slice(None))]
+            names = [images.names[k] for k in tracks.images]
+            xy = tracks.xy[:, rec.selected]
             msg = f"{err} [step: self-calibration; {describe_projective(rec, xy, names)}]"
             raise (SfmcalError(msg, err.exit_code) if type(err) is SfmcalError else type(err)(msg)) from err
-        ctx.out.save_stage(
-            "calibrate",
-            {"K": res.K, "plane": np.asarray(res.plane_at_infinity, float), "cameras": res.cameras,
-             "cand_points": _candidate_points(res.candidates),
-             "cand_K": np.array([c.K for c in res.candidates], float).reshape(-1, 3, 3),
-             "cand_goodness": np.array([c.goodness for c in res.candidates], float)},
-            {"timings": {k: float(v) for k, v in res.timings.items()},
-             "pairs": [[int(i), int(j)] for i, j in res.pairs],
-             "classes": {f"{int(k[0])}-{int(k[1])}": str(v) for k, v in res.motion_classes.items()},
-             "method": res.method,
-             "extra": {k: res.extra[k] for k in EXTRA_KEYS if k in res.extra}},
-            fingerprint=fp)
-    ctx.calibration = res
+
+    res = cache.fetch(compute)
     g = [c.goodness for c in res.candidates[:3]]
-    ctx.summary.update(self_calibration_candidates=len(res.candidates), calibration_pairs=len(res.pairs))
     log.info(f"self-calibration ({res.method}): fx {res.K[0, 0]:.1f} fy {res.K[1, 1]:.1f} "
              f"pp ({res.K[0, 2]:.1f}, {res.K[1, 2]:.1f}) working px; {len(res.candidates)} candidates, "
              f"best goodness {', '.join(f'{v:.3g}' for v in g)}")
     if "warning" in res.extra:
         log.warning(res.extra["warning"])
-
-
-def default_critical_motion() -> str:
-    """The run's default ``critical_motion`` (:class:`pipeline.run.PipelineConfig`'s), for a context
-    without a config field of that name (the library's own default is "fail")."""
-    from pipeline.run import PipelineConfig
-
-    return PipelineConfig.critical_motion
+    return res

@@ -50,34 +50,33 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.context import Context
+
 
 def _list(a) -> list:
     return np.asarray(a, float).tolist()
 
 
-def calibration_document(ctx) -> dict:
-    """The JSON-serialisable dict of the module docstring from a finished run's Context."""
+def calibration_document(ctx: Context) -> dict:
+    """The JSON-serialisable dict of the module docstring from a Context after the metric stage
+    (its metric result, the acceptance checks and ``K_std`` if computed, the exports' units once
+    exported, the two-view motion classes, the timings)."""
     m = ctx.metric
     rec = m.reconstruction
-    cal = ctx.calibration
+    cal = m.calibration
     err = m.errors
     reg_names = [n for n, r in zip(rec.image_names, rec.registered) if r]
-    checks = (getattr(ctx, "extra", None) or {}).get("checks")
+    checks = ctx.checks
     verified = {} if checks is None else {
         "verified": all(c["passed"] for c in checks), "checks": checks,
         **({"failed_checks": [c["name"] for c in checks if not c["passed"]]}
            if not all(c["passed"] for c in checks) else {})}
-    extra = getattr(ctx, "extra", None)
-    if extra is None:
-        extra = ctx.extra = {}
-    if "K_std" not in extra:  # computed once: calibration.json is written twice
-        from pipeline.uncertainty import k_std_document
-        extra["K_std"] = k_std_document(ctx)
+    two_view = ctx.two_view
     return {
         "K": _list(rec.K),
         "K_self_calibration": _list(rec.K_self_calibration),
-        "K_std": extra["K_std"],
-        "units": extra.get("units") or {
+        "K_std": ctx.k_std,
+        "units": (ctx.exports.units if ctx.exports is not None else None) or {
             "units": None, "description": "not exported yet: the export stage scales the reconstruction"},
         "image_size": [int(v) for v in ctx.images.original_size],
         "working_size": [int(v) for v in ctx.images.size],
@@ -93,9 +92,9 @@ def calibration_document(ctx) -> dict:
             "rms": float(np.sqrt(np.mean(err**2))) if len(err) else None,
         },
         "radial_k1": float(rec.radial_k1),
-        "camera_model": getattr(rec, "camera_model", "pinhole"),
-        "distortion": (getattr(ctx, "extra", None) or {}).get("distortion"),
-        "noise": (getattr(ctx, "extra", None) or {}).get("noise"),
+        "camera_model": rec.camera_model,
+        "distortion": m.distortion,
+        "noise": m.noise,
         "assumptions": list(cal.extra.get("assumptions", [])),
         **({"stratified_failure": cal.extra["stratified_failure"]} if "stratified_failure" in cal.extra else {}),
         "rotation_axis_spread": cal.extra.get("rotation_axis_spread"),
@@ -104,8 +103,8 @@ def calibration_document(ctx) -> dict:
                                        "iterations without converging")]),
         "bundle_adjustment": {"converged": bool(m.ba.converged), "iterations": int(m.ba.iterations)},
         **verified,
-        "motion_classes": dict(ctx.summary.get("motion_classes", {})),
-        "homography_pairs": int(ctx.summary.get("homography_pairs", 0)),
+        "motion_classes": dict(two_view.motion_classes) if two_view is not None else {},
+        "homography_pairs": two_view.n_homography if two_view is not None else 0,
         "seconds": {k: round(float(v), 3) for k, v in ctx.timings.items()},
         "cached": list(ctx.cached),
         "seed": int(ctx.config.seed),
@@ -113,6 +112,6 @@ def calibration_document(ctx) -> dict:
     }
 
 
-def write_calibration_json(ctx) -> Path:
+def write_calibration_json(ctx: Context) -> Path:
     """Write ``calibration.json`` into the run's output folder (atomic, in its manifest)."""
     return ctx.out.write_json(ctx.out.calibration_json, calibration_document(ctx))

@@ -72,6 +72,7 @@ import math
 
 import numpy as np
 
+from pipeline.context import Context
 from sfmcal.bundle import intrinsics_map
 from sfmcal.incremental import CHI2_BOUND, INITIAL_F_THRESHOLD_PX
 from sfmcal.linalg import upper_cholesky
@@ -366,35 +367,37 @@ def _to_original_cov(cov: np.ndarray, scale) -> np.ndarray:
     return cov * d[:, None] * d[None, :]
 
 
-def run_checks(ctx) -> list[dict]:
-    """Every check of the module docstring on a Context after the metric stage (ctx.projective,
-    ctx.calibration, ctx.metric, ctx.tracks, ctx.images, ctx.config). Quantities in pixels are
-    in the ORIGINAL images (as calibration.json). Returns the list of check dicts."""
-    proj, cal, m = ctx.projective, ctx.calibration, ctx.metric
+def run_checks(ctx: Context) -> list[dict]:
+    """Every check of the module docstring on a Context after the metric stage (ctx.metric, with the
+    projective reconstruction and the calibration its final adjustment started from; ctx.tracks,
+    ctx.images, ctx.config). Quantities in pixels are in the ORIGINAL images (as calibration.json).
+    Returns the list of check dicts."""
+    m = ctx.metric
+    proj, cal = m.projective, m.calibration
     ba = m.ba
     cfg = ctx.config
-    sel = getattr(proj, "selected", None)
+    sel = proj.selected
     xy = np.asarray(ctx.tracks.xy, float)
     size_w = tuple(ctx.images.size)
     size_o = tuple(ctx.images.original_size)
     scale = tuple(ctx.images.scale)
     assumptions = list(cal.extra.get("assumptions", []))
     constrained = bool(assumptions)
-    refine_skew = bool(getattr(cfg, "refine_skew", False)) and not constrained
+    refine_skew = bool(cfg.refine_skew) and not constrained
     sigma = float(proj.sigma)
     # the bootstrap's observations: the metric inliers of the tracks the projective stage used
     use = np.zeros(np.asarray(ba.inliers).shape, bool)
     cols = np.arange(use.shape[1]) if sel is None else np.asarray(sel)
     use[:, cols] = np.asarray(ba.inliers, bool)[:, cols]
     boot_res, boot_K = noise_bootstrap(ba, xy, use, sigma, size_w, refit=not constrained,
-                                       seed=int(getattr(cfg, "seed", 0)))
+                                       seed=int(cfg.seed))
     checks = [check_rotation_residual(proj, cal, size_w, boot_res),
               check_observations_kept(proj, ba, sel, sigma),
               check_converged(ba)]
     try:
         cov_w = intrinsics_covariance(ba, xy, refine_skew=refine_skew,
-                                      refine_k1=bool(getattr(cfg, "radial", False)) or float(ba.k1) != 0.0,
-                                      refine_k2=float(getattr(ba, "k2", 0.0)) != 0.0, constrained=constrained)
+                                      refine_k1=bool(cfg.radial) or float(ba.k1) != 0.0,
+                                      refine_k2=float(ba.k2) != 0.0, constrained=constrained)
     except (ValueError, IndexError, np.linalg.LinAlgError):
         cov_w = np.full((5, 5), np.nan)
     good = np.all(np.isfinite(boot_K), axis=1)

@@ -22,20 +22,37 @@ Called by the metric stage (:func:`pipeline.metric.stage`) in place of a single
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
-from pipeline.calibrate import default_critical_motion
+from pipeline.images import ImageSet
 from pipeline.log import get_logger
+from pipeline.parallel import task_rng
+from pipeline.projective import ProjectiveResult, reconstruct
+from pipeline.tracks import Tracks
 from sfmcal.bundle import BundleResult
+from sfmcal.calibrate import calibrate_cameras
 from sfmcal.distortion import distort_pixels, undistort_pixels
 from sfmcal.errors import SfmcalError
+from sfmcal.results import CalibrationResult
 from sfmcal.metric import CAMERA_MODELS, ModelSelection, intrinsics_covariance, metric_bundle, select_camera_model
 
 log = get_logger("distortion")
 
 #: the outer iterations (undistort, projective, self-calibration, metric BA) when distortion is kept
 OUTER_ITERATIONS = 1
+
+
+class LensSettings(Protocol):
+    """The settings the lens model and the metric stage read (:class:`pipeline.run.PipelineConfig` has them)."""
+
+    camera_model: str
+    radial: bool
+    refine_skew: bool
+    method: str
+    seed: int
+    critical_motion: str
 
 
 @dataclass
@@ -51,24 +68,25 @@ class LensResult:
     reg: np.ndarray
     model: str
     selection: ModelSelection | None
-    calibration: object
-    projective: object
+    calibration: CalibrationResult
+    projective: ProjectiveResult
     document: dict = field(default_factory=dict)
 
 
-def fit_lens(ctx, refine_skew: bool) -> LensResult:
-    """Steps 1-2 of the module docstring on a Context after the calibrate stage
-    (ctx.calibration, ctx.projective, ctx.tracks, ctx.images, ctx.config)."""
-    cfg = ctx.config
-    wanted = getattr(cfg, "camera_model", "auto")
-    if wanted == "auto" and bool(getattr(cfg, "radial", False)):
+def fit_lens(calibration: CalibrationResult, projective: ProjectiveResult, tracks: Tracks, images: ImageSet,
+             config: LensSettings, refine_skew: bool) -> LensResult:
+    """Steps 1-2 of the module docstring after the calibrate stage: its result (working px), the
+    projective reconstruction it came from, the tracks (n, m) and the images; ``refine_skew`` the
+    setting in force (held when the calibration made assumptions)."""
+    wanted = config.camera_model
+    if wanted == "auto" and bool(config.radial):
         wanted = "radial"
-    cal, proj = ctx.calibration, ctx.projective
-    xy = ctx.tracks.xy
-    scales = getattr(ctx.tracks, "scale", None)  # keypoint sizes: the BA weights (sfmcal.metric.scale_noise)
+    cal, proj = calibration, projective
+    xy = tracks.xy
+    scales = tracks.scale  # keypoint sizes: the BA weights (sfmcal.metric.scale_noise)
     constrained = "assumptions" in cal.extra
-    sigma = getattr(proj, "sigma", None)
-    subset = getattr(proj, "selected", None)
+    sigma = proj.sigma
+    subset = proj.selected
     selection = None
     if wanted == "auto":
         ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, subset=subset,
@@ -76,7 +94,8 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
         selection = select_camera_model(ba, xy, refine_skew=refine_skew, constrained=constrained, sigma=sigma)
         model = selection.chosen
         if model == "pinhole":
-            return LensResult(ba, reg, model, selection, cal, proj, _document(model, ba, selection, None, ctx))
+            doc = _document(model, ba, selection, None, calibration, tracks, images, config)
+            return LensResult(ba, reg, model, selection, cal, proj, doc)
         fit = selection.fits[model]
         K0, k0 = fit.ba.K, fit.k
         K_pinhole = ba.K
@@ -86,14 +105,15 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
         ba, reg = metric_bundle(cal.K, cal.cameras, xy, refine_skew=refine_skew, refine_k1=f1, refine_k2=f2,
                                 subset=subset, constrained=constrained, sigma=sigma, scales=scales)
         if model == "pinhole":
-            return LensResult(ba, reg, model, None, cal, proj, _document(model, ba, None, None, ctx))
+            doc = _document(model, ba, None, None, calibration, tracks, images, config)
+            return LensResult(ba, reg, model, None, cal, proj, doc)
         K0, k0 = ba.K, (ba.k1, ba.k2)
     f1, f2 = CAMERA_MODELS[model]
     outer = []
     for it in range(OUTER_ITERATIONS):
         straight = undistort_pixels(xy, K0, *k0)
         try:
-            proj2, cal2 = _recalibrate(ctx, straight)
+            proj2, cal2 = _recalibrate(straight, tracks, images, config)
         except SfmcalError as err:
             log.warning(f"the self-calibration on the undistorted tracks failed ({err}); K_self_calibration is "
                         "the one from the distorted tracks")
@@ -101,8 +121,8 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
             break
         constrained2 = "assumptions" in cal2.extra
         ba2, reg2 = metric_bundle(cal2.K, cal2.cameras, xy, refine_skew=refine_skew, refine_k1=f1, refine_k2=f2,
-                                  subset=getattr(proj2, "selected", None), constrained=constrained2,
-                                  sigma=getattr(proj2, "sigma", None), k_start=tuple(k0), scales=scales)
+                                  subset=proj2.selected, constrained=constrained2,
+                                  sigma=proj2.sigma, k_start=tuple(k0), scales=scales)
         outer.append({"iteration": it + 1, "k_undistorted_with": list(map(float, k0)),
                       "K_self_calibration_working": np.asarray(cal2.K, float).tolist(),
                       "projective_rms_px": float(proj2.reprojection_rms), "k_after": [ba2.k1, ba2.k2]})
@@ -110,7 +130,7 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
         K0, k0 = ba.K, (ba.k1, ba.k2)
     log.info(f"lens: {model}, k1 {ba.k1:.5f}, k2 {ba.k2:.5f}; self-calibration redone on the undistorted tracks "
              f"({len(outer)} outer iteration)")
-    doc = _document(model, ba, selection, outer, ctx)
+    doc = _document(model, ba, selection, outer, calibration, tracks, images, config)
     if selection is not None:  # the robust pinhole adjustment the test started from, for comparison
         doc["K_pinhole_working"] = np.asarray(K_pinhole, float).tolist()
     return LensResult(ba, reg, model, selection, cal, proj, doc)
@@ -127,23 +147,23 @@ def max_displacement(K: np.ndarray, k1: float, k2: float, size) -> float:
     return float(np.max(np.linalg.norm(distort_pixels(grid, K, k1, k2) - grid, axis=1)))
 
 
-def _recalibrate(ctx, straight: np.ndarray):
+def _recalibrate(straight: np.ndarray, tracks: Tracks, images: ImageSet,
+                 config: LensSettings) -> tuple[ProjectiveResult, CalibrationResult]:
     """The projective reconstruction and the self-calibration of the undistorted tracks ``straight``
-    (n, m, 2) working px, with the run's seed, method and critical-motion rule."""
-    from pipeline.projective import reconstruct
-    from sfmcal.calibrate import calibrate_cameras
-
-    names = [ctx.images.names[k] for k in ctx.tracks.images]
-    rec, sel = reconstruct(straight, ctx.stage_rng("projective"), ctx.images.size, names)
-    rec.selected = sel
-    cal = calibrate_cameras(rec.cameras, ctx.images.size, method=ctx.config.method, seed=ctx.config.seed,
-                            points=rec.points, critical_motion=getattr(ctx.config, "critical_motion", default_critical_motion()))
+    (n, m, 2) working px, with the run's seed (the projective stage's stream), method and
+    critical-motion rule."""
+    names = [images.names[k] for k in tracks.images]
+    rec, sel = reconstruct(straight, task_rng(config.seed, "projective"), images.size, names)
+    rec = ProjectiveResult.of(rec, sel)
+    cal = calibrate_cameras(rec.cameras, images.size, method=config.method, seed=config.seed,
+                            points=rec.points, critical_motion=config.critical_motion)
     log.info(f"straight rays: projective RMS {rec.reprojection_rms:.2f} px; K_self_calibration fx {cal.K[0, 0]:.1f} "
              f"fy {cal.K[1, 1]:.1f} pp ({cal.K[0, 2]:.1f}, {cal.K[1, 2]:.1f}) (working px)")
     return rec, cal
 
 
-def _document(model: str, ba: BundleResult, selection: ModelSelection | None, outer: list | None, ctx) -> dict:
+def _document(model: str, ba: BundleResult, selection: ModelSelection | None, outer: list | None,
+              calibration: CalibrationResult, tracks: Tracks, images: ImageSet, config: LensSettings) -> dict:
     """The ``distortion`` entry of calibration.json: k1, k2 (normalised coordinates), their sigma,
     the model test's figures and the outer iterations."""
     sk = (float("nan"), float("nan"))
@@ -151,9 +171,9 @@ def _document(model: str, ba: BundleResult, selection: ModelSelection | None, ou
         sk = selection.fits[model].sigma_k
     elif model != "pinhole":  # a model asked for: sigma from the final adjustment's J^T J at its optimum
         f1, f2 = CAMERA_MODELS[model]
-        constrained = "assumptions" in ctx.calibration.extra
+        constrained = "assumptions" in calibration.extra
         try:
-            cov, ssr, dof = intrinsics_covariance(ba, ctx.tracks.xy, refine_skew=bool(getattr(ctx.config, "refine_skew", False))
+            cov, ssr, dof = intrinsics_covariance(ba, tracks.xy, refine_skew=bool(config.refine_skew)
                                                   and not constrained,
                                                   refine_k1=f1, refine_k2=f2, square_pixels=constrained,
                                                   fix_principal_point=constrained)
@@ -166,7 +186,7 @@ def _document(model: str, ba: BundleResult, selection: ModelSelection | None, ou
            "sigma_k2": None if not np.isfinite(sk[1]) else float(sk[1]),
            "test": selection.summary() if selection is not None else None,
            "outer_iterations": outer or [],
-           "max_displacement_px": max_displacement(ba.K, ba.k1, ba.k2, ctx.images.size),
+           "max_displacement_px": max_displacement(ba.K, ba.k1, ba.k2, images.size),
            "note": ("k on normalised coordinates: u_d = u (1 + k1 r^2 + k2 r^4); sigma_k from the model test's "
                     "least-squares fit (sigma^2 (J^T J)^-1, poses and points marginalised)")}
     return doc

@@ -1,6 +1,6 @@
 """The export stage: every 3D product of a run, written into the output folder.
 
-:func:`stage` applies the scale of :mod:`pipeline.scale`, then writes the files of
+:func:`export_reconstruction` applies the scale of :mod:`pipeline.scale`, then writes the files of
 :mod:`pipeline.writers` (``sparse.ply``, ``cameras.ply``, the COLMAP project ``colmap/``),
 ``transforms.json`` and ``camera.yaml`` (:mod:`pipeline.interop`), the mesh (:mod:`pipeline.mesh`)
 and, with ``--undistort``, :mod:`pipeline.undistort`. The writers are re-exported here for the
@@ -9,12 +9,15 @@ callers that knew them as ``pipeline.export.*``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
-from sfmcal.errors import EXIT_INTERNAL, SfmcalError
+from sfmcal.errors import SfmcalError
 
+from pipeline.layout import OutputDir
 from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
+from pipeline.scale import normalise
 from pipeline.writers import (  # noqa: F401  (re-exported)
     COLMAP_PIXEL_OFFSET,
     Opener,
@@ -32,7 +35,8 @@ from pipeline.writers import (  # noqa: F401  (re-exported)
 )
 
 __all__ = ["COLMAP_IMAGES", "COLMAP_MODEL", "COLMAP_PIXEL_OFFSET", "Opener", "atomic_open", "camera_frusta",
-           "colmap_camera", "colmap_files", "colmap_reconstruction", "link_images", "read_colmap_model", "stage",
+           "colmap_camera", "colmap_files", "colmap_reconstruction", "export_reconstruction", "Exports", "link_images",
+           "read_colmap_model",
            "write_cameras_ply", "write_colmap_model", "write_colmap_text", "write_exports", "write_sparse_ply"]
 
 log = get_logger("export")
@@ -43,7 +47,7 @@ COLMAP_MODEL = "colmap/sparse/0"
 COLMAP_IMAGES = "colmap/images"
 
 
-def write_exports(out, rec: MetricReconstruction, mesh: str = "poisson", *, image_dir=None,
+def write_exports(out: OutputDir, rec: MetricReconstruction, mesh: str = "poisson", *, image_dir=None,
                   colmap_text: bool = False, undistort: bool = False) -> dict[str, str]:
     """Write every 3D product of a run into the output folder ``out`` (a
     :class:`pipeline.layout.OutputDir`; each file recorded in its manifest):
@@ -97,37 +101,27 @@ def write_exports(out, rec: MetricReconstruction, mesh: str = "poisson", *, imag
     return {k: Path(v).absolute().relative_to(out.path).as_posix() for k, v in written.items()}
 
 
-def stage(ctx) -> None:
-    """The ``export`` stage of :mod:`pipeline.run`: reads ``ctx.metric`` (a
-    :class:`MetricReconstruction`, or an object with a ``.reconstruction`` one) and the settings
-    ``ctx.config.mesh``, ``scale_distance``, ``colmap_text``, ``undistort``; moves the
-    reconstruction by the similarity of :func:`pipeline.scale.normalise` (the scaled one replaces
-    ``ctx.metric``'s, so the report and the exports agree; ``ctx.extra["units"]`` says what was
-    done); fills ``ctx.exports`` and ``ctx.summary["exports"]``."""
-    from pipeline.scale import normalise
+@dataclass
+class Exports:
+    """The export stage's product: files ``{product: path relative to OUT}`` of what was written
+    (:func:`write_exports`); units: calibration.json's ``units`` (:func:`pipeline.scale.normalise`);
+    reconstruction: the MetricReconstruction as exported (moved and scaled by that similarity)."""
 
-    rec = ctx.metric if isinstance(ctx.metric, MetricReconstruction) else \
-        getattr(ctx.metric, "reconstruction", None)
-    if not isinstance(rec, MetricReconstruction):
-        raise SfmcalError("the export stage found no metric reconstruction (ctx.metric); this is a "
-                          "bug, please report it", EXIT_INTERNAL)
-    cfg = ctx.config
-    rec, units = normalise(rec, getattr(cfg, "scale_distance", None))
-    if isinstance(ctx.metric, MetricReconstruction):
-        ctx.metric = rec
-    else:
-        ctx.metric.reconstruction = rec
-    if getattr(ctx, "extra", None) is None:
-        ctx.extra = {}
-    ctx.extra["units"] = units
+    files: dict[str, str]
+    units: dict
+    reconstruction: MetricReconstruction
+
+
+def export_reconstruction(out: OutputDir, rec: MetricReconstruction, image_dir: Path | None, *,
+                          mesh: str = "poisson", scale_distance: tuple | None = None, colmap_text: bool = False,
+                          undistort: bool = False) -> Exports:
+    """The export stage: ``rec`` moved by the similarity of :func:`pipeline.scale.normalise`
+    (``scale_distance``: ``(IMG_A, IMG_B, METRES)`` or None), then :func:`write_exports` into ``out``
+    (image_dir: the input images' folder, or a file in it; None: no ``colmap/images``)."""
+    rec, units = normalise(rec, scale_distance)
     log.info(f"export: units {units['units']} (x{units['scale']:.4g}); camera extent {units['camera_extent']:.3g}, "
              f"median point depth {units['median_point_depth']:.3g}")
-    images = getattr(ctx, "images", None)
-    image_dir = getattr(images, "folder", None) or getattr(ctx, "image_dir", None)
     if image_dir is not None and Path(image_dir).is_file():
         image_dir = Path(image_dir).parent
-    ctx.exports = write_exports(ctx.out, rec, getattr(cfg, "mesh", "poisson"), image_dir=image_dir,
-                                colmap_text=bool(getattr(cfg, "colmap_text", False)),
-                                undistort=bool(getattr(cfg, "undistort", False)))
-    ctx.summary["exports"] = dict(ctx.exports)
-    ctx.summary["units"] = units["units"]
+    files = write_exports(out, rec, mesh, image_dir=image_dir, colmap_text=colmap_text, undistort=undistort)
+    return Exports(files, units, rec)

@@ -34,6 +34,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from pipeline.images import ImageSet
+from pipeline.parallel import Mapper
+
 DEFAULT_MAX_FEATURES = 8000
 
 
@@ -114,27 +117,14 @@ def extract_features(
     return Features(xy, desc, sample_colours(colour, xy), size[order])
 
 
-def pack_features(features: list[Features]) -> dict[str, np.ndarray]:
-    """Features of many images -> flat arrays for the stage cache (counts, keypoints, ...)."""
-    return {
-        "counts": np.array([len(f) for f in features], dtype=np.int64),
-        "keypoints": np.concatenate([f.keypoints for f in features]).reshape(-1, 2),
-        "descriptors": np.concatenate([f.descriptors for f in features]).reshape(-1, 128),
-        "colours": np.concatenate([f.colours for f in features]).reshape(-1, 3),
-        "sizes": np.concatenate([f.sizes for f in features]).reshape(-1),
-    }
+def _features_task(max_features: int, item: tuple[np.ndarray, np.ndarray]) -> Features:
+    """One image's features (a task of :mod:`pipeline.parallel`): item = (grey (h, w), colour (h, w, 3))."""
+    grey, colour = item
+    return extract_features(grey, colour, max_features=max_features)
 
 
-def unpack_features(arrays: dict[str, np.ndarray]) -> list[Features]:
-    """Inverse of :func:`pack_features`."""
-    cuts = np.cumsum(arrays["counts"])[:-1]
-    sizes = arrays["sizes"] if "sizes" in arrays else np.full(len(arrays["keypoints"]), np.nan)
-    return [
-        Features(k, d, c, z)
-        for k, d, c, z in zip(
-            np.split(arrays["keypoints"], cuts),
-            np.split(arrays["descriptors"], cuts),
-            np.split(arrays["colours"], cuts),
-            np.split(sizes, cuts),
-        )
-    ]
+def detect_features(images: ImageSet, max_features: int, mapper: Mapper) -> list[Features]:
+    """The features stage: :func:`extract_features` of every image of ``images``, one task per image
+    on ``mapper`` (:meth:`pipeline.run.Context.map`). Returns one Features per image, in order."""
+    return mapper(_features_task, [(images.grey[k], images.colour[k]) for k in range(len(images))],
+                  shared=max_features, stage="features")

@@ -197,6 +197,10 @@ def check_names(names: list[str], folder: Path, colmap_text: bool = False) -> No
             EXIT_INPUT)
 
 
+#: one decoded file: (name, SHA-256 of its bytes, SHA-1 of its pixels, original (w, h), working BGR image (h, w, 3))
+Decoded = tuple[str, str, str, tuple[int, int], np.ndarray]
+
+
 def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, colmap_text: bool = False) -> ImageSet:
     """Load one camera's photographs from ``folder``.
 
@@ -219,11 +223,29 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, col
         unreadable files and exact duplicates are set aside.
 
     Unreadable files and exact duplicates (same decoded pixels) are skipped with a warning that
-    names them.
+    names them. The steps: :func:`image_files`, :func:`decode_images`, :func:`check_enough`,
+    :func:`check_one_size`, :func:`drop_duplicates`, :func:`image_set`.
     """
     if max_size < 16:
         raise SfmcalError(f"--max-size {max_size} is too small; use at least 16 (default 1600)", EXIT_INPUT)
     folder = Path(folder)
+    files, others = image_files(folder, colmap_text)
+    pictures = [n for n in others if Path(n).suffix.lower() in OTHER_PICTURE_EXTENSIONS]
+    ignored = (f"; {_list_names(pictures, 3)} {'is' if len(pictures) == 1 else 'are'} ignored: only .jpg, .jpeg, "
+               ".png, .tif and .tiff are read (convert them)") if pictures else ""
+    decoded, unreadable = decode_images(files, max_size)
+    skipped = list(unreadable)
+    check_enough(decoded, unreadable, folder, ignored)
+    check_one_size(decoded, folder)
+    kept = drop_duplicates(decoded, skipped, folder, ignored)
+    for name, reason in skipped:
+        log.warning(f"skipping {name}: it {reason}")
+    return image_set(kept, skipped, folder, max_size)
+
+
+def image_files(folder: Path, colmap_text: bool) -> tuple[list[Path], list[str]]:
+    """:func:`find_image_files` of ``folder``, refusing (exit 3) a folder without images and names
+    the outputs cannot carry (:func:`check_names`). Returns (image files, names of the other files)."""
     files, others = find_image_files(folder)
     if not files:
         pictures = [n for n in others if Path(n).suffix.lower() in OTHER_PICTURE_EXTENSIONS]
@@ -238,10 +260,14 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, col
     if others:
         log.debug(f"ignoring {len(others)} files that are not images: {_list_names(others)}")
     check_names([p.name for p in files], folder, colmap_text)
-    pictures = [n for n in others if Path(n).suffix.lower() in OTHER_PICTURE_EXTENSIONS]
-    ignored = (f"; {_list_names(pictures, 3)} {'is' if len(pictures) == 1 else 'are'} ignored: only .jpg, .jpeg, "
-               ".png, .tif and .tiff are read (convert them)") if pictures else ""
+    return files, others
 
+
+def decode_images(files: list[Path], max_size: int) -> tuple[list[Decoded], list[tuple[str, str]]]:
+    """Each file decoded once from its bytes (EXIF orientation ignored) and downscaled at once to a
+    long side of at most ``max_size`` (``INTER_AREA``; only working images are kept in memory).
+    Returns (the decoded files, in order; ``(name, reason)`` of those that could not be used:
+    unreadable, not an image, under ``MIN_SIDE`` px)."""
     decoded = []  # (name, file_hash, pixel_hash, original (w, h), working BGR image)
     unreadable = []
     for path in progress(files, "reading images"):
@@ -265,8 +291,12 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, col
         if work != (w, h):  # downscale at once: only working images are kept in memory
             img = cv2.resize(img, work, interpolation=cv2.INTER_AREA)
         decoded.append((path.name, hashlib.sha256(data).hexdigest(), pixel_hash, (w, h), img))
+    return decoded, unreadable
 
-    skipped = list(unreadable)
+
+def check_enough(decoded: list[Decoded], unreadable: list[tuple[str, str]], folder: Path, ignored: str) -> None:
+    """Refuse (exit 5) fewer than ``MIN_IMAGES`` decoded images, saying which files could not be used
+    and why; ``ignored``: the clause naming the pictures in formats that are not read."""
     if len(decoded) < MIN_IMAGES:
         small = [n for n, r in unreadable if r.startswith("is too small")]
         bad = [n for n, r in unreadable if not r.startswith("is too small")]
@@ -279,6 +309,10 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, col
             EXIT_TOO_LITTLE_DATA,
         )
 
+
+def check_one_size(decoded: list[Decoded], folder: Path) -> None:
+    """Refuse (exit 3) images of more than one size (one camera), naming those that differ from
+    the most common size (ties: the first image's) and hinting at a 90-degree turn."""
     sizes = [d[3] for d in decoded]
     size_values, counts = np.unique(np.array(sizes), axis=0, return_counts=True)
     if len(size_values) > 1:
@@ -295,6 +329,10 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, col
             EXIT_INPUT,
         )
 
+
+def drop_duplicates(decoded: list[Decoded], skipped: list[tuple[str, str]], folder: Path, ignored: str) -> list[Decoded]:
+    """The decoded images without exact duplicates (same pixels; the first is kept, the others
+    appended to ``skipped``); refuses (exit 5) fewer than ``MIN_IMAGES`` distinct images."""
     seen: dict[str, str] = {}
     kept = []
     for d in decoded:
@@ -310,10 +348,12 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, col
             f"self-calibration needs at least {MIN_IMAGES} different photographs of one scene{ignored}",
             EXIT_TOO_LITTLE_DATA,
         )
-    for name, reason in skipped:
-        log.warning(f"skipping {name}: it {reason}")
+    return kept
 
-    original = sizes[0]
+
+def image_set(kept: list[Decoded], skipped: list[tuple[str, str]], folder: Path, max_size: int) -> ImageSet:
+    """The ImageSet of the kept images (one size): RGB and grey working images, sizes and scale."""
+    original = kept[0][3]
     size = working_size(original, max_size)
     scale = (size[0] / original[0], size[1] / original[1])
     colour, grey = [], []

@@ -305,7 +305,10 @@ def _dataclasses_in(tp: Any, seen: set) -> None:
         if tp in seen:
             return
         seen.add(tp)
-        hints = typing.get_type_hints(tp, sys.modules[tp.__module__].__dict__)
+        try:
+            hints = typing.get_type_hints(tp, sys.modules[tp.__module__].__dict__)
+        except (NameError, TypeError, KeyError):  # an annotation that does not resolve: its text is hashed
+            hints = {}
         for f in dataclasses.fields(tp):
             _dataclasses_in(hints.get(f.name), seen)
         return
@@ -943,3 +946,35 @@ class OutputDir:
             why = " ".join(f"{type(e).__name__}: {e}".split())[:160]
             log.warning(f"the cache entry {CACHE_DIR}/{name}.npz cannot be read ({why}); recomputing the {name} stage")
             return None
+
+
+T = typing.TypeVar("T")
+
+
+class StageCache:
+    """One stage's entry of the stage cache: ``OUT/cache/<name>.*`` under ``key``.
+
+    ``key`` is the stage's fingerprint (:meth:`pipeline.run.Context.stage_fingerprint`: the
+    previous stage's, the stage's settings and :func:`code_fingerprint`); ``product_type`` the
+    annotation of what the stage makes (``list[Features]``, ``TwoViewResult``...); ``on_hit`` is
+    called when the product comes from the cache. ``hit``: it did.
+    """
+
+    def __init__(self, out: OutputDir, name: str, key: str, product_type: Any,
+                 on_hit: typing.Callable[[], None] | None = None) -> None:
+        self.out, self.name, self.key, self.product_type = out, name, key, product_type
+        self.on_hit = on_hit
+        self.hit = False
+
+    def fetch(self, compute: typing.Callable[[], T], valid: typing.Callable[[T], bool] | None = None) -> T:
+        """The cached product if there is one under the key (and ``valid(product)``), else
+        ``compute()``, saved under the key (:meth:`OutputDir.save_product`) and returned."""
+        product = self.out.load_product(self.name, self.product_type, self.key)
+        if product is not None and (valid is None or valid(product)):
+            self.hit = True
+            if self.on_hit is not None:
+                self.on_hit()
+            return product
+        product = compute()
+        self.out.save_product(self.name, product, fingerprint=self.key)
+        return product

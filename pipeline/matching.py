@@ -28,11 +28,16 @@ SfmcalError(EXIT_TOO_LITTLE_DATA).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from pipeline.features import Features
+from pipeline.layout import StageCache
 from pipeline.log import get_logger, progress
+from pipeline.parallel import Mapper
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
 
 log = get_logger("matching")
@@ -278,22 +283,45 @@ def check_connected(
     return biggest
 
 
-def pack_matches(matches: dict[tuple[int, int], np.ndarray]) -> dict[str, np.ndarray]:
-    """``{(i, j): (K, 2)}`` -> flat arrays ``pairs`` (P, 2), ``counts`` (P,), ``matches`` (sum K, 2)."""
-    keys = sorted(matches)
-    return {
-        "pairs": np.array(keys, dtype=np.int64).reshape(-1, 2),
-        "counts": np.array([len(matches[k]) for k in keys], dtype=np.int64),
-        "matches": (
-            np.concatenate([matches[k] for k in keys]).astype(np.int64).reshape(-1, 2)
-            if keys
-            else np.zeros((0, 2), np.int64)
-        ),
-    }
+@dataclass
+class Matches:
+    """The matching stage's product.
+
+    selection: how the pairs were chosen: "exhaustive", "sequential" or "retrieval";
+    pairs: (P, 2) int64, the pairs that were matched (i < j);
+    matches: ``{(i, j): (K, 2) int64}`` the pairs kept, rows (feature index in i, in j), K >= the
+    run's ``min_pair_matches``;
+    connected: (M,) int64, the images of the largest group linked by the kept pairs.
+    """
+
+    selection: str
+    pairs: np.ndarray
+    matches: dict[tuple[int, int], np.ndarray]
+    connected: np.ndarray
 
 
-def unpack_matches(arrays: dict[str, np.ndarray]) -> dict[tuple[int, int], np.ndarray]:
-    """Inverse of :func:`pack_matches`."""
-    pairs = arrays["pairs"].reshape(-1, 2)
-    parts = np.split(arrays["matches"].reshape(-1, 2), np.cumsum(arrays["counts"])[:-1]) if len(pairs) else []
-    return {(int(i), int(j)): m for (i, j), m in zip(pairs, parts)}
+def choose_pairs(descriptors: list[np.ndarray], mode: str, exhaustive_max: int, window: int,
+                 seed: int) -> tuple[str, np.ndarray]:
+    """Which pairs to match (``--pairs``): ``(selection, (P, 2) int64 pairs)``. descriptors: one
+    (N_i, 128) array per image; mode "auto" is "exhaustive" up to ``exhaustive_max`` images, else
+    "retrieval" (:func:`retrieval_pairs`, ``window`` neighbours, ``seed``); "sequential" is the cyclic
+    ``window`` of :func:`make_pairs`."""
+    n = len(descriptors)
+    if mode == "auto":
+        mode = "exhaustive" if n <= exhaustive_max else "retrieval"
+    if mode == "retrieval":
+        return mode, retrieval_pairs(descriptors, window, seed=seed)
+    return mode, make_pairs(n, n if mode == "exhaustive" else 0, window)
+
+
+def match_images(features: list[Features], names: list[str], selection: str, pairs: np.ndarray, ratio: float,
+                 min_matches: int, cache: StageCache, mapper: Mapper) -> Matches:
+    """The matching stage: :func:`match_pairs` of ``pairs`` (P, 2) between the images' features (from
+    ``cache`` when it holds them), then :func:`check_connected` (SfmcalError EXIT_TOO_LITTLE_DATA when
+    fewer than 3 images are linked). names: (n,) image names, for the messages."""
+    found = cache.fetch(lambda: match_pairs([f.descriptors for f in features], pairs, ratio=ratio,
+                                            min_matches=min_matches, names=names, mapper=mapper))
+    connected = check_connected(len(features), found, names)
+    n = [len(m) for m in found.values()]
+    log.info(f"matching: {len(found)} of {len(pairs)} pairs kept, median {int(np.median(n))} matches")
+    return Matches(selection, pairs, found, connected)

@@ -16,12 +16,12 @@ From the metric cameras of the self-calibration (``K [R_i | t_i]``, working pixe
    (:func:`sfmcal.metric.reweight_by_scale`; the law goes to calibration.json as ``noise``); the lens model (pinhole, radial k1, radial2 k1 k2) is decided from its
    residuals by :mod:`pipeline.distortion` (``config.camera_model``, default auto), which, when
    distortion is kept, redoes the projective reconstruction and the self-calibration on the
-   undistorted tracks and adjusts again (``ctx.calibration`` and ``ctx.projective`` are then the
-   straight-ray ones; the first pass's stay in ``ctx.extra["first_pass"]``);
+   undistorted tracks and adjusts again (the calibration and projective reconstruction it used are then the
+   straight-ray ones, ``MetricResult.calibration`` and ``.projective``);
 4. K converted to the original image size (:meth:`ImageSet.K_to_original`), observations by
    :meth:`ImageSet.to_original`; poses and k1, k2 (on normalised coordinates) are unchanged by the
    resize. The result, a :class:`~pipeline.reconstruction.MetricReconstruction`, goes to
-   ``ctx.metric`` for the export stage; points keep the colours of their tracks.
+   :class:`MetricResult` for the export stage; points keep the colours of their tracks.
 
 The self-calibration starts with skew free (the linear omega* has 5 unknowns); the adjustment
 starts from that K with K[0, 1] set to 0 when skew is held.
@@ -33,10 +33,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.distortion import fit_lens
+from pipeline.distortion import LensSettings, fit_lens
+from pipeline.images import ImageSet
 from pipeline.log import get_logger
+from pipeline.projective import ProjectiveResult
 from pipeline.reconstruction import MetricReconstruction
+from pipeline.tracks import Tracks
 from sfmcal.bundle import BundleResult
+from sfmcal.results import CalibrationResult
 from sfmcal.metric import (  # noqa: F401  (the stage's constants and steps live in the library)
     HUBER_PX,
     MAX_NFEV,
@@ -49,19 +53,33 @@ from sfmcal.metric import (  # noqa: F401  (the stage's constants and steps live
 
 log = get_logger("metric")
 
+
 @dataclass
 class MetricResult:
-    """reconstruction: MetricReconstruction (original pixels); K_working, K_self_working (3, 3);
-    ba: the BundleResult (working pixels); errors: (L,) final reprojection errors (original px)."""
+    """The metric stage's product.
+
+    reconstruction: MetricReconstruction (original pixels); K_working, K_self_working (3, 3);
+    ba: the BundleResult (working pixels); errors: (L,) final reprojection errors (original px);
+    camera_model: "pinhole", "radial" or "radial2"; distortion: calibration.json's ``distortion``
+    (:mod:`pipeline.distortion`); noise: its ``noise`` (the law of :func:`sfmcal.metric.scale_noise`),
+    None without keypoint sizes; calibration, projective: the self-calibration and projective
+    reconstruction the final adjustment started from (the straight-ray ones when distortion was
+    kept, else the calibrate and projective stages' own).
+    """
 
     reconstruction: MetricReconstruction
     K_working: np.ndarray
     K_self_working: np.ndarray
     ba: BundleResult
     errors: np.ndarray
+    camera_model: str
+    distortion: dict
+    noise: dict | None
+    calibration: CalibrationResult
+    projective: ProjectiveResult
 
 
-def build_reconstruction(ba: BundleResult, reg: np.ndarray, xy: np.ndarray, images, image_index: np.ndarray,
+def build_reconstruction(ba: BundleResult, reg: np.ndarray, xy: np.ndarray, images: ImageSet, image_index: np.ndarray,
                          colours: np.ndarray, K_self_working: np.ndarray,
                          camera_model: str = "pinhole") -> MetricReconstruction:
     """The MetricReconstruction in ORIGINAL pixels from a BundleResult in working pixels.
@@ -89,42 +107,29 @@ def build_reconstruction(ba: BundleResult, reg: np.ndarray, xy: np.ndarray, imag
     )
 
 
-def stage(ctx) -> None:
-    """The ``metric`` stage: fills ``ctx.metric`` (:class:`MetricResult`; its ``.reconstruction``
-    is what the export stage reads)."""
-    cfg = ctx.config
-    refine_skew = bool(getattr(cfg, "refine_skew", False))
-    radial = bool(getattr(cfg, "radial", False))
-    cal = ctx.calibration
+def metric_reconstruction(calibration: CalibrationResult, projective: ProjectiveResult, tracks: Tracks,
+                          images: ImageSet, config: LensSettings) -> MetricResult:
+    """The metric stage (steps 1-4 of the module docstring) on the self-calibration (working px),
+    the projective reconstruction it came from, the tracks (n, m) and the images; config: the run's
+    settings (refine_skew, radial, camera_model, method, seed, critical_motion)."""
+    refine_skew = bool(config.refine_skew)
+    cal = calibration
     constrained = "assumptions" in cal.extra
-    ctx.stage_fingerprint("metric", {"skew": refine_skew, "radial": radial, "huber": HUBER_PX,
-                                     "out": OUTLIER_PX, "constrained": constrained,
-                                     "camera_model": getattr(cfg, "camera_model", "auto"),
-                                     "sigma": round(float(getattr(ctx.projective, "sigma", 0.0)), 6), "v": 7})
     if constrained and refine_skew:
         log.warning("--refine-skew ignored: the motion is critical and the skew is held at 0 (an assumption "
                     "of the constrained calibration)")
-    xy = ctx.tracks.xy
-    lens = fit_lens(ctx, refine_skew)
+    xy = tracks.xy
+    lens = fit_lens(cal, projective, tracks, images, config, refine_skew)
     ba, reg = lens.ba, lens.reg
-    if getattr(ctx, "extra", None) is None:  # a bare context (tests) has no ``extra``
-        ctx.extra = {}
-    if lens.calibration is not cal:  # the self-calibration redone on straight rays
-        ctx.extra["first_pass"] = {"calibration": cal, "projective": ctx.projective}
-        ctx.calibration, ctx.projective, cal = lens.calibration, lens.projective, lens.calibration
-    ctx.extra["distortion"] = lens.document
-    noise = scale_noise(ba, xy, ctx.tracks.scale) if getattr(ctx.tracks, "scale", None) is not None else None
-    ctx.extra["noise"] = None if noise is None else {
+    noise = scale_noise(ba, xy, tracks.scale)
+    noise_doc = None if noise is None else {
         "weighted": ba.weights is not None, **noise.summary(),
         "note": "sigma of one residual coordinate (px, robust, leverage-standardised) per bin of keypoint size; "
                 "the metric bundle adjustment weights each observation by sigma_ref / sigma(its size)"}
-    rec = build_reconstruction(ba, reg, xy, ctx.images, ctx.tracks.images, ctx.tracks.colours, cal.K, lens.model)
+    rec = build_reconstruction(ba, reg, xy, images, tracks.images, tracks.colours, lens.calibration.K, lens.model)
     err = rec.reprojection_errors()
-    ctx.metric = MetricResult(rec, ba.K, np.asarray(cal.K, float), ba, err)
-    ctx.summary.update(camera_model=lens.model, distortion={"k1": ba.k1, "k2": ba.k2})
-    ctx.summary.update(registered_images=int(reg.sum()), points=int(rec.n_points),
-                       reprojection_error_px={"mean": float(np.mean(err)), "median": float(np.median(err)),
-                                              "rms": float(np.sqrt(np.mean(err**2)))})
     K = rec.K
     log.info(f"metric: {int(reg.sum())} images, {rec.n_points} points, reprojection RMS {ba.rms_before:.2f} -> "
              f"{ba.rms_after:.2f} px (working); K fx {K[0, 0]:.1f} fy {K[1, 1]:.1f} pp ({K[0, 2]:.1f}, {K[1, 2]:.1f})")
+    return MetricResult(rec, ba.K, np.asarray(lens.calibration.K, float), ba, err, lens.model, lens.document,
+                        noise_doc, lens.calibration, lens.projective)

@@ -21,7 +21,7 @@ thread in every engine (:func:`_one_thread`) so no reduction is split differentl
 that draws random numbers gets its own stream from the run seed and the task's key
 (:func:`task_rng`), never a stream shared between tasks — so the order in which workers finish
 cannot change a draw. The per-stage task counts and which worker ran how many are recorded
-(:attr:`Executor.record`, ``summary["parallel"]``).
+(:attr:`Executor.record`; the run's summary gives it as ``parallel``).
 """
 
 from __future__ import annotations
@@ -42,6 +42,10 @@ from pipeline.log import get_logger, progress
 from sfmcal.errors import EXIT_USAGE, SfmcalError
 
 log = get_logger("parallel")
+
+#: what a stage is handed to run its tasks: ``mapper(fn, items, shared=..., stage=...) -> list``, the
+#: results in item order (:meth:`Executor.map`, :meth:`pipeline.run.Context.map`)
+Mapper = Callable[..., list]
 
 #: seconds to wait for the dask scheduler before giving up (exit 2)
 CONNECT_TIMEOUT_S = 10.0

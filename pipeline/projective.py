@@ -17,9 +17,14 @@ keeps at least ``MIN_PER_IMAGE = 60`` of its own longest tracks when it has them
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field, fields
+
 import numpy as np
 
+from pipeline.images import ImageSet
+from pipeline.layout import StageCache
 from pipeline.log import get_logger
+from pipeline.tracks import Tracks
 from pipeline.two_view import F_THRESHOLD_PX
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
 from sfmcal.incremental import MAX_TRACKS, MIN_PER_IMAGE, incremental_projective_reconstruction, select_tracks
@@ -29,7 +34,8 @@ log = get_logger("projective")
 
 MIN_REGISTERED = 3
 
-__all__ = ["MAX_TRACKS", "MIN_PER_IMAGE", "MIN_REGISTERED", "reconstruct", "select_tracks", "stage"]
+__all__ = ["F_THRESHOLD_PX", "MAX_TRACKS", "MIN_PER_IMAGE", "MIN_REGISTERED", "ProjectiveResult",
+           "projective_reconstruction", "reconstruct", "select_tracks"]
 
 
 def _describe_unregistered(rec: ProjectiveReconstruction, names: list[str] | None) -> str:
@@ -60,44 +66,31 @@ def reconstruct(xy: np.ndarray, rng: np.random.Generator, image_size,
     return rec, sel
 
 
-def stage(ctx) -> None:
-    """The ``projective`` stage: fills ``ctx.projective`` (ProjectiveReconstruction, with
-    ``.selected`` the track indices it was built from); cached in ``cache/projective.*``."""
-    fp = ctx.stage_fingerprint("projective", {"max": MAX_TRACKS, "min_img": MIN_PER_IMAGE,
-                                              "threshold": F_THRESHOLD_PX, "seed": ctx.config.seed,
-                                              "v": 6})
-    hit = ctx.out.load_stage("projective", fp)
-    if hit is not None:
-        a, meta = hit
-        rec = ProjectiveReconstruction(
-            cameras=a["cameras"], points=a["points"], reprojection_rms=float(meta["rms"]),
-            registered=a["registered"].astype(bool), triangulated=a["triangulated"].astype(bool),
-            in_front=a["in_front"].astype(bool), quasi_affine=bool(meta["quasi_affine"]),
-            initial_pair=tuple(meta["initial_pair"]), reprojection_rms_linear=float(meta["rms_linear"]),
-            centres_ambiguous=bool(meta["ambiguous"]), inliers=a["inliers"].astype(bool),
-            unregistered={int(k): v for k, v in meta.get("unregistered", {}).items()},
-            sigma=float(meta.get("sigma", "nan")), bootstrap_focal=float(meta.get("bootstrap_focal", "nan")))
-        sel = a["selected"]
-        ctx.cached.append("projective")
-    else:
-        names = [ctx.images.names[k] for k in ctx.tracks.images]
-        rec, sel = reconstruct(ctx.tracks.xy, ctx.stage_rng("projective"), ctx.images.size, names)
-        ctx.out.save_stage(
-            "projective",
-            {"cameras": rec.cameras, "points": rec.points, "registered": rec.registered,
-             "triangulated": rec.triangulated, "in_front": rec.in_front, "inliers": rec.inliers,
-             "selected": sel},
-            {"rms": rec.reprojection_rms, "quasi_affine": bool(rec.quasi_affine),
-             "initial_pair": [int(v) for v in rec.initial_pair], "rms_linear": rec.reprojection_rms_linear,
-             "ambiguous": bool(rec.centres_ambiguous),
-             "unregistered": {str(k): v for k, v in rec.unregistered.items()}, "sigma": float(rec.sigma),
-             "bootstrap_focal": float(rec.bootstrap_focal)},
-            fingerprint=fp)
-    rec.selected = sel
-    ctx.projective = rec
-    ctx.summary.update(projective_rms_px=float(rec.reprojection_rms), projective_tracks=int(len(sel)),
-                       projective_registered=int(rec.registered.sum()), quasi_affine=bool(rec.quasi_affine))
-    log.info(f"projective: {int(rec.registered.sum())} of {len(rec.registered)} views, {len(sel)} tracks, "
+@dataclass
+class ProjectiveResult(ProjectiveReconstruction):
+    """The projective stage's product: the :class:`~sfmcal.projective.ProjectiveReconstruction` of
+    the selected tracks (its fields: cameras (n, 3, 4), points (4, k), inliers (n, k), ...) and
+    selected: (k,) int64, the indices of those tracks among the stage's input tracks (m,)."""
+
+    selected: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), kw_only=True)
+
+    @classmethod
+    def of(cls, rec: ProjectiveReconstruction, selected: np.ndarray) -> ProjectiveResult:
+        """``rec`` (its every field) with the selected track indices (k,)."""
+        return cls(**{f.name: getattr(rec, f.name) for f in fields(rec)}, selected=np.asarray(selected))
+
+
+def projective_reconstruction(tracks: Tracks, images: ImageSet, cache: StageCache,
+                              rng: np.random.Generator) -> ProjectiveResult:
+    """The projective stage: :func:`reconstruct` of ``tracks.xy`` (from ``cache`` when it holds it),
+    with ``rng`` (working pixels; images: for the size and the names)."""
+    def compute() -> ProjectiveResult:
+        rec, sel = reconstruct(tracks.xy, rng, images.size, [images.names[k] for k in tracks.images])
+        return ProjectiveResult.of(rec, sel)
+
+    rec = cache.fetch(compute)
+    log.info(f"projective: {int(rec.registered.sum())} of {len(rec.registered)} views, {len(rec.selected)} tracks, "
              f"RMS {rec.reprojection_rms:.2f} px (grown under a guessed camera: {rec.reprojection_rms_linear:.2f} px; "
              f"noise sigma {rec.sigma:.2f} px)"
              + ("" if rec.quasi_affine else "; the frame is not quasi-affine"))
+    return rec

@@ -18,7 +18,7 @@ PNG drawn with matplotlib's Agg canvas, the style sheet is inline) with, in this
 6. the candidate planes at infinity with their goodness (seed §7.7.1, lower is better);
 7. links to every file of the run (the stage's list: the output folder's manifest, cache left out).
 
-:func:`stage` is the pipeline stage (``stage(ctx) -> None``) that writes ``OUT/report.html``.
+:func:`write_run_report` is the pipeline's report stage: it writes ``OUT/report.html`` from a run's products.
 """
 
 from __future__ import annotations
@@ -36,10 +36,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
+from pipeline.context import Context
 from pipeline.writers import Opener, atomic_open, camera_frusta
 from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
-from sfmcal.errors import EXIT_INTERNAL, SfmcalError
 from sfmcal.manifolds import ModulusManifold
 from sfmcal.motion import normalising_transform
 
@@ -534,71 +534,23 @@ def write_report(path: str | os.PathLike, rec: MetricReconstruction, calibration
     return path
 
 
-def _projective_cameras(projective: Any) -> np.ndarray | None:
-    """The ``(n, 3, 4)`` cameras of whatever the projective stage left in ``ctx.projective``."""
-    if projective is None:
-        return None
-    cams = projective.get("cameras") if isinstance(projective, dict) else getattr(projective, "cameras", projective)
-    try:
-        cams = np.asarray(cams, float)
-    except (TypeError, ValueError):
-        return None
-    return cams if cams.ndim == 3 and cams.shape[1:] == (3, 4) else None
-
-
-def stage(ctx) -> None:
-    """The ``report`` stage: ``ctx.metric`` (a MetricReconstruction, or an object with a
-    ``.reconstruction`` one), ``ctx.calibration``, ``ctx.projective`` (its ``.cameras``) and
-    ``ctx.timings`` → ``OUT/report.html`` (recorded in the output folder's manifest); sets
-    ``ctx.summary["report"]``."""
-    rec = ctx.metric if isinstance(ctx.metric, MetricReconstruction) else getattr(ctx.metric, "reconstruction", None)
-    if not isinstance(rec, MetricReconstruction) or ctx.calibration is None:
-        raise SfmcalError("the report stage found no metric reconstruction or calibration; this is a "
-                          "bug, please report it", EXIT_INTERNAL)
-    cams = _projective_cameras(ctx.projective)
-    if cams is not None and len(cams) != rec.n_images:
+def write_run_report(ctx: Context) -> Path:
+    """The ``report`` stage: ``OUT/report.html`` (recorded in the output folder's manifest) from the
+    run's products: the reconstruction as exported (``ctx.exports``; before the export, the metric
+    stage's), the calibration and the projective cameras the final adjustment started from
+    (``ctx.metric``), the acceptance checks, ``K_std``, the motion, the timings and the run's files."""
+    rec = ctx.exports.reconstruction if ctx.exports is not None else ctx.metric.reconstruction
+    calibration = ctx.metric.calibration
+    cams = np.asarray(ctx.metric.projective.cameras, float)
+    if len(cams) != rec.n_images:
         cams = None  # another set of views than the reconstruction's: draw in the metric frame
-    images = getattr(ctx, "images", None)
-    extra = getattr(ctx, "extra", None) or {}
-    cal_extra = getattr(ctx.calibration, "extra", None) or {}
+    cal_extra = getattr(calibration, "extra", None) or {}
     motion = {"rotation_axis_spread": cal_extra.get("rotation_axis_spread"),
-              "motion_classes": (getattr(ctx, "summary", None) or {}).get("motion_classes")}
+              "motion_classes": ctx.two_view.motion_classes if ctx.two_view is not None else None}
     files = sorted(set(ctx.out.run_files) | {"report.html"})
-    path = write_report(ctx.out.report_html, rec, ctx.calibration, dict(ctx.timings), cams,
-                        opener=ctx.out.atomic_write, K_to_original=getattr(images, "K_to_original", None),
-                        checks=extra.get("checks"), k_std=extra.get("K_std"), motion=motion, files=files,
-                        units=extra.get("units"))
-    ctx.summary["report"] = path.name
+    path = write_report(ctx.out.report_html, rec, calibration, dict(ctx.timings), cams,
+                        opener=ctx.out.atomic_write, K_to_original=ctx.images.K_to_original,
+                        checks=ctx.checks, k_std=ctx.k_std, motion=motion, files=files,
+                        units=ctx.exports.units if ctx.exports is not None else None)
     log.info(f"report: {path}")
-
-
-def main(argv: list[str] | None = None) -> None:
-    """``python -m pipeline.report IMAGE_DIR OUT [--overwrite]``: ``sfmcal run`` (no mesh) with
-    this stage after the export, for as long as ``report`` is not a stage of :mod:`pipeline.run`.
-    A rerun into the same OUT (``--overwrite``) reuses the stage cache."""
-    import argparse
-
-    from pipeline import export, run
-    from pipeline.log import configure
-
-    ap = argparse.ArgumentParser(prog="python -m pipeline.report", description=main.__doc__)
-    ap.add_argument("image_dir")
-    ap.add_argument("out")
-    ap.add_argument("--overwrite", action="store_true")
-    args = ap.parse_args(argv)
-    configure()
-
-    def export_and_report(ctx) -> None:
-        export.stage(ctx)
-        stage(ctx)
-
-    if "report" not in run.STAGE_ORDER:
-        run.register_stage("export", export_and_report)
-    try:
-        run.run_pipeline(args.image_dir, args.out, run.PipelineConfig(mesh="none"), overwrite=args.overwrite)
-    except SfmcalError as err:
-        raise SystemExit(f"error: {err}")
-
-
-if __name__ == "__main__":
-    main()
+    return path

@@ -1,397 +1,177 @@
-"""Orchestration: the stage registry and :func:`run_pipeline`.
+"""Orchestration: :func:`run_pipeline`, the stages in their fixed order on one :class:`Context`::
 
-A stage is a function ``stage(ctx: Context) -> None`` that reads what earlier stages put in
-``ctx`` and writes its own fields. The order is :data:`STAGE_ORDER`::
+    images -> features -> matching -> two_view -> tracks -> projective -> calibrate -> metric
+           -> [acceptance checks, calibration.json] -> export -> report
 
-    images -> features -> matching -> two_view -> tracks -> projective -> calibrate -> metric -> export
-
-The first three live here. Each later stage plugs in either
-
-- by a module ``pipeline/<name>.py`` defining ``stage(ctx) -> None`` (found automatically; the
-  module names are :data:`PLANNED_MODULES`), or
-- by :func:`register_stage` (``register_stage("two_view", my_func)``), which wins over the module.
-
-A stage that can reuse earlier work asks ``ctx.out.load_stage(name, fp)`` with a fingerprint of
-its inputs + configuration (``ctx.stage_fingerprint(name, config_part)``) and saves with
-``ctx.out.save_stage``; the chain of fingerprints (each includes the previous one) makes a
-changed image or setting recompute everything downstream of it.
-
-Until a calibration stage is available the run stops after matching with
-SfmcalError(EXIT_INTERNAL) saying so — it never writes a calibration it did not compute.
+Each stage is a function of its module from typed inputs to a typed product
+(:mod:`pipeline.context` lists them); the ``*_stage`` functions here hand it the fields of the
+context it reads and keep its product in the field of its name, nothing else. A stage that can
+reuse earlier work is handed ``ctx.cache(name, settings)`` (:class:`pipeline.layout.StageCache`):
+its key chains the previous stage's, the settings it depends on and its code, so a changed image,
+setting or source file recomputes everything downstream of it.
 """
 
 from __future__ import annotations
 
-import importlib
 import time
 import zlib
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from pipeline import features as features_mod
-from pipeline import images as images_mod
-from pipeline import matching as matching_mod
-from pipeline.layout import OutputDir, fingerprint
+from pipeline import calibrate, checks, export, features, images, matching, metric, projective, report
+from pipeline import tracks, two_view
+from pipeline.calibration_json import write_calibration_json
+from pipeline.context import (  # noqa: F401  (re-exported: the run's settings and its choices)
+    CRITICAL_MOTION,
+    MESHES,
+    METHODS,
+    PAIRS,
+    STAGE_ORDER,
+    STAGES,
+    Context,
+    PipelineConfig,
+)
+from pipeline.layout import OutputDir
 from pipeline.log import get_logger
-from sfmcal.errors import EXIT_INTERNAL, EXIT_USAGE, SfmcalError
+from pipeline.parallel import SerialExecutor, make_executor
+from pipeline.scale import check_scale_distance
+from pipeline.summary import run_summary
+from pipeline.uncertainty import k_std_document
+from sfmcal.calibrate import use_mapper
+from sfmcal.errors import CalibrationError
 
 log = get_logger("run")
 
-METHODS = ("surfit", "voting", "mcmc", "kruppa-voting", "kruppa-mcmc", "modulus-lm")
-MESHES = ("poisson", "bpa", "none")
 
-
-#: the choices of ``--pairs`` (the first is the default)
-PAIRS = ("auto", "exhaustive", "sequential", "retrieval")
-
-#: the choices of ``--critical-motion`` (the first is the default)
-CRITICAL_MOTION = ("constrain", "fail")
-
-
-@dataclass
-class PipelineConfig:
-    """Every setting of a run, with its default (the CLI's options map onto these).
-
-    max_size: long side of the working images, px (``--max-size``).
-    max_features: SIFT features per image (:data:`pipeline.features.DEFAULT_MAX_FEATURES`).
-    ratio: Lowe's ratio (:data:`pipeline.matching.RATIO`).
-    exhaustive_max: match all pairs up to this many images (:data:`pipeline.matching.EXHAUSTIVE_MAX_IMAGES`).
-    window: sequential window beyond that (:data:`pipeline.matching.SEQUENTIAL_WINDOW`).
-    min_pair_matches: a pair with fewer putative matches is dropped (:data:`pipeline.matching.MIN_PAIR_MATCHES`).
-    method: intersection algorithm of the self-calibration (``--method``).
-    mesh: surface reconstruction (``--mesh``).
-    seed: seed of the run's ``numpy.random.Generator`` (``--seed``).
-    refine_skew: let the metric bundle adjustment change the skew K[0, 1] (else held at 0).
-    radial: refine one radial distortion coefficient k1 in the metric bundle adjustment (an alias of
-    ``camera_model="radial"``; ``--radial``).
-    camera_model: "pinhole", "radial" (k1), "radial2" (k1, k2) or "auto" (decided from the residuals
-    of the metric bundle adjustment by likelihood-ratio tests; :mod:`pipeline.distortion`,
-    ``--camera-model``).
-    critical_motion: when self-calibration fails because the views rotate about one axis,
-    "constrain" calibrates the focal length alone under stated assumptions (zero skew, square
-    pixels, centred principal point; reported in calibration.json), "fail" stops with exit 7
-    (``--critical-motion``; :func:`sfmcal.calibrate.calibrate_cameras`).
-    accept_unverified: write calibration.json (``"verified": false``) even when an acceptance
-    check of :mod:`pipeline.checks` fails; by default such a run writes ``diagnosis.json``
-    instead and stops with exit 7 (``--accept-unverified``).
-    scale_distance: ``(IMG_A, IMG_B, METRES)``, the known distance between two camera centres: the
-    exports are in metres (``--scale-distance``); None: COLMAP's normalisation, arbitrary units
-    (:mod:`pipeline.scale`).
-    colmap_text: the COLMAP model in text rather than binary form (``--colmap-text``).
-    undistort: also write undistorted images and a PINHOLE model in ``OUT/undistorted``
-    (``--undistort``, :mod:`pipeline.undistort`).
-    workers: processes of this machine for the per-image and per-pair work (``--workers``; 1: this
-    process alone; the command line's default is every core); scheduler: the address of a
-    dask.distributed scheduler that runs that work instead (``--scheduler``). Neither changes a
-    result (:mod:`pipeline.parallel`), so neither enters a stage's fingerprint.
-    pairs: which image pairs are matched (``--pairs``): "exhaustive" (all), "sequential" (the cyclic
-    window of ``window`` in name order, for a walk or a turntable), "retrieval" (each image with its
-    ``window`` most similar by a vocabulary of the set's own descriptors, for an unordered
-    collection: :func:`pipeline.matching.retrieval_pairs`), "auto" (default): exhaustive up to
-    ``exhaustive_max`` images, retrieval beyond.
-    pair_streams: give each image pair's two-view RANSAC a random stream of its own, so the
-    two-view stage runs as tasks on the executor too; off by default because it draws other
-    samples than the single stream of earlier versions (K on sample_images moves by 0.04 px):
-    :func:`pipeline.two_view.estimate_two_view`.
-    """
-
-    max_size: int = images_mod.DEFAULT_MAX_SIZE
-    max_features: int = features_mod.DEFAULT_MAX_FEATURES
-    ratio: float = matching_mod.RATIO
-    exhaustive_max: int = matching_mod.EXHAUSTIVE_MAX_IMAGES
-    window: int = matching_mod.SEQUENTIAL_WINDOW
-    min_pair_matches: int = matching_mod.MIN_PAIR_MATCHES
-    method: str = "surfit"
-    mesh: str = "poisson"
-    seed: int = 0
-    refine_skew: bool = False
-    radial: bool = False
-    camera_model: str = "auto"
-    critical_motion: str = "constrain"
-    accept_unverified: bool = False
-    scale_distance: tuple | None = None
-    colmap_text: bool = False
-    undistort: bool = False
-    workers: int = 1
-    scheduler: str | None = None
-    pair_streams: bool = False
-    pairs: str = "auto"
-
-    def __post_init__(self) -> None:
-        if self.radial and self.camera_model == "auto":
-            self.camera_model = "radial"
-        if self.camera_model not in ("pinhole", "radial", "radial2", "auto"):
-            raise SfmcalError(f"unknown --camera-model {self.camera_model!r}; choose one of pinhole, radial, "
-                              f"radial2, auto", EXIT_USAGE)
-        if self.critical_motion not in CRITICAL_MOTION:
-            raise SfmcalError(f"unknown --critical-motion {self.critical_motion!r}; choose one of "
-                              f"{', '.join(CRITICAL_MOTION)}", EXIT_USAGE)
-        if self.pairs not in PAIRS:
-            raise SfmcalError(f"unknown --pairs {self.pairs!r}; choose one of {', '.join(PAIRS)}", EXIT_USAGE)
-        if self.method not in METHODS:
-            raise SfmcalError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}", EXIT_USAGE)
-        if self.mesh not in MESHES:
-            raise SfmcalError(f"unknown --mesh {self.mesh!r}; choose one of {', '.join(MESHES)}", EXIT_USAGE)
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise SfmcalError(f"--seed must be a whole number >= 0, got {self.seed!r}", EXIT_USAGE)
-        if isinstance(self.workers, bool) or not isinstance(self.workers, (int, np.integer)) or self.workers < 1:
-            raise SfmcalError(f"--workers must be a whole number >= 1, got {self.workers!r}", EXIT_USAGE)
-
-
-@dataclass
-class Context:
-    """What the stages share. Each stage reads earlier fields and fills its own.
-
-    Filled here:
-      image_dir, out (OutputDir), config (PipelineConfig), rng (numpy Generator from
-      config.seed; prefer ``stage_rng(name)``);
-      images: ImageSet (stage "images");
-      features: list[Features], one per image (stage "features");
-      pairs: (P, 2) int64 pairs that were matched; matches: {(i, j): (K, 2) int64} kept pairs;
-      connected: (M,) int64 images in the largest matched group (stage "matching").
-    For the later stages (their owners fill them; any type they document):
-      two_view, tracks, projective, calibration, metric, exports; and ``extra`` for anything else.
-    Book-keeping: timings {stage: seconds}, fingerprints {stage: hex}, cached (stages loaded
-    from the cache), summary (what run_pipeline returns, stages may add keys).
-    """
-
-    image_dir: Path
-    out: OutputDir
-    config: PipelineConfig
-    rng: np.random.Generator
-    images: Any = None
-    features: Any = None
-    pairs: Any = None
-    matches: Any = None
-    connected: Any = None
-    two_view: Any = None
-    tracks: Any = None
-    projective: Any = None
-    calibration: Any = None
-    metric: Any = None
-    exports: Any = None
-    extra: dict = field(default_factory=dict)
-    timings: dict = field(default_factory=dict)
-    fingerprints: dict = field(default_factory=dict)
-    cached: list = field(default_factory=list)
-    summary: dict = field(default_factory=dict)
-    executor: Any = None
-
-    def map(self, fn: Callable, items, shared: Any = None, stage: str = "tasks") -> list:
-        """``[fn(shared, item) for item in items]`` on the run's executor (:mod:`pipeline.parallel`;
-        this process alone when there is none)."""
-        if self.executor is None:
-            from pipeline.parallel import SerialExecutor
-            self.executor = SerialExecutor()
-        return self.executor.map(fn, items, shared=shared, stage=stage)
-
-    def stage_rng(self, name: str) -> np.random.Generator:
-        """A Generator of its own for stage ``name``, seeded by ``(config.seed, name)``.
-
-        Use it rather than ``rng``: a stage's random draws then do not depend on whether an
-        earlier stage ran or came from the cache, so a rerun reproduces a fresh run.
-        """
-        return np.random.default_rng([int(self.config.seed), zlib.crc32(name.encode())])
-
-    def stage_fingerprint(self, name: str, config_part: Any) -> str:
-        """Fingerprint of stage ``name``: the previous stage's fingerprint + ``config_part``.
-
-        Stored in ``self.fingerprints[name]`` and returned. Every stage whose result depends on
-        a setting (the seed included) should call it with those settings, cached or not, so
-        that the caches of the stages after it see the change.
-        """
-        prev = None
-        idx = STAGE_ORDER.index(name) if name in STAGE_ORDER else len(STAGE_ORDER)
-        for earlier in reversed(STAGE_ORDER[:idx]):
-            if earlier in self.fingerprints:
-                prev = self.fingerprints[earlier]
-                break
-        fp = fingerprint(name, prev, config_part)
-        self.fingerprints[name] = fp
-        return fp
-
-
-StageFn = Callable[[Context], None]
-
-# ---------------------------------------------------------------------------- the first stages
+# ---------------------------------------------------------------------------- the stages
 
 
 def images_stage(ctx: Context) -> None:
-    """Load and downscale the images (never cached: decoding is cheap and colours are needed)."""
-    ims = images_mod.load_images(ctx.image_dir, max_size=ctx.config.max_size,
-                                 colmap_text=bool(getattr(ctx.config, "colmap_text", False)))
-    ctx.images = ims
-    from pipeline.scale import check_scale_distance
-    check_scale_distance(getattr(ctx.config, "scale_distance", None), list(ims.names))  # before any work
+    """Load and downscale the images (never cached: decoding is cheap and colours are needed);
+    refuse a ``--scale-distance`` naming images that are not there, before any work."""
+    ims = images.load_images(ctx.image_dir, max_size=ctx.config.max_size, colmap_text=ctx.config.colmap_text)
+    check_scale_distance(ctx.config.scale_distance, list(ims.names))
     ctx.stage_fingerprint("images", ims.fingerprint_parts())
-    ctx.summary.update(
-        images=list(ims.names),
-        image_size=list(ims.original_size),
-        working_size=list(ims.size),
-        scale=list(ims.scale),
-        skipped=[{"name": n, "reason": r} for n, r in ims.skipped],
-    )
-
-
-def _features_task(max_features: int, item) -> features_mod.Features:
-    """One image's features (a task of :mod:`pipeline.parallel`): item = (grey, colour)."""
-    grey, colour = item
-    return features_mod.extract_features(grey, colour, max_features=max_features)
+    ctx.images = ims
 
 
 def features_stage(ctx: Context) -> None:
     """SIFT + RootSIFT per image; cached as ``cache/features.*``."""
-    fp = ctx.stage_fingerprint("features", {"max_features": ctx.config.max_features, "v": 2})
-    hit = ctx.out.load_stage("features", fp)
-    if hit is not None and len(hit[0]["counts"]) == len(ctx.images):
-        ctx.features = features_mod.unpack_features(hit[0])
-        ctx.cached.append("features")
-    else:
-        ims = ctx.images
-        ctx.features = ctx.map(_features_task, [(ims.grey[k], ims.colour[k]) for k in range(len(ims))],
-                               shared=ctx.config.max_features, stage="features")
-        ctx.out.save_stage(
-            "features", features_mod.pack_features(ctx.features), {"names": ims.names}, fingerprint=fp
-        )
-    counts = [len(f) for f in ctx.features]
-    ctx.summary["features_per_image"] = counts
-    log.info(f"features: {int(np.median(counts))} per image (median)")
+    n = len(ctx.images)
+    ctx.features = ctx.cache("features", {"max_features": ctx.config.max_features}).fetch(
+        lambda: features.detect_features(ctx.images, ctx.config.max_features, ctx.map),
+        valid=lambda found: len(found) == n)
+    log.info(f"features: {int(np.median([len(f) for f in ctx.features]))} per image (median)")
 
 
 def matching_stage(ctx: Context) -> None:
     """Pair list, ratio + mutual matching, connectivity check; cached as ``cache/matching.*``."""
     c = ctx.config
-    n = len(ctx.images)
-    mode = getattr(c, "pairs", "auto")
-    if mode == "auto":
-        mode = "exhaustive" if n <= c.exhaustive_max else "retrieval"
-    if mode == "retrieval":
-        ctx.pairs = matching_mod.retrieval_pairs([f.descriptors for f in ctx.features], c.window, seed=c.seed)
-    else:
-        ctx.pairs = matching_mod.make_pairs(n, n if mode == "exhaustive" else 0, c.window)
-    ctx.summary["pair_selection"] = mode
-    fp = ctx.stage_fingerprint(
-        "matching",
-        {"ratio": c.ratio, "exhaustive_max": c.exhaustive_max, "window": c.window,
-         "min_pair_matches": c.min_pair_matches, "v": 2,
-         # the pairs themselves: how they were chosen is then in the fingerprint whatever the mode
-         **({} if mode == "exhaustive" else {"pairs": zlib.crc32(np.ascontiguousarray(ctx.pairs).tobytes())})},
-    )
-    hit = ctx.out.load_stage("matching", fp)
-    if hit is not None:
-        ctx.matches = matching_mod.unpack_matches(hit[0])
-        ctx.cached.append("matching")
-    else:
-        ctx.matches = matching_mod.match_pairs(
-            [f.descriptors for f in ctx.features], ctx.pairs, ratio=c.ratio,
-            min_matches=c.min_pair_matches, names=ctx.images.names, mapper=ctx.map,
-        )
-        ctx.out.save_stage(
-            "matching", matching_mod.pack_matches(ctx.matches), {"n_pairs_tried": len(ctx.pairs)},
-            fingerprint=fp,
-        )
-    ctx.connected = matching_mod.check_connected(len(ctx.images), ctx.matches, ctx.images.names)
-    n = [len(m) for m in ctx.matches.values()]
-    ctx.summary.update(pairs_tried=int(len(ctx.pairs)), pairs_matched=len(ctx.matches),
-                       matches_total=int(sum(n)))
-    log.info(f"matching: {len(ctx.matches)} of {len(ctx.pairs)} pairs kept, median {int(np.median(n))} matches")
+    selection, pairs = matching.choose_pairs([f.descriptors for f in ctx.features], c.pairs, c.exhaustive_max,
+                                             c.window, c.seed)
+    settings = {"ratio": c.ratio, "exhaustive_max": c.exhaustive_max, "window": c.window,
+                "min_pair_matches": c.min_pair_matches,
+                # the pairs themselves: how they were chosen is then in the fingerprint whatever the mode
+                **({} if selection == "exhaustive" else {"pairs": zlib.crc32(np.ascontiguousarray(pairs).tobytes())})}
+    ctx.matches = matching.match_images(ctx.features, ctx.images.names, selection, pairs, c.ratio,
+                                        c.min_pair_matches, ctx.cache("matching", settings), ctx.map)
 
 
-# ---------------------------------------------------------------------------- the registry
-
-STAGE_ORDER: list[str] = [
-    "images", "features", "matching", "two_view", "tracks", "projective", "calibrate", "metric", "export",
-    "report",
-]
-#: The module each later stage is looked up in (it must define ``stage(ctx) -> None``).
-PLANNED_MODULES: dict[str, str] = {
-    "two_view": "pipeline.two_view",
-    "tracks": "pipeline.tracks",
-    "projective": "pipeline.projective",
-    "calibrate": "pipeline.calibrate",
-    "metric": "pipeline.metric",
-    "export": "pipeline.export",
-    "report": "pipeline.report",
-}
-_REGISTERED: dict[str, StageFn] = {
-    "images": images_stage,
-    "features": features_stage,
-    "matching": matching_stage,
-}
+def two_view_stage(ctx: Context) -> None:
+    """F or H per matched pair, with its motion class; cached as ``cache/two_view.*``."""
+    streams = ctx.config.pair_streams
+    ctx.two_view = two_view.two_view_geometry(
+        ctx.features, ctx.matches, ctx.images, streams,
+        ctx.cache("two_view", {"pair_streams": True} if streams else {}), ctx.stage_rng("two_view"), ctx.map)
 
 
-def register_stage(name: str, func: StageFn) -> None:
-    """Plug ``func(ctx) -> None`` in as stage ``name`` (one of :data:`STAGE_ORDER`)."""
-    if name not in STAGE_ORDER:
-        raise ValueError(f"unknown stage {name!r}; stages are {STAGE_ORDER}")
-    _REGISTERED[name] = func
+def tracks_stage(ctx: Context) -> None:
+    """Tracks from the inlier matches of the F pairs (cheap, not cached)."""
+    ctx.stage_fingerprint("tracks", {"min_views": tracks.MIN_VIEWS})
+    ctx.tracks = tracks.tracks_of(ctx.features, ctx.matches, ctx.two_view, ctx.images.names)
 
 
-def unregister_stage(name: str) -> None:
-    """Remove a stage added by :func:`register_stage` (the first three cannot be removed)."""
-    if name in ("images", "features", "matching"):
-        raise ValueError(f"stage {name!r} is built in")
-    _REGISTERED.pop(name, None)
+def projective_stage(ctx: Context) -> None:
+    """All cameras in one projective basis; cached as ``cache/projective.*``."""
+    settings = {"max": projective.MAX_TRACKS, "min_img": projective.MIN_PER_IMAGE,
+                "threshold": projective.F_THRESHOLD_PX, "seed": ctx.config.seed}
+    ctx.projective = projective.projective_reconstruction(ctx.tracks, ctx.images, ctx.cache("projective", settings),
+                                                          ctx.stage_rng("projective"))
 
 
-def resolve_stage(name: str) -> StageFn | None:
-    """The function of stage ``name``, or None if it is not available in this build."""
-    if name in _REGISTERED:
-        return _REGISTERED[name]
-    module = PLANNED_MODULES.get(name)
-    if module is None:
-        return None
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as e:
-        if e.name == module:  # the module itself is missing (not one of its imports)
-            return None
-        raise
-    fn = getattr(mod, "stage", None)
-    return fn if callable(fn) else None
+def calibrate_stage(ctx: Context) -> None:
+    """The stratified self-calibration of the projective cameras; cached as ``cache/calibrate.*``."""
+    c = ctx.config
+    cache = ctx.cache("calibrate", {"method": c.method, "seed": c.seed, "critical": c.critical_motion})
+    ctx.calibration = calibrate.self_calibrate(ctx.projective, ctx.tracks, ctx.images, c.method, c.seed,
+                                               c.critical_motion, cache)
+
+
+def metric_stage(ctx: Context) -> None:
+    """Metric bundle adjustment and the lens model (not cached). ``ctx.metric.calibration`` and
+    ``.projective`` are the self-calibration and projective reconstruction its final adjustment
+    started from: the straight-ray ones when distortion was kept, else ``ctx.calibration`` and
+    ``ctx.projective``."""
+    c = ctx.config
+    ctx.stage_fingerprint("metric", {"skew": c.refine_skew, "radial": c.radial, "huber": metric.HUBER_PX,
+                                     "out": metric.OUTLIER_PX, "constrained": "assumptions" in ctx.calibration.extra,
+                                     "camera_model": c.camera_model,
+                                     "sigma": round(float(ctx.projective.sigma), 6)})
+    ctx.metric = metric.metric_reconstruction(ctx.calibration, ctx.projective, ctx.tracks, ctx.images, c)
+
+
+def export_stage(ctx: Context) -> None:
+    """The exports (PLY, COLMAP, transforms.json, camera.yaml, mesh, undistorted images), scaled."""
+    ctx.stage_fingerprint("export", {})
+    c = ctx.config
+    ctx.exports = export.export_reconstruction(ctx.out, ctx.metric.reconstruction, ctx.images.folder or ctx.image_dir,
+                                               mesh=c.mesh, scale_distance=c.scale_distance,
+                                               colmap_text=c.colmap_text, undistort=c.undistort)
+
+
+def report_stage(ctx: Context) -> None:
+    """``report.html`` from every product of the run."""
+    ctx.stage_fingerprint("report", {})
+    ctx.report = report.write_run_report(ctx)
+
+
+# ---------------------------------------------------------------------------- the run
 
 
 def verify_result(ctx: Context) -> None:
     """The acceptance checks of :mod:`pipeline.checks` on the metric result, before calibration.json.
 
-    Stores them in ``ctx.extra["checks"]`` (calibration.json and report.html list them). If one
-    fails: without ``config.accept_unverified``, writes ``OUT/diagnosis.json`` (every check) and
-    raises CalibrationError (exit 7) with one line naming the failed checks; with it, logs a
-    warning and lets the run write calibration.json marked ``"verified": false``.
+    Stores them in ``ctx.checks`` (calibration.json and report.html list them). If one fails:
+    without ``config.accept_unverified``, writes ``OUT/diagnosis.json`` (every check) and raises
+    CalibrationError (exit 7) with one line naming the failed checks; with it, logs a warning and
+    lets the run write calibration.json marked ``"verified": false``.
     """
-    from pipeline import checks as checks_mod
-    from sfmcal.errors import CalibrationError
-
-    checks = checks_mod.run_checks(ctx)
-    ctx.extra["checks"] = checks
-    bad = checks_mod.failed(checks)
-    ctx.summary["verified"] = not bad
-    ctx.summary["failed_checks"] = [c["name"] for c in bad]
-    for c in checks:
+    found = checks.run_checks(ctx)
+    ctx.checks = found
+    bad = checks.failed(found)
+    for c in found:
         log.debug(f"check {c['name']}: value {c['value']}, limit {c['limit']}, "
                   + ("passed" if c["passed"] else "FAILED"))
     if not bad:
-        log.info(f"checks: all {len(checks)} passed")
+        log.info(f"checks: all {len(found)} passed")
         return
-    if getattr(ctx.config, "accept_unverified", False):
+    if ctx.config.accept_unverified:
         log.warning(f"accepted unverified (--accept-unverified): failed {', '.join(c['name'] for c in bad)}; "
                     "calibration.json is marked \"verified\": false")
         return
     path = ctx.out.write_json(ctx.out.diagnosis_json, {
-        "verified": False, "failed": [c["name"] for c in bad], "checks": checks,
+        "verified": False, "failed": [c["name"] for c in bad], "checks": found,
         "K": np.asarray(ctx.metric.reconstruction.K, float).tolist(),
         "K_self_calibration": np.asarray(ctx.metric.reconstruction.K_self_calibration, float).tolist(),
         "image_size": [int(v) for v in ctx.images.original_size],
-        "assumptions": list(ctx.calibration.extra.get("assumptions", [])),
+        "assumptions": list(ctx.metric.calibration.extra.get("assumptions", [])),
         "config": asdict(ctx.config)})
-    ctx.summary["timings"] = dict(ctx.timings)
-    err = CalibrationError(checks_mod.failure_message(bad, path))
-    err.summary = ctx.summary
+    err = CalibrationError(checks.failure_message(bad, path))
+    err.summary = run_summary(ctx)
     raise err
 
 
@@ -401,22 +181,17 @@ def run_pipeline(
     config: PipelineConfig | None = None,
     overwrite: bool = False,
 ) -> dict:
-    """Run every available stage in order; return the run's summary dict.
+    """Run every stage in order; return the run's summary (:func:`pipeline.summary.run_summary`).
 
     ``out_dir`` may be an :class:`OutputDir` already (then ``overwrite`` is ignored). Summary keys
     include images, image_size, working_size, scale, features_per_image, pairs_tried,
     pairs_matched, matches_total, timings ({stage: seconds}), cached (stages reused).
 
-    Raises SfmcalError for every problem a user can act on; also (EXIT_INTERNAL) when the
-    calibration stages are not available in this build.
+    Raises SfmcalError for every problem a user can act on.
     """
     config = config or PipelineConfig()
     out = out_dir if isinstance(out_dir, OutputDir) else OutputDir(out_dir, overwrite=overwrite)
-    ctx = Context(
-        image_dir=Path(image_dir), out=out, config=config, rng=np.random.default_rng(config.seed)
-    )
-    ctx.summary["config"] = asdict(config)
-    from pipeline.parallel import SerialExecutor, make_executor
+    ctx = Context(image_dir=Path(image_dir), out=out, config=config)
     # the products go to a staging folder and replace the previous ones only when complete: an
     # interrupted or failing run leaves the previous result (the cache is written in place)
     # BLAS on one thread for the whole run: its products are small (the bundle adjustments, the
@@ -426,50 +201,46 @@ def run_pipeline(
     with make_executor(config.workers, config.scheduler) as ctx.executor, \
             threadpool_limits(limits=1, user_api="blas"):
         try:
-            from sfmcal.calibrate import use_mapper
             # the calibrator's grids and SURFIT triples go to the executor too (same result)
             with out.transaction(), use_mapper(ctx.map if not isinstance(ctx.executor, SerialExecutor) else None):
                 _run_stages(ctx)
         finally:
-            ctx.summary["parallel"] = ctx.executor.describe()
-    ctx.summary["timings"] = dict(ctx.timings)
-    ctx.summary["cached"] = list(ctx.cached)
-    return ctx.summary
+            ctx.parallel = ctx.executor.describe()
+    return run_summary(ctx)
+
+
+def _timed(ctx: Context, name: str, stage: Callable[[Context], None]) -> None:
+    t0 = time.perf_counter()
+    stage(ctx)
+    ctx.timings[name] = time.perf_counter() - t0
+    log.debug(f"stage {name}: {ctx.timings[name]:.2f} s" + (" (cached)" if name in ctx.cached else ""))
 
 
 def _run_stages(ctx: Context) -> None:
-    from sfmcal.errors import CalibrationError
-
-    out = ctx.out
-    for name in STAGE_ORDER:
-        fn = resolve_stage(name)
-        if fn is None:
-            missing = [s for s in STAGE_ORDER[STAGE_ORDER.index(name):] if resolve_stage(s) is None]
-            ctx.summary["timings"] = dict(ctx.timings)
-            ctx.summary["cached"] = list(ctx.cached)
-            err = SfmcalError(
-                f"the stages {', '.join(missing)} are not available in this version of sfmcal yet, "
-                f"so no calibration was written; the stages before them ran and are cached in '{out.path}'",
-                EXIT_INTERNAL,
-            )
-            err.summary = ctx.summary  # what was done, for callers and tests
-            raise err
-        t0 = time.perf_counter()
-        fn(ctx)
-        ctx.timings[name] = time.perf_counter() - t0
-        if name == "images":
-            # the inputs are valid: only now create the folder and take its lock (the previous
-            # products stay until this run's are complete)
-            out.open()
-        log.debug(f"stage {name}: {ctx.timings[name]:.2f} s" + (" (cached)" if name in ctx.cached else ""))
-        if name == "metric" and ctx.metric is not None:
-            try:
-                verify_result(ctx)
-            except CalibrationError:
-                out.commit()  # diagnosis.json is this run's complete result
-                raise
-        if name in ("metric", "export") and ctx.metric is not None:
-            # calibration.json as soon as the calibration exists, rewritten after the export
-            # with its seconds (both into the staging folder: it appears with the other products)
-            from pipeline.calibration_json import write_calibration_json
-            write_calibration_json(ctx)
+    """The stages in order (the module docstring); the acceptance checks and calibration.json
+    after the metric stage, calibration.json again after the export (with its seconds)."""
+    _timed(ctx, "images", images_stage)
+    # the inputs are valid: only now create the folder and take its lock (the previous products
+    # stay until this run's are complete)
+    ctx.out.open()
+    _timed(ctx, "features", features_stage)
+    _timed(ctx, "matching", matching_stage)
+    _timed(ctx, "two_view", two_view_stage)
+    _timed(ctx, "tracks", tracks_stage)
+    _timed(ctx, "projective", projective_stage)
+    _timed(ctx, "calibrate", calibrate_stage)
+    _timed(ctx, "metric", metric_stage)
+    if ctx.metric is not None:
+        try:
+            verify_result(ctx)
+        except CalibrationError:
+            ctx.out.commit()  # diagnosis.json is this run's complete result
+            raise
+        ctx.k_std = k_std_document(ctx.metric, ctx.tracks, ctx.images, ctx.config.refine_skew)
+        # calibration.json as soon as the calibration exists, rewritten after the export with its
+        # seconds (both into the staging folder: it appears with the other products)
+        write_calibration_json(ctx)
+    _timed(ctx, "export", export_stage)
+    if ctx.metric is not None:
+        write_calibration_json(ctx)
+    _timed(ctx, "report", report_stage)

@@ -20,7 +20,10 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from pipeline.features import Features
 from pipeline.log import get_logger
+from pipeline.matching import Matches
+from pipeline.two_view import PairGeometry, TwoViewResult
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
 
 log = get_logger("tracks")
@@ -102,7 +105,8 @@ def largest_image_group(n_images: int, pairs: list) -> np.ndarray:
     return np.flatnonzero((label == np.argmax(sizes)) & has)
 
 
-def tracks_from_matches(features: list, inlier_matches: dict, names: list | None = None) -> Tracks:
+def tracks_from_matches(features: list[Features], inlier_matches: dict[tuple[int, int], np.ndarray],
+                        names: list[str] | None = None) -> Tracks:
     """Tracks from inlier matches ``{(i, j): (K, 2) int64}`` of the F pairs.
 
     features: one Features per image (keypoints (N_i, 2), colours (N_i, 3)). Keeps the largest
@@ -140,18 +144,17 @@ def tracks_from_matches(features: list, inlier_matches: dict, names: list | None
     return Tracks(group.astype(np.int64), xy, kp, np.clip(np.rint(col), 0, 255).astype(np.uint8), n_bad, scale)
 
 
-def pair_inlier_matches(matches: dict, two_view: dict) -> dict:
+def pair_inlier_matches(matches: dict[tuple[int, int], np.ndarray],
+                        two_view: dict[tuple[int, int], PairGeometry]) -> dict[tuple[int, int], np.ndarray]:
     """``{(i, j): (K', 2)}`` inlier matches of the pairs whose model is F."""
     return {k: matches[k][g.inliers] for k, g in two_view.items() if g.model == "F" and k in matches}
 
 
-def stage(ctx) -> None:
-    """The ``tracks`` stage: fills ``ctx.tracks`` (:class:`Tracks`); cheap, not cached."""
-    ctx.stage_fingerprint("tracks", {"min_views": MIN_VIEWS, "v": 2})
-    tr = tracks_from_matches(ctx.features, pair_inlier_matches(ctx.matches, ctx.two_view), ctx.images.names)
-    ctx.tracks = tr
+def tracks_of(features: list[Features], matches: Matches, two_view: TwoViewResult, names: list[str]) -> Tracks:
+    """The tracks stage: :func:`tracks_from_matches` of the inlier matches of the F pairs
+    (:func:`pair_inlier_matches`). names: (n,) image names, for the messages."""
+    tr = tracks_from_matches(features, pair_inlier_matches(matches.matches, two_view.pairs), names)
     L = tr.lengths
-    ctx.summary.update(tracks=int(tr.xy.shape[1]), track_images=len(tr.images),
-                       tracks_inconsistent=tr.n_inconsistent)
     log.info(f"tracks: {tr.xy.shape[1]} over {len(tr.images)} images (median length {np.median(L) if len(L) else 0:.0f}, "
              f"{int((L >= 3).sum())} seen 3+ times), {tr.n_inconsistent} inconsistent dropped")
+    return tr

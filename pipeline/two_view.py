@@ -43,7 +43,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.features import Features
+from pipeline.images import ImageSet
+from pipeline.layout import StageCache
 from pipeline.log import get_logger, progress
+from pipeline.matching import Matches
+from pipeline.parallel import Mapper
 from sfmcal.epipolar import (
     ransac_fundamental,
     ransac_homography,
@@ -52,7 +57,7 @@ from sfmcal.epipolar import (
     transfer_distance,
 )
 from sfmcal.errors import DegenerateError, EXIT_TOO_LITTLE_DATA, SfmcalError
-from sfmcal.motion import CLASSES, gric, select_motion_class
+from sfmcal.motion import gric, select_motion_class
 
 log = get_logger("two_view")
 
@@ -195,35 +200,6 @@ def check_not_degenerate(geoms: dict) -> None:
                           "take more overlapping photographs of a textured scene", EXIT_TOO_LITTLE_DATA)
 
 
-def _pack(geoms: dict) -> dict:
-    keys = sorted(geoms)
-    g = [geoms[k] for k in keys]
-    return {
-        "pairs": np.array(keys, np.int64).reshape(-1, 2),
-        "F": np.array([x.F for x in g]).reshape(-1, 3, 3),
-        "H": np.array([x.H for x in g]).reshape(-1, 3, 3),
-        "model": np.array([x.model == "H" for x in g], bool),
-        "cls": np.array([CLASSES.index(x.motion_class) for x in g], np.int64),
-        "gric": np.array([[x.gric_F, x.gric_H, x.sigma] for x in g]).reshape(-1, 3),
-        "class_gric": np.array([[x.class_gric.get(c, np.inf) for c in CLASSES] for x in g]).reshape(-1, len(CLASSES)),
-        "n": np.array([[x.n_F, x.n_H] for x in g], np.int64).reshape(-1, 2),
-        "counts": np.array([len(x.inliers) for x in g], np.int64),
-        "inliers": np.concatenate([x.inliers for x in g]) if g else np.zeros(0, bool),
-    }
-
-
-def _unpack(a: dict) -> dict:
-    parts = np.split(a["inliers"], np.cumsum(a["counts"])[:-1]) if len(a["pairs"]) else []
-    out = {}
-    for k, (i, j) in enumerate(a["pairs"]):
-        out[(int(i), int(j))] = PairGeometry(
-            a["F"][k], a["H"][k], parts[k].astype(bool), "H" if a["model"][k] else "F",
-            CLASSES[int(a["cls"][k])], float(a["gric"][k, 0]), float(a["gric"][k, 1]),
-            int(a["n"][k, 0]), int(a["n"][k, 1]), float(a["gric"][k, 2]),
-            {c: float(v) for c, v in zip(CLASSES, a["class_gric"][k]) if np.isfinite(v)})
-    return out
-
-
 def motion_class_counts(geoms: dict) -> dict:
     """``{class: number of pairs}`` over the pairs of ``geoms``."""
     out: dict = {}
@@ -232,24 +208,34 @@ def motion_class_counts(geoms: dict) -> dict:
     return out
 
 
-def stage(ctx) -> None:
-    """The ``two_view`` stage: fills ``ctx.two_view = {(i, j): PairGeometry}``."""
-    fp = ctx.stage_fingerprint("two_view", {"threshold": F_THRESHOLD_PX, "min_inliers": MIN_INLIERS,
-                                            "sigma": [GRIC_SIGMA_MIN_PX, GRIC_SIGMA_MAX_PX], "v": 3,
-                                            **({"pair_streams": True} if getattr(ctx.config, "pair_streams", False)
-                                               else {})})
-    hit = ctx.out.load_stage("two_view", fp)
-    if hit is not None:
-        geoms = _unpack(hit[0])
-        ctx.cached.append("two_view")
-    else:
-        geoms = estimate_two_view([f.keypoints for f in ctx.features], ctx.matches, ctx.stage_rng("two_view"),
-                                  ctx.images.size, images=ctx.connected, names=ctx.images.names,
-                                  mapper=ctx.map, per_pair=bool(getattr(ctx.config, "pair_streams", False)))
-        ctx.out.save_stage("two_view", _pack(geoms), {}, fingerprint=fp)
-    ctx.two_view = geoms
-    counts = motion_class_counts(geoms)
-    n_h = sum(g.model == "H" for g in geoms.values())
-    ctx.summary.update(two_view_pairs=len(geoms), homography_pairs=int(n_h), motion_classes=counts)
-    log.info(f"two-view: {len(geoms) - n_h} pairs with F, {n_h} homographies; classes {counts}")
-    check_not_degenerate(geoms)
+@dataclass
+class TwoViewResult:
+    """The two-view stage's product: pairs ``{(i, j): PairGeometry}`` of the matched pairs whose
+    RANSAC found at least ``MIN_INLIERS`` F inliers (working-image pixels)."""
+
+    pairs: dict[tuple[int, int], PairGeometry]
+
+    @property
+    def motion_classes(self) -> dict[str, int]:
+        """``{class: number of pairs}`` (:func:`motion_class_counts`)."""
+        return motion_class_counts(self.pairs)
+
+    @property
+    def n_homography(self) -> int:
+        """The number of pairs whose model is a homography."""
+        return int(sum(g.model == "H" for g in self.pairs.values()))
+
+
+def two_view_geometry(features: list[Features], matches: Matches, images: ImageSet, pair_streams: bool,
+                      cache: StageCache, rng: np.random.Generator, mapper: Mapper) -> TwoViewResult:
+    """The two-view stage: :func:`estimate_two_view` on the pairs of ``matches`` between its connected
+    images (from ``cache`` when it holds them), RANSAC drawing from ``rng`` (``pair_streams``: one
+    stream per pair, the pairs as tasks on ``mapper``). Raises DegenerateError (exit 6) when no pair
+    has an F (:func:`check_not_degenerate`)."""
+    result = cache.fetch(lambda: TwoViewResult(estimate_two_view(
+        [f.keypoints for f in features], matches.matches, rng, images.size, images=matches.connected,
+        names=images.names, mapper=mapper, per_pair=pair_streams)))
+    n_h = result.n_homography
+    log.info(f"two-view: {len(result.pairs) - n_h} pairs with F, {n_h} homographies; classes {result.motion_classes}")
+    check_not_degenerate(result.pairs)
+    return result

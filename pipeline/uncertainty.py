@@ -20,6 +20,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.images import ImageSet
+from pipeline.metric import MetricResult
+from pipeline.tracks import Tracks
 from sfmcal.bundle import intrinsics_map
 from sfmcal.metric import intrinsics_covariance
 
@@ -58,32 +61,27 @@ def _to_original(names: list[str], cov: np.ndarray, scale) -> np.ndarray:
     return cov * d[:, None] * d[None, :]
 
 
-def k_std_document(ctx) -> dict | None:
-    """The ``K_std`` entry of calibration.json from a finished metric stage (``ctx.metric.ba``,
-    ``ctx.tracks.xy``, ``ctx.images.scale``, the camera model, ``ctx.config.refine_skew``, the
-    calibration's assumptions): ``{fx, fy, cx, cy, skew, k1, k2}`` 1σ in the original pixels (None for
+def k_std_document(metric: MetricResult, tracks: Tracks, images: ImageSet, refine_skew: bool) -> dict | None:
+    """The ``K_std`` entry of calibration.json from a finished metric stage (its ``ba``, camera model
+    and calibration's assumptions), the tracks' ``xy`` (n, m, 2) working px, the images' ``scale``
+    and the ``refine_skew`` setting: ``{fx, fy, cx, cy, skew, k1, k2}`` 1σ in the original pixels (None for
     a parameter the adjustment held or the model does not have), ``sigma_px`` (the residual σ, original
     px), ``dof``, ``held`` (names), ``covariance`` ({order, matrix}) and ``pp_over_f`` (mean σ of cx, cy
     over mean σ of fx, fy; on near-critical turntables it stays near 0.8 while σ(fy) and σ(cy) grow
     together, docs/BENCHMARKS.md §7: read the four σ).
-    None when the metric stage left no bundle adjustment (a bare context)."""
-    m = getattr(ctx, "metric", None)
-    ba = getattr(m, "ba", None)
-    tracks = getattr(ctx, "tracks", None)
-    if ba is None or tracks is None:
-        return None
-    rec = m.reconstruction
-    cal = ctx.calibration
+    None when the covariance cannot be computed."""
+    ba = metric.ba
+    cal = metric.calibration
     constrained = bool((getattr(cal, "extra", None) or {}).get("assumptions"))
-    refine_skew = bool(getattr(ctx.config, "refine_skew", False)) and not constrained
-    model = getattr(rec, "camera_model", "pinhole")
+    refine_skew = bool(refine_skew) and not constrained
+    model = metric.reconstruction.camera_model
     f1, f2 = model in ("radial", "radial2"), model == "radial2"
     try:
         names, cov, sigma, dof = k_covariance(ba, np.asarray(tracks.xy, float), refine_skew=refine_skew,
                                               refine_k1=f1, refine_k2=f2, constrained=constrained)
     except (ValueError, IndexError, np.linalg.LinAlgError):
         return None
-    scale = tuple(getattr(ctx.images, "scale", (1.0, 1.0)))
+    scale = tuple(images.scale)
     cov = _to_original(names, cov, scale)
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     held = (["cx", "cy"] if constrained else []) + ([] if refine_skew else ["skew"])

@@ -13,16 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import pipeline.calibrate as calibrate_stage
 import pipeline.checks as checks_mod
-import pipeline.metric as metric_stage
-import pipeline.projective as projective_stage
 import pipeline.run as run_mod
 from pipeline.calibration_json import calibration_document
 from pipeline.cli import main
 from pipeline.report import render_report
 from sfmcal.errors import EXIT_CALIBRATION_FAILED
-from test_pipeline_stages import fake_ctx, scene  # noqa: F401  (scene: the shared 6-view fixture)
+from test_pipeline_stages import fake_ctx, replace_stages, scene  # noqa: F401  (scene: the shared 6-view fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
 ALL = {"self_calibration_residual", "observations_kept", "bundle_adjustment_converged", "aspect_ratio", "skew",
@@ -33,20 +30,20 @@ ALL = {"self_calibration_residual", "observations_kept", "bundle_adjustment_conv
 def good(scene, tmp_path_factory):
     """A synthetic run through the projective, calibrate and metric stages (6 views, 0.5 px)."""
     ctx = fake_ctx(tmp_path_factory.mktemp("chk"), scene, scale=(0.5, 0.5))
-    ctx.extra = {}
-    projective_stage.stage(ctx)
-    calibrate_stage.stage(ctx)
-    metric_stage.stage(ctx)
+    run_mod.projective_stage(ctx)
+    run_mod.calibrate_stage(ctx)
+    run_mod.metric_stage(ctx)
     return ctx
 
 
 def variant(ctx, **fields):
-    """A shallow copy of ctx whose metric (reconstruction, ba) and calibration may be changed."""
+    """A shallow copy of ctx whose metric (reconstruction, ba, the calibration it started from) may
+    be changed."""
     new = copy.copy(ctx)
     new.metric = copy.copy(ctx.metric)
     new.metric.reconstruction = copy.copy(ctx.metric.reconstruction)
     new.metric.ba = dataclasses.replace(ctx.metric.ba)
-    new.calibration = copy.copy(ctx.calibration)
+    new.metric.calibration = copy.copy(ctx.metric.calibration)
     new.config = dataclasses.replace(ctx.config, **fields)
     return new
 
@@ -80,9 +77,9 @@ def test_a_good_synthetic_run_passes_every_check(good):
 
 def test_residual_check_trips_on_a_wrong_self_calibration(good):
     bad = variant(good)
-    K = bad.calibration.K.copy()
+    K = bad.metric.calibration.K.copy()
     K[:2, :2] *= 1.25  # the plane at infinity kept, K 25 % off: the H^inf are no longer rotations
-    bad.calibration.K = K
+    bad.metric.calibration.K = K
     assert failed_names(bad) == {"self_calibration_residual"}
 
 
@@ -150,7 +147,7 @@ def test_principal_point_assumed_on_a_critical_motion_is_not_checked(good, impre
         K[0, 2] = 0.8 * good.images.original_size[0]
         return K
     bad = _with_K(good, shift)
-    bad.calibration.extra = dict(bad.calibration.extra, assumptions=["zero skew", "square pixels",
+    bad.metric.calibration.extra = dict(bad.metric.calibration.extra, assumptions=["zero skew", "square pixels",
                                                                      "principal point at the image centre"])
     by = {c["name"]: c for c in checks_mod.run_checks(bad)}
     assert by["principal_point"]["passed"] and by["principal_point"]["limit"] == "assumed"
@@ -191,7 +188,7 @@ def test_covariance_of_K_matches_the_scatter_of_repeated_noise(scene):
 
 # ------------------------------------------------------------------------ through the pipeline
 def _fake_run(monkeypatch, good, converged: bool):
-    """Register stages that hand ``good``'s results to run_pipeline (the metric one with its BA
+    """Stages in place of run_pipeline's that hand it ``good``'s results (the metric one with its BA
     marked converged or not); export and report do nothing."""
     def images(ctx):
         ctx.images = good.images
@@ -209,11 +206,8 @@ def _fake_run(monkeypatch, good, converged: bool):
         ctx.metric = copy.copy(good.metric)
         ctx.metric.ba = dataclasses.replace(good.metric.ba, converged=converged)
 
-    reg = dict(run_mod._REGISTERED)
-    monkeypatch.setattr(run_mod, "_REGISTERED", reg)
-    reg.update(images=images, features=lambda c: None, matching=lambda c: None, two_view=lambda c: None,
-               tracks=upstream, projective=projective, calibrate=calibrate, metric=metric,
-               export=lambda c: None, report=lambda c: None)
+    replace_stages(monkeypatch, images=images, features=None, matching=None, two_view=None, tracks=upstream,
+                   projective=projective, calibrate=calibrate, metric=metric, export=None, report=None)
 
 
 def test_a_failing_check_exits_7_with_one_line_and_a_diagnosis(tmp_path, monkeypatch, capsys, good):
@@ -254,7 +248,7 @@ def test_a_verified_result_lists_its_checks_in_calibration_json_and_the_report(t
     assert "Acceptance checks" in page and "observations_kept" in page and "FAILED" not in page
     failing = [dict(c, passed=False) if c["name"] == "skew" else c for c in doc["checks"]]
     assert "FAILED" in render_report(good.metric.reconstruction, good.calibration, checks=failing)
-    good.extra["checks"] = doc["checks"]
+    good.checks = doc["checks"]
     assert calibration_document(good)["verified"] is True
 
 

@@ -9,13 +9,11 @@ stage functions; the original-size conversion; a CalibrationError reaching the C
 from __future__ import annotations
 
 import json
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 import pipeline.calibrate as calibrate_stage
-import pipeline.metric as metric_stage
 import pipeline.projective as projective_stage
 import pipeline.run as run_mod
 from pipeline.calibration_json import calibration_document
@@ -23,8 +21,9 @@ from pipeline.cli import main
 from pipeline.features import Features
 from pipeline.images import ImageSet
 from pipeline.layout import OutputDir
+from pipeline.projective import ProjectiveResult
 from pipeline.run import PipelineConfig
-from pipeline.tracks import build_tracks, largest_image_group, pair_inlier_matches, tracks_from_matches
+from pipeline.tracks import Tracks, build_tracks, largest_image_group, pair_inlier_matches, tracks_from_matches
 from pipeline.two_view import PairGeometry, check_not_degenerate, estimate_pair, gric
 from sfmcal.errors import EXIT_CALIBRATION_FAILED, CalibrationError, DegenerateError, SfmcalError
 from sfmcal.linalg import rotation_about_axis
@@ -108,8 +107,9 @@ def test_planar_scene_is_a_homography_pair():
 
 def test_two_view_class_is_chosen_by_gric_and_survives_the_cache():
     """A turntable step (sfmcal.synthetic.turntable_scene, ~7.5 degrees, 0.5 px): F, class
-    "turntable" with the lowest of the four F classes' GRIC; packed and unpacked unchanged."""
-    from pipeline.two_view import _pack, _unpack
+    "turntable" with the lowest of the four F classes' GRIC; cached and loaded back unchanged."""
+    from pipeline.layout import decode_product, encode_product
+    from pipeline.two_view import TwoViewResult
     from sfmcal.motion import F_CLASS_PARAMETERS
     from sfmcal.synthetic import turntable_scene
 
@@ -121,9 +121,9 @@ def test_two_view_class_is_chosen_by_gric_and_survives_the_cache():
     assert g.model == "F" and g.motion_class == "turntable"
     assert set(g.class_gric) == set(F_CLASS_PARAMETERS) and min(g.class_gric, key=g.class_gric.get) == "turntable"
     assert g.class_gric["general"] == pytest.approx(g.gric_F)  # the same criterion as the F/H choice
-    back = _unpack(_pack({(0, 1): g}))[(0, 1)]
+    back = decode_product(*encode_product(TwoViewResult({(0, 1): g}))).pairs[(0, 1)]
     assert back.motion_class == g.motion_class and back.class_gric == g.class_gric
-    assert np.array_equal(back.inliers, g.inliers)
+    assert np.array_equal(back.inliers, g.inliers) and np.array_equal(back.F, g.F) and back.sigma == g.sigma
 
 
 def _geom(model):
@@ -215,6 +215,14 @@ def test_too_few_linked_images_is_an_error():
 # ----------------------------------------------------------------------------- projective -> metric
 
 
+def replace_stages(monkeypatch, **stages):
+    """Run ``run_pipeline`` with these functions ``stage(ctx) -> None`` in place of the named stages of
+    :mod:`pipeline.run` (None: a stage that does nothing)."""
+    for name, fn in stages.items():
+        assert name in run_mod.STAGE_ORDER, name
+        monkeypatch.setattr(run_mod, f"{name}_stage", fn if fn is not None else (lambda ctx: None))
+
+
 def image_set(size, scale=(1.0, 1.0), n=5):
     w, h = size
     return ImageSet(names=[f"v{i}.png" for i in range(n)], colour=[], grey=[],
@@ -222,16 +230,20 @@ def image_set(size, scale=(1.0, 1.0), n=5):
                     scale=scale, file_hashes=["x"] * n)
 
 
+def scene_tracks(scene) -> Tracks:
+    """The Tracks of a synthetic scene: every observation of ``scene.tracks`` (n, m, 2), grey colours."""
+    n, m = scene.tracks.shape[:2]
+    seen = np.all(np.isfinite(scene.tracks), axis=-1)
+    return Tracks(np.arange(n), scene.tracks, np.where(seen, 0, -1), np.full((m, 3), 7, np.uint8))
+
+
 def fake_ctx(tmp_path, scene, scale=(1.0, 1.0), **config):
+    """A run's Context after the tracks stage, on a synthetic scene (working size ``scene.image_size``,
+    originals ``1 / scale`` times larger); the stages of :mod:`pipeline.run` take it from there."""
     n = len(scene.tracks)
-    ctx = SimpleNamespace(
-        out=OutputDir(tmp_path / "out"), config=PipelineConfig(**config), images=image_set(scene.image_size, scale, n),
-        tracks=SimpleNamespace(xy=scene.tracks, images=np.arange(n), colours=np.full((scene.tracks.shape[1], 3), 7, np.uint8)),
-        cached=[], summary={}, timings={"x": 1.0}, fingerprints={},
-    )
-    ctx.stage_fingerprint = lambda name, part: name
-    ctx.stage_rng = lambda name: np.random.default_rng(0)
-    return ctx
+    return run_mod.Context(image_dir=tmp_path, out=OutputDir(tmp_path / "out"), config=PipelineConfig(**config),
+                           images=image_set(scene.image_size, scale, n), tracks=scene_tracks(scene),
+                           timings={"x": 1.0})
 
 
 @pytest.fixture(scope="module")
@@ -244,9 +256,9 @@ def scene():
 @pytest.fixture(scope="module")
 def staged(scene, tmp_path_factory):
     ctx = fake_ctx(tmp_path_factory.mktemp("st"), scene, scale=(0.5, 0.5))
-    projective_stage.stage(ctx)
-    calibrate_stage.stage(ctx)
-    metric_stage.stage(ctx)
+    run_mod.projective_stage(ctx)
+    run_mod.calibrate_stage(ctx)
+    run_mod.metric_stage(ctx)
     return ctx
 
 
@@ -311,14 +323,13 @@ def test_calibration_error_reaches_the_cli_as_one_line(tmp_path, monkeypatch, ca
     def fake_upstream(ctx):  # fills what calibrate reads
         n, m = scene.tracks.shape[:2]
         X = np.c_[scene.points, np.ones(m)].T
-        ctx.tracks = SimpleNamespace(images=np.arange(n), xy=scene.tracks)
-        ctx.projective = SimpleNamespace(cameras=scene.cameras, points=X, registered=np.ones(n, bool),
-                                         inliers=np.all(np.isfinite(scene.tracks), axis=-1), reprojection_rms=0.3,
-                                         sigma=0.4, quasi_affine=True, unregistered={}, selected=np.arange(m))
+        ctx.tracks = scene_tracks(scene)
+        ctx.projective = ProjectiveResult(cameras=scene.cameras, points=X, registered=np.ones(n, bool),
+                                          inliers=np.all(np.isfinite(scene.tracks), axis=-1), reprojection_rms=0.3,
+                                          sigma=0.4, quasi_affine=True, unregistered={}, selected=np.arange(m))
 
-    for name in ("images", "features", "matching", "two_view", "tracks"):
-        monkeypatch.setitem(run_mod._REGISTERED, name, fake_images if name == "images" else (lambda ctx: None))
-    monkeypatch.setitem(run_mod._REGISTERED, "projective", fake_upstream)
+    replace_stages(monkeypatch, images=fake_images, features=None, matching=None, two_view=None, tracks=None,
+                   projective=fake_upstream)
 
     def refuse(*a, **k):
         raise CalibrationError("no plausible camera among 3 candidate planes at infinity")
@@ -344,10 +355,10 @@ def test_a_turntable_run_is_calibrated_under_stated_assumptions(tmp_path):
     K = centred_calibration(700.0, (640, 480))
     scene = turntable_scene(np.random.default_rng(3), 8, K, noise=0.5)
     ctx = fake_ctx(tmp_path / "a", scene, method="modulus-lm")
-    projective_stage.stage(ctx)
-    calibrate_stage.stage(ctx)
+    run_mod.projective_stage(ctx)
+    run_mod.calibrate_stage(ctx)
     assert ctx.calibration.extra["assumptions"] == list(ASSUMPTIONS)
-    metric_stage.stage(ctx)
+    run_mod.metric_stage(ctx)
     rec = ctx.metric.reconstruction
     assert rec.K[0, 0] == rec.K[1, 1] and rec.K[0, 1] == 0.0
     assert np.allclose(rec.K[:2, 2], [319.5, 239.5]) and abs(rec.K[0, 0] / 700.0 - 1) < 0.01
@@ -355,9 +366,9 @@ def test_a_turntable_run_is_calibrated_under_stated_assumptions(tmp_path):
     assert doc["assumptions"] == list(ASSUMPTIONS) and any("ASSUMING" in w for w in doc["warnings"])
     assert doc["stratified_failure"] and doc["config"]["critical_motion"] == "constrain"
     strict = fake_ctx(tmp_path / "b", scene, method="modulus-lm", critical_motion="fail")
-    projective_stage.stage(strict)
+    run_mod.projective_stage(strict)
     with pytest.raises(CalibrationError):
-        calibrate_stage.stage(strict)
+        run_mod.calibrate_stage(strict)
     with pytest.raises(SfmcalError) as e:
         PipelineConfig(critical_motion="guess")
     assert e.value.exit_code == 2
