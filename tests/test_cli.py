@@ -17,10 +17,11 @@ import pipeline.run as run_mod
 from pipeline.cli import main
 from pipeline.run import STAGE_ORDER, PipelineConfig, run_pipeline
 from sfmcal.errors import (
+    EXIT_CALIBRATION_FAILED,
     EXIT_INPUT,
-    EXIT_INTERNAL,
     EXIT_OUTPUT,
     EXIT_TOO_LITTLE_DATA,
+    CalibrationError,
     SfmcalError,
 )
 from test_images import copy_dataset_images, make_texture, write_views
@@ -36,16 +37,30 @@ def views_dir(tmp_path_factory) -> Path:
     return folder
 
 
-@pytest.fixture
-def registry(monkeypatch):
-    """An isolated stage registry in which the later stages are *not* available."""
-    monkeypatch.setattr(run_mod, "_REGISTERED", dict(run_mod._REGISTERED))
-    monkeypatch.setattr(run_mod, "PLANNED_MODULES", {s: f"pipeline._absent_{s}" for s in LATER})
-    return run_mod._REGISTERED
+class StageTable:
+    """The stages of :mod:`pipeline.run`, replaced by name for one test: ``stages["metric"] = fn``
+    runs ``fn(ctx)`` in place of ``run_mod.metric_stage``."""
+
+    def __init__(self, monkeypatch):
+        self.monkeypatch = monkeypatch
+
+    def __setitem__(self, name, fn):
+        assert name in STAGE_ORDER, name
+        self.monkeypatch.setattr(run_mod, f"{name}_stage", fn)
 
 
 @pytest.fixture
-def stub_stages(registry):
+def stages(monkeypatch):
+    """The run's stages, the real ones unless a test replaces one (:class:`StageTable`)."""
+    return StageTable(monkeypatch)
+
+
+def refuse_to_calibrate(ctx):
+    raise CalibrationError("no plausible camera (a stand-in calibrate stage)")
+
+
+@pytest.fixture
+def stub_stages(stages):
     """Every later stage present as a stub that counts its calls."""
     calls = {s: 0 for s in LATER}
 
@@ -58,7 +73,7 @@ def stub_stages(registry):
         return stage
 
     for s in LATER:
-        registry[s] = make(s)
+        stages[s] = make(s)
     return calls
 
 
@@ -113,7 +128,7 @@ def _unrelated(folder: Path) -> None:
     ],
     ids=["missing", "empty", "two-images", "corrupt", "sizes", "duplicates", "no-matches"],
 )
-def test_bad_input_one_line_and_exit_code(tmp_path, capsys, registry, make, code, words):
+def test_bad_input_one_line_and_exit_code(tmp_path, capsys, stages, make, code, words):
     folder = tmp_path / "imgs"
     if make is not None:
         make(folder)
@@ -124,7 +139,7 @@ def test_bad_input_one_line_and_exit_code(tmp_path, capsys, registry, make, code
         assert not (tmp_path / "out").exists()
 
 
-def test_existing_output_folder_refused_and_kept(tmp_path, capsys, views_dir, registry):
+def test_existing_output_folder_refused_and_kept(tmp_path, capsys, views_dir, stages):
     out = tmp_path / "out"
     out.mkdir()
     (out / "thesis.tex").write_text("do not lose me")
@@ -143,16 +158,19 @@ def test_usage_errors_exit_2(tmp_path, capsys):
 # ----------------------------------------------------------------------------- no pretended success
 
 
-def test_run_stops_after_matching_without_calibration(tmp_path, capsys, views_dir, registry):
+def test_a_run_that_cannot_calibrate_writes_no_calibration(tmp_path, capsys, views_dir, stub_stages, stages):
+    """A calibrate stage that fails: exit 7 with one line, no calibration.json, the earlier stages'
+    cache kept for the next run; --quiet prints nothing but the error."""
+    stages["calibrate"] = refuse_to_calibrate
     out = tmp_path / "out"
     rc, stdout, err = cli(capsys, "run", views_dir, "-o", out)
     line = assert_one_error_line(err)
-    assert rc == EXIT_INTERNAL and "not available" in line and "calibrate" in line
+    assert rc == EXIT_CALIBRATION_FAILED and "no plausible camera" in line
     assert not (out / "calibration.json").exists()
     assert (out / "cache" / "features.npz").is_file() and (out / "cache" / "matching.json").is_file()
     assert "matching: 3 of 3 pairs kept" in stdout
     rc, stdout, err = cli(capsys, "run", views_dir, "-o", out, "--overwrite", "--quiet")
-    assert rc == EXIT_INTERNAL and stdout == "" and len(err.strip().splitlines()) == 1
+    assert rc == EXIT_CALIBRATION_FAILED and stdout == "" and len(err.strip().splitlines()) == 1
 
 
 def test_all_stages_present_exit_0(tmp_path, capsys, views_dir, stub_stages):
@@ -162,11 +180,11 @@ def test_all_stages_present_exit_0(tmp_path, capsys, views_dir, stub_stages):
     assert json.loads((tmp_path / "out" / "calibration.json").read_text()) == {"stub": True}
 
 
-def test_internal_error_one_line_traceback_only_verbose(tmp_path, capsys, views_dir, stub_stages, registry):
+def test_internal_error_one_line_traceback_only_verbose(tmp_path, capsys, views_dir, stub_stages, stages):
     def boom(ctx):
         raise ValueError("bug in a stage")
 
-    registry["two_view"] = boom
+    stages["two_view"] = boom
     rc, _, err = cli(capsys, "run", views_dir, "-o", tmp_path / "a")
     line = assert_one_error_line(err)
     assert rc == 1 and "bug in a stage" in line and "--verbose" in line
@@ -174,7 +192,7 @@ def test_internal_error_one_line_traceback_only_verbose(tmp_path, capsys, views_
     assert rc == 1 and "Traceback" in err and err.strip().splitlines()[-1].startswith("sfmcal: error:")
 
 
-def test_interrupt_exit_130_nothing_half_written(tmp_path, capsys, views_dir, stub_stages, registry):
+def test_interrupt_exit_130_nothing_half_written(tmp_path, capsys, views_dir, stub_stages, stages):
     out = tmp_path / "out"
     rc, _, _ = cli(capsys, "run", views_dir, "-o", out)
     assert rc == 0
@@ -186,7 +204,7 @@ def test_interrupt_exit_130_nothing_half_written(tmp_path, capsys, views_dir, st
             f.write(b"ply\nformat binary_little_endian 1.0\n")
             raise KeyboardInterrupt
 
-    registry["export"] = interrupted_export
+    stages["export"] = interrupted_export
     rc, _, err = cli(capsys, "run", views_dir, "-o", out, "--overwrite")
     assert rc == 130 and len(err.strip().splitlines()) == 1 and "interrupted" in err
     assert not (out / "sparse.ply").exists()
@@ -194,7 +212,7 @@ def test_interrupt_exit_130_nothing_half_written(tmp_path, capsys, views_dir, st
     assert before == '{\n  "stub": true\n}\n' and (out / "calibration.json").read_text() == before
 
 
-def test_overwrite_keeps_user_file(tmp_path, capsys, views_dir, stub_stages):
+def test_overwrite_keeps_user_file(tmp_path, capsys, views_dir, stub_stages, stages):
     out = tmp_path / "out"
     assert cli(capsys, "run", views_dir, "-o", out)[0] == 0
     (out / "my_notes.txt").write_text("mine")
@@ -204,12 +222,9 @@ def test_overwrite_keeps_user_file(tmp_path, capsys, views_dir, stub_stages):
     # a rerun that stops early keeps the previous result whole (issue 12 item 5: the new products
     # replace the old ones only when complete), and still keeps the user's file
     previous = (out / "calibration.json").read_text()
-    stub_stages_missing = {s: f"pipeline._absent_{s}" for s in LATER}
-    for s in LATER:
-        run_mod._REGISTERED.pop(s)
-    assert run_mod.PLANNED_MODULES == stub_stages_missing
+    stages["calibrate"] = refuse_to_calibrate
     rc, _, err = cli(capsys, "run", views_dir, "-o", out, "--overwrite")
-    assert rc == EXIT_INTERNAL and "not available" in err
+    assert rc == EXIT_CALIBRATION_FAILED and "no plausible camera" in err
     assert (out / "calibration.json").read_text() == previous and (out / "my_notes.txt").read_text() == "mine"
 
 
@@ -245,12 +260,12 @@ def test_cache_skips_finished_stages_and_recomputes_on_change(tmp_path, monkeypa
     assert set(s4["timings"]) == set(STAGE_ORDER)
 
 
-def test_summary_attached_to_not_available_error(tmp_path, views_dir, registry):
-    with pytest.raises(SfmcalError) as e:
-        run_pipeline(views_dir, tmp_path / "o")
-    s = e.value.summary
+def test_summary_of_the_stages_that_ran(tmp_path, views_dir, stub_stages):
+    s = run_pipeline(views_dir, tmp_path / "o")
     assert s["images"] == ["view0.png", "view1.png", "view2.png"] and s["image_size"] == [640, 480]
-    assert s["pairs_matched"] == 3 and set(s["timings"]) == {"images", "features", "matching"}
+    assert s["pairs_matched"] == 3 and set(s["timings"]) == set(STAGE_ORDER)
+    assert s["pair_selection"] == "exhaustive" and len(s["features_per_image"]) == 3
+    assert "tracks" not in s and "points" not in s  # the stand-in stages made no tracks, no metric result
 
 
 def test_console_script_subprocess(tmp_path):
@@ -264,12 +279,9 @@ def test_console_script_subprocess(tmp_path):
 
 
 @pytest.mark.slow
-def test_fountain_three_images_through_matching(tmp_path, registry):
+def test_fountain_three_images_through_matching(tmp_path, stub_stages):
     imgs = copy_dataset_images("fountain-P11", ("0000.jpg", "0001.jpg", "0002.jpg"), tmp_path / "imgs")
-    with pytest.raises(SfmcalError) as e:
-        run_pipeline(imgs, tmp_path / "out", PipelineConfig(max_size=1024))
-    s = e.value.summary
-    assert e.value.exit_code == EXIT_INTERNAL
+    s = run_pipeline(imgs, tmp_path / "out", PipelineConfig(max_size=1024))
     assert s["image_size"] == [1024, 683] and s["pairs_matched"] == 3 and s["matches_total"] > 1000
 
 

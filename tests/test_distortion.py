@@ -10,17 +10,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-import pipeline.calibrate as calibrate_stage
-import pipeline.metric as metric_stage
-import pipeline.projective as projective_stage
+import pipeline.run as run_mod
 from pipeline.images import ImageSet
 from pipeline.layout import OutputDir
 from pipeline.run import PipelineConfig
+from pipeline.tracks import Tracks
 from sfmcal.bundle import project_with_jacobian
 from sfmcal.distortion import distort_normalised, distort_pixels, undistort_normalised, undistort_pixels
 from sfmcal.linalg import rotation_about_axis
@@ -107,12 +105,10 @@ def _ctx(tmp_path, xy, size, **config):
     n = len(xy)
     images = ImageSet(names=[f"v{i}.png" for i in range(n)], colour=[], grey=[], original_size=size, size=size,
                       scale=(1.0, 1.0), file_hashes=["x"] * n)
-    ctx = SimpleNamespace(out=OutputDir(tmp_path / "out"), config=PipelineConfig(**config), images=images,
-                          tracks=SimpleNamespace(xy=xy, images=np.arange(n), colours=np.full((xy.shape[1], 3), 7, np.uint8)),
-                          cached=[], summary={}, timings={}, fingerprints={}, extra={})
-    ctx.stage_fingerprint = lambda name, part: name
-    ctx.stage_rng = lambda name: np.random.default_rng(0)
-    return ctx
+    seen = np.all(np.isfinite(xy), axis=-1)
+    tracks = Tracks(np.arange(n), xy, np.where(seen, 0, -1), np.full((xy.shape[1], 3), 7, np.uint8))
+    return run_mod.Context(image_dir=tmp_path, out=OutputDir(tmp_path / "out"), config=PipelineConfig(**config),
+                           images=images, tracks=tracks)
 
 
 def test_outer_iteration_gives_the_self_calibration_straight_rays(tmp_path):
@@ -123,18 +119,19 @@ def test_outer_iteration_gives_the_self_calibration_straight_rays(tmp_path):
     rays, 14 px off), the final K within 1 px."""
     s, xy = _lens_scene(2, -0.05)
     ctx = _ctx(tmp_path, xy, s.image_size, mesh="none")
-    projective_stage.stage(ctx)
-    calibrate_stage.stage(ctx)
-    metric_stage.stage(ctx)
-    assert ctx.summary["camera_model"] == "radial"
-    first = ctx.extra["first_pass"]["calibration"].K
-    K_self = ctx.calibration.K
+    run_mod.projective_stage(ctx)
+    run_mod.calibrate_stage(ctx)
+    run_mod.metric_stage(ctx)
+    assert ctx.metric.camera_model == "radial"
+    first = ctx.calibration.K  # the calibrate stage's, on bent rays
+    K_self = ctx.metric.calibration.K  # the one the final adjustment started from
+    assert ctx.metric.projective is not ctx.projective
     pp = lambda K: float(np.hypot(*(K[:2, 2] / K[2, 2] - K_LENS[:2, 2])))  # noqa: E731
     assert pp(K_self) < 3.0 and pp(K_self) < pp(first)
     assert ctx.metric.reconstruction.camera_model == "radial"
     K = ctx.metric.K_working
     assert pp(K) < 1.0 and abs(K[0, 0] / K_LENS[0, 0] - 1) < 2e-3
-    doc = ctx.extra["distortion"]
+    doc = ctx.metric.distortion
     assert doc["model"] == "radial" and len(doc["outer_iterations"]) == 1
     assert abs(doc["k1"] + 0.05) < 4 * doc["sigma_k1"] + 1e-3
 

@@ -434,18 +434,14 @@ def test_poisson_depth_grows_with_points():
 
 # ----------------------------------------------------------------------- the export stage
 def test_export_stage_writes_every_product(tmp_path):
-    from types import SimpleNamespace
-
     rec = make_rec(seed=1, m_sphere=1500, planes=False, n_cams=8, unregistered=(), around=True)
     src = tmp_path / "images"
     src.mkdir()
     for name in rec.image_names:
         (src / name).write_bytes(b"not really a png " + name.encode())
     out = OutputDir(tmp_path / "out")
-    ctx = SimpleNamespace(metric=rec, out=out, config=SimpleNamespace(mesh="bpa"), summary={},
-                          exports=None, images=SimpleNamespace(folder=src), extra={})
-    export.stage(ctx)
-    assert ctx.exports == {"sparse_ply": "sparse.ply", "cameras_ply": "cameras.ply",
+    exports = export.export_reconstruction(out, rec, src, mesh="bpa")
+    assert exports.files == {"sparse_ply": "sparse.ply", "cameras_ply": "cameras.ply",
                            "colmap_model": "colmap/sparse/0", "colmap_images": "colmap/images",
                            "transforms_json": "transforms.json", "camera_yaml": "camera.yaml",
                            "mesh_ply": "mesh.ply", "mesh_obj": "mesh.obj"}
@@ -455,9 +451,9 @@ def test_export_stage_writes_every_product(tmp_path):
     for name in rec.image_names:  # links to the inputs, same bytes
         assert (out.path / "colmap/images" / name).read_bytes() == (src / name).read_bytes()
     # the stage scaled the reconstruction (COLMAP's normalisation) and exported the scaled one
-    scaled = ctx.metric
-    assert ctx.extra["units"]["units"] == "arbitrary" and ctx.summary["units"] == "arbitrary"
-    assert 5 < ctx.extra["units"]["camera_extent"] < 20  # COLMAP's "about 10 units"
+    scaled = exports.reconstruction
+    assert exports.units["units"] == "arbitrary"
+    assert 5 < exports.units["camera_extent"] < 20  # COLMAP's "about 10 units"
     np.testing.assert_allclose(scaled.reprojection_errors(), rec.reprojection_errors(), atol=1e-9)
     assert len(o3d.io.read_point_cloud(str(out.sparse_ply)).points) == rec.n_points
     np.testing.assert_allclose(np.asarray(o3d.io.read_point_cloud(str(out.sparse_ply)).points), scaled.points)
@@ -653,19 +649,13 @@ def test_small_mesh_components_are_dropped():
 
 
 def test_export_stage_skips_an_impossible_mesh(tmp_path, caplog):
-    from types import SimpleNamespace
-
     rec = make_rec(m_sphere=20, planes=False)
-    ctx = SimpleNamespace(metric=SimpleNamespace(reconstruction=rec), out=OutputDir(tmp_path / "o"),
-                          config=SimpleNamespace(mesh="poisson"), summary={}, exports=None, extra={})
     with caplog.at_level("WARNING", logger="sfmcal"):
-        export.stage(ctx)
-    assert "mesh_ply" not in ctx.exports and not (tmp_path / "o" / "mesh.ply").exists()
+        exports = export.export_reconstruction(OutputDir(tmp_path / "o"), rec, None, mesh="poisson")
+    assert "mesh_ply" not in exports.files and not (tmp_path / "o" / "mesh.ply").exists()
     assert "no mesh written" in caplog.text
     assert (tmp_path / "o" / "sparse.ply").exists() and (tmp_path / "o" / "transforms.json").exists()
     assert not (tmp_path / "o" / "colmap" / "images").exists()  # no input folder known: no links
-    with pytest.raises(SfmcalError):
-        export.stage(SimpleNamespace(metric=None, out=ctx.out, config=ctx.config, summary={}))
 
 
 # ----------------------------------------------------------------------- --undistort

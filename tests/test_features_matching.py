@@ -9,15 +9,14 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.features import extract_features, pack_features, rootsift, unpack_features
+from pipeline.features import extract_features, rootsift
 from pipeline.images import load_images
+from pipeline.layout import decode_product, encode_product
 from pipeline.matching import (
     check_connected,
     make_pairs,
     match_descriptors,
     match_pairs,
-    pack_matches,
-    unpack_matches,
 )
 from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
 from test_images import copy_dataset_images, write_views
@@ -71,9 +70,9 @@ def test_features_shapes_cap_and_colours(views):
     assert 100 < len(capped) <= 200  # the 200 strongest, one per location
     xi, yi = np.rint(f.keypoints).astype(int).T
     assert np.array_equal(f.colours, ims.colour[0][yi, xi])
-    back = unpack_features(pack_features(feats))
+    back = decode_product(*encode_product(feats))  # as the stage cache keeps them
     assert [len(b) for b in back] == [len(x) for x in feats]
-    assert np.array_equal(back[2].descriptors, feats[2].descriptors)
+    assert np.array_equal(back[2].descriptors, feats[2].descriptors) and back[2].descriptors.dtype == np.float32
 
 
 def test_matches_follow_the_known_warp(views):
@@ -149,9 +148,9 @@ def test_too_few_matches_dropped_and_connectivity(views, caplog):
     with pytest.raises(SfmcalError) as e:
         check_connected(4, {(0, 1): matches[(0, 1)]})
     assert e.value.exit_code == EXIT_TOO_LITTLE_DATA and "too few matches" in str(e.value)
-    back = unpack_matches(pack_matches(matches))
-    assert set(back) == set(matches) and all(np.array_equal(back[k], matches[k]) for k in matches)
-    assert unpack_matches(pack_matches({})) == {}
+    back = decode_product(*encode_product(matches))  # as the stage cache keeps them
+    assert list(back) == list(matches) and all(np.array_equal(back[k], matches[k]) for k in matches)
+    assert decode_product(*encode_product({})) == {}
 
 
 @pytest.mark.slow
@@ -184,6 +183,5 @@ def test_one_keypoint_per_location_with_its_size():
     # the size is the detector's at that location (the strongest orientation's)
     by_xy = {tuple(p): k.size for p, k in zip(raw_xy.astype(np.float64), raw)}
     assert all(by_xy[tuple(p)] == s for p, s in zip(f.keypoints[:200], f.sizes[:200]))
-    back = unpack_features(pack_features([f, f]))
+    back = decode_product(*encode_product([f, f]))
     assert np.array_equal(back[1].sizes, f.sizes)
-    assert np.all(np.isnan(unpack_features({k: v for k, v in pack_features([f]).items() if k != "sizes"})[0].sizes))

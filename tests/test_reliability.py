@@ -20,7 +20,6 @@ import tempfile
 import time
 import warnings
 from pathlib import Path
-from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -31,7 +30,7 @@ from pipeline.cli import main
 from pipeline.layout import LOCK_NAME, MANIFEST_NAME, OutputDir
 from sfmcal.errors import (EXIT_DEGENERATE, EXIT_INPUT, EXIT_OUTPUT, EXIT_TOO_LITTLE_DATA, EXIT_USAGE,
                            SfmcalError)
-from test_cli import LATER, cli, registry, stub_stages  # noqa: F401  (fixtures)
+from test_cli import LATER, cli, stages, stub_stages  # noqa: F401  (fixtures)
 from test_images import write_views
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -150,14 +149,18 @@ def test_item2_subprocess_overwrite_keeps_files_outside_and_the_users(tmp_path, 
 
 @pytest.mark.parametrize("method", ["kruppa-voting"])
 def test_item3_kruppa_candidates_survive_the_calibrate_stage_cache(tmp_path, method):
-    """The calibrate stage caches 5-D Kruppa candidates (was: reshape(-1, 3) -> ValueError, exit 1)."""
-    import pipeline.calibrate as calibrate_stage
+    """The calibrate stage caches 5-D Kruppa candidates (was: reshape(-1, 3) -> ValueError, exit 1),
+    and the whole result comes back from the cache as it was made: the candidates with their
+    manifolds (the cache once dropped them), the timings, the pairs, the motion classes."""
+    import pipeline.run as run_mod
+    from pipeline.projective import ProjectiveResult
     from test_pipeline_stages import fake_ctx
     from sfmcal.synthetic import random_scene
 
     scene = random_scene(np.random.default_rng(7), 5, n_points=150, noise=0.0)
     n, m = scene.tracks.shape[:2]
-    projective = SimpleNamespace(cameras=scene.cameras, points=np.c_[scene.points, np.ones(m)].T)
+    projective = ProjectiveResult(cameras=scene.cameras, points=np.c_[scene.points, np.ones(m)].T,
+                                  reprojection_rms=0.0, registered=np.ones(n, bool), selected=np.arange(m))
 
     def ctx_for(folder):
         ctx = fake_ctx(folder, scene, method=method)
@@ -166,25 +169,30 @@ def test_item3_kruppa_candidates_survive_the_calibrate_stage_cache(tmp_path, met
         return ctx
 
     first = ctx_for(tmp_path / "a")
-    calibrate_stage.stage(first)
+    run_mod.calibrate_stage(first)
     assert first.cached == [] and len(first.calibration.candidates) > 0
     assert np.asarray(first.calibration.candidates[0].point).shape == (5,)
     again = ctx_for(tmp_path / "b")
-    calibrate_stage.stage(again)  # from the cache
+    run_mod.calibrate_stage(again)  # from the cache
     assert again.cached == ["calibrate"]
-    assert np.array_equal(again.calibration.K, first.calibration.K)
-    assert [np.asarray(c.point).tolist() for c in again.calibration.candidates] == \
-        [np.asarray(c.point).tolist() for c in first.calibration.candidates]
+    a, b = again.calibration, first.calibration
+    assert np.array_equal(a.K, b.K) and np.array_equal(a.cameras, b.cameras, equal_nan=True)
+    assert [np.asarray(c.point).tolist() for c in a.candidates] == [np.asarray(c.point).tolist() for c in b.candidates]
+    assert [c.manifolds for c in a.candidates] == [c.manifolds for c in b.candidates]
+    assert any(len(c.manifolds) for c in a.candidates)
+    assert (a.timings, a.pairs, a.motion_classes, a.method) == (b.timings, b.pairs, b.motion_classes, b.method)
 
 
 def test_item3_candidate_points_of_every_dimension():
-    from pipeline.calibrate import _candidate_points
+    from pipeline.layout import decode_product, encode_product
     from sfmcal.calibrate import Candidate
 
-    c3 = [Candidate(np.arange(3.0), np.eye(3), 0.1, ()), Candidate(np.ones(3), np.eye(3), 0.2, ())]
-    c5 = [Candidate(np.arange(5.0), np.eye(3), 0.1, ())]
-    assert _candidate_points(c3).shape == (2, 3) and _candidate_points(c5).shape == (1, 5)
-    assert _candidate_points([]).shape == (0, 3)
+    c3 = [Candidate(np.arange(3.0), np.eye(3), 0.1, ((0, 1), (1, 2))), Candidate(np.ones(3), np.eye(3), 0.2, ())]
+    c5 = [Candidate(np.arange(5.0), np.eye(3), 0.1, ("refined", (0, 2)))]
+    for cands in (c3, c5, []):
+        back = decode_product(*encode_product(cands))
+        assert [(c.point.tolist(), c.K.tolist(), c.goodness, c.manifolds) for c in back] == \
+            [(c.point.tolist(), c.K.tolist(), c.goodness, c.manifolds) for c in cands]
 
 
 @pytest.mark.slow
@@ -218,13 +226,15 @@ def test_item4_corrupt_cache_entry_is_recomputed_with_one_warning(tmp_path, caps
     out = tmp_path / "out"
     assert cli(capsys, "run", views, "-o", out)[0] == 0
     npz = out / "cache" / "features.npz"
-    good = np.load(npz)["counts"].tolist()
+    with np.load(npz) as z:
+        good = {k: z[k] for k in z.files}
     damage(npz)
     rc, _, err = cli(capsys, "run", views, "-o", out, "--overwrite")
     warned = [ln for ln in err.strip().splitlines() if "cache/features.npz" in ln]
     assert rc == 0 and len(err.strip().splitlines()) == 1 and len(warned) == 1, err
     assert warned[0].startswith("sfmcal: warning: ") and "recomputing" in warned[0]
-    assert np.load(npz)["counts"].tolist() == good  # the entry was rewritten
+    with np.load(npz) as z:  # the entry was rewritten, the same
+        assert sorted(z.files) == sorted(good) and all(np.array_equal(z[k], good[k]) for k in good)
     rc, _, err = cli(capsys, "run", views, "-o", out, "--overwrite")
     assert rc == 0 and err == ""  # and is used again
 
@@ -256,7 +266,7 @@ def test_item5_failing_rerun_keeps_the_previous_result(tmp_path, views):
     assert (out / "cache" / "features.npz").is_file()  # the cache is kept, for the next run
 
 
-def test_item5_products_replace_the_old_ones_only_when_complete(tmp_path, capsys, stub_stages, registry, views):
+def test_item5_products_replace_the_old_ones_only_when_complete(tmp_path, capsys, stub_stages, stages, views):
     out = tmp_path / "out"
     files = previous_result(out)
     seen = {}
@@ -270,7 +280,7 @@ def test_item5_products_replace_the_old_ones_only_when_complete(tmp_path, capsys
             f.write("ply new\n")
         seen["after writing"] = (out / "calibration.json").read_text()
 
-    registry["metric"], registry["export"] = metric, export
+    stages["metric"], stages["export"] = metric, export
     assert cli(capsys, "run", views, "-o", out, "--overwrite")[0] == 0
     assert seen["mid"] == files and seen["after writing"] == files["calibration.json"]
     # complete: the new products are in, the previous one this run did not write is gone
@@ -282,7 +292,7 @@ def test_item5_products_replace_the_old_ones_only_when_complete(tmp_path, capsys
     assert no_leftovers(out)
 
 
-def test_item5_diagnosis_of_a_failed_check_is_kept(tmp_path, capsys, stub_stages, registry, views, monkeypatch):
+def test_item5_diagnosis_of_a_failed_check_is_kept(tmp_path, capsys, stub_stages, stages, views, monkeypatch):
     """A run that fails an acceptance check commits its diagnosis.json (and drops the previous
     calibration.json, which is no longer this folder's result)."""
     from sfmcal.errors import CalibrationError
@@ -297,7 +307,7 @@ def test_item5_diagnosis_of_a_failed_check_is_kept(tmp_path, capsys, stub_stages
         ctx.out.write_json(ctx.out.diagnosis_json, {"verified": False})
         raise CalibrationError("the result failed the check 'x'")
 
-    registry["metric"] = metric
+    stages["metric"] = metric
     monkeypatch.setattr(run_mod, "verify_result", failing_checks)
     rc, _, err = cli(capsys, "run", views, "-o", out, "--overwrite")
     assert rc == 7 and "failed the check" in err
@@ -326,7 +336,7 @@ def test_item6_parent_is_a_file_broken_symlink_and_a_users_cache_file(tmp_path, 
 
 @pytest.mark.parametrize("code, words", [(errno.ENOSPC, "disk is full"), (errno.EROFS, "read-only"),
                                          (errno.EACCES, "permission denied"), (errno.EDQUOT, "quota")])
-def test_item6_os_error_at_a_cache_write_is_exit_4(tmp_path, capsys, registry, views, monkeypatch, code, words):
+def test_item6_os_error_at_a_cache_write_is_exit_4(tmp_path, capsys, stages, views, monkeypatch, code, words):
     def failing_savez(*a, **k):
         raise OSError(code, os.strerror(code))
 
@@ -336,7 +346,7 @@ def test_item6_os_error_at_a_cache_write_is_exit_4(tmp_path, capsys, registry, v
     assert no_leftovers(tmp_path / "out")
 
 
-def test_item6_read_only_output_folder_is_exit_4(tmp_path, capsys, registry, views, monkeypatch):
+def test_item6_read_only_output_folder_is_exit_4(tmp_path, capsys, stages, views, monkeypatch):
     real_mkdir = Path.mkdir
 
     def ro_mkdir(self, *a, **k):

@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.layout import OutputDir
 from pipeline.reconstruction import MetricReconstruction
-from pipeline.report import clip_quads, intrinsics, manifold_grids, per_image_errors, stage, write_report
+from pipeline.report import clip_quads, intrinsics, manifold_grids, per_image_errors, write_report, write_run_report
 from sfmcal.calibrate import calibrate_cameras
 from sfmcal.projective import projective_reconstruction
 from sfmcal.synthetic import random_scene
@@ -142,13 +142,23 @@ def test_clip_quads_keeps_only_cells_inside_the_box():
     assert q[..., 0].min() == 1 and q[..., 0].max() == 3 and q[..., 1].min() == 1 and q[..., 1].max() == 2
 
 
+def run_context(out, rec, cal, cameras, k_std=None, units=None, motion_classes=None):
+    """What :func:`write_run_report` reads of a run's Context, for a reconstruction ``rec`` made
+    without a run: the metric stage's result (its calibration ``cal`` and projective ``cameras``),
+    the exports' units, the two-view motion classes, K_std, the timings."""
+    ns = types.SimpleNamespace
+    return ns(out=out, metric=ns(reconstruction=rec, calibration=cal, projective=ns(cameras=cameras)),
+              exports=None if units is None else ns(units=units, reconstruction=rec),
+              two_view=None if motion_classes is None else ns(motion_classes=motion_classes),
+              images=ns(K_to_original=None), checks=None, k_std=k_std, timings={"images": 0.1})
+
+
 def test_stage_writes_report_into_the_output_folder(tmp_path, scene):
     sc, pr, cal, rec = scene
     out = OutputDir(tmp_path / "out")
-    ctx = types.SimpleNamespace(metric=rec, calibration=cal, projective=types.SimpleNamespace(cameras=pr.cameras),
-                                timings={"images": 0.1}, out=out, summary={})
-    stage(ctx)
-    assert out.owns(out.report_html) and ctx.summary["report"] == "report.html"
+    ctx = run_context(out, rec, cal, pr.cameras)
+    path = write_run_report(ctx)
+    assert out.owns(out.report_html) and path == out.report_html
     page = _parse(out.report_html)
     # tables: K, the motion (the calibration's rotation-axis spread), the per-image errors, ...
     assert len(page.imgs) == 3 and page.tables[1][1][0].startswith("rotation axis spread")
@@ -208,10 +218,9 @@ def test_report_shows_sigma_motion_scale_bar_and_links_every_file(tmp_path, scen
              "sigma_px": 0.32, "pp_over_f": 0.89}
     units = {"units": "metres", "description": "metres: the distance between the camera centres of v0.png and "
                                                "v1.png was given as 2 m"}
-    ctx = types.SimpleNamespace(metric=rec, calibration=c2, projective=types.SimpleNamespace(cameras=pr.cameras),
-                                timings={"images": 0.1}, out=out, summary={"motion_classes": {"general": 9, "pure rotation": 1}},
-                                extra={"K_std": k_std, "units": units})
-    stage(ctx)
+    ctx = run_context(out, rec, c2, pr.cameras, k_std=k_std, units=units,
+                      motion_classes={"general": 9, "pure rotation": 1})
+    write_run_report(ctx)
     text = out.report_html.read_text(encoding="utf-8")
     page = _parse(out.report_html)
     k_table = page.tables[0]
