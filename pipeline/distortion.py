@@ -108,6 +108,26 @@ def fit_lens(calibration: CalibrationResult, projective: ProjectiveResult, track
             doc = _document(model, ba, None, None, calibration, tracks, images, config)
             return LensResult(ba, reg, model, None, cal, proj, doc)
         K0, k0 = ba.K, (ba.k1, ba.k2)
+    ba, reg, cal, proj, outer = _outer_iterations(ba, reg, cal, proj, model, K0, k0, tracks, images, config,
+                                                  refine_skew)
+    log.info(f"lens: {model}, k1 {ba.k1:.5f}, k2 {ba.k2:.5f}; self-calibration redone on the undistorted tracks "
+             f"({len(outer)} outer iteration)")
+    doc = _document(model, ba, selection, outer, calibration, tracks, images, config)
+    if selection is not None:  # the robust pinhole adjustment the test started from, for comparison
+        doc["K_pinhole_working"] = np.asarray(K_pinhole, float).tolist()
+    return LensResult(ba, reg, model, selection, cal, proj, doc)
+
+
+def _outer_iterations(ba: BundleResult, reg: np.ndarray, cal: CalibrationResult, proj: ProjectiveResult,
+                      model: str, K0: np.ndarray, k0: tuple[float, float], tracks: Tracks, images: ImageSet,
+                      config: LensSettings, refine_skew: bool
+                      ) -> tuple[BundleResult, np.ndarray, CalibrationResult, ProjectiveResult, list[dict]]:
+    """Step 2 of the module docstring, ``OUTER_ITERATIONS`` times: the tracks undistorted with (K0, k0),
+    the projective reconstruction and the self-calibration redone on them, the metric adjustment with
+    ``model`` started from that. Returns ``(ba, reg, cal, proj, outer)``: the last adjustment and what it
+    started from (those given if the first self-calibration on straight rays failed), and the document
+    of each iteration."""
+    xy, scales = tracks.xy, tracks.scale
     f1, f2 = CAMERA_MODELS[model]
     outer = []
     for it in range(OUTER_ITERATIONS):
@@ -128,12 +148,7 @@ def fit_lens(calibration: CalibrationResult, projective: ProjectiveResult, track
                       "projective_rms_px": float(proj2.reprojection_rms), "k_after": [ba2.k1, ba2.k2]})
         ba, reg, cal, proj = ba2, reg2, cal2, proj2
         K0, k0 = ba.K, (ba.k1, ba.k2)
-    log.info(f"lens: {model}, k1 {ba.k1:.5f}, k2 {ba.k2:.5f}; self-calibration redone on the undistorted tracks "
-             f"({len(outer)} outer iteration)")
-    doc = _document(model, ba, selection, outer, calibration, tracks, images, config)
-    if selection is not None:  # the robust pinhole adjustment the test started from, for comparison
-        doc["K_pinhole_working"] = np.asarray(K_pinhole, float).tolist()
-    return LensResult(ba, reg, model, selection, cal, proj, doc)
+    return ba, reg, cal, proj, outer
 
 
 def max_displacement(K: np.ndarray, k1: float, k2: float, size) -> float:

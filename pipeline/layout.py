@@ -41,8 +41,8 @@ The stage cache stores each stage's product, a dataclass (or a list of them), fi
 :func:`decode_product`): its arrays go to the npz, everything else to the JSON, and loading rebuilds
 the same dataclasses with the same values, dtypes and types (bit for bit). The key of an entry is
 derived, never versioned by hand: :func:`code_fingerprint` hashes the source of the stage's module,
-of the modules it uses, and of the modules defining the product's dataclasses, with the product's
-field names and types; the run chains it with the inputs and the settings
+of the modules of sfmcal it uses (directly or through others), and of the modules defining the
+product's dataclasses, with the product's field names and types; the run chains it with the inputs and the settings
 (:meth:`pipeline.run.Context.stage_fingerprint`).
 """
 
@@ -326,19 +326,26 @@ def _module_source(name: str) -> str:
 
 
 def _modules_used(module: types.ModuleType) -> set[str]:
-    """The modules of sfmcal that ``module`` uses directly: those it imports, and those defining the
-    functions and classes it imports by name."""
-    used = set()
-    for value in vars(module).values():
-        name = value.__name__ if isinstance(value, types.ModuleType) else getattr(value, "__module__", None)
-        if isinstance(name, str) and name.split(".")[0] in _PRODUCT_PACKAGES and name in sys.modules:
-            used.add(name)
+    """The modules of sfmcal (``pipeline.*``, ``sfmcal.*``) that ``module`` uses: those it imports at its top and
+    those defining the functions and classes it imports by name, and theirs in turn (the closure;
+    ``module`` included)."""
+    used: set[str] = set()
+    todo = [module.__name__]
+    while todo:
+        name = todo.pop()
+        if name in used:
+            continue
+        used.add(name)
+        for value in vars(sys.modules[name]).values():
+            dep = value.__name__ if isinstance(value, types.ModuleType) else getattr(value, "__module__", None)
+            if isinstance(dep, str) and dep.split(".")[0] in _PRODUCT_PACKAGES and dep in sys.modules:
+                todo.append(dep)
     return used
 
 
 def code_fingerprint(module: str, product_type: Any) -> str:
     """SHA-256 hex of what decides a stage's product besides its inputs and settings: the source of
-    the stage's module ``module`` and of the modules it uses directly (:func:`_modules_used`), and,
+    the stage's module ``module`` and of every module of sfmcal it uses (:func:`_modules_used`), and,
     for every dataclass reachable from the annotation ``product_type`` (e.g. ``list[Features]``),
     its module's source and its field names and annotations. Editing any of them changes the key of
     the stage's cache entry and of every stage after it (the keys are chained), so no version number

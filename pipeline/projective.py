@@ -35,7 +35,7 @@ log = get_logger("projective")
 MIN_REGISTERED = 3
 
 __all__ = ["F_THRESHOLD_PX", "MAX_TRACKS", "MIN_PER_IMAGE", "MIN_REGISTERED", "ProjectiveResult",
-           "projective_reconstruction", "reconstruct", "select_tracks"]
+           "reconstruct", "reconstruct_projective", "select_tracks"]
 
 
 def _describe_unregistered(rec: ProjectiveReconstruction, names: list[str] | None) -> str:
@@ -80,7 +80,7 @@ class ProjectiveResult(ProjectiveReconstruction):
         return cls(**{f.name: getattr(rec, f.name) for f in fields(rec)}, selected=np.asarray(selected))
 
 
-def projective_reconstruction(tracks: Tracks, images: ImageSet, cache: StageCache,
+def reconstruct_projective(tracks: Tracks, images: ImageSet, cache: StageCache,
                               rng: np.random.Generator) -> ProjectiveResult:
     """The projective stage: :func:`reconstruct` of ``tracks.xy`` (from ``cache`` when it holds it),
     with ``rng`` (working pixels; images: for the size and the names)."""

@@ -92,15 +92,15 @@ def two_view_stage(ctx: Context) -> None:
 def tracks_stage(ctx: Context) -> None:
     """Tracks from the inlier matches of the F pairs (cheap, not cached)."""
     ctx.stage_fingerprint("tracks", {"min_views": tracks.MIN_VIEWS})
-    ctx.tracks = tracks.tracks_of(ctx.features, ctx.matches, ctx.two_view, ctx.images.names)
+    ctx.tracks = tracks.link_tracks(ctx.features, ctx.matches, ctx.two_view, ctx.images.names)
 
 
 def projective_stage(ctx: Context) -> None:
     """All cameras in one projective basis; cached as ``cache/projective.*``."""
     settings = {"max": projective.MAX_TRACKS, "min_img": projective.MIN_PER_IMAGE,
                 "threshold": projective.F_THRESHOLD_PX, "seed": ctx.config.seed}
-    ctx.projective = projective.projective_reconstruction(ctx.tracks, ctx.images, ctx.cache("projective", settings),
-                                                          ctx.stage_rng("projective"))
+    ctx.projective = projective.reconstruct_projective(ctx.tracks, ctx.images, ctx.cache("projective", settings),
+                                                       ctx.stage_rng("projective"))
 
 
 def calibrate_stage(ctx: Context) -> None:
@@ -216,9 +216,10 @@ def _timed(ctx: Context, name: str, stage: Callable[[Context], None]) -> None:
     log.debug(f"stage {name}: {ctx.timings[name]:.2f} s" + (" (cached)" if name in ctx.cached else ""))
 
 
-def _run_stages(ctx: Context) -> None:
-    """The stages in order (the module docstring); the acceptance checks and calibration.json
-    after the metric stage, calibration.json again after the export (with its seconds)."""
+def run_through_tracks(ctx: Context) -> None:
+    """The stages images, features, matching, two_view and tracks on ``ctx`` (each timed into
+    ``ctx.timings``); the output folder is opened once the images are known to be valid. The start
+    of every run, and all an experiment on the tracks of a set needs."""
     _timed(ctx, "images", images_stage)
     # the inputs are valid: only now create the folder and take its lock (the previous products
     # stay until this run's are complete)
@@ -227,6 +228,12 @@ def _run_stages(ctx: Context) -> None:
     _timed(ctx, "matching", matching_stage)
     _timed(ctx, "two_view", two_view_stage)
     _timed(ctx, "tracks", tracks_stage)
+
+
+def _run_stages(ctx: Context) -> None:
+    """The stages in order (the module docstring); the acceptance checks and calibration.json
+    after the metric stage, calibration.json again after the export (with its seconds)."""
+    run_through_tracks(ctx)
     _timed(ctx, "projective", projective_stage)
     _timed(ctx, "calibrate", calibrate_stage)
     _timed(ctx, "metric", metric_stage)

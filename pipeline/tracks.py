@@ -150,7 +150,7 @@ def pair_inlier_matches(matches: dict[tuple[int, int], np.ndarray],
     return {k: matches[k][g.inliers] for k, g in two_view.items() if g.model == "F" and k in matches}
 
 
-def tracks_of(features: list[Features], matches: Matches, two_view: TwoViewResult, names: list[str]) -> Tracks:
+def link_tracks(features: list[Features], matches: Matches, two_view: TwoViewResult, names: list[str]) -> Tracks:
     """The tracks stage: :func:`tracks_from_matches` of the inlier matches of the F pairs
     (:func:`pair_inlier_matches`). names: (n,) image names, for the messages."""
     tr = tracks_from_matches(features, pair_inlier_matches(matches.matches, two_view.pairs), names)

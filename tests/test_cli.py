@@ -315,9 +315,9 @@ def test_config_rejects_unknown_method_and_mesh():
 def test_stage_rng_is_per_stage_and_reproducible(tmp_path):
     from pipeline.layout import OutputDir
 
-    ctx = run_mod.Context(tmp_path, OutputDir(tmp_path / "o"), PipelineConfig(seed=4), np.random.default_rng(4))
+    ctx = run_mod.Context(tmp_path, OutputDir(tmp_path / "o"), PipelineConfig(seed=4))
     a = ctx.stage_rng("calibrate").random(3)
     assert np.array_equal(a, ctx.stage_rng("calibrate").random(3))
     assert not np.array_equal(a, ctx.stage_rng("metric").random(3))
-    ctx5 = run_mod.Context(tmp_path, OutputDir(tmp_path / "o"), PipelineConfig(seed=5), np.random.default_rng(5))
+    ctx5 = run_mod.Context(tmp_path, OutputDir(tmp_path / "o"), PipelineConfig(seed=5))
     assert not np.array_equal(a, ctx5.stage_rng("calibrate").random(3))

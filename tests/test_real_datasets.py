@@ -79,17 +79,13 @@ def test_castle_K_does_not_depend_on_the_bootstrap_focal_length(tmp_path):
     if not (DATASETS / "castle-P19").is_dir():
         pytest.skip("../shared/datasets not present")
     from pipeline.layout import OutputDir
-    from pipeline.run import Context, resolve_stage
+    from pipeline.run import Context, run_through_tracks
     from sfmcal.calibrate import calibrate_tracks
     from sfmcal.incremental import DEFAULT_FOCAL_FACTOR
 
     out = OutputDir(tmp_path / "stages", overwrite=True)
-    ctx = Context(image_dir=DATASETS / "castle-P19" / "images", out=out, config=PipelineConfig(mesh="none"),
-                  rng=np.random.default_rng(0))
-    for name in ("images", "features", "matching", "two_view", "tracks"):
-        resolve_stage(name)(ctx)
-        if name == "images":
-            out.open()
+    ctx = Context(image_dir=DATASETS / "castle-P19" / "images", out=out, config=PipelineConfig(mesh="none"))
+    run_through_tracks(ctx)
     size = ctx.images.size
     Ks = [calibrate_tracks(ctx.tracks.xy, size, bootstrap_focal=f * DEFAULT_FOCAL_FACTOR * max(size),
                            critical_motion="constrain").K for f in (0.6, 1.6)]

@@ -17,18 +17,14 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.layout import OutputDir
-from pipeline.run import Context, PipelineConfig, resolve_stage
+from pipeline.run import Context, PipelineConfig, run_through_tracks
 
 
 def tracks_of(dataset: Path, out: Path) -> Context:
     """The pipeline's Context after its tracks stage on ``dataset/images`` (cached under ``out``)."""
     od = OutputDir(out, overwrite=True)
-    ctx = Context(image_dir=Path(dataset) / "images", out=od, config=PipelineConfig(mesh="none"),
-                  rng=np.random.default_rng(0))
-    for name in ("images", "features", "matching", "two_view", "tracks"):
-        resolve_stage(name)(ctx)
-        if name == "images":
-            od.open()
+    ctx = Context(image_dir=Path(dataset) / "images", out=od, config=PipelineConfig(mesh="none"))
+    run_through_tracks(ctx)
     return ctx
 
 
