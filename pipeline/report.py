@@ -28,6 +28,7 @@ import html
 import io
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,7 @@ from pipeline.context import Context
 from pipeline.writers import Opener, atomic_open, camera_frusta
 from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
+from sfmcal.results import CalibrationResult
 from sfmcal.manifolds import ModulusManifold
 from sfmcal.motion import normalising_transform
 
@@ -115,12 +117,12 @@ def intrinsics(K: np.ndarray | None, k1: float = 0.0) -> dict[str, float]:
 
 
 # ------------------------------------------------------------------------------ sections
-def _k_section(rec: MetricReconstruction, calibration, k_std: dict | None = None) -> str:
+def _k_section(rec: MetricReconstruction, calibration: CalibrationResult, k_std: dict | None = None) -> str:
     # the reconstruction's copy is in the pixels of the images as given; the calibrator's may be
     # in those of the downscaled working images
     K_self = rec.K_self_calibration
     if K_self is None:
-        K_self = getattr(calibration, "K_self_calibration", None)
+        K_self = calibration.K_self_calibration
     before = intrinsics(K_self, 0.0)          # the self-calibration has no distortion term
     after = intrinsics(rec.K, rec.radial_k1)
     rows = []
@@ -134,7 +136,7 @@ def _k_section(rec: MetricReconstruction, calibration, k_std: dict | None = None
             sd = k_std.get(key)
             row.append("±" + _num(sd, ".2g" if key == "k1" else ".3f") if sd is not None else "held")
         rows.append(row)
-    method = getattr(calibration, "method", "")
+    method = calibration.method
     sigma_note = ""
     if k_std is not None:
         sigma_note = (f" <b>±1σ</b>: from the metric bundle adjustment's covariance (poses and points marginalised), "
@@ -243,12 +245,12 @@ def _reprojection_section(rec: MetricReconstruction) -> str:
             + "</div></div>")
 
 
-def _pair_triple(calibration, n_views: int, registered: np.ndarray) -> list[tuple[int, int]]:
+def _pair_triple(calibration: CalibrationResult, n_views: int, registered: np.ndarray) -> list[tuple[int, int]]:
     """Three pairs of three views: those of the best candidate when it came from a triple of
     pairwise manifolds that span three views, else the first three registered views."""
-    cands = getattr(calibration, "candidates", None) or []
+    cands = calibration.candidates
     for c in cands[:1]:
-        pairs = [tuple(int(v) for v in p) for p in getattr(c, "manifolds", ())
+        pairs = [tuple(int(v) for v in p) for p in c.manifolds
                  if isinstance(p, tuple) and len(p) == 2 and all(isinstance(v, (int, np.integer)) for v in p)]
         if len(pairs) == 3:
             return pairs
@@ -281,10 +283,11 @@ def manifold_grids(cameras: np.ndarray, pairs: list[tuple[int, int]], image_size
     return [ModulusManifold(P[i], P[j]).grid(n, n) for i, j in pairs]
 
 
-def _manifold_section(rec: MetricReconstruction, calibration, projective_cameras) -> str:
+def _manifold_section(rec: MetricReconstruction, calibration: CalibrationResult,
+                      projective_cameras: np.ndarray | None) -> str:
     if projective_cameras is not None:
         cams = np.asarray(projective_cameras, float)
-        point = np.asarray(getattr(calibration, "plane_at_infinity", np.full(3, np.nan)), float)
+        point = np.asarray(calibration.plane_at_infinity, float)
         frame = "the projective basis of the reconstruction"
     else:  # the metric frame is a projective basis too, with the plane at infinity at a = 0
         cams = rec.camera_matrices()
@@ -453,8 +456,9 @@ def _checks_section(checks: list | None) -> str:
             + "<p>How each limit is derived: docs/CHECKS.md.</p>")
 
 
-def _candidates_section(calibration, K_to_original=None) -> str:
-    cands = list(getattr(calibration, "candidates", None) or [])
+def _candidates_section(calibration: CalibrationResult,
+                        K_to_original: Callable[[np.ndarray], np.ndarray] | None = None) -> str:
+    cands = list(calibration.candidates)
     head = "<h2>Candidate planes at infinity</h2>"
     if not cands:
         return head + '<p class="note">No candidates recorded.</p>'
@@ -463,7 +467,7 @@ def _candidates_section(calibration, K_to_original=None) -> str:
         p = np.asarray(c.point, float).reshape(-1)
         k = intrinsics(K_to_original(c.K) if K_to_original is not None and np.all(np.isfinite(c.K)) else c.K)
         src = ", ".join(f"{m[0]}–{m[1]}" if isinstance(m, tuple) and len(m) == 2 else str(m)
-                        for m in getattr(c, "manifolds", ()))
+                        for m in c.manifolds)
         rows.append(["(" + ", ".join(_num(v, ".4g") for v in p) + ")", _num(c.goodness, ".4g"),
                      _num(k["fx"], ".1f"), _num(k["fy"], ".1f"), _num(k["cx"], ".1f"), _num(k["cy"], ".1f"),
                      _esc(src)])
@@ -477,9 +481,10 @@ def _candidates_section(calibration, K_to_original=None) -> str:
 
 
 # ------------------------------------------------------------------------------ public
-def render_report(rec: MetricReconstruction, calibration, timings: dict | None = None,
+def render_report(rec: MetricReconstruction, calibration: CalibrationResult, timings: dict | None = None,
                   projective_cameras: np.ndarray | None = None, title: str = "sfmcal report",
-                  K_to_original=None, checks: list | None = None, k_std: dict | None = None,
+                  K_to_original: Callable[[np.ndarray], np.ndarray] | None = None, checks: list | None = None,
+                  k_std: dict | None = None,
                   motion: dict | None = None, files: list[str] | None = None, units: dict | None = None) -> str:
     """The report page as one HTML string (see the module docstring for its sections).
 
@@ -520,9 +525,10 @@ def render_report(rec: MetricReconstruction, calibration, timings: dict | None =
             + "</body></html>\n")
 
 
-def write_report(path: str | os.PathLike, rec: MetricReconstruction, calibration, timings: dict,
+def write_report(path: str | os.PathLike, rec: MetricReconstruction, calibration: CalibrationResult, timings: dict,
                  projective_cameras: np.ndarray | None = None, opener: Opener | None = None,
-                 K_to_original=None, checks: list | None = None, **sections) -> Path:
+                 K_to_original: Callable[[np.ndarray], np.ndarray] | None = None, checks: list | None = None,
+                 **sections: Any) -> Path:
     """Write :func:`render_report` to ``path`` atomically (``opener``: see
     :data:`pipeline.export.Opener`; default a temporary file renamed into place); ``sections``: the
     keyword arguments k_std, motion, files, units of :func:`render_report`. Returns the path."""
