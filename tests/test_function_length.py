@@ -22,7 +22,6 @@ REASON = re.compile(r"long function:\s*\S", re.IGNORECASE)
 
 #: (file, qualified name) -> who is splitting it (issue 15, item 5); delete an entry once split
 BEING_SPLIT = {
-    ("pipeline/images.py", "load_images"): "engineer A (issue15-typed)",
     ("sfmcal/calibrate.py", "calibrate_cameras"): "engineer B (issue15-errors)",
     ("sfmcal/calibrate.py", "calibrate_tracks"): "engineer B (issue15-errors)",
     ("sfmcal/kruppa_direct.py", "kruppa_self_calibration"): "engineer B (issue15-errors)",
