@@ -54,7 +54,8 @@ class SfmcalRun:
 
     K, K_self_calibration: (3, 3), the images as given; names (m,), R (m, 3, 3) world-to-camera,
     t (m, 3): the registered images' poses (None if the COLMAP export is missing); seconds: wall
-    time of :func:`run_pipeline`; timings: {stage: seconds}; assumptions: what K was assumed,
+    time of :func:`run_pipeline`; cpu_seconds: its CPU time, the worker processes' included (those
+    that ended within it); timings: {stage: seconds}; assumptions: what K was assumed,
     not calibrated (calibration.json's ``assumptions``; [] normally)."""
 
     K: np.ndarray
@@ -65,6 +66,7 @@ class SfmcalRun:
     seconds: float
     timings: dict = field(default_factory=dict)
     assumptions: list = field(default_factory=list)
+    cpu_seconds: float = float("nan")
 
 
 def run_sfmcal(images_dir: str | Path, out_dir: str | Path, config: PipelineConfig,
@@ -72,9 +74,9 @@ def run_sfmcal(images_dir: str | Path, out_dir: str | Path, config: PipelineConf
     """Run the pipeline on ``images_dir`` into ``out_dir``; read K from ``calibration.json`` and
     the poses from ``colmap/``. Raises whatever :func:`run_pipeline` raises."""
     out_dir = Path(out_dir)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_seconds()
     summary = run_pipeline(images_dir, out_dir, config, overwrite=overwrite)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
     cal_path = out_dir / "calibration.json"
     if not cal_path.is_file():
         raise SfmcalError(f"the sfmcal run wrote no {cal_path}; this is a bug, please report it", EXIT_INTERNAL)
@@ -85,7 +87,13 @@ def run_sfmcal(images_dir: str | Path, out_dir: str | Path, config: PipelineConf
     if (out_dir / "colmap").is_dir():
         _, names, R, t, _ = read_colmap_model(out_dir / "colmap")
     timings = dict(summary.get("timings") or doc.get("seconds") or {})
-    return SfmcalRun(K, K_self, names, R, t, seconds, timings, list(doc.get("assumptions") or []))
+    return SfmcalRun(K, K_self, names, R, t, seconds, timings, list(doc.get("assumptions") or []), cpu)
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU seconds of this process and of its children that have been waited for."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def _failure(err: BaseException) -> dict:
@@ -141,7 +149,7 @@ def bench_rows(datasets: list[str | Path], out: str | Path, configs: list[str] =
         else:
             est = {"K": run.K, "names": run.names, "R": run.R, "t": run.t}
             emit({**base, "tool": "sfmcal", "config": label, **compare(est, gt),
-                  "seconds": run.seconds, "timings": run.timings, "K": run.K.tolist(), **assumed(run)})
+                  "seconds": run.seconds, "cpu_seconds": run.cpu_seconds, "timings": run.timings, "K": run.K.tolist(), **assumed(run)})
             if run.K_self_calibration is not None:
                 self_s = sum(float(v) for k, v in run.timings.items() if k in SELF_CALIBRATION_STAGES)
                 row = {**base, "tool": "sfmcal", "config": "self-calibration",
@@ -188,24 +196,32 @@ def method_label(row: dict) -> str:
 
 
 def markdown_table(rows: list[dict]) -> str:
-    """The rows as a markdown table; a failed run shows ``failed (exit N): message``."""
+    """The rows as a markdown table; a failed run shows ``failed (exit N): message``. "× pycolmap"
+    is a run's wall time over pycolmap default's on the same dataset (issue 14's measure: the runs
+    are made one after the other on one machine)."""
     lines = ["| dataset | method | focal err % (fx / fy) | pp err px | Frobenius | "
-             "centre err median (rel. to extent) | rot err ° median / max | registered | seconds |",
-             "|" + "---|" * 9]
+             "centre err median (rel. to extent) | rot err ° median / max | registered | seconds | CPU s | "
+             "× pycolmap default |",
+             "|" + "---|" * 11]
+    peer_wall = {r["dataset"]: r.get("seconds") for r in rows
+                 if r["tool"] == "pycolmap" and r["config"] == "default" and "error" not in r}
     for r in rows:
         head = f"| {r['dataset']} | {method_label(r)} |"
         if "error" in r:
             msg = r["error"].replace("|", "\\|")
-            lines.append(f"{head} **failed** (exit {r.get('exit_code', '?')}): {msg} | | | | | | |")
+            lines.append(f"{head} **failed** (exit {r.get('exit_code', '?')}): {msg} | | | | | | | | |")
             continue
         reg = "–" if r.get("registered") is None else f"{r['registered']}/{r['total']}"
         centre = ("–" if r.get("center_error_median") is None else
                   f"{_f(r['center_error_median'], '.4f')} ({_f(r['center_error_relative_median'], '.2e')})")
         rot = ("–" if r.get("rotation_error_median_deg") is None else
                f"{_f(r['rotation_error_median_deg'], '.3f')} / {_f(r['rotation_error_max_deg'], '.3f')}")
+        base = peer_wall.get(r["dataset"])
+        ratio = r["seconds"] / base if r.get("seconds") is not None and base else None
         lines.append(f"{head} {_f(r['focal_error_percent'], '.3f')} ({_f(r['fx_error_percent'], '.3f')} / "
                      f"{_f(r['fy_error_percent'], '.3f')}) | {_f(r['principal_point_error_px'], '.2f')} | "
-                     f"{_f(r['frobenius_error'], '.5f')} | {centre} | {rot} | {reg} | {_f(r.get('seconds'), '.1f')} |")
+                     f"{_f(r['frobenius_error'], '.5f')} | {centre} | {rot} | {reg} | {_f(r.get('seconds'), '.1f')} | "
+                     f"{_f(r.get('cpu_seconds'), '.1f')} | {_f(ratio, '.2f')} |")
     return "\n".join(lines) + "\n"
 
 

@@ -115,6 +115,10 @@ def test_bench_rows_have_the_hand_made_numbers(dataset, tmp_path, monkeypatch):
     assert selfcal["registered"] is None and selfcal["center_error_median"] is None
     assert peer["focal_error_percent"] == pytest.approx(0.5) and peer["registered"] == 4
     assert peer["seconds"] == 12.5 and peer["center_error_max"] == pytest.approx(0.0, abs=1e-9)
+    assert final["cpu_seconds"] >= 0
+    # the last column: each run's wall time over pycolmap default's on the same dataset
+    ratios = [ln.rstrip(" |").rsplit("|", 1)[1].strip() for ln in bench.markdown_table(rows).splitlines()[2:]]
+    assert ratios == [f"{final['seconds'] / 12.5:.2f}", f"{3.5 / 12.5:.2f}", "1.00", "1.60"]
 
 
 def test_cli_writes_json_md_png_and_records_a_failed_run(dataset, tmp_path, monkeypatch):
@@ -132,7 +136,7 @@ def test_cli_writes_json_md_png_and_records_a_failed_run(dataset, tmp_path, monk
     assert rows[2]["focal_error_percent"] == pytest.approx(0.5)
     md = (out / "bench.md").read_text()
     table = [ln for ln in md.splitlines() if ln.startswith("|")]
-    assert len(table) == 2 + 3 and all(ln.count("|") == 10 for ln in table)
+    assert len(table) == 2 + 3 and all(ln.count("|") == 12 for ln in table)
     assert "**failed** (exit" in table[2] and "no plausible camera" in table[2]
     assert "| toy | pycolmap default | 0.500 (0.500 / 0.500) | 0.00 |" in table[4]
     assert "4/5" in table[4] and "12.5" in table[4]
