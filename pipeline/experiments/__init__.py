@@ -112,6 +112,23 @@ def projective_command(datasets, out_dir, repeat, quiet) -> None:
     click.echo(projective_speed.main(list(datasets), out_dir, repeat), nl=False)
 
 
+@command.command("scaling")
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Folder of the scenes, the runs (kept: a measured N is not run again), scaling.md and .png.")
+@click.option("--views", default="10,20,40,80", show_default=True, help="Comma-separated numbers of views.")
+@click.option("--size", default="640x480", show_default=True, help="Rendered image size WIDTHxHEIGHT.")
+def scaling_command(out_dir, views, size) -> None:
+    """sfmcal and pycolmap timed on rendered scenes of N views, one after the other: wall, CPU,
+    peak memory, seconds per stage and their fitted exponents (issue 14, item 4)."""
+    from pipeline.experiments import scaling
+
+    try:
+        counts = [int(v) for v in views.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"not a list of numbers: {views!r}", param_hint="--views") from None
+    click.echo(scaling.main(out_dir, counts, size), nl=False)
+
+
 @command.command("floor")
 @click.argument("datasets", nargs=-1, required=True, type=click.Path(path_type=Path, exists=True, file_okay=False))
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
