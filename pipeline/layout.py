@@ -412,6 +412,18 @@ def _confined(rel: Any) -> str | None:
     return rel
 
 
+class _Named:
+    """A named product of the output folder: ``OutputDir.<name>`` is ``OutputDir.path / relative``
+    (a read-only attribute, documented by ``doc``)."""
+
+    def __init__(self, relative: str, doc: str):
+        self.relative = relative
+        self.__doc__ = doc
+
+    def __get__(self, obj, owner=None):
+        return self if obj is None else obj.path / self.relative
+
+
 class OutputDir:
     """The output folder of one run: named paths, atomic writes, manifest and stage cache.
 
@@ -466,42 +478,16 @@ class OutputDir:
         self._owned: set[str] = self._read_manifest()
 
     # ------------------------------------------------------------------ named paths
-    @property
-    def calibration_json(self) -> Path:
-        return self.path / "calibration.json"
-
-    @property
-    def diagnosis_json(self) -> Path:
-        """Every acceptance check of a result that failed one (written instead of calibration.json)."""
-        return self.path / "diagnosis.json"
-
-    @property
-    def sparse_ply(self) -> Path:
-        return self.path / "sparse.ply"
-
-    @property
-    def cameras_ply(self) -> Path:
-        return self.path / "cameras.ply"
-
-    @property
-    def mesh_ply(self) -> Path:
-        return self.path / "mesh.ply"
-
-    @property
-    def mesh_obj(self) -> Path:
-        return self.path / "mesh.obj"
-
-    @property
-    def colmap_dir(self) -> Path:
-        return self.path / "colmap"
-
-    @property
-    def report_html(self) -> Path:
-        return self.path / "report.html"
-
-    @property
-    def cache_dir(self) -> Path:
-        return self.path / CACHE_DIR
+    calibration_json = _Named("calibration.json", "The accepted calibration (pipeline/calibration_json.py).")
+    diagnosis_json = _Named("diagnosis.json", "Every acceptance check of a result that failed one "
+                            "(written instead of calibration.json).")
+    sparse_ply = _Named("sparse.ply", "The metric points.")
+    cameras_ply = _Named("cameras.ply", "The camera centres and axes.")
+    mesh_ply = _Named("mesh.ply", "The mesh (PLY).")
+    mesh_obj = _Named("mesh.obj", "The mesh (OBJ).")
+    colmap_dir = _Named("colmap", "The COLMAP project: sparse/0 and images/.")
+    report_html = _Named("report.html", "The run's report.")
+    cache_dir = _Named(CACHE_DIR, "The stage cache.")
 
     @property
     def manifest_path(self) -> Path:
