@@ -153,6 +153,149 @@ def intrinsics_map(K: np.ndarray, k1: float, *, refine_skew: bool = False, refin
     return np.asarray(q0, float), A, b
 
 
+@dataclass
+class _Round:
+    """One adjustment round's observations and parameterisation, for :func:`sfmcal.lm.schur_lm`
+    (the sparse LM of Hartley & Zisserman §A6.3 / Triggs et al., "Bundle Adjustment — A Modern
+    Synthesis", §6: one camera block and one point block per observation).
+
+    obs: (L, 2) observed px; w: (L, 1) weights; cslot, pslot: (L,) camera and point slots;
+    A (nf, nq), b (nf,): :func:`intrinsics_map`'s affine map of the adjusted intrinsics q; k1, k2:
+    the radial coefficients held when not refined; the refine_* flags of :func:`bundle_adjust`.
+    The LM state is (q (nq,), R (c, 3, 3), t (c, 3), X (p, 3)).
+    """
+
+    obs: np.ndarray
+    w: np.ndarray
+    cslot: np.ndarray
+    pslot: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    k1: float
+    k2: float
+    refine_skew: bool
+    refine_k1: bool
+    refine_k2: bool
+
+    def kmat(self, q):
+        """q (nq,) -> K (3, 3), k1, k2."""
+        kv = self.A @ q + self.b
+        Kp = np.eye(3)
+        Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2] = kv[:4]
+        if self.refine_skew:
+            Kp[0, 1] = kv[4]
+        return (Kp, (kv[4 + int(self.refine_skew)] if self.refine_k1 else self.k1),
+                (kv[-1] if self.refine_k2 else self.k2))
+
+    def evaluate(self, state, with_jacobian):
+        """Weighted residuals r (L, 2), with the Jacobians (L, 2, nq), (L, 2, 6), (L, 2, 3)."""
+        q, Rs, ts, Xs = state
+        Kp, k1p, k2p = self.kmat(q)
+        out = project_with_jacobian(Kp, k1p, Rs[self.cslot], ts[self.cslot], Xs[self.pslot], self.refine_skew,
+                                    self.refine_k1, with_jacobian, k2=k2p, refine_k2=self.refine_k2)
+        w, obs = self.w, self.obs
+        if not with_jacobian:
+            return w * (out - obs)
+        w3 = w[:, :, None]
+        return (w * (out[0] - obs), w3 * (out[1] @ self.A), w3 * out[2], w3 * out[3])
+
+    @staticmethod
+    def update(state, dg, dc, dp):
+        """The LM step: q + dg, ``R <- exp([w]x) R``, t + dt, X + dp."""
+        kv, Rs, ts, Xs = state
+        return (kv + dg, Rotation.from_rotvec(dc[:, :3]).as_matrix() @ Rs, ts + dc[:, 3:], Xs + dp)
+
+
+@dataclass
+class _RoundResult:
+    """The outcome of :func:`_adjust_round`: K (3, 3), k (k1, k2), R (c, 3, 3), t (c, 3), X (p, 3)
+    of the points ``pts`` (p,); rms before and after (px, unweighted); ci, pj (L,) the observations
+    and err (L,) their final (weighted) error norms; the LM's converged, iterations, cost."""
+
+    K: np.ndarray
+    k: tuple
+    R: np.ndarray
+    t: np.ndarray
+    X: np.ndarray
+    pts: np.ndarray
+    rms_before: float
+    rms_after: float
+    ci: np.ndarray
+    pj: np.ndarray
+    err: np.ndarray
+    converged: bool
+    iterations: int
+    cost: float
+
+
+def _prepare(K, R, t, points, tracks, weights):
+    """:func:`bundle_adjust`'s inputs checked: K normalised (3, 3); copies of R (n, 3, 3), t (n, 3),
+    X (m, 3); tracks (n, m, 2); vis (n, m) the usable observations; cams (c,) the registered views
+    and slot (n,) their index among them (-1 elsewhere); W (n, m) the weights (all 1 if None)."""
+    K = np.asarray(K, float) / K[2, 2]
+    R = np.asarray(R, float).copy()
+    t = np.asarray(t, float).copy()
+    X = np.asarray(points, float).copy()
+    tracks = np.asarray(tracks, float)
+    n, m = tracks.shape[:2]
+    cam_ok = np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(t), axis=1)
+    pt_ok = np.all(np.isfinite(X), axis=1)
+    vis = np.all(np.isfinite(tracks), axis=-1) & cam_ok[:, None] & pt_ok[None, :]
+    cams = np.flatnonzero(cam_ok)
+    if len(cams) < 2 or vis.sum() < 10:
+        raise SfmcalError("bundle adjustment needs at least 2 registered views and 10 observations",
+                          EXIT_TOO_LITTLE_DATA)
+    slot = -np.ones(n, np.int64)
+    slot[cams] = np.arange(len(cams))
+    if weights is None:
+        W = np.ones((n, m))
+    else:
+        W = np.asarray(weights, float)
+        if W.shape != (n, m) or not np.all(np.isfinite(W[vis]) & (W[vis] > 0)):
+            raise ValueError(f"weights must be ({n}, {m}) positive where observed, got {W.shape}")
+    return K, R, t, X, tracks, vis, cams, slot, W
+
+
+def _adjust_round(tracks, W, slot, n_cams: int, vis, X, K, k, Rc, tc, flags: dict, loss: str, f_scale: float,
+                  max_nfev: int) -> _RoundResult:
+    """One LM adjustment (HZ §A6.3) of the observations ``vis`` (n, m) of tracks (n, m, 2) with
+    weights W (n, m): intrinsics from K (3, 3) and k = (k1, k2), the registered views' poses Rc
+    (c, 3, 3), tc (c, 3) (``slot`` (n,) their index), the observed points of X (m, 3).
+    flags: the intrinsics options of :func:`intrinsics_map`. The gauge (7 dof): the first camera's
+    pose and the largest translation component of the second's, held. Returns a :class:`_RoundResult`."""
+    k1, k2 = k
+    m = tracks.shape[1]
+    ci, pj = np.nonzero(vis)
+    obs = tracks[ci, pj]
+    w = W[ci, pj][:, None]
+    cslot = slot[ci]
+    pts = np.flatnonzero(vis.any(axis=0))
+    pt_index = -np.ones(m, np.int64)
+    pt_index[pts] = np.arange(len(pts))
+    pslot = pt_index[pj]
+    nc = n_cams
+    nk = int(flags["refine_k1"]) + int(flags["refine_k2"])
+    q0, A, b = intrinsics_map(K, k1, **flags, k2=k2)
+    ni = len(q0)
+    fixed = np.zeros(ni + 6 * nc, bool)
+    fixed[ni:ni + 6] = True  # the first camera's rotation and translation
+    fixed[ni + 6 + 3 + int(np.argmax(np.abs(tc[1] - tc[0])))] = True  # and the scale
+    rnd = _Round(obs, w, cslot, pslot, A, b, k1, k2, flags["refine_skew"], flags["refine_k1"], flags["refine_k2"])
+    state0 = (q0, Rc, tc, X[pts])
+    r0 = rnd.evaluate(state0, False)
+    out = schur_lm(rnd.evaluate, rnd.update, state0, cslot, pslot, ni, 6, nc, len(pts), fixed=fixed,
+                   loss=loss, f_scale=f_scale, max_iterations=max_nfev, ftol=FTOL,
+                   global_scale=np.r_[[abs(K[0, 0]) + abs(K[1, 1])] * (ni - nk), [1.0] * nk],
+                   global_xtol=K_XTOL)
+    kv, Rs, ts, Xs = out.state
+    Kp, k1p, k2p = rnd.kmat(kv)
+    rms0 = float(np.sqrt(np.mean((r0 / w)**2)))
+    rms1 = float(np.sqrt(np.mean((out.residuals / w)**2)))
+    err = np.linalg.norm(out.residuals, axis=1)  # weighted: in pixels of a sigma_ref observation
+    return _RoundResult(Kp, (k1p, k2p), Rs, ts, Xs, pts, rms0, rms1, ci, pj, err, out.converged, out.iterations,
+                        out.cost)
+
+
 def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_k1: bool = False,
                   square_pixels: bool = False, fix_principal_point: bool = False, fix_focal: bool = False,
                   loss: str = "linear", f_scale: float = 1.0, max_nfev: int = 100,
@@ -180,95 +323,24 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     first registered camera's pose and one translation component (the largest) of the second's.
     Raises SfmcalError (EXIT_TOO_LITTLE_DATA) with fewer than 2 cameras or 10 observations.
     """
-    K = np.asarray(K, float) / K[2, 2]
-    R = np.asarray(R, float).copy()
-    t = np.asarray(t, float).copy()
-    X = np.asarray(points, float).copy()
-    tracks = np.asarray(tracks, float)
-    n, m = tracks.shape[:2]
-    cam_ok = np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(t), axis=1)
-    pt_ok = np.all(np.isfinite(X), axis=1)
-    vis = np.all(np.isfinite(tracks), axis=-1) & cam_ok[:, None] & pt_ok[None, :]
-    cams = np.flatnonzero(cam_ok)
-    if len(cams) < 2 or vis.sum() < 10:
-        raise SfmcalError("bundle adjustment needs at least 2 registered views and 10 observations",
-                          EXIT_TOO_LITTLE_DATA)
+    K, R, t, X, tracks, vis, cams, slot, W = _prepare(K, R, t, points, tracks, weights)
     inliers = vis.copy()
-    slot = -np.ones(n, np.int64)
-    slot[cams] = np.arange(len(cams))
-
-    nk = int(refine_k1) + int(refine_k2)
-    if weights is None:
-        W = np.ones((n, m))
-    else:
-        W = np.asarray(weights, float)
-        if W.shape != (n, m) or not np.all(np.isfinite(W[vis]) & (W[vis] > 0)):
-            raise ValueError(f"weights must be ({n}, {m}) positive where observed, got {W.shape}")
-
-    def run(vis, K, k, Rc, tc):
-        k1, k2 = k
-        ci, pj = np.nonzero(vis)
-        obs = tracks[ci, pj]
-        w = W[ci, pj][:, None]
-        cslot = slot[ci]
-        pts = np.flatnonzero(vis.any(axis=0))
-        pt_index = -np.ones(m, np.int64)
-        pt_index[pts] = np.arange(len(pts))
-        pslot = pt_index[pj]
-        nc = len(cams)
-        q0, A, b = intrinsics_map(K, k1, refine_skew=refine_skew, refine_k1=refine_k1,
-                                  square_pixels=square_pixels, fix_principal_point=fix_principal_point,
-                                  fix_focal=fix_focal, k2=k2, refine_k2=refine_k2)
-        ni = len(q0)
-        fixed = np.zeros(ni + 6 * nc, bool)
-        fixed[ni:ni + 6] = True  # the first camera's rotation and translation
-        fixed[ni + 6 + 3 + int(np.argmax(np.abs(tc[1] - tc[0])))] = True  # and the scale
-
-        def kmat(q):
-            kv = A @ q + b
-            Kp = np.eye(3)
-            Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2] = kv[:4]
-            if refine_skew:
-                Kp[0, 1] = kv[4]
-            return Kp, (kv[4 + int(refine_skew)] if refine_k1 else k1), (kv[-1] if refine_k2 else k2)
-
-        def evaluate(state, with_jacobian):
-            q, Rs, ts, Xs = state
-            Kp, k1p, k2p = kmat(q)
-            out = project_with_jacobian(Kp, k1p, Rs[cslot], ts[cslot], Xs[pslot], refine_skew, refine_k1,
-                                        with_jacobian, k2=k2p, refine_k2=refine_k2)
-            if not with_jacobian:
-                return w * (out - obs)
-            w3 = w[:, :, None]
-            return (w * (out[0] - obs), w3 * (out[1] @ A), w3 * out[2], w3 * out[3])
-
-        def update(state, dg, dc, dp):
-            kv, Rs, ts, Xs = state
-            return (kv + dg, Rotation.from_rotvec(dc[:, :3]).as_matrix() @ Rs, ts + dc[:, 3:], Xs + dp)
-
-        state0 = (q0, Rc, tc, X[pts])
-        r0 = evaluate(state0, False)
-        out = schur_lm(evaluate, update, state0, cslot, pslot, ni, 6, nc, len(pts), fixed=fixed,
-                       loss=loss, f_scale=f_scale, max_iterations=max_nfev, ftol=FTOL,
-                       global_scale=np.r_[[abs(K[0, 0]) + abs(K[1, 1])] * (ni - nk), [1.0] * nk],
-                       global_xtol=K_XTOL)
-        kv, Rs, ts, Xs = out.state
-        Kp, k1p, k2p = kmat(kv)
-        rms0 = float(np.sqrt(np.mean((r0 / w)**2)))
-        rms1 = float(np.sqrt(np.mean((out.residuals / w)**2)))
-        err = np.linalg.norm(out.residuals, axis=1)  # weighted: in pixels of a sigma_ref observation
-        return Kp, (k1p, k2p), Rs, ts, Xs, pts, rms0, rms1, (ci, pj, err), (out.converged, out.iterations, out.cost)
-
-    Kp, kk, Rc, tc, Xp, pts, rms0, rms1, (ci, pj, err), (conv, its, cost) = run(inliers, K, (k1, k2), R[cams],
-                                                                                 t[cams])
-    if outlier_threshold is not None and np.any(err > outlier_threshold):
-        inliers[ci[err > outlier_threshold], pj[err > outlier_threshold]] = False
-        X[pts] = Xp
-        Kp, kk, Rc, tc, Xp, pts, _, rms1, _, (conv, its2, cost) = run(inliers, Kp, kk, Rc, tc)
-        its += its2
+    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, square_pixels=square_pixels,
+                 fix_principal_point=fix_principal_point, fix_focal=fix_focal, refine_k2=refine_k2)
+    lm = dict(loss=loss, f_scale=f_scale, max_nfev=max_nfev)
+    one = _adjust_round(tracks, W, slot, len(cams), inliers, X, K, (k1, k2), R[cams], t[cams], flags, **lm)
+    rms0, its, last = one.rms_before, one.iterations, one
+    if outlier_threshold is not None and np.any(one.err > outlier_threshold):
+        # outlier removal: the observations above the threshold dropped, the adjustment run again
+        out = one.err > outlier_threshold
+        inliers[one.ci[out], one.pj[out]] = False
+        X[one.pts] = one.X
+        last = _adjust_round(tracks, W, slot, len(cams), inliers, X, one.K, one.k, one.R, one.t, flags, **lm)
+        its += last.iterations
     R_out, t_out, X_out = R.copy(), t.copy(), X.copy()
-    R_out[cams], t_out[cams] = Rc, tc
+    R_out[cams], t_out[cams] = last.R, last.t
     X_out[:] = np.nan
-    X_out[pts] = Xp
-    return BundleResult(Kp, R_out, t_out, X_out, float(kk[0]), rms0, rms1, inliers, bool(conv), int(its),
-                        float(kk[1]), float(cost), None if weights is None else W)
+    X_out[last.pts] = last.X
+    return BundleResult(last.K, R_out, t_out, X_out, float(last.k[0]), rms0, last.rms_after, inliers,
+                        bool(last.converged), int(its), float(last.k[1]), float(last.cost),
+                        None if weights is None else W)
