@@ -247,9 +247,78 @@ def schur_lm(
                         fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol)
 
 
+@dataclass
+class _Normal:
+    """The blocks of the Gauss–Newton normal equations at one linearisation (Triggs et al.,
+    "Bundle Adjustment — A Modern Synthesis", §6.1; HZ §A6.3), the robust loss by IRLS weights.
+
+    U: (q, q) the camera-side block (globals then cameras, q = n_global + n_cams * n_cam_params);
+    gc: (q,) its gradient; V: (P, 3, 3) the point blocks; gp: (P, 3) their gradients; Wo: (L, q, 3)
+    the camera-side x point cross terms of each observation (the blocks of W); dU (q,), dV (P, 3):
+    the diagonals the Marquardt damping scales."""
+
+    U: np.ndarray
+    gc: np.ndarray
+    V: np.ndarray
+    gp: np.ndarray
+    Wo: np.ndarray
+    dU: np.ndarray
+    dV: np.ndarray
+
+
+def _normal_equations(lay: _Layout, r, Jg, Jc, Jp, loss: str, f_scale: float) -> _Normal:
+    """r (L, 2), Jg (L, 2, n_global), Jc (L, 2, n_cam_params), Jp (L, 2, 3) -> the :class:`_Normal`
+    blocks, each observation weighted by the square root of its IRLS weight."""
+    w = np.sqrt(_weights(r, loss, f_scale))[:, None]
+    A = np.concatenate([Jg, Jc], axis=2) * w[:, :, None]  # (L, 2, q)
+    B = Jp * w[:, :, None]  # (L, 2, 3)
+    e = r * w  # (L, 2)
+    # blocks of the normal equations: U by one product per camera, the rest summed by bincount
+    U = lay.camera_block(A)
+    gc = lay.camera_sums(_tvec(A, e))
+    V = lay.point_sums(_gram(B, B))  # (P, 3, 3)
+    gp = lay.point_sums(_tvec(B, e))  # (P, 3)
+    Wo = _gram(A, B)  # (L, q, 3): camera-side x point cross terms (the blocks of W)
+    dU = np.diag(U).copy()
+    dV = np.einsum("pii->pi", V).copy()
+    return _Normal(U, gc, V, gp, Wo, dU, dV)
+
+
+def _damped_step(lay: _Layout, ne: _Normal, lam: float, free: np.ndarray, pt_idx: np.ndarray):
+    """The Levenberg–Marquardt step under damping lam by the Schur complement (Triggs et al. §6.1,
+    HZ §A6.3.1): the reduced camera system ``S dcam = b`` over the ``free`` (q,) parameters, then
+    the points by back-substitution. Returns dcam (q,), dp (P, 3)."""
+    U, gc, V, gp, Wo, dU, dV = ne.U, ne.gc, ne.V, ne.gp, ne.Wo, ne.dU, ne.dV
+    nc = lay.nc
+    Vl = V + (lam * np.maximum(dV, 1e-12))[:, :, None] * np.eye(3)
+    Vinv = np.linalg.inv(Vl)
+    Vi = Vinv[pt_idx]
+    G = Wo[:, :, 0, None] * Vi[:, None, 0] + Wo[:, :, 1, None] * Vi[:, None, 1] + Wo[:, :, 2, None] * Vi[:, None, 2]  # W V^-1 per observation (L, q, 3)
+    # the reduced camera system S = U - sum_p W_p V_p^-1 W_p^T, b = -(g_c - W V^-1 g_p)
+    S = U + np.diag(lam * np.maximum(dU, 1e-12)) - lay.schur_product(G, Wo)
+    b = -(gc - lay.camera_sums(np.einsum("lia,la->li", G, gp[pt_idx])))
+    S = S[np.ix_(free, free)]
+    dcf = np.linalg.solve(0.5 * (S + S.T), b[free])
+    dcam = np.zeros(nc)
+    dcam[free] = dcf
+    # back-substitution: dp = -V^-1 (g_p + W^T dcam)
+    Wt_dcam = lay.point_sums(np.einsum("lia,li->la", Wo, dcam[lay.ccols]))
+    dp = -np.einsum("pij,pj->pi", Vinv, gp + Wt_dcam)
+    return dcam, dp
+
+
+def _predicted_decrease(ne: _Normal, lam: float, dcam: np.ndarray, dp: np.ndarray) -> float:
+    """The decrease of the cost the damped linear model predicts for the step (dcam, dp), the
+    denominator of Nielsen's gain ratio (Madsen, Nielsen & Tingleff 2004, §3.2)."""
+    gc, gp, dU, dV = ne.gc, ne.gp, ne.dU, ne.dV
+    return (-(gc @ dcam) - np.sum(gp * dp) + lam * (np.sum(np.maximum(dU, 1e-12) * dcam**2)
+                                                    + np.sum(np.maximum(dV, 1e-12) * dp**2)))
+
+
 def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points,
              fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol) -> LMResult:
-    """The iterations of :func:`schur_lm` (same arguments)."""
+    """The iterations of :func:`schur_lm` (same arguments): linearise (:func:`_normal_equations`),
+    then damped steps (:func:`_damped_step`) until one lowers the cost, lambda by Nielsen's rule."""
     cam_idx = np.asarray(cam_idx, np.int64)
     pt_idx = np.asarray(pt_idx, np.int64)
     lay = _Layout(cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points)
@@ -265,41 +334,16 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
     while it < max_iterations:
         r, Jg, Jc, Jp = evaluate(state, True)
         it += 1
-        w = np.sqrt(_weights(r, loss, f_scale))[:, None]
-        A = np.concatenate([Jg, Jc], axis=2) * w[:, :, None]  # (L, 2, q)
-        B = Jp * w[:, :, None]  # (L, 2, 3)
-        e = r * w  # (L, 2)
-        # blocks of the normal equations: U by one product per camera, the rest summed by bincount
-        U = lay.camera_block(A)
-        gc = lay.camera_sums(_tvec(A, e))
-        V = lay.point_sums(_gram(B, B))  # (P, 3, 3)
-        gp = lay.point_sums(_tvec(B, e))  # (P, 3)
-        Wo = _gram(A, B)  # (L, q, 3): camera-side x point cross terms (the blocks of W)
-        dU = np.diag(U).copy()
-        dV = np.einsum("pii->pi", V).copy()
+        ne = _normal_equations(lay, r, Jg, Jc, Jp, loss, f_scale)
         while True:
-            Vl = V + (lam * np.maximum(dV, 1e-12))[:, :, None] * np.eye(3)
-            Vinv = np.linalg.inv(Vl)
-            Vi = Vinv[pt_idx]
-            G = Wo[:, :, 0, None] * Vi[:, None, 0] + Wo[:, :, 1, None] * Vi[:, None, 1] + Wo[:, :, 2, None] * Vi[:, None, 2]  # W V^-1 per observation (L, q, 3)
-            # the reduced camera system S = U - sum_p W_p V_p^-1 W_p^T, b = -(g_c - W V^-1 g_p)
-            S = U + np.diag(lam * np.maximum(dU, 1e-12)) - lay.schur_product(G, Wo)
-            b = -(gc - lay.camera_sums(np.einsum("lia,la->li", G, gp[pt_idx])))
-            S = S[np.ix_(free, free)]
-            dcf = np.linalg.solve(0.5 * (S + S.T), b[free])
-            dcam = np.zeros(nc)
-            dcam[free] = dcf
-            # back-substitution: dp = -V^-1 (g_p + W^T dcam)
-            Wt_dcam = lay.point_sums(np.einsum("lia,li->la", Wo, dcam[lay.ccols]))
-            dp = -np.einsum("pij,pj->pi", Vinv, gp + Wt_dcam)
+            dcam, dp = _damped_step(lay, ne, lam, free, pt_idx)
             new_state = update(state, dcam[:n_global], dcam[n_global:].reshape(n_cams, n_cam_params), dp)
             r_new = evaluate(new_state, False)
             new_cost = robust_cost(r_new, loss, f_scale)
             if np.isfinite(new_cost) and new_cost < cost:
                 rel = (cost - new_cost) / max(cost, 1e-300)
                 # Nielsen's damping update from the gain ratio rho = actual / predicted decrease
-                pred = (-(gc @ dcam) - np.sum(gp * dp) + lam * (np.sum(np.maximum(dU, 1e-12) * dcam**2)
-                                                                + np.sum(np.maximum(dV, 1e-12) * dp**2)))
+                pred = _predicted_decrease(ne, lam, dcam, dp)
                 rho = (cost - new_cost) / pred if pred > 0 else 1.0
                 state, cost, r = new_state, new_cost, r_new
                 lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 1e-12)
