@@ -225,6 +225,57 @@ def _complement_bases(V: np.ndarray) -> np.ndarray:
     return Q[:, :, 1:]
 
 
+@dataclass
+class _ProjectiveModel:
+    """The projective bundle adjustment's model for :func:`sfmcal.lm.schur_lm` (HZ §18.1, §A6.3):
+    c cameras, observations of camera cam_idx (K,) of point pt_idx (K,) at obs (K, 2). The state is
+    (P (c, 12) unit rows, X (p, 4) unit rows, their chart bases BP (c, 12, 11), BX (p, 4, 3))."""
+
+    c: int
+    cam_idx: np.ndarray
+    pt_idx: np.ndarray
+    obs: np.ndarray
+
+    def chart(self, Pn, Xn):
+        """The state at P (c, 12), X (p, 4): the bases of the charts orthogonal to them, the second
+        camera's ordered with its 4 gauge directions last (see :func:`_bundle_adjust`)."""
+        BP = _complement_bases(Pn)
+        if self.c > 1:  # the second camera's basis: 7 free directions, then the 4 gauge directions
+            C0 = null_vector(Pn[0].reshape(3, 4))
+            e = Pn[1].reshape(3, 4) @ C0
+            G = np.einsum("i,kj->kij", e, np.eye(4)).reshape(4, 12)  # e u_k^T
+            G = G - np.outer(G @ Pn[1], Pn[1])  # within the chart (orthogonal to P1)
+            Q, _ = np.linalg.qr(np.concatenate([Pn[1][:, None], G.T], axis=1), mode="complete")
+            BP[1] = np.concatenate([Q[:, 5:], Q[:, 1:5]], axis=1)
+        return Pn, Xn, BP, _complement_bases(Xn)
+
+    def evaluate(self, state, with_jacobian):
+        """Residuals r (K, 2) in the units of obs, or (r, (K, 2, 0), Jc (K, 2, 11), Jx (K, 2, 3))."""
+        cam_idx, pt_idx, obs = self.cam_idx, self.pt_idx, self.obs
+        Pn, Xn, BP, BX = state
+        Pk, Xk = Pn[cam_idx].reshape(-1, 3, 4), Xn[pt_idx]
+        u = np.einsum("kij,kj->ki", Pk, Xk)
+        iw = 1.0 / u[:, 2]
+        r = u[:, :2] * iw[:, None] - obs
+        if not with_jacobian:
+            return r
+        D = np.zeros((len(u), 2, 3))
+        D[:, 0, 0] = iw
+        D[:, 1, 1] = iw
+        D[:, :, 2] = -u[:, :2] * (iw**2)[:, None]
+        # d proj / d vec(P) = D kron(I3, X^T): entry (r, 4a + b) = D[r, a] X[b]
+        dP = (D[:, :, :, None] * Xk[:, None, None, :]).reshape(len(u), 2, 12)
+        Jc = dP @ BP[cam_idx]  # (K, 2, 11)
+        Jx = (D @ Pk) @ BX[pt_idx]  # (K, 2, 3)
+        return r, np.zeros((len(u), 2, 0)), Jc, Jx
+
+    def update(self, state, dg, dc, dp):
+        """The step in the charts, then renormalised: a new state."""
+        Pn, Xn, BP, BX = state
+        return self.chart(normalize(Pn + np.einsum("cij,cj->ci", BP, dc)),
+                          normalize(Xn + np.einsum("pij,pj->pi", BX, dp)))
+
+
 def _bundle_adjust(
     P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs, loss: str = "linear", f_scale: float = 1.0,
     max_iterations: int = 200,
@@ -244,49 +295,14 @@ def _bundle_adjust(
     Returns the refined P, X (unit norms).
     """
     c = P.shape[0]
-    cam_idx = np.asarray(cam_idx, np.int64)
-    pt_idx = np.asarray(pt_idx, np.int64)
-
-    def chart(Pn, Xn):
-        BP = _complement_bases(Pn)
-        if c > 1:  # the second camera's basis: 7 free directions, then the 4 gauge directions
-            C0 = null_vector(Pn[0].reshape(3, 4))
-            e = Pn[1].reshape(3, 4) @ C0
-            G = np.einsum("i,kj->kij", e, np.eye(4)).reshape(4, 12)  # e u_k^T
-            G = G - np.outer(G @ Pn[1], Pn[1])  # within the chart (orthogonal to P1)
-            Q, _ = np.linalg.qr(np.concatenate([Pn[1][:, None], G.T], axis=1), mode="complete")
-            BP[1] = np.concatenate([Q[:, 5:], Q[:, 1:5]], axis=1)
-        return Pn, Xn, BP, _complement_bases(Xn)
-
-    def evaluate(state, with_jacobian):
-        Pn, Xn, BP, BX = state
-        Pk, Xk = Pn[cam_idx].reshape(-1, 3, 4), Xn[pt_idx]
-        u = np.einsum("kij,kj->ki", Pk, Xk)
-        iw = 1.0 / u[:, 2]
-        r = u[:, :2] * iw[:, None] - obs
-        if not with_jacobian:
-            return r
-        D = np.zeros((len(u), 2, 3))
-        D[:, 0, 0] = iw
-        D[:, 1, 1] = iw
-        D[:, :, 2] = -u[:, :2] * (iw**2)[:, None]
-        # d proj / d vec(P) = D kron(I3, X^T): entry (r, 4a + b) = D[r, a] X[b]
-        dP = (D[:, :, :, None] * Xk[:, None, None, :]).reshape(len(u), 2, 12)
-        Jc = dP @ BP[cam_idx]  # (K, 2, 11)
-        Jx = (D @ Pk) @ BX[pt_idx]  # (K, 2, 3)
-        return r, np.zeros((len(u), 2, 0)), Jc, Jx
-
-    def update(state, dg, dc, dp):
-        Pn, Xn, BP, BX = state
-        return chart(normalize(Pn + np.einsum("cij,cj->ci", BP, dc)), normalize(Xn + np.einsum("pij,pj->pi", BX, dp)))
-
-    state = chart(frobenius_normalize(P).reshape(c, 12), normalize(X.T))
+    model = _ProjectiveModel(c, np.asarray(cam_idx, np.int64), np.asarray(pt_idx, np.int64), obs)
+    state = model.chart(frobenius_normalize(P).reshape(c, 12), normalize(X.T))
     fixed = np.zeros(11 * c, bool)
     fixed[:11] = True
     if c > 1:
         fixed[11 + 7:22] = True
-    out = schur_lm(evaluate, update, state, cam_idx, pt_idx, 0, 11, c, X.shape[1], fixed=fixed,
-                   loss=loss, f_scale=f_scale, max_iterations=max_iterations, ftol=BA_FTOL)
+    out = schur_lm(model.evaluate, model.update, state, model.cam_idx, model.pt_idx, 0, 11, c, X.shape[1],
+                   fixed=fixed, loss=loss, f_scale=f_scale, max_iterations=max_iterations, ftol=BA_FTOL)
     Pn, Xn, _, _ = out.state
     return Pn.reshape(c, 3, 4), Xn.T
 
@@ -462,12 +478,12 @@ def projective_reconstruction(
     return best
 
 
-def _reconstruct_from(tracks, xn, vis, T, i0: int, j0: int, rng, bundle_adjust: bool, loss: str,
-                      loss_scale: float, outlier_threshold) -> ProjectiveReconstruction:
-    """:func:`projective_reconstruction` from the initial pair (i0, j0): F by RANSAC, canonical
-    cameras, resection and triangulation, the projective BA, quasi-affine rounding. tracks (n, m, 2)
-    px; xn the same normalised by T (3, 3); vis (n, m)."""
-    n, m, _ = tracks.shape
+def _initial_cameras(xn, vis, T, i0: int, j0: int, rng) -> np.ndarray:
+    """Step 1, the initial pair: F by RANSAC then the normalised 8-point algorithm (HZ §11.2) on
+    its inliers, and the canonical cameras ``P_i0 = [I | 0]``, ``P_j0 = [[e']x F | e']`` (HZ
+    Result 9.14). xn (n, m, 2) normalised by T (3, 3); vis (n, m). Returns cams (n, 3, 4), NaN
+    but for i0, j0."""
+    n = xn.shape[0]
     both = vis[i0] & vis[j0]
     _, inl = ransac_fundamental(xn[i0, both], xn[j0, both], rng, threshold=3.0 * T[0, 0])
     F = normalized_eight_point(xn[i0, both][inl], xn[j0, both][inl])
@@ -475,11 +491,16 @@ def _reconstruct_from(tracks, xn, vis, T, i0: int, j0: int, rng, bundle_adjust: 
     cams = np.full((n, 3, 4), np.nan)
     cams[i0] = np.eye(3, 4)
     cams[j0] = frobenius_normalize(np.concatenate([skew(e) @ F, e[:, None]], axis=1))
-    registered = np.zeros(n, bool)
-    registered[[i0, j0]] = True
+    return cams
+
+
+def _resect_and_triangulate(cams, registered, xn, vis):
+    """Step 2, the DLT chain: triangulate (HZ §12.2) from the registered views, then resect (HZ
+    §7.1) the view seeing most triangulated points and triangulate the new points, while a view sees
+    ``MIN_RESECTION_POINTS``; retriangulate with every registered view. cams (n, 3, 4) and
+    registered (n,) are updated in place. Returns X (4, m), tri (m,) bool."""
     X = triangulate(cams, np.where(registered[:, None, None], xn, np.nan))
     tri = np.all(np.isfinite(X), axis=0)
-
     while True:  # resect the view seeing most triangulated points, triangulate new points
         counts = np.where(registered, -1, (vis & tri[None]).sum(axis=1))
         k = int(np.argmax(counts))
@@ -494,6 +515,51 @@ def _reconstruct_from(tracks, xn, vis, T, i0: int, j0: int, rng, bundle_adjust: 
     if registered.sum() > 2:  # once more with every registered view
         X = triangulate(cams, np.where(registered[:, None, None], xn, np.nan))
         tri = np.all(np.isfinite(X), axis=0)
+    return X, tri
+
+
+def _adjust_dropping_outliers(Pr, Xr, obs_mask, xs, tri, T, loss: str, loss_scale: float, outlier_threshold):
+    """Step 3, the projective bundle adjustment (HZ §18.1), with ``outlier_threshold`` (px) up to 4
+    rounds: the observations above it dropped, points left with < 2 dropped (``tri`` (m,) updated
+    in place), the adjustment rerun. Pr (c, 3, 4), Xr (4, p), obs_mask (c, p), xs (c, p, 2)
+    normalised. Returns Pr, Xr, xs, obs_mask (the kept points' columns)."""
+    scale = 1.0 / T[0, 0]  # normalised units -> px
+    for _round in range(4):
+        ci, pj = np.nonzero(obs_mask)
+        first = _round == 0 and outlier_threshold is not None
+        Pr, Xr = _bundle_adjust(
+            Pr, Xr, ci, pj, xs[ci, pj], loss=loss, f_scale=loss_scale * T[0, 0],
+            max_iterations=FIRST_ROUND_ITERATIONS if first else 200,
+        )
+        if outlier_threshold is None:
+            break
+        # drop observations whose reprojection error exceeds the threshold, then refit
+        d = np.linalg.norm(reprojection_residuals(Pr, Xr, xs), axis=-1) * scale
+        drop = obs_mask & (d > outlier_threshold)
+        if not drop.any():
+            break
+        obs_mask &= ~drop
+        keep = obs_mask.sum(axis=0) >= 2
+        obs_mask &= keep[None]
+        if not keep.all():
+            Xr = Xr.copy()
+            Xr[:, ~keep] = np.nan
+            sub = np.flatnonzero(tri)
+            tri[sub[~keep]] = False
+            Xr, xs, obs_mask = Xr[:, keep], xs[:, keep], obs_mask[:, keep]
+    return Pr, Xr, xs, obs_mask
+
+
+def _reconstruct_from(tracks, xn, vis, T, i0: int, j0: int, rng, bundle_adjust: bool, loss: str,
+                      loss_scale: float, outlier_threshold) -> ProjectiveReconstruction:
+    """:func:`projective_reconstruction` from the initial pair (i0, j0): F by RANSAC, canonical
+    cameras, resection and triangulation, the projective BA, quasi-affine rounding (module
+    docstring, steps 1-5). tracks (n, m, 2) px; xn the same normalised by T (3, 3); vis (n, m)."""
+    n, m, _ = tracks.shape
+    cams = _initial_cameras(xn, vis, T, i0, j0, rng)
+    registered = np.zeros(n, bool)
+    registered[[i0, j0]] = True
+    X, tri = _resect_and_triangulate(cams, registered, xn, vis)
 
     seen = vis & registered[:, None] & tri[None]
     scale = 1.0 / T[0, 0]  # normalised units -> px
@@ -502,29 +568,9 @@ def _reconstruct_from(tracks, xn, vis, T, i0: int, j0: int, rng, bundle_adjust: 
     obs_mask = seen[registered][:, tri]  # (c, p) observations used
     xs = xn[registered][:, tri]
     if bundle_adjust:
-        for _round in range(4):
-            ci, pj = np.nonzero(obs_mask)
-            first = _round == 0 and outlier_threshold is not None
-            Pr, Xr = _bundle_adjust(
-                Pr, Xr, ci, pj, xs[ci, pj], loss=loss, f_scale=loss_scale * T[0, 0],
-                max_iterations=FIRST_ROUND_ITERATIONS if first else 200,
-            )
-            if outlier_threshold is None:
-                break
-            # drop observations whose reprojection error exceeds the threshold, then refit
-            d = np.linalg.norm(reprojection_residuals(Pr, Xr, xs), axis=-1) * scale
-            drop = obs_mask & (d > outlier_threshold)
-            if not drop.any():
-                break
-            obs_mask &= ~drop
-            keep = obs_mask.sum(axis=0) >= 2
-            obs_mask &= keep[None]
-            if not keep.all():
-                Xr = Xr.copy()
-                Xr[:, ~keep] = np.nan
-                sub = np.flatnonzero(tri)
-                tri[sub[~keep]] = False
-                Xr, xs, obs_mask = Xr[:, keep], xs[:, keep], obs_mask[:, keep]
+        Pr, Xr, xs, obs_mask = _adjust_dropping_outliers(Pr, Xr, obs_mask, xs, tri, T, loss, loss_scale,
+                                                         outlier_threshold)
+    # steps 4-5: the quasi-affine frame (HZ ch. 21), rounded (seed §4.4)
     Pr, Xr, front_t, quasi_affine, ambiguous = _quasi_affine_rounded(Pr, Xr, obs_mask)
     cams[registered] = frobenius_normalize(np.linalg.inv(T) @ Pr)  # back to pixels
     points = np.full((4, m), np.nan)
