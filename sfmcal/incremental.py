@@ -410,8 +410,9 @@ def _triangulate_new(g: Growth, tracks: np.ndarray, vis: np.ndarray) -> None:
     g.inliers = _classify(err, z, seen, g.sigma)
 
 
-def _grow_from(tracks, vis, K0, i0, j0, R01, t01, seed: int, pnp_threshold: float) -> Growth:
-    """Grow a reconstruction from the initial pair (i0, j0) with view j0's pose (R01, t01)."""
+def _start_pair(tracks, vis, K0, i0, j0, R01, t01, pnp_threshold: float) -> Growth:
+    """Step 1's reconstruction: views i0 (``[I | 0]``) and j0 (R01 (3, 3), t01 (3,)) under K0 (3, 3),
+    their points triangulated under cheirality only, then sigma estimated and the inliers taken."""
     n, m, _ = tracks.shape
     g = Growth(K=K0.copy(), R=np.full((n, 3, 3), np.nan), t=np.full((n, 3), np.nan),
                points=np.full((m, 3), np.nan), inliers=np.zeros((n, m), bool), registered=np.zeros(n, bool),
@@ -425,10 +426,13 @@ def _grow_from(tracks, vis, K0, i0, j0, R01, t01, seed: int, pnp_threshold: floa
     g.sigma = np.inf
     _triangulate_new(g, tracks, vis)
     _refilter(g, tracks, vis)
-    if np.all(np.isfinite(g.points), axis=1).sum() < MIN_RESECTION_INLIERS:
-        g.unregistered = {k: "the initial pair triangulated too few points" for k in range(n) if not g.registered[k]}
-        return g
-    _adjust(g, tracks, vis, GROWING_ITERATIONS, fix_focal=True)
+    return g
+
+
+def _register_views(g: Growth, tracks, vis, seed: int) -> None:
+    """Steps 2-4 in place: the next view (most triangulated points seen) resected, its new points
+    triangulated; a bundle adjustment with re-resection each time the registered views grow by
+    ``GROWTH``; a view whose resection fails waits until it sees more triangulated points."""
     last_ba = 2
     waiting: dict[int, int] = {}  # view -> triangulated points it saw when its resection failed
     while True:
@@ -452,11 +456,11 @@ def _grow_from(tracks, vis, K0, i0, j0, R01, t01, seed: int, pnp_threshold: floa
             _reresect(g, tracks, vis, seed)
             _triangulate_new(g, tracks, vis)
             last_ba = int(g.registered.sum())
-    _reresect(g, tracks, vis, seed)
-    _adjust(g, tracks, vis, FINAL_ITERATIONS, fix_focal=g.registered.sum() < 3)
-    _triangulate_new(g, tracks, vis)
-    _refilter(g, tracks, vis)
-    # a view left with fewer inliers than a pose needs is not placed (its camera would be a guess)
+
+
+def _drop_weak_views(g: Growth, tracks, vis) -> np.ndarray:
+    """Unregister (in place) the views left with fewer inliers than a pose needs (their cameras would
+    be guesses), with their reasons in ``g.unregistered``. Returns weak (n,) bool."""
     weak = g.registered & (g.inliers.sum(axis=1) < MIN_RESECTION_INLIERS)
     for k in np.flatnonzero(weak):
         g.unregistered[int(k)] = (f"only {int(g.inliers[k].sum())} of its observations agree with the model "
@@ -466,6 +470,25 @@ def _grow_from(tracks, vis, K0, i0, j0, R01, t01, seed: int, pnp_threshold: floa
         g.R[weak], g.t[weak] = np.nan, np.nan
         g.inliers[weak] = False
         _refilter(g, tracks, vis)
+    return weak
+
+
+def _grow_from(tracks, vis, K0, i0, j0, R01, t01, seed: int, pnp_threshold: float) -> Growth:
+    """Grow a reconstruction from the initial pair (i0, j0) with view j0's pose (R01, t01) (module
+    docstring, steps 1-5): the pair (:func:`_start_pair`), the views one by one
+    (:func:`_register_views`), the final adjustment, the weak views dropped (:func:`_drop_weak_views`)."""
+    n = tracks.shape[0]
+    g = _start_pair(tracks, vis, K0, i0, j0, R01, t01, pnp_threshold)
+    if np.all(np.isfinite(g.points), axis=1).sum() < MIN_RESECTION_INLIERS:
+        g.unregistered = {k: "the initial pair triangulated too few points" for k in range(n) if not g.registered[k]}
+        return g
+    _adjust(g, tracks, vis, GROWING_ITERATIONS, fix_focal=True)
+    _register_views(g, tracks, vis, seed)
+    _reresect(g, tracks, vis, seed)
+    _adjust(g, tracks, vis, FINAL_ITERATIONS, fix_focal=g.registered.sum() < 3)
+    _triangulate_new(g, tracks, vis)
+    _refilter(g, tracks, vis)
+    weak = _drop_weak_views(g, tracks, vis)
     tri = np.all(np.isfinite(g.points), axis=1)
     for k in np.flatnonzero(~g.registered & ~weak):
         seen = int((vis[k] & tri).sum())
@@ -473,6 +496,39 @@ def _grow_from(tracks, vis, K0, i0, j0, R01, t01, seed: int, pnp_threshold: floa
                                   "triangulated points agree with one pose" if seen >= MIN_RESECTION_INLIERS else
                                   f"it sees {seen} triangulated points (a pose needs {MIN_RESECTION_INLIERS})")
     return g
+
+
+def _score(g: Growth | None) -> tuple[int, int]:
+    """How good a growth is: (registered views, inlier observations); (-1, -1) for None."""
+    return (int(g.registered.sum()), int(g.inliers.sum())) if g is not None else (-1, -1)
+
+
+def _grow_under(tracks, vis, K, rng, initial_threshold: float, seed: int) -> Growth | None:
+    """The growth from the best initial pair under K (3, 3), or None when no pair can start."""
+    c = _initial_candidates(tracks, vis, K, rng, initial_threshold)
+    return _grow_from(tracks, vis, K, *c[0], seed, initial_threshold) if c else None
+
+
+def _restart_ladder(best: Growth, K0, tracks, vis, rng, initial_threshold: float, seed: int) -> Growth:
+    """The restarts of step 5: when the focal length refined on the way ends beyond
+    ``RESTART_RATIO`` of the guess K0's (3, 3), regrown from it and from a ladder of guesses on that
+    side (factors of 2, up to ``MAX_RESTARTS``); the growth that scores best is returned."""
+    f0 = K0[0, 0]
+    ratio = best.K[0, 0] / K0[0, 0]
+    if np.isfinite(ratio) and ratio > 0 and not (1.0 / RESTART_RATIO <= ratio <= RESTART_RATIO):
+        side = 0.5 if ratio < 1 else 2.0
+        guesses = [best.K[0, 0]] + [f0 * side**k for k in range(1, MAX_RESTARTS + 1)]
+        tried = [f0]
+        for f in guesses:
+            if any(1.0 / RESTART_RATIO <= f / t <= RESTART_RATIO for t in tried):
+                continue
+            tried.append(f)
+            Kf = K0.copy()
+            Kf[0, 0] = Kf[1, 1] = f
+            g = _grow_under(tracks, vis, Kf, rng, initial_threshold, seed)
+            if _score(g) > _score(best):
+                best = g
+    return best
 
 
 def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator | None = None,
@@ -500,19 +556,10 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
             "homography (a pure rotation or a planar scene) or shares too few tracks; move the camera between "
             "shots", EXIT_TOO_LITTLE_DATA)
     seed = int(rng.integers(2**31 - 1))
-
-    def score(g):
-        return (int(g.registered.sum()), int(g.inliers.sum())) if g is not None else (-1, -1)
-
-    def grow_under(K):
-        """The growth from the best initial pair under K, or None when no pair can start."""
-        c = _initial_candidates(tracks, vis, K, rng, initial_threshold)
-        return _grow_from(tracks, vis, K, *c[0], seed, initial_threshold) if c else None
-
     best = None
     for cand in cands[:MAX_INITIAL_PAIRS]:
         g = _grow_from(tracks, vis, K0, *cand, seed, initial_threshold)
-        if score(g) > score(best):
+        if _score(g) > _score(best):
             best = g
         if best.registered.all():
             break
@@ -520,29 +567,15 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     # placed early under the guess (a principal point 0.6 f off centre in the seed's synthetic
     # cameras) are placed again under a K near the data's, so the model depends on the guess only
     # through the first growth's K; the one that explains more observations is kept
-    g = grow_under(best.K.copy())
-    if score(g) > score(best):
+    g = _grow_under(tracks, vis, best.K.copy(), rng, initial_threshold, seed)
+    if _score(g) > _score(best):
         best = g
     # the guess chooses the basin: when the focal length refined on the way ends far from the
     # guess (beyond RESTART_RATIO either way), the growth may have been held back by a poor start
     # (views placed under a K several times off); it is grown again from the refined focal length
     # and from a ladder of guesses on that side (factors of 2), and the model that explains the
     # most observations is kept
-    ratio = best.K[0, 0] / K0[0, 0]
-    if np.isfinite(ratio) and ratio > 0 and not (1.0 / RESTART_RATIO <= ratio <= RESTART_RATIO):
-        side = 0.5 if ratio < 1 else 2.0
-        guesses = [best.K[0, 0]] + [f0 * side**k for k in range(1, MAX_RESTARTS + 1)]
-        tried = [f0]
-        for f in guesses:
-            if any(1.0 / RESTART_RATIO <= f / t <= RESTART_RATIO for t in tried):
-                continue
-            tried.append(f)
-            Kf = K0.copy()
-            Kf[0, 0] = Kf[1, 1] = f
-            g = grow_under(Kf)
-            if score(g) > score(best):
-                best = g
-    return best
+    return _restart_ladder(best, K0, tracks, vis, rng, initial_threshold, seed)
 
 
 def _norm_errors(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, scale: float) -> np.ndarray:
