@@ -201,6 +201,57 @@ def _cameras(K: np.ndarray, R: np.ndarray, t: np.ndarray, reg: np.ndarray) -> np
     return np.where(reg[:, None, None], P, np.nan)
 
 
+def _decomposed_poses(K: np.ndarray, cameras: np.ndarray, refine_skew: bool):
+    """Step 1: the poses of the registered views from ``K [R | t]`` cameras (n, 3, 4) and the K to
+    start from (normalised, skew zeroed unless refined). Returns reg (n,), R (n, 3, 3), t (n, 3)
+    (NaN rows unregistered), Kb (3, 3)."""
+    reg = np.all(np.isfinite(cameras), axis=(1, 2))
+    n = len(cameras)
+    R = np.full((n, 3, 3), np.nan)
+    t = np.full((n, 3), np.nan)
+    R[reg], t[reg] = decompose_metric_cameras(cameras[reg], K)
+    Kb = np.asarray(K, float) / K[2, 2]
+    if not refine_skew:
+        Kb = Kb.copy()
+        Kb[0, 1] = 0.0
+    return reg, R, t, Kb
+
+
+def _straight(x, K, k):
+    """The tracks x (n, m, 2) a pinhole camera K would have seen (x itself without distortion k = (k1, k2))."""
+    return x if k == (0.0, 0.0) else undistort_pixels(x, K, *k)
+
+
+def _adjust_on_subset(Kb, R, t, reg, xy, subset, k, opts: dict):
+    """Step 3's first adjustment, on the tracks ``subset`` (k,) of xy (n, m, 2) when it has >= 10
+    points in front (the long way from the self-calibration). Returns Kb (3, 3), R, t, k (k1, k2)."""
+    xs = xy[:, subset]
+    Xs = triangulate_metric(_cameras(Kb, R, t, reg), _straight(xs, Kb, k))
+    if np.isfinite(Xs).all(axis=1).sum() >= 10:
+        first = bundle_adjust(Kb, R, t, Xs, xs, k1=k[0], k2=k[1], **opts)
+        Kb, R, t = first.K / first.K[2, 2], first.R, first.t
+        k = (first.k1, first.k2)
+        log.debug(f"metric BA on {len(subset)} tracks: RMS {first.rms_before:.2f} -> {first.rms_after:.2f} px")
+    return Kb, R, t, k
+
+
+def _reweighted_and_checked(ba: BundleResult, xy, scales, opts: dict) -> BundleResult:
+    """Step 4 (given the keypoint sizes scales (n, m)): the adjustment reweighted by the noise law
+    of the sizes (:func:`reweight_by_scale`); then the points behind a camera dropped, and a warning
+    when the adjustment did not converge."""
+    noise = None
+    if scales is not None:
+        ba, noise = reweight_by_scale(ba, xy, scales, **opts)
+    if noise is not None:
+        log.debug("metric BA weighted by keypoint scale: sigma " + ", ".join(
+            f"{v:.2f}" for v in noise.sigma) + " px at sizes " + ", ".join(f"{v:.1f}" for v in noise.sizes))
+    ba = drop_points_behind(ba)
+    if not ba.converged:
+        log.warning(f"the metric bundle adjustment stopped after {ba.iterations} iterations without converging "
+                    f"(RMS {ba.rms_after:.2f} px): K may still be moving; the calibration is reported as it stands")
+    return ba
+
+
 def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_skew: bool = False,
                   refine_k1: bool = False, subset: np.ndarray | None = None,
                   constrained: bool = False, sigma: float | None = None,
@@ -233,51 +284,24 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     the returned BundleResult's ``weights`` hold them.
     Returns (BundleResult, reg (n,) bool).
     """
-    reg = np.all(np.isfinite(cameras), axis=(1, 2))
-    n = len(cameras)
-    R = np.full((n, 3, 3), np.nan)
-    t = np.full((n, 3), np.nan)
-    R[reg], t[reg] = decompose_metric_cameras(cameras[reg], K)
-    Kb = np.asarray(K, float) / K[2, 2]
     if constrained:
         refine_skew = False
-    if not refine_skew:
-        Kb = Kb.copy()
-        Kb[0, 1] = 0.0
+    reg, R, t, Kb = _decomposed_poses(K, cameras, refine_skew)
     wider = robust_widening(sigma)
     opts = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, loss="huber", f_scale=HUBER_PX * wider,
                 max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX * wider, square_pixels=constrained,
                 fix_principal_point=constrained)
     k = tuple(float(v) for v in k_start)
-
-    def straight(x, K, k):  # the tracks a pinhole camera K would have seen (x itself without distortion)
-        return x if k == (0.0, 0.0) else undistort_pixels(x, K, *k)
-
     if subset is not None and 0 < len(subset) < xy.shape[1]:
-        xs = xy[:, subset]
-        Xs = triangulate_metric(_cameras(Kb, R, t, reg), straight(xs, Kb, k))
-        if np.isfinite(Xs).all(axis=1).sum() >= 10:
-            first = bundle_adjust(Kb, R, t, Xs, xs, k1=k[0], k2=k[1], **opts)
-            Kb, R, t = first.K / first.K[2, 2], first.R, first.t
-            k = (first.k1, first.k2)
-            log.debug(f"metric BA on {len(subset)} tracks: RMS {first.rms_before:.2f} -> {first.rms_after:.2f} px")
-    X = triangulate_metric(_cameras(Kb, R, t, reg), straight(xy, Kb, k))
+        Kb, R, t, k = _adjust_on_subset(Kb, R, t, reg, xy, subset, k, opts)
+    # step 2: every track triangulated with the (adjusted) cameras; step 3: the adjustment over all
+    X = triangulate_metric(_cameras(Kb, R, t, reg), _straight(xy, Kb, k))
     if np.isfinite(X).all(axis=1).sum() < 10:
         raise SfmcalError("fewer than 10 points triangulate in front of the self-calibrated cameras; the "
                           "calibration is wrong or the views overlap too little: take more overlapping photographs",
                           EXIT_TOO_LITTLE_DATA)
     ba = bundle_adjust(Kb, R, t, X, xy, k1=k[0], k2=k[1], **opts)
-    noise = None
-    if scales is not None:
-        ba, noise = reweight_by_scale(ba, xy, scales, **opts)
-    if noise is not None:
-        log.debug("metric BA weighted by keypoint scale: sigma " + ", ".join(
-            f"{v:.2f}" for v in noise.sigma) + " px at sizes " + ", ".join(f"{v:.1f}" for v in noise.sizes))
-    ba = drop_points_behind(ba)
-    if not ba.converged:
-        log.warning(f"the metric bundle adjustment stopped after {ba.iterations} iterations without converging "
-                    f"(RMS {ba.rms_after:.2f} px): K may still be moving; the calibration is reported as it stands")
-    return ba, reg
+    return _reweighted_and_checked(ba, xy, scales, opts), reg
 
 
 
@@ -342,16 +366,30 @@ def _finite(v: float) -> float | None:
     return float(v) if np.isfinite(v) else None
 
 
-def intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
-                          refine_k2: bool = False, square_pixels: bool = False,
-                          fix_principal_point: bool = False) -> tuple[np.ndarray, float, int]:
-    """``(J^T J)^-1`` of the adjusted intrinsics (nq, nq) at the BA's optimum, the poses and the points
-    marginalised (Hartley & Zisserman §A6.3, §5.2.4: the covariance is sigma^2 times the inverse of
-    the normal matrix; the points eliminated by the Schur complement, the gauge of
-    :func:`sfmcal.bundle.bundle_adjust` held). Over ``ba.inliers`` of the points with >= 2 of them.
-    xy: (n, m, 2) the tracks the BA saw. A weighted BA (``ba.weights``) is whitened by its weights:
-    sigma^2 is then that of an observation of weight 1. Returns (cov without sigma^2 (nq, nq) over
-    :func:`sfmcal.bundle.intrinsics_map`'s q, ssr px^2 (weighted), residual dof). NaN if singular."""
+@dataclass
+class _CovarianceProblem:
+    """The observations :func:`intrinsics_covariance` linearises at: ci, pj (L,) camera and point of
+    each; cams (c,) the registered views, slot (n,) their index (-1 elsewhere); pslot (m,) the index
+    of each used point (-1 elsewhere), npt of them; r (L, 2) the (whitened) residuals; Jq (L, 2, nq),
+    Jc (L, 2, 6), Jp (L, 2, 3) the (whitened) Jacobians by the adjusted intrinsics q, the observing
+    camera's pose and the point (:func:`sfmcal.bundle.project_with_jacobian`)."""
+
+    ci: np.ndarray
+    pj: np.ndarray
+    cams: np.ndarray
+    slot: np.ndarray
+    pslot: np.ndarray
+    npt: int
+    r: np.ndarray
+    Jq: np.ndarray
+    Jc: np.ndarray
+    Jp: np.ndarray
+
+
+def _covariance_problem(ba: BundleResult, xy: np.ndarray, flags: dict) -> _CovarianceProblem:
+    """The inliers of ``ba`` of the points with >= 2 of them, and the residuals and Jacobians there,
+    whitened by ``ba.weights`` when the BA was weighted (HZ §A6.1). flags: refine_skew, refine_k1,
+    refine_k2, square_pixels, fix_principal_point of :func:`sfmcal.bundle.intrinsics_map`."""
     X = np.asarray(ba.points, float)
     reg = np.all(np.isfinite(ba.R), axis=(1, 2)) & np.all(np.isfinite(ba.t), axis=1)
     vis = (np.asarray(ba.inliers, bool) & reg[:, None] & np.all(np.isfinite(X), axis=1)[None, :]
@@ -365,20 +403,30 @@ def intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool
     pslot = -np.ones(X.shape[0], np.int64)
     pslot[pts] = np.arange(len(pts))
     K = np.asarray(ba.K, float)
-    _, A, _ = intrinsics_map(K, ba.k1, refine_skew=refine_skew, refine_k1=refine_k1, square_pixels=square_pixels,
-                             fix_principal_point=fix_principal_point, k2=ba.k2, refine_k2=refine_k2)
-    x, Jg, Jc, Jp = project_with_jacobian(K, ba.k1, ba.R[ci], ba.t[ci], X[pj], refine_skew, refine_k1,
-                                          k2=ba.k2, refine_k2=refine_k2)
+    _, A, _ = intrinsics_map(K, ba.k1, refine_skew=flags["refine_skew"], refine_k1=flags["refine_k1"],
+                             square_pixels=flags["square_pixels"], fix_principal_point=flags["fix_principal_point"],
+                             k2=ba.k2, refine_k2=flags["refine_k2"])
+    x, Jg, Jc, Jp = project_with_jacobian(K, ba.k1, ba.R[ci], ba.t[ci], X[pj], flags["refine_skew"],
+                                          flags["refine_k1"], k2=ba.k2, refine_k2=flags["refine_k2"])
     r = x - xy[ci, pj]
     Jq = Jg @ A
     if ba.weights is not None:  # the weighted least squares the BA solved (its whitened residuals)
         w = np.asarray(ba.weights, float)[ci, pj][:, None]
         r, Jq, Jc, Jp = w * r, w[:, :, None] * Jq, w[:, :, None] * Jc, w[:, :, None] * Jp
-    nq, nc, npt, L = Jq.shape[2], len(cams), len(pts), len(ci)
+    return _CovarianceProblem(ci, pj, cams, slot, pslot, len(pts), r, Jq, Jc, Jp)
+
+
+def _reduced_camera_system(pb: _CovarianceProblem, t: np.ndarray):
+    """The normal matrix of the camera side (intrinsics, then 6 per camera, the gauge columns of
+    :func:`sfmcal.bundle.bundle_adjust` dropped: the first camera, the second's largest translation
+    component, by t (n, 3)) with the points eliminated: ``S = U - W V^+ W^T`` (HZ §A6.3, Triggs et
+    al. §6.1). Returns S (ncs, ncs), nq, and the residual dof ``2 L - camera-side - 3 points``."""
+    Jq, Jc, Jp, ci, pj, cams, slot, pslot, npt = pb.Jq, pb.Jc, pb.Jp, pb.ci, pb.pj, pb.cams, pb.slot, pb.pslot, pb.npt
+    nq, nc, L = Jq.shape[2], len(cams), len(ci)
     # the camera side: intrinsics then 6 per camera, the gauge columns (first camera; the second's
     # largest translation component) dropped
     ncs = nq + 6 * nc
-    t1 = ba.t[cams[1]] - ba.t[cams[0]]
+    t1 = t[cams[1]] - t[cams[0]]
     keep = np.ones(ncs, bool)
     keep[nq:nq + 6] = False
     keep[nq + 6 + 3 + int(np.argmax(np.abs(t1)))] = False
@@ -399,11 +447,79 @@ def intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool
         Vinv = np.linalg.pinv(V)
     S = U - (W @ sp.block_diag(list(Vinv), format="csr") @ W.T).toarray()
     dof = 2 * L - int(keep.sum()) - 3 * npt
+    return S, nq, dof
+
+
+def intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
+                          refine_k2: bool = False, square_pixels: bool = False,
+                          fix_principal_point: bool = False) -> tuple[np.ndarray, float, int]:
+    """``(J^T J)^-1`` of the adjusted intrinsics (nq, nq) at the BA's optimum, the poses and the points
+    marginalised (Hartley & Zisserman §A6.3, §5.2.4: the covariance is sigma^2 times the inverse of
+    the normal matrix; the points eliminated by the Schur complement, the gauge of
+    :func:`sfmcal.bundle.bundle_adjust` held). Over ``ba.inliers`` of the points with >= 2 of them.
+    xy: (n, m, 2) the tracks the BA saw. A weighted BA (``ba.weights``) is whitened by its weights:
+    sigma^2 is then that of an observation of weight 1. Returns (cov without sigma^2 (nq, nq) over
+    :func:`sfmcal.bundle.intrinsics_map`'s q, ssr px^2 (weighted), residual dof). NaN if singular."""
+    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, square_pixels=square_pixels,
+                 fix_principal_point=fix_principal_point)
+    pb = _covariance_problem(ba, xy, flags)
+    S, nq, dof = _reduced_camera_system(pb, ba.t)
     try:
         cov = np.linalg.inv(0.5 * (S + S.T))[:nq, :nq]
     except np.linalg.LinAlgError:
         cov = np.full((nq, nq), np.nan)
-    return cov, float(np.sum(r**2)), dof
+    return cov, float(np.sum(pb.r**2)), dof
+
+
+def _common_observations(ba: BundleResult, xy: np.ndarray, top: str, common: dict, wider: float):
+    """Step 1: the most complex model ``top`` adjusted robustly from ``ba`` (Huber, outliers removed);
+    its inliers of the points with >= 2 of them are the common observations. Returns the robust
+    BundleResult, inl (n, m) and xs (n, m, 2) the tracks there (NaN elsewhere)."""
+    k1f, k2f = CAMERA_MODELS[top]
+    robust = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, refine_k1=k1f, refine_k2=k2f, k1=ba.k1, k2=ba.k2,
+                           loss="huber", f_scale=HUBER_PX * wider, outlier_threshold=OUTLIER_PX * wider, **common)
+    inl = robust.inliers & np.all(np.isfinite(robust.points), axis=1)[None, :]
+    inl &= (inl.sum(axis=0) >= 2)[None, :]
+    xs = np.where(inl[..., None], xy, np.nan)
+    return robust, inl, xs
+
+
+def _fit_model(name: str, start: BundleResult, xs: np.ndarray, common: dict, constrained: bool) -> ModelFit:
+    """Step 2: the model ``name`` adjusted by plain least squares on the common observations xs
+    (n, m, 2) from ``start``, its SSR, dof and k's standard deviations (:func:`intrinsics_covariance`)."""
+    f1, f2 = CAMERA_MODELS[name]
+    fit = bundle_adjust(start.K, start.R, start.t, start.points, xs, refine_k1=f1, refine_k2=f2,
+                        k1=start.k1 if f1 else 0.0, k2=start.k2 if f2 else 0.0, loss="linear", **common)
+    cov, ssr, dof = intrinsics_covariance(fit, xs, refine_skew=common["refine_skew"], refine_k1=f1,
+                                          refine_k2=f2, square_pixels=constrained,
+                                          fix_principal_point=constrained)
+    s2 = ssr / dof if dof > 0 else float("nan")
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0) * s2)
+    nk = int(f1) + int(f2)
+    sk = (float(sd[len(sd) - nk]) if f1 else float("nan"), float(sd[-1]) if f2 else float("nan"))
+    L = int(np.all(np.isfinite(xs), axis=-1).sum())
+    return ModelFit(name, fit, ssr, L, 2 * L - dof, dof, s2, (fit.k1, fit.k2), sk)
+
+
+def _likelihood_ratio_tests(fits: dict, models: tuple[str, ...], level: float) -> tuple[list, str]:
+    """Steps 3-4: every (simpler, more complex) pair tested (Wilks' likelihood ratio, sigma^2 by the
+    complex model's residual variance), and the simplest model no more complex one rejects.
+    Returns (tests, chosen)."""
+    from scipy.stats import chi2
+
+    tests, rejected = [], set()
+    for i, s_name in enumerate(models):
+        for c_name in models[i + 1:]:
+            s, c = fits[s_name], fits[c_name]
+            d = sum(CAMERA_MODELS[c_name]) - sum(CAMERA_MODELS[s_name])
+            stat = (s.ssr - c.ssr) / c.sigma2
+            thr = float(chi2.ppf(level, d))
+            tests.append({"simple": s_name, "complex": c_name, "statistic": float(stat), "dof": int(d),
+                          "threshold": thr, "rejected": bool(stat > thr)})
+            if stat > thr:
+                rejected.add(s_name)
+    chosen = next((m for m in models if m not in rejected), models[-1])
+    return tests, chosen
 
 
 def select_camera_model(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, constrained: bool = False,
@@ -429,46 +545,18 @@ def select_camera_model(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool =
     k's sigma: ``sqrt(sigma2 diag((J^T J)^-1))`` of each model's fit, the poses and points
     marginalised (:func:`intrinsics_covariance`). Returns a :class:`ModelSelection`.
     """
-    from scipy.stats import chi2
-
     wider = robust_widening(sigma)
     common = dict(refine_skew=refine_skew and not constrained, square_pixels=constrained,
                   fix_principal_point=constrained, max_nfev=MAX_NFEV)
     top = models[-1]
-    k1f, k2f = CAMERA_MODELS[top]
     common["weights"] = ba.weights  # the weighted least squares of a scale-weighted ba (metric_bundle's scales)
-    robust = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, refine_k1=k1f, refine_k2=k2f, k1=ba.k1, k2=ba.k2,
-                           loss="huber", f_scale=HUBER_PX * wider, outlier_threshold=OUTLIER_PX * wider, **common)
-    inl = robust.inliers & np.all(np.isfinite(robust.points), axis=1)[None, :]
-    inl &= (inl.sum(axis=0) >= 2)[None, :]
-    xs = np.where(inl[..., None], xy, np.nan)
+    robust, inl, xs = _common_observations(ba, xy, top, common, wider)
     fits = {}
     for name in models:
         f1, f2 = CAMERA_MODELS[name]
         start = robust if (f1 or f2) else ba
-        fit = bundle_adjust(start.K, start.R, start.t, start.points, xs, refine_k1=f1, refine_k2=f2,
-                            k1=start.k1 if f1 else 0.0, k2=start.k2 if f2 else 0.0, loss="linear", **common)
-        cov, ssr, dof = intrinsics_covariance(fit, xs, refine_skew=common["refine_skew"], refine_k1=f1,
-                                              refine_k2=f2, square_pixels=constrained,
-                                              fix_principal_point=constrained)
-        s2 = ssr / dof if dof > 0 else float("nan")
-        sd = np.sqrt(np.maximum(np.diag(cov), 0.0) * s2)
-        nk = int(f1) + int(f2)
-        sk = (float(sd[len(sd) - nk]) if f1 else float("nan"), float(sd[-1]) if f2 else float("nan"))
-        L = int(np.all(np.isfinite(xs), axis=-1).sum())
-        fits[name] = ModelFit(name, fit, ssr, L, 2 * L - dof, dof, s2, (fit.k1, fit.k2), sk)
-    tests, rejected = [], set()
-    for i, s_name in enumerate(models):
-        for c_name in models[i + 1:]:
-            s, c = fits[s_name], fits[c_name]
-            d = sum(CAMERA_MODELS[c_name]) - sum(CAMERA_MODELS[s_name])
-            stat = (s.ssr - c.ssr) / c.sigma2
-            thr = float(chi2.ppf(level, d))
-            tests.append({"simple": s_name, "complex": c_name, "statistic": float(stat), "dof": int(d),
-                          "threshold": thr, "rejected": bool(stat > thr)})
-            if stat > thr:
-                rejected.add(s_name)
-    chosen = next((m for m in models if m not in rejected), models[-1])
+        fits[name] = _fit_model(name, start, xs, common, constrained)
+    tests, chosen = _likelihood_ratio_tests(fits, models, level)
     log.info("camera model: " + "; ".join(f"{t['simple']} vs {t['complex']}: {t['statistic']:.1f} "
                                           f"({'rejected' if t['rejected'] else 'kept'} at {t['threshold']:.2f})"
                                           for t in tests) + f" -> {chosen}")

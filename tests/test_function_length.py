@@ -26,9 +26,6 @@ BEING_SPLIT = {
     ("sfmcal/calibrate.py", "calibrate_tracks"): "engineer B (issue15-errors)",
     ("sfmcal/kruppa_direct.py", "kruppa_self_calibration"): "engineer B (issue15-errors)",
     ("sfmcal/kruppa_direct.py", "upgrade_with_calibration"): "engineer B (issue15-errors)",
-    ("sfmcal/metric.py", "intrinsics_covariance"): "the lead",
-    ("sfmcal/metric.py", "metric_bundle"): "the lead",
-    ("sfmcal/metric.py", "select_camera_model"): "the lead",
 }
 
 
