@@ -129,7 +129,7 @@ class _Layout:
         """``U = sum_l A_l^T A_l`` placed at the observations' columns, (nc, nc), for A (L, 2, q):
         one BLAS product per camera over its observations (U is block diagonal in the cameras,
         plus the global rows and columns)."""
-        g, p, q = self.n_global, self.n_cam_params, self.q
+        g, q = self.n_global, self.q
         As = A[self.order]
         M = np.zeros((self.n_cams, q, q))
         for c in range(self.n_cams):
