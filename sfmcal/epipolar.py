@@ -215,14 +215,8 @@ def _ransac(
     return best_model, best_inl
 
 
-def ransac_fundamental(
-    x_a: np.ndarray,
-    x_b: np.ndarray,
-    rng: np.random.Generator,
-    threshold: float = 1.0,
-    confidence: float = 0.999,
-    max_iters: int = 2000,
-) -> tuple[np.ndarray, np.ndarray]:
+def ransac_fundamental(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, threshold: float = 1.0,
+                      confidence: float = 0.999, max_iters: int = 2000) -> tuple[np.ndarray, np.ndarray]:
     """Robust F by RANSAC over 8-point minimal samples (scored all at once, MSAC score),
     local optimisation (refit on the inliers, repeated), then a final 8-point refit on the inliers.
 
@@ -328,14 +322,8 @@ def transfer_distance(H: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.nda
     return np.sqrt(0.5 * d2)
 
 
-def ransac_homography(
-    x_a: np.ndarray,
-    x_b: np.ndarray,
-    rng: np.random.Generator,
-    threshold: float = 1.0,
-    confidence: float = 0.999,
-    max_iters: int = 2000,
-) -> tuple[np.ndarray, np.ndarray]:
+def ransac_homography(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, threshold: float = 1.0,
+                     confidence: float = 0.999, max_iters: int = 2000) -> tuple[np.ndarray, np.ndarray]:
     """Robust homography ``x_b ~ H x_a``: RANSAC over 4-point DLT samples (MSAC score on the
     symmetric transfer distance), local optimisation, final DLT refit on the inliers.
 
