@@ -40,7 +40,8 @@ from pipeline.layout import OutputDir
 from pipeline.metrics import compare
 from pipeline.peer import CONFIGS, machine_description, run_peer
 from pipeline.run import METHODS, PipelineConfig, run_pipeline
-from sfmcal.errors import EXIT_INTERNAL, EXIT_USAGE, SfmcalError
+from sfmcal.errors import SfmcalError
+from pipeline.errors import EXIT_INTERNAL, InternalError, UsageError, exit_code, user_message
 
 log = log_mod.get_logger("bench")
 
@@ -77,7 +78,7 @@ def run_sfmcal(images_dir: str | Path, out_dir: str | Path, config: PipelineConf
     seconds = time.perf_counter() - t0
     cal_path = out_dir / "calibration.json"
     if not cal_path.is_file():
-        raise SfmcalError(f"the sfmcal run wrote no {cal_path}; this is a bug, please report it", EXIT_INTERNAL)
+        raise InternalError(f"the sfmcal run wrote no {cal_path}; this is a bug, please report it")
     doc = json.loads(cal_path.read_text(encoding="utf-8"))
     K = np.asarray(doc["K"], float)
     K_self = np.asarray(doc["K_self_calibration"], float) if doc.get("K_self_calibration") is not None else None
@@ -90,7 +91,7 @@ def run_sfmcal(images_dir: str | Path, out_dir: str | Path, config: PipelineConf
 
 def _failure(err: BaseException) -> dict:
     if isinstance(err, SfmcalError):
-        return {"error": " ".join(str(err).split()), "exit_code": int(err.exit_code)}
+        return {"error": " ".join(user_message(err).split()), "exit_code": exit_code(err)}
     return {"error": f"internal error: {type(err).__name__}: {' '.join(str(err).split())}",
             "exit_code": EXIT_INTERNAL}
 
@@ -115,8 +116,8 @@ def bench_rows(datasets: list[str | Path], out: str | Path, configs: list[str] =
     config = config or PipelineConfig()
     for c in configs:
         if c not in CONFIGS:
-            raise SfmcalError(f"unknown pycolmap config {c!r} in --configs; use a comma-separated subset of "
-                              f"{','.join(CONFIGS)}", EXIT_USAGE)
+            raise UsageError(f"unknown pycolmap config {c!r} in --configs; use a comma-separated subset of "
+                             f"{','.join(CONFIGS)}")
     paths = [Path(d) for d in datasets]
     truths = [load_ground_truth(d) for d in paths]
     rows: list[dict] = []

@@ -19,12 +19,13 @@ import numpy as np
 
 from pipeline.log import get_logger
 from sfmcal.calibrate import Candidate, CalibrationResult, calibrate_cameras
+from pipeline.errors import user_message
 from sfmcal.errors import SfmcalError
 from sfmcal.projective import reprojection_residuals
 
 log = get_logger("calibrate")
 
-#: the entries of ``CalibrationResult.extra`` kept in the stage cache (and read by later stages)
+#: the fields of :class:`CalibrationResult` kept in the stage cache's meta data (and read by later stages)
 EXTRA_KEYS = ("rotation_axis_spread", "warning", "assumptions", "stratified_failure")
 
 
@@ -70,7 +71,8 @@ def stage(ctx) -> None:
         res = CalibrationResult(a["K"], a["plane"], cands, a["cameras"], meta["timings"],
                                 [tuple(p) for p in meta["pairs"]],
                                 {tuple(int(v) for v in k.split("-")): c for k, c in meta["classes"].items()},
-                                meta["method"], rec.points, extra=dict(meta.get("extra", {})))
+                                meta["method"], rec.points,
+                                **{k: v for k, v in meta.get("extra", {}).items() if k in EXTRA_KEYS})
         ctx.cached.append("calibrate")
     else:
         try:
@@ -79,8 +81,8 @@ def stage(ctx) -> None:
         except SfmcalError as err:
             names = [ctx.images.names[k] for k in ctx.tracks.images]
             xy = ctx.tracks.xy[:, getattr(rec, "selected", slice(None))]
-            msg = f"{err} [step: self-calibration; {describe_projective(rec, xy, names)}]"
-            raise (SfmcalError(msg, err.exit_code) if type(err) is SfmcalError else type(err)(msg)) from err
+            msg = f"{user_message(err)} [step: self-calibration; {describe_projective(rec, xy, names)}]"
+            raise type(err)(msg) from err
         ctx.out.save_stage(
             "calibrate",
             {"K": res.K, "plane": np.asarray(res.plane_at_infinity, float), "cameras": res.cameras,
@@ -91,7 +93,7 @@ def stage(ctx) -> None:
              "pairs": [[int(i), int(j)] for i, j in res.pairs],
              "classes": {f"{int(k[0])}-{int(k[1])}": str(v) for k, v in res.motion_classes.items()},
              "method": res.method,
-             "extra": {k: res.extra[k] for k in EXTRA_KEYS if k in res.extra}},
+             "extra": {k: getattr(res, k) for k in EXTRA_KEYS if getattr(res, k) not in (None, [])}},
             fingerprint=fp)
     ctx.calibration = res
     g = [c.goodness for c in res.candidates[:3]]
@@ -99,8 +101,8 @@ def stage(ctx) -> None:
     log.info(f"self-calibration ({res.method}): fx {res.K[0, 0]:.1f} fy {res.K[1, 1]:.1f} "
              f"pp ({res.K[0, 2]:.1f}, {res.K[1, 2]:.1f}) working px; {len(res.candidates)} candidates, "
              f"best goodness {', '.join(f'{v:.3g}' for v in g)}")
-    if "warning" in res.extra:
-        log.warning(res.extra["warning"])
+    if res.warning is not None:
+        log.warning(res.warning)
 
 
 def default_critical_motion() -> str:

@@ -96,10 +96,10 @@ def calibration_document(ctx) -> dict:
         "camera_model": getattr(rec, "camera_model", "pinhole"),
         "distortion": (getattr(ctx, "extra", None) or {}).get("distortion"),
         "noise": (getattr(ctx, "extra", None) or {}).get("noise"),
-        "assumptions": list(cal.extra.get("assumptions", [])),
-        **({"stratified_failure": cal.extra["stratified_failure"]} if "stratified_failure" in cal.extra else {}),
-        "rotation_axis_spread": cal.extra.get("rotation_axis_spread"),
-        "warnings": ([cal.extra["warning"]] if "warning" in cal.extra else [])
+        "assumptions": list(cal.assumptions),
+        **({"stratified_failure": cal.stratified_failure} if cal.stratified_failure is not None else {}),
+        "rotation_axis_spread": cal.rotation_axis_spread,
+        "warnings": ([cal.warning] if cal.warning is not None else [])
         + ([] if m.ba.converged else [(f"the metric bundle adjustment stopped after {m.ba.iterations} "
                                        "iterations without converging")]),
         "bundle_adjustment": {"converged": bool(m.ba.converged), "iterations": int(m.ba.iterations)},

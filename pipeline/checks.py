@@ -378,7 +378,7 @@ def run_checks(ctx) -> list[dict]:
     size_w = tuple(ctx.images.size)
     size_o = tuple(ctx.images.original_size)
     scale = tuple(ctx.images.scale)
-    assumptions = list(cal.extra.get("assumptions", []))
+    assumptions = list(cal.assumptions)
     constrained = bool(assumptions)
     refine_skew = bool(getattr(cfg, "refine_skew", False)) and not constrained
     sigma = float(proj.sigma)
@@ -415,7 +415,8 @@ def failed(checks: list[dict]) -> list[dict]:
 
 
 def failure_message(bad: list[dict], out_path) -> str:
-    """One line naming the failed checks, what to do, and where the evidence is."""
+    """One line naming the failed checks, what to do, and where the evidence is (the CLI adds
+    the --accept-unverified advice: pipeline.errors.ChecksFailedError)."""
     def fmt(v):
         if isinstance(v, list):
             return "[" + ", ".join(fmt(x) for x in v) + "]"
@@ -423,5 +424,4 @@ def failure_message(bad: list[dict], out_path) -> str:
     parts = [f"{c['name']} {fmt(c['value'])} (limit {fmt(c['limit'])})" for c in bad]
     todo = bad[0]["what_to_do"]
     return (f"the calibration failed its acceptance checks: {'; '.join(parts)}. {todo[:1].upper() + todo[1:]}. "
-            f"No calibration.json was written; every check's value is in {out_path}; "
-            "--accept-unverified writes the result anyway, marked \"verified\": false")
+            f"No calibration.json was written; every check's value is in {out_path}")

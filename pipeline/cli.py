@@ -1,9 +1,12 @@
 """The command line: ``sfmcal run IMAGE_DIR -o OUT`` (console script ``sfmcal`` = :func:`main`).
 
-Failures a user can act on (:class:`sfmcal.errors.SfmcalError`) print one line,
-``sfmcal: error: <what is wrong and what to do>``, on stderr and exit with the error's code
-(documented in :mod:`sfmcal.errors`: 3 input, 4 output folder, 5 too little data, 6 degenerate
-geometry, 7 calibration failed or failed an acceptance check; 2 is click's usage error).
+Failures a user can act on (:class:`sfmcal.errors.SfmcalError` and its subclasses, the
+library's and the application's) print one line, ``sfmcal: error: <what is wrong and what to
+do>``, on stderr and exit with the code of the error's class; both the codes and the advice
+("what to do": --overwrite, --accept-unverified, photography) come from :mod:`pipeline.errors`
+(:func:`~pipeline.errors.exit_code`, :func:`~pipeline.errors.user_message`): 2 usage or a library
+argument, 3 input, 4 output folder, 5 too little data, 6 degenerate geometry, 7 calibration
+failed or failed an acceptance check; click's own usage errors exit 2 too.
 Ctrl-C prints one line and exits 130;
 every file is written atomically, so nothing half-written is left. Any other exception is a bug:
 one line and exit 1, the traceback only with ``--verbose``.
@@ -42,7 +45,8 @@ import click
 from pipeline import log as log_mod
 from pipeline.images import DEFAULT_MAX_SIZE
 from pipeline.run import CRITICAL_MOTION, MESHES, METHODS, PAIRS, PipelineConfig, run_pipeline
-from sfmcal.errors import EXIT_INTERNAL, SfmcalError
+from pipeline.errors import EXIT_INTERNAL, exit_code, user_message
+from sfmcal.errors import SfmcalError
 
 if _START_UP_SIGINT is not None:  # loaded: Ctrl-C is main()'s again (one line, exit 130)
     signal.signal(signal.SIGINT, _START_UP_SIGINT)
@@ -181,8 +185,8 @@ def main(argv: list[str] | None = None) -> None:
     try:
         rv = cli.main(args=args, prog_name="sfmcal", standalone_mode=False)
     except SfmcalError as e:
-        click.echo(f"sfmcal: error: {_one_line(e)}", err=True)
-        sys.exit(e.exit_code)
+        click.echo(f"sfmcal: error: {_one_line(user_message(e))}", err=True)
+        sys.exit(exit_code(e))
     except (KeyboardInterrupt, click.exceptions.Abort):
         click.echo("sfmcal: interrupted; files already written are complete, nothing is half-written", err=True)
         sys.exit(EXIT_INTERRUPTED)

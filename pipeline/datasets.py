@@ -31,7 +31,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sfmcal.errors import EXIT_INPUT, SfmcalError
+from sfmcal.errors import SfmcalError
+from pipeline.errors import InputError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 K_AGREEMENT_RTOL = 1e-6  # relative to ‖K‖_F: all views of a dataset must share one K
@@ -77,8 +78,8 @@ class GroundTruth:
     def projection_matrices(self) -> np.ndarray:
         """``(n, 3, 4)`` camera matrices ``K [R | t]``; needs poses."""
         if self.R is None:
-            raise SfmcalError(f"the ground truth of {self.path} has no poses (K.txt); "
-                              "give a dataset with camera poses", EXIT_INPUT)
+            raise InputError(f"the ground truth of {self.path} has no poses (K.txt); "
+                             "give a dataset with camera poses")
         Rt = np.concatenate([self.R, self.t[:, :, None]], axis=2)
         return self.K[None] @ Rt
 
@@ -87,7 +88,7 @@ class GroundTruth:
 # helpers
 
 def _fail(message: str) -> SfmcalError:
-    return SfmcalError(message, EXIT_INPUT)
+    return InputError(message)
 
 
 def list_images(images_dir: Path) -> list[str]:

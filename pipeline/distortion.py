@@ -29,6 +29,7 @@ from pipeline.calibrate import default_critical_motion
 from pipeline.log import get_logger
 from sfmcal.bundle import BundleResult
 from sfmcal.distortion import distort_pixels, undistort_pixels
+from pipeline.errors import user_message
 from sfmcal.errors import SfmcalError
 from sfmcal.metric import CAMERA_MODELS, ModelSelection, intrinsics_covariance, metric_bundle, select_camera_model
 
@@ -66,7 +67,7 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
     cal, proj = ctx.calibration, ctx.projective
     xy = ctx.tracks.xy
     scales = getattr(ctx.tracks, "scale", None)  # keypoint sizes: the BA weights (sfmcal.metric.scale_noise)
-    constrained = "assumptions" in cal.extra
+    constrained = cal.constrained
     sigma = getattr(proj, "sigma", None)
     subset = getattr(proj, "selected", None)
     selection = None
@@ -95,11 +96,11 @@ def fit_lens(ctx, refine_skew: bool) -> LensResult:
         try:
             proj2, cal2 = _recalibrate(ctx, straight)
         except SfmcalError as err:
-            log.warning(f"the self-calibration on the undistorted tracks failed ({err}); K_self_calibration is "
+            log.warning(f"the self-calibration on the undistorted tracks failed ({user_message(err)}); K_self_calibration is "
                         "the one from the distorted tracks")
-            outer.append({"iteration": it + 1, "k_undistorted_with": list(map(float, k0)), "failed": str(err)})
+            outer.append({"iteration": it + 1, "k_undistorted_with": list(map(float, k0)), "failed": user_message(err)})
             break
-        constrained2 = "assumptions" in cal2.extra
+        constrained2 = cal2.constrained
         ba2, reg2 = metric_bundle(cal2.K, cal2.cameras, xy, refine_skew=refine_skew, refine_k1=f1, refine_k2=f2,
                                   subset=getattr(proj2, "selected", None), constrained=constrained2,
                                   sigma=getattr(proj2, "sigma", None), k_start=tuple(k0), scales=scales)
@@ -151,7 +152,7 @@ def _document(model: str, ba: BundleResult, selection: ModelSelection | None, ou
         sk = selection.fits[model].sigma_k
     elif model != "pinhole":  # a model asked for: sigma from the final adjustment's J^T J at its optimum
         f1, f2 = CAMERA_MODELS[model]
-        constrained = "assumptions" in ctx.calibration.extra
+        constrained = ctx.calibration.constrained
         try:
             cov, ssr, dof = intrinsics_covariance(ba, ctx.tracks.xy, refine_skew=bool(getattr(ctx.config, "refine_skew", False))
                                                   and not constrained,

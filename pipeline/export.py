@@ -11,7 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from sfmcal.errors import EXIT_INTERNAL, SfmcalError
+from sfmcal.errors import SfmcalError
+from pipeline.errors import InternalError
 
 from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
@@ -109,8 +110,8 @@ def stage(ctx) -> None:
     rec = ctx.metric if isinstance(ctx.metric, MetricReconstruction) else \
         getattr(ctx.metric, "reconstruction", None)
     if not isinstance(rec, MetricReconstruction):
-        raise SfmcalError("the export stage found no metric reconstruction (ctx.metric); this is a "
-                          "bug, please report it", EXIT_INTERNAL)
+        raise InternalError("the export stage found no metric reconstruction (ctx.metric); this is a "
+                            "bug, please report it")
     cfg = ctx.config
     rec, units = normalise(rec, getattr(cfg, "scale_distance", None))
     if isinstance(ctx.metric, MetricReconstruction):

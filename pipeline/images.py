@@ -24,7 +24,8 @@ import cv2
 import numpy as np
 
 from pipeline.log import get_logger, progress
-from sfmcal.errors import EXIT_INPUT, EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import NotEnoughDataError
+from pipeline.errors import InputError
 
 log = get_logger("images")
 
@@ -133,14 +134,12 @@ def find_image_files(folder: str | os.PathLike) -> tuple[list[Path], list[str]]:
     """
     folder = Path(folder)
     if not folder.exists():
-        raise SfmcalError(
+        raise InputError(
             f"image folder '{folder}' does not exist; pass the folder that holds your photographs",
-            EXIT_INPUT,
         )
     if not folder.is_dir():
-        raise SfmcalError(
+        raise InputError(
             f"'{folder}' is a file, not a folder; pass the folder that holds your photographs",
-            EXIT_INPUT,
         )
     files, others = [], []
     try:
@@ -149,14 +148,13 @@ def find_image_files(folder: str | os.PathLike) -> tuple[list[Path], list[str]]:
                 continue
             (files if p.suffix.lower() in IMAGE_EXTENSIONS else others).append(p)
     except PermissionError as e:
-        raise SfmcalError(
+        raise InputError(
             f"cannot read the image folder '{folder}' (permission denied: it needs the r and x "
             "permissions); fix them, e.g. chmod u+rx, or copy the photographs elsewhere",
-            EXIT_INPUT,
         ) from e
     except OSError as e:
-        raise SfmcalError(f"cannot read the image folder '{folder}' ({e.strerror or e}); pass a readable "
-                          "folder", EXIT_INPUT) from e
+        raise InputError(f"cannot read the image folder '{folder}' ({e.strerror or e}); pass a readable "
+                         "folder") from e
     files.sort(key=lambda p: _natural_key(p.name))
     return files, sorted(p.name for p in others)
 
@@ -182,19 +180,18 @@ def check_names(names: list[str], folder: Path, colmap_text: bool = False) -> No
         except UnicodeEncodeError:
             bad_utf8.append(_printable(n))
     if bad_utf8:
-        raise SfmcalError(
+        raise InputError(
             f"{len(bad_utf8)} image file name{'s' if len(bad_utf8) > 1 else ''} in '{_printable(str(folder))}' "
             f"{'are' if len(bad_utf8) > 1 else 'is'} not valid UTF-8 "
             f"({_list_names(bad_utf8, 3)}); the outputs are UTF-8 text: rename them "
-            "(e.g. convmv -f latin1 -t utf8)", EXIT_INPUT)
+            "(e.g. convmv -f latin1 -t utf8)")
     spaced = [repr(n) for n in names if any(ch.isspace() for ch in n)] if colmap_text else []
     if spaced:
-        raise SfmcalError(
+        raise InputError(
             f"{len(spaced)} image file name{'s' if len(spaced) > 1 else ''} in '{folder}' "
             f"contain{'' if len(spaced) > 1 else 's'} white space ({_list_names(spaced, 3)}), which "
             "COLMAP's text model (--colmap-text) cannot hold; rename them (e.g. spaces to _) or leave out "
-            "--colmap-text (the binary model carries any name)",
-            EXIT_INPUT)
+            "--colmap-text (the binary model carries any name)")
 
 
 def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, colmap_text: bool = False) -> ImageSet:
@@ -222,7 +219,7 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, col
     names them.
     """
     if max_size < 16:
-        raise SfmcalError(f"--max-size {max_size} is too small; use at least 16 (default 1600)", EXIT_INPUT)
+        raise InputError(f"--max-size {max_size} is too small; use at least 16 (default 1600)")
     folder = Path(folder)
     files, others = find_image_files(folder)
     if not files:
@@ -230,10 +227,9 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, col
         extra = f" (it holds {len(others)} other files: {_list_names(pictures + [n for n in others if n not in pictures], 3)}" \
                 + (f"; {len(pictures)} of them pictures in formats that are not read: convert them" if pictures else "") \
                 + ")" if others else ""
-        raise SfmcalError(
+        raise InputError(
             f"no images (.jpg, .jpeg, .png, .tif, .tiff) in '{folder}'{extra}; "
             "pass the folder that holds your photographs",
-            EXIT_INPUT,
         )
     if others:
         log.debug(f"ignoring {len(others)} files that are not images: {_list_names(others)}")
@@ -273,10 +269,9 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, col
         why = "; ".join(([f"{_list_names(bad)} could not be read as images"] if bad else [])
                         + ([f"{_list_names(small)} {'is' if len(small) == 1 else 'are'} too small "
                             f"(under {MIN_SIDE} px)"] if small else []))
-        raise SfmcalError(
+        raise NotEnoughDataError(
             f"only {len(decoded)} usable images in '{folder}'{f' ({why})' if why else ''}; self-calibration needs "
             f"at least {MIN_IMAGES} photographs of one scene from one camera{ignored}",
-            EXIT_TOO_LITTLE_DATA,
         )
 
     sizes = [d[3] for d in decoded]
@@ -289,10 +284,9 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, col
         odd = [f"{n} ({s[0]}x{s[1]})" for n, _, _, s, _ in decoded if s != ref]
         rotated = any(s == (ref[1], ref[0]) for s in sizes)
         hint = " (turned by 90 degrees? use the files as the camera wrote them)" if rotated else ""
-        raise SfmcalError(
+        raise InputError(
             f"images must all have one size (one camera): {len(odd)} of {len(decoded)} differ from "
             f"{ref[0]}x{ref[1]}: {_list_names(odd)}{hint}; move them out of '{folder}'",
-            EXIT_INPUT,
         )
 
     seen: dict[str, str] = {}
@@ -305,10 +299,9 @@ def load_images(folder: str | os.PathLike, max_size: int = DEFAULT_MAX_SIZE, col
         kept.append(d)
     if len(kept) < MIN_IMAGES:
         dups = [f"{n} = {seen[h]}" for n, _, h, _, _ in decoded if seen[h] != n]
-        raise SfmcalError(
+        raise NotEnoughDataError(
             f"only {len(kept)} distinct images in '{folder}' (exact duplicates: {_list_names(dups)}); "
             f"self-calibration needs at least {MIN_IMAGES} different photographs of one scene{ignored}",
-            EXIT_TOO_LITTLE_DATA,
         )
     for name, reason in skipped:
         log.warning(f"skipping {name}: it {reason}")

@@ -52,7 +52,7 @@ from typing import IO, Any
 import numpy as np
 
 from pipeline.log import get_logger
-from sfmcal.errors import EXIT_OUTPUT, SfmcalError
+from pipeline.errors import OutputError, OutputExistsError, OutputLockedError
 
 log = get_logger("layout")
 
@@ -194,7 +194,7 @@ _TMP_RE = re.compile(r"^\..*\.tmp-\d+-[0-9a-f]{8}(\.[A-Za-z0-9]+)?$")
 _RESERVED = frozenset({MANIFEST_NAME, LOCK_NAME})
 
 
-def output_error(err: OSError, path: str | os.PathLike, doing: str = "write") -> SfmcalError:
+def output_error(err: OSError, path: str | os.PathLike, doing: str = "write") -> OutputError:
     """An OS error on the output side as the one-line SfmcalError (exit 4) a user can act on."""
     import errno
 
@@ -214,7 +214,7 @@ def output_error(err: OSError, path: str | os.PathLike, doing: str = "write") ->
         why = "the disk quota is exceeded; free some space"
     if why is None:
         why = f"{err.strerror or err}; check the output folder or choose another with -o"
-    return SfmcalError(f"cannot {doing} '{path}': {why}", EXIT_OUTPUT)
+    return OutputError(f"cannot {doing} '{path}': {why}")
 
 
 def _confined(rel: Any) -> str | None:
@@ -262,30 +262,24 @@ class OutputDir:
         self._staged: set[str] = set()
         self._lock_fd: int | None = None
         if self.path.is_symlink() and not self.path.exists():
-            raise SfmcalError(f"output path '{self.path}' is a broken symbolic link (to "
-                              f"'{os.readlink(self.path)}'); remove it or choose another folder with -o",
-                              EXIT_OUTPUT)
+            raise OutputError(f"output path '{self.path}' is a broken symbolic link (to "
+                              f"'{os.readlink(self.path)}'); remove it or choose another folder with -o")
         if self.path.exists() and not self.path.is_dir():
-            raise SfmcalError(
+            raise OutputError(
                 f"output path '{self.path}' is a file, not a folder; choose another folder with -o",
-                EXIT_OUTPUT,
             )
         for parent in self.path.parents:  # the first existing ancestor must be a folder
             if parent.exists() or parent.is_symlink():
                 if not parent.is_dir():
-                    raise SfmcalError(f"cannot create the output folder '{self.path}': '{parent}' is a file, "
-                                      "not a folder; choose another folder with -o", EXIT_OUTPUT)
+                    raise OutputError(f"cannot create the output folder '{self.path}': '{parent}' is a file, "
+                                      "not a folder; choose another folder with -o")
                 break
         try:
             non_empty = self.path.is_dir() and any(self.path.iterdir())
         except OSError as e:
             raise output_error(e, self.path, "read the output folder") from e
         if non_empty and not self.overwrite:
-            raise SfmcalError(
-                f"output folder '{self.path}' exists and is not empty; pass --overwrite to replace "
-                "sfmcal's own files in it (yours are kept) or choose another folder with -o",
-                EXIT_OUTPUT,
-            )
+            raise OutputExistsError(f"output folder '{self.path}' exists and is not empty")
         self._owned: set[str] = self._read_manifest()
 
     # ------------------------------------------------------------------ named paths
@@ -379,10 +373,10 @@ class OutputDir:
         try:
             rel = (path.parent.resolve().relative_to(root) / path.name).as_posix()
         except ValueError:
-            raise SfmcalError(f"'{path}' is not inside the output folder '{self.path}' (a symbolic link leading "
-                              "out of it?); sfmcal writes only inside -o", EXIT_OUTPUT) from None
+            raise OutputError(f"'{path}' is not inside the output folder '{self.path}' (a symbolic link leading "
+                              "out of it?); sfmcal writes only inside -o") from None
         if _confined(rel) is None and rel not in _RESERVED:
-            raise SfmcalError(f"'{path}' is not a path inside the output folder '{self.path}'", EXIT_OUTPUT)
+            raise OutputError(f"'{path}' is not a path inside the output folder '{self.path}'")
         return rel
 
     def owns(self, path: str | os.PathLike) -> bool:
@@ -455,9 +449,9 @@ class OutputDir:
                 self._remove_leftovers()
             cache = self.cache_dir
             if (cache.exists() or cache.is_symlink()) and not (cache.is_dir() and not cache.is_symlink()):
-                raise SfmcalError(f"'{cache}' is in the way of sfmcal's stage cache (it is a "
+                raise OutputError(f"'{cache}' is in the way of sfmcal's stage cache (it is a "
                                   f"{'symbolic link' if cache.is_symlink() else 'file'}, not sfmcal's folder); "
-                                  "move it away or choose another output folder with -o", EXIT_OUTPUT)
+                                  "move it away or choose another output folder with -o")
             if self._staging is None:
                 self._remove_products(list(self._owned))
             self._write_manifest()
@@ -486,9 +480,8 @@ class OutputDir:
                     other = os.read(fd, 32).decode("ascii", "replace").strip()
                 finally:
                     os.close(fd)
-                raise SfmcalError(
-                    f"another sfmcal run{f' (process {other})' if other else ''} is writing into '{self.path}'; "
-                    "wait for it to finish or choose another output folder with -o", EXIT_OUTPUT) from None
+                raise OutputLockedError(
+                    f"another sfmcal run{f' (process {other})' if other else ''} is writing into '{self.path}'") from None
             try:
                 same = os.stat(path).st_ino == os.fstat(fd).st_ino
             except FileNotFoundError:
@@ -499,8 +492,7 @@ class OutputDir:
                 self._lock_fd = fd
                 return
             os.close(fd)
-        raise SfmcalError(f"could not take the lock of '{self.path}'; is another sfmcal run starting there?",
-                          EXIT_OUTPUT)
+        raise OutputError(f"could not take the lock of '{self.path}'; is another sfmcal run starting there?")
 
     def _unlock(self) -> None:
         if self._lock_fd is None:
@@ -604,16 +596,15 @@ class OutputDir:
         for part in rel.split("/")[:-1]:  # every folder on the way must be a plain folder
             here = here / part
             if here.is_symlink() or (here.exists() and not here.is_dir()):
-                raise SfmcalError(f"'{here}' is in the way (a {'symbolic link' if here.is_symlink() else 'file'} "
+                raise OutputError(f"'{here}' is in the way (a {'symbolic link' if here.is_symlink() else 'file'} "
                                   "sfmcal did not write where it keeps its own folder); move it away or choose "
-                                  "another output folder with -o", EXIT_OUTPUT)
+                                  "another output folder with -o")
         ours_link = path.is_symlink() and rel in self._links  # a link :meth:`link` made
         if (path.exists() or path.is_symlink()) and (rel not in self._owned or (path.is_symlink() and not ours_link)
                                                      or (path.is_dir() and not path.is_symlink())):
-            raise SfmcalError(
+            raise OutputError(
                 f"'{path}' was not written by sfmcal and would be replaced; move it away or choose "
                 "another output folder with -o",
-                EXIT_OUTPUT,
             )
 
     @contextmanager

@@ -33,7 +33,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from pipeline.log import get_logger, progress
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import NotEnoughDataError
 
 log = get_logger("matching")
 
@@ -261,11 +261,10 @@ def check_connected(
     else:
         biggest = np.zeros(0, dtype=np.int64)
     if len(biggest) < min_images:
-        raise SfmcalError(
+        raise NotEnoughDataError(
             f"too few matches: only {len(matches)} image pairs share at least {MIN_PAIR_MATCHES} "
             f"features, linking {len(biggest)} images (need {min_images}); take more overlapping "
             "photographs of a textured scene",
-            EXIT_TOO_LITTLE_DATA,
         )
     left = np.setdiff1d(np.arange(n), biggest)
     if len(left):

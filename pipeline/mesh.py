@@ -35,7 +35,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from sfmcal.errors import SfmcalError, EXIT_TOO_LITTLE_DATA, EXIT_USAGE
+from pipeline.errors import UsageError
+from sfmcal.errors import NotEnoughDataError
 
 from pipeline.writers import Opener, atomic_open
 from pipeline.log import get_logger
@@ -143,17 +144,15 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
     out empty.
     """
     if method not in MESH_METHODS:
-        raise SfmcalError(f"unknown mesh method {method!r}; use one of {', '.join(MESH_METHODS)}",
-                          EXIT_USAGE)
+        raise UsageError(f"unknown mesh method {method!r}; use one of {', '.join(MESH_METHODS)}")
     if method == "none":
         return None
     import open3d as o3d
 
     keep = np.flatnonzero(np.all(np.isfinite(rec.points), axis=1))
     if len(keep) < MIN_MESH_POINTS:
-        raise SfmcalError(f"only {len(keep)} 3D points, too few to mesh (need {MIN_MESH_POINTS}); "
-                          "use --mesh none or give more, better-overlapping images",
-                          EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError(f"only {len(keep)} 3D points, too few to mesh (need {MIN_MESH_POINTS}); "
+                                 "use --mesh none or give more, better-overlapping images")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rec.points[keep]))
     if remove_outliers and len(keep) > 2 * MIN_MESH_POINTS:
         _, inl = pcd.remove_statistical_outlier(nb_neighbors=20, std_ratio=2.5)
@@ -172,8 +171,7 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
     # density; capped at 10 x the global spacing so isolated points do not hold big faces.
     local = np.minimum(np.median(nn, axis=1), 10.0 * np.median(nn[:, 0]))
     if not spacing > 0:
-        raise SfmcalError("the 3D points coincide, nothing to mesh; use --mesh none",
-                          EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError("the 3D points coincide, nothing to mesh; use --mesh none")
 
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=min(knn, len(pts) - 1)))
     normals = np.asarray(pcd.normals)
@@ -209,9 +207,9 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
     mesh.remove_unreferenced_vertices()
     V, F = keep_large_components(np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).copy())
     if len(F) == 0:
-        raise SfmcalError(f"the {method} mesh came out empty from {len(pts)} points; "
-                          "use --mesh none or try --mesh "
-                          f"{'bpa' if method == 'poisson' else 'poisson'}", EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError(f"the {method} mesh came out empty from {len(pts)} points; "
+                                 "use --mesh none or try --mesh "
+                                 f"{'bpa' if method == 'poisson' else 'poisson'}")
     out = trimesh.Trimesh(vertices=V, faces=F,
                           vertex_colors=_transfer_colors(V, pts, colors, tree), process=False)
     log.info("mesh (%s): %d vertices, %d faces from %d points", method, len(V), len(F), len(pts))

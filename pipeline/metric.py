@@ -96,7 +96,7 @@ def stage(ctx) -> None:
     refine_skew = bool(getattr(cfg, "refine_skew", False))
     radial = bool(getattr(cfg, "radial", False))
     cal = ctx.calibration
-    constrained = "assumptions" in cal.extra
+    constrained = cal.constrained
     ctx.stage_fingerprint("metric", {"skew": refine_skew, "radial": radial, "huber": HUBER_PX,
                                      "out": OUTLIER_PX, "constrained": constrained,
                                      "camera_model": getattr(cfg, "camera_model", "auto"),

@@ -39,7 +39,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from pipeline.log import get_logger, progress
-from sfmcal.errors import EXIT_USAGE, SfmcalError
+from pipeline.errors import UsageError
 
 log = get_logger("parallel")
 
@@ -218,15 +218,13 @@ class DaskExecutor(Executor):
         try:
             from distributed import Client
         except ImportError as err:  # pragma: no cover - a dependency
-            raise SfmcalError(f"--scheduler needs dask.distributed ({err}); pip install distributed",
-                              EXIT_USAGE) from err
+            raise UsageError(f"--scheduler needs dask.distributed ({err}); pip install distributed") from err
         try:
             self.client = Client(address, timeout=CONNECT_TIMEOUT_S if timeout is None else timeout,
                                  set_as_default=False)
         except (OSError, TimeoutError) as err:
-            raise SfmcalError(f"cannot reach the dask scheduler at {address!r} ({err}); start one with "
-                              "'dask scheduler' and workers with 'dask worker ADDRESS', or drop --scheduler",
-                              EXIT_USAGE) from err
+            raise UsageError(f"cannot reach the dask scheduler at {address!r} ({err}); start one with "
+                             "'dask scheduler' and workers with 'dask worker ADDRESS', or drop --scheduler") from err
         self.address = address
         self.run_id = uuid.uuid4().hex[:8]
         self.workers = len(self.client.scheduler_info().get("workers", {}))
@@ -265,5 +263,5 @@ def make_executor(workers: int | None = 1, scheduler: str | None = None) -> Exec
         return DaskExecutor(scheduler)
     n = default_workers() if workers is None else int(workers)
     if n < 1:
-        raise SfmcalError(f"--workers must be at least 1, got {n}", EXIT_USAGE)
+        raise UsageError(f"--workers must be at least 1, got {n}")
     return SerialExecutor() if n == 1 else LocalPoolExecutor(n)

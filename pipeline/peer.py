@@ -39,7 +39,8 @@ import numpy as np
 
 from pipeline.datasets import colmap_K_to_ours, list_images, load_ground_truth
 from pipeline.metrics import compare
-from sfmcal.errors import EXIT_INPUT, EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import NotEnoughDataError, SfmcalError
+from pipeline.errors import InputError, exit_code, user_message
 
 CONFIGS = ("default", "pinhole", "global")
 
@@ -79,8 +80,7 @@ def _options(config: str, num_threads: int):
     import pycolmap
 
     if config not in CONFIGS:
-        raise SfmcalError(f"unknown pycolmap config {config!r}; use one of {', '.join(CONFIGS)}",
-                          EXIT_INPUT)
+        raise InputError(f"unknown pycolmap config {config!r}; use one of {', '.join(CONFIGS)}")
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = num_threads
     extraction.use_gpu = False
@@ -145,8 +145,7 @@ def run_peer(images_dir: str | Path, work_dir: str | Path, config: str = "defaul
     images_dir = Path(images_dir)
     names_all = list_images(images_dir) if images_dir.is_dir() else []
     if not names_all:
-        raise SfmcalError(f"no images in {images_dir}; give a folder of jpg/png/tif images",
-                          EXIT_INPUT)
+        raise InputError(f"no images in {images_dir}; give a folder of jpg/png/tif images")
     camera_model, extraction, matching, mapping = _options(config, num_threads)
     out = Path(work_dir) / config
     if out.exists():
@@ -173,8 +172,7 @@ def run_peer(images_dir: str | Path, work_dir: str | Path, config: str = "defaul
     cpu = time.process_time() - c0
     timings = {"extract": t1 - t0, "match": t2 - t1, "map": t3 - t2}
     if not models:
-        raise SfmcalError(f"pycolmap ({config}) registered no images of {images_dir}",
-                          EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError(f"pycolmap ({config}) registered no images of {images_dir}")
     best = max(models, key=lambda k: models[k].num_reg_images())
     rec = models[best]
     model_dir = out / "sparse" / str(best)
@@ -291,8 +289,8 @@ def main(argv: list[str] | None = None) -> None:
                                               f"{r.get('seconds', float('nan')):.1f} s",
                                               file=sys.stderr, flush=True))
     except SfmcalError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(err.exit_code)
+        print(f"error: {user_message(err)}", file=sys.stderr)
+        raise SystemExit(exit_code(err))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1, default=float))
     print(f"pycolmap {__import__('pycolmap').__version__}, {machine_description()}, "

@@ -21,7 +21,7 @@ import numpy as np
 
 from pipeline.log import get_logger
 from pipeline.two_view import F_THRESHOLD_PX
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import NotEnoughDataError
 from sfmcal.incremental import MAX_TRACKS, MIN_PER_IMAGE, incremental_projective_reconstruction, select_tracks
 from sfmcal.projective import ProjectiveReconstruction
 
@@ -50,10 +50,9 @@ def reconstruct(xy: np.ndarray, rng: np.random.Generator, image_size,
     sel = select_tracks(xy)
     rec = incremental_projective_reconstruction(xy[:, sel], image_size, rng, initial_threshold=F_THRESHOLD_PX)
     if rec.registered.sum() < MIN_REGISTERED:
-        raise SfmcalError(
+        raise NotEnoughDataError(
             f"only {int(rec.registered.sum())} views could be placed in one projective reconstruction (need "
-            f"{MIN_REGISTERED}); {_describe_unregistered(rec, names)}; take more overlapping photographs",
-            EXIT_TOO_LITTLE_DATA)
+            f"{MIN_REGISTERED}); {_describe_unregistered(rec, names)}; take more overlapping photographs")
     if rec.unregistered:
         log.warning(f"{len(rec.unregistered)} of {len(rec.registered)} views could not be placed and are not used: "
                     f"{_describe_unregistered(rec, names)}")

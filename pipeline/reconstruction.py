@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sfmcal.errors import SfmcalError, EXIT_INTERNAL
+from pipeline.errors import InternalError
 
 
 @dataclass
@@ -103,13 +103,13 @@ class MetricReconstruction:
         self.radial_k2 = float(self.radial_k2)
         L = len(self.obs_point)
         if len(self.obs_image) != L or len(self.obs_xy) != L:
-            raise SfmcalError(
+            raise InternalError(
                 f"reconstruction observations disagree in length ({L}, {len(self.obs_image)}, "
-                f"{len(self.obs_xy)}): this is a bug, please report it", EXIT_INTERNAL)
+                f"{len(self.obs_xy)}): this is a bug, please report it")
         if L and (self.obs_point.min() < 0 or self.obs_point.max() >= m
                   or self.obs_image.min() < 0 or self.obs_image.max() >= n):
-            raise SfmcalError("reconstruction observation indices out of range: this is a bug, "
-                              "please report it", EXIT_INTERNAL)
+            raise InternalError("reconstruction observation indices out of range: this is a bug, "
+                                "please report it")
 
     # ------------------------------------------------------------------ sizes
     @property

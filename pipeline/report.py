@@ -39,7 +39,8 @@ from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 from pipeline.writers import Opener, atomic_open, camera_frusta
 from pipeline.log import get_logger
 from pipeline.reconstruction import MetricReconstruction
-from sfmcal.errors import EXIT_INTERNAL, SfmcalError
+from sfmcal.errors import SfmcalError
+from pipeline.errors import InternalError, user_message
 from sfmcal.manifolds import ModulusManifold
 from sfmcal.motion import normalising_transform
 
@@ -509,11 +510,11 @@ def render_report(rec: MetricReconstruction, calibration, timings: dict | None =
     w, h = rec.image_size
     meta = (f"{int(rec.registered.sum())} of {rec.n_images} images registered, {rec.n_points} points, "
             f"{w}×{h} px; written {stamp}")
-    extra = getattr(calibration, "extra", None) or {}
-    banner = "".join(f'<p class="warn"><b>Warning:</b> {_esc(w)}</p>' for w in [extra.get("warning")] if w)
-    if extra.get("assumptions"):
+    banner = "".join(f'<p class="warn"><b>Warning:</b> {_esc(w)}</p>' for w in [getattr(calibration, "warning", None)]
+                     if w)
+    if getattr(calibration, "assumptions", None):
         banner += ('<p class="warn"><b>Assumed, not calibrated:</b> '
-                   f'{_esc(", ".join(extra["assumptions"]))}.</p>')
+                   f'{_esc(", ".join(calibration.assumptions))}.</p>')
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>{_esc(title)}</title><style>{_STYLE}</style></head><body>"
             f"<h1>{_esc(title)}</h1><p class=\"meta\">{meta}</p>" + banner + "".join(parts)
@@ -553,15 +554,14 @@ def stage(ctx) -> None:
     ``ctx.summary["report"]``."""
     rec = ctx.metric if isinstance(ctx.metric, MetricReconstruction) else getattr(ctx.metric, "reconstruction", None)
     if not isinstance(rec, MetricReconstruction) or ctx.calibration is None:
-        raise SfmcalError("the report stage found no metric reconstruction or calibration; this is a "
-                          "bug, please report it", EXIT_INTERNAL)
+        raise InternalError("the report stage found no metric reconstruction or calibration; this is a "
+                            "bug, please report it")
     cams = _projective_cameras(ctx.projective)
     if cams is not None and len(cams) != rec.n_images:
         cams = None  # another set of views than the reconstruction's: draw in the metric frame
     images = getattr(ctx, "images", None)
     extra = getattr(ctx, "extra", None) or {}
-    cal_extra = getattr(ctx.calibration, "extra", None) or {}
-    motion = {"rotation_axis_spread": cal_extra.get("rotation_axis_spread"),
+    motion = {"rotation_axis_spread": getattr(ctx.calibration, "rotation_axis_spread", None),
               "motion_classes": (getattr(ctx, "summary", None) or {}).get("motion_classes")}
     files = sorted(set(ctx.out.run_files) | {"report.html"})
     path = write_report(ctx.out.report_html, rec, ctx.calibration, dict(ctx.timings), cams,
@@ -597,7 +597,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         run.run_pipeline(args.image_dir, args.out, run.PipelineConfig(mesh="none"), overwrite=args.overwrite)
     except SfmcalError as err:
-        raise SystemExit(f"error: {err}")
+        raise SystemExit(f"error: {user_message(err)}")
 
 
 if __name__ == "__main__":

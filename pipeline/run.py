@@ -38,7 +38,7 @@ from pipeline import images as images_mod
 from pipeline import matching as matching_mod
 from pipeline.layout import OutputDir, fingerprint
 from pipeline.log import get_logger
-from sfmcal.errors import EXIT_INTERNAL, EXIT_USAGE, SfmcalError
+from pipeline.errors import InternalError, UsageError
 
 log = get_logger("run")
 
@@ -126,21 +126,21 @@ class PipelineConfig:
         if self.radial and self.camera_model == "auto":
             self.camera_model = "radial"
         if self.camera_model not in ("pinhole", "radial", "radial2", "auto"):
-            raise SfmcalError(f"unknown --camera-model {self.camera_model!r}; choose one of pinhole, radial, "
-                              f"radial2, auto", EXIT_USAGE)
+            raise UsageError(f"unknown --camera-model {self.camera_model!r}; choose one of pinhole, radial, "
+                             f"radial2, auto")
         if self.critical_motion not in CRITICAL_MOTION:
-            raise SfmcalError(f"unknown --critical-motion {self.critical_motion!r}; choose one of "
-                              f"{', '.join(CRITICAL_MOTION)}", EXIT_USAGE)
+            raise UsageError(f"unknown --critical-motion {self.critical_motion!r}; choose one of "
+                             f"{', '.join(CRITICAL_MOTION)}")
         if self.pairs not in PAIRS:
-            raise SfmcalError(f"unknown --pairs {self.pairs!r}; choose one of {', '.join(PAIRS)}", EXIT_USAGE)
+            raise UsageError(f"unknown --pairs {self.pairs!r}; choose one of {', '.join(PAIRS)}")
         if self.method not in METHODS:
-            raise SfmcalError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}", EXIT_USAGE)
+            raise UsageError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}")
         if self.mesh not in MESHES:
-            raise SfmcalError(f"unknown --mesh {self.mesh!r}; choose one of {', '.join(MESHES)}", EXIT_USAGE)
+            raise UsageError(f"unknown --mesh {self.mesh!r}; choose one of {', '.join(MESHES)}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise SfmcalError(f"--seed must be a whole number >= 0, got {self.seed!r}", EXIT_USAGE)
+            raise UsageError(f"--seed must be a whole number >= 0, got {self.seed!r}")
         if isinstance(self.workers, bool) or not isinstance(self.workers, (int, np.integer)) or self.workers < 1:
-            raise SfmcalError(f"--workers must be a whole number >= 1, got {self.workers!r}", EXIT_USAGE)
+            raise UsageError(f"--workers must be a whole number >= 1, got {self.workers!r}")
 
 
 @dataclass
@@ -365,7 +365,7 @@ def verify_result(ctx: Context) -> None:
     warning and lets the run write calibration.json marked ``"verified": false``.
     """
     from pipeline import checks as checks_mod
-    from sfmcal.errors import CalibrationError
+    from pipeline.errors import ChecksFailedError
 
     checks = checks_mod.run_checks(ctx)
     ctx.extra["checks"] = checks
@@ -387,10 +387,10 @@ def verify_result(ctx: Context) -> None:
         "K": np.asarray(ctx.metric.reconstruction.K, float).tolist(),
         "K_self_calibration": np.asarray(ctx.metric.reconstruction.K_self_calibration, float).tolist(),
         "image_size": [int(v) for v in ctx.images.original_size],
-        "assumptions": list(ctx.calibration.extra.get("assumptions", [])),
+        "assumptions": list(ctx.calibration.assumptions),
         "config": asdict(ctx.config)})
     ctx.summary["timings"] = dict(ctx.timings)
-    err = CalibrationError(checks_mod.failure_message(bad, path))
+    err = ChecksFailedError(checks_mod.failure_message(bad, path))
     err.summary = ctx.summary
     raise err
 
@@ -447,10 +447,9 @@ def _run_stages(ctx: Context) -> None:
             missing = [s for s in STAGE_ORDER[STAGE_ORDER.index(name):] if resolve_stage(s) is None]
             ctx.summary["timings"] = dict(ctx.timings)
             ctx.summary["cached"] = list(ctx.cached)
-            err = SfmcalError(
+            err = InternalError(
                 f"the stages {', '.join(missing)} are not available in this version of sfmcal yet, "
                 f"so no calibration was written; the stages before them ran and are cached in '{out.path}'",
-                EXIT_INTERNAL,
             )
             err.summary = ctx.summary  # what was done, for callers and tests
             raise err

@@ -37,7 +37,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sfmcal.errors import EXIT_OUTPUT, EXIT_USAGE, SfmcalError
+from sfmcal.errors import SfmcalError
+from pipeline.errors import OutputError, UsageError, exit_code, user_message
 from sfmcal.linalg import normalize
 
 DEFAULT_SEED = 6
@@ -551,7 +552,7 @@ def write_png(path: Path, image: np.ndarray) -> None:
     """Write an (h, w, 3) uint8 RGB image as a PNG (compression 9), atomically."""
     ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
     if not ok:  # pragma: no cover
-        raise SfmcalError(f"could not encode {path.name}", EXIT_OUTPUT)
+        raise OutputError(f"could not encode {path.name}")
     _write_atomic(Path(path), buf.tobytes())
 
 
@@ -566,7 +567,7 @@ def generate(out_dir, seed: int = DEFAULT_SEED, n_views: int = DEFAULT_VIEWS, si
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise SfmcalError(f"cannot create output folder {out}: {err}; choose another -o", EXIT_OUTPUT)
+        raise OutputError(f"cannot create output folder {out}: {err}; choose another -o")
     t0 = time.perf_counter()
     scene = build_scene(seed)
     K = scaled_K(size)
@@ -603,7 +604,7 @@ def _parse_size(text: str):
         if w < 16 or h < 16:
             raise ValueError
     except ValueError:
-        raise SfmcalError(f"bad --size {text!r}: give WIDTHxHEIGHT, e.g. 1024x768", EXIT_USAGE)
+        raise UsageError(f"bad --size {text!r}: give WIDTHxHEIGHT, e.g. 1024x768")
     return w, h
 
 
@@ -621,11 +622,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.views < 1:
-            raise SfmcalError("--views must be at least 1", EXIT_USAGE)
+            raise UsageError("--views must be at least 1")
         generate(args.output, args.seed, args.views, _parse_size(args.size), args.supersample, args.quiet)
     except SfmcalError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return err.exit_code
+        print(f"error: {user_message(err)}", file=sys.stderr)
+        return exit_code(err)
     return 0
 
 

@@ -24,7 +24,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from sfmcal.errors import EXIT_USAGE, SfmcalError
+from pipeline.errors import UsageError
 
 from pipeline.reconstruction import MetricReconstruction
 
@@ -75,13 +75,13 @@ def check_scale_distance(scale_distance, names: list[str]) -> None:
         return
     a, b, metres = scale_distance
     if not (np.isfinite(float(metres)) and float(metres) > 0):
-        raise SfmcalError(f"--scale-distance needs a positive distance in metres, got {metres}", EXIT_USAGE)
+        raise UsageError(f"--scale-distance needs a positive distance in metres, got {metres}")
     for name in (a, b):
         if name not in names:
-            raise SfmcalError(f"--scale-distance: {name!r} is not one of the images ({', '.join(names[:8])}"
-                              f"{' …' if len(names) > 8 else ''}); give the file names of two of them", EXIT_USAGE)
+            raise UsageError(f"--scale-distance: {name!r} is not one of the images ({', '.join(names[:8])}"
+                             f"{' …' if len(names) > 8 else ''}); give the file names of two of them")
     if a == b:
-        raise SfmcalError("--scale-distance needs two different images", EXIT_USAGE)
+        raise UsageError("--scale-distance needs two different images")
 
 
 def metric_similarity(rec: MetricReconstruction, name_a: str, name_b: str, metres: float
@@ -90,22 +90,22 @@ def metric_similarity(rec: MetricReconstruction, name_a: str, name_b: str, metre
     ``metres`` long; c as :func:`normalising_similarity`. SfmcalError (exit 2) if a name is not a
     registered image, the distance is not positive or the two centres coincide."""
     if not (np.isfinite(metres) and metres > 0):
-        raise SfmcalError(f"--scale-distance needs a positive distance in metres, got {metres}", EXIT_USAGE)
+        raise UsageError(f"--scale-distance needs a positive distance in metres, got {metres}")
     C = rec.centers()
     idx = []
     for name in (name_a, name_b):
         hits = [i for i, n in enumerate(rec.image_names) if n == name and rec.registered[i]]
         if not hits:
             registered = [n for n, r in zip(rec.image_names, rec.registered) if r]
-            raise SfmcalError(f"--scale-distance: {name!r} is not a registered image; give two of "
-                              f"{', '.join(registered[:8])}{' …' if len(registered) > 8 else ''}", EXIT_USAGE)
+            raise UsageError(f"--scale-distance: {name!r} is not a registered image; give two of "
+                             f"{', '.join(registered[:8])}{' …' if len(registered) > 8 else ''}")
         idx.append(hits[0])
     if idx[0] == idx[1]:
-        raise SfmcalError("--scale-distance needs two different images", EXIT_USAGE)
+        raise UsageError("--scale-distance needs two different images")
     d = float(np.linalg.norm(C[idx[0]] - C[idx[1]]))
     if not d > 0:
-        raise SfmcalError(f"--scale-distance: the centres of {name_a} and {name_b} coincide; choose two "
-                          "images taken from different places", EXIT_USAGE)
+        raise UsageError(f"--scale-distance: the centres of {name_a} and {name_b} coincide; choose two "
+                         "images taken from different places")
     _, c = normalising_similarity(rec)
     return metres / d, c
 

@@ -21,7 +21,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from pipeline.log import get_logger
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import NotEnoughDataError
 
 log = get_logger("tracks")
 
@@ -112,10 +112,9 @@ def tracks_from_matches(features: list, inlier_matches: dict, names: list | None
     n_img = len(features)
     group = largest_image_group(n_img, [k for k, m in inlier_matches.items() if len(m)])
     if len(group) < MIN_VIEWS:
-        raise SfmcalError(
+        raise NotEnoughDataError(
             f"only {len(group)} images are linked by pairs with a reliable fundamental matrix (need "
-            f"{MIN_VIEWS}); take more overlapping photographs, moving the camera sideways between shots",
-            EXIT_TOO_LITTLE_DATA)
+            f"{MIN_VIEWS}); take more overlapping photographs, moving the camera sideways between shots")
     left = np.setdiff1d(np.flatnonzero([any(i in k for k in inlier_matches) for i in range(n_img)]), group)
     if len(left):
         who = [names[k] for k in left] if names else [str(k) for k in left]

@@ -51,7 +51,8 @@ from sfmcal.epipolar import (
     sampson_distance,
     transfer_distance,
 )
-from sfmcal.errors import DegenerateError, EXIT_TOO_LITTLE_DATA, SfmcalError
+from pipeline.errors import user_message
+from sfmcal.errors import DegenerateError, NotEnoughDataError, SfmcalError
 from sfmcal.motion import CLASSES, gric, select_motion_class
 
 log = get_logger("two_view")
@@ -100,7 +101,7 @@ def estimate_pair(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, im
     x_b = np.asarray(x_b, float)
     F, inl = ransac_fundamental(x_a, x_b, rng, threshold=threshold)
     if inl.sum() < MIN_INLIERS:
-        raise SfmcalError(f"only {int(inl.sum())} F inliers", EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError(f"only {int(inl.sum())} F inliers")
     F = refine_fundamental(F, x_a[inl], x_b[inl])
     dF = sampson_distance(F, x_a, x_b)
     inl_F = dF < threshold
@@ -141,7 +142,7 @@ def _pair_task(shared, item):
     try:
         return estimate_pair(keypoints[i][m[:, 0]], keypoints[j][m[:, 1]], rng, image_size, threshold)
     except SfmcalError as e:
-        return str(e)
+        return user_message(e)
 
 
 def estimate_two_view(keypoints: list, matches: dict, rng: np.random.Generator, image_size,
@@ -191,8 +192,8 @@ def check_not_degenerate(geoms: dict) -> None:
             raise DegenerateError(
                 f"all {len(geoms)} image pairs are related by a homography: the camera only rotated or "
                 "the scene is planar; move the camera sideways between shots and photograph a scene with depth")
-        raise SfmcalError("no image pair has a reliable two-view geometry (too few consistent matches); "
-                          "take more overlapping photographs of a textured scene", EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError("no image pair has a reliable two-view geometry (too few consistent matches); "
+                                 "take more overlapping photographs of a textured scene")
 
 
 def _pack(geoms: dict) -> dict:

@@ -22,7 +22,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from sfmcal.errors import EXIT_OUTPUT, SfmcalError
+from pipeline.errors import OutputError
 
 from pipeline.log import get_logger, is_verbose
 
@@ -47,8 +47,7 @@ def write_undistorted(out, model_dir: str | Path, image_dir: str | Path, folder:
             pycolmap.undistort_images(str(tmp), str(model_dir), str(image_dir), output_type="COLMAP",
                                       copy_policy=pycolmap.FileCopyType.copy)
         except Exception as err:  # pycolmap raises plain RuntimeError/ValueError
-            raise SfmcalError(f"COLMAP's undistorter failed on {model_dir}: {err}; run without --undistort",
-                              EXIT_OUTPUT) from err
+            raise OutputError(f"COLMAP's undistorter failed on {model_dir}: {err}; run without --undistort") from err
         finally:
             pycolmap.logging.minloglevel = level
         files = {}
@@ -59,8 +58,7 @@ def write_undistorted(out, model_dir: str | Path, image_dir: str | Path, folder:
             if p.is_file():
                 files[folder / "sparse" / "0" / p.name] = p
         if not any(k.parent.name == "0" for k in files):
-            raise SfmcalError(f"COLMAP's undistorter wrote no model from {model_dir}; run without --undistort",
-                              EXIT_OUTPUT)
+            raise OutputError(f"COLMAP's undistorter wrote no model from {model_dir}; run without --undistort")
         for dst, src in files.items():
             with out.atomic_write(dst, "wb") as fh:
                 fh.write(src.read_bytes())

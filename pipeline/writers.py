@@ -35,7 +35,7 @@ from typing import IO, ContextManager
 
 import numpy as np
 
-from sfmcal.errors import EXIT_INPUT, EXIT_INTERNAL, EXIT_OUTPUT, SfmcalError
+from pipeline.errors import InternalError, InputError, OutputError
 
 from pipeline.layout import atomic_link, atomic_write
 from pipeline.log import get_logger
@@ -67,8 +67,8 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb", opener: Opener | None
         with opener(path, mode) as fh:
             yield fh
     except OSError as err:
-        raise SfmcalError(f"cannot write {path}: {err.strerror or err}; choose a writable output "
-                          "folder with -o", EXIT_OUTPUT) from err
+        raise OutputError(f"cannot write {path}: {err.strerror or err}; choose a writable output "
+                          "folder with -o") from err
 
 
 def _atomic_write_many(files: dict[Path, bytes], opener: Opener | None = None) -> None:
@@ -228,9 +228,9 @@ def _check_name(name: str, text: bool = False) -> None:
     format (``text``), one with white space (its reader ends the name at the first space). The
     binary model carries any other name."""
     if not name or "/" in name or "\\" in name or (text and any(ch.isspace() for ch in name)):
-        raise SfmcalError(f"image name {name!r} contains {'white space or ' if text else ''}a folder separator, "
-                          f"which {'COLMAP text format and ' if text else ''}the images/ folder cannot hold; "
-                          "rename the image file", EXIT_INPUT)
+        raise InputError(f"image name {name!r} contains {'white space or ' if text else ''}a folder separator, "
+                         f"which {'COLMAP text format and ' if text else ''}the images/ folder cannot hold; "
+                         "rename the image file")
 
 
 def colmap_reconstruction(rec: MetricReconstruction, points: bool = True, text: bool = False):
@@ -273,8 +273,7 @@ def colmap_reconstruction(rec: MetricReconstruction, points: bool = True, text: 
         track = pycolmap.Track([pycolmap.TrackElement(track_img[k], track_idx[k]) for k in range(a, b)])
         pid = r.add_point3D(rec.points[j], track, rec.colors[j])
         if pid != j + 1:  # a fresh Reconstruction numbers its points 1, 2, ...
-            raise SfmcalError(f"pycolmap numbered point {j} as {pid}; this is a bug, please report it",
-                              EXIT_INTERNAL)
+            raise InternalError(f"pycolmap numbered point {j} as {pid}; this is a bug, please report it")
     r.update_point_3d_errors()
     return r
 
@@ -322,16 +321,16 @@ def link_images(folder: str | os.PathLike, names: list[str], source: str | os.Pa
         _check_name(name)
         src, dst = source / name, folder / name
         if not src.is_file():
-            raise SfmcalError(f"cannot link {dst}: the input image {src} is gone; rerun with the images in "
-                              "place", EXIT_INPUT)
+            raise InputError(f"cannot link {dst}: the input image {src} is gone; rerun with the images in "
+                             "place")
         if out is not None:
             how = out.link(dst, src)
             continue
         try:
             how = atomic_link(dst, src)
         except OSError as err:
-            raise SfmcalError(f"cannot write {dst}: {err.strerror or err}; choose a writable output folder "
-                              "with -o", EXIT_OUTPUT) from err
+            raise OutputError(f"cannot write {dst}: {err.strerror or err}; choose a writable output folder "
+                              "with -o") from err
     return folder, how
 
 
@@ -354,17 +353,17 @@ def read_colmap_model(folder: str | os.PathLike
     if (folder / "sparse" / "0").is_dir() and not any((folder / f"cameras{e}").exists() for e in (".bin", ".txt")):
         folder = folder / "sparse" / "0"  # a COLMAP project (OUT/colmap): its first model
     if not folder.is_dir():
-        raise SfmcalError(f"COLMAP model folder {folder} does not exist; give the folder that holds "
-                          "cameras.txt/images.txt/points3D.txt (or the .bin files)", EXIT_INPUT)
+        raise InputError(f"COLMAP model folder {folder} does not exist; give the folder that holds "
+                         "cameras.txt/images.txt/points3D.txt (or the .bin files)")
     try:
         model = pycolmap.Reconstruction(str(folder))
     except Exception as err:  # pycolmap raises plain RuntimeError/ValueError
-        raise SfmcalError(f"cannot read the COLMAP model in {folder}: {err}; check that it holds "
-                          "cameras, images and points3D in text or binary form", EXIT_INPUT) from err
+        raise InputError(f"cannot read the COLMAP model in {folder}: {err}; check that it holds "
+                         "cameras, images and points3D in text or binary form") from err
     images = [im for im in model.images.values() if im.has_pose]
     if not images:
-        raise SfmcalError(f"the COLMAP model in {folder} has no posed images; give a model with "
-                          "registered images", EXIT_INPUT)
+        raise InputError(f"the COLMAP model in {folder} has no posed images; give a model with "
+                         "registered images")
     images.sort(key=lambda im: im.name)
     cam_ids = np.array([im.camera_id for im in images])
     ids, counts = np.unique(cam_ids, return_counts=True)

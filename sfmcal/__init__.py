@@ -14,14 +14,16 @@ incremental_projective_reconstruction(tracks, image_size) -> ProjectiveReconstru
 """
 
 from sfmcal.calibrate import METHODS, CalibrationResult, Candidate, calibrate_cameras, calibrate_tracks
-from sfmcal.errors import CalibrationError, DegenerateError, SfmcalError
+from sfmcal.errors import (ArgumentTypeError, CalibrationError, DegenerateError, InvalidArgumentError, NotEnoughDataError,
+                           SfmcalError)
 from sfmcal.incremental import incremental_projective_reconstruction
 from sfmcal.manifolds import KruppaManifold, ModulusManifold, kruppa_manifold, modulus_manifold
 from sfmcal.motion import classify_motion
 from sfmcal.screw import fundamental_from_screw, screw_decomposition
 
 __all__ = [
-    "SfmcalError", "CalibrationError", "DegenerateError",
+    "SfmcalError", "CalibrationError", "DegenerateError", "NotEnoughDataError", "InvalidArgumentError",
+    "ArgumentTypeError",
     "fundamental_from_screw", "screw_decomposition",
     "modulus_manifold", "kruppa_manifold", "ModulusManifold", "KruppaManifold",
     "classify_motion",

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import NotEnoughDataError
 from sfmcal.linalg import skew
 from sfmcal.lm import schur_lm
 
@@ -178,7 +178,7 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     ``outlier_threshold`` keep their meaning). ``rms_before``/``rms_after`` are unweighted.
     Rotations are updated on the left, ``R <- exp([w]x) R``; the gauge (7 dof) is fixed by the
     first registered camera's pose and one translation component (the largest) of the second's.
-    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) with fewer than 2 cameras or 10 observations.
+    Raises NotEnoughDataError with fewer than 2 cameras or 10 observations.
     """
     K = np.asarray(K, float) / K[2, 2]
     R = np.asarray(R, float).copy()
@@ -191,8 +191,7 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     vis = np.all(np.isfinite(tracks), axis=-1) & cam_ok[:, None] & pt_ok[None, :]
     cams = np.flatnonzero(cam_ok)
     if len(cams) < 2 or vis.sum() < 10:
-        raise SfmcalError("bundle adjustment needs at least 2 registered views and 10 observations",
-                          EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError("bundle adjustment needs at least 2 registered views and 10 observations")
     inliers = vis.copy()
     slot = -np.ones(n, np.int64)
     slot[cams] = np.arange(len(cams))

@@ -22,7 +22,7 @@ Levenberg-Marquardt, ranked by the same goodness. Every failure raises
 reason; nothing falls back silently. SURFIT draws 120 triples instead of 20 before it gives up.
 A critical motion (every view rotating about one axis) cannot give the full K: with
 ``critical_motion="constrain"`` the focal length is calibrated under stated assumptions
-(:mod:`sfmcal.constrained`), and the result carries them in ``extra``.
+(:mod:`sfmcal.constrained`), and the result carries them (``CalibrationResult.assumptions``).
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy.optimize import least_squares
 
-from sfmcal.errors import (EXIT_TOO_LITTLE_DATA, ArgumentTypeError, CalibrationError, DegenerateError,
-                           InvalidArgumentError, SfmcalError, check_array, check_choice, check_image_size, check_seed)
+from sfmcal.errors import (ArgumentTypeError, CalibrationError, DegenerateError, InvalidArgumentError, NotEnoughDataError,
+                           check_array, check_choice, check_image_size, check_seed)
 from sfmcal.linalg import fundamental_from_cameras
 from sfmcal.manifolds import ModulusManifold
 from sfmcal.motion import classify_motion, normalising_transform
@@ -201,8 +201,8 @@ def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTI
     registered = np.all(np.isfinite(cameras), axis=(1, 2))
     idx = np.flatnonzero(registered)
     if len(idx) < 3:
-        raise SfmcalError(f"self-calibration needs at least 3 registered views, got {len(idx)}: "
-                          "add images that overlap the others", EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError(f"self-calibration needs at least 3 registered views, got {len(idx)}",
+                                 remedy="more_views")
     T = normalising_transform(image_size)
     cams = np.einsum("ij,njk->nik", T, np.where(registered[:, None, None], cameras, 0.0))
     cams /= np.linalg.norm(cams, axis=(1, 2), keepdims=True)
@@ -226,7 +226,7 @@ def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTI
         counts = {c: list(classes.values()).count(c) for c in set(classes.values())}
         raise DegenerateError(
             f"only {len(manifolds)} view pairs move generally enough for self-calibration "
-            f"(need 3; pair motions: {counts}): take photos from more varied positions and angles")
+            f"(need 3; pair motions: {counts})", remedy="varied_viewpoints")
     return _Problem(cams, T, tuple(image_size), registered, all_pairs, pairs, classes, manifolds,
                     fit_pairs=fit_pairs)
 
@@ -317,15 +317,14 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     most once, at most 10), and the reruns of a triple's search when it finds no point; None
     for the iterations or the reruns: the defaults of :func:`sfmcal.intersect.mcmc.mcmc_intersect`.
     critical_motion: what to do with a critical motion (the views rotate about one axis, so the
-    images cannot determine the full K). ``"fail"`` (default): nothing special — a failure is
-    raised, a success is returned with a warning if the axes are nearly one. ``"constrain"``:
-    the focal length is also calibrated alone under :data:`sfmcal.constrained.ASSUMPTIONS`
-    (:mod:`sfmcal.constrained`), and that result is returned, with ``extra["assumptions"]`` and
-    ``extra["warning"]`` saying so, when the stratified calibration failed and the constrained
-    rotations' axes spread less than :data:`sfmcal.stratified.NEAR_CRITICAL_AXIS_SPREAD`, or when
-    it succeeded but they spread less than :data:`CRITICAL_AXIS_SPREAD` (its K is then one of a
-    family the images cannot tell apart). A failure on a motion that is not critical is raised.
-    (The Kruppa methods calibrate from the F's alone and ignore ``critical_motion``.)
+    images cannot determine the full K). ``"fail"`` (default): a failure is raised, a success
+    is returned with a warning if the axes are nearly one. ``"constrain"``: the focal length is
+    also calibrated alone under :data:`sfmcal.constrained.ASSUMPTIONS`, and that result is
+    returned (``assumptions``, ``warning`` and ``stratified_failure`` saying so) when the
+    stratified calibration failed and the constrained rotations' axes spread less than
+    :data:`sfmcal.stratified.NEAR_CRITICAL_AXIS_SPREAD`, or when it succeeded but they spread
+    less than :data:`CRITICAL_AXIS_SPREAD` (its K is then one of a family the images cannot tell
+    apart). A failure on a motion that is not critical is raised. (The Kruppa methods ignore it.)
     Returns :class:`CalibrationResult`. Raises CalibrationError when no plausible K is found.
     """
     check_choice("critical_motion", critical_motion, ("fail", "constrain"))
@@ -339,10 +338,40 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     rng = np.random.default_rng(seed)
     timings = {}
     t0 = time.perf_counter()
-    problem = _prepare(cameras, image_size, points=points)
+    problem = _prepare(cameras, image_size, points=points)  # §4.4: one manifold Psi_ij per pair
     problem.halfspace = feasible_region(cameras, points)
     timings["manifolds"] = time.perf_counter() - t0
+    options = {"mcmc_iterations": mcmc_iterations, "ransac_iterations": ransac_iterations,
+               "mcmc_restarts": mcmc_restarts}
+    found = _find_intersections(problem, method, rng, grid_size, timings, options)
+    try:
+        result = _rank_drawing_more_triples(problem, cameras, found, method, rng, points, timings, refine,
+                                            goodness_config, options)
+    except CalibrationError as err:
+        if critical_motion != "constrain":
+            raise
+        return _constrained_after_failure(problem, cameras, found, method, points, timings, err)
+    if critical_motion == "constrain":
+        return _set_aside_if_critical(problem, cameras, found, method, points, timings, result)
+    return result
 
+
+@dataclass
+class _Intersections:
+    """The mutual intersection points found so far: ``raw`` (N, 3) planes at infinity (normalised
+    a-space), ``sources`` the manifold indices of each (``("lm",)`` for modulus-lm), ``grids`` the
+    manifolds' grids (seed Alg. E step 1; empty for modulus-lm)."""
+
+    raw: object
+    sources: list
+    grids: list
+
+
+def _find_intersections(problem: _Problem, method: str, rng: np.random.Generator, grid_size: int, timings: dict,
+                        options: dict) -> _Intersections:
+    """Seed Alg. E step 1 (§5.1: sketch every manifold as a ``grid_size`` x ``grid_size`` grid) and
+    the intersection (Alg. E steps 2-5, Alg. F or §5.3: :func:`_intersect` with ``options``); for
+    modulus-lm, Eq. 10 by Levenberg-Marquardt instead."""
     t0 = time.perf_counter()
     grids = []
     if method == "modulus-lm":
@@ -356,58 +385,77 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
             grids = mapper(_grid_task, problem.manifolds, shared=(grid_size, problem.halfspace), stage="grids")
         timings["grids"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        raw, sources = _intersect(problem, grids, method, rng, mcmc_iterations=mcmc_iterations,
-                                  ransac_iterations=ransac_iterations, mcmc_restarts=mcmc_restarts)
+        raw, sources = _intersect(problem, grids, method, rng, **options)
     timings["intersection"] = time.perf_counter() - t0
-    rank = lambda raw, sources: _stratified_result(problem, cameras, raw, sources, method, points, timings, refine,
-                                                   goodness_config)
+    return _Intersections(raw, sources, grids)
+
+
+def _rank_drawing_more_triples(problem: _Problem, cameras: np.ndarray, found: _Intersections, method: str,
+                               rng: np.random.Generator, points, timings: dict, refine: bool,
+                               goodness_config: GoodnessConfig, options: dict) -> CalibrationResult:
+    """§7.7.1: rank ``found`` by goodness, polish the best and upgrade (:func:`_stratified_result`).
+    When none is a plausible camera, more RANSAC iterations (Alg. E step 5, §8.5) before giving up:
+    the first triples' surfaces can meet too shallowly for a 50x50 grid to catch the point (1 % of
+    noiseless 200-point scenes; with 120 SURFIT triples both such scenes calibrate exactly); an
+    explicit MCMC ransac_iterations (Table 4's 50 or 100) is run as asked. ``found`` is updated
+    with the new points. Raises CalibrationError."""
+    def rank():
+        return _stratified_result(problem, cameras, found.raw, found.sources, method, points, timings, refine,
+                                  goodness_config)
+
     try:
-        try:
-            result = rank(raw, sources)
-        except CalibrationError:
-            # more RANSAC iterations (seed Fig. 7, §8.5) before giving up: the first triples'
-            # surfaces can meet too shallowly for a 50x50 grid to catch the point (1 % of noiseless
-            # 200-point scenes; with 120 SURFIT triples both such scenes calibrate exactly); an
-            # explicit MCMC ransac_iterations (Table 4's 50 or 100) is run as asked
-            n_all = math.comb(len(grids), 3)
-            more = {"surfit": SURFIT_MORE_TRIPLES, "mcmc": MCMC_MORE_TRIPLES if ransac_iterations is None else 0}
-            first = {"surfit": SURFIT_TRIPLES, "mcmc": MCMC_TRIPLES}
-            if n_all <= first.get(method, n_all) or not more.get(method):
-                raise
-            t0 = time.perf_counter()
-            extra, extra_src = _intersect(problem, grids, method, rng, mcmc_iterations=mcmc_iterations,
-                                          ransac_iterations=min(n_all, more[method]), mcmc_restarts=mcmc_restarts)
-            if method == "surfit":  # a fresh draw of 120 over all triples replaces the first 20's points
-                raw, sources = extra, extra_src
-            else:  # MCMC's points of the first triples are kept beside the new ones
-                raw = np.concatenate([np.asarray(raw, float).reshape(-1, 3), np.asarray(extra, float).reshape(-1, 3)])
-                sources = list(sources) + list(extra_src)
-            timings["intersection_more_triples"] = time.perf_counter() - t0
-            result = rank(raw, sources)
-    except CalibrationError as err:
-        if critical_motion != "constrain":
+        return rank()
+    except CalibrationError:
+        n_all = math.comb(len(found.grids), 3)
+        more = {"surfit": SURFIT_MORE_TRIPLES,
+                "mcmc": MCMC_MORE_TRIPLES if options["ransac_iterations"] is None else 0}
+        first = {"surfit": SURFIT_TRIPLES, "mcmc": MCMC_TRIPLES}
+        if n_all <= first.get(method, n_all) or not more.get(method):
             raise
-        fit = _constrained_fit(problem, cameras, _constrained_starts(raw, grids), timings, err)
-        if not fit.spread[1] < NEAR_CRITICAL_AXIS_SPREAD:
-            raise CalibrationError(
-                f"{err} (the motion is not critical: under the assumptions of zero skew, square pixels and a "
-                f"centred principal point the rotation axes spread {fit.spread[1]:.2f} >= {NEAR_CRITICAL_AXIS_SPREAD}, "
-                "so the failure is not the motion's; the projective reconstruction may be wrong)") from err
-        return _constrained_result(problem, method, points, timings, fit, f"the stratified calibration failed: {err}")
-    if critical_motion == "constrain":
-        # a critical motion does not determine the full K, so a stratified K found there is one of a
-        # family, however plausible (on an 8-view synthetic turntable at 0.5 px: fx 25 px for 800,
-        # its rotations' axes spread 0.64): decide by the rotations of the constrained solution
-        try:
-            fit = _constrained_fit(problem, cameras, _constrained_starts(raw, grids), timings, None)
-        except CalibrationError:
-            return result
-        if fit.spread[1] < CRITICAL_AXIS_SPREAD:
-            Ks = result.K
-            return _constrained_result(
-                problem, method, points, timings, fit,
-                f"its stratified K (fx {Ks[0, 0]:.1f}, fy {Ks[1, 1]:.1f}, pp ({Ks[0, 2]:.1f}, {Ks[1, 2]:.1f})) "
-                "is one of a family the images cannot tell apart and was set aside")
+    t0 = time.perf_counter()
+    new, new_sources = _intersect(problem, found.grids, method, rng,
+                                  **dict(options, ransac_iterations=min(n_all, more[method])))
+    if method == "surfit":  # a fresh draw of 120 over all triples replaces the first 20's points
+        found.raw, found.sources = new, new_sources
+    else:  # MCMC's points of the first triples are kept beside the new ones
+        found.raw = np.concatenate([np.asarray(found.raw, float).reshape(-1, 3), np.asarray(new, float).reshape(-1, 3)])
+        found.sources = list(found.sources) + list(new_sources)
+    timings["intersection_more_triples"] = time.perf_counter() - t0
+    return rank()
+
+
+def _constrained_after_failure(problem: _Problem, cameras: np.ndarray, found: _Intersections, method: str, points,
+                               timings: dict, err: CalibrationError) -> CalibrationResult:
+    """The stratified calibration failed with ``err`` and ``critical_motion="constrain"``: the focal
+    length alone under the assumptions (:func:`_constrained_fit`, seed §6.1's critical motions).
+    Its result when the rotations' axes are nearly one (the failure is the motion's); else ``err``
+    is raised, saying that the motion is not critical."""
+    fit = _constrained_fit(problem, cameras, _constrained_starts(found.raw, found.grids), timings, err)
+    if not fit.spread[1] < NEAR_CRITICAL_AXIS_SPREAD:
+        raise CalibrationError(
+            f"{err} (the motion is not critical: under the assumptions of zero skew, square pixels and a "
+            f"centred principal point the rotation axes spread {fit.spread[1]:.2f} >= {NEAR_CRITICAL_AXIS_SPREAD}, "
+            "so the failure is not the motion's; the projective reconstruction may be wrong)") from err
+    return _constrained_result(problem, method, points, timings, fit, f"the stratified calibration failed: {err}")
+
+
+def _set_aside_if_critical(problem: _Problem, cameras: np.ndarray, found: _Intersections, method: str, points,
+                           timings: dict, result: CalibrationResult) -> CalibrationResult:
+    """The stratified calibration succeeded and ``critical_motion="constrain"``: a critical motion
+    does not determine the full K, so a stratified K found there is one of a family, however
+    plausible (on an 8-view synthetic turntable at 0.5 px: fx 25 px for 800, its rotations' axes
+    spread 0.64); decide by the rotations of the constrained solution. Returns ``result`` or the
+    constrained result that sets it aside."""
+    try:
+        fit = _constrained_fit(problem, cameras, _constrained_starts(found.raw, found.grids), timings, None)
+    except CalibrationError:
+        return result
+    if fit.spread[1] < CRITICAL_AXIS_SPREAD:
+        Ks = result.K
+        return _constrained_result(
+            problem, method, points, timings, fit,
+            f"its stratified K (fx {Ks[0, 0]:.1f}, fy {Ks[1, 1]:.1f}, pp ({Ks[0, 2]:.1f}, {Ks[1, 2]:.1f})) "
+            "is one of a family the images cannot tell apart and was set aside")
     return result
 
 
@@ -485,10 +533,10 @@ def _constrained_result(problem: _Problem, method: str, points, timings: dict, f
     cand = Candidate(a, K, float(2.0 * cost), ("constrained",))  # goodness: the sum of squares of Eq. 21's entries
     result = CalibrationResult(K, a, [cand], metric, timings, problem.pairs, problem.classes, f"{method}+constrained",
                                points)
-    result.extra["rotation_axis_spread"] = spread.tolist()
-    result.extra["assumptions"] = list(ASSUMPTIONS)
-    result.extra["stratified_failure"] = " ".join(why.split())
-    result.extra["warning"] = (
+    result.rotation_axis_spread = spread.tolist()
+    result.assumptions = list(ASSUMPTIONS)
+    result.stratified_failure = " ".join(why.split())
+    result.warning = (
         f"the views rotate about one axis (axis spread {spread[1]:.3f}): a critical motion, from which the full K "
         f"cannot be self-calibrated ({' '.join(why.split())}). Calibrated the focal length alone, ASSUMING "
         f"{', '.join(ASSUMPTIONS)}; to calibrate the full K add views taken with the camera tilted or rolled")
@@ -542,8 +590,8 @@ def _stratified_result(problem: _Problem, cameras: np.ndarray, raw, sources, met
 
 
 def note_criticality(result: CalibrationResult) -> None:
-    """Record in ``result.extra`` how spread the rotation axes of the metric cameras are and,
-    when they are nearly one axis, a warning: the motion is (close to) critical and the
+    """Record in ``result.rotation_axis_spread`` how spread the rotation axes of the metric cameras are and,
+    when they are nearly one axis, a ``warning``: the motion is (close to) critical and the
     principal point and aspect ratio are then poorly determined by self-calibration."""
     from sfmcal.bundle import decompose_metric_cameras
     from sfmcal.stratified import NEAR_CRITICAL_AXIS_SPREAD, rotation_axis_spread
@@ -553,9 +601,9 @@ def note_criticality(result: CalibrationResult) -> None:
         return
     R, _ = decompose_metric_cameras(result.cameras[reg], result.K)
     spread = rotation_axis_spread(R)
-    result.extra["rotation_axis_spread"] = spread.tolist()
+    result.rotation_axis_spread = spread.tolist()
     if spread[1] < NEAR_CRITICAL_AXIS_SPREAD:
-        result.extra["warning"] = (
+        result.warning = (
             f"the views rotate about nearly one axis (axis spread {spread[1]:.3f} < "
             f"{NEAR_CRITICAL_AXIS_SPREAD}): a near-critical motion, so the principal point and the "
             "aspect ratio are poorly determined; add views taken with the camera tilted or rolled")
@@ -575,8 +623,8 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
         from sfmcal.intersect.mcmc import mcmc_intersect
         if any(v is not None and v < low for v, low in ((mcmc_iterations, 1), (ransac_iterations, 1),
                                                           (mcmc_restarts, 0))):
-            raise SfmcalError(f"MCMC needs mcmc_iterations >= 1, ransac_iterations >= 1 and mcmc_restarts >= 0, got "
-                              f"{mcmc_iterations}, {ransac_iterations}, {mcmc_restarts}", 2)
+            raise InvalidArgumentError(f"MCMC needs mcmc_iterations >= 1, ransac_iterations >= 1 and mcmc_restarts >= 0, "
+                                       f"got {mcmc_iterations}, {ransac_iterations}, {mcmc_restarts}")
         options = {} if mcmc_restarts is None else {"max_restarts": int(mcmc_restarts)}
         if mcmc_iterations is not None:
             options["n_chains"] = min(200, int(mcmc_iterations))
@@ -641,11 +689,10 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
     the principal point held at the centre, no skew).
     Returns :class:`CalibrationResult`: ``K`` final, ``K_self_calibration`` from the manifolds
     alone, ``cameras`` metric, ``points`` (4, m) projective; ``timings`` per phase;
-    ``extra["projective"]`` the :class:`~sfmcal.projective.ProjectiveReconstruction` (over the
-    selected tracks ``extra["selected"]``).
+    ``projective`` the :class:`~sfmcal.projective.ProjectiveReconstruction` (over the selected
+    tracks ``selected``); ``metric_bundle`` the bundle adjustment's
+    :class:`~sfmcal.bundle.BundleResult` (or ``bundle_adjustment_skipped`` saying why there is none).
     """
-    from sfmcal.incremental import INITIAL_F_THRESHOLD_PX, incremental_projective_reconstruction, select_tracks
-
     _validate_common(image_size, method, seed)
     tracks = check_array("tracks", tracks, (None, None, 2), allow_nan=True)
     for name, v in (("initial_threshold", initial_threshold), ("bootstrap_focal", bootstrap_focal)):
@@ -655,42 +702,57 @@ def calibrate_tracks(tracks, image_size, method: str = "surfit", seed: int = 0, 
             raise InvalidArgumentError(f"{name} must be a finite number > 0 or None, got {v!r}")
     if "critical_motion" in kwargs:
         check_choice("critical_motion", kwargs["critical_motion"], ("fail", "constrain"))
-    sel = None
     if method.startswith("kruppa"):
         from sfmcal.kruppa_direct import calibrate_kruppa_tracks
         result = calibrate_kruppa_tracks(tracks, image_size, method, seed)
-        sel = result.extra.get("selected")
     else:
-        t0 = time.perf_counter()
-        sel = select_tracks(tracks)
-        rec = incremental_projective_reconstruction(
-            tracks[:, sel], image_size, rng=np.random.default_rng(seed), focal=bootstrap_focal,
-            initial_threshold=INITIAL_F_THRESHOLD_PX if initial_threshold is None else initial_threshold)
-        t_proj = time.perf_counter() - t0
-        result = calibrate_cameras(rec.cameras, image_size, method, seed, points=rec.points, **kwargs)
-        result.timings = {"projective": t_proj, **result.timings}
-        result.extra["projective_rms_px"] = rec.reprojection_rms
-        result.extra["projective"] = rec
-        result.extra["selected"] = sel
-    reg = np.all(np.isfinite(result.cameras), axis=(1, 2))
-    if bundle_adjust and reg.sum() < 2:
-        # direct (Kruppa) calibration can find K from the F's even when no projective
-        # reconstruction could be made: keep that K and say why there is no adjustment
-        result.extra["bundle_adjustment"] = f"skipped: only {int(reg.sum())} metric cameras"
-    elif bundle_adjust:
-        from sfmcal.metric import metric_bundle
-
-        t0 = time.perf_counter()
-        constrained = "assumptions" in result.extra  # critical motion: keep the assumptions
-        ba, reg = metric_bundle(result.K, result.cameras, tracks, refine_skew=refine_skew, refine_k1=refine_k1,
-                                subset=sel, constrained=constrained,
-                                sigma=result.extra["projective"].sigma if "projective" in result.extra else None,
-                                scales=None if scales is None else np.asarray(scales, float))
-        result.K = ba.K / ba.K[2, 2]
-        result.cameras = np.where(reg[:, None, None], result.K @ np.concatenate([ba.R, ba.t[:, :, None]], axis=2),
-                                  np.nan)
-        result.extra["metric_points"] = ba.points
-        result.extra["metric_rms_px"] = (ba.rms_before, ba.rms_after)
-        result.extra["metric_bundle"] = ba
-        result.timings["bundle_adjustment"] = time.perf_counter() - t0
+        result = _projective_then_stratified(tracks, image_size, method, seed, initial_threshold, bootstrap_focal,
+                                             kwargs)
+    if bundle_adjust:
+        _metric_bundle_adjustment(result, tracks, refine_skew, refine_k1, scales)
     return result
+
+
+def _projective_then_stratified(tracks: np.ndarray, image_size, method: str, seed: int,
+                                initial_threshold: float | None, bootstrap_focal: float | None,
+                                kwargs: dict) -> CalibrationResult:
+    """Step 1 and 2 of :func:`calibrate_tracks`: the projective reconstruction of the selected
+    tracks (seed §4.3's first stratum, the common projective basis of Eq. 5), then the stratified
+    self-calibration of its cameras (:func:`calibrate_cameras` with ``kwargs``)."""
+    from sfmcal.incremental import INITIAL_F_THRESHOLD_PX, incremental_projective_reconstruction, select_tracks
+
+    t0 = time.perf_counter()
+    sel = select_tracks(tracks)
+    rec = incremental_projective_reconstruction(
+        tracks[:, sel], image_size, rng=np.random.default_rng(seed), focal=bootstrap_focal,
+        initial_threshold=INITIAL_F_THRESHOLD_PX if initial_threshold is None else initial_threshold)
+    t_proj = time.perf_counter() - t0
+    result = calibrate_cameras(rec.cameras, image_size, method, seed, points=rec.points, **kwargs)
+    result.timings = {"projective": t_proj, **result.timings}
+    result.projective = rec
+    result.selected = sel
+    return result
+
+
+def _metric_bundle_adjustment(result: CalibrationResult, tracks: np.ndarray, refine_skew: bool, refine_k1: bool,
+                              scales) -> None:
+    """Step 3 of :func:`calibrate_tracks`, in place: the robust metric bundle adjustment of
+    ``result``'s K and metric cameras over ``tracks`` (:func:`sfmcal.metric.metric_bundle`; a
+    constrained result keeps its assumptions). Fewer than 2 metric cameras (a direct, Kruppa, K
+    without a projective reconstruction): K is kept and ``bundle_adjustment_skipped`` says why."""
+    reg = np.all(np.isfinite(result.cameras), axis=(1, 2))
+    if reg.sum() < 2:
+        result.bundle_adjustment_skipped = f"skipped: only {int(reg.sum())} metric cameras"
+        return
+    from sfmcal.metric import metric_bundle
+
+    t0 = time.perf_counter()
+    ba, reg = metric_bundle(result.K, result.cameras, tracks, refine_skew=refine_skew, refine_k1=refine_k1,
+                            subset=result.selected, constrained=result.constrained,
+                            sigma=result.projective.sigma if result.projective is not None else None,
+                            scales=None if scales is None else np.asarray(scales, float))
+    result.K = ba.K / ba.K[2, 2]
+    result.cameras = np.where(reg[:, None, None], result.K @ np.concatenate([ba.R, ba.t[:, :, None]], axis=2),
+                              np.nan)
+    result.metric_bundle = ba
+    result.timings["bundle_adjustment"] = time.perf_counter() - t0

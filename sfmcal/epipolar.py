@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import NotEnoughDataError
 from sfmcal.linalg import frobenius_normalize, homogeneous, null_vector, rotation_about_axis
 
 
@@ -88,16 +88,14 @@ def _check_pairs(x_a, x_b, minimum: int, what: str):
     x_a = np.asarray(x_a, dtype=float)
     x_b = np.asarray(x_b, dtype=float)
     if x_a.ndim != 2 or x_a.shape[-1] != 2 or x_a.shape != x_b.shape:
-        raise SfmcalError(
+        raise NotEnoughDataError(
             f"{what}: x_a and x_b must both be (N, 2) arrays, got {x_a.shape} and {x_b.shape}",
-            EXIT_TOO_LITTLE_DATA,
         )
     ok = np.all(np.isfinite(x_a), axis=1) & np.all(np.isfinite(x_b), axis=1)
     if ok.sum() < minimum:
-        raise SfmcalError(
-            f"{what} needs at least {minimum} point matches, got {int(ok.sum())}: "
-            "use images with more overlap or more texture",
-            EXIT_TOO_LITTLE_DATA,
+        raise NotEnoughDataError(
+            f"{what} needs at least {minimum} point matches, got {int(ok.sum())}",
+            remedy="overlap_or_texture",
         )
     return x_a, x_b, ok
 
@@ -116,9 +114,8 @@ def normalized_eight_point(
     w = np.ones(len(x_a)) if weights is None else np.asarray(weights, dtype=float).copy()
     w = np.where(ok, w, 0.0)
     if (w > 0).sum() < 8:
-        raise SfmcalError(
+        raise NotEnoughDataError(
             "the 8-point algorithm needs at least 8 matches with positive weight",
-            EXIT_TOO_LITTLE_DATA,
         )
     xa, xb = np.where(ok[:, None], x_a, 0.0), np.where(ok[:, None], x_b, 0.0)
     Ta = normalizing_transform(xa, w)
@@ -228,7 +225,7 @@ def ransac_fundamental(
 
     x_a, x_b: (N, 2) pixels, N >= 8; threshold: Sampson distance (px) of an inlier.
     Returns F (3, 3) with ``x_b^T F x_a = 0``, inliers (N,) bool.
-    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) with fewer than 8 matches or inliers.
+    Raises NotEnoughDataError with fewer than 8 matches or inliers.
     """
     x_a, x_b, ok = _check_pairs(x_a, x_b, 8, "estimating a fundamental matrix")
     idx_ok = np.flatnonzero(ok)
@@ -237,10 +234,9 @@ def ransac_fundamental(
         eight_point_batch, normalized_eight_point, sampson_distance,
     )
     if F is None or inl.sum() < 8:
-        raise SfmcalError(
+        raise NotEnoughDataError(
             f"RANSAC found fewer than 8 inlier matches for a fundamental matrix among {len(idx_ok)}: "
             "the views overlap too little or the matches are wrong",
-            EXIT_TOO_LITTLE_DATA,
         )
     F = normalized_eight_point(x_a[ok][inl], x_b[ok][inl])
     inliers = np.zeros(len(x_a), bool)
@@ -340,7 +336,7 @@ def ransac_homography(
     symmetric transfer distance), local optimisation, final DLT refit on the inliers.
 
     x_a, x_b: (N, 2), N >= 4. Returns H (3, 3), inliers (N,) bool.
-    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) with fewer than 4 matches or inliers.
+    Raises NotEnoughDataError with fewer than 4 matches or inliers.
     """
     x_a, x_b, ok = _check_pairs(x_a, x_b, 4, "estimating a homography")
     idx_ok = np.flatnonzero(ok)
@@ -357,9 +353,8 @@ def ransac_homography(
         _homography_fit, _homography_fit, error,
     )
     if H is None or inl.sum() < 4:
-        raise SfmcalError(
+        raise NotEnoughDataError(
             f"RANSAC found fewer than 4 inlier matches for a homography among {len(idx_ok)}",
-            EXIT_TOO_LITTLE_DATA,
         )
     H = _homography_fit(x_a[ok][inl], x_b[ok][inl])
     inliers = np.zeros(len(x_a), bool)

@@ -1,86 +1,79 @@
-"""The project's one exception type for errors a user can cause or must act on.
+"""The library's exception classes: what went wrong, in the library's own terms.
 
-Every failure that a user can do something about (a bad path, too few images, a degenerate
-motion, a self-calibration that found no valid camera) raises :class:`SfmcalError` with a
-message that says what went wrong and what to do. The CLI prints ``str(err)`` on one line and
-exits with ``err.exit_code``; it never shows a traceback for these.
+Every failure a caller can do something about (too few views or matches, a degenerate motion, a
+self-calibration that found no valid camera, an argument of the wrong value or type) raises a
+subclass of :class:`SfmcalError`. The message says what is wrong; it names no command-line
+option and gives no photography advice. Where a user could do something about the data, the
+error names that as a ``remedy`` (one of :data:`REMEDIES`), which the application phrases
+(``pipeline/errors.py`` maps every class to its exit code and every remedy to its advice).
 
-Exit codes (documented in README.md):
-
-====  ===========================================================================
-code  meaning
-====  ===========================================================================
-1     unexpected internal error (a bug: please report it)
-2     bad command-line usage (click's own code); a library argument of the wrong value, shape
-      or type (:class:`InvalidArgumentError`, a ValueError; :class:`ArgumentTypeError`, a TypeError)
-3     input problem: missing/empty/unreadable folder, unreadable, too small or mixed-size images,
-      file names with white space or not UTF-8
-4     output problem: output folder exists (use --overwrite), is not writable, disk full,
-      read-only, a file in the way, another run writing into it
-5     not enough data: too few usable images, matches or registered views
-6     degenerate geometry: pure rotation, planar scene, critical motion
-7     self-calibration failed: no plausible K / plane at infinity was found, or the result
-      failed an acceptance check (pipeline.checks; OUT/diagnosis.json holds the evidence)
-====  ===========================================================================
+=========================  ====================================================================
+class                      raised when
+=========================  ====================================================================
+:class:`SfmcalError`       the base of them all
+:class:`NotEnoughDataError`  too few views, matches, inliers, points or observations
+:class:`DegenerateError`   the geometry carries no calibration information (pure rotation,
+                           a planar scene, too few generally moving pairs)
+:class:`CalibrationError`  self-calibration found no plausible K / plane at infinity
+:class:`InvalidArgumentError`  an argument of the wrong value or shape (also a ValueError)
+:class:`ArgumentTypeError`  an argument of the wrong type (also a TypeError)
+=========================  ====================================================================
 """
 
 from __future__ import annotations
 
-EXIT_INTERNAL = 1
-EXIT_USAGE = 2
-EXIT_INPUT = 3
-EXIT_OUTPUT = 4
-EXIT_TOO_LITTLE_DATA = 5
-EXIT_DEGENERATE = 6
-EXIT_CALIBRATION_FAILED = 7
+#: what a user could change about the data, named by a library error (``SfmcalError.remedy``):
+#: ``more_views`` add views that overlap the others; ``more_overlap`` views that overlap more;
+#: ``overlap_or_texture`` views with more overlap or more texture; ``two_images`` at least two
+#: views; ``move_between_shots`` move the camera (not only rotate it) between views;
+#: ``more_overlapping_photographs`` more overlapping views; ``varied_viewpoints`` (new views) and
+#: ``varied_views`` (more views) from more varied positions and angles
+REMEDIES = ("more_views", "more_overlap", "overlap_or_texture", "two_images", "move_between_shots",
+            "more_overlapping_photographs", "varied_viewpoints", "varied_views")
 
 
 class SfmcalError(Exception):
-    """An error with a message meant for the user and an exit code for the CLI.
+    """The base of the library's errors (and of the application's, ``pipeline/errors.py``).
 
     Parameters
     ----------
     message:
-        One line: what is wrong and what to do about it.
-    exit_code:
-        One of the ``EXIT_*`` constants of this module.
+        One line: what is wrong (``str(err)``).
+    remedy:
+        None, or one of :data:`REMEDIES`: what the user could change about the data; the
+        application adds its own words for it.
     """
 
-    def __init__(self, message: str, exit_code: int = EXIT_INTERNAL):
+    def __init__(self, message: str, *, remedy: str | None = None):
         super().__init__(message)
-        self.exit_code = int(exit_code)
+        if remedy is not None and remedy not in REMEDIES:
+            raise ValueError(f"unknown remedy {remedy!r}; use one of {', '.join(REMEDIES)}")
+        self.remedy = remedy
 
 
-class CalibrationError(SfmcalError):
-    """Self-calibration could not produce a valid K (exit code 7)."""
-
-    def __init__(self, message: str):
-        super().__init__(message, EXIT_CALIBRATION_FAILED)
+class NotEnoughDataError(SfmcalError):
+    """Too few views, matches, inliers, tracked points or observations for the step."""
 
 
 class DegenerateError(SfmcalError):
-    """The geometry carries no calibration information (exit code 6)."""
+    """The geometry carries no calibration information (pure rotation, a planar scene, too few
+    pairs that move generally)."""
 
-    def __init__(self, message: str):
-        super().__init__(message, EXIT_DEGENERATE)
+
+class CalibrationError(SfmcalError):
+    """Self-calibration could not produce a valid K (no plausible camera, no intersection)."""
 
 
 class InvalidArgumentError(SfmcalError, ValueError):
-    """A library function was called with an argument of the wrong value or shape (exit code 2).
+    """A library function was called with an argument of the wrong value or shape.
 
-    Both a :class:`ValueError` (what a Python caller expects) and a :class:`SfmcalError` (so the
-    CLI would print it on one line); the message names the argument."""
-
-    def __init__(self, message: str):
-        super().__init__(message, EXIT_USAGE)
+    Both a :class:`ValueError` (what a Python caller expects) and a :class:`SfmcalError`; the
+    message names the argument."""
 
 
 class ArgumentTypeError(SfmcalError, TypeError):
-    """A library function was called with an argument of the wrong type (exit code 2); the
-    message names the argument."""
-
-    def __init__(self, message: str):
-        super().__init__(message, EXIT_USAGE)
+    """A library function was called with an argument of the wrong type (also a
+    :class:`TypeError`); the message names the argument."""
 
 
 def check_array(name: str, value, shape: tuple, *, allow_nan: bool = False, min_sizes: dict | None = None):

@@ -62,7 +62,7 @@ from sfmcal.epipolar import (
     sampson_distance,
     transfer_distance,
 )
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import NotEnoughDataError, SfmcalError
 from sfmcal.motion import gric
 from sfmcal.projective import (
     ProjectiveReconstruction,
@@ -485,7 +485,7 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     initial pair's RANSAC (default ``default_rng(0)``). Up to ``MAX_INITIAL_PAIRS`` initial
     pairs are tried while some view stays unregistered; the model with the most views wins
     (then the most inlier observations). Returns a :class:`Growth`.
-    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) when no pair can start a reconstruction.
+    Raises NotEnoughDataError when no pair can start a reconstruction.
     """
     tracks = np.asarray(tracks, float)
     rng = np.random.default_rng(0) if rng is None else rng
@@ -495,10 +495,10 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     vis = np.all(np.isfinite(tracks), axis=-1)
     cands = _initial_candidates(tracks, vis, K0, rng, initial_threshold)
     if not cands:
-        raise SfmcalError(
+        raise NotEnoughDataError(
             "no pair of views can start the reconstruction: every pair sharing many tracks is explained by a "
-            "homography (a pure rotation or a planar scene) or shares too few tracks; move the camera between "
-            "shots", EXIT_TOO_LITTLE_DATA)
+            "homography (a pure rotation or a planar scene) or shares too few tracks",
+            remedy="move_between_shots")
     seed = int(rng.integers(2**31 - 1))
 
     def score(g):
@@ -680,12 +680,12 @@ def incremental_projective_reconstruction(
     residuals; then the quasi-affine rounded frame (HZ §21.4, seed §4.4).
     Returns a :class:`~sfmcal.projective.ProjectiveReconstruction` (cameras in pixel
     coordinates; ``unregistered`` says why each missing view is missing).
-    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) when no pair can start a reconstruction.
+    Raises NotEnoughDataError when no pair can start a reconstruction.
     """
     tracks = np.asarray(tracks, float)
     if tracks.ndim != 3 or tracks.shape[-1] != 2 or tracks.shape[0] < 2:
-        raise SfmcalError(f"tracks must be an (n_views >= 2, n_points, 2) array, got shape {tracks.shape}: "
-                          "use at least two images", EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError(f"tracks must be an (n_views >= 2, n_points, 2) array, got shape {tracks.shape}",
+                                 remedy="two_images")
     n, m, _ = tracks.shape
     g = grow_reconstruction(tracks, image_size, rng, focal, initial_threshold)
     reg = g.registered

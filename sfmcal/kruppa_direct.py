@@ -36,7 +36,7 @@ import time
 import numpy as np
 from scipy.optimize import least_squares
 
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, CalibrationError, DegenerateError, InvalidArgumentError, SfmcalError
+from sfmcal.errors import CalibrationError, DegenerateError, InvalidArgumentError, NotEnoughDataError, SfmcalError
 from sfmcal.linalg import fundamental_from_cameras, left_null_vector, skew
 from sfmcal.manifolds import KruppaManifold, calibration_from_kruppa_vector, cell_centres, kruppa_vector
 from sfmcal.motion import classify_motion, normalising_transform
@@ -184,7 +184,7 @@ def _prepare_fs(Fs, image_size, tolerances=None):
         counts = {c: list(classes.values()).count(c) for c in set(classes.values())}
         raise DegenerateError(
             f"only {len(mans)} of {len(Fs)} fundamental matrices come from general motion "
-            f"(need 3; {counts}): take photos from more varied positions and angles")
+            f"(need 3; {counts})", remedy="varied_viewpoints")
     return T, used, np.asarray(Fn), mans, classes
 
 
@@ -246,63 +246,90 @@ def kruppa_self_calibration(Fs, image_size, method: str = "kruppa-mcmc", rng: np
     ``K/||K||`` in normalised coordinates, ``goodness`` the Kruppa rms residual (+ penalty if
     Eq. 18-19 fail), ``manifolds`` the indices into Fs). Raises CalibrationError / DegenerateError.
     """
-    from sfmcal.results import Candidate
-
     if method not in ("kruppa-mcmc", "kruppa-voting"):
         raise InvalidArgumentError(f"method: unknown Kruppa method {method!r}: use 'kruppa-mcmc' or 'kruppa-voting'")
     rng = np.random.default_rng(0) if rng is None else rng
     timings = {}
     t0 = time.perf_counter()
-    T, used, Fn, mans, classes = _prepare_fs(Fs, image_size)
+    T, used, Fn, mans, classes = _prepare_fs(Fs, image_size)  # steps 1-2: normalised F's, their manifolds
     fns = [unit_cube_manifold(m) for m in mans]
     timings["manifolds"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    Tinv = np.linalg.inv(T)
-    refined = {}
-    t_refine = [0.0]
-
-    def refine(q):
-        t1 = time.perf_counter()
-        K, rms = refine_kruppa(calibration_from_kruppa_vector(q), Fn)
-        Kpx = Tinv @ K
-        Kpx = Kpx / Kpx[2, 2]
-        score = rms if np.isfinite(rms) else np.inf
-        if not bool(plausible(Kpx, image_size, goodness_config)):
-            score += goodness_config.penalty
-        v = kruppa_vector(K)
-        # RANSAC consensus: an earlier triple refined to the same plausible K
-        agree = score < CONSENSUS_MAX_RESIDUAL and any(
-            s_ < goodness_config.penalty and np.linalg.norm(v - kruppa_vector(K_)) < CONSENSUS_TOL
-            for K_, _, s_ in refined.values())
-        refined[id(q)] = (K, Kpx, float(score))
-        t_refine[0] += time.perf_counter() - t1
-        return score < accept_residual or agree
-
-    pts, src = _candidate_points(method, mans, fns, rng, n_triples, grid_size, refine)
-    timings["intersection"] = time.perf_counter() - t0 - t_refine[0]
-    timings["refinement"] = t_refine[0]
+    refiner = _KruppaRefiner(Fn, np.linalg.inv(T), image_size, goodness_config, accept_residual)
+    pts, src = _candidate_points(method, mans, fns, rng, n_triples, grid_size, refiner)  # step 3 (+ 4 inside)
+    timings["intersection"] = time.perf_counter() - t0 - refiner.seconds
+    timings["refinement"] = refiner.seconds
     if not pts:
         raise CalibrationError(f"the {len(mans)} Kruppa-constraint manifolds have no mutual intersection "
                                f"({method}); the fundamental matrices may be too noisy or the motion critical")
+    cands = _ranked_candidates(pts, src, refiner.refined, used)  # step 5
+    if details is not None:
+        details.update(timings=timings, used=used, classes=classes)
+    _check_best(cands, goodness_config)
+    return cands[0].K, cands
+
+
+class _KruppaRefiner:
+    """Step 4 of the module's algorithm, as the ``accept`` of :func:`_candidate_points`: refine an
+    intersection point ``q`` (5-vector of ``K/||K||``) by least squares on the Kruppa equations of
+    all pairs (:func:`refine_kruppa`), score it (rms residual + the Eq. 18-19 penalty) and tell
+    the search whether to stop (RANSAC-style: good enough, or the consensus of an earlier point).
+
+    Fn: (m, 3, 3) normalised F's; Tinv: (3, 3) normalised -> pixels. ``refined`` holds
+    ``{id(q): (K normalised, K pixels, score)}``; ``seconds`` the time spent refining."""
+
+    def __init__(self, Fn, Tinv: np.ndarray, image_size, goodness_config: GoodnessConfig, accept_residual: float):
+        self.Fn, self.Tinv, self.image_size = Fn, Tinv, image_size
+        self.goodness_config, self.accept_residual = goodness_config, accept_residual
+        self.refined: dict = {}
+        self.seconds = 0.0
+
+    def __call__(self, q) -> bool:
+        t1 = time.perf_counter()
+        penalty = self.goodness_config.penalty
+        K, rms = refine_kruppa(calibration_from_kruppa_vector(q), self.Fn)
+        Kpx = self.Tinv @ K
+        Kpx = Kpx / Kpx[2, 2]
+        score = rms if np.isfinite(rms) else np.inf
+        if not bool(plausible(Kpx, self.image_size, self.goodness_config)):
+            score += penalty
+        v = kruppa_vector(K)
+        # RANSAC consensus: an earlier triple refined to the same plausible K
+        agree = score < CONSENSUS_MAX_RESIDUAL and any(
+            s_ < penalty and np.linalg.norm(v - kruppa_vector(K_)) < CONSENSUS_TOL
+            for K_, _, s_ in self.refined.values())
+        self.refined[id(q)] = (K, Kpx, float(score))
+        self.seconds += time.perf_counter() - t1
+        return score < self.accept_residual or agree
+
+
+def _ranked_candidates(pts: list, src: list, refined: dict, used) -> list:
+    """Step 5: the refined intersection points as :class:`~sfmcal.results.Candidate`, best (least
+    score) first; ``manifolds`` the indices into the caller's F's (``used`` maps manifold -> F)."""
+    from sfmcal.results import Candidate
+
     cands = []
     for q, s in zip(pts, src):
         K, Kpx, score = refined[id(q)]
         cands.append(Candidate(kruppa_vector(K), Kpx, score, tuple(used[i] for i in s)))
     cands.sort(key=lambda c: c.goodness)
-    if details is not None:
-        details.update(timings=timings, used=used, classes=classes)
+    return cands
+
+
+def _check_best(cands: list, goodness_config: GoodnessConfig) -> None:
+    """CalibrationError unless the best candidate is plausible (Eq. 18-19) and satisfies the Kruppa
+    equations (rms residual below :data:`MAX_RESIDUAL`)."""
     best = cands[0]
     if not np.isfinite(best.goodness) or best.goodness >= goodness_config.penalty:
         raise CalibrationError(
             f"no plausible camera among {len(cands)} Kruppa intersection points (the principal point must "
-            "lie in the middle 30 % of the image and the pixel aspect within 15 % of square): "
-            "add views from more varied positions and angles")
+            "lie in the middle 30 % of the image and the pixel aspect within 15 % of square)",
+            remedy="varied_views")
     if best.goodness >= MAX_RESIDUAL:
         raise CalibrationError(
             f"the best of {len(cands)} Kruppa intersection points leaves the Kruppa equations unsatisfied "
             f"(rms residual {best.goodness:.3g} > {MAX_RESIDUAL:g}): the fundamental matrices are too noisy "
             "or the search missed the intersection; add views or use the stratified methods")
-    return best.K, cands
 
 
 # ------------------------------------------------------------------------- metric cameras
@@ -322,6 +349,30 @@ def upgrade_with_calibration(cameras: np.ndarray, K: np.ndarray,
     """
     P = np.asarray(cameras, float)
     P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
+    H, a = _rectifying_homography(_absolute_dual_quadric(P, K))
+    Kinv = np.linalg.inv(K)
+    out = _metric_cameras(P, H, K, Kinv)
+    if points is not None:
+        X = np.asarray(points, float)
+        X = X[:, np.all(np.isfinite(X), axis=0)]
+        H_ref = H @ np.diag([1.0, 1.0, -1.0, 1.0])
+        out_ref = _metric_cameras(P, H_ref, K, Kinv)
+        if _points_in_front(out_ref, H_ref, X) > _points_in_front(out, H, X):
+            out = out_ref
+    # the world frame of camera 0 (rotation only), so the frame does not depend on the basis
+    R0 = np.linalg.solve(K, out[0, :, :3])
+    U, _, Vt = np.linalg.svd(R0)
+    R0 = U @ Vt
+    G = np.eye(4)
+    G[:3, :3] = R0.T
+    return a, out @ G
+
+
+def _absolute_dual_quadric(P: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """The absolute dual quadric ``Q*`` (4, 4) symmetric of the cameras P (n, 3, 4), unit Frobenius
+    norm each: ``P_i Q* P_i^T = lambda_i K K^T`` solved linearly (HZ §19.3) for the 10 entries of
+    ``Q*`` and the n scales, by the null vector of the stacked system; its sign makes the sum of
+    the ``lambda_i`` positive."""
     w = K @ K.T
     w = w / np.linalg.norm(w)
     n = len(P)
@@ -342,6 +393,13 @@ def upgrade_with_calibration(cameras: np.ndarray, K: np.ndarray,
     Q = np.einsum("k,kab->ab", x[:10], basis)
     if np.sum(x[10:]) < 0:
         Q = -Q
+    return Q
+
+
+def _rectifying_homography(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``Q* = H diag(1, 1, 1, 0) H^T`` from the eigen-decomposition of Q (4, 4): returns (H (4, 4),
+    a (3,)) with the plane at infinity ``(-a^T, 1)`` the null vector of Q (NaN if it passes
+    through the origin of the basis)."""
     vals, vecs = np.linalg.eigh(Q)
     order = np.argsort(vals)[::-1]
     vals, vecs = vals[order], vecs[:, order]
@@ -351,39 +409,27 @@ def upgrade_with_calibration(cameras: np.ndarray, K: np.ndarray,
     pi = vecs[:, 3]  # the plane at infinity: Q* pi = 0
     with np.errstate(divide="ignore", invalid="ignore"):
         a = -pi[:3] / pi[3] if abs(pi[3]) > 1e-12 * np.linalg.norm(pi) else np.full(3, np.nan)
-    Kinv = np.linalg.inv(K)
+    return H, a
 
-    def normalised(Hm):
-        metric = P @ Hm
-        out = np.empty_like(metric)
-        for i in range(n):
-            M = Kinv @ metric[i]
-            s = np.cbrt(np.linalg.det(M[:, :3]))
-            out[i] = K @ (M / s)
-        return out
 
-    out = normalised(H)
-    if points is not None:
-        X = np.asarray(points, float)
-        X = X[:, np.all(np.isfinite(X), axis=0)]
+def _metric_cameras(P: np.ndarray, Hm: np.ndarray, K: np.ndarray, Kinv: np.ndarray) -> np.ndarray:
+    """``P_i Hm`` (n, 3, 4) scaled so that each is ``K [R_i | t_i]`` with det R_i = +1."""
+    metric = P @ Hm
+    out = np.empty_like(metric)
+    for i in range(len(P)):
+        M = Kinv @ metric[i]
+        s = np.cbrt(np.linalg.det(M[:, :3]))
+        out[i] = K @ (M / s)
+    return out
 
-        def in_front(out_, Hm):
-            Xm = np.linalg.solve(Hm, X)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                depth = np.einsum("nj,jm->nm", out_[:, 2, :], Xm) / Xm[3]
-            return int(np.sum(depth > 0))
 
-        H_ref = H @ np.diag([1.0, 1.0, -1.0, 1.0])
-        out_ref = normalised(H_ref)
-        if in_front(out_ref, H_ref) > in_front(out, H):
-            out = out_ref
-    # the world frame of camera 0 (rotation only), so the frame does not depend on the basis
-    R0 = np.linalg.solve(K, out[0, :, :3])
-    U, _, Vt = np.linalg.svd(R0)
-    R0 = U @ Vt
-    G = np.eye(4)
-    G[:3, :3] = R0.T
-    return a, out @ G
+def _points_in_front(out: np.ndarray, Hm: np.ndarray, X: np.ndarray) -> int:
+    """How many (camera, point) pairs of the metric cameras ``out`` (n, 3, 4) of the upgrade Hm and
+    the projective points X (4, m) have the point in front of the camera (HZ §21.1)."""
+    Xm = np.linalg.solve(Hm, X)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.einsum("nj,jm->nm", out[:, 2, :], Xm) / Xm[3]
+    return int(np.sum(depth > 0))
 
 
 # ------------------------------------------------------------------------------- the API
@@ -421,11 +467,11 @@ def calibrate_kruppa(cameras, image_size, method: str = "kruppa-mcmc", seed: int
     """
     cameras = np.asarray(cameras, float)
     if cameras.ndim != 3 or cameras.shape[1:] != (3, 4):
-        raise SfmcalError(f"cameras must be an (n, 3, 4) array, got shape {cameras.shape}", EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError(f"cameras must be an (n, 3, 4) array, got shape {cameras.shape}")
     reg = np.flatnonzero(np.all(np.isfinite(cameras), axis=(1, 2)))
     if len(reg) < 3:
-        raise CalibrationError(f"direct self-calibration needs at least 3 registered views, got {len(reg)}: "
-                               "add images that overlap the others")
+        raise CalibrationError(f"direct self-calibration needs at least 3 registered views, got {len(reg)}",
+                               remedy="more_views")
     pairs = list(itertools.combinations(reg.tolist(), 2))
     Fs = [fundamental_from_cameras(cameras[i], cameras[j]) for i, j in pairs]
     details = {}
@@ -463,8 +509,7 @@ def calibrate_kruppa_tracks(tracks, image_size, method: str = "kruppa-mcmc", see
     """
     tracks = np.asarray(tracks, float)
     if tracks.ndim != 3 or tracks.shape[-1] != 2:
-        raise SfmcalError(f"tracks must be an (n_views, n_points, 2) array, got shape {tracks.shape}",
-                          EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError(f"tracks must be an (n_views, n_points, 2) array, got shape {tracks.shape}")
     t0 = time.perf_counter()
     pairs, Fs = fundamentals_from_tracks(tracks)
     t_f = time.perf_counter() - t0
@@ -490,6 +535,6 @@ def calibrate_kruppa_tracks(tracks, image_size, method: str = "kruppa-mcmc", see
     if cameras is not None:
         result.points = np.full((4, tracks.shape[1]), np.nan)
         result.points[:, sel] = rec.points
-        result.extra["projective"] = rec
-        result.extra["selected"] = sel
+        result.projective = rec
+        result.selected = sel
     return result

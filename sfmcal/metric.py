@@ -27,7 +27,7 @@ import scipy.sparse as sp
 from sfmcal.bundle import (BundleResult, bundle_adjust, decompose_metric_cameras, intrinsics_map,
                            project_with_jacobian)
 from sfmcal.distortion import undistort_pixels
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import NotEnoughDataError
 from sfmcal.projective import triangulate
 
 log = logging.getLogger("sfmcal.metric")
@@ -263,9 +263,9 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
             log.debug(f"metric BA on {len(subset)} tracks: RMS {first.rms_before:.2f} -> {first.rms_after:.2f} px")
     X = triangulate_metric(_cameras(Kb, R, t, reg), straight(xy, Kb, k))
     if np.isfinite(X).all(axis=1).sum() < 10:
-        raise SfmcalError("fewer than 10 points triangulate in front of the self-calibrated cameras; the "
-                          "calibration is wrong or the views overlap too little: take more overlapping photographs",
-                          EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError("fewer than 10 points triangulate in front of the self-calibrated cameras; the "
+                                 "calibration is wrong or the views overlap too little",
+                                 remedy="more_overlapping_photographs")
     ba = bundle_adjust(Kb, R, t, X, xy, k1=k[0], k2=k[1], **opts)
     noise = None
     if scales is not None:

@@ -33,7 +33,7 @@ from sfmcal.epipolar import (
     normalizing_transform,
     ransac_fundamental,
 )
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from sfmcal.errors import NotEnoughDataError
 from sfmcal.linalg import (
     frobenius_normalize,
     left_null_vector,
@@ -111,10 +111,9 @@ def resection(X: np.ndarray, x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     ok = np.all(np.isfinite(X), axis=0) & np.all(np.isfinite(x), axis=1)
     if ok.sum() < MIN_RESECTION_POINTS:
-        raise SfmcalError(
+        raise NotEnoughDataError(
             f"resection needs at least {MIN_RESECTION_POINTS} points seen in the view, got "
             f"{int(ok.sum())}: the view shares too few tracks with the others",
-            EXIT_TOO_LITTLE_DATA,
         )
     Xo = normalize(X[:, ok].T).T
     T = normalizing_transform(x[ok])
@@ -200,9 +199,8 @@ def _rank_initial_pairs(xn: np.ndarray, vis: np.ndarray) -> list[tuple[int, int]
     iu = np.triu_indices(n, 1)
     counts = common[iu]
     if counts.max(initial=0) < 8:
-        raise SfmcalError(
-            "no two views share 8 tracked points: add images with more overlap",
-            EXIT_TOO_LITTLE_DATA,
+        raise NotEnoughDataError(
+            "no two views share 8 tracked points", remedy="more_overlap",
         )
     order = np.argsort(-counts, kind="stable")
     cand = [k for k in order[:10] if counts[k] >= max(8, 0.7 * counts[order[0]])]
@@ -432,14 +430,13 @@ def projective_reconstruction(
     are ``inliers``; ``reprojection_rms`` is over those.
     Returns a :class:`ProjectiveReconstruction` (cameras (n, 3, 4) in pixel coordinates,
     points (4, m)). Views that share fewer than 6 triangulated points stay unregistered (NaN).
-    Raises SfmcalError (EXIT_TOO_LITTLE_DATA) when no two views share 8 points.
+    Raises NotEnoughDataError when no two views share 8 points.
     """
     tracks = np.asarray(tracks, dtype=float)
     if tracks.ndim != 3 or tracks.shape[-1] != 2 or tracks.shape[0] < 2:
-        raise SfmcalError(
-            f"tracks must be an (n_views >= 2, n_points, 2) array, got shape {tracks.shape}: "
-            "use at least two images",
-            EXIT_TOO_LITTLE_DATA,
+        raise NotEnoughDataError(
+            f"tracks must be an (n_views >= 2, n_points, 2) array, got shape {tracks.shape}",
+            remedy="two_images",
         )
     rng = np.random.default_rng(0) if rng is None else rng
     n, m, _ = tracks.shape
@@ -564,9 +561,8 @@ def canonical_first_camera(
     P0 = np.asarray(cameras[index], dtype=float)
     M = P0[:, :3]
     if not np.all(np.isfinite(P0)) or abs(np.linalg.det(M)) < 1e-12 * np.linalg.norm(M) ** 3:
-        raise SfmcalError(
+        raise NotEnoughDataError(
             f"camera {index} has its centre at infinity or is not registered: choose another view",
-            EXIT_TOO_LITTLE_DATA,
         )
     sgn = np.sign(np.linalg.det(M))  # keep orientation: A has positive determinant
     A = np.eye(4)

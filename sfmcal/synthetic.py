@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sfmcal.errors import EXIT_USAGE, SfmcalError
+from sfmcal.errors import InvalidArgumentError
 from sfmcal.linalg import homogeneous, normalize, rotation_about_axis
 
 #: §7.1 pseudocode: ``lens_width_factor`` (0.2 for the "wide" lens, 0.6 for the "medium" lens).
@@ -48,8 +48,8 @@ def random_K(
     within +-15 % of the image middle.
     """
     if lens not in LENS_WIDTH_FACTOR:
-        raise SfmcalError(
-            f"unknown lens {lens!r}: use one of {sorted(LENS_WIDTH_FACTOR)}", EXIT_USAGE
+        raise InvalidArgumentError(
+            f"unknown lens {lens!r}: use one of {sorted(LENS_WIDTH_FACTOR)}"
         )
     w, h = float(image_size[0]), float(image_size[1])
     K = np.zeros((3, 3))
@@ -212,7 +212,7 @@ def random_scene(
     Returns a :class:`SyntheticScene` with tracks (n_views, n_points, 2).
     """
     if n_views < 1 or n_points < 1:
-        raise SfmcalError("random_scene needs n_views >= 1 and n_points >= 1", EXIT_USAGE)
+        raise InvalidArgumentError("random_scene needs n_views >= 1 and n_points >= 1")
     if K is None:
         K = random_K(rng, image_size, lens)
     K = np.asarray(K, dtype=float)
@@ -243,10 +243,9 @@ def random_scene(
         if len(Rs) == n_views:
             break
     else:
-        raise SfmcalError(
+        raise InvalidArgumentError(
             f"could not place {n_views} cameras with object width >= {object_width} px in a "
             f"{image_size[0]}x{image_size[1]} image: lower object_width or use another lens",
-            EXIT_USAGE,
         )
     R = np.array(Rs)
     t = np.array(ts)
@@ -288,7 +287,7 @@ def turntable_scene(
     :class:`SyntheticScene` (all points in front of every camera and inside every image).
     """
     if n_views < 3 or n_points < 8:
-        raise SfmcalError("turntable_scene needs n_views >= 3 and n_points >= 8", EXIT_USAGE)
+        raise InvalidArgumentError("turntable_scene needs n_views >= 3 and n_points >= 8")
     K = np.asarray(K, dtype=float)
     w, h = image_size
     points = rng.uniform(-0.5, 0.5, (n_points, 3))
@@ -306,10 +305,10 @@ def turntable_scene(
     Xh = np.concatenate([points, np.ones((n_points, 1))], axis=1)
     proj = np.einsum("nij,mj->nmi", cameras, Xh)
     if not np.all(proj[..., 2] > 0):
-        raise SfmcalError("turntable_scene: a point is behind a camera", EXIT_USAGE)
+        raise InvalidArgumentError("turntable_scene: a point is behind a camera")
     clean = proj[..., :2] / proj[..., 2:3]
     if not (np.all(clean > noise + 1) and np.all(clean[..., 0] < w - 2 - noise) and np.all(clean[..., 1] < h - 2 - noise)):
-        raise SfmcalError("turntable_scene: the object leaves the image; use a longer focal length", EXIT_USAGE)
+        raise InvalidArgumentError("turntable_scene: the object leaves the image; use a longer focal length")
     tracks = clean + rng.uniform(-noise, noise, clean.shape) if noise > 0 else clean.copy()
     return SyntheticScene(K=K, R=R, t=t, cameras=cameras, points=points, tracks=tracks, tracks_clean=clean,
                           image_size=(int(w), int(h)))

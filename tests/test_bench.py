@@ -14,6 +14,7 @@ from pipeline.cli import cli
 from pipeline.export import write_colmap_text
 from pipeline.peer import PeerResult
 from pipeline.reconstruction import MetricReconstruction
+from pipeline.errors import exit_code
 from sfmcal.errors import CalibrationError
 
 W, H = 1000, 800
@@ -128,7 +129,7 @@ def test_cli_writes_json_md_png_and_records_a_failed_run(dataset, tmp_path, monk
     rows = doc["rows"]
     assert [r["config"] for r in rows] == ["sfmcal (surfit)", "self-calibration", "default"]
     assert rows[0]["error"] == "no plausible camera among 3 candidate planes at infinity"
-    assert rows[0]["exit_code"] == CalibrationError("x").exit_code
+    assert rows[0]["exit_code"] == exit_code(CalibrationError("x"))
     assert rows[2]["focal_error_percent"] == pytest.approx(0.5)
     md = (out / "bench.md").read_text()
     table = [ln for ln in md.splitlines() if ln.startswith("|")]

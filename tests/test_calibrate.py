@@ -5,6 +5,7 @@ import pytest
 
 import sfmcal
 from sfmcal.calibrate import calibrate_cameras, feasible_region, modulus_residuals
+from pipeline.errors import exit_code
 from sfmcal.errors import CalibrationError, DegenerateError, SfmcalError
 from sfmcal.projective import projective_reconstruction
 from sfmcal.stratified import calibration_from_plane
@@ -113,7 +114,7 @@ def test_errors_are_reported_not_hidden(noiseless):
     cams[1:, :, 3] += np.array([0.0, 0.0, 0.3])
     with pytest.raises(DegenerateError) as e:
         calibrate_cameras(cams, sc.image_size)
-    assert e.value.exit_code == 6
+    assert exit_code(e.value) == 6
     # a plane at infinity that is not a real camera: omega* not positive definite
     with pytest.raises(CalibrationError):
         calibration_from_plane(rec.cameras, np.array([5.0, -7.0, 3.0]), [(0, 1), (0, 2), (1, 2)])
@@ -134,7 +135,7 @@ def test_rotation_axis_spread_flags_turntable_sequences():
 def test_calibration_records_the_axis_spread(noiseless):
     sc, rec = noiseless[0]
     r = calibrate_cameras(rec.cameras, sc.image_size, points=rec.points)
-    assert len(r.extra["rotation_axis_spread"]) == 3 and "warning" not in r.extra
+    assert len(r.rotation_axis_spread) == 3 and r.warning is None
 
 
 def test_infinite_homographies_of_a_singular_plane_are_nan_not_an_error(noiseless):

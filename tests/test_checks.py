@@ -21,7 +21,7 @@ import pipeline.run as run_mod
 from pipeline.calibration_json import calibration_document
 from pipeline.cli import main
 from pipeline.report import render_report
-from sfmcal.errors import EXIT_CALIBRATION_FAILED
+from pipeline.errors import EXIT_CALIBRATION_FAILED
 from test_pipeline_stages import fake_ctx, scene  # noqa: F401  (scene: the shared 6-view fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -150,8 +150,7 @@ def test_principal_point_assumed_on_a_critical_motion_is_not_checked(good, impre
         K[0, 2] = 0.8 * good.images.original_size[0]
         return K
     bad = _with_K(good, shift)
-    bad.calibration.extra = dict(bad.calibration.extra, assumptions=["zero skew", "square pixels",
-                                                                     "principal point at the image centre"])
+    bad.calibration.assumptions = ["zero skew", "square pixels", "principal point at the image centre"]
     by = {c["name"]: c for c in checks_mod.run_checks(bad)}
     assert by["principal_point"]["passed"] and by["principal_point"]["limit"] == "assumed"
     assert by["aspect_ratio"]["limit"] == "assumed"

@@ -16,13 +16,8 @@ import pipeline.features as features_mod
 import pipeline.run as run_mod
 from pipeline.cli import main
 from pipeline.run import STAGE_ORDER, PipelineConfig, run_pipeline
-from sfmcal.errors import (
-    EXIT_INPUT,
-    EXIT_INTERNAL,
-    EXIT_OUTPUT,
-    EXIT_TOO_LITTLE_DATA,
-    SfmcalError,
-)
+from pipeline.errors import EXIT_INPUT, EXIT_INTERNAL, EXIT_OUTPUT, EXIT_TOO_LITTLE_DATA, exit_code
+from sfmcal.errors import SfmcalError
 from test_images import copy_dataset_images, make_texture, write_views
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -269,7 +264,7 @@ def test_fountain_three_images_through_matching(tmp_path, registry):
     with pytest.raises(SfmcalError) as e:
         run_pipeline(imgs, tmp_path / "out", PipelineConfig(max_size=1024))
     s = e.value.summary
-    assert e.value.exit_code == EXIT_INTERNAL
+    assert exit_code(e.value) == EXIT_INTERNAL
     assert s["image_size"] == [1024, 683] and s["pairs_matched"] == 3 and s["matches_total"] > 1000
 
 
@@ -292,12 +287,12 @@ def test_plugin_subcommand_appears_when_its_module_exists(capsys, monkeypatch):
 
 
 def test_config_rejects_unknown_method_and_mesh():
-    from sfmcal.errors import EXIT_USAGE
+    from pipeline.errors import EXIT_USAGE
 
     for kw in ({"method": "magic"}, {"mesh": "lego"}):
         with pytest.raises(SfmcalError) as e:
             PipelineConfig(**kw)
-        assert e.value.exit_code == EXIT_USAGE and list(kw.values())[0] in str(e.value)
+        assert exit_code(e.value) == EXIT_USAGE and list(kw.values())[0] in str(e.value)
 
 
 def test_stage_rng_is_per_stage_and_reproducible(tmp_path):

@@ -48,9 +48,9 @@ def test_constrained_calibration_of_a_noiseless_turntable_is_exact(ring):
     r = calibrate_cameras(rec.cameras, SIZE, method="modulus-lm", points=rec.points, critical_motion="constrain")
     assert r.method == "modulus-lm+constrained"
     assert np.allclose(r.K, K_TRUE, rtol=0, atol=1e-8)
-    assert r.extra["assumptions"] == list(ASSUMPTIONS)
-    assert "ASSUMING" in r.extra["warning"] and "no plausible camera" in r.extra["stratified_failure"]
-    assert r.extra["rotation_axis_spread"][1] < 1e-8
+    assert r.assumptions == list(ASSUMPTIONS) and r.constrained
+    assert "ASSUMING" in r.warning and "no plausible camera" in r.stratified_failure
+    assert r.rotation_axis_spread[1] < 1e-8
     # the metric cameras are the true ones up to a similarity of the world, which leaves the
     # camera-to-camera rotations R_i R_0^T unchanged
     R, _ = decompose_metric_cameras(r.cameras, r.K)
@@ -95,13 +95,13 @@ def test_calibrate_tracks_keeps_the_assumptions_through_the_bundle_adjustment():
     r = calibrate_tracks(sc.tracks, SIZE, method="modulus-lm", critical_motion="constrain")
     # the stratified calibration fails on the grown reconstruction of this turntable (on the DLT
     # chain's it "succeeded" with fx 25: the next test); either way the constrained K is the result
-    assert r.extra["assumptions"] == list(ASSUMPTIONS)
-    assert "failed" in r.extra["stratified_failure"] or "set aside" in r.extra["stratified_failure"]
+    assert r.assumptions == list(ASSUMPTIONS)
+    assert "failed" in r.stratified_failure or "set aside" in r.stratified_failure
     K = r.K
     assert K[0, 0] == K[1, 1] and K[0, 1] == 0.0  # one focal length, no skew
     assert np.allclose(K[:2, 2], [(SIZE[0] - 1) / 2, (SIZE[1] - 1) / 2], atol=1e-9)  # held at the centre
     assert abs(K[0, 0] / 800.0 - 1) < 0.005  # 0.5 px of noise on 300 points
-    assert r.extra["metric_rms_px"][1] < 0.35  # uniform 0.5 px: 0.29 px per coordinate
+    assert r.metric_bundle.rms_after < 0.35  # uniform 0.5 px: 0.29 px per coordinate
     assert abs(r.K_self_calibration[0, 0] / 800.0 - 1) < 0.01
 
 
@@ -115,7 +115,7 @@ def test_a_plausible_stratified_K_on_a_critical_motion_is_set_aside():
     sc = turntable_scene(np.random.default_rng(4), 8, K_TRUE, image_size=SIZE, noise=0.5)
     rec = projective_reconstruction(sc.tracks, np.random.default_rng(4))
     r = calibrate_cameras(rec.cameras, SIZE, method="modulus-lm", points=rec.points, critical_motion="constrain")
-    assert "set aside" in r.extra["stratified_failure"] and r.extra["assumptions"] == list(ASSUMPTIONS)
+    assert "set aside" in r.stratified_failure and r.assumptions == list(ASSUMPTIONS)
     assert abs(r.K[0, 0] / 800.0 - 1) < 0.01
 
 

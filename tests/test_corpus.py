@@ -14,6 +14,7 @@ from pipeline.cli import main
 from pipeline.datasets import load_ground_truth
 from pipeline.experiments import corpus
 from pipeline.experiments import corpus_table as table
+from pipeline.errors import exit_code
 from sfmcal.errors import SfmcalError
 
 SEEDS = (0, 1, 2)
@@ -209,7 +210,7 @@ def test_run_scene_refuses_to_delete_a_folder_sfmcal_did_not_write(tmp_path, spe
     (d / "out" / "notes.txt").write_text("mine")
     with pytest.raises(SfmcalError) as err:
         corpus.run_scene(specs[0][0], d)
-    assert err.value.exit_code == 4 and (d / "out" / "notes.txt").exists()
+    assert exit_code(err.value) == 4 and (d / "out" / "notes.txt").exists()
 
 
 def test_parse_only():
@@ -218,7 +219,7 @@ def test_parse_only():
     for bad in ("x", "20", "-1", ","):
         with pytest.raises(SfmcalError) as err:
             corpus.parse_only(bad, 20)
-        assert err.value.exit_code == 2
+        assert exit_code(err.value) == 2
 
 
 def test_the_command_renders_runs_and_keeps_earlier_rows(tmp_path, monkeypatch, capsys):

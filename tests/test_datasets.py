@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from pipeline.datasets import GroundTruth, load_ground_truth
-from sfmcal.errors import EXIT_INPUT, SfmcalError
+from pipeline.errors import EXIT_INPUT, exit_code
+from sfmcal.errors import SfmcalError
 from sfmcal.linalg import fundamental_from_cameras
 
 DATASETS = (Path(__file__).resolve().parent.parent.parent / "shared" / "datasets").resolve()
@@ -212,7 +213,7 @@ def test_different_K_per_view_is_refused(tmp_path):
     _strecha_folder(tmp_path, [K, K2])
     with pytest.raises(SfmcalError, match="different K") as e:
         load_ground_truth(tmp_path)
-    assert e.value.exit_code == EXIT_INPUT
+    assert exit_code(e.value) == EXIT_INPUT
 
 
 def test_ground_truth_for_other_image_size_is_refused(tmp_path):
@@ -220,7 +221,7 @@ def test_ground_truth_for_other_image_size_is_refused(tmp_path):
     _strecha_folder(tmp_path, [K, K], size=(64, 48), file_size=(128, 96))
     with pytest.raises(SfmcalError, match="size") as e:
         load_ground_truth(tmp_path)
-    assert e.value.exit_code == EXIT_INPUT
+    assert exit_code(e.value) == EXIT_INPUT
 
 
 def test_middlebury_naming_a_missing_image_is_refused(tmp_path):
@@ -229,14 +230,14 @@ def test_middlebury_naming_a_missing_image_is_refused(tmp_path):
     (tmp_path / "x_par.txt").write_text(f"2\na.png {line}\nb.png {line}\n")
     with pytest.raises(SfmcalError, match="missing") as e:
         load_ground_truth(tmp_path)
-    assert e.value.exit_code == EXIT_INPUT
+    assert exit_code(e.value) == EXIT_INPUT
 
 
 def test_folder_without_ground_truth_is_refused(tmp_path):
     _write_images(tmp_path, ["a.png"])
     with pytest.raises(SfmcalError, match="no ground truth") as e:
         load_ground_truth(tmp_path)
-    assert e.value.exit_code == EXIT_INPUT
+    assert exit_code(e.value) == EXIT_INPUT
     with pytest.raises(SfmcalError, match="images/") as e:
         load_ground_truth(tmp_path / "images")
     with pytest.raises(SfmcalError, match="does not exist"):

@@ -26,6 +26,7 @@ from sfmcal.distortion import distort_normalised, distort_pixels, undistort_norm
 from sfmcal.linalg import rotation_about_axis
 from sfmcal.metric import LR_LEVEL, metric_bundle, select_camera_model
 from sfmcal.synthetic import random_scene
+from pipeline.errors import exit_code
 
 #: a realistic lens for random_scene: focal 800 px on 1000x1000 (HZ §7.4's barrel at k1 < 0)
 K_LENS = np.array([[800.0, 0.0, 505.0], [0.0, 790.0, 492.0], [0.0, 0.0, 1.0]])
@@ -163,11 +164,12 @@ def test_strecha_set_stays_pinhole(tmp_path):
 
 def test_camera_model_option_and_radial_alias():
     """--radial is --camera-model radial; auto is the default; an unknown model is a usage error (exit 2)."""
-    from sfmcal.errors import EXIT_USAGE, SfmcalError
+    from pipeline.errors import EXIT_USAGE
+    from sfmcal.errors import SfmcalError
 
     assert PipelineConfig().camera_model == "auto"
     assert PipelineConfig(radial=True).camera_model == "radial"
     assert PipelineConfig(radial=True, camera_model="radial2").camera_model == "radial2"
     with pytest.raises(SfmcalError) as e:
         PipelineConfig(camera_model="fisheye")
-    assert e.value.exit_code == EXIT_USAGE
+    assert exit_code(e.value) == EXIT_USAGE

@@ -15,7 +15,8 @@ from sfmcal.epipolar import (
     sampson_distance,
     transfer_distance,
 )
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from pipeline.errors import EXIT_TOO_LITTLE_DATA, exit_code
+from sfmcal.errors import SfmcalError
 from sfmcal.linalg import fundamental_from_cameras, homogeneous
 from sfmcal.synthetic import random_scene
 
@@ -142,7 +143,7 @@ def test_error_paths():
     ):
         with pytest.raises(SfmcalError) as err:
             call()
-        assert err.value.exit_code == EXIT_TOO_LITTLE_DATA
+        assert exit_code(err.value) == EXIT_TOO_LITTLE_DATA
     # NaN rows do not count as matches
     y = rng.uniform(0, 100, (10, 2))
     y[:3] = np.nan

@@ -165,7 +165,7 @@ def test_mcmc_ransac_iterations_repeat_triples_beyond_their_number(monkeypatch):
     assert len(seen) == 10
     # every triple once in each block of 4 draws
     assert len(set(seen[:4])) == 4 and len(set(seen[4:8])) == 4
-    with pytest.raises(cal.SfmcalError):
+    with pytest.raises(cal.InvalidArgumentError):  # a ValueError and an SfmcalError
         cal._intersect(None, grids, "mcmc", np.random.default_rng(0), mcmc_iterations=0)
 
 

@@ -23,7 +23,8 @@ from pipeline.export import (COLMAP_PIXEL_OFFSET, camera_frusta, colmap_camera, 
 from pipeline.layout import OutputDir, atomic_write
 from pipeline.mesh import MIN_MESH_POINTS, build_mesh, poisson_depth, write_mesh
 from pipeline.reconstruction import MetricReconstruction
-from sfmcal.errors import EXIT_OUTPUT, EXIT_TOO_LITTLE_DATA, SfmcalError
+from pipeline.errors import EXIT_OUTPUT, EXIT_TOO_LITTLE_DATA, exit_code
+from sfmcal.errors import SfmcalError
 
 W, H = 640, 480
 K_TRUE = np.array([[812.0, 0.0, 331.7], [0.0, 797.5, 226.2], [0.0, 0.0, 1.0]])
@@ -331,7 +332,7 @@ def test_unwritable_destination_is_a_user_error(rec, tmp_path):
     (tmp_path / "afile").write_text("x")
     with pytest.raises(SfmcalError) as e:
         write_sparse_ply(tmp_path / "afile" / "sparse.ply", rec)
-    assert e.value.exit_code == EXIT_OUTPUT
+    assert exit_code(e.value) == EXIT_OUTPUT
 
 
 # ----------------------------------------------------------------------- mesh
@@ -422,7 +423,7 @@ def test_mesh_too_few_points_and_none():
     small = make_rec(m_sphere=MIN_MESH_POINTS - 1, planes=False)
     with pytest.raises(SfmcalError) as e:
         build_mesh(small, "poisson")
-    assert e.value.exit_code == EXIT_TOO_LITTLE_DATA and "--mesh none" in str(e.value)
+    assert exit_code(e.value) == EXIT_TOO_LITTLE_DATA and "--mesh none" in str(e.value)
     assert build_mesh(small, "none") is None
     with pytest.raises(SfmcalError):
         build_mesh(small, "marching")
@@ -513,7 +514,7 @@ def test_link_images_symlinks_or_copies_and_refuses_foreign_files(tmp_path, monk
     (src / "mine.png").write_bytes(b"input")
     with pytest.raises(SfmcalError) as e:
         link_images(out2.path / "imgs", ["mine.png"], src, out=out2)
-    assert e.value.exit_code == EXIT_OUTPUT and (out2.path / "imgs" / "mine.png").read_bytes() == b"user"
+    assert exit_code(e.value) == EXIT_OUTPUT and (out2.path / "imgs" / "mine.png").read_bytes() == b"user"
 
 
 # ----------------------------------------------------------------------- scale
@@ -555,7 +556,7 @@ def test_scale_distance_makes_metres():
                 ("img_000.png", "img_002.png", -1.0), ("img_001.png", "img_001.png", 1.0)):
         with pytest.raises(SfmcalError) as e:
             normalise(rec, bad)
-        assert e.value.exit_code == 2
+        assert exit_code(e.value) == 2
 
 
 # ----------------------------------------------------------------------- transforms.json, camera.yaml

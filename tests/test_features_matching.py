@@ -19,7 +19,8 @@ from pipeline.matching import (
     pack_matches,
     unpack_matches,
 )
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from pipeline.errors import EXIT_TOO_LITTLE_DATA, exit_code
+from sfmcal.errors import SfmcalError
 from test_images import copy_dataset_images, write_views
 
 
@@ -148,7 +149,7 @@ def test_too_few_matches_dropped_and_connectivity(views, caplog):
     assert list(kept) == [0, 1, 2] and "junk" in caplog.text
     with pytest.raises(SfmcalError) as e:
         check_connected(4, {(0, 1): matches[(0, 1)]})
-    assert e.value.exit_code == EXIT_TOO_LITTLE_DATA and "too few matches" in str(e.value)
+    assert exit_code(e.value) == EXIT_TOO_LITTLE_DATA and "too few matches" in str(e.value)
     back = unpack_matches(pack_matches(matches))
     assert set(back) == set(matches) and all(np.array_equal(back[k], matches[k]) for k in matches)
     assert unpack_matches(pack_matches({})) == {}

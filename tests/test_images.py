@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from pipeline.images import ImageSet, load_images, working_size
-from sfmcal.errors import EXIT_INPUT, EXIT_TOO_LITTLE_DATA, SfmcalError
+from pipeline.errors import EXIT_INPUT, EXIT_TOO_LITTLE_DATA, exit_code
+from sfmcal.errors import SfmcalError
 
 DATASETS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
 
@@ -153,25 +154,25 @@ def _err(fn, *args, **kw) -> SfmcalError:
 
 def test_missing_folder_and_file_instead_of_folder(tmp_path):
     e = _err(load_images, tmp_path / "nope")
-    assert e.exit_code == EXIT_INPUT and "does not exist" in str(e)
+    assert exit_code(e) == EXIT_INPUT and "does not exist" in str(e)
     f = tmp_path / "a.jpg"
     f.write_bytes(b"x")
     e = _err(load_images, f)
-    assert e.exit_code == EXIT_INPUT and "not a folder" in str(e)
+    assert exit_code(e) == EXIT_INPUT and "not a folder" in str(e)
 
 
 def test_empty_folder_and_folder_without_images(tmp_path):
     e = _err(load_images, tmp_path)
-    assert e.exit_code == EXIT_INPUT and "no images" in str(e)
+    assert exit_code(e) == EXIT_INPUT and "no images" in str(e)
     (tmp_path / "readme.txt").write_text("hello")
     e = _err(load_images, tmp_path)
-    assert e.exit_code == EXIT_INPUT and "readme.txt" in str(e)
+    assert exit_code(e) == EXIT_INPUT and "readme.txt" in str(e)
 
 
 def test_fewer_than_three_images(tmp_path):
     write_views(tmp_path, n=2)
     e = _err(load_images, tmp_path)
-    assert e.exit_code == EXIT_TOO_LITTLE_DATA and "only 2 usable images" in str(e)
+    assert exit_code(e) == EXIT_TOO_LITTLE_DATA and "only 2 usable images" in str(e)
 
 
 def test_corrupt_files_are_skipped_with_a_warning_naming_them(tmp_path, caplog):
@@ -190,20 +191,20 @@ def test_too_few_left_after_corrupt_files(tmp_path):
     write_views(tmp_path, n=2)
     (tmp_path / "broken.jpg").write_bytes(b"garbage")
     e = _err(load_images, tmp_path)
-    assert e.exit_code == EXIT_TOO_LITTLE_DATA and "broken.jpg" in str(e)
+    assert exit_code(e) == EXIT_TOO_LITTLE_DATA and "broken.jpg" in str(e)
 
 
 def test_images_of_different_sizes_name_the_odd_ones(tmp_path):
     write_views(tmp_path, n=3)
     cv2.imwrite(str(tmp_path / "odd.png"), make_texture(np.random.default_rng(5), 320, 240))
     e = _err(load_images, tmp_path)
-    assert e.exit_code == EXIT_INPUT
+    assert exit_code(e) == EXIT_INPUT
     assert "odd.png (320x240)" in str(e) and "640x480" in str(e) and "view1" not in str(e)
     assert "90 degrees" not in str(e)
     (tmp_path / "odd.png").unlink()
     cv2.imwrite(str(tmp_path / "turned.png"), cv2.rotate(cv2.imread(str(tmp_path / "view1.png")), cv2.ROTATE_90_CLOCKWISE))
     e = _err(load_images, tmp_path)
-    assert e.exit_code == EXIT_INPUT and "turned.png (480x640)" in str(e) and "90 degrees" in str(e)
+    assert exit_code(e) == EXIT_INPUT and "turned.png (480x640)" in str(e) and "90 degrees" in str(e)
 
 
 def test_exact_duplicates_dropped_with_warning(tmp_path, caplog):
@@ -222,7 +223,7 @@ def test_duplicates_leaving_too_few(tmp_path):
     write_views(tmp_path, n=2)
     shutil.copy(tmp_path / "view1.png", tmp_path / "view1_copy.png")
     e = _err(load_images, tmp_path)
-    assert e.exit_code == EXIT_TOO_LITTLE_DATA and "view1_copy.png" in str(e)
+    assert exit_code(e) == EXIT_TOO_LITTLE_DATA and "view1_copy.png" in str(e)
 
 
 @pytest.mark.slow

@@ -114,7 +114,7 @@ def test_calibrate_tracks_runs_the_robust_path(scene):
     rng = np.random.default_rng(9)
     bad_tracks = _corrupt(scene.tracks, rng, 0.05, scene.image_size)
     res = calibrate_tracks(bad_tracks, scene.image_size, refine_skew=True)
-    assert res.extra["projective"].registered.all()
+    assert res.projective.registered.all()
     wrong = np.any(bad_tracks != scene.tracks, axis=-1) & np.all(np.isfinite(scene.tracks), axis=-1)
-    assert res.extra["metric_bundle"].inliers[wrong].mean() <= 0.02
+    assert res.metric_bundle.inliers[wrong].mean() <= 0.02
     assert np.all(_rel(res.K, scene.K) < 0.01)

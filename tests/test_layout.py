@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from pipeline.layout import MANIFEST_NAME, OutputDir, atomic_write, fingerprint
-from sfmcal.errors import EXIT_OUTPUT, SfmcalError
+from pipeline.errors import EXIT_OUTPUT, exit_code, user_message
+from sfmcal.errors import SfmcalError
 
 
 def _no_temp_files(folder) -> bool:
@@ -59,12 +60,12 @@ def test_refuses_non_empty_folder_without_overwrite(tmp_path):
     (tmp_path / "mine.txt").write_text("user data")
     with pytest.raises(SfmcalError) as e:
         OutputDir(tmp_path)
-    assert e.value.exit_code == EXIT_OUTPUT and "--overwrite" in str(e.value)
+    assert exit_code(e.value) == EXIT_OUTPUT and "--overwrite" in user_message(e.value)
     f = tmp_path / "file"
     f.write_text("x")
     with pytest.raises(SfmcalError) as e:
         OutputDir(f, overwrite=True)
-    assert e.value.exit_code == EXIT_OUTPUT
+    assert exit_code(e.value) == EXIT_OUTPUT
     # an empty existing folder, or a new one, is fine; nothing is created before the first write
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -105,7 +106,7 @@ def test_overwrite_replaces_only_our_files(tmp_path):
     with pytest.raises(SfmcalError) as e:
         with again.atomic_write(foreign, "w") as f:
             f.write("ours")
-    assert e.value.exit_code == EXIT_OUTPUT and foreign.read_text() == "user's own cloud"
+    assert exit_code(e.value) == EXIT_OUTPUT and foreign.read_text() == "user's own cloud"
     assert _no_temp_files(out.path)
 
 

@@ -10,7 +10,8 @@ import pytest
 from pipeline.datasets import load_ground_truth
 from pipeline.metrics import compare
 from pipeline.peer import CONFIGS, _options, markdown_table, run_peer
-from sfmcal.errors import EXIT_INPUT, SfmcalError
+from pipeline.errors import EXIT_INPUT, exit_code
+from sfmcal.errors import SfmcalError
 
 DATASETS = (Path(__file__).resolve().parent.parent.parent / "shared" / "datasets").resolve()
 TEMPLE = DATASETS / "templeRing"
@@ -31,11 +32,11 @@ def test_configs_set_the_documented_pycolmap_options():
 def test_unknown_config_and_empty_folder_are_refused(tmp_path):
     with pytest.raises(SfmcalError, match="unknown pycolmap config") as e:
         _options("fancy", 2)
-    assert e.value.exit_code == EXIT_INPUT
+    assert exit_code(e.value) == EXIT_INPUT
     (tmp_path / "images").mkdir()
     with pytest.raises(SfmcalError, match="no images") as e:
         run_peer(tmp_path / "images", tmp_path / "work", "default")
-    assert e.value.exit_code == EXIT_INPUT
+    assert exit_code(e.value) == EXIT_INPUT
 
 
 def test_markdown_table_has_one_row_per_run():

@@ -26,7 +26,8 @@ from pipeline.layout import OutputDir
 from pipeline.run import PipelineConfig
 from pipeline.tracks import build_tracks, largest_image_group, pair_inlier_matches, tracks_from_matches
 from pipeline.two_view import PairGeometry, check_not_degenerate, estimate_pair, gric
-from sfmcal.errors import EXIT_CALIBRATION_FAILED, CalibrationError, DegenerateError, SfmcalError
+from pipeline.errors import EXIT_CALIBRATION_FAILED, exit_code
+from sfmcal.errors import CalibrationError, DegenerateError, SfmcalError
 from sfmcal.linalg import rotation_about_axis
 from sfmcal.synthetic import random_scene
 
@@ -133,7 +134,7 @@ def _geom(model):
 def test_all_homographies_is_a_degenerate_error():
     with pytest.raises(DegenerateError, match="only rotated or the scene is planar") as e:
         check_not_degenerate({(0, 1): _geom("H"), (1, 2): _geom("H")})
-    assert e.value.exit_code == 6
+    assert exit_code(e.value) == 6
     check_not_degenerate({(0, 1): _geom("H"), (1, 2): _geom("F")})  # one F pair suffices here
     with pytest.raises(SfmcalError):
         check_not_degenerate({})
@@ -209,7 +210,7 @@ def test_too_few_linked_images_is_an_error():
     feats, perms = synthetic_features(scene, rng)
     with pytest.raises(SfmcalError, match="only 2 images") as e:
         tracks_from_matches(feats, {(0, 1): np.stack([perms[0], perms[1]], axis=1)})
-    assert e.value.exit_code == 5
+    assert exit_code(e.value) == 5
 
 
 # ----------------------------------------------------------------------------- projective -> metric
@@ -346,7 +347,7 @@ def test_a_turntable_run_is_calibrated_under_stated_assumptions(tmp_path):
     ctx = fake_ctx(tmp_path / "a", scene, method="modulus-lm")
     projective_stage.stage(ctx)
     calibrate_stage.stage(ctx)
-    assert ctx.calibration.extra["assumptions"] == list(ASSUMPTIONS)
+    assert ctx.calibration.assumptions == list(ASSUMPTIONS)
     metric_stage.stage(ctx)
     rec = ctx.metric.reconstruction
     assert rec.K[0, 0] == rec.K[1, 1] and rec.K[0, 1] == 0.0
@@ -360,4 +361,4 @@ def test_a_turntable_run_is_calibrated_under_stated_assumptions(tmp_path):
         calibrate_stage.stage(strict)
     with pytest.raises(SfmcalError) as e:
         PipelineConfig(critical_motion="guess")
-    assert e.value.exit_code == 2
+    assert exit_code(e.value) == 2

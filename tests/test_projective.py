@@ -7,7 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from sfmcal.errors import EXIT_TOO_LITTLE_DATA, SfmcalError
+from pipeline.errors import EXIT_TOO_LITTLE_DATA, exit_code
+from sfmcal.errors import SfmcalError
 from sfmcal.projective import (
     canonical_first_camera,
     projective_reconstruction,
@@ -55,7 +56,7 @@ def test_triangulate_and_resect_exact():
     assert np.all(np.isnan(X2[:, 0])) and same_up_to_scale(X2[:, 1], Y[:, 1]) < 1e-9
     with pytest.raises(SfmcalError) as err:
         resection(Y[:, :5], s.tracks[0, :5])
-    assert err.value.exit_code == EXIT_TOO_LITTLE_DATA
+    assert exit_code(err.value) == EXIT_TOO_LITTLE_DATA
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -134,7 +135,7 @@ def test_error_paths():
     s = random_scene(np.random.default_rng(40), 3, n_points=30)
     with pytest.raises(SfmcalError) as err:
         projective_reconstruction(s.tracks[:1])
-    assert err.value.exit_code == EXIT_TOO_LITTLE_DATA
+    assert exit_code(err.value) == EXIT_TOO_LITTLE_DATA
     with pytest.raises(SfmcalError):
         projective_reconstruction(s.tracks[..., 0])
     tr = s.tracks.copy()
@@ -143,7 +144,7 @@ def test_error_paths():
     tr[2, :] = np.nan
     with pytest.raises(SfmcalError, match="8 tracked points") as err:
         projective_reconstruction(tr)
-    assert err.value.exit_code == EXIT_TOO_LITTLE_DATA
+    assert exit_code(err.value) == EXIT_TOO_LITTLE_DATA
 
 
 def test_orientation_signs_when_half_the_cameras_are_flipped():

@@ -18,6 +18,7 @@ import pytest
 from pipeline.datasets import load_ground_truth
 from pipeline.metrics import focal_error_percent, principal_point_error_px
 from pipeline.run import PipelineConfig, run_pipeline
+from pipeline.errors import exit_code
 from sfmcal.errors import CalibrationError
 
 DATASETS = (Path(__file__).resolve().parent.parent.parent / "shared" / "datasets").resolve()
@@ -57,7 +58,7 @@ def test_templering_turntable_meets_issue_4_under_stated_assumptions(tmp_path):
     with pytest.raises(CalibrationError) as e:  # without the assumptions the run refuses (exit 7)
         run_pipeline(DATASETS / name / "images", tmp_path / "strict",
                      PipelineConfig(mesh="none", critical_motion="fail"))
-    assert e.value.exit_code == 7
+    assert exit_code(e.value) == 7
 
 
 @pytest.mark.slow

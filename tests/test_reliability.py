@@ -29,8 +29,8 @@ import pytest
 import pipeline.run as run_mod
 from pipeline.cli import main
 from pipeline.layout import LOCK_NAME, MANIFEST_NAME, OutputDir
-from sfmcal.errors import (EXIT_DEGENERATE, EXIT_INPUT, EXIT_OUTPUT, EXIT_TOO_LITTLE_DATA, EXIT_USAGE,
-                           SfmcalError)
+from pipeline.errors import EXIT_DEGENERATE, EXIT_INPUT, EXIT_OUTPUT, EXIT_TOO_LITTLE_DATA, EXIT_USAGE, exit_code
+from sfmcal.errors import SfmcalError
 from test_cli import LATER, cli, registry, stub_stages  # noqa: F401  (fixtures)
 from test_images import write_views
 
@@ -134,7 +134,7 @@ def test_item2_commit_of_a_run_never_removes_files_outside_the_folder(tmp_path):
     with pytest.raises(SfmcalError) as e:
         with od.atomic_write(out / "colmap" / "images.txt", "w") as f:
             f.write("x")
-    assert e.value.exit_code == EXIT_OUTPUT and not (tmp_path / "outside" / "images.txt").exists()
+    assert exit_code(e.value) == EXIT_OUTPUT and not (tmp_path / "outside" / "images.txt").exists()
 
 
 def test_item2_subprocess_overwrite_keeps_files_outside_and_the_users(tmp_path, views):
@@ -502,7 +502,7 @@ def test_item8_negative_seed_refused_by_the_config_too():
     for seed in (-1, 1.5, "0"):
         with pytest.raises(SfmcalError) as e:
             PipelineConfig(seed=seed)
-        assert e.value.exit_code == EXIT_USAGE and "--seed" in str(e.value)
+        assert exit_code(e.value) == EXIT_USAGE and "--seed" in str(e.value)
     assert PipelineConfig(seed=np.int64(3)).seed == 3
 
 

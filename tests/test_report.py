@@ -182,7 +182,7 @@ def test_assumptions_and_warnings_of_the_calibration_are_shown_at_the_top(tmp_pa
     write_report(plain, rec, cal, {}, pr.cameras)
     assert "Assumed, not calibrated" not in plain.read_text(encoding="utf-8")
     c2 = copy.copy(cal)
-    c2.extra = {"warning": "the views rotate about one axis", "assumptions": ["zero skew", "square pixels"]}
+    c2.warning, c2.assumptions = "the views rotate about one axis", ["zero skew", "square pixels"]
     text = write_report(tmp_path / "b.html", rec, c2, {}, pr.cameras).read_text(encoding="utf-8")
     top = text.split("<h2>", 1)[0]
     assert "Assumed, not calibrated:</b> zero skew, square pixels." in top
@@ -203,7 +203,7 @@ def test_report_shows_sigma_motion_scale_bar_and_links_every_file(tmp_path, scen
         with out.atomic_write(out.path / name, "wb") as f:
             f.write(b"x")
     c2 = copy.copy(cal)
-    c2.extra = dict(cal.extra, rotation_axis_spread=[0.8, 0.05, 0.01])
+    c2.rotation_axis_spread = [0.8, 0.05, 0.01]
     k_std = {"fx": 0.19, "fy": 0.17, "cx": 0.15, "cy": 0.17, "skew": None, "k1": None, "k2": None,
              "sigma_px": 0.32, "pp_over_f": 0.89}
     units = {"units": "metres", "description": "metres: the distance between the camera centres of v0.png and "

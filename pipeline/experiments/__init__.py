@@ -40,15 +40,15 @@ def seed_command(trials, figures, out_dir, workers, seed, slow_trials, n_points)
     from tqdm import tqdm
 
     from pipeline.experiments import seed as seed_mod
-    from sfmcal.errors import EXIT_USAGE, SfmcalError
+    from pipeline.errors import UsageError
 
     figs = [f.strip() for f in figures.split(",") if f.strip()]
     for f in figs:
         if f in seed_mod.NOT_RUN:
-            raise SfmcalError(f"figure {f} is not regenerated: {seed_mod.NOT_RUN[f]}; choose from "
-                              f"{', '.join(seed_mod.ALL_FIGURES)}", EXIT_USAGE)
+            raise UsageError(f"figure {f} is not regenerated: {seed_mod.NOT_RUN[f]}; choose from "
+                             f"{', '.join(seed_mod.ALL_FIGURES)}")
         if f not in seed_mod.ALL_FIGURES:
-            raise SfmcalError(f"unknown figure {f!r}: choose from {', '.join(seed_mod.ALL_FIGURES)}", EXIT_USAGE)
+            raise UsageError(f"unknown figure {f!r}: choose from {', '.join(seed_mod.ALL_FIGURES)}")
     tasks = seed_mod.plan(figs, trials, seed, slow_trials, n_points)
     with tqdm(total=len(tasks), desc="trials", unit="trial") as bar:
         out = seed_mod.run_experiments(figs, trials, out_dir, workers, seed, slow_trials, bar.update,

@@ -87,7 +87,7 @@ from pipeline.experiments.corpus import (  # noqa: F401  (parse_only: re-exporte
 from pipeline.experiments.distortion_corpus import _margin, _peer_cell, distortion_maps, lens_ground_truth, peer_row
 from pipeline.layout import atomic_write
 from pipeline.log import get_logger
-from sfmcal.errors import EXIT_OUTPUT, SfmcalError
+from pipeline.errors import OutputError
 
 log = get_logger("consumer-corpus")
 
@@ -253,7 +253,7 @@ def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
     """(h, w, 3) uint8 RGB -> JPEG bytes (OpenCV, ``IMWRITE_JPEG_QUALITY``)."""
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:  # pragma: no cover
-        raise SfmcalError("could not encode a JPEG", EXIT_OUTPUT)
+        raise OutputError("could not encode a JPEG")
     return buf.tobytes()
 
 
@@ -457,8 +457,8 @@ def run_consumer_corpus(out_dir, only=None, render_only: bool = False, command: 
         old = None
     if peer:
         if old is None:
-            raise SfmcalError(f"--peer needs an earlier run's {out_dir / 'consumer.json'}; run "
-                              f"`sfmcal experiment consumer -o {out_dir}` first", EXIT_OUTPUT)
+            raise OutputError(f"--peer needs an earlier run's {out_dir / 'consumer.json'}; run "
+                              f"`sfmcal experiment consumer -o {out_dir}` first")
         meta = {**old["meta"], "peer_command": command, "peer_date": meta["date"],
                 "peer_load_average_start": meta["load_average_start"]}
     t0 = time.perf_counter()

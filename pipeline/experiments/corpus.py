@@ -50,7 +50,8 @@ from pipeline.layout import MANIFEST_NAME, atomic_write, fingerprint
 from pipeline.log import get_logger
 from pipeline.metrics import focal_error_percent, principal_point_error_px
 from pipeline.run import PipelineConfig, run_pipeline
-from sfmcal.errors import EXIT_INTERNAL, EXIT_OUTPUT, EXIT_USAGE, SfmcalError
+from sfmcal.errors import SfmcalError
+from pipeline.errors import EXIT_INTERNAL, OutputError, UsageError, exit_code, user_message
 from sfmcal.stratified import rotation_axis_spread
 
 log = get_logger("corpus")
@@ -212,7 +213,7 @@ def render_into(spec, set_dir: Path, write_view, what: str, force: bool = False)
     try:
         images.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise SfmcalError(f"cannot create {images}: {err}; choose another -o", EXIT_OUTPUT)
+        raise OutputError(f"cannot create {images}: {err}; choose another -o")
     scene = ss.build_scene(spec.seed)
     gt = spec.ground_truth()
     for k, (im, (R, t)) in enumerate(zip(gt["images"], spec.poses)):
@@ -240,7 +241,7 @@ def _fresh_output(out: Path) -> None:
     if not out.exists():
         return
     if not (out / MANIFEST_NAME).is_file() and any(out.iterdir()):
-        raise SfmcalError(f"{out} exists and was not written by sfmcal; move it away and rerun", EXIT_OUTPUT)
+        raise OutputError(f"{out} exists and was not written by sfmcal; move it away and rerun")
     shutil.rmtree(out)
 
 
@@ -278,7 +279,7 @@ def run_scene(spec: SceneSpec, scene_dir: Path, config: PipelineConfig | None = 
         run_pipeline(scene_dir / "images", out, config, overwrite=True)
         doc = json.loads((out / "calibration.json").read_text(encoding="utf-8"))
     except SfmcalError as err:
-        row.update(exit_code=int(err.exit_code), error=" ".join(str(err).split()))
+        row.update(exit_code=exit_code(err), error=" ".join(user_message(err).split()))
     except Exception as err:  # a bug: recorded, the corpus goes on
         row.update(exit_code=EXIT_INTERNAL, error=f"internal error: {type(err).__name__}: {' '.join(str(err).split())}")
     else:
@@ -319,10 +320,10 @@ def parse_only(text: str | None, n_scenes: int) -> list:
     try:
         idx = sorted({int(x) for x in text.split(",") if x.strip()})
     except ValueError:
-        raise SfmcalError(f"bad --only {text!r}: give comma-separated scene numbers, e.g. 3,7", EXIT_USAGE)
+        raise UsageError(f"bad --only {text!r}: give comma-separated scene numbers, e.g. 3,7")
     bad = [i for i in idx if not 0 <= i < n_scenes]
     if bad or not idx:
-        raise SfmcalError(f"--only {text!r}: scene numbers must be 0-{n_scenes - 1}", EXIT_USAGE)
+        raise UsageError(f"--only {text!r}: scene numbers must be 0-{n_scenes - 1}")
     return idx
 
 

@@ -47,7 +47,8 @@ from pipeline.layout import atomic_write
 from pipeline.log import get_logger
 from pipeline.run import PipelineConfig, run_pipeline
 from sfmcal.distortion import undistort_pixels
-from sfmcal.errors import EXIT_INTERNAL, EXIT_OUTPUT, SfmcalError
+from sfmcal.errors import SfmcalError
+from pipeline.errors import EXIT_INTERNAL, OutputError, exit_code, user_message
 
 log = get_logger("distortion-corpus")
 
@@ -191,7 +192,7 @@ def run_set(spec: LensSpec, set_dir: Path) -> dict:
         run_pipeline(Path(set_dir) / "images", out, PipelineConfig(mesh="none"), overwrite=True)
         doc = json.loads((out / "calibration.json").read_text(encoding="utf-8"))
     except SfmcalError as err:
-        row.update(exit_code=int(err.exit_code), error=" ".join(str(err).split()))
+        row.update(exit_code=exit_code(err), error=" ".join(user_message(err).split()))
     except Exception as err:  # a bug: recorded, the corpus goes on
         row.update(exit_code=EXIT_INTERNAL, error=f"internal error: {type(err).__name__}: {err}")
     else:
@@ -266,7 +267,7 @@ def peer_row(spec: LensSpec, set_dir: Path) -> dict:
     try:
         res = run_peer(Path(set_dir) / "images", Path(set_dir) / "pycolmap", "default")
     except SfmcalError as err:
-        return {"error": " ".join(str(err).split())}
+        return {"error": " ".join(user_message(err).split())}
     m = measure(res.K, spec.K)
     return {"focal_error_percent": m["focal"], "pp_error_px": m["pp"], "camera_model": res.camera_model,
             "camera_params": [float(v) for v in res.camera_params], "registered": int(res.registered),
@@ -287,8 +288,8 @@ def run_distortion_corpus(out_dir, only=None, render_only: bool = False, command
         try:
             old = json.loads((out_dir / "distortion.json").read_text(encoding="utf-8"))
         except (OSError, ValueError) as err:
-            raise SfmcalError(f"--peer needs an earlier run's {out_dir / 'distortion.json'} ({err}); run "
-                              f"`sfmcal experiment distortion -o {out_dir}` first", EXIT_OUTPUT)
+            raise OutputError(f"--peer needs an earlier run's {out_dir / 'distortion.json'} ({err}); run "
+                              f"`sfmcal experiment distortion -o {out_dir}` first")
         previous = {r["index"]: r for r in old["sets"]}
         meta = {**old["meta"], "peer_command": command, "peer_date": meta["date"]}
     rows, t0 = [], time.perf_counter()

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.errors import user_message
 from pipeline.uncertainty import k_covariance
 from sfmcal.metric import metric_bundle
 from sfmcal.stratified import rotation_axis_spread
@@ -139,7 +140,7 @@ def main(argv: list[str] | None = None) -> None:
                 try:
                     rows.append(one_trial(kind, noise, args.seed + k))
                 except Exception as err:  # a scene the generator cannot make, a BA that fails: counted
-                    print(f"{kind} noise {noise} seed {args.seed + k}: {type(err).__name__}: {err}")
+                    print(f"{kind} noise {noise} seed {args.seed + k}: {type(err).__name__}: {user_message(err)}")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "kstd_coverage.csv", "w", newline="") as f:

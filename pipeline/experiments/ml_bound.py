@@ -35,6 +35,7 @@ import numpy as np
 
 from sfmcal.synthetic import LENS_WIDTH_FACTOR
 
+from pipeline.errors import user_message
 from pipeline.experiments.seed import DataSet, bootstrap_median_ci, frobenius_error, trial_seed
 
 FIELDS = ("trial", "noise", "n_points", "error_K_ml", "rms_ml", "rms_truth", "error_K_self_calibration",
@@ -74,11 +75,11 @@ def ml_trial(task: tuple) -> dict:
             r = calibrate_tracks(sc.tracks, sc.image_size, method="surfit", seed=method_seed, bundle_adjust=True,
                                      refine_skew=True, bootstrap_focal=LENS_WIDTH_FACTOR[ds.lens] * sc.image_size[0])
         except Exception as e:  # recorded, counted as an infinite error
-            row.update(status="failed", message=f"{type(e).__name__}: {' '.join(str(e).split())}"[:200])
+            row.update(status="failed", message=f"{type(e).__name__}: {' '.join(user_message(e).split())}"[:200])
         else:
             row["error_K_self_calibration"] = frobenius_error(sc.K, r.K_self_calibration)
             row["error_K_ba"] = frobenius_error(sc.K, r.K)
-            row["rms_ba"] = r.extra["metric_rms_px"][1]
+            row["rms_ba"] = r.metric_bundle.rms_after
             row["K_ba_vs_ml"] = frobenius_error(ml.K, r.K)
         row["t_selfcal"] = time.perf_counter() - t0
     return row

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.errors import user_message
+
 #: every column of a figure's CSV, in order
 COLUMNS = (
     "figure", "dataset", "trial", "seed", "noise", "n_views", "lens", "object_width", "n_points",
@@ -223,10 +225,10 @@ def _calibrate_row(scene, method: str, seed: int, grid: int, lens: str = "wide")
                              bootstrap_focal=LENS_WIDTH_FACTOR[lens] * scene.image_size[0],
                              grid_size=grid, **options)
     except (CalibrationError, DegenerateError) as e:
-        row.update(status="failed", message=" ".join(str(e).split())[:200], seconds=time.perf_counter() - t0)
+        row.update(status="failed", message=" ".join(user_message(e).split())[:200], seconds=time.perf_counter() - t0)
         return row
     except Exception as e:  # a bug elsewhere: recorded, not hidden
-        row.update(status="error", message=f"{type(e).__name__}: {' '.join(str(e).split())}"[:200],
+        row.update(status="error", message=f"{type(e).__name__}: {' '.join(user_message(e).split())}"[:200],
                    seconds=time.perf_counter() - t0)
         return row
     row["seconds"] = time.perf_counter() - t0

@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from pipeline.errors import user_message
 from pipeline.experiments.seed import DataSet, frobenius_error, trial_seed
 
 DATASET = DataSet(5, 1.0)
@@ -54,9 +55,9 @@ def run_one(task: tuple) -> list[dict]:
             row["error"] = frobenius_error(scene.K, r.K_self_calibration)
             row["t_intersection"] = r.timings.get("intersection", float("nan"))
         except (CalibrationError, DegenerateError) as e:
-            row.update(status="failed", message=" ".join(str(e).split())[:160])
+            row.update(status="failed", message=" ".join(user_message(e).split())[:160])
         except Exception as e:  # noqa: BLE001 - a bug: recorded, not hidden
-            row.update(status="error", message=f"{type(e).__name__}: {e}"[:160])
+            row.update(status="error", message=f"{type(e).__name__}: {user_message(e)}"[:160])
         row["seconds"] = time.perf_counter() - t0
         row["cpu_seconds"] = time.process_time() - c0
         rows.append(row)
