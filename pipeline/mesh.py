@@ -35,6 +35,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from pipeline.choices import MESHES as MESH_METHODS
 from pipeline.errors import UsageError
 from sfmcal.errors import NotEnoughDataError
 
@@ -44,7 +45,6 @@ from pipeline.reconstruction import MetricReconstruction
 
 log = get_logger("mesh")
 
-MESH_METHODS = ("poisson", "bpa", "none")
 #: Neighbours over which the local point spacing is measured (trimming, ball radii).
 LOCAL_NEIGHBOURS = 6
 #: Fewer points than this carry no surface worth meshing (normals from ~15 neighbours need a few

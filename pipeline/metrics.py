@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from sfmcal.linalg import frobenius_normalize
+from sfmcal.linalg import frobenius_error  # the seed's §7.1 K error (also this module's name for it)
 
 
 class FocalError(NamedTuple):
@@ -40,12 +40,6 @@ def principal_point_error_px(K_est: np.ndarray, K_gt: np.ndarray) -> float:
     K_est = np.asarray(K_est, float) / K_est[2, 2]
     K_gt = np.asarray(K_gt, float) / K_gt[2, 2]
     return float(np.hypot(K_est[0, 2] - K_gt[0, 2], K_est[1, 2] - K_gt[1, 2]))
-
-
-def frobenius_error(K_est: np.ndarray, K_gt: np.ndarray) -> float:
-    """The seed's §7.1 error ``‖K/‖K‖_F − K'/‖K'‖_F‖_F`` of two ``(3, 3)`` K's."""
-    return float(np.linalg.norm(frobenius_normalize(np.asarray(K_est, float))
-                                - frobenius_normalize(np.asarray(K_gt, float))))
 
 
 def align_similarity(centers_est: np.ndarray, centers_gt: np.ndarray

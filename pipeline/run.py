@@ -38,12 +38,11 @@ from pipeline import images as images_mod
 from pipeline import matching as matching_mod
 from pipeline.layout import OutputDir, fingerprint
 from pipeline.log import get_logger
+from pipeline.choices import MESHES
 from pipeline.errors import InternalError, UsageError
+from sfmcal.calibrate import METHODS
 
 log = get_logger("run")
-
-METHODS = ("surfit", "voting", "mcmc", "kruppa-voting", "kruppa-mcmc", "modulus-lm")
-MESHES = ("poisson", "bpa", "none")
 
 
 #: the choices of ``--pairs`` (the first is the default)

@@ -157,3 +157,15 @@ def rotation_z(theta: np.ndarray) -> np.ndarray:
     return np.stack(
         [np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2
     )
+
+
+def frobenius_error(K: np.ndarray, K2: np.ndarray) -> float:
+    """The seed's error of a calibration (§7.1): ``frob(K/frob(K) - K2/frob(K2))`` with frob the
+    Frobenius norm, so the scale of either K does not count. K, K2: (3, 3) -> float; NaN if K2 is
+    not finite (a failed calibration). The one K error of the project: the seed's figures, the
+    benchmarks (:mod:`pipeline.metrics`) and the tests use it."""
+    K = np.asarray(K, float)
+    K2 = np.asarray(K2, float)
+    if not np.all(np.isfinite(K2)):
+        return float("nan")
+    return float(np.linalg.norm(K / np.linalg.norm(K) - K2 / np.linalg.norm(K2)))

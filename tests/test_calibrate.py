@@ -7,13 +7,13 @@ import sfmcal
 from sfmcal.calibrate import calibrate_cameras, feasible_region, modulus_residuals
 from pipeline.errors import exit_code
 from sfmcal.errors import CalibrationError, DegenerateError, SfmcalError
+from sfmcal.linalg import frobenius_error
 from sfmcal.projective import projective_reconstruction
 from sfmcal.stratified import calibration_from_plane
 from sfmcal.synthetic import random_scene
 
 
-def k_error(K, K2):
-    return np.linalg.norm(K / np.linalg.norm(K) - K2 / np.linalg.norm(K2))
+k_error = frobenius_error
 
 
 def true_plane(points_projective, points_metric):

@@ -10,6 +10,7 @@ import pytest
 
 from sfmcal.calibrate import (MANIFOLD_PAIRS_PER_VIEW_MIN, calibrate_cameras, max_manifold_pairs,
                               pair_parallax, select_manifold_pairs)
+from sfmcal.linalg import frobenius_error
 from sfmcal.projective import projective_reconstruction
 from sfmcal.synthetic import random_scene
 
@@ -70,4 +71,4 @@ def test_noiseless_24_views_calibrated_exactly_from_the_subset():
     r = calibrate_cameras(rec.cameras, sc.image_size, points=rec.points)
     assert len(r.pairs) == max_manifold_pairs(24) == 200 < 24 * 23 // 2
     K = r.K / r.K[2, 2]
-    assert np.linalg.norm(K / np.linalg.norm(K) - sc.K / np.linalg.norm(sc.K)) < 1e-6
+    assert frobenius_error(K, sc.K) < 1e-6

@@ -9,14 +9,12 @@ import sfmcal
 from sfmcal.errors import CalibrationError, DegenerateError, SfmcalError
 from sfmcal.kruppa_direct import (fundamentals_from_tracks, kruppa_residuals, kruppa_self_calibration,
                                   refine_kruppa)
-from sfmcal.linalg import fundamental_from_cameras, skew
+from sfmcal.linalg import frobenius_error, fundamental_from_cameras, skew
 from sfmcal.motion import normalising_transform
 from sfmcal.synthetic import random_scene
 
 
-def k_error(K, K_true):
-    """The seed's error ||K/||K|| - K'/||K'||||_F."""
-    return float(np.linalg.norm(K / np.linalg.norm(K) - K_true / np.linalg.norm(K_true)))
+k_error = frobenius_error  # the seed's error ||K/||K|| - K'/||K'||||_F
 
 
 def scene_fs(seed, n_views, noise=0.0):

@@ -8,6 +8,7 @@ import time
 import numpy as np
 
 from sfmcal.errors import SfmcalError
+from sfmcal.linalg import frobenius_error
 
 
 def main(argv=None) -> None:
@@ -25,8 +26,7 @@ def main(argv=None) -> None:
     ap.add_argument("--lens", default="wide", choices=["wide", "medium"])
     args = ap.parse_args(argv)
 
-    def err(K, K0):
-        return float(np.linalg.norm(K / np.linalg.norm(K) - K0 / np.linalg.norm(K0)))
+    err = frobenius_error
 
     print(f"lens: {args.lens}")
     print("| method | views | noise px | trials | median err (direct) | err > 1e-4 | failures "

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import user_message
+from sfmcal.linalg import frobenius_error  # the seed's §7.1 K error (also this module's name for it)
 
 #: every column of a figure's CSV, in order
 COLUMNS = (
@@ -67,15 +68,6 @@ def parse_method(method: str) -> tuple[str, dict]:
             raise ValueError(f"bad method option {o!r} in {method!r}")
         kw[names[k]] = int(v)
     return base, kw
-
-
-def frobenius_error(K: np.ndarray, K2: np.ndarray) -> float:
-    """The seed's error (§7.1): ``||K/||K||_F - K2/||K2||_F||_F``; K, K2: (3, 3) -> float (NaN if K2 is)."""
-    K = np.asarray(K, float)
-    K2 = np.asarray(K2, float)
-    if not np.all(np.isfinite(K2)):
-        return float("nan")
-    return float(np.linalg.norm(K / np.linalg.norm(K) - K2 / np.linalg.norm(K2)))
 
 
 @dataclass(frozen=True)
