@@ -21,7 +21,7 @@ few focal lengths each. It is used by :func:`sfmcal.calibrate.calibrate_cameras`
 ``critical_motion="constrain"`` only when the constrained solution's rotations confirm the
 motion is critical: the stratified calibration failed and their axes spread < 0.1, or it
 succeeded but they spread < 0.02 (its K then being one of a family the images cannot tell
-apart). The result carries the assumptions and a warning in ``extra``.
+apart). The result carries the assumptions and a warning (``CalibrationResult.assumptions``, ``.warning``).
 """
 
 from __future__ import annotations

@@ -7,17 +7,13 @@ option and gives no photography advice. Where a user could do something about th
 error names that as a ``remedy`` (one of :data:`REMEDIES`), which the application phrases
 (``pipeline/errors.py`` maps every class to its exit code and every remedy to its advice).
 
-=========================  ====================================================================
-class                      raised when
-=========================  ====================================================================
-:class:`SfmcalError`       the base of them all
-:class:`NotEnoughDataError`  too few views, matches, inliers, points or observations
-:class:`DegenerateError`   the geometry carries no calibration information (pure rotation,
-                           a planar scene, too few generally moving pairs)
-:class:`CalibrationError`  self-calibration found no plausible K / plane at infinity
-:class:`InvalidArgumentError`  an argument of the wrong value or shape (also a ValueError)
-:class:`ArgumentTypeError`  an argument of the wrong type (also a TypeError)
-=========================  ====================================================================
+- :class:`SfmcalError`: the base of them all;
+- :class:`NotEnoughDataError`: too few views, matches, inliers, points or observations;
+- :class:`DegenerateError`: the geometry carries no calibration information (pure rotation, a
+  planar scene, too few generally moving pairs);
+- :class:`CalibrationError`: self-calibration found no plausible K / plane at infinity;
+- :class:`InvalidArgumentError`: an argument of the wrong value or shape (also a ValueError);
+- :class:`ArgumentTypeError`: an argument of the wrong type (also a TypeError).
 """
 
 from __future__ import annotations

@@ -517,7 +517,7 @@ def calibrate_kruppa_tracks(tracks, image_size, method: str = "kruppa-mcmc", see
     K, cands = kruppa_self_calibration(Fs, image_size, method, np.random.default_rng(seed), details=details)
     details["pairs"] = pairs
     cameras = None
-    extra = {"fundamental": t_f}
+    early_timings = {"fundamental": t_f}
     try:
         from sfmcal.incremental import incremental_projective_reconstruction, select_tracks
 
@@ -526,11 +526,11 @@ def calibrate_kruppa_tracks(tracks, image_size, method: str = "kruppa-mcmc", see
         f = float(np.sqrt(abs(K[0, 0] * K[1, 1]))) if np.all(np.isfinite(K)) else None
         rec = incremental_projective_reconstruction(tracks[:, sel], image_size, rng=np.random.default_rng(seed),
                                                     focal=f)
-        extra["projective"] = time.perf_counter() - t0
+        early_timings["projective"] = time.perf_counter() - t0
         cameras = rec.cameras
     except SfmcalError:
         pass
-    result = _result(K, cands, details, method, cameras=cameras, n_views=len(tracks), extra_timings=extra,
+    result = _result(K, cands, details, method, cameras=cameras, n_views=len(tracks), extra_timings=early_timings,
                      points=rec.points if cameras is not None else None)
     if cameras is not None:
         result.points = np.full((4, tracks.shape[1]), np.nan)
