@@ -130,14 +130,17 @@ def test_the_calibrate_stage_cache_keeps_the_declared_notes(tmp_path, monkeypatc
     """A constrained result's notes (assumptions, warning, stratified failure, axis spread) come back
     from the stage cache as they went in."""
     import pipeline.calibrate as calibrate_stage
+    import pipeline.run as run_mod
     from pipeline.layout import OutputDir
+    from pipeline.projective import ProjectiveResult
     from sfmcal.calibrate import calibrate_cameras
     from sfmcal.synthetic import random_scene
     from test_pipeline_stages import fake_ctx
 
     scene = random_scene(np.random.default_rng(7), 5, n_points=150, noise=0.0)
-    m = scene.tracks.shape[1]
-    projective = SimpleNamespace(cameras=scene.cameras, points=np.c_[scene.points, np.ones(m)].T)
+    n, m = scene.tracks.shape[:2]
+    projective = ProjectiveResult(cameras=scene.cameras, points=np.c_[scene.points, np.ones(m)].T,
+                                  reprojection_rms=0.0, registered=np.ones(n, bool), selected=np.arange(m))
     made = []
 
     def noted(*args, **kwargs):
@@ -158,9 +161,9 @@ def test_the_calibrate_stage_cache_keeps_the_declared_notes(tmp_path, monkeypatc
         return ctx
 
     first = ctx_for(tmp_path / "a")
-    calibrate_stage.stage(first)
+    run_mod.calibrate_stage(first)
     again = ctx_for(tmp_path / "b")
-    calibrate_stage.stage(again)
+    run_mod.calibrate_stage(again)
     assert first.cached == [] and again.cached == ["calibrate"] and len(made) == 1
     for name in ("assumptions", "warning", "stratified_failure", "rotation_axis_spread"):
         assert getattr(again.calibration, name) == getattr(made[0], name), name
