@@ -18,7 +18,7 @@ the top-left pixel): ``cx_ours = cx_colmap − 0.5``. Of several models, the lar
 registered images) is returned.
 
 ``python -m pipeline.peer DATASET…`` runs every config on every dataset one after another and
-prints the markdown table of :func:`pipeline.metrics.compare` against the ground truth.
+prints the markdown table of :func:`pipeline.ground_truth_errors.compare` against the ground truth.
 """
 
 from __future__ import annotations
@@ -38,9 +38,9 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.datasets import colmap_K_to_ours, list_images, load_ground_truth
-from pipeline.metrics import compare
-from sfmcal.errors import NotEnoughDataError, SfmcalError
+from pipeline.ground_truth_errors import compare
 from pipeline.errors import InputError, exit_code, user_message
+from sfmcal.errors import NotEnoughDataError, SfmcalError
 
 CONFIGS = ("default", "pinhole", "global")
 

@@ -1,5 +1,5 @@
-"""Issue 15 item 5: one K-error function, one list of methods, one list of meshes, and the
-calibrator's functions split into steps of at most 60 lines."""
+"""Issue 15 item 5: one K-error function, one list of methods, one list of meshes (the length of
+the functions is pinned by tests/test_function_length.py)."""
 
 import ast
 from pathlib import Path
@@ -16,14 +16,14 @@ def _trees():
 
 
 def test_the_seed_k_error_is_defined_once_and_everyone_uses_it():
-    from pipeline import metrics
-    from pipeline.experiments import seed
+    from pipeline import ground_truth_errors
+    from pipeline.experiments import paper
     from sfmcal.linalg import frobenius_error
 
     defined = [(p, n.lineno) for p, t in _trees() for n in ast.walk(t)
                if isinstance(n, ast.FunctionDef) and n.name in ("frobenius_error", "k_error", "K_error")]
     assert defined == [("sfmcal/linalg.py", defined[0][1])]
-    assert metrics.frobenius_error is frobenius_error and seed.frobenius_error is frobenius_error
+    assert ground_truth_errors.frobenius_error is frobenius_error and paper.frobenius_error is frobenius_error
     K = np.array([[800.0, 0.5, 320.0], [0.0, 790.0, 240.0], [0.0, 0.0, 1.0]])
     assert frobenius_error(K, 3.0 * K) < 1e-15
     K2 = K.copy()
@@ -45,10 +45,3 @@ def test_one_list_of_methods_and_one_of_meshes():
                 and tuple(e.value for e in n.elts) in (METHODS, MESHES)]
     assert sorted(p for p, _ in literals) == ["pipeline/choices.py", "sfmcal/calibrate.py"]
 
-
-def test_the_calibrators_functions_are_at_most_60_lines():
-    for name in ("sfmcal/calibrate.py", "sfmcal/kruppa_direct.py"):
-        tree = ast.parse((ROOT / name).read_text(encoding="utf-8"))
-        long = [(n.name, n.end_lineno - n.lineno + 1) for n in ast.walk(tree)
-                if isinstance(n, ast.FunctionDef) and n.end_lineno - n.lineno + 1 > 60]
-        assert long == [], name

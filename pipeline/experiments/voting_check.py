@@ -3,7 +3,7 @@
 ``python -m pipeline.experiments.voting_check --trials 30 --workers 2 [--methods surfit,voting,mcmc]``
 
 The scenes are the seed experiment's "5 views, wide lens, object width 170 px, 1 px" data set
-(:mod:`pipeline.experiments.seed`: same :func:`~pipeline.experiments.seed.trial_seed`, so trial t
+(:mod:`pipeline.experiments.paper`: same :func:`~pipeline.experiments.paper.trial_seed`, so trial t
 here is trial t of ``sfmcal experiment seed``'s summary rows). Every method runs on the same
 scene and method seed through :func:`sfmcal.calibrate.calibrate_tracks` with
 ``bundle_adjust=False``: the error is the seed's ``||K/||K|| - K'/||K'||||_F`` of
@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from pipeline.errors import user_message
-from pipeline.experiments.seed import DataSet, frobenius_error, trial_seed
+from pipeline.experiments.paper import DataSet, frobenius_error, trial_scene
 
 DATASET = DataSet(5, 1.0)
 
@@ -35,15 +35,10 @@ def run_one(task: tuple) -> list[dict]:
     """One trial: (trial, seed, methods, noise px) -> one row per method (status ok / failed / error)."""
     from sfmcal.calibrate import calibrate_tracks
     from sfmcal.errors import CalibrationError, DegenerateError
-    from sfmcal.synthetic import random_scene
 
     trial, seed, methods, noise = task
     ds = DataSet(DATASET.n_views, float(noise))
-    ss = trial_seed(seed, ds, trial)
-    rng = np.random.default_rng(ss)
-    scene = random_scene(rng, ds.n_views, lens=ds.lens, object_width=ds.object_width, noise=float(ds.noise),
-                         n_points=ds.n_points)
-    method_seed = int(ss.generate_state(1)[0] % (2**31))
+    _, scene, method_seed = trial_scene(ds, trial, seed)
     rows = []
     for method in methods:
         row = {"trial": trial, "method": method, "status": "ok", "error": float("nan"), "message": ""}
