@@ -72,7 +72,7 @@ def k_std_document(metric: MetricResult, tracks: Tracks, images: ImageSet, refin
     None when the covariance cannot be computed."""
     ba = metric.ba
     cal = metric.calibration
-    constrained = bool((getattr(cal, "extra", None) or {}).get("assumptions"))
+    constrained = cal.constrained
     refine_skew = bool(refine_skew) and not constrained
     model = metric.reconstruction.camera_model
     f1, f2 = model in ("radial", "radial2"), model == "radial2"

@@ -120,6 +120,9 @@ def test_calibration_result_declares_its_fields():
     # no reader of the library or the application goes through a dict of notes any more
     for path in sorted((ROOT / "sfmcal").rglob("*.py")) + sorted((ROOT / "pipeline").rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "getattr"
+                    and len(node.args) > 1 and isinstance(node.args[1], ast.Constant)):
+                assert node.args[1].value != "extra", f"{path.relative_to(ROOT)}:{node.lineno}"  # getattr(cal, "extra")
             if isinstance(node, ast.Attribute) and node.attr == "extra":
                 base = node.value
                 owner = base.id if isinstance(base, ast.Name) else base.attr if isinstance(base, ast.Attribute) else ""
