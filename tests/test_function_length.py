@@ -21,17 +21,7 @@ MAX_LINES = 60
 REASON = re.compile(r"long function:\s*\S", re.IGNORECASE)
 
 #: (file, qualified name) -> who is splitting it (issue 15, item 5); delete an entry once split
-BEING_SPLIT = {
-    ("sfmcal/bundle.py", "bundle_adjust"): "the lead",
-    ("sfmcal/lm.py", "_iterate"): "the lead",
-    ("sfmcal/projective.py", "_bundle_adjust"): "the lead",
-    ("sfmcal/projective.py", "_reconstruct_from"): "the lead",
-    ("sfmcal/incremental.py", "_grow_from"): "the lead",
-    ("sfmcal/incremental.py", "grow_reconstruction"): "the lead",
-    ("sfmcal/metric.py", "intrinsics_covariance"): "the lead",
-    ("sfmcal/metric.py", "metric_bundle"): "the lead",
-    ("sfmcal/metric.py", "select_camera_model"): "the lead",
-}
+BEING_SPLIT: dict[tuple[str, str], str] = {}  # none left
 
 
 def _functions(tree: ast.Module):
