@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.errors import user_message
 from pipeline.images import ImageSet
 from pipeline.layout import StageCache
 from pipeline.log import get_logger
@@ -64,14 +65,14 @@ def self_calibrate(projective: ProjectiveResult, tracks: Tracks, images: ImageSe
         except SfmcalError as err:
             names = [images.names[k] for k in tracks.images]
             xy = tracks.xy[:, rec.selected]
-            msg = f"{err} [step: self-calibration; {describe_projective(rec, xy, names)}]"
-            raise (SfmcalError(msg, err.exit_code) if type(err) is SfmcalError else type(err)(msg)) from err
+            msg = f"{user_message(err)} [step: self-calibration; {describe_projective(rec, xy, names)}]"
+            raise type(err)(msg) from err
 
     res = cache.fetch(compute)
     g = [c.goodness for c in res.candidates[:3]]
     log.info(f"self-calibration ({res.method}): fx {res.K[0, 0]:.1f} fy {res.K[1, 1]:.1f} "
              f"pp ({res.K[0, 2]:.1f}, {res.K[1, 2]:.1f}) working px; {len(res.candidates)} candidates, "
              f"best goodness {', '.join(f'{v:.3g}' for v in g)}")
-    if "warning" in res.extra:
-        log.warning(res.extra["warning"])
+    if res.warning is not None:
+        log.warning(res.warning)
     return res

@@ -27,11 +27,10 @@ from pipeline.parallel import Executor, Mapper, SerialExecutor, task_rng
 from pipeline.projective import ProjectiveResult
 from pipeline.tracks import Tracks
 from pipeline.two_view import TwoViewResult
-from sfmcal.errors import EXIT_USAGE, SfmcalError
+from pipeline.choices import MESHES
+from pipeline.errors import UsageError
+from sfmcal.calibrate import METHODS
 from sfmcal.results import CalibrationResult
-
-METHODS = ("surfit", "voting", "mcmc", "kruppa-voting", "kruppa-mcmc", "modulus-lm")
-MESHES = ("poisson", "bpa", "none")
 
 
 #: the choices of ``--pairs`` (the first is the default)
@@ -114,21 +113,21 @@ class PipelineConfig:
         if self.radial and self.camera_model == "auto":
             self.camera_model = "radial"
         if self.camera_model not in ("pinhole", "radial", "radial2", "auto"):
-            raise SfmcalError(f"unknown --camera-model {self.camera_model!r}; choose one of pinhole, radial, "
-                              f"radial2, auto", EXIT_USAGE)
+            raise UsageError(f"unknown --camera-model {self.camera_model!r}; choose one of pinhole, radial, "
+                             f"radial2, auto")
         if self.critical_motion not in CRITICAL_MOTION:
-            raise SfmcalError(f"unknown --critical-motion {self.critical_motion!r}; choose one of "
-                              f"{', '.join(CRITICAL_MOTION)}", EXIT_USAGE)
+            raise UsageError(f"unknown --critical-motion {self.critical_motion!r}; choose one of "
+                             f"{', '.join(CRITICAL_MOTION)}")
         if self.pairs not in PAIRS:
-            raise SfmcalError(f"unknown --pairs {self.pairs!r}; choose one of {', '.join(PAIRS)}", EXIT_USAGE)
+            raise UsageError(f"unknown --pairs {self.pairs!r}; choose one of {', '.join(PAIRS)}")
         if self.method not in METHODS:
-            raise SfmcalError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}", EXIT_USAGE)
+            raise UsageError(f"unknown --method {self.method!r}; choose one of {', '.join(METHODS)}")
         if self.mesh not in MESHES:
-            raise SfmcalError(f"unknown --mesh {self.mesh!r}; choose one of {', '.join(MESHES)}", EXIT_USAGE)
+            raise UsageError(f"unknown --mesh {self.mesh!r}; choose one of {', '.join(MESHES)}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise SfmcalError(f"--seed must be a whole number >= 0, got {self.seed!r}", EXIT_USAGE)
+            raise UsageError(f"--seed must be a whole number >= 0, got {self.seed!r}")
         if isinstance(self.workers, bool) or not isinstance(self.workers, (int, np.integer)) or self.workers < 1:
-            raise SfmcalError(f"--workers must be a whole number >= 1, got {self.workers!r}", EXIT_USAGE)
+            raise UsageError(f"--workers must be a whole number >= 1, got {self.workers!r}")
 
 
 #: the stages of a run in order, each with the module whose code makes its product and the

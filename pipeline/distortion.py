@@ -34,6 +34,7 @@ from pipeline.tracks import Tracks
 from sfmcal.bundle import BundleResult
 from sfmcal.calibrate import calibrate_cameras
 from sfmcal.distortion import distort_pixels, undistort_pixels
+from pipeline.errors import user_message
 from sfmcal.errors import SfmcalError
 from sfmcal.results import CalibrationResult
 from sfmcal.metric import CAMERA_MODELS, ModelSelection, intrinsics_covariance, metric_bundle, select_camera_model
@@ -84,7 +85,7 @@ def fit_lens(calibration: CalibrationResult, projective: ProjectiveResult, track
     cal, proj = calibration, projective
     xy = tracks.xy
     scales = tracks.scale  # keypoint sizes: the BA weights (sfmcal.metric.scale_noise)
-    constrained = "assumptions" in cal.extra
+    constrained = cal.constrained
     sigma = proj.sigma
     subset = proj.selected
     selection = None
@@ -135,11 +136,11 @@ def _outer_iterations(ba: BundleResult, reg: np.ndarray, cal: CalibrationResult,
         try:
             proj2, cal2 = _recalibrate(straight, tracks, images, config)
         except SfmcalError as err:
-            log.warning(f"the self-calibration on the undistorted tracks failed ({err}); K_self_calibration is "
+            log.warning(f"the self-calibration on the undistorted tracks failed ({user_message(err)}); K_self_calibration is "
                         "the one from the distorted tracks")
-            outer.append({"iteration": it + 1, "k_undistorted_with": list(map(float, k0)), "failed": str(err)})
+            outer.append({"iteration": it + 1, "k_undistorted_with": list(map(float, k0)), "failed": user_message(err)})
             break
-        constrained2 = "assumptions" in cal2.extra
+        constrained2 = cal2.constrained
         ba2, reg2 = metric_bundle(cal2.K, cal2.cameras, xy, refine_skew=refine_skew, refine_k1=f1, refine_k2=f2,
                                   subset=proj2.selected, constrained=constrained2,
                                   sigma=proj2.sigma, k_start=tuple(k0), scales=scales)
@@ -186,7 +187,7 @@ def _document(model: str, ba: BundleResult, selection: ModelSelection | None, ou
         sk = selection.fits[model].sigma_k
     elif model != "pinhole":  # a model asked for: sigma from the final adjustment's J^T J at its optimum
         f1, f2 = CAMERA_MODELS[model]
-        constrained = "assumptions" in calibration.extra
+        constrained = calibration.constrained
         try:
             cov, ssr, dof = intrinsics_covariance(ba, tracks.xy, refine_skew=bool(config.refine_skew)
                                                   and not constrained,

@@ -35,7 +35,9 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from sfmcal.errors import SfmcalError, EXIT_TOO_LITTLE_DATA, EXIT_USAGE
+from pipeline.choices import MESHES as MESH_METHODS
+from pipeline.errors import UsageError
+from sfmcal.errors import NotEnoughDataError
 
 from pipeline.writers import Opener, atomic_open
 from pipeline.log import get_logger
@@ -43,7 +45,6 @@ from pipeline.reconstruction import MetricReconstruction
 
 log = get_logger("mesh")
 
-MESH_METHODS = ("poisson", "bpa", "none")
 #: Neighbours over which the local point spacing is measured (trimming, ball radii).
 LOCAL_NEIGHBOURS = 6
 #: Fewer points than this carry no surface worth meshing (normals from ~15 neighbours need a few
@@ -130,9 +131,8 @@ def _mesh_points(rec: MetricReconstruction, remove_outliers: bool):
     o3d = _open3d()
     keep = np.flatnonzero(np.all(np.isfinite(rec.points), axis=1))
     if len(keep) < MIN_MESH_POINTS:
-        raise SfmcalError(f"only {len(keep)} 3D points, too few to mesh (need {MIN_MESH_POINTS}); "
-                          "use --mesh none or give more, better-overlapping images",
-                          EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError(f"only {len(keep)} 3D points, too few to mesh (need {MIN_MESH_POINTS}); "
+                                 "use --mesh none or give more, better-overlapping images")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rec.points[keep]))
     if remove_outliers and len(keep) > 2 * MIN_MESH_POINTS:
         _, inl = pcd.remove_statistical_outlier(nb_neighbors=20, std_ratio=2.5)
@@ -153,8 +153,7 @@ def _local_spacing(pts: np.ndarray, tree: cKDTree) -> np.ndarray:
     spacing = float(np.median(nn[:, 0]))
     local = np.minimum(np.median(nn, axis=1), 10.0 * np.median(nn[:, 0]))
     if not spacing > 0:
-        raise SfmcalError("the 3D points coincide, nothing to mesh; use --mesh none",
-                          EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError("the 3D points coincide, nothing to mesh; use --mesh none")
     return local
 
 
@@ -239,8 +238,7 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
     out empty.
     """
     if method not in MESH_METHODS:
-        raise SfmcalError(f"unknown mesh method {method!r}; use one of {', '.join(MESH_METHODS)}",
-                          EXIT_USAGE)
+        raise UsageError(f"unknown mesh method {method!r}; use one of {', '.join(MESH_METHODS)}")
     if method == "none":
         return None
     keep, pcd = _mesh_points(rec, remove_outliers)
@@ -255,9 +253,9 @@ def build_mesh(rec: MetricReconstruction, method: str = "poisson", *, depth: int
         mesh = _ball_pivoting_mesh(pcd, local)
     V, F = _clean_mesh(mesh)
     if len(F) == 0:
-        raise SfmcalError(f"the {method} mesh came out empty from {len(pts)} points; "
-                          "use --mesh none or try --mesh "
-                          f"{'bpa' if method == 'poisson' else 'poisson'}", EXIT_TOO_LITTLE_DATA)
+        raise NotEnoughDataError(f"the {method} mesh came out empty from {len(pts)} points; "
+                                 "use --mesh none or try --mesh "
+                                 f"{'bpa' if method == 'poisson' else 'poisson'}")
     out = trimesh.Trimesh(vertices=V, faces=F,
                           vertex_colors=_transfer_colors(V, pts, colors, tree), process=False)
     log.info("mesh (%s): %d vertices, %d faces from %d points", method, len(V), len(F), len(pts))

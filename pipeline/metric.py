@@ -114,7 +114,7 @@ def metric_reconstruction(calibration: CalibrationResult, projective: Projective
     settings (refine_skew, radial, camera_model, method, seed, critical_motion)."""
     refine_skew = bool(config.refine_skew)
     cal = calibration
-    constrained = "assumptions" in cal.extra
+    constrained = cal.constrained
     if constrained and refine_skew:
         log.warning("--refine-skew ignored: the motion is critical and the skew is held at 0 (an assumption "
                     "of the constrained calibration)")

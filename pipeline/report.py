@@ -514,11 +514,10 @@ def render_report(rec: MetricReconstruction, calibration: CalibrationResult, tim
     w, h = rec.image_size
     meta = (f"{int(rec.registered.sum())} of {rec.n_images} images registered, {rec.n_points} points, "
             f"{w}×{h} px; written {stamp}")
-    extra = getattr(calibration, "extra", None) or {}
-    banner = "".join(f'<p class="warn"><b>Warning:</b> {_esc(w)}</p>' for w in [extra.get("warning")] if w)
-    if extra.get("assumptions"):
+    banner = "".join(f'<p class="warn"><b>Warning:</b> {_esc(w)}</p>' for w in [calibration.warning] if w)
+    if calibration.assumptions:
         banner += ('<p class="warn"><b>Assumed, not calibrated:</b> '
-                   f'{_esc(", ".join(extra["assumptions"]))}.</p>')
+                   f'{_esc(", ".join(calibration.assumptions))}.</p>')
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>{_esc(title)}</title><style>{_STYLE}</style></head><body>"
             f"<h1>{_esc(title)}</h1><p class=\"meta\">{meta}</p>" + banner + "".join(parts)
@@ -550,8 +549,7 @@ def write_run_report(ctx: Context) -> Path:
     cams = np.asarray(ctx.metric.projective.cameras, float)
     if len(cams) != rec.n_images:
         cams = None  # another set of views than the reconstruction's: draw in the metric frame
-    cal_extra = getattr(calibration, "extra", None) or {}
-    motion = {"rotation_axis_spread": cal_extra.get("rotation_axis_spread"),
+    motion = {"rotation_axis_spread": calibration.rotation_axis_spread,
               "motion_classes": ctx.two_view.motion_classes if ctx.two_view is not None else None}
     files = sorted(set(ctx.out.run_files) | {"report.html"})
     path = write_report(ctx.out.report_html, rec, calibration, dict(ctx.timings), cams,

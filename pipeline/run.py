@@ -37,6 +37,7 @@ from pipeline.context import (  # noqa: F401  (re-exported: the run's settings a
 )
 from pipeline.layout import OutputDir
 from pipeline.log import get_logger
+from pipeline.errors import ChecksFailedError
 from pipeline.parallel import SerialExecutor, make_executor
 from pipeline.scale import check_scale_distance
 from pipeline.summary import run_summary
@@ -118,7 +119,7 @@ def metric_stage(ctx: Context) -> None:
     ``ctx.projective``."""
     c = ctx.config
     ctx.stage_fingerprint("metric", {"skew": c.refine_skew, "radial": c.radial, "huber": metric.HUBER_PX,
-                                     "out": metric.OUTLIER_PX, "constrained": "assumptions" in ctx.calibration.extra,
+                                     "out": metric.OUTLIER_PX, "constrained": ctx.calibration.constrained,
                                      "camera_model": c.camera_model,
                                      "sigma": round(float(ctx.projective.sigma), 6)})
     ctx.metric = metric.metric_reconstruction(ctx.calibration, ctx.projective, ctx.tracks, ctx.images, c)
@@ -168,9 +169,9 @@ def verify_result(ctx: Context) -> None:
         "K": np.asarray(ctx.metric.reconstruction.K, float).tolist(),
         "K_self_calibration": np.asarray(ctx.metric.reconstruction.K_self_calibration, float).tolist(),
         "image_size": [int(v) for v in ctx.images.original_size],
-        "assumptions": list(ctx.metric.calibration.extra.get("assumptions", [])),
+        "assumptions": list(ctx.metric.calibration.assumptions),
         "config": asdict(ctx.config)})
-    err = CalibrationError(checks.failure_message(bad, path))
+    err = ChecksFailedError(checks.failure_message(bad, path))
     err.summary = run_summary(ctx)
     raise err
 

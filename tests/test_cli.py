@@ -16,14 +16,8 @@ import pipeline.features as features_mod
 import pipeline.run as run_mod
 from pipeline.cli import main
 from pipeline.run import STAGE_ORDER, PipelineConfig, run_pipeline
-from sfmcal.errors import (
-    EXIT_CALIBRATION_FAILED,
-    EXIT_INPUT,
-    EXIT_OUTPUT,
-    EXIT_TOO_LITTLE_DATA,
-    CalibrationError,
-    SfmcalError,
-)
+from pipeline.errors import EXIT_CALIBRATION_FAILED, EXIT_INPUT, EXIT_OUTPUT, EXIT_TOO_LITTLE_DATA, exit_code
+from sfmcal.errors import CalibrationError, SfmcalError
 from test_images import copy_dataset_images, make_texture, write_views
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -304,12 +298,12 @@ def test_plugin_subcommand_appears_when_its_module_exists(capsys, monkeypatch):
 
 
 def test_config_rejects_unknown_method_and_mesh():
-    from sfmcal.errors import EXIT_USAGE
+    from pipeline.errors import EXIT_USAGE
 
     for kw in ({"method": "magic"}, {"mesh": "lego"}):
         with pytest.raises(SfmcalError) as e:
             PipelineConfig(**kw)
-        assert e.value.exit_code == EXIT_USAGE and list(kw.values())[0] in str(e.value)
+        assert exit_code(e.value) == EXIT_USAGE and list(kw.values())[0] in str(e.value)
 
 
 def test_stage_rng_is_per_stage_and_reproducible(tmp_path):

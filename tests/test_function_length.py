@@ -21,12 +21,7 @@ MAX_LINES = 60
 REASON = re.compile(r"long function:\s*\S", re.IGNORECASE)
 
 #: (file, qualified name) -> who is splitting it (issue 15, item 5); delete an entry once split
-BEING_SPLIT = {
-    ("sfmcal/calibrate.py", "calibrate_cameras"): "engineer B (issue15-errors)",
-    ("sfmcal/calibrate.py", "calibrate_tracks"): "engineer B (issue15-errors)",
-    ("sfmcal/kruppa_direct.py", "kruppa_self_calibration"): "engineer B (issue15-errors)",
-    ("sfmcal/kruppa_direct.py", "upgrade_with_calibration"): "engineer B (issue15-errors)",
-}
+BEING_SPLIT: dict[tuple[str, str], str] = {}  # none left
 
 
 def _functions(tree: ast.Module):

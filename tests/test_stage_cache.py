@@ -67,7 +67,7 @@ def test_a_product_round_trips_bit_for_bit():
         Candidate(np.ones(3, np.float32), np.full((3, 3), np.nan), np.float64(0.25), ((0, 1), (np.int64(1), 2), "refined")),
         Candidate(np.arange(5.0), np.eye(3), 1e300, ())], np.zeros((2, 3, 4)), {"grids": 0.5}, [(0, 1), (1, 2)],
         {(0, 1): "general", (1, 2): "turntable"}, "surfit", None,
-        extra={"warning": "w", "rotation_axis_spread": [0.9, float("inf"), -0.0]})
+        warning="w", rotation_axis_spread=[0.9, float("inf"), -0.0], assumptions=["zero skew"])
     back = decode_product(*encode_product(cal))
     assert same(back, cal) and isinstance(back.candidates[0].manifolds[1][0], np.int64)
     with pytest.raises(TypeError):

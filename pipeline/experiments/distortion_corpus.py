@@ -40,7 +40,8 @@ from pipeline.layout import atomic_write
 from pipeline.log import get_logger
 from pipeline.run import PipelineConfig
 from sfmcal.distortion import undistort_pixels
-from sfmcal.errors import EXIT_OUTPUT, SfmcalError
+from pipeline.errors import OutputError, user_message
+from sfmcal.errors import SfmcalError
 
 log = get_logger("distortion-corpus")
 
@@ -261,7 +262,7 @@ def peer_row(spec: LensSpec, set_dir: Path) -> dict:
     try:
         res = run_peer(Path(set_dir) / "images", Path(set_dir) / "pycolmap", "default")
     except SfmcalError as err:
-        return {"error": " ".join(str(err).split())}
+        return {"error": " ".join(user_message(err).split())}
     m = measure(res.K, spec.K)
     return {"focal_error_percent": m["focal"], "pp_error_px": m["pp"], "camera_model": res.camera_model,
             "camera_params": [float(v) for v in res.camera_params], "registered": int(res.registered),
@@ -281,8 +282,8 @@ def run_distortion_corpus(out_dir, only=None, render_only: bool = False, command
         try:
             old = json.loads((out_dir / "distortion.json").read_text(encoding="utf-8"))
         except (OSError, ValueError) as err:
-            raise SfmcalError(f"--peer needs an earlier run's {out_dir / 'distortion.json'} ({err}); run "
-                              f"`sfmcal experiment distortion -o {out_dir}` first", EXIT_OUTPUT)
+            raise OutputError(f"--peer needs an earlier run's {out_dir / 'distortion.json'} ({err}); run "
+                              f"`sfmcal experiment distortion -o {out_dir}` first")
         previous = {r["index"]: r for r in old["sets"]}
         meta = {**old["meta"], "peer_command": command, "peer_date": meta["date"]}
     rows, t0 = [], time.perf_counter()
