@@ -159,7 +159,7 @@ def frobenius_error(K: np.ndarray, K2: np.ndarray) -> float:
     """The seed's error of a calibration (§7.1): ``frob(K/frob(K) - K2/frob(K2))`` with frob the
     Frobenius norm, so the scale of either K does not count. K, K2: (3, 3) -> float; NaN if K2 is
     not finite (a failed calibration). The one K error of the project: the seed's figures, the
-    benchmarks (:mod:`pipeline.metrics`) and the tests use it."""
+    benchmarks (:mod:`pipeline.ground_truth_errors`) and the tests use it."""
     K = np.asarray(K, float)
     K2 = np.asarray(K2, float)
     if not np.all(np.isfinite(K2)):
