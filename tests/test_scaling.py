@@ -28,11 +28,11 @@ def test_measure_counts_the_childs_cpu_and_memory():
     assert scaling.measure([sys.executable, "-c", "raise SystemExit(3)"]).exit_code == 3
 
 
-def _record(views: int, k: float) -> dict:
-    stages = {s: k * views**1.1 for s in scaling.STAGES}
+def _record(views: int, k: float, size: str = "64x48", b: float = 1.1) -> dict:
+    stages = {s: k * views**b for s in scaling.STAGES}
     run = {"wall": 2 * k * views, "cpu": k * views, "peak_rss": 10**8, "exit_code": 0,
            "load_before": 1.0, "load_after": 1.5}
-    return {"views": views, "size": "64x48",
+    return {"views": views, "size": size,
             "sfmcal": {**run, "stages": stages, "frobenius": 1e-4, "frobenius_self": 2e-4},
             "pycolmap": {**run, "stages": {}, "registered": views, "frobenius": 2e-2}}
 
@@ -46,3 +46,12 @@ def test_table_and_plot(tmp_path):
     assert fits[:len(scaling.STAGES)] == ["1.10"] * len(scaling.STAGES) and fits[-1] == "1.00"
     scaling.plot(records, tmp_path / "s.png")
     assert (tmp_path / "s.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_exponents_are_fitted_per_image_size():
+    """A size's runs are one series: a 160-view run at another size does not enter the fit."""
+    records = [_record(n, 0.5) for n in (20, 40)] + [_record(160, 2.0, "128x96", 1.3), _record(80, 2.0, "128x96", 1.3)]
+    text = scaling.table(records)
+    assert "at 64x48" in text and "at 128x96" in text
+    fit_rows = [ln for ln in text.splitlines() if ln.startswith("| 1.")]
+    assert [row.split(" | ")[0].strip("| ") for row in fit_rows] == ["1.30", "1.10"]  # sorted by size name

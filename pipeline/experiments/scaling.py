@@ -12,8 +12,8 @@ included) and the child's peak resident memory. sfmcal's seconds per stage are r
 ``calibration.json``. A finished measurement is kept in ``OUT/run_N_WxH/measure.json`` and not
 repeated (delete it to measure again).
 
-The table (``OUT/scaling.md``) gives each run and, per stage, the exponent ``b`` of ``t = a N^b``
-fitted by least squares on log t against log N over the runs from 20 views on (issue 14 asks for
+The table (``OUT/scaling.md``) gives each run and, per stage and image size, the exponent ``b`` of
+``t = a N^b`` fitted by least squares on log t against log N over the runs from 20 views on (issue 14 asks for
 no more than 1.3 from 20 to 160 views); ``OUT/scaling.png`` is the log-log plot. Wall seconds on a
 loaded machine measure the other jobs too: the 1-minute load average before and after each run
 is recorded beside it.
@@ -147,10 +147,12 @@ def table(records: list[dict]) -> str:
         lines.append(f"| {r['views']} | {r['size']} | {s['wall']:.1f} / {s['cpu']:.1f} | {s['peak_rss'] / 1e9:.2f} | "
                      f"{stages} | {frob} | {p['wall']:.1f} / {p['cpu']:.1f} | {p['peak_rss'] / 1e9:.2f} | {pfrob} | "
                      f"{s['load_before']:.1f} → {p['load_after']:.1f} |")
-    fits = {name: exponent(*xy) for name, xy in _series(records).items()}
-    lines += ["", f"Exponent b of t = a N^b (least squares in log-log, runs of ≥ {FIT_FROM_VIEWS} views):", "",
-              "| " + " | ".join(fits) + " |", "|" + "---|" * len(fits),
-              "| " + " | ".join("–" if not np.isfinite(b) else f"{b:.2f}" for b in fits.values()) + " |"]
+    for size in sorted({r["size"] for r in records}):
+        fits = {name: exponent(*xy) for name, xy in _series([r for r in records if r["size"] == size]).items()}
+        lines += ["", f"Exponent b of t = a N^b at {size} (least squares in log-log, runs of ≥ {FIT_FROM_VIEWS} "
+                  "views; – with fewer than two):", "",
+                  "| " + " | ".join(fits) + " |", "|" + "---|" * len(fits),
+                  "| " + " | ".join("–" if not np.isfinite(b) else f"{b:.2f}" for b in fits.values()) + " |"]
     return "\n".join(lines) + "\n"
 
 
@@ -162,10 +164,13 @@ def plot(records: list[dict], path: Path) -> None:
     fig = Figure(figsize=(8, 5.5))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    for name, (v, t) in _series(records).items():
-        if len(v):
-            style = "-o" if name in STAGES else ("--s" if name.startswith("sfmcal") else ":^")
-            ax.loglog(v, t, style, label=f"{name} (b {exponent(v, t):.2f})", markersize=4)
+    sizes = sorted({r["size"] for r in records})
+    for size in sizes:
+        for name, (v, t) in _series([r for r in records if r["size"] == size]).items():
+            if len(v):
+                style = "-o" if name in STAGES else ("--s" if name.startswith("sfmcal") else ":^")
+                label = f"{name}{f' {size}' if len(sizes) > 1 else ''} (b {exponent(v, t):.2f})"
+                ax.loglog(v, t, style, label=label, markersize=4)
     ax.set_xlabel("views")
     ax.set_ylabel("seconds")
     ax.grid(True, which="both", alpha=0.3)
