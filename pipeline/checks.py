@@ -266,7 +266,7 @@ def intrinsics_covariance(ba, xy: np.ndarray, *, refine_skew: bool = False, refi
         return np.full((5, 5), np.nan)
     _, A, _ = intrinsics_map(np.asarray(ba.K, float), float(ba.k1), refine_skew=refine_skew, refine_k1=refine_k1,
                              square_pixels=constrained, fix_principal_point=constrained,
-                             k2=float(getattr(ba, "k2", 0.0)), refine_k2=refine_k2)
+                             k2=float(ba.k2), refine_k2=refine_k2)
     cov_full = A @ ((ssr / dof) * cov_q) @ A.T  # (fx, fy, cx, cy[, skew][, k1][, k2])
     out = np.zeros((5, 5))
     out[:4, :4] = cov_full[:4, :4]

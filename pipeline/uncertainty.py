@@ -38,7 +38,7 @@ def k_covariance(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bo
     Returns (names of the entries, covariance (p, p) — rows of held parameters are 0 —, σ px (the
     residual standard deviation), residual dof). NaN covariance when JᵀJ is singular or dof <= 0.
     """
-    k2 = float(getattr(ba, "k2", 0.0))
+    k2 = float(ba.k2)
     cov_q, ssr, dof = intrinsics_covariance(ba, xy, refine_skew=refine_skew, refine_k1=refine_k1,
                                             refine_k2=refine_k2, square_pixels=constrained,
                                             fix_principal_point=constrained)

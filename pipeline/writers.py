@@ -213,7 +213,7 @@ def colmap_camera(rec: MetricReconstruction) -> tuple[str, np.ndarray]:
     if abs(K[0, 1]) > 1e-9 * abs(fx):
         log.warning("COLMAP has no skew parameter: K[0, 1] = %.4g is dropped in colmap/cameras.txt",
                     K[0, 1])
-    k1, k2 = rec.radial_k1, getattr(rec, "radial_k2", 0.0)
+    k1, k2 = rec.radial_k1, rec.radial_k2
     if k1 == 0.0 and k2 == 0.0:
         return "PINHOLE", np.array([fx, fy, cx, cy])
     if abs(fx - fy) <= 1e-12 * abs(fx):
