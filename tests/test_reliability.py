@@ -585,10 +585,13 @@ def test_item8_ctrl_c_during_start_up_prints_one_line(tmp_path):
     """SIGINT while the libraries load. The interpreter's own start-up (before any of our code runs:
     a Ctrl-C there is Python's "Fatal Python error: init_import_site") is waited out: the signal is
     sent once numpy is mapped into the process (the first heavy import, after the CLI's handler),
-    then 0, 0.1 and 0.3 s later, while OpenCV, open3d and pycolmap still load."""
+    then 0, 0.1 and 0.3 s later, while OpenCV, open3d and pycolmap still load. The run is given real
+    images: with a missing folder the lighter start-up ended the run within 0.3 s, so the signal came
+    after the exit (CI saw exit 3 three times); a run of the sample images is still going."""
     results = []
     for delay in (0.0, 0.1, 0.3):
-        p = subprocess.Popen(sfmcal_cmd() + ["run", str(tmp_path / "missing"), "-o", str(tmp_path / "o")],
+        p = subprocess.Popen(sfmcal_cmd() + ["run", str(ROOT / "sample_images"), "-o", str(tmp_path / f"o{delay}"),
+                                             "--mesh", "none"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=sfmcal_env())
         deadline = time.monotonic() + 60
         maps = Path(f"/proc/{p.pid}/maps")
@@ -605,9 +608,7 @@ def test_item8_ctrl_c_during_start_up_prints_one_line(tmp_path):
         results.append((delay, p.returncode, err))
     for delay, rc, err in results:
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1, (delay, err)
-        # interrupted (130), or the run was already over (the folder is missing: exit 3)
-        assert rc in (130, EXIT_INPUT), (delay, rc, err)
-    assert any(rc == 130 for _, rc, _ in results)
+        assert rc == 130, (delay, rc, err)  # interrupted: a run of the sample images takes seconds
 
 
 def test_item8_stale_temporary_files_are_removed_by_a_rerun(tmp_path, views):
