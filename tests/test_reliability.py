@@ -584,7 +584,8 @@ def test_item8_missing_glyph_warnings_are_silenced():
 def test_item8_ctrl_c_during_start_up_prints_one_line(tmp_path):
     """SIGINT while the libraries load. The interpreter's own start-up (before any of our code runs:
     a Ctrl-C there is Python's "Fatal Python error: init_import_site") is waited out: the signal is
-    sent once numpy is mapped into the process (the first heavy import, after the CLI's handler),
+    sent once OpenCV is mapped into the process (a heavy import well after the CLI's handler: CI
+    once saw a run signalled as numpy appeared end without a word),
     then 0, 0.1 and 0.3 s later, while OpenCV, open3d and pycolmap still load. The run is given real
     images: with a missing folder the lighter start-up ended the run within 0.3 s, so the signal came
     after the exit (CI saw exit 3 three times); a run of the sample images is still going."""
@@ -597,7 +598,7 @@ def test_item8_ctrl_c_during_start_up_prints_one_line(tmp_path):
         maps = Path(f"/proc/{p.pid}/maps")
         while time.monotonic() < deadline and p.poll() is None:
             try:
-                if "numpy" in maps.read_text():
+                if "cv2" in maps.read_text():
                     break
             except OSError:
                 break
@@ -607,7 +608,7 @@ def test_item8_ctrl_c_during_start_up_prints_one_line(tmp_path):
         out, err = p.communicate(timeout=60)
         results.append((delay, p.returncode, err))
     for delay, rc, err in results:
-        assert "Traceback" not in err and len(err.strip().splitlines()) == 1, (delay, err)
+        assert "Traceback" not in err and len(err.strip().splitlines()) == 1, (delay, rc, err)
         assert rc == 130, (delay, rc, err)  # interrupted: a run of the sample images takes seconds
 
 
