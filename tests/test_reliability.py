@@ -591,9 +591,12 @@ def test_item8_ctrl_c_during_start_up_prints_one_line(tmp_path):
     after the exit (CI saw exit 3 three times); a run of the sample images is still going."""
     results = []
     for delay in (0.0, 0.1, 0.3):
+        # the child gets Ctrl-C's default disposition, as from a terminal: a test run started in the
+        # background by a non-interactive shell ignores SIGINT, and the child would inherit that
         p = subprocess.Popen(sfmcal_cmd() + ["run", str(ROOT / "sample_images"), "-o", str(tmp_path / f"o{delay}"),
                                              "--mesh", "none"],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=sfmcal_env())
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=sfmcal_env(),
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         deadline = time.monotonic() + 60
         maps = Path(f"/proc/{p.pid}/maps")
         while time.monotonic() < deadline and p.poll() is None:
