@@ -103,19 +103,13 @@ class _Layout:
         k = np.bincount(self.pt_idx, minlength=self.n_points)
         start = np.r_[0, np.cumsum(k)[:-1]]
         kk = k[self.pt_idx[by_pt]]  # each sorted observation's point's count
-        # in runs of sorted observations whose k^2 candidate pairs stay below PAIR_CHUNK x 16 (the
-        # whole k^2 at once was 3 GB at 160 views, points seen in ~30 views); the same pairs in the
-        # same order as in one go, so the sums below are too
-        ends = np.cumsum(kk)
-        cuts = np.searchsorted(ends, np.arange(1, int(ends[-1]) // (16 * PAIR_CHUNK) + 1) * 16 * PAIR_CHUNK) \
-            if len(ends) else np.zeros(0, np.int64)
-        parts = []
-        for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(by_pt)]):
-            if hi > lo:
-                parts.append(self._point_pairs(by_pt, start, kk, int(lo), int(hi)))
-        a = np.concatenate([q[0] for q in parts]) if parts else np.zeros(0, np.int64)
-        b = np.concatenate([q[1] for q in parts]) if parts else np.zeros(0, np.int64)
-        key = np.concatenate([q[2] for q in parts]) if parts else np.zeros(0, np.int64)
+        a = np.repeat(by_pt, kk)
+        first = np.repeat(start[self.pt_idx[by_pt]], kk)  # its point's first sorted position
+        within = np.arange(len(a)) - np.repeat(np.cumsum(kk) - kk, kk)
+        b = by_pt[first + within]
+        ca, cb = self.cam_idx[a], self.cam_idx[b]
+        keep = ca <= cb
+        a, b, key = a[keep], b[keep], (ca * self.n_cams + cb)[keep]
         o = np.argsort(key, kind="stable")
         self.pair_a, self.pair_b, key = a[o], b[o], key[o]
         cuts = np.flatnonzero(np.diff(key)) + 1
@@ -130,18 +124,6 @@ class _Layout:
             chunks.append((s0, s1))
             s0 = s1
         self.pair_chunks = chunks
-
-    def _point_pairs(self, by_pt: np.ndarray, start: np.ndarray, kk: np.ndarray, lo: int, hi: int):
-        """The pairs (a, b, camera-pair key) of the sorted observations ``by_pt[lo:hi]`` with every
-        observation of their point, kept where cam(a) <= cam(b); int32 indices."""
-        sub, ksub = by_pt[lo:hi], kk[lo:hi]
-        a = np.repeat(sub, ksub)
-        first = np.repeat(start[self.pt_idx[sub]], ksub)  # its point's first sorted position
-        within = np.arange(len(a)) - np.repeat(np.cumsum(ksub) - ksub, ksub)
-        b = by_pt[first + within]
-        ca, cb = self.cam_idx[a], self.cam_idx[b]
-        keep = ca <= cb
-        return (a[keep].astype(np.int32), b[keep].astype(np.int32), (ca * self.n_cams + cb)[keep])
 
     def camera_block(self, A: np.ndarray) -> np.ndarray:
         """``U = sum_l A_l^T A_l`` placed at the observations' columns, (nc, nc), for A (L, 2, q):
