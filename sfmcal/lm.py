@@ -94,6 +94,9 @@ class _Layout:
         self.cam_cols = n_global + n_cam_params * np.arange(n_cams)[:, None] + np.arange(n_cam_params)
         self.pt_flat3 = (3 * pt_idx[:, None] + np.arange(3)).reshape(-1)
         self.pt_flat9 = (9 * pt_idx[:, None] + np.arange(9)).reshape(-1)
+        # each observation's (camera, global row, camera column) in the global x camera blocks
+        self.gc_flat = (cam_idx[:, None, None] * (n_global * n_cam_params)
+                        + np.arange(n_global * n_cam_params).reshape(n_global, n_cam_params)).reshape(-1)
         self._pairs_of_points()
 
     def _pairs_of_points(self) -> None:
@@ -178,8 +181,7 @@ class _Layout:
             S[:g, :g] = np.einsum("pia,pja->ij", Gg, Wg)
             # global x camera: observation l of camera c adds Gg_p W_l^T, summed per camera
             gc = np.einsum("lia,laj->lij", Gg[self.pt_idx], Wc)  # (L, g, p)
-            flat = (self.cam_idx[:, None, None] * (g * p) + np.arange(g * p).reshape(g, p)).reshape(-1)
-            blocks = np.bincount(flat, weights=gc.reshape(-1), minlength=self.n_cams * g * p).reshape(self.n_cams, g, p)
+            blocks = np.bincount(self.gc_flat, weights=gc.reshape(-1), minlength=self.n_cams * g * p).reshape(self.n_cams, g, p)
             cam = self.cam_cols.reshape(-1)
             S[:g, cam] = np.swapaxes(blocks, 0, 1).reshape(g, -1)
             S[cam, :g] = S[:g, cam].T
