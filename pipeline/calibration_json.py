@@ -22,9 +22,10 @@ Keys (every K and pixel quantity for the ORIGINAL image size, the images as give
     reprojection_error_px  {"mean", "median", "rms"} after bundle adjustment, original px
     radial_k1            k1 on normalised coordinates (0 for the pinhole model)
     camera_model         "pinhole", "radial" (k1) or "radial2" (k1, k2): --camera-model, or by auto the
-                         simplest model a likelihood-ratio test does not reject (:mod:`pipeline.distortion`)
+                         simplest model a cluster-robust Wald test does not reject (:mod:`pipeline.distortion`)
     distortion           {model, k1, k2, sigma_k1, sigma_k2, test: the test's figures (per model SSR,
-                         dof, sigma, k; each statistic, threshold, rejected), outer_iterations: the
+                         dof, sigma, k, robust sigma_k; each Wald statistic, threshold, rejected, and the likelihood
+                         ratio beside it), outer_iterations: the
                          self-calibration redone on the undistorted tracks (one iteration)}
     assumptions          what K was NOT calibrated but assumed: [] normally; on a critical motion
                          with --critical-motion constrain, ["zero skew", "square pixels",

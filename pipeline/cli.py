@@ -114,7 +114,7 @@ def cli() -> None:
 @click.option("--camera-model", type=click.Choice(("auto", "pinhole", "radial", "radial2")), default="auto",
               show_default=True,
               help="Lens model: pinhole, radial (k1), radial2 (k1, k2), or auto: the simplest one the residuals "
-                   "of the bundle adjustment do not reject (likelihood-ratio test at 99.9 %).")
+                   "of the bundle adjustment do not reject (robust Wald test at 99.9 %).")
 @click.option("--critical-motion", type=click.Choice(CRITICAL_MOTION), default=CRITICAL_MOTION[0], show_default=True,
               help="If the views rotate about one axis (a turntable: the full K cannot be self-calibrated): "
                    "'constrain' calibrates the focal length ASSUMING zero skew, square pixels and a centred "

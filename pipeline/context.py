@@ -57,7 +57,7 @@ class PipelineConfig:
     radial: refine one radial distortion coefficient k1 in the metric bundle adjustment (an alias of
     ``camera_model="radial"``; ``--radial``).
     camera_model: "pinhole", "radial" (k1), "radial2" (k1, k2) or "auto" (decided from the residuals
-    of the metric bundle adjustment by likelihood-ratio tests; :mod:`pipeline.distortion`,
+    of the metric bundle adjustment by cluster-robust Wald tests; :mod:`pipeline.distortion`,
     ``--camera-model``).
     critical_motion: when self-calibration fails because the views rotate about one axis,
     "constrain" calibrates the focal length alone under stated assumptions (zero skew, square

@@ -5,7 +5,7 @@ Called by the metric stage (:func:`pipeline.metric.stage`) in place of a single
 
 1. ``--camera-model auto`` (the default): the pinhole metric bundle adjustment, then
    :func:`sfmcal.metric.select_camera_model` — pinhole, radial (k1), radial2 (k1, k2) by
-   likelihood-ratio tests at 99.9 % on the common observations. ``pinhole|radial|radial2``: that model.
+   cluster-robust Wald tests at 99.9 % on the common observations. ``pinhole|radial|radial2``: that model.
 2. If the model has distortion, one outer iteration (Hartley & Zisserman §7.4: correct the
    measurements, then treat the camera as linear): the tracks are undistorted with the k found
    (:func:`sfmcal.distortion.undistort_pixels`, working px), the projective reconstruction
@@ -37,7 +37,7 @@ from sfmcal.distortion import distort_pixels, undistort_pixels
 from pipeline.errors import user_message
 from sfmcal.errors import SfmcalError
 from sfmcal.results import CalibrationResult
-from sfmcal.metric import CAMERA_MODELS, ModelSelection, intrinsics_covariance, metric_bundle, select_camera_model
+from sfmcal.metric import CAMERA_MODELS, ModelSelection, cluster_robust_k_covariance, metric_bundle, select_camera_model
 
 log = get_logger("distortion")
 
@@ -180,21 +180,18 @@ def _recalibrate(straight: np.ndarray, tracks: Tracks, images: ImageSet,
 
 def _document(model: str, ba: BundleResult, selection: ModelSelection | None, outer: list | None,
               calibration: CalibrationResult, tracks: Tracks, images: ImageSet, config: LensSettings) -> dict:
-    """The ``distortion`` entry of calibration.json: k1, k2 (normalised coordinates), their sigma,
-    the model test's figures and the outer iterations."""
+    """The ``distortion`` entry of calibration.json: k1, k2 (normalised coordinates), their
+    cluster-robust sigma, the model test's figures and the outer iterations."""
     sk = (float("nan"), float("nan"))
     if selection is not None:
-        sk = selection.fits[model].sigma_k
-    elif model != "pinhole":  # a model asked for: sigma from the final adjustment's J^T J at its optimum
-        f1, f2 = CAMERA_MODELS[model]
+        sk = selection.fits[model].sigma_k_robust
+    elif model != "pinhole":  # a model asked for: sigma from the final adjustment at its optimum
         constrained = calibration.constrained
         try:
-            cov, ssr, dof = intrinsics_covariance(ba, tracks.xy, refine_skew=bool(config.refine_skew)
-                                                  and not constrained,
-                                                  refine_k1=f1, refine_k2=f2, square_pixels=constrained,
-                                                  fix_principal_point=constrained)
-            sd = np.sqrt(np.maximum(np.diag(cov), 0.0) * ssr / dof)
-            sk = (float(sd[-(int(f1) + int(f2))]), float(sd[-1]) if f2 else float("nan"))
+            cov = cluster_robust_k_covariance(ba, tracks.xy, refine_skew=bool(config.refine_skew) and not constrained,
+                                              refine_k2=CAMERA_MODELS[model][1], square_pixels=constrained,
+                                              fix_principal_point=constrained)
+            sk = (float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1])))
         except (ValueError, IndexError, np.linalg.LinAlgError):
             pass
     doc = {"model": model, "k1": float(ba.k1), "k2": float(ba.k2),
@@ -203,6 +200,7 @@ def _document(model: str, ba: BundleResult, selection: ModelSelection | None, ou
            "test": selection.summary() if selection is not None else None,
            "outer_iterations": outer or [],
            "max_displacement_px": max_displacement(ba.K, ba.k1, ba.k2, images.size),
-           "note": ("k on normalised coordinates: u_d = u (1 + k1 r^2 + k2 r^4); sigma_k from the model test's "
-                    "least-squares fit (sigma^2 (J^T J)^-1, poses and points marginalised)")}
+           "note": ("k on normalised coordinates: u_d = u (1 + k1 r^2 + k2 r^4); sigma_k is the cluster-robust "
+                    "(by 3D point) sandwich standard deviation of the model test's least-squares fit, poses and "
+                    "points marginalised")}
     return doc

@@ -309,9 +309,10 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
 # ------------------------------------------------------------------ camera model selection
 #: the camera models of :func:`select_camera_model`, simplest first: (refine_k1, refine_k2)
 CAMERA_MODELS = {"pinhole": (False, False), "radial": (True, False), "radial2": (True, True)}
-#: a simpler model is rejected when its likelihood-ratio statistic exceeds the chi-square quantile
-#: at this level (10.83 for one added parameter, 13.82 for two)
-LR_LEVEL = 0.999
+#: a simpler model is rejected when both the likelihood ratio and the robust Wald statistic of the
+#: coefficients a more complex one adds exceed the chi-square quantile at this level (10.83 for one
+#: added parameter, 13.82 for two)
+MODEL_TEST_LEVEL = 0.999
 
 
 @dataclass
@@ -321,7 +322,9 @@ class ModelFit:
     name: a key of :data:`CAMERA_MODELS`; ba: its BundleResult; ssr: sum of squared residuals (px^2)
     over the ``observations`` (each a 2-vector); n_params: all adjusted parameters after the gauge
     (intrinsics, 6 per camera minus 7, 3 per point); dof = 2 observations - n_params;
-    sigma2 = ssr / dof (px^2); k: (k1, k2); sigma_k: their standard deviations (NaN if not refined)."""
+    sigma2 = ssr / dof (px^2); k: (k1, k2); sigma_k: their standard deviations under independent errors
+    of one level, ``sigma2 (J^T J)^-1`` (NaN if not refined); cov_k_robust: (2, 2) their cluster-robust
+    covariance (:func:`cluster_robust_k_covariance`; NaN where not refined)."""
 
     name: str
     ba: BundleResult
@@ -332,14 +335,22 @@ class ModelFit:
     sigma2: float
     k: tuple[float, float]
     sigma_k: tuple[float, float]
+    cov_k_robust: np.ndarray
+
+    @property
+    def sigma_k_robust(self) -> tuple[float, float]:
+        """The cluster-robust standard deviations of (k1, k2) (NaN where not refined)."""
+        d = np.sqrt(np.diag(self.cov_k_robust))
+        return float(d[0]), float(d[1])
 
 
 @dataclass
 class ModelSelection:
     """chosen: the simplest model no more complex one rejects; fits: name -> ModelFit; tests: one
-    dict per (simpler, more complex) pair: ``statistic = (ssr_simple - ssr_complex) / sigma2_complex``,
-    ``dof`` (added parameters), ``threshold`` (chi-square quantile at ``level``), ``rejected``;
-    inliers: (n, m) the common observations (those of the robust radial2 fit)."""
+    dict per (simpler, more complex) pair: ``likelihood_ratio`` = (ssr_simple - ssr_complex) /
+    sigma2_complex, ``wald_robust`` (the added coefficients against their cluster-robust covariance),
+    ``statistic`` the smaller, ``dof`` (added parameters), ``threshold`` (chi-square quantile at
+    ``level``), ``rejected``; inliers: (n, m) the common observations (those of the robust radial2 fit)."""
 
     chosen: str
     fits: dict
@@ -348,15 +359,20 @@ class ModelSelection:
     inliers: np.ndarray
 
     def summary(self) -> dict:
-        """JSON-ready figures of the test: per model SSR, dof, sigma, k, sigma_k; the tests."""
-        return {"rule": f"likelihood ratio: (SSR_simple - SSR_complex) / sigma^2_complex ~ chi-square(added parameters) "
-                        f"under the simpler model; a model is kept if no more complex one rejects it at the "
-                        f"{100 * self.level:g} % level; the simplest kept model is chosen",
+        """JSON-ready figures of the test: per model SSR, dof, sigma, k, sigma_k (independent errors) and
+        sigma_k_robust (clustered by point); the tests."""
+        return {"rule": f"statistic = min(likelihood ratio (SSR_simple - SSR_complex) / sigma^2_complex, robust Wald "
+                        f"k_added^T Cov(k_added)^-1 k_added with Cov the cluster-robust (by 3D point) sandwich "
+                        f"covariance), each ~ chi-square(added parameters) under the simpler model; a model is kept "
+                        f"if no more complex one rejects it at the {100 * self.level:g} % level; the simplest kept "
+                        f"model is chosen",
                 "level": self.level, "chosen": self.chosen,
                 "observations": int(next(iter(self.fits.values())).observations),
                 "models": {name: {"ssr_px2": f.ssr, "dof": f.dof, "sigma_px": float(np.sqrt(f.sigma2)),
                                   "k1": f.k[0], "k2": f.k[1], "sigma_k1": _finite(f.sigma_k[0]),
-                                  "sigma_k2": _finite(f.sigma_k[1])}
+                                  "sigma_k2": _finite(f.sigma_k[1]),
+                                  "sigma_k1_robust": _finite(f.sigma_k_robust[0]),
+                                  "sigma_k2_robust": _finite(f.sigma_k_robust[1])}
                            for name, f in self.fits.items()},
                 "tests": self.tests}
 
@@ -416,6 +432,25 @@ def _covariance_problem(ba: BundleResult, xy: np.ndarray, flags: dict) -> _Covar
     return _CovarianceProblem(ci, pj, cams, slot, pslot, len(pts), r, Jq, Jc, Jp)
 
 
+def _gauge_kept(nq: int, nc: int, t: np.ndarray, cams: np.ndarray) -> np.ndarray:
+    """(nq + 6 nc,) bool: the camera-side columns (intrinsics, then 6 per registered camera) that are
+    adjusted, the gauge of :func:`sfmcal.bundle.bundle_adjust` dropped: the first camera's six and
+    the second's largest translation component (t (n, 3), cams (nc,) the registered views)."""
+    t1 = t[cams[1]] - t[cams[0]]
+    keep = np.ones(nq + 6 * nc, bool)
+    keep[nq:nq + 6] = False
+    keep[nq + 6 + 3 + int(np.argmax(np.abs(t1)))] = False
+    return keep
+
+
+def _camera_side_columns(pb: _CovarianceProblem) -> np.ndarray:
+    """(L, nq + 6) int: the camera-side column (in the numbering of :func:`_gauge_kept`'s mask, before
+    the gauge is dropped) of each entry of ``[Jq, Jc]`` of each observation."""
+    nq, L = pb.Jq.shape[2], len(pb.ci)
+    return np.concatenate([np.broadcast_to(np.arange(nq), (L, nq)), nq + 6 * pb.slot[pb.ci][:, None] + np.arange(6)],
+                          1)
+
+
 def _reduced_camera_system(pb: _CovarianceProblem, t: np.ndarray):
     """The normal matrix of the camera side (intrinsics, then 6 per camera, the gauge columns of
     :func:`sfmcal.bundle.bundle_adjust` dropped: the first camera, the second's largest translation
@@ -423,15 +458,10 @@ def _reduced_camera_system(pb: _CovarianceProblem, t: np.ndarray):
     al. §6.1). Returns S (ncs, ncs), nq, and the residual dof ``2 L - camera-side - 3 points``."""
     Jq, Jc, Jp, ci, pj, cams, slot, pslot, npt = pb.Jq, pb.Jc, pb.Jp, pb.ci, pb.pj, pb.cams, pb.slot, pb.pslot, pb.npt
     nq, nc, L = Jq.shape[2], len(cams), len(ci)
-    # the camera side: intrinsics then 6 per camera, the gauge columns (first camera; the second's
-    # largest translation component) dropped
     ncs = nq + 6 * nc
-    t1 = t[cams[1]] - t[cams[0]]
-    keep = np.ones(ncs, bool)
-    keep[nq:nq + 6] = False
-    keep[nq + 6 + 3 + int(np.argmax(np.abs(t1)))] = False
+    keep = _gauge_kept(nq, nc, t, cams)
     B = np.concatenate([Jq, Jc], axis=2)  # (L, 2, nq + 6)
-    cols = np.concatenate([np.broadcast_to(np.arange(nq), (L, nq)), nq + 6 * slot[ci][:, None] + np.arange(6)], 1)
+    cols = _camera_side_columns(pb)
     rows = np.arange(2 * L).reshape(L, 2)
     Jcs = sp.csc_matrix((B.reshape(-1), (np.repeat(rows, nq + 6, axis=1).reshape(-1),
                                          np.repeat(cols[:, None, :], 2, axis=1).reshape(-1))), shape=(2 * L, ncs))
@@ -464,11 +494,63 @@ def intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool
                  fix_principal_point=fix_principal_point)
     pb = _covariance_problem(ba, xy, flags)
     S, nq, dof = _reduced_camera_system(pb, ba.t)
+    Sinv = _inverse(S)
+    return Sinv[:nq, :nq], float(np.sum(pb.r**2)), dof
+
+
+def _inverse(S: np.ndarray) -> np.ndarray:
+    """The inverse of the symmetrised normal matrix S (k, k), all NaN if it is singular."""
     try:
-        cov = np.linalg.inv(0.5 * (S + S.T))[:nq, :nq]
+        return np.linalg.inv(0.5 * (S + S.T))
     except np.linalg.LinAlgError:
-        cov = np.full((nq, nq), np.nan)
-    return cov, float(np.sum(pb.r**2)), dof
+        return np.full(S.shape, np.nan)
+
+
+def _influence_on_k(pb: _CovarianceProblem, Sinv: np.ndarray, keep: np.ndarray, nk: int) -> np.ndarray:
+    """(L, nk): each observation's first-order influence on the last ``nk`` adjusted intrinsics (the
+    distortion coefficients), ``(H^-1 J_l^T r_l)_k`` with H = J^T J of the whitened problem: the
+    camera side from the rows of S^-1 (S: the reduced camera system, Sinv (ncs, ncs), keep
+    (nq + 6 nc,) its columns), the point side by back-substitution, ``-V_p^-1 W_p^T`` times those
+    rows (HZ §A6.3: the inverse of the partitioned normal matrix)."""
+    nq = pb.Jq.shape[2]
+    Y = Sinv[:, nq - nk:nq]  # (ncs, nk): the camera side of H^-1's rows for k (the gauge drops no intrinsic)
+    kept = np.cumsum(keep) - 1
+    kept[~keep] = -1
+    cm = kept[_camera_side_columns(pb)]  # (L, nq + 6), -1 at the gauge columns
+    Yl = np.where((cm >= 0)[..., None], Y[np.maximum(cm, 0)], 0.0)  # (L, nq + 6, nk)
+    B = np.concatenate([pb.Jq, pb.Jc], axis=2)  # (L, 2, nq + 6)
+    g = np.einsum("li,lij->lj", np.einsum("lki,lk->li", B, pb.r), Yl)
+    ps = pb.pslot[pb.pj]
+    WtY = np.zeros((pb.npt, 3, nk))
+    np.add.at(WtY, ps, np.einsum("lka,lkj->laj", pb.Jp, np.einsum("lki,lij->lkj", B, Yl)))
+    V = np.zeros((pb.npt, 3, 3))
+    np.add.at(V, ps, np.einsum("lki,lkj->lij", pb.Jp, pb.Jp))
+    with np.errstate(all="ignore"):
+        y_points = -np.linalg.pinv(V) @ WtY  # (npt, 3, nk)
+    return g + np.einsum("la,laj->lj", np.einsum("lka,lk->la", pb.Jp, pb.r), y_points[ps])
+
+
+def cluster_robust_k_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False,
+                                refine_k2: bool = False, square_pixels: bool = False,
+                                fix_principal_point: bool = False) -> np.ndarray:
+    """The covariance of the distortion coefficients a BA refined (k1, or k1 and k2), robust to errors
+    that are heteroscedastic or correlated along a track: the cluster sandwich ``sum_c G_c G_c^T``
+    over the 3D points c, G_c the summed influence of the point's observations on k
+    (:func:`_influence_on_k`), with the small-sample factor C / (C - 1) (Huber 1967, White 1980,
+    Liang & Zeger 1986). Unlike ``sigma^2 (J^T J)^-1`` it assumes neither one noise level nor
+    independent observations. ba: a BA with k1 refined (``refine_k2`` if k2 was too); xy: (n, m, 2)
+    its tracks. Returns (2, 2) over (k1, k2), NaN in a coefficient not refined (all NaN if singular)."""
+    flags = dict(refine_skew=refine_skew, refine_k1=True, refine_k2=refine_k2, square_pixels=square_pixels,
+                 fix_principal_point=fix_principal_point)
+    pb = _covariance_problem(ba, xy, flags)
+    S, nq, _ = _reduced_camera_system(pb, ba.t)
+    nk = 2 if refine_k2 else 1
+    g = _influence_on_k(pb, _inverse(S), _gauge_kept(nq, len(pb.cams), ba.t, pb.cams), nk)
+    G = np.zeros((pb.npt, nk))
+    np.add.at(G, pb.pslot[pb.pj], g)
+    cov = np.full((2, 2), np.nan)
+    cov[:nk, :nk] = pb.npt / max(pb.npt - 1, 1) * (G.T @ G)
+    return cov
 
 
 def _common_observations(ba: BundleResult, xy: np.ndarray, top: str, common: dict, wider: float):
@@ -498,35 +580,50 @@ def _fit_model(name: str, start: BundleResult, xs: np.ndarray, common: dict, con
     nk = int(f1) + int(f2)
     sk = (float(sd[len(sd) - nk]) if f1 else float("nan"), float(sd[-1]) if f2 else float("nan"))
     L = int(np.all(np.isfinite(xs), axis=-1).sum())
-    return ModelFit(name, fit, ssr, L, 2 * L - dof, dof, s2, (fit.k1, fit.k2), sk)
+    robust = np.full((2, 2), np.nan)
+    if f1:
+        robust = cluster_robust_k_covariance(fit, xs, refine_skew=common["refine_skew"], refine_k2=f2,
+                                             square_pixels=constrained, fix_principal_point=constrained)
+    return ModelFit(name, fit, ssr, L, 2 * L - dof, dof, s2, (fit.k1, fit.k2), sk, robust)
 
 
-def _likelihood_ratio_tests(fits: dict, models: tuple[str, ...], level: float) -> tuple[list, str]:
-    """Steps 3-4: every (simpler, more complex) pair tested (Wilks' likelihood ratio, sigma^2 by the
-    complex model's residual variance), and the simplest model no more complex one rejects.
-    Returns (tests, chosen)."""
+def _model_tests(fits: dict, models: tuple[str, ...], level: float) -> tuple[list, str]:
+    """Steps 3-4 of :func:`select_camera_model`: every (simpler s, more complex c) pair tested, and
+    the simplest model no more complex one rejects. Two statistics of the coefficients k_a that c
+    adds, each chi-square with d = len(a) dof under s: Wilks' likelihood ratio ``(SSR_s - SSR_c) /
+    sigma2_c`` (valid for independent errors of one level) and the Wald statistic ``k_a^T
+    Cov_robust(k_a)^-1 k_a`` (valid without either, the sandwich's variance biased low by a few
+    tens of % where few points carry the leverage); s is rejected when the smaller of the two
+    exceeds ``chi2.ppf(level, d)``, i.e. only when the evidence holds under both. Returns (tests, chosen)."""
     from scipy.stats import chi2
 
     tests, rejected = [], set()
     for i, s_name in enumerate(models):
         for c_name in models[i + 1:]:
             s, c = fits[s_name], fits[c_name]
-            d = sum(CAMERA_MODELS[c_name]) - sum(CAMERA_MODELS[s_name])
-            stat = (s.ssr - c.ssr) / c.sigma2
-            thr = float(chi2.ppf(level, d))
-            tests.append({"simple": s_name, "complex": c_name, "statistic": float(stat), "dof": int(d),
-                          "threshold": thr, "rejected": bool(stat > thr)})
-            if stat > thr:
+            added = [j for j in range(2) if CAMERA_MODELS[c_name][j] and not CAMERA_MODELS[s_name][j]]
+            k = np.asarray(c.k, float)[added]
+            try:
+                wald = float(k @ np.linalg.solve(c.cov_k_robust[np.ix_(added, added)], k))
+            except np.linalg.LinAlgError:
+                wald = float("nan")
+            lr = float((s.ssr - c.ssr) / c.sigma2)
+            stat = min(wald, lr) if np.isfinite(wald) else float("nan")  # NaN: a singular covariance
+            thr = float(chi2.ppf(level, len(added)))
+            rej = bool(stat > thr)  # NaN compares False: the simpler model is kept
+            tests.append({"simple": s_name, "complex": c_name, "statistic": stat, "dof": len(added),
+                          "threshold": thr, "rejected": rej, "likelihood_ratio": lr, "wald_robust": wald})
+            if rej:
                 rejected.add(s_name)
     chosen = next((m for m in models if m not in rejected), models[-1])
     return tests, chosen
 
 
 def select_camera_model(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, constrained: bool = False,
-                        sigma: float | None = None, level: float = LR_LEVEL,
+                        sigma: float | None = None, level: float = MODEL_TEST_LEVEL,
                         models: tuple[str, ...] = tuple(CAMERA_MODELS)) -> ModelSelection:
     """Pinhole, radial (k1) or radial2 (k1, k2) — HZ §7.4's polynomial model — decided from the
-    residuals of the metric bundle adjustment by likelihood-ratio tests.
+    residuals of the metric bundle adjustment by likelihood-ratio and cluster-robust Wald tests.
 
     ba: the robust metric BA (any model, normally the pinhole one of :func:`metric_bundle`);
     xy: (n, m, 2) its tracks (working px). Steps:
@@ -534,16 +631,20 @@ def select_camera_model(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool =
     1. the most complex model is adjusted robustly from ``ba`` (Huber, outliers removed as in
        :func:`metric_bundle`); its inliers are the common observations of every model (the most
        complex model's, so a distortion is not hidden by calling the bent corners outliers);
-    2. every model is adjusted by plain least squares on those observations (Gaussian errors: its
-       SSR is its -2 log-likelihood up to sigma^2);
-    3. for a simpler model s and a more complex c with d more parameters, under s,
-       ``(SSR_s - SSR_c) / sigma^2`` is chi-square with d dof (Wilks; nested least squares, HZ
-       §A6 / Seber & Wild §5.3); sigma^2 is estimated by the complex model's residual variance,
-       ``SSR_c / dof_c``; s is rejected when the statistic exceeds ``chi2.ppf(level, d)``;
+    2. every model is adjusted by plain least squares on those observations;
+    3. for a simpler model s and a more complex c that adds the coefficients k_a (d of them), under
+       s (k_a = 0) both the likelihood ratio ``(SSR_s - SSR_c) / (SSR_c / dof_c)`` (Wilks; nested
+       least squares, Seber & Wild §5.3) and the Wald statistic ``k_a^T Cov(k_a)^-1 k_a``, Cov the
+       cluster-robust covariance of c's fit (:func:`cluster_robust_k_covariance`), are chi-square with
+       d dof. The first assumes independent errors of one level — real residuals have neither, and
+       it then rejects a true simpler model far more often than ``1 - level`` (docs/BENCHMARKS.md
+       §6) —, the second assumes neither but its sandwich variance is biased low where a few points
+       carry the leverage (k2, in the corners); s is rejected when the smaller statistic exceeds
+       ``chi2.ppf(level, d)`` (:func:`_model_tests`);
     4. the simplest model that no more complex one rejects is chosen.
 
     k's sigma: ``sqrt(sigma2 diag((J^T J)^-1))`` of each model's fit, the poses and points
-    marginalised (:func:`intrinsics_covariance`). Returns a :class:`ModelSelection`.
+    marginalised (:func:`intrinsics_covariance`), and the robust one. Returns a :class:`ModelSelection`.
     """
     wider = robust_widening(sigma)
     common = dict(refine_skew=refine_skew and not constrained, square_pixels=constrained,
@@ -556,7 +657,7 @@ def select_camera_model(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool =
         f1, f2 = CAMERA_MODELS[name]
         start = robust if (f1 or f2) else ba
         fits[name] = _fit_model(name, start, xs, common, constrained)
-    tests, chosen = _likelihood_ratio_tests(fits, models, level)
+    tests, chosen = _model_tests(fits, models, level)
     log.info("camera model: " + "; ".join(f"{t['simple']} vs {t['complex']}: {t['statistic']:.1f} "
                                           f"({'rejected' if t['rejected'] else 'kept'} at {t['threshold']:.2f})"
                                           for t in tests) + f" -> {chosen}")

@@ -1,7 +1,9 @@
 """Issue 16: radial distortion found and calibrated without being asked.
 
-The k2 column of the BA's Jacobian; the lens model chosen by likelihood ratio (pinhole kept on a
-pinhole scene, radial found on the same scene through a k1 = -0.1 lens); the undistort / distort
+The k2 column of the BA's Jacobian; the lens model chosen by a cluster-robust Wald test (pinhole
+kept on a pinhole scene, and on one whose noise grows towards the corners, where the plain
+likelihood ratio over-fits; radial found on the same scene through a k1 = -0.1 lens); the
+robust covariance's influence functions against the dense normal equations; the undistort / distort
 round trip; the self-calibration redone on straight rays through the pipeline's stages; and (slow)
 a Strecha set, whose images are undistorted, staying pinhole.
 """
@@ -19,10 +21,10 @@ from pipeline.images import ImageSet
 from pipeline.layout import OutputDir
 from pipeline.run import PipelineConfig
 from pipeline.tracks import Tracks
-from sfmcal.bundle import project_with_jacobian
+from sfmcal.bundle import BundleResult, project_with_jacobian
 from sfmcal.distortion import distort_normalised, distort_pixels, undistort_normalised, undistort_pixels
 from sfmcal.linalg import rotation_about_axis
-from sfmcal.metric import LR_LEVEL, metric_bundle, select_camera_model
+from sfmcal.metric import CAMERA_MODELS, MODEL_TEST_LEVEL, metric_bundle, select_camera_model
 from sfmcal.synthetic import random_scene
 from pipeline.errors import exit_code
 
@@ -71,14 +73,15 @@ def _lens_scene(seed: int, k1: float):
     return s, xy
 
 
-def test_likelihood_ratio_keeps_pinhole_on_a_pinhole_scene():
+def test_model_test_keeps_pinhole_on_a_pinhole_scene():
     """Under the pinhole model each statistic is chi-square with 1 or 2 dof: P(> 10.83 | 1 dof) =
     0.001, so the seeded scene stays pinhole; k1's sigma covers the k1 the radial fit finds
-    (|k1| < 4 sigma: a 6e-5 two-sided chance)."""
+    (|k1| < 4 sigma: a 6e-5 two-sided chance). With independent errors of one level the robust
+    Wald statistic and the likelihood ratio estimate the same thing."""
     s, xy = _lens_scene(0, 0.0)
     ba, _ = metric_bundle(K_LENS, s.cameras, xy, sigma=NOISE_PX)
     sel = select_camera_model(ba, xy, sigma=NOISE_PX)
-    assert sel.chosen == "pinhole" and sel.level == LR_LEVEL
+    assert sel.chosen == "pinhole" and sel.level == MODEL_TEST_LEVEL
     assert all(not t["rejected"] and t["statistic"] < t["threshold"] for t in sel.tests)
     radial = sel.fits["radial"]
     assert abs(radial.k[0]) < 4 * radial.sigma_k[0]
@@ -86,7 +89,7 @@ def test_likelihood_ratio_keeps_pinhole_on_a_pinhole_scene():
     assert abs(np.sqrt(sel.fits["pinhole"].sigma2) / NOISE_PX - 1) < 0.05
 
 
-def test_likelihood_ratio_finds_the_radial_lens():
+def test_model_test_finds_the_radial_lens():
     """The same scene through k1 = -0.1: the pinhole model is rejected by orders of magnitude, radial2
     does not improve on radial (k2 = 0 is true), and k1 is found within 4 sigma."""
     s, xy = _lens_scene(0, -0.1)
@@ -100,6 +103,86 @@ def test_likelihood_ratio_finds_the_radial_lens():
     assert abs(radial.k[0] + 0.1) < 4 * radial.sigma_k[0]
     assert np.hypot(*(radial.ba.K[:2, 2] - K_LENS[:2, 2])) < 2.0  # the pinhole fit is pulled 3-10 px
     json.dumps(sel.summary())
+
+
+def test_influence_on_k_equals_the_dense_normal_equations():
+    """The robust covariance's influence functions (H^-1 J_l^T r_l)_k, computed with the points
+    eliminated (Schur complement and back-substitution), against the same product from the whole
+    dense J^T J of a small problem (4 views, 30 points, k1 and k2 refined, noisy so r != 0). It is an
+    identity at any parameters, so the two differ by rounding only: ~cond(H) eps relative."""
+    from sfmcal.metric import _covariance_problem, _gauge_kept, _influence_on_k, _reduced_camera_system
+
+    rng = np.random.default_rng(5)
+    s = random_scene(rng, 4, n_points=30, K=K_LENS, object_width=250)
+    xy = s.tracks_clean + rng.normal(0.0, NOISE_PX, s.tracks_clean.shape)
+    ba = BundleResult(K_LENS, s.R, s.t, s.points + rng.normal(0, 0.5, s.points.shape), -0.05, 0.0, 0.0,
+                      np.ones(xy.shape[:2], bool), k2=0.02)
+    flags = dict(refine_skew=False, refine_k1=True, refine_k2=True, square_pixels=False, fix_principal_point=False)
+    pb = _covariance_problem(ba, xy, flags)
+    S, nq, _ = _reduced_camera_system(pb, ba.t)
+    nc, L = len(pb.cams), len(pb.ci)
+    keep = _gauge_kept(nq, nc, ba.t, pb.cams)
+    g = _influence_on_k(pb, np.linalg.inv(0.5 * (S + S.T)), keep, 2)
+    # the dense problem: columns intrinsics, 6 per camera, 3 per point; the gauge columns dropped
+    J = np.zeros((L, 2, nq + 6 * nc + 3 * pb.npt))
+    rows = np.arange(L)
+    J[:, :, :nq] = pb.Jq
+    for j in range(6):
+        J[rows, :, nq + 6 * pb.slot[pb.ci] + j] = pb.Jc[:, :, j]
+    for j in range(3):
+        J[rows, :, nq + 6 * nc + 3 * pb.pslot[pb.pj] + j] = pb.Jp[:, :, j]
+    J = J[:, :, np.r_[keep, np.ones(3 * pb.npt, bool)]]
+    H = np.einsum("lki,lkj->ij", J, J)
+    dense = np.linalg.solve(H, np.einsum("lki,lk->il", J, pb.r))[nq - 2:nq].T  # (L, 2)
+    tol = 100 * np.linalg.cond(H) * np.finfo(float).eps
+    assert np.max(np.abs(g - dense)) <= tol * np.max(np.abs(dense))
+
+
+def test_robust_sigma_of_k_estimates_the_model_sigma_under_independent_noise():
+    """Independent noise of one level (the pinhole scene, 300 points): the cluster sandwich estimates
+    the variance sigma^2 (J^T J)^-1 does. Its relative standard error is about sqrt(2 / 300) = 8 %
+    on the variance, 4 % on sigma, so it is at most 25 % above (6 of those); below, the sandwich is
+    biased low where a few points carry the leverage (Cameron & Miller 2015 §VI; k2 here: 0.77-0.91
+    of the model sigma on four seeds), which is why the decision takes the smaller statistic — a
+    bound of 0.6 catches a lost factor (sqrt 2, a missing half of the influence), not that bias."""
+    s, xy = _lens_scene(0, 0.0)
+    ba, _ = metric_bundle(K_LENS, s.cameras, xy, sigma=NOISE_PX)
+    sel = select_camera_model(ba, xy, sigma=NOISE_PX)
+    for name in ("radial", "radial2"):
+        f = sel.fits[name]
+        ratio = np.array(f.sigma_k_robust) / np.array(f.sigma_k)
+        ratio = ratio[np.isfinite(ratio)]
+        assert len(ratio) == CAMERA_MODELS[name][0] + CAMERA_MODELS[name][1]
+        assert np.all((ratio > 0.6) & (ratio < 1.25)), (name, ratio)
+    for t in sel.tests:
+        assert t["statistic"] == min(t["likelihood_ratio"], t["wald_robust"])
+
+
+def _corner_noise_scene(seed: int):
+    """A pinhole scene whose noise grows towards the corners, 0.1 + 3 r^4 px (r: normalised radius;
+    ~0.1 px at the centre, ~2 px in the corners — blur and vignetting make real keypoints worse
+    there): errors independent but not of one level, with the most noise where k has its leverage."""
+    rng = np.random.default_rng(100 + seed)
+    s = random_scene(rng, 8, n_points=300, K=K_LENS, object_width=250)
+    u = (s.tracks_clean - K_LENS[:2, 2]) / np.diag(K_LENS)[:2]
+    r2 = np.sum(u**2, axis=-1, keepdims=True)
+    return s, s.tracks_clean + (0.1 + 3.0 * r2**2) * rng.normal(0.0, 1.0, s.tracks_clean.shape)
+
+
+def test_model_test_keeps_pinhole_when_the_noise_grows_to_the_corners():
+    """Six seeded pinhole scenes with noise growing to the corners. The robust test keeps pinhole on
+    each (at 99.9 %, six true nulls: a 0.6 % chance of one false rejection). The plain likelihood
+    ratio, which assumes one noise level, rejects pinhole on at least one of them — it did on two of
+    these six and of twelve seeds (docs/BENCHMARKS.md §6); were it not so, these scenes would not
+    exercise what the robust covariance is for."""
+    lr_rejections = 0
+    for seed in range(6):
+        s, xy = _corner_noise_scene(seed)
+        ba, _ = metric_bundle(K_LENS, s.cameras, xy, sigma=NOISE_PX)
+        sel = select_camera_model(ba, xy, sigma=NOISE_PX)
+        assert sel.chosen == "pinhole", (seed, sel.tests)
+        lr_rejections += any(t["likelihood_ratio"] > t["threshold"] for t in sel.tests)
+    assert lr_rejections >= 1
 
 
 def _ctx(tmp_path, xy, size, **config):
