@@ -16,12 +16,16 @@ Called by the metric stage (:func:`pipeline.metric.stage`) in place of a single
    One iteration only (stated in calibration.json): the k of the first pass is within its sigma
    of the final one on the distortion corpus (docs/BENCHMARKS.md), so a second pass would
    change the undistorted tracks by a fraction of their noise.
-   If the second self-calibration fails, the first one is kept and a warning says so.
+   If the second self-calibration fails, the first one is kept and a warning says so. When the
+   undistortion departs from its best affine map by less than the fit's RMS reprojection error
+   everywhere, the straight-ray tracks are that affine image of the tracks to within their noise,
+   and so would be the outer iteration's cameras (A P) and K_self_calibration (A K): those are
+   computed instead of redone (:func:`affine_part`; calibration.json's outer iteration says so).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -100,6 +104,10 @@ def fit_lens(calibration: CalibrationResult, projective: ProjectiveResult, track
         fit = selection.fits[model]
         K0, k0 = fit.ba.K, fit.k
         K_pinhole = ba.K
+        skip = _below_the_noise(fit.ba, images.size)
+        if skip is not None:  # the straight rays are an affine image of the tracks to within their noise
+            return _without_outer_iteration(model, K0, k0, K_pinhole, selection, cal, proj, tracks, images, config,
+                                            refine_skew, skip)
     else:
         model = wanted
         f1, f2 = CAMERA_MODELS[model]
@@ -117,6 +125,79 @@ def fit_lens(calibration: CalibrationResult, projective: ProjectiveResult, track
     if selection is not None:  # the robust pinhole adjustment the test started from, for comparison
         doc["K_pinhole_working"] = np.asarray(K_pinhole, float).tolist()
     return LensResult(ba, reg, model, selection, cal, proj, doc)
+
+
+def affine_part(K: np.ndarray, k1: float, k2: float, size) -> tuple[np.ndarray, float]:
+    """The undistortion of the lens (K, k1, k2; working px) over an image of ``size`` (w, h) split
+    into its best affine map and the rest: ``A`` (3, 3), ``[[a, b, c], [d, e, f], [0, 0, 1]]``, the
+    least-squares fit of undistorted ~ A [x, 1] over a grid of every 4th pixel and the corners, and
+    the largest distance (px) of an undistorted grid point from its affine image. An affine change
+    of image coordinates maps a projective reconstruction to a projective reconstruction (P -> A P,
+    HZ §10.2) and K to A K, so only the rest changes what the self-calibration sees."""
+    w, h = size
+    xs = np.r_[np.arange(0, w, 4.0), w - 1.0]
+    ys = np.r_[np.arange(0, h, 4.0), h - 1.0]
+    grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+    straight = undistort_pixels(grid, K, k1, k2)
+    X = np.c_[grid, np.ones(len(grid))]
+    M = np.linalg.lstsq(X, straight, rcond=None)[0]  # (3, 2)
+    A = np.eye(3)
+    A[:2] = M.T
+    return A, float(np.max(np.linalg.norm(X @ M - straight, axis=1)))
+
+
+def _below_the_noise(fit: BundleResult, size) -> dict | None:
+    """Why the outer iteration is replaced by an affine map, or None when it runs: the undistortion
+    of the lens of ``fit`` (its K, k1, k2; working px) over an image of ``size`` (w, h) departs from
+    its affine part (:func:`affine_part`) by less than the RMS reprojection error of the fit (its
+    observations' noise) everywhere. The straight-ray tracks are then the affine image of the tracks
+    to within their own error, and the outer iteration's projective reconstruction and self-
+    calibration the affine image of the first ones: cameras A P, K_self_calibration from A K."""
+    A, rest = affine_part(fit.K, fit.k1, fit.k2, size)
+    if rest >= fit.rms_after:
+        return None
+    return {"replaced_by_affine_map": A.tolist(),
+            "why": "the undistortion departs from its affine part by less than the reprojection RMS everywhere: "
+                   "the outer iteration would give the affine image of the first reconstruction to within the noise",
+            "non_affine_max_px": rest, "reprojection_rms_px": float(fit.rms_after),
+            "max_displacement_px": max_displacement(fit.K, fit.k1, fit.k2, size)}
+
+
+def _affine_image(cal: CalibrationResult, A: np.ndarray) -> CalibrationResult:
+    """The self-calibration of the tracks mapped by the affine A (3, 3): cameras A P_i and K the
+    upper-triangular factor of A K (RQ, HZ §6.2.4; A K R' = K' R'' with a rotation R'')."""
+    Kp, _ = _rq_positive(A @ np.asarray(cal.K, float))
+    cameras = np.einsum("ij,njk->nik", A, np.asarray(cal.cameras, float))
+    return replace(cal, K=Kp / Kp[2, 2], cameras=cameras)
+
+
+def _rq_positive(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """RQ decomposition M (3, 3) = K R with K upper triangular of positive diagonal, R orthogonal."""
+    Q, Rm = np.linalg.qr(np.flipud(M).T)
+    K = np.flipud(np.fliplr(Rm.T))
+    R = np.flipud(Q.T)
+    D = np.diag(np.sign(np.diag(K)))
+    return K @ D, D @ R
+
+
+def _without_outer_iteration(model: str, K0: np.ndarray, k0: tuple[float, float], K_pinhole: np.ndarray,
+                             selection: ModelSelection, cal: CalibrationResult, proj: ProjectiveResult,
+                             tracks: Tracks, images: ImageSet, config: LensSettings, refine_skew: bool,
+                             skip: dict) -> LensResult:
+    """The final metric adjustment with ``model`` started from the self-calibration's affine image
+    (:func:`_below_the_noise` says why, ``skip``) and the model test's k0, in place of the outer
+    iteration."""
+    f1, f2 = CAMERA_MODELS[model]
+    cal2 = _affine_image(cal, np.asarray(skip["replaced_by_affine_map"], float))
+    ba, reg = metric_bundle(cal2.K, cal2.cameras, tracks.xy, refine_skew=refine_skew, refine_k1=f1, refine_k2=f2,
+                            subset=proj.selected, constrained=cal.constrained, sigma=proj.sigma,
+                            k_start=tuple(k0), scales=tracks.scale)
+    log.info(f"lens: {model}, k1 {ba.k1:.5f}, k2 {ba.k2:.5f}; the straight rays are an affine map of the tracks to "
+             f"{skip['non_affine_max_px']:.3f} px (< RMS {skip['reprojection_rms_px']:.2f} px): K_self_calibration "
+             "mapped by it, the projective reconstruction and self-calibration not redone")
+    doc = _document(model, ba, selection, [skip], cal, tracks, images, config)
+    doc["K_pinhole_working"] = np.asarray(K_pinhole, float).tolist()
+    return LensResult(ba, reg, model, selection, cal2, proj, doc)
 
 
 def _outer_iterations(ba: BundleResult, reg: np.ndarray, cal: CalibrationResult, proj: ProjectiveResult,

@@ -18,10 +18,12 @@ import pytest
 
 import pipeline.run as run_mod
 from pipeline.images import ImageSet
+from pipeline.distortion import max_displacement
 from pipeline.layout import OutputDir
 from pipeline.run import PipelineConfig
 from pipeline.tracks import Tracks
 from sfmcal.bundle import BundleResult, project_with_jacobian
+from sfmcal.results import CalibrationResult
 from sfmcal.distortion import distort_normalised, distort_pixels, undistort_normalised, undistort_pixels
 from sfmcal.linalg import rotation_about_axis
 from sfmcal.metric import CAMERA_MODELS, MODEL_TEST_LEVEL, metric_bundle, select_camera_model
@@ -253,3 +255,48 @@ def test_camera_model_option_and_radial_alias():
     with pytest.raises(SfmcalError) as e:
         PipelineConfig(camera_model="fisheye")
     assert exit_code(e.value) == EXIT_USAGE
+
+
+def test_affine_part_of_the_undistortion():
+    """No lens: the identity, nothing left (the fit is exact to rounding, ~1e-10 px at 1e3 px). A
+    lens k1 = -0.06: the r^3 profile is far from affine — most of its shift stays (> 1/3)."""
+    from pipeline.distortion import affine_part
+
+    K = np.array([[920.0, 0.0, 510.0], [0.0, 918.0, 335.0], [0.0, 0.0, 1.0]])
+    A, rest = affine_part(K, 0.0, 0.0, (1024, 683))
+    np.testing.assert_allclose(A, np.eye(3), atol=1e-12)
+    assert rest < 1e-9
+    A, rest = affine_part(K, -0.06, 0.0, (1024, 683))
+    assert rest > max_displacement(K, -0.06, 0.0, (1024, 683)) / 3
+
+
+def test_outer_iteration_replaced_by_the_affine_map_only_below_the_noise():
+    """A lens whose k1 and k2 nearly cancel beyond an affine map over the image (k1 -0.006, k2
+    +0.012 at 920 px focal, 1024 x 683: 0.22 px left of a 0.36 px shift) is replaced by its affine
+    map when the fit's RMS is above what is left, not when it is below; a k1 = -0.06 lens never is.
+    The calibration mapped by A keeps metric cameras: A P_i = K' [R'_i | t'_i], K' upper triangular
+    with a positive diagonal, R'_i rotations (to rounding, ~1e-15 relative)."""
+    from pipeline.distortion import _affine_image, _below_the_noise, affine_part
+
+    K = np.array([[920.0, 0.0, 510.0], [0.0, 918.0, 335.0], [0.0, 0.0, 1.0]])
+    size = (1024, 683)
+    _, rest = affine_part(K, -0.006, 0.012, size)
+    fit = lambda k1, k2, rms: BundleResult(K, np.eye(3)[None], np.zeros((1, 3)), np.zeros((0, 3)), k1, rms, rms,  # noqa: E731
+                                           np.zeros((1, 0), bool), k2=k2)
+    skip = _below_the_noise(fit(-0.006, 0.012, 1.2 * rest), size)
+    assert skip is not None and skip["non_affine_max_px"] == rest
+    assert _below_the_noise(fit(-0.006, 0.012, 0.8 * rest), size) is None
+    assert _below_the_noise(fit(-0.06, 0.0, 1.0), size) is None
+    rng = np.random.default_rng(1)
+    R = np.stack([rotation_about_axis(rng.normal(size=3), rng.uniform(0, 1)) for _ in range(3)])
+    cams = np.concatenate([np.einsum("ij,njk->nik", K, R), (K @ rng.normal(size=(3, 3)).T).T[:, :, None]], axis=2)
+    cal = CalibrationResult(K=K, plane_at_infinity=np.zeros(3), candidates=[], cameras=cams, timings={}, pairs=[],
+                            motion_classes={}, method="surfit")
+    A = np.asarray(skip["replaced_by_affine_map"])
+    mapped = _affine_image(cal, A)
+    np.testing.assert_allclose(mapped.cameras, np.einsum("ij,njk->nik", A, cams), rtol=1e-14, atol=1e-12)
+    K2 = mapped.K
+    assert np.allclose(np.tril(K2, -1), 0) and np.all(np.diag(K2) > 0) and K2[2, 2] == 1
+    R2 = np.linalg.solve(K2, mapped.cameras[:, :, :3])
+    np.testing.assert_allclose(np.einsum("nij,nkj->nik", R2, R2), np.broadcast_to(np.eye(3), (3, 3, 3)), atol=1e-12)
+    assert np.allclose(np.linalg.det(R2), 1.0)
