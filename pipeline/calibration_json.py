@@ -6,7 +6,8 @@ Keys (every K and pixel quantity for the ORIGINAL image size, the images as give
     K_self_calibration   (3, 3) the stratified self-calibration alone, before bundle adjustment
     K_std                1 sigma of K from the metric bundle adjustment's covariance
                          (:mod:`pipeline.uncertainty`): {fx, fy, cx, cy, skew, k1, k2} (None where held
-                         or not in the model), sigma_px, dof, held, pp_over_f, covariance {order, matrix}
+                         or not in the model), sigma_px, dof, held, pp_over_f, covariance {order, matrix},
+                         robust {the same sigmas from the cluster-robust (by 3D point) covariance}
     units                the units of the exported poses and points (:mod:`pipeline.scale`):
                          {units: "arbitrary" (COLMAP's normalisation: camera centres' 10-90 % box 10 units
                          across) or "metres" (--scale-distance), description, scale, origin, camera_extent,

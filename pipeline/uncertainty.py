@@ -8,7 +8,9 @@ mapped by :func:`sfmcal.bundle.intrinsics_map` from the parameters the adjustmen
 (fx, fy, cx, cy[, skew][, k1][, k2]); σ² is the inliers' residual variance, SSR over the residual
 degrees of freedom. Parameters the adjustment held have no σ: skew unless ``--refine-skew``; on a
 critical motion constrained by assumptions (zero skew, square pixels, centred principal point),
-the principal point (and fx = fy share one σ).
+the principal point (and fx = fy share one σ). ``K_std.robust`` gives the same σ from the cluster-
+robust (by 3D point) sandwich covariance, which assumes neither one noise level nor independent
+errors along a track (on the shared photographs it is 1.1-1.7x the first).
 
 What it is worth. The covariance is first order and only as good as σ: it assumes independent
 Gaussian pixel errors of one size, which SIFT tracks roughly have; correlated errors (a lens model
@@ -24,7 +26,7 @@ from pipeline.images import ImageSet
 from pipeline.metric import MetricResult
 from pipeline.tracks import Tracks
 from sfmcal.bundle import intrinsics_map
-from sfmcal.metric import intrinsics_covariance
+from sfmcal.metric import cluster_robust_intrinsics_covariance, intrinsics_covariance
 
 #: the order of the full intrinsics vector of :func:`sfmcal.bundle.intrinsics_map`
 FULL_ORDER = ("fx", "fy", "cx", "cy", "skew", "k1", "k2")
@@ -50,6 +52,28 @@ def k_covariance(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bo
         return names, np.full((len(names), len(names)), np.nan), float("nan"), int(dof)
     s2 = ssr / dof
     return names, A @ (s2 * cov_q) @ A.T, float(np.sqrt(s2)), int(dof)
+
+
+def k_covariance_robust(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
+                        refine_k2: bool = False, constrained: bool = False) -> np.ndarray:
+    """The cluster-robust (by 3D point) covariance of the entries of :func:`k_covariance`, in the same
+    order and pixels (:func:`sfmcal.metric.cluster_robust_intrinsics_covariance`): no single noise
+    level and no independence along a track assumed."""
+    cov_q = cluster_robust_intrinsics_covariance(ba, xy, refine_skew=refine_skew, refine_k1=refine_k1,
+                                                 refine_k2=refine_k2, square_pixels=constrained,
+                                                 fix_principal_point=constrained)
+    _, A, _ = intrinsics_map(np.asarray(ba.K, float), float(ba.k1), refine_skew=refine_skew, refine_k1=refine_k1,
+                             square_pixels=constrained, fix_principal_point=constrained, k2=float(ba.k2),
+                             refine_k2=refine_k2)
+    return A @ cov_q @ A.T
+
+
+def _sigmas(names: list[str], cov: np.ndarray, held: list[str]) -> dict:
+    """{fx, fy, cx, cy, skew, k1, k2}: the 1 sigma of each entry ``names`` of ``cov`` (p, p), None for
+    one held, not in the model, or not finite."""
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return {key: float(sd[names.index(key)]) if key in names and key not in held and np.isfinite(sd[names.index(key)])
+            else None for key in FULL_ORDER}
 
 
 def _to_original(names: list[str], cov: np.ndarray, scale) -> np.ndarray:
@@ -83,14 +107,8 @@ def k_std_document(metric: MetricResult, tracks: Tracks, images: ImageSet, refin
         return None
     scale = tuple(images.scale)
     cov = _to_original(names, cov, scale)
-    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     held = (["cx", "cy"] if constrained else []) + ([] if refine_skew else ["skew"])
-    doc: dict = {}
-    for key in FULL_ORDER:
-        if key in names and key not in held and np.isfinite(sd[names.index(key)]):
-            doc[key] = float(sd[names.index(key)])
-        else:
-            doc[key] = None
+    doc: dict = _sigmas(names, cov, held)
     s_f = [doc[k] for k in ("fx", "fy") if doc[k]]
     s_c = [doc[k] for k in ("cx", "cy") if doc[k]]
     doc.update(
@@ -101,4 +119,21 @@ def k_std_document(metric: MetricResult, tracks: Tracks, images: ImageSet, refin
               "adjustment, poses and points marginalised, W its observation weights (by keypoint size, see "
               "'noise'; none: all 1), sigma the residual standard deviation of a unit-weight observation; "
               "first order, assumes independent pixel errors"))
+    doc["robust"] = _robust_document(ba, tracks, names, held, scale, refine_skew, f1, f2, constrained)
     return doc
+
+
+def _robust_document(ba, tracks: Tracks, names: list[str], held: list[str], scale, refine_skew: bool, f1: bool,
+                     f2: bool, constrained: bool) -> dict | None:
+    """``K_std.robust``: the same 1 sigma from the cluster-robust covariance (:func:`k_covariance_robust`),
+    original px; None if it cannot be computed."""
+    try:
+        cov = k_covariance_robust(ba, np.asarray(tracks.xy, float), refine_skew=refine_skew, refine_k1=f1,
+                                  refine_k2=f2, constrained=constrained)
+    except (ValueError, IndexError, np.linalg.LinAlgError):
+        return None
+    return {**_sigmas(names, _to_original(names, cov, scale), held),
+            "note": "1 sigma from the cluster sandwich over the 3D points (Liang & Zeger 1986): no single noise level "
+                    "and no independence along a track assumed; larger than the sigmas above when the residuals are "
+                    "heteroscedastic or correlated along tracks, a few tens of % low for a parameter few points "
+                    "determine"}

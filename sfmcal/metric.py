@@ -507,8 +507,8 @@ def _inverse(S: np.ndarray) -> np.ndarray:
 
 
 def _influence_on_k(pb: _CovarianceProblem, Sinv: np.ndarray, keep: np.ndarray, nk: int) -> np.ndarray:
-    """(L, nk): each observation's first-order influence on the last ``nk`` adjusted intrinsics (the
-    distortion coefficients), ``(H^-1 J_l^T r_l)_k`` with H = J^T J of the whitened problem: the
+    """(L, nk): each observation's first-order influence on the last ``nk`` adjusted intrinsics (nk =
+    nq: all of them), ``(H^-1 J_l^T r_l)_k`` with H = J^T J of the whitened problem: the
     camera side from the rows of S^-1 (S: the reduced camera system, Sinv (ncs, ncs), keep
     (nq + 6 nc,) its columns), the point side by back-substitution, ``-V_p^-1 W_p^T`` times those
     rows (HZ §A6.3: the inverse of the partitioned normal matrix)."""
@@ -530,26 +530,39 @@ def _influence_on_k(pb: _CovarianceProblem, Sinv: np.ndarray, keep: np.ndarray, 
     return g + np.einsum("la,laj->lj", np.einsum("lka,lk->la", pb.Jp, pb.r), y_points[ps])
 
 
-def cluster_robust_k_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False,
-                                refine_k2: bool = False, square_pixels: bool = False,
-                                fix_principal_point: bool = False) -> np.ndarray:
-    """The covariance of the distortion coefficients a BA refined (k1, or k1 and k2), robust to errors
-    that are heteroscedastic or correlated along a track: the cluster sandwich ``sum_c G_c G_c^T``
-    over the 3D points c, G_c the summed influence of the point's observations on k
-    (:func:`_influence_on_k`), with the small-sample factor C / (C - 1) (Huber 1967, White 1980,
-    Liang & Zeger 1986). Unlike ``sigma^2 (J^T J)^-1`` it assumes neither one noise level nor
-    independent observations. ba: a BA with k1 refined (``refine_k2`` if k2 was too); xy: (n, m, 2)
-    its tracks. Returns (2, 2) over (k1, k2), NaN in a coefficient not refined (all NaN if singular)."""
-    flags = dict(refine_skew=refine_skew, refine_k1=True, refine_k2=refine_k2, square_pixels=square_pixels,
+def cluster_robust_intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False,
+                                         refine_k1: bool = False, refine_k2: bool = False,
+                                         square_pixels: bool = False,
+                                         fix_principal_point: bool = False) -> np.ndarray:
+    """The covariance (nq, nq) of the adjusted intrinsics q of :func:`sfmcal.bundle.intrinsics_map` at
+    the BA's optimum, robust to errors that are heteroscedastic or correlated along a track: the
+    cluster sandwich ``C / (C - 1) sum_c G_c G_c^T`` over the C 3D points, G_c the summed influence
+    of point c's observations on q (:func:`_influence_on_k`; Huber 1967, White 1980, Liang & Zeger
+    1986). Unlike ``sigma^2 (J^T J)^-1`` (:func:`intrinsics_covariance`) it assumes neither one noise
+    level nor independent observations; it is biased low by a few tens of % for a parameter whose
+    leverage a few points carry. ba, xy (n, m, 2) and the flags as for :func:`intrinsics_covariance`.
+    All NaN if the normal matrix is singular."""
+    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, square_pixels=square_pixels,
                  fix_principal_point=fix_principal_point)
     pb = _covariance_problem(ba, xy, flags)
     S, nq, _ = _reduced_camera_system(pb, ba.t)
-    nk = 2 if refine_k2 else 1
-    g = _influence_on_k(pb, _inverse(S), _gauge_kept(nq, len(pb.cams), ba.t, pb.cams), nk)
-    G = np.zeros((pb.npt, nk))
+    g = _influence_on_k(pb, _inverse(S), _gauge_kept(nq, len(pb.cams), ba.t, pb.cams), nq)
+    G = np.zeros((pb.npt, nq))
     np.add.at(G, pb.pslot[pb.pj], g)
+    return pb.npt / max(pb.npt - 1, 1) * (G.T @ G)
+
+
+def cluster_robust_k_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False,
+                                refine_k2: bool = False, square_pixels: bool = False,
+                                fix_principal_point: bool = False) -> np.ndarray:
+    """The cluster-robust covariance (:func:`cluster_robust_intrinsics_covariance`) of the distortion
+    coefficients of a BA that refined k1 (and k2 with ``refine_k2``): (2, 2) over (k1, k2), NaN in a
+    coefficient not refined."""
+    q = cluster_robust_intrinsics_covariance(ba, xy, refine_skew=refine_skew, refine_k1=True, refine_k2=refine_k2,
+                                             square_pixels=square_pixels, fix_principal_point=fix_principal_point)
+    nk = 2 if refine_k2 else 1
     cov = np.full((2, 2), np.nan)
-    cov[:nk, :nk] = pb.npt / max(pb.npt - 1, 1) * (G.T @ G)
+    cov[:nk, :nk] = q[-nk:, -nk:]
     return cov
 
 

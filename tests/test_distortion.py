@@ -158,6 +158,13 @@ def test_robust_sigma_of_k_estimates_the_model_sigma_under_independent_noise():
         assert np.all((ratio > 0.6) & (ratio < 1.25)), (name, ratio)
     for t in sel.tests:
         assert t["statistic"] == min(t["likelihood_ratio"], t["wald_robust"])
+    from pipeline.uncertainty import k_covariance, k_covariance_robust
+
+    f = sel.fits["radial"]  # K_std's robust sigmas, the same estimate for fx, fy, cx, cy, k1
+    names, cov, _, _ = k_covariance(f.ba, np.where(sel.inliers[..., None], xy, np.nan), refine_k1=True)
+    rob = k_covariance_robust(f.ba, np.where(sel.inliers[..., None], xy, np.nan), refine_k1=True)
+    ratio = np.sqrt(np.diag(rob) / np.diag(cov))
+    assert names == ["fx", "fy", "cx", "cy", "k1"] and np.all((ratio > 0.6) & (ratio < 1.25)), ratio
 
 
 def _corner_noise_scene(seed: int):

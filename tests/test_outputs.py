@@ -132,6 +132,13 @@ def test_K_std_is_positive_and_small(doc):
     cov = np.array(s["covariance"]["matrix"])
     np.testing.assert_allclose(np.sqrt(np.diag(cov)), [s["fx"], s["fy"], s["cx"], s["cy"]], rtol=1e-12)
     assert np.all(np.linalg.eigvalsh(cov) > 0)
+    # the cluster-robust sigmas: rendered images' errors are close to independent, so the sandwich
+    # (sampling error a few % over thousands of points, leverage bias tens of %) lies within a factor
+    # 2 of sigma^2 (J^T J)^-1 — a lost factor, a wrong mapping or scale would not
+    r = s["robust"]
+    for key in ("fx", "fy", "cx", "cy"):
+        assert 0.5 < r[key] / s[key] < 2.0, (key, r[key], s[key])
+    assert r["skew"] is None
 
 
 def test_undistorted_project_is_pinhole_with_every_image(run_out, doc):
