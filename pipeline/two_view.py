@@ -58,7 +58,7 @@ from sfmcal.epipolar import (
 )
 from pipeline.errors import user_message
 from sfmcal.errors import DegenerateError, NotEnoughDataError, SfmcalError
-from sfmcal.motion import gric, select_motion_class
+from sfmcal.motion import GRIC_LAMBDA3, GRIC_R, gric, select_motion_class
 
 log = get_logger("two_view")
 
@@ -112,15 +112,18 @@ def estimate_pair(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, im
     inl_F = dF < threshold
     if sigma is None:
         sigma = float(np.clip(1.4826 * np.median(dF[inl_F]), GRIC_SIGMA_MIN_PX, GRIC_SIGMA_MAX_PX))
+    g_F = gric(dF**2, sigma, 3, 7)
+    need = homography_inliers_needed(g_F, len(x_a), sigma, threshold)
     try:
-        H, _ = ransac_homography(x_a, x_b, rng, threshold=threshold)
+        if need > len(x_a):
+            raise NotEnoughDataError("no homography can have a lower GRIC than F")
+        H, _ = ransac_homography(x_a, x_b, rng, threshold=threshold, min_inliers=need)
         dH = transfer_distance(H, x_a, x_b)
         inl_H = dH < threshold
     except SfmcalError:
         H = np.full((3, 3), np.nan)
         dH = np.full(len(x_a), np.inf)
         inl_H = np.zeros(len(x_a), bool)
-    g_F = gric(dF**2, sigma, 3, 7)
     g_H = gric(0.5 * dH**2, sigma, 2, 8) if np.all(np.isfinite(H)) else np.inf
     if g_H <= g_F:
         model, inliers = "H", inl_H
@@ -130,6 +133,24 @@ def estimate_pair(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, im
         sel = select_motion_class(x_a, x_b, sigma, F=F, inliers=inl_F)
     return PairGeometry(F, H, inliers, model, sel.motion_class, g_F, g_H, int(inl_F.sum()), int(inl_H.sum()),
                         sigma, sel.gric)
+
+
+def homography_inliers_needed(gric_F: float, n: int, sigma: float, threshold: float = F_THRESHOLD_PX) -> int:
+    """The fewest inliers (transfer distance <= ``threshold`` px) a homography of ``n`` matches must
+    have for its GRIC to reach ``gric_F`` (step 3 of the module docstring), so that it could win;
+    ``n + 1`` when none can.
+
+    ``GRIC_H = sum_i rho_i + 2 n log 4 + 8 log(4 n)`` with ``rho_i = min(d_i^2 / (2 sigma^2), 4)``
+    (d = 2, k = 8; Torr 1997). A match outside the threshold costs at least
+    ``c = min(threshold^2 / (2 sigma^2), 4)``, the rest at least 0, so ``GRIC_H <= gric_F`` needs at
+    most ``floor((gric_F - 2 n log 4 - 8 log(4 n)) / c)`` outliers. RANSAC then need not look for
+    homographies with fewer inliers (:func:`sfmcal.epipolar.ransac_homography`'s ``min_inliers``):
+    the H of a pair that F wins is not used, only the decision. n: matches; sigma: px."""
+    budget = gric_F - gric(np.zeros(n), sigma, 2, 8)  # the GRIC of an H with no error at all
+    if not budget >= 0:
+        return n + 1
+    cost = min(threshold**2 / (2.0 * sigma**2), GRIC_LAMBDA3 * (GRIC_R - 2))
+    return max(0, n - int(np.floor(budget / cost)))
 
 
 def pair_rng(base_seed: int, i: int, j: int) -> np.random.Generator:

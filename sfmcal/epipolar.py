@@ -175,16 +175,21 @@ def _n_iterations(inlier_ratio: float, sample_size: int, confidence: float, max_
 
 
 def _ransac(
-    x_a, x_b, rng, threshold, confidence, max_iters, sample_size, fit_batch, fit_all, error
+    x_a, x_b, rng, threshold, confidence, max_iters, sample_size, fit_batch, fit_all, error, min_inliers=0
 ):
     """Shared RANSAC loop: vectorised minimal fits and scoring, then local optimisation.
 
     fit_batch: (B, s, 2), (B, s, 2) -> (B, 3, 3); fit_all: (k, 2), (k, 2) -> (3, 3);
-    error: (..., 3, 3), (N, 2), (N, 2) -> (..., N) px.
+    error: (..., 3, 3), (N, 2), (N, 2) -> (..., N) px. Stopping (HZ §4.7.1, Eq. 4.18): after
+    ``N = log(1 - confidence) / log(1 - w^s)`` samples (at most ``max_iters``), w the inlier ratio
+    of the best model so far, or ``min_inliers / n`` when that is larger — the caller has no use
+    for a model with fewer inliers, and one with at least that many would have been drawn
+    (an all-inlier sample) with probability ``confidence`` by then.
     """
     n = len(x_a)
     best_model, best_inl, best_score = None, np.zeros(n, bool), -np.inf
-    needed, done, chunk = max_iters, 0, 128
+    floor = min(1.0, max(0, min_inliers) / max(n, 1))
+    needed, done, chunk = _n_iterations(floor, sample_size, confidence, max_iters), 0, 128
     while done < min(needed, max_iters):
         b = min(chunk, max_iters - done)
         idx = np.argpartition(rng.random((b, n)), sample_size - 1, axis=1)[:, :sample_size]
@@ -196,7 +201,7 @@ def _ransac(
         k = int(np.argmax(score))
         if score[k] > best_score:
             best_score, best_model, best_inl = score[k], models[k], err[k] <= threshold
-            needed = _n_iterations(best_inl.mean(), sample_size, confidence, max_iters)
+            needed = _n_iterations(max(best_inl.mean(), floor), sample_size, confidence, max_iters)
         done += b
     if best_model is None or best_inl.sum() < sample_size:
         return best_model, best_inl
@@ -319,11 +324,16 @@ def transfer_distance(H: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.nda
 
 
 def ransac_homography(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, threshold: float = 1.0,
-                     confidence: float = 0.999, max_iters: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+                     confidence: float = 0.999, max_iters: int = 2000,
+                     min_inliers: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Robust homography ``x_b ~ H x_a``: RANSAC over 4-point DLT samples (MSAC score on the
     symmetric transfer distance), local optimisation, final DLT refit on the inliers.
 
-    x_a, x_b: (N, 2), N >= 4. Returns H (3, 3), inliers (N,) bool.
+    x_a, x_b: (N, 2), N >= 4. min_inliers: the fewest inliers a homography must have to be of
+    use to the caller; the sampling then stops as soon as one with that many would have been
+    found with ``confidence`` (HZ Eq. 4.18 with w = min_inliers / N, when no better model has
+    been seen), and the best model found is returned whatever its count. Returns H (3, 3),
+    inliers (N,) bool.
     Raises NotEnoughDataError with fewer than 4 matches or inliers.
     """
     x_a, x_b, ok = _check_pairs(x_a, x_b, 4, "estimating a homography")
@@ -338,7 +348,7 @@ def ransac_homography(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator
 
     H, inl = _ransac(
         x_a[ok], x_b[ok], rng, threshold, confidence, max_iters, 4,
-        _homography_fit, _homography_fit, error,
+        _homography_fit, _homography_fit, error, min_inliers,
     )
     if H is None or inl.sum() < 4:
         raise NotEnoughDataError(

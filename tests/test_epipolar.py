@@ -164,3 +164,65 @@ def test_ransac_minimal_point_counts():
     assert sampson_distance(F, s.tracks[0], s.tracks[1]).max() < 1e-6
     H, inl = ransac_homography(s.tracks[0, :4], s.tracks[1, :4], rng)
     assert inl.all() and transfer_distance(H, s.tracks[0, :4], s.tracks[1, :4]).max() < 1e-6
+
+
+def _counting_homography_fit(monkeypatch):
+    """Wrap the DLT RANSAC draws from: returns the list of batch sizes (hypotheses) it was given."""
+    import sfmcal.epipolar as ep
+
+    sizes, fit = [], ep._homography_fit
+
+    def counted(a, b):
+        if a.ndim == 3:  # a batch of minimal samples, not the local optimisation's refit
+            sizes.append(len(a))
+        return fit(a, b)
+
+    monkeypatch.setattr(ep, "_homography_fit", counted)
+    return sizes
+
+
+def _plane_and_outliers(rng, n, inlier_ratio):
+    """n matches of which round(inlier_ratio n) obey a homography exactly, the rest uniform."""
+    H = np.array([[1.1, 0.05, 20.0], [-0.03, 0.95, -10.0], [1e-4, -5e-5, 1.0]])
+    xa = rng.uniform(0, 1000, (n, 2))
+    hb = homogeneous(xa) @ H.T
+    xb = hb[:, :2] / hb[:, 2:]
+    k = int(round(inlier_ratio * n))
+    xb[k:] = rng.uniform(0, 1000, (n - k, 2))
+    return xa, xb, k
+
+
+def test_adaptive_ransac_stops_early_when_all_match_and_runs_the_formula_at_30_percent(monkeypatch):
+    """HZ Eq. 4.18: N = log(1 - p) / log(1 - w^s), w the best inlier ratio so far, at most max_iters.
+    All inliers: the first batch already gives w = 1 (N = 1), so one batch of 128 is drawn. 30 %
+    inliers: N = log(0.001) / log(1 - 0.3^4) = 850; drawn in batches of 128, so 896."""
+    from sfmcal.epipolar import _n_iterations
+
+    sizes = _counting_homography_fit(monkeypatch)
+    xa, xb, _ = _plane_and_outliers(np.random.default_rng(1), 300, 1.0)
+    _, inl = ransac_homography(xa, xb, np.random.default_rng(2), threshold=1.0)
+    assert inl.all() and sum(sizes) == 128
+    sizes.clear()
+    xa, xb, k = _plane_and_outliers(np.random.default_rng(3), 300, 0.3)
+    _, inl = ransac_homography(xa, xb, np.random.default_rng(4), threshold=1.0, max_iters=2000)
+    assert inl[:k].all() and inl.sum() < k + 5
+    n = _n_iterations(inl.mean(), 4, 0.999, 2000)
+    assert n == int(np.ceil(np.log(0.001) / np.log(1 - inl.mean() ** 4)))
+    assert n <= sum(sizes) < n + 128
+    sizes.clear()
+    ransac_homography(xa, xb, np.random.default_rng(4), threshold=1.0, max_iters=500)
+    assert sum(sizes) == 500  # the cap
+
+
+def test_ransac_min_inliers_stops_at_the_floor_and_keeps_a_better_model(monkeypatch):
+    """A caller that needs at least 70 % inliers: on a 30 % problem the search stops after
+    N(0.7) = log(0.001) / log(1 - 0.7^4) = 26 samples (one batch) and returns the best it saw;
+    on an 80 % problem the floor is below what is found, and the best model is found as without it."""
+    sizes = _counting_homography_fit(monkeypatch)
+    xa, xb, k = _plane_and_outliers(np.random.default_rng(3), 300, 0.3)
+    ransac_homography(xa, xb, np.random.default_rng(4), threshold=1.0, min_inliers=210)
+    assert sum(sizes) == 128
+    sizes.clear()
+    xa, xb, k = _plane_and_outliers(np.random.default_rng(5), 300, 0.8)
+    H, inl = ransac_homography(xa, xb, np.random.default_rng(6), threshold=1.0, min_inliers=210)
+    assert inl[:k].all() and transfer_distance(H, xa[:k], xb[:k]).max() < 1e-6

@@ -106,6 +106,46 @@ def test_planar_scene_is_a_homography_pair():
     assert g.model == "H"
 
 
+def test_homography_inliers_needed_is_the_gric_bound():
+    """An H with ``need`` exact inliers and every other match just outside the threshold (each at
+    the least cost an outlier can have) reaches the F's GRIC; with one inlier fewer it cannot."""
+    from pipeline.two_view import homography_inliers_needed
+
+    for n, sigma, threshold, frac in ((300, 0.3, 1.5, 0.7), (150, 0.5, 1.5, 0.5), (500, 0.2, 1.0, 0.9)):
+        g_F = gric(np.r_[np.zeros(int(frac * n)), np.full(n - int(frac * n), 9.0)], sigma, 3, 7)
+        need = homography_inliers_needed(g_F, n, sigma, threshold)
+        assert 0 < need <= n
+
+        def g_H(inliers):
+            return gric(np.r_[np.zeros(inliers), np.full(n - inliers, 0.5 * threshold**2 * (1 + 1e-12))], sigma, 2, 8)
+
+        assert g_H(need) <= g_F < g_H(need - 1)
+    assert homography_inliers_needed(10.0, 300, 0.3) == 301  # below an error-free H's GRIC: none can win
+
+
+@pytest.mark.parametrize("scene", ["general", "rotation", "plane", "dominant plane"])
+def test_the_homography_floor_does_not_change_the_model_chosen(scene, monkeypatch):
+    """estimate_pair stops the H search at the inlier count an H needs to beat F's GRIC; the model
+    (and for an H pair the class) is the one a full 2000-sample search chooses."""
+    import pipeline.two_view as tv
+
+    rng = np.random.default_rng(11)
+    X = np.column_stack([rng.uniform(-1, 1, 300), rng.uniform(-1, 1, 300), rng.uniform(4, 8, 300)])
+    if scene in ("plane", "dominant plane"):
+        X[: 300 if scene == "plane" else 240, 2] = 6.0
+    R = rotation_about_axis(np.array([0.1, 1.0, 0.2]), np.radians(12))
+    t = np.zeros(3) if scene == "rotation" else np.array([-1.2, 0.2, 0.3])
+    xa = project(K_TRUE, np.eye(3), np.zeros(3), X) + rng.normal(0, 0.3, (300, 2))
+    xb, _ = with_outliers(rng, project(K_TRUE, R, t, X) + rng.normal(0, 0.3, (300, 2)), 0.2)
+    fast = estimate_pair(xa, xb, np.random.default_rng(0), SIZE)
+    monkeypatch.setattr(tv, "homography_inliers_needed", lambda *a, **k: 0)
+    full = estimate_pair(xa, xb, np.random.default_rng(0), SIZE)
+    assert (fast.model, fast.motion_class) == (full.model, full.motion_class)
+    assert fast.model == ("F" if scene in ("general", "dominant plane") else "H")
+    if fast.model == "H":
+        assert fast.gric_H == pytest.approx(full.gric_H, rel=1e-3)
+
+
 def test_two_view_class_is_chosen_by_gric_and_survives_the_cache():
     """A turntable step (sfmcal.synthetic.turntable_scene, ~7.5 degrees, 0.5 px): F, class
     "turntable" with the lowest of the four F classes' GRIC; cached and loaded back unchanged."""
