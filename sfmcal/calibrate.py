@@ -344,15 +344,17 @@ def calibrate_cameras(cameras, image_size, method: str = "surfit", seed: int = 0
     options = {"mcmc_iterations": mcmc_iterations, "ransac_iterations": ransac_iterations,
                "mcmc_restarts": mcmc_restarts}
     found = _find_intersections(problem, method, rng, grid_size, timings, options)
+    fit = _ConstrainedOnce(problem, cameras, timings) if critical_motion == "constrain" else None
     try:
         result = _rank_drawing_more_triples(problem, cameras, found, method, rng, points, timings, refine,
-                                            goodness_config, options)
+                                            goodness_config, options,
+                                            critical=None if fit is None else lambda: fit.critical(found))
     except CalibrationError as err:
-        if critical_motion != "constrain":
+        if fit is None:
             raise
-        return _constrained_after_failure(problem, cameras, found, method, points, timings, err)
-    if critical_motion == "constrain":
-        return _set_aside_if_critical(problem, cameras, found, method, points, timings, result)
+        return _constrained_after_failure(problem, method, found, points, timings, err, fit)
+    if fit is not None:
+        return _set_aside_if_critical(problem, method, found, points, timings, result, fit)
     return result
 
 
@@ -392,13 +394,17 @@ def _find_intersections(problem: _Problem, method: str, rng: np.random.Generator
 
 def _rank_drawing_more_triples(problem: _Problem, cameras: np.ndarray, found: _Intersections, method: str,
                                rng: np.random.Generator, points, timings: dict, refine: bool,
-                               goodness_config: GoodnessConfig, options: dict) -> CalibrationResult:
+                               goodness_config: GoodnessConfig, options: dict, critical=None) -> CalibrationResult:
     """§7.7.1: rank ``found`` by goodness, polish the best and upgrade (:func:`_stratified_result`).
     When none is a plausible camera, more RANSAC iterations (Alg. E step 5, §8.5) before giving up:
     the first triples' surfaces can meet too shallowly for a 50x50 grid to catch the point (1 % of
     noiseless 200-point scenes; with 120 SURFIT triples both such scenes calibrate exactly); an
     explicit MCMC ransac_iterations (Table 4's 50 or 100) is run as asked. ``found`` is updated
-    with the new points. Raises CalibrationError."""
+    with the new points. ``critical``: None, or a callable that says the motion is critical (the
+    constrained solution's axes spread below ``CRITICAL_AXIS_SPREAD``, :class:`_ConstrainedOnce`):
+    then no more triples are drawn, since whatever they gave, the constrained K would be the result
+    (a failure: ``_constrained_after_failure``; a plausible K: set aside by ``_set_aside_if_critical``).
+    Raises CalibrationError."""
     def rank():
         return _stratified_result(problem, cameras, found.raw, found.sources, method, points, timings, refine,
                                   goodness_config)
@@ -410,7 +416,7 @@ def _rank_drawing_more_triples(problem: _Problem, cameras: np.ndarray, found: _I
         more = {"surfit": SURFIT_MORE_TRIPLES,
                 "mcmc": MCMC_MORE_TRIPLES if options["ransac_iterations"] is None else 0}
         first = {"surfit": SURFIT_TRIPLES, "mcmc": MCMC_TRIPLES}
-        if n_all <= first.get(method, n_all) or not more.get(method):
+        if n_all <= first.get(method, n_all) or not more.get(method) or (critical is not None and critical()):
             raise
     t0 = time.perf_counter()
     new, new_sources = _intersect(problem, found.grids, method, rng,
@@ -424,13 +430,46 @@ def _rank_drawing_more_triples(problem: _Problem, cameras: np.ndarray, found: _I
     return rank()
 
 
-def _constrained_after_failure(problem: _Problem, cameras: np.ndarray, found: _Intersections, method: str, points,
-                               timings: dict, err: CalibrationError) -> CalibrationResult:
+class _ConstrainedOnce:
+    """The constrained fit (:func:`_constrained_fit`) from the intersection points found so far
+    (``_Intersections``), computed once per set of points and shared by the three places that ask
+    for it: whether to draw more triples (:func:`_rank_drawing_more_triples`), the result after a
+    failure, the set-aside check after a success."""
+
+    def __init__(self, problem: _Problem, cameras: np.ndarray, timings: dict) -> None:
+        self.problem, self.cameras, self.timings = problem, cameras, timings
+        self._raw, self._out = None, None
+
+    def fit(self, found: _Intersections, err: CalibrationError | None = None) -> _ConstrainedFit:
+        """The fit from ``found``'s points; its failure is raised, joined to ``err`` if given."""
+        if self._out is None or self._raw is not found.raw:
+            try:
+                self._out = _constrained_fit(self.problem, self.cameras, _constrained_starts(found.raw, found.grids),
+                                             self.timings, None)
+            except CalibrationError as e:
+                self._out = e
+            self._raw = found.raw
+        if isinstance(self._out, CalibrationError):
+            if err is None:
+                raise CalibrationError(str(self._out)) from self._out
+            raise CalibrationError(f"{err}; {self._out}") from err
+        return self._out
+
+    def critical(self, found: _Intersections) -> bool:
+        """The fit's rotation axes spread below ``CRITICAL_AXIS_SPREAD`` (False if it fails)."""
+        try:
+            return bool(self.fit(found).spread[1] < CRITICAL_AXIS_SPREAD)
+        except CalibrationError:
+            return False
+
+
+def _constrained_after_failure(problem: _Problem, method: str, found: _Intersections, points, timings: dict,
+                               err: CalibrationError, once: _ConstrainedOnce) -> CalibrationResult:
     """The stratified calibration failed with ``err`` and ``critical_motion="constrain"``: the focal
-    length alone under the assumptions (:func:`_constrained_fit`, seed §6.1's critical motions).
+    length alone under the assumptions (``once.fit``, seed §6.1's critical motions).
     Its result when the rotations' axes are nearly one (the failure is the motion's); else ``err``
     is raised, saying that the motion is not critical."""
-    fit = _constrained_fit(problem, cameras, _constrained_starts(found.raw, found.grids), timings, err)
+    fit = once.fit(found, err)
     if not fit.spread[1] < NEAR_CRITICAL_AXIS_SPREAD:
         raise CalibrationError(
             f"{err} (the motion is not critical: under the assumptions of zero skew, square pixels and a "
@@ -439,15 +478,15 @@ def _constrained_after_failure(problem: _Problem, cameras: np.ndarray, found: _I
     return _constrained_result(problem, method, points, timings, fit, f"the stratified calibration failed: {err}")
 
 
-def _set_aside_if_critical(problem: _Problem, cameras: np.ndarray, found: _Intersections, method: str, points,
-                           timings: dict, result: CalibrationResult) -> CalibrationResult:
+def _set_aside_if_critical(problem: _Problem, method: str, found: _Intersections, points, timings: dict,
+                           result: CalibrationResult, once: _ConstrainedOnce) -> CalibrationResult:
     """The stratified calibration succeeded and ``critical_motion="constrain"``: a critical motion
     does not determine the full K, so a stratified K found there is one of a family, however
     plausible (on an 8-view synthetic turntable at 0.5 px: fx 25 px for 800, its rotations' axes
-    spread 0.64); decide by the rotations of the constrained solution. Returns ``result`` or the
-    constrained result that sets it aside."""
+    spread 0.64); decide by the rotations of the constrained solution (``once.fit``). Returns
+    ``result`` or the constrained result that sets it aside."""
     try:
-        fit = _constrained_fit(problem, cameras, _constrained_starts(found.raw, found.grids), timings, None)
+        fit = once.fit(found)
     except CalibrationError:
         return result
     if fit.spread[1] < CRITICAL_AXIS_SPREAD:

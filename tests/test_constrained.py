@@ -135,3 +135,38 @@ def test_costs_in_blocks_are_the_costs_in_one_batch(monkeypatch):
     assert constrained.constrained_costs(P, pairs, np.zeros((0, 3)), f).shape == (0, 3)
     # a plane that makes a camera's H_i + e_i a^T singular (here: NaN) costs inf, not NaN
     assert np.all(constrained.constrained_costs(P, pairs, np.full((1, 3), np.nan), f) == np.inf)
+
+
+@pytest.mark.parametrize("spread", [0.005, 0.05])
+def test_no_more_triples_on_a_critical_motion_and_one_constrained_fit_per_set_of_points(ring, spread, monkeypatch):
+    """After a failed first ranking, SURFIT draws more triples (Alg. E step 5) unless the
+    constrained solution from the points found so far is critical (axes spread < CRITICAL_AXIS_SPREAD):
+    its K is then the result whatever more triples would give. The constrained fit is computed once
+    per set of intersection points and that same fit is the result."""
+    import sfmcal.calibrate as cal
+
+    sc, rec = ring
+    draws, fits = [], []
+
+    def fake_intersect(problem, grids, method, rng, **options):
+        draws.append(options.get("ransac_iterations"))
+        return np.full((1, 3), 0.01 * len(draws)), [(0, 1, 2)]
+
+    def fake_fit(problem, cameras, raw, timings, err):
+        fits.append(raw[0].copy())
+        return cal._ConstrainedFit(K_TRUE.copy(), raw[0].copy(), np.asarray(cameras, float).copy(), 0.0,
+                                   np.array([1.0, spread, 0.0]))
+
+    def no_plausible_camera(*a, **k):
+        raise CalibrationError("no plausible camera among 1 candidate planes")
+
+    monkeypatch.setattr(cal, "_intersect", fake_intersect)
+    monkeypatch.setattr(cal, "_constrained_fit", fake_fit)
+    monkeypatch.setattr(cal, "_stratified_result", no_plausible_camera)
+    r = calibrate_cameras(rec.cameras, SIZE, method="surfit", points=rec.points, critical_motion="constrain")
+    assert r.assumptions == list(ASSUMPTIONS) and "no plausible camera" in r.stratified_failure
+    if spread < cal.CRITICAL_AXIS_SPREAD:
+        assert draws == [None] and len(fits) == 1  # no second draw; the first fit is the result
+    else:  # not confirmed critical: more triples, then the fit from the new points
+        assert draws == [None, cal.SURFIT_MORE_TRIPLES] and len(fits) == 2
+    np.testing.assert_array_equal(r.plane_at_infinity, fits[-1])
