@@ -76,6 +76,10 @@ def feasible_region(cameras: np.ndarray, points: np.ndarray | None) -> np.ndarra
     origin for every dehomogenised point ``x_k``. With the points centred (a rounded basis) this
     bounds a-space to a small convex polytope around the origin, where the seed's §5.2 can only
     say "a small eta". Without points, the camera centres are used.
+    ``max_k a . x_k`` is the maximum of a linear function over the points, which is attained at a
+    vertex of their convex hull, so only the hull's vertices are returned (:func:`hull_vertices`):
+    the same constraints, tens of rows instead of one per scene point (every grid point of every
+    manifold is tested against them).
     cameras: (n, 3, 4); points: (4, m) or None. Returns (k, 3).
     """
     if points is not None:
@@ -87,7 +91,21 @@ def feasible_region(cameras: np.ndarray, points: np.ndarray | None) -> np.ndarra
         C = camera_center(cameras[np.all(np.isfinite(cameras), axis=(1, 2))])
         C = C[np.abs(C[:, 3]) > 1e-12]
         x = C[:, :3] / C[:, 3:]
-    return x
+    return hull_vertices(x)
+
+
+def hull_vertices(x: np.ndarray) -> np.ndarray:
+    """The rows of x (k, 3) that are vertices of its convex hull (qhull), in their order; all of x
+    when the hull is not full-dimensional (fewer than 4 points, or all on a plane)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    x = np.asarray(x, float)
+    if len(x) <= 4:
+        return x
+    try:
+        return x[np.sort(ConvexHull(x).vertices)]
+    except (QhullError, ValueError):
+        return x
 
 
 def _validate_cameras(cameras) -> np.ndarray:

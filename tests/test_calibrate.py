@@ -184,3 +184,39 @@ def test_mcmc_searches_more_triples_before_giving_up():
     with pytest.raises(CalibrationError):
         calibrate_cameras(rec.cameras, sc.image_size, method="mcmc", points=rec.points, seed=seed,
                           ransac_iterations=10)
+
+
+def test_feasible_region_keeps_the_hull_vertices_and_the_same_constraints():
+    """max_k a . x_k over the scene points equals the max over the returned rows (the hull's
+    vertices) for any a, to the bit; the rows are a subset of the points; a planar set is kept whole."""
+    from sfmcal.calibrate import hull_vertices
+
+    rng = np.random.default_rng(0)
+    X = np.vstack([rng.normal(size=(3, 5000)), np.ones((1, 5000))])
+    rows = feasible_region(None, X)
+    x = X[:3].T
+    assert 4 <= len(rows) < 200
+    assert all(np.any(np.all(x == r, axis=1)) for r in rows)
+    a = rng.normal(scale=0.5, size=(20000, 3))
+    np.testing.assert_array_equal(np.max(a @ rows.T, axis=1), np.max(a @ x.T, axis=1))
+    flat = np.column_stack([rng.normal(size=(50, 2)), np.zeros(50)])
+    np.testing.assert_array_equal(hull_vertices(flat), flat)
+
+
+def test_infinite_homographies_equal_the_per_pair_formula(noiseless):
+    """Eq. 9 per pair, H = A_j A_i^-1 / cbrt(det(A_j A_i^-1)) with A = H + e a^T, computed here
+    independently (solve, a determinant per pair): equal to rounding, det 1."""
+    from sfmcal.stratified import infinite_homographies
+
+    _, rec = noiseless[1]
+    P = rec.cameras
+    a = np.random.default_rng(2).normal(scale=0.3, size=(7, 3))
+    pairs = [(0, 1), (0, 2), (1, 3), (2, 4), (3, 4), (4, 0)]
+    H = infinite_homographies(P, a, pairs)
+    for k in range(len(a)):
+        A = P[:, :, :3] + P[:, :, 3][:, :, None] * a[k][None, None, :]
+        for p, (i, j) in enumerate(pairs):
+            G = np.linalg.solve(A[i].T, A[j].T).T  # A_j A_i^-1
+            G = G / np.cbrt(np.linalg.det(G))
+            np.testing.assert_allclose(H[k, p], G, rtol=1e-10, atol=1e-12)
+            assert np.linalg.det(H[k, p]) == pytest.approx(1.0, rel=1e-10)
