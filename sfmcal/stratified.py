@@ -39,13 +39,16 @@ def infinite_homographies(cameras: np.ndarray, a: np.ndarray, pairs) -> np.ndarr
     i = np.array([p[0] for p in pairs], np.int64)
     j = np.array([p[1] for p in pairs], np.int64)
     # each camera's inverse once (n of them), not once per pair (n (n - 1) / 2): LAPACK inverts
-    # each matrix of a batch on its own, so the values are those of a per-pair inversion
+    # each matrix of a batch on its own, so the values are those of a per-pair inversion; and
+    # det H = det A_j / det A_i from the cameras' determinants (needed for the singularity test
+    # anyway), not a determinant per pair (equal to rounding)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         scale = np.max(np.abs(A), axis=(-2, -1)) ** 3
-        singular = ~(np.abs(np.linalg.det(A)) > 1e-14 * scale)  # also NaN
+        det_A = np.linalg.det(A)
+        singular = ~(np.abs(det_A) > 1e-14 * scale)  # also NaN
         Ainv = np.linalg.inv(np.where(singular[..., None, None], np.eye(3), A))  # a batched inv raises on one singular
         H = A[..., j, :, :] @ Ainv[..., i, :, :]
-        d = np.linalg.det(H)
+        d = det_A[..., j] / det_A[..., i]
         H = H / np.cbrt(d)[..., None, None]
         singular = singular[..., i]
     return np.where(singular[..., None, None], np.nan, H)
