@@ -110,6 +110,8 @@ INITIAL_F_THRESHOLD_PX = 1.5
 #: MIN_PER_IMAGE longest (the self-calibration needs well-conditioned cameras, not every point)
 MAX_TRACKS = 2000
 MIN_PER_IMAGE = 60
+#: pairs of rays compared at once by :func:`_max_parallax` (~100 bytes of working arrays each: ~20 MB)
+PARALLAX_CHUNK = 200_000
 
 
 def select_tracks(xy: np.ndarray, max_tracks: int = MAX_TRACKS, min_per_image: int = MIN_PER_IMAGE) -> np.ndarray:
@@ -216,15 +218,56 @@ def _cameras(K, R, t, reg) -> np.ndarray:
     return np.where(reg[:, None, None], P, np.nan)
 
 
+def _pair_runs(k: np.ndarray, chunk: int) -> list[tuple[int, int]]:
+    """Runs [p0, p1) of consecutive points whose pairs of views number at most ``chunk`` together
+    (one point with more is a run of its own). k: (m,) views per point; a point of k views has
+    k (k + 1) / 2 pairs (itself included)."""
+    ends = np.cumsum(k * (k + 1) // 2)
+    runs, p0 = [], 0
+    while p0 < len(k):
+        base = ends[p0 - 1] if p0 else 0
+        p1 = max(p0 + 1, int(np.searchsorted(ends, base + chunk, side="right")))
+        runs.append((p0, p1))
+        p0 = p1
+    return runs
+
+
+def _view_pairs(k: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair (a, b), a <= b, of observations of one point: indices (P,) into observations
+    stored point after point, point j's k_j (k: (m,)) starting at ``first`` (m,), in the order of
+    (point, a, b); P = sum_j k_j (k_j + 1) / 2."""
+    obs = np.repeat(first, k) + (np.arange(k.sum()) - np.repeat(np.cumsum(k) - k, k))  # (L,)
+    left = np.repeat(first + k, k) - obs  # the observations at or after each one in its point
+    a = np.repeat(obs, left)
+    b = a + (np.arange(left.sum()) - np.repeat(np.cumsum(left) - left, left))
+    return a, b
+
+
 def _max_parallax(R, t, X, use) -> np.ndarray:
-    """Largest angle (m,) rad between the rays to each point X (m, 3) from the views ``use`` (n, m)."""
+    """Largest angle (m,) rad between the rays to each point X (m, 3) from the views ``use`` (n, m)
+    (0 for a point seen by one view or none, or not finite): arccos of the least cosine over
+    each point's pairs of unit rays (HZ §12.6: the depth of a point is known to within the noise
+    over its parallax). R (n, 3, 3), t (n, 3) world to camera.
+
+    Only the observations ``use`` and their pairs (sum_j k_j (k_j + 1) / 2 for k_j views, a ray
+    with itself included), in runs of points of at most ``PARALLAX_CHUNK`` pairs: memory and work
+    grow with the data, not with n^2 m (an (n, n, m) array of cosines was 2.4 GB at 160 views)."""
     C = -np.einsum("nji,nj->ni", np.nan_to_num(R), np.nan_to_num(t))  # centres (n, 3)
-    d = X[None] - C[:, None]
-    d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
-    d = np.where(use[..., None], d, np.nan)
-    cos = np.einsum("amk,bmk->abm", d, d)
-    with np.errstate(invalid="ignore"):
-        return np.arccos(np.clip(np.nanmin(np.where(np.isnan(cos), np.inf, cos), axis=(0, 1)), -1, 1))
+    pt, view = np.nonzero(use.T)  # the observations, point after point
+    d = X[pt] - C[view]
+    d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)  # (L, 3) unit rays
+    k = np.bincount(pt, minlength=len(X))
+    first = np.cumsum(k) - k
+    least = np.full(len(X), np.inf)
+    for p0, p1 in _pair_runs(k, PARALLAX_CHUNK):
+        kr = k[p0:p1]
+        a, b = _view_pairs(kr, first[p0:p1])
+        cos = np.einsum("pk,pk->p", d[a], d[b])
+        cos = np.where(np.isnan(cos), np.inf, cos)
+        has = kr > 0
+        starts = np.cumsum(kr * (kr + 1) // 2) - kr * (kr + 1) // 2
+        least[p0:p1][has] = np.minimum.reduceat(cos, starts[has]) if len(cos) else np.inf
+    return np.arccos(np.clip(least, -1, 1))
 
 
 def _triangulate_checked(K, R, t, reg, tracks, cols, sigma, min_parallax):

@@ -3,11 +3,16 @@ cheirality held, wrong matches rejected, and the result independent of the boots
 
 from __future__ import annotations
 
+import tracemalloc
+
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
+import sfmcal.incremental as incremental
 from sfmcal.calibrate import calibrate_cameras, calibrate_tracks
 from sfmcal.incremental import (
+    _max_parallax,
     _sigma,
     _standardise,
     incremental_projective_reconstruction,
@@ -33,6 +38,69 @@ def _corrupt(tracks: np.ndarray, rng: np.random.Generator, fraction: float, imag
 def scene():
     rng = np.random.default_rng(11)
     return random_scene(rng, 8, lens="wide", noise=0.5, n_points=300, image_size=(1000, 1000))
+
+
+def _dense_max_parallax(R, t, X, use):
+    """The reference: the former (n, n, m) array of the cosines of every pair of views' rays."""
+    C = -np.einsum("nji,nj->ni", np.nan_to_num(R), np.nan_to_num(t))
+    d = X[None] - C[:, None]
+    d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
+    d = np.where(use[..., None], d, np.nan)
+    cos = np.einsum("amk,bmk->abm", d, d)
+    with np.errstate(invalid="ignore"):
+        return np.arccos(np.clip(np.nanmin(np.where(np.isnan(cos), np.inf, cos), axis=(0, 1)), -1, 1))
+
+
+def _parallax_problem(rng, n, m, k):
+    """Random poses R (n, 3, 3), t (n, 3) (view 0 unregistered: NaN), points X (m, 3) (every 17th
+    NaN: rejected) and ``use`` (n, m) with k views per point (every 13th point none, every 11th one)."""
+    R = Rotation.random(n, random_state=int(rng.integers(2**31))).as_matrix()
+    t = 5.0 * rng.normal(size=(n, 3))
+    R[0], t[0] = np.nan, np.nan
+    X = rng.normal(size=(m, 3))
+    X[::17] = np.nan
+    use = np.zeros((n, m), bool)
+    cols = np.argsort(rng.random((n, m)), axis=0)[:k]  # k distinct views per point
+    use[cols, np.arange(m)] = True
+    use[:, ::13] = False
+    use[1:, 1::11] = False
+    return R, t, X, use
+
+
+@pytest.mark.parametrize("chunk", [7, 1000, incremental.PARALLAX_CHUNK])
+def test_max_parallax_equals_the_dense_computation(monkeypatch, chunk):
+    """The parallax over each point's pairs of views equals, bit for bit, the former (n, n, m)
+    array's (the same products and sums, and a minimum); in runs of points (a run smaller than
+    one point's pairs, 7, included) as in one."""
+    monkeypatch.setattr(incremental, "PARALLAX_CHUNK", chunk)
+    rng = np.random.default_rng(3)
+    for n, m, k in [(2, 30, 2), (12, 400, 5), (60, 300, 40)]:
+        R, t, X, use = _parallax_problem(rng, n, m, k)
+        new, ref = _max_parallax(R, t, X, use), _dense_max_parallax(R, t, X, use)
+        assert np.array_equal(new, ref)
+        assert np.all(new[::13] == 0) and np.all(new[1::11] < 1e-7) and np.any(new > 0.1)
+
+
+def _traced_peak(f, *args) -> int:
+    """Bytes of the largest allocation above the start while ``f(*args)`` ran (tracemalloc)."""
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        f(*args)
+        return tracemalloc.get_traced_memory()[1] - base
+    finally:
+        tracemalloc.stop()
+
+
+def test_max_parallax_memory_grows_with_the_observations_not_views_squared():
+    """Twice the views and twice the points at 6 views per point: twice the observations and
+    pairs, so working arrays proportional to them grow 2x; the former (n, n, m) cosines grew 8x.
+    The bound 4 lies between (the test fails on the dense computation: measured 7.9x)."""
+    rng = np.random.default_rng(4)
+    small = _parallax_problem(rng, 40, 3000, 6)
+    large = _parallax_problem(rng, 80, 6000, 6)
+    ratio = _traced_peak(_max_parallax, *large) / _traced_peak(_max_parallax, *small)
+    assert 1.5 < ratio < 4.0
 
 
 def test_sigma_of_two_view_points_is_not_deflated():
