@@ -24,6 +24,7 @@ parameter space (:func:`refine_intersection`).
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -447,6 +448,36 @@ def _triple_task(shared, t) -> SurfitResult:
     return mutual_intersections(grids[t[0]], grids[t[1]], grids[t[2]], wrap)
 
 
+def combination_of_rank(n: int, k: int, r: int) -> tuple[int, ...]:
+    """The ``r``-th (from 0) k-subset of range(n) in lexicographic order, the order of
+    ``itertools.combinations(range(n), k)``, without listing the others (the combinatorial number
+    system: C(n - 1 - x, k - 1) subsets start with x after the smaller first elements; Knuth,
+    TAOCP 7.2.1.3). 0 <= r < C(n, k). O(n k) integer arithmetic, no memory."""
+    out, x = [], 0
+    for left in range(k, 0, -1):
+        while math.comb(n - 1 - x, left - 1) <= r:
+            r -= math.comb(n - 1 - x, left - 1)
+            x += 1
+        out.append(x)
+        x += 1
+    return tuple(out)
+
+
+def draw_triples(n: int, n_iters: int | None, max_all_triples: int, rng: np.random.Generator) -> list:
+    """The triples of manifolds [(i, j, k), ...] :func:`surfit_ransac` tries: all C(n, 3) in order
+    when ``n_iters`` (None: all if at most ``max_all_triples``, else 20) is not below C(n, 3), else
+    ``n_iters`` distinct ones drawn by ``rng.choice(C(n, 3), n_iters, replace=False)``, each index
+    turned into its triple by :func:`combination_of_rank`: the list of all triples is never built
+    (C(790, 3) = 8.2e7 tuples were 5.9 GB at 158 views), the same draw and triples as from it."""
+    n_all = math.comb(n, 3)
+    if n_iters is None:
+        n_iters = n_all if n_all <= max_all_triples else 20
+    if n_iters < n_all:
+        pick = rng.choice(n_all, size=n_iters, replace=False)
+        return [combination_of_rank(n, 3, int(i)) for i in pick]
+    return list(itertools.combinations(range(n), 3))
+
+
 def surfit_ransac(
     grids: Sequence[np.ndarray],
     score: Callable[[np.ndarray], float] | None,
@@ -473,12 +504,7 @@ def surfit_ransac(
         raise CalibrationError(f"need at least 3 manifolds to intersect, got {n}; use more image pairs")
     if score is None:
         score = sum_distance_score(grids, wrap)
-    triples = list(itertools.combinations(range(n), 3))
-    if n_iters is None:
-        n_iters = len(triples) if len(triples) <= max_all_triples else 20
-    if n_iters < len(triples):
-        pick = rng.choice(len(triples), size=n_iters, replace=False)
-        triples = [triples[i] for i in pick]
+    triples = draw_triples(n, n_iters, max_all_triples, rng)
     pts, scs, tri, gcs = [], [], [], []
     if mapper is None:
         found = [_triple_task((grids, wrap), t) for t in triples]
