@@ -26,8 +26,6 @@ _SYM = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 #: candidates per batched SVD of :func:`omega_from_homographies` (a critical motion can give
 #: 10^5 intersection points: one batch of them with 15 pairs needed 7.7 GiB)
 OMEGA_CHUNK = 2048
-#: candidates x pairs scored at once by :func:`goodness` (~0.7 KB of working arrays each: ~45 MB)
-GOODNESS_CHUNK = 65_536
 
 
 def infinite_homographies(cameras: np.ndarray, a: np.ndarray, pairs) -> np.ndarray:
@@ -187,26 +185,8 @@ def goodness(cameras: np.ndarray, a: np.ndarray, pairs, image_size, to_pixels: n
     ``T^-1`` taking normalised coordinates back to pixels (K_px = T^-1 K). Returns
     (score (N,), K in pixels (N, 3, 3), NaN where omega* is not positive definite): the rotation
     residual of Eq. 21, plus ``config.penalty`` where Eq. 18-19 fail, ``inf`` where no K exists.
-    Scored in runs of at least 2 candidates and at most ``GOODNESS_CHUNK`` candidate-pairs (each
-    candidate's arithmetic is its own: the same values bit for bit as all at once), so the working
-    arrays (~0.7 KB per candidate and pair: H^inf, its omega equations, R) stay bounded when N and
-    the pairs are both large.
     """
     a = np.atleast_2d(np.asarray(a, float))
-    step = max(2, GOODNESS_CHUNK // max(len(pairs), 1))
-    if len(a) <= step:
-        return _goodness_run(cameras, a, pairs, image_size, to_pixels, config)
-    # no run of a lone candidate (it would join the last but one): numpy sums the pairs of a lone
-    # row of the (N, pairs) residuals pairwise, those of two rows or more one after the other
-    cuts = list(range(0, len(a), step))
-    cuts = (cuts[:-1] if len(a) - cuts[-1] == 1 else cuts) + [len(a)]
-    runs = [_goodness_run(cameras, a[k0:k1], pairs, image_size, to_pixels, config)
-            for k0, k1 in zip(cuts[:-1], cuts[1:])]
-    return np.concatenate([r[0] for r in runs]), np.concatenate([r[1] for r in runs])
-
-
-def _goodness_run(cameras, a, pairs, image_size, to_pixels, config) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`goodness` of the candidates a (N, 3) all at once (arrays of N x pairs)."""
     K, ok = calibrations_from_planes(cameras, a, pairs)
     Kpx = to_pixels @ K
     with np.errstate(invalid="ignore", divide="ignore"):
