@@ -7,23 +7,12 @@ from __future__ import annotations
 
 import itertools
 import math
-import tracemalloc
 
 import numpy as np
 import pytest
 
 from sfmcal.intersect.surfit import combination_of_rank, draw_triples
-
-
-def _traced_peak(f, *args) -> int:
-    """Bytes of the largest allocation above the start while ``f(*args)`` ran (tracemalloc)."""
-    tracemalloc.start()
-    try:
-        base = tracemalloc.get_traced_memory()[0]
-        f(*args)
-        return tracemalloc.get_traced_memory()[1] - base
-    finally:
-        tracemalloc.stop()
+from traced import traced_peak
 
 
 def _listed_triples(n, n_iters, max_all_triples, rng):
@@ -57,6 +46,6 @@ def test_drawn_triples_are_those_of_the_list(n, n_iters):
 def test_drawing_triples_does_not_list_them():
     """120 triples of 240 manifolds (C(240, 3) = 2.3e6) take as little memory as of 60 (3.4e4):
     the listed draw grew with C(n, 3) (64x, ~160 MB at 240; measured 70x). The bound 4 lies between."""
-    small = _traced_peak(draw_triples, 60, 120, 20, np.random.default_rng(0))
-    large = _traced_peak(draw_triples, 240, 120, 20, np.random.default_rng(0))
+    small = traced_peak(draw_triples, 60, 120, 20, np.random.default_rng(0))
+    large = traced_peak(draw_triples, 240, 120, 20, np.random.default_rng(0))
     assert large < 4 * max(small, 1) and large < 1e6

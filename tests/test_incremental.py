@@ -3,7 +3,6 @@ cheirality held, wrong matches rejected, and the result independent of the boots
 
 from __future__ import annotations
 
-import tracemalloc
 
 import numpy as np
 import pytest
@@ -18,6 +17,7 @@ from sfmcal.incremental import (
     incremental_projective_reconstruction,
 )
 from sfmcal.synthetic import random_scene
+from traced import traced_peak
 
 
 def _rel(K, K_true):
@@ -81,17 +81,6 @@ def test_max_parallax_equals_the_dense_computation(monkeypatch, chunk):
         assert np.all(new[::13] == 0) and np.all(new[1::11] < 1e-7) and np.any(new > 0.1)
 
 
-def _traced_peak(f, *args) -> int:
-    """Bytes of the largest allocation above the start while ``f(*args)`` ran (tracemalloc)."""
-    tracemalloc.start()
-    try:
-        base = tracemalloc.get_traced_memory()[0]
-        f(*args)
-        return tracemalloc.get_traced_memory()[1] - base
-    finally:
-        tracemalloc.stop()
-
-
 def test_max_parallax_memory_grows_with_the_observations_not_views_squared():
     """Twice the views and twice the points at 6 views per point: twice the observations and
     pairs, so working arrays proportional to them grow 2x; the former (n, n, m) cosines grew 8x.
@@ -99,7 +88,7 @@ def test_max_parallax_memory_grows_with_the_observations_not_views_squared():
     rng = np.random.default_rng(4)
     small = _parallax_problem(rng, 40, 3000, 6)
     large = _parallax_problem(rng, 80, 6000, 6)
-    ratio = _traced_peak(_max_parallax, *large) / _traced_peak(_max_parallax, *small)
+    ratio = traced_peak(_max_parallax, *large) / traced_peak(_max_parallax, *small)
     assert 1.5 < ratio < 4.0
 
 
