@@ -40,8 +40,10 @@ from sfmcal.calibrate import calibrate_cameras
 from sfmcal.distortion import distort_pixels, undistort_pixels
 from pipeline.errors import user_message
 from sfmcal.errors import SfmcalError
+from sfmcal.linalg import rq3
 from sfmcal.results import CalibrationResult
-from sfmcal.metric import CAMERA_MODELS, ModelSelection, cluster_robust_k_covariance, metric_bundle, select_camera_model
+from sfmcal.metric import (CAMERA_MODELS, ModelSelection, intrinsics_covariances, k_block, metric_bundle,
+                           select_camera_model)
 
 log = get_logger("distortion")
 
@@ -134,10 +136,7 @@ def affine_part(K: np.ndarray, k1: float, k2: float, size) -> tuple[np.ndarray, 
     the largest distance (px) of an undistorted grid point from its affine image. An affine change
     of image coordinates maps a projective reconstruction to a projective reconstruction (P -> A P,
     HZ §10.2) and K to A K, so only the rest changes what the self-calibration sees."""
-    w, h = size
-    xs = np.r_[np.arange(0, w, 4.0), w - 1.0]
-    ys = np.r_[np.arange(0, h, 4.0), h - 1.0]
-    grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+    grid = _image_grid(size)
     straight = undistort_pixels(grid, K, k1, k2)
     X = np.c_[grid, np.ones(len(grid))]
     M = np.linalg.lstsq(X, straight, rcond=None)[0]  # (3, 2)
@@ -166,18 +165,9 @@ def _below_the_noise(fit: BundleResult, size) -> dict | None:
 def _affine_image(cal: CalibrationResult, A: np.ndarray) -> CalibrationResult:
     """The self-calibration of the tracks mapped by the affine A (3, 3): cameras A P_i and K the
     upper-triangular factor of A K (RQ, HZ §6.2.4; A K R' = K' R'' with a rotation R'')."""
-    Kp, _ = _rq_positive(A @ np.asarray(cal.K, float))
+    Kp, _ = rq3(A @ np.asarray(cal.K, float))
     cameras = np.einsum("ij,njk->nik", A, np.asarray(cal.cameras, float))
     return replace(cal, K=Kp / Kp[2, 2], cameras=cameras)
-
-
-def _rq_positive(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """RQ decomposition M (3, 3) = K R with K upper triangular of positive diagonal, R orthogonal."""
-    Q, Rm = np.linalg.qr(np.flipud(M).T)
-    K = np.flipud(np.fliplr(Rm.T))
-    R = np.flipud(Q.T)
-    D = np.diag(np.sign(np.diag(K)))
-    return K @ D, D @ R
 
 
 def _without_outer_iteration(model: str, K0: np.ndarray, k0: tuple[float, float], K_pinhole: np.ndarray,
@@ -237,11 +227,16 @@ def max_displacement(K: np.ndarray, k1: float, k2: float, size) -> float:
     """The largest shift |distorted - pinhole| (working px) the lens (K, k1, k2) makes over an image of
     ``size`` (w, h), on a grid of every 4th pixel and the corners (with k1, k2 of opposite signs the
     largest shift can lie inside the image). How much the distortion found matters, beside sigma."""
+    grid = _image_grid(size)
+    return float(np.max(np.linalg.norm(distort_pixels(grid, K, k1, k2) - grid, axis=1)))
+
+
+def _image_grid(size) -> np.ndarray:
+    """(N, 2) pixels of an image of ``size`` (w, h): every 4th pixel in x and y, and the last ones."""
     w, h = size
     xs = np.r_[np.arange(0, w, 4.0), w - 1.0]
     ys = np.r_[np.arange(0, h, 4.0), h - 1.0]
-    grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
-    return float(np.max(np.linalg.norm(distort_pixels(grid, K, k1, k2) - grid, axis=1)))
+    return np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
 
 
 def _recalibrate(straight: np.ndarray, tracks: Tracks, images: ImageSet,
@@ -269,9 +264,11 @@ def _document(model: str, ba: BundleResult, selection: ModelSelection | None, ou
     elif model != "pinhole":  # a model asked for: sigma from the final adjustment at its optimum
         constrained = calibration.constrained
         try:
-            cov = cluster_robust_k_covariance(ba, tracks.xy, refine_skew=bool(config.refine_skew) and not constrained,
-                                              refine_k2=CAMERA_MODELS[model][1], square_pixels=constrained,
-                                              fix_principal_point=constrained)
+            f2 = CAMERA_MODELS[model][1]
+            robust_q = intrinsics_covariances(ba, tracks.xy, refine_skew=bool(config.refine_skew) and not constrained,
+                                              refine_k1=True, refine_k2=f2, square_pixels=constrained,
+                                              fix_principal_point=constrained)[3]
+            cov = k_block(robust_q, f2)
             sk = (float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1])))
         except (ValueError, IndexError, np.linalg.LinAlgError):
             pass

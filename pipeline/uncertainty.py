@@ -26,7 +26,7 @@ from pipeline.images import ImageSet
 from pipeline.metric import MetricResult
 from pipeline.tracks import Tracks
 from sfmcal.bundle import intrinsics_map
-from sfmcal.metric import cluster_robust_intrinsics_covariance, intrinsics_covariance
+from sfmcal.metric import intrinsics_covariance, intrinsics_covariances
 
 #: the order of the full intrinsics vector of :func:`sfmcal.bundle.intrinsics_map`
 FULL_ORDER = ("fx", "fy", "cx", "cy", "skew", "k1", "k2")
@@ -40,32 +40,45 @@ def k_covariance(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bo
     Returns (names of the entries, covariance (p, p) — rows of held parameters are 0 —, σ px (the
     residual standard deviation), residual dof). NaN covariance when JᵀJ is singular or dof <= 0.
     """
-    k2 = float(ba.k2)
-    cov_q, ssr, dof = intrinsics_covariance(ba, xy, refine_skew=refine_skew, refine_k1=refine_k1,
-                                            refine_k2=refine_k2, square_pixels=constrained,
-                                            fix_principal_point=constrained)
-    _, A, _ = intrinsics_map(np.asarray(ba.K, float), float(ba.k1), refine_skew=refine_skew, refine_k1=refine_k1,
-                             square_pixels=constrained, fix_principal_point=constrained, k2=k2, refine_k2=refine_k2)
-    names = ["fx", "fy", "cx", "cy"] + (["skew"] if refine_skew else []) + (["k1"] if refine_k1 else []) \
-        + (["k2"] if refine_k2 else [])
+    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, square_pixels=constrained,
+                 fix_principal_point=constrained)
+    return _mapped(ba, *intrinsics_covariance(ba, xy, **flags), flags)
+
+
+def k_covariances(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
+                  refine_k2: bool = False, constrained: bool = False
+                  ) -> tuple[list[str], np.ndarray, float, int, np.ndarray]:
+    """:func:`k_covariance`'s four and, from the same linearisation, the cluster-robust (by 3D point)
+    covariance of the same entries in the same order and pixels
+    (:func:`sfmcal.metric.intrinsics_covariances`): no single noise level and no independence along
+    a track assumed."""
+    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, square_pixels=constrained,
+                 fix_principal_point=constrained)
+    cov_q, ssr, dof, robust_q = intrinsics_covariances(ba, xy, **flags)
+    names, cov, sigma, dof = _mapped(ba, cov_q, ssr, dof, flags)
+    A = _intrinsics_jacobian(ba, flags)
+    return names, cov, sigma, dof, A @ robust_q @ A.T
+
+
+def _intrinsics_jacobian(ba, flags: dict) -> np.ndarray:
+    """d (fx, fy, cx, cy[, skew][, k1][, k2]) / d q of :func:`sfmcal.bundle.intrinsics_map` at ``ba``."""
+    _, A, _ = intrinsics_map(np.asarray(ba.K, float), float(ba.k1), refine_skew=flags["refine_skew"],
+                             refine_k1=flags["refine_k1"], square_pixels=flags["square_pixels"],
+                             fix_principal_point=flags["fix_principal_point"], k2=float(ba.k2),
+                             refine_k2=flags["refine_k2"])
+    return A
+
+
+def _mapped(ba, cov_q: np.ndarray, ssr: float, dof: int, flags: dict) -> tuple[list[str], np.ndarray, float, int]:
+    """The returns of :func:`k_covariance` from ``intrinsics_covariance``'s (cov without sigma^2 over q,
+    ssr, dof) under ``flags``."""
+    names = ["fx", "fy", "cx", "cy"] + (["skew"] if flags["refine_skew"] else []) \
+        + (["k1"] if flags["refine_k1"] else []) + (["k2"] if flags["refine_k2"] else [])
     if dof <= 0 or not np.all(np.isfinite(cov_q)):
         return names, np.full((len(names), len(names)), np.nan), float("nan"), int(dof)
     s2 = ssr / dof
+    A = _intrinsics_jacobian(ba, flags)
     return names, A @ (s2 * cov_q) @ A.T, float(np.sqrt(s2)), int(dof)
-
-
-def k_covariance_robust(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
-                        refine_k2: bool = False, constrained: bool = False) -> np.ndarray:
-    """The cluster-robust (by 3D point) covariance of the entries of :func:`k_covariance`, in the same
-    order and pixels (:func:`sfmcal.metric.cluster_robust_intrinsics_covariance`): no single noise
-    level and no independence along a track assumed."""
-    cov_q = cluster_robust_intrinsics_covariance(ba, xy, refine_skew=refine_skew, refine_k1=refine_k1,
-                                                 refine_k2=refine_k2, square_pixels=constrained,
-                                                 fix_principal_point=constrained)
-    _, A, _ = intrinsics_map(np.asarray(ba.K, float), float(ba.k1), refine_skew=refine_skew, refine_k1=refine_k1,
-                             square_pixels=constrained, fix_principal_point=constrained, k2=float(ba.k2),
-                             refine_k2=refine_k2)
-    return A @ cov_q @ A.T
 
 
 def _sigmas(names: list[str], cov: np.ndarray, held: list[str]) -> dict:
@@ -101,8 +114,8 @@ def k_std_document(metric: MetricResult, tracks: Tracks, images: ImageSet, refin
     model = metric.reconstruction.camera_model
     f1, f2 = model in ("radial", "radial2"), model == "radial2"
     try:
-        names, cov, sigma, dof = k_covariance(ba, np.asarray(tracks.xy, float), refine_skew=refine_skew,
-                                              refine_k1=f1, refine_k2=f2, constrained=constrained)
+        names, cov, sigma, dof, cov_robust = k_covariances(ba, np.asarray(tracks.xy, float), refine_skew=refine_skew,
+                                                           refine_k1=f1, refine_k2=f2, constrained=constrained)
     except (ValueError, IndexError, np.linalg.LinAlgError):
         return None
     scale = tuple(images.scale)
@@ -119,21 +132,10 @@ def k_std_document(metric: MetricResult, tracks: Tracks, images: ImageSet, refin
               "adjustment, poses and points marginalised, W its observation weights (by keypoint size, see "
               "'noise'; none: all 1), sigma the residual standard deviation of a unit-weight observation; "
               "first order, assumes independent pixel errors"))
-    doc["robust"] = _robust_document(ba, tracks, names, held, scale, refine_skew, f1, f2, constrained)
+    doc["robust"] = {
+        **_sigmas(names, _to_original(names, cov_robust, scale), held),
+        "note": "1 sigma from the cluster sandwich over the 3D points (Liang & Zeger 1986): no single noise level "
+                "and no independence along a track assumed; larger than the sigmas above when the residuals are "
+                "heteroscedastic or correlated along tracks, a few tens of % low for a parameter few points "
+                "determine"}
     return doc
-
-
-def _robust_document(ba, tracks: Tracks, names: list[str], held: list[str], scale, refine_skew: bool, f1: bool,
-                     f2: bool, constrained: bool) -> dict | None:
-    """``K_std.robust``: the same 1 sigma from the cluster-robust covariance (:func:`k_covariance_robust`),
-    original px; None if it cannot be computed."""
-    try:
-        cov = k_covariance_robust(ba, np.asarray(tracks.xy, float), refine_skew=refine_skew, refine_k1=f1,
-                                  refine_k2=f2, constrained=constrained)
-    except (ValueError, IndexError, np.linalg.LinAlgError):
-        return None
-    return {**_sigmas(names, _to_original(names, cov, scale), held),
-            "note": "1 sigma from the cluster sandwich over the 3D points (Liang & Zeger 1986): no single noise level "
-                    "and no independence along a track assumed; larger than the sigmas above when the residuals are "
-                    "heteroscedastic or correlated along tracks, a few tens of % low for a parameter few points "
-                    "determine"}

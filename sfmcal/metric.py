@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -324,7 +325,7 @@ class ModelFit:
     (intrinsics, 6 per camera minus 7, 3 per point); dof = 2 observations - n_params;
     sigma2 = ssr / dof (px^2); k: (k1, k2); sigma_k: their standard deviations under independent errors
     of one level, ``sigma2 (J^T J)^-1`` (NaN if not refined); cov_k_robust: (2, 2) their cluster-robust
-    covariance (:func:`cluster_robust_k_covariance`; NaN where not refined)."""
+    covariance (:func:`intrinsics_covariances`, :func:`k_block`; NaN where not refined)."""
 
     name: str
     ba: BundleResult
@@ -451,11 +452,23 @@ def _camera_side_columns(pb: _CovarianceProblem) -> np.ndarray:
                           1)
 
 
-def _reduced_camera_system(pb: _CovarianceProblem, t: np.ndarray):
+class _Reduced(NamedTuple):
+    """S (ncs, ncs): the reduced camera system; nq: adjusted intrinsics; dof: the residual dof;
+    keep (nq + 6 nc,): the camera-side columns kept (:func:`_gauge_kept`); Vinv (npt, 3, 3): the
+    points' blocks inverted (pseudo-inverse)."""
+
+    S: np.ndarray
+    nq: int
+    dof: int
+    keep: np.ndarray
+    Vinv: np.ndarray
+
+
+def _reduced_camera_system(pb: _CovarianceProblem, t: np.ndarray) -> _Reduced:
     """The normal matrix of the camera side (intrinsics, then 6 per camera, the gauge columns of
     :func:`sfmcal.bundle.bundle_adjust` dropped: the first camera, the second's largest translation
     component, by t (n, 3)) with the points eliminated: ``S = U - W V^+ W^T`` (HZ §A6.3, Triggs et
-    al. §6.1). Returns S (ncs, ncs), nq, and the residual dof ``2 L - camera-side - 3 points``."""
+    al. §6.1), with the residual dof ``2 L - camera-side - 3 points``, the kept columns and V^+."""
     Jq, Jc, Jp, ci, pj, cams, slot, pslot, npt = pb.Jq, pb.Jc, pb.Jp, pb.ci, pb.pj, pb.cams, pb.slot, pb.pslot, pb.npt
     nq, nc, L = Jq.shape[2], len(cams), len(ci)
     ncs = nq + 6 * nc
@@ -477,7 +490,7 @@ def _reduced_camera_system(pb: _CovarianceProblem, t: np.ndarray):
         Vinv = np.linalg.pinv(V)
     S = U - (W @ sp.block_diag(list(Vinv), format="csr") @ W.T).toarray()
     dof = 2 * L - int(keep.sum()) - 3 * npt
-    return S, nq, dof
+    return _Reduced(S, nq, dof, keep, Vinv)
 
 
 def intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
@@ -490,12 +503,17 @@ def intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool
     xy: (n, m, 2) the tracks the BA saw. A weighted BA (``ba.weights``) is whitened by its weights:
     sigma^2 is then that of an observation of weight 1. Returns (cov without sigma^2 (nq, nq) over
     :func:`sfmcal.bundle.intrinsics_map`'s q, ssr px^2 (weighted), residual dof). NaN if singular."""
-    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, square_pixels=square_pixels,
-                 fix_principal_point=fix_principal_point)
+    pb, red, Sinv = _normal_system(ba, xy, dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2,
+                                                square_pixels=square_pixels, fix_principal_point=fix_principal_point))
+    return Sinv[:red.nq, :red.nq], float(np.sum(pb.r**2)), red.dof
+
+
+def _normal_system(ba: BundleResult, xy: np.ndarray, flags: dict) -> tuple[_CovarianceProblem, _Reduced, np.ndarray]:
+    """The linearised problem of ``ba`` over ``xy`` (n, m, 2) (:func:`_covariance_problem`, flags as
+    there), its reduced camera system and that system's inverse."""
     pb = _covariance_problem(ba, xy, flags)
-    S, nq, dof = _reduced_camera_system(pb, ba.t)
-    Sinv = _inverse(S)
-    return Sinv[:nq, :nq], float(np.sum(pb.r**2)), dof
+    red = _reduced_camera_system(pb, ba.t)
+    return pb, red, _inverse(red.S)
 
 
 def _inverse(S: np.ndarray) -> np.ndarray:
@@ -506,13 +524,13 @@ def _inverse(S: np.ndarray) -> np.ndarray:
         return np.full(S.shape, np.nan)
 
 
-def _influence_on_k(pb: _CovarianceProblem, Sinv: np.ndarray, keep: np.ndarray, nk: int) -> np.ndarray:
+def _influence_on_k(pb: _CovarianceProblem, Sinv: np.ndarray, red: _Reduced, nk: int) -> np.ndarray:
     """(L, nk): each observation's first-order influence on the last ``nk`` adjusted intrinsics (nk =
     nq: all of them), ``(H^-1 J_l^T r_l)_k`` with H = J^T J of the whitened problem: the
-    camera side from the rows of S^-1 (S: the reduced camera system, Sinv (ncs, ncs), keep
-    (nq + 6 nc,) its columns), the point side by back-substitution, ``-V_p^-1 W_p^T`` times those
-    rows (HZ §A6.3: the inverse of the partitioned normal matrix)."""
-    nq = pb.Jq.shape[2]
+    camera side from the rows of S^-1 (Sinv (ncs, ncs), the inverse of ``red.S`` over the columns
+    ``red.keep``), the point side by back-substitution, ``-V_p^-1 W_p^T`` times those rows (HZ
+    §A6.3: the inverse of the partitioned normal matrix)."""
+    nq, keep = pb.Jq.shape[2], red.keep
     Y = Sinv[:, nq - nk:nq]  # (ncs, nk): the camera side of H^-1's rows for k (the gauge drops no intrinsic)
     kept = np.cumsum(keep) - 1
     kept[~keep] = -1
@@ -523,46 +541,35 @@ def _influence_on_k(pb: _CovarianceProblem, Sinv: np.ndarray, keep: np.ndarray, 
     ps = pb.pslot[pb.pj]
     WtY = np.zeros((pb.npt, 3, nk))
     np.add.at(WtY, ps, np.einsum("lka,lkj->laj", pb.Jp, np.einsum("lki,lij->lkj", B, Yl)))
-    V = np.zeros((pb.npt, 3, 3))
-    np.add.at(V, ps, np.einsum("lki,lkj->lij", pb.Jp, pb.Jp))
-    with np.errstate(all="ignore"):
-        y_points = -np.linalg.pinv(V) @ WtY  # (npt, 3, nk)
+    y_points = -red.Vinv @ WtY  # (npt, 3, nk)
     return g + np.einsum("la,laj->lj", np.einsum("lka,lk->la", pb.Jp, pb.r), y_points[ps])
 
 
-def cluster_robust_intrinsics_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False,
-                                         refine_k1: bool = False, refine_k2: bool = False,
-                                         square_pixels: bool = False,
-                                         fix_principal_point: bool = False) -> np.ndarray:
-    """The covariance (nq, nq) of the adjusted intrinsics q of :func:`sfmcal.bundle.intrinsics_map` at
-    the BA's optimum, robust to errors that are heteroscedastic or correlated along a track: the
-    cluster sandwich ``C / (C - 1) sum_c G_c G_c^T`` over the C 3D points, G_c the summed influence
-    of point c's observations on q (:func:`_influence_on_k`; Huber 1967, White 1980, Liang & Zeger
-    1986). Unlike ``sigma^2 (J^T J)^-1`` (:func:`intrinsics_covariance`) it assumes neither one noise
-    level nor independent observations; it is biased low by a few tens of % for a parameter whose
-    leverage a few points carry. ba, xy (n, m, 2) and the flags as for :func:`intrinsics_covariance`.
-    All NaN if the normal matrix is singular."""
-    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, square_pixels=square_pixels,
-                 fix_principal_point=fix_principal_point)
-    pb = _covariance_problem(ba, xy, flags)
-    S, nq, _ = _reduced_camera_system(pb, ba.t)
-    g = _influence_on_k(pb, _inverse(S), _gauge_kept(nq, len(pb.cams), ba.t, pb.cams), nq)
-    G = np.zeros((pb.npt, nq))
-    np.add.at(G, pb.pslot[pb.pj], g)
-    return pb.npt / max(pb.npt - 1, 1) * (G.T @ G)
+def intrinsics_covariances(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
+                           refine_k2: bool = False, square_pixels: bool = False,
+                           fix_principal_point: bool = False) -> tuple[np.ndarray, float, int, np.ndarray]:
+    """:func:`intrinsics_covariance`'s ``(cov without sigma^2, ssr, dof)`` and, from the same reduced
+    system, the covariance (nq, nq) of the adjusted intrinsics q of
+    :func:`sfmcal.bundle.intrinsics_map` robust to errors that are heteroscedastic or correlated
+    along a track: the cluster sandwich ``C / (C - 1) sum_c G_c G_c^T`` over the C 3D points, G_c
+    the summed influence of point c's observations on q (:func:`_influence_on_k`; Huber 1967, White
+    1980, Liang & Zeger 1986). Unlike ``sigma^2 (J^T J)^-1`` it assumes neither one noise level nor
+    independent observations; it is biased low by a few tens of % for a parameter whose leverage a
+    few points carry. Arguments as for :func:`intrinsics_covariance`. All NaN if singular."""
+    pb, red, Sinv = _normal_system(ba, xy, dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2,
+                                                square_pixels=square_pixels, fix_principal_point=fix_principal_point))
+    G = np.zeros((pb.npt, red.nq))
+    np.add.at(G, pb.pslot[pb.pj], _influence_on_k(pb, Sinv, red, red.nq))
+    robust = pb.npt / max(pb.npt - 1, 1) * (G.T @ G)
+    return Sinv[:red.nq, :red.nq], float(np.sum(pb.r**2)), red.dof, robust
 
 
-def cluster_robust_k_covariance(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False,
-                                refine_k2: bool = False, square_pixels: bool = False,
-                                fix_principal_point: bool = False) -> np.ndarray:
-    """The cluster-robust covariance (:func:`cluster_robust_intrinsics_covariance`) of the distortion
-    coefficients of a BA that refined k1 (and k2 with ``refine_k2``): (2, 2) over (k1, k2), NaN in a
-    coefficient not refined."""
-    q = cluster_robust_intrinsics_covariance(ba, xy, refine_skew=refine_skew, refine_k1=True, refine_k2=refine_k2,
-                                             square_pixels=square_pixels, fix_principal_point=fix_principal_point)
+def k_block(cov_q: np.ndarray, refine_k2: bool) -> np.ndarray:
+    """The distortion coefficients' block of a covariance (nq, nq) over q of a BA that refined k1 (and
+    k2 with ``refine_k2``; they are q's last entries): (2, 2) over (k1, k2), NaN for k2 not refined."""
     nk = 2 if refine_k2 else 1
     cov = np.full((2, 2), np.nan)
-    cov[:nk, :nk] = q[-nk:, -nk:]
+    cov[:nk, :nk] = cov_q[-nk:, -nk:]
     return cov
 
 
@@ -585,18 +592,18 @@ def _fit_model(name: str, start: BundleResult, xs: np.ndarray, common: dict, con
     f1, f2 = CAMERA_MODELS[name]
     fit = bundle_adjust(start.K, start.R, start.t, start.points, xs, refine_k1=f1, refine_k2=f2,
                         k1=start.k1 if f1 else 0.0, k2=start.k2 if f2 else 0.0, loss="linear", **common)
-    cov, ssr, dof = intrinsics_covariance(fit, xs, refine_skew=common["refine_skew"], refine_k1=f1,
-                                          refine_k2=f2, square_pixels=constrained,
-                                          fix_principal_point=constrained)
+    flags = dict(refine_skew=common["refine_skew"], refine_k1=f1, refine_k2=f2, square_pixels=constrained,
+                 fix_principal_point=constrained)
+    if f1:  # the robust covariance of k from the same reduced system
+        cov, ssr, dof, cov_robust = intrinsics_covariances(fit, xs, **flags)
+    else:
+        cov, ssr, dof = intrinsics_covariance(fit, xs, **flags)
     s2 = ssr / dof if dof > 0 else float("nan")
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0) * s2)
     nk = int(f1) + int(f2)
     sk = (float(sd[len(sd) - nk]) if f1 else float("nan"), float(sd[-1]) if f2 else float("nan"))
     L = int(np.all(np.isfinite(xs), axis=-1).sum())
-    robust = np.full((2, 2), np.nan)
-    if f1:
-        robust = cluster_robust_k_covariance(fit, xs, refine_skew=common["refine_skew"], refine_k2=f2,
-                                             square_pixels=constrained, fix_principal_point=constrained)
+    robust = k_block(cov_robust, f2) if f1 else np.full((2, 2), np.nan)
     return ModelFit(name, fit, ssr, L, 2 * L - dof, dof, s2, (fit.k1, fit.k2), sk, robust)
 
 
@@ -648,7 +655,7 @@ def select_camera_model(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool =
     3. for a simpler model s and a more complex c that adds the coefficients k_a (d of them), under
        s (k_a = 0) both the likelihood ratio ``(SSR_s - SSR_c) / (SSR_c / dof_c)`` (Wilks; nested
        least squares, Seber & Wild §5.3) and the Wald statistic ``k_a^T Cov(k_a)^-1 k_a``, Cov the
-       cluster-robust covariance of c's fit (:func:`cluster_robust_k_covariance`), are chi-square with
+       cluster-robust covariance of c's fit (:func:`intrinsics_covariances`), are chi-square with
        d dof. The first assumes independent errors of one level — real residuals have neither, and
        it then rejects a true simpler model far more often than ``1 - level`` (docs/BENCHMARKS.md
        §6) —, the second assumes neither but its sandwich variance is biased low where a few points

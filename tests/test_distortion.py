@@ -112,7 +112,7 @@ def test_influence_on_k_equals_the_dense_normal_equations():
     eliminated (Schur complement and back-substitution), against the same product from the whole
     dense J^T J of a small problem (4 views, 30 points, k1 and k2 refined, noisy so r != 0). It is an
     identity at any parameters, so the two differ by rounding only: ~cond(H) eps relative."""
-    from sfmcal.metric import _covariance_problem, _gauge_kept, _influence_on_k, _reduced_camera_system
+    from sfmcal.metric import _covariance_problem, _influence_on_k, _reduced_camera_system
 
     rng = np.random.default_rng(5)
     s = random_scene(rng, 4, n_points=30, K=K_LENS, object_width=250)
@@ -121,10 +121,10 @@ def test_influence_on_k_equals_the_dense_normal_equations():
                       np.ones(xy.shape[:2], bool), k2=0.02)
     flags = dict(refine_skew=False, refine_k1=True, refine_k2=True, square_pixels=False, fix_principal_point=False)
     pb = _covariance_problem(ba, xy, flags)
-    S, nq, _ = _reduced_camera_system(pb, ba.t)
+    red = _reduced_camera_system(pb, ba.t)
+    S, nq, keep = red.S, red.nq, red.keep
     nc, L = len(pb.cams), len(pb.ci)
-    keep = _gauge_kept(nq, nc, ba.t, pb.cams)
-    g = _influence_on_k(pb, np.linalg.inv(0.5 * (S + S.T)), keep, 2)
+    g = _influence_on_k(pb, np.linalg.inv(0.5 * (S + S.T)), red, 2)
     # the dense problem: columns intrinsics, 6 per camera, 3 per point; the gauge columns dropped
     J = np.zeros((L, 2, nq + 6 * nc + 3 * pb.npt))
     rows = np.arange(L)
@@ -158,11 +158,10 @@ def test_robust_sigma_of_k_estimates_the_model_sigma_under_independent_noise():
         assert np.all((ratio > 0.6) & (ratio < 1.25)), (name, ratio)
     for t in sel.tests:
         assert t["statistic"] == min(t["likelihood_ratio"], t["wald_robust"])
-    from pipeline.uncertainty import k_covariance, k_covariance_robust
+    from pipeline.uncertainty import k_covariances
 
     f = sel.fits["radial"]  # K_std's robust sigmas, the same estimate for fx, fy, cx, cy, k1
-    names, cov, _, _ = k_covariance(f.ba, np.where(sel.inliers[..., None], xy, np.nan), refine_k1=True)
-    rob = k_covariance_robust(f.ba, np.where(sel.inliers[..., None], xy, np.nan), refine_k1=True)
+    names, cov, _, _, rob = k_covariances(f.ba, np.where(sel.inliers[..., None], xy, np.nan), refine_k1=True)
     ratio = np.sqrt(np.diag(rob) / np.diag(cov))
     assert names == ["fx", "fy", "cx", "cy", "k1"] and np.all((ratio > 0.6) & (ratio < 1.25)), ratio
 
