@@ -30,6 +30,16 @@ FTOL = 1e-7
 #: k1 absolute): 2e-3 px for 1000 px focal lengths (the reweighting then creeps on by ~5e-4 px
 #: per iteration for tens of iterations: measured on fountain-P11)
 K_XTOL = 1e-6
+#: the initial Marquardt damping (relative to the normal matrix's diagonal): from a guess, and from
+#: a state already near the optimum (the rerun after outlier removal, a reweighted rerun) — the
+#: two values Madsen, Nielsen & Tingleff (*Methods for Non-Linear Least Squares Problems*, 2004,
+#: §3.2) advise for a poor and a good starting point. Started near the optimum at 1e-3, the damping
+#: holds the steps along the ill-conditioned directions (focal length against depth) short until
+#: Nielsen's rule has shrunk it (at most 3x per step): ~6 extra iterations per rerun, measured on
+#: Herz-Jesus-P8's metric adjustments (11 -> 5-6 iterations after outlier removal, K the same
+#: to 1e-3 px).
+LAM0_GUESS = 1e-3
+LAM0_NEAR = 1e-6
 
 
 @dataclass
@@ -256,7 +266,7 @@ def _prepare(K, R, t, points, tracks, weights):
 
 
 def _adjust_round(tracks, W, slot, n_cams: int, vis, X, K, k, Rc, tc, flags: dict, loss: str, f_scale: float,
-                  max_nfev: int) -> _RoundResult:
+                  max_nfev: int, lam0: float = LAM0_GUESS) -> _RoundResult:
     """One LM adjustment (HZ §A6.3) of the observations ``vis`` (n, m) of tracks (n, m, 2) with
     weights W (n, m): intrinsics from K (3, 3) and k = (k1, k2), the registered views' poses Rc
     (c, 3, 3), tc (c, 3) (``slot`` (n,) their index), the observed points of X (m, 3).
@@ -283,7 +293,7 @@ def _adjust_round(tracks, W, slot, n_cams: int, vis, X, K, k, Rc, tc, flags: dic
     state0 = (q0, Rc, tc, X[pts])
     r0 = rnd.evaluate(state0, False)
     out = schur_lm(rnd.evaluate, rnd.update, state0, cslot, pslot, ni, 6, nc, len(pts), fixed=fixed,
-                   loss=loss, f_scale=f_scale, max_iterations=max_nfev, ftol=FTOL,
+                   loss=loss, f_scale=f_scale, max_iterations=max_nfev, ftol=FTOL, lam0=lam0,
                    global_scale=np.r_[[abs(K[0, 0]) + abs(K[1, 1])] * (ni - nk), [1.0] * nk],
                    global_xtol=K_XTOL)
     kv, Rs, ts, Xs = out.state
@@ -299,7 +309,7 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
                   square_pixels: bool = False, fix_principal_point: bool = False, fix_focal: bool = False,
                   loss: str = "linear", f_scale: float = 1.0, max_nfev: int = 100,
                   outlier_threshold: float | None = None, refine_k2: bool = False, k1: float = 0.0,
-                  k2: float = 0.0, weights: np.ndarray | None = None) -> BundleResult:
+                  k2: float = 0.0, weights: np.ndarray | None = None, lam0: float = LAM0_GUESS) -> BundleResult:
     """Metric BA with a shared K, by Levenberg–Marquardt with exact Schur-complement steps
     (:func:`sfmcal.lm.schur_lm`) and an analytic Jacobian.
 
@@ -318,6 +328,8 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     weight before the loss (a weighted least squares, HZ §A6.1: weight = sigma_ref / sigma of that
     observation, so residuals stay in pixels of an observation of noise sigma_ref and ``f_scale``,
     ``outlier_threshold`` keep their meaning). ``rms_before``/``rms_after`` are unweighted.
+    lam0: the initial damping, :data:`LAM0_GUESS` (default) or :data:`LAM0_NEAR` when the start is
+    an optimum of a nearby problem (the rerun after outlier removal always starts with LAM0_NEAR).
     Rotations are updated on the left, ``R <- exp([w]x) R``; the gauge (7 dof) is fixed by the
     first registered camera's pose and one translation component (the largest) of the second's.
     Raises NotEnoughDataError with fewer than 2 cameras or 10 observations.
@@ -327,14 +339,16 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, square_pixels=square_pixels,
                  fix_principal_point=fix_principal_point, fix_focal=fix_focal, refine_k2=refine_k2)
     lm = dict(loss=loss, f_scale=f_scale, max_nfev=max_nfev)
-    one = _adjust_round(tracks, W, slot, len(cams), inliers, X, K, (k1, k2), R[cams], t[cams], flags, **lm)
+    one = _adjust_round(tracks, W, slot, len(cams), inliers, X, K, (k1, k2), R[cams], t[cams], flags, **lm,
+                        lam0=lam0)
     rms0, its, last = one.rms_before, one.iterations, one
     if outlier_threshold is not None and np.any(one.err > outlier_threshold):
         # outlier removal: the observations above the threshold dropped, the adjustment run again
         out = one.err > outlier_threshold
         inliers[one.ci[out], one.pj[out]] = False
         X[one.pts] = one.X
-        last = _adjust_round(tracks, W, slot, len(cams), inliers, X, one.K, one.k, one.R, one.t, flags, **lm)
+        last = _adjust_round(tracks, W, slot, len(cams), inliers, X, one.K, one.k, one.R, one.t, flags, **lm,
+                             lam0=LAM0_NEAR)
         its += last.iterations
     R_out, t_out, X_out = R.copy(), t.copy(), X.copy()
     R_out[cams], t_out[cams] = last.R, last.t

@@ -285,3 +285,23 @@ def test_weighted_residual_variance_is_that_of_a_unit_weight_observation():
     # the unweighted residuals are those of the raw sigma_i, whose mean square is far above sigma_ref^2
     assert ssr_u / dof > 1.5 * sigma_ref**2
     assert np.all(np.diag(cov) > 0)
+
+
+def test_a_rerun_near_the_optimum_starts_with_less_damping_and_ends_at_the_same_k():
+    """The reweighted rerun of a converged adjustment (the metric stage's FGLS step) started with
+    LAM0_NEAR reaches the minimiser LAM0_GUESS reaches, in no more iterations. Each run stops when
+    its last step moves K by less than K_XTOL (fx + fy); LM converging linearly at a rate of 0.9 or
+    better leaves at most ten such steps to go, so the two stopping points agree to 2 x 10 K_XTOL
+    (fx + fy) (0.03 px here)."""
+    from sfmcal.bundle import K_XTOL, LAM0_GUESS, LAM0_NEAR
+
+    s, tracks, _, sigma = _heteroscedastic(2)
+    K0 = s.K * np.array([[1.03, 1, 1], [0, 0.98, 1], [0, 0, 1]])
+    first = bundle_adjust(K0, s.R, s.t, s.points, tracks, refine_skew=True, loss="huber", f_scale=1.0)
+    w = float(np.median(sigma)) / sigma
+    runs = {lam0: bundle_adjust(first.K, first.R, first.t, first.points, tracks, refine_skew=True, loss="huber",
+                                f_scale=1.0, weights=w, lam0=lam0) for lam0 in (LAM0_GUESS, LAM0_NEAR)}
+    guess, near = runs[LAM0_GUESS], runs[LAM0_NEAR]
+    assert guess.converged and near.converged
+    assert near.iterations <= guess.iterations
+    np.testing.assert_allclose(near.K, guess.K, atol=2 * 10 * K_XTOL * (s.K[0, 0] + s.K[1, 1]))
