@@ -35,7 +35,7 @@ from pipeline.log import get_logger
 from pipeline.parallel import task_rng
 from pipeline.projective import ProjectiveResult, reconstruct
 from pipeline.tracks import Tracks
-from sfmcal.bundle import BundleResult
+from sfmcal.bundle import LAM0_NEAR, BundleResult
 from sfmcal.calibrate import calibrate_cameras
 from sfmcal.distortion import distort_pixels, undistort_pixels
 from pipeline.errors import user_message
@@ -43,7 +43,7 @@ from sfmcal.errors import SfmcalError
 from sfmcal.linalg import rq3
 from sfmcal.results import CalibrationResult
 from sfmcal.metric import (CAMERA_MODELS, ModelSelection, intrinsics_covariances, k_block, metric_bundle,
-                           select_camera_model)
+                           reweighted_from, select_camera_model)
 
 log = get_logger("distortion")
 
@@ -174,14 +174,27 @@ def _without_outer_iteration(model: str, K0: np.ndarray, k0: tuple[float, float]
                              selection: ModelSelection, cal: CalibrationResult, proj: ProjectiveResult,
                              tracks: Tracks, images: ImageSet, config: LensSettings, refine_skew: bool,
                              skip: dict) -> LensResult:
-    """The final metric adjustment with ``model`` started from the self-calibration's affine image
-    (:func:`_below_the_noise` says why, ``skip``) and the model test's k0, in place of the outer
-    iteration."""
+    """The final metric adjustment with ``model`` in place of the outer iteration (:func:`_below_the_noise`
+    says why, ``skip``): K_self_calibration is the self-calibration's affine image, and the adjustment
+    from the model test's own fits, which are already adjustments of ``model`` on these tracks: for
+    the most complex model the test's robust fit over all the tracks is the adjustment
+    :func:`sfmcal.metric.metric_bundle` would reach, and only its reweighting remains
+    (:func:`sfmcal.metric.reweighted_from`); for a simpler one the adjustment starts from the test's
+    least-squares fit (K0 (3, 3), k0, its poses). Either way the long way from the self-calibration
+    (metric_bundle's first adjustment on the projective stage's tracks) is not travelled again."""
     f1, f2 = CAMERA_MODELS[model]
     cal2 = _affine_image(cal, np.asarray(skip["replaced_by_affine_map"], float))
-    ba, reg = metric_bundle(cal2.K, cal2.cameras, tracks.xy, refine_skew=refine_skew, refine_k1=f1, refine_k2=f2,
-                            subset=proj.selected, constrained=cal.constrained, sigma=proj.sigma,
-                            k_start=tuple(k0), scales=tracks.scale)
+    flags = dict(refine_skew=refine_skew, refine_k1=f1, refine_k2=f2, constrained=cal.constrained, sigma=proj.sigma)
+    top = selection.robust
+    if top is not None and model == next(reversed(selection.fits)):  # the test's robust fit is this model's
+        ba = reweighted_from(top, tracks.xy, scales=tracks.scale, **flags)
+        reg = np.all(np.isfinite(ba.R), axis=(1, 2)) & np.all(np.isfinite(ba.t), axis=1)
+    else:  # the test's least-squares fit of the model, on all the tracks, weighted as the test was
+        fit = selection.fits[model].ba
+        reg = np.all(np.isfinite(fit.R), axis=(1, 2)) & np.all(np.isfinite(fit.t), axis=1)
+        start = np.where(reg[:, None, None], K0 @ np.concatenate([fit.R, fit.t[:, :, None]], axis=2), np.nan)
+        ba, reg = metric_bundle(K0, start, tracks.xy, subset=None, k_start=tuple(k0), scales=tracks.scale,
+                                weights=selection.fits["pinhole"].ba.weights, lam0=LAM0_NEAR, **flags)
     log.info(f"lens: {model}, k1 {ba.k1:.5f}, k2 {ba.k2:.5f}; the straight rays are an affine map of the tracks to "
              f"{skip['non_affine_max_px']:.3f} px (< RMS {skip['reprojection_rms_px']:.2f} px): K_self_calibration "
              "mapped by it, the projective reconstruction and self-calibration not redone")

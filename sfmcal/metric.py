@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 import scipy.sparse as sp
 
-from sfmcal.bundle import (BundleResult, bundle_adjust, decompose_metric_cameras, intrinsics_map,
+from sfmcal.bundle import (LAM0_GUESS, LAM0_NEAR, BundleResult, bundle_adjust, decompose_metric_cameras, intrinsics_map,
                            project_with_jacobian)
 from sfmcal.distortion import undistort_pixels
 from sfmcal.errors import NotEnoughDataError
@@ -164,7 +164,8 @@ def reweight_by_scale(ba: BundleResult, xy: np.ndarray, scales: np.ndarray, **op
     for _ in range(NOISE_ITERATIONS):
         if noise is None:
             break
-        ba = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, k1=ba.k1, k2=ba.k2, weights=noise.weights(scales), **opts)
+        ba = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, k1=ba.k1, k2=ba.k2, weights=noise.weights(scales),
+                           lam0=LAM0_NEAR, **opts)
         new = scale_noise(ba, xy, scales)
         if new is None or len(new.sigma) != len(noise.sigma):
             break
@@ -253,11 +254,31 @@ def _reweighted_and_checked(ba: BundleResult, xy, scales, opts: dict) -> BundleR
     return ba
 
 
+def _options(refine_skew: bool, refine_k1: bool, refine_k2: bool, constrained: bool, sigma: float | None) -> dict:
+    """The :func:`bundle_adjust` options of the metric adjustments (Huber scale and outlier bound
+    widened by the tracks' sigma, :func:`robust_widening`; a critical motion's assumptions kept)."""
+    wider = robust_widening(sigma)
+    return dict(refine_skew=refine_skew and not constrained, refine_k1=refine_k1, refine_k2=refine_k2, loss="huber",
+                f_scale=HUBER_PX * wider, max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX * wider,
+                square_pixels=constrained, fix_principal_point=constrained)
+
+
+def reweighted_from(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
+                    refine_k2: bool = False, constrained: bool = False, sigma: float | None = None,
+                    scales: np.ndarray | None = None) -> BundleResult:
+    """Step 4 of :func:`metric_bundle` (the reweighting by keypoint scale, the points behind a camera
+    dropped) from ``ba``, an adjustment of the tracks xy (n, m, 2) already made with the options
+    :func:`metric_bundle` would use for these flags (:attr:`ModelSelection.robust`), in place of
+    steps 1-3 that would reach the same optimum again. scales: (n, m) or None. Returns the BundleResult."""
+    return _reweighted_and_checked(ba, xy, scales, _options(refine_skew, refine_k1, refine_k2, constrained, sigma))
+
+
 def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_skew: bool = False,
                   refine_k1: bool = False, subset: np.ndarray | None = None,
                   constrained: bool = False, sigma: float | None = None,
                   refine_k2: bool = False, k_start: tuple[float, float] = (0.0, 0.0),
-                  scales: np.ndarray | None = None) -> tuple[BundleResult, np.ndarray]:
+                  scales: np.ndarray | None = None, weights: np.ndarray | None = None,
+                  lam0: float = LAM0_GUESS) -> tuple[BundleResult, np.ndarray]:
     """Decompose, triangulate and bundle-adjust (steps 1-3 of the module docstring).
 
     K: (3, 3) self-calibration; cameras: (n, 3, 4) metric ``K [R | t]`` (NaN rows unregistered);
@@ -283,15 +304,17 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
     adjustment's residuals, iterated (:func:`reweight_by_scale`; HZ §A6.1: the ML estimate under
     heteroscedastic Gaussian noise);
     the returned BundleResult's ``weights`` hold them.
+    weights: (n, m) or None: the weights of a noise law estimated before on these tracks (the
+    ``weights`` of an earlier adjustment of them): the adjustment over all tracks is then weighted
+    by them, so the reweighting starts from a weighted fit (one step further along its iteration).
+    lam0: that adjustment's initial damping (:data:`sfmcal.bundle.LAM0_NEAR` when K and the
+    cameras are an optimum of these tracks already).
     Returns (BundleResult, reg (n,) bool).
     """
     if constrained:
         refine_skew = False
     reg, R, t, Kb = _decomposed_poses(K, cameras, refine_skew)
-    wider = robust_widening(sigma)
-    opts = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, loss="huber", f_scale=HUBER_PX * wider,
-                max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX * wider, square_pixels=constrained,
-                fix_principal_point=constrained)
+    opts = _options(refine_skew, refine_k1, refine_k2, constrained, sigma)
     k = tuple(float(v) for v in k_start)
     if subset is not None and 0 < len(subset) < xy.shape[1]:
         Kb, R, t, k = _adjust_on_subset(Kb, R, t, reg, xy, subset, k, opts)
@@ -301,7 +324,7 @@ def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_
         raise NotEnoughDataError("fewer than 10 points triangulate in front of the self-calibrated cameras; the "
                                  "calibration is wrong or the views overlap too little",
                                  remedy="more_overlapping_photographs")
-    ba = bundle_adjust(Kb, R, t, X, xy, k1=k[0], k2=k[1], **opts)
+    ba = bundle_adjust(Kb, R, t, X, xy, k1=k[0], k2=k[1], weights=weights, lam0=lam0, **opts)
     return _reweighted_and_checked(ba, xy, scales, opts), reg
 
 
@@ -351,13 +374,16 @@ class ModelSelection:
     dict per (simpler, more complex) pair: ``likelihood_ratio`` = (ssr_simple - ssr_complex) /
     sigma2_complex, ``wald_robust`` (the added coefficients against their cluster-robust covariance),
     ``statistic`` the smaller, ``dof`` (added parameters), ``threshold`` (chi-square quantile at
-    ``level``), ``rejected``; inliers: (n, m) the common observations (those of the robust radial2 fit)."""
+    ``level``), ``rejected``; inliers: (n, m) the common observations (those of the robust radial2 fit);
+    robust: that robust fit of the most complex model over all the tracks (None when not kept), the
+    adjustment :func:`metric_bundle` makes of that model before its reweighting."""
 
     chosen: str
     fits: dict
     tests: list
     level: float
     inliers: np.ndarray
+    robust: BundleResult | None = None
 
     def summary(self) -> dict:
         """JSON-ready figures of the test: per model SSR, dof, sigma, k, sigma_k (independent errors) and
@@ -579,7 +605,8 @@ def _common_observations(ba: BundleResult, xy: np.ndarray, top: str, common: dic
     BundleResult, inl (n, m) and xs (n, m, 2) the tracks there (NaN elsewhere)."""
     k1f, k2f = CAMERA_MODELS[top]
     robust = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, refine_k1=k1f, refine_k2=k2f, k1=ba.k1, k2=ba.k2,
-                           loss="huber", f_scale=HUBER_PX * wider, outlier_threshold=OUTLIER_PX * wider, **common)
+                           loss="huber", f_scale=HUBER_PX * wider, outlier_threshold=OUTLIER_PX * wider,
+                           lam0=LAM0_NEAR, **common)
     inl = robust.inliers & np.all(np.isfinite(robust.points), axis=1)[None, :]
     inl &= (inl.sum(axis=0) >= 2)[None, :]
     xs = np.where(inl[..., None], xy, np.nan)
@@ -591,7 +618,8 @@ def _fit_model(name: str, start: BundleResult, xs: np.ndarray, common: dict, con
     (n, m, 2) from ``start``, its SSR, dof and k's standard deviations (:func:`intrinsics_covariance`)."""
     f1, f2 = CAMERA_MODELS[name]
     fit = bundle_adjust(start.K, start.R, start.t, start.points, xs, refine_k1=f1, refine_k2=f2,
-                        k1=start.k1 if f1 else 0.0, k2=start.k2 if f2 else 0.0, loss="linear", **common)
+                        k1=start.k1 if f1 else 0.0, k2=start.k2 if f2 else 0.0, loss="linear", lam0=LAM0_NEAR,
+                        **common)
     flags = dict(refine_skew=common["refine_skew"], refine_k1=f1, refine_k2=f2, square_pixels=constrained,
                  fix_principal_point=constrained)
     if f1:  # the robust covariance of k from the same reduced system
@@ -681,4 +709,4 @@ def select_camera_model(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool =
     log.info("camera model: " + "; ".join(f"{t['simple']} vs {t['complex']}: {t['statistic']:.1f} "
                                           f"({'rejected' if t['rejected'] else 'kept'} at {t['threshold']:.2f})"
                                           for t in tests) + f" -> {chosen}")
-    return ModelSelection(chosen, fits, tests, level, inl)
+    return ModelSelection(chosen, fits, tests, level, inl, robust)

@@ -306,3 +306,30 @@ def test_outer_iteration_replaced_by_the_affine_map_only_below_the_noise():
     R2 = np.linalg.solve(K2, mapped.cameras[:, :, :3])
     np.testing.assert_allclose(np.einsum("nij,nkj->nik", R2, R2), np.broadcast_to(np.eye(3), (3, 3, 3)), atol=1e-12)
     assert np.allclose(np.linalg.det(R2), 1.0)
+
+
+def test_the_model_tests_robust_fit_is_the_adjustment_metric_bundle_reaches():
+    """On the affine path the final adjustment of the most complex model is the model test's robust
+    fit reweighted (:func:`reweighted_from`), not metric_bundle again from the self-calibration: both
+    are the Huber adjustment of all the tracks with the same options, then the same reweighting by
+    the keypoint sizes, so they end at the same estimate to within the reweighting's stopping rule
+    (the noise law moves by < NOISE_RTOL): a tenth of K's own standard deviation."""
+    from sfmcal.metric import intrinsics_covariance, reweighted_from
+
+    s, xy = _lens_scene(1, -0.006)
+    rng = np.random.default_rng(7)
+    scales = np.exp(rng.uniform(np.log(1.8), np.log(16.0), xy.shape[:2]))
+    xy = xy + rng.normal(size=xy.shape) * (0.03 * scales)[..., None]  # noise growing with the size
+    opts = dict(sigma=NOISE_PX, scales=scales)
+    ba, _ = metric_bundle(K_LENS, s.cameras, xy, **opts)
+    sel = select_camera_model(ba, xy, sigma=NOISE_PX)
+    assert sel.robust is not None and sel.robust.weights is ba.weights
+    flags = dict(refine_k1=True, refine_k2=True)
+    via = reweighted_from(sel.robust, xy, **flags, **opts)
+    direct, _ = metric_bundle(K_LENS, s.cameras, xy, **flags, **opts)
+    assert via.weights is not None and not np.array_equal(via.weights, ba.weights)  # reweighted
+    cov, ssr, dof = intrinsics_covariance(direct, xy, **flags)
+    sd = np.sqrt(np.diag(cov) * ssr / dof)  # fx, fy, cx, cy, k1, k2
+    got = np.array([via.K[0, 0], via.K[1, 1], via.K[0, 2], via.K[1, 2], via.k1, via.k2])
+    ref = np.array([direct.K[0, 0], direct.K[1, 1], direct.K[0, 2], direct.K[1, 2], direct.k1, direct.k2])
+    assert np.all(np.abs(got - ref) < 0.1 * sd), (got - ref) / sd
