@@ -145,15 +145,23 @@ def sampson_residual(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndar
 
     HZ Eq. 11.9 (its square is the Sampson error). F: (..., 3, 3); x_a, x_b: (N, 2) -> (..., N) px.
     """
-    ua = homogeneous(x_a)
-    ub = homogeneous(x_b)
+    _, _, num, den = sampson_parts(F, homogeneous(x_a), homogeneous(x_b))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return num / np.sqrt(den)
+
+
+def sampson_parts(F: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> tuple:
+    """The pieces of :func:`sampson_residual` from homogeneous pixels ua, ub (N, 3): the epipolar
+    lines ``F x_a`` (..., N, 3) and ``F^T x_b``, the algebraic error ``x_b^T F x_a`` (..., N) and
+    the squared gradient norm (the denominator of HZ Eq. 11.9), for callers that evaluate many
+    F on one point set (the constrained fits of :mod:`sfmcal.motion`) or reuse them for the
+    Jacobian. -> (Fa, Fb, num, den)"""
     # matmul, not einsum: ~4x faster over RANSAC's batches of hypotheses
     Fa = ua @ np.swapaxes(F, -1, -2)  # (..., N, 3) epipolar lines in B
     Fb = ub @ F  # lines in A
     num = np.sum(Fa * ub, axis=-1)
     den = Fa[..., 0] ** 2 + Fa[..., 1] ** 2 + Fb[..., 0] ** 2 + Fb[..., 1] ** 2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return num / np.sqrt(den)
+    return Fa, Fb, num, den
 
 
 def sampson_distance(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:

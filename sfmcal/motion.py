@@ -47,10 +47,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import leastsq
 
 from sfmcal.epipolar import normalizing_transform as _isotropic_transform, sampson_distance, \
-    sampson_residual, transfer_distance
+    sampson_parts, transfer_distance
 from sfmcal.linalg import frobenius_normalize, homogeneous, left_null_vector, normalize, \
     rotation_about_axis, skew, unskew
 
@@ -205,40 +205,42 @@ def _common_transform(x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
 
 
 def _translation_F(p: np.ndarray) -> np.ndarray:
-    """Pure translation: ``F = [e]_x`` with p = e (3,) (HZ Eq. 9.7). -> (3, 3)"""
+    """Pure translation: ``F = [e]_x`` with p = e (..., 3) (HZ Eq. 9.7). -> (..., 3, 3)"""
     return skew(p)
 
 
 def _transfocal_F(p: np.ndarray, U0: np.ndarray) -> np.ndarray:
     """Transfocal: ``F = U [[A, 0], [0, 0]] U^T`` with U = U0 exp([w]_x) orthogonal; the third
-    column of U is the common epipole e, so F e = 0 and e^T F = 0. p = (w (3), A (4)) -> (3, 3)"""
-    U = U0 @ rotation_about_axis(p[:3], np.linalg.norm(p[:3]))
-    B = np.zeros((3, 3))
-    B[:2, :2] = p[3:7].reshape(2, 2)
-    return U @ B @ U.T
+    column of U is the common epipole e, so F e = 0 and e^T F = 0. p = (w (3), A (4)), (..., 7)
+    -> (..., 3, 3) (one parameter vector or a stack of them, the same values either way)."""
+    w = p[..., :3]
+    U = U0 @ rotation_about_axis(w, np.sqrt(np.sum(w * w, axis=-1)))
+    B = np.zeros(p.shape[:-1] + (3, 3))
+    B[..., :2, :2] = p[..., 3:7].reshape(p.shape[:-1] + (2, 2))
+    return U @ B @ np.swapaxes(U, -1, -2)
 
 
 def _turntable_F(p: np.ndarray) -> np.ndarray:
-    """Turntable: ``F = (p q^T + q p^T)/2 + [p x b]_x`` with p = (p, q, b) (9,). -> (3, 3)
+    """Turntable: ``F = (p q^T + q p^T)/2 + [p x b]_x`` with p = (p, q, b), (..., 9). -> (..., 3, 3)
 
     Any rank-2 indefinite symmetric part is ``sym(p q^T)`` (a real line pair: the seed's Eq. 14,
     ``l13 l12^T + l12 l13^T``; HZ §9.3.2's ``l_s l_h^T + l_h l_s^T``), so det F^S = 0; and
     ``det(S + [a]_x) = det S + a^T S a = (a.p)(a.q)`` for such S, so a = p x b keeps det F = 0.
     """
-    u, v, b = p[0:3], p[3:6], p[6:9]
-    a = np.array([u[1] * b[2] - u[2] * b[1], u[2] * b[0] - u[0] * b[2], u[0] * b[1] - u[1] * b[0]])  # u x b
-    return 0.5 * (np.outer(u, v) + np.outer(v, u)) + skew(a)
+    u, v, b = p[..., 0:3], p[..., 3:6], p[..., 6:9]
+    a = np.stack([u[..., 1] * b[..., 2] - u[..., 2] * b[..., 1], u[..., 2] * b[..., 0] - u[..., 0] * b[..., 2],
+                  u[..., 0] * b[..., 1] - u[..., 1] * b[..., 0]], axis=-1)  # u x b
+    uv = u[..., :, None] * v[..., None, :]
+    return 0.5 * (uv + np.swapaxes(uv, -1, -2)) + skew(a)
 
 
-def _sampson_jacobian(F: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> np.ndarray:
+def _sampson_jacobian(parts: tuple, ua: np.ndarray, ub: np.ndarray) -> np.ndarray:
     """d r_i / d F of the signed Sampson residuals ``r = x_b^T F x_a / sqrt(den)`` (HZ Eq. 11.9).
 
-    F: (3, 3); ua, ub: (N, 3) homogeneous pixels -> (N, 9), row-major F.
+    parts: :func:`sfmcal.epipolar.sampson_parts` of F (3, 3) on ua, ub (N, 3) homogeneous
+    pixels (the residual at the same F computed them) -> (N, 9), row-major F.
     """
-    Fa = ua @ F.T  # (N, 3)
-    Fb = ub @ F
-    num = np.sum(Fa * ub, axis=1)
-    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Fb[:, 0] ** 2 + Fb[:, 1] ** 2
+    Fa, Fb, num, den = parts
     # d den / d F_jk = 2 (F x_a)_j x_a,k [j < 2] + 2 (F^T x_b)_k x_b,j [k < 2]
     ga = np.zeros_like(Fa)
     ga[:, :2] = Fa[:, :2]
@@ -250,28 +252,65 @@ def _sampson_jacobian(F: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> np.ndarr
     return J.reshape(len(ua), 9)
 
 
+#: the stopping tolerances of the constrained fits: scipy ``least_squares(method="lm")``'s defaults
+#: (ftol = xtol = gtol = 1e-8, at most 100 evaluations per parameter, step bound factor 100,
+#: scaling by the Jacobian's column norms), handed to MINPACK's lmder directly
+LM_TOLERANCE = 1e-8
+
+
+_FLOAT_MAX = float(np.finfo(float).max)
+
+
+def _finite(x: np.ndarray, nan: float) -> np.ndarray:
+    """``np.nan_to_num(x, nan=nan)`` (infinities to the largest finite floats) in two array
+    operations instead of its dozen (it was a fifth of the fits' time). -> a new array"""
+    x = np.clip(x, -_FLOAT_MAX, _FLOAT_MAX)
+    x[np.isnan(x)] = nan
+    return x
+
+
 def _fit(model, p0: np.ndarray, T: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
     """Sampson least squares (HZ §11.4.3) of ``F = T^T model(p) T`` in pixels; -> F (3, 3), ||F|| = 1.
 
-    Levenberg-Marquardt with the Jacobian ``dr/dF dF/dp``: dr/dF analytic
-    (:func:`_sampson_jacobian`), dF/dp by forward differences of the (cheap) parametrisation.
+    Levenberg-Marquardt (MINPACK lmder, Moré 1978) with the Jacobian ``dr/dF dF/dp``: dr/dF
+    analytic (:func:`_sampson_jacobian`), dF/dp by forward differences of the (cheap)
+    parametrisation, evaluated on all the shifted parameter vectors at once. lmder is called
+    through ``leastsq`` with ``least_squares(method="lm")``'s default tolerances
+    (:data:`LM_TOLERANCE`), without least_squares' wrappers and its extra Jacobian at the
+    solution; the residual's pieces at a point are kept for the Jacobian there. Together half
+    the fits' time (templeRing's 279 fits: 2.5 -> 1.1 s CPU). The minimum is least_squares'
+    to its ftol (``tests/test_motion_selection.py``), not bit for bit: least_squares' own result
+    varied at ~1e-6 between calls on copies of the same data; this one does not.
     """
     ua, ub = homogeneous(x_a), homogeneous(x_b)
     scale = np.linalg.norm(model(p0))
+    unit = np.eye(len(p0))
+    last: dict = {}
 
     def F_of(p):
         return T.T @ (model(p) / scale) @ T
 
+    def at(p):
+        """(F, sampson_parts) at p, computed once per point."""
+        key = p.tobytes()
+        if last.get("key") != key:
+            F = F_of(p)
+            last.update(key=key, F=F, parts=sampson_parts(F, ua, ub))
+        return last["F"], last["parts"]
+
     def residuals(p):
-        return np.nan_to_num(sampson_residual(F_of(p), x_a, x_b), nan=1e6)
+        _, (_, _, num, den) = at(p)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return _finite(num / np.sqrt(den), 1e6)
 
     def jacobian(p):
-        F0, h = F_of(p), 1e-7 * max(1.0, float(np.linalg.norm(p)))
-        dF = np.stack([(F_of(p + h * np.eye(len(p))[k]) - F0).ravel() / h for k in range(len(p))], axis=1)
-        return np.nan_to_num(_sampson_jacobian(F0, ua, ub) @ dF)
+        (F0, parts), h = at(p), 1e-7 * max(1.0, float(np.linalg.norm(p)))
+        dF = ((F_of(p + h * unit) - F0).reshape(len(p), 9) / h).T  # forward differences, all at once
+        return _finite(_sampson_jacobian(parts, ua, ub) @ dF, 0.0)
 
-    r = least_squares(residuals, p0, jac=jacobian, method="lm")
-    return frobenius_normalize(F_of(r.x))
+    x = leastsq(residuals, np.array(p0, float), Dfun=jacobian, full_output=True, ftol=LM_TOLERANCE,
+                xtol=LM_TOLERANCE, gtol=LM_TOLERANCE, maxfev=100 * len(p0), factor=100.0)[0]
+    return frobenius_normalize(F_of(x))
 
 
 def fit_constrained_fundamental(motion_class: str, x_a: np.ndarray, x_b: np.ndarray,

@@ -146,6 +146,77 @@ def test_pure_translation_at_one_pixel_is_pure_translation():
         assert min(sel.gric, key=sel.gric.get) == "pure translation"
 
 
+@pytest.mark.parametrize("cls", SPECIAL_F)
+def test_forward_differences_of_a_stack_equal_the_one_at_a_time_ones(cls):
+    """The constrained fits' dF/dp evaluates the parametrisation on all the shifted parameter
+    vectors at once (``_fit``); every model gives, bit for bit, the matrices it gives one vector
+    at a time (the loop it replaced), so the Jacobians, and the fits, are the loop's."""
+    from sfmcal.motion import _transfocal_F, _translation_F, _turntable_F
+
+    rng = np.random.default_rng(5)
+    U0 = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    model, n = {"pure translation": (_translation_F, 3), "transfocal": (lambda p: _transfocal_F(p, U0), 7),
+                "turntable": (_turntable_F, 9)}[cls]
+    for _ in range(50):
+        p = rng.normal(size=n) * rng.uniform(0.01, 10.0)
+        P = p + 1e-7 * max(1.0, float(np.linalg.norm(p))) * np.eye(n)
+        assert np.array_equal(model(P), np.stack([model(q) for q in P]))
+
+
+def test_finite_is_nan_to_num():
+    """``_finite`` (the fits' residual guard) equals np.nan_to_num bit for bit, infinities included."""
+    from sfmcal.motion import _finite
+
+    x = np.array([1.5, -0.0, np.nan, np.inf, -np.inf, 1e308, -3e-310, np.nan])
+    for nan in (0.0, 1e6):
+        got, want = _finite(x, nan), np.nan_to_num(x, nan=nan)
+        assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))
+    assert np.isnan(x[2])  # the input is not modified
+
+
+@pytest.mark.parametrize("cls", SPECIAL_F)
+def test_constrained_fit_reaches_the_least_squares_minimum(cls):
+    """``_fit`` hands MINPACK's lmder the least_squares(method="lm") settings (sfmcal.motion.LM_TOLERANCE)
+    through leastsq; on noisy pairs of the class (and of a general motion) it reaches the same minimum as
+    least_squares itself from the same start with the same Jacobian (F to 1e-6, the cost to 1e-8
+    relative, its ftol; they are not bit-identical: least_squares' own result varies at ~1e-6 between
+    calls on copies of the data, measured on templeRing's pairs; leastsq's does not)."""
+    from scipy.optimize import least_squares
+
+    import sfmcal.motion as motion
+    from sfmcal.epipolar import sampson_parts, sampson_residual
+    from sfmcal.linalg import frobenius_normalize, homogeneous
+
+    def reference_fit(model, p0, T, x_a, x_b):  # the fit as it was: least_squares, one F_of per column
+        ua, ub = homogeneous(x_a), homogeneous(x_b)
+        scale = np.linalg.norm(model(p0))
+        F_of = lambda p: T.T @ (model(p) / scale) @ T  # noqa: E731
+
+        def jacobian(p):
+            F0, h = F_of(p), 1e-7 * max(1.0, float(np.linalg.norm(p)))
+            dF = np.stack([(F_of(p + h * np.eye(len(p))[k]) - F0).ravel() / h for k in range(len(p))], axis=1)
+            return np.nan_to_num(motion._sampson_jacobian(sampson_parts(F0, ua, ub), ua, ub) @ dF)
+
+        r = least_squares(lambda p: np.nan_to_num(sampson_residual(F_of(p), x_a, x_b), nan=1e6), p0,
+                          jac=jacobian, method="lm")
+        return frobenius_normalize(F_of(r.x))
+
+    rng = np.random.default_rng(21)
+    for truth in (cls, "general"):
+        for _ in range(4):
+            xa, xb = camera_pair(rng, truth, K).project(0.7, rng)
+            F = refine_fundamental(normalized_eight_point(xa, xb), xa, xb)
+            got = fit_constrained_fundamental(cls, xa, xb, F0=F)
+            fit, motion._fit = motion._fit, reference_fit
+            try:
+                want = fit_constrained_fundamental(cls, xa, xb, F0=F)
+            finally:
+                motion._fit = fit
+            sign = np.sign(np.sum(got * want))
+            cost = [np.sum(sampson_distance(G, xa, xb) ** 2) for G in (got, want)]
+            assert np.max(np.abs(got - sign * want)) < 1e-6 and abs(cost[0] - cost[1]) <= 1e-8 * cost[1], (truth, cost)
+
+
 def test_select_motion_class_arguments():
     x = np.zeros((20, 2))
     with pytest.raises(ValueError):
