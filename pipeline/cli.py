@@ -145,10 +145,11 @@ def cli() -> None:
                    "(sequential, cyclic), each with its 10 most similar by a vocabulary of the set's own "
                    "SIFT descriptors (retrieval, for unordered collections); auto: exhaustive up to 30 "
                    "images, retrieval beyond.")
-@click.option("--pair-streams", is_flag=True,
-              help="Give each image pair's two-view RANSAC a random stream of its own, so the two-view stage "
-                   "runs on the workers (--workers, --scheduler) too. It draws other samples than the default "
-                   "single stream: K differs slightly (0.04 px on sample_images).")
+@click.option("--pair-streams/--single-stream", "pair_streams", default=True, show_default=True,
+              help="--pair-streams (default): each image pair's two-view RANSAC draws from a random stream of "
+                   "its own, so the pairs run on the workers (--workers, --scheduler) and none depends on "
+                   "another. --single-stream: one stream for all pairs in order, in this process, as versions "
+                   "before issue 14 did (other samples: K differs slightly).")
 @click.option("--profile", "profile_path", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Write a cProfile (pstats) file of the run to this path (this process only: use "
                    "--workers 1 to see the per-image and per-pair work in it).")

@@ -81,10 +81,11 @@ class PipelineConfig:
     ``window`` most similar by a vocabulary of the set's own descriptors, for an unordered
     collection: :func:`pipeline.matching.retrieval_pairs`), "auto" (default): exhaustive up to
     ``exhaustive_max`` images, retrieval beyond.
-    pair_streams: give each image pair's two-view RANSAC a random stream of its own, so the
-    two-view stage runs as tasks on the executor too; off by default because it draws other
-    samples than the single stream of earlier versions (K on sample_images moves by 0.04 px):
-    :func:`pipeline.two_view.estimate_two_view`.
+    pair_streams: each image pair's two-view RANSAC draws from a random stream of its own (default),
+    so a pair's geometry does not depend on the other pairs, their order or the engine, and the
+    two-view stage runs as tasks on the executor; False (``--single-stream``): one stream for
+    all pairs in pair order, in this process, as before issue 14 (other samples, so a slightly
+    different K): :func:`pipeline.two_view.estimate_two_view`.
     """
 
     max_size: int = images_mod.DEFAULT_MAX_SIZE
@@ -106,7 +107,7 @@ class PipelineConfig:
     undistort: bool = False
     workers: int = 1
     scheduler: str | None = None
-    pair_streams: bool = False
+    pair_streams: bool = True
     pairs: str = "auto"
 
     def __post_init__(self) -> None:

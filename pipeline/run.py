@@ -83,11 +83,12 @@ def matching_stage(ctx: Context) -> None:
 
 
 def two_view_stage(ctx: Context) -> None:
-    """F or H per matched pair, with its motion class; cached as ``cache/two_view.*``."""
-    streams = ctx.config.pair_streams
+    """F or H per matched pair, with its motion class; cached as ``cache/two_view.*`` (the streams
+    in the key: a single-stream product is not a per-pair one)."""
+    streams = bool(ctx.config.pair_streams)
     ctx.two_view = two_view.two_view_geometry(
         ctx.features, ctx.matches, ctx.images, streams,
-        ctx.cache("two_view", {"pair_streams": True} if streams else {}), ctx.stage_rng("two_view"), ctx.map)
+        ctx.cache("two_view", {"pair_streams": streams}), ctx.stage_rng("two_view"), ctx.map)
 
 
 def tracks_stage(ctx: Context) -> None:

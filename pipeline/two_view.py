@@ -173,18 +173,19 @@ def _pair_task(shared, item):
 
 def estimate_two_view(keypoints: list, matches: dict, rng: np.random.Generator, image_size,
                       images: np.ndarray | None = None, names: list | None = None,
-                      threshold: float = F_THRESHOLD_PX, mapper=None, per_pair: bool = False) -> dict:
+                      threshold: float = F_THRESHOLD_PX, mapper=None, per_pair: bool = True) -> dict:
     """Run :func:`estimate_pair` on every pair of ``matches``.
 
     keypoints: one (N_i, 2) array per image; matches: ``{(i, j): (K, 2) int64}``; images: the
     image indices to use (default all).
-    per_pair False (default): the pairs run one after the other here, drawing from ``rng`` in
-    turn (each pair's draws depend on how many the pairs before it took, so they cannot be
-    farmed out); True: ``rng`` draws one base seed and each pair has a stream of its own
-    (:func:`pair_rng`), so the pairs are independent tasks and run by ``mapper(fn, items,
-    shared=, stage=)`` (:meth:`pipeline.run.Context.map`, any engine of :mod:`pipeline.parallel`)
-    with the same result on every engine. The two modes draw different RANSAC samples (measured on
-    sample_images: K moves by 0.04 px; docs/BENCHMARKS.md, "Speed and distribution").
+    per_pair True (default): ``rng`` draws one base seed and each pair has a stream of its own
+    (:func:`pair_rng`), so a pair's result does not depend on the other pairs, their order or
+    where it ran: the pairs are independent tasks, run by ``mapper(fn, items, shared=, stage=)``
+    (:meth:`pipeline.run.Context.map`, any engine of :mod:`pipeline.parallel`; a loop here without
+    one); False (``--single-stream``, the behaviour before issue 14): the pairs run one after the
+    other here, drawing from ``rng`` in turn (each pair's draws depend on how many the pairs
+    before it took). The two modes draw different RANSAC samples, so K differs within its noise
+    (docs/BENCHMARKS.md, "Per-pair streams by default").
     Returns ``{(i, j): PairGeometry}`` (dropped pairs left out).
     """
     use = None if images is None else set(int(k) for k in images)
@@ -251,8 +252,8 @@ class TwoViewResult:
 def two_view_geometry(features: list[Features], matches: Matches, images: ImageSet, pair_streams: bool,
                       cache: StageCache, rng: np.random.Generator, mapper: Mapper) -> TwoViewResult:
     """The two-view stage: :func:`estimate_two_view` on the pairs of ``matches`` between its connected
-    images (from ``cache`` when it holds them), RANSAC drawing from ``rng`` (``pair_streams``: one
-    stream per pair, the pairs as tasks on ``mapper``). Raises DegenerateError (exit 6) when no pair
+    images (from ``cache`` when it holds them), RANSAC drawing from ``rng`` (``pair_streams``, the
+    default: one stream per pair, the pairs as tasks on ``mapper``; else one stream in pair order). Raises DegenerateError (exit 6) when no pair
     has an F (:func:`check_not_degenerate`)."""
     result = cache.fetch(lambda: TwoViewResult(estimate_two_view(
         [f.keypoints for f in features], matches.matches, rng, images.size, images=matches.connected,

@@ -139,3 +139,32 @@ def test_scheduler_unreachable_is_a_usage_error(tmp_path, capsys, monkeypatch):
         main(["run", str(SAMPLE), "-o", str(tmp_path / "o"), "-q", "--scheduler", "tcp://127.0.0.1:9"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "dask scheduler" in err and len(err.strip().splitlines()) == 1
+
+
+def test_two_view_pairs_do_not_depend_on_each_other_by_default():
+    """Per-pair streams are the default (``PipelineConfig().pair_streams``, ``estimate_two_view``):
+    each pair's geometry is the same bit for bit whatever other pairs run, in which order, in this
+    process or on a pool of two, so the stage's result depends on neither the pair order nor the
+    worker count. (The GRIC values of the constrained classes, which decide nothing but the
+    reported class, vary at ~1e-7 relative between two calls on the same data, in one process
+    too: compared to 1e-6.)"""
+    from test_ring_linking import SIZE, ring_inputs
+
+    from pipeline.two_view import estimate_two_view
+
+    assert PipelineConfig().pair_streams
+    feats, matches = ring_inputs(3, n_points=300)
+    keys = sorted(matches)[:6]
+    kp = [f.keypoints for f in feats]
+    every = estimate_two_view(kp, {k: matches[k] for k in keys}, np.random.default_rng(0), SIZE)
+    some = estimate_two_view(kp, {k: matches[k] for k in keys[:1:-1]}, np.random.default_rng(0), SIZE,
+                             mapper=LocalPoolExecutor(2).map)
+    assert len(every) == 6 and sorted(some) == keys[2:]
+    for k, g in some.items():
+        h = every[k]
+        for name in ("F", "H", "inliers", "model", "motion_class", "gric_F", "gric_H", "sigma"):
+            a, b = getattr(g, name), getattr(h, name)
+            same = a == b if isinstance(a, str) else np.array_equal(a, b, equal_nan=np.asarray(a).dtype.kind == "f")
+            assert same, (k, name)
+        assert g.class_gric.keys() == h.class_gric.keys()
+        assert all(np.isclose(g.class_gric[c], h.class_gric[c], rtol=1e-6, atol=0) for c in g.class_gric), k
