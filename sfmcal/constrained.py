@@ -98,10 +98,37 @@ def constrained_costs(cameras_n: np.ndarray, pairs, a: np.ndarray, f: np.ndarray
     return np.where(np.isfinite(c), c, np.inf)
 
 
+def infinite_homography_entries(cameras_n: np.ndarray, a: np.ndarray, pairs) -> list:
+    """:func:`sfmcal.stratified.infinite_homographies` (Eq. 9, det 1) of many planes a (N, 3) as
+    its nine entries, ``[[H_00, H_01, H_02], ...]`` each (N, n_pairs) (NaN where undefined).
+
+    The same cameras' ``A = H_k + e_k a^T``, their determinants and LAPACK inverses as that
+    function; the products ``A_j A_i^-1`` written out entry by entry over the (plane, pair) arrays
+    instead of one 3 x 3 matmul per (plane, pair) (numpy hands every one of those to BLAS on its
+    own: 3.4 million calls for templeRing's 20 000 start planes and 171 pairs, 1.8 s; this, 0.2 s).
+    Equal to rounding (BLAS's FMA): the start planes it ranks keep their order
+    (``tests/test_constrained.py``)."""
+    a = np.asarray(a, float).reshape(-1, 3)
+    A = cameras_n[:, :, :3] + cameras_n[:, :, 3][:, :, None] * a[:, None, None, :]  # (N, n, 3, 3)
+    i = np.array([p[0] for p in pairs], np.int64)
+    j = np.array([p[1] for p in pairs], np.int64)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        scale = np.max(np.abs(A), axis=(-2, -1)) ** 3
+        det_A = np.linalg.det(A)
+        singular = ~(np.abs(det_A) > 1e-14 * scale)  # also NaN
+        Ainv = np.linalg.inv(np.where(singular[..., None, None], np.eye(3), A))
+        s = np.cbrt(det_A[:, j] / det_A[:, i])
+        s[singular[:, i]] = np.nan
+        # entry-major (3, 3, N, n), so that every gathered entry is one contiguous (N, P) array
+        Aj = np.ascontiguousarray(np.moveaxis(A, (2, 3), (0, 1)))[:, :, :, j]
+        Ai = np.ascontiguousarray(np.moveaxis(Ainv, (2, 3), (0, 1)))[:, :, :, i]
+        return [[(Aj[r, 0] * Ai[0, c] + Aj[r, 1] * Ai[1, c] + Aj[r, 2] * Ai[2, c]) / s for c in range(3)]
+                for r in range(3)]
+
+
 def _block_costs(cameras_n: np.ndarray, pairs, a: np.ndarray, f: np.ndarray) -> np.ndarray:
     """:func:`constrained_costs` of one block: a (N, 3), f (F,) -> (N, F) (NaN where undefined)."""
-    H = infinite_homographies(cameras_n, a, pairs)  # (N, P, 3, 3)
-    col = [[H[..., r, c] for c in range(3)] for r in range(3)]  # (N, P) each
+    col = infinite_homography_entries(cameras_n, a, pairs)  # (N, P) each
 
     def pq(r: int, c: int) -> tuple[np.ndarray, np.ndarray]:
         """Entry (r, c) of P and of Q, (N, 1, P) for broadcasting against the focal axis."""

@@ -137,6 +137,44 @@ def test_costs_in_blocks_are_the_costs_in_one_batch(monkeypatch):
     assert np.all(constrained.constrained_costs(P, pairs, np.full((1, 3), np.nan), f) == np.inf)
 
 
+def test_entries_of_the_infinite_homographies_and_the_order_of_the_starts(ring):
+    """infinite_homography_entries writes Eq. 9's products out entry by entry (constrained_costs'
+    speed): equal to infinite_homographies to rounding, NaN for the same (singular) planes, and the
+    start planes of the constrained fit ranked in the same order as by the 3 x 3 matmuls it replaced."""
+    import sfmcal.constrained as constrained
+
+    sc, rec = ring
+    T = image_normalising_transform(SIZE)
+    cams = np.einsum("ij,njk->nik", T, rec.cameras)
+    cams /= np.linalg.norm(cams, axis=(1, 2), keepdims=True)
+    pairs = [(i, j) for i in range(len(cams)) for j in range(i + 1, len(cams))]
+    rng = np.random.default_rng(4)
+    a = np.vstack([rng.normal(size=(2000, 3)) * 0.5, np.full((1, 3), np.nan)])
+    u = np.linalg.solve(cams[2, :, :3], cams[2, :, 3])
+    a[7] = -u / (u @ u)  # det(H_2 + e_2 a^T) = det H_2 (1 + a^T H_2^-1 e_2) = 0
+    H = infinite_homographies(cams, a, pairs)
+    E = constrained.infinite_homography_entries(cams, a, pairs)
+    for r in range(3):
+        for c in range(3):
+            assert np.array_equal(np.isnan(E[r][c]), np.isnan(H[..., r, c]))
+            np.testing.assert_allclose(E[r][c], H[..., r, c], rtol=1e-12, atol=1e-13)
+    with_2 = np.array([p[0] == 2 for p in pairs])  # the inverted camera (Eq. 9: A_j A_i^-1)
+    assert np.all(np.isnan(E[0][0][7]) == with_2) and np.all(np.isnan(E[0][0][-1]))
+    f = np.array(constrained.START_FOCALS)
+    got = constrained.constrained_costs(cams, pairs, a, f)
+
+    def matmul_entries(cameras_n, planes, pairs_):  # the 3 x 3 matmuls of infinite_homographies
+        Hm = infinite_homographies(cameras_n, planes, pairs_)
+        return [[Hm[..., r, c] for c in range(3)] for r in range(3)]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(constrained, "infinite_homography_entries", matmul_entries)
+        want = constrained.constrained_costs(cams, pairs, a, f)
+    np.testing.assert_allclose(got, want, rtol=1e-10)
+    n = 4 * constrained.MAX_STARTS
+    assert np.array_equal(np.argsort(got, axis=None, kind="stable")[:n], np.argsort(want, axis=None, kind="stable")[:n])
+
+
 @pytest.mark.parametrize("spread", [0.005, 0.05])
 def test_no_more_triples_on_a_critical_motion_and_one_constrained_fit_per_set_of_points(ring, spread, monkeypatch):
     """After a failed first ranking, SURFIT draws more triples (Alg. E step 5) unless the
