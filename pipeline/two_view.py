@@ -33,7 +33,10 @@ For every matched pair ``(i, j)`` (putative matches of :mod:`pipeline.matching`)
    (reported in calibration.json; the calibrator re-classifies from the projective cameras with
    its own strict tolerances). The class does not decide which pairs make tracks: the model does.
 
-A pair whose RANSAC finds fewer than ``MIN_INLIERS = 20`` F inliers is dropped. Results are cached
+A pair whose RANSAC finds fewer than ``MIN_INLIERS = 20`` F inliers is dropped, so F's RANSAC
+samples until an F with that many would have been found with its confidence, not longer (HZ
+§4.7.1's adaptive stopping with that floor on the inlier ratio: a pair of 30 matches of which 12
+agree took 2000 samples for nothing, 128 now). Results are cached
 in ``cache/two_view.*``.
 """
 
@@ -104,7 +107,7 @@ def estimate_pair(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, im
     """
     x_a = np.asarray(x_a, float)
     x_b = np.asarray(x_b, float)
-    F, inl = ransac_fundamental(x_a, x_b, rng, threshold=threshold)
+    F, inl = ransac_fundamental(x_a, x_b, rng, threshold=threshold, min_inliers=MIN_INLIERS)
     if inl.sum() < MIN_INLIERS:
         raise NotEnoughDataError(f"only {int(inl.sum())} F inliers")
     F = refine_fundamental(F, x_a[inl], x_b[inl])

@@ -226,11 +226,16 @@ def _ransac(
 
 
 def ransac_fundamental(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, threshold: float = 1.0,
-                      confidence: float = 0.999, max_iters: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+                      confidence: float = 0.999, max_iters: int = 2000,
+                      min_inliers: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Robust F by RANSAC over 8-point minimal samples (scored all at once, MSAC score),
     local optimisation (refit on the inliers, repeated), then a final 8-point refit on the inliers.
 
     x_a, x_b: (N, 2) pixels, N >= 8; threshold: Sampson distance (px) of an inlier.
+    min_inliers: the fewest inliers an F must have to be of use to the caller (a pair with fewer is
+    dropped); the sampling then stops once an F with that many would have been drawn with
+    ``confidence`` (HZ Eq. 4.18 with w = min_inliers / N while no better model has been seen), as
+    :func:`ransac_homography`'s does.
     Returns F (3, 3) with ``x_b^T F x_a = 0``, inliers (N,) bool.
     Raises NotEnoughDataError with fewer than 8 matches or inliers.
     """
@@ -238,7 +243,7 @@ def ransac_fundamental(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generato
     idx_ok = np.flatnonzero(ok)
     F, inl = _ransac(
         x_a[ok], x_b[ok], rng, threshold, confidence, max_iters, 8,
-        eight_point_batch, normalized_eight_point, sampson_distance,
+        eight_point_batch, normalized_eight_point, sampson_distance, min_inliers,
     )
     if F is None or inl.sum() < 8:
         raise NotEnoughDataError(

@@ -226,3 +226,32 @@ def test_ransac_min_inliers_stops_at_the_floor_and_keeps_a_better_model(monkeypa
     xa, xb, k = _plane_and_outliers(np.random.default_rng(5), 300, 0.8)
     H, inl = ransac_homography(xa, xb, np.random.default_rng(6), threshold=1.0, min_inliers=210)
     assert inl[:k].all() and transfer_distance(H, xa[:k], xb[:k]).max() < 1e-6
+
+
+def test_ransac_fundamental_min_inliers_stops_at_the_floor(monkeypatch):
+    """The two-view stage drops a pair with fewer than MIN_INLIERS = 20 F inliers and tells F's
+    RANSAC so (``min_inliers``). On random matches (no F has 20 inliers) the floor w = 20 / n then
+    sets the stopping number (HZ Eq. 4.18): 25 matches, N(0.8) = log(0.001) / log(1 - 0.8^8) = 39,
+    one batch of 128; 40 matches, N(0.5) = 1765, 14 batches (1792); without the floor, the 2000 of
+    max_iters. A pair with many inliers finds the same F either way (the same draws)."""
+    import sfmcal.epipolar as ep
+    from pipeline.two_view import MIN_INLIERS
+
+    sizes = []
+    fit = ep.eight_point_batch
+    monkeypatch.setattr(ep, "eight_point_batch", lambda a, b: (sizes.append(len(a)), fit(a, b))[1])
+    rng = np.random.default_rng(8)
+    for n, floor_samples in ((25, 128), (40, 1792)):
+        xa, xb = rng.uniform(0, 600, (n, 2)), rng.uniform(0, 600, (n, 2))
+        for min_inliers, want in ((0, 2000), (MIN_INLIERS, floor_samples)):
+            sizes.clear()
+            try:
+                ep.ransac_fundamental(xa, xb, np.random.default_rng(9), threshold=1.0, min_inliers=min_inliers)
+            except SfmcalError:
+                pass
+            assert sum(sizes) == want, (n, min_inliers, sizes)
+    s = random_scene(np.random.default_rng(10), 2, n_points=200, noise=0.5)
+    with_floor = ep.ransac_fundamental(s.tracks[0], s.tracks[1], np.random.default_rng(11), threshold=1.5,
+                                       min_inliers=MIN_INLIERS)
+    without = ep.ransac_fundamental(s.tracks[0], s.tracks[1], np.random.default_rng(11), threshold=1.5)
+    assert np.array_equal(with_floor[0], without[0]) and np.array_equal(with_floor[1], without[1])
