@@ -279,9 +279,13 @@ def _fit(model, p0: np.ndarray, T: np.ndarray, x_a: np.ndarray, x_b: np.ndarray)
     (:data:`LM_TOLERANCE`), without least_squares' wrappers and its extra Jacobian at the
     solution; the residual's pieces at a point are kept for the Jacobian there. Together half
     the fits' time (templeRing's 279 fits: 2.5 -> 1.1 s CPU). The minimum is least_squares'
-    to its ftol (``tests/test_motion_selection.py``), not bit for bit: least_squares' own result
-    varied at ~1e-6 between calls on copies of the same data; this one does not.
+    to its ftol (``tests/test_motion_selection.py``), not bit for bit; neither is bit-reproducible
+    between calls on copies of the same data (the GRIC of a fitted class moved by up to 1e-6
+    relative between two calls with least_squares, ~1e-7 with this; cause not found).
+    Raises ValueError with fewer matches than parameters (as least_squares did).
     """
+    if len(x_a) < len(p0):
+        raise ValueError(f"{len(x_a)} matches cannot determine {len(p0)} parameters")
     ua, ub = homogeneous(x_a), homogeneous(x_b)
     scale = np.linalg.norm(model(p0))
     unit = np.eye(len(p0))
@@ -304,9 +308,11 @@ def _fit(model, p0: np.ndarray, T: np.ndarray, x_a: np.ndarray, x_b: np.ndarray)
             return _finite(num / np.sqrt(den), 1e6)
 
     def jacobian(p):
-        (F0, parts), h = at(p), 1e-7 * max(1.0, float(np.linalg.norm(p)))
-        dF = ((F_of(p + h * unit) - F0).reshape(len(p), 9) / h).T  # forward differences, all at once
-        return _finite(_sampson_jacobian(parts, ua, ub) @ dF, 0.0)
+        if last.get("J_key") != p.tobytes():  # leastsq's shape check and lmder's first call share one
+            (F0, parts), h = at(p), 1e-7 * max(1.0, float(np.linalg.norm(p)))
+            dF = ((F_of(p + h * unit) - F0).reshape(len(p), 9) / h).T  # forward differences, all at once
+            last["J_key"], last["J"] = p.tobytes(), _finite(_sampson_jacobian(parts, ua, ub) @ dF, 0.0)
+        return last["J"].copy()
 
     x = leastsq(residuals, np.array(p0, float), Dfun=jacobian, full_output=True, ftol=LM_TOLERANCE,
                 xtol=LM_TOLERANCE, gtol=LM_TOLERANCE, maxfev=100 * len(p0), factor=100.0)[0]

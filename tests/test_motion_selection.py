@@ -179,8 +179,8 @@ def test_constrained_fit_reaches_the_least_squares_minimum(cls):
     """``_fit`` hands MINPACK's lmder the least_squares(method="lm") settings (sfmcal.motion.LM_TOLERANCE)
     through leastsq; on noisy pairs of the class (and of a general motion) it reaches the same minimum as
     least_squares itself from the same start with the same Jacobian (F to 1e-6, the cost to 1e-8
-    relative, its ftol; they are not bit-identical: least_squares' own result varies at ~1e-6 between
-    calls on copies of the data, measured on templeRing's pairs; leastsq's does not)."""
+    relative, its ftol; they are not bit-identical, and least_squares' own result varied at ~1e-6
+    between calls on copies of the data, measured on templeRing's pairs)."""
     from scipy.optimize import least_squares
 
     import sfmcal.motion as motion
@@ -225,6 +225,9 @@ def test_select_motion_class_arguments():
         select_motion_class(x, x, 1.0, F=np.eye(3), H=np.eye(3))
     with pytest.raises(ValueError):
         fit_constrained_fundamental("turntable", x, x)
+    few = np.random.default_rng(0).uniform(0, 500, (8, 2))  # 8 matches, 9 turntable parameters
+    with pytest.raises(ValueError):
+        fit_constrained_fundamental("turntable", few, few + 3.0, F0=np.array([[0, 0, 1], [0, 0, 2], [-1, -2, 0.5]]))
 
 
 if __name__ == "__main__":  # the accuracy table of docs/MOTION_CLASSES.md
