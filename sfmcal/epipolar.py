@@ -9,7 +9,7 @@ Hartley & Zisserman (2nd ed.) Algorithm 11.1, implemented here, batched for RANS
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import leastsq
 
 from sfmcal.errors import NotEnoughDataError
 from sfmcal.linalg import frobenius_normalize, homogeneous, null_vector, rotation_about_axis
@@ -267,7 +267,10 @@ def refine_fundamental(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.nd
     """Nonlinear least squares on the Sampson residuals (HZ §11.4.3) over rank-2 matrices.
 
     Rank 2 is kept by the parametrisation ``F = U diag(1, s, 0) V^T`` (7 parameters: two
-    incremental rotations and s), minimised with scipy ``least_squares``.
+    incremental rotations and s), minimised by Levenberg-Marquardt (MINPACK lmder through
+    ``leastsq``) with a forward-difference Jacobian: the settings and the arithmetic of
+    ``least_squares(method="lm", x_scale=1.0)`` with its '2-point' Jacobian, which it replaced
+    (bit for bit, ``tests/test_epipolar.py``) without its wrappers' overhead.
     F: (3, 3) initial estimate; x_a, x_b: (N, 2) inlier pixels, N >= 8.
     Returns F (3, 3), ||F||_F = 1.
     """
@@ -283,13 +286,45 @@ def refine_fundamental(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.nd
     U[:, 2] *= np.sign(np.linalg.det(U))  # the third columns multiply the zero singular value
     V[:, 2] *= np.sign(np.linalg.det(V))
     p0 = np.array([0, 0, 0, 0, 0, 0, s[1] / s[0]])
+    ua, ub = homogeneous(x_a), homogeneous(x_b)
 
     def residuals(p):
-        Fp = Tb.T @ _rank2_from_params(U, V, p) @ Ta
-        return sampson_residual(Fp, x_a, x_b)
+        _, _, num, den = sampson_parts(Tb.T @ _rank2_from_params(U, V, p) @ Ta, ua, ub)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return num / np.sqrt(den)
 
-    res = least_squares(residuals, p0, method="lm" if len(x_a) >= 7 else "trf", x_scale=1.0)
-    return _sign_normalize(Tb.T @ _rank2_from_params(U, V, res.x) @ Ta)
+    p = _lm_forward_differences(residuals, p0)
+    return _sign_normalize(Tb.T @ _rank2_from_params(U, V, p) @ Ta)
+
+
+def _lm_forward_differences(residuals, p0: np.ndarray) -> np.ndarray:
+    """MINPACK's lmder (Moré 1978) on ``residuals`` from p0 with scipy least_squares(method="lm",
+    x_scale=1.0)'s settings (ftol = xtol = gtol = 1e-8, 100 evaluations per parameter, step
+    factor 100, unit scaling) and its '2-point' Jacobian: column k is ``(r(p + h_k e_k) - r(p)) /
+    h_k`` with ``h_k = sqrt(eps) sign(p_k) max(1, |p_k|)`` made exactly representable, and r(p)
+    the residuals lmder evaluated there. -> the minimiser."""
+    step = np.sqrt(np.finfo(float).eps)
+    last: dict = {}
+
+    def fun(p):
+        last["key"], last["r"] = p.tobytes(), residuals(p)
+        return last["r"]
+
+    def jac(p):
+        key = p.tobytes()
+        if last.get("J_key") != key:  # leastsq's shape check and lmder's first call share one
+            r0 = last["r"] if last.get("key") == key else residuals(p)
+            h = step * ((p >= 0).astype(float) * 2 - 1) * np.maximum(1.0, np.abs(p))
+            J = np.empty((len(r0), len(p)))
+            for k in range(len(p)):
+                q = np.copy(p)
+                q[k] = p[k] + h[k]
+                J[:, k] = (residuals(q) - r0) / ((p[k] + h[k]) - p[k])
+            last["J_key"], last["J"] = key, J
+        return last["J"].copy()
+
+    return leastsq(fun, np.array(p0, float), Dfun=jac, full_output=True, ftol=1e-8, xtol=1e-8, gtol=1e-8,
+                   maxfev=100 * len(p0), factor=100.0, diag=np.ones(len(p0)))[0]
 
 
 def _homography_rows(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
