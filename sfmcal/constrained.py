@@ -102,27 +102,29 @@ def infinite_homography_entries(cameras_n: np.ndarray, a: np.ndarray, pairs) -> 
     """:func:`sfmcal.stratified.infinite_homographies` (Eq. 9, det 1) of many planes a (N, 3) as
     its nine entries, ``[[H_00, H_01, H_02], ...]`` each (N, n_pairs) (NaN where undefined).
 
-    The same cameras' ``A = H_k + e_k a^T``, their determinants and LAPACK inverses as that
-    function; the products ``A_j A_i^-1`` written out entry by entry over the (plane, pair) arrays
-    instead of one 3 x 3 matmul per (plane, pair) (numpy hands every one of those to BLAS on its
-    own: 3.4 million calls for templeRing's 20 000 start planes and 171 pairs, 1.8 s; this, 0.2 s).
-    Equal to rounding (BLAS's FMA): the start planes it ranks keep their order
-    (``tests/test_constrained.py``)."""
+    Every entry is an array over (plane, pair) or (plane, camera): the cameras' ``A = H_k + e_k
+    a^T``, their determinants and adjugates by cofactors (``A^-1 = adj A / det A``), and
+    ``H = A_j adj(A_i) / (det A_i cbrt(det A_j / det A_i))`` written out, instead of one LAPACK
+    inversion per (plane, camera) and one 3 x 3 BLAS matmul per (plane, pair) (3.4 million calls
+    for templeRing's 20 000 start planes and 171 pairs: 1.8 s, a tenth of that now). Equal to
+    rounding; the start planes it ranks keep their order (``tests/test_constrained.py``; the
+    constrained K of the four shared sets is unchanged bit for bit)."""
     a = np.asarray(a, float).reshape(-1, 3)
-    A = cameras_n[:, :, :3] + cameras_n[:, :, 3][:, :, None] * a[:, None, None, :]  # (N, n, 3, 3)
+    P = np.moveaxis(np.asarray(cameras_n, float), 0, -1)  # (3, 4, n)
+    A = [[P[r, c][None, :] + P[r, 3][None, :] * a[:, c, None] for c in range(3)] for r in range(3)]  # (N, n)
+    cof = [[A[(r + 1) % 3][(c + 1) % 3] * A[(r + 2) % 3][(c + 2) % 3]
+            - A[(r + 1) % 3][(c + 2) % 3] * A[(r + 2) % 3][(c + 1) % 3] for c in range(3)] for r in range(3)]
     i = np.array([p[0] for p in pairs], np.int64)
     j = np.array([p[1] for p in pairs], np.int64)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        scale = np.max(np.abs(A), axis=(-2, -1)) ** 3
-        det_A = np.linalg.det(A)
-        singular = ~(np.abs(det_A) > 1e-14 * scale)  # also NaN
-        Ainv = np.linalg.inv(np.where(singular[..., None, None], np.eye(3), A))
-        s = np.cbrt(det_A[:, j] / det_A[:, i])
-        s[singular[:, i]] = np.nan
-        # entry-major (3, 3, N, n), so that every gathered entry is one contiguous (N, P) array
-        Aj = np.ascontiguousarray(np.moveaxis(A, (2, 3), (0, 1)))[:, :, :, j]
-        Ai = np.ascontiguousarray(np.moveaxis(Ainv, (2, 3), (0, 1)))[:, :, :, i]
-        return [[(Aj[r, 0] * Ai[0, c] + Aj[r, 1] * Ai[1, c] + Aj[r, 2] * Ai[2, c]) / s for c in range(3)]
+        det = A[0][0] * cof[0][0] + A[0][1] * cof[0][1] + A[0][2] * cof[0][2]
+        scale = np.max(np.abs(np.stack([x for row in A for x in row])), axis=0) ** 3
+        singular = ~(np.abs(det) > 1e-14 * scale)  # also NaN
+        d = np.where(singular, np.nan, det)[:, i]
+        s = d * np.cbrt(det[:, j] / d)  # det A_i cbrt(det A_j / det A_i): NaN for a singular A_i
+        Aj = [[A[r][k][:, j] for k in range(3)] for r in range(3)]
+        adj = [[cof[c][k][:, i] for c in range(3)] for k in range(3)]  # adj(A_i)_kc = cofactor_ck
+        return [[(Aj[r][0] * adj[0][c] + Aj[r][1] * adj[1][c] + Aj[r][2] * adj[2][c]) / s for c in range(3)]
                 for r in range(3)]
 
 

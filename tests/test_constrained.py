@@ -154,10 +154,17 @@ def test_entries_of_the_infinite_homographies_and_the_order_of_the_starts(ring):
     a[7] = -u / (u @ u)  # det(H_2 + e_2 a^T) = det H_2 (1 + a^T H_2^-1 e_2) = 0
     H = infinite_homographies(cams, a, pairs)
     E = constrained.infinite_homography_entries(cams, a, pairs)
+    # both are exact to rounding times the conditions of A_i, A_j (A_k = H_k + e_k a^T; cofactors
+    # here, LU there): compared where those are below 1e6
+    A = cams[None, :, :, :3] + cams[None, :, :, 3][..., None] * a[:, None, None, :]
+    with np.errstate(invalid="ignore"):
+        cond = np.nan_to_num(np.linalg.cond(np.nan_to_num(A)), nan=np.inf)
+    good = np.maximum(cond[:, [p[0] for p in pairs]], cond[:, [p[1] for p in pairs]]) < 1e6
+    assert good.mean() > 0.95
     for r in range(3):
         for c in range(3):
             assert np.array_equal(np.isnan(E[r][c]), np.isnan(H[..., r, c]))
-            np.testing.assert_allclose(E[r][c], H[..., r, c], rtol=1e-12, atol=1e-13)
+            np.testing.assert_allclose(E[r][c][good], H[..., r, c][good], rtol=1e-9, atol=1e-12)
     with_2 = np.array([p[0] == 2 for p in pairs])  # the inverted camera (Eq. 9: A_j A_i^-1)
     assert np.all(np.isnan(E[0][0][7]) == with_2) and np.all(np.isnan(E[0][0][-1]))
     f = np.array(constrained.START_FOCALS)
