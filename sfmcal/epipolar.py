@@ -182,6 +182,11 @@ def _n_iterations(inlier_ratio: float, sample_size: int, confidence: float, max_
     return int(min(max_iters, np.ceil(np.log(1 - confidence) / np.log(1 - p_good))))
 
 
+#: RANSAC's batches of minimal samples (fitted and scored at once): the first, doubling up to the last
+FIRST_BATCH = 16
+LAST_BATCH = 128
+
+
 def _ransac(
     x_a, x_b, rng, threshold, confidence, max_iters, sample_size, fit_batch, fit_all, error, min_inliers=0
 ):
@@ -192,14 +197,17 @@ def _ransac(
     ``N = log(1 - confidence) / log(1 - w^s)`` samples (at most ``max_iters``), w the inlier ratio
     of the best model so far, or ``min_inliers / n`` when that is larger — the caller has no use
     for a model with fewer inliers, and one with at least that many would have been drawn
-    (an all-inlier sample) with probability ``confidence`` by then.
+    (an all-inlier sample) with probability ``confidence`` by then. The samples are drawn in
+    batches of 16, 32, 64, then 128, never past that N: most pairs of a real set need 16-64 (a
+    good pair's N is 10-40), which one batch of 128 overshot by up to 8 times.
     """
     n = len(x_a)
     best_model, best_inl, best_score = None, np.zeros(n, bool), -np.inf
     floor = min(1.0, max(0, min_inliers) / max(n, 1))
-    needed, done, chunk = _n_iterations(floor, sample_size, confidence, max_iters), 0, 128
+    needed, done, chunk = _n_iterations(floor, sample_size, confidence, max_iters), 0, FIRST_BATCH
     while done < min(needed, max_iters):
-        b = min(chunk, max_iters - done)
+        b = min(chunk, needed - done, max_iters - done)
+        chunk = min(2 * chunk, LAST_BATCH)
         idx = np.argpartition(rng.random((b, n)), sample_size - 1, axis=1)[:, :sample_size]
         models = fit_batch(x_a[idx], x_b[idx])
         err = error(models, x_a, x_b)

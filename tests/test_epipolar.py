@@ -194,14 +194,15 @@ def _plane_and_outliers(rng, n, inlier_ratio):
 
 def test_adaptive_ransac_stops_early_when_all_match_and_runs_the_formula_at_30_percent(monkeypatch):
     """HZ Eq. 4.18: N = log(1 - p) / log(1 - w^s), w the best inlier ratio so far, at most max_iters.
-    All inliers: the first batch already gives w = 1 (N = 1), so one batch of 128 is drawn. 30 %
-    inliers: N = log(0.001) / log(1 - 0.3^4) = 850; drawn in batches of 128, so 896."""
+    All inliers: the first batch already gives w = 1 (N = 1), so one batch of 16 is drawn. 30 %
+    inliers: N = log(0.001) / log(1 - 0.3^4) = 850; drawn in batches of 16, 32, 64, 128..., the
+    last cut at N, so 850 (or fewer than 128 more if the ratio was lower when a batch began)."""
     from sfmcal.epipolar import _n_iterations
 
     sizes = _counting_homography_fit(monkeypatch)
     xa, xb, _ = _plane_and_outliers(np.random.default_rng(1), 300, 1.0)
     _, inl = ransac_homography(xa, xb, np.random.default_rng(2), threshold=1.0)
-    assert inl.all() and sum(sizes) == 128
+    assert inl.all() and sizes == [16]
     sizes.clear()
     xa, xb, k = _plane_and_outliers(np.random.default_rng(3), 300, 0.3)
     _, inl = ransac_homography(xa, xb, np.random.default_rng(4), threshold=1.0, max_iters=2000)
@@ -216,12 +217,12 @@ def test_adaptive_ransac_stops_early_when_all_match_and_runs_the_formula_at_30_p
 
 def test_ransac_min_inliers_stops_at_the_floor_and_keeps_a_better_model(monkeypatch):
     """A caller that needs at least 70 % inliers: on a 30 % problem the search stops after
-    N(0.7) = log(0.001) / log(1 - 0.7^4) = 26 samples (one batch) and returns the best it saw;
+    N(0.7) = log(0.001) / log(1 - 0.7^4) = 26 samples (batches of 16 and 10) and returns the best it saw;
     on an 80 % problem the floor is below what is found, and the best model is found as without it."""
     sizes = _counting_homography_fit(monkeypatch)
     xa, xb, k = _plane_and_outliers(np.random.default_rng(3), 300, 0.3)
     ransac_homography(xa, xb, np.random.default_rng(4), threshold=1.0, min_inliers=210)
-    assert sum(sizes) == 128
+    assert sizes == [16, 10]
     sizes.clear()
     xa, xb, k = _plane_and_outliers(np.random.default_rng(5), 300, 0.8)
     H, inl = ransac_homography(xa, xb, np.random.default_rng(6), threshold=1.0, min_inliers=210)
@@ -231,9 +232,8 @@ def test_ransac_min_inliers_stops_at_the_floor_and_keeps_a_better_model(monkeypa
 def test_ransac_fundamental_min_inliers_stops_at_the_floor(monkeypatch):
     """The two-view stage drops a pair with fewer than MIN_INLIERS = 20 F inliers and tells F's
     RANSAC so (``min_inliers``). On random matches (no F has 20 inliers) the floor w = 20 / n then
-    sets the stopping number (HZ Eq. 4.18): 25 matches, N(0.8) = log(0.001) / log(1 - 0.8^8) = 39,
-    one batch of 128; 40 matches, N(0.5) = 1765, 14 batches (1792); without the floor, the 2000 of
-    max_iters. A pair with many inliers finds the same F either way (the same draws)."""
+    sets the stopping number (HZ Eq. 4.18): 25 matches, at most N(0.8) = log(0.001) / log(1 - 0.8^8)
+    = 39 samples; 40 matches, at most N(0.5) = 1765; without the floor, the 2000 of max_iters. A pair with many inliers finds the same F either way (the same draws)."""
     import sfmcal.epipolar as ep
     from pipeline.two_view import MIN_INLIERS
 
@@ -241,7 +241,7 @@ def test_ransac_fundamental_min_inliers_stops_at_the_floor(monkeypatch):
     fit = ep.eight_point_batch
     monkeypatch.setattr(ep, "eight_point_batch", lambda a, b: (sizes.append(len(a)), fit(a, b))[1])
     rng = np.random.default_rng(8)
-    for n, floor_samples in ((25, 128), (40, 1792)):
+    for n, floor_samples in ((25, 39), (40, 1765)):
         xa, xb = rng.uniform(0, 600, (n, 2)), rng.uniform(0, 600, (n, 2))
         for min_inliers, want in ((0, 2000), (MIN_INLIERS, floor_samples)):
             sizes.clear()
@@ -249,7 +249,8 @@ def test_ransac_fundamental_min_inliers_stops_at_the_floor(monkeypatch):
                 ep.ransac_fundamental(xa, xb, np.random.default_rng(9), threshold=1.0, min_inliers=min_inliers)
             except SfmcalError:
                 pass
-            assert sum(sizes) == want, (n, min_inliers, sizes)
+            # at most N(floor): fewer if a model above the floor turned up
+            assert sum(sizes) == want if min_inliers == 0 else 16 <= sum(sizes) <= want, (n, min_inliers, sizes)
     s = random_scene(np.random.default_rng(10), 2, n_points=200, noise=0.5)
     with_floor = ep.ransac_fundamental(s.tracks[0], s.tracks[1], np.random.default_rng(11), threshold=1.5,
                                        min_inliers=MIN_INLIERS)
