@@ -27,8 +27,7 @@ apart). The result carries the assumptions and a warning (``CalibrationResult.as
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import least_squares
-
+from sfmcal.epipolar import lm_forward_differences
 from sfmcal.errors import CalibrationError
 from sfmcal.stratified import infinite_homographies, metric_cameras
 
@@ -178,19 +177,21 @@ def constrained_fit(cameras_n: np.ndarray, pairs, starts: np.ndarray, halfspace:
         if n_feasible >= max_starts:
             break
         a0, f0 = starts[k // len(focals)], focals[k % len(focals)]
-        r = least_squares(lambda x: constrained_residual(cameras_n, pairs, x), np.r_[a0, np.log(f0)],
-                          method="lm", max_nfev=200)
-        if not np.all(np.isfinite(r.x)):
+        # least_squares(method="lm", max_nfev=200), as lmder runs it there (bit for bit)
+        x, f = lm_forward_differences(lambda x: constrained_residual(cameras_n, pairs, x), np.r_[a0, np.log(f0)],
+                                      max_nfev=200)
+        if not np.all(np.isfinite(x)):
             continue
-        if halfspace is not None and len(halfspace) and not np.max(halfspace @ r.x[:3]) < 1.0:
+        if halfspace is not None and len(halfspace) and not np.max(halfspace @ x[:3]) < 1.0:
             continue
         n_feasible += 1
-        if best is None or r.cost < best.cost:
-            best = r
+        cost = 0.5 * np.dot(f, f)
+        if best is None or cost < best[1]:
+            best = (x, cost)
     if best is None:
         raise CalibrationError("the constrained self-calibration (zero skew, square pixels, centred principal "
                                "point) found no plane at infinity that leaves the scene whole")
-    return best.x[:3], float(np.exp(best.x[3])), float(best.cost)
+    return best[0][:3], float(np.exp(best[0][3])), float(best[1])
 
 
 def constrained_calibration(cameras: np.ndarray, cameras_n: np.ndarray, T: np.ndarray, image_size, pairs,

@@ -301,16 +301,19 @@ def refine_fundamental(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.nd
         with np.errstate(divide="ignore", invalid="ignore"):
             return num / np.sqrt(den)
 
-    p = _lm_forward_differences(residuals, p0)
+    p, _ = lm_forward_differences(residuals, p0, unit_scaling=True)
     return _sign_normalize(Tb.T @ _rank2_from_params(U, V, p) @ Ta)
 
 
-def _lm_forward_differences(residuals, p0: np.ndarray) -> np.ndarray:
-    """MINPACK's lmder (Moré 1978) on ``residuals`` from p0 with scipy least_squares(method="lm",
-    x_scale=1.0)'s settings (ftol = xtol = gtol = 1e-8, 100 evaluations per parameter, step
-    factor 100, unit scaling) and its '2-point' Jacobian: column k is ``(r(p + h_k e_k) - r(p)) /
-    h_k`` with ``h_k = sqrt(eps) sign(p_k) max(1, |p_k|)`` made exactly representable, and r(p)
-    the residuals lmder evaluated there. -> the minimiser."""
+def lm_forward_differences(residuals, p0: np.ndarray, *, unit_scaling: bool = False,
+                           max_nfev: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """MINPACK's lmder (Moré 1978) on ``residuals`` from p0, as scipy's
+    ``least_squares(residuals, p0, method="lm", x_scale=1.0 if unit_scaling else "jac",
+    max_nfev=max_nfev)`` runs it (scipy >= 1.16: ftol = xtol = gtol = 1e-8, at most max_nfev or 100
+    per parameter residual evaluations, step factor 100) with its '2-point' Jacobian: column k is
+    ``(r(p + h_k e_k) - r(p)) / h_k`` with ``h_k = sqrt(eps) sign(p_k) max(1, |p_k|)`` made exactly
+    representable, and r(p) the residuals lmder evaluated there — the same iterations bit for bit
+    (tests/test_epipolar.py), without least_squares' wrappers. -> (minimiser, residuals there)"""
     step = np.sqrt(np.finfo(float).eps)
     last: dict = {}
 
@@ -331,8 +334,10 @@ def _lm_forward_differences(residuals, p0: np.ndarray) -> np.ndarray:
             last["J_key"], last["J"] = key, J
         return last["J"].copy()
 
-    return leastsq(fun, np.array(p0, float), Dfun=jac, full_output=True, ftol=1e-8, xtol=1e-8, gtol=1e-8,
-                   maxfev=100 * len(p0), factor=100.0, diag=np.ones(len(p0)))[0]
+    out = leastsq(fun, np.array(p0, float), Dfun=jac, full_output=True, ftol=1e-8, xtol=1e-8, gtol=1e-8,
+                  maxfev=100 * len(p0) if max_nfev is None else int(max_nfev), factor=100.0,
+                  diag=np.ones(len(p0)) if unit_scaling else None)
+    return out[0], out[2]["fvec"]
 
 
 def _homography_rows(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:

@@ -281,3 +281,24 @@ def test_refine_is_least_squares_bit_for_bit():
         s = random_scene(np.random.default_rng(seed), 2, n_points=150, noise=0.7)
         F0 = normalized_eight_point(s.tracks[0], s.tracks[1])
         assert np.array_equal(refine_fundamental(F0, s.tracks[0], s.tracks[1]), reference(F0, s.tracks[0], s.tracks[1]))
+
+
+def test_lm_forward_differences_is_least_squares_lm_bit_for_bit():
+    """lm_forward_differences runs MINPACK's lmder as least_squares(method="lm") does, with either
+    scaling (x_scale 1 or "jac", scipy's default since 1.16) and an evaluation cap: the same
+    minimiser and residuals, bit for bit (the constrained fit's LM, sfmcal.constrained)."""
+    from scipy.optimize import least_squares
+
+    from sfmcal.epipolar import lm_forward_differences
+
+    t = np.linspace(0.0, 3.0, 40)
+    y = 2.5 * np.exp(-1.3 * t) + 0.4 * np.sin(3.0 * t) + np.random.default_rng(0).normal(0, 0.01, t.size)
+
+    def residuals(p):
+        return p[0] * np.exp(-p[1] * t) + p[2] * np.sin(p[3] * t) - y
+
+    for unit, cap in ((False, None), (True, None), (False, 7)):
+        x, f = lm_forward_differences(residuals, np.array([1.0, 1.0, 0.1, 2.5]), unit_scaling=unit, max_nfev=cap)
+        r = least_squares(residuals, np.array([1.0, 1.0, 0.1, 2.5]), method="lm", x_scale=1.0 if unit else "jac",
+                          max_nfev=cap)
+        assert np.array_equal(x, r.x) and np.array_equal(f, r.fun), (unit, cap)
