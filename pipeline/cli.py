@@ -148,8 +148,8 @@ def cli() -> None:
 @click.option("--pair-streams/--single-stream", "pair_streams", default=True, show_default=True,
               help="--pair-streams (default): each image pair's two-view RANSAC draws from a random stream of "
                    "its own, so the pairs run on the workers (--workers, --scheduler) and none depends on "
-                   "another. --single-stream: one stream for all pairs in order, in this process, as versions "
-                   "before issue 14 did (other samples: K differs slightly).")
+                   "another. --single-stream: one stream for all pairs in order, in this process, the former "
+                   "default (other samples: K differs slightly).")
 @click.option("--profile", "profile_path", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Write a cProfile (pstats) file of the run to this path (this process only: use "
                    "--workers 1 to see the per-image and per-pair work in it).")

@@ -84,7 +84,7 @@ class PipelineConfig:
     pair_streams: each image pair's two-view RANSAC draws from a random stream of its own (default),
     so a pair's geometry does not depend on the other pairs, their order or the engine, and the
     two-view stage runs as tasks on the executor; False (``--single-stream``): one stream for
-    all pairs in pair order, in this process, as before issue 14 (other samples, so a slightly
+    all pairs in pair order, in this process, the former default (other samples, so a slightly
     different K): :func:`pipeline.two_view.estimate_two_view`.
     """
 

@@ -185,7 +185,7 @@ def estimate_two_view(keypoints: list, matches: dict, rng: np.random.Generator, 
     (:func:`pair_rng`), so a pair's result does not depend on the other pairs, their order or
     where it ran: the pairs are independent tasks, run by ``mapper(fn, items, shared=, stage=)``
     (:meth:`pipeline.run.Context.map`, any engine of :mod:`pipeline.parallel`; a loop here without
-    one); False (``--single-stream``, the behaviour before issue 14): the pairs run one after the
+    one); False (``--single-stream``, the former default): the pairs run one after the
     other here, drawing from ``rng`` in turn (each pair's draws depend on how many the pairs
     before it took). The two modes draw different RANSAC samples, so K differs within its noise
     (docs/BENCHMARKS.md, "Per-pair streams by default").
