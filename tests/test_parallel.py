@@ -168,3 +168,19 @@ def test_two_view_pairs_do_not_depend_on_each_other_by_default():
             assert same, (k, name)
         assert g.class_gric.keys() == h.class_gric.keys()
         assert all(np.isclose(g.class_gric[c], h.class_gric[c], rtol=1e-6, atol=0) for c in g.class_gric), k
+
+
+def test_single_stream_draws_every_pair_from_one_stream_in_order():
+    """``--single-stream`` (``per_pair=False``): one stream for all pairs in pair order, so the same
+    pairs give the same result again, and a pair's result depends on the pairs drawn before it."""
+    from test_ring_linking import SIZE, ring_inputs
+
+    from pipeline.two_view import estimate_two_view
+
+    feats, matches = ring_inputs(3, n_points=300)
+    keys = sorted(matches)[:4]
+    kp = [f.keypoints for f in feats]
+    run = [estimate_two_view(kp, {k: matches[k] for k in ks}, np.random.default_rng(0), SIZE, per_pair=False)
+           for ks in (keys, keys, keys[1:])]
+    assert all(np.array_equal(run[0][k].F, run[1][k].F) for k in keys)
+    assert not np.array_equal(run[0][keys[1]].F, run[2][keys[1]].F)  # drew the first pair's samples
