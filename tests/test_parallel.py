@@ -171,16 +171,21 @@ def test_two_view_pairs_do_not_depend_on_each_other_by_default():
 
 
 def test_single_stream_draws_every_pair_from_one_stream_in_order():
-    """``--single-stream`` (``per_pair=False``): one stream for all pairs in pair order, so the same
-    pairs give the same result again, and a pair's result depends on the pairs drawn before it."""
+    """``--single-stream`` (``per_pair=False``): the pairs draw from the one generator in pair order,
+    so the second pair's result is what it gives on its own from the generator the first left."""
     from test_ring_linking import SIZE, ring_inputs
 
     from pipeline.two_view import estimate_two_view
 
     feats, matches = ring_inputs(3, n_points=300)
-    keys = sorted(matches)[:4]
+    a, b = sorted(matches)[:2]
     kp = [f.keypoints for f in feats]
-    run = [estimate_two_view(kp, {k: matches[k] for k in ks}, np.random.default_rng(0), SIZE, per_pair=False)
-           for ks in (keys, keys, keys[1:])]
-    assert all(np.array_equal(run[0][k].F, run[1][k].F) for k in keys)
-    assert not np.array_equal(run[0][keys[1]].F, run[2][keys[1]].F)  # drew the first pair's samples
+    rng_both = np.random.default_rng(0)
+    both = estimate_two_view(kp, {a: matches[a], b: matches[b]}, rng_both, SIZE, per_pair=False)
+    rng = np.random.default_rng(0)
+    first = estimate_two_view(kp, {a: matches[a]}, rng, SIZE, per_pair=False)
+    then = estimate_two_view(kp, {b: matches[b]}, rng, SIZE, per_pair=False)
+    for got, want in ((first[a], both[a]), (then[b], both[b])):
+        assert np.array_equal(got.F, want.F) and np.array_equal(got.H, want.H, equal_nan=True)
+        assert np.array_equal(got.inliers, want.inliers)
+    assert rng.random() == rng_both.random()  # the same draws, in the same order, from the one stream
