@@ -27,8 +27,7 @@ apart). The result carries the assumptions and a warning (``CalibrationResult.as
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import least_squares
-
+from sfmcal.epipolar import lm_forward_differences
 from sfmcal.errors import CalibrationError
 from sfmcal.stratified import infinite_homographies, metric_cameras
 
@@ -98,10 +97,39 @@ def constrained_costs(cameras_n: np.ndarray, pairs, a: np.ndarray, f: np.ndarray
     return np.where(np.isfinite(c), c, np.inf)
 
 
+def infinite_homography_entries(cameras_n: np.ndarray, a: np.ndarray, pairs) -> list:
+    """:func:`sfmcal.stratified.infinite_homographies` (Eq. 9, det 1) of many planes a (N, 3) as
+    its nine entries, ``[[H_00, H_01, H_02], ...]`` each (N, n_pairs) (NaN where undefined).
+
+    Every entry is an array over (plane, pair) or (plane, camera): the cameras' ``A = H_k + e_k
+    a^T``, their determinants and adjugates by cofactors (``A^-1 = adj A / det A``), and
+    ``H = A_j adj(A_i) / (det A_i cbrt(det A_j / det A_i))`` written out, instead of one LAPACK
+    inversion per (plane, camera) and one 3 x 3 BLAS matmul per (plane, pair) (3.4 million calls
+    for templeRing's 20 000 start planes and 171 pairs: 1.8 s, a tenth of that now). Equal to
+    rounding; the start planes it ranks keep their order (``tests/test_constrained.py``; the
+    constrained K of the four shared sets is unchanged bit for bit)."""
+    a = np.asarray(a, float).reshape(-1, 3)
+    P = np.moveaxis(np.asarray(cameras_n, float), 0, -1)  # (3, 4, n)
+    A = [[P[r, c][None, :] + P[r, 3][None, :] * a[:, c, None] for c in range(3)] for r in range(3)]  # (N, n)
+    cof = [[A[(r + 1) % 3][(c + 1) % 3] * A[(r + 2) % 3][(c + 2) % 3]
+            - A[(r + 1) % 3][(c + 2) % 3] * A[(r + 2) % 3][(c + 1) % 3] for c in range(3)] for r in range(3)]
+    i = np.array([p[0] for p in pairs], np.int64)
+    j = np.array([p[1] for p in pairs], np.int64)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        det = A[0][0] * cof[0][0] + A[0][1] * cof[0][1] + A[0][2] * cof[0][2]
+        scale = np.max(np.abs(np.stack([x for row in A for x in row])), axis=0) ** 3
+        singular = ~(np.abs(det) > 1e-14 * scale)  # also NaN
+        d = np.where(singular, np.nan, det)[:, i]
+        s = d * np.cbrt(det[:, j] / d)  # det A_i cbrt(det A_j / det A_i): NaN for a singular A_i
+        Aj = [[A[r][k][:, j] for k in range(3)] for r in range(3)]
+        adj = [[cof[c][k][:, i] for c in range(3)] for k in range(3)]  # adj(A_i)_kc = cofactor_ck
+        return [[(Aj[r][0] * adj[0][c] + Aj[r][1] * adj[1][c] + Aj[r][2] * adj[2][c]) / s for c in range(3)]
+                for r in range(3)]
+
+
 def _block_costs(cameras_n: np.ndarray, pairs, a: np.ndarray, f: np.ndarray) -> np.ndarray:
     """:func:`constrained_costs` of one block: a (N, 3), f (F,) -> (N, F) (NaN where undefined)."""
-    H = infinite_homographies(cameras_n, a, pairs)  # (N, P, 3, 3)
-    col = [[H[..., r, c] for c in range(3)] for r in range(3)]  # (N, P) each
+    col = infinite_homography_entries(cameras_n, a, pairs)  # (N, P) each
 
     def pq(r: int, c: int) -> tuple[np.ndarray, np.ndarray]:
         """Entry (r, c) of P and of Q, (N, 1, P) for broadcasting against the focal axis."""
@@ -149,19 +177,21 @@ def constrained_fit(cameras_n: np.ndarray, pairs, starts: np.ndarray, halfspace:
         if n_feasible >= max_starts:
             break
         a0, f0 = starts[k // len(focals)], focals[k % len(focals)]
-        r = least_squares(lambda x: constrained_residual(cameras_n, pairs, x), np.r_[a0, np.log(f0)],
-                          method="lm", max_nfev=200)
-        if not np.all(np.isfinite(r.x)):
+        # least_squares(method="lm", max_nfev=200), as lmder runs it there (bit for bit)
+        x, f = lm_forward_differences(lambda x: constrained_residual(cameras_n, pairs, x), np.r_[a0, np.log(f0)],
+                                      max_nfev=200)
+        if not np.all(np.isfinite(x)):
             continue
-        if halfspace is not None and len(halfspace) and not np.max(halfspace @ r.x[:3]) < 1.0:
+        if halfspace is not None and len(halfspace) and not np.max(halfspace @ x[:3]) < 1.0:
             continue
         n_feasible += 1
-        if best is None or r.cost < best.cost:
-            best = r
+        cost = 0.5 * np.dot(f, f)
+        if best is None or cost < best[1]:
+            best = (x, cost)
     if best is None:
         raise CalibrationError("the constrained self-calibration (zero skew, square pixels, centred principal "
                                "point) found no plane at infinity that leaves the scene whole")
-    return best.x[:3], float(np.exp(best.x[3])), float(best.cost)
+    return best[0][:3], float(np.exp(best[0][3])), float(best[1])
 
 
 def constrained_calibration(cameras: np.ndarray, cameras_n: np.ndarray, T: np.ndarray, image_size, pairs,

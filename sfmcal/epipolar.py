@@ -9,7 +9,7 @@ Hartley & Zisserman (2nd ed.) Algorithm 11.1, implemented here, batched for RANS
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import leastsq
 
 from sfmcal.errors import NotEnoughDataError
 from sfmcal.linalg import frobenius_normalize, homogeneous, null_vector, rotation_about_axis
@@ -145,15 +145,23 @@ def sampson_residual(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndar
 
     HZ Eq. 11.9 (its square is the Sampson error). F: (..., 3, 3); x_a, x_b: (N, 2) -> (..., N) px.
     """
-    ua = homogeneous(x_a)
-    ub = homogeneous(x_b)
+    _, _, num, den = sampson_parts(F, homogeneous(x_a), homogeneous(x_b))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return num / np.sqrt(den)
+
+
+def sampson_parts(F: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> tuple:
+    """The pieces of :func:`sampson_residual` from homogeneous pixels ua, ub (N, 3): the epipolar
+    lines ``F x_a`` (..., N, 3) and ``F^T x_b``, the algebraic error ``x_b^T F x_a`` (..., N) and
+    the squared gradient norm (the denominator of HZ Eq. 11.9), for callers that evaluate many
+    F on one point set (the constrained fits of :mod:`sfmcal.motion`) or reuse them for the
+    Jacobian. -> (Fa, Fb, num, den)"""
     # matmul, not einsum: ~4x faster over RANSAC's batches of hypotheses
     Fa = ua @ np.swapaxes(F, -1, -2)  # (..., N, 3) epipolar lines in B
     Fb = ub @ F  # lines in A
     num = np.sum(Fa * ub, axis=-1)
     den = Fa[..., 0] ** 2 + Fa[..., 1] ** 2 + Fb[..., 0] ** 2 + Fb[..., 1] ** 2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return num / np.sqrt(den)
+    return Fa, Fb, num, den
 
 
 def sampson_distance(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
@@ -174,6 +182,11 @@ def _n_iterations(inlier_ratio: float, sample_size: int, confidence: float, max_
     return int(min(max_iters, np.ceil(np.log(1 - confidence) / np.log(1 - p_good))))
 
 
+#: RANSAC's batches of minimal samples (fitted and scored at once): the first, doubling up to the last
+FIRST_BATCH = 16
+LAST_BATCH = 128
+
+
 def _ransac(
     x_a, x_b, rng, threshold, confidence, max_iters, sample_size, fit_batch, fit_all, error, min_inliers=0
 ):
@@ -184,14 +197,17 @@ def _ransac(
     ``N = log(1 - confidence) / log(1 - w^s)`` samples (at most ``max_iters``), w the inlier ratio
     of the best model so far, or ``min_inliers / n`` when that is larger — the caller has no use
     for a model with fewer inliers, and one with at least that many would have been drawn
-    (an all-inlier sample) with probability ``confidence`` by then.
+    (an all-inlier sample) with probability ``confidence`` by then. The samples are drawn in
+    batches of 16, 32, 64, then 128, never past that N: most pairs of a real set need 16-64 (a
+    good pair's N is 10-40), which one batch of 128 overshot by up to 8 times.
     """
     n = len(x_a)
     best_model, best_inl, best_score = None, np.zeros(n, bool), -np.inf
     floor = min(1.0, max(0, min_inliers) / max(n, 1))
-    needed, done, chunk = _n_iterations(floor, sample_size, confidence, max_iters), 0, 128
+    needed, done, chunk = _n_iterations(floor, sample_size, confidence, max_iters), 0, FIRST_BATCH
     while done < min(needed, max_iters):
-        b = min(chunk, max_iters - done)
+        b = min(chunk, needed - done, max_iters - done)
+        chunk = min(2 * chunk, LAST_BATCH)
         idx = np.argpartition(rng.random((b, n)), sample_size - 1, axis=1)[:, :sample_size]
         models = fit_batch(x_a[idx], x_b[idx])
         err = error(models, x_a, x_b)
@@ -218,11 +234,16 @@ def _ransac(
 
 
 def ransac_fundamental(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, threshold: float = 1.0,
-                      confidence: float = 0.999, max_iters: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+                      confidence: float = 0.999, max_iters: int = 2000,
+                      min_inliers: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Robust F by RANSAC over 8-point minimal samples (scored all at once, MSAC score),
     local optimisation (refit on the inliers, repeated), then a final 8-point refit on the inliers.
 
     x_a, x_b: (N, 2) pixels, N >= 8; threshold: Sampson distance (px) of an inlier.
+    min_inliers: the fewest inliers an F must have to be of use to the caller (a pair with fewer is
+    dropped); the sampling then stops once an F with that many would have been drawn with
+    ``confidence`` (HZ Eq. 4.18 with w = min_inliers / N while no better model has been seen), as
+    :func:`ransac_homography`'s does.
     Returns F (3, 3) with ``x_b^T F x_a = 0``, inliers (N,) bool.
     Raises NotEnoughDataError with fewer than 8 matches or inliers.
     """
@@ -230,7 +251,7 @@ def ransac_fundamental(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generato
     idx_ok = np.flatnonzero(ok)
     F, inl = _ransac(
         x_a[ok], x_b[ok], rng, threshold, confidence, max_iters, 8,
-        eight_point_batch, normalized_eight_point, sampson_distance,
+        eight_point_batch, normalized_eight_point, sampson_distance, min_inliers,
     )
     if F is None or inl.sum() < 8:
         raise NotEnoughDataError(
@@ -254,7 +275,10 @@ def refine_fundamental(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.nd
     """Nonlinear least squares on the Sampson residuals (HZ §11.4.3) over rank-2 matrices.
 
     Rank 2 is kept by the parametrisation ``F = U diag(1, s, 0) V^T`` (7 parameters: two
-    incremental rotations and s), minimised with scipy ``least_squares``.
+    incremental rotations and s), minimised by Levenberg-Marquardt (MINPACK lmder through
+    ``leastsq``) with a forward-difference Jacobian: the settings and the arithmetic of
+    ``least_squares(method="lm", x_scale=1.0)`` with its '2-point' Jacobian, which it replaced
+    (bit for bit, ``tests/test_epipolar.py``) without its wrappers' overhead.
     F: (3, 3) initial estimate; x_a, x_b: (N, 2) inlier pixels, N >= 8.
     Returns F (3, 3), ||F||_F = 1.
     """
@@ -270,13 +294,50 @@ def refine_fundamental(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.nd
     U[:, 2] *= np.sign(np.linalg.det(U))  # the third columns multiply the zero singular value
     V[:, 2] *= np.sign(np.linalg.det(V))
     p0 = np.array([0, 0, 0, 0, 0, 0, s[1] / s[0]])
+    ua, ub = homogeneous(x_a), homogeneous(x_b)
 
     def residuals(p):
-        Fp = Tb.T @ _rank2_from_params(U, V, p) @ Ta
-        return sampson_residual(Fp, x_a, x_b)
+        _, _, num, den = sampson_parts(Tb.T @ _rank2_from_params(U, V, p) @ Ta, ua, ub)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return num / np.sqrt(den)
 
-    res = least_squares(residuals, p0, method="lm" if len(x_a) >= 7 else "trf", x_scale=1.0)
-    return _sign_normalize(Tb.T @ _rank2_from_params(U, V, res.x) @ Ta)
+    p, _ = lm_forward_differences(residuals, p0, unit_scaling=True)
+    return _sign_normalize(Tb.T @ _rank2_from_params(U, V, p) @ Ta)
+
+
+def lm_forward_differences(residuals, p0: np.ndarray, *, unit_scaling: bool = False,
+                           max_nfev: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """MINPACK's lmder (Moré 1978) on ``residuals`` from p0, as scipy's
+    ``least_squares(residuals, p0, method="lm", x_scale=1.0 if unit_scaling else "jac",
+    max_nfev=max_nfev)`` runs it (scipy >= 1.16: ftol = xtol = gtol = 1e-8, at most max_nfev or 100
+    per parameter residual evaluations, step factor 100) with its '2-point' Jacobian: column k is
+    ``(r(p + h_k e_k) - r(p)) / h_k`` with ``h_k = sqrt(eps) sign(p_k) max(1, |p_k|)`` made exactly
+    representable, and r(p) the residuals lmder evaluated there — the same iterations bit for bit
+    (tests/test_epipolar.py), without least_squares' wrappers. -> (minimiser, residuals there)"""
+    step = np.sqrt(np.finfo(float).eps)
+    last: dict = {}
+
+    def fun(p):
+        last["key"], last["r"] = p.tobytes(), residuals(p)
+        return last["r"]
+
+    def jac(p):
+        key = p.tobytes()
+        if last.get("J_key") != key:  # leastsq's shape check and lmder's first call share one
+            r0 = last["r"] if last.get("key") == key else residuals(p)
+            h = step * ((p >= 0).astype(float) * 2 - 1) * np.maximum(1.0, np.abs(p))
+            J = np.empty((len(r0), len(p)))
+            for k in range(len(p)):
+                q = np.copy(p)
+                q[k] = p[k] + h[k]
+                J[:, k] = (residuals(q) - r0) / ((p[k] + h[k]) - p[k])
+            last["J_key"], last["J"] = key, J
+        return last["J"].copy()
+
+    out = leastsq(fun, np.array(p0, float), Dfun=jac, full_output=True, ftol=1e-8, xtol=1e-8, gtol=1e-8,
+                  maxfev=100 * len(p0) if max_nfev is None else int(max_nfev), factor=100.0,
+                  diag=np.ones(len(p0)) if unit_scaling else None)
+    return out[0], out[2]["fvec"]
 
 
 def _homography_rows(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:

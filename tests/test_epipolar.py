@@ -194,14 +194,15 @@ def _plane_and_outliers(rng, n, inlier_ratio):
 
 def test_adaptive_ransac_stops_early_when_all_match_and_runs_the_formula_at_30_percent(monkeypatch):
     """HZ Eq. 4.18: N = log(1 - p) / log(1 - w^s), w the best inlier ratio so far, at most max_iters.
-    All inliers: the first batch already gives w = 1 (N = 1), so one batch of 128 is drawn. 30 %
-    inliers: N = log(0.001) / log(1 - 0.3^4) = 850; drawn in batches of 128, so 896."""
+    All inliers: the first batch already gives w = 1 (N = 1), so one batch of 16 is drawn. 30 %
+    inliers: N = log(0.001) / log(1 - 0.3^4) = 850; drawn in batches of 16, 32, 64, 128..., the
+    last cut at N, so 850 (or fewer than 128 more if the ratio was lower when a batch began)."""
     from sfmcal.epipolar import _n_iterations
 
     sizes = _counting_homography_fit(monkeypatch)
     xa, xb, _ = _plane_and_outliers(np.random.default_rng(1), 300, 1.0)
     _, inl = ransac_homography(xa, xb, np.random.default_rng(2), threshold=1.0)
-    assert inl.all() and sum(sizes) == 128
+    assert inl.all() and sizes == [16]
     sizes.clear()
     xa, xb, k = _plane_and_outliers(np.random.default_rng(3), 300, 0.3)
     _, inl = ransac_homography(xa, xb, np.random.default_rng(4), threshold=1.0, max_iters=2000)
@@ -216,13 +217,88 @@ def test_adaptive_ransac_stops_early_when_all_match_and_runs_the_formula_at_30_p
 
 def test_ransac_min_inliers_stops_at_the_floor_and_keeps_a_better_model(monkeypatch):
     """A caller that needs at least 70 % inliers: on a 30 % problem the search stops after
-    N(0.7) = log(0.001) / log(1 - 0.7^4) = 26 samples (one batch) and returns the best it saw;
+    N(0.7) = log(0.001) / log(1 - 0.7^4) = 26 samples (batches of 16 and 10) and returns the best it saw;
     on an 80 % problem the floor is below what is found, and the best model is found as without it."""
     sizes = _counting_homography_fit(monkeypatch)
     xa, xb, k = _plane_and_outliers(np.random.default_rng(3), 300, 0.3)
     ransac_homography(xa, xb, np.random.default_rng(4), threshold=1.0, min_inliers=210)
-    assert sum(sizes) == 128
+    assert sizes == [16, 10]
     sizes.clear()
     xa, xb, k = _plane_and_outliers(np.random.default_rng(5), 300, 0.8)
     H, inl = ransac_homography(xa, xb, np.random.default_rng(6), threshold=1.0, min_inliers=210)
     assert inl[:k].all() and transfer_distance(H, xa[:k], xb[:k]).max() < 1e-6
+
+
+def test_ransac_fundamental_min_inliers_stops_at_the_floor(monkeypatch):
+    """The two-view stage drops a pair with fewer than MIN_INLIERS = 20 F inliers and tells F's
+    RANSAC so (``min_inliers``). On random matches (no F has 20 inliers) the floor w = 20 / n then
+    sets the stopping number (HZ Eq. 4.18): 25 matches, at most N(0.8) = log(0.001) / log(1 - 0.8^8)
+    = 39 samples; 40 matches, at most N(0.5) = 1765; without the floor, the 2000 of max_iters. A pair with many inliers finds the same F either way (the same draws)."""
+    import sfmcal.epipolar as ep
+    from pipeline.two_view import MIN_INLIERS
+
+    sizes = []
+    fit = ep.eight_point_batch
+    monkeypatch.setattr(ep, "eight_point_batch", lambda a, b: (sizes.append(len(a)), fit(a, b))[1])
+    rng = np.random.default_rng(8)
+    for n, floor_samples in ((25, 39), (40, 1765)):
+        xa, xb = rng.uniform(0, 600, (n, 2)), rng.uniform(0, 600, (n, 2))
+        for min_inliers, want in ((0, 2000), (MIN_INLIERS, floor_samples)):
+            sizes.clear()
+            try:
+                ep.ransac_fundamental(xa, xb, np.random.default_rng(9), threshold=1.0, min_inliers=min_inliers)
+            except SfmcalError:
+                pass
+            # at most N(floor): fewer if a model above the floor turned up
+            assert sum(sizes) == want if min_inliers == 0 else 16 <= sum(sizes) <= want, (n, min_inliers, sizes)
+    s = random_scene(np.random.default_rng(10), 2, n_points=200, noise=0.5)
+    with_floor = ep.ransac_fundamental(s.tracks[0], s.tracks[1], np.random.default_rng(11), threshold=1.5,
+                                       min_inliers=MIN_INLIERS)
+    without = ep.ransac_fundamental(s.tracks[0], s.tracks[1], np.random.default_rng(11), threshold=1.5)
+    assert np.array_equal(with_floor[0], without[0]) and np.array_equal(with_floor[1], without[1])
+
+
+def test_refine_is_least_squares_bit_for_bit():
+    """refine_fundamental calls MINPACK's lmder through leastsq with a forward-difference Jacobian
+    written to be least_squares(method="lm", x_scale=1.0)'s '2-point' one: the refined F is the one
+    least_squares gave (the code it replaced), bit for bit (measured also on the 294 F pairs of the
+    four shared sets)."""
+    from scipy.optimize import least_squares
+
+    import sfmcal.epipolar as ep
+
+    def reference(F, x_a, x_b):
+        Ta, Tb = ep.normalizing_transform(x_a), ep.normalizing_transform(x_b)
+        U, s, Vt = np.linalg.svd(np.linalg.inv(Tb).T @ F @ np.linalg.inv(Ta))
+        V = Vt.T
+        U[:, 2] *= np.sign(np.linalg.det(U))
+        V[:, 2] *= np.sign(np.linalg.det(V))
+        res = least_squares(lambda p: ep.sampson_residual(Tb.T @ ep._rank2_from_params(U, V, p) @ Ta, x_a, x_b),
+                            np.array([0, 0, 0, 0, 0, 0, s[1] / s[0]]), method="lm", x_scale=1.0)
+        return ep._sign_normalize(Tb.T @ ep._rank2_from_params(U, V, res.x) @ Ta)
+
+    for seed in range(6):
+        s = random_scene(np.random.default_rng(seed), 2, n_points=150, noise=0.7)
+        F0 = normalized_eight_point(s.tracks[0], s.tracks[1])
+        assert np.array_equal(refine_fundamental(F0, s.tracks[0], s.tracks[1]), reference(F0, s.tracks[0], s.tracks[1]))
+
+
+def test_lm_forward_differences_is_least_squares_lm_bit_for_bit():
+    """lm_forward_differences runs MINPACK's lmder as least_squares(method="lm") does, with either
+    scaling (x_scale 1 or "jac", scipy's default since 1.16) and an evaluation cap: the same
+    minimiser and residuals, bit for bit (the constrained fit's LM, sfmcal.constrained)."""
+    from scipy.optimize import least_squares
+
+    from sfmcal.epipolar import lm_forward_differences
+
+    t = np.linspace(0.0, 3.0, 40)
+    y = 2.5 * np.exp(-1.3 * t) + 0.4 * np.sin(3.0 * t) + np.random.default_rng(0).normal(0, 0.01, t.size)
+
+    def residuals(p):
+        return p[0] * np.exp(-p[1] * t) + p[2] * np.sin(p[3] * t) - y
+
+    for unit, cap in ((False, None), (True, None), (False, 7)):
+        x, f = lm_forward_differences(residuals, np.array([1.0, 1.0, 0.1, 2.5]), unit_scaling=unit, max_nfev=cap)
+        r = least_squares(residuals, np.array([1.0, 1.0, 0.1, 2.5]), method="lm", x_scale=1.0 if unit else "jac",
+                          max_nfev=cap)
+        assert np.array_equal(x, r.x) and np.array_equal(f, r.fun), (unit, cap)
