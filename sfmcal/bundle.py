@@ -38,7 +38,9 @@ class BundleResult:
     converged: the (last) LM run stopped by its tolerances, not by ``max_nfev``; iterations: LM
     iterations of all runs; k2: the second radial coefficient (0 unless refined); cost: the final
     LM cost (robust if the loss is; the sum of squared residuals of the inliers for "linear");
-    weights: (n, m) the observation weights the adjustment used (None: all 1)."""
+    weights: (n, m) the observation weights the adjustment used (None: all 1); q_covariance: with
+    ``covariance=True``, the estimated covariance (nq, nq) of the adjusted intrinsics q of
+    :func:`intrinsics_map` at the (last) result (:func:`sfmcal.lm.schur_lm`), else None."""
 
     K: np.ndarray
     R: np.ndarray
@@ -53,6 +55,7 @@ class BundleResult:
     k2: float = 0.0
     cost: float = float("nan")
     weights: np.ndarray | None = None
+    q_covariance: np.ndarray | None = None
 
 
 def decompose_metric_cameras(cameras: np.ndarray, K: np.ndarray):
@@ -210,7 +213,8 @@ class _Round:
 class _RoundResult:
     """The outcome of :func:`_adjust_round`: K (3, 3), k (k1, k2), R (c, 3, 3), t (c, 3), X (p, 3)
     of the points ``pts`` (p,); rms before and after (px, unweighted); ci, pj (L,) the observations
-    and err (L,) their final (weighted) error norms; the LM's converged, iterations, cost."""
+    and err (L,) their final (weighted) error norms; the LM's converged, iterations, cost; q_cov its
+    covariance of q, or None."""
 
     K: np.ndarray
     k: tuple
@@ -226,6 +230,7 @@ class _RoundResult:
     converged: bool
     iterations: int
     cost: float
+    q_cov: np.ndarray | None = None
 
 
 def _prepare(K, R, t, points, tracks, weights):
@@ -256,12 +261,13 @@ def _prepare(K, R, t, points, tracks, weights):
 
 
 def _adjust_round(tracks, W, slot, n_cams: int, vis, X, K, k, Rc, tc, flags: dict, loss: str, f_scale: float,
-                  max_nfev: int) -> _RoundResult:
+                  max_nfev: int, chi2_tol: float = 0.0, covariance: bool = False) -> _RoundResult:
     """One LM adjustment (HZ §A6.3) of the observations ``vis`` (n, m) of tracks (n, m, 2) with
     weights W (n, m): intrinsics from K (3, 3) and k = (k1, k2), the registered views' poses Rc
     (c, 3, 3), tc (c, 3) (``slot`` (n,) their index), the observed points of X (m, 3).
     flags: the intrinsics options of :func:`intrinsics_map`. The gauge (7 dof): the first camera's
-    pose and the largest translation component of the second's, held. Returns a :class:`_RoundResult`."""
+    pose and the largest translation component of the second's, held. chi2_tol: :func:`sfmcal.lm.schur_lm`'s
+    chi-square stopping rule (0: off); covariance: also q's covariance. Returns a :class:`_RoundResult`."""
     k1, k2 = k
     m = tracks.shape[1]
     ci, pj = np.nonzero(vis)
@@ -285,21 +291,22 @@ def _adjust_round(tracks, W, slot, n_cams: int, vis, X, K, k, Rc, tc, flags: dic
     out = schur_lm(rnd.evaluate, rnd.update, state0, cslot, pslot, ni, 6, nc, len(pts), fixed=fixed,
                    loss=loss, f_scale=f_scale, max_iterations=max_nfev, ftol=FTOL,
                    global_scale=np.r_[[abs(K[0, 0]) + abs(K[1, 1])] * (ni - nk), [1.0] * nk],
-                   global_xtol=K_XTOL)
+                   global_xtol=K_XTOL, chi2_tol=chi2_tol, covariance=covariance)
     kv, Rs, ts, Xs = out.state
     Kp, k1p, k2p = rnd.kmat(kv)
     rms0 = float(np.sqrt(np.mean((r0 / w)**2)))
     rms1 = float(np.sqrt(np.mean((out.residuals / w)**2)))
     err = np.linalg.norm(out.residuals, axis=1)  # weighted: in pixels of a sigma_ref observation
     return _RoundResult(Kp, (k1p, k2p), Rs, ts, Xs, pts, rms0, rms1, ci, pj, err, out.converged, out.iterations,
-                        out.cost)
+                        out.cost, out.global_covariance)
 
 
 def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_k1: bool = False,
                   square_pixels: bool = False, fix_principal_point: bool = False, fix_focal: bool = False,
                   loss: str = "linear", f_scale: float = 1.0, max_nfev: int = 100,
                   outlier_threshold: float | None = None, refine_k2: bool = False, k1: float = 0.0,
-                  k2: float = 0.0, weights: np.ndarray | None = None) -> BundleResult:
+                  k2: float = 0.0, weights: np.ndarray | None = None, chi2_tol: float = 0.0,
+                  covariance: bool = False) -> BundleResult:
     """Metric BA with a shared K, by Levenberg–Marquardt with exact Schur-complement steps
     (:func:`sfmcal.lm.schur_lm`) and an analytic Jacobian.
 
@@ -318,6 +325,10 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     weight before the loss (a weighted least squares, HZ §A6.1: weight = sigma_ref / sigma of that
     observation, so residuals stay in pixels of an observation of noise sigma_ref and ``f_scale``,
     ``outlier_threshold`` keep their meaning). ``rms_before``/``rms_after`` are unweighted.
+    chi2_tol: if > 0, an adjustment also stops once two steps in a row lower chi-square (the cost
+    over the residual variance) by less than this (:func:`sfmcal.lm.schur_lm`; Numerical Recipes
+    §15.5): for adjustments whose result only needs to be right to within the noise.
+    covariance: also return the adjusted intrinsics' estimated covariance (``q_covariance``).
     Rotations are updated on the left, ``R <- exp([w]x) R``; the gauge (7 dof) is fixed by the
     first registered camera's pose and one translation component (the largest) of the second's.
     Raises NotEnoughDataError with fewer than 2 cameras or 10 observations.
@@ -326,7 +337,7 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     inliers = vis.copy()
     flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, square_pixels=square_pixels,
                  fix_principal_point=fix_principal_point, fix_focal=fix_focal, refine_k2=refine_k2)
-    lm = dict(loss=loss, f_scale=f_scale, max_nfev=max_nfev)
+    lm = dict(loss=loss, f_scale=f_scale, max_nfev=max_nfev, chi2_tol=chi2_tol, covariance=covariance)
     one = _adjust_round(tracks, W, slot, len(cams), inliers, X, K, (k1, k2), R[cams], t[cams], flags, **lm)
     rms0, its, last = one.rms_before, one.iterations, one
     if outlier_threshold is not None and np.any(one.err > outlier_threshold):
@@ -342,4 +353,4 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     X_out[last.pts] = last.X
     return BundleResult(last.K, R_out, t_out, X_out, float(last.k[0]), rms0, last.rms_after, inliers,
                         bool(last.converged), int(its), float(last.k[1]), float(last.cost),
-                        None if weights is None else W)
+                        None if weights is None else W, last.q_cov)

@@ -34,13 +34,16 @@ PAIR_CHUNK = 100_000
 class LMResult:
     """state: the final parameters (whatever the caller's ``update`` returns); cost: final robust
     cost; iterations: Jacobian evaluations; converged: a stopping rule of :func:`schur_lm` ended it
-    (not the iteration limit); residuals: (L, 2) final residuals."""
+    (not the iteration limit); residuals: (L, 2) final residuals; global_covariance: with
+    ``covariance=True``, (n_global, n_global) the estimated covariance of the global parameters at
+    the final state (:func:`_global_covariance`; NaN rows for held ones), else None."""
 
     state: object
     cost: float
     iterations: int
     converged: bool
     residuals: np.ndarray
+    global_covariance: np.ndarray | None = None
 
 
 def robust_cost(r: np.ndarray, loss: str, f_scale: float) -> float:
@@ -219,6 +222,8 @@ def schur_lm(
     lam0: float = 1e-3,
     global_scale: np.ndarray | None = None,
     global_xtol: float = 0.0,
+    chi2_tol: float = 0.0,
+    covariance: bool = False,
 ) -> LMResult:
     """Minimise ``sum_o rho(|r_o|)`` by Levenberg–Marquardt with Schur-complement steps.
 
@@ -238,7 +243,11 @@ def schur_lm(
     ``global_scale`` (n_global,) and ``global_xtol``, when it lowers it by less than 1e-5 and moves
     every global parameter by less than ``global_xtol * global_scale`` (a robust loss's
     reweighting can creep on for many iterations after the global parameters have settled);
+    or, given ``chi2_tol`` > 0, when two successful steps in a row each lower chi-square by less than
+    ``chi2_tol`` (:func:`_chi2_negligible`: chi-square = cost / s^2, s^2 the residual variance);
     or after ``max_iterations`` Jacobian evaluations.
+    covariance: also return the global parameters' covariance at the final state
+    (``LMResult.global_covariance``, :func:`_global_covariance`; one more linearisation).
     BLAS runs on one thread here: the products are small (tens of parameters by thousands of
     point coordinates), and OpenBLAS's threads made them ~6x slower on a loaded 2-core machine
     (measured on Herz-Jesus-P8's projective adjustment).
@@ -246,7 +255,21 @@ def schur_lm(
     """
     with threadpool_limits(limits=1, user_api="blas"):
         return _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points,
-                        fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol)
+                        fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol, chi2_tol,
+                        covariance)
+
+
+def _chi2_negligible(decrease: float, cost: float, dof: int, chi2_tol: float) -> bool:
+    """Whether a step's cost decrease is below ``chi2_tol`` in units of chi-square, the cost over
+    the residual variance ``s^2 = cost / dof`` (dof: residual coordinates less free parameters; the
+    unknown noise estimated from the fit, Numerical Recipes §15.1-15.2). A decrease of chi-square
+    much below 1 is not statistically meaningful: it moves the parameters by a small fraction of
+    their standard deviation along the step (Press et al., Numerical Recipes, §15.5: stop "on the
+    first or second occasion that chi-square decreases by a negligible amount"); iterating on only
+    walks along directions the data do not determine. False when ``chi2_tol`` <= 0 or dof <= 0."""
+    if chi2_tol <= 0 or dof <= 0 or not np.isfinite(cost):
+        return False
+    return decrease < chi2_tol * cost / dof
 
 
 @dataclass
@@ -286,27 +309,55 @@ def _normal_equations(lay: _Layout, r, Jg, Jc, Jp, loss: str, f_scale: float) ->
     return _Normal(U, gc, V, gp, Wo, dU, dV)
 
 
-def _damped_step(lay: _Layout, ne: _Normal, lam: float, free: np.ndarray, pt_idx: np.ndarray):
-    """The Levenberg–Marquardt step under damping lam by the Schur complement (Triggs et al. §6.1,
-    HZ §A6.3.1): the reduced camera system ``S dcam = b`` over the ``free`` (q,) parameters, then
-    the points by back-substitution. Returns dcam (q,), dp (P, 3)."""
+def _reduced_system(lay: _Layout, ne: _Normal, lam: float, pt_idx: np.ndarray):
+    """The reduced camera system under damping lam (Triggs et al. §6.1, HZ §A6.3.1): the points
+    eliminated, ``S = U - sum_p W_p V_p^-1 W_p^T`` (q, q) and ``b = -(g_c - W V^-1 g_p)`` (q,), with
+    the damped point blocks inverted, Vinv (P, 3, 3)."""
     U, gc, V, gp, Wo, dU, dV = ne.U, ne.gc, ne.V, ne.gp, ne.Wo, ne.dU, ne.dV
-    nc = lay.nc
     Vl = V + (lam * np.maximum(dV, 1e-12))[:, :, None] * np.eye(3)
     Vinv = np.linalg.inv(Vl)
     Vi = Vinv[pt_idx]
     G = Wo[:, :, 0, None] * Vi[:, None, 0] + Wo[:, :, 1, None] * Vi[:, None, 1] + Wo[:, :, 2, None] * Vi[:, None, 2]  # W V^-1 per observation (L, q, 3)
-    # the reduced camera system S = U - sum_p W_p V_p^-1 W_p^T, b = -(g_c - W V^-1 g_p)
     S = U + np.diag(lam * np.maximum(dU, 1e-12)) - lay.schur_product(G, Wo)
     b = -(gc - lay.camera_sums(np.einsum("lia,la->li", G, gp[pt_idx])))
+    return S, b, Vinv
+
+
+def _damped_step(lay: _Layout, ne: _Normal, lam: float, free: np.ndarray, pt_idx: np.ndarray):
+    """The Levenberg–Marquardt step under damping lam by the Schur complement (Triggs et al. §6.1,
+    HZ §A6.3.1): the reduced camera system ``S dcam = b`` (:func:`_reduced_system`) over the
+    ``free`` (q,) parameters, then the points by back-substitution. Returns dcam (q,), dp (P, 3)."""
+    S, b, Vinv = _reduced_system(lay, ne, lam, pt_idx)
     S = S[np.ix_(free, free)]
     dcf = np.linalg.solve(0.5 * (S + S.T), b[free])
-    dcam = np.zeros(nc)
+    dcam = np.zeros(lay.nc)
     dcam[free] = dcf
     # back-substitution: dp = -V^-1 (g_p + W^T dcam)
-    Wt_dcam = lay.point_sums(np.einsum("lia,li->la", Wo, dcam[lay.ccols]))
-    dp = -np.einsum("pij,pj->pi", Vinv, gp + Wt_dcam)
+    Wt_dcam = lay.point_sums(np.einsum("lia,li->la", ne.Wo, dcam[lay.ccols]))
+    dp = -np.einsum("pij,pj->pi", Vinv, ne.gp + Wt_dcam)
     return dcam, dp
+
+
+def _global_covariance(lay: _Layout, ne: _Normal, free: np.ndarray, pt_idx: np.ndarray, cost: float,
+                       dof: int) -> np.ndarray:
+    """The covariance (n_global, n_global) of the global parameters, ``s^2 (J^T J)^-1`` restricted to
+    them (the inverse of the undamped reduced camera system, :func:`_reduced_system`: the cameras and
+    points marginalised, HZ §A6.3, §5.2.4), s^2 = cost / dof the residual variance (Numerical
+    Recipes §15.4-15.5); the robust loss by its IRLS weights. NaN where a global is held, or all
+    NaN when the system is singular or there is no residual dof."""
+    g = lay.n_global
+    cov = np.full((g, g), np.nan)
+    fg = np.flatnonzero(free[:g])
+    if dof <= 0 or not len(fg):
+        return cov
+    S, _, _ = _reduced_system(lay, ne, 0.0, pt_idx)
+    S = S[np.ix_(free, free)]
+    try:
+        inv = np.linalg.inv(0.5 * (S + S.T))
+    except np.linalg.LinAlgError:
+        return cov
+    cov[np.ix_(fg, fg)] = cost / dof * inv[:len(fg), :len(fg)]
+    return cov
 
 
 def _predicted_decrease(ne: _Normal, lam: float, dcam: np.ndarray, dp: np.ndarray) -> float:
@@ -318,7 +369,8 @@ def _predicted_decrease(ne: _Normal, lam: float, dcam: np.ndarray, dp: np.ndarra
 
 
 def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points,
-             fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol) -> LMResult:
+             fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol, chi2_tol=0.0,
+             covariance=False) -> LMResult:
     """The iterations of :func:`schur_lm` (same arguments): linearise (:func:`_normal_equations`),
     then damped steps (:func:`_damped_step`) until one lowers the cost, lambda by Nielsen's rule."""
     cam_idx = np.asarray(cam_idx, np.int64)
@@ -327,11 +379,13 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
     nc = lay.nc
     fixed = np.zeros(nc, bool) if fixed is None else np.asarray(fixed, bool)
     free = ~fixed
+    dof = 2 * len(cam_idx) - int(free.sum()) - 3 * n_points
     r = evaluate(state, False)
     cost = robust_cost(r, loss, f_scale)
     lam = lam0
     nu = 2.0
     it = 0
+    negligible = 0  # successful steps in a row that lowered chi-square negligibly
     converged = False
     while it < max_iterations:
         r, Jg, Jc, Jp = evaluate(state, True)
@@ -347,10 +401,11 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
                 # Nielsen's damping update from the gain ratio rho = actual / predicted decrease
                 pred = _predicted_decrease(ne, lam, dcam, dp)
                 rho = (cost - new_cost) / pred if pred > 0 else 1.0
+                negligible = negligible + 1 if _chi2_negligible(cost - new_cost, new_cost, dof, chi2_tol) else 0
                 state, cost, r = new_state, new_cost, r_new
                 lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 1e-12)
                 nu = 2.0
-                if rel < ftol or (global_scale is not None and rel < 1e-5
+                if rel < ftol or negligible >= 2 or (global_scale is not None and rel < 1e-5
                       and np.all(np.abs(dcam[:n_global]) < global_xtol * np.asarray(global_scale))):
                     converged = True
                 break
@@ -361,4 +416,8 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
                 break
         if converged:
             break
-    return LMResult(state, cost, it, converged, r)
+    cov = None
+    if covariance:
+        rj, Jg, Jc, Jp = evaluate(state, True)
+        cov = _global_covariance(lay, _normal_equations(lay, rj, Jg, Jc, Jp, loss, f_scale), free, pt_idx, cost, dof)
+    return LMResult(state, cost, it, converged, r, cov)
