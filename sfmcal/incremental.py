@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.stats import norm
 
 from sfmcal.bundle import bundle_adjust
 from sfmcal.epipolar import (
@@ -92,7 +93,8 @@ MIN_RESECTION_INLIERS = 12
 #: initial pairs tried (most shared tracks first) before the best grown model is kept
 MAX_INITIAL_PAIRS = 3
 #: the growth is repeated from its refined focal length, and from a ladder of guesses on that side,
-#: when that ends beyond this factor of the guess (up to MAX_RESTARTS more growths): castle-P19
+#: when that ends beyond this factor of the guess, significantly (FOCAL_Z; up to MAX_RESTARTS more
+#: growths, until the best ends within this factor of its own guess): castle-P19
 #: grown from 0.6x and 1.6x the default ends at the same focal length (docs/BENCHMARKS.md §5), and the
 #: seed's 136-degree synthetic lenses (f = 0.2 w, 6x below the default) need the ladder
 RESTART_RATIO = 1.5
@@ -102,6 +104,18 @@ INITIAL_CANDIDATES = 8
 #: iterations of the adjustments while growing (they start near their optimum) and at the end
 GROWING_ITERATIONS = 15
 FINAL_ITERATIONS = 50
+#: ... and each of them stops once two steps in a row lower chi-square (the cost over the residual
+#: variance) by less than this: a decrease of chi-square much below 1 is not statistically meaningful
+#: (Press et al., Numerical Recipes, §15.5). The growth's adjustments only decide the inliers, place
+#: the next views and start the release's projective adjustment (which converges on its own, to the
+#: same optimum from any start in its basin); on a turntable (a critical motion: the whole K free from
+#: three views on is not determined) they otherwise crept on to their iteration caps, K walking along
+#: the undetermined directions by < 0.1 px^2 of cost per iteration (templeRing)
+GROWTH_CHI2_TOL = 0.1
+#: the restarts need the refined focal length beyond RESTART_RATIO of the guess at this two-sided
+#: confidence, 99.9 % as the inlier bound (a normal quantile, 3.29 standard deviations): under a
+#: critical motion the focal length is not determined and its drift is no evidence of a poor guess
+FOCAL_Z = float(norm.isf(0.0005))
 #: the inlier threshold of the initial pair's F in px (as the two-view stage, ~3 sigma of SIFT)
 INITIAL_F_THRESHOLD_PX = 1.5
 
@@ -137,7 +151,9 @@ class Growth:
     bool, the observations in use; registered: (n,) bool; sigma: the noise estimate (px);
     initial_pair: (i, j); rms: reprojection RMS over the inliers (px); unregistered: {view:
     reason} for the views left out; adjustments: how many bundle adjustments ran;
-    sigma_floor: the least sigma (px), the tracks' own inlier bound over ``CHI2_BOUND``.
+    sigma_floor: the least sigma (px), the tracks' own inlier bound over ``CHI2_BOUND``;
+    guess_focal: the focal length (px) of the K it was grown under; focal_sd: the standard deviation
+    (px) of the refined focal length (the mean of fx, fy) by its last adjustment (NaN if held).
     """
 
     K: np.ndarray
@@ -152,6 +168,8 @@ class Growth:
     unregistered: dict = field(default_factory=dict)
     adjustments: int = 0
     sigma_floor: float = 0.0
+    guess_focal: float = float("nan")
+    focal_sd: float = float("nan")
 
 
 def _sigma(err: np.ndarray, inliers: np.ndarray) -> float:
@@ -392,9 +410,12 @@ def _reresect(g: Growth, tracks: np.ndarray, vis: np.ndarray, seed: int) -> None
         _triangulate_new(g, tracks, vis)
 
 
-def _adjust(g: Growth, tracks: np.ndarray, vis: np.ndarray, max_nfev: int, fix_focal: bool) -> None:
-    """Bundle-adjust ``g`` in place (poses, points, one focal length unless ``fix_focal``), then
-    re-estimate sigma and recompute the inliers and the points from the adjusted state."""
+def _adjust(g: Growth, tracks: np.ndarray, vis: np.ndarray, max_nfev: int, fix_focal: bool,
+            final: bool = False) -> None:
+    """Bundle-adjust ``g`` in place (poses, points, the whole K unless ``fix_focal``), then
+    re-estimate sigma and recompute the inliers and the points from the adjusted state. The
+    ``final`` adjustment also sets ``g.focal_sd``, the focal length's standard deviation (from the
+    adjustment's covariance of K: HZ §5.2.4, §A6.3; NaN when held)."""
     obs = np.where(g.inliers[..., None], tracks, np.nan)
     R = np.where(g.registered[:, None, None], g.R, np.nan)
     t = np.where(g.registered[:, None], g.t, np.nan)
@@ -402,7 +423,11 @@ def _adjust(g: Growth, tracks: np.ndarray, vis: np.ndarray, max_nfev: int, fix_f
     # can fit any pinhole camera and its residuals are the noise, not a wrong model
     ba = bundle_adjust(g.K, R, t, g.points, obs, refine_skew=not fix_focal, square_pixels=fix_focal,
                        fix_principal_point=fix_focal, fix_focal=fix_focal,
-                       loss="huber", f_scale=HUBER_SIGMAS * g.sigma, max_nfev=max_nfev)
+                       loss="huber", f_scale=HUBER_SIGMAS * g.sigma, max_nfev=max_nfev, chi2_tol=GROWTH_CHI2_TOL,
+                       covariance=final and not fix_focal)
+    if final:  # q = (fx, fy, cx, cy, skew): the mean focal length's variance
+        w = np.array([0.5, 0.5, 0.0, 0.0, 0.0])
+        g.focal_sd = float("nan") if fix_focal else float(np.sqrt(max(w @ ba.q_covariance @ w, 0.0)))
     g.K = ba.K / ba.K[2, 2]
     g.R = np.where(g.registered[:, None, None], ba.R, np.nan)
     g.t = np.where(g.registered[:, None], ba.t, np.nan)
@@ -459,7 +484,8 @@ def _start_pair(tracks, vis, K0, i0, j0, R01, t01, pnp_threshold: float) -> Grow
     n, m, _ = tracks.shape
     g = Growth(K=K0.copy(), R=np.full((n, 3, 3), np.nan), t=np.full((n, 3), np.nan),
                points=np.full((m, 3), np.nan), inliers=np.zeros((n, m), bool), registered=np.zeros(n, bool),
-               sigma=np.inf, initial_pair=(i0, j0), sigma_floor=pnp_threshold / CHI2_BOUND)
+               sigma=np.inf, initial_pair=(i0, j0), sigma_floor=pnp_threshold / CHI2_BOUND,
+               guess_focal=float(K0[0, 0]))
     g.R[i0], g.t[i0] = np.eye(3), np.zeros(3)
     g.R[j0], g.t[j0] = R01, t01
     g.registered[[i0, j0]] = True
@@ -528,7 +554,7 @@ def _grow_from(tracks, vis, K0, i0, j0, R01, t01, seed: int, pnp_threshold: floa
     _adjust(g, tracks, vis, GROWING_ITERATIONS, fix_focal=True)
     _register_views(g, tracks, vis, seed)
     _reresect(g, tracks, vis, seed)
-    _adjust(g, tracks, vis, FINAL_ITERATIONS, fix_focal=g.registered.sum() < 3)
+    _adjust(g, tracks, vis, FINAL_ITERATIONS, fix_focal=g.registered.sum() < 3, final=True)
     _triangulate_new(g, tracks, vis)
     _refilter(g, tracks, vis)
     weak = _drop_weak_views(g, tracks, vis)
@@ -552,25 +578,47 @@ def _grow_under(tracks, vis, K, rng, initial_threshold: float, seed: int) -> Gro
     return _grow_from(tracks, vis, K, *c[0], seed, initial_threshold) if c else None
 
 
+def _focal_interval(g: Growth) -> tuple[float, float]:
+    """The ``FOCAL_Z`` (99.9 %) confidence interval (px) of the growth's refined focal length, the
+    mean of fx and fy: ``f -+ FOCAL_Z g.focal_sd``. Unbounded when that is unknown (NaN: the focal
+    length was held, with fewer than three views)."""
+    f = 0.5 * (g.K[0, 0] + g.K[1, 1])
+    half = FOCAL_Z * g.focal_sd if np.isfinite(g.focal_sd) else np.inf
+    return f - half, f + half
+
+
+def _held_back(g: Growth, guess: float) -> bool:
+    """Whether the growth's focal length ended beyond ``RESTART_RATIO`` of ``guess`` (px) with its
+    whole confidence interval (:func:`_focal_interval`): evidence that the guess held it back."""
+    lo, hi = _focal_interval(g)
+    return bool(hi < guess / RESTART_RATIO or lo > guess * RESTART_RATIO)
+
+
 def _restart_ladder(best: Growth, K0, tracks, vis, rng, initial_threshold: float, seed: int) -> Growth:
     """The restarts of step 5: when the focal length refined on the way ends beyond
-    ``RESTART_RATIO`` of the guess K0's (3, 3), regrown from it and from a ladder of guesses on that
-    side (factors of 2, up to ``MAX_RESTARTS``); the growth that scores best is returned."""
+    ``RESTART_RATIO`` of the guess K0's (3, 3) (significantly: :func:`_held_back`), regrown from it
+    and from a ladder of guesses on that side (factors of 2, up to ``MAX_RESTARTS``); the growth
+    that scores best is returned. The ladder stops once the best growth so far ended where it was
+    started (not :func:`_held_back` from its own guess): no start nearer the data's focal length is
+    then indicated."""
     f0 = K0[0, 0]
     ratio = best.K[0, 0] / K0[0, 0]
-    if np.isfinite(ratio) and ratio > 0 and not (1.0 / RESTART_RATIO <= ratio <= RESTART_RATIO):
-        side = 0.5 if ratio < 1 else 2.0
-        guesses = [best.K[0, 0]] + [f0 * side**k for k in range(1, MAX_RESTARTS + 1)]
-        tried = [f0]
-        for f in guesses:
-            if any(1.0 / RESTART_RATIO <= f / t <= RESTART_RATIO for t in tried):
-                continue
-            tried.append(f)
-            Kf = K0.copy()
-            Kf[0, 0] = Kf[1, 1] = f
-            g = _grow_under(tracks, vis, Kf, rng, initial_threshold, seed)
-            if _score(g) > _score(best):
-                best = g
+    if not (np.isfinite(ratio) and ratio > 0 and _held_back(best, f0)):
+        return best
+    side = 0.5 if ratio < 1 else 2.0
+    guesses = [best.K[0, 0]] + [f0 * side**k for k in range(1, MAX_RESTARTS + 1)]
+    tried = [f0]
+    for f in guesses:
+        if any(1.0 / RESTART_RATIO <= f / t <= RESTART_RATIO for t in tried):
+            continue
+        if np.isfinite(best.guess_focal) and best.guess_focal != f0 and not _held_back(best, best.guess_focal):
+            break
+        tried.append(f)
+        Kf = K0.copy()
+        Kf[0, 0] = Kf[1, 1] = f
+        g = _grow_under(tracks, vis, Kf, rng, initial_threshold, seed)
+        if _score(g) > _score(best):
+            best = g
     return best
 
 
@@ -614,10 +662,11 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     if _score(g) > _score(best):
         best = g
     # the guess chooses the basin: when the focal length refined on the way ends far from the
-    # guess (beyond RESTART_RATIO either way), the growth may have been held back by a poor start
-    # (views placed under a K several times off); it is grown again from the refined focal length
-    # and from a ladder of guesses on that side (factors of 2), and the model that explains the
-    # most observations is kept
+    # guess (beyond RESTART_RATIO either way, by more than its 99.9 % confidence interval), the growth
+    # may have been held back by a poor start (views placed under a K several times off); it is
+    # grown again from the refined focal length and from a ladder of guesses on that side (factors
+    # of 2) until the best growth ends where it started, and the model that explains the most
+    # observations is kept
     return _restart_ladder(best, K0, tracks, vis, rng, initial_threshold, seed)
 
 
