@@ -110,8 +110,9 @@ FINAL_ITERATIONS = 50
 #: the next views and start the release's projective adjustment (which converges on its own, to the
 #: same optimum from any start in its basin); on a turntable (a critical motion: the whole K free from
 #: three views on is not determined) they otherwise crept on to their iteration caps, K walking along
-#: the undetermined directions by < 0.1 px^2 of cost per iteration (templeRing)
-GROWTH_CHI2_TOL = 0.1
+#: the undetermined directions by < 0.1 px^2 of cost per iteration (templeRing). The release's rounds
+#: stop on the same rule until their inliers settle (the next round re-adjusts); the last converges
+NEGLIGIBLE_CHI2 = 0.1
 #: the restarts need the refined focal length beyond RESTART_RATIO of the guess at this two-sided
 #: confidence, 99.9 % as the inlier bound (a normal quantile, 3.29 standard deviations): under a
 #: critical motion the focal length is not determined and its drift is no evidence of a poor guess
@@ -423,7 +424,7 @@ def _adjust(g: Growth, tracks: np.ndarray, vis: np.ndarray, max_nfev: int, fix_f
     # can fit any pinhole camera and its residuals are the noise, not a wrong model
     ba = bundle_adjust(g.K, R, t, g.points, obs, refine_skew=not fix_focal, square_pixels=fix_focal,
                        fix_principal_point=fix_focal, fix_focal=fix_focal,
-                       loss="huber", f_scale=HUBER_SIGMAS * g.sigma, max_nfev=max_nfev, chi2_tol=GROWTH_CHI2_TOL,
+                       loss="huber", f_scale=HUBER_SIGMAS * g.sigma, max_nfev=max_nfev, chi2_tol=NEGLIGIBLE_CHI2,
                        covariance=final and not fix_focal)
     if final:  # q = (fx, fy, cx, cy, skew): the mean focal length's variance
         w = np.array([0.5, 0.5, 0.0, 0.0, 0.0])
@@ -751,15 +752,20 @@ def _release(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, mas
     chi-square bound (standardised) whose depth sign agrees with the track's (the sign
     conditions ``P_i X_j = w_ij x_ij``, w_ij > 0, of HZ §21.1); until the inliers stop changing.
     So the final set is a function of the projective solution, not of the bootstrap that led
-    there (the same observations from any start in the basin: the same K).
+    there (the same observations from any start in the basin: the same K). The rounds stop on a
+    negligible chi-square decrease (``NEGLIGIBLE_CHI2``) until the inliers settle; from then on,
+    and in the last allowed round (``max_rounds``), they converge fully (``BA_FTOL``).
     Returns (P, X (4, m), mask (c, m), sigma px, rounds).
     """
     sigma = sigma_floor
+    polish = False  # the inliers settled: converge fully
     for rounds in range(1, max_rounds + 1):
+        polish = polish or rounds == max_rounds
         tri = mask.sum(axis=0) >= 2
         ci, pj = np.nonzero(mask[:, tri])
         P, Xt = _bundle_adjust(P, X[:, tri], ci, pj, xn[:, tri][ci, pj], loss="huber",
-                               f_scale=HUBER_SIGMAS * sigma / scale, max_iterations=200)
+                               f_scale=HUBER_SIGMAS * sigma / scale, max_iterations=200,
+                               chi2_tol=0.0 if polish else NEGLIGIBLE_CHI2)
         X = X.copy()
         X[:, tri] = Xt
         d = _norm_errors(P, X, xn, seen, scale)
@@ -783,7 +789,9 @@ def _release(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, mas
             new_mask = cand & (_standardise(d, cand) < CHI2_BOUND * sigma) & (w > 0)
         new_mask &= (new_mask.sum(axis=0) >= 2)[None, :]
         if np.array_equal(new_mask, mask):
-            break
+            if polish:
+                break
+            polish = True
         mask = new_mask
     return P, X, mask, sigma, rounds
 

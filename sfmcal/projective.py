@@ -276,7 +276,7 @@ class _ProjectiveModel:
 
 def _bundle_adjust(
     P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs, loss: str = "linear", f_scale: float = 1.0,
-    max_iterations: int = 200,
+    max_iterations: int = 200, chi2_tol: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Projective bundle adjustment (HZ §18.1) of cameras P (c, 3, 4) and points X (4, p).
 
@@ -290,6 +290,7 @@ def _bundle_adjust(
     that leave the first camera in place (its last 4 chart directions, held). Without this the
     reduced system is singular up to the damping and LM crawls (measured on Herz-Jesus-P8: 50
     iterations without converging). loss: "linear" or "huber", f_scale in the units of obs.
+    chi2_tol: :func:`sfmcal.lm.schur_lm`'s chi-square stopping rule (0: off, converge to BA_FTOL).
     Returns the refined P, X (unit norms).
     """
     c = P.shape[0]
@@ -300,7 +301,8 @@ def _bundle_adjust(
     if c > 1:
         fixed[11 + 7:22] = True
     out = schur_lm(model.evaluate, model.update, state, model.cam_idx, model.pt_idx, 0, 11, c, X.shape[1],
-                   fixed=fixed, loss=loss, f_scale=f_scale, max_iterations=max_iterations, ftol=BA_FTOL)
+                   fixed=fixed, loss=loss, f_scale=f_scale, max_iterations=max_iterations, ftol=BA_FTOL,
+                   chi2_tol=chi2_tol)
     Pn, Xn, _, _ = out.state
     return Pn.reshape(c, 3, 4), Xn.T
 

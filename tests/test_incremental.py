@@ -175,3 +175,50 @@ def test_calibrate_tracks_runs_the_robust_path(scene):
     wrong = np.any(bad_tracks != scene.tracks, axis=-1) & np.all(np.isfinite(scene.tracks), axis=-1)
     assert res.metric_bundle.inliers[wrong].mean() <= 0.02
     assert np.all(_rel(res.K, scene.K) < 0.01)
+
+
+def _count_growths(monkeypatch) -> list:
+    """Record (guess focal, refined focal, focal_sd) of every growth from here on."""
+    calls = []
+    grow = incremental._grow_from
+
+    def counted(*args, **kwargs):
+        g = grow(*args, **kwargs)
+        calls.append((float(args[2][0, 0]), float(g.K[0, 0]), float(g.focal_sd)))
+        return g
+
+    monkeypatch.setattr(incremental, "_grow_from", counted)
+    return calls
+
+
+def test_a_turntable_focal_length_that_drifts_does_not_restart(monkeypatch):
+    """A turntable (critical motion) with the whole K free leaves the focal length undetermined:
+    the growth's focal drifts beyond RESTART_RATIO of the guess (1.7x here) but its 99.9 %
+    interval contains the guess, so the restart ladder does not run (one growth and the regrowth)."""
+    from sfmcal.synthetic import turntable_scene
+
+    K = np.array([[1500.0, 0, 320], [0, 1500.0, 240], [0, 0, 1]])
+    s = turntable_scene(np.random.default_rng(3), 12, K, noise=0.5, n_points=300)
+    calls = _count_growths(monkeypatch)
+    g = incremental.grow_reconstruction(s.tracks, s.image_size, np.random.default_rng(0))
+    f0 = incremental.DEFAULT_FOCAL_FACTOR * 640
+    assert g.registered.all()
+    assert not (1 / incremental.RESTART_RATIO <= calls[0][1] / f0 <= incremental.RESTART_RATIO)  # drifted
+    assert not incremental._held_back(g, f0) and g.focal_sd > 0.1 * g.K[0, 0]
+    assert len(calls) == 2
+
+
+def test_a_determined_focal_length_far_from_the_guess_restarts_and_stops_when_settled(scene, monkeypatch):
+    """General motion grown from 3x the true focal length: the refined focal is determined (its
+    interval far outside RESTART_RATIO of the guess), so the ladder runs; it stops once the best
+    growth ends where it started, before the farther rungs (f0 / 8, f0 / 16)."""
+    calls = _count_growths(monkeypatch)
+    f = 3 * scene.K[0, 0]
+    g = incremental.grow_reconstruction(scene.tracks, scene.image_size, np.random.default_rng(0), focal=f)
+    first = incremental.Growth(K=np.diag([calls[0][1], calls[0][1], 1.0]), R=g.R, t=g.t, points=g.points,
+                               inliers=g.inliers, registered=g.registered, sigma=g.sigma, initial_pair=g.initial_pair,
+                               focal_sd=calls[0][2])
+    assert incremental._held_back(first, f)
+    assert len(calls) > 2  # the ladder ran
+    assert all(guess > f / 8 * 1.01 for guess, _, _ in calls)  # and stopped before its far rungs
+    assert np.all(_rel(g.K, scene.K) < 0.01) and g.focal_sd < 0.01 * g.K[0, 0]
