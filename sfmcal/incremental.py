@@ -318,37 +318,52 @@ def _triangulate_checked(K, R, t, reg, tracks, cols, sigma, min_parallax):
     return X
 
 
+def _pair_geometry(tracks: np.ndarray, vis: np.ndarray, i: int, j: int, rng: np.random.Generator, threshold: float):
+    """The K-free part of a candidate initial pair (i, j): F by RANSAC and its inliers (m_ij,) over
+    the tracks both see, or None when the pair shares too few tracks, F fails, or GRIC explains the
+    matches better by a homography (no parallax to start from: Torr's GRIC, :func:`sfmcal.motion.gric`)."""
+    both = vis[i] & vis[j]
+    if both.sum() < 2 * MIN_RESECTION_INLIERS:
+        return None
+    xa, xb = tracks[i, both], tracks[j, both]
+    try:
+        F, inl = ransac_fundamental(xa, xb, rng, threshold=threshold)
+    except SfmcalError:
+        return None
+    dF = sampson_distance(F, xa, xb)
+    sigma = max(1.4826 * float(np.median(dF[inl])), 1e-3)
+    try:
+        H, _ = ransac_homography(xa, xb, rng, threshold=threshold)
+        g_H = gric(0.5 * transfer_distance(H, xa, xb) ** 2, sigma, 2, 8)
+    except SfmcalError:
+        g_H = np.inf
+    g_F = gric(dF**2, sigma, 3, 7)
+    return None if g_H <= g_F else (F, inl)
+
+
 def _initial_candidates(tracks: np.ndarray, vis: np.ndarray, K0: np.ndarray, rng: np.random.Generator,
-                        threshold: float) -> list:
+                        threshold: float, geometry: dict | None = None) -> list:
     """Candidate initial pairs, best first: ``[(i, j, R, t), ...]`` with (R, t) of view j
     relative to view i (unit baseline), for the pairs (of the ``INITIAL_CANDIDATES`` sharing the
     most tracks) whose matches GRIC explains better by F than by a homography, ordered by the
-    depth information of their points, (F inliers in front of both cameras) x (median parallax)^2."""
+    depth information of their points, (F inliers in front of both cameras) x (median parallax)^2.
+    geometry: {(i, j): :func:`_pair_geometry`'s result}, filled and reused (F does not depend on
+    K0: the growths under other K's of one reconstruction need not draw it again)."""
     n = vis.shape[0]
+    geometry = {} if geometry is None else geometry
     common = vis.astype(float) @ vis.T.astype(float)
     iu = np.triu_indices(n, 1)
     order = np.argsort(-common[iu], kind="stable")
     out = []
     for k in order[:INITIAL_CANDIDATES]:
         i, j = int(iu[0][k]), int(iu[1][k])
+        if (i, j) not in geometry:
+            geometry[(i, j)] = _pair_geometry(tracks, vis, i, j, rng, threshold)
+        if geometry[(i, j)] is None:
+            continue
+        F, inl = geometry[(i, j)]
         both = vis[i] & vis[j]
-        if both.sum() < 2 * MIN_RESECTION_INLIERS:
-            continue
         xa, xb = tracks[i, both], tracks[j, both]
-        try:
-            F, inl = ransac_fundamental(xa, xb, rng, threshold=threshold)
-        except SfmcalError:
-            continue
-        dF = sampson_distance(F, xa, xb)
-        sigma = max(1.4826 * float(np.median(dF[inl])), 1e-3)
-        try:
-            H, _ = ransac_homography(xa, xb, rng, threshold=threshold)
-            g_H = gric(0.5 * transfer_distance(H, xa, xb) ** 2, sigma, 2, 8)
-        except SfmcalError:
-            g_H = np.inf
-        g_F = gric(dF**2, sigma, 3, 7)
-        if g_H <= g_F:  # a homography explains the matches: no parallax to start from
-            continue
         E = K0.T @ F @ K0
         Kinv = np.linalg.inv(K0)  # normalised coordinates: OpenCV's camera has no skew, K0 may have one
         na = np.concatenate([xa[inl], np.ones((int(inl.sum()), 1))], axis=1) @ Kinv.T
@@ -573,9 +588,10 @@ def _score(g: Growth | None) -> tuple[int, int]:
     return (int(g.registered.sum()), int(g.inliers.sum())) if g is not None else (-1, -1)
 
 
-def _grow_under(tracks, vis, K, rng, initial_threshold: float, seed: int) -> Growth | None:
-    """The growth from the best initial pair under K (3, 3), or None when no pair can start."""
-    c = _initial_candidates(tracks, vis, K, rng, initial_threshold)
+def _grow_under(tracks, vis, K, rng, initial_threshold: float, seed: int, geometry: dict | None = None) -> Growth | None:
+    """The growth from the best initial pair under K (3, 3), or None when no pair can start;
+    geometry: the pairs' F (:func:`_initial_candidates`)."""
+    c = _initial_candidates(tracks, vis, K, rng, initial_threshold, geometry)
     return _grow_from(tracks, vis, K, *c[0], seed, initial_threshold) if c else None
 
 
@@ -595,13 +611,14 @@ def _held_back(g: Growth, guess: float) -> bool:
     return bool(hi < guess / RESTART_RATIO or lo > guess * RESTART_RATIO)
 
 
-def _restart_ladder(best: Growth, K0, tracks, vis, rng, initial_threshold: float, seed: int) -> Growth:
+def _restart_ladder(best: Growth, K0, tracks, vis, rng, initial_threshold: float, seed: int,
+                    geometry: dict | None = None) -> Growth:
     """The restarts of step 5: when the focal length refined on the way ends beyond
     ``RESTART_RATIO`` of the guess K0's (3, 3) (significantly: :func:`_held_back`), regrown from it
     and from a ladder of guesses on that side (factors of 2, up to ``MAX_RESTARTS``); the growth
     that scores best is returned. The ladder stops once the best growth so far ended where it was
     started (not :func:`_held_back` from its own guess): no start nearer the data's focal length is
-    then indicated."""
+    then indicated. geometry: the pairs' F (:func:`_initial_candidates`)."""
     f0 = K0[0, 0]
     ratio = best.K[0, 0] / K0[0, 0]
     if not (np.isfinite(ratio) and ratio > 0 and _held_back(best, f0)):
@@ -617,7 +634,7 @@ def _restart_ladder(best: Growth, K0, tracks, vis, rng, initial_threshold: float
         tried.append(f)
         Kf = K0.copy()
         Kf[0, 0] = Kf[1, 1] = f
-        g = _grow_under(tracks, vis, Kf, rng, initial_threshold, seed)
+        g = _grow_under(tracks, vis, Kf, rng, initial_threshold, seed, geometry)
         if _score(g) > _score(best):
             best = g
     return best
@@ -641,7 +658,8 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     f0 = float(focal) if focal is not None else DEFAULT_FOCAL_FACTOR * max(w, h)
     K0 = np.array([[f0, 0.0, (w - 1) / 2.0], [0.0, f0, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
     vis = np.all(np.isfinite(tracks), axis=-1)
-    cands = _initial_candidates(tracks, vis, K0, rng, initial_threshold)
+    geometry: dict = {}  # each candidate pair's F, drawn once for every growth (it does not depend on K)
+    cands = _initial_candidates(tracks, vis, K0, rng, initial_threshold, geometry)
     if not cands:
         raise NotEnoughDataError(
             "no pair of views can start the reconstruction: every pair sharing many tracks is explained by a "
@@ -659,7 +677,7 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     # placed early under the guess (a principal point 0.6 f off centre in the seed's synthetic
     # cameras) are placed again under a K near the data's, so the model depends on the guess only
     # through the first growth's K; the one that explains more observations is kept
-    g = _grow_under(tracks, vis, best.K.copy(), rng, initial_threshold, seed)
+    g = _grow_under(tracks, vis, best.K.copy(), rng, initial_threshold, seed, geometry)
     if _score(g) > _score(best):
         best = g
     # the guess chooses the basin: when the focal length refined on the way ends far from the
@@ -668,7 +686,7 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     # grown again from the refined focal length and from a ladder of guesses on that side (factors
     # of 2) until the best growth ends where it started, and the model that explains the most
     # observations is kept
-    return _restart_ladder(best, K0, tracks, vis, rng, initial_threshold, seed)
+    return _restart_ladder(best, K0, tracks, vis, rng, initial_threshold, seed, geometry)
 
 
 def _norm_errors(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, scale: float) -> np.ndarray:
