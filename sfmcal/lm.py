@@ -309,13 +309,14 @@ def _normal_equations(lay: _Layout, r, Jg, Jc, Jp, loss: str, f_scale: float) ->
     return _Normal(U, gc, V, gp, Wo, dU, dV)
 
 
-def _reduced_system(lay: _Layout, ne: _Normal, lam: float, pt_idx: np.ndarray):
+def _reduced_system(lay: _Layout, ne: _Normal, lam: float, pt_idx: np.ndarray, pseudo: bool = False):
     """The reduced camera system under damping lam (Triggs et al. §6.1, HZ §A6.3.1): the points
     eliminated, ``S = U - sum_p W_p V_p^-1 W_p^T`` (q, q) and ``b = -(g_c - W V^-1 g_p)`` (q,), with
-    the damped point blocks inverted, Vinv (P, 3, 3)."""
+    the damped point blocks inverted, Vinv (P, 3, 3); ``pseudo``: by their pseudo-inverses (undamped,
+    a point seen once has a rank-2 block and tells nothing about the cameras)."""
     U, gc, V, gp, Wo, dU, dV = ne.U, ne.gc, ne.V, ne.gp, ne.Wo, ne.dU, ne.dV
     Vl = V + (lam * np.maximum(dV, 1e-12))[:, :, None] * np.eye(3)
-    Vinv = np.linalg.inv(Vl)
+    Vinv = np.linalg.pinv(Vl) if pseudo else np.linalg.inv(Vl)
     Vi = Vinv[pt_idx]
     G = Wo[:, :, 0, None] * Vi[:, None, 0] + Wo[:, :, 1, None] * Vi[:, None, 1] + Wo[:, :, 2, None] * Vi[:, None, 2]  # W V^-1 per observation (L, q, 3)
     S = U + np.diag(lam * np.maximum(dU, 1e-12)) - lay.schur_product(G, Wo)
@@ -343,14 +344,14 @@ def _global_covariance(lay: _Layout, ne: _Normal, free: np.ndarray, pt_idx: np.n
     """The covariance (n_global, n_global) of the global parameters, ``s^2 (J^T J)^-1`` restricted to
     them (the inverse of the undamped reduced camera system, :func:`_reduced_system`: the cameras and
     points marginalised, HZ §A6.3, §5.2.4), s^2 = cost / dof the residual variance (Numerical
-    Recipes §15.4-15.5); the robust loss by its IRLS weights. NaN where a global is held, or all
-    NaN when the system is singular or there is no residual dof."""
+    Recipes §15.4-15.5); the robust loss by its IRLS weights; the point blocks pseudo-inverted.
+    NaN where a global is held, or all NaN when the system is singular or there is no residual dof."""
     g = lay.n_global
     cov = np.full((g, g), np.nan)
     fg = np.flatnonzero(free[:g])
     if dof <= 0 or not len(fg):
         return cov
-    S, _, _ = _reduced_system(lay, ne, 0.0, pt_idx)
+    S, _, _ = _reduced_system(lay, ne, 0.0, pt_idx, pseudo=True)
     S = S[np.ix_(free, free)]
     try:
         inv = np.linalg.inv(0.5 * (S + S.T))

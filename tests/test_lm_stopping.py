@@ -102,3 +102,29 @@ def test_global_covariance_is_s2_times_the_inverse_normal_matrix():
     dof = J.shape[0] - J.shape[1]
     dense = out.cost / dof * np.linalg.inv(J.T @ J)[:2, :2]
     np.testing.assert_allclose(out.global_covariance, dense, rtol=1e-5)
+
+
+def test_global_covariance_ignores_a_point_seen_once():
+    """A point seen by one observation has a rank-2 block (the adjustment's damping hides it): the
+    covariance pseudo-inverts it and equals the covariance without that point and observation."""
+    ev, up, start, ci, pj, n_cams, n_pts, fixed = _valley(10.0)
+    out = _run(10.0, 0.0)
+
+    def ev_lone(state, jac):
+        g, c, p = state
+        res = ev((g, c, p[:-1]), jac)
+        extra = np.array([[p[-1, 0] - 0.3, p[-1, 1] + p[-1, 2]]])  # rank 2 in the point's 3 coordinates
+        if not jac:
+            return np.concatenate([res, extra])
+        r, Jg, Jc, Jp = res
+        return (np.concatenate([r, extra]), np.concatenate([Jg, np.zeros((1, 2, 2))]),
+                np.concatenate([Jc, np.zeros((1, 2, 2))]), np.concatenate([Jp, [[[1.0, 0, 0], [0, 1.0, 1.0]]]]))
+
+    g, c, p = out.state
+    state = (g, c, np.concatenate([p, [[0.3, 0.0, 0.0]]]))
+    lone = schur_lm(ev_lone, up, state, np.r_[ci, 2], np.r_[pj, n_pts], 2, 2, n_cams, n_pts + 1, fixed=fixed,
+                    max_iterations=1, covariance=True)
+    assert np.all(np.isfinite(lone.global_covariance))
+    # the same (J^T J)^-1; s^2 = cost / dof with the same cost and dof less by 1 (2 residuals, 3 parameters)
+    dof, dof_lone = 2 * 121 - 6 - 90, 2 * 122 - 6 - 93
+    np.testing.assert_allclose(lone.global_covariance * dof_lone, out.global_covariance * dof, rtol=1e-6)
