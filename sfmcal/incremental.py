@@ -30,7 +30,8 @@ Steps (:func:`grow_reconstruction`):
    kept only with positive depth in every view that sees them (the cheirality of HZ §21.1) and a
    parallax above what the noise could produce;
 4. **bundle adjustment** (:func:`sfmcal.bundle.bundle_adjust`, Huber) of the poses, the points and
-   the one focal length each time the model has grown by ``GROWTH``, and at the end;
+   K (held with two views, the whole K free from three on) each time the model has grown by
+   ``GROWTH``, and at the end, each until chi-square stops falling significantly (``NEGLIGIBLE_CHI2``);
 5. **outliers**: an observation is an inlier while its reprojection error, standardised for the
    point's leverage (:func:`_standardise`), is below the 99.9 % chi-square bound at the noise
    ``sigma`` (2 dof: ``sqrt(-2 ln 0.001) sigma = 3.72 sigma``); sigma is re-estimated after every
@@ -154,7 +155,7 @@ class Growth:
     reason} for the views left out; adjustments: how many bundle adjustments ran;
     sigma_floor: the least sigma (px), the tracks' own inlier bound over ``CHI2_BOUND``;
     guess_focal: the focal length (px) of the K it was grown under; focal_sd: the standard deviation
-    (px) of the refined focal length (the mean of fx, fy) by its last adjustment (NaN if held).
+    (px) of the refined focal length (the mean of fx, fy) by its final adjustment (NaN if held).
     """
 
     K: np.ndarray
