@@ -56,6 +56,7 @@ import numpy as np
 from scipy.stats import norm
 
 from sfmcal.bundle import bundle_adjust
+from sfmcal.lm import NEGLIGIBLE_CHI2
 from sfmcal.epipolar import (
     apply_normalization,
     normalizing_transform,
@@ -105,15 +106,16 @@ INITIAL_CANDIDATES = 8
 #: iterations of the adjustments while growing (they start near their optimum) and at the end
 GROWING_ITERATIONS = 15
 FINAL_ITERATIONS = 50
-#: ... and each of them stops once two steps in a row lower chi-square (the cost over the residual
-#: variance) by less than this: a decrease of chi-square much below 1 is not statistically meaningful
-#: (Press et al., Numerical Recipes, §15.5). The growth's adjustments only decide the inliers, place
-#: the next views and start the release's projective adjustment (which converges on its own, to the
-#: same optimum from any start in its basin); on a turntable (a critical motion: the whole K free from
-#: three views on is not determined) they otherwise crept on to their iteration caps, K walking along
-#: the undetermined directions by < 0.1 px^2 of cost per iteration (templeRing). The release's rounds
-#: stop on the same rule until their inliers settle (the next round re-adjusts); the last converges
-NEGLIGIBLE_CHI2 = 0.1
+# Each of them stops once two steps in a row lower chi-square (the cost over the residual
+# variance) by less than this: a decrease of chi-square much below 1 is not statistically meaningful
+# (Press et al., Numerical Recipes, §15.5). The growth's adjustments only decide the inliers, place
+# the next views and start the release's projective adjustment (which converges on its own, to the
+# same optimum from any start in its basin); on a turntable (a critical motion: the whole K free from
+# three views on is not determined) they otherwise crept on to their iteration caps, K walking along
+# the undetermined directions by < 0.1 px^2 of cost per iteration (templeRing). The release's rounds
+# stop on the same rule until their inliers settle (the next round re-adjusts); the last converges
+# (:data:`sfmcal.lm.NEGLIGIBLE_CHI2`, 0.1)
+
 #: the restarts need the refined focal length beyond RESTART_RATIO of the guess at this two-sided
 #: confidence, 99.9 % as the inlier bound (a normal quantile, 3.29 standard deviations): under a
 #: critical motion the focal length is not determined and its drift is no evidence of a poor guess

@@ -28,6 +28,10 @@ from threadpoolctl import threadpool_limits
 #: observation pairs gathered at once by :meth:`_Layout.schur_product`: two (p, 3 x this) arrays,
 #: 2 x 26 MB for the projective adjustment's 11 camera parameters
 PAIR_CHUNK = 100_000
+#: a decrease of chi-square (the cost over the residual variance) much below 1 is not statistically
+#: meaningful (Press et al., *Numerical Recipes*, §15.5): the ``chi2_tol`` of :func:`schur_lm` for the
+#: adjustments whose result only needs to be right to within the noise (their callers say why)
+NEGLIGIBLE_CHI2 = 0.1
 
 
 @dataclass

@@ -29,6 +29,7 @@ from sfmcal.bundle import (LAM0_GUESS, LAM0_NEAR, BundleResult, bundle_adjust, d
                            project_with_jacobian)
 from sfmcal.distortion import undistort_pixels
 from sfmcal.errors import NotEnoughDataError
+from sfmcal.lm import NEGLIGIBLE_CHI2
 from sfmcal.projective import triangulate
 
 log = logging.getLogger("sfmcal.metric")
@@ -601,12 +602,16 @@ def k_block(cov_q: np.ndarray, refine_k2: bool) -> np.ndarray:
 
 def _common_observations(ba: BundleResult, xy: np.ndarray, top: str, common: dict, wider: float):
     """Step 1: the most complex model ``top`` adjusted robustly from ``ba`` (Huber, outliers removed);
-    its inliers of the points with >= 2 of them are the common observations. Returns the robust
+    its inliers of the points with >= 2 of them are the common observations. It stops once chi-square
+    stops falling significantly (:data:`sfmcal.lm.NEGLIGIBLE_CHI2`): it only decides which
+    observations are common (by the outlier bound) and starts the least-squares fits, which converge
+    fully (and, on the affine path, the reweighting that converges fully too); on a narrow lens's
+    turntable (templeRing) k1, k2 and the focal length otherwise crept on for ~90 iterations. Returns the robust
     BundleResult, inl (n, m) and xs (n, m, 2) the tracks there (NaN elsewhere)."""
     k1f, k2f = CAMERA_MODELS[top]
     robust = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, refine_k1=k1f, refine_k2=k2f, k1=ba.k1, k2=ba.k2,
                            loss="huber", f_scale=HUBER_PX * wider, outlier_threshold=OUTLIER_PX * wider,
-                           lam0=LAM0_NEAR, **common)
+                           lam0=LAM0_NEAR, chi2_tol=NEGLIGIBLE_CHI2, **common)
     inl = robust.inliers & np.all(np.isfinite(robust.points), axis=1)[None, :]
     inl &= (inl.sum(axis=0) >= 2)[None, :]
     xs = np.where(inl[..., None], xy, np.nan)

@@ -333,3 +333,23 @@ def test_the_model_tests_robust_fit_is_the_adjustment_metric_bundle_reaches():
     got = np.array([via.K[0, 0], via.K[1, 1], via.K[0, 2], via.K[1, 2], via.k1, via.k2])
     ref = np.array([direct.K[0, 0], direct.K[1, 1], direct.K[0, 2], direct.K[1, 2], direct.k1, direct.k2])
     assert np.all(np.abs(got - ref) < 0.1 * sd), (got - ref) / sd
+
+
+def test_the_model_test_is_the_same_when_its_robust_fit_stops_on_a_negligible_chi_square(monkeypatch):
+    """The robust fit of the most complex model stops once chi-square falls by < NEGLIGIBLE_CHI2 per
+    step (it only picks the common observations and starts the least-squares fits, which converge
+    fully): the statistics then agree with those of a fully converged robust fit to well within one
+    unit of chi-square (the scale on which the test decides), and the decision is the same."""
+    import sfmcal.metric as metric_mod
+
+    s, xy = _lens_scene(2, -0.004)
+    ba, _ = metric_bundle(K_LENS, s.cameras, xy, sigma=NOISE_PX)
+    early = select_camera_model(ba, xy, sigma=NOISE_PX)
+    monkeypatch.setattr(metric_mod, "NEGLIGIBLE_CHI2", 0.0)  # 0: the rule off, the fit converges fully
+    full = select_camera_model(ba, xy, sigma=NOISE_PX)
+    assert early.robust.iterations < full.robust.iterations  # the rule stopped it (4 against 5 here)
+    assert early.chosen == full.chosen
+    for a, b in zip(early.tests, full.tests):
+        assert abs(a["likelihood_ratio"] - b["likelihood_ratio"]) < 0.5, (a, b)
+        assert abs(a["wald_robust"] - b["wald_robust"]) < 0.5, (a, b)
+    assert any(t["likelihood_ratio"] > 1.0 for t in full.tests)  # the statistics are not all ~0
