@@ -306,7 +306,9 @@ def write_bench(out: OutputDir, rows: list[dict], meta: dict) -> dict[str, Path]
 @click.option("--method", type=click.Choice(METHODS), default="surfit", show_default=True,
               help="sfmcal's intersection algorithm.")
 @click.option("--seed", default=0, show_default=True, type=int, help="sfmcal's seed.")
-@click.option("--threads", default=2, show_default=True, type=click.IntRange(min=1), help="pycolmap threads.")
+@click.option("--threads", default=2, show_default=True, type=click.IntRange(min=1),
+              help="pycolmap's threads and sfmcal's worker processes (the same for both: each tool gets the "
+                   "cores a user's run would).")
 @click.option("--overwrite", is_flag=True, help="Reuse an existing output folder (only our files are replaced).")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
 @click.option("-v", "--verbose", is_flag=True, help="Details per stage.")
@@ -315,7 +317,7 @@ def command(datasets, out_dir, configs, skip_peer, method, seed, threads, overwr
     ground truth; write OUT/bench.json, OUT/bench.md and OUT/bench.png."""
     logger = log_mod.configure(quiet=quiet, verbose=verbose)
     out = OutputDir(out_dir, overwrite=overwrite)
-    config = PipelineConfig(method=method, seed=seed, mesh="none")
+    config = PipelineConfig(method=method, seed=seed, mesh="none", workers=threads)
     cfgs = [c.strip() for c in configs.split(",") if c.strip()]
 
     try:
@@ -325,7 +327,7 @@ def command(datasets, out_dir, configs, skip_peer, method, seed, threads, overwr
         peer_version = None
     meta = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": machine_description(),
             "pycolmap": peer_version, "datasets": [str(d) for d in datasets], "configs": cfgs,
-            "skip_peer": bool(skip_peer), "sfmcal_config": {"method": method, "seed": seed},
+            "skip_peer": bool(skip_peer), "sfmcal_config": {"method": method, "seed": seed, "workers": threads},
             "load_average_start": os.getloadavg()[0]}
     done: list[dict] = []
 
