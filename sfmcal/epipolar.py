@@ -173,13 +173,15 @@ def sampson_distance(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndar
 
 
 def _n_iterations(inlier_ratio: float, sample_size: int, confidence: float, max_iters: int) -> int:
-    """RANSAC stopping number (HZ Eq. 4.18)."""
+    """RANSAC stopping number (HZ Eq. 4.18). ``log(1 - w^s)`` by ``log1p``: for w^s below the double
+    precision's 1.1e-16 (a floor of 20 inliers among 5000 matches: 0.004^8 = 7e-20), ``1 - w^s``
+    rounds to 1 and its log to 0, and the quotient is infinite."""
     p_good = inlier_ratio**sample_size
     if p_good <= 0:
         return max_iters
     if p_good >= 1:
         return 1
-    return int(min(max_iters, np.ceil(np.log(1 - confidence) / np.log(1 - p_good))))
+    return int(min(max_iters, np.ceil(np.log1p(-confidence) / np.log1p(-p_good))))
 
 
 #: RANSAC's batches of minimal samples (fitted and scored at once): the first, doubling up to the last

@@ -302,3 +302,15 @@ def test_lm_forward_differences_is_least_squares_lm_bit_for_bit():
         r = least_squares(residuals, np.array([1.0, 1.0, 0.1, 2.5]), method="lm", x_scale=1.0 if unit else "jac",
                           max_nfev=cap)
         assert np.array_equal(x, r.x) and np.array_equal(f, r.fun), (unit, cap)
+
+
+def test_stopping_number_of_a_floor_far_below_double_precision():
+    """HZ Eq. 4.18 with w^s under 1.1e-16 (20 inliers among 5000 matches, 8-point samples: w^s =
+    7e-20): 1 - w^s rounds to 1 in double precision, so log(1 - w^s) would be 0 and N infinite (the
+    distortion corpus's dense pairs crashed with an OverflowError); by log1p, N = 1e20, so the cap."""
+    from sfmcal.epipolar import _n_iterations
+
+    assert _n_iterations(20 / 5000, 8, 0.999, 2000) == 2000
+    assert _n_iterations(1e-300, 8, 0.999, 2000) == 2000  # w^s underflows to 0
+    # where 1 - w^s is representable, log1p gives HZ's N: w = 0.5, s = 8 -> 1765 samples at 99.9 %
+    assert _n_iterations(0.5, 8, 0.999, 5000) == int(np.ceil(np.log(0.001) / np.log(1 - 0.5**8)))
