@@ -600,18 +600,16 @@ def k_block(cov_q: np.ndarray, refine_k2: bool) -> np.ndarray:
     return cov
 
 
-def _common_observations(ba: BundleResult, xy: np.ndarray, top: str, common: dict, wider: float):
-    """Step 1: the most complex model ``top`` adjusted robustly from ``ba`` (Huber, outliers removed);
-    its inliers of the points with >= 2 of them are the common observations. It stops once chi-square
+def _common_observations(ba: BundleResult, xy: np.ndarray, opts: dict):
+    """Step 1: the most complex model adjusted robustly from ``ba`` with ``opts``, :func:`_options` of
+    that model (Huber, outliers removed, as :func:`metric_bundle` adjusts it), weighted as ``ba``; its inliers of the points with >= 2 of them are the common observations. It stops once chi-square
     stops falling significantly (:data:`sfmcal.lm.NEGLIGIBLE_CHI2`): it only decides which
     observations are common (by the outlier bound) and starts the least-squares fits, which converge
     fully (and, on the affine path, the reweighting that converges fully too); on a narrow lens's
     turntable (templeRing) k1, k2 and the focal length otherwise crept on for ~90 iterations. Returns the robust
     BundleResult, inl (n, m) and xs (n, m, 2) the tracks there (NaN elsewhere)."""
-    k1f, k2f = CAMERA_MODELS[top]
-    robust = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, refine_k1=k1f, refine_k2=k2f, k1=ba.k1, k2=ba.k2,
-                           loss="huber", f_scale=HUBER_PX * wider, outlier_threshold=OUTLIER_PX * wider,
-                           lam0=LAM0_NEAR, chi2_tol=NEGLIGIBLE_CHI2, **common)
+    robust = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, k1=ba.k1, k2=ba.k2, weights=ba.weights,
+                           lam0=LAM0_NEAR, chi2_tol=NEGLIGIBLE_CHI2, **opts)
     inl = robust.inliers & np.all(np.isfinite(robust.points), axis=1)[None, :]
     inl &= (inl.sum(axis=0) >= 2)[None, :]
     xs = np.where(inl[..., None], xy, np.nan)
@@ -699,12 +697,12 @@ def select_camera_model(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool =
     k's sigma: ``sqrt(sigma2 diag((J^T J)^-1))`` of each model's fit, the poses and points
     marginalised (:func:`intrinsics_covariance`), and the robust one. Returns a :class:`ModelSelection`.
     """
-    wider = robust_widening(sigma)
-    common = dict(refine_skew=refine_skew and not constrained, square_pixels=constrained,
-                  fix_principal_point=constrained, max_nfev=MAX_NFEV)
-    top = models[-1]
+    # the robust fit's options are metric_bundle's for the most complex model (so that it is the
+    # adjustment reweighted_from continues); the least-squares fits share its intrinsics options
+    opts = _options(refine_skew, *CAMERA_MODELS[models[-1]], constrained, sigma)
+    common = {key: opts[key] for key in ("refine_skew", "square_pixels", "fix_principal_point", "max_nfev")}
     common["weights"] = ba.weights  # the weighted least squares of a scale-weighted ba (metric_bundle's scales)
-    robust, inl, xs = _common_observations(ba, xy, top, common, wider)
+    robust, inl, xs = _common_observations(ba, xy, opts)
     fits = {}
     for name in models:
         f1, f2 = CAMERA_MODELS[name]
