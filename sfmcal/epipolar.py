@@ -336,8 +336,22 @@ def lm_forward_differences(residuals, p0: np.ndarray, *, unit_scaling: bool = Fa
             last["J_key"], last["J"] = key, J
         return last["J"].copy()
 
-    out = leastsq(fun, np.array(p0, float), Dfun=jac, full_output=True, ftol=1e-8, xtol=1e-8, gtol=1e-8,
-                  maxfev=100 * len(p0) if max_nfev is None else int(max_nfev), factor=100.0,
+    return lmder(fun, jac, p0, unit_scaling=unit_scaling, max_nfev=max_nfev)
+
+
+#: the stopping tolerances of :func:`lmder`: scipy ``least_squares(method="lm")``'s defaults (ftol =
+#: xtol = gtol = 1e-8, at most 100 evaluations per parameter, step bound factor 100)
+LM_TOLERANCE = 1e-8
+
+
+def lmder(fun, jac, p0: np.ndarray, *, unit_scaling: bool = False,
+          max_nfev: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """MINPACK's lmder (Moré 1978) through ``leastsq`` with ``least_squares(method="lm")``'s settings
+    (:data:`LM_TOLERANCE`; ``x_scale=1.0`` with ``unit_scaling``, else scaling by the Jacobian's
+    column norms; at most ``max_nfev`` or 100 per parameter evaluations), without its wrappers.
+    fun: p (k,) -> residuals (N,); jac: p -> (N, k). -> (minimiser (k,), residuals there (N,))"""
+    out = leastsq(fun, np.array(p0, float), Dfun=jac, full_output=True, ftol=LM_TOLERANCE, xtol=LM_TOLERANCE,
+                  gtol=LM_TOLERANCE, maxfev=100 * len(p0) if max_nfev is None else int(max_nfev), factor=100.0,
                   diag=np.ones(len(p0)) if unit_scaling else None)
     return out[0], out[2]["fvec"]
 

@@ -47,10 +47,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import leastsq
 
 from sfmcal.epipolar import normalizing_transform as _isotropic_transform, sampson_distance, \
-    sampson_parts, transfer_distance
+    lmder, sampson_parts, transfer_distance
 from sfmcal.linalg import frobenius_normalize, homogeneous, left_null_vector, normalize, \
     rotation_about_axis, skew, unskew
 
@@ -252,12 +251,6 @@ def _sampson_jacobian(parts: tuple, ua: np.ndarray, ub: np.ndarray) -> np.ndarra
     return J.reshape(len(ua), 9)
 
 
-#: the stopping tolerances of the constrained fits: scipy ``least_squares(method="lm")``'s defaults
-#: (ftol = xtol = gtol = 1e-8, at most 100 evaluations per parameter, step bound factor 100,
-#: scaling by the Jacobian's column norms), handed to MINPACK's lmder directly
-LM_TOLERANCE = 1e-8
-
-
 _FLOAT_MAX = float(np.finfo(float).max)
 
 
@@ -275,8 +268,8 @@ def _fit(model, p0: np.ndarray, T: np.ndarray, x_a: np.ndarray, x_b: np.ndarray)
     Levenberg-Marquardt (MINPACK lmder, Moré 1978) with the Jacobian ``dr/dF dF/dp``: dr/dF
     analytic (:func:`_sampson_jacobian`), dF/dp by forward differences of the (cheap)
     parametrisation, evaluated on all the shifted parameter vectors at once. lmder is called
-    through ``leastsq`` with ``least_squares(method="lm")``'s default tolerances
-    (:data:`LM_TOLERANCE`), without least_squares' wrappers and its extra Jacobian at the
+    through :func:`sfmcal.epipolar.lmder` (``least_squares(method="lm")``'s default tolerances,
+    scaling by the Jacobian's column norms), without least_squares' wrappers and its extra Jacobian at the
     solution; the residual's pieces at a point are kept for the Jacobian there. Together half
     the fits' time (templeRing's 279 fits: 2.5 -> 1.1 s CPU). The minimum is least_squares'
     to its ftol (``tests/test_motion_selection.py``), not bit for bit; neither is bit-reproducible
@@ -314,8 +307,7 @@ def _fit(model, p0: np.ndarray, T: np.ndarray, x_a: np.ndarray, x_b: np.ndarray)
             last["J_key"], last["J"] = p.tobytes(), _finite(_sampson_jacobian(parts, ua, ub) @ dF, 0.0)
         return last["J"].copy()
 
-    x = leastsq(residuals, np.array(p0, float), Dfun=jacobian, full_output=True, ftol=LM_TOLERANCE,
-                xtol=LM_TOLERANCE, gtol=LM_TOLERANCE, maxfev=100 * len(p0), factor=100.0)[0]
+    x, _ = lmder(residuals, jacobian, p0)
     return frobenius_normalize(F_of(x))
 
 

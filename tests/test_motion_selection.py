@@ -176,7 +176,7 @@ def test_finite_is_nan_to_num():
 
 @pytest.mark.parametrize("cls", SPECIAL_F)
 def test_constrained_fit_reaches_the_least_squares_minimum(cls):
-    """``_fit`` hands MINPACK's lmder the least_squares(method="lm") settings (sfmcal.motion.LM_TOLERANCE)
+    """``_fit`` hands MINPACK's lmder the least_squares(method="lm") settings (sfmcal.epipolar.LM_TOLERANCE)
     through leastsq; on noisy pairs of the class (and of a general motion) it reaches the same minimum as
     least_squares itself from the same start with the same Jacobian (F to 1e-6, the cost to 1e-8
     relative, its ftol; they are not bit-identical, and least_squares' own result varied at ~1e-6
