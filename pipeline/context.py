@@ -167,7 +167,9 @@ class Context:
       k_std: calibration.json's ``K_std`` (:func:`pipeline.uncertainty.k_std_document`), None if none;
       exports: :class:`Exports` ("export"); report: the path of report.html ("report").
     Book-keeping: timings {stage: seconds}, fingerprints {stage: hex}, cached (stages loaded from
-    the cache), executor (where the per-image and per-pair tasks run), parallel (its record, at the end).
+    the cache), executor (where the per-image and per-pair tasks run), parallel (its record, at the end),
+    background ({name: :class:`pipeline.parallel.Pending`}: work for the export and report stages
+    started when the metric stage ends, :func:`pipeline.run.start_background`).
     """
 
     image_dir: Path
@@ -190,6 +192,7 @@ class Context:
     cached: list[str] = field(default_factory=list)
     executor: Executor | None = None
     parallel: dict | None = None
+    background: dict = field(default_factory=dict)
 
     @property
     def map(self) -> Mapper:

@@ -16,6 +16,7 @@ from sfmcal.errors import SfmcalError
 
 from pipeline.layout import OutputDir
 from pipeline.log import get_logger
+from pipeline.parallel import Pending
 from pipeline.reconstruction import MetricReconstruction
 from pipeline.scale import normalise
 from pipeline.writers import (  # noqa: F401  (re-exported)
@@ -36,6 +37,7 @@ from pipeline.writers import (  # noqa: F401  (re-exported)
 
 __all__ = ["COLMAP_IMAGES", "COLMAP_MODEL", "COLMAP_PIXEL_OFFSET", "Opener", "atomic_open", "camera_frusta",
            "colmap_camera", "colmap_files", "colmap_reconstruction", "export_reconstruction", "Exports", "link_images",
+           "mesh_of_run",
            "read_colmap_model",
            "write_cameras_ply", "write_colmap_model", "write_colmap_text", "write_exports", "write_sparse_ply"]
 
@@ -48,7 +50,7 @@ COLMAP_IMAGES = "colmap/images"
 
 
 def write_exports(out: OutputDir, rec: MetricReconstruction, mesh: str = "poisson", *, image_dir=None,
-                  colmap_text: bool = False, undistort: bool = False) -> dict[str, str]:
+                  colmap_text: bool = False, undistort: bool = False, built_mesh: Pending | None = None) -> dict[str, str]:
     """Write every 3D product of a run into the output folder ``out`` (a
     :class:`pipeline.layout.OutputDir`; each file recorded in its manifest):
 
@@ -61,6 +63,8 @@ def write_exports(out: OutputDir, rec: MetricReconstruction, mesh: str = "poisso
       points) is skipped with a warning — the other products are still worth having;
     - with ``undistort`` (and ``image_dir``), ``undistorted/`` (:mod:`pipeline.undistort`).
 
+    ``built_mesh``: the mesh of ``rec`` being built already (:func:`mesh_of_run` in the run's
+    background, :meth:`pipeline.parallel.Executor.background`), or None to build it here.
     ``rec`` is exported as given (the stage scales it first, :mod:`pipeline.scale`). Returns
     ``{product: path relative to out}`` of what was written. ``calibration.json`` and
     ``report.html`` are not written here.
@@ -83,7 +87,7 @@ def write_exports(out: OutputDir, rec: MetricReconstruction, mesh: str = "poisso
     written["camera_yaml"] = write_camera_yaml(out.path / "camera.yaml", rec, opener=opener)
     if mesh != "none":
         try:
-            m = build_mesh(rec, mesh)
+            m = built_mesh.result() if built_mesh is not None else build_mesh(rec, mesh)
         except SfmcalError as err:
             log.warning(f"no mesh written: {err}")
         else:
@@ -112,16 +116,28 @@ class Exports:
     reconstruction: MetricReconstruction
 
 
+def mesh_of_run(rec: MetricReconstruction, method: str, scale_distance: tuple | None):
+    """The mesh (:func:`pipeline.mesh.build_mesh`, ``trimesh.Trimesh``) of the metric
+    reconstruction ``rec`` as :func:`export_reconstruction` exports it: moved and scaled by
+    :func:`pipeline.scale.normalise` (the same function on the same inputs) first. What the run
+    builds in its background while it checks the result (:func:`pipeline.run.export_stage`)."""
+    from pipeline.mesh import build_mesh
+
+    return build_mesh(normalise(rec, scale_distance)[0], method)
+
+
 def export_reconstruction(out: OutputDir, rec: MetricReconstruction, image_dir: Path | None, *,
                           mesh: str = "poisson", scale_distance: tuple | None = None, colmap_text: bool = False,
-                          undistort: bool = False) -> Exports:
+                          undistort: bool = False, built_mesh: Pending | None = None) -> Exports:
     """The export stage: ``rec`` moved by the similarity of :func:`pipeline.scale.normalise`
     (``scale_distance``: ``(IMG_A, IMG_B, METRES)`` or None), then :func:`write_exports` into ``out``
-    (image_dir: the input images' folder, or a file in it; None: no ``colmap/images``)."""
+    (image_dir: the input images' folder, or a file in it; None: no ``colmap/images``; built_mesh:
+    :func:`mesh_of_run` of the same arguments, started already, or None)."""
     rec, units = normalise(rec, scale_distance)
     log.info(f"export: units {units['units']} (x{units['scale']:.4g}); camera extent {units['camera_extent']:.3g}, "
              f"median point depth {units['median_point_depth']:.3g}")
     if image_dir is not None and Path(image_dir).is_file():
         image_dir = Path(image_dir).parent
-    files = write_exports(out, rec, mesh, image_dir=image_dir, colmap_text=colmap_text, undistort=undistort)
+    files = write_exports(out, rec, mesh, image_dir=image_dir, colmap_text=colmap_text, undistort=undistort,
+                          built_mesh=built_mesh)
     return Exports(files, units, rec)

@@ -481,11 +481,36 @@ def _candidates_section(calibration: CalibrationResult,
 
 
 # ------------------------------------------------------------------------------ public
+def figure_sections(rec: MetricReconstruction, calibration: CalibrationResult,
+                    projective_cameras: np.ndarray | None = None, units: dict | None = None) -> dict[str, str]:
+    """The sections of the page that hold pictures, as HTML: ``{"reprojection", "manifold",
+    "cloud"}`` (sections 2-4 of the module docstring; the arguments as :func:`render_report`'s).
+    Drawing them is most of the report's time, so a run draws them while it checks and exports
+    (:func:`figures_of_run`)."""
+    return {"reprojection": _reprojection_section(rec),
+            "manifold": _manifold_section(rec, calibration, projective_cameras),
+            "cloud": _cloud_section(rec, units)}
+
+
+def figures_of_run(metric_rec: MetricReconstruction, calibration: CalibrationResult, projective_cameras: np.ndarray,
+                   scale_distance: tuple | None) -> dict[str, str]:
+    """:func:`figure_sections` of a run's report before its export: the metric stage's
+    reconstruction moved and scaled as the export will (:func:`pipeline.scale.normalise`, the same
+    function on the same inputs), the projective cameras the calibrator saw (None when they are
+    of another set of views). What :func:`write_run_report` would draw from the run's products."""
+    from pipeline.scale import normalise
+
+    rec, units = normalise(metric_rec, scale_distance)
+    cams = np.asarray(projective_cameras, float)
+    return figure_sections(rec, calibration, cams if len(cams) == rec.n_images else None, units)
+
+
 def render_report(rec: MetricReconstruction, calibration: CalibrationResult, timings: dict | None = None,
                   projective_cameras: np.ndarray | None = None, title: str = "sfmcal report",
                   K_to_original: Callable[[np.ndarray], np.ndarray] | None = None, checks: list | None = None,
                   k_std: dict | None = None,
-                  motion: dict | None = None, files: list[str] | None = None, units: dict | None = None) -> str:
+                  motion: dict | None = None, files: list[str] | None = None, units: dict | None = None,
+                  figures: dict[str, str] | None = None) -> str:
     """The report page as one HTML string (see the module docstring for its sections).
 
     rec: the final reconstruction; calibration: a :class:`sfmcal.calibrate.CalibrationResult`
@@ -497,15 +522,17 @@ def render_report(rec: MetricReconstruction, calibration: CalibrationResult, tim
     checks: the acceptance checks (:func:`pipeline.checks.run_checks`), shown as a table;
     k_std: calibration.json's ``K_std`` (a ±1σ column); motion: ``{rotation_axis_spread,
     motion_classes}``; files: the run's files, relative to the report's folder (linked); units:
-    calibration.json's ``units`` (the scale bar's unit).
+    calibration.json's ``units`` (the scale bar's unit); figures: the sections with pictures as
+    :func:`figure_sections` renders them from the same arguments (drawn here when None).
     """
+    pictures = figures if figures is not None else figure_sections(rec, calibration, projective_cameras, units)
     parts = [
         _k_section(rec, calibration, k_std),
         _motion_section(motion),
         _checks_section(checks),
-        _reprojection_section(rec),
-        _manifold_section(rec, calibration, projective_cameras),
-        _cloud_section(rec, units),
+        pictures["reprojection"],
+        pictures["manifold"],
+        pictures["cloud"],
         _timing_section(timings or {}),
         _candidates_section(calibration, K_to_original),
         _files_section(files, units),
@@ -530,7 +557,7 @@ def write_report(path: str | os.PathLike, rec: MetricReconstruction, calibration
                  **sections: Any) -> Path:
     """Write :func:`render_report` to ``path`` atomically (``opener``: see
     :data:`pipeline.export.Opener`; default a temporary file renamed into place); ``sections``: the
-    keyword arguments k_std, motion, files, units of :func:`render_report`. Returns the path."""
+    keyword arguments k_std, motion, files, units, figures of :func:`render_report`. Returns the path."""
     path = Path(path)
     page = render_report(rec, calibration, timings, projective_cameras, K_to_original=K_to_original, checks=checks,
                          **sections)
@@ -539,11 +566,12 @@ def write_report(path: str | os.PathLike, rec: MetricReconstruction, calibration
     return path
 
 
-def write_run_report(ctx: Context) -> Path:
+def write_run_report(ctx: Context, figures: dict[str, str] | None = None) -> Path:
     """The ``report`` stage: ``OUT/report.html`` (recorded in the output folder's manifest) from the
     run's products: the reconstruction as exported (``ctx.exports``; before the export, the metric
     stage's), the calibration and the projective cameras the final adjustment started from
-    (``ctx.metric``), the acceptance checks, ``K_std``, the motion, the timings and the run's files."""
+    (``ctx.metric``), the acceptance checks, ``K_std``, the motion, the timings and the run's files.
+    figures: the picture sections drawn already (:func:`figures_of_run`), or None to draw them."""
     rec = ctx.exports.reconstruction if ctx.exports is not None else ctx.metric.reconstruction
     calibration = ctx.metric.calibration
     cams = np.asarray(ctx.metric.projective.cameras, float)
@@ -555,6 +583,6 @@ def write_run_report(ctx: Context) -> Path:
     path = write_report(ctx.out.report_html, rec, calibration, dict(ctx.timings), cams,
                         opener=ctx.out.atomic_write, K_to_original=ctx.images.K_to_original,
                         checks=ctx.checks, k_std=ctx.k_std, motion=motion, files=files,
-                        units=ctx.exports.units if ctx.exports is not None else None)
+                        units=ctx.exports.units if ctx.exports is not None else None, figures=figures)
     log.info(f"report: {path}")
     return path

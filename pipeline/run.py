@@ -9,6 +9,11 @@ context it reads and keep its product in the field of its name, nothing else. A 
 reuse earlier work is handed ``ctx.cache(name, settings)`` (:class:`pipeline.layout.StageCache`):
 its key chains the previous stage's, the settings it depends on and its code, so a changed image,
 setting or source file recomputes everything downstream of it.
+
+Once the metric stage has its result, the mesh and the report's pictures, which depend on nothing
+else, are started (:func:`start_background`): on a local pool in forked processes while this one
+checks the result, so the single-threaded checks do not leave the other cores idle; the export and
+report stages collect them (the same bytes as drawing them there: ``tests/test_parallel.py``).
 """
 
 from __future__ import annotations
@@ -132,13 +137,39 @@ def export_stage(ctx: Context) -> None:
     c = ctx.config
     ctx.exports = export.export_reconstruction(ctx.out, ctx.metric.reconstruction, ctx.images.folder or ctx.image_dir,
                                                mesh=c.mesh, scale_distance=c.scale_distance,
-                                               colmap_text=c.colmap_text, undistort=c.undistort)
+                                               colmap_text=c.colmap_text, undistort=c.undistort,
+                                               built_mesh=ctx.background.get("mesh"))
 
 
 def report_stage(ctx: Context) -> None:
     """``report.html`` from every product of the run."""
     ctx.stage_fingerprint("report", {})
-    ctx.report = report.write_run_report(ctx)
+    figures = ctx.background.get("figures")
+    ctx.report = report.write_run_report(ctx, figures.result() if figures is not None else None)
+
+
+def start_background(ctx: Context) -> None:
+    """When the metric stage has its result, the work of the export and report stages that
+    depends on nothing else is started (``ctx.background``): the mesh
+    (:func:`pipeline.export.mesh_of_run`) and the report's pictures
+    (:func:`pipeline.report.figures_of_run`). On a local pool (``--workers`` > 1) each runs in a
+    forked process on a core the checks (single-threaded) leave idle; otherwise (``--workers 1``,
+    a dask cluster) each is computed in this process when its stage collects it. Either way the
+    stage gets what it would have computed itself, so the products do not change."""
+    c = ctx.config
+    ex = ctx.executor or SerialExecutor()
+    m = ctx.metric
+    if c.mesh != "none":
+        ctx.background["mesh"] = ex.background(export.mesh_of_run, m.reconstruction, c.mesh, c.scale_distance)
+    ctx.background["figures"] = ex.background(report.figures_of_run, m.reconstruction, m.calibration,
+                                              m.projective.cameras, c.scale_distance)
+
+
+def stop_background(ctx: Context) -> None:
+    """Stop whatever :func:`start_background` started and no stage collected (the run failed)."""
+    for pending in ctx.background.values():
+        pending.cancel()
+    ctx.background.clear()
 
 
 # ---------------------------------------------------------------------------- the run
@@ -239,17 +270,21 @@ def _run_stages(ctx: Context) -> None:
     _timed(ctx, "projective", projective_stage)
     _timed(ctx, "calibrate", calibrate_stage)
     _timed(ctx, "metric", metric_stage)
-    if ctx.metric is not None:
-        try:
-            verify_result(ctx)
-        except CalibrationError:
-            ctx.out.commit()  # diagnosis.json is this run's complete result
-            raise
-        ctx.k_std = k_std_document(ctx.metric, ctx.tracks, ctx.images, ctx.config.refine_skew)
-        # calibration.json as soon as the calibration exists, rewritten after the export with its
-        # seconds (both into the staging folder: it appears with the other products)
-        write_calibration_json(ctx)
-    _timed(ctx, "export", export_stage)
-    if ctx.metric is not None:
-        write_calibration_json(ctx)
-    _timed(ctx, "report", report_stage)
+    try:
+        if ctx.metric is not None:
+            start_background(ctx)  # the mesh and the report's pictures, while the result is checked
+            try:
+                verify_result(ctx)
+            except CalibrationError:
+                ctx.out.commit()  # diagnosis.json is this run's complete result
+                raise
+            ctx.k_std = k_std_document(ctx.metric, ctx.tracks, ctx.images, ctx.config.refine_skew)
+            # calibration.json as soon as the calibration exists, rewritten after the export with its
+            # seconds (both into the staging folder: it appears with the other products)
+            write_calibration_json(ctx)
+        _timed(ctx, "export", export_stage)
+        if ctx.metric is not None:
+            write_calibration_json(ctx)
+        _timed(ctx, "report", report_stage)
+    finally:
+        stop_background(ctx)

@@ -77,6 +77,76 @@ def test_local_pool_matches_bit_for_bit():
     assert pool.record["matching"]["tasks"] == 6
 
 
+def _pid_and(x):
+    import os
+
+    return os.getpid(), x * 2
+
+
+def _fails(x):
+    raise ValueError(f"bad {x}")
+
+
+def _sleeps(x):
+    import time
+
+    time.sleep(x)
+    return x
+
+
+def test_background_runs_in_a_forked_process_on_the_pool_and_here_otherwise():
+    import os
+
+    pool = LocalPoolExecutor(2)
+    pid, v = pool.background(_pid_and, 21).result()
+    assert v == 42 and pid != os.getpid()
+    # the serial engine computes it here, when collected
+    pid, v = SerialExecutor().background(_pid_and, 21).result()
+    assert v == 42 and pid == os.getpid()
+    # an exception comes back as itself, and again on a second collection
+    for ex in (pool, SerialExecutor()):
+        job = ex.background(_fails, 3)
+        for _ in range(2):
+            with pytest.raises(ValueError, match="bad 3"):
+                job.result()
+
+
+def test_background_cancel_stops_the_process():
+    job = LocalPoolExecutor(2).background(_sleeps, 60)
+    proc = job._process
+    assert proc.is_alive()
+    job.cancel()
+    assert not proc.is_alive() and proc.exitcode is not None
+    job.cancel()  # twice is harmless
+
+
+def test_background_mesh_and_pictures_are_those_the_stages_would_draw(tiny_images, tmp_path, monkeypatch):
+    """The mesh and the report's pictures drawn in the background while the result is checked
+    (``--workers 2``, :func:`pipeline.run.start_background`) are the bytes the export and report
+    stages write when they draw them themselves (nothing started in the background), and those of a
+    ``--workers 1`` run; with ``--scale-distance``, so the exports' similarity is not the identity."""
+    import re
+
+    import pipeline.run as run_mod
+
+    config = dict(max_size=400, mesh="poisson", scale_distance=("view_00.png", "view_03.png", 7.0))
+    outs = {}
+    for name, workers, background in (("pool", 2, True), ("inline", 2, False), ("serial", 1, True)):
+        with monkeypatch.context() as m:
+            if not background:
+                m.setattr(run_mod, "start_background", lambda ctx: None)
+            out = tmp_path / name
+            run_pipeline(tiny_images, out, PipelineConfig(workers=workers, **config))
+        outs[name] = out
+    K = {k: json.loads((o / "calibration.json").read_text())["K"] for k, o in outs.items()}
+    assert K["pool"] == K["inline"] == K["serial"]
+    for f in ("mesh.ply", "mesh.obj", "sparse.ply"):
+        ref = (outs["inline"] / f).read_bytes()
+        assert (outs["pool"] / f).read_bytes() == ref and (outs["serial"] / f).read_bytes() == ref, f
+    pics = {k: re.findall(r'src="(data:image/png[^"]+)"', (o / "report.html").read_text()) for k, o in outs.items()}
+    assert len(pics["inline"]) == 3 and pics["pool"] == pics["inline"] == pics["serial"]
+
+
 @pytest.fixture(scope="module")
 def tiny_images(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("tiny")
