@@ -27,8 +27,6 @@ A critical motion (every view rotating about one axis) cannot give the full K: w
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import itertools
 import math
 import time
@@ -40,6 +38,7 @@ from scipy.optimize import least_squares
 
 from sfmcal.errors import (ArgumentTypeError, CalibrationError, DegenerateError, InvalidArgumentError, NotEnoughDataError,
                            check_array, check_choice, check_image_size, check_seed)
+from sfmcal.tasks import _MAPPER, use_mapper  # noqa: F401  (re-exported)
 from sfmcal.linalg import fundamental_from_cameras
 from sfmcal.manifolds import ModulusManifold
 from sfmcal.motion import classify_motion, image_normalising_transform
@@ -120,21 +119,8 @@ def _validate_common(image_size, method, seed) -> None:
     check_seed(seed)
 
 
-#: the ``mapper(fn, items, shared=, stage=)`` that runs the calibrator's independent work (the
-#: manifold grids per pair, the SURFIT triples) as tasks; None: a loop here (:func:`use_mapper`)
-_MAPPER: contextvars.ContextVar = contextvars.ContextVar("sfmcal_calibrate_mapper", default=None)
-
-
-@contextlib.contextmanager
-def use_mapper(mapper):
-    """Within the block, the calibrator hands its grids and SURFIT triples to ``mapper(fn, items,
-    shared=, stage=)`` (which must return ``[fn(shared, item) for item in items]``, in order — a
-    pool or a dask cluster: :mod:`pipeline.parallel`). The result is the same as without it."""
-    token = _MAPPER.set(mapper)
-    try:
-        yield
-    finally:
-        _MAPPER.reset(token)
+# the calibrator's independent work (the manifold grids per pair, the SURFIT triples) goes to the
+# mapper of sfmcal.tasks (_MAPPER, use_mapper: re-exported here, where the application found them)
 
 
 def _grid_task(shared, manifold) -> np.ndarray:

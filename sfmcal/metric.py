@@ -31,6 +31,7 @@ from sfmcal.distortion import undistort_pixels
 from sfmcal.errors import NotEnoughDataError
 from sfmcal.lm import NEGLIGIBLE_CHI2
 from sfmcal.projective import triangulate
+from sfmcal.tasks import map_tasks
 
 log = logging.getLogger("sfmcal.metric")
 
@@ -638,6 +639,14 @@ def _fit_model(name: str, start: BundleResult, xs: np.ndarray, common: dict, con
     return ModelFit(name, fit, ssr, L, 2 * L - dof, dof, s2, (fit.k1, fit.k2), sk, robust)
 
 
+def _fit_task(shared, name: str) -> ModelFit:
+    """:func:`_fit_model` of the model ``name`` as a task of :func:`select_camera_model`: shared is
+    (the pinhole start, the robust start of the models with distortion, xs, common, constrained)."""
+    ba, robust, xs, common, constrained = shared
+    f1, f2 = CAMERA_MODELS[name]
+    return _fit_model(name, robust if (f1 or f2) else ba, xs, common, constrained)
+
+
 def _model_tests(fits: dict, models: tuple[str, ...], level: float) -> tuple[list, str]:
     """Steps 3-4 of :func:`select_camera_model`: every (simpler s, more complex c) pair tested, and
     the simplest model no more complex one rejects. Two statistics of the coefficients k_a that c
@@ -703,11 +712,10 @@ def select_camera_model(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool =
     common = {key: opts[key] for key in ("refine_skew", "square_pixels", "fix_principal_point", "max_nfev")}
     common["weights"] = ba.weights  # the weighted least squares of a scale-weighted ba (metric_bundle's scales)
     robust, inl, xs = _common_observations(ba, xy, opts)
-    fits = {}
-    for name in models:
-        f1, f2 = CAMERA_MODELS[name]
-        start = robust if (f1 or f2) else ba
-        fits[name] = _fit_model(name, start, xs, common, constrained)
+    # step 2: the fits do not depend on each other, so they are tasks (sfmcal.tasks: a pool's
+    # workers when the application installed one, else a loop here; the same fits either way)
+    fits = dict(zip(models, map_tasks(_fit_task, models, shared=(ba, robust, xs, common, constrained),
+                                      stage="model_fits")))
     tests, chosen = _model_tests(fits, models, level)
     log.info("camera model: " + "; ".join(f"{t['simple']} vs {t['complex']}: {t['statistic']:.1f} "
                                           f"({'rejected' if t['rejected'] else 'kept'} at {t['threshold']:.2f})"

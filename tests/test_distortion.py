@@ -107,6 +107,26 @@ def test_model_test_finds_the_radial_lens():
     json.dumps(sel.summary())
 
 
+def test_model_fits_on_a_pool_are_the_fits_of_the_loop():
+    """The candidate models' fits are tasks (sfmcal.tasks): on a two-process pool they are the
+    loop's, bit for bit (K, k, SSR, the robust covariance), and the pool ran one task per model."""
+    from pipeline.parallel import LocalPoolExecutor
+    from sfmcal.tasks import use_mapper
+
+    s, xy = _lens_scene(0, -0.1)
+    ba, _ = metric_bundle(K_LENS, s.cameras, xy, sigma=NOISE_PX)
+    loop = select_camera_model(ba, xy, sigma=NOISE_PX)
+    pool = LocalPoolExecutor(2)
+    with use_mapper(pool.map):
+        farmed = select_camera_model(ba, xy, sigma=NOISE_PX)
+    assert pool.record["model_fits"]["tasks"] == len(CAMERA_MODELS)
+    assert farmed.chosen == loop.chosen and farmed.tests == loop.tests
+    for name in CAMERA_MODELS:
+        a, b = loop.fits[name], farmed.fits[name]
+        assert np.array_equal(a.ba.K, b.ba.K) and a.k == b.k and a.ssr == b.ssr
+        assert np.array_equal(a.cov_k_robust, b.cov_k_robust, equal_nan=True)
+
+
 def test_influence_on_k_equals_the_dense_normal_equations():
     """The robust covariance's influence functions (H^-1 J_l^T r_l)_k, computed with the points
     eliminated (Schur complement and back-substitution), against the same product from the whole
