@@ -30,6 +30,7 @@ import numpy as np
 from sfmcal.epipolar import lm_forward_differences
 from sfmcal.errors import CalibrationError
 from sfmcal.stratified import infinite_homographies, metric_cameras
+from sfmcal.tasks import map_tasks
 
 #: the assumptions the constrained calibration makes (reported in results and calibration.json)
 ASSUMPTIONS = ("zero skew", "square pixels", "principal point at the image centre")
@@ -152,6 +153,12 @@ def _block_costs(cameras_n: np.ndarray, pairs, a: np.ndarray, f: np.ndarray) -> 
         return per_pair.sum(axis=-1)
 
 
+def _costs_task(shared, a: np.ndarray) -> np.ndarray:
+    """:func:`constrained_costs` of the planes a (N, 3) as a task: shared is (cameras_n, pairs, f)."""
+    cameras_n, pairs, f = shared
+    return constrained_costs(cameras_n, pairs, a, f)
+
+
 def constrained_fit(cameras_n: np.ndarray, pairs, starts: np.ndarray, halfspace: np.ndarray | None = None,
                     start_focals=START_FOCALS, max_starts: int = MAX_STARTS) -> tuple[np.ndarray, float, float]:
     """The best (a, f) of :func:`constrained_residual`, by LM from the ``max_starts`` best
@@ -166,8 +173,9 @@ def constrained_fit(cameras_n: np.ndarray, pairs, starts: np.ndarray, halfspace:
     starts = np.vstack([np.zeros(3), np.asarray(starts, float).reshape(-1, 3)])
     starts = starts[np.all(np.isfinite(starts), axis=1)]
     focals = np.asarray(start_focals, float)
-    cost = np.concatenate([constrained_costs(cameras_n, pairs, starts[k:k + 1024], focals)
-                           for k in range(0, len(starts), 1024)])
+    # the blocks of start planes are independent: tasks (sfmcal.tasks; the same costs on any engine)
+    cost = np.concatenate(map_tasks(_costs_task, [starts[k:k + 1024] for k in range(0, len(starts), 1024)],
+                                    shared=(cameras_n, pairs, focals), stage="constrained_starts"))
     # the best starts first; an LM run that ends outside the feasible region does not count, and the
     # next starts are tried until max_starts runs ended feasible (or 4 max_starts were tried: a
     # rounded frame can put the cheapest starts in the basin of an infeasible minimum)

@@ -137,6 +137,27 @@ def test_costs_in_blocks_are_the_costs_in_one_batch(monkeypatch):
     assert np.all(constrained.constrained_costs(P, pairs, np.full((1, 3), np.nan), f) == np.inf)
 
 
+def test_constrained_fit_on_a_pool_is_the_fit_of_the_loop(ring):
+    """The start costs' blocks are tasks (sfmcal.tasks): with the starts in several blocks, a
+    two-process pool gives the loop's fit bit for bit and ran one task per block."""
+    from pipeline.parallel import LocalPoolExecutor
+    from sfmcal.constrained import constrained_fit
+    from sfmcal.tasks import use_mapper
+
+    sc, rec = ring
+    T = image_normalising_transform(SIZE)
+    cams = np.einsum("ij,njk->nik", T, rec.cameras)
+    cams /= np.linalg.norm(cams, axis=(1, 2), keepdims=True)
+    pairs = [(i, j) for i in range(6) for j in range(i + 1, 6)]
+    starts = np.random.default_rng(4).normal(size=(2500, 3)) * 0.3
+    loop = constrained_fit(cams, pairs, starts)
+    pool = LocalPoolExecutor(2)
+    with use_mapper(pool.map):
+        farmed = constrained_fit(cams, pairs, starts)
+    assert pool.record["constrained_starts"]["tasks"] == 3  # 2501 starts in blocks of 1024
+    assert np.array_equal(loop[0], farmed[0]) and loop[1:] == farmed[1:]
+
+
 def test_entries_of_the_infinite_homographies_and_the_order_of_the_starts(ring):
     """infinite_homography_entries writes Eq. 9's products out entry by entry (constrained_costs'
     speed): equal to infinite_homographies to rounding, NaN for the same (singular) planes, and the
