@@ -516,7 +516,10 @@ def _reduced_camera_system(pb: _CovarianceProblem, t: np.ndarray) -> _Reduced:
     np.add.at(V, pslot[pj], np.einsum("lki,lkj->lij", Jp, Jp))
     with np.errstate(all="ignore"):
         Vinv = np.linalg.pinv(V)
-    S = U - (W @ sp.block_diag(list(Vinv), format="csr") @ W.T).toarray()
+    # V^+ as a block-diagonal CSR matrix, built from the blocks at once (scipy's block_diag converts
+    # them one by one: a quarter of the lens test's time on Herz-Jesus-P8; the same matrix entry for entry)
+    Vd = sp.bsr_matrix((Vinv, np.arange(npt), np.arange(npt + 1)), shape=(3 * npt, 3 * npt)).tocsr()
+    S = U - (W @ Vd @ W.T).toarray()
     dof = 2 * L - int(keep.sum()) - 3 * npt
     return _Reduced(S, nq, dof, keep, Vinv)
 
