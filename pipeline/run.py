@@ -158,11 +158,19 @@ def start_background(ctx: Context) -> None:
     stage gets what it would have computed itself, so the products do not change."""
     c = ctx.config
     ex = ctx.executor or SerialExecutor()
-    m = ctx.metric
     if c.mesh != "none":
-        ctx.background["mesh"] = ex.background(export.mesh_of_run, m.reconstruction, c.mesh, c.scale_distance)
-    ctx.background["figures"] = ex.background(report.figures_of_run, m.reconstruction, m.calibration,
-                                              m.projective.cameras, c.scale_distance)
+        ctx.background["mesh"] = ex.background(_mesh_of, ctx.metric, c.mesh, c.scale_distance)
+    ctx.background["figures"] = ex.background(_figures_of, ctx.metric, c.scale_distance)
+
+
+def _mesh_of(m, method: str, scale_distance):
+    """:func:`pipeline.export.mesh_of_run` of the metric stage's result ``m`` (a MetricResult)."""
+    return export.mesh_of_run(m.reconstruction, method, scale_distance)
+
+
+def _figures_of(m, scale_distance) -> dict[str, str]:
+    """:func:`pipeline.report.figures_of_run` of the metric stage's result ``m`` (a MetricResult)."""
+    return report.figures_of_run(m.reconstruction, m.calibration, m.projective.cameras, scale_distance)
 
 
 def stop_background(ctx: Context) -> None:
