@@ -26,6 +26,7 @@ from pipeline.layout import StageCache
 from pipeline.log import get_logger
 from pipeline.tracks import Tracks
 from pipeline.two_view import F_THRESHOLD_PX
+from sfmcal.calibrate import _MAPPER
 from sfmcal.errors import NotEnoughDataError
 from sfmcal.incremental import MAX_TRACKS, MIN_PER_IMAGE, incremental_projective_reconstruction, select_tracks
 from sfmcal.projective import ProjectiveReconstruction
@@ -54,7 +55,10 @@ def reconstruct(xy: np.ndarray, rng: np.random.Generator, image_size,
     naming the views left out and why.
     """
     sel = select_tracks(xy)
-    rec = incremental_projective_reconstruction(xy[:, sel], image_size, rng, initial_threshold=F_THRESHOLD_PX)
+    # the run's executor, as the calibrator's (pipeline.run installs it when the run has > 1 worker):
+    # the release of the first growth beside its regrowth, the same result (sfmcal.incremental)
+    rec = incremental_projective_reconstruction(xy[:, sel], image_size, rng, initial_threshold=F_THRESHOLD_PX,
+                                                mapper=_MAPPER.get())
     if rec.registered.sum() < MIN_REGISTERED:
         raise NotEnoughDataError(
             f"only {int(rec.registered.sum())} views could be placed in one projective reconstruction (need "

@@ -45,6 +45,15 @@ outlier test) and makes the frame quasi-affine and rounded (:func:`sfmcal.projec
 HZ §21.4, seed §4.4). Every point kept has positive depth in every camera that sees it and the
 plane at infinity of the bootstrap separates the points from the centres, so the linear program
 finds a plane by construction.
+
+Two cores (issue 14): after the first growth, its regrowth under the refined K (step 5) and its
+release do not depend on each other, and the release is needed whenever the first growth stays
+the best. With a ``mapper`` (:func:`incremental_projective_reconstruction`) the two run as two
+tasks at once (:func:`_overlapped`); the best growth is then chosen exactly as without, the
+release reused when the first growth wins, else the winner released as before (the speculative
+release wasted). Without a mapper nothing is computed that the result does not need. Each task
+computes what the serial code computes (the regrowth draws no random number: the pairs' F are
+drawn once, before), so the result is the same for every number of workers.
 """
 
 from __future__ import annotations
@@ -344,6 +353,16 @@ def _pair_geometry(tracks: np.ndarray, vis: np.ndarray, i: int, j: int, rng: np.
     return None if g_H <= g_F else (F, inl)
 
 
+def _candidate_pairs(vis: np.ndarray) -> list[tuple[int, int]]:
+    """The ``INITIAL_CANDIDATES`` pairs (i, j), i < j, sharing the most tracks (ties: the order of
+    ``np.triu_indices``), most first; vis: (n, m) bool. They depend on the visibility alone, not on K."""
+    n = vis.shape[0]
+    common = vis.astype(float) @ vis.T.astype(float)
+    iu = np.triu_indices(n, 1)
+    order = np.argsort(-common[iu], kind="stable")
+    return [(int(iu[0][k]), int(iu[1][k])) for k in order[:INITIAL_CANDIDATES]]
+
+
 def _initial_candidates(tracks: np.ndarray, vis: np.ndarray, K0: np.ndarray, rng: np.random.Generator,
                         threshold: float, geometry: dict | None = None) -> list:
     """Candidate initial pairs, best first: ``[(i, j, R, t), ...]`` with (R, t) of view j
@@ -352,14 +371,9 @@ def _initial_candidates(tracks: np.ndarray, vis: np.ndarray, K0: np.ndarray, rng
     depth information of their points, (F inliers in front of both cameras) x (median parallax)^2.
     geometry: {(i, j): :func:`_pair_geometry`'s result}, filled and reused (F does not depend on
     K0: the growths under other K's of one reconstruction need not draw it again)."""
-    n = vis.shape[0]
     geometry = {} if geometry is None else geometry
-    common = vis.astype(float) @ vis.T.astype(float)
-    iu = np.triu_indices(n, 1)
-    order = np.argsort(-common[iu], kind="stable")
     out = []
-    for k in order[:INITIAL_CANDIDATES]:
-        i, j = int(iu[0][k]), int(iu[1][k])
+    for i, j in _candidate_pairs(vis):
         if (i, j) not in geometry:
             geometry[(i, j)] = _pair_geometry(tracks, vis, i, j, rng, threshold)
         if geometry[(i, j)] is None:
@@ -655,6 +669,13 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     (then the most inlier observations). Returns a :class:`Growth`.
     Raises NotEnoughDataError when no pair can start a reconstruction.
     """
+    return _grown(tracks, image_size, rng, focal, initial_threshold)[0]
+
+
+def _grown(tracks, image_size, rng, focal, initial_threshold: float, mapper=None):
+    """:func:`grow_reconstruction`, and with a ``mapper`` (:func:`incremental_projective_reconstruction`)
+    the regrowth from the first growth's K run beside that growth's release (:func:`_overlapped`).
+    Returns (the best Growth, its release (:func:`_release_growth`) when already computed, else None)."""
     tracks = np.asarray(tracks, float)
     rng = np.random.default_rng(0) if rng is None else rng
     w, h = image_size
@@ -669,27 +690,56 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
             "homography (a pure rotation or a planar scene) or shares too few tracks",
             remedy="move_between_shots")
     seed = int(rng.integers(2**31 - 1))
-    best = None
+    first = None
     for cand in cands[:MAX_INITIAL_PAIRS]:
         g = _grow_from(tracks, vis, K0, *cand, seed, initial_threshold)
-        if _score(g) > _score(best):
-            best = g
-        if best.registered.all():
+        if _score(g) > _score(first):
+            first = g
+        if first.registered.all():
             break
     # grown once more from its own refined K (focal lengths, principal point, skew): views and points
     # placed early under the guess (a principal point 0.6 f off centre in the seed's synthetic
     # cameras) are placed again under a K near the data's, so the model depends on the guess only
     # through the first growth's K; the one that explains more observations is kept
-    g = _grow_under(tracks, vis, best.K.copy(), rng, initial_threshold, seed, geometry)
-    if _score(g) > _score(best):
-        best = g
+    if mapper is not None and all(p in geometry for p in _candidate_pairs(vis)):
+        g, released = _overlapped(mapper, first, tracks, vis, initial_threshold, seed, geometry)
+    else:
+        g, released = _grow_under(tracks, vis, first.K.copy(), rng, initial_threshold, seed, geometry), None
+    best = g if _score(g) > _score(first) else first
     # the guess chooses the basin: when the focal length refined on the way ends far from the
     # guess (beyond RESTART_RATIO either way, by more than its 99.9 % confidence interval), the growth
     # may have been held back by a poor start (views placed under a K several times off); it is
     # grown again from the refined focal length and from a ladder of guesses on that side (factors
     # of 2) until the best growth ends where it started, and the model that explains the most
     # observations is kept
-    return _restart_ladder(best, K0, tracks, vis, rng, initial_threshold, seed, geometry)
+    best = _restart_ladder(best, K0, tracks, vis, rng, initial_threshold, seed, geometry)
+    return best, (released if best is first else None)
+
+
+def _overlapped(mapper, first: Growth, tracks, vis, initial_threshold: float, seed: int, geometry: dict):
+    """The regrowth under ``first.K`` and the release of ``first``, two tasks of ``mapper`` (on two
+    cores: they are independent). Returns (the regrowth or None, the release of ``first``).
+
+    Speculative but result-neutral: the release is used only when ``first`` stays the best growth
+    (else wasted), and each task computes exactly what the serial code would. The regrowth draws
+    no random number: every candidate pair's F is in ``geometry`` (checked by the caller), so its
+    :func:`_initial_candidates` never reaches the rng and the caller's stream ends where the serial
+    code leaves it (its RANSAC of P3P is seeded by ``seed``, cv2's generator reset at every call)."""
+    shared = (tracks, vis, initial_threshold, seed, geometry)
+    regrown, released = mapper(_overlap_task, [("regrow", first.K.copy()), ("release", first)], shared=shared,
+                               stage="projective")
+    return regrown, released
+
+
+def _overlap_task(shared, item):
+    """One task of :func:`_overlapped`: ``("regrow", K (3, 3))`` -> :func:`_grow_under` (Growth or
+    None); ``("release", Growth)`` -> :func:`_release_growth`. shared: (tracks (n, m, 2), vis (n, m),
+    initial_threshold px, seed, geometry {(i, j): F and inliers})."""
+    tracks, vis, initial_threshold, seed, geometry = shared
+    kind, arg = item
+    if kind == "regrow":
+        return _grow_under(tracks, vis, arg, None, initial_threshold, seed, dict(geometry))
+    return _release_growth(arg, tracks, vis)
 
 
 def _norm_errors(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, scale: float) -> np.ndarray:
@@ -817,9 +867,28 @@ def _release(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, mas
     return P, X, mask, sigma, rounds
 
 
+def _release_growth(g: Growth, tracks: np.ndarray, vis: np.ndarray):
+    """The release (:func:`_release`) of growth ``g``: its registered cameras ``K [R_i | t_i]`` and
+    points into the projective bundle adjustment, in the coordinates normalised by one similarity
+    of all tracks (HZ §4.4.4). tracks: (n, m, 2) px; vis: (n, m). Returns (T (3, 3) the
+    normalisation, P (c, 3, 4) normalised cameras of the c registered views, X (4, m), mask (c, m)
+    the inliers, sigma px)."""
+    m = tracks.shape[1]
+    reg = g.registered
+    T = normalizing_transform(np.where(vis[..., None], tracks, 0.0).reshape(-1, 2), vis.ravel())
+    xn = apply_normalization(T, np.where(vis[..., None], tracks, np.nan))
+    scale = 1.0 / T[0, 0]
+    tri0 = np.all(np.isfinite(g.points), axis=1)
+    X0 = np.concatenate([np.nan_to_num(g.points), np.ones((m, 1))], axis=1).T
+    mask0 = g.inliers[reg] & tri0[None]
+    P, X, mask, sigma, _ = _release(T @ _cameras(g.K, g.R, g.t, reg)[reg], X0, xn[reg], vis[reg], mask0, scale,
+                                    g.sigma_floor)
+    return T, P, X, mask, sigma
+
+
 def incremental_projective_reconstruction(
     tracks: np.ndarray, image_size, rng: np.random.Generator | None = None, focal: float | None = None,
-    initial_threshold: float = INITIAL_F_THRESHOLD_PX,
+    initial_threshold: float = INITIAL_F_THRESHOLD_PX, mapper=None,
 ) -> ProjectiveReconstruction:
     """All views in one projective, quasi-affine, rounded basis, grown with cheirality at every step.
 
@@ -832,6 +901,10 @@ def incremental_projective_reconstruction(
     and the points go into the projective bundle adjustment, all 11 dof per camera, in the
     coordinates normalised by one similarity of all tracks, the inliers re-decided from its own
     residuals; then the quasi-affine rounded frame (HZ §21.4, seed §4.4).
+    mapper: ``mapper(fn, items, shared=, stage=) -> list`` (a pool or a dask cluster:
+    :mod:`pipeline.parallel`), or None to compute everything here; with one, the first growth's
+    release runs beside its regrowth (module docstring, "Two cores"). The result is the same bit
+    for bit with or without it.
     Returns a :class:`~sfmcal.projective.ProjectiveReconstruction` (cameras in pixel
     coordinates; ``unregistered`` says why each missing view is missing).
     Raises NotEnoughDataError when no pair can start a reconstruction.
@@ -841,17 +914,11 @@ def incremental_projective_reconstruction(
         raise NotEnoughDataError(f"tracks must be an (n_views >= 2, n_points, 2) array, got shape {tracks.shape}",
                                  remedy="two_images")
     n, m, _ = tracks.shape
-    g = grow_reconstruction(tracks, image_size, rng, focal, initial_threshold)
+    # with a mapper, the first growth's release runs beside its regrowth (same result: :func:`_grown`)
+    g, released = _grown(tracks, image_size, rng, focal, initial_threshold, mapper)
     reg = g.registered
     vis = np.all(np.isfinite(tracks), axis=-1)
-    T = normalizing_transform(np.where(vis[..., None], tracks, 0.0).reshape(-1, 2), vis.ravel())
-    xn = apply_normalization(T, np.where(vis[..., None], tracks, np.nan))
-    scale = 1.0 / T[0, 0]
-    tri0 = np.all(np.isfinite(g.points), axis=1)
-    X0 = np.concatenate([np.nan_to_num(g.points), np.ones((m, 1))], axis=1).T
-    mask0 = g.inliers[reg] & tri0[None]
-    P, X, mask, sigma, _ = _release(T @ _cameras(g.K, g.R, g.t, reg)[reg], X0, xn[reg], vis[reg], mask0, scale,
-                                    g.sigma_floor)
+    T, P, X, mask, sigma = released if released is not None else _release_growth(g, tracks, vis)
     tri = mask.sum(axis=0) >= 2
     # the bootstrap's plane at infinity (0, 0, 0, 1), with its points and cameras in front, settles the
     # orientation where the images leave two quasi-affine frames (HZ §21, Hartley 1998)
