@@ -24,6 +24,7 @@ import numpy as np
 from pipeline.images import ImageSet
 from pipeline.layout import StageCache
 from pipeline.log import get_logger
+from pipeline.parallel import LocalPoolExecutor
 from pipeline.tracks import Tracks
 from pipeline.two_view import F_THRESHOLD_PX
 from sfmcal.calibrate import _MAPPER
@@ -36,7 +37,7 @@ log = get_logger("projective")
 MIN_REGISTERED = 3
 
 __all__ = ["F_THRESHOLD_PX", "MAX_TRACKS", "MIN_PER_IMAGE", "MIN_REGISTERED", "ProjectiveResult",
-           "reconstruct", "reconstruct_projective", "select_tracks"]
+           "reconstruct", "reconstruct_projective", "select_tracks", "speculate_here"]
 
 
 def _describe_unregistered(rec: ProjectiveReconstruction, names: list[str] | None) -> str:
@@ -44,6 +45,17 @@ def _describe_unregistered(rec: ProjectiveReconstruction, names: list[str] | Non
     def name(k):
         return names[k] if names is not None else f"view {k}"
     return "; ".join(f"{name(k)}: {why}" for k, why in sorted(rec.unregistered.items()))
+
+
+def speculate_here() -> bool:
+    """Whether this process may compute the reconstruction's speculative work in a forked child
+    (:func:`sfmcal.incremental.incremental_projective_reconstruction`, ``speculate``): when the run's
+    executor, installed for the calibrator (:func:`sfmcal.calibrate.use_mapper`, more than one worker),
+    is a local pool of this machine's cores. Not with dask (``--scheduler``): the run's workers are
+    the cluster's, and this process then has the client's threads (a fork copies only one); not
+    through the mapper itself, whose list of results cannot be cancelled (work found unneeded
+    would still be waited for)."""
+    return isinstance(getattr(_MAPPER.get(), "__self__", None), LocalPoolExecutor)
 
 
 def reconstruct(xy: np.ndarray, rng: np.random.Generator, image_size,
@@ -55,10 +67,8 @@ def reconstruct(xy: np.ndarray, rng: np.random.Generator, image_size,
     naming the views left out and why.
     """
     sel = select_tracks(xy)
-    # the run's executor, as the calibrator's (pipeline.run installs it when the run has > 1 worker):
-    # the release of the first growth beside its regrowth, the same result (sfmcal.incremental)
     rec = incremental_projective_reconstruction(xy[:, sel], image_size, rng, initial_threshold=F_THRESHOLD_PX,
-                                                mapper=_MAPPER.get())
+                                                speculate=speculate_here())
     if rec.registered.sum() < MIN_REGISTERED:
         raise NotEnoughDataError(
             f"only {int(rec.registered.sum())} views could be placed in one projective reconstruction (need "

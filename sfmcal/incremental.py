@@ -46,18 +46,23 @@ HZ §21.4, seed §4.4). Every point kept has positive depth in every camera that
 plane at infinity of the bootstrap separates the points from the centres, so the linear program
 finds a plane by construction.
 
-Two cores (issue 14): after the first growth, its regrowth under the refined K (step 5) and its
-release do not depend on each other, and the release is needed whenever the first growth stays
-the best. With a ``mapper`` (:func:`incremental_projective_reconstruction`) the two run as two
-tasks at once (:func:`_overlapped`); the best growth is then chosen exactly as without, the
-release reused when the first growth wins, else the winner released as before (the speculative
-release wasted). Without a mapper nothing is computed that the result does not need. Each task
-computes what the serial code computes (the regrowth draws no random number: the pairs' F are
-drawn once, before), so the result is the same for every number of workers.
+Two cores (issue 14): some of the work may or may not be needed, and is independent of the work
+under way: the first growth's release (needed when that growth stays the best) while it is grown
+again from its refined K; the next initial pair's growth (needed when the current one leaves a
+view out) while the current one grows. With ``speculate``
+(:func:`incremental_projective_reconstruction`) that work is computed ahead in a forked child
+process (:class:`_Speculative`) and taken when needed, the child killed as soon as it is not:
+the best growth is chosen exactly as without, nothing is waited for that the result does not
+need, and without ``speculate`` nothing is computed that it does not need. The children compute
+what this process would (no random draws: the pairs' F are drawn here, once; the P3P RANSAC is
+seeded), so the result is the same bit for bit.
 """
 
 from __future__ import annotations
 
+import os
+import pickle
+import signal
 from dataclasses import dataclass, field
 
 import cv2
@@ -672,10 +677,12 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     return _grown(tracks, image_size, rng, focal, initial_threshold)[0]
 
 
-def _grown(tracks, image_size, rng, focal, initial_threshold: float, mapper=None):
-    """:func:`grow_reconstruction`, and with a ``mapper`` (:func:`incremental_projective_reconstruction`)
-    the regrowth from the first growth's K run beside that growth's release (:func:`_overlapped`).
-    Returns (the best Growth, its release (:func:`_release_growth`) when already computed, else None)."""
+def _grown(tracks, image_size, rng, focal, initial_threshold: float, speculate: bool = False,
+           release: bool = False):
+    """:func:`grow_reconstruction`; with ``speculate``, the work that may be needed next computed
+    ahead in a child process (:class:`_Speculative`: module docstring, "Two cores"); with
+    ``release`` too, the first growth's release (:func:`_release_growth`) among that work.
+    Returns (the best Growth, its release when computed ahead, else None)."""
     tracks = np.asarray(tracks, float)
     rng = np.random.default_rng(0) if rng is None else rng
     w, h = image_size
@@ -690,56 +697,126 @@ def _grown(tracks, image_size, rng, focal, initial_threshold: float, mapper=None
             "homography (a pure rotation or a planar scene) or shares too few tracks",
             remedy="move_between_shots")
     seed = int(rng.integers(2**31 - 1))
+    first = _first_growth(tracks, vis, K0, cands[:MAX_INITIAL_PAIRS], seed, initial_threshold, speculate)
+    ahead = _Speculative.start(_release_growth, first, tracks, vis) if speculate and release else None
+    try:
+        # grown once more from its own refined K (focal lengths, principal point, skew): views and points
+        # placed early under the guess (a principal point 0.6 f off centre in the seed's synthetic
+        # cameras) are placed again under a K near the data's, so the model depends on the guess only
+        # through the first growth's K; the one that explains more observations is kept
+        g = _grow_under(tracks, vis, first.K.copy(), rng, initial_threshold, seed, geometry)
+        best = first
+        if _score(g) > _score(best):
+            best = g
+            if ahead is not None:  # the first growth can no longer win (the ladder only replaces a better one)
+                ahead.cancel()
+        # the guess chooses the basin: when the focal length refined on the way ends far from the
+        # guess (beyond RESTART_RATIO either way, by more than its 99.9 % confidence interval), the growth
+        # may have been held back by a poor start (views placed under a K several times off); it is
+        # grown again from the refined focal length and from a ladder of guesses on that side (factors
+        # of 2) until the best growth ends where it started, and the model that explains the most
+        # observations is kept
+        best = _restart_ladder(best, K0, tracks, vis, rng, initial_threshold, seed, geometry)
+        return best, (ahead.result() if ahead is not None and best is first else None)
+    finally:
+        if ahead is not None:
+            ahead.cancel()
+
+
+def _first_growth(tracks, vis, K0, cands: list, seed: int, initial_threshold: float, speculate: bool) -> Growth:
+    """The growth under K0 (3, 3) from the candidate initial pairs ``cands`` (:func:`_initial_candidates`)
+    in order, until one registers every view; the best (:func:`_score`). With ``speculate``, the
+    next candidate's growth is computed ahead in a child process while this one grows (and
+    cancelled when no longer needed: :class:`_Speculative`)."""
+    ahead: dict[int, _Speculative] = {}
     first = None
-    for cand in cands[:MAX_INITIAL_PAIRS]:
-        g = _grow_from(tracks, vis, K0, *cand, seed, initial_threshold)
-        if _score(g) > _score(first):
-            first = g
-        if first.registered.all():
-            break
-    # grown once more from its own refined K (focal lengths, principal point, skew): views and points
-    # placed early under the guess (a principal point 0.6 f off centre in the seed's synthetic
-    # cameras) are placed again under a K near the data's, so the model depends on the guess only
-    # through the first growth's K; the one that explains more observations is kept
-    if mapper is not None and all(p in geometry for p in _candidate_pairs(vis)):
-        g, released = _overlapped(mapper, first, tracks, vis, initial_threshold, seed, geometry)
-    else:
-        g, released = _grow_under(tracks, vis, first.K.copy(), rng, initial_threshold, seed, geometry), None
-    best = g if _score(g) > _score(first) else first
-    # the guess chooses the basin: when the focal length refined on the way ends far from the
-    # guess (beyond RESTART_RATIO either way, by more than its 99.9 % confidence interval), the growth
-    # may have been held back by a poor start (views placed under a K several times off); it is
-    # grown again from the refined focal length and from a ladder of guesses on that side (factors
-    # of 2) until the best growth ends where it started, and the model that explains the most
-    # observations is kept
-    best = _restart_ladder(best, K0, tracks, vis, rng, initial_threshold, seed, geometry)
-    return best, (released if best is first else None)
+    try:
+        for k, cand in enumerate(cands):
+            if speculate and k + 1 < len(cands):
+                ahead[k + 1] = _Speculative.start(_grow_from, tracks, vis, K0, *cands[k + 1], seed, initial_threshold)
+            g = ahead.pop(k).result() if k in ahead else _grow_from(tracks, vis, K0, *cand, seed, initial_threshold)
+            if _score(g) > _score(first):
+                first = g
+            if first.registered.all():
+                break
+    finally:
+        for a in ahead.values():
+            a.cancel()
+    return first
 
 
-def _overlapped(mapper, first: Growth, tracks, vis, initial_threshold: float, seed: int, geometry: dict):
-    """The regrowth under ``first.K`` and the release of ``first``, two tasks of ``mapper`` (on two
-    cores: they are independent). Returns (the regrowth or None, the release of ``first``).
+class _Speculative:
+    """``fn(*args)`` computed ahead in a forked child process while this one goes on, for work that
+    may turn out to be needed (issue 14: the second core of a run with workers). :meth:`result`
+    waits for it; :meth:`cancel` kills the child (the work was not needed: nothing is waited for).
 
-    Speculative but result-neutral: the release is used only when ``first`` stays the best growth
-    (else wasted), and each task computes exactly what the serial code would. The regrowth draws
-    no random number: every candidate pair's F is in ``geometry`` (checked by the caller), so its
-    :func:`_initial_candidates` never reaches the rng and the caller's stream ends where the serial
-    code leaves it (its RANSAC of P3P is seeded by ``seed``, cv2's generator reset at every call)."""
-    shared = (tracks, vis, initial_threshold, seed, geometry)
-    regrown, released = mapper(_overlap_task, [("regrow", first.K.copy()), ("release", first)], shared=shared,
-                               stage="projective")
-    return regrown, released
+    The child is a copy of this process (the same arrays, BLAS settings and code), so it computes
+    what this process would, bit for bit; the value comes back by pickle (plain arrays). When the
+    child fails (an exception, killed), :meth:`result` computes ``fn(*args)`` here: the same value
+    or the same exception as without speculation. The child dies with this process (Linux
+    ``PR_SET_PDEATHSIG``). Without ``os.fork`` (not POSIX), it is computed here, on demand.
+    """
+
+    def __init__(self, fn, args) -> None:
+        self.fn, self.args, self.pid, self.fd = fn, args, None, None
+
+    @classmethod
+    def start(cls, fn, *args) -> _Speculative:
+        job = cls(fn, args)
+        if not hasattr(os, "fork"):  # pragma: no cover - not POSIX
+            return job
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child: compute, send, and leave without running any of the parent's exit code
+            try:
+                os.close(r)
+                _die_with_parent()
+                try:
+                    payload = pickle.dumps((True, fn(*args)), protocol=pickle.HIGHEST_PROTOCOL)
+                except BaseException:  # noqa: BLE001 - any failure: the parent computes it itself
+                    payload = pickle.dumps((False, None))
+                with os.fdopen(w, "wb") as out:
+                    out.write(payload)
+            finally:
+                os._exit(0)
+        os.close(w)
+        job.pid, job.fd = pid, r
+        return job
+
+    def result(self):
+        """``fn(*args)``: the child's value, or computed here when the child failed."""
+        data = b""
+        if self.fd is not None:
+            with os.fdopen(self.fd, "rb") as src:
+                data = src.read()
+            self.fd = None
+            os.waitpid(self.pid, 0)
+            self.pid = None
+        ok, value = pickle.loads(data) if data else (False, None)
+        return value if ok else self.fn(*self.args)
+
+    def cancel(self) -> None:
+        """Kill the child (if any) and forget it. Returns None."""
+        if self.pid is not None:
+            try:
+                os.kill(self.pid, signal.SIGKILL)
+            except ProcessLookupError:  # pragma: no cover - already gone
+                pass
+            os.waitpid(self.pid, 0)
+            self.pid = None
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
 
 
-def _overlap_task(shared, item):
-    """One task of :func:`_overlapped`: ``("regrow", K (3, 3))`` -> :func:`_grow_under` (Growth or
-    None); ``("release", Growth)`` -> :func:`_release_growth`. shared: (tracks (n, m, 2), vis (n, m),
-    initial_threshold px, seed, geometry {(i, j): F and inliers})."""
-    tracks, vis, initial_threshold, seed, geometry = shared
-    kind, arg = item
-    if kind == "regrow":
-        return _grow_under(tracks, vis, arg, None, initial_threshold, seed, dict(geometry))
-    return _release_growth(arg, tracks, vis)
+def _die_with_parent() -> None:
+    """In a forked child: be killed when the parent dies (Linux; elsewhere nothing)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
 
 
 def _norm_errors(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, scale: float) -> np.ndarray:
@@ -888,7 +965,7 @@ def _release_growth(g: Growth, tracks: np.ndarray, vis: np.ndarray):
 
 def incremental_projective_reconstruction(
     tracks: np.ndarray, image_size, rng: np.random.Generator | None = None, focal: float | None = None,
-    initial_threshold: float = INITIAL_F_THRESHOLD_PX, mapper=None,
+    initial_threshold: float = INITIAL_F_THRESHOLD_PX, speculate: bool = False,
 ) -> ProjectiveReconstruction:
     """All views in one projective, quasi-affine, rounded basis, grown with cheirality at every step.
 
@@ -901,10 +978,10 @@ def incremental_projective_reconstruction(
     and the points go into the projective bundle adjustment, all 11 dof per camera, in the
     coordinates normalised by one similarity of all tracks, the inliers re-decided from its own
     residuals; then the quasi-affine rounded frame (HZ §21.4, seed §4.4).
-    mapper: ``mapper(fn, items, shared=, stage=) -> list`` (a pool or a dask cluster:
-    :mod:`pipeline.parallel`), or None to compute everything here; with one, the first growth's
-    release runs beside its regrowth (module docstring, "Two cores"). The result is the same bit
-    for bit with or without it.
+    speculate: compute ahead, in a forked child process, the work that may be needed next (the
+    first growth's release during its regrowth, the next initial pair's growth: module docstring,
+    "Two cores"); for a caller with a core to spare (``--workers`` > 1). The result is the same
+    bit for bit with or without it.
     Returns a :class:`~sfmcal.projective.ProjectiveReconstruction` (cameras in pixel
     coordinates; ``unregistered`` says why each missing view is missing).
     Raises NotEnoughDataError when no pair can start a reconstruction.
@@ -914,8 +991,8 @@ def incremental_projective_reconstruction(
         raise NotEnoughDataError(f"tracks must be an (n_views >= 2, n_points, 2) array, got shape {tracks.shape}",
                                  remedy="two_images")
     n, m, _ = tracks.shape
-    # with a mapper, the first growth's release runs beside its regrowth (same result: :func:`_grown`)
-    g, released = _grown(tracks, image_size, rng, focal, initial_threshold, mapper)
+    # speculating, the first growth's release runs beside its regrowth (same result: :func:`_grown`)
+    g, released = _grown(tracks, image_size, rng, focal, initial_threshold, speculate, release=True)
     reg = g.registered
     vis = np.all(np.isfinite(tracks), axis=-1)
     T, P, X, mask, sigma = released if released is not None else _release_growth(g, tracks, vis)

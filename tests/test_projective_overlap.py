@@ -1,27 +1,35 @@
-"""The projective stage on two cores (issue 14): with a mapper, the first growth's release runs beside
-its regrowth (:func:`sfmcal.incremental._overlapped`), and the reconstruction is the one computed
-without a mapper, bit for bit, with the caller's random stream left in the same state:
+"""The projective stage on two cores (issue 14): with ``speculate``, work that may be needed is
+computed ahead in a forked child (:class:`sfmcal.incremental._Speculative`), and the reconstruction
+is the one computed without, bit for bit, with the caller's random stream left in the same state:
 
-- the regrowth wins (the natural case on a synthetic scene): the speculative release is wasted and
-  the winner released as before (two releases with a mapper, one without);
+- the regrowth wins (the natural case on this synthetic scene): the first growth's release,
+  computed ahead, is cancelled and the winner released here;
 - the first growth stays the best (the regrowth made to fail: ``_grow_under`` returns None, as when
-  no pair can start under the refined K): its release, computed beside the regrowth, is used (one
-  release in all, run as a task);
+  no pair can start under the refined K): its release is taken from the child, not computed here;
+- the first initial pair leaves a view out (made to: one view unregistered): the next pair's
+  growth, computed ahead during the first's, is taken from the child;
+- a child that fails: the work is computed here instead (the same result);
 - the restart ladder runs (grown from 3x the true focal length): the same result too;
 
-each against a forked pool of two workers (:class:`pipeline.parallel.LocalPoolExecutor`) and an
-in-process mapper that counts what it is handed. BLAS on one thread, as in a run.
+and every child is gone afterwards (cancelled ones killed). What ran where is counted in this
+process (a child's calls are its own). BLAS on one thread, as in a run (pipeline.run).
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
 import sfmcal.incremental as incremental
-from pipeline.parallel import LocalPoolExecutor
+from pipeline.parallel import LocalPoolExecutor, SerialExecutor
+from pipeline.projective import speculate_here
+from sfmcal.calibrate import use_mapper
 from sfmcal.synthetic import random_scene
+
+PARENT = os.getpid()
 
 
 @pytest.fixture(scope="module")
@@ -35,41 +43,58 @@ def one_blas_thread():
         yield
 
 
-class CountingMapper:
-    """``mapper(fn, items, shared=, stage=)`` run here, recording the kinds of the items it was handed."""
+@pytest.fixture
+def log(monkeypatch):
+    """{"started": [fn names], "taken": [...], "cancelled": [...], "pids": [...], "here": [fn names
+    computed in this process]} of the calls made in this process."""
+    log = {"started": [], "taken": [], "cancelled": [], "pids": [], "here": []}
+    start, result, cancel = incremental._Speculative.start, incremental._Speculative.result, \
+        incremental._Speculative.cancel
 
-    def __init__(self):
-        self.kinds = []
+    def started(fn, *args):
+        job = start.__func__(incremental._Speculative, fn, *args)
+        log["started"].append(fn.__name__)
+        log["pids"].append(job.pid)
+        return job
 
-    def __call__(self, fn, items, shared=None, stage="tasks"):
-        self.kinds += [(stage, it[0]) for it in items]
-        return [fn(shared, it) for it in items]
+    def taken(self):
+        log["taken"].append(self.fn.__name__)
+        return result(self)
+
+    def cancelled(self):
+        if self.pid is not None:
+            log["cancelled"].append(self.fn.__name__)
+        return cancel(self)
+
+    monkeypatch.setattr(incremental._Speculative, "start", staticmethod(started))
+    monkeypatch.setattr(incremental._Speculative, "result", taken)
+    monkeypatch.setattr(incremental._Speculative, "cancel", cancelled)
+    for name in ("_release_growth", "_grow_from"):
+        monkeypatch.setattr(incremental, name, _counted(getattr(incremental, name), log["here"]))
+    return log
 
 
-def _count_releases(monkeypatch) -> list:
-    calls = []
-    original = incremental._release_growth
-
-    def counted(*args):
-        calls.append(1)
-        return original(*args)
-
-    monkeypatch.setattr(incremental, "_release_growth", counted)
-    return calls
+def _counted(fn, calls: list):
+    def wrapper(*args):
+        if os.getpid() == PARENT:
+            calls.append(fn.__name__)
+        return fn(*args)
+    wrapper.__name__ = fn.__name__
+    return wrapper
 
 
-def _reconstruct(scene, mapper=None, focal=None):
+def _reconstruct(scene, speculate, focal=None):
     """(reconstruction, the state of its rng afterwards)."""
     rng = np.random.default_rng(0)
     rec = incremental.incremental_projective_reconstruction(scene.tracks, scene.image_size, rng, focal=focal,
-                                                            mapper=mapper)
+                                                            speculate=speculate)
     return rec, rng.bit_generator.state
 
 
 def _assert_identical(a, b):
     rec_a, state_a = a
     rec_b, state_b = b
-    assert state_a == state_b  # the tasks drew nothing from the caller's stream
+    assert state_a == state_b  # the children drew nothing from the caller's stream
     for name in ("cameras", "points", "inliers", "registered", "triangulated", "in_front"):
         assert np.array_equal(getattr(rec_a, name), getattr(rec_b, name), equal_nan=True), name
     for name in ("reprojection_rms", "reprojection_rms_linear", "sigma", "bootstrap_focal", "initial_pair",
@@ -77,33 +102,87 @@ def _assert_identical(a, b):
         assert getattr(rec_a, name) == getattr(rec_b, name), name
 
 
-def test_regrowth_wins_same_bits_and_the_winner_is_released(scene, monkeypatch):
-    calls = _count_releases(monkeypatch)
-    serial = _reconstruct(scene)
-    assert len(calls) == 1  # no mapper: nothing speculative
-    counting = CountingMapper()
-    here = _reconstruct(scene, counting)
-    assert counting.kinds == [("projective", "regrow"), ("projective", "release")]
-    assert len(calls) == 3  # the speculative release (wasted) and the regrowth's
-    pool = LocalPoolExecutor(2)
-    _assert_identical(serial, here)
-    _assert_identical(serial, _reconstruct(scene, pool.map))
-    assert pool.record["projective"]["tasks"] == 2
+def _assert_children_gone(pids):
+    for pid in pids:
+        with pytest.raises(ChildProcessError):
+            os.waitpid(pid, os.WNOHANG)  # reaped: not a child of this process any more
 
 
-def test_first_growth_stays_best_its_overlapped_release_is_used(scene, monkeypatch):
-    monkeypatch.setattr(incremental, "_grow_under", lambda *args, **kwargs: None)  # the forked workers inherit it
-    calls = _count_releases(monkeypatch)
-    serial = _reconstruct(scene)
-    assert len(calls) == 1
-    counting = CountingMapper()
-    here = _reconstruct(scene, counting)
-    assert counting.kinds == [("projective", "regrow"), ("projective", "release")]
-    assert len(calls) == 2  # the task's release, reused: not computed again
-    _assert_identical(serial, here)
-    _assert_identical(serial, _reconstruct(scene, LocalPoolExecutor(2).map))
+def test_regrowth_wins_same_bits_and_the_speculative_release_is_cancelled(scene, log):
+    serial = _reconstruct(scene, speculate=False)
+    assert log["started"] == [] and log["here"].count("_release_growth") == 1
+    log["here"].clear()
+    ahead = _reconstruct(scene, speculate=True)
+    _assert_identical(serial, ahead)
+    # the next pair's growth (the first pair registered every view) and the first growth's release
+    # (the regrowth won): both started ahead, both cancelled; the winner released here
+    assert log["started"] == ["_grow_from", "_release_growth"]
+    assert log["cancelled"] == ["_grow_from", "_release_growth"] and log["taken"] == []
+    assert log["here"] == ["_grow_from", "_grow_from", "_release_growth"]  # the first growth, the regrowth
+    _assert_children_gone(log["pids"])
 
 
-def test_the_restart_ladder_with_a_mapper_same_bits(scene):
+def test_first_growth_stays_best_its_release_is_taken_from_the_child(scene, log, monkeypatch):
+    monkeypatch.setattr(incremental, "_grow_under", lambda *args, **kwargs: None)
+    serial = _reconstruct(scene, speculate=False)
+    log["here"].clear()
+    ahead = _reconstruct(scene, speculate=True)
+    _assert_identical(serial, ahead)
+    assert log["taken"] == ["_release_growth"]
+    assert "_release_growth" not in log["here"]  # not computed again here
+    _assert_children_gone(log["pids"])
+
+
+def test_a_failing_child_is_computed_here(scene, log, monkeypatch):
+    monkeypatch.setattr(incremental, "_grow_under", lambda *args, **kwargs: None)
+    serial = _reconstruct(scene, speculate=False)
+    release = incremental._release_growth
+
+    here = []
+
+    def fails_in_a_child(*args):
+        if os.getpid() != PARENT:
+            raise MemoryError("a child's failure")
+        here.append(1)
+        return release(*args)
+
+    monkeypatch.setattr(incremental, "_release_growth", fails_in_a_child)
+    _assert_identical(serial, _reconstruct(scene, speculate=True))
+    assert log["taken"] == ["fails_in_a_child"] and len(here) == 1  # the child's failure, then computed here
+
+
+def test_next_initial_pair_grown_ahead_is_taken_when_the_first_leaves_a_view_out(scene, log, monkeypatch):
+    first_pair = []
+    grow_from = incremental._grow_from
+
+    def one_view_out_from_the_first_pair(tracks, vis, K0, i0, j0, *rest):
+        g = grow_from(tracks, vis, K0, i0, j0, *rest)
+        if not first_pair:
+            first_pair.append((i0, j0))
+        if (i0, j0) == first_pair[0]:  # the pair tried first leaves its last view out
+            k = int(np.flatnonzero(g.registered)[-1])
+            g.registered[k], g.R[k], g.t[k], g.inliers[k] = False, np.nan, np.nan, False
+            g.unregistered[k] = "left out by the test"
+        return g
+
+    one_view_out_from_the_first_pair.__name__ = "_grow_from"
+    monkeypatch.setattr(incremental, "_grow_from", one_view_out_from_the_first_pair)
+    serial = _reconstruct(scene, speculate=False)
+    ahead = _reconstruct(scene, speculate=True)
+    _assert_identical(serial, ahead)
+    assert log["started"][:2] == ["_grow_from", "_grow_from"]  # the 2nd pair during the 1st, the 3rd during the 2nd
+    assert log["taken"][0] == "_grow_from"
+    _assert_children_gone(log["pids"])
+
+
+def test_the_restart_ladder_same_bits(scene):
     f = 3 * scene.K[0, 0]  # far from the data's: the ladder runs (tests/test_incremental.py)
-    _assert_identical(_reconstruct(scene, focal=f), _reconstruct(scene, LocalPoolExecutor(2).map, focal=f))
+    _assert_identical(_reconstruct(scene, False, focal=f), _reconstruct(scene, True, focal=f))
+
+
+def test_the_stage_speculates_with_a_local_pool_only():
+    assert not speculate_here()
+    with use_mapper(SerialExecutor().map):
+        assert not speculate_here()
+    with use_mapper(LocalPoolExecutor(2).map):
+        assert speculate_here()
