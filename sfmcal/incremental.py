@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import select
 import signal
 from dataclasses import dataclass, field
 
@@ -745,15 +746,27 @@ def _first_growth(tracks, vis, K0, cands: list, seed: int, initial_threshold: fl
     return first
 
 
+#: the speculative child's niceness (the lowest priority): it takes only a core that no other process
+#: wants, so it never slows the work that is needed (this process's, or another program's)
+SPECULATIVE_NICE = 19
+#: while this process waits for a speculative child, it checks every POLL_S seconds that the child
+#: runs (at least STARVED_SHARE of a core): else every core is taken by others, and the work is
+#: computed here, at this process's priority, rather than waited for at the lowest
+POLL_S = 0.1
+STARVED_SHARE = 0.5
+
+
 class _Speculative:
     """``fn(*args)`` computed ahead in a forked child process while this one goes on, for work that
     may turn out to be needed (issue 14: the second core of a run with workers). :meth:`result`
     waits for it; :meth:`cancel` kills the child (the work was not needed: nothing is waited for).
 
     The child is a copy of this process (the same arrays, BLAS settings and code), so it computes
-    what this process would, bit for bit; the value comes back by pickle (plain arrays). When the
-    child fails (an exception, killed), :meth:`result` computes ``fn(*args)`` here: the same value
-    or the same exception as without speculation. The child dies with this process (Linux
+    what this process would, bit for bit; the value comes back by pickle (plain arrays). It runs
+    at the lowest priority (``SPECULATIVE_NICE``): on a core another process needs it waits. When
+    the child fails (an exception, killed) or is starved while its value is awaited
+    (:meth:`_starved`), :meth:`result` computes ``fn(*args)`` here: the same value, or the same
+    exception, as without speculation. The child dies with this process (Linux
     ``PR_SET_PDEATHSIG``). Without ``os.fork`` (not POSIX), it is computed here, on demand.
     """
 
@@ -771,6 +784,7 @@ class _Speculative:
             try:
                 os.close(r)
                 _die_with_parent()
+                os.nice(SPECULATIVE_NICE)
                 try:
                     payload = pickle.dumps((True, fn(*args)), protocol=pickle.HIGHEST_PROTOCOL)
                 except BaseException:  # noqa: BLE001 - any failure: the parent computes it itself
@@ -784,16 +798,31 @@ class _Speculative:
         return job
 
     def result(self):
-        """``fn(*args)``: the child's value, or computed here when the child failed."""
-        data = b""
-        if self.fd is not None:
-            with os.fdopen(self.fd, "rb") as src:
-                data = src.read()
-            self.fd = None
-            os.waitpid(self.pid, 0)
-            self.pid = None
+        """``fn(*args)``: the child's value, or computed here when the child failed or is starved."""
+        if self.fd is None:
+            return self.fn(*self.args)
+        cpu = self._cpu_seconds()
+        while not select.select([self.fd], [], [], POLL_S)[0]:
+            before, cpu = cpu, self._cpu_seconds()
+            if before is not None and cpu is not None and cpu - before < STARVED_SHARE * POLL_S:
+                self.cancel()  # every core is busy with others' work: this process's priority is needed
+                return self.fn(*self.args)
+        with os.fdopen(self.fd, "rb") as src:
+            data = src.read()
+        self.fd = None
+        os.waitpid(self.pid, 0)
+        self.pid = None
         ok, value = pickle.loads(data) if data else (False, None)
         return value if ok else self.fn(*self.args)
+
+    def _cpu_seconds(self) -> float | None:
+        """The child's CPU time so far (s; Linux /proc), None when unknown (then it is waited for)."""
+        try:
+            with open(f"/proc/{self.pid}/stat", "rb") as f:
+                fields = f.read().rsplit(b")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+        except (OSError, ValueError, IndexError):
+            return None
 
     def cancel(self) -> None:
         """Kill the child (if any) and forget it. Returns None."""

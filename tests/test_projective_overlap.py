@@ -8,7 +8,8 @@ is the one computed without, bit for bit, with the caller's random stream left i
   no pair can start under the refined K): its release is taken from the child, not computed here;
 - the first initial pair leaves a view out (made to: one view unregistered): the next pair's
   growth, computed ahead during the first's, is taken from the child;
-- a child that fails: the work is computed here instead (the same result);
+- a child that fails, or is starved while awaited (the cores busy with other work): the work is
+  computed here instead (the same result);
 - the restart ladder runs (grown from 3x the true focal length): the same result too;
 
 and every child is gone afterwards (cancelled ones killed). What ran where is counted in this
@@ -18,6 +19,7 @@ process (a child's calls are its own). BLAS on one thread, as in a run (pipeline
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import pytest
@@ -48,6 +50,7 @@ def log(monkeypatch):
     """{"started": [fn names], "taken": [...], "cancelled": [...], "pids": [...], "here": [fn names
     computed in this process]} of the calls made in this process."""
     log = {"started": [], "taken": [], "cancelled": [], "pids": [], "here": []}
+    monkeypatch.setattr(incremental, "STARVED_SHARE", 0.0)  # a child is always waited for (however busy the cores)
     start, result, cancel = incremental._Speculative.start, incremental._Speculative.result, \
         incremental._Speculative.cancel
 
@@ -149,6 +152,30 @@ def test_a_failing_child_is_computed_here(scene, log, monkeypatch):
     monkeypatch.setattr(incremental, "_release_growth", fails_in_a_child)
     _assert_identical(serial, _reconstruct(scene, speculate=True))
     assert log["taken"] == ["fails_in_a_child"] and len(here) == 1  # the child's failure, then computed here
+
+
+def test_a_starved_child_is_killed_and_its_work_computed_here(scene, log, monkeypatch):
+    monkeypatch.setattr(incremental, "_grow_under", lambda *args, **kwargs: None)
+    serial = _reconstruct(scene, speculate=False)
+    log["here"].clear()
+    monkeypatch.setattr(incremental, "STARVED_SHARE", 2.0)  # no child runs on two cores: each is starved
+    monkeypatch.setattr(incremental, "POLL_S", 0.02)
+    release = incremental._release_growth
+    monkeypatch.setattr(incremental, "_release_growth", _slow_in_a_child(release))
+    _assert_identical(serial, _reconstruct(scene, speculate=True))
+    assert log["taken"] == ["_release_growth"] and "_release_growth" in log["cancelled"]
+    assert log["here"].count("_release_growth") == 1  # computed here instead
+    _assert_children_gone(log["pids"])
+
+
+def _slow_in_a_child(fn):
+    """``fn``, that in a child first sleeps (so the parent's result() finds it not done)."""
+    def wrapper(*args):
+        if os.getpid() != PARENT:
+            time.sleep(5)
+        return fn(*args)
+    wrapper.__name__ = fn.__name__
+    return wrapper
 
 
 def test_next_initial_pair_grown_ahead_is_taken_when_the_first_leaves_a_view_out(scene, log, monkeypatch):
