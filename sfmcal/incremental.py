@@ -778,6 +778,7 @@ class _Speculative:
         job = cls(fn, args)
         if not hasattr(os, "fork"):  # pragma: no cover - not POSIX
             return job
+        _reap(block=False)
         r, w = os.pipe()
         pid = os.fork()
         if pid == 0:  # the child: compute, send, and leave without running any of the parent's exit code
@@ -825,17 +826,33 @@ class _Speculative:
             return None
 
     def cancel(self) -> None:
-        """Kill the child (if any) and forget it. Returns None."""
+        """Kill the child (if any) and forget it; it is reaped later (:func:`_reap`: its exit, the
+        release of its memory, takes up to ~0.1 s that this process need not wait for). Returns None."""
         if self.pid is not None:
             try:
                 os.kill(self.pid, signal.SIGKILL)
             except ProcessLookupError:  # pragma: no cover - already gone
                 pass
-            os.waitpid(self.pid, 0)
+            _KILLED.append(self.pid)
             self.pid = None
         if self.fd is not None:
             os.close(self.fd)
             self.fd = None
+
+
+#: the speculative children killed and not yet reaped (:meth:`_Speculative.cancel`)
+_KILLED: list[int] = []
+
+
+def _reap(block: bool) -> None:
+    """Reap the killed speculative children (:data:`_KILLED`): those already gone, or (``block``) all."""
+    for pid in list(_KILLED):
+        try:
+            done, _ = os.waitpid(pid, 0 if block else os.WNOHANG)
+        except ChildProcessError:  # pragma: no cover - reaped elsewhere
+            done = pid
+        if done:
+            _KILLED.remove(pid)
 
 
 def _die_with_parent() -> None:
@@ -1025,6 +1042,7 @@ def incremental_projective_reconstruction(
     reg = g.registered
     vis = np.all(np.isfinite(tracks), axis=-1)
     T, P, X, mask, sigma = released if released is not None else _release_growth(g, tracks, vis)
+    _reap(block=True)  # the speculative children killed on the way (gone by now)
     tri = mask.sum(axis=0) >= 2
     # the bootstrap's plane at infinity (0, 0, 0, 1), with its points and cameras in front, settles the
     # orientation where the images leave two quasi-affine frames (HZ §21, Hartley 1998)
