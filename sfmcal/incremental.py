@@ -48,8 +48,8 @@ finds a plane by construction.
 
 Two cores (issue 14): some of the work may or may not be needed, and is independent of the work
 under way: the first growth's release (needed when that growth stays the best) while it is grown
-again from its refined K; the next initial pair's growth (needed when the current one leaves a
-view out) while the current one grows. With ``speculate``
+again from its refined K; the second initial pair's growth (needed when the first leaves a view
+out: castle-P19) while the first grows. With ``speculate``
 (:func:`incremental_projective_reconstruction`) that work is computed ahead in a forked child
 process (:class:`_Speculative`) and taken when needed, the child killed as soon as it is not:
 the best growth is chosen exactly as without, nothing is waited for that the result does not
@@ -64,6 +64,7 @@ import os
 import pickle
 import select
 import signal
+import time
 from dataclasses import dataclass, field
 
 import cv2
@@ -727,22 +728,23 @@ def _grown(tracks, image_size, rng, focal, initial_threshold: float, speculate: 
 def _first_growth(tracks, vis, K0, cands: list, seed: int, initial_threshold: float, speculate: bool) -> Growth:
     """The growth under K0 (3, 3) from the candidate initial pairs ``cands`` (:func:`_initial_candidates`)
     in order, until one registers every view; the best (:func:`_score`). With ``speculate``, the
-    next candidate's growth is computed ahead in a child process while this one grows (and
-    cancelled when no longer needed: :class:`_Speculative`)."""
-    ahead: dict[int, _Speculative] = {}
+    second candidate's growth is computed ahead in a child process while the first grows (taken if
+    the first leaves a view out, else cancelled: :class:`_Speculative`); a third, rarer, is grown
+    here when needed (ahead of nothing: this process would only wait)."""
+    ahead = (_Speculative.start(_grow_from, tracks, vis, K0, *cands[1], seed, initial_threshold)
+             if speculate and len(cands) > 1 else None)
     first = None
     try:
         for k, cand in enumerate(cands):
-            if speculate and k + 1 < len(cands):
-                ahead[k + 1] = _Speculative.start(_grow_from, tracks, vis, K0, *cands[k + 1], seed, initial_threshold)
-            g = ahead.pop(k).result() if k in ahead else _grow_from(tracks, vis, K0, *cand, seed, initial_threshold)
+            g = ahead.result() if k == 1 and ahead is not None else \
+                _grow_from(tracks, vis, K0, *cand, seed, initial_threshold)
             if _score(g) > _score(first):
                 first = g
             if first.registered.all():
                 break
     finally:
-        for a in ahead.values():
-            a.cancel()
+        if ahead is not None:
+            ahead.cancel()
     return first
 
 
@@ -750,10 +752,12 @@ def _first_growth(tracks, vis, K0, cands: list, seed: int, initial_threshold: fl
 #: wants, so it never slows the work that is needed (this process's, or another program's)
 SPECULATIVE_NICE = 19
 #: while this process waits for a speculative child, it checks every POLL_S seconds that the child
-#: runs (at least STARVED_SHARE of a core): else every core is taken by others, and the work is
-#: computed here, at this process's priority, rather than waited for at the lowest
+#: runs: once it has waited STARVED_AFTER_S, a child that got less than STARVED_SHARE of a core
+#: over the wait is starved (every core taken by other programs' work at a higher priority: a
+#: child sharing a core fairly gets 1/2), and the work is computed here, at this process's priority
 POLL_S = 0.1
-STARVED_SHARE = 0.5
+STARVED_AFTER_S = 0.3
+STARVED_SHARE = 0.25
 
 
 class _Speculative:
@@ -802,10 +806,10 @@ class _Speculative:
         """``fn(*args)``: the child's value, or computed here when the child failed or is starved."""
         if self.fd is None:
             return self.fn(*self.args)
-        cpu = self._cpu_seconds()
+        t0, cpu0 = time.perf_counter(), self._cpu_seconds()
         while not select.select([self.fd], [], [], POLL_S)[0]:
-            before, cpu = cpu, self._cpu_seconds()
-            if before is not None and cpu is not None and cpu - before < STARVED_SHARE * POLL_S:
+            waited, cpu = time.perf_counter() - t0, self._cpu_seconds()
+            if waited >= STARVED_AFTER_S and None not in (cpu0, cpu) and cpu - cpu0 < STARVED_SHARE * waited:
                 self.cancel()  # every core is busy with others' work: this process's priority is needed
                 return self.fn(*self.args)
         with os.fdopen(self.fd, "rb") as src:
@@ -1025,7 +1029,7 @@ def incremental_projective_reconstruction(
     coordinates normalised by one similarity of all tracks, the inliers re-decided from its own
     residuals; then the quasi-affine rounded frame (HZ §21.4, seed §4.4).
     speculate: compute ahead, in a forked child process, the work that may be needed next (the
-    first growth's release during its regrowth, the next initial pair's growth: module docstring,
+    first growth's release during its regrowth, the second initial pair's growth: module docstring,
     "Two cores"); for a caller with a core to spare (``--workers`` > 1). The result is the same
     bit for bit with or without it.
     Returns a :class:`~sfmcal.projective.ProjectiveReconstruction` (cameras in pixel

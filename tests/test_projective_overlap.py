@@ -160,6 +160,7 @@ def test_a_starved_child_is_killed_and_its_work_computed_here(scene, log, monkey
     log["here"].clear()
     monkeypatch.setattr(incremental, "STARVED_SHARE", 2.0)  # no child runs on two cores: each is starved
     monkeypatch.setattr(incremental, "POLL_S", 0.02)
+    monkeypatch.setattr(incremental, "STARVED_AFTER_S", 0.1)
     release = incremental._release_growth
     monkeypatch.setattr(incremental, "_release_growth", _slow_in_a_child(release))
     _assert_identical(serial, _reconstruct(scene, speculate=True))
@@ -197,8 +198,7 @@ def test_next_initial_pair_grown_ahead_is_taken_when_the_first_leaves_a_view_out
     serial = _reconstruct(scene, speculate=False)
     ahead = _reconstruct(scene, speculate=True)
     _assert_identical(serial, ahead)
-    assert log["started"][:2] == ["_grow_from", "_grow_from"]  # the 2nd pair during the 1st, the 3rd during the 2nd
-    assert log["taken"][0] == "_grow_from"
+    assert log["started"][0] == "_grow_from" and log["taken"][0] == "_grow_from"  # the 2nd pair, during the 1st
     _assert_children_gone(log["pids"])
 
 
