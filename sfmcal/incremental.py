@@ -360,16 +360,6 @@ def _pair_geometry(tracks: np.ndarray, vis: np.ndarray, i: int, j: int, rng: np.
     return None if g_H <= g_F else (F, inl)
 
 
-def _candidate_pairs(vis: np.ndarray) -> list[tuple[int, int]]:
-    """The ``INITIAL_CANDIDATES`` pairs (i, j), i < j, sharing the most tracks (ties: the order of
-    ``np.triu_indices``), most first; vis: (n, m) bool. They depend on the visibility alone, not on K."""
-    n = vis.shape[0]
-    common = vis.astype(float) @ vis.T.astype(float)
-    iu = np.triu_indices(n, 1)
-    order = np.argsort(-common[iu], kind="stable")
-    return [(int(iu[0][k]), int(iu[1][k])) for k in order[:INITIAL_CANDIDATES]]
-
-
 def _initial_candidates(tracks: np.ndarray, vis: np.ndarray, K0: np.ndarray, rng: np.random.Generator,
                         threshold: float, geometry: dict | None = None) -> list:
     """Candidate initial pairs, best first: ``[(i, j, R, t), ...]`` with (R, t) of view j
@@ -378,9 +368,14 @@ def _initial_candidates(tracks: np.ndarray, vis: np.ndarray, K0: np.ndarray, rng
     depth information of their points, (F inliers in front of both cameras) x (median parallax)^2.
     geometry: {(i, j): :func:`_pair_geometry`'s result}, filled and reused (F does not depend on
     K0: the growths under other K's of one reconstruction need not draw it again)."""
+    n = vis.shape[0]
     geometry = {} if geometry is None else geometry
+    common = vis.astype(float) @ vis.T.astype(float)
+    iu = np.triu_indices(n, 1)
+    order = np.argsort(-common[iu], kind="stable")
     out = []
-    for i, j in _candidate_pairs(vis):
+    for k in order[:INITIAL_CANDIDATES]:
+        i, j = int(iu[0][k]), int(iu[1][k])
         if (i, j) not in geometry:
             geometry[(i, j)] = _pair_geometry(tracks, vis, i, j, rng, threshold)
         if geometry[(i, j)] is None:
@@ -768,8 +763,8 @@ class _Speculative:
     The child is a copy of this process (the same arrays, BLAS settings and code), so it computes
     what this process would, bit for bit; the value comes back by pickle (plain arrays). It runs
     at the lowest priority (``SPECULATIVE_NICE``): on a core another process needs it waits. When
-    the child fails (an exception, killed) or is starved while its value is awaited
-    (:meth:`_starved`), :meth:`result` computes ``fn(*args)`` here: the same value, or the same
+    the child fails (an exception, killed) or is starved while its value is awaited (less than
+    ``STARVED_SHARE`` of a core), :meth:`result` computes ``fn(*args)`` here: the same value, or the same
     exception, as without speculation. The child dies with this process (Linux
     ``PR_SET_PDEATHSIG``). Without ``os.fork`` (not POSIX), it is computed here, on demand.
     """
@@ -1041,12 +1036,14 @@ def incremental_projective_reconstruction(
         raise NotEnoughDataError(f"tracks must be an (n_views >= 2, n_points, 2) array, got shape {tracks.shape}",
                                  remedy="two_images")
     n, m, _ = tracks.shape
-    # speculating, the first growth's release runs beside its regrowth (same result: :func:`_grown`)
-    g, released = _grown(tracks, image_size, rng, focal, initial_threshold, speculate, release=True)
-    reg = g.registered
     vis = np.all(np.isfinite(tracks), axis=-1)
-    T, P, X, mask, sigma = released if released is not None else _release_growth(g, tracks, vis)
-    _reap(block=True)  # the speculative children killed on the way (gone by now)
+    try:
+        # speculating, the first growth's release runs beside its regrowth (same result: :func:`_grown`)
+        g, released = _grown(tracks, image_size, rng, focal, initial_threshold, speculate, release=True)
+        T, P, X, mask, sigma = released if released is not None else _release_growth(g, tracks, vis)
+    finally:
+        _reap(block=True)  # the speculative children killed on the way (gone by now)
+    reg = g.registered
     tri = mask.sum(axis=0) >= 2
     # the bootstrap's plane at infinity (0, 0, 0, 1), with its points and cameras in front, settles the
     # orientation where the images leave two quasi-affine frames (HZ §21, Hartley 1998)
