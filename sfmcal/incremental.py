@@ -45,10 +45,26 @@ outlier test) and makes the frame quasi-affine and rounded (:func:`sfmcal.projec
 HZ §21.4, seed §4.4). Every point kept has positive depth in every camera that sees it and the
 plane at infinity of the bootstrap separates the points from the centres, so the linear program
 finds a plane by construction.
+
+Two cores (issue 14): some of the work may or may not be needed, and is independent of the work
+under way: the first growth's release (needed when that growth stays the best) while it is grown
+again from its refined K; the second initial pair's growth (needed when the first leaves a view
+out: castle-P19) while the first grows. With ``speculate``
+(:func:`incremental_projective_reconstruction`) that work is computed ahead in a forked child
+process (:class:`_Speculative`) and taken when needed, the child killed as soon as it is not:
+the best growth is chosen exactly as without, nothing is waited for that the result does not
+need, and without ``speculate`` nothing is computed that it does not need. The children compute
+what this process would (no random draws: the pairs' F are drawn here, once; the P3P RANSAC is
+seeded), so the result is the same bit for bit.
 """
 
 from __future__ import annotations
 
+import os
+import pickle
+import select
+import signal
+import time
 from dataclasses import dataclass, field
 
 import cv2
@@ -655,6 +671,15 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
     (then the most inlier observations). Returns a :class:`Growth`.
     Raises NotEnoughDataError when no pair can start a reconstruction.
     """
+    return _grown(tracks, image_size, rng, focal, initial_threshold)[0]
+
+
+def _grown(tracks, image_size, rng, focal, initial_threshold: float, speculate: bool = False,
+           release: bool = False):
+    """:func:`grow_reconstruction`; with ``speculate``, the work that may be needed next computed
+    ahead in a child process (:class:`_Speculative`: module docstring, "Two cores"); with
+    ``release`` too, the first growth's release (:func:`_release_growth`) among that work.
+    Returns (the best Growth, its release when computed ahead, else None)."""
     tracks = np.asarray(tracks, float)
     rng = np.random.default_rng(0) if rng is None else rng
     w, h = image_size
@@ -669,27 +694,174 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
             "homography (a pure rotation or a planar scene) or shares too few tracks",
             remedy="move_between_shots")
     seed = int(rng.integers(2**31 - 1))
-    best = None
-    for cand in cands[:MAX_INITIAL_PAIRS]:
-        g = _grow_from(tracks, vis, K0, *cand, seed, initial_threshold)
+    first = _first_growth(tracks, vis, K0, cands[:MAX_INITIAL_PAIRS], seed, initial_threshold, speculate)
+    ahead = _Speculative.start(_release_growth, first, tracks, vis) if speculate and release else None
+    try:
+        # grown once more from its own refined K (focal lengths, principal point, skew): views and points
+        # placed early under the guess (a principal point 0.6 f off centre in the seed's synthetic
+        # cameras) are placed again under a K near the data's, so the model depends on the guess only
+        # through the first growth's K; the one that explains more observations is kept
+        g = _grow_under(tracks, vis, first.K.copy(), rng, initial_threshold, seed, geometry)
+        best = first
         if _score(g) > _score(best):
             best = g
-        if best.registered.all():
-            break
-    # grown once more from its own refined K (focal lengths, principal point, skew): views and points
-    # placed early under the guess (a principal point 0.6 f off centre in the seed's synthetic
-    # cameras) are placed again under a K near the data's, so the model depends on the guess only
-    # through the first growth's K; the one that explains more observations is kept
-    g = _grow_under(tracks, vis, best.K.copy(), rng, initial_threshold, seed, geometry)
-    if _score(g) > _score(best):
-        best = g
-    # the guess chooses the basin: when the focal length refined on the way ends far from the
-    # guess (beyond RESTART_RATIO either way, by more than its 99.9 % confidence interval), the growth
-    # may have been held back by a poor start (views placed under a K several times off); it is
-    # grown again from the refined focal length and from a ladder of guesses on that side (factors
-    # of 2) until the best growth ends where it started, and the model that explains the most
-    # observations is kept
-    return _restart_ladder(best, K0, tracks, vis, rng, initial_threshold, seed, geometry)
+            if ahead is not None:  # the first growth can no longer win (the ladder only replaces a better one)
+                ahead.cancel()
+        # the guess chooses the basin: when the focal length refined on the way ends far from the
+        # guess (beyond RESTART_RATIO either way, by more than its 99.9 % confidence interval), the growth
+        # may have been held back by a poor start (views placed under a K several times off); it is
+        # grown again from the refined focal length and from a ladder of guesses on that side (factors
+        # of 2) until the best growth ends where it started, and the model that explains the most
+        # observations is kept
+        best = _restart_ladder(best, K0, tracks, vis, rng, initial_threshold, seed, geometry)
+        return best, (ahead.result() if ahead is not None and best is first else None)
+    finally:
+        if ahead is not None:
+            ahead.cancel()
+
+
+def _first_growth(tracks, vis, K0, cands: list, seed: int, initial_threshold: float, speculate: bool) -> Growth:
+    """The growth under K0 (3, 3) from the candidate initial pairs ``cands`` (:func:`_initial_candidates`)
+    in order, until one registers every view; the best (:func:`_score`). With ``speculate``, the
+    second candidate's growth is computed ahead in a child process while the first grows (taken if
+    the first leaves a view out, else cancelled: :class:`_Speculative`); a third, rarer, is grown
+    here when needed (ahead of nothing: this process would only wait)."""
+    ahead = (_Speculative.start(_grow_from, tracks, vis, K0, *cands[1], seed, initial_threshold)
+             if speculate and len(cands) > 1 else None)
+    first = None
+    try:
+        for k, cand in enumerate(cands):
+            g = ahead.result() if k == 1 and ahead is not None else \
+                _grow_from(tracks, vis, K0, *cand, seed, initial_threshold)
+            if _score(g) > _score(first):
+                first = g
+            if first.registered.all():
+                break
+    finally:
+        if ahead is not None:
+            ahead.cancel()
+    return first
+
+
+#: the speculative child's niceness (the lowest priority): it takes only a core that no other process
+#: wants, so it never slows the work that is needed (this process's, or another program's)
+SPECULATIVE_NICE = 19
+#: while this process waits for a speculative child, it checks every POLL_S seconds that the child
+#: runs: once it has waited STARVED_AFTER_S, a child that got less than STARVED_SHARE of a core
+#: over the wait is starved (every core taken by other programs' work at a higher priority: a
+#: child sharing a core fairly gets 1/2), and the work is computed here, at this process's priority
+POLL_S = 0.1
+STARVED_AFTER_S = 0.3
+STARVED_SHARE = 0.25
+
+
+class _Speculative:
+    """``fn(*args)`` computed ahead in a forked child process while this one goes on, for work that
+    may turn out to be needed (issue 14: the second core of a run with workers). :meth:`result`
+    waits for it; :meth:`cancel` kills the child (the work was not needed: nothing is waited for).
+
+    The child is a copy of this process (the same arrays, BLAS settings and code), so it computes
+    what this process would, bit for bit; the value comes back by pickle (plain arrays). It runs
+    at the lowest priority (``SPECULATIVE_NICE``): on a core another process needs it waits. When
+    the child fails (an exception, killed) or is starved while its value is awaited (less than
+    ``STARVED_SHARE`` of a core), :meth:`result` computes ``fn(*args)`` here: the same value, or the same
+    exception, as without speculation. The child dies with this process (Linux
+    ``PR_SET_PDEATHSIG``). Without ``os.fork`` (not POSIX), it is computed here, on demand.
+    """
+
+    def __init__(self, fn, args) -> None:
+        self.fn, self.args, self.pid, self.fd = fn, args, None, None
+
+    @classmethod
+    def start(cls, fn, *args) -> _Speculative:
+        job = cls(fn, args)
+        if not hasattr(os, "fork"):  # pragma: no cover - not POSIX
+            return job
+        _reap(block=False)
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child: compute, send, and leave without running any of the parent's exit code
+            try:
+                os.close(r)
+                _die_with_parent()
+                os.nice(SPECULATIVE_NICE)
+                try:
+                    payload = pickle.dumps((True, fn(*args)), protocol=pickle.HIGHEST_PROTOCOL)
+                except BaseException:  # noqa: BLE001 - any failure: the parent computes it itself
+                    payload = pickle.dumps((False, None))
+                with os.fdopen(w, "wb") as out:
+                    out.write(payload)
+            finally:
+                os._exit(0)
+        os.close(w)
+        job.pid, job.fd = pid, r
+        return job
+
+    def result(self):
+        """``fn(*args)``: the child's value, or computed here when the child failed or is starved."""
+        if self.fd is None:
+            return self.fn(*self.args)
+        t0, cpu0 = time.perf_counter(), self._cpu_seconds()
+        while not select.select([self.fd], [], [], POLL_S)[0]:
+            waited, cpu = time.perf_counter() - t0, self._cpu_seconds()
+            if waited >= STARVED_AFTER_S and None not in (cpu0, cpu) and cpu - cpu0 < STARVED_SHARE * waited:
+                self.cancel()  # every core is busy with others' work: this process's priority is needed
+                return self.fn(*self.args)
+        with os.fdopen(self.fd, "rb") as src:
+            data = src.read()
+        self.fd = None
+        os.waitpid(self.pid, 0)
+        self.pid = None
+        ok, value = pickle.loads(data) if data else (False, None)
+        return value if ok else self.fn(*self.args)
+
+    def _cpu_seconds(self) -> float | None:
+        """The child's CPU time so far (s; Linux /proc), None when unknown (then it is waited for)."""
+        try:
+            with open(f"/proc/{self.pid}/stat", "rb") as f:
+                fields = f.read().rsplit(b")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def cancel(self) -> None:
+        """Kill the child (if any) and forget it; it is reaped later (:func:`_reap`: its exit, the
+        release of its memory, takes up to ~0.1 s that this process need not wait for). Returns None."""
+        if self.pid is not None:
+            try:
+                os.kill(self.pid, signal.SIGKILL)
+            except ProcessLookupError:  # pragma: no cover - already gone
+                pass
+            _KILLED.append(self.pid)
+            self.pid = None
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+#: the speculative children killed and not yet reaped (:meth:`_Speculative.cancel`)
+_KILLED: list[int] = []
+
+
+def _reap(block: bool) -> None:
+    """Reap the killed speculative children (:data:`_KILLED`): those already gone, or (``block``) all."""
+    for pid in list(_KILLED):
+        try:
+            done, _ = os.waitpid(pid, 0 if block else os.WNOHANG)
+        except ChildProcessError:  # pragma: no cover - reaped elsewhere
+            done = pid
+        if done:
+            _KILLED.remove(pid)
+
+
+def _die_with_parent() -> None:
+    """In a forked child: be killed when the parent dies (Linux; elsewhere nothing)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
 
 
 def _norm_errors(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, scale: float) -> np.ndarray:
@@ -817,9 +989,28 @@ def _release(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, mas
     return P, X, mask, sigma, rounds
 
 
+def _release_growth(g: Growth, tracks: np.ndarray, vis: np.ndarray):
+    """The release (:func:`_release`) of growth ``g``: its registered cameras ``K [R_i | t_i]`` and
+    points into the projective bundle adjustment, in the coordinates normalised by one similarity
+    of all tracks (HZ §4.4.4). tracks: (n, m, 2) px; vis: (n, m). Returns (T (3, 3) the
+    normalisation, P (c, 3, 4) normalised cameras of the c registered views, X (4, m), mask (c, m)
+    the inliers, sigma px)."""
+    m = tracks.shape[1]
+    reg = g.registered
+    T = normalizing_transform(np.where(vis[..., None], tracks, 0.0).reshape(-1, 2), vis.ravel())
+    xn = apply_normalization(T, np.where(vis[..., None], tracks, np.nan))
+    scale = 1.0 / T[0, 0]
+    tri0 = np.all(np.isfinite(g.points), axis=1)
+    X0 = np.concatenate([np.nan_to_num(g.points), np.ones((m, 1))], axis=1).T
+    mask0 = g.inliers[reg] & tri0[None]
+    P, X, mask, sigma, _ = _release(T @ _cameras(g.K, g.R, g.t, reg)[reg], X0, xn[reg], vis[reg], mask0, scale,
+                                    g.sigma_floor)
+    return T, P, X, mask, sigma
+
+
 def incremental_projective_reconstruction(
     tracks: np.ndarray, image_size, rng: np.random.Generator | None = None, focal: float | None = None,
-    initial_threshold: float = INITIAL_F_THRESHOLD_PX,
+    initial_threshold: float = INITIAL_F_THRESHOLD_PX, speculate: bool = False,
 ) -> ProjectiveReconstruction:
     """All views in one projective, quasi-affine, rounded basis, grown with cheirality at every step.
 
@@ -832,6 +1023,10 @@ def incremental_projective_reconstruction(
     and the points go into the projective bundle adjustment, all 11 dof per camera, in the
     coordinates normalised by one similarity of all tracks, the inliers re-decided from its own
     residuals; then the quasi-affine rounded frame (HZ §21.4, seed §4.4).
+    speculate: compute ahead, in a forked child process, the work that may be needed next (the
+    first growth's release during its regrowth, the second initial pair's growth: module docstring,
+    "Two cores"); for a caller with a core to spare (``--workers`` > 1). The result is the same
+    bit for bit with or without it.
     Returns a :class:`~sfmcal.projective.ProjectiveReconstruction` (cameras in pixel
     coordinates; ``unregistered`` says why each missing view is missing).
     Raises NotEnoughDataError when no pair can start a reconstruction.
@@ -841,17 +1036,14 @@ def incremental_projective_reconstruction(
         raise NotEnoughDataError(f"tracks must be an (n_views >= 2, n_points, 2) array, got shape {tracks.shape}",
                                  remedy="two_images")
     n, m, _ = tracks.shape
-    g = grow_reconstruction(tracks, image_size, rng, focal, initial_threshold)
-    reg = g.registered
     vis = np.all(np.isfinite(tracks), axis=-1)
-    T = normalizing_transform(np.where(vis[..., None], tracks, 0.0).reshape(-1, 2), vis.ravel())
-    xn = apply_normalization(T, np.where(vis[..., None], tracks, np.nan))
-    scale = 1.0 / T[0, 0]
-    tri0 = np.all(np.isfinite(g.points), axis=1)
-    X0 = np.concatenate([np.nan_to_num(g.points), np.ones((m, 1))], axis=1).T
-    mask0 = g.inliers[reg] & tri0[None]
-    P, X, mask, sigma, _ = _release(T @ _cameras(g.K, g.R, g.t, reg)[reg], X0, xn[reg], vis[reg], mask0, scale,
-                                    g.sigma_floor)
+    try:
+        # speculating, the first growth's release runs beside its regrowth (same result: :func:`_grown`)
+        g, released = _grown(tracks, image_size, rng, focal, initial_threshold, speculate, release=True)
+        T, P, X, mask, sigma = released if released is not None else _release_growth(g, tracks, vis)
+    finally:
+        _reap(block=True)  # the speculative children killed on the way (gone by now)
+    reg = g.registered
     tri = mask.sum(axis=0) >= 2
     # the bootstrap's plane at infinity (0, 0, 0, 1), with its points and cameras in front, settles the
     # orientation where the images leave two quasi-affine frames (HZ §21, Hartley 1998)
