@@ -168,7 +168,7 @@ class Context:
       exports: :class:`Exports` ("export"); report: the path of report.html ("report").
     Book-keeping: timings {stage: seconds}, fingerprints {stage: hex}, cached (stages loaded from
     the cache), executor (where the per-image and per-pair tasks run), parallel (its record, at the end),
-    background ({name: :class:`pipeline.parallel.Pending`}: work for the export and report stages
+    background ({name: :class:`sfmcal.tasks.Speculative`}: work for the export and report stages
     started when the metric stage ends, :func:`pipeline.run.start_background`).
     """
 

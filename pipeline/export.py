@@ -13,10 +13,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sfmcal.errors import SfmcalError
+from sfmcal.tasks import Speculative
 
 from pipeline.layout import OutputDir
 from pipeline.log import get_logger
-from pipeline.parallel import Pending
 from pipeline.reconstruction import MetricReconstruction
 from pipeline.scale import normalise
 from pipeline.writers import (  # noqa: F401  (re-exported)
@@ -50,7 +50,7 @@ COLMAP_IMAGES = "colmap/images"
 
 
 def write_exports(out: OutputDir, rec: MetricReconstruction, mesh: str = "poisson", *, image_dir=None,
-                  colmap_text: bool = False, undistort: bool = False, built_mesh: Pending | None = None) -> dict[str, str]:
+                  colmap_text: bool = False, undistort: bool = False, built_mesh: Speculative | None = None) -> dict[str, str]:
     """Write every 3D product of a run into the output folder ``out`` (a
     :class:`pipeline.layout.OutputDir`; each file recorded in its manifest):
 
@@ -64,7 +64,7 @@ def write_exports(out: OutputDir, rec: MetricReconstruction, mesh: str = "poisso
     - with ``undistort`` (and ``image_dir``), ``undistorted/`` (:mod:`pipeline.undistort`).
 
     ``built_mesh``: the mesh of ``rec`` being built already (:func:`mesh_of_run` in the run's
-    background, :meth:`pipeline.parallel.Executor.background`), or None to build it here.
+    background, :meth:`pipeline.parallel.Executor.background`: its ``result()``), or None to build it here.
     ``rec`` is exported as given (the stage scales it first, :mod:`pipeline.scale`). Returns
     ``{product: path relative to out}`` of what was written. ``calibration.json`` and
     ``report.html`` are not written here.
@@ -128,7 +128,7 @@ def mesh_of_run(rec: MetricReconstruction, method: str, scale_distance: tuple | 
 
 def export_reconstruction(out: OutputDir, rec: MetricReconstruction, image_dir: Path | None, *,
                           mesh: str = "poisson", scale_distance: tuple | None = None, colmap_text: bool = False,
-                          undistort: bool = False, built_mesh: Pending | None = None) -> Exports:
+                          undistort: bool = False, built_mesh: Speculative | None = None) -> Exports:
     """The export stage: ``rec`` moved by the similarity of :func:`pipeline.scale.normalise`
     (``scale_distance``: ``(IMG_A, IMG_B, METRES)`` or None), then :func:`write_exports` into ``out``
     (image_dir: the input images' folder, or a file in it; None: no ``colmap/images``; built_mesh:

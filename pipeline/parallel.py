@@ -40,6 +40,7 @@ from threadpoolctl import threadpool_limits
 
 from pipeline.log import get_logger, progress
 from pipeline.errors import UsageError
+from sfmcal.tasks import Speculative, die_with_parent
 
 log = get_logger("parallel")
 
@@ -82,15 +83,14 @@ def _pool_child_init() -> None:
     """In each forked worker: die with the parent (a killed run leaves no worker behind) and let
     go of the output folder's lock, which the fork shared (else the lock outlives a killed run and
     the next run into the folder is refused as "another run writing there")."""
-    try:
-        import ctypes
-        import signal
+    die_with_parent()
+    if os.getppid() != _PARENT_PID.get("pid", os.getppid()):  # the parent died before the line above
+        os._exit(1)
+    _release_output_lock()
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
-        if os.getppid() != _PARENT_PID.get("pid"):  # the parent died before the line above
-            os._exit(1)
-    except (OSError, AttributeError):  # pragma: no cover - not Linux
-        pass
+
+def _release_output_lock() -> None:
+    """In a forked process: close its copy of the output folder's lock (:data:`pipeline.layout.LOCK_NAME`)."""
     from pipeline.layout import LOCK_NAME
 
     try:
@@ -180,78 +180,12 @@ class Executor:
         self.close()
 
 
-    def background(self, fn: Callable, *args: Any) -> "Pending":
-        """``fn(*args)`` to be collected later (:meth:`Pending.result`): here, it runs in this
-        process when collected (the serial and dask engines: ``--workers 1`` is this process alone,
-        and a dask cluster's workers are for the per-image and per-pair tasks); the local pool's
-        :meth:`LocalPoolExecutor.background` runs it meanwhile in a forked process."""
-        return Pending(fn, args)
-
-
-class Pending:
-    """A computation ``fn(*args)`` whose result is collected later, in this process (at
-    :meth:`result`) or, given ``process``, in a forked one started already (its result or its
-    exception comes back through ``conn``). Whichever ran it, :meth:`result` returns what
-    ``fn(*args)`` returns, or raises what it raises."""
-
-    def __init__(self, fn: Callable, args: tuple, process: Any = None, conn: Any = None) -> None:
-        self._fn, self._args, self._process, self._conn = fn, args, process, conn
-        self._done, self._value, self._error = False, None, None
-
-    def result(self) -> Any:
-        if not self._done:
-            self._done = True
-            if self._process is None:
-                try:
-                    self._value = self._fn(*self._args)
-                except BaseException as err:  # kept, so a second result() raises it again
-                    self._error = err
-            else:
-                try:
-                    ok, payload = self._conn.recv()
-                except EOFError:  # the process died without an answer (killed): computed here instead
-                    log.warning(f"the background process of {getattr(self._fn, '__name__', 'a task')} ended "
-                                f"without a result (exit code {self._process.exitcode}); computing it here")
-                    ok, payload = _run_and_catch(self._fn, self._args)
-                finally:
-                    self._conn.close()
-                    self._process.join()
-                if ok:
-                    self._value = payload
-                else:
-                    self._error = payload
-            self._fn = self._args = None
-        if self._error is not None:
-            raise self._error
-        return self._value
-
-    def cancel(self) -> None:
-        """Stop a forked computation that is no longer wanted (the run failed before using it)."""
-        if self._process is not None and not self._done:
-            self._done = True
-            self._process.kill()
-            self._process.join()
-            self._conn.close()
-        self._done = True
-        self._fn = self._args = None
-
-
-def _run_and_catch(fn: Callable, args: tuple) -> tuple[bool, Any]:
-    try:
-        return True, fn(*args)
-    except BaseException as err:
-        return False, err
-
-
-def _background_child(fn: Callable, args: tuple, conn) -> None:
-    _pool_child_init()
-    with threadpool_limits(limits=1, user_api="blas"):
-        ok, payload = _run_and_catch(fn, args)
-    try:
-        conn.send((ok, payload))
-    except Exception as err:  # an unpicklable result or exception: say what happened instead
-        conn.send((False, RuntimeError(f"background {getattr(fn, '__name__', fn)}: {type(err).__name__}: {err}")))
-    conn.close()
+    def background(self, fn: Callable, *args: Any) -> Speculative:
+        """``fn(*args)`` to be collected later (:meth:`sfmcal.tasks.Speculative.result`): here, it
+        runs in this process when collected (the serial and dask engines: ``--workers 1`` is this
+        process alone, and a dask cluster's workers are for the per-image and per-pair tasks); the
+        local pool's :meth:`LocalPoolExecutor.background` runs it meanwhile in a forked process."""
+        return Speculative(fn, args)
 
 
 class SerialExecutor(Executor):
@@ -283,20 +217,15 @@ class LocalPoolExecutor(Executor):
             _SHARED.clear()
         return out, [f"local-{n}"] * len(items)
 
-    def background(self, fn: Callable, *args: Any) -> Pending:
+    def background(self, fn: Callable, *args: Any) -> Speculative:
         """``fn(*args)`` started now in a process forked from this one (it inherits ``args`` and
-        the loaded libraries), on a core this process's single-threaded work leaves idle; its
-        result (or exception) is sent back when done. ``fn`` runs exactly as it would here, so
-        the result is the same as the serial engine's."""
+        the loaded libraries; :class:`sfmcal.tasks.Speculative`), on a core this process's
+        single-threaded work leaves idle; collected by its ``result()``, which computes it here
+        instead if the child failed or is starved. ``fn`` runs exactly as it would here, so the
+        result is the same as the serial engine's."""
         if self.workers <= 1 or "fork" not in mp.get_all_start_methods():
             return super().background(fn, *args)
-        ctx = mp.get_context("fork")
-        recv, send = ctx.Pipe(duplex=False)
-        _PARENT_PID["pid"] = os.getpid()
-        proc = ctx.Process(target=_background_child, args=(fn, args, send), daemon=True)
-        proc.start()
-        send.close()
-        return Pending(fn, args, proc, recv)
+        return Speculative.start(fn, *args, child_init=_release_output_lock)
 
 
 class DaskExecutor(Executor):

@@ -24,13 +24,12 @@ import numpy as np
 from pipeline.images import ImageSet
 from pipeline.layout import StageCache
 from pipeline.log import get_logger
-from pipeline.parallel import LocalPoolExecutor
 from pipeline.tracks import Tracks
 from pipeline.two_view import F_THRESHOLD_PX
-from sfmcal.calibrate import _MAPPER
 from sfmcal.errors import NotEnoughDataError
 from sfmcal.incremental import MAX_TRACKS, MIN_PER_IMAGE, incremental_projective_reconstruction, select_tracks
 from sfmcal.projective import ProjectiveReconstruction
+from sfmcal.tasks import may_speculate
 
 log = get_logger("projective")
 
@@ -49,13 +48,12 @@ def _describe_unregistered(rec: ProjectiveReconstruction, names: list[str] | Non
 
 def speculate_here() -> bool:
     """Whether this process may compute the reconstruction's speculative work in a forked child
-    (:func:`sfmcal.incremental.incremental_projective_reconstruction`, ``speculate``): when the run's
-    executor, installed for the calibrator (:func:`sfmcal.calibrate.use_mapper`, more than one worker),
-    is a local pool of this machine's cores. Not with dask (``--scheduler``): the run's workers are
-    the cluster's, and this process then has the client's threads (a fork copies only one); not
-    through the mapper itself, whose list of results cannot be cancelled (work found unneeded
-    would still be waited for)."""
-    return isinstance(getattr(_MAPPER.get(), "__self__", None), LocalPoolExecutor)
+    (:func:`sfmcal.incremental.incremental_projective_reconstruction`, ``speculate``): what the run
+    said (:func:`sfmcal.tasks.use_spare_cores`: its executor is a local pool of this machine's
+    cores). Not with dask (``--scheduler``): the run's workers are the cluster's, and this process
+    then has the client's threads (a fork copies only one); not through the mapper itself, whose
+    list of results cannot be cancelled (work found unneeded would still be waited for)."""
+    return may_speculate()
 
 
 def reconstruct(xy: np.ndarray, rng: np.random.Generator, image_size,

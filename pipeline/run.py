@@ -43,11 +43,12 @@ from pipeline.context import (  # noqa: F401  (re-exported: the run's settings a
 from pipeline.layout import OutputDir
 from pipeline.log import get_logger
 from pipeline.errors import ChecksFailedError
-from pipeline.parallel import SerialExecutor, make_executor
+from pipeline.parallel import LocalPoolExecutor, SerialExecutor, make_executor
 from pipeline.scale import check_scale_distance
 from pipeline.summary import run_summary
 from pipeline.uncertainty import k_std_document
 from sfmcal.calibrate import use_mapper
+from sfmcal.tasks import reap_killed, use_spare_cores
 from sfmcal.errors import CalibrationError
 
 log = get_logger("run")
@@ -178,6 +179,7 @@ def stop_background(ctx: Context) -> None:
     for pending in ctx.background.values():
         pending.cancel()
     ctx.background.clear()
+    reap_killed(block=True)
 
 
 # ---------------------------------------------------------------------------- the run
@@ -243,7 +245,9 @@ def run_pipeline(
             threadpool_limits(limits=1, user_api="blas"):
         try:
             # the calibrator's grids and SURFIT triples go to the executor too (same result)
-            with out.transaction(), use_mapper(ctx.map if not isinstance(ctx.executor, SerialExecutor) else None):
+            # and, on a local pool, the speculative work of the projective stage to a forked child
+            with out.transaction(), use_mapper(ctx.map if not isinstance(ctx.executor, SerialExecutor) else None), \
+                    use_spare_cores(isinstance(ctx.executor, LocalPoolExecutor) and ctx.executor.workers > 1):
                 _run_stages(ctx)
         finally:
             ctx.parallel = ctx.executor.describe()

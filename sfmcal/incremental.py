@@ -51,7 +51,7 @@ under way: the first growth's release (needed when that growth stays the best) w
 again from its refined K; the second initial pair's growth (needed when the first leaves a view
 out: castle-P19) while the first grows. With ``speculate``
 (:func:`incremental_projective_reconstruction`) that work is computed ahead in a forked child
-process (:class:`_Speculative`) and taken when needed, the child killed as soon as it is not:
+process (:class:`Speculative`) and taken when needed, the child killed as soon as it is not:
 the best growth is chosen exactly as without, nothing is waited for that the result does not
 need, and without ``speculate`` nothing is computed that it does not need. The children compute
 what this process would (no random draws: the pairs' F are drawn here, once; the P3P RANSAC is
@@ -60,11 +60,6 @@ seeded), so the result is the same bit for bit.
 
 from __future__ import annotations
 
-import os
-import pickle
-import select
-import signal
-import time
 from dataclasses import dataclass, field
 
 import cv2
@@ -83,6 +78,7 @@ from sfmcal.epipolar import (
 )
 from sfmcal.errors import NotEnoughDataError, SfmcalError
 from sfmcal.motion import gric
+from sfmcal.tasks import Speculative, reap_killed
 from sfmcal.projective import (
     ProjectiveReconstruction,
     _bundle_adjust,
@@ -677,7 +673,7 @@ def grow_reconstruction(tracks: np.ndarray, image_size, rng: np.random.Generator
 def _grown(tracks, image_size, rng, focal, initial_threshold: float, speculate: bool = False,
            release: bool = False):
     """:func:`grow_reconstruction`; with ``speculate``, the work that may be needed next computed
-    ahead in a child process (:class:`_Speculative`: module docstring, "Two cores"); with
+    ahead in a child process (:class:`Speculative`: module docstring, "Two cores"); with
     ``release`` too, the first growth's release (:func:`_release_growth`) among that work.
     Returns (the best Growth, its release when computed ahead, else None)."""
     tracks = np.asarray(tracks, float)
@@ -695,7 +691,7 @@ def _grown(tracks, image_size, rng, focal, initial_threshold: float, speculate: 
             remedy="move_between_shots")
     seed = int(rng.integers(2**31 - 1))
     first = _first_growth(tracks, vis, K0, cands[:MAX_INITIAL_PAIRS], seed, initial_threshold, speculate)
-    ahead = _Speculative.start(_release_growth, first, tracks, vis) if speculate and release else None
+    ahead = Speculative.start(_release_growth, first, tracks, vis) if speculate and release else None
     try:
         # grown once more from its own refined K (focal lengths, principal point, skew): views and points
         # placed early under the guess (a principal point 0.6 f off centre in the seed's synthetic
@@ -724,9 +720,9 @@ def _first_growth(tracks, vis, K0, cands: list, seed: int, initial_threshold: fl
     """The growth under K0 (3, 3) from the candidate initial pairs ``cands`` (:func:`_initial_candidates`)
     in order, until one registers every view; the best (:func:`_score`). With ``speculate``, the
     second candidate's growth is computed ahead in a child process while the first grows (taken if
-    the first leaves a view out, else cancelled: :class:`_Speculative`); a third, rarer, is grown
+    the first leaves a view out, else cancelled: :class:`Speculative`); a third, rarer, is grown
     here when needed (ahead of nothing: this process would only wait)."""
-    ahead = (_Speculative.start(_grow_from, tracks, vis, K0, *cands[1], seed, initial_threshold)
+    ahead = (Speculative.start(_grow_from, tracks, vis, K0, *cands[1], seed, initial_threshold)
              if speculate and len(cands) > 1 else None)
     first = None
     try:
@@ -741,127 +737,6 @@ def _first_growth(tracks, vis, K0, cands: list, seed: int, initial_threshold: fl
         if ahead is not None:
             ahead.cancel()
     return first
-
-
-#: the speculative child's niceness (the lowest priority): it takes only a core that no other process
-#: wants, so it never slows the work that is needed (this process's, or another program's)
-SPECULATIVE_NICE = 19
-#: while this process waits for a speculative child, it checks every POLL_S seconds that the child
-#: runs: once it has waited STARVED_AFTER_S, a child that got less than STARVED_SHARE of a core
-#: over the wait is starved (every core taken by other programs' work at a higher priority: a
-#: child sharing a core fairly gets 1/2), and the work is computed here, at this process's priority
-POLL_S = 0.1
-STARVED_AFTER_S = 0.3
-STARVED_SHARE = 0.25
-
-
-class _Speculative:
-    """``fn(*args)`` computed ahead in a forked child process while this one goes on, for work that
-    may turn out to be needed (issue 14: the second core of a run with workers). :meth:`result`
-    waits for it; :meth:`cancel` kills the child (the work was not needed: nothing is waited for).
-
-    The child is a copy of this process (the same arrays, BLAS settings and code), so it computes
-    what this process would, bit for bit; the value comes back by pickle (plain arrays). It runs
-    at the lowest priority (``SPECULATIVE_NICE``): on a core another process needs it waits. When
-    the child fails (an exception, killed) or is starved while its value is awaited (less than
-    ``STARVED_SHARE`` of a core), :meth:`result` computes ``fn(*args)`` here: the same value, or the same
-    exception, as without speculation. The child dies with this process (Linux
-    ``PR_SET_PDEATHSIG``). Without ``os.fork`` (not POSIX), it is computed here, on demand.
-    """
-
-    def __init__(self, fn, args) -> None:
-        self.fn, self.args, self.pid, self.fd = fn, args, None, None
-
-    @classmethod
-    def start(cls, fn, *args) -> _Speculative:
-        job = cls(fn, args)
-        if not hasattr(os, "fork"):  # pragma: no cover - not POSIX
-            return job
-        _reap(block=False)
-        r, w = os.pipe()
-        pid = os.fork()
-        if pid == 0:  # the child: compute, send, and leave without running any of the parent's exit code
-            try:
-                os.close(r)
-                _die_with_parent()
-                os.nice(SPECULATIVE_NICE)
-                try:
-                    payload = pickle.dumps((True, fn(*args)), protocol=pickle.HIGHEST_PROTOCOL)
-                except BaseException:  # noqa: BLE001 - any failure: the parent computes it itself
-                    payload = pickle.dumps((False, None))
-                with os.fdopen(w, "wb") as out:
-                    out.write(payload)
-            finally:
-                os._exit(0)
-        os.close(w)
-        job.pid, job.fd = pid, r
-        return job
-
-    def result(self):
-        """``fn(*args)``: the child's value, or computed here when the child failed or is starved."""
-        if self.fd is None:
-            return self.fn(*self.args)
-        t0, cpu0 = time.perf_counter(), self._cpu_seconds()
-        while not select.select([self.fd], [], [], POLL_S)[0]:
-            waited, cpu = time.perf_counter() - t0, self._cpu_seconds()
-            if waited >= STARVED_AFTER_S and None not in (cpu0, cpu) and cpu - cpu0 < STARVED_SHARE * waited:
-                self.cancel()  # every core is busy with others' work: this process's priority is needed
-                return self.fn(*self.args)
-        with os.fdopen(self.fd, "rb") as src:
-            data = src.read()
-        self.fd = None
-        os.waitpid(self.pid, 0)
-        self.pid = None
-        ok, value = pickle.loads(data) if data else (False, None)
-        return value if ok else self.fn(*self.args)
-
-    def _cpu_seconds(self) -> float | None:
-        """The child's CPU time so far (s; Linux /proc), None when unknown (then it is waited for)."""
-        try:
-            with open(f"/proc/{self.pid}/stat", "rb") as f:
-                fields = f.read().rsplit(b")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
-        except (OSError, ValueError, IndexError):
-            return None
-
-    def cancel(self) -> None:
-        """Kill the child (if any) and forget it; it is reaped later (:func:`_reap`: its exit, the
-        release of its memory, takes up to ~0.1 s that this process need not wait for). Returns None."""
-        if self.pid is not None:
-            try:
-                os.kill(self.pid, signal.SIGKILL)
-            except ProcessLookupError:  # pragma: no cover - already gone
-                pass
-            _KILLED.append(self.pid)
-            self.pid = None
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
-
-
-#: the speculative children killed and not yet reaped (:meth:`_Speculative.cancel`)
-_KILLED: list[int] = []
-
-
-def _reap(block: bool) -> None:
-    """Reap the killed speculative children (:data:`_KILLED`): those already gone, or (``block``) all."""
-    for pid in list(_KILLED):
-        try:
-            done, _ = os.waitpid(pid, 0 if block else os.WNOHANG)
-        except ChildProcessError:  # pragma: no cover - reaped elsewhere
-            done = pid
-        if done:
-            _KILLED.remove(pid)
-
-
-def _die_with_parent() -> None:
-    """In a forked child: be killed when the parent dies (Linux; elsewhere nothing)."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # pragma: no cover - not Linux
-        pass
 
 
 def _norm_errors(P: np.ndarray, X: np.ndarray, xn: np.ndarray, seen: np.ndarray, scale: float) -> np.ndarray:
@@ -1042,7 +917,7 @@ def incremental_projective_reconstruction(
         g, released = _grown(tracks, image_size, rng, focal, initial_threshold, speculate, release=True)
         T, P, X, mask, sigma = released if released is not None else _release_growth(g, tracks, vis)
     finally:
-        _reap(block=True)  # the speculative children killed on the way (gone by now)
+        reap_killed(block=True)  # the speculative children killed on the way (gone by now)
     reg = g.registered
     tri = mask.sum(axis=0) >= 2
     # the bootstrap's plane at infinity (0, 0, 0, 1), with its points and cameras in front, settles the

@@ -94,9 +94,12 @@ def _sleeps(x):
     return x
 
 
-def test_background_runs_in_a_forked_process_on_the_pool_and_here_otherwise():
+def test_background_runs_in_a_forked_process_on_the_pool_and_here_otherwise(monkeypatch):
     import os
 
+    import sfmcal.tasks as tasks
+
+    monkeypatch.setattr(tasks, "STARVED_SHARE", 0.0)  # the child is waited for, however busy the cores
     pool = LocalPoolExecutor(2)
     pid, v = pool.background(_pid_and, 21).result()
     assert v == 42 and pid != os.getpid()
@@ -112,12 +115,18 @@ def test_background_runs_in_a_forked_process_on_the_pool_and_here_otherwise():
 
 
 def test_background_cancel_stops_the_process():
+    import os
+
+    from sfmcal.tasks import reap_killed
+
     job = LocalPoolExecutor(2).background(_sleeps, 60)
-    proc = job._process
-    assert proc.is_alive()
+    pid = job.pid
+    os.kill(pid, 0)  # alive
     job.cancel()
-    assert not proc.is_alive() and proc.exitcode is not None
     job.cancel()  # twice is harmless
+    reap_killed(block=True)
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
 
 
 def test_background_mesh_and_pictures_are_those_the_stages_would_draw(tiny_images, tmp_path, monkeypatch):

@@ -1,5 +1,5 @@
 """The projective stage on two cores (issue 14): with ``speculate``, work that may be needed is
-computed ahead in a forked child (:class:`sfmcal.incremental._Speculative`), and the reconstruction
+computed ahead in a forked child (:class:`sfmcal.tasks.Speculative`), and the reconstruction
 is the one computed without, bit for bit, with the caller's random stream left in the same state:
 
 - the regrowth wins (the natural case on this synthetic scene): the first growth's release,
@@ -26,9 +26,8 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 import sfmcal.incremental as incremental
-from pipeline.parallel import LocalPoolExecutor, SerialExecutor
+import sfmcal.tasks as tasks
 from pipeline.projective import speculate_here
-from sfmcal.calibrate import use_mapper
 from sfmcal.synthetic import random_scene
 
 PARENT = os.getpid()
@@ -50,12 +49,12 @@ def log(monkeypatch):
     """{"started": [fn names], "taken": [...], "cancelled": [...], "pids": [...], "here": [fn names
     computed in this process]} of the calls made in this process."""
     log = {"started": [], "taken": [], "cancelled": [], "pids": [], "here": []}
-    monkeypatch.setattr(incremental, "STARVED_SHARE", 0.0)  # a child is always waited for (however busy the cores)
-    start, result, cancel = incremental._Speculative.start, incremental._Speculative.result, \
-        incremental._Speculative.cancel
+    monkeypatch.setattr(tasks, "STARVED_SHARE", 0.0)  # a child is always waited for (however busy the cores)
+    start, result, cancel = tasks.Speculative.start, tasks.Speculative.result, \
+        tasks.Speculative.cancel
 
     def started(fn, *args):
-        job = start.__func__(incremental._Speculative, fn, *args)
+        job = start.__func__(tasks.Speculative, fn, *args)
         log["started"].append(fn.__name__)
         log["pids"].append(job.pid)
         return job
@@ -69,9 +68,9 @@ def log(monkeypatch):
             log["cancelled"].append(self.fn.__name__)
         return cancel(self)
 
-    monkeypatch.setattr(incremental._Speculative, "start", staticmethod(started))
-    monkeypatch.setattr(incremental._Speculative, "result", taken)
-    monkeypatch.setattr(incremental._Speculative, "cancel", cancelled)
+    monkeypatch.setattr(tasks.Speculative, "start", staticmethod(started))
+    monkeypatch.setattr(tasks.Speculative, "result", taken)
+    monkeypatch.setattr(tasks.Speculative, "cancel", cancelled)
     for name in ("_release_growth", "_grow_from"):
         monkeypatch.setattr(incremental, name, _counted(getattr(incremental, name), log["here"]))
     return log
@@ -158,9 +157,9 @@ def test_a_starved_child_is_killed_and_its_work_computed_here(scene, log, monkey
     monkeypatch.setattr(incremental, "_grow_under", lambda *args, **kwargs: None)
     serial = _reconstruct(scene, speculate=False)
     log["here"].clear()
-    monkeypatch.setattr(incremental, "STARVED_SHARE", 2.0)  # no child runs on two cores: each is starved
-    monkeypatch.setattr(incremental, "POLL_S", 0.02)
-    monkeypatch.setattr(incremental, "STARVED_AFTER_S", 0.1)
+    monkeypatch.setattr(tasks, "STARVED_SHARE", 2.0)  # no child runs on two cores: each is starved
+    monkeypatch.setattr(tasks, "POLL_S", 0.02)
+    monkeypatch.setattr(tasks, "STARVED_AFTER_S", 0.1)
     release = incremental._release_growth
     monkeypatch.setattr(incremental, "_release_growth", _slow_in_a_child(release))
     _assert_identical(serial, _reconstruct(scene, speculate=True))
@@ -207,9 +206,28 @@ def test_the_restart_ladder_same_bits(scene):
     _assert_identical(_reconstruct(scene, False, focal=f), _reconstruct(scene, True, focal=f))
 
 
-def test_the_stage_speculates_with_a_local_pool_only():
+def test_the_stage_speculates_with_a_local_pool_only(tmp_path, monkeypatch):
+    """The projective stage speculates when the run said it has cores to spare
+    (sfmcal.tasks.use_spare_cores), which a run says with a local pool only."""
+    import pipeline.run as run_mod
+    from pipeline.run import PipelineConfig, run_pipeline
+    from sfmcal.tasks import use_spare_cores
+
     assert not speculate_here()
-    with use_mapper(SerialExecutor().map):
-        assert not speculate_here()
-    with use_mapper(LocalPoolExecutor(2).map):
+    with use_spare_cores(True):
         assert speculate_here()
+    assert not speculate_here()
+
+    class Seen(Exception):
+        pass
+
+    def stages(ctx):
+        raise Seen(speculate_here())
+
+    monkeypatch.setattr(run_mod, "_run_stages", stages)
+    said = {}
+    for workers in (1, 2):
+        with pytest.raises(Seen) as err:
+            run_pipeline(tmp_path, tmp_path / f"out{workers}", PipelineConfig(workers=workers))
+        said[workers] = err.value.args[0]
+    assert said == {1: False, 2: True}
