@@ -94,7 +94,7 @@ def project_with_jacobian(K, k1, R, t, X, refine_skew: bool = False, refine_k1: 
     update w (``R <- exp([w]x) R``, at w = 0) and its translation; Jp (L, 2, 3): by the point.
     Returns x (L, 2), or (x, Jg, Jc, Jp).
     """
-    RX = np.einsum("lij,lj->li", R, X)
+    RX = np.matmul(R, X[:, :, None])[:, :, 0]
     Y = RX + t
     z = Y[:, 2]
     u = Y[:, :2] / z[:, None]

@@ -59,6 +59,12 @@ def robust_cost(r: np.ndarray, loss: str, f_scale: float) -> float:
     return float(np.where(s <= f_scale, s2, 2.0 * f_scale * s - f_scale**2).sum())
 
 
+# The per-observation products below are stacked matmuls (numpy's loop over the stack of small
+# matrices) rather than broadcast products or einsum: measured on Herz-Jesus-P8, the projective
+# stage's CPU 3.38 -> 3.04 s and the metric stage's 3.98 -> 3.04 s; the sums are the same to
+# rounding, in another order (docs/BENCHMARKS.md §9, 2026-12-22 evening).
+
+
 def _weights(r: np.ndarray, loss: str, f_scale: float) -> np.ndarray:
     """IRLS weights (L,) of the Huber loss (all ones for "linear")."""
     if loss == "linear":
@@ -68,9 +74,10 @@ def _weights(r: np.ndarray, loss: str, f_scale: float) -> np.ndarray:
 
 
 def _gram(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Per-observation ``A_l^T B_l`` for A (L, 2, a), B (L, 2, b) -> (L, a, b) (two outer products:
-    much faster than a general einsum at these sizes)."""
-    return A[:, 0, :, None] * B[:, 0, None, :] + A[:, 1, :, None] * B[:, 1, None, :]
+    """Per-observation ``A_l^T B_l`` for A (L, 2, a), B (L, 2, b) -> (L, a, b): one stacked matmul
+    (numpy's own loop over the stack: 5x faster than two broadcast outer products for a = 12,
+    b = 3, which allocate three (L, a, b) temporaries; equal to rounding)."""
+    return np.matmul(A.transpose(0, 2, 1), B)
 
 
 def _tvec(A: np.ndarray, e: np.ndarray) -> np.ndarray:
@@ -185,9 +192,9 @@ class _Layout:
         if g:
             Gg = self.point_sums(G[:, :g, :])  # (P, g, 3): sum over the point's observations
             Wg = self.point_sums(W[:, :g, :])
-            S[:g, :g] = np.einsum("pia,pja->ij", Gg, Wg)
+            S[:g, :g] = Gg.transpose(1, 0, 2).reshape(g, -1) @ Wg.transpose(1, 0, 2).reshape(g, -1).T
             # global x camera: observation l of camera c adds Gg_p W_l^T, summed per camera
-            gc = np.einsum("lia,laj->lij", Gg[self.pt_idx], Wc)  # (L, g, p)
+            gc = np.matmul(Gg[self.pt_idx], Wc)  # (L, g, p)
             blocks = np.bincount(self.gc_flat, weights=gc.reshape(-1), minlength=self.n_cams * g * p).reshape(self.n_cams, g, p)
             cam = self.cam_cols.reshape(-1)
             S[:g, cam] = np.swapaxes(blocks, 0, 1).reshape(g, -1)
@@ -322,9 +329,9 @@ def _reduced_system(lay: _Layout, ne: _Normal, lam: float, pt_idx: np.ndarray, p
     Vl = V + (lam * np.maximum(dV, 1e-12))[:, :, None] * np.eye(3)
     Vinv = np.linalg.pinv(Vl) if pseudo else np.linalg.inv(Vl)
     Vi = Vinv[pt_idx]
-    G = Wo[:, :, 0, None] * Vi[:, None, 0] + Wo[:, :, 1, None] * Vi[:, None, 1] + Wo[:, :, 2, None] * Vi[:, None, 2]  # W V^-1 per observation (L, q, 3)
+    G = np.matmul(Wo, Vi)  # W V^-1 per observation (L, q, 3), one stacked matmul
     S = U + np.diag(lam * np.maximum(dU, 1e-12)) - lay.schur_product(G, Wo)
-    b = -(gc - lay.camera_sums(np.einsum("lia,la->li", G, gp[pt_idx])))
+    b = -(gc - lay.camera_sums(np.matmul(G, gp[pt_idx][:, :, None])[:, :, 0]))
     return S, b, Vinv
 
 
@@ -338,8 +345,8 @@ def _damped_step(lay: _Layout, ne: _Normal, lam: float, free: np.ndarray, pt_idx
     dcam = np.zeros(lay.nc)
     dcam[free] = dcf
     # back-substitution: dp = -V^-1 (g_p + W^T dcam)
-    Wt_dcam = lay.point_sums(np.einsum("lia,li->la", ne.Wo, dcam[lay.ccols]))
-    dp = -np.einsum("pij,pj->pi", Vinv, ne.gp + Wt_dcam)
+    Wt_dcam = lay.point_sums(np.matmul(dcam[lay.ccols][:, None, :], ne.Wo)[:, 0, :])
+    dp = -np.matmul(Vinv, (ne.gp + Wt_dcam)[:, :, None])[:, :, 0]
     return dcam, dp
 
 
