@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from sfmcal.errors import NotEnoughDataError
 from sfmcal.linalg import skew
-from sfmcal.lm import schur_lm
+from sfmcal.lm import NEGLIGIBLE_CHI2, schur_lm
 
 #: stop when an LM step lowers the robust cost by less than this fraction (the Huber IRLS then
 #: creeps by ~1e-7 per iteration while K moves by < 0.01 px: measured on fountain-P11)
@@ -331,7 +331,7 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     loss, f_scale: "linear" or "huber" (Huber on each observation's residual norm, f_scale px).
     max_nfev: the most Jacobian evaluations (LM iterations) per adjustment.
     outlier_threshold: if given, observations with a final error above it (px) are removed and
-    the adjustment is run once more.
+    the adjustment is run once more; the first round then stops on the chi-square rule (below).
     weights: (n, m) positive, or None (all 1): each observation's residual is multiplied by its
     weight before the loss (a weighted least squares, HZ §A6.1: weight = sigma_ref / sigma of that
     observation, so residuals stay in pixels of an observation of noise sigma_ref and ``f_scale``,
@@ -351,10 +351,13 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, square_pixels=square_pixels,
                  fix_principal_point=fix_principal_point, fix_focal=fix_focal, refine_k2=refine_k2)
     lm = dict(loss=loss, f_scale=f_scale, max_nfev=max_nfev, chi2_tol=chi2_tol, covariance=covariance)
-    one = _adjust_round(tracks, W, slot, len(cams), inliers, X, K, (k1, k2), R[cams], t[cams], flags, **lm,
-                        lam0=lam0)
+    # with an outlier bound the first round only decides the outliers and starts the second (run always, as
+    # asked): it stops on a negligible chi-square decrease (NEGLIGIBLE_CHI2, Numerical Recipes §15.5)
+    early = outlier_threshold is not None and chi2_tol < NEGLIGIBLE_CHI2
+    one = _adjust_round(tracks, W, slot, len(cams), inliers, X, K, (k1, k2), R[cams], t[cams], flags,
+                        **dict(lm, chi2_tol=NEGLIGIBLE_CHI2 if early else chi2_tol), lam0=lam0)
     rms0, its, last = one.rms_before, one.iterations, one
-    if outlier_threshold is not None and np.any(one.err > outlier_threshold):
+    if outlier_threshold is not None and (early or np.any(one.err > outlier_threshold)):
         # outlier removal: the observations above the threshold dropped, the adjustment run again
         out = one.err > outlier_threshold
         inliers[one.ci[out], one.pj[out]] = False

@@ -111,6 +111,43 @@ def test_huber_loss_and_outlier_removal_survive_gross_errors():
     assert np.abs(plain.K - s.K).max() > 10 * np.abs(ba.K - s.K).max()
 
 
+@pytest.mark.parametrize("seed", [3, 7])
+def test_with_an_outlier_bound_the_second_round_converges_fully(seed, monkeypatch):
+    """With an outlier bound the first round stops on the chi-square rule (it only decides the
+    outliers); the second round then runs even when it dropped nothing, and ends where one fully
+    converged adjustment ends: within 0.005 sigma of its fx, fy, cx, cy (its covariance), where the
+    first round alone is 0.026 and 0.09 sigma away on these scenes (so the check can fail)."""
+    import sfmcal.bundle as bundle
+
+    s = _scene(seed, noise=1.0)
+    K0 = s.K.copy()
+    K0[0, 0] *= 1.05
+    K0[0, 2] += 15.0
+    opts = dict(loss="huber", f_scale=3.0)
+    rounds = []
+    orig = bundle._adjust_round
+
+    def counted(*args, **kwargs):
+        rounds.append(kwargs["chi2_tol"])
+        return orig(*args, **kwargs)
+
+    monkeypatch.setattr(bundle, "_adjust_round", counted)
+    two = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, outlier_threshold=1e6, **opts)
+    assert rounds == [bundle.NEGLIGIBLE_CHI2, 0.0] and two.inliers.sum() == np.isfinite(s.tracks[..., 0]).sum()
+    full = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, covariance=True, **opts)
+    first = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, chi2_tol=bundle.NEGLIGIBLE_CHI2, **opts)
+    q = lambda b: np.array([b.K[0, 0], b.K[1, 1], b.K[0, 2], b.K[1, 2]])
+    sd = np.sqrt(np.diag(full.q_covariance))[:4]
+    assert np.max(np.abs(q(two) - q(full)) / sd) < 0.005
+    assert np.max(np.abs(q(first) - q(full)) / sd) > 0.02
+    # with the caller's own chi-square rule, as before: one round when it drops nothing; without a
+    # bound, one round converged fully
+    rounds.clear()
+    bundle_adjust(K0, s.R, s.t, s.points, s.tracks, outlier_threshold=1e6, chi2_tol=bundle.NEGLIGIBLE_CHI2, **opts)
+    bundle_adjust(K0, s.R, s.t, s.points, s.tracks, **opts)
+    assert rounds == [bundle.NEGLIGIBLE_CHI2, 0.0]
+
+
 def test_schur_lm_solves_a_small_separable_problem():
     """Points seen by 'cameras' that are 2-D offsets, with one global scale: r = g * p + c - obs."""
     rng = np.random.default_rng(0)
