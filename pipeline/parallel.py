@@ -84,7 +84,7 @@ def _pool_child_init() -> None:
     go of the output folder's lock, which the fork shared (else the lock outlives a killed run and
     the next run into the folder is refused as "another run writing there")."""
     die_with_parent()
-    if os.getppid() != _PARENT_PID.get("pid", os.getppid()):  # the parent died before the line above
+    if os.getppid() != _PARENT_PID.get("pid"):  # the parent died before the line above
         os._exit(1)
     _release_output_lock()
 
@@ -178,7 +178,6 @@ class Executor:
 
     def __exit__(self, *exc):
         self.close()
-
 
     def background(self, fn: Callable, *args: Any) -> Speculative:
         """``fn(*args)`` to be collected later (:meth:`sfmcal.tasks.Speculative.result`): here, it

@@ -36,7 +36,7 @@ log = get_logger("projective")
 MIN_REGISTERED = 3
 
 __all__ = ["F_THRESHOLD_PX", "MAX_TRACKS", "MIN_PER_IMAGE", "MIN_REGISTERED", "ProjectiveResult",
-           "reconstruct", "reconstruct_projective", "select_tracks", "speculate_here"]
+           "reconstruct", "reconstruct_projective", "select_tracks"]
 
 
 def _describe_unregistered(rec: ProjectiveReconstruction, names: list[str] | None) -> str:
@@ -44,16 +44,6 @@ def _describe_unregistered(rec: ProjectiveReconstruction, names: list[str] | Non
     def name(k):
         return names[k] if names is not None else f"view {k}"
     return "; ".join(f"{name(k)}: {why}" for k, why in sorted(rec.unregistered.items()))
-
-
-def speculate_here() -> bool:
-    """Whether this process may compute the reconstruction's speculative work in a forked child
-    (:func:`sfmcal.incremental.incremental_projective_reconstruction`, ``speculate``): what the run
-    said (:func:`sfmcal.tasks.use_spare_cores`: its executor is a local pool of this machine's
-    cores). Not with dask (``--scheduler``): the run's workers are the cluster's, and this process
-    then has the client's threads (a fork copies only one); not through the mapper itself, whose
-    list of results cannot be cancelled (work found unneeded would still be waited for)."""
-    return may_speculate()
 
 
 def reconstruct(xy: np.ndarray, rng: np.random.Generator, image_size,
@@ -66,7 +56,7 @@ def reconstruct(xy: np.ndarray, rng: np.random.Generator, image_size,
     """
     sel = select_tracks(xy)
     rec = incremental_projective_reconstruction(xy[:, sel], image_size, rng, initial_threshold=F_THRESHOLD_PX,
-                                                speculate=speculate_here())
+                                                speculate=may_speculate())
     if rec.registered.sum() < MIN_REGISTERED:
         raise NotEnoughDataError(
             f"only {int(rec.registered.sum())} views could be placed in one projective reconstruction (need "

@@ -501,8 +501,14 @@ def figures_of_run(metric_rec: MetricReconstruction, calibration: CalibrationRes
     from pipeline.scale import normalise
 
     rec, units = normalise(metric_rec, scale_distance)
+    return figure_sections(rec, calibration, _cameras_of(projective_cameras, rec), units)
+
+
+def _cameras_of(projective_cameras: np.ndarray, rec: MetricReconstruction) -> np.ndarray | None:
+    """The calibrator's projective cameras (n, 3, 4) for the manifold picture, or None when they are
+    of another set of views than ``rec``'s (the picture is then drawn in the metric frame)."""
     cams = np.asarray(projective_cameras, float)
-    return figure_sections(rec, calibration, cams if len(cams) == rec.n_images else None, units)
+    return cams if len(cams) == rec.n_images else None
 
 
 def render_report(rec: MetricReconstruction, calibration: CalibrationResult, timings: dict | None = None,
@@ -574,9 +580,7 @@ def write_run_report(ctx: Context, figures: dict[str, str] | None = None) -> Pat
     figures: the picture sections drawn already (:func:`figures_of_run`), or None to draw them."""
     rec = ctx.exports.reconstruction if ctx.exports is not None else ctx.metric.reconstruction
     calibration = ctx.metric.calibration
-    cams = np.asarray(ctx.metric.projective.cameras, float)
-    if len(cams) != rec.n_images:
-        cams = None  # another set of views than the reconstruction's: draw in the metric frame
+    cams = _cameras_of(ctx.metric.projective.cameras, rec)
     motion = {"rotation_axis_spread": calibration.rotation_axis_spread,
               "motion_classes": ctx.two_view.motion_classes if ctx.two_view is not None else None}
     files = sorted(set(ctx.out.run_files) | {"report.html"})

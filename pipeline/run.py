@@ -47,8 +47,7 @@ from pipeline.parallel import LocalPoolExecutor, SerialExecutor, make_executor
 from pipeline.scale import check_scale_distance
 from pipeline.summary import run_summary
 from pipeline.uncertainty import k_std_document
-from sfmcal.calibrate import use_mapper
-from sfmcal.tasks import reap_killed, use_spare_cores
+from sfmcal.tasks import reap_killed, use_mapper, use_spare_cores
 from sfmcal.errors import CalibrationError
 
 log = get_logger("run")
@@ -245,7 +244,9 @@ def run_pipeline(
             threadpool_limits(limits=1, user_api="blas"):
         try:
             # the calibrator's grids and SURFIT triples go to the executor too (same result)
-            # and, on a local pool, the speculative work of the projective stage to a forked child
+            # and, on a local pool only, speculative work to forked children (the projective stage's,
+            # sfmcal.tasks.may_speculate): not with dask, whose workers are the cluster's and whose
+            # client threads a fork would not copy; not through the mapper, which cannot cancel
             with out.transaction(), use_mapper(ctx.map if not isinstance(ctx.executor, SerialExecutor) else None), \
                     use_spare_cores(isinstance(ctx.executor, LocalPoolExecutor) and ctx.executor.workers > 1):
                 _run_stages(ctx)

@@ -38,13 +38,13 @@ from scipy.optimize import least_squares
 
 from sfmcal.errors import (ArgumentTypeError, CalibrationError, DegenerateError, InvalidArgumentError, NotEnoughDataError,
                            check_array, check_choice, check_image_size, check_seed)
-from sfmcal.tasks import _MAPPER, use_mapper  # noqa: F401  (re-exported)
 from sfmcal.linalg import fundamental_from_cameras
 from sfmcal.manifolds import ModulusManifold
 from sfmcal.motion import classify_motion, image_normalising_transform
 from sfmcal.results import CALIBRATION_MOTION_TOLERANCES, CalibrationResult, Candidate  # noqa: F401  (their home is below the calibrators)
 from sfmcal.stratified import (NEAR_CRITICAL_AXIS_SPREAD, GoodnessConfig, calibration_from_plane, goodness,
                                infinite_homographies, metric_cameras, rotation_axis_spread)
+from sfmcal.tasks import current_mapper, map_tasks
 
 METHODS = ("surfit", "voting", "mcmc", "kruppa-voting", "kruppa-mcmc", "modulus-lm")
 #: points of a modulus-constraint grid farther than this from the origin of a rounded basis are
@@ -117,10 +117,6 @@ def _validate_common(image_size, method, seed) -> None:
     check_image_size(image_size)
     check_choice("self-calibration method", method, METHODS)
     check_seed(seed)
-
-
-# the calibrator's independent work (the manifold grids per pair, the SURFIT triples) goes to the
-# mapper of sfmcal.tasks (_MAPPER, use_mapper: re-exported here, where the application found them)
 
 
 def _grid_task(shared, manifold) -> np.ndarray:
@@ -384,11 +380,8 @@ def _find_intersections(problem: _Problem, method: str, rng: np.random.Generator
         raw = _modulus_lm(problem, rng)
         sources = [("lm",)] * len(raw)
     else:
-        mapper = _MAPPER.get()
-        if mapper is None:
-            grids = [_grid(m, grid_size, problem.halfspace) for m in problem.manifolds]
-        else:
-            grids = mapper(_grid_task, problem.manifolds, shared=(grid_size, problem.halfspace), stage="grids")
+        # one task per manifold (sfmcal.tasks: the run's pool or cluster, else a loop here)
+        grids = map_tasks(_grid_task, problem.manifolds, shared=(grid_size, problem.halfspace), stage="grids")
         timings["grids"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         raw, sources = _intersect(problem, grids, method, rng, **options)
@@ -660,7 +653,7 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
     if method == "surfit":  # ransac_iterations: None for the default (all triples if few, else 20)
         from sfmcal.intersect.surfit import surfit_ransac
         cands = surfit_ransac(grids, score=lambda p: 0.0, rng=rng, n_iters=ransac_iterations,
-                              max_all_triples=SURFIT_TRIPLES, mapper=_MAPPER.get())
+                              max_all_triples=SURFIT_TRIPLES, mapper=current_mapper())
         return cands.points, [tuple(t) for t in cands.triples]
     if method == "mcmc":
         from sfmcal.intersect.mcmc import mcmc_intersect

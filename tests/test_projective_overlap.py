@@ -27,7 +27,7 @@ from threadpoolctl import threadpool_limits
 
 import sfmcal.incremental as incremental
 import sfmcal.tasks as tasks
-from pipeline.projective import speculate_here
+from sfmcal.tasks import may_speculate
 from sfmcal.synthetic import random_scene
 
 PARENT = os.getpid()
@@ -207,22 +207,35 @@ def test_the_restart_ladder_same_bits(scene):
 
 
 def test_the_stage_speculates_with_a_local_pool_only(tmp_path, monkeypatch):
-    """The projective stage speculates when the run said it has cores to spare
-    (sfmcal.tasks.use_spare_cores), which a run says with a local pool only."""
+    """The projective stage (pipeline.projective.reconstruct) speculates when the run said it has
+    cores to spare (sfmcal.tasks.use_spare_cores), which a run says with a local pool only."""
     import pipeline.run as run_mod
     from pipeline.run import PipelineConfig, run_pipeline
     from sfmcal.tasks import use_spare_cores
 
-    assert not speculate_here()
+    assert not may_speculate()
     with use_spare_cores(True):
-        assert speculate_here()
-    assert not speculate_here()
+        assert may_speculate()
+    assert not may_speculate()
 
     class Seen(Exception):
         pass
 
     def stages(ctx):
-        raise Seen(speculate_here())
+        raise Seen(may_speculate())
+
+    # the stage hands what the run said to the reconstruction
+    import pipeline.projective as projective_stage
+
+    def reconstruction(*args, speculate, **kwargs):
+        raise Seen(speculate)
+
+    monkeypatch.setattr(projective_stage, "incremental_projective_reconstruction", reconstruction)
+    xy = np.random.default_rng(0).uniform(0, 100, (3, 80, 2))
+    for spare in (False, True):
+        with use_spare_cores(spare), pytest.raises(Seen) as err:
+            projective_stage.reconstruct(xy, np.random.default_rng(0), (100, 100))
+        assert err.value.args[0] is spare
 
     monkeypatch.setattr(run_mod, "_run_stages", stages)
     said = {}
