@@ -317,7 +317,7 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
                   loss: str = "linear", f_scale: float = 1.0, max_nfev: int = 100,
                   outlier_threshold: float | None = None, refine_k2: bool = False, k1: float = 0.0,
                   k2: float = 0.0, weights: np.ndarray | None = None, chi2_tol: float = 0.0,
-                  covariance: bool = False, lam0: float = LAM0_GUESS) -> BundleResult:
+                  covariance: bool = False, lam0: float = LAM0_GUESS, outliers_at_start: bool = False) -> BundleResult:
     """Metric BA with a shared K, by Levenberg–Marquardt with exact Schur-complement steps
     (:func:`sfmcal.lm.schur_lm`) and an analytic Jacobian.
 
@@ -342,6 +342,11 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     covariance: also return the adjusted intrinsics' estimated covariance (``q_covariance``).
     lam0: the initial damping, :data:`LAM0_GUESS` (default) or :data:`LAM0_NEAR` when the start is
     an optimum of a nearby problem (the rerun after outlier removal always starts with LAM0_NEAR).
+    outliers_at_start: with ``outlier_threshold``, when the start is already a robust optimum of
+    these tracks with their outliers removed (a reweighting: only ``weights`` changed): the
+    outliers are decided by the errors at the start under ``weights``, and one round adjusts the
+    rest. The first round would only re-admit the outliers, travel to the optimum they pull towards
+    and decide them there (measured on Herz-Jesus-P8: 6-7 iterations of ~12 per reweighting).
     Rotations are updated on the left, ``R <- exp([w]x) R``; the gauge (7 dof) is fixed by the
     first registered camera's pose and one translation component (the largest) of the second's.
     Raises NotEnoughDataError with fewer than 2 cameras or 10 observations.
@@ -354,16 +359,20 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     # with an outlier bound the first round only decides the outliers and starts the second (run always, as
     # asked): it stops on a negligible chi-square decrease (NEGLIGIBLE_CHI2, Numerical Recipes §15.5)
     early = outlier_threshold is not None and chi2_tol < NEGLIGIBLE_CHI2
+    # outliers decided at the start: a round of no iterations is the start's errors under W
+    at_start = outlier_threshold is not None and outliers_at_start
     one = _adjust_round(tracks, W, slot, len(cams), inliers, X, K, (k1, k2), R[cams], t[cams], flags,
-                        **dict(lm, chi2_tol=NEGLIGIBLE_CHI2 if early else chi2_tol), lam0=lam0)
+                        **dict(lm, chi2_tol=NEGLIGIBLE_CHI2 if early else chi2_tol,
+                               max_nfev=0 if at_start else max_nfev, covariance=covariance and not at_start),
+                        lam0=lam0)
     rms0, its, last = one.rms_before, one.iterations, one
-    if outlier_threshold is not None and (early or np.any(one.err > outlier_threshold)):
+    if outlier_threshold is not None and (early or at_start or np.any(one.err > outlier_threshold)):
         # outlier removal: the observations above the threshold dropped, the adjustment run again
         out = one.err > outlier_threshold
         inliers[one.ci[out], one.pj[out]] = False
         X[one.pts] = one.X
         last = _adjust_round(tracks, W, slot, len(cams), inliers, X, one.K, one.k, one.R, one.t, flags, **lm,
-                             lam0=LAM0_NEAR)
+                             lam0=lam0 if at_start else LAM0_NEAR)
         its += last.iterations
     R_out, t_out, X_out = R.copy(), t.copy(), X.copy()
     R_out[cams], t_out[cams] = last.R, last.t

@@ -167,7 +167,7 @@ def reweight_by_scale(ba: BundleResult, xy: np.ndarray, scales: np.ndarray, **op
         if noise is None:
             break
         ba = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, k1=ba.k1, k2=ba.k2, weights=noise.weights(scales),
-                           lam0=LAM0_NEAR, **opts)
+                           lam0=LAM0_NEAR, outliers_at_start=True, **opts)
         new = scale_noise(ba, xy, scales)
         if new is None or len(new.sigma) != len(noise.sigma):
             break

@@ -342,3 +342,48 @@ def test_a_rerun_near_the_optimum_starts_with_less_damping_and_ends_at_the_same_
     assert guess.converged and near.converged
     assert near.iterations <= guess.iterations
     np.testing.assert_allclose(near.K, guess.K, atol=2 * 10 * K_XTOL * (s.K[0, 0] + s.K[1, 1]))
+
+
+@pytest.mark.parametrize("seed", [2, 5])
+def test_a_reweighting_decides_the_outliers_at_its_start_and_adjusts_once(seed, monkeypatch):
+    """``outliers_at_start``: a reweighted adjustment that starts at a robust optimum of the same
+    tracks (outliers removed) decides the outliers by the errors at its start under the new weights
+    and runs one round (no first round that re-admits them). It rejects the planted gross errors as
+    the two-round adjustment does, and ends within a quarter sigma of it in fx, fy, cx, cy (its
+    covariance), in fewer iterations. The two decide at different states (the first round's optimum
+    is pulled towards the re-admitted errors), so an observation near the bound may go either way:
+    measured here, 17 and 2 of ~1 730 observations decided differently, and K 0.074 and 0.014 sigma
+    apart; the iterations 3 against 39 and 17."""
+    import sfmcal.bundle as bundle
+
+    s, tracks, _, sigma = _heteroscedastic(seed)
+    rng = np.random.default_rng(seed)
+    bad = rng.random(tracks.shape[:2]) < 0.04
+    tracks[bad] += rng.uniform(8.0, 30.0, (bad.sum(), 2)) * rng.choice([-1, 1], (bad.sum(), 2))
+    K0 = s.K * np.array([[1.03, 1, 1], [0, 0.98, 1], [0, 0, 1]])
+    opts = dict(refine_skew=True, loss="huber", f_scale=1.0, outlier_threshold=3.0)
+    first = bundle_adjust(K0, s.R, s.t, s.points, tracks, **opts)
+    w = float(np.median(sigma)) / sigma
+    nfev = []
+    orig = bundle._adjust_round
+
+    def counted(*args, **kwargs):
+        nfev.append(kwargs["max_nfev"])
+        return orig(*args, **kwargs)
+
+    monkeypatch.setattr(bundle, "_adjust_round", counted)
+    start = dict(K=first.K, R=first.R, t=first.t, points=first.points, tracks=tracks, weights=w,
+                 lam0=bundle.LAM0_NEAR, covariance=True, **opts)
+    two = bundle_adjust(**start)
+    assert nfev == [100, 100]
+    nfev.clear()
+    once = bundle_adjust(**start, outliers_at_start=True)
+    assert nfev[0] == 0 and len(nfev) == 2 and once.converged
+    for ba in (two, once):
+        rejected = ~ba.inliers & np.isfinite(tracks[..., 0])
+        assert (rejected & bad).sum() >= 0.9 * bad.sum()
+        assert (rejected & ~bad).sum() <= 0.02 * (~bad).sum()
+    q = lambda b: np.array([b.K[0, 0], b.K[1, 1], b.K[0, 2], b.K[1, 2]])
+    sd = np.sqrt(np.diag(two.q_covariance))[:4]
+    assert np.max(np.abs(q(once) - q(two)) / sd) < 0.25
+    assert once.iterations < two.iterations
