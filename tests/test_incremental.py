@@ -222,3 +222,23 @@ def test_a_determined_focal_length_far_from_the_guess_restarts_and_stops_when_se
     assert len(calls) > 2  # the ladder ran
     assert all(guess > f / 8 * 1.01 for guess, _, _ in calls)  # and stopped before its far rungs
     assert np.all(_rel(g.K, scene.K) < 0.01) and g.focal_sd < 0.01 * g.K[0, 0]
+
+
+def test_a_growth_adjusts_once_after_its_last_view(scene, monkeypatch):
+    """The growth's adjustment when the registered views grow by GROWTH is skipped once every view
+    is registered: the final adjustment (after re-resection) follows it anyway. Every adjustment
+    with all views registered is then a final one, one per growth, and every view is still placed."""
+    adjusted = []
+    adjust = incremental._adjust
+
+    def recorded(g, tracks, vis, max_nfev, fix_focal, final=False):
+        adjusted.append((bool(g.registered.all()), final))
+        return adjust(g, tracks, vis, max_nfev, fix_focal, final=final)
+
+    monkeypatch.setattr(incremental, "_adjust", recorded)
+    calls = _count_growths(monkeypatch)
+    g = incremental.grow_reconstruction(scene.tracks, scene.image_size, np.random.default_rng(0))
+    assert g.registered.all()
+    at_all = [final for every, final in adjusted if every]
+    assert at_all == [True] * len(calls) and sum(final for _, final in adjusted) == len(calls)
+    assert any(not every for every, _ in adjusted)  # the growing adjustments before the last view ran
