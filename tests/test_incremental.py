@@ -208,19 +208,27 @@ def test_a_turntable_focal_length_that_drifts_does_not_restart(monkeypatch):
     assert len(calls) == 2
 
 
-def test_a_determined_focal_length_far_from_the_guess_restarts_and_stops_when_settled(scene, monkeypatch):
-    """General motion grown from 3x the true focal length: the refined focal is determined (its
-    interval far outside RESTART_RATIO of the guess), so the ladder runs; it stops once the best
-    growth ends where it started, before the farther rungs (f0 / 8, f0 / 16)."""
+@pytest.mark.parametrize("factor", [3, 8])
+def test_a_determined_focal_length_far_from_the_guess_restarts_and_stops_when_settled(scene, monkeypatch, factor):
+    """General motion grown from 3x and 8x the true focal length: the first growth's refined focal is
+    determined (its interval far outside RESTART_RATIO of the guess). From 3x the regrowth from it
+    already ends where it started, so the ladder does not run (two growths); from 8x the first
+    initial pair leaves a view out, the second's growth ends 3.4x off and the regrowth from it still
+    moves (its start held it back), so the ladder runs, from the refined focal, and stops once the
+    best growth ends where it started, before any rung of its factors of 2 (f0 / 2, f0 / 4, ...)."""
     calls = _count_growths(monkeypatch)
-    f = 3 * scene.K[0, 0]
+    f = factor * scene.K[0, 0]
     g = incremental.grow_reconstruction(scene.tracks, scene.image_size, np.random.default_rng(0), focal=f)
     first = incremental.Growth(K=np.diag([calls[0][1], calls[0][1], 1.0]), R=g.R, t=g.t, points=g.points,
                                inliers=g.inliers, registered=g.registered, sigma=g.sigma, initial_pair=g.initial_pair,
                                focal_sd=calls[0][2])
     assert incremental._held_back(first, f)
-    assert len(calls) > 2  # the ladder ran
-    assert all(guess > f / 8 * 1.01 for guess, _, _ in calls)  # and stopped before its far rungs
+    guesses = [guess for guess, _, _ in calls]
+    from_f0 = sum(guess == f for guess in guesses)  # the first growth's initial pairs
+    ladder = len(calls) - from_f0 - 1  # growths after the regrowth from the refined focal
+    assert ladder == (0 if factor == 3 else 1)
+    rungs = f * 0.5 ** np.arange(1, incremental.MAX_RESTARTS + 1)
+    assert not any(np.any(np.isclose(guess, rungs, rtol=1e-9)) for guess in guesses)  # no rung was grown
     assert np.all(_rel(g.K, scene.K) < 0.01) and g.focal_sd < 0.01 * g.K[0, 0]
 
 
