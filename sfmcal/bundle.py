@@ -288,7 +288,7 @@ def _prepare(K, R, t, points, tracks, weights):
 
 def _adjust_round(tracks, W, slot, n_cams: int, vis, X, K, k, Rc, tc, flags: dict, loss: str, f_scale: float,
                   max_nfev: int, chi2_tol: float = 0.0, covariance: bool = False,
-                  lam0: float = LAM0_GUESS) -> _RoundResult:
+                  lam0: float = LAM0_GUESS, decide_above: float | None = None) -> _RoundResult:
     """One LM adjustment (HZ §A6.3) of the observations ``vis`` (n, m) of tracks (n, m, 2) with
     weights W (n, m): intrinsics from K (3, 3) and k = (k1, k2), the registered views' poses Rc
     (c, 3, 3), tc (c, 3) (``slot`` (n,) their index), the observed points of X (m, 3).
@@ -318,7 +318,8 @@ def _adjust_round(tracks, W, slot, n_cams: int, vis, X, K, k, Rc, tc, flags: dic
     out = schur_lm(rnd.evaluate, rnd.update, state0, cslot, pslot, ni, 6, nc, len(pts), fixed=fixed,
                    loss=loss, f_scale=f_scale, max_iterations=max_nfev, ftol=FTOL, lam0=lam0,
                    global_scale=np.r_[[abs(K[0, 0]) + abs(K[1, 1])] * (ni - nk), [1.0] * nk],
-                   global_xtol=K_XTOL, chi2_tol=chi2_tol, covariance=covariance)
+                   global_xtol=K_XTOL, chi2_tol=chi2_tol, covariance=covariance,
+                   decision=None if decide_above is None else lambda r: np.einsum("li,li->l", r, r) > decide_above**2)
     kv, Rs, ts, Xs = out.state
     Kp, k1p, k2p = rnd.kmat(kv)
     rms0 = float(np.sqrt(np.mean((r0 / w)**2)))
@@ -396,9 +397,11 @@ def _rounds(run, inliers, X, K, k, Rc, tc, lm: dict, outlier_threshold, outliers
     early = outlier_threshold is not None and lm["chi2_tol"] < NEGLIGIBLE_CHI2
     # outliers decided at the start: a round of no iterations is the start's errors under the weights
     at_start = outlier_threshold is not None and outliers_at_start
+    # ... or once the outliers it decides stop changing (sfmcal.lm.SETTLED_STEPS steps in a row)
     one = run(inliers, X, K, k, Rc, tc, **dict(lm, chi2_tol=NEGLIGIBLE_CHI2 if early else lm["chi2_tol"],
                                                max_nfev=0 if at_start else lm["max_nfev"],
-                                               covariance=lm["covariance"] and not at_start), lam0=lam0)
+                                               covariance=lm["covariance"] and not at_start), lam0=lam0,
+              decide_above=None if at_start else outlier_threshold)
     its, last = one.iterations, one
     if outlier_threshold is not None and (early or at_start or np.any(one.err > outlier_threshold)):
         # outlier removal: the observations above the threshold dropped, the adjustment run again

@@ -235,6 +235,7 @@ def schur_lm(
     global_xtol: float = 0.0,
     chi2_tol: float = 0.0,
     covariance: bool = False,
+    decision: Callable | None = None,
 ) -> LMResult:
     """Minimise ``sum_o rho(|r_o|)`` by Levenberg–Marquardt with Schur-complement steps.
 
@@ -256,6 +257,9 @@ def schur_lm(
     reweighting can creep on for many iterations after the global parameters have settled);
     or, given ``chi2_tol`` > 0, when two successful steps in a row each lower chi-square by less than
     ``chi2_tol`` (:func:`_chi2_negligible`: chi-square = cost / s^2, s^2 the residual variance);
+    or, given ``decision`` (r (L, 2) -> an array: what the caller decides from the residuals, e.g.
+    which observations are outliers), when ``SETTLED_STEPS`` successful steps in a row leave it
+    unchanged (for a run whose result only serves that decision);
     or after ``max_iterations`` Jacobian evaluations.
     covariance: also return the global parameters' covariance at the final state
     (``LMResult.global_covariance``, :func:`_global_covariance`; one more linearisation).
@@ -267,7 +271,7 @@ def schur_lm(
     with threadpool_limits(limits=1, user_api="blas"):
         return _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points,
                         fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol, chi2_tol,
-                        covariance)
+                        covariance, decision)
 
 
 def _chi2_negligible(decrease: float, cost: float, dof: int, chi2_tol: float) -> bool:
@@ -281,6 +285,28 @@ def _chi2_negligible(decrease: float, cost: float, dof: int, chi2_tol: float) ->
     if chi2_tol <= 0 or dof <= 0 or not np.isfinite(cost):
         return False
     return decrease < chi2_tol * cost / dof
+
+
+#: successful LM steps in a row that leave a caller's ``decision`` unchanged before :func:`schur_lm` stops
+SETTLED_STEPS = 2
+
+
+class _Settled:
+    """Whether the caller's decision on the residuals (:func:`schur_lm`'s ``decision``) has stopped
+    changing: :meth:`after` each successful step, True once ``SETTLED_STEPS`` steps in a row left it
+    as it was. Never True without a decision."""
+
+    def __init__(self, decision, r: np.ndarray):
+        self.decision, self.same = decision, 0
+        self.last = decision(r) if decision is not None else None
+
+    def after(self, r: np.ndarray) -> bool:
+        if self.decision is None:
+            return False
+        d = self.decision(r)
+        self.same = self.same + 1 if np.array_equal(d, self.last) else 0
+        self.last = d
+        return self.same >= SETTLED_STEPS
 
 
 @dataclass
@@ -382,7 +408,7 @@ def _predicted_decrease(ne: _Normal, lam: float, dcam: np.ndarray, dp: np.ndarra
 
 def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points,
              fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol, chi2_tol=0.0,
-             covariance=False) -> LMResult:
+             covariance=False, decision=None) -> LMResult:
     """The iterations of :func:`schur_lm` (same arguments): linearise (:func:`_normal_equations`),
     then damped steps (:func:`_damped_step`) until one lowers the cost, lambda by Nielsen's rule."""
     cam_idx = np.asarray(cam_idx, np.int64)
@@ -398,6 +424,7 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
     nu = 2.0
     it = 0
     negligible = 0  # successful steps in a row that lowered chi-square negligibly
+    settled = _Settled(decision, r)
     converged = False
     while it < max_iterations:
         r, Jg, Jc, Jp = evaluate(state, True)
@@ -417,7 +444,7 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
                 state, cost, r = new_state, new_cost, r_new
                 lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 1e-12)
                 nu = 2.0
-                if rel < ftol or negligible >= 2 or (global_scale is not None and rel < 1e-5
+                if rel < ftol or negligible >= 2 or settled.after(r) or (global_scale is not None and rel < 1e-5
                       and np.all(np.abs(dcam[:n_global]) < global_xtol * np.asarray(global_scale))):
                     converged = True
                 break

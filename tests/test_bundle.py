@@ -387,3 +387,38 @@ def test_a_reweighting_decides_the_outliers_at_its_start_and_adjusts_once(seed, 
     sd = np.sqrt(np.diag(two.q_covariance))[:4]
     assert np.max(np.abs(q(once) - q(two)) / sd) < 0.25
     assert once.iterations < two.iterations
+
+
+@pytest.mark.parametrize("seed", [2, 5])
+def test_the_first_round_stops_once_its_outliers_settle(seed, monkeypatch):
+    """With an outlier bound, the first round's LM gets the bound's decision (which weighted
+    residuals exceed it) and stops once that has settled; the second round gets none and converges
+    fully. On these scenes the outliers are the same as when the first round converges fully, so
+    the second rounds reach the same minimum: within 0.005 sigma (fx, fy, cx, cy; the LM's
+    tolerance, as in the test above), in fewer iterations (measured: 8 against 11 and 10)."""
+    import sfmcal.bundle as bundle
+
+    s, tracks, _, _ = _heteroscedastic(seed)
+    rng = np.random.default_rng(seed)
+    bad = rng.random(tracks.shape[:2]) < 0.04
+    tracks[bad] += rng.uniform(8.0, 30.0, (bad.sum(), 2)) * rng.choice([-1, 1], (bad.sum(), 2))
+    K0 = s.K * np.array([[1.03, 1, 1], [0, 0.98, 1], [0, 0, 1]])
+    opts = dict(refine_skew=True, loss="huber", f_scale=1.0, outlier_threshold=3.0)
+    decisions = []
+    orig = bundle.schur_lm
+
+    def recorded(*args, **kwargs):
+        decisions.append(kwargs.get("decision"))
+        return orig(*args, **kwargs)
+
+    monkeypatch.setattr(bundle, "schur_lm", recorded)
+    ba = bundle_adjust(K0, s.R, s.t, s.points, tracks, covariance=True, **opts)
+    assert decisions[0] is not None and decisions[1] is None
+    r = np.array([[2.0, 2.0], [2.0, 2.3], [0.1, 0.0]])  # norms 2.83, 3.05, 0.1 against the bound 3
+    assert decisions[0](r).tolist() == [False, True, False]
+    monkeypatch.setattr(bundle, "schur_lm", lambda *a, **k: orig(*a, **dict(k, decision=None)))
+    slow = bundle_adjust(K0, s.R, s.t, s.points, tracks, **opts)
+    assert np.array_equal(ba.inliers, slow.inliers) and (~ba.inliers & bad).sum() >= 0.9 * bad.sum()
+    q = lambda b: np.array([b.K[0, 0], b.K[1, 1], b.K[0, 2], b.K[1, 2]])
+    sd = np.sqrt(np.diag(ba.q_covariance))[:4]
+    assert np.max(np.abs(q(ba) - q(slow)) / sd) < 0.005 and ba.iterations < slow.iterations

@@ -128,3 +128,27 @@ def test_global_covariance_ignores_a_point_seen_once():
     # the same (J^T J)^-1; s^2 = cost / dof with the same cost and dof less by 1 (2 residuals, 3 parameters)
     dof, dof_lone = 2 * 121 - 6 - 90, 2 * 122 - 6 - 93
     np.testing.assert_allclose(lone.global_covariance * dof_lone, out.global_covariance * dof, rtol=1e-6)
+
+
+def test_a_run_for_a_decision_stops_once_the_decision_settles():
+    """``decision``: the run stops after SETTLED_STEPS successful steps in a row leave the caller's
+    decision on the residuals unchanged, and not before; the same run without it creeps on."""
+    from sfmcal.lm import SETTLED_STEPS
+
+    ev, up, start, ci, pj, n_cams, n_pts, fixed = _valley(1.0)
+    seen = []
+
+    def decide(r):  # which observations are beyond 1.5 (unit noise): settles within a few steps
+        d = np.einsum("li,li->l", r, r) > 1.5**2
+        seen.append(d)
+        return d
+
+    args = (ev, up, start, ci, pj, 2, 2, n_cams, n_pts)
+    full = schur_lm(*args, fixed=fixed, max_iterations=1000, ftol=1e-12)
+    fast = schur_lm(*args, fixed=fixed, max_iterations=1000, ftol=1e-12, decision=decide)
+    assert fast.converged and fast.iterations < full.iterations
+    # seen[0] is the start's decision, then one per successful step: the last SETTLED_STEPS + 1 agree,
+    # and the one before them differs (else it would have stopped a step earlier)
+    assert len(seen) == fast.iterations + 1
+    assert all(np.array_equal(d, seen[-1]) for d in seen[-SETTLED_STEPS - 1:])
+    assert len(seen) == SETTLED_STEPS + 1 or not np.array_equal(seen[-SETTLED_STEPS - 2], seen[-1])
