@@ -348,7 +348,8 @@ def bundle_adjust(K, R, t, points, tracks, *, refine_skew: bool = False, refine_
     loss, f_scale: "linear" or "huber" (Huber on each observation's residual norm, f_scale px).
     max_nfev: the most Jacobian evaluations (LM iterations) per adjustment.
     outlier_threshold: if given, observations with a final error above it (px) are removed and
-    the adjustment is run once more; the first round then stops on the chi-square rule (below).
+    the adjustment is run once more; the first round then stops on the chi-square rule (below)
+    or once the outliers it decides have settled (:data:`sfmcal.lm.SETTLED_STEPS` steps unchanged).
     weights: (n, m) positive, or None (all 1): each observation's residual is multiplied by its
     weight before the loss (a weighted least squares, HZ §A6.1: weight = sigma_ref / sigma of that
     observation, so residuals stay in pixels of an observation of noise sigma_ref and ``f_scale``,

@@ -160,7 +160,9 @@ def reweight_by_scale(ba: BundleResult, xy: np.ndarray, scales: np.ndarray, **op
     then carry their share of the error: measured 2x too high on the finest bin in
     ``tests/test_noise_model.py``), so the law is iterated until no bin's sigma moves by more than
     ``NOISE_RTOL`` (the relative sd of a MAD of NOISE_MIN_PER_BIN observations), at most
-    ``NOISE_ITERATIONS`` times. xy: (n, m, 2); scales: (n, m); opts: :func:`bundle_adjust`'s options.
+    ``NOISE_ITERATIONS`` times. Each reweighted adjustment starts at the last one's optimum (outliers
+    removed) and decides its outliers there, under the new weights (``outliers_at_start``).
+    xy: (n, m, 2); scales: (n, m); opts: :func:`bundle_adjust`'s options.
     Returns (the last weighted BundleResult, its law), or (ba, None) when there is no law."""
     noise = scale_noise(ba, xy, scales)
     for _ in range(NOISE_ITERATIONS):
