@@ -124,14 +124,7 @@ def test_with_an_outlier_bound_the_second_round_converges_fully(seed, monkeypatc
     K0[0, 0] *= 1.05
     K0[0, 2] += 15.0
     opts = dict(loss="huber", f_scale=3.0)
-    rounds = []
-    orig = bundle._adjust_round
-
-    def counted(*args, **kwargs):
-        rounds.append(kwargs["chi2_tol"])
-        return orig(*args, **kwargs)
-
-    monkeypatch.setattr(bundle, "_adjust_round", counted)
+    rounds = _recording(monkeypatch, "_adjust_round", "chi2_tol")
     two = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, outlier_threshold=1e6, **opts)
     assert rounds == [bundle.NEGLIGIBLE_CHI2, 0.0] and two.inliers.sum() == np.isfinite(s.tracks[..., 0]).sum()
     full = bundle_adjust(K0, s.R, s.t, s.points, s.tracks, covariance=True, **opts)
@@ -281,6 +274,31 @@ def _heteroscedastic(seed, n_views=6, n_points=300):
     return s, tracks, size, sigma
 
 
+def _recording(monkeypatch, name: str, key: str) -> list:
+    """Wrap ``sfmcal.bundle.<name>`` so that each call appends its keyword ``key`` (None if absent)."""
+    import sfmcal.bundle as bundle
+
+    seen = []
+    orig = getattr(bundle, name)
+
+    def recorded(*args, **kwargs):
+        seen.append(kwargs.get(key))
+        return orig(*args, **kwargs)
+
+    monkeypatch.setattr(bundle, name, recorded)
+    return seen
+
+
+def _with_gross_errors(seed):
+    """:func:`_heteroscedastic` with 4 % of the observations moved by 8-30 px per coordinate, and K0 off
+    the truth by 3 % and 2 %: (scene, tracks, sigma (n, m), bad (n, m), K0)."""
+    s, tracks, _, sigma = _heteroscedastic(seed)
+    rng = np.random.default_rng(seed)
+    bad = rng.random(tracks.shape[:2]) < 0.04
+    tracks[bad] += rng.uniform(8.0, 30.0, (bad.sum(), 2)) * rng.choice([-1, 1], (bad.sum(), 2))
+    return s, tracks, sigma, bad, s.K * np.array([[1.03, 1, 1], [0, 0.98, 1], [0, 0, 1]])
+
+
 def test_constant_weights_change_nothing_and_a_zero_weight_removes_an_observation():
     s, tracks, _, _ = _heteroscedastic(0)
     K0 = s.K * np.array([[1.02, 1, 1], [0, 0.99, 1], [0, 0, 1]])
@@ -356,22 +374,11 @@ def test_a_reweighting_decides_the_outliers_at_its_start_and_adjusts_once(seed, 
     apart; the iterations 3 against 39 and 17."""
     import sfmcal.bundle as bundle
 
-    s, tracks, _, sigma = _heteroscedastic(seed)
-    rng = np.random.default_rng(seed)
-    bad = rng.random(tracks.shape[:2]) < 0.04
-    tracks[bad] += rng.uniform(8.0, 30.0, (bad.sum(), 2)) * rng.choice([-1, 1], (bad.sum(), 2))
-    K0 = s.K * np.array([[1.03, 1, 1], [0, 0.98, 1], [0, 0, 1]])
+    s, tracks, sigma, bad, K0 = _with_gross_errors(seed)
     opts = dict(refine_skew=True, loss="huber", f_scale=1.0, outlier_threshold=3.0)
     first = bundle_adjust(K0, s.R, s.t, s.points, tracks, **opts)
     w = float(np.median(sigma)) / sigma
-    nfev = []
-    orig = bundle._adjust_round
-
-    def counted(*args, **kwargs):
-        nfev.append(kwargs["max_nfev"])
-        return orig(*args, **kwargs)
-
-    monkeypatch.setattr(bundle, "_adjust_round", counted)
+    nfev = _recording(monkeypatch, "_adjust_round", "max_nfev")
     start = dict(K=first.K, R=first.R, t=first.t, points=first.points, tracks=tracks, weights=w,
                  lam0=bundle.LAM0_NEAR, covariance=True, **opts)
     two = bundle_adjust(**start)
@@ -398,20 +405,10 @@ def test_the_first_round_stops_once_its_outliers_settle(seed, monkeypatch):
     tolerance, as in the test above), in fewer iterations (measured: 8 against 11 and 10)."""
     import sfmcal.bundle as bundle
 
-    s, tracks, _, _ = _heteroscedastic(seed)
-    rng = np.random.default_rng(seed)
-    bad = rng.random(tracks.shape[:2]) < 0.04
-    tracks[bad] += rng.uniform(8.0, 30.0, (bad.sum(), 2)) * rng.choice([-1, 1], (bad.sum(), 2))
-    K0 = s.K * np.array([[1.03, 1, 1], [0, 0.98, 1], [0, 0, 1]])
+    s, tracks, _, bad, K0 = _with_gross_errors(seed)
     opts = dict(refine_skew=True, loss="huber", f_scale=1.0, outlier_threshold=3.0)
-    decisions = []
     orig = bundle.schur_lm
-
-    def recorded(*args, **kwargs):
-        decisions.append(kwargs.get("decision"))
-        return orig(*args, **kwargs)
-
-    monkeypatch.setattr(bundle, "schur_lm", recorded)
+    decisions = _recording(monkeypatch, "schur_lm", "decision")
     ba = bundle_adjust(K0, s.R, s.t, s.points, tracks, covariance=True, **opts)
     assert decisions[0] is not None and decisions[1] is None
     r = np.array([[2.0, 2.0], [2.0, 2.3], [0.1, 0.0]])  # norms 2.83, 3.05, 0.1 against the bound 3
