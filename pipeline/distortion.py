@@ -35,7 +35,7 @@ from pipeline.log import get_logger
 from pipeline.parallel import task_rng
 from pipeline.projective import ProjectiveResult, reconstruct
 from pipeline.tracks import Tracks
-from sfmcal.bundle import LAM0_NEAR, BundleResult
+from sfmcal.bundle import LAM0_NEAR, BundleResult, posed
 from sfmcal.calibrate import calibrate_cameras
 from sfmcal.distortion import distort_pixels, undistort_pixels
 from pipeline.errors import user_message
@@ -188,10 +188,10 @@ def _without_outer_iteration(model: str, K0: np.ndarray, k0: tuple[float, float]
     top = selection.robust
     if top is not None and model == next(reversed(selection.fits)):  # the test's robust fit is this model's
         ba = reweighted_from(top, tracks.xy, scales=tracks.scale, **flags)
-        reg = np.all(np.isfinite(ba.R), axis=(1, 2)) & np.all(np.isfinite(ba.t), axis=1)
+        reg = posed(ba.R, ba.t)
     else:  # the test's least-squares fit of the model, on all the tracks, weighted as the test was
         fit = selection.fits[model].ba
-        reg = np.all(np.isfinite(fit.R), axis=(1, 2)) & np.all(np.isfinite(fit.t), axis=1)
+        reg = posed(fit.R, fit.t)
         start = np.where(reg[:, None, None], K0 @ np.concatenate([fit.R, fit.t[:, :, None]], axis=2), np.nan)
         ba, reg = metric_bundle(K0, start, tracks.xy, subset=None, k_start=tuple(k0), scales=tracks.scale,
                                 weights=selection.fits["pinhole"].ba.weights, lam0=LAM0_NEAR, **flags)

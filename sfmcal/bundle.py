@@ -67,6 +67,11 @@ class BundleResult:
     q_covariance: np.ndarray | None = None
 
 
+def posed(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Which views have a pose: R (n, 3, 3), t (n, 3) (NaN rows unregistered) -> (n,) bool."""
+    return np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(t), axis=1)
+
+
 def decompose_metric_cameras(cameras: np.ndarray, K: np.ndarray):
     """``K [R | t]`` cameras (n, 3, 4) -> R (n, 3, 3) orthonormalised, t (n, 3)."""
     M = np.linalg.solve(K, cameras)
@@ -269,7 +274,7 @@ def _prepare(K, R, t, points, tracks, weights):
     X = np.asarray(points, float).copy()
     tracks = np.asarray(tracks, float)
     n, m = tracks.shape[:2]
-    cam_ok = np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(t), axis=1)
+    cam_ok = posed(R, t)
     pt_ok = np.all(np.isfinite(X), axis=1)
     vis = np.all(np.isfinite(tracks), axis=-1) & cam_ok[:, None] & pt_ok[None, :]
     cams = np.flatnonzero(cam_ok)

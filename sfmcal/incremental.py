@@ -67,7 +67,7 @@ import cv2
 import numpy as np
 from scipy.stats import norm
 
-from sfmcal.bundle import bundle_adjust
+from sfmcal.bundle import bundle_adjust, posed
 from sfmcal.lm import NEGLIGIBLE_CHI2
 from sfmcal.epipolar import (
     apply_normalization,
@@ -241,7 +241,7 @@ def _errors(K, R, t, X, tracks) -> tuple[np.ndarray, np.ndarray]:
     """Reprojection error norms (n, m) (NaN where unseen / unknown) and depths (n, m)."""
     x, z = _project(K, np.nan_to_num(R), np.nan_to_num(t), np.nan_to_num(X))
     err = np.linalg.norm(x - tracks, axis=-1)
-    bad = ~(np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(t), axis=1))
+    bad = ~posed(R, t)
     err[bad] = np.nan
     err[:, ~np.all(np.isfinite(X), axis=1)] = np.nan
     return err, z

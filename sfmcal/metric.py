@@ -26,7 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from sfmcal.bundle import (LAM0_GUESS, LAM0_NEAR, BundleResult, bundle_adjust, decompose_metric_cameras, intrinsics_map,
-                           project_with_jacobian)
+                           posed, project_with_jacobian)
 from sfmcal.distortion import undistort_pixels
 from sfmcal.errors import NotEnoughDataError
 from sfmcal.lm import NEGLIGIBLE_CHI2
@@ -186,7 +186,7 @@ def drop_points_behind(ba: BundleResult) -> BundleResult:
     can be carried through infinity (two of castle-P19's 4 992 points, at 1e6 scene units).
     Those points become NaN and their observations leave ``inliers``; everything else is ``ba``'s."""
     X = np.asarray(ba.points, float)
-    reg = np.all(np.isfinite(ba.R), axis=(1, 2)) & np.all(np.isfinite(ba.t), axis=1)
+    reg = posed(ba.R, ba.t)
     vis = np.asarray(ba.inliers, bool) & reg[:, None] & np.all(np.isfinite(X), axis=1)[None, :]
     R = np.where(reg[:, None, None], ba.R, 0.0)
     t = np.where(reg[:, None], ba.t, 0.0)
@@ -438,7 +438,7 @@ def _covariance_problem(ba: BundleResult, xy: np.ndarray, flags: dict) -> _Covar
     whitened by ``ba.weights`` when the BA was weighted (HZ §A6.1). flags: refine_skew, refine_k1,
     refine_k2, square_pixels, fix_principal_point of :func:`sfmcal.bundle.intrinsics_map`."""
     X = np.asarray(ba.points, float)
-    reg = np.all(np.isfinite(ba.R), axis=(1, 2)) & np.all(np.isfinite(ba.t), axis=1)
+    reg = posed(ba.R, ba.t)
     vis = (np.asarray(ba.inliers, bool) & reg[:, None] & np.all(np.isfinite(X), axis=1)[None, :]
            & np.all(np.isfinite(xy), axis=-1))
     vis &= (vis.sum(axis=0) >= 2)[None, :]
