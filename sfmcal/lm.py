@@ -112,6 +112,7 @@ class _Layout:
         self.gc_flat = (cam_idx[:, None, None] * (n_global * n_cam_params)
                         + np.arange(n_global * n_cam_params).reshape(n_global, n_cam_params)).reshape(-1)
         self._pairs_of_points()
+        self._buffers: tuple[np.ndarray, np.ndarray] | None = None  # schur_product's (_gather_buffers)
 
     def _pairs_of_points(self) -> None:
         """The observation pairs of every point (k^2 for a point seen k times), kept where the
@@ -177,10 +178,11 @@ class _Layout:
         Gc = np.ascontiguousarray(G[:, g:, :].transpose(0, 2, 1))
         Wc = np.ascontiguousarray(W[:, g:, :].transpose(0, 2, 1))
         bounds, cams = self.pair_bounds, self.pair_cams
+        X_buf, Y_buf = self._gather_buffers(p)
         for s0, s1 in self.pair_chunks:
             lo0, hi0 = bounds[s0], bounds[s1]
-            X = Gc[self.pair_a[lo0:hi0]].reshape(-1, p)
-            Y = Wc[self.pair_b[lo0:hi0]].reshape(-1, p)
+            X = np.take(Gc, self.pair_a[lo0:hi0], axis=0, out=X_buf[:hi0 - lo0]).reshape(-1, p)
+            Y = np.take(Wc, self.pair_b[lo0:hi0], axis=0, out=Y_buf[:hi0 - lo0]).reshape(-1, p)
             for s in range(s0, s1):
                 lo, hi = 3 * (bounds[s] - lo0), 3 * (bounds[s + 1] - lo0)
                 blk = X[lo:hi].T @ Y[lo:hi]
@@ -200,6 +202,18 @@ class _Layout:
             S[:g, cam] = np.swapaxes(blocks, 0, 1).reshape(g, -1)
             S[cam, :g] = S[:g, cam].T
         return S
+
+    def _gather_buffers(self, p: int) -> tuple[np.ndarray, np.ndarray]:
+        """Two (largest chunk, 3, p) buffers for :meth:`schur_product`'s gathers, allocated once per
+        layout (one :func:`schur_lm` run): a fresh pair of arrays of several MB at every product is
+        memory the allocator takes from the kernel and the kernel zeroes again each time (measured on
+        a ring of 19 cameras and 2 000 points, 28 000 observation pairs: 15 -> 7 ms per product;
+        templeRing's projective stage 5.6 -> 5.0 s, docs/BENCHMARKS.md §9)."""
+        if self._buffers is None:
+            bounds = self.pair_bounds
+            n = max((bounds[s1] - bounds[s0] for s0, s1 in self.pair_chunks), default=0)
+            self._buffers = (np.empty((n, 3, p)), np.empty((n, 3, p)))
+        return self._buffers
 
     def camera_sums(self, vals: np.ndarray) -> np.ndarray:
         """``sum_l vals_l`` placed at the observations' columns: vals (L, q) -> (nc,)."""

@@ -243,6 +243,10 @@ def test_schur_product_is_the_dense_w_v_inverse_w_transpose(n_global, monkeypatc
     monkeypatch.setattr(lm, "PAIR_CHUNK", 5)
     small = _Layout(ci, pj, n_global, n_cam_params, n_cams, n_points)
     assert len(small.pair_chunks) > len(lay.pair_chunks) and np.array_equal(small.schur_product(G, Wo), S)
+    # the layout's gather buffers are reused: a second product on other data owes nothing to the first
+    # (doubling is exact in binary floating point, so the product doubles bit for bit)
+    assert np.array_equal(lay.schur_product(2.0 * G, Wo), 2.0 * S)
+    assert np.array_equal(small.schur_product(G, 2.0 * Wo), 2.0 * S)
 
 
 def test_square_pixels_and_a_held_principal_point_are_kept_and_reach_the_truth():
