@@ -26,6 +26,7 @@ cannot change a draw. The per-stage task counts and which worker ran how many ar
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
 import os
 import threading
@@ -79,14 +80,39 @@ def _one_thread(fn: Callable, shared: Any, item: Any) -> Any:
         return fn(shared, item)
 
 
+#: glibc's mallopt parameters (malloc.h) and the values a pool worker sets (:func:`_keep_freed_memory`):
+#: blocks below WORKER_MMAP_THRESHOLD bytes come from the heap, and up to WORKER_TRIM_THRESHOLD bytes
+#: freed at its top stay there
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+WORKER_MMAP_THRESHOLD = 512 << 20
+WORKER_TRIM_THRESHOLD = 1 << 30
+
+
+def _keep_freed_memory() -> bool:
+    """In a pool worker: keep the memory a task frees for the next task rather than hand it back to
+    the kernel (glibc's ``mallopt``). OpenCV's SIFT builds each image's scale space (tens of MB)
+    afresh; given back after every image, its pages were mapped and zeroed again for the next one:
+    templeRing's features stage took 257 000 page faults and 0.8 s of system time in its workers, 40 000
+    and 0.2 s with this, 1.4 -> 1.0 s wall (fountain-P11 2.1 -> 1.6 s; docs/BENCHMARKS.md §9). A
+    worker's peak memory is what its largest task needs, as before; it lives for one stage. Returns
+    whether the C library took the settings (False where it is not glibc: nothing changes)."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # pragma: no cover - not glibc
+        return False
+    return bool(mallopt(M_MMAP_THRESHOLD, WORKER_MMAP_THRESHOLD)) and bool(mallopt(M_TRIM_THRESHOLD, WORKER_TRIM_THRESHOLD))
+
+
 def _pool_child_init() -> None:
-    """In each forked worker: die with the parent (a killed run leaves no worker behind) and let
-    go of the output folder's lock, which the fork shared (else the lock outlives a killed run and
-    the next run into the folder is refused as "another run writing there")."""
+    """In each forked worker: die with the parent (a killed run leaves no worker behind), let go
+    of the output folder's lock, which the fork shared (else the lock outlives a killed run and
+    the next run into the folder is refused as "another run writing there"), and keep freed memory
+    for the next task (:func:`_keep_freed_memory`)."""
     die_with_parent()
     if os.getppid() != _PARENT_PID.get("pid"):  # the parent died before the line above
         os._exit(1)
     _release_output_lock()
+    _keep_freed_memory()
 
 
 def _release_output_lock() -> None:

@@ -94,6 +94,35 @@ def _sleeps(x):
     return x
 
 
+def _faults_of_a_second_block(shared, mb):
+    """Minor page faults of allocating, filling and freeing an ``mb`` MB block, the second time."""
+    import resource
+
+    faults = []
+    for _ in range(2):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        block = b"\x01" * (mb << 20)  # malloc'd and every page written (as OpenCV's buffers: numpy
+        # would ask for huge pages, a few faults per block whatever malloc does)
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+        del block
+    return faults[1]
+
+
+def test_a_pool_worker_keeps_freed_memory_for_its_next_task():
+    """A task that frees a large block leaves it to the worker's next one (pipeline.parallel.
+    _keep_freed_memory): the second 48 MB block costs the kernel (almost) no page faults, where this
+    process, with glibc's defaults (blocks above 32 MB always mapped afresh), takes one per page."""
+    if not hasattr(__import__("ctypes").CDLL(None), "mallopt"):
+        pytest.skip("not glibc: no mallopt")
+    pages = (48 << 20) // 4096
+    here = _faults_of_a_second_block(None, 48)
+    if here < pages // 2:
+        pytest.skip(f"this process took {here} faults for {pages} pages (huge pages?): nothing to save here")
+    pool = LocalPoolExecutor(2)
+    in_workers = pool.map(_faults_of_a_second_block, [48, 48], stage="faults")
+    assert max(in_workers) < pages // 20, (in_workers, pages)
+
+
 def test_background_runs_in_a_forked_process_on_the_pool_and_here_otherwise(monkeypatch):
     import os
 
