@@ -110,16 +110,17 @@ def _faults_of_a_second_block(shared, mb):
 
 def test_a_pool_worker_keeps_freed_memory_for_its_next_task():
     """A task that frees a large block leaves it to the worker's next one (pipeline.parallel.
-    _keep_freed_memory): the second 48 MB block costs the kernel (almost) no page faults, where this
-    process, with glibc's defaults (blocks above 32 MB always mapped afresh), takes one per page."""
+    _keep_freed_memory): the second 200 MB block costs the kernel (almost) no page faults, where this
+    process takes one per page: with glibc's defaults a block that large is mapped afresh whatever
+    ran before (its dynamic thresholds stop at 32 MB for mapping and 64 MB for trimming)."""
     if not hasattr(__import__("ctypes").CDLL(None), "mallopt"):
         pytest.skip("not glibc: no mallopt")
-    pages = (48 << 20) // 4096
-    here = _faults_of_a_second_block(None, 48)
+    pages = (200 << 20) // 4096
+    here = _faults_of_a_second_block(None, 200)
     if here < pages // 2:
         pytest.skip(f"this process took {here} faults for {pages} pages (huge pages?): nothing to save here")
     pool = LocalPoolExecutor(2)
-    in_workers = pool.map(_faults_of_a_second_block, [48, 48], stage="faults")
+    in_workers = pool.map(_faults_of_a_second_block, [200, 200], stage="faults")
     assert max(in_workers) < pages // 20, (in_workers, pages)
 
 
