@@ -31,8 +31,8 @@ Steps (:func:`grow_reconstruction`):
    parallax above what the noise could produce;
 4. **bundle adjustment** (:func:`sfmcal.bundle.bundle_adjust`, Huber) of the poses, the points and
    K (held with two views, the whole K free from three on) each time the model has grown by
-   ``GROWTH`` (not when that growth registered the last view: the final adjustment follows), and at
-   the end, each until chi-square stops falling significantly (``NEGLIGIBLE_CHI2``);
+   ``GROWTH`` (the growth that registers the last view too), and at the end, each until
+   chi-square stops falling significantly (``NEGLIGIBLE_CHI2``);
 5. **outliers**: an observation is an inlier while its reprojection error, standardised for the
    point's leverage (:func:`_standardise`), is below the 99.9 % chi-square bound at the noise
    ``sigma`` (2 dof: ``sqrt(-2 ln 0.001) sigma = 3.72 sigma``); sigma is re-estimated after every
@@ -552,9 +552,11 @@ def _register_views(g: Growth, tracks, vis, seed: int) -> None:
         g.registered[k] = True
         waiting.clear()  # the model changed: every waiting view may now resect
         _triangulate_new(g, tracks, vis)
-        # once every view is registered the final adjustment follows (after re-resection): one
-        # adjustment there, not two (Herz-Jesus-P8: 15 + 9 and 10 + 8 iterations -> 17 and 10)
-        if g.registered.sum() >= GROWTH * last_ba and not g.registered.all():
+        # the view that completes the model is adjusted like any other before the re-resection and
+        # the final adjustment: skipping it (2843fa1, reverted) saved Herz-Jesus-P8 15 iterations but
+        # left the last view of a 5-view scene, a fifth of the cameras, to the final adjustment from
+        # its PnP pose; 40 scenes of 1 px (docs/BENCHMARKS.md §9): 3 self-calibration failures, not 1
+        if g.registered.sum() >= GROWTH * last_ba:
             _adjust(g, tracks, vis, GROWING_ITERATIONS, fix_focal=False)
             _reresect(g, tracks, vis, seed)
             _triangulate_new(g, tracks, vis)
