@@ -657,6 +657,7 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
         return cands.points, [tuple(t) for t in cands.triples]
     if method == "mcmc":
         from sfmcal.intersect.mcmc import mcmc_intersect
+        from sfmcal.intersect.surfit import shuffled_triples
         if any(v is not None and v < low for v, low in ((mcmc_iterations, 1), (ransac_iterations, 1),
                                                           (mcmc_restarts, 0))):
             raise InvalidArgumentError(f"MCMC needs mcmc_iterations >= 1, ransac_iterations >= 1 and mcmc_restarts >= 0, "
@@ -666,14 +667,12 @@ def _intersect(problem: _Problem, grids: list, method: str, rng: np.random.Gener
             options["n_chains"] = min(200, int(mcmc_iterations))
             options["n_steps"] = max(1, int(round(mcmc_iterations / options["n_chains"])))
         pts, src = [], []
-        triples = list(itertools.combinations(range(len(grids)), 3))
-        n_ransac = min(len(triples), MCMC_TRIPLES) if ransac_iterations is None else int(ransac_iterations)
+        n_ransac = min(math.comb(len(grids), 3), MCMC_TRIPLES) if ransac_iterations is None else int(ransac_iterations)
         # §8.5: each RANSAC iteration draws three manifolds at random; here every triple is drawn
         # once (random order) before any is drawn again, so few iterations cover distinct triples
-        # and more iterations than triples rerun the (stochastic) search on the same ones
-        n_perm = -(-n_ransac // len(triples))
-        pick = np.concatenate([rng.permutation(len(triples)) for _ in range(n_perm)])[:n_ransac]
-        for t in (triples[k] for k in pick):
+        # and more iterations than triples rerun the (stochastic) search on the same ones; drawn by
+        # index, never listing all C(n, 3) (8.2e7 of the 790 manifolds of 158 views)
+        for t in shuffled_triples(len(grids), n_ransac, rng):
             try:  # §5.3: one point (or none) per RANSAC triple; mu = 8 (mu = 1 wanders, see intersect/mcmc.py)
                 res = mcmc_intersect([grids[t[0]], grids[t[1]], grids[t[2]]], rng=rng, mu=8.0, **options)
             except CalibrationError:

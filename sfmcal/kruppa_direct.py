@@ -194,6 +194,7 @@ def _candidate_points(method, mans, fns, rng, n_triples, grid_size, accept):
 
     accept(point) -> bool: stop early once a point is good enough (RANSAC-style)."""
     from sfmcal.intersect.mcmc import mcmc_intersect
+    from sfmcal.intersect.surfit import shuffled_triples
     from sfmcal.intersect.voting import vote
 
     pts, src = [], []
@@ -209,11 +210,10 @@ def _candidate_points(method, mans, fns, rng, n_triples, grid_size, accept):
             if accept(pts[-1]):
                 break
         return pts, src
-    triples = list(itertools.combinations(range(len(mans)), 3))
-    # a random order of the triples, repeated when there are fewer triples than attempts
-    order = np.concatenate([rng.permutation(len(triples)) for _ in range(-(-n_triples // len(triples)))])
+    # a random order of the triples, repeated when there are fewer triples than attempts; drawn by
+    # index, never listing all C(n, 3) (the manifolds are every pair's: 3.4e11 triples at 160 views)
     grids = {}
-    for t in (triples[k] for k in order[:n_triples]):
+    for t in shuffled_triples(len(mans), n_triples, rng):
         for i in t:
             if i not in grids:
                 grids[i] = _unit_grid(fns[i], grid_size)

@@ -478,6 +478,31 @@ def draw_triples(n: int, n_iters: int | None, max_all_triples: int, rng: np.rand
     return list(itertools.combinations(range(n), 3))
 
 
+#: the most triples :func:`shuffled_triples` orders by a permutation of all their indices (8 MB of
+#: int64); beyond, distinct ones are sampled (Floyd's algorithm) in memory of the draws alone
+PERMUTED_TRIPLES_MAX = 2**20
+
+
+def shuffled_triples(n: int, n_draws: int, rng: np.random.Generator) -> list[tuple[int, int, int]]:
+    """``n_draws`` triples of range(n) [(i, j, k), ...] in random order, each of the C(n, 3) drawn
+    once before any is drawn again (the RANSAC over triples of manifolds of the MCMC calibrators,
+    seed §5.3 and §8.5: a stochastic search per triple, rerun on the same triples only when more are
+    asked than exist): the first ``n_draws`` of random permutations of the C(n, 3) indices,
+    repeated, while C(n, 3) <= ``PERMUTED_TRIPLES_MAX`` or n_draws >= C(n, 3) (the draw these
+    calibrators always made); else ``rng.choice(C(n, 3), n_draws, replace=False)``, whose memory is
+    the draws' alone. Each index becomes its triple by :func:`combination_of_rank` (lexicographic, as
+    ``itertools.combinations``), so the list of all C(n, 3) is never built (C(12 720, 3) = 3.4e11 for
+    the Kruppa manifolds of every pair of 160 views). Empty when n < 3 or n_draws < 1."""
+    n_all = math.comb(n, 3)
+    if n_all == 0 or n_draws < 1:
+        return []
+    if n_draws < n_all and n_all > PERMUTED_TRIPLES_MAX:
+        pick = rng.choice(n_all, size=n_draws, replace=False)
+    else:
+        pick = np.concatenate([rng.permutation(n_all) for _ in range(-(-n_draws // n_all))])[:n_draws]
+    return [combination_of_rank(n, 3, int(r)) for r in pick]
+
+
 def surfit_ransac(
     grids: Sequence[np.ndarray],
     score: Callable[[np.ndarray], float] | None,
