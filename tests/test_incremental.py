@@ -224,7 +224,6 @@ def test_a_determined_focal_length_far_from_the_guess_restarts_and_stops_when_se
     assert np.all(_rel(g.K, scene.K) < 0.01) and g.focal_sd < 0.01 * g.K[0, 0]
 
 
-
 def test_the_view_that_completes_the_growth_is_adjusted_before_the_final_adjustment(scene, monkeypatch):
     """The growth's adjustment when the registered views grow by GROWTH runs also when that growth
     registered the last view, before the re-resection and the final adjustment: left to the final

@@ -490,9 +490,11 @@ def shuffled_triples(n: int, n_draws: int, rng: np.random.Generator) -> list[tup
     asked than exist): the first ``n_draws`` of random permutations of the C(n, 3) indices,
     repeated, while C(n, 3) <= ``PERMUTED_TRIPLES_MAX`` or n_draws >= C(n, 3) (the draw these
     calibrators always made); else ``rng.choice(C(n, 3), n_draws, replace=False)``, whose memory is
-    the draws' alone. Each index becomes its triple by :func:`combination_of_rank` (lexicographic, as
-    ``itertools.combinations``), so the list of all C(n, 3) is never built (C(12 720, 3) = 3.4e11 for
-    the Kruppa manifolds of every pair of 160 views). Empty when n < 3 or n_draws < 1."""
+    the draws' alone. Each index is its triple in lexicographic order (``itertools.combinations``):
+    by :func:`combination_of_rank` while fewer are drawn than exist, so the list of all C(n, 3) is
+    never built for a few draws (C(12 720, 3) = 3.4e11 for the Kruppa manifolds of every pair of
+    160 views); from the listed triples once the draws outnumber them (the list is then no larger
+    than the draws, and O(1) a triple). Empty when n < 3 or n_draws < 1."""
     n_all = math.comb(n, 3)
     if n_all == 0 or n_draws < 1:
         return []
@@ -500,6 +502,9 @@ def shuffled_triples(n: int, n_draws: int, rng: np.random.Generator) -> list[tup
         pick = rng.choice(n_all, size=n_draws, replace=False)
     else:
         pick = np.concatenate([rng.permutation(n_all) for _ in range(-(-n_draws // n_all))])[:n_draws]
+    if n_draws >= n_all:
+        listed = list(itertools.combinations(range(n), 3))
+        return [listed[r] for r in pick]
     return [combination_of_rank(n, 3, int(r)) for r in pick]
 
 
