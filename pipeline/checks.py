@@ -73,7 +73,7 @@ import math
 import numpy as np
 
 from pipeline.context import Context
-from sfmcal.bundle import intrinsics_map
+from sfmcal.bundle import intrinsics_map, posed
 from sfmcal.incremental import CHI2_BOUND, INITIAL_F_THRESHOLD_PX
 from sfmcal.linalg import upper_cholesky
 from sfmcal.metric import OUTLIER_PX
@@ -162,7 +162,7 @@ def noise_bootstrap(ba, xy: np.ndarray, use: np.ndarray, sigma: float, image_siz
     from sfmcal.projective import resection, triangulate
 
     rng = np.random.default_rng(seed)
-    reg = np.all(np.isfinite(ba.R), axis=(1, 2))
+    reg = posed(ba.R, ba.t)
     idx = np.flatnonzero(reg)
     pairs = list(itertools.combinations(range(len(idx)), 2))
     K = np.asarray(ba.K, float)

@@ -124,7 +124,7 @@ def scale_noise(ba: BundleResult, xy: np.ndarray, scales: np.ndarray) -> ScaleNo
     sc = np.asarray(scales, float)
     vis = (np.asarray(ba.inliers, bool) & np.all(np.isfinite(X), axis=1)[None, :]
            & np.all(np.isfinite(xy), axis=-1) & np.isfinite(sc) & (sc > 0))
-    vis &= np.all(np.isfinite(ba.R), axis=(1, 2))[:, None]
+    vis &= posed(ba.R, ba.t)[:, None]
     ci, pj = np.nonzero(vis)
     b = min(NOISE_BINS, len(ci) // NOISE_MIN_PER_BIN)
     if b < 2:

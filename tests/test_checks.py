@@ -257,3 +257,20 @@ def test_the_sample_images_pass_every_check(sample_run):
     doc = json.loads((sample_run / "calibration.json").read_text())
     assert doc["verified"] is True, [c for c in doc["checks"] if not c["passed"]]
     assert {c["name"] for c in doc["checks"]} == ALL
+
+
+def test_the_noise_bootstrap_leaves_out_a_view_with_a_rotation_but_no_translation(good):
+    """A view whose t alone is NaN has no pose (sfmcal.bundle.posed): the bootstrap leaves it out
+    exactly as a view with neither R nor t. Projected with its NaN t it made every replicate's
+    resection fail, so the residual check had no bootstrap and passed whatever the residual."""
+    ba = good.metric.ba
+    use = np.asarray(ba.inliers, bool)
+    xy = np.asarray(good.tracks.xy, float)
+    t, R = ba.t.copy(), ba.R.copy()
+    t[1] = np.nan
+    R[1] = np.nan
+    kw = dict(sigma=0.5, image_size=good.images.size, replicates=4, refit=False)
+    t_only, _ = checks_mod.noise_bootstrap(dataclasses.replace(ba, t=t), xy, use, **kw)
+    neither, _ = checks_mod.noise_bootstrap(dataclasses.replace(ba, t=t, R=R), xy, use, **kw)
+    assert np.all(np.isfinite(t_only))
+    np.testing.assert_array_equal(t_only, neither)

@@ -1,6 +1,8 @@
 """The keypoint-scale noise law (sfmcal.metric.scale_noise) and the scale-weighted metric bundle
 adjustment it drives."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -89,3 +91,19 @@ def test_points_carried_behind_a_camera_are_dropped():
     assert np.isnan(out.points[7]).all() and not out.inliers[:, 7].any()
     assert np.isfinite(np.delete(out.points, 7, axis=0)).all()
     assert np.array_equal(np.delete(out.inliers, 7, axis=1), np.delete(ba.inliers, 7, axis=1))
+
+
+def test_a_view_with_a_rotation_but_no_translation_is_left_out_of_the_law():
+    """A view has a pose only when R and t are both finite (sfmcal.bundle.posed): one whose t alone
+    is NaN is left out exactly as one with neither, not projected with NaN (which made the law's
+    leverage SVD fail)."""
+    s, tracks, size, ba = _fitted(3, lambda z: 0.02 * z)
+    t = ba.t.copy()
+    t[2] = np.nan
+    R = ba.R.copy()
+    R[2] = np.nan
+    t_only = scale_noise(dataclasses.replace(ba, t=t), tracks, size)
+    neither = scale_noise(dataclasses.replace(ba, t=t, R=R), tracks, size)
+    assert t_only is not None and neither is not None
+    np.testing.assert_array_equal(t_only.sigma, neither.sigma)
+    assert np.all(np.isfinite(t_only.sigma))
