@@ -145,6 +145,24 @@ def _residual_vector(cams: np.ndarray, a: np.ndarray, pairs, K: np.ndarray | Non
     return np.nan_to_num(E[:, iu[0], iu[1]].ravel(), nan=1e3)
 
 
+def _resectable(views: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The views a replicate of :func:`noise_bootstrap` can resect: of ``views`` (n,) bool, those
+    that keep the DLT's ``MIN_RESECTION_POINTS`` (HZ §7.1) observations ``seen`` (n, m) of points
+    seen in two such views (dropping a view can drop another's points: to the fixed point).
+    Returns (their indices (c,), their observations (c, m) of points seen twice)."""
+    from sfmcal.projective import MIN_RESECTION_POINTS
+
+    views = np.asarray(views, bool)
+    while True:
+        ok = seen & views[:, None]
+        ok &= (ok.sum(axis=0) >= 2)[None, :]
+        enough = views & (ok.sum(axis=1) >= MIN_RESECTION_POINTS)
+        if np.array_equal(enough, views):
+            idx = np.flatnonzero(views)
+            return idx, ok[idx]
+        views = enough
+
+
 def noise_bootstrap(ba, xy: np.ndarray, use: np.ndarray, sigma: float, image_size, *, replicates: int = BOOTSTRAP,
                     refit: bool = True, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The self-calibration's Eq. 21 residual and K under noise alone, by a parametric bootstrap.
@@ -153,7 +171,9 @@ def noise_bootstrap(ba, xy: np.ndarray, use: np.ndarray, sigma: float, image_siz
     are exact: Eq. 21 is 0 there, with the plane at infinity at a = 0); their projections at the
     observations ``use`` (n, m) get Gaussian noise ``sigma`` px per coordinate; the points are
     triangulated again (DLT) and every camera resected (normalised DLT, HZ §7.1) from the noisy
-    points and observations, as a projective reconstruction of such data would place them.
+    points and observations, as a projective reconstruction of such data would place them. A view
+    left with fewer observations than the DLT needs is left out (:func:`_resectable`), rather than
+    failing every replicate (a bootstrap of none, so the residual check unmeasured).
     Returns (residual (B,): Eq. 21 at the true plane and K of each replicate; K (B, 5): fx, fy,
     cx, cy, skew of the plane refitted by the polish of the seed's goodness, NaN if ``refit`` is off).
     """
@@ -162,14 +182,11 @@ def noise_bootstrap(ba, xy: np.ndarray, use: np.ndarray, sigma: float, image_siz
     from sfmcal.projective import resection, triangulate
 
     rng = np.random.default_rng(seed)
-    reg = posed(ba.R, ba.t)
-    idx = np.flatnonzero(reg)
+    X = np.asarray(ba.points, float)
+    idx, ok = _resectable(posed(ba.R, ba.t), np.asarray(use, bool) & np.all(np.isfinite(X), axis=1)[None, :])
     pairs = list(itertools.combinations(range(len(idx)), 2))
     K = np.asarray(ba.K, float)
     P = K @ np.concatenate([ba.R[idx], ba.t[idx][:, :, None]], axis=2)
-    X = np.asarray(ba.points, float)
-    ok = use[idx] & np.all(np.isfinite(X), axis=1)[None, :]
-    ok &= (ok.sum(axis=0) >= 2)[None, :]
     cols = np.flatnonzero(ok.any(axis=0))
     ok = ok[:, cols]
     Xh = np.concatenate([X[cols], np.ones((len(cols), 1))], axis=1).T

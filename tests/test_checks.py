@@ -274,3 +274,22 @@ def test_the_noise_bootstrap_leaves_out_a_view_with_a_rotation_but_no_translatio
     neither, _ = checks_mod.noise_bootstrap(dataclasses.replace(ba, t=t, R=R), xy, use, **kw)
     assert np.all(np.isfinite(t_only))
     np.testing.assert_array_equal(t_only, neither)
+
+
+def test_the_noise_bootstrap_leaves_out_a_view_too_weak_to_resect(good):
+    """A registered view with fewer inlier observations than the DLT needs (6, HZ §7.1) is left out
+    of the bootstrap, as if unregistered; before, its resection failed in every replicate, so the
+    bootstrap had none and the residual check passed unmeasured."""
+    ba = good.metric.ba
+    use = np.asarray(ba.inliers, bool).copy()
+    keep = np.flatnonzero(use[1])[:4]
+    use[1] = False
+    use[1, keep] = True
+    xy = np.asarray(good.tracks.xy, float)
+    R, t = ba.R.copy(), ba.t.copy()
+    R[1], t[1] = np.nan, np.nan
+    kw = dict(sigma=0.5, image_size=good.images.size, replicates=4, refit=False)
+    weak, _ = checks_mod.noise_bootstrap(ba, xy, use, **kw)
+    without, _ = checks_mod.noise_bootstrap(dataclasses.replace(ba, R=R, t=t), xy, use, **kw)
+    assert np.all(np.isfinite(weak))
+    np.testing.assert_array_equal(weak, without)
