@@ -271,10 +271,74 @@ def test_truth_floor_and_projective_speed_on_the_sample_images(tmp_path):
     for f in src.glob("view_*.png"):
         shutil.copy(f, sample / "images" / f.name)
     (sample / "sample_par.txt").write_text(middlebury_par(json.loads((src / "ground_truth.json").read_text())))
-    rows = truth_floor.truth_floor(sample, tmp_path / "floor")
+    rows = truth_floor.truth_floor(sample, tmp_path / "floor", jackknife=True)
     focal, pp, rms = rows["robust"]
     assert focal < 0.2 and pp < 2.0 and rms < 0.5
+    # the renderer's pixels are not square (fx 900, fy 880): held square, the nearest fx = fy
+    # (~890) is ~1.1 % from each, far beyond the free floor's error
+    assert rows["weighted_square"][0] > 0.8 > 5 * rows["weighted"][0]
+    # without any one of its views the well-spread sample still fixes K: each leave-one-out floor
+    # within the free floor's bounds, and the jackknife's spread a fraction of a percent of f
+    loo = rows["leave_one_view_out"]
+    G = loo["truth"]
+    left_out = [v for v, _ in loo["views"]]
+    assert sorted(left_out) == sorted(f.name for f in src.glob("view_*.png"))
+    for _, K in loo["views"]:
+        assert abs(K[0, 0] / G[0, 0] - 1) < 0.005 and abs(K[1, 1] / G[1, 1] - 1) < 0.005
+        assert np.hypot(K[0, 2] - G[0, 2], K[1, 2] - G[1, 2]) < 3.0
+    assert all(0 < v < 0.005 * G[0, 0] for v in loo["jackknife_sd"].values())
     ctx = projective_speed.tracks_of(sample, tmp_path / "speed")
     row = projective_speed.time_projective(ctx, 1)
     assert row["quasi_affine"] and row["views"] == f"{len(ctx.tracks.images)}/{len(ctx.tracks.images)}"
     assert "| sample_images |" in projective_speed.markdown({"sample_images": row})
+
+
+def _strecha_files(gt: dict, folder) -> None:
+    """The sample's ground truth as Strecha ``.camera`` files (K, no distortion, R camera-to-world,
+    the centre C = -R^T t, the image size) in ``folder``."""
+    K = np.asarray(gt["K"], float)
+    folder.mkdir(parents=True)
+    for im in gt["images"]:
+        R, t = np.asarray(im["R"], float), np.asarray(im["t"], float)
+        nums = np.concatenate([K.ravel(), np.zeros(3), R.T.ravel(), -R.T @ t, gt["image_size"]])
+        (folder / f"{im['name']}.camera").write_text(" ".join(repr(float(v)) for v in nums) + "\n")
+
+
+def test_a_subset_is_a_dataset_of_the_chosen_views_in_the_sources_format(tmp_path):
+    """`sfmcal experiment subset`: Middlebury and Strecha sources give datasets whose ground truth
+    is that of the chosen views (the same K and poses), their images linked, not copied."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from pipeline.datasets import load_ground_truth
+    from pipeline.errors import UsageError
+    from pipeline.experiments.corpus import middlebury_par
+    from pipeline.experiments.subsets import parse_views, write_subset
+
+    src = Path(__file__).resolve().parent.parent / "sample_images"
+    gt = json.loads((src / "ground_truth.json").read_text())
+    for fmt in ("middlebury", "strecha"):
+        d = tmp_path / fmt
+        (d / "images").mkdir(parents=True)
+        for f in src.glob("view_*.png"):
+            shutil.copy(f, d / "images" / f.name)
+        if fmt == "middlebury":
+            (d / "sample_par.txt").write_text(middlebury_par(gt))
+        else:
+            _strecha_files(gt, d / "gt")
+        full = load_ground_truth(d)
+        views = parse_views("1::3", len(full.image_names))
+        assert views == [1, 4, 7]
+        names = write_subset(d, tmp_path / f"{fmt}_sub", views)
+        sub = load_ground_truth(tmp_path / f"{fmt}_sub")
+        assert sub.image_names == names == [full.image_names[k] for k in views]
+        np.testing.assert_allclose(sub.K, full.K)
+        np.testing.assert_allclose(sub.R, full.R[views])
+        np.testing.assert_allclose(sub.t, full.t[views])
+        assert all((tmp_path / f"{fmt}_sub" / "images" / n).is_symlink() for n in names)
+        with pytest.raises(UsageError, match="not empty"):
+            write_subset(d, tmp_path / f"{fmt}_sub", views)
+    for bad in ("3", "0:99:0", "a:b", "0,0,1", "0,9"):
+        with pytest.raises(UsageError):
+            parse_views(bad, 8)

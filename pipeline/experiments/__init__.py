@@ -7,7 +7,9 @@ renders and calibrates issue 11's robustness corpus (:mod:`pipeline.experiments.
 (:mod:`pipeline.experiments.projective_speed`); ``sfmcal experiment distortion -o DIR`` renders and
 calibrates issue 16's distortion corpus (:mod:`pipeline.experiments.distortion_corpus`); ``sfmcal experiment
 consumer -o DIR`` renders and runs issue 17's consumer-camera stand-ins
-(:mod:`pipeline.experiments.consumer_corpus`); see docs/BENCHMARKS.md.
+(:mod:`pipeline.experiments.consumer_corpus`); ``sfmcal experiment subset DATASET -o DIR --views
+0::2`` makes a dataset of some of a dataset's views (:mod:`pipeline.experiments.subsets`); see
+docs/BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -135,15 +137,17 @@ def scaling_command(out_dir, views, size) -> None:
               help="Folder for each dataset's stage cache and truth_floor.md.")
 @click.option("--run", "runs", multiple=True, type=click.Path(path_type=Path, exists=True, file_okay=False),
               help="A finished run's output folder (calibration.json), one per DATASET in order.")
+@click.option("--jackknife", is_flag=True,
+              help="Also the floor without each view in turn, and the jackknife's standard deviations of K.")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
-def floor_command(datasets, out_dir, runs, quiet) -> None:
+def floor_command(datasets, out_dir, runs, jackknife, quiet) -> None:
     """The maximum-likelihood floor of each DATASET's tracks: a bundle adjustment started at the
     ground truth (:mod:`pipeline.experiments.truth_floor`); writes OUT/truth_floor.md."""
     from pipeline import log as log_mod
     from pipeline.experiments import truth_floor
 
     log_mod.configure(quiet=quiet)
-    click.echo(truth_floor.main(list(datasets), out_dir, list(runs)), nl=False)
+    click.echo(truth_floor.main(list(datasets), out_dir, list(runs), jackknife=jackknife), nl=False)
 
 
 def _rendered_corpus_options(folder_help: str, only_example: str, peer_help: str):
@@ -185,6 +189,22 @@ def _run_rendered_corpus(name: str, run, n_sets: int, out_dir: Path, only: str |
         click.echo(f"rendered into {out_dir}")
         return
     click.echo((Path(out_dir) / f"{name}.md").read_text(encoding="utf-8") if rows else "", nl=False)
+
+
+@command.command("subset")
+@click.argument("dataset", type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="The new dataset folder (images/ links and the chosen views' ground truth).")
+@click.option("--views", required=True,
+              help="start:stop:step (e.g. 0::2, 0:8) or a comma-separated list of view indices.")
+def subset_command(dataset, out_dir, views) -> None:
+    """A dataset of some of DATASET's views (:mod:`pipeline.experiments.subsets`): fewer views and
+    wider baselines from the same photographs, for ``sfmcal bench`` and ``experiment floor``."""
+    from pipeline.datasets import load_ground_truth
+    from pipeline.experiments.subsets import parse_views, write_subset
+
+    names = write_subset(dataset, out_dir, parse_views(views, len(load_ground_truth(dataset).image_names)))
+    click.echo(f"{out_dir}: {len(names)} views ({', '.join(names)})")
 
 
 @command.command("distortion")
