@@ -28,6 +28,10 @@ Keys (every K and pixel quantity for the ORIGINAL image size, the images as give
                          dof, sigma, k, robust sigma_k; each Wald statistic, threshold, rejected, and the likelihood
                          ratio beside it), outer_iterations: the
                          self-calibration redone on the undistorted tracks (one iteration)}
+    pixel_aspect         {chosen: "square" (fx = fy held) or "free", fy_minus_fx_px (the free fit's), the
+                         Wald test of fx = fy by point and by view (statistic, threshold, sigma_px,
+                         clusters, rejects_square), K_free_working, rule} (:func:`sfmcal.metric.
+                         pixel_aspect_test`); null on a critical motion (square pixels assumed)
     assumptions          what K was NOT calibrated but assumed: [] normally; on a critical motion
                          with --critical-motion constrain, ["zero skew", "square pixels",
                          "principal point at the image centre"] (only the focal length is measured)
@@ -96,6 +100,7 @@ def calibration_document(ctx: Context) -> dict:
         "radial_k1": float(rec.radial_k1),
         "camera_model": rec.camera_model,
         "distortion": m.distortion,
+        "pixel_aspect": m.pixel_aspect,
         "noise": m.noise,
         "assumptions": list(cal.assumptions),
         **({"stratified_failure": cal.stratified_failure} if cal.stratified_failure is not None else {}),

@@ -269,20 +269,23 @@ def check_converged(ba) -> dict:
 
 # --------------------------------------------------------- covariance of K from the BA Jacobian
 def intrinsics_covariance(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
-                          constrained: bool = False, refine_k2: bool = False) -> np.ndarray:
+                          constrained: bool = False, refine_k2: bool = False, square_pixels: bool | None = None
+                          ) -> np.ndarray:
     """Covariance (5, 5) of (fx, fy, cx, cy, skew) of the metric BA at its optimum (working px):
     ``sigma^2 (J^T J)^-1`` of :func:`sfmcal.metric.intrinsics_covariance` (poses and points
     marginalised, the BA's gauge held) mapped from the adjusted parameters onto (fx, fy, cx, cy,
     skew) by :func:`sfmcal.bundle.intrinsics_map`; sigma^2 the inliers' residual variance over the
     residual dof. Entries the BA held (skew unless refined; on a constrained run the principal point
-    and fx = fy) carry what the held parametrisation gives (0 for a held one). NaN if singular."""
+    and fx = fy; fx = fy too where the pixel-aspect test kept ``square_pixels``, None: as
+    ``constrained``) carry what the held parametrisation gives (0 for a held one). NaN if singular."""
+    square = constrained if square_pixels is None else bool(square_pixels)
     cov_q, ssr, dof = metric_intrinsics_covariance(ba, xy, refine_skew=refine_skew, refine_k1=refine_k1,
-                                                   refine_k2=refine_k2, square_pixels=constrained,
+                                                   refine_k2=refine_k2, square_pixels=square,
                                                    fix_principal_point=constrained)
     if not np.all(np.isfinite(cov_q)) or dof <= 0:
         return np.full((5, 5), np.nan)
     _, A, _ = intrinsics_map(np.asarray(ba.K, float), float(ba.k1), refine_skew=refine_skew, refine_k1=refine_k1,
-                             square_pixels=constrained, fix_principal_point=constrained,
+                             square_pixels=square, fix_principal_point=constrained,
                              k2=float(ba.k2), refine_k2=refine_k2)
     cov_full = A @ ((ssr / dof) * cov_q) @ A.T  # (fx, fy, cx, cy[, skew][, k1][, k2])
     out = np.zeros((5, 5))
@@ -295,9 +298,10 @@ def intrinsics_covariance(ba, xy: np.ndarray, *, refine_skew: bool = False, refi
 
 # ----------------------------------------------------------------------------- (d) K plausible
 def check_plausible(K: np.ndarray, cov: np.ndarray, size, assumptions, refine_skew: bool,
-                    config: GoodnessConfig = GoodnessConfig()) -> list[dict]:
+                    config: GoodnessConfig = GoodnessConfig(), square_pixels: bool = False) -> list[dict]:
     """(d): aspect ratio, skew, principal point, focal length of K (3, 3) with covariance cov (5, 5)
-    of (fx, fy, cx, cy, skew), both in the pixels of ``size = (w, h)``."""
+    of (fx, fy, cx, cy, skew), both in the pixels of ``size = (w, h)``; ``square_pixels``: fx = fy
+    was held (the pixel-aspect test kept it), so the aspect ratio is not a measurement to check."""
     w, h = (float(v) for v in size)
     fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0)) if np.all(np.isfinite(cov)) else np.full(5, np.nan)
@@ -311,6 +315,8 @@ def check_plausible(K: np.ndarray, cov: np.ndarray, size, assumptions, refine_sk
     precise = bool(np.isfinite(sd_r) and Z999 * sd_r < PRECISE_ASPECT * r)
     if "square pixels" in assumed:
         out.append(_check("aspect_ratio", r, "assumed", True, "", assumed=True))
+    elif square_pixels:
+        out.append(_check("aspect_ratio", r, "held at 1 (square pixels not rejected)", True, ""))
     else:
         out.append(_check("aspect_ratio", r, [lo, hi], (lo <= r <= hi) or precise,
                           "the pixel aspect ratio is implausible and not well measured: check the images are not "
@@ -414,7 +420,8 @@ def run_checks(ctx: Context) -> list[dict]:
     try:
         cov_w = intrinsics_covariance(ba, xy, refine_skew=refine_skew,
                                       refine_k1=bool(cfg.radial) or float(ba.k1) != 0.0,
-                                      refine_k2=float(ba.k2) != 0.0, constrained=constrained)
+                                      refine_k2=float(ba.k2) != 0.0, constrained=constrained,
+                                      square_pixels=m.square_pixels)
     except (ValueError, IndexError, np.linalg.LinAlgError):
         cov_w = np.full((5, 5), np.nan)
     good = np.all(np.isfinite(boot_K), axis=1)
@@ -423,7 +430,7 @@ def run_checks(ctx: Context) -> list[dict]:
     K_self = np.asarray(m.reconstruction.K_self_calibration, float)
     cov = _to_original_cov(cov_w, scale)
     cov_self = _to_original_cov(cov_self_w, scale)
-    checks += check_plausible(K, cov, size_o, assumptions, refine_skew)
+    checks += check_plausible(K, cov, size_o, assumptions, refine_skew, square_pixels=m.square_pixels)
     ratio = checks[0]["value"]
     checks.append(check_agreement(K_self, cov_self, K, cov, inflate=ratio if ratio is not None else 1.0,
                                   replicates=int(good.sum())))

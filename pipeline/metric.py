@@ -50,6 +50,7 @@ from sfmcal.metric import (  # noqa: F401  (the stage's constants and steps live
     scale_noise,
     triangulate_metric,
 )
+from sfmcal.metric import CAMERA_MODELS, pixel_aspect_test, square_pixel_refit
 
 log = get_logger("metric")
 
@@ -77,6 +78,13 @@ class MetricResult:
     noise: dict | None
     calibration: CalibrationResult
     projective: ProjectiveResult
+    pixel_aspect: dict | None = None
+
+    @property
+    def square_pixels(self) -> bool:
+        """fx = fy was held by the final adjustment: kept by the pixel-aspect test (not rejected),
+        or assumed on a critical motion."""
+        return bool(self.calibration.constrained or (self.pixel_aspect or {}).get("chosen") == "square")
 
 
 def build_reconstruction(ba: BundleResult, reg: np.ndarray, xy: np.ndarray, images: ImageSet, image_index: np.ndarray,
@@ -120,7 +128,8 @@ def metric_reconstruction(calibration: CalibrationResult, projective: Projective
                     "of the constrained calibration)")
     xy = tracks.xy
     lens = fit_lens(cal, projective, tracks, images, config, refine_skew)
-    ba, reg = lens.ba, lens.reg
+    reg = lens.reg
+    ba, aspect = _decide_pixel_aspect(lens, xy, tracks.scale, refine_skew)
     noise = scale_noise(ba, xy, tracks.scale)
     noise_doc = None if noise is None else {
         "weighted": ba.weights is not None, **noise.summary(),
@@ -132,4 +141,31 @@ def metric_reconstruction(calibration: CalibrationResult, projective: Projective
     log.info(f"metric: {int(reg.sum())} images, {rec.n_points} points, reprojection RMS {ba.rms_before:.2f} -> "
              f"{ba.rms_after:.2f} px (working); K fx {K[0, 0]:.1f} fy {K[1, 1]:.1f} pp ({K[0, 2]:.1f}, {K[1, 2]:.1f})")
     return MetricResult(rec, ba.K, np.asarray(lens.calibration.K, float), ba, err, lens.model, lens.document,
-                        noise_doc, lens.calibration, lens.projective)
+                        noise_doc, lens.calibration, lens.projective, aspect)
+
+
+def _decide_pixel_aspect(lens, xy: np.ndarray, scales: np.ndarray | None, refine_skew: bool):
+    """Square pixels or a free aspect ratio, from the lens stage's final adjustment ``lens.ba``
+    (fx, fy free) by :func:`sfmcal.metric.pixel_aspect_test`; when square pixels are not rejected, the
+    adjustment made again with fx = fy (:func:`sfmcal.metric.square_pixel_refit`, the lens model's
+    k's refined with it; the distortion document's k1, k2 updated to its). Not on a critical motion,
+    where the calibration assumed them already. xy: (n, m, 2) the tracks; scales: (n, m) keypoint
+    sizes or None. Returns (the final BundleResult, calibration.json's ``pixel_aspect`` or None)."""
+    if lens.calibration.constrained:
+        return lens.ba, None
+    f1, f2 = CAMERA_MODELS[lens.model]
+    flags = dict(refine_skew=refine_skew, refine_k1=f1, refine_k2=f2)
+    test = pixel_aspect_test(lens.ba, xy, **flags)
+    ba = lens.ba
+    K = ba.K / ba.K[2, 2]
+    test["K_free_working"] = {"fx": float(K[0, 0]), "fy": float(K[1, 1])}
+    test["rule"] = ("square pixels (fx = fy) unless both Wald tests of fx = fy reject them at the level: the cluster "
+                    "sandwich over the 3D points against chi-square(1), over the views against F(1, views - 1)")
+    if test["chosen"] == "square":
+        ba = square_pixel_refit(lens.ba, xy, sigma=lens.projective.sigma, scales=scales, **flags)
+        if f1 and isinstance(lens.document, dict):
+            lens.document.update(k1=float(ba.k1), k2=float(ba.k2))
+    v, p = test["views"], test["points"]
+    log.info(f"pixel aspect: {test['chosen']} (fy - fx {test['fy_minus_fx_px']:.2f} px free; Wald {p['statistic']:.1f} "
+             f"by point vs {p['threshold']:.1f}, {v['statistic']:.1f} by view vs {v['threshold']:.1f})")
+    return ba, test

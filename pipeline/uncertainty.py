@@ -8,7 +8,8 @@ mapped by :func:`sfmcal.bundle.intrinsics_map` from the parameters the adjustmen
 (fx, fy, cx, cy[, skew][, k1][, k2]); σ² is the inliers' residual variance, SSR over the residual
 degrees of freedom. Parameters the adjustment held have no σ: skew unless ``--refine-skew``; on a
 critical motion constrained by assumptions (zero skew, square pixels, centred principal point),
-the principal point (and fx = fy share one σ). ``K_std.robust`` gives the same σ from the cluster-
+the principal point (and fx = fy share one σ, as they do wherever the pixel-aspect test kept square
+pixels, :func:`sfmcal.metric.pixel_aspect_test`). ``K_std.robust`` gives the same σ from the cluster-
 robust (by 3D point) sandwich covariance, which assumes neither one noise level nor independent
 errors along a track (on the shared photographs it is 1.1-1.7x the first).
 
@@ -33,26 +34,31 @@ FULL_ORDER = ("fx", "fy", "cx", "cy", "skew", "k1", "k2")
 
 
 def k_covariance(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
-                 refine_k2: bool = False, constrained: bool = False) -> tuple[list[str], np.ndarray, float, int]:
+                 refine_k2: bool = False, constrained: bool = False,
+                 square_pixels: bool | None = None) -> tuple[list[str], np.ndarray, float, int]:
     """Covariance of (fx, fy, cx, cy[, skew][, k1][, k2]) at the optimum of the bundle adjustment ``ba``
     over the tracks ``xy`` (n, m, 2), in the pixels of ``xy``.
 
+    constrained: the critical motion's assumptions held (square pixels, the principal point);
+    square_pixels: fx = fy held (the pixel-aspect test's choice; None: as ``constrained``).
     Returns (names of the entries, covariance (p, p) — rows of held parameters are 0 —, σ px (the
     residual standard deviation), residual dof). NaN covariance when JᵀJ is singular or dof <= 0.
     """
-    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, square_pixels=constrained,
+    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2,
+                 square_pixels=constrained if square_pixels is None else bool(square_pixels),
                  fix_principal_point=constrained)
     return _mapped(ba, *intrinsics_covariance(ba, xy, **flags), flags)
 
 
 def k_covariances(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
-                  refine_k2: bool = False, constrained: bool = False
+                  refine_k2: bool = False, constrained: bool = False, square_pixels: bool | None = None
                   ) -> tuple[list[str], np.ndarray, float, int, np.ndarray]:
     """:func:`k_covariance`'s four and, from the same linearisation, the cluster-robust (by 3D point)
     covariance of the same entries in the same order and pixels
     (:func:`sfmcal.metric.intrinsics_covariances`): no single noise level and no independence along
-    a track assumed."""
-    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, square_pixels=constrained,
+    a track assumed. Arguments as for :func:`k_covariance`."""
+    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2,
+                 square_pixels=constrained if square_pixels is None else bool(square_pixels),
                  fix_principal_point=constrained)
     cov_q, ssr, dof, robust_q = intrinsics_covariances(ba, xy, **flags)
     names, cov, sigma, dof = _mapped(ba, cov_q, ssr, dof, flags)
@@ -115,7 +121,8 @@ def k_std_document(metric: MetricResult, tracks: Tracks, images: ImageSet, refin
     f1, f2 = model in ("radial", "radial2"), model == "radial2"
     try:
         names, cov, sigma, dof, cov_robust = k_covariances(ba, np.asarray(tracks.xy, float), refine_skew=refine_skew,
-                                                           refine_k1=f1, refine_k2=f2, constrained=constrained)
+                                                           refine_k1=f1, refine_k2=f2, constrained=constrained,
+                                                           square_pixels=metric.square_pixels)
     except (ValueError, IndexError, np.linalg.LinAlgError):
         return None
     scale = tuple(images.scale)

@@ -258,23 +258,93 @@ def _reweighted_and_checked(ba: BundleResult, xy, scales, opts: dict) -> BundleR
     return ba
 
 
-def _options(refine_skew: bool, refine_k1: bool, refine_k2: bool, constrained: bool, sigma: float | None) -> dict:
+def _options(refine_skew: bool, refine_k1: bool, refine_k2: bool, constrained: bool, sigma: float | None,
+             square_pixels: bool = False) -> dict:
     """The :func:`bundle_adjust` options of the metric adjustments (Huber scale and outlier bound
-    widened by the tracks' sigma, :func:`robust_widening`; a critical motion's assumptions kept)."""
+    widened by the tracks' sigma, :func:`robust_widening`; a critical motion's assumptions kept;
+    ``square_pixels``: fx = fy, as :func:`pixel_aspect_test` decides)."""
     wider = robust_widening(sigma)
     return dict(refine_skew=refine_skew and not constrained, refine_k1=refine_k1, refine_k2=refine_k2, loss="huber",
                 f_scale=HUBER_PX * wider, max_nfev=MAX_NFEV, outlier_threshold=OUTLIER_PX * wider,
-                square_pixels=constrained, fix_principal_point=constrained)
+                square_pixels=constrained or square_pixels, fix_principal_point=constrained)
 
 
 def reweighted_from(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
                     refine_k2: bool = False, constrained: bool = False, sigma: float | None = None,
-                    scales: np.ndarray | None = None) -> BundleResult:
+                    scales: np.ndarray | None = None, square_pixels: bool = False) -> BundleResult:
     """Step 4 of :func:`metric_bundle` (the reweighting by keypoint scale, the points behind a camera
     dropped) from ``ba``, an adjustment of the tracks xy (n, m, 2) already made with the options
     :func:`metric_bundle` would use for these flags (:attr:`ModelSelection.robust`), in place of
     steps 1-3 that would reach the same optimum again. scales: (n, m) or None. Returns the BundleResult."""
-    return _reweighted_and_checked(ba, xy, scales, _options(refine_skew, refine_k1, refine_k2, constrained, sigma))
+    return _reweighted_and_checked(ba, xy, scales, _options(refine_skew, refine_k1, refine_k2, constrained, sigma,
+                                                            square_pixels))
+
+
+def square_pixel_refit(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
+                       refine_k2: bool = False, sigma: float | None = None,
+                       scales: np.ndarray | None = None) -> BundleResult:
+    """The metric adjustment ``ba`` (free aspect, the lens model's k's refined by ``refine_k1``,
+    ``refine_k2``) again with square pixels (fx = fy, started at their mean): the robust adjustment
+    with :func:`metric_bundle`'s options from ``ba``'s state and weights, then step 4 (the
+    reweighting by keypoint scale ``scales`` (n, m) or None, the points behind dropped). xy: (n, m, 2)
+    the tracks. Returns the BundleResult."""
+    opts = _options(refine_skew, refine_k1, refine_k2, False, sigma, square_pixels=True)
+    robust = bundle_adjust(ba.K, ba.R, ba.t, ba.points, xy, k1=ba.k1, k2=ba.k2, weights=ba.weights, lam0=LAM0_NEAR,
+                           **opts)
+    return _reweighted_and_checked(robust, xy, scales, opts)
+
+
+def _wald(d: float, g: np.ndarray, cov: np.ndarray) -> float:
+    """``d^2 / (g^T cov g)``: the Wald statistic of a linear contrast ``d = g^T theta`` (NaN when its
+    variance is not positive)."""
+    v = float(g @ cov @ g)
+    return d * d / v if np.isfinite(v) and v > 0 else float("nan")
+
+
+def pixel_aspect_test(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
+                      refine_k2: bool = False, level: float | None = None) -> dict:
+    """Whether the metric adjustment ``ba`` (fx, fy free; xy (n, m, 2) its tracks) shows non-square
+    pixels: a Wald test of fx = fy (HZ §6.1's aspect ratio alpha_y / alpha_x, 1 for nearly every digital camera)
+    against two covariances of its intrinsics, each robust to what the other is not:
+
+    - the cluster sandwich over the 3D points (:func:`intrinsics_covariances`: errors correlated
+      along a track, of several levels), the statistic chi-square(1) under fx = fy;
+    - the cluster sandwich over the views (the same influences summed per view, Liang & Zeger
+      1986; Cameron, Gelbach & Miller 2011 for clustering on either of two dimensions): errors
+      shared by one photograph (its own focus or stabiliser shift, a lens residue of its own), the
+      statistic against F(1, C - 1) with C the views (the small-sample reference of a sandwich of
+      C clusters: Bell & McCaffrey 2002, Cameron & Miller 2015 §VI).
+
+    Square pixels are rejected only when both statistics exceed their ``level`` quantiles: the
+    evidence for a non-square aspect holds under either error model, as the lens test asks of its
+    own (:func:`select_camera_model`). Where the motion leaves the aspect loose, one view can pull
+    fy by several times the first covariance's sigma (docs/BENCHMARKS.md §8, castle-P19's first 8
+    views), and the views' sandwich sees that. Returns a dict: ``chosen`` ("square" or "free"),
+    ``fy_minus_fx_px``, ``level`` (None: :data:`MODEL_TEST_LEVEL`), and per covariance (``points``,
+    ``views``) the statistic, threshold, sigma of fy - fx (px), clusters and whether it rejects.
+    """
+    from scipy.stats import chi2, f as f_dist
+
+    level = MODEL_TEST_LEVEL if level is None else float(level)
+    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2, square_pixels=False,
+                 fix_principal_point=False)
+    pb, red, Sinv = _normal_system(ba, xy, flags)
+    infl = _influence_on_k(pb, Sinv, red, red.nq)
+    _, A, _ = intrinsics_map(np.asarray(ba.K, float), float(ba.k1), k2=float(ba.k2), **flags)
+    g = A.T @ np.eye(A.shape[0])[1] - A.T @ np.eye(A.shape[0])[0]  # d(fy - fx) / dq
+    d = float(ba.K[1, 1] - ba.K[0, 0])
+    out = {"fy_minus_fx_px": d, "level": level}
+    for name, keys in (("points", pb.pslot[pb.pj]), ("views", pb.slot[pb.ci])):
+        c = int(keys.max()) + 1 if keys.size else 0
+        G = np.zeros((c, red.nq))
+        np.add.at(G, keys, infl)
+        cov = c / max(c - 1, 1) * (G.T @ G)
+        thr = float(chi2.ppf(level, 1)) if name == "points" else float(f_dist.ppf(level, 1, max(c - 1, 1)))
+        stat = _wald(d, g, cov)
+        out[name] = {"statistic": stat, "threshold": thr, "sigma_px": float(np.sqrt(max(g @ cov @ g, 0.0))),
+                     "clusters": c, "rejects_square": bool(stat > thr)}
+    out["chosen"] = "free" if out["points"]["rejects_square"] and out["views"]["rejects_square"] else "square"
+    return out
 
 
 def metric_bundle(K: np.ndarray, cameras: np.ndarray, xy: np.ndarray, *, refine_skew: bool = False,
