@@ -150,13 +150,18 @@ def _decide_pixel_aspect(lens, xy: np.ndarray, scales: np.ndarray | None, refine
     adjustment made again with fx = fy (:func:`sfmcal.metric.square_pixel_refit`, the lens model's
     k's refined with it; the distortion document's k1, k2 updated to its). Not on a critical motion,
     where the calibration assumed them already. xy: (n, m, 2) the tracks; scales: (n, m) keypoint
-    sizes or None. Returns (the final BundleResult, calibration.json's ``pixel_aspect`` or None)."""
+    sizes or None. Returns (the final BundleResult, calibration.json's ``pixel_aspect`` or None).
+    A test that cannot be computed (no covariance) leaves the aspect free, with a warning."""
     if lens.calibration.constrained:
         return lens.ba, None
     f1, f2 = CAMERA_MODELS[lens.model]
     flags = dict(refine_skew=refine_skew, refine_k1=f1, refine_k2=f2)
-    test = pixel_aspect_test(lens.ba, xy, **flags)
     ba = lens.ba
+    try:
+        test = pixel_aspect_test(lens.ba, xy, **flags)
+    except (ValueError, IndexError, np.linalg.LinAlgError) as err:  # no covariance: the aspect stays as fitted
+        log.warning(f"the pixel-aspect test could not be computed ({err}); the aspect ratio is left free")
+        return ba, {"chosen": "free", "error": str(err)}
     K = ba.K / ba.K[2, 2]
     test["K_free_working"] = {"fx": float(K[0, 0]), "fy": float(K[1, 1])}
     test["rule"] = ("square pixels (fx = fy) unless both Wald tests of fx = fy reject them at the level: the cluster "

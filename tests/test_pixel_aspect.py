@@ -97,3 +97,23 @@ def test_the_metric_stage_holds_square_pixels_only_when_the_data_do_not_reject_t
         assert doc["pixel_aspect"]["points"]["rejects_square"] and doc["pixel_aspect"]["views"]["rejects_square"]
         assert Kf[1, 1] / Kf[0, 0] == pytest.approx(0.98, abs=0.002) and isinstance(aspect["limit"], list)
         assert doc["K_std"]["fx"] != doc["K_std"]["fy"]
+
+
+def test_a_test_that_cannot_be_computed_leaves_the_aspect_free_with_a_warning(monkeypatch, caplog):
+    """No covariance (here a failing linear algebra): the adjustment is kept as fitted, free, and the
+    run says so, rather than ending in a traceback."""
+    import pipeline.metric as metric_mod
+
+    s = _scene(1000.0)
+    ba = _adjusted(s, s.tracks)
+
+    def broken(*a, **k):
+        raise np.linalg.LinAlgError("singular")
+
+    monkeypatch.setattr(metric_mod, "pixel_aspect_test", broken)
+    lens = type("Lens", (), {"ba": ba, "model": "pinhole", "document": {},
+                             "calibration": type("Cal", (), {"constrained": False})()})()
+    with caplog.at_level("WARNING"):
+        out, doc = metric_mod._decide_pixel_aspect(lens, s.tracks, None, False)
+    assert out is ba and doc["chosen"] == "free" and "singular" in doc["error"]
+    assert any("pixel-aspect test could not be computed" in r.getMessage() for r in caplog.records)
