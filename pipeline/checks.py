@@ -126,11 +126,14 @@ def _plain(v):
 
 # ------------------------------------------------------------------------- (a) Eq. 21 residual
 def _normalised(cameras: np.ndarray, image_size) -> tuple[np.ndarray, np.ndarray]:
+    """The cameras (n, 3, 4) in the image coordinates normalised by T (``image_normalising_transform``
+    of ``image_size``), each of unit Frobenius norm; NaN rows (unregistered views) stay NaN, without
+    dividing by their zero norm (a RuntimeWarning on the user's terminal). Returns (cameras, T)."""
     T = image_normalising_transform(image_size)
     reg = np.all(np.isfinite(cameras), axis=(1, 2))
     cams = np.einsum("ij,njk->nik", T, np.where(reg[:, None, None], cameras, 0.0))
-    cams /= np.linalg.norm(cams, axis=(1, 2), keepdims=True)
-    return cams, T
+    norm = np.linalg.norm(cams, axis=(1, 2), keepdims=True)
+    return np.where(reg[:, None, None], cams / np.where(norm > 0, norm, 1.0), np.nan), T
 
 
 def _residual_vector(cams: np.ndarray, a: np.ndarray, pairs, K: np.ndarray | None = None) -> np.ndarray:

@@ -293,3 +293,18 @@ def test_the_noise_bootstrap_leaves_out_a_view_too_weak_to_resect(good):
     without, _ = checks_mod.noise_bootstrap(dataclasses.replace(ba, R=R, t=t), xy, use, **kw)
     assert np.all(np.isfinite(weak))
     np.testing.assert_array_equal(weak, without)
+
+
+def test_unregistered_views_are_normalised_to_nan_without_a_runtime_warning():
+    """A run with unregistered views printed numpy's "invalid value encountered in divide" from the
+    residual check (castle-P19's every second view, 8 of 10 registered): the NaN rows are now left
+    NaN without the division."""
+    import warnings
+
+    P = np.random.default_rng(0).normal(size=(3, 3, 4))
+    P[1] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cams, _ = checks_mod._normalised(P, (640, 480))
+    assert np.isnan(cams[1]).all()
+    np.testing.assert_allclose(np.linalg.norm(cams[[0, 2]], axis=(1, 2)), 1.0, rtol=1e-12)
