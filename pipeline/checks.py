@@ -272,16 +272,16 @@ def check_converged(ba) -> dict:
 
 # --------------------------------------------------------- covariance of K from the BA Jacobian
 def intrinsics_covariance(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
-                          constrained: bool = False, refine_k2: bool = False, square_pixels: bool | None = None
+                          constrained: bool = False, refine_k2: bool = False, square_pixels: bool = False
                           ) -> np.ndarray:
     """Covariance (5, 5) of (fx, fy, cx, cy, skew) of the metric BA at its optimum (working px):
     ``sigma^2 (J^T J)^-1`` of :func:`sfmcal.metric.intrinsics_covariance` (poses and points
     marginalised, the BA's gauge held) mapped from the adjusted parameters onto (fx, fy, cx, cy,
     skew) by :func:`sfmcal.bundle.intrinsics_map`; sigma^2 the inliers' residual variance over the
     residual dof. Entries the BA held (skew unless refined; on a constrained run the principal point
-    and fx = fy; fx = fy too where the pixel-aspect test kept ``square_pixels``, None: as
-    ``constrained``) carry what the held parametrisation gives (0 for a held one). NaN if singular."""
-    square = constrained if square_pixels is None else bool(square_pixels)
+    and fx = fy; fx = fy too where the pixel-aspect test kept ``square_pixels``) carry what the
+    held parametrisation gives (0 for a held one). NaN if singular."""
+    square = constrained or square_pixels
     cov_q, ssr, dof = metric_intrinsics_covariance(ba, xy, refine_skew=refine_skew, refine_k1=refine_k1,
                                                    refine_k2=refine_k2, square_pixels=square,
                                                    fix_principal_point=constrained)

@@ -168,7 +168,7 @@ def _decide_pixel_aspect(lens, xy: np.ndarray, scales: np.ndarray | None, refine
                     "sandwich over the 3D points against chi-square(1), over the views against F(1, views - 1)")
     if test["chosen"] == "square":
         ba = square_pixel_refit(lens.ba, xy, sigma=lens.projective.sigma, scales=scales, **flags)
-        if f1 and isinstance(lens.document, dict):
+        if f1:
             lens.document.update(k1=float(ba.k1), k2=float(ba.k2))
     v, p = test["views"], test["points"]
     log.info(f"pixel aspect: {test['chosen']} (fy - fx {test['fy_minus_fx_px']:.2f} px free; Wald {p['statistic']:.1f} "

@@ -33,33 +33,37 @@ from sfmcal.metric import intrinsics_covariance, intrinsics_covariances
 FULL_ORDER = ("fx", "fy", "cx", "cy", "skew", "k1", "k2")
 
 
+def _flags(refine_skew: bool, refine_k1: bool, refine_k2: bool, constrained: bool, square_pixels: bool) -> dict:
+    """The :func:`sfmcal.bundle.intrinsics_map` flags of the final adjustment: a critical motion's
+    assumptions (``constrained``: square pixels and the principal point held), or square pixels
+    alone (the pixel-aspect test's choice)."""
+    return dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2,
+                square_pixels=constrained or square_pixels, fix_principal_point=constrained)
+
+
 def k_covariance(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
                  refine_k2: bool = False, constrained: bool = False,
-                 square_pixels: bool | None = None) -> tuple[list[str], np.ndarray, float, int]:
+                 square_pixels: bool = False) -> tuple[list[str], np.ndarray, float, int]:
     """Covariance of (fx, fy, cx, cy[, skew][, k1][, k2]) at the optimum of the bundle adjustment ``ba``
     over the tracks ``xy`` (n, m, 2), in the pixels of ``xy``.
 
     constrained: the critical motion's assumptions held (square pixels, the principal point);
-    square_pixels: fx = fy held (the pixel-aspect test's choice; None: as ``constrained``).
+    square_pixels: fx = fy held (the pixel-aspect test's choice; implied by ``constrained``).
     Returns (names of the entries, covariance (p, p) — rows of held parameters are 0 —, σ px (the
     residual standard deviation), residual dof). NaN covariance when JᵀJ is singular or dof <= 0.
     """
-    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2,
-                 square_pixels=constrained if square_pixels is None else bool(square_pixels),
-                 fix_principal_point=constrained)
+    flags = _flags(refine_skew, refine_k1, refine_k2, constrained, square_pixels)
     return _mapped(ba, *intrinsics_covariance(ba, xy, **flags), flags)
 
 
 def k_covariances(ba, xy: np.ndarray, *, refine_skew: bool = False, refine_k1: bool = False,
-                  refine_k2: bool = False, constrained: bool = False, square_pixels: bool | None = None
+                  refine_k2: bool = False, constrained: bool = False, square_pixels: bool = False
                   ) -> tuple[list[str], np.ndarray, float, int, np.ndarray]:
     """:func:`k_covariance`'s four and, from the same linearisation, the cluster-robust (by 3D point)
     covariance of the same entries in the same order and pixels
     (:func:`sfmcal.metric.intrinsics_covariances`): no single noise level and no independence along
     a track assumed. Arguments as for :func:`k_covariance`."""
-    flags = dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2,
-                 square_pixels=constrained if square_pixels is None else bool(square_pixels),
-                 fix_principal_point=constrained)
+    flags = _flags(refine_skew, refine_k1, refine_k2, constrained, square_pixels)
     cov_q, ssr, dof, robust_q = intrinsics_covariances(ba, xy, **flags)
     names, cov, sigma, dof = _mapped(ba, cov_q, ssr, dof, flags)
     A = _intrinsics_jacobian(ba, flags)

@@ -331,14 +331,12 @@ def pixel_aspect_test(ba: BundleResult, xy: np.ndarray, *, refine_skew: bool = F
     pb, red, Sinv = _normal_system(ba, xy, flags)
     infl = _influence_on_k(pb, Sinv, red, red.nq)
     _, A, _ = intrinsics_map(np.asarray(ba.K, float), float(ba.k1), k2=float(ba.k2), **flags)
-    g = A.T @ np.eye(A.shape[0])[1] - A.T @ np.eye(A.shape[0])[0]  # d(fy - fx) / dq
+    g = A[1] - A[0]  # d(fy - fx) / dq, full = A q + b
     d = float(ba.K[1, 1] - ba.K[0, 0])
     out = {"fy_minus_fx_px": d, "level": level}
     for name, keys in (("points", pb.pslot[pb.pj]), ("views", pb.slot[pb.ci])):
         c = int(keys.max()) + 1 if keys.size else 0
-        G = np.zeros((c, red.nq))
-        np.add.at(G, keys, infl)
-        cov = c / max(c - 1, 1) * (G.T @ G)
+        cov = _cluster_sandwich(infl, keys, c)
         thr = float(chi2.ppf(level, 1)) if name == "points" else float(f_dist.ppf(level, 1, max(c - 1, 1)))
         stat = _wald(d, g, cov)
         out[name] = {"statistic": stat, "threshold": thr, "sigma_px": float(np.sqrt(max(g @ cov @ g, 0.0))),
@@ -661,10 +659,17 @@ def intrinsics_covariances(ba: BundleResult, xy: np.ndarray, *, refine_skew: boo
     few points carry. Arguments as for :func:`intrinsics_covariance`. All NaN if singular."""
     pb, red, Sinv = _normal_system(ba, xy, dict(refine_skew=refine_skew, refine_k1=refine_k1, refine_k2=refine_k2,
                                                 square_pixels=square_pixels, fix_principal_point=fix_principal_point))
-    G = np.zeros((pb.npt, red.nq))
-    np.add.at(G, pb.pslot[pb.pj], _influence_on_k(pb, Sinv, red, red.nq))
-    robust = pb.npt / max(pb.npt - 1, 1) * (G.T @ G)
+    robust = _cluster_sandwich(_influence_on_k(pb, Sinv, red, red.nq), pb.pslot[pb.pj], pb.npt)
     return Sinv[:red.nq, :red.nq], float(np.sum(pb.r**2)), red.dof, robust
+
+
+def _cluster_sandwich(influence: np.ndarray, keys: np.ndarray, clusters: int) -> np.ndarray:
+    """The cluster sandwich ``C / (C - 1) sum_c G_c G_c^T`` (nq, nq) of the observations'
+    influences (L, nq) (:func:`_influence_on_k`), G_c the sum over the observations whose ``keys``
+    (L,) int is c, C = ``clusters`` (Liang & Zeger 1986)."""
+    G = np.zeros((clusters, influence.shape[1]))
+    np.add.at(G, keys, influence)
+    return clusters / max(clusters - 1, 1) * (G.T @ G)
 
 
 def k_block(cov_q: np.ndarray, refine_k2: bool) -> np.ndarray:
