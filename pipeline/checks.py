@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -79,6 +80,7 @@ from sfmcal.linalg import upper_cholesky
 from sfmcal.metric import OUTLIER_PX
 from sfmcal.metric import intrinsics_covariance as metric_intrinsics_covariance
 from sfmcal.motion import image_normalising_transform
+from sfmcal.tasks import map_tasks
 from sfmcal.stratified import GoodnessConfig, infinite_homographies, omega_from_homographies, rotation_residual
 
 #: two-sided 99.9 % quantile of a normal, in standard deviations
@@ -149,9 +151,9 @@ def _residual_vector(cams: np.ndarray, a: np.ndarray, pairs, K: np.ndarray | Non
 
 
 def _resectable(views: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The views a replicate of :func:`noise_bootstrap` can resect: of ``views`` (n,) bool, those
-    that keep the DLT's ``MIN_RESECTION_POINTS`` (HZ §7.1) observations ``seen`` (n, m) of points
-    seen in two such views (dropping a view can drop another's points: to the fixed point).
+    """The views a replicate of :func:`noise_bootstrap` can adjust: of ``views`` (n,) bool, those
+    that keep ``MIN_RESECTION_POINTS`` observations ``seen`` (n, m) (a camera's 11 dof, HZ §7.1) of
+    points seen in two such views (dropping a view can drop another's points: to the fixed point).
     Returns (their indices (c,), their observations (c, m) of points seen twice)."""
     from sfmcal.projective import MIN_RESECTION_POINTS
 
@@ -172,49 +174,76 @@ def noise_bootstrap(ba, xy: np.ndarray, use: np.ndarray, sigma: float, image_siz
 
     The metric BA's cameras ``K [R_i | t_i]`` and points are taken as the truth (their rotations
     are exact: Eq. 21 is 0 there, with the plane at infinity at a = 0); their projections at the
-    observations ``use`` (n, m) get Gaussian noise ``sigma`` px per coordinate; the points are
-    triangulated again (DLT) and every camera resected (normalised DLT, HZ §7.1) from the noisy
-    points and observations, as a projective reconstruction of such data would place them. A view
-    left with fewer observations than the DLT needs is left out (:func:`_resectable`), rather than
-    failing every replicate (a bootstrap of none, so the residual check unmeasured).
-    Returns (residual (B,): Eq. 21 at the true plane and K of each replicate; K (B, 5): fx, fy,
-    cx, cy, skew of the plane refitted by the polish of the seed's goodness, NaN if ``refit`` is off).
+    observations ``use`` (n, m) (the projective stage's inliers) get Gaussian noise ``sigma`` px per
+    coordinate, and the projective bundle adjustment is run on them from the truth
+    (:func:`sfmcal.projective.adjusted_near`: all 11 dof per camera, the points with them), as the
+    projective stage estimates such data. A view with fewer observations than a camera's 11 dof
+    need is left out (:func:`_resectable`), rather than failing every replicate (a bootstrap of
+    none, so the residual check unmeasured). Each replicate's plane is then fitted as the
+    self-calibration's polish fits it (LM on Eq. 21), and the residual taken there, as the
+    measured one is taken at the self-calibration's own plane: with K from the plane's linear
+    omega* (``refit``, the stratified calibration) or K held at the truth (the constrained one,
+    whose K is not a function of the plane alone). Both are invariant to the replicate's
+    projective frame (the H^inf of a pair depend on the plane only).
+    Returns (residual (B,): Eq. 21 at each replicate's fitted plane; K (B, 5): fx, fy, cx, cy, skew
+    of that plane's omega*, NaN if ``refit`` is off).
     """
-    from scipy.optimize import least_squares
-
-    from sfmcal.projective import resection, triangulate
-
-    rng = np.random.default_rng(seed)
     X = np.asarray(ba.points, float)
     idx, ok = _resectable(posed(ba.R, ba.t), np.asarray(use, bool) & np.all(np.isfinite(X), axis=1)[None, :])
-    pairs = list(itertools.combinations(range(len(idx)), 2))
     K = np.asarray(ba.K, float)
     P = K @ np.concatenate([ba.R[idx], ba.t[idx][:, :, None]], axis=2)
     cols = np.flatnonzero(ok.any(axis=0))
-    ok = ok[:, cols]
     Xh = np.concatenate([X[cols], np.ones((len(cols), 1))], axis=1).T
+    Kn = image_normalising_transform(image_size) @ K
+    shared = _Replicates(P, Xh, ok[:, cols], tuple(image_size), Kn / Kn[2, 2], bool(refit), float(sigma), int(seed))
+    # the replicates are independent: on the run's pool when there is one (the same draws either way)
+    out = map_tasks(_replicate, range(replicates), shared=shared, stage="checks")
+    return np.array([r for r, _ in out], float).reshape(replicates), np.array([k for _, k in out], float).reshape(
+        replicates, 5)
+
+
+class _Replicates(NamedTuple):
+    """What every replicate of :func:`noise_bootstrap` shares: the true cameras P (c, 3, 4) px and
+    points Xh (4, m), the observations ok (c, m), the image size, the true K normalised by
+    ``image_normalising_transform``, refit, sigma px and the seed."""
+
+    P: np.ndarray
+    Xh: np.ndarray
+    ok: np.ndarray
+    image_size: tuple
+    Kn: np.ndarray
+    refit: bool
+    sigma: float
+    seed: int
+
+
+def _replicate(shared: _Replicates, b: int) -> tuple[float, np.ndarray]:
+    """Replicate ``b`` of :func:`noise_bootstrap` (its noise drawn from the seed ``(seed, b)``):
+    (Eq. 21 at its fitted plane, K (5,) of that plane's omega* or NaN)."""
+    from scipy.optimize import least_squares
+
+    from sfmcal.errors import SfmcalError
+    from sfmcal.projective import adjusted_near
+
+    P, Xh, ok = shared.P, shared.Xh, shared.ok
     u = np.einsum("nij,jm->nmi", P, Xh)
     x0 = u[..., :2] / u[..., 2:]
-    T = image_normalising_transform(image_size)
-    Tinv = np.linalg.inv(T)
-    Kn = T @ K
-    Kn = Kn / Kn[2, 2]
-    res, Ks = np.full(replicates, np.nan), np.full((replicates, 5), np.nan)
-    for b in range(replicates):
-        xn = np.where(ok[..., None], x0 + rng.normal(0.0, sigma, x0.shape), np.nan)
-        Xb = triangulate(P, xn)
-        try:
-            Pb = np.stack([resection(Xb, xn[k]) for k in range(len(idx))])
-        except Exception:  # a view with too few points: no replicate
-            continue
-        cams, _ = _normalised(Pb, image_size)
-        res[b] = float(rotation_residual(cams, np.zeros(3), Kn, pairs))
-        if refit:
-            a = least_squares(lambda a: _residual_vector(cams, a, pairs), np.zeros(3), method="lm", max_nfev=200).x
-            Kb = Tinv @ upper_cholesky(omega_from_homographies(infinite_homographies(cams, a, pairs)))
-            Kb = Kb / Kb[2, 2]
-            Ks[b] = [Kb[0, 0], Kb[1, 1], Kb[0, 2], Kb[1, 2], Kb[0, 1]]
-    return res, Ks
+    rng = np.random.default_rng([shared.seed, b])
+    xn = np.where(ok[..., None], x0 + rng.normal(0.0, shared.sigma, x0.shape), np.nan)
+    try:
+        cams, T = _normalised(adjusted_near(P, Xh, xn), shared.image_size)
+    except (np.linalg.LinAlgError, SfmcalError):  # a singular adjustment: no replicate
+        return float("nan"), np.full(5, np.nan)
+    pairs = list(itertools.combinations(range(len(P)), 2))
+    held = None if shared.refit else shared.Kn
+    a = least_squares(lambda a: _residual_vector(cams, a, pairs, held), np.zeros(3), method="lm", max_nfev=200).x
+    if not shared.refit:
+        return float(rotation_residual(cams, a, shared.Kn, pairs)), np.full(5, np.nan)
+    Kb = upper_cholesky(omega_from_homographies(infinite_homographies(cams, a, pairs)))
+    residual = float(rotation_residual(cams, a, Kb, pairs))
+    Kb = np.linalg.solve(T, Kb)
+    Kb = Kb / Kb[2, 2]
+    return residual, np.array([Kb[0, 0], Kb[1, 1], Kb[0, 2], Kb[1, 2], Kb[0, 1]])
 
 
 def check_rotation_residual(projective, calibration, image_size, boot_residuals: np.ndarray) -> dict:
@@ -411,10 +440,11 @@ def run_checks(ctx: Context) -> list[dict]:
     constrained = bool(assumptions)
     refine_skew = bool(cfg.refine_skew) and not constrained
     sigma = float(proj.sigma)
-    # the bootstrap's observations: the metric inliers of the tracks the projective stage used
+    # the bootstrap's observations: those the projective stage adjusted (its inliers, of the tracks
+    # it selected), where the metric reconstruction kept the point
     use = np.zeros(np.asarray(ba.inliers).shape, bool)
     cols = np.arange(use.shape[1]) if sel is None else np.asarray(sel)
-    use[:, cols] = np.asarray(ba.inliers, bool)[:, cols]
+    use[:, cols] = np.asarray(proj.inliers, bool)
     boot_res, boot_K = noise_bootstrap(ba, xy, use, sigma, size_w, refit=not constrained,
                                        seed=int(cfg.seed))
     checks = [check_rotation_residual(proj, cal, size_w, boot_res),

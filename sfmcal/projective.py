@@ -276,7 +276,7 @@ class _ProjectiveModel:
 
 def _bundle_adjust(
     P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs, loss: str = "linear", f_scale: float = 1.0,
-    max_iterations: int = 200, chi2_tol: float = 0.0,
+    max_iterations: int = 200, chi2_tol: float = 0.0, lam0: float = 1e-3,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Projective bundle adjustment (HZ §18.1) of cameras P (c, 3, 4) and points X (4, p).
 
@@ -291,6 +291,7 @@ def _bundle_adjust(
     reduced system is singular up to the damping and LM crawls (measured on Herz-Jesus-P8: 50
     iterations without converging). loss: "linear" or "huber", f_scale in the units of obs.
     chi2_tol: :func:`sfmcal.lm.schur_lm`'s chi-square stopping rule (0: off, converge to BA_FTOL).
+    lam0: the initial Marquardt damping (1e-12: Gauss–Newton steps, from a start known to be near).
     Returns the refined P, X (unit norms).
     """
     c = P.shape[0]
@@ -302,9 +303,41 @@ def _bundle_adjust(
         fixed[11 + 7:22] = True
     out = schur_lm(model.evaluate, model.update, state, model.cam_idx, model.pt_idx, 0, 11, c, X.shape[1],
                    fixed=fixed, loss=loss, f_scale=f_scale, max_iterations=max_iterations, ftol=BA_FTOL,
-                   chi2_tol=chi2_tol)
+                   chi2_tol=chi2_tol, lam0=lam0)
     Pn, Xn, _, _ = out.state
     return Pn.reshape(c, 3, 4), Xn.T
+
+
+#: Gauss–Newton steps of :func:`adjusted_near`: from the truth, the first is the linearised
+#: maximum-likelihood estimate, the second and third take in the curvature (castle-P19's every
+#: second view and Herz-Jesus-P8: the self-calibration's Eq. 21 residual within 1 % of the
+#: converged adjustment's after 3 steps, within 5 % after 2)
+NEAR_ITERATIONS = 3
+
+
+def adjusted_near(cameras: np.ndarray, points: np.ndarray, tracks: np.ndarray) -> np.ndarray:
+    """The projective bundle adjustment (HZ §18.1, all 11 dof per camera, the gauge of
+    :func:`_bundle_adjust`) of ``tracks`` started from a reconstruction known to be near its
+    optimum — a parametric bootstrap's replicate, noisy observations of these very cameras and
+    points: ``NEAR_ITERATIONS`` Gauss–Newton steps (undamped LM), in the coordinates normalised by
+    one similarity of the observations (HZ §4.4.4), a linear loss (the Gaussian likelihood).
+
+    The bootstrap's cameras are then what the projective stage's estimator makes of such data,
+    the points estimated with them; a DLT resection from points triangulated by the true cameras
+    leaves out their coupling, and was ten times too optimistic where views share few, short
+    tracks (docs/CHECKS.md (a)).
+
+    cameras: (c, 3, 4) px; points: (4, m) homogeneous; tracks: (c, m, 2) px, NaN where unseen
+    (every point seen at least twice, every camera at least ``MIN_RESECTION_POINTS`` times).
+    Returns the adjusted cameras (c, 3, 4) in px, unit Frobenius norm.
+    """
+    seen = np.all(np.isfinite(tracks), axis=-1)
+    T = normalizing_transform(np.where(seen[..., None], tracks, 0.0).reshape(-1, 2), seen.ravel())
+    xn = apply_normalization(T, tracks)
+    ci, pj = np.nonzero(seen)
+    P, _ = _bundle_adjust(T @ np.asarray(cameras, float), np.asarray(points, float), ci, pj, xn[ci, pj],
+                          max_iterations=NEAR_ITERATIONS, lam0=1e-12)
+    return frobenius_normalize(np.linalg.solve(T[None], P))
 
 
 def _oriented_centers(P: np.ndarray) -> np.ndarray:

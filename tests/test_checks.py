@@ -308,3 +308,58 @@ def test_unregistered_views_are_normalised_to_nan_without_a_runtime_warning():
         cams, _ = checks_mod._normalised(P, (640, 480))
     assert np.isnan(cams[1]).all()
     np.testing.assert_allclose(np.linalg.norm(cams[[0, 2]], axis=(1, 2)), 1.0, rtol=1e-12)
+
+
+def _plane_fitted_residual(cameras: np.ndarray, image_size) -> float:
+    """Eq. 21 at the plane the self-calibration's polish would fit to ``cameras`` (c, 3, 4), K from
+    its linear omega*: the statistic of the residual check, on a projective stage's cameras."""
+    import itertools
+
+    from scipy.optimize import least_squares
+
+    from sfmcal.linalg import upper_cholesky
+    from sfmcal.stratified import infinite_homographies, omega_from_homographies, rotation_residual
+
+    cams, _ = checks_mod._normalised(cameras, image_size)
+    pairs = list(itertools.combinations(range(len(cams)), 2))
+    a = least_squares(lambda a: checks_mod._residual_vector(cams, a, pairs), np.zeros(3), method="lm").x
+    K = upper_cholesky(omega_from_homographies(infinite_homographies(cams, a, pairs)))
+    return float(rotation_residual(cams, a, K, pairs))
+
+
+def test_the_noise_bootstrap_predicts_the_projective_stages_residual_on_short_tracks():
+    """castle-P19's every second view was refused with a K 0.13 % off: its projective cameras' Eq. 21
+    residual was 19.6 times the bootstrap's, which resected each camera by a DLT from points
+    triangulated by the TRUE cameras. Where views share few, short tracks the projective adjustment
+    moves the points with the cameras, and the cameras are far less certain than that: the
+    bootstrap now adjusts them as the projective stage does (sfmcal.projective.adjusted_near).
+
+    A scene of 8 views and 1200 points, each seen in 2 or 3 consecutive views, Gaussian noise 0.4 px:
+    the projective stage itself (pipeline.projective.reconstruct, 5 draws) against the bootstrap's
+    prediction (16 replicates). Measured 1.0 (the DLT's was 5.9). The bound: the statistic's spread
+    is 40 % of its mean, so the ratio of a 5-draw mean to a 16-replicate mean has a relative
+    sd of about 0.2; a factor of 2 either way is over 3 sd."""
+    from types import SimpleNamespace
+
+    from pipeline.projective import reconstruct
+    from sfmcal.synthetic import random_scene
+
+    rng = np.random.default_rng(1)
+    K = np.array([[900.0, 0.0, 512.0], [0.0, 900.0, 384.0], [0.0, 0.0, 1.0]])
+    size, n, m, sigma = (1024, 768), 8, 1200, 0.4
+    sc = random_scene(rng, n, n_points=m, noise=0.0, K=K, image_size=size)
+    seen = np.zeros((n, m), bool)
+    for j in range(m):
+        length = rng.integers(2, 4)
+        start = rng.integers(0, n - length + 1)
+        seen[start:start + length, j] = True
+    clean = np.where(seen[..., None], sc.tracks_clean, np.nan)
+    truth = SimpleNamespace(K=K, R=sc.R, t=sc.t, points=sc.points)
+    boot, _ = checks_mod.noise_bootstrap(truth, clean, seen, sigma, size)
+    actual = []
+    for d in range(5):
+        rec, _ = reconstruct(clean + rng.normal(0.0, sigma, clean.shape), np.random.default_rng(d), size)
+        assert rec.registered.all()
+        actual.append(_plane_fitted_residual(rec.cameras, size))
+    ratio = np.mean(actual) / np.mean(boot)
+    assert 0.5 < ratio < 2.0, (actual, boot)
