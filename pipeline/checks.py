@@ -56,13 +56,13 @@ shared datasets:
     The focal length of the self-calibration against the final one: ``|f_self - f| /
     sqrt(var_self + var)``. var is the BA's (above). var_self is the spread of the bootstrap's
     self-calibrations (each replicate's plane at infinity refitted by the polish of the seed's
-    goodness, Eq. 21 by LM, and K from its linear omega*), its standard deviation multiplied by
+    goodness, Eq. 21 by LM, and K from its linear omega*; on a critical motion the plane and the
+    one focal length of the constrained calibration), its standard deviation multiplied by
     the residual ratio of ``self_calibration_residual`` when that exceeds 1 (the Birge ratio: a
     fit worse than its noise has errors larger than the noise predicts). The limit is the
     two-sided 99.9 % quantile of Student's t with (replicates - 1) dof (4.07 for 16: the
-    variance is estimated from them). Where the bootstrap has no K (the constrained calibration of
-    a critical motion: K is not a function of the plane alone) the stated bound is
-    ``AGREE_RELATIVE = 5 %`` relative.
+    variance is estimated from them). Where the bootstrap has fewer than 4 replicates the stated
+    bound is ``AGREE_RELATIVE = 5 %`` relative.
 """
 
 from __future__ import annotations
@@ -75,6 +75,7 @@ import numpy as np
 
 from pipeline.context import Context
 from sfmcal.bundle import intrinsics_map, posed
+from sfmcal.constrained import constrained_residual
 from sfmcal.incremental import CHI2_BOUND, INITIAL_F_THRESHOLD_PX
 from sfmcal.linalg import upper_cholesky
 from sfmcal.metric import OUTLIER_PX
@@ -182,11 +183,13 @@ def noise_bootstrap(ba, xy: np.ndarray, use: np.ndarray, sigma: float, image_siz
     none, so the residual check unmeasured). Each replicate's plane is then fitted as the
     self-calibration's polish fits it (LM on Eq. 21), and the residual taken there, as the
     measured one is taken at the self-calibration's own plane: with K from the plane's linear
-    omega* (``refit``, the stratified calibration) or K held at the truth (the constrained one,
-    whose K is not a function of the plane alone). Both are invariant to the replicate's
-    projective frame (the H^inf of a pair depend on the plane only).
-    Returns (residual (B,): Eq. 21 at each replicate's fitted plane; K (B, 5): fx, fy, cx, cy, skew
-    of that plane's omega*, NaN if ``refit`` is off).
+    omega* (``refit``, the stratified calibration), or with the one focal length of the
+    constrained calibration fitted with it (:func:`sfmcal.constrained.constrained_residual`, the
+    principal point at the centre). Both are invariant to the replicate's projective frame (the
+    H^inf of a pair depend on the plane only). Each replicate's noise is drawn from the seed
+    ``(seed, b)``, so the replicates may run anywhere (:func:`sfmcal.tasks.map_tasks`).
+    Returns (residual (B,): Eq. 21 at each replicate's fitted plane and K; K (B, 5): fx, fy, cx, cy,
+    skew of that K in px; NaN for a replicate whose adjustment failed).
     """
     X = np.asarray(ba.points, float)
     idx, ok = _resectable(posed(ba.R, ba.t), np.asarray(use, bool) & np.all(np.isfinite(X), axis=1)[None, :])
@@ -219,7 +222,7 @@ class _Replicates(NamedTuple):
 
 def _replicate(shared: _Replicates, b: int) -> tuple[float, np.ndarray]:
     """Replicate ``b`` of :func:`noise_bootstrap` (its noise drawn from the seed ``(seed, b)``):
-    (Eq. 21 at its fitted plane, K (5,) of that plane's omega* or NaN)."""
+    (Eq. 21 at its fitted plane and K, that K (5,) in px: fx, fy, cx, cy, skew)."""
     from scipy.optimize import least_squares
 
     from sfmcal.errors import SfmcalError
@@ -235,11 +238,13 @@ def _replicate(shared: _Replicates, b: int) -> tuple[float, np.ndarray]:
     except (np.linalg.LinAlgError, SfmcalError):  # a singular adjustment: no replicate
         return float("nan"), np.full(5, np.nan)
     pairs = list(itertools.combinations(range(len(P)), 2))
-    held = None if shared.refit else shared.Kn
-    a = least_squares(lambda a: _residual_vector(cams, a, pairs, held), np.zeros(3), method="lm", max_nfev=200).x
-    if not shared.refit:
-        return float(rotation_residual(cams, a, shared.Kn, pairs)), np.full(5, np.nan)
-    Kb = upper_cholesky(omega_from_homographies(infinite_homographies(cams, a, pairs)))
+    if shared.refit:  # the stratified calibration's polish: the plane, K from its omega*
+        a = least_squares(lambda a: _residual_vector(cams, a, pairs), np.zeros(3), method="lm", max_nfev=200).x
+        Kb = upper_cholesky(omega_from_homographies(infinite_homographies(cams, a, pairs)))
+    else:  # the constrained calibration's fit (sfmcal.constrained): the plane and one focal length
+        x = least_squares(lambda x: constrained_residual(cams, pairs, x), np.r_[0.0, 0.0, 0.0, np.log(shared.Kn[0, 0])],
+                          method="lm", max_nfev=200).x
+        a, Kb = x[:3], np.diag([np.exp(x[3]), np.exp(x[3]), 1.0])
     residual = float(rotation_residual(cams, a, Kb, pairs))
     Kb = np.linalg.solve(T, Kb)
     Kb = Kb / Kb[2, 2]

@@ -363,3 +363,38 @@ def test_the_noise_bootstrap_predicts_the_projective_stages_residual_on_short_tr
         actual.append(_plane_fitted_residual(rec.cameras, size))
     ratio = np.mean(actual) / np.mean(boot)
     assert 0.5 < ratio < 2.0, (actual, boot)
+
+
+def test_the_noise_bootstrap_predicts_the_constrained_self_calibrations_spread(tmp_path):
+    """On a critical motion the self-calibration fits one focal length with the plane (the principal
+    point at the centre, sfmcal.constrained). The bootstrap now fits it as well, so the agreement
+    check weighs the gap between it and the final K by its spread (temple's first 7 views were
+    refused by a flat 5 % bound at 7.1 %, with a final K 0.35 % off), not by a stated bound.
+
+    A turntable of 8 views (300 points, 0.5 px Gaussian): the spread of the constrained focal length
+    over 8 noise draws through the projective and calibrate stages against the bootstrap's (16
+    replicates). Measured 0.81. The bound: the log of a ratio of sds from 7 and 15 dof has an sd of
+    about 0.32; 0.4 to 2.5 is about 2.9 sd either way."""
+    from types import SimpleNamespace
+
+    from sfmcal.constrained import ASSUMPTIONS, centred_calibration
+    from sfmcal.synthetic import turntable_scene
+
+    K = centred_calibration(700.0, (640, 480))
+    sc = turntable_scene(np.random.default_rng(3), 8, K, noise=0.0)
+    seen = np.all(np.isfinite(sc.tracks_clean), axis=-1)
+    truth = SimpleNamespace(K=K, R=sc.R, t=sc.t, points=sc.points)
+    _, boot_K = checks_mod.noise_bootstrap(truth, sc.tracks_clean, seen, 0.5, sc.image_size, refit=False)
+    assert np.all(np.isfinite(boot_K)) and np.all(boot_K[:, 0] == boot_K[:, 1])
+    np.testing.assert_allclose(boot_K[:, 2:4], [[319.5, 239.5]] * len(boot_K), atol=1e-9)
+    rng = np.random.default_rng(11)
+    fs = []
+    for d in range(8):
+        noisy = dataclasses.replace(sc, tracks=sc.tracks_clean + rng.normal(0.0, 0.5, sc.tracks_clean.shape))
+        ctx = fake_ctx(tmp_path / str(d), noisy, method="modulus-lm")
+        run_mod.projective_stage(ctx)
+        run_mod.calibrate_stage(ctx)
+        assert ctx.calibration.assumptions == list(ASSUMPTIONS)
+        fs.append(ctx.calibration.K[0, 0])
+    ratio = np.std(fs, ddof=1) / np.std(boot_K[:, 0], ddof=1)
+    assert 0.4 < ratio < 2.5, (fs, boot_K[:, 0])
