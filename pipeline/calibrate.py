@@ -38,8 +38,12 @@ def describe_projective(rec: ProjectiveReconstruction, xy: np.ndarray, names: li
     reg = np.asarray(rec.registered, bool)
     r = reprojection_residuals(np.nan_to_num(rec.cameras), np.nan_to_num(rec.points), xy)
     use = np.asarray(rec.inliers, bool) if rec.inliers is not None else np.all(np.isfinite(xy), axis=-1)
-    with np.errstate(invalid="ignore"):
-        per_view = np.sqrt(np.nanmean(np.where(use[..., None], r, np.nan) ** 2, axis=(1, 2)))
+    # the RMS over each view's inlier observations, NaN for a view with none (an unregistered one)
+    # without numpy's "Mean of empty slice" warning on the user's terminal
+    ok = use[..., None] & np.isfinite(r)
+    count = ok.sum(axis=(1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        per_view = np.sqrt((np.where(ok, r, 0.0) ** 2).sum(axis=(1, 2)) / np.where(count > 0, count, np.nan))
     order = [k for k in np.argsort(-np.nan_to_num(per_view, nan=-1.0)) if reg[k]][:worst]
     parts = [f"the projective stage placed {int(reg.sum())} of {len(reg)} views (RMS {rec.reprojection_rms:.2f} px"
              + (f", noise sigma {rec.sigma:.2f} px" if np.isfinite(rec.sigma) else "")

@@ -205,7 +205,10 @@ def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTI
                                  remedy="more_views")
     T = image_normalising_transform(image_size)
     cams = np.einsum("ij,njk->nik", T, np.where(registered[:, None, None], cameras, 0.0))
-    cams /= np.linalg.norm(cams, axis=(1, 2), keepdims=True)
+    norm = np.linalg.norm(cams, axis=(1, 2), keepdims=True)
+    # unregistered views stay NaN, without dividing their zero rows by a zero norm (numpy's
+    # RuntimeWarning reached the user's terminal on castle-P19's last 9 views, 7 placed)
+    cams = np.where(registered[:, None, None], cams / np.where(norm > 0, norm, 1.0), np.nan)
     all_pairs = list(itertools.combinations(idx.tolist(), 2))
     classes, pairs, manifolds = {}, [], []
     for i, j in all_pairs:

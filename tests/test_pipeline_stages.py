@@ -413,3 +413,29 @@ def test_a_turntable_run_is_calibrated_under_stated_assumptions(tmp_path):
     with pytest.raises(SfmcalError) as e:
         PipelineConfig(critical_motion="guess")
     assert exit_code(e.value) == 2
+
+
+def test_an_unregistered_view_gives_no_runtime_warning_in_the_calibrate_stage(staged):
+    """castle-P19's last 9 views (7 placed) printed numpy's "invalid value encountered in divide"
+    (sfmcal.calibrate._prepare normalising the unregistered views' NaN cameras) and "Mean of empty
+    slice" (pipeline.calibrate.describe_projective's per-view RMS) between the run's own lines. The
+    unregistered views stay NaN, the registered ones unit-norm, and the failure message is unchanged."""
+    import dataclasses
+    import warnings
+
+    from sfmcal.calibrate import _prepare
+
+    rec = staged.projective
+    cams = np.array(rec.cameras, float)
+    cams[2] = np.nan
+    inl = np.array(rec.inliers, bool)
+    inl[2] = False
+    one_out = dataclasses.replace(rec, cameras=cams, registered=np.arange(len(cams)) != 2, inliers=inl)
+    xy = staged.tracks.xy[:, rec.selected]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        problem = _prepare(cams, staged.images.size)
+        text = calibrate_stage.describe_projective(one_out, xy, [f"v{k}" for k in range(len(cams))])
+    assert np.isnan(problem.cameras[2]).all()
+    np.testing.assert_allclose(np.linalg.norm(np.delete(problem.cameras, 2, axis=0), axis=(1, 2)), 1.0, rtol=1e-12)
+    assert "placed 5 of 6 views" in text and "v2 (" not in text
