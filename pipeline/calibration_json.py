@@ -56,6 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import checks as checks_mod
 from pipeline.context import Context
 
 
@@ -107,7 +108,8 @@ def calibration_document(ctx: Context) -> dict:
         "rotation_axis_spread": cal.rotation_axis_spread,
         "warnings": ([cal.warning] if cal.warning is not None else [])
         + ([] if m.ba.converged else [(f"the metric bundle adjustment stopped after {m.ba.iterations} "
-                                       "iterations without converging")]),
+                                       "iterations without converging")])
+        + checks_mod.warnings_of(checks),
         "bundle_adjustment": {"converged": bool(m.ba.converged), "iterations": int(m.ba.iterations)},
         **verified,
         "motion_classes": dict(two_view.motion_classes) if two_view is not None else {},

@@ -82,7 +82,8 @@ from sfmcal.metric import OUTLIER_PX
 from sfmcal.metric import intrinsics_covariance as metric_intrinsics_covariance
 from sfmcal.motion import image_normalising_transform
 from sfmcal.tasks import map_tasks
-from sfmcal.stratified import GoodnessConfig, infinite_homographies, omega_from_homographies, rotation_residual
+from sfmcal.stratified import (GoodnessConfig, infinite_homographies, metric_cameras, omega_from_homographies,
+                               rotation_residual)
 
 #: two-sided 99.9 % quantile of a normal, in standard deviations
 Z999 = 3.2905
@@ -113,6 +114,8 @@ def _check(name: str, value, limit, passed: bool, what_to_do: str, **detail) -> 
 
 
 def _plain(v):
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
         return [_plain(x) for x in v]
     if isinstance(v, np.ndarray):
@@ -169,9 +172,38 @@ def _resectable(views: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.nda
         views = enough
 
 
+def view_intrinsics_spread(cams: np.ndarray, a: np.ndarray, K: np.ndarray, image_size) -> np.ndarray:
+    """How much the views' own intrinsics differ in the metric upgrade at plane ``a`` and ``K``
+    (seed §4.3, Eq. 5-7: :func:`sfmcal.stratified.metric_cameras`, each view's left 3x3 block
+    ``K_i R_i``, K_i its upper Cholesky factor of ``K_i R_i (K_i R_i)^T``). With one K for every
+    view and no noise, every K_i is K.
+
+    cams: (c, 3, 4) and K (3, 3) in the coordinates of ``image_normalising_transform(image_size)``;
+    a: (3,). Returns (3,): the views' standard deviations of the focal length (mean of fx and fy)
+    over its mean, of the aspect fx/fy, and of the principal point (RMS over x and y) as a
+    fraction of the image width."""
+    left = metric_cameras(cams, a, K)[:, :, :3]
+    Ki = upper_cholesky(left @ np.swapaxes(left, -1, -2))
+    Ki = Ki / Ki[:, 2:3, 2:3]
+    f = 0.5 * (Ki[:, 0, 0] + Ki[:, 1, 1])
+    pp = np.sqrt(np.mean(np.var(Ki[:, :2, 2], axis=0, ddof=1))) * max(image_size) / 2.0 / image_size[0]
+    return np.array([np.std(f, ddof=1) / np.mean(f), np.std(Ki[:, 0, 0] / Ki[:, 1, 1], ddof=1), pp])
+
+
+class Bootstrap(NamedTuple):
+    """The replicates of :func:`noise_bootstrap`: residual (B,) Eq. 21 at each replicate's fitted
+    plane and K; K (B, 5) that K in px (fx, fy, cx, cy, skew); spread (B, 3) its
+    :func:`view_intrinsics_spread`. NaN rows for replicates whose adjustment failed."""
+
+    residual: np.ndarray
+    K: np.ndarray
+    spread: np.ndarray
+
+
 def noise_bootstrap(ba, xy: np.ndarray, use: np.ndarray, sigma: float, image_size, *, replicates: int = BOOTSTRAP,
-                    refit: bool = True, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """The self-calibration's Eq. 21 residual and K under noise alone, by a parametric bootstrap.
+                    refit: bool = True, seed: int = 0) -> Bootstrap:
+    """The self-calibration's Eq. 21 residual, K and views' intrinsics spread under noise alone, by a
+    parametric bootstrap.
 
     The metric BA's cameras ``K [R_i | t_i]`` and points are taken as the truth (their rotations
     are exact: Eq. 21 is 0 there, with the plane at infinity at a = 0); their projections at the
@@ -188,8 +220,7 @@ def noise_bootstrap(ba, xy: np.ndarray, use: np.ndarray, sigma: float, image_siz
     principal point at the centre). Both are invariant to the replicate's projective frame (the
     H^inf of a pair depend on the plane only). Each replicate's noise is drawn from the seed
     ``(seed, b)``, so the replicates may run anywhere (:func:`sfmcal.tasks.map_tasks`).
-    Returns (residual (B,): Eq. 21 at each replicate's fitted plane and K; K (B, 5): fx, fy, cx, cy,
-    skew of that K in px; NaN for a replicate whose adjustment failed).
+    Returns a :class:`Bootstrap` of ``replicates`` rows.
     """
     X = np.asarray(ba.points, float)
     idx, ok = _resectable(posed(ba.R, ba.t), np.asarray(use, bool) & np.all(np.isfinite(X), axis=1)[None, :])
@@ -201,8 +232,9 @@ def noise_bootstrap(ba, xy: np.ndarray, use: np.ndarray, sigma: float, image_siz
     shared = _Replicates(P, Xh, ok[:, cols], tuple(image_size), Kn / Kn[2, 2], bool(refit), float(sigma), int(seed))
     # the replicates are independent: on the run's pool when there is one (the same draws either way)
     out = map_tasks(_replicate, range(replicates), shared=shared, stage="checks")
-    return np.array([r for r, _ in out], float).reshape(replicates), np.array([k for _, k in out], float).reshape(
-        replicates, 5)
+    return Bootstrap(np.array([r for r, _, _ in out], float).reshape(replicates),
+                     np.array([k for _, k, _ in out], float).reshape(replicates, 5),
+                     np.array([v for _, _, v in out], float).reshape(replicates, 3))
 
 
 class _Replicates(NamedTuple):
@@ -220,9 +252,10 @@ class _Replicates(NamedTuple):
     seed: int
 
 
-def _replicate(shared: _Replicates, b: int) -> tuple[float, np.ndarray]:
+def _replicate(shared: _Replicates, b: int) -> tuple[float, np.ndarray, np.ndarray]:
     """Replicate ``b`` of :func:`noise_bootstrap` (its noise drawn from the seed ``(seed, b)``):
-    (Eq. 21 at its fitted plane and K, that K (5,) in px: fx, fy, cx, cy, skew)."""
+    (Eq. 21 at its fitted plane and K, that K (5,) in px: fx, fy, cx, cy, skew, its views'
+    intrinsics spread (3,))."""
     from scipy.optimize import least_squares
 
     from sfmcal.errors import SfmcalError
@@ -236,7 +269,7 @@ def _replicate(shared: _Replicates, b: int) -> tuple[float, np.ndarray]:
     try:
         cams, T = _normalised(adjusted_near(P, Xh, xn), shared.image_size)
     except (np.linalg.LinAlgError, SfmcalError):  # a singular adjustment: no replicate
-        return float("nan"), np.full(5, np.nan)
+        return float("nan"), np.full(5, np.nan), np.full(3, np.nan)
     pairs = list(itertools.combinations(range(len(P)), 2))
     if shared.refit:  # the stratified calibration's polish: the plane, K from its omega*
         a = least_squares(lambda a: _residual_vector(cams, a, pairs), np.zeros(3), method="lm", max_nfev=200).x
@@ -246,33 +279,61 @@ def _replicate(shared: _Replicates, b: int) -> tuple[float, np.ndarray]:
                           method="lm", max_nfev=200).x
         a, Kb = x[:3], np.diag([np.exp(x[3]), np.exp(x[3]), 1.0])
     residual = float(rotation_residual(cams, a, Kb, pairs))
+    spread = view_intrinsics_spread(cams, a, Kb, shared.image_size)
     Kb = np.linalg.solve(T, Kb)
     Kb = Kb / Kb[2, 2]
-    return residual, np.array([Kb[0, 0], Kb[1, 1], Kb[0, 2], Kb[1, 2], Kb[0, 1]])
+    return residual, np.array([Kb[0, 0], Kb[1, 1], Kb[0, 2], Kb[1, 2], Kb[0, 1]]), spread
 
 
-def check_rotation_residual(projective, calibration, image_size, boot_residuals: np.ndarray) -> dict:
+def check_rotation_residual(projective, calibration, image_size, boot: Bootstrap) -> dict:
     """(a): the Eq. 21 residual at the chosen plane and K_self over its size under noise alone
-    (the bootstrap's mean, :func:`noise_bootstrap`)."""
+    (the bootstrap's mean, :func:`noise_bootstrap`). Beyond its limit it still passes when the
+    excess is the views' intrinsics differing a little between shots (focus breathing, image
+    stabilisation: :func:`between_shots`)."""
     reg = np.asarray(projective.registered, bool)
     pairs = list(itertools.combinations(np.flatnonzero(reg).tolist(), 2))
     cams, T = _normalised(np.asarray(projective.cameras, float), image_size)
     Kn = T @ np.asarray(calibration.K, float)
     Kn = Kn / Kn[2, 2]
-    measured = float(rotation_residual(cams, np.asarray(calibration.plane_at_infinity, float), Kn, pairs))
-    boot = np.asarray(boot_residuals, float)
-    boot = boot[np.isfinite(boot)]
-    expected = float(np.mean(boot)) if len(boot) else float("nan")
+    a = np.asarray(calibration.plane_at_infinity, float)
+    measured = float(rotation_residual(cams, a, Kn, pairs))
+    res = np.asarray(boot.residual, float)
+    res = res[np.isfinite(res)]
+    expected = float(np.mean(res)) if len(res) else float("nan")
     ratio = measured / expected if expected > 0 else float("nan")
     # the 99.9 % quantile of the noise-only residual over its mean (normal approximation), times the slack
-    limit = MODEL_SLACK * (1.0 + Z999 * float(np.std(boot, ddof=1)) / expected) if len(boot) > 1 else float("nan")
-    return _check("self_calibration_residual", ratio, limit,
-                  bool(ratio <= limit) if np.isfinite(ratio) and np.isfinite(limit) else True,
+    limit = MODEL_SLACK * (1.0 + Z999 * float(np.std(res, ddof=1)) / expected) if len(res) > 1 else float("nan")
+    within = bool(ratio <= limit) if np.isfinite(ratio) and np.isfinite(limit) else True
+    shots = between_shots(view_intrinsics_spread(cams[reg], a, Kn, image_size), boot.spread)
+    passed = within or shots["within_targets"]
+    return _check("self_calibration_residual", ratio, limit, passed,
                   "the self-calibration's rotations are inconsistent beyond the noise: the plane at infinity or K is "
                   "wrong; check the images come from one camera with fixed zoom and little distortion (try --radial), "
                   "and add views with varied rotations", residual=measured, expected_from_noise=expected,
-                  bootstrap_spread=float(np.std(boot)) if len(boot) else None, pairs=len(pairs),
-                  sigma_px=float(projective.sigma))
+                  bootstrap_spread=float(np.std(res)) if len(res) else None, pairs=len(pairs),
+                  sigma_px=float(projective.sigma),
+                  passed_as="noise" if within else ("intrinsics varying between shots" if passed else None),
+                  between_shots=shots)
+
+
+def between_shots(measured: np.ndarray, boot_spread: np.ndarray) -> dict:
+    """How much the views' own intrinsics differ beyond what the noise makes them differ:
+    ``sqrt(max(0, s^2 - E[s_noise^2]))`` for each of :func:`view_intrinsics_spread`'s standard
+    deviations, the noise's from the bootstrap's replicates. Within the targets when the 99.9 %
+    half-interval of a shot around the mean (``Z999`` of them) is below the accuracy targets of
+    ``PRECISE_FOCAL``, ``PRECISE_ASPECT`` and ``PRECISE_PP_FRACTION``: then the one K written
+    (their mean) describes every shot to the accuracy a run promises, whatever makes them differ.
+    measured: (3,); boot_spread: (B, 3). Returns a JSON-ready dict."""
+    b = np.asarray(boot_spread, float)
+    b = b[np.all(np.isfinite(b), axis=1)]
+    noise = np.sqrt(np.mean(b**2, axis=0)) if len(b) else np.full(3, np.nan)
+    excess = np.sqrt(np.maximum(np.asarray(measured, float) ** 2 - noise**2, 0.0))
+    targets = np.array([PRECISE_FOCAL, PRECISE_ASPECT, PRECISE_PP_FRACTION]) / Z999
+    ok = bool(len(b) > 1 and np.all(np.isfinite(excess)) and np.all(excess <= targets))
+    names = ("focal_relative", "aspect", "principal_point_width_fraction")
+    return {"measured_sd": dict(zip(names, np.asarray(measured, float).tolist())),
+            "noise_sd": dict(zip(names, noise.tolist())), "excess_sd": dict(zip(names, excess.tolist())),
+            "limit_sd": dict(zip(names, targets.tolist())), "within_targets": ok}
 
 
 # ---------------------------------------------------------------------- (b) observations kept
@@ -450,9 +511,9 @@ def run_checks(ctx: Context) -> list[dict]:
     use = np.zeros(np.asarray(ba.inliers).shape, bool)
     cols = np.arange(use.shape[1]) if sel is None else np.asarray(sel)
     use[:, cols] = np.asarray(proj.inliers, bool)
-    boot_res, boot_K = noise_bootstrap(ba, xy, use, sigma, size_w, refit=not constrained,
-                                       seed=int(cfg.seed))
-    checks = [check_rotation_residual(proj, cal, size_w, boot_res),
+    boot = noise_bootstrap(ba, xy, use, sigma, size_w, refit=not constrained, seed=int(cfg.seed))
+    boot_K = boot.K
+    checks = [check_rotation_residual(proj, cal, size_w, boot),
               check_observations_kept(proj, ba, sel, sigma),
               check_converged(ba)]
     try:
@@ -473,6 +534,21 @@ def run_checks(ctx: Context) -> list[dict]:
     checks.append(check_agreement(K_self, cov_self, K, cov, inflate=ratio if ratio is not None else 1.0,
                                   replicates=int(good.sum())))
     return checks
+
+
+def warnings_of(checks: list[dict] | None) -> list[str]:
+    """What a passed check tells the user: the intrinsics differing between shots (a residual check
+    passed by :func:`between_shots`). checks: :func:`run_checks`'s list, or None."""
+    out = []
+    for c in checks or []:
+        if c["name"] == "self_calibration_residual" and (c.get("detail") or {}).get("passed_as") == \
+                "intrinsics varying between shots":
+            e = c["detail"]["between_shots"]["excess_sd"]
+            out.append(f"the views' intrinsics differ between shots beyond the noise (focal length sd "
+                       f"{100 * e['focal_relative']:.2f} %, principal point sd "
+                       f"{100 * e['principal_point_width_fraction']:.2f} % of the width: focus breathing, image "
+                       "stabilisation or zoom); K is their mean, and within the accuracy targets of every shot")
+    return out
 
 
 def failed(checks: list[dict]) -> list[dict]:

@@ -198,6 +198,8 @@ def verify_result(ctx: Context) -> None:
     for c in found:
         log.debug(f"check {c['name']}: value {c['value']}, limit {c['limit']}, "
                   + ("passed" if c["passed"] else "FAILED"))
+    for w in checks.warnings_of(found):
+        log.warning(w)
     if not bad:
         log.info(f"checks: all {len(found)} passed")
         return

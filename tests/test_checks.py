@@ -270,8 +270,8 @@ def test_the_noise_bootstrap_leaves_out_a_view_with_a_rotation_but_no_translatio
     t[1] = np.nan
     R[1] = np.nan
     kw = dict(sigma=0.5, image_size=good.images.size, replicates=4, refit=False)
-    t_only, _ = checks_mod.noise_bootstrap(dataclasses.replace(ba, t=t), xy, use, **kw)
-    neither, _ = checks_mod.noise_bootstrap(dataclasses.replace(ba, t=t, R=R), xy, use, **kw)
+    t_only = checks_mod.noise_bootstrap(dataclasses.replace(ba, t=t), xy, use, **kw).residual
+    neither = checks_mod.noise_bootstrap(dataclasses.replace(ba, t=t, R=R), xy, use, **kw).residual
     assert np.all(np.isfinite(t_only))
     np.testing.assert_array_equal(t_only, neither)
 
@@ -289,8 +289,8 @@ def test_the_noise_bootstrap_leaves_out_a_view_too_weak_to_resect(good):
     R, t = ba.R.copy(), ba.t.copy()
     R[1], t[1] = np.nan, np.nan
     kw = dict(sigma=0.5, image_size=good.images.size, replicates=4, refit=False)
-    weak, _ = checks_mod.noise_bootstrap(ba, xy, use, **kw)
-    without, _ = checks_mod.noise_bootstrap(dataclasses.replace(ba, R=R, t=t), xy, use, **kw)
+    weak = checks_mod.noise_bootstrap(ba, xy, use, **kw).residual
+    without = checks_mod.noise_bootstrap(dataclasses.replace(ba, R=R, t=t), xy, use, **kw).residual
     assert np.all(np.isfinite(weak))
     np.testing.assert_array_equal(weak, without)
 
@@ -355,7 +355,7 @@ def test_the_noise_bootstrap_predicts_the_projective_stages_residual_on_short_tr
         seen[start:start + length, j] = True
     clean = np.where(seen[..., None], sc.tracks_clean, np.nan)
     truth = SimpleNamespace(K=K, R=sc.R, t=sc.t, points=sc.points)
-    boot, _ = checks_mod.noise_bootstrap(truth, clean, seen, sigma, size)
+    boot = checks_mod.noise_bootstrap(truth, clean, seen, sigma, size).residual
     actual = []
     for d in range(5):
         rec, _ = reconstruct(clean + rng.normal(0.0, sigma, clean.shape), np.random.default_rng(d), size)
@@ -384,7 +384,7 @@ def test_the_noise_bootstrap_predicts_the_constrained_self_calibrations_spread(t
     sc = turntable_scene(np.random.default_rng(3), 8, K, noise=0.0)
     seen = np.all(np.isfinite(sc.tracks_clean), axis=-1)
     truth = SimpleNamespace(K=K, R=sc.R, t=sc.t, points=sc.points)
-    _, boot_K = checks_mod.noise_bootstrap(truth, sc.tracks_clean, seen, 0.5, sc.image_size, refit=False)
+    boot_K = checks_mod.noise_bootstrap(truth, sc.tracks_clean, seen, 0.5, sc.image_size, refit=False).K
     assert np.all(np.isfinite(boot_K)) and np.all(boot_K[:, 0] == boot_K[:, 1])
     np.testing.assert_allclose(boot_K[:, 2:4], [[319.5, 239.5]] * len(boot_K), atol=1e-9)
     rng = np.random.default_rng(11)
@@ -398,3 +398,38 @@ def test_the_noise_bootstrap_predicts_the_constrained_self_calibrations_spread(t
         fs.append(ctx.calibration.K[0, 0])
     ratio = np.std(fs, ddof=1) / np.std(boot_K[:, 0], ddof=1)
     assert 0.4 < ratio < 2.5, (fs, boot_K[:, 0])
+
+
+def _bootstrap_with(boot, residual_scale: float):
+    """``boot`` with its residuals scaled (the noise-only size made smaller than the measured)."""
+    return checks_mod.Bootstrap(boot.residual * residual_scale, boot.K, boot.spread)
+
+
+def test_the_residual_check_passes_intrinsics_that_differ_between_shots_within_the_targets(good):
+    """Focus breathing and image stabilisation move a consumer camera's K a little between shots
+    (the consumer stand-ins' sets 11-12: f by 0.3 %, the principal point by about 3 px). The Eq. 21
+    residual then exceeds the noise's, and the check refused a K 0.3 % off. Beyond its limit it now
+    passes when the views' own intrinsics in the upgrade differ by no more than the noise makes
+    them (their excess standard deviations within the accuracy targets over Z999), and says so in
+    calibration.json's warnings. A self-calibration 3 % off, plane kept, makes them differ by
+    about 2 % and still fails: so does the residual beyond its limit with no bootstrap spread."""
+    m = good.metric
+    size = tuple(good.images.size)
+    use = np.zeros(np.asarray(m.ba.inliers).shape, bool)
+    use[:, m.projective.selected] = m.projective.inliers
+    boot = checks_mod.noise_bootstrap(m.ba, good.tracks.xy, use, float(m.projective.sigma), size)
+    as_run = checks_mod.check_rotation_residual(m.projective, m.calibration, size, boot)
+    assert as_run["passed"] and as_run["detail"]["passed_as"] == "noise"
+    small = _bootstrap_with(boot, as_run["value"] / (4 * as_run["limit"]))  # measured = 4 x the limit
+    shots = checks_mod.check_rotation_residual(m.projective, m.calibration, size, small)
+    assert shots["value"] > shots["limit"]
+    assert shots["passed"] and shots["detail"]["passed_as"] == "intrinsics varying between shots"
+    assert checks_mod.warnings_of([shots]) and not checks_mod.warnings_of([as_run])
+    wrong = copy.copy(m.calibration)
+    wrong.K = m.calibration.K.copy()
+    wrong.K[:2, :2] *= 1.03
+    bad = checks_mod.check_rotation_residual(m.projective, wrong, size, small)
+    excess = bad["detail"]["between_shots"]["excess_sd"]
+    assert not bad["passed"] and excess["focal_relative"] > checks_mod.PRECISE_FOCAL / checks_mod.Z999
+    none = checks_mod.Bootstrap(small.residual, small.K, np.full_like(small.spread, np.nan))
+    assert not checks_mod.check_rotation_residual(m.projective, m.calibration, size, none)["passed"]

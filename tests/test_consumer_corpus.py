@@ -149,3 +149,24 @@ def test_jitter_sets_move_K_from_shot_to_shot_about_the_nominal_one(specs):
         rel_f = Ks[:, 0, 0] / s.K[0, 0] - 1
         dpp = (Ks[:, :2, 2] - s.K[:2, 2]) / s.image_size[0]
         assert 0 < np.abs(rel_f).max() < 5 * cc.JITTER_F and 0 < np.abs(dpp).max() < 5 * cc.JITTER_PP
+
+
+@pytest.mark.slow
+def test_a_set_whose_K_moves_between_shots_is_calibrated_and_says_so(tmp_path):
+    """Set 11 (8 views, f moved by focus breathing and the principal point by image stabilisation
+    from shot to shot: ground_truth.json's per-shot K) was refused (exit 7, self_calibration_residual
+    5.1 against 4.0) with a K 0.34 % off. Now it is calibrated, its residual check passed as the
+    intrinsics varying between shots, with a warning; the estimated between-shot spread of f is of the
+    size of the shots' own (truth 0.31 %, measured 0.21 %: within a factor 2.5 either way, the sd of
+    8 views' focal lengths having about 25 % relative error)."""
+    rows = cc.run_consumer_corpus(tmp_path, only=[11])
+    row = rows[0]
+    assert row["verdict"] == "calibrated" and row["focal_error_percent"] < 1.0, row
+    doc = json.loads((tmp_path / "set_11" / "out" / "calibration.json").read_text())
+    res = next(c for c in doc["checks"] if c["name"] == "self_calibration_residual")
+    assert res["value"] > res["limit"] and res["detail"]["passed_as"] == "intrinsics varying between shots"
+    assert any("differ between shots" in w for w in doc["warnings"])
+    shots = np.array(json.loads((tmp_path / "set_11" / "ground_truth.json").read_text())["spec"]["per_shot_K"])
+    true_sd = np.std(shots[:, 0, 0], ddof=1) / np.mean(shots[:, 0, 0])
+    ratio = res["detail"]["between_shots"]["excess_sd"]["focal_relative"] / true_sd
+    assert 0.4 < ratio < 2.5, ratio
