@@ -15,16 +15,21 @@ shared datasets:
     the number of pairs, the noise and the lens. So the Eq. 21 residual is recomputed at the chosen
     plane at infinity and K_self over every pair of registered views, and divided by its size
     under noise alone, measured by a parametric bootstrap (:func:`noise_bootstrap`): the metric
-    BA's cameras and points (exact rotations: Eq. 21 is 0 there) observed at the same
-    observations with Gaussian noise of the measured sigma, points triangulated and cameras
-    resected again from the noisy data, Eq. 21 evaluated at the true plane and K; ``BOOTSTRAP =
+    BA's cameras and points (exact rotations: Eq. 21 is 0 there) observed at the projective
+    stage's observations with Gaussian noise of the measured sigma, adjusted projectively from
+    there (:func:`sfmcal.projective.adjusted_near`, the points with the cameras: a DLT resection
+    from points triangulated by the true cameras was 6-20 times too optimistic on short tracks),
+    Eq. 21 taken at each replicate's plane fitted as the self-calibration fits it; ``BOOTSTRAP =
     16`` replicates. The value is measured / bootstrap mean; the limit ``MODEL_SLACK = 3`` times
     the bootstrap's own 99.9 % quantile over its mean (``1 + 3.29 sd / mean``, normal
     approximation). The slack covers what the bootstrap leaves out (non-Gaussian tails of real
-    keypoints, a near-critical motion's systematic part: castle-P19 sits at 2.2). A plane at
-    infinity or a K that is wrong leaves a residual that does not shrink with the noise. (A
-    first-order model, ``d_i = sigma / (rho_i sqrt(N_i))`` per camera block, was tried first: it
-    predicted 0.020 on fountain-P11 where the residual is 0.133 and the bootstrap 0.134.)
+    keypoints, a sigma that is estimated). A plane at infinity or a K that is wrong leaves a
+    residual that does not shrink with the noise. Beyond the limit the check still passes when
+    the views' own intrinsics in the upgrade differ beyond the noise's by less than the accuracy
+    targets over Z999 (:func:`between_shots`: a K that moves a little between shots, whose mean
+    is then right for every shot), with a warning (:func:`warnings_of`). (A first-order model,
+    ``d_i = sigma / (rho_i sqrt(N_i))`` per camera block, was tried first: it predicted 0.020 on
+    fountain-P11 where the residual is 0.133 and the bootstrap 0.134.)
 ``observations_kept``
     The share of the projective stage's inlier observations (its selected tracks) that the metric
     reconstruction keeps as inliers. Both reject beyond a chi-square bound at the noise: the
