@@ -433,3 +433,33 @@ def test_the_residual_check_passes_intrinsics_that_differ_between_shots_within_t
     assert not bad["passed"] and excess["focal_relative"] > checks_mod.PRECISE_FOCAL / checks_mod.Z999
     none = checks_mod.Bootstrap(small.residual, small.K, np.full_like(small.spread, np.nan))
     assert not checks_mod.check_rotation_residual(m.projective, m.calibration, size, none)["passed"]
+
+
+def test_view_intrinsics_spread_reads_each_views_K_without_its_references_crosstalk():
+    """Noiseless metric cameras K_i [R_i | t_i] (plane at infinity a = 0, K their mean): with one K
+    every view's K_i is K (spreads 0 to rounding); with the focal length alone moved between views
+    (sd 0.7 %), the focal spread is the views' own and the aspect's and principal point's stay under
+    a tenth of it (measured 0.02 and 0.06: the least spread reference's own focal length still
+    differs from the mean a little). Anchored on view 0 instead, a view's own focal length showed
+    as a principal-point spread of up to 0.7 times the focal one (a synthetic 10-view scene)."""
+    from sfmcal.linalg import rotation_about_axis
+    from sfmcal.motion import image_normalising_transform
+
+    rng = np.random.default_rng(4)
+    size, n = (1000, 800), 10
+    K = np.array([[1000.0, 0.0, 500.0], [0.0, 1000.0, 400.0], [0.0, 0.0, 1.0]])
+    R = np.stack([rotation_about_axis(rng.normal(size=3), rng.uniform(0.2, 0.6)) for _ in range(n)])
+    t = rng.normal(size=(n, 3))
+    T = image_normalising_transform(size)
+
+    def spread(Ks):
+        cams = np.einsum("ij,njk->nik", T, Ks @ np.concatenate([R, t[:, :, None]], axis=2))
+        Kn = T @ np.mean(Ks, axis=0)
+        return checks_mod.view_intrinsics_spread(cams, np.zeros(3), Kn / Kn[2, 2], size)
+
+    np.testing.assert_allclose(spread(np.repeat(K[None], n, axis=0)), 0.0, atol=1e-9)
+    Ks = np.repeat(K[None], n, axis=0)
+    Ks[:, :2, :2] *= (1.0 + 0.007 * rng.normal(size=n))[:, None, None]
+    f_sd, aspect_sd, pp_sd = spread(Ks)
+    true_sd = np.std(Ks[:, 0, 0], ddof=1) / np.mean(Ks[:, 0, 0])
+    assert abs(f_sd / true_sd - 1) < 0.3 and aspect_sd < 0.1 * true_sd and pp_sd < 0.1 * true_sd, (f_sd, true_sd, pp_sd)
