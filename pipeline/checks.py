@@ -548,11 +548,81 @@ def run_checks(ctx: Context) -> list[dict]:
     K_self = np.asarray(m.reconstruction.K_self_calibration, float)
     cov = _to_original_cov(cov_w, scale)
     cov_self = _to_original_cov(cov_self_w, scale)
+    shots = checks[0]["detail"]
+    if shots["passed_as"] == "intrinsics varying between shots":
+        rms = between_shots_K_error(ba, shots["between_shots"]["excess_sd"], sigma, size_w[0],
+                                    square_pixels=m.square_pixels, fix_principal_point=constrained, seed=int(cfg.seed))
+        shots["between_shots"]["K_error_rms_px"] = {k: _plain(v / s) for k, v, s in
+                                                    zip(("fx", "fy", "cx", "cy"), rms, (scale[0], scale[1]) * 2)}
     checks += check_plausible(K, cov, size_o, assumptions, refine_skew, square_pixels=m.square_pixels)
     ratio = checks[0]["value"]
     checks.append(check_agreement(K_self, cov_self, K, cov, inflate=ratio if ratio is not None else 1.0,
                                   replicates=int(good.sum())))
     return checks
+
+
+#: replicates of :func:`between_shots_K_error` (only run when the intrinsics differ between shots)
+SHOT_REPLICATES = 16
+
+
+class _Shots(NamedTuple):
+    """What every replicate of :func:`between_shots_K_error` shares: the final adjustment ``ba``,
+    its observations ``seen`` (n, m), the per-shot standard deviations (focal length relative,
+    principal point px), the noise sigma px, the pixel model and the seed."""
+
+    ba: object
+    seen: np.ndarray
+    f_sd: float
+    pp_sd: float
+    sigma: float
+    square_pixels: bool
+    fix_principal_point: bool
+    seed: int
+
+
+def _shot_replicate(shared: _Shots, b: int) -> np.ndarray:
+    """Replicate ``b`` of :func:`between_shots_K_error`: (fx, fy, cx, cy) of the adjustment minus the truth's."""
+    from sfmcal.bundle import LAM0_NEAR, bundle_adjust
+
+    ba, seen = shared.ba, shared.seen
+    rng = np.random.default_rng([shared.seed, b])
+    n = len(ba.R)
+    Ki = np.repeat(np.asarray(ba.K, float)[None], n, axis=0)
+    df = 1.0 + shared.f_sd * rng.normal(size=n)
+    Ki[:, 0, 0] *= df
+    Ki[:, 1, 1] *= df
+    Ki[:, :2, 2] += shared.pp_sd * rng.normal(size=(n, 2))
+    X = np.asarray(ba.points, float)
+    Xh = np.concatenate([np.nan_to_num(X), np.ones((len(X), 1))], axis=1)
+    R, t = np.nan_to_num(ba.R), np.nan_to_num(ba.t)
+    u = np.einsum("nij,njk,mk->nmi", Ki, np.concatenate([R, t[:, :, None]], axis=2), Xh)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.where(seen[..., None], u[..., :2] / u[..., 2:] + rng.normal(0.0, shared.sigma, u[..., :2].shape), np.nan)
+    fit = bundle_adjust(ba.K, ba.R, ba.t, np.where(seen.any(axis=0)[:, None], X, np.nan), x,
+                        square_pixels=shared.square_pixels, fix_principal_point=shared.fix_principal_point,
+                        lam0=LAM0_NEAR, max_nfev=50)
+    d = np.asarray(fit.K, float) - np.asarray(ba.K, float)
+    return np.array([d[0, 0], d[1, 1], d[0, 2], d[1, 2]])
+
+
+def between_shots_K_error(ba, excess: dict, sigma: float, image_width: float, *, square_pixels: bool,
+                          fix_principal_point: bool, seed: int = 0, replicates: int = SHOT_REPLICATES) -> np.ndarray:
+    """How far the one K of the final adjustment falls from the shots' mean when the shots' own K
+    differ by the measured excess spreads (:func:`between_shots`): a parametric bootstrap. The
+    final adjustment's poses and points are the truth; each replicate draws every view's focal
+    length and principal point about ``ba.K`` with those standard deviations, projects the points
+    at the adjustment's inlier observations with Gaussian noise ``sigma`` px, and adjusts one
+    shared K from the truth (the run's pixel model; pinhole: the lens is left out). The shared K
+    does not simply average the shots: the poses absorb them unevenly (the consumer stand-ins' set
+    11, 8 views on an arc: principal point 7.8 px off with K_std's sigma 0.44 px, simulated here
+    as 5.5 px RMS). Returns (4,) the RMS error of fx, fy, cx, cy (working px)."""
+    X = np.asarray(ba.points, float)
+    seen = (np.asarray(ba.inliers, bool) & np.all(np.isfinite(X), axis=1)[None, :] & posed(ba.R, ba.t)[:, None])
+    shared = _Shots(ba, seen, float(excess["focal_relative"]),
+                    float(excess["principal_point_width_fraction"]) * float(image_width), float(sigma),
+                    bool(square_pixels), bool(fix_principal_point), int(seed))
+    d = np.array(map_tasks(_shot_replicate, range(replicates), shared=shared, stage="checks"), float)
+    return np.sqrt(np.mean(d**2, axis=0))
 
 
 def warnings_of(checks: list[dict] | None) -> list[str]:
@@ -563,11 +633,28 @@ def warnings_of(checks: list[dict] | None) -> list[str]:
         if c["name"] == "self_calibration_residual" and (c.get("detail") or {}).get("passed_as") == \
                 "intrinsics varying between shots":
             e = c["detail"]["between_shots"]["excess_sd"]
+            k = c["detail"]["between_shots"].get("K_error_rms_px") or {}
+            cost = (f"; that makes K uncertain by about fx {k['fx']:.1f}, cx {k['cx']:.1f}, cy {k['cy']:.1f} px "
+                    "(simulated; K_std.between_shots), beyond K_std's noise-only sigmas") if k else ""
             out.append(f"the views' intrinsics differ between shots beyond the noise (focal length sd "
                        f"{100 * e['focal_relative']:.2f} %, principal point sd "
                        f"{100 * e['principal_point_width_fraction']:.2f} % of the width: focus breathing, image "
-                       "stabilisation or zoom); K is their mean, and within the accuracy targets of every shot")
+                       "stabilisation or zoom); K is one K for all of them" + cost)
     return out
+
+
+def k_std_between_shots(checks: list[dict] | None) -> dict:
+    """calibration.json's ``K_std`` addition when the intrinsics differ between shots: ``{"between_shots":
+    {fx, fy, cx, cy (RMS px, original), note}}`` from the residual check's simulation
+    (:func:`between_shots_K_error`), else {}."""
+    for c in checks or []:
+        k = ((c.get("detail") or {}).get("between_shots") or {}).get("K_error_rms_px") \
+            if c["name"] == "self_calibration_residual" else None
+        if k:
+            return {"between_shots": {**k, "note": "RMS error of K (original px) that the measured variation of "
+                                      "the intrinsics between shots causes, simulated (docs/CHECKS.md (a)); "
+                                      "not in the sigmas above, which are the noise's alone: add in quadrature"}}
+    return {}
 
 
 def failed(checks: list[dict]) -> list[dict]:

@@ -294,6 +294,8 @@ def _run_stages(ctx: Context) -> None:
                 ctx.out.commit()  # diagnosis.json is this run's complete result
                 raise
             ctx.k_std = k_std_document(ctx.metric, ctx.tracks, ctx.images, ctx.config.refine_skew)
+            if ctx.k_std is not None:
+                ctx.k_std.update(checks.k_std_between_shots(ctx.checks))
             # calibration.json as soon as the calibration exists, rewritten after the export with its
             # seconds (both into the staging folder: it appears with the other products)
             write_calibration_json(ctx)

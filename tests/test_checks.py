@@ -463,3 +463,25 @@ def test_view_intrinsics_spread_reads_each_views_K_without_its_references_crosst
     f_sd, aspect_sd, pp_sd = spread(Ks)
     true_sd = np.std(Ks[:, 0, 0], ddof=1) / np.mean(Ks[:, 0, 0])
     assert abs(f_sd / true_sd - 1) < 0.3 and aspect_sd < 0.1 * true_sd and pp_sd < 0.1 * true_sd, (f_sd, true_sd, pp_sd)
+
+
+def test_the_between_shots_simulation_is_the_noise_without_variation_and_grows_with_it(good):
+    """between_shots_K_error adjusts one K to shots whose own K differ by the given spreads. With no
+    spread its RMS error is the noise's: within a factor 2 of K_std's sigma (16 replicates: the
+    RMS has a relative sd of about 18 %). With the focal length moved 1 % and the principal point
+    0.5 % of the width between shots, fx's error grows beyond the noise's by more than the shots'
+    own sd over sqrt(views) (their mean is all a shared K could recover)."""
+    m = good.metric
+    ba = m.ba
+    w = good.images.size[0]
+    kw = dict(square_pixels=m.square_pixels, fix_principal_point=False)
+    none = checks_mod.between_shots_K_error(ba, {"focal_relative": 0.0, "principal_point_width_fraction": 0.0},
+                                            0.5, w, **kw)
+    sd = np.sqrt(np.diag(checks_mod.intrinsics_covariance(ba, good.tracks.xy, square_pixels=m.square_pixels)))[:4]
+    ratio = none / sd
+    assert np.all((0.5 < ratio) & (ratio < 2.0)), (none, sd)
+    moved = checks_mod.between_shots_K_error(ba, {"focal_relative": 0.01, "principal_point_width_fraction": 0.005},
+                                             0.5, w, **kw)
+    n = int(np.sum(np.all(np.isfinite(ba.t), axis=1)))
+    assert moved[0] > np.hypot(none[0], 0.01 * ba.K[0, 0] / np.sqrt(n)), (moved, none)
+    assert np.all(moved[2:] > none[2:])

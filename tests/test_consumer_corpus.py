@@ -158,7 +158,8 @@ def test_a_set_whose_K_moves_between_shots_is_calibrated_and_says_so(tmp_path):
     5.1 against 4.0) with a K 0.34 % off. Now it is calibrated, its residual check passed as the
     intrinsics varying between shots, with a warning; the estimated between-shot spread of f is of the
     size of the shots' own (truth 0.31 %, measured 0.21 %: within a factor 2.5 either way, the sd of
-    8 views' focal lengths having about 25 % relative error)."""
+    8 views' focal lengths having about 25 % relative error). K_std carries the shared K's error under
+    that variation (simulated): the K's true error is within its 99.9 % interval."""
     rows = cc.run_consumer_corpus(tmp_path, only=[11])
     row = rows[0]
     assert row["verdict"] == "calibrated" and row["focal_error_percent"] < 1.0, row
@@ -170,3 +171,9 @@ def test_a_set_whose_K_moves_between_shots_is_calibrated_and_says_so(tmp_path):
     true_sd = np.std(shots[:, 0, 0], ddof=1) / np.mean(shots[:, 0, 0])
     ratio = res["detail"]["between_shots"]["excess_sd"]["focal_relative"] / true_sd
     assert 0.4 < ratio < 2.5, ratio
+    # K_std's noise-only sigmas (0.44 px in cx) miss the shared K's error under the variation (cx 7.8 px
+    # off); with the simulated between-shot part added the error is within the 99.9 % interval
+    K, K_true, std = np.array(doc["K"]), np.array(row["K_true"]), doc["K_std"]
+    for name, (i, j) in {"fx": (0, 0), "cx": (0, 2), "cy": (1, 2)}.items():
+        total = np.hypot(std[name], std["between_shots"][name])
+        assert abs(K[i, j] - K_true[i, j]) < 3.29 * total, (name, K[i, j], K_true[i, j], std[name], total)
