@@ -37,6 +37,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
+from pipeline import checks as checks_mod
 from pipeline.context import Context
 from pipeline.writers import Opener, atomic_open, camera_frusta
 from pipeline.log import get_logger
@@ -547,7 +548,8 @@ def render_report(rec: MetricReconstruction, calibration: CalibrationResult, tim
     w, h = rec.image_size
     meta = (f"{int(rec.registered.sum())} of {rec.n_images} images registered, {rec.n_points} points, "
             f"{w}×{h} px; written {stamp}")
-    banner = "".join(f'<p class="warn"><b>Warning:</b> {_esc(w)}</p>' for w in [calibration.warning] if w)
+    warnings = [calibration.warning] + checks_mod.warnings_of(checks)
+    banner = "".join(f'<p class="warn"><b>Warning:</b> {_esc(w)}</p>' for w in warnings if w)
     if calibration.assumptions:
         banner += ('<p class="warn"><b>Assumed, not calibrated:</b> '
                    f'{_esc(", ".join(calibration.assumptions))}.</p>')

@@ -433,6 +433,10 @@ def test_the_residual_check_passes_intrinsics_that_differ_between_shots_within_t
     assert not bad["passed"] and excess["focal_relative"] > checks_mod.PRECISE_FOCAL / checks_mod.Z999
     none = checks_mod.Bootstrap(small.residual, small.K, np.full_like(small.spread, np.nan))
     assert not checks_mod.check_rotation_residual(m.projective, m.calibration, size, none)["passed"]
+    # the report's banner says so too, as calibration.json's warnings do
+    page = render_report(m.reconstruction, good.calibration, checks=[shots])
+    assert "differ between shots" in page and "differ between shots" not in render_report(
+        m.reconstruction, good.calibration, checks=[as_run])
 
 
 def test_view_intrinsics_spread_reads_each_views_K_without_its_references_crosstalk():
