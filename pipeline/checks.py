@@ -552,8 +552,9 @@ def run_checks(ctx: Context) -> list[dict]:
     if shots["passed_as"] == "intrinsics varying between shots":
         rms = between_shots_K_error(ba, shots["between_shots"]["excess_sd"], sigma, size_w[0],
                                     square_pixels=m.square_pixels, fix_principal_point=constrained, seed=int(cfg.seed))
-        shots["between_shots"]["K_error_rms_px"] = {k: _plain(v / s) for k, v, s in
-                                                    zip(("fx", "fy", "cx", "cy"), rms, (scale[0], scale[1]) * 2)}
+        shots["between_shots"]["K_error_rms_px"] = ({k: _plain(v / s) for k, v, s in
+                                                     zip(("fx", "fy", "cx", "cy"), rms, (scale[0], scale[1]) * 2)}
+                                                    if np.all(np.isfinite(rms)) else None)
     checks += check_plausible(K, cov, size_o, assumptions, refine_skew, square_pixels=m.square_pixels)
     ratio = checks[0]["value"]
     checks.append(check_agreement(K_self, cov_self, K, cov, inflate=ratio if ratio is not None else 1.0,
@@ -583,6 +584,7 @@ class _Shots(NamedTuple):
 def _shot_replicate(shared: _Shots, b: int) -> np.ndarray:
     """Replicate ``b`` of :func:`between_shots_K_error`: (fx, fy, cx, cy) of the adjustment minus the truth's."""
     from sfmcal.bundle import LAM0_NEAR, bundle_adjust
+    from sfmcal.errors import SfmcalError
 
     ba, seen = shared.ba, shared.seen
     rng = np.random.default_rng([shared.seed, b])
@@ -598,9 +600,12 @@ def _shot_replicate(shared: _Shots, b: int) -> np.ndarray:
     u = np.einsum("nij,njk,mk->nmi", Ki, np.concatenate([R, t[:, :, None]], axis=2), Xh)
     with np.errstate(divide="ignore", invalid="ignore"):
         x = np.where(seen[..., None], u[..., :2] / u[..., 2:] + rng.normal(0.0, shared.sigma, u[..., :2].shape), np.nan)
-    fit = bundle_adjust(ba.K, ba.R, ba.t, np.where(seen.any(axis=0)[:, None], X, np.nan), x,
-                        square_pixels=shared.square_pixels, fix_principal_point=shared.fix_principal_point,
-                        lam0=LAM0_NEAR, max_nfev=50)
+    try:
+        fit = bundle_adjust(ba.K, ba.R, ba.t, np.where(seen.any(axis=0)[:, None], X, np.nan), x,
+                            square_pixels=shared.square_pixels, fix_principal_point=shared.fix_principal_point,
+                            lam0=LAM0_NEAR, max_nfev=50)
+    except (np.linalg.LinAlgError, ValueError, SfmcalError):  # a singular adjustment: no replicate
+        return np.full(4, np.nan)
     d = np.asarray(fit.K, float) - np.asarray(ba.K, float)
     return np.array([d[0, 0], d[1, 1], d[0, 2], d[1, 2]])
 
@@ -615,14 +620,16 @@ def between_shots_K_error(ba, excess: dict, sigma: float, image_width: float, *,
     shared K from the truth (the run's pixel model; pinhole: the lens is left out). The shared K
     does not simply average the shots: the poses absorb them unevenly (the consumer stand-ins' set
     11, 8 views on an arc: principal point 7.8 px off with K_std's sigma 0.44 px, simulated here
-    as 5.5 px RMS). Returns (4,) the RMS error of fx, fy, cx, cy (working px)."""
+    as 3.8 px RMS). Returns (4,) the RMS error of fx, fy, cx, cy (working px) over the replicates
+    whose adjustment did not fail; NaN when fewer than two did."""
     X = np.asarray(ba.points, float)
     seen = (np.asarray(ba.inliers, bool) & np.all(np.isfinite(X), axis=1)[None, :] & posed(ba.R, ba.t)[:, None])
     shared = _Shots(ba, seen, float(excess["focal_relative"]),
                     float(excess["principal_point_width_fraction"]) * float(image_width), float(sigma),
                     bool(square_pixels), bool(fix_principal_point), int(seed))
     d = np.array(map_tasks(_shot_replicate, range(replicates), shared=shared, stage="checks"), float)
-    return np.sqrt(np.mean(d**2, axis=0))
+    d = d[np.all(np.isfinite(d), axis=1)]
+    return np.sqrt(np.mean(d**2, axis=0)) if len(d) > 1 else np.full(4, np.nan)
 
 
 def warnings_of(checks: list[dict] | None) -> list[str]:

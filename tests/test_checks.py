@@ -489,3 +489,23 @@ def test_the_between_shots_simulation_is_the_noise_without_variation_and_grows_w
     n = int(np.sum(np.all(np.isfinite(ba.t), axis=1)))
     assert moved[0] > np.hypot(none[0], 0.01 * ba.K[0, 0] / np.sqrt(n)), (moved, none)
     assert np.all(moved[2:] > none[2:])
+
+
+def test_the_between_shots_simulation_survives_failing_adjustments(good, monkeypatch):
+    """A replicate whose adjustment fails is left out; with none left the simulation says NaN, and the
+    warning and K_std then carry no simulated error (no traceback from the checks)."""
+    import sfmcal.bundle as bundle_mod
+
+    def singular(*a, **k):
+        raise np.linalg.LinAlgError("singular")
+
+    monkeypatch.setattr(bundle_mod, "bundle_adjust", singular)
+    m = good.metric
+    rms = checks_mod.between_shots_K_error(m.ba, {"focal_relative": 0.003, "principal_point_width_fraction": 0.003},
+                                           0.5, good.images.size[0], square_pixels=m.square_pixels,
+                                           fix_principal_point=False)
+    assert np.all(np.isnan(rms))
+    check = {"name": "self_calibration_residual", "detail": {"passed_as": "intrinsics varying between shots",
+             "between_shots": {"excess_sd": {"focal_relative": 0.003, "aspect": 0.0,
+                                             "principal_point_width_fraction": 0.003}, "K_error_rms_px": None}}}
+    assert checks_mod.warnings_of([check]) and checks_mod.k_std_between_shots([check]) == {}
