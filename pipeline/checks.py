@@ -85,7 +85,7 @@ from sfmcal.incremental import CHI2_BOUND, INITIAL_F_THRESHOLD_PX
 from sfmcal.linalg import upper_cholesky
 from sfmcal.metric import OUTLIER_PX
 from sfmcal.metric import intrinsics_covariance as metric_intrinsics_covariance
-from sfmcal.motion import image_normalising_transform
+from sfmcal.motion import image_normalising_transform, normalised_cameras
 from sfmcal.tasks import map_tasks
 from sfmcal.stratified import (GoodnessConfig, infinite_homographies, metric_cameras, omega_from_homographies,
                                rotation_residual)
@@ -136,17 +136,6 @@ def _plain(v):
 
 
 # ------------------------------------------------------------------------- (a) Eq. 21 residual
-def _normalised(cameras: np.ndarray, image_size) -> tuple[np.ndarray, np.ndarray]:
-    """The cameras (n, 3, 4) in the image coordinates normalised by T (``image_normalising_transform``
-    of ``image_size``), each of unit Frobenius norm; NaN rows (unregistered views) stay NaN, without
-    dividing by their zero norm (a RuntimeWarning on the user's terminal). Returns (cameras, T)."""
-    T = image_normalising_transform(image_size)
-    reg = np.all(np.isfinite(cameras), axis=(1, 2))
-    cams = np.einsum("ij,njk->nik", T, np.where(reg[:, None, None], cameras, 0.0))
-    norm = np.linalg.norm(cams, axis=(1, 2), keepdims=True)
-    return np.where(reg[:, None, None], cams / np.where(norm > 0, norm, 1.0), np.nan), T
-
-
 def _residual_vector(cams: np.ndarray, a: np.ndarray, pairs, K: np.ndarray | None = None) -> np.ndarray:
     """Eq. 21's entries (upper triangles of ``R R^T - I`` of every pair, ``R = K^-1 H^inf(a) K``), K from
     the linear omega* of ``a`` when not given (the polish of :func:`sfmcal.calibrate.polish_point`)."""
@@ -286,7 +275,7 @@ def _replicate(shared: _Replicates, b: int) -> tuple[float, np.ndarray, np.ndarr
     rng = np.random.default_rng([shared.seed, b])
     xn = np.where(ok[..., None], x0 + rng.normal(0.0, shared.sigma, x0.shape), np.nan)
     try:
-        cams, T = _normalised(adjusted_near(P, Xh, xn), shared.image_size)
+        cams, T = normalised_cameras(adjusted_near(P, Xh, xn), shared.image_size)
     except (np.linalg.LinAlgError, SfmcalError):  # a singular adjustment: no replicate
         return float("nan"), np.full(5, np.nan), np.full(3, np.nan)
     pairs = list(itertools.combinations(range(len(P)), 2))
@@ -311,7 +300,7 @@ def check_rotation_residual(projective, calibration, image_size, boot: Bootstrap
     stabilisation: :func:`between_shots`)."""
     reg = np.asarray(projective.registered, bool)
     pairs = list(itertools.combinations(np.flatnonzero(reg).tolist(), 2))
-    cams, T = _normalised(np.asarray(projective.cameras, float), image_size)
+    cams, T = normalised_cameras(np.asarray(projective.cameras, float), image_size)
     Kn = T @ np.asarray(calibration.K, float)
     Kn = Kn / Kn[2, 2]
     a = np.asarray(calibration.plane_at_infinity, float)

@@ -40,7 +40,7 @@ from sfmcal.errors import (ArgumentTypeError, CalibrationError, DegenerateError,
                            check_array, check_choice, check_image_size, check_seed)
 from sfmcal.linalg import fundamental_from_cameras
 from sfmcal.manifolds import ModulusManifold
-from sfmcal.motion import classify_motion, image_normalising_transform
+from sfmcal.motion import classify_motion, normalised_cameras
 from sfmcal.results import CALIBRATION_MOTION_TOLERANCES, CalibrationResult, Candidate  # noqa: F401  (their home is below the calibrators)
 from sfmcal.stratified import (NEAR_CRITICAL_AXIS_SPREAD, GoodnessConfig, calibration_from_plane, goodness,
                                infinite_homographies, metric_cameras, rotation_axis_spread)
@@ -203,12 +203,7 @@ def _prepare(cameras: np.ndarray, image_size, motion_tolerances=CALIBRATION_MOTI
     if len(idx) < 3:
         raise NotEnoughDataError(f"self-calibration needs at least 3 registered views, got {len(idx)}",
                                  remedy="more_views")
-    T = image_normalising_transform(image_size)
-    cams = np.einsum("ij,njk->nik", T, np.where(registered[:, None, None], cameras, 0.0))
-    norm = np.linalg.norm(cams, axis=(1, 2), keepdims=True)
-    # unregistered views stay NaN, without dividing their zero rows by a zero norm (numpy's
-    # RuntimeWarning reached the user's terminal on castle-P19's last 9 views, 7 placed)
-    cams = np.where(registered[:, None, None], cams / np.where(norm > 0, norm, 1.0), np.nan)
+    cams, T = normalised_cameras(cameras, image_size)  # unregistered views stay NaN, without a warning
     all_pairs = list(itertools.combinations(idx.tolist(), 2))
     classes, pairs, manifolds = {}, [], []
     for i, j in all_pairs:

@@ -83,6 +83,18 @@ def image_normalising_transform(image_size) -> np.ndarray:
     return np.array([[s, 0.0, -s * (w - 1) / 2.0], [0.0, s, -s * (h - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
+def normalised_cameras(cameras: np.ndarray, image_size) -> tuple[np.ndarray, np.ndarray]:
+    """Cameras (n, 3, 4) in the coordinates of :func:`image_normalising_transform` T, each scaled
+    to unit Frobenius norm. NaN rows (unregistered views) stay NaN, without dividing their zero
+    rows by a zero norm (numpy's RuntimeWarning reached the user's terminal). Returns (cameras, T)."""
+    cameras = np.asarray(cameras, float)
+    T = image_normalising_transform(image_size)
+    reg = np.all(np.isfinite(cameras), axis=(1, 2))
+    cams = np.einsum("ij,njk->nik", T, np.where(reg[:, None, None], cameras, 0.0))
+    norm = np.linalg.norm(cams, axis=(1, 2), keepdims=True)
+    return np.where(reg[:, None, None], cams / np.where(norm > 0, norm, 1.0), np.nan), T
+
+
 def motion_ratios(F: np.ndarray | None = None, H: np.ndarray | None = None, image_size=None) -> dict:
     """The scale-free test quantities of Table 2 for F (3, 3) or H (3, 3). Returns a dict of floats."""
     T = None if image_size is None else image_normalising_transform(image_size)

@@ -19,6 +19,7 @@ from pipeline.calibration_json import calibration_document
 from pipeline.cli import main
 from pipeline.report import render_report
 from pipeline.errors import EXIT_CALIBRATION_FAILED
+from sfmcal.motion import normalised_cameras
 from test_pipeline_stages import fake_ctx, replace_stages, scene  # noqa: F401  (scene: the shared 6-view fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -298,14 +299,15 @@ def test_the_noise_bootstrap_leaves_out_a_view_too_weak_to_resect(good):
 def test_unregistered_views_are_normalised_to_nan_without_a_runtime_warning():
     """A run with unregistered views printed numpy's "invalid value encountered in divide" from the
     residual check (castle-P19's every second view, 8 of 10 registered): the NaN rows are now left
-    NaN without the division."""
+    NaN without the division (sfmcal.motion.normalised_cameras, which the checks and the calibrator
+    share)."""
     import warnings
 
     P = np.random.default_rng(0).normal(size=(3, 3, 4))
     P[1] = np.nan
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        cams, _ = checks_mod._normalised(P, (640, 480))
+        cams, _ = normalised_cameras(P, (640, 480))
     assert np.isnan(cams[1]).all()
     np.testing.assert_allclose(np.linalg.norm(cams[[0, 2]], axis=(1, 2)), 1.0, rtol=1e-12)
 
@@ -320,7 +322,7 @@ def _plane_fitted_residual(cameras: np.ndarray, image_size) -> float:
     from sfmcal.linalg import upper_cholesky
     from sfmcal.stratified import infinite_homographies, omega_from_homographies, rotation_residual
 
-    cams, _ = checks_mod._normalised(cameras, image_size)
+    cams, _ = normalised_cameras(cameras, image_size)
     pairs = list(itertools.combinations(range(len(cams)), 2))
     a = least_squares(lambda a: checks_mod._residual_vector(cams, a, pairs), np.zeros(3), method="lm").x
     K = upper_cholesky(omega_from_homographies(infinite_homographies(cams, a, pairs)))
