@@ -108,6 +108,8 @@ PRECISE_PP_FRACTION = 0.01
 BOOTSTRAP = 16
 #: stated bound on the self-calibration's focal length when it has no covariance
 AGREE_RELATIVE = 0.05
+#: the residual check's ``passed_as`` when it passed by :func:`between_shots`
+BETWEEN_SHOTS = "intrinsics varying between shots"
 
 
 def _check(name: str, value, limit, passed: bool, what_to_do: str, **detail) -> dict:
@@ -320,7 +322,7 @@ def check_rotation_residual(projective, calibration, image_size, boot: Bootstrap
                   "and add views with varied rotations", residual=measured, expected_from_noise=expected,
                   bootstrap_spread=float(np.std(res)) if len(res) else None, pairs=len(pairs),
                   sigma_px=float(projective.sigma),
-                  passed_as="noise" if within else ("intrinsics varying between shots" if passed else None),
+                  passed_as="noise" if within else (BETWEEN_SHOTS if passed else None),
                   between_shots=shots)
 
 
@@ -537,13 +539,13 @@ def run_checks(ctx: Context) -> list[dict]:
     K_self = np.asarray(m.reconstruction.K_self_calibration, float)
     cov = _to_original_cov(cov_w, scale)
     cov_self = _to_original_cov(cov_self_w, scale)
-    shots = checks[0]["detail"]
-    if shots["passed_as"] == "intrinsics varying between shots":
-        rms = between_shots_K_error(ba, shots["between_shots"]["excess_sd"], sigma, size_w[0],
+    shots = _passed_between_shots(checks)
+    if shots is not None:
+        rms = between_shots_K_error(ba, shots["excess_sd"], sigma, size_w[0],
                                     square_pixels=m.square_pixels, fix_principal_point=constrained, seed=int(cfg.seed))
-        shots["between_shots"]["K_error_rms_px"] = ({k: _plain(v / s) for k, v, s in
-                                                     zip(("fx", "fy", "cx", "cy"), rms, (scale[0], scale[1]) * 2)}
-                                                    if np.all(np.isfinite(rms)) else None)
+        shots["K_error_rms_px"] = ({k: _plain(v / s) for k, v, s in zip(("fx", "fy", "cx", "cy"), rms,
+                                                                        (scale[0], scale[1]) * 2)}
+                                   if np.all(np.isfinite(rms)) else None)
     checks += check_plausible(K, cov, size_o, assumptions, refine_skew, square_pixels=m.square_pixels)
     ratio = checks[0]["value"]
     checks.append(check_agreement(K_self, cov_self, K, cov, inflate=ratio if ratio is not None else 1.0,
@@ -621,36 +623,42 @@ def between_shots_K_error(ba, excess: dict, sigma: float, image_width: float, *,
     return np.sqrt(np.mean(d**2, axis=0)) if len(d) > 1 else np.full(4, np.nan)
 
 
+def _passed_between_shots(checks: list[dict] | None) -> dict | None:
+    """The residual check's ``between_shots`` detail (:func:`between_shots`) when it passed by it
+    (``passed_as`` is ``BETWEEN_SHOTS``), else None. checks: :func:`run_checks`'s list, or None."""
+    for c in checks or []:
+        detail = c.get("detail") or {}
+        if c["name"] == "self_calibration_residual" and detail.get("passed_as") == BETWEEN_SHOTS:
+            return detail["between_shots"]
+    return None
+
+
 def warnings_of(checks: list[dict] | None) -> list[str]:
     """What a passed check tells the user: the intrinsics differing between shots (a residual check
     passed by :func:`between_shots`). checks: :func:`run_checks`'s list, or None."""
-    out = []
-    for c in checks or []:
-        if c["name"] == "self_calibration_residual" and (c.get("detail") or {}).get("passed_as") == \
-                "intrinsics varying between shots":
-            e = c["detail"]["between_shots"]["excess_sd"]
-            k = c["detail"]["between_shots"].get("K_error_rms_px") or {}
-            cost = (f"; that makes K uncertain by about fx {k['fx']:.1f}, cx {k['cx']:.1f}, cy {k['cy']:.1f} px "
-                    "(simulated; K_std.between_shots), beyond K_std's noise-only sigmas") if k else ""
-            out.append(f"the views' intrinsics differ between shots beyond the noise (focal length sd "
-                       f"{100 * e['focal_relative']:.2f} %, principal point sd "
-                       f"{100 * e['principal_point_width_fraction']:.2f} % of the width: focus breathing, image "
-                       "stabilisation or zoom); K is one K for all of them" + cost)
-    return out
+    shots = _passed_between_shots(checks)
+    if shots is None:
+        return []
+    e = shots["excess_sd"]
+    k = shots.get("K_error_rms_px") or {}
+    cost = (f"; that makes K uncertain by about fx {k['fx']:.1f}, cx {k['cx']:.1f}, cy {k['cy']:.1f} px "
+            "(simulated; K_std.between_shots), beyond K_std's noise-only sigmas") if k else ""
+    return [f"the views' intrinsics differ between shots beyond the noise (focal length sd "
+            f"{100 * e['focal_relative']:.2f} %, principal point sd "
+            f"{100 * e['principal_point_width_fraction']:.2f} % of the width: focus breathing, image "
+            "stabilisation or zoom); K is one K for all of them" + cost]
 
 
 def k_std_between_shots(checks: list[dict] | None) -> dict:
     """calibration.json's ``K_std`` addition when the intrinsics differ between shots: ``{"between_shots":
     {fx, fy, cx, cy (RMS px, original), note}}`` from the residual check's simulation
     (:func:`between_shots_K_error`), else {}."""
-    for c in checks or []:
-        k = ((c.get("detail") or {}).get("between_shots") or {}).get("K_error_rms_px") \
-            if c["name"] == "self_calibration_residual" else None
-        if k:
-            return {"between_shots": {**k, "note": "RMS error of K (original px) that the measured variation of "
-                                      "the intrinsics between shots causes, simulated (docs/CHECKS.md (a)); "
-                                      "not in the sigmas above, which are the noise's alone: add in quadrature"}}
-    return {}
+    k = (_passed_between_shots(checks) or {}).get("K_error_rms_px")
+    if not k:
+        return {}
+    return {"between_shots": {**k, "note": "RMS error of K (original px) that the measured variation of the "
+                              "intrinsics between shots causes, simulated (docs/CHECKS.md (a)); not in the "
+                              "sigmas above, which are the noise's alone: add in quadrature"}}
 
 
 def failed(checks: list[dict]) -> list[dict]:
