@@ -177,3 +177,28 @@ def test_a_set_whose_K_moves_between_shots_is_calibrated_and_says_so(tmp_path):
     for name, (i, j) in {"fx": (0, 0), "cx": (0, 2), "cy": (1, 2)}.items():
         total = np.hypot(std[name], std["between_shots"][name])
         assert abs(K[i, j] - K_true[i, j]) < 3.29 * total, (name, K[i, j], K_true[i, j], std[name], total)
+
+
+def test_another_master_seed_draws_another_corpus_of_the_same_families(specs):
+    """``--seed`` draws sets a constant tuned on the default corpus has not seen: other draws, the
+    same families (ranges, the issue's set, the jitter sets), the seed in the ground truth and in
+    the command that renders it again."""
+    other = [cc.consumer_spec(i, 5) for i in range(cc.N_SETS)]
+    assert all(not np.allclose(a.K_render, b.K_render) for a, b in zip(specs, other) if a.index != cc.ISSUE_SET)
+    for s in other:
+        gt = s.ground_truth()
+        assert gt["spec"]["master_seed"] == 5 and "--seed 5" in json.dumps(gt)
+        if s.index != cc.ISSUE_SET:
+            assert cc.FOCAL_RANGE[0] * s.render_size[0] <= s.K_render[0, 0] <= cc.FOCAL_RANGE[1] * s.render_size[0]
+    assert other[cc.ISSUE_SET].n_views == cc.ISSUE_VIEWS and other[cc.ISSUE_SET].K[0, 0] == pytest.approx(1051.0)
+    assert all((s.jitter is not None) == (s.index in cc.JITTER_SETS) for s in other)
+    assert "--seed" not in json.dumps(specs[0].ground_truth())
+
+
+def test_a_folder_of_one_seed_is_not_mixed_with_another(tmp_path):
+    (tmp_path / "consumer.json").write_text(json.dumps({"meta": {"master_seed": 17}, "sets": []}))
+    with pytest.raises(cc.OutputError, match="seed 17, not 5"):
+        cc.run_consumer_corpus(tmp_path, only=[0], render_only=True, master_seed=5)
+    with pytest.raises(SystemExit) as e:
+        main(["experiment", "consumer", "-o", str(tmp_path), "--only", "0", "--seed", "5", "-q"])
+    assert e.value.code != 0

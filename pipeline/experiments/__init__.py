@@ -170,10 +170,11 @@ def _rendered_corpus_options(folder_help: str, only_example: str, peer_help: str
 
 
 def _run_rendered_corpus(name: str, run, n_sets: int, out_dir: Path, only: str | None, render_only: bool,
-                         peer: bool, quiet: bool) -> None:
+                         peer: bool, quiet: bool, seed: int | None = None) -> None:
     """What a rendered-corpus command does: ``run`` (``run_distortion_corpus`` or
     ``run_consumer_corpus``) on the sets ``only`` (of n_sets), recording the command that
-    reproduces it, then prints OUT/<name>.md (or where the sets were rendered)."""
+    reproduces it, then prints OUT/<name>.md (or where the sets were rendered). ``seed``: the
+    corpus's master seed, passed on as ``master_seed`` (None: the corpus's own default)."""
     import shlex
 
     from pipeline import log as log_mod
@@ -183,8 +184,10 @@ def _run_rendered_corpus(name: str, run, n_sets: int, out_dir: Path, only: str |
     log_mod.configure(quiet=quiet)
     indices = parse_only(only, n_sets) if only else None
     cmd = (f"sfmcal experiment {name} -o {shlex.quote(str(out_dir))}" + (f" --only {only}" if only else "")
-           + (" --render-only" if render_only else "") + (" --peer" if peer else ""))
-    rows = run(out_dir, indices, render_only, command=cmd, machine=machine_description(), peer=peer)
+           + (" --render-only" if render_only else "") + (" --peer" if peer else "")
+           + (f" --seed {seed}" if seed is not None else ""))
+    extra = {} if seed is None else {"master_seed": seed}
+    rows = run(out_dir, indices, render_only, command=cmd, machine=machine_description(), peer=peer, **extra)
     if render_only:
         click.echo(f"rendered into {out_dir}")
         return
@@ -224,10 +227,13 @@ def distortion_command(out_dir, only, render_only, peer, quiet) -> None:
 @_rendered_corpus_options(
     "Folder for set_XX/ (JPEGs, ground truth, the run, run.log) and consumer.json / consumer.md.", "0,10",
     "Run pycolmap's default on the sets and add it to an earlier run's consumer.json (sfmcal not rerun).")
-def consumer_command(out_dir, only, render_only, peer, quiet) -> None:
+@click.option("--seed", type=click.IntRange(min=0), default=17, show_default=True,
+              help="Master seed of the sets: another seed draws another corpus of the same families.")
+def consumer_command(out_dir, only, render_only, peer, quiet, seed) -> None:
     """Consumer-camera stand-ins (issue 17): rendered JPEG sets of a square-pixel zoom camera with
     lens distortion, run through `sfmcal run` (defaults, --mesh none) and judged by issue 17's
     acceptance (within 3 % focal and 1 % aspect, or exit 7 with diagnosis.json); writes OUT/consumer.md."""
     from pipeline.experiments import consumer_corpus as cc
 
-    _run_rendered_corpus("consumer", cc.run_consumer_corpus, cc.N_SETS, out_dir, only, render_only, peer, quiet)
+    _run_rendered_corpus("consumer", cc.run_consumer_corpus, cc.N_SETS, out_dir, only, render_only, peer, quiet,
+                         None if seed == cc.MASTER_SEED else seed)

@@ -150,6 +150,8 @@ class ConsumerSpec(NumberedSet):
     render_size: tuple = RENDER_SIZE
     #: per-shot multipliers and shifts (n_views, 3): f (1 + df), cx + dx w, cy + dy w; None: none
     jitter: np.ndarray | None = None
+    #: the corpus's master seed (:data:`MASTER_SEED` unless ``--seed`` drew another corpus)
+    master_seed: int = MASTER_SEED
     PREFIX = "set"
 
     @property
@@ -179,7 +181,7 @@ class ConsumerSpec(NumberedSet):
         return K
 
     def ground_truth(self) -> dict:
-        details = {"index": self.index, "master_seed": MASTER_SEED, "path": self.path,
+        details = {"index": self.index, "master_seed": self.master_seed, "path": self.path,
                    "near_critical": self.path in NEAR_CRITICAL, "delivery": self.delivery,
                    "render_size": list(self.render_size), "K_render": self.K_render.tolist(),
                    "vignetting": self.vignetting, "noise_grey_levels": self.noise,
@@ -187,7 +189,8 @@ class ConsumerSpec(NumberedSet):
                    "distance": self.distance, "n_views": self.n_views, "render_version": RENDER_VERSION}
         if self.jitter is not None:
             details["per_shot_K"] = [_rescale(self.view_K_render(k), self.scale).tolist() for k in range(self.n_views)]
-        return lens_ground_truth(self, "jpg", f"sfmcal experiment consumer -o DIR --only {self.index}", details)
+        seed = "" if self.master_seed == MASTER_SEED else f" --seed {self.master_seed}"
+        return lens_ground_truth(self, "jpg", f"sfmcal experiment consumer -o DIR --only {self.index}{seed}", details)
 
 
 def _rescale(K: np.ndarray, s: float) -> np.ndarray:
@@ -202,9 +205,11 @@ def at_render_size(spec: "ConsumerSpec", size) -> "ConsumerSpec":
                                render_size=tuple(size))
 
 
-def consumer_spec(index: int) -> ConsumerSpec:
-    """Set ``index`` (deterministic: ``default_rng([MASTER_SEED, index])``; module docstring)."""
-    rng = np.random.default_rng([MASTER_SEED, int(index)])
+def consumer_spec(index: int, master_seed: int = MASTER_SEED) -> ConsumerSpec:
+    """Set ``index`` of the corpus ``master_seed`` (deterministic: ``default_rng([master_seed, index])``;
+    module docstring). Another master seed draws another corpus of the same families: the sets a
+    constant tuned on the default one has not seen."""
+    rng = np.random.default_rng([int(master_seed), int(index)])
     seed = int(rng.integers(2**31))
     w, h = RENDER_SIZE
     f_widths = float(rng.uniform(*FOCAL_RANGE))
@@ -230,7 +235,8 @@ def consumer_spec(index: int) -> ConsumerSpec:
     if index in JITTER_SETS:
         jitter = rng.normal(0.0, 1.0, (n_views, 3)) * np.array([JITTER_F, JITTER_PP, JITTER_PP])
     return ConsumerSpec(int(index), seed, path, delivery, K, k1, k2, vignetting, noise, camera_quality,
-                        jpeg_quality if delivery == "downscaled" else None, distance, poses, jitter=jitter)
+                        jpeg_quality if delivery == "downscaled" else None, distance, poses, jitter=jitter,
+                        master_seed=int(master_seed))
 
 
 # ------------------------------------------------------------------------------- rendering
@@ -281,7 +287,7 @@ def render_view(scene, spec: ConsumerSpec, R, t, rng: np.random.Generator, K_ren
 def render_set(spec: ConsumerSpec, set_dir: Path) -> float | None:
     """Render ``spec`` into ``set_dir`` unless it is there (:func:`pipeline.experiments.corpus.render_into`);
     returns seconds or None (cached)."""
-    rng = np.random.default_rng([MASTER_SEED, spec.index, 1])  # the sensor noise, drawn view after view
+    rng = np.random.default_rng([spec.master_seed, spec.index, 1])  # the sensor noise, drawn view after view
 
     def write_view(scene, k, path, R, t):
         ss._write_atomic(path, render_view(scene, spec, R, t, rng, spec.view_K_render(k)))
@@ -432,20 +438,24 @@ def _write(out_dir: Path, rows: dict, meta: dict) -> None:
 
 
 def run_consumer_corpus(out_dir, only=None, render_only: bool = False, command: str = "", machine: str = "",
-                        peer: bool = False) -> list:
-    """Render (cached) and run the sets ``only`` (indices; None: all); writes consumer.json/.md.
+                        peer: bool = False, master_seed: int = MASTER_SEED) -> list:
+    """Render (cached) and run the sets ``only`` (indices; None: all) of the corpus ``master_seed``;
+    writes consumer.json/.md.
     Rows of sets not rerun are kept from an earlier consumer.json. ``peer``: instead, run
     pycolmap's default (:func:`pipeline.experiments.distortion_corpus.peer_row`) on those sets and
     add it to their rows of the earlier consumer.json (sfmcal is not rerun)."""
     out_dir = Path(out_dir)
     todo = list(range(N_SETS)) if only is None else list(only)
-    meta = run_meta(command, machine)
+    meta = {**run_meta(command, machine), "master_seed": int(master_seed)}
     rows = {}
     try:
         old = json.loads((out_dir / "consumer.json").read_text(encoding="utf-8"))
         rows = {r["index"]: r for r in old["sets"]}
     except (OSError, ValueError, KeyError, TypeError):
         old = None
+    if old is not None and old.get("meta", {}).get("master_seed", MASTER_SEED) != master_seed:
+        raise OutputError(f"{out_dir / 'consumer.json'} holds the corpus of seed "
+                          f"{old['meta'].get('master_seed', MASTER_SEED)}, not {master_seed}; choose another -o")
     if peer:
         if old is None:
             raise OutputError(f"--peer needs an earlier run's {out_dir / 'consumer.json'}; run "
@@ -453,7 +463,10 @@ def run_consumer_corpus(out_dir, only=None, render_only: bool = False, command: 
         meta = {**old["meta"], "peer_command": command, "peer_date": meta["date"],
                 "peer_load_average_start": meta["load_average_start"]}
     t0 = time.perf_counter()
-    for i, spec, set_dir, rs in rendered_sets(todo, consumer_spec, render_set, out_dir, render_only):
+    def spec_of(i: int) -> ConsumerSpec:
+        return consumer_spec(i, master_seed)
+
+    for i, spec, set_dir, rs in rendered_sets(todo, spec_of, render_set, out_dir, render_only):
         if peer:
             if i in rows:
                 rows[i]["pycolmap"] = peer_row(spec, set_dir)
