@@ -214,13 +214,16 @@ def subset_command(dataset, out_dir, views) -> None:
 @_rendered_corpus_options(
     "Folder for set_XX/ (distorted images, ground truth, the run) and distortion.json / .md.", "0,7",
     "Run pycolmap's default on each set and add it to an earlier run's distortion.json (sfmcal not rerun).")
-def distortion_command(out_dir, only, render_only, peer, quiet) -> None:
+@click.option("--seed", type=click.IntRange(min=0), default=16, show_default=True,
+              help="Master seed of the sets' K, poses and textures (the lenses are fixed): another seed draws "
+                   "another corpus.")
+def distortion_command(out_dir, only, render_only, peer, quiet, seed) -> None:
     """The distortion corpus (issue 16): rendered sets through radial lenses (k1 -0.25..+0.15, some
     k1 + k2), calibrated with the defaults and measured against the truth; writes OUT/distortion.md."""
     from pipeline.experiments import distortion_corpus as dc
 
     _run_rendered_corpus("distortion", dc.run_distortion_corpus, len(dc.LENSES), out_dir, only, render_only, peer,
-                         quiet)
+                         quiet, None if seed == dc.MASTER_SEED else seed)
 
 
 @command.command("consumer")

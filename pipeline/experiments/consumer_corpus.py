@@ -80,6 +80,7 @@ from pipeline.experiments.corpus import (
     DISTANCE_RANGE,
     NumberedSet,
     _fresh_output,
+    check_master_seed,
     measure,
     render_into,
     rendered_sets,
@@ -453,9 +454,8 @@ def run_consumer_corpus(out_dir, only=None, render_only: bool = False, command: 
         rows = {r["index"]: r for r in old["sets"]}
     except (OSError, ValueError, KeyError, TypeError):
         old = None
-    if old is not None and old.get("meta", {}).get("master_seed", MASTER_SEED) != master_seed:
-        raise OutputError(f"{out_dir / 'consumer.json'} holds the corpus of seed "
-                          f"{old['meta'].get('master_seed', MASTER_SEED)}, not {master_seed}; choose another -o")
+    if old is not None:
+        check_master_seed(old, out_dir / "consumer.json", master_seed, MASTER_SEED)
     if peer:
         if old is None:
             raise OutputError(f"--peer needs an earlier run's {out_dir / 'consumer.json'}; run "

@@ -335,6 +335,16 @@ def run_meta(command: str, machine: str) -> dict:
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "load_average_start": os.getloadavg()[0]}
 
 
+def check_master_seed(doc: dict, path: Path, master_seed: int, default: int) -> None:
+    """Raise OutputError unless the corpus document ``doc`` (read from ``path``) is of the corpus
+    ``master_seed`` (a document without one is of ``default``): the rows of two corpora are not
+    mixed in one folder."""
+    meta = doc.get("meta") if isinstance(doc, dict) else None
+    seed = meta.get("master_seed", default) if isinstance(meta, dict) else default
+    if seed != master_seed:
+        raise OutputError(f"{path} holds the corpus of seed {seed}, not {master_seed}; choose another -o")
+
+
 def rendered_sets(todo: list, spec_of, render, out_dir: Path, render_only: bool):
     """Render (cached) the sets ``todo`` (indices) in order: ``spec_of(i)`` the spec, ``render(spec,
     folder)`` its renderer (returns seconds). Yields (index, spec, folder, render seconds) of each

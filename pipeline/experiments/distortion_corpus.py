@@ -35,7 +35,8 @@ import cv2
 import numpy as np
 
 from pipeline import sample_scene as ss
-from pipeline.experiments.corpus import _fresh_output, measure, render_into, rendered_sets, run_meta, run_recorded
+from pipeline.experiments.corpus import (_fresh_output, check_master_seed, measure, render_into, rendered_sets, run_meta,
+                                         run_recorded)
 from pipeline.layout import atomic_write
 from pipeline.log import get_logger
 from pipeline.run import PipelineConfig
@@ -85,14 +86,17 @@ class LensSpec:
     k1: float
     k2: float
     poses: tuple
+    #: the corpus's master seed (:data:`MASTER_SEED` unless ``--seed`` drew another corpus)
+    master_seed: int = MASTER_SEED
 
     @property
     def name(self) -> str:
         return f"set_{self.index:02d}"
 
     def ground_truth(self) -> dict:
-        return lens_ground_truth(self, "png", "sfmcal experiment distortion -o DIR",
-                                 {"index": self.index, "master_seed": MASTER_SEED, "supersample": SUPERSAMPLE,
+        seed = "" if self.master_seed == MASTER_SEED else f" --seed {self.master_seed}"
+        return lens_ground_truth(self, "png", f"sfmcal experiment distortion -o DIR{seed}",
+                                 {"index": self.index, "master_seed": self.master_seed, "supersample": SUPERSAMPLE,
                                   "render_version": RENDER_VERSION})
 
 
@@ -115,10 +119,12 @@ def lens_ground_truth(spec, extension: str, generator: str, details: dict) -> di
     }
 
 
-def lens_spec(index: int) -> LensSpec:
-    """Set ``index`` of :data:`LENSES` (deterministic: ``default_rng([MASTER_SEED, index])``)."""
+def lens_spec(index: int, master_seed: int = MASTER_SEED) -> LensSpec:
+    """Set ``index`` of :data:`LENSES` in the corpus ``master_seed`` (deterministic:
+    ``default_rng([master_seed, index])``): the lens and the size are the index's, the aspect ratio,
+    principal point, poses and texture the seed's draws."""
     size, f_widths, k1, k2 = LENSES[index]
-    rng = np.random.default_rng([MASTER_SEED, index])
+    rng = np.random.default_rng([int(master_seed), index])
     seed = int(rng.integers(2**31))
     w, h = size
     if f_widths is None:
@@ -130,7 +136,7 @@ def lens_spec(index: int) -> LensSpec:
                       [0.0, fx / aspect, (h - 1) / 2 + h * rng.uniform(-PP_OFFSET, PP_OFFSET)], [0.0, 0.0, 1.0]])
     scale = np.sqrt(K[0, 0] * K[1, 1]) / w / SAMPLE_FOCAL_WIDTHS
     poses = tuple(ss.camera_poses(rng, N_VIEWS, distance=tuple(d * scale for d in SAMPLE_DISTANCE)))
-    return LensSpec(int(index), seed, tuple(size), K, float(k1), float(k2), poses)
+    return LensSpec(int(index), seed, tuple(size), K, float(k1), float(k2), poses, int(master_seed))
 
 
 def distortion_maps(K: np.ndarray, k1: float, k2: float, size, margin) -> tuple[np.ndarray, np.ndarray]:
@@ -270,13 +276,14 @@ def peer_row(spec: LensSpec, set_dir: Path) -> dict:
 
 
 def run_distortion_corpus(out_dir, only=None, render_only: bool = False, command: str = "", machine: str = "",
-                          peer: bool = False) -> list:
-    """Render (cached) and run the sets ``only`` (indices; None: all); writes distortion.json/.md.
+                          peer: bool = False, master_seed: int = MASTER_SEED) -> list:
+    """Render (cached) and run the sets ``only`` (indices; None: all) of the corpus ``master_seed``;
+    writes distortion.json/.md.
     ``peer``: run pycolmap's default on each set instead and add it to the rows of an earlier
     distortion.json (the sfmcal results are kept, not rerun)."""
     out_dir = Path(out_dir)
     todo = list(range(len(LENSES))) if only is None else list(only)
-    meta = run_meta(command, machine)
+    meta = {**run_meta(command, machine), "master_seed": int(master_seed)}
     previous = {}
     if peer:
         try:
@@ -284,10 +291,15 @@ def run_distortion_corpus(out_dir, only=None, render_only: bool = False, command
         except (OSError, ValueError) as err:
             raise OutputError(f"--peer needs an earlier run's {out_dir / 'distortion.json'} ({err}); run "
                               f"`sfmcal experiment distortion -o {out_dir}` first")
+        check_master_seed(old, out_dir / "distortion.json", master_seed, MASTER_SEED)
         previous = {r["index"]: r for r in old["sets"]}
         meta = {**old["meta"], "peer_command": command, "peer_date": meta["date"]}
     rows, t0 = [], time.perf_counter()
-    for i, spec, set_dir, rs in rendered_sets(todo, lens_spec, render_set, out_dir, render_only):
+
+    def spec_of(i: int) -> LensSpec:
+        return lens_spec(i, master_seed)
+
+    for i, spec, set_dir, rs in rendered_sets(todo, spec_of, render_set, out_dir, render_only):
         if peer:
             if i not in previous:
                 continue
