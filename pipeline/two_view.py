@@ -23,6 +23,16 @@ For every matched pair ``(i, j)`` (putative matches of :mod:`pipeline.matching`)
    a pure rotation ("unifocal", Theorem 1 (ii)), no motion, or a planar scene — its F is not
    determined and such a pair poisons a projective reconstruction, so it is kept out of the
    tracks. If every pair is a homography the stage raises DegenerateError (exit 6).
+   But GRIC also gives H to a pair whose scene is **a dominant plane with some relief** (a
+   facade): F charges every match for its depth (d = 3 against 2), so a few hundred matches
+   off the plane lose to the thousand on it. Such a pair's F is determined by the matches off
+   the plane. So a pair GRIC gives to H is tested for parallax
+   (:func:`sfmcal.epipolar.parallax_test`, plane + parallax, HZ §13.3: the lines through H x
+   and x' of the matches off the plane meet in the epipole; against the same statistic with
+   the displacements turned at random, a Monte Carlo p-value <= 0.005); when it has
+   parallax it is an F pair, its F the better of RANSAC's and [e']_x H refined (Pollefeys et
+   al., ECCV 2002, "Surviving dominant planes"; Chum et al., CVPR 2005). A pure rotation or a
+   planar scene has none (``tests/test_two_view.py``).
 4. The **motion class** of Theorem 1 within the chosen model, by GRIC again
    (:func:`sfmcal.motion.select_motion_class`, same sigma): for an F pair, each constrained F
    (pure translation k = 2, transfocal k = 5, turntable k = 6) is fitted to the F inliers by
@@ -53,6 +63,8 @@ from pipeline.log import get_logger, progress
 from pipeline.matching import Matches
 from pipeline.parallel import Mapper
 from sfmcal.epipolar import (
+    parallax_test,
+    plane_parallax_fundamental,
     ransac_fundamental,
     ransac_homography,
     refine_fundamental,
@@ -80,7 +92,8 @@ class PairGeometry:
     model: "F" or "H"; motion_class: one of :data:`sfmcal.motion.CLASSES`;
     gric_F, gric_H: the two criteria; n_F, n_H: inlier counts of the two models;
     sigma: the noise (px) GRIC used; class_gric: ``{class: GRIC}`` of the classes that competed
-    for ``motion_class`` (step 4 of the module docstring).
+    for ``motion_class`` (step 4 of the module docstring); parallax: the plane + parallax test
+    of step 3 (empty when GRIC chose F).
     """
 
     F: np.ndarray
@@ -94,6 +107,9 @@ class PairGeometry:
     n_H: int
     sigma: float = float("nan")
     class_gric: dict = field(default_factory=dict)
+    #: the plane + parallax test of a pair GRIC gave to H (:meth:`sfmcal.epipolar.ParallaxTest.as_dict`;
+    #: empty when GRIC chose F): when it is significant the pair is an F pair (step 3)
+    parallax: dict = field(default_factory=dict)
 
 
 def estimate_pair(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, image_size,
@@ -128,14 +144,34 @@ def estimate_pair(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, im
         dH = np.full(len(x_a), np.inf)
         inl_H = np.zeros(len(x_a), bool)
     g_H = gric(0.5 * dH**2, sigma, 2, 8) if np.all(np.isfinite(H)) else np.inf
+    parallax: dict = {}
     if g_H <= g_F:
+        test = parallax_test(x_a, x_b, H, rng, threshold)
+        parallax = test.as_dict()
+        if test.significant:  # a dominant plane, and parallax off it: F is determined (step 3)
+            F, inl_F = _dominant_plane_fundamental(x_a, x_b, F, inl_F, H, inl_H, test, threshold)
+    if g_H <= g_F and not parallax.get("significant"):
         model, inliers = "H", inl_H
         sel = select_motion_class(x_a, x_b, sigma, H=H)
     else:
         model, inliers = "F", inl_F
         sel = select_motion_class(x_a, x_b, sigma, F=F, inliers=inl_F)
     return PairGeometry(F, H, inliers, model, sel.motion_class, g_F, g_H, int(inl_F.sum()), int(inl_H.sum()),
-                        sigma, sel.gric)
+                        sigma, sel.gric, parallax)
+
+
+def _dominant_plane_fundamental(x_a, x_b, F, inl_F, H, inl_H, test, threshold: float) -> tuple:
+    """The F of a pair whose matches are mostly on one plane (H) but carry parallax off it
+    (``test``, :func:`sfmcal.epipolar.parallax_test`): F = [e']_x H from the test's epipole
+    (HZ Result 13.6), refined on the Sampson error over H's inliers and the parallax matches,
+    or RANSAC's F when that has more inliers (RANSAC's 8-point samples, mostly on the plane,
+    may have missed the epipole: Chum, Werner & Matas 2005). Returns (F (3, 3), inliers (K,))."""
+    if not np.all(np.isfinite(test.epipole)):
+        return F, inl_F
+    use = inl_H | test.supporting
+    F2 = refine_fundamental(plane_parallax_fundamental(H, test.epipole), x_a[use], x_b[use])
+    inl2 = sampson_distance(F2, x_a, x_b) < threshold
+    return (F2, inl2) if inl2.sum() > inl_F.sum() else (F, inl_F)
 
 
 def homography_inliers_needed(gric_F: float, n: int, sigma: float, threshold: float = F_THRESHOLD_PX) -> int:

@@ -8,6 +8,8 @@ Hartley & Zisserman (2nd ed.) Algorithm 11.1, implemented here, batched for RANS
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.optimize import leastsq
 
@@ -436,3 +438,164 @@ def ransac_homography(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator
     inliers[idx_ok] = inl
     return H, inliers
 
+
+
+# ------------------------------------------------------------------------- plane + parallax
+
+#: candidate epipoles of :func:`parallax_test`, each the meeting point of two parallax lines drawn
+#: at random (the real matches and every null replicate draw the same number)
+PARALLAX_CANDIDATES = 300
+#: null replicates of :func:`parallax_test`: "no parallax" is rejected only when none of them
+#: reaches the matches' own support, a Monte Carlo p-value of at most 1 / (this + 1) = 0.005
+PARALLAX_REPLICATES = 199
+#: a displacement off the homography shorter than this share of the points' extent is turned at
+#: random by the null, a longer one (a false match) given another's endpoint (:func:`_null_replicates`)
+PARALLAX_SHORT = 0.05
+#: null replicates computed in one array expression (the sequential test stops between batches),
+#: fewer when candidates x matches x replicates would exceed _PARALLAX_ELEMENTS (memory)
+_PARALLAX_BATCH = 8
+_PARALLAX_ELEMENTS = 2_000_000
+
+
+@dataclass(frozen=True)
+class ParallaxTest:
+    """The result of :func:`parallax_test`.
+
+    support: matches off the homography whose parallax points at the best candidate epipole;
+    null_support: the largest support among the null replicates drawn; replicates: how many were
+    drawn (fewer than :data:`PARALLAX_REPLICATES` when one reached ``support`` and the test
+    stopped); p_value: the sequential Monte Carlo p-value (Besag & Clifford 1991: 1/b when the
+    b-th replicate reached the support, else 1 / (PARALLAX_REPLICATES + 1)); epipole: (3,) the
+    best epipole e' in image B, homogeneous, unit norm (NaN when there was no candidate);
+    supporting: (N,) bool, the matches that support it.
+    """
+
+    support: int
+    null_support: int
+    replicates: int
+    p_value: float
+    epipole: np.ndarray
+    supporting: np.ndarray
+
+    @property
+    def significant(self) -> bool:
+        """No null replicate reached the support: parallax at p <= 1 / (PARALLAX_REPLICATES + 1)."""
+        return self.replicates >= PARALLAX_REPLICATES and self.null_support < self.support
+
+    def as_dict(self) -> dict:
+        """The scalars, for a report (JSON)."""
+        return {"support": int(self.support), "null_support": int(self.null_support),
+                "replicates": int(self.replicates), "p_value": float(self.p_value),
+                "significant": bool(self.significant)}
+
+
+def _best_epipoles(Hx: np.ndarray, xb: np.ndarray, rng: np.random.Generator, threshold: float) -> tuple:
+    """For B sets of N parallax vectors (Hx (N, 2) -> xb (B, N, 2)): the candidate epipole of the
+    most support in each set, with that support. A candidate is the meeting point of two of the
+    set's lines through H x_a and x_b (:data:`PARALLAX_CANDIDATES` pairs drawn from ``rng``); a
+    match supports e' when x_b lies within ``threshold`` px of the line through H x_a and e' (its
+    epipolar line under F = [e']_x H, HZ Result 13.6): ``|x_b . (e' x Hx)| = |e' . (Hx x x_b)|``
+    (the triple product) over the norm of that line's normal.
+    Returns (support (B,) int, epipole (B, 3) unit, supporting (B, N) bool)."""
+    B, N = xb.shape[:2]
+    Hh = homogeneous(Hx)  # (N, 3)
+    L = np.cross(Hh[None], homogeneous(xb))  # (B, N, 3): the parallax lines
+    Lu = L / np.maximum(np.linalg.norm(L, axis=-1, keepdims=True), 1e-300)
+    a = rng.integers(0, N, (B, PARALLAX_CANDIDATES))
+    b = rng.integers(0, N, (B, PARALLAX_CANDIDATES))
+    rows = np.arange(B)[:, None]
+    E = np.cross(Lu[rows, a], Lu[rows, b])  # (B, M, 3)
+    nE = np.linalg.norm(E, axis=-1)
+    usable = (a != b) & (nE > 1e-9)  # two distinct lines that meet in one point
+    E = E / np.where(usable, nE, 1.0)[..., None]
+    num = np.abs(np.einsum("bmk,bnk->bmn", E, L))
+    lines = np.cross(E[:, :, None, :], Hh[None, None])  # (B, M, N, 3): e' x Hx
+    inside = (num < threshold * np.hypot(lines[..., 0], lines[..., 1])) & usable[..., None]
+    counts = inside.sum(axis=-1)  # (B, M)
+    best = np.argmax(counts, axis=1)
+    pick = np.arange(B)
+    return counts[pick, best], E[pick, best], inside[pick, best]
+
+
+def _null_replicates(Hx: np.ndarray, xb: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """``k`` null replicates (k, N, 2) of the matches off a homography, Hx (N, 2) -> xb (N, 2),
+    under "no parallax": a displacement ``xb - Hx`` shorter than :data:`PARALLAX_SHORT` of the
+    points' extent (noise beyond the threshold, a near miss) is turned by a uniform angle about
+    Hx, which keeps its length (a short one supports a wide fan of epipoles); a longer one (a
+    false match, its x_b anywhere in the image independently of x_a) takes the x_b of another
+    long one at random, which keeps where in the image false matches fall (turning it would send
+    it out of the image, and its line elsewhere than real false matches' lines go)."""
+    v = xb - Hx
+    extent = float(np.hypot(*(xb.max(axis=0) - xb.min(axis=0))))
+    long = np.hypot(v[:, 0], v[:, 1]) >= PARALLAX_SHORT * extent
+    th = rng.uniform(0.0, 2.0 * np.pi, (k, len(v)))
+    c, sn = np.cos(th), np.sin(th)
+    out = Hx + np.stack([c * v[:, 0] - sn * v[:, 1], sn * v[:, 0] + c * v[:, 1]], axis=-1)
+    li = np.flatnonzero(long)
+    if len(li) > 1:
+        out[:, li] = xb[li][np.argsort(rng.random((k, len(li))), axis=1)]
+    return out
+
+
+def parallax_test(x_a: np.ndarray, x_b: np.ndarray, H: np.ndarray, rng: np.random.Generator,
+                  threshold: float = 1.5) -> ParallaxTest:
+    """Whether the matches a homography H (``x_b ~ H x_a``) does not explain carry parallax
+    towards one epipole: then F is determined although H describes most of the matches (a
+    dominant plane; Pollefeys, Verbiest & Van Gool, "Surviving dominant planes in uncalibrated
+    structure and motion recovery", ECCV 2002; Chum, Werner & Matas, CVPR 2005). For a pure
+    rotation or a planar scene it is not.
+
+    Plane + parallax (HZ §13.3, Result 13.6, Algorithm 13.2): with F = [e']_x H, the line through
+    H x_a and x_b of every match off the plane passes through the epipole e'. The statistic is
+    the largest number of matches off H (symmetric transfer distance >= ``threshold``) whose
+    x_b lies within ``threshold`` px of the line through H x_a and one candidate epipole (the
+    meeting point of two such lines; :func:`_best_epipoles`). Its null distribution ("no
+    parallax": every match off H is H's noise or a false match, whose displacement
+    x_b - H x_a points anywhere) is drawn by the same statistic on replicates of the same
+    matches with the directions destroyed and the rest kept (:func:`_null_replicates`: short
+    displacements turned at random, long ones given each other's endpoints). The
+    test is sequential (Besag & Clifford 1991): it stops at the first replicate that reaches the
+    matches' own support; parallax is found when none of :data:`PARALLAX_REPLICATES` does
+    (p <= 0.005). Assumes the displacements off H have no preferred direction under the null;
+    a lens's distortion or a repeated texture gives them one, and may be read as parallax.
+
+    x_a, x_b: (N, 2) matched pixels; H: (3, 3); rng: the draws (candidates and rotations);
+    threshold: px, the pair's inlier threshold. Returns :class:`ParallaxTest`.
+    """
+    x_a = np.asarray(x_a, float)
+    x_b = np.asarray(x_b, float)
+    n = len(x_a)
+    with np.errstate(all="ignore"):
+        Hx = homogeneous(x_a) @ np.asarray(H, float).T
+        Hx = Hx[:, :2] / Hx[:, 2:]
+        off = (transfer_distance(H, x_a, x_b) >= threshold) & np.all(np.isfinite(Hx), axis=1)
+    idx = np.flatnonzero(off)
+    none = ParallaxTest(0, 0, 0, 1.0, np.full(3, np.nan), np.zeros(n, bool))
+    if len(idx) < 3:
+        return none
+    Ho, xo = Hx[idx], x_b[idx]
+    s, e, sup = _best_epipoles(Ho, xo[None], rng, threshold)
+    support = int(s[0])
+    supporting = np.zeros(n, bool)
+    supporting[idx] = sup[0]
+    drawn, null_max = 0, 0
+    batch = int(np.clip(_PARALLAX_ELEMENTS // (PARALLAX_CANDIDATES * len(xo)), 1, _PARALLAX_BATCH))
+    while drawn < PARALLAX_REPLICATES:
+        k = min(batch, PARALLAX_REPLICATES - drawn)
+        ns, _, _ = _best_epipoles(Ho, _null_replicates(Ho, xo, k, rng), rng, threshold)
+        reached = np.flatnonzero(ns >= support)
+        if len(reached):
+            drawn += int(reached[0]) + 1
+            null_max = max(null_max, int(ns[: reached[0] + 1].max()))
+            return ParallaxTest(support, null_max, drawn, 1.0 / drawn, e[0], supporting)
+        drawn += k
+        null_max = max(null_max, int(ns.max()))
+    return ParallaxTest(support, null_max, drawn, 1.0 / (PARALLAX_REPLICATES + 1), e[0], supporting)
+
+
+def plane_parallax_fundamental(H: np.ndarray, epipole: np.ndarray) -> np.ndarray:
+    """F = [e']_x H (HZ Result 13.6) for the homography H (3, 3) of a plane and the epipole e'
+    (3,) in image B; (3, 3), unit Frobenius norm."""
+    e = np.asarray(epipole, float)
+    ex = np.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
+    return frobenius_normalize(ex @ np.asarray(H, float))

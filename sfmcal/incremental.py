@@ -72,6 +72,7 @@ from sfmcal.lm import NEGLIGIBLE_CHI2
 from sfmcal.epipolar import (
     apply_normalization,
     normalizing_transform,
+    parallax_test,
     ransac_fundamental,
     ransac_homography,
     sampson_distance,
@@ -337,7 +338,9 @@ def _triangulate_checked(K, R, t, reg, tracks, cols, sigma, min_parallax):
 def _pair_geometry(tracks: np.ndarray, vis: np.ndarray, i: int, j: int, rng: np.random.Generator, threshold: float):
     """The K-free part of a candidate initial pair (i, j): F by RANSAC and its inliers (m_ij,) over
     the tracks both see, or None when the pair shares too few tracks, F fails, or GRIC explains the
-    matches better by a homography (no parallax to start from: Torr's GRIC, :func:`sfmcal.motion.gric`)."""
+    matches better by a homography (Torr's GRIC, :func:`sfmcal.motion.gric`) and they carry no
+    parallax off it (:func:`sfmcal.epipolar.parallax_test`: a dominant plane with relief does):
+    no parallax to start from."""
     both = vis[i] & vis[j]
     if both.sum() < 2 * MIN_RESECTION_INLIERS:
         return None
@@ -354,7 +357,9 @@ def _pair_geometry(tracks: np.ndarray, vis: np.ndarray, i: int, j: int, rng: np.
     except SfmcalError:
         g_H = np.inf
     g_F = gric(dF**2, sigma, 3, 7)
-    return None if g_H <= g_F else (F, inl)
+    if g_H <= g_F and not parallax_test(xa, xb, H, rng, threshold).significant:
+        return None  # no parallax off the homography (a dominant plane with relief has some)
+    return F, inl
 
 
 def _initial_candidates(tracks: np.ndarray, vis: np.ndarray, K0: np.ndarray, rng: np.random.Generator,
