@@ -7,7 +7,8 @@ renders and calibrates issue 11's robustness corpus (:mod:`pipeline.experiments.
 (:mod:`pipeline.experiments.projective_speed`); ``sfmcal experiment distortion -o DIR`` renders and
 calibrates issue 16's distortion corpus (:mod:`pipeline.experiments.distortion_corpus`); ``sfmcal experiment
 consumer -o DIR`` renders and runs issue 17's consumer-camera stand-ins
-(:mod:`pipeline.experiments.consumer_corpus`); ``sfmcal experiment subset DATASET -o DIR --views
+(:mod:`pipeline.experiments.consumer_corpus`); ``sfmcal experiment facade -o DIR`` renders and
+calibrates walls with shallow relief (:mod:`pipeline.experiments.facade_corpus`); ``sfmcal experiment subset DATASET -o DIR --views
 0::2`` makes a dataset of some of a dataset's views (:mod:`pipeline.experiments.subsets`); see
 docs/BENCHMARKS.md.
 """
@@ -192,6 +193,36 @@ def _run_rendered_corpus(name: str, run, n_sets: int, out_dir: Path, only: str |
         click.echo(f"rendered into {out_dir}")
         return
     click.echo((Path(out_dir) / f"{name}.md").read_text(encoding="utf-8") if rows else "", nl=False)
+
+
+@command.command("facade")
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Folder for facade_XX/ (images, ground truth, the run) and facade.json / facade.md.")
+@click.option("--only", default=None, help="Comma-separated set numbers, e.g. 0,3 (default: all).")
+@click.option("--seed", type=click.IntRange(min=0), default=21, show_default=True,
+              help="Master seed of the sets: another seed draws another corpus of the same families.")
+@click.option("--render-only", is_flag=True, help="Render the sets (cached) and stop.")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
+def facade_command(out_dir, only, seed, render_only, quiet) -> None:
+    """Facades: rendered walls with shallow relief (a dominant plane, 1-8 % of the distance in
+    front of it), calibrated end to end and measured against the truth; writes OUT/facade.md."""
+    import shlex
+
+    from pipeline import log as log_mod
+    from pipeline.experiments import facade_corpus as fc
+    from pipeline.experiments.corpus import parse_only
+    from pipeline.peer import machine_description
+
+    log_mod.configure(quiet=quiet)
+    indices = parse_only(only, fc.N_SETS) if only else None
+    cmd = (f"sfmcal experiment facade -o {shlex.quote(str(out_dir))}" + (f" --only {only}" if only else "")
+           + (f" --seed {seed}" if seed != fc.MASTER_SEED else "") + (" --render-only" if render_only else ""))
+    rows = fc.run_facade_corpus(out_dir, indices, render_only, command=cmd, machine=machine_description(),
+                                master_seed=seed)
+    if render_only:
+        click.echo(f"rendered into {out_dir}")
+        return
+    click.echo((Path(out_dir) / "facade.md").read_text(encoding="utf-8") if rows else "", nl=False)
 
 
 @command.command("subset")

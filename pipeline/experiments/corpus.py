@@ -203,13 +203,14 @@ def write_ground_truth(scene_dir: Path, gt: dict) -> None:
         fh.write(json.dumps(gt, indent=2) + "\n")
 
 
-def render_into(spec, set_dir: Path, write_view, what: str, force: bool = False) -> float | None:
+def render_into(spec, set_dir: Path, write_view, what: str, force: bool = False,
+                build=ss.build_scene) -> float | None:
     """Render a set of any corpus into ``set_dir`` (images/, ground_truth.json, scene_par.txt),
     unless it is there (:func:`is_rendered`) or ``force``.
 
     spec: a spec with ``seed``, ``poses``, ``name`` and ``ground_truth()``; write_view(scene, k,
-    path, R, t): renders view k (of ``sample_scene.build_scene(spec.seed)``) and writes it to path,
-    atomically; what: the log line's words. The images are written first and the ground truth
+    path, R, t): renders view k (of ``build(spec.seed)``, by default the sample scene
+    :func:`pipeline.sample_scene.build_scene`) and writes it to path, atomically; what: the log line's words. The images are written first and the ground truth
     last, so an interrupted render is redone. Returns the seconds it took, or None (cached).
     """
     set_dir = Path(set_dir)
@@ -221,7 +222,7 @@ def render_into(spec, set_dir: Path, write_view, what: str, force: bool = False)
         images.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise OutputError(f"cannot create {images}: {err}; choose another -o")
-    scene = ss.build_scene(spec.seed)
+    scene = build(spec.seed)
     gt = spec.ground_truth()
     for k, (im, (R, t)) in enumerate(zip(gt["images"], spec.poses)):
         write_view(scene, k, images / im["name"], R, t)
