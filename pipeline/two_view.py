@@ -32,7 +32,7 @@ For every matched pair ``(i, j)`` (putative matches of :mod:`pipeline.matching`)
    the displacements turned at random, a Monte Carlo p-value <= 0.005); when it has
    parallax it is an F pair, its F the better of RANSAC's and [e']_x H refined (Pollefeys et
    al., ECCV 2002, "Surviving dominant planes"; Chum et al., CVPR 2005). A pure rotation or a
-   planar scene has none (``tests/test_two_view.py``).
+   planar scene has none (``tests/test_parallax.py``).
 4. The **motion class** of Theorem 1 within the chosen model, by GRIC again
    (:func:`sfmcal.motion.select_motion_class`, same sigma): for an F pair, each constrained F
    (pure translation k = 2, transfocal k = 5, turntable k = 6) is fitted to the F inliers by
