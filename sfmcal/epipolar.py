@@ -498,8 +498,7 @@ def _best_epipoles(Hx: np.ndarray, xb: np.ndarray, rng: np.random.Generator, thr
     (the triple product) over the norm of that line's normal.
     Returns (support (B,) int, epipole (B, 3) unit, supporting (B, N) bool)."""
     B, N = xb.shape[:2]
-    Hh = homogeneous(Hx)  # (N, 3)
-    L = np.cross(Hh[None], homogeneous(xb))  # (B, N, 3): the parallax lines
+    L = np.cross(homogeneous(Hx)[None], homogeneous(xb))  # (B, N, 3): the parallax lines
     Lu = L / np.maximum(np.linalg.norm(L, axis=-1, keepdims=True), 1e-300)
     a = rng.integers(0, N, (B, PARALLAX_CANDIDATES))
     b = rng.integers(0, N, (B, PARALLAX_CANDIDATES))
@@ -508,9 +507,11 @@ def _best_epipoles(Hx: np.ndarray, xb: np.ndarray, rng: np.random.Generator, thr
     nE = np.linalg.norm(E, axis=-1)
     usable = (a != b) & (nE > 1e-9)  # two distinct lines that meet in one point
     E = E / np.where(usable, nE, 1.0)[..., None]
-    num = np.abs(np.einsum("bmk,bnk->bmn", E, L))
-    lines = np.cross(E[:, :, None, :], Hh[None, None])  # (B, M, N, 3): e' x Hx
-    inside = (num < threshold * np.hypot(lines[..., 0], lines[..., 1])) & usable[..., None]
+    num = np.abs(np.matmul(E, np.swapaxes(L, 1, 2)))  # (B, M, N): |e' . (Hx x x_b)|
+    ex, ey, ew = (E[..., k, None] for k in range(3))
+    # |(e' x Hx)_{1,2}|^2 with Hx = (hx, hy, 1): the normal of the line through e' and Hx
+    den2 = (ey - ew * Hx[:, 1]) ** 2 + (ew * Hx[:, 0] - ex) ** 2
+    inside = (num * num < threshold * threshold * den2) & usable[..., None]
     counts = inside.sum(axis=-1)  # (B, M)
     best = np.argmax(counts, axis=1)
     pick = np.arange(B)
