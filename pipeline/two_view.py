@@ -29,7 +29,8 @@ For every matched pair ``(i, j)`` (putative matches of :mod:`pipeline.matching`)
    the plane. So a pair GRIC gives to H is tested for parallax
    (:func:`sfmcal.epipolar.parallax_test`, plane + parallax, HZ §13.3: the lines through H x
    and x' of the matches off the plane meet in the epipole; against the same statistic with
-   the displacements turned at random, a Monte Carlo p-value <= 0.005); when it has
+   the displacements' directions destroyed — short ones turned at random, long ones given each
+   other's endpoints —, a sequential Monte Carlo p-value <= 0.005); when it has
    parallax it is an F pair, its F the better of RANSAC's and [e']_x H refined (Pollefeys et
    al., ECCV 2002, "Surviving dominant planes"; Chum et al., CVPR 2005). A pure rotation or a
    planar scene has none (``tests/test_parallax.py``).

@@ -439,7 +439,6 @@ def ransac_homography(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator
     return H, inliers
 
 
-
 # ------------------------------------------------------------------------- plane + parallax
 
 #: candidate epipoles of :func:`parallax_test`, each the meeting point of two parallax lines drawn
