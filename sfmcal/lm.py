@@ -85,6 +85,15 @@ def _tvec(A: np.ndarray, e: np.ndarray) -> np.ndarray:
     return A[:, 0, :] * e[:, 0, None] + A[:, 1, :] * e[:, 1, None]
 
 
+def schur_layout(cam_idx: np.ndarray, pt_idx: np.ndarray, n_global: int, n_cam_params: int, n_cams: int,
+                 n_points: int) -> "_Layout":
+    """The index arrays of a :func:`schur_lm` problem (:class:`_Layout`): cam_idx, pt_idx (L,)
+    int, the sizes as :func:`schur_lm` takes them. Depends on the observation pattern only, so
+    problems with the same pattern can share one (``schur_lm(..., layout=)``)."""
+    return _Layout(np.asarray(cam_idx, np.int64), np.asarray(pt_idx, np.int64), n_global, n_cam_params, n_cams,
+                   n_points)
+
+
 class _Layout:
     """Index arrays of one :func:`schur_lm` problem, built once (not at every iteration).
 
@@ -250,6 +259,7 @@ def schur_lm(
     chi2_tol: float = 0.0,
     covariance: bool = False,
     decision: Callable | None = None,
+    layout: "_Layout | None" = None,
 ) -> LMResult:
     """Minimise ``sum_o rho(|r_o|)`` by Levenberg–Marquardt with Schur-complement steps.
 
@@ -277,6 +287,7 @@ def schur_lm(
     or after ``max_iterations`` Jacobian evaluations.
     covariance: also return the global parameters' covariance at the final state
     (``LMResult.global_covariance``, :func:`_global_covariance`; one more linearisation).
+    layout: a :func:`schur_layout` of this very problem, shared by problems with its pattern (or None).
     BLAS runs on one thread here: the products are small (tens of parameters by thousands of
     point coordinates), and OpenBLAS's threads made them ~6x slower on a loaded 2-core machine
     (measured on Herz-Jesus-P8's projective adjustment).
@@ -285,7 +296,7 @@ def schur_lm(
     with threadpool_limits(limits=1, user_api="blas"):
         return _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points,
                         fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol, chi2_tol,
-                        covariance, decision)
+                        covariance, decision, layout)
 
 
 def _chi2_negligible(decrease: float, cost: float, dof: int, chi2_tol: float) -> bool:
@@ -422,12 +433,15 @@ def _predicted_decrease(ne: _Normal, lam: float, dcam: np.ndarray, dp: np.ndarra
 
 def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points,
              fixed, loss, f_scale, max_iterations, ftol, lam0, global_scale, global_xtol, chi2_tol=0.0,
-             covariance=False, decision=None) -> LMResult:
+             covariance=False, decision=None, layout=None) -> LMResult:
     """The iterations of :func:`schur_lm` (same arguments): linearise (:func:`_normal_equations`),
     then damped steps (:func:`_damped_step`) until one lowers the cost, lambda by Nielsen's rule."""
     cam_idx = np.asarray(cam_idx, np.int64)
     pt_idx = np.asarray(pt_idx, np.int64)
-    lay = _Layout(cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points)
+    lay = schur_layout(cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points) if layout is None else layout
+    if (lay.n_global, lay.n_cam_params, lay.n_cams, lay.n_points) != (n_global, n_cam_params, n_cams, n_points) \
+            or not (np.array_equal(lay.cam_idx, cam_idx) and np.array_equal(lay.pt_idx, pt_idx)):
+        raise ValueError("schur_lm: the layout given is not this problem's")
     nc = lay.nc
     fixed = np.zeros(nc, bool) if fixed is None else np.asarray(fixed, bool)
     free = ~fixed

@@ -21,6 +21,7 @@ Cameras stay in the PIXEL coordinates of the tracks. Unseen entries of the track
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,7 +42,7 @@ from sfmcal.linalg import (
     null_vector,
     skew,
 )
-from sfmcal.lm import schur_lm
+from sfmcal.lm import schur_layout, schur_lm
 
 #: fewest points for a DLT resection (11 dof, 2 equations per point: 6 points)
 MIN_RESECTION_POINTS = 6
@@ -276,7 +277,7 @@ class _ProjectiveModel:
 
 def _bundle_adjust(
     P: np.ndarray, X: np.ndarray, cam_idx, pt_idx, obs, loss: str = "linear", f_scale: float = 1.0,
-    max_iterations: int = 200, chi2_tol: float = 0.0, lam0: float = 1e-3,
+    max_iterations: int = 200, chi2_tol: float = 0.0, lam0: float = 1e-3, layout=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Projective bundle adjustment (HZ §18.1) of cameras P (c, 3, 4) and points X (4, p).
 
@@ -292,6 +293,7 @@ def _bundle_adjust(
     iterations without converging). loss: "linear" or "huber", f_scale in the units of obs.
     chi2_tol: :func:`sfmcal.lm.schur_lm`'s chi-square stopping rule (0: off, converge to BA_FTOL).
     lam0: the initial Marquardt damping (1e-12: Gauss–Newton steps, from a start known to be near).
+    layout: :func:`sfmcal.lm.schur_layout` of (cam_idx, pt_idx, 0, 11, c, points), when shared.
     Returns the refined P, X (unit norms).
     """
     c = P.shape[0]
@@ -303,7 +305,7 @@ def _bundle_adjust(
         fixed[11 + 7:22] = True
     out = schur_lm(model.evaluate, model.update, state, model.cam_idx, model.pt_idx, 0, 11, c, X.shape[1],
                    fixed=fixed, loss=loss, f_scale=f_scale, max_iterations=max_iterations, ftol=BA_FTOL,
-                   chi2_tol=chi2_tol, lam0=lam0)
+                   chi2_tol=chi2_tol, lam0=lam0, layout=layout)
     Pn, Xn, _, _ = out.state
     return Pn.reshape(c, 3, 4), Xn.T
 
@@ -313,6 +315,23 @@ def _bundle_adjust(
 #: second view and Herz-Jesus-P8: the self-calibration's Eq. 21 residual within 1 % of the
 #: converged adjustment's after 3 steps, within 5 % after 2)
 NEAR_ITERATIONS = 3
+
+
+#: the last :func:`adjusted_near` layout of this process: (digest of the observation pattern, layout)
+_NEAR_LAYOUT: list = [None, None]
+
+
+def _near_layout(ci: np.ndarray, pj: np.ndarray, shape: tuple):
+    """The Schur layout of :func:`adjusted_near`'s observations (camera ci, point pj, of a (c, m)
+    pattern), kept for the next call with the same pattern: a bootstrap's replicates all have
+    their data's (docs/BENCHMARKS.md §9: rebuilt per replicate it cost 15 of 130 s at 160 views).
+    One entry, so memory holds one problem's index arrays."""
+    key = hashlib.blake2b(np.asarray(shape, np.int64).tobytes() + np.asarray(ci, np.int64).tobytes()
+                          + np.asarray(pj, np.int64).tobytes(), digest_size=16).digest()
+    if _NEAR_LAYOUT[0] != key:
+        _NEAR_LAYOUT[:] = [None, None]  # free the old one before building the new
+        _NEAR_LAYOUT[:] = [key, schur_layout(ci, pj, 0, 11, shape[0], shape[1])]
+    return _NEAR_LAYOUT[1]
 
 
 def adjusted_near(cameras: np.ndarray, points: np.ndarray, tracks: np.ndarray) -> np.ndarray:
@@ -336,7 +355,7 @@ def adjusted_near(cameras: np.ndarray, points: np.ndarray, tracks: np.ndarray) -
     xn = apply_normalization(T, tracks)
     ci, pj = np.nonzero(seen)
     P, _ = _bundle_adjust(T @ np.asarray(cameras, float), np.asarray(points, float), ci, pj, xn[ci, pj],
-                          max_iterations=NEAR_ITERATIONS, lam0=1e-12)
+                          max_iterations=NEAR_ITERATIONS, lam0=1e-12, layout=_near_layout(ci, pj, seen.shape))
     return frobenius_normalize(np.linalg.solve(T[None], P))
 
 

@@ -262,3 +262,46 @@ def test_a_non_quasi_affine_start_is_retried_from_the_next_initial_pair(monkeypa
     monkeypatch.setattr(proj, "_reconstruct_from", all_fail)
     rec = proj.projective_reconstruction(sc.tracks, rng=np.random.default_rng(0))
     assert not rec.quasi_affine and rec.reprojection_rms == 1.0 and proj.MAX_INITIAL_PAIRS == 3
+
+
+def test_adjusted_near_builds_one_layout_for_replicates_of_one_pattern(monkeypatch):
+    """A bootstrap's replicates share their observation pattern: adjusted_near builds the Schur
+    layout once for them, and each replicate's cameras are bit for bit those of a layout built
+    afresh; another pattern builds another."""
+    import sfmcal.lm as lm
+    import sfmcal.projective as pr
+
+    s = random_scene(np.random.default_rng(5), 5, noise=0.0, n_points=60)
+    Xh = np.c_[s.points, np.ones(len(s.points))].T
+    tracks = s.tracks_clean.copy()
+    tracks[0, :7] = np.nan  # a pattern with holes
+    built = []
+    real = lm._Layout.__init__
+
+    def counting(self, *a, **k):
+        built.append(1)
+        real(self, *a, **k)
+
+    monkeypatch.setattr(lm._Layout, "__init__", counting)
+    pr._NEAR_LAYOUT[:] = [None, None]
+    rng = np.random.default_rng(0)
+    noisy = [tracks + rng.normal(0, 0.5, tracks.shape) for _ in range(3)]
+    shared = [pr.adjusted_near(s.cameras, Xh, x) for x in noisy]
+    assert len(built) == 1
+    for x, P in zip(noisy, shared):
+        pr._NEAR_LAYOUT[:] = [None, None]
+        assert np.array_equal(pr.adjusted_near(s.cameras, Xh, x), P)
+    other = tracks.copy()
+    other[1, :5] = np.nan
+    n = len(built)
+    pr.adjusted_near(s.cameras, Xh, other)
+    assert len(built) == n + 1
+
+
+def test_schur_lm_refuses_another_problems_layout():
+    import sfmcal.lm as lm
+
+    lay = lm.schur_layout(np.array([0, 1, 0, 1]), np.array([0, 0, 1, 1]), 0, 11, 2, 2)
+    with pytest.raises(ValueError, match="not this problem's"):
+        lm.schur_lm(lambda st, j: None, lambda *a: None, None, np.array([0, 1, 1, 0]), np.array([0, 0, 1, 1]), 0, 11,
+                    2, 2, layout=lay)
