@@ -318,16 +318,22 @@ def build_pyramid(tex: np.ndarray) -> list:
     return levels
 
 
-def build_scene(seed: int = DEFAULT_SEED) -> Scene:
-    """The textured sample scene; the textures are a function of ``seed`` only."""
+def textured_scene(faces: list, seed: int, min_texels: int = 0) -> Scene:
+    """A Scene of ``faces`` (list of Face, textured in place): each face its own texture
+    (:func:`make_texture`, a hue per face, every draw from ``default_rng(seed)``) of its extent
+    at its density, at least ``min_texels`` on a side (so a narrow face still gets shapes)."""
     rng = np.random.default_rng(seed)
-    faces = scene_geometry()
     hues = rng.permutation(np.linspace(0.0, 360.0, len(faces), endpoint=False))
     for face, hue in zip(faces, hues):
         ext = face.polygon.max(axis=0) - face.lo
-        w, h = (int(np.ceil(e * face.density)) for e in ext)
+        w, h = (max(min_texels, int(np.ceil(e * face.density))) for e in ext)
         face.pyramid = build_pyramid(make_texture(rng, h, w, float(hue)))
     return Scene(faces, seed)
+
+
+def build_scene(seed: int = DEFAULT_SEED) -> Scene:
+    """The textured sample scene; the textures are a function of ``seed`` only."""
+    return textured_scene(scene_geometry(), seed)
 
 
 # --------------------------------------------------------------------------------------------

@@ -305,7 +305,7 @@ def run_scene(spec: SceneSpec, scene_dir: Path, config: PipelineConfig | None = 
                    pp_error_px=final["pp"], assumptions=list(doc.get("assumptions") or []),
                    registered=int(doc.get("n_images", 0)), points=doc.get("points"),
                    axis_spread_estimated=(doc.get("rotation_axis_spread") or [None, None])[1],
-                   warnings=list(doc.get("warnings") or []))
+                   warnings=list(doc.get("warnings") or []), homography_pairs=doc.get("homography_pairs"))
         if doc.get("K_self_calibration") is not None:
             selfcal = measure(doc["K_self_calibration"], spec.K)
             row.update(self_focal_error_percent=selfcal["focal"], self_pp_error_px=selfcal["pp"])

@@ -78,6 +78,8 @@ DISTANCE_PER_FOCAL = 4.2
 WALK = (-1.6, 1.6)
 DENSITY = 260.0  # texels per metre of wall
 GROUND_DENSITY = 120.0
+#: the fewest texels on a side of a face's texture (a box side of 1 % relief is a few texels wide)
+MIN_TEXELS = 64
 
 
 @dataclass(frozen=True)
@@ -185,15 +187,9 @@ def facade_faces(spec: FacadeSpec) -> list:
 
 
 def build_facade(spec: FacadeSpec) -> ss.Scene:
-    """The textured scene of ``spec`` (textures as :func:`pipeline.sample_scene.build_scene`'s)."""
-    rng = np.random.default_rng(spec.seed)
-    faces = facade_faces(spec)
-    hues = rng.permutation(np.linspace(0.0, 360.0, len(faces), endpoint=False))
-    for face, hue in zip(faces, hues):
-        ext = face.polygon.max(axis=0) - face.lo
-        tw, th = (max(64, int(np.ceil(e * face.density))) for e in ext)  # small faces still get shapes
-        face.pyramid = ss.build_pyramid(ss.make_texture(rng, th, tw, float(hue)))
-    return ss.Scene(faces, spec.seed)
+    """The textured scene of ``spec`` (textures as :func:`pipeline.sample_scene.build_scene`'s; a
+    box's narrow sides at least :data:`MIN_TEXELS` on a side, so that they still get shapes)."""
+    return ss.textured_scene(facade_faces(spec), spec.seed, MIN_TEXELS)
 
 
 def render_set(spec: FacadeSpec, set_dir: Path) -> float | None:
@@ -258,10 +254,8 @@ def run_facade_corpus(out_dir, only=None, render_only: bool = False, command: st
         if render_only:
             continue
         row = run_scene(spec, set_dir)
-        doc_path = set_dir / "out" / "calibration.json"
         row.update(render_seconds=seconds, relief=spec.relief, relief_over_distance=spec.relief / spec.distance,
-                   ground=spec.ground, homography_pairs=(json.loads(doc_path.read_text(encoding="utf-8"))
-                                                          .get("homography_pairs") if row["exit_code"] == 0 else None))
+                   ground=spec.ground)
         rows[i] = row
         log.info(f"facade corpus: {spec.name} (relief {100 * spec.relief / spec.distance:.1f} %): exit "
                  f"{row['exit_code']}, {'pass' if row['within_limits'] else 'FAIL'}")
