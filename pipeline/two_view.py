@@ -146,12 +146,14 @@ def estimate_pair(x_a: np.ndarray, x_b: np.ndarray, rng: np.random.Generator, im
         inl_H = np.zeros(len(x_a), bool)
     g_H = gric(0.5 * dH**2, sigma, 2, 8) if np.all(np.isfinite(H)) else np.inf
     parallax: dict = {}
-    if g_H <= g_F:
+    homography = g_H <= g_F
+    if homography:
         test = parallax_test(x_a, x_b, H, rng, threshold)
         parallax = test.as_dict()
         if test.significant:  # a dominant plane, and parallax off it: F is determined (step 3)
             F, inl_F = _dominant_plane_fundamental(x_a, x_b, F, inl_F, H, inl_H, test, threshold)
-    if g_H <= g_F and not parallax.get("significant"):
+            homography = False
+    if homography:
         model, inliers = "H", inl_H
         sel = select_motion_class(x_a, x_b, sigma, H=H)
     else:
