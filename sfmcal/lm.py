@@ -123,6 +123,13 @@ class _Layout:
         self._pairs_of_points()
         self._buffers: tuple[np.ndarray, np.ndarray] | None = None  # schur_product's (_gather_buffers)
 
+    def fits(self, cam_idx: np.ndarray, pt_idx: np.ndarray, n_global: int, n_cam_params: int, n_cams: int,
+             n_points: int) -> bool:
+        """Whether this is the layout of that problem (the same observations and sizes)."""
+        return ((self.n_global, self.n_cam_params, self.n_cams, self.n_points) == (n_global, n_cam_params, n_cams,
+                                                                                   n_points)
+                and np.array_equal(self.cam_idx, cam_idx) and np.array_equal(self.pt_idx, pt_idx))
+
     def _pairs_of_points(self) -> None:
         """The observation pairs of every point (k^2 for a point seen k times), kept where the
         first camera is not after the second and grouped by camera pair."""
@@ -438,9 +445,11 @@ def _iterate(evaluate, update, state, cam_idx, pt_idx, n_global, n_cam_params, n
     then damped steps (:func:`_damped_step`) until one lowers the cost, lambda by Nielsen's rule."""
     cam_idx = np.asarray(cam_idx, np.int64)
     pt_idx = np.asarray(pt_idx, np.int64)
-    lay = schur_layout(cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points) if layout is None else layout
-    if (lay.n_global, lay.n_cam_params, lay.n_cams, lay.n_points) != (n_global, n_cam_params, n_cams, n_points) \
-            or not (np.array_equal(lay.cam_idx, cam_idx) and np.array_equal(lay.pt_idx, pt_idx)):
+    if layout is None:
+        lay = schur_layout(cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points)
+    elif layout.fits(cam_idx, pt_idx, n_global, n_cam_params, n_cams, n_points):
+        lay = layout
+    else:
         raise ValueError("schur_lm: the layout given is not this problem's")
     nc = lay.nc
     fixed = np.zeros(nc, bool) if fixed is None else np.asarray(fixed, bool)

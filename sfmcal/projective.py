@@ -21,7 +21,6 @@ Cameras stay in the PIXEL coordinates of the tracks. Unseen entries of the track
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -317,21 +316,19 @@ def _bundle_adjust(
 NEAR_ITERATIONS = 3
 
 
-#: the last :func:`adjusted_near` layout of this process: (digest of the observation pattern, layout)
-_NEAR_LAYOUT: list = [None, None]
+#: the last :func:`adjusted_near` layout of this process (one entry: one problem's index arrays)
+_NEAR_LAYOUT: list = [None]
 
 
 def _near_layout(ci: np.ndarray, pj: np.ndarray, shape: tuple):
     """The Schur layout of :func:`adjusted_near`'s observations (camera ci, point pj, of a (c, m)
     pattern), kept for the next call with the same pattern: a bootstrap's replicates all have
-    their data's (docs/BENCHMARKS.md §9: rebuilt per replicate it cost 15 of 130 s at 160 views).
-    One entry, so memory holds one problem's index arrays."""
-    key = hashlib.blake2b(np.asarray(shape, np.int64).tobytes() + np.asarray(ci, np.int64).tobytes()
-                          + np.asarray(pj, np.int64).tobytes(), digest_size=16).digest()
-    if _NEAR_LAYOUT[0] != key:
-        _NEAR_LAYOUT[:] = [None, None]  # free the old one before building the new
-        _NEAR_LAYOUT[:] = [key, schur_layout(ci, pj, 0, 11, shape[0], shape[1])]
-    return _NEAR_LAYOUT[1]
+    their data's (docs/BENCHMARKS.md §9: rebuilt per replicate it cost 15 of 130 s at 160 views)."""
+    lay = _NEAR_LAYOUT[0]
+    if lay is None or not lay.fits(ci, pj, 0, 11, shape[0], shape[1]):
+        _NEAR_LAYOUT[0] = None  # free the old one before building the new
+        lay = _NEAR_LAYOUT[0] = schur_layout(ci, pj, 0, 11, shape[0], shape[1])
+    return lay
 
 
 def adjusted_near(cameras: np.ndarray, points: np.ndarray, tracks: np.ndarray) -> np.ndarray:

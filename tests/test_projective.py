@@ -283,13 +283,13 @@ def test_adjusted_near_builds_one_layout_for_replicates_of_one_pattern(monkeypat
         real(self, *a, **k)
 
     monkeypatch.setattr(lm._Layout, "__init__", counting)
-    pr._NEAR_LAYOUT[:] = [None, None]
+    pr._NEAR_LAYOUT[0] = None
     rng = np.random.default_rng(0)
     noisy = [tracks + rng.normal(0, 0.5, tracks.shape) for _ in range(3)]
     shared = [pr.adjusted_near(s.cameras, Xh, x) for x in noisy]
     assert len(built) == 1
     for x, P in zip(noisy, shared):
-        pr._NEAR_LAYOUT[:] = [None, None]
+        pr._NEAR_LAYOUT[0] = None
         assert np.array_equal(pr.adjusted_near(s.cameras, Xh, x), P)
     other = tracks.copy()
     other[1, :5] = np.nan
