@@ -79,13 +79,15 @@ from typing import NamedTuple
 import numpy as np
 
 from pipeline.context import Context
-from sfmcal.bundle import intrinsics_map, posed
+from sfmcal.bundle import LAM0_NEAR, bundle_adjust, intrinsics_map, posed
 from sfmcal.constrained import constrained_residual
+from sfmcal.errors import SfmcalError
 from sfmcal.incremental import CHI2_BOUND, INITIAL_F_THRESHOLD_PX
 from sfmcal.linalg import upper_cholesky
 from sfmcal.metric import OUTLIER_PX
 from sfmcal.metric import intrinsics_covariance as metric_intrinsics_covariance
 from sfmcal.motion import image_normalising_transform, normalised_cameras
+from sfmcal.projective import adjusted_near
 from sfmcal.tasks import map_tasks
 from sfmcal.stratified import (GoodnessConfig, infinite_homographies, metric_cameras, omega_from_homographies,
                                rotation_residual)
@@ -267,9 +269,6 @@ def _replicate(shared: _Replicates, b: int) -> tuple[float, np.ndarray, np.ndarr
     (Eq. 21 at its fitted plane and K, that K (5,) in px: fx, fy, cx, cy, skew, its views'
     intrinsics spread (3,))."""
     from scipy.optimize import least_squares
-
-    from sfmcal.errors import SfmcalError
-    from sfmcal.projective import adjusted_near
 
     P, Xh, ok = shared.P, shared.Xh, shared.ok
     u = np.einsum("nij,jm->nmi", P, Xh)
@@ -574,9 +573,6 @@ class _Shots(NamedTuple):
 
 def _shot_replicate(shared: _Shots, b: int) -> np.ndarray:
     """Replicate ``b`` of :func:`between_shots_K_error`: (fx, fy, cx, cy) of the adjustment minus the truth's."""
-    from sfmcal.bundle import LAM0_NEAR, bundle_adjust
-    from sfmcal.errors import SfmcalError
-
     ba, seen = shared.ba, shared.seen
     rng = np.random.default_rng([shared.seed, b])
     n = len(ba.R)

@@ -496,12 +496,10 @@ def test_the_between_shots_simulation_is_the_noise_without_variation_and_grows_w
 def test_the_between_shots_simulation_survives_failing_adjustments(good, monkeypatch):
     """A replicate whose adjustment fails is left out; with none left the simulation says NaN, and the
     warning and K_std then carry no simulated error (no traceback from the checks)."""
-    import sfmcal.bundle as bundle_mod
-
     def singular(*a, **k):
         raise np.linalg.LinAlgError("singular")
 
-    monkeypatch.setattr(bundle_mod, "bundle_adjust", singular)
+    monkeypatch.setattr(checks_mod, "bundle_adjust", singular)  # the name the checks call
     m = good.metric
     rms = checks_mod.between_shots_K_error(m.ba, {"focal_relative": 0.003, "principal_point_width_fraction": 0.003},
                                            0.5, good.images.size[0], square_pixels=m.square_pixels,
